@@ -1,0 +1,181 @@
+"""The ``anatomorph`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+import traceback
+from pathlib import Path
+
+from flows import _runtime
+
+EXIT_OK, EXIT_FAIL, EXIT_INPUT = 0, 1, 2
+
+
+def _parse_set(items: list[str]) -> dict[str, dict]:
+    """``["clean.min_area_rel=1e-7", ...]`` -> ``{"clean": {"min_area_rel": 1e-7}}``."""
+    out: dict[str, dict] = {}
+    for item in items or []:
+        key, sep, raw = item.partition("=")
+        stepname, dot, param = key.partition(".")
+        if not sep or not dot or not stepname or not param:
+            raise SystemExit(f"anatomorph: error: --set takes STEP.PARAM=VALUE, got {item!r}")
+        try:
+            val = json.loads(raw)
+        except ValueError:
+            val = raw
+        out.setdefault(stepname, {})[param] = val
+    return out
+
+
+def _check_params(params: dict, steps) -> None:
+    from tasks.errors import AnatomorphError
+
+    by_name = {s.name: s for s in steps}
+    for sname, kv in params.items():
+        if sname not in by_name:
+            raise AnatomorphError(f"--set: unknown step {sname!r} (steps: {', '.join(by_name)})")
+        sig = by_name[sname].signature.parameters
+        for k in kv:
+            if k not in sig or sig[k].kind is not sig[k].KEYWORD_ONLY:
+                opts = [n for n, p in sig.items() if p.kind is p.KEYWORD_ONLY]
+                raise AnatomorphError(f"--set: step {sname!r} has no parameter {k!r} "
+                                      f"(parameters: {', '.join(opts) or 'none'})")
+
+
+def _echo_event(ev) -> None:
+    why = f"  ({ev.why})" if ev.why and ev.status == "reused" else ""
+    print(f"  {ev.step:<10} {ev.status:<8} {ev.seconds:8.3f} s{why}", file=sys.stderr, flush=True)
+
+
+def _report(name: str, scan: str, fr, store, outs: dict) -> dict:
+    return {
+        "name": name,
+        "input": scan,
+        "orchestrated_by_prefect": fr.orchestrated,
+        "seconds": round(fr.seconds, 3),
+        "steps": [{"step": e.step, "status": e.status, "seconds": round(e.seconds, 4),
+                   "why": e.why, "outputs": e.outputs} for e in fr.events],
+        "clean": store.load_json(outs["clean_report"]),
+    }
+
+
+def _run_target(args, flow_obj, kwargs: dict, name: str, scan_label: str, files, preflight=None) -> int:
+    from flows.runner import run_flow
+    from tasks._store import Store
+    from tasks.export.publish import publish, safe_name
+
+    store = Store(args.cache) if args.cache else Store()
+    out_name = safe_name(name)
+    print(f"anatomorph: {out_name} ({scan_label}); cache {store.root}", file=sys.stderr, flush=True)
+    fr = run_flow(flow_obj, kwargs, store=store, slot=f"{out_name}", orchestrate=args.orchestrate,
+                  on_event=_echo_event, preflight=preflight)
+    outs = fr.outputs
+    report = _report(out_name, scan_label, fr, store, outs)
+    dest = publish(store, args.out, out_name, {fname: outs[key] for fname, key in files.items()}, report)
+    n_reused = sum(e.status == "reused" for e in fr.events)
+    how = "Prefect" if fr.orchestrated else "cache only, no orchestration needed"
+    print(f"anatomorph: done in {fr.seconds:.2f} s: {len(fr.events) - n_reused} steps ran, "
+          f"{n_reused} reused ({how})", file=sys.stderr)
+    print(f"outputs: {dest}")
+    print(f"report:  {dest / 'report.html'}")
+    return EXIT_OK
+
+
+def cmd_run(args) -> int:
+    from flows.build_model import STEPS, build_model
+    from tasks.ingest.task import read_scan, scan_input
+
+    params = _parse_set(args.set)
+    _check_params(params, STEPS)
+    scan = scan_input(args.scan)
+    name = args.name or Path(args.scan).stem
+    return _run_target(args, build_model, {"scan": scan, "params": params}, name, str(args.scan),
+                       {"clean.ply": "clean", "levelset.npz": "levelset"},
+                       preflight=lambda: read_scan(scan))
+
+
+def cmd_demo(args) -> int:
+    from flows.build_model import STEPS
+    from flows.demo import DEMO_STEPS, demo
+
+    params = _parse_set(args.set)
+    _check_params(params, STEPS + DEMO_STEPS)
+    return _run_target(args, demo, {"params": params}, "demo", "built-in demo head",
+                       {"demo_head.ply": "head", "truth.json": "truth", "clean.ply": "clean",
+                        "levelset.npz": "levelset"})
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--cache", metavar="DIR", default=None,
+                        help="artifact cache folder (default: $ANATOMORPH_CACHE, else cache/ of the "
+                             "source checkout, else ~/.cache/anatomorph); several processes or machines "
+                             "may share one")
+    common.add_argument("-v", "--verbose", action="store_true", help="also show Prefect's own log")
+    target = argparse.ArgumentParser(add_help=False)
+    target.add_argument("--out", metavar="DIR", default="out",
+                        help="output folder; results go to DIR/<name>/ (default: ./out)")
+    target.add_argument("--set", metavar="STEP.PARAM=VALUE", action="append", default=[],
+                        help="override a step parameter, e.g. --set clean.min_component_area_frac=0.02 "
+                             "(repeatable; VALUE is JSON or a plain string)")
+    target.add_argument("--orchestrate", choices=("auto", "always"), default="auto",
+                        help="auto: skip Prefect when every step is already cached and no Prefect "
+                             "server is configured; always: run every step as a Prefect task")
+
+    p = argparse.ArgumentParser(
+        prog="anatomorph",
+        description="Build a simulatable anatomical face model from one head surface mesh.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    r = sub.add_parser("run", parents=[common, target], help="build the model of one scan",
+                       description="Build the model of one head mesh (OBJ, PLY, STL, OFF or GLB; any "
+                                   "pose, units and resolution). Steps already in the cache are reused.")
+    r.add_argument("scan", metavar="SCAN", help="the head mesh file")
+    r.add_argument("--name", default=None, help="output name (default: the file name without extension)")
+    r.set_defaults(func=cmd_run)
+    d = sub.add_parser("demo", parents=[common, target], help="run on the built-in demo head",
+                       description="Build the built-in demo head (a MakeHuman HM08 variant made from the "
+                                   "pinned CC0 sources) and run the whole pipeline on it.")
+    d.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if not getattr(args, "command", None):
+        build_parser().print_help()
+        return EXIT_FAIL
+    _runtime.configure(verbose=args.verbose)
+    log = logging.getLogger("anatomorph")
+    log.setLevel(logging.INFO)
+    log.propagate = False
+    h = logging.StreamHandler(sys.stderr)
+    h.setFormatter(logging.Formatter("%(message)s"))
+    log.addHandler(h)
+
+    from tasks.errors import AnatomorphError
+
+    try:
+        return args.func(args)
+    except AnatomorphError as e:
+        print(f"anatomorph: error: {e}", file=sys.stderr)
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        print("anatomorph: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # a bug: one line on the terminal, the traceback in a file
+        logf = _runtime.state_dir() / "last-error.log"
+        logf.parent.mkdir(parents=True, exist_ok=True)
+        logf.write_text(f"{time.ctime()}\n{traceback.format_exc()}")
+        print(f"anatomorph: internal error: {type(e).__name__}: {e} (traceback in {logf})", file=sys.stderr)
+        if args.verbose:
+            traceback.print_exc()
+        return EXIT_FAIL
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,25 @@
+"""The demo flow: build the built-in demo head from the pinned sources, then run the
+per-target flow on it."""
+
+from __future__ import annotations
+
+from prefect import flow
+
+from flows.build_model import model_steps
+from tasks._step import FileInput, current_run
+from tasks._store import Ref
+from tasks.heads.task import DEMO_SPEC_DICT, head
+from tasks.sources.task import pin_params, sources
+
+DEMO_STEPS = (sources, head)
+
+
+@flow(name="demo", log_prints=False, validate_parameters=False)
+def demo(params: dict) -> dict[str, Ref]:
+    """Demo head (HM08 variant with known landmarks) -> the per-target DAG."""
+    src = sources(**pin_params("anny"))
+    h = head(sources=src["manifest"], spec=DEMO_SPEC_DICT)
+    store = current_run().store
+    scan = FileInput(path=str(store.path(h["mesh"])), digest=h["mesh"].digest)
+    outs = model_steps(scan, params)
+    return {"head": h["mesh"], "truth": h["truth"], **outs}

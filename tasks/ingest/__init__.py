@@ -1,0 +1,1 @@
+"""Step 1: read a target head mesh and validate it."""

@@ -1,0 +1,126 @@
+"""The per-target flow through the CLI: re-runs after a parameter change, Prefect
+orchestration, concurrent runs on one cache, and the demo."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from flows.cli import main
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _scan(path: Path) -> Path:
+    """A closed blob plus a small floating part (0.4 % of the area) — written as OBJ."""
+    big = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
+    big.vertices[:, 0] *= 1.2
+    small = trimesh.creation.icosphere(subdivisions=1, radius=0.0065)
+    small.apply_translation([0.3, 0, 0])
+    m = trimesh.util.concatenate([big, small])
+    m.export(path)
+    return path
+
+
+def _steps(out: Path, name: str) -> dict[str, dict]:
+    rep = json.loads((out / name / "report.json").read_text())
+    return {s["step"]: s for s in rep["steps"]}
+
+
+def test_parameter_change_reruns_clean_and_what_follows_only(tmp_path, prefect_server, capsys):
+    scan = _scan(tmp_path / "blob.obj")
+    args = ["run", str(scan), "--out", str(tmp_path / "out"), "--cache", str(tmp_path / "cache")]
+    assert main(args) == 0
+    first = _steps(tmp_path / "out", "blob")
+    assert [first[s]["status"] for s in ("ingest", "clean", "levelset")] == ["ran"] * 3
+    assert main(args) == 0
+    again = _steps(tmp_path / "out", "blob")
+    assert [again[s]["status"] for s in ("ingest", "clean", "levelset")] == ["reused"] * 3
+    capsys.readouterr()
+    assert main(args + ["--set", "clean.min_component_area_frac=0.001"]) == 0
+    err = capsys.readouterr().err
+    changed = _steps(tmp_path / "out", "blob")
+    assert changed["ingest"]["status"] == "reused"
+    assert changed["clean"]["status"] == "ran" and changed["levelset"]["status"] == "ran"
+    assert "parameter 'min_component_area_frac' 0.01 -> 0.001" in changed["clean"]["why"]
+    assert "input 'mesh' changed" in changed["levelset"]["why"]
+    assert "clean      running  (parameter 'min_component_area_frac'" in err
+    rep = json.loads((tmp_path / "out" / "blob" / "report.json").read_text())
+    assert rep["orchestrated_by_prefect"] is True  # a server is configured: always Prefect
+    # the floating part is kept with the lower threshold
+    assert rep["clean"]["small_components"] == 0
+
+
+def test_cached_steps_are_prefect_tasks_in_state_cached(tmp_path, prefect_server):
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
+
+    from flows.build_model import build_model
+    from flows.runner import run_flow
+    from tasks.ingest.task import scan_input
+    from tasks._store import Store
+
+    scan = scan_input(_scan(tmp_path / "b.obj"))
+    store = Store(tmp_path / "cache")
+    run_flow(build_model, {"scan": scan, "params": {}}, store=store, slot="b")
+    from flows._runtime import prefect_api
+
+    import time
+
+    with prefect_api():
+        state = build_model(scan=scan, params={}, return_state=True)
+        with get_client(sync_client=True) as client:
+            for _ in range(100):  # task-run states are recorded asynchronously
+                runs = client.read_task_runs(flow_run_filter=FlowRunFilter(
+                    id=FlowRunFilterId(any_=[state.state_details.flow_run_id])))
+                if len(runs) == 3 and all(r.state is not None and r.state.is_final() for r in runs):
+                    break
+                time.sleep(0.2)
+    assert state.is_completed()
+    names = {r.name: r.state.name for r in runs}
+    assert names == {"ingest": "Cached", "clean": "Cached", "levelset": "Cached"}
+
+
+def test_two_concurrent_runs_same_target_same_cache(tmp_path, prefect_server):
+    scan = _scan(tmp_path / "c.obj")
+    cache = tmp_path / "cache"
+    cmd = [sys.executable, "-m", "flows.cli", "run", str(scan), "--cache", str(cache)]
+    env = dict(os.environ)
+    procs = [subprocess.Popen(cmd + ["--out", str(tmp_path / "out")], cwd=ROOT, env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    res = [p.communicate(timeout=600) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], res
+    # a third, sequential run into another folder reuses everything and agrees byte for byte
+    r = subprocess.run(cmd + ["--out", str(tmp_path / "seq")], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    for f in ("clean.ply", "levelset.npz"):
+        assert (tmp_path / "out" / "c" / f).read_bytes() == (tmp_path / "seq" / "c" / f).read_bytes()
+    assert all(s["status"] == "reused" for s in _steps(tmp_path / "seq", "c").values())
+
+
+@pytest.mark.sources
+def test_demo_cold_then_warm_reuses_every_step_without_a_server(tmp_path, sources_cache, monkeypatch, capsys):
+    monkeypatch.delenv("PREFECT_API_URL", raising=False)
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    (cache / "sources").symlink_to(Path(sources_cache) / "sources", target_is_directory=True) \
+        if (Path(sources_cache) / "sources").exists() else None
+    args = ["demo", "--out", str(tmp_path / "out"), "--cache", str(cache)]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert f"outputs: {tmp_path / 'out' / 'demo'}" in out
+    assert main(args) == 0
+    rep = json.loads((tmp_path / "out" / "demo" / "report.json").read_text())
+    assert rep["orchestrated_by_prefect"] is False
+    assert {s["step"]: s["status"] for s in rep["steps"]} == {
+        "sources": "reused", "head": "reused", "ingest": "reused", "clean": "reused", "levelset": "reused"}
+    truth = json.loads((tmp_path / "out" / "demo" / "truth.json").read_text())
+    assert len(truth["landmarks"]) == 18

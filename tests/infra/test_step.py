@@ -1,0 +1,192 @@
+"""The cached-step recipe: keys, hits, misses, explanations, corruption, concurrency,
+and a killed writer."""
+
+import multiprocessing as mp
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tasks._step import NeedsCompute, explain, resolving, run_context, step
+from tasks._store import Store
+
+CALLS = {"n": 0}
+
+
+@step("scale", 1)
+def scale(ctx, x, *, k: float = 2.0):
+    CALLS["n"] += 1
+    a = ctx.store.load_arrays(x)["a"]
+    return {"y": ctx.store.put_arrays(a=a * k)}
+
+
+@step("shift", 1)
+def shift(ctx, y, *, d: float = 1.0):
+    CALLS["n"] += 1
+    a = ctx.store.load_arrays(y)["a"]
+    return {"z": ctx.store.put_arrays(a=a + d)}
+
+
+def chain(store, k=2.0, d=1.0, slot="t"):
+    with run_context(store, slot=slot, mode="direct") as rc:
+        x = store.put_arrays(a=np.arange(4.0))
+        z = shift(y=scale(x=x, k=k)["y"], d=d)["z"]
+    return z, {e.step: e for e in rc.events}
+
+
+@pytest.fixture
+def store(tmp_path):
+    return Store(tmp_path / "c")
+
+
+def test_second_run_reuses_everything(store):
+    z1, ev1 = chain(store)
+    z2, ev2 = chain(store)
+    assert z1 == z2
+    assert [ev1[s].status for s in ("scale", "shift")] == ["ran", "ran"]
+    assert [ev2[s].status for s in ("scale", "shift")] == ["reused", "reused"]
+    assert np.array_equal(store.load_arrays(z1)["a"], np.arange(4.0) * 2 + 1)
+
+
+def test_param_change_reruns_that_step_and_downstream_only(store):
+    chain(store)
+    _, ev = chain(store, d=5.0)
+    assert ev["scale"].status == "reused" and ev["shift"].status == "ran"
+    assert "parameter 'd' 1.0 -> 5.0" in ev["shift"].why
+    _, ev = chain(store, k=3.0, d=5.0)
+    assert ev["scale"].status == "ran" and ev["shift"].status == "ran"
+    assert "parameter 'k'" in ev["scale"].why and "input 'y' changed" in ev["shift"].why
+
+
+def test_default_and_explicit_parameter_share_a_key(store):
+    chain(store)
+    _, ev = chain(store, k=2.0)
+    assert ev["scale"].status == "reused"
+
+
+def test_missing_output_is_recomputed(store):
+    z, _ = chain(store)
+    store.path(z).unlink()
+    _, ev = chain(store)
+    assert ev["shift"].status == "ran" and ev["scale"].status == "reused"
+    assert store.verify(z)
+
+
+def test_tampered_output_is_detected_and_recomputed(store):
+    z, _ = chain(store)
+    p = store.path(z)
+    raw = bytearray(p.read_bytes())
+    raw[-1] ^= 0xFF
+    p.write_bytes(bytes(raw))
+    _, ev = chain(store)
+    assert ev["shift"].status == "ran"
+    assert store.verify(z)
+
+
+def test_resolve_mode_raises_on_first_miss_and_never_computes(store):
+    chain(store)
+    n = CALLS["n"]
+    with resolving(store, "t"):
+        x = store.put_arrays(a=np.arange(4.0))
+        y = scale(x=x)["y"]
+        with pytest.raises(NeedsCompute) as ei:
+            shift(y=y, d=9.0)
+    assert ei.value.step == "shift" and CALLS["n"] == n
+
+
+def test_code_version_is_in_the_key(store):
+    comps = scale.components({"x": store.put_json(1), "k": 2.0})
+    assert comps["version"] == 1 and len(comps["code"]) == 64
+    assert set(comps["libs"]) >= {"numpy", "scipy", "trimesh"}
+    other = dict(comps, version=2)
+    assert scale.key_of(other) != scale.key_of(comps)
+    assert "step version 1 -> 2" in explain(comps, other)
+
+
+def test_explain_first_run():
+    assert "no earlier run" in explain(None, {"inputs": {}})
+
+
+# --------------------------------------------------------------- processes ---------
+
+SCRIPT = textwrap.dedent("""
+    import sys, time, os
+    sys.path.insert(0, {root!r})
+    import numpy as np
+    from tasks._step import step, run_context
+    from tasks._store import Store
+    mode = sys.argv[2]
+
+    @step("slow", 1)
+    def slow(ctx, *, n: int):
+        time.sleep(float(os.environ.get("SLOW_S", "0.5")))
+        ref = ctx.store.put_arrays(a=np.arange(n, dtype=float))
+        if mode == "hang-after-write":
+            print("WROTE", flush=True)
+            time.sleep(60)
+        return {{"out": ref}}
+
+    if mode == "hang-in-write":
+        import tasks._store as st
+        real = os.fsync
+        def stall(fd):
+            print("WRITING", flush=True)
+            time.sleep(60)
+        st.os.fsync = stall
+    store = Store(sys.argv[1])
+    with run_context(store, slot="p", mode="direct") as rc:
+        out = slow(n=100000)["out"]
+    print("DONE", out.digest, rc.events[0].status, flush=True)
+""")
+
+
+def _script(tmp_path):
+    p = tmp_path / "slow_step.py"
+    p.write_text(SCRIPT.format(root=str(Path(__file__).resolve().parents[2])))
+    return p
+
+
+def test_two_processes_same_key_compute_once_and_agree(tmp_path):
+    script = _script(tmp_path)
+    cache = tmp_path / "shared"
+    env = dict(os.environ, SLOW_S="1.0")
+    procs = [subprocess.Popen([sys.executable, str(script), str(cache), "normal"], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert all(p.returncode == 0 for p in procs), outs
+    lines = [o[0].strip().split() for o in outs]
+    assert lines[0][1] == lines[1][1]  # same digest
+    assert sorted(l[2] for l in lines) == ["ran", "reused"]  # the lock made one wait
+
+
+@pytest.mark.parametrize("mode,marker", [("hang-after-write", "WROTE"), ("hang-in-write", "WRITING")])
+def test_killed_run_leaves_nothing_trusted(tmp_path, mode, marker):
+    script = _script(tmp_path)
+    cache = tmp_path / "c"
+    p = subprocess.Popen([sys.executable, str(script), str(cache), mode], env=dict(os.environ, SLOW_S="0"),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = p.stdout.readline()
+    assert line.strip() == marker
+    p.send_signal(signal.SIGKILL)
+    p.wait(timeout=30)
+    # no step record was written, so the next run computes (and may reuse the lock at once)
+    assert not list((cache / "steps").rglob("*.json")) if (cache / "steps").exists() else True
+    done = subprocess.run([sys.executable, str(script), str(cache), "normal"], env=dict(os.environ, SLOW_S="0"),
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    _, digest, status = done.stdout.split()
+    assert status == "ran"
+    store = Store(cache)
+    obj = next(store.objects.rglob(f"{digest}.npz"))
+    import hashlib
+    assert hashlib.sha256(obj.read_bytes()).hexdigest() == digest
+    # a temp file of the killed writer is never named like an object
+    for f in store.objects.rglob("*"):
+        if f.is_file() and not f.name.startswith("."):
+            assert hashlib.sha256(f.read_bytes()).hexdigest() == f.name.split(".")[0]
