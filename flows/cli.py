@@ -116,6 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="artifact cache folder (default: $ANATOMORPH_CACHE, else cache/ of the "
                              "source checkout, else ~/.cache/anatomorph); several processes or machines "
                              "may share one")
+    common.add_argument("--wheels", metavar="DIR", default=None,
+                        help="folder holding the pinned template source wheels (anny, myo-sim) for "
+                             "offline use; the same as ANATOMORPH_WHEELS (their sha256 is checked either way)")
     common.add_argument("-v", "--verbose", action="store_true", help="also show Prefect's own log")
     target = argparse.ArgumentParser(add_help=False)
     target.add_argument("--out", metavar="DIR", default="out",
@@ -150,6 +153,8 @@ def main(argv: list[str] | None = None) -> int:
         build_parser().print_help()
         return EXIT_FAIL
     _runtime.configure(verbose=args.verbose)
+    if args.wheels:
+        os.environ["ANATOMORPH_WHEELS"] = str(Path(args.wheels).expanduser().resolve())
     log = logging.getLogger("anatomorph")
     log.setLevel(logging.INFO)
     log.propagate = False

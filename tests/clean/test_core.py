@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -251,11 +250,9 @@ def test_all_degenerate_raises(icosphere):
 
 
 @pytest.mark.slow
-def test_clean_330k_faces_is_fast(make_sphere):
+def test_clean_330k_faces(make_sphere):
+    """A large mesh comes through unchanged (timings live in bench/clean_scaling.py)."""
     V, F = make_sphere(7)
     assert len(F) == 327680
-    t = time.perf_counter()
     r = clean_mesh(V, F)
-    dt = time.perf_counter() - t
     assert r.report["watertight"] and len(r.F) == len(F)
-    assert dt < 30.0, dt

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -127,11 +126,9 @@ def test_sample_outside_grid_is_finite(make_sphere):
 
 
 @pytest.mark.slow
-def test_levelset_330k_faces_is_fast(make_sphere):
+def test_levelset_330k_faces(make_sphere):
+    """A large mesh gives the analytic distance (timings live in bench/clean_scaling.py)."""
     V, F = make_sphere(7)
-    t = time.perf_counter()
     ls = shrinkwrap_levelset(V, F, resolution=96)
-    dt = time.perf_counter() - t
     X = _nodes(ls)
     assert np.abs(ls.phi - (np.linalg.norm(X, axis=-1) - 1.0)).max() < ls.spacing
-    assert dt < 30.0, dt

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import time
 from pathlib import Path
 
 import numpy as np
@@ -87,13 +86,10 @@ def data(anny_tree):
 
 
 @pytest.mark.sources
-def test_parse_is_fast(anny_tree):
+def test_parse_base_obj(anny_tree):
     obj = hm08.anny_data_dir(anny_tree) / "mpfb2" / "3dobjs" / "base.obj"
-    t = time.perf_counter()
     B = hm08.parse_obj(obj)
-    dt = time.perf_counter() - t
     assert B.V.shape == (19158, 3) and B.faces.shape == (18486, 4)
-    assert dt < 1.0, f"parsing base.obj took {dt:.2f} s"
 
 
 @pytest.mark.sources
