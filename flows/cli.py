@@ -110,6 +110,24 @@ def cmd_demo(args) -> int:
                         "levelset.npz": "levelset"})
 
 
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever ``sys.stderr`` is at the time (tests swap it)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.stream = sys.stderr
+        super().emit(record)
+
+
+def _setup_logging() -> None:
+    log = logging.getLogger("anatomorph")
+    log.setLevel(logging.INFO)
+    log.propagate = False
+    if not any(isinstance(h, _StderrHandler) for h in log.handlers):
+        h = _StderrHandler()
+        h.setFormatter(logging.Formatter("%(message)s"))
+        log.addHandler(h)
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--cache", metavar="DIR", default=None,
@@ -155,12 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     _runtime.configure(verbose=args.verbose)
     if args.wheels:
         os.environ["ANATOMORPH_WHEELS"] = str(Path(args.wheels).expanduser().resolve())
-    log = logging.getLogger("anatomorph")
-    log.setLevel(logging.INFO)
-    log.propagate = False
-    h = logging.StreamHandler(sys.stderr)
-    h.setFormatter(logging.Formatter("%(message)s"))
-    log.addHandler(h)
+    _setup_logging()
 
     from tasks.errors import AnatomorphError
 

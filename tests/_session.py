@@ -9,10 +9,23 @@ import tempfile
 
 import pytest
 
-_STATE = tempfile.mkdtemp(prefix="anatomorph-test-state-")
-os.environ["ANATOMORPH_STATE"] = _STATE
+from pathlib import Path
+
+_TMP = Path(tempfile.mkdtemp(prefix="anatomorph-test-"))
+os.environ["ANATOMORPH_STATE"] = str(_TMP / "state")
 os.environ.pop("PREFECT_API_URL", None)
 os.environ.pop("PREFECT_HOME", None)
+
+# Tests never write into a real cache: the session gets its own store, whose sources/
+# links to the checkout's cache/sources so the pinned wheels are downloaded only once
+# per machine (CI: once per run).
+from tasks._store import default_root  # noqa: E402
+
+_SOURCES = Path(os.environ.get("ANATOMORPH_TEST_SOURCES") or default_root() / "sources")
+_SOURCES.mkdir(parents=True, exist_ok=True)
+os.environ["ANATOMORPH_CACHE"] = str(_TMP / "cache")
+(_TMP / "cache").mkdir()
+(_TMP / "cache" / "sources").symlink_to(_SOURCES, target_is_directory=True)
 
 from flows import _runtime  # noqa: E402
 
@@ -36,11 +49,6 @@ def prefect_server():
 
 
 @pytest.fixture(scope="session")
-def sources_cache():
-    """A store root whose ``sources/`` holds the pinned wheels, shared by the session
-    (``ANATOMORPH_TEST_SOURCES`` or the checkout's cache/ so that developers download
-    once; CI downloads once per run)."""
-    from tasks._store import default_root
-
-    root = os.environ.get("ANATOMORPH_TEST_SOURCES") or str(default_root())
-    return root
+def sources_dir():
+    """The folder holding the unpacked pinned sources, shared by the whole session."""
+    return _SOURCES

@@ -71,10 +71,11 @@ def test_cached_steps_are_prefect_tasks_in_state_cached(tmp_path, prefect_server
     store = Store(tmp_path / "cache")
     run_flow(build_model, {"scan": scan, "params": {}}, store=store, slot="b")
     from flows._runtime import prefect_api
+    from tasks._step import run_context
 
     import time
 
-    with prefect_api():
+    with prefect_api(), run_context(store, "b"):
         state = build_model(scan=scan, params={}, return_state=True)
         with get_client(sync_client=True) as client:
             for _ in range(100):  # task-run states are recorded asynchronously
@@ -107,12 +108,11 @@ def test_two_concurrent_runs_same_target_same_cache(tmp_path, prefect_server):
 
 
 @pytest.mark.sources
-def test_demo_cold_then_warm_reuses_every_step_without_a_server(tmp_path, sources_cache, monkeypatch, capsys):
+def test_demo_cold_then_warm_reuses_every_step_without_a_server(tmp_path, sources_dir, monkeypatch, capsys):
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
     cache = tmp_path / "cache"
     cache.mkdir()
-    (cache / "sources").symlink_to(Path(sources_cache) / "sources", target_is_directory=True) \
-        if (Path(sources_cache) / "sources").exists() else None
+    (cache / "sources").symlink_to(sources_dir, target_is_directory=True)
     args = ["demo", "--out", str(tmp_path / "out"), "--cache", str(cache)]
     assert main(args) == 0
     out = capsys.readouterr().out
