@@ -124,3 +124,30 @@ def test_demo_cold_then_warm_reuses_every_step_without_a_server(tmp_path, source
         "sources": "reused", "head": "reused", "ingest": "reused", "clean": "reused", "levelset": "reused"}
     truth = json.loads((tmp_path / "out" / "demo" / "truth.json").read_text())
     assert len(truth["landmarks"]) == 18
+
+
+def test_killed_run_then_rerun_matches_an_uninterrupted_run(tmp_path, prefect_server):
+    import signal
+
+    m = trimesh.creation.icosphere(subdivisions=6, radius=0.1)
+    scan = tmp_path / "k.ply"
+    m.export(scan)
+    base = [sys.executable, "-m", "flows.cli", "run", str(scan)]
+    p = subprocess.Popen(base + ["--cache", str(tmp_path / "c1"), "--out", str(tmp_path / "o1")], cwd=ROOT,
+                         env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in p.stderr:  # kill while clean is computing
+        if line.strip().startswith("clean") and "running" in line:
+            p.send_signal(signal.SIGKILL)
+            break
+    p.wait(timeout=120)
+    assert p.returncode == -signal.SIGKILL
+    assert not (tmp_path / "o1" / "k").exists()  # nothing published by the killed run
+    r1 = subprocess.run(base + ["--cache", str(tmp_path / "c1"), "--out", str(tmp_path / "o1")], cwd=ROOT,
+                        env=dict(os.environ), capture_output=True, text=True, timeout=600)
+    r2 = subprocess.run(base + ["--cache", str(tmp_path / "c2"), "--out", str(tmp_path / "o2")], cwd=ROOT,
+                        env=dict(os.environ), capture_output=True, text=True, timeout=600)
+    assert r1.returncode == 0 and r2.returncode == 0, (r1.stderr, r2.stderr)
+    st = _steps(tmp_path / "o1", "k")
+    assert st["ingest"]["status"] == "reused" and st["clean"]["status"] == "ran"
+    for f in ("clean.ply", "levelset.npz"):
+        assert (tmp_path / "o1" / "k" / f).read_bytes() == (tmp_path / "o2" / "k" / f).read_bytes()
