@@ -281,6 +281,29 @@ def _scan_modifiers(mpfb: Path) -> dict:
     return dict(sorted(mods.items()))
 
 
+def head_skin_polygons(base: hm08.BaseMesh, chin_vid: int, nose_tip_vid: int) -> np.ndarray:
+    """HM08 ``body`` polygons of the head, cut at the neck: the fixed selection shared by
+    the generated heads and the template skin.
+
+    Polygons whose corners all lie at ``y_hm >= y_hm(chin) - NECK_CUT_BELOW_CHIN_DM``,
+    the connected part holding the nose tip.
+
+    Returns
+    -------
+    (k,) int64 polygon indices into ``base.faces`` (ascending).
+    """
+    V = base.V
+    y_cut = float(V[chin_vid, 1] - NECK_CUT_BELOW_CHIN_DM)
+    body = base.group_faces("body")
+    P = base.faces[body]
+    cornery = np.where(P >= 0, V[np.maximum(P, 0), 1], np.inf)
+    above = body[(cornery >= y_cut).all(axis=1)]
+    Fs, src = base.triangulate(above)
+    comp = _components(Fs, len(V))
+    keep = comp[Fs[:, 0]] == comp[nose_tip_vid]
+    return np.unique(src[keep])
+
+
 def load_head_data(anny_tree, *, landmarks_json=None) -> HeadData:
     """Parse the HM08 base mesh and build the fixed head selection.
 
@@ -301,14 +324,7 @@ def load_head_data(anny_tree, *, landmarks_json=None) -> HeadData:
 
     # --- neck cut: fixed on the base mesh
     y_cut = float(V[lm["chin"], 1] - NECK_CUT_BELOW_CHIN_DM)
-    body = base.group_faces("body")
-    P = base.faces[body]
-    cornery = np.where(P >= 0, V[np.maximum(P, 0), 1], np.inf)
-    above = body[(cornery >= y_cut).all(axis=1)]
-    Fs, _ = base.triangulate(above)
-    comp = _components(Fs, len(V))
-    keep_comp = comp[lm["nose_tip"]]
-    Fs = Fs[comp[Fs[:, 0]] == keep_comp]
+    Fs, _ = base.triangulate(head_skin_polygons(base, lm["chin"], lm["nose_tip"]))
     skin_vid = np.unique(Fs)
     parts = [skin_vid]
     tris = [Fs]

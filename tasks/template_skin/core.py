@@ -441,27 +441,7 @@ def cap_boundary(V: np.ndarray, F: np.ndarray, mirror: np.ndarray):
 
 
 # ------------------------------------------------------------------ head selection
-def head_skin_polygons(base: hm08.BaseMesh, chin_vid: int, nose_tip_vid: int) -> np.ndarray:
-    """HM08 ``body`` polygons of the head, cut at the neck (the rule of tasks.heads.core).
-
-    Polygons whose corners all lie at ``y_hm >= y_hm(chin) - NECK_CUT_BELOW_CHIN_DM``,
-    connected part holding the nose tip (``heads_core._components`` on the fan
-    triangulation, exactly as :func:`tasks.heads.core.load_head_data`).
-
-    Returns
-    -------
-    (k,) int64 polygon indices into ``base.faces`` (ascending).
-    """
-    V = base.V
-    y_cut = float(V[chin_vid, 1] - heads_core.NECK_CUT_BELOW_CHIN_DM)
-    body = base.group_faces("body")
-    P = base.faces[body]
-    cornery = np.where(P >= 0, V[np.maximum(P, 0), 1], np.inf)
-    above = body[(cornery >= y_cut).all(axis=1)]
-    Fs, src = base.triangulate(above)
-    comp = heads_core._components(Fs, len(V))
-    keep = comp[Fs[:, 0]] == comp[nose_tip_vid]
-    return np.unique(src[keep])
+head_skin_polygons = heads_core.head_skin_polygons
 
 
 # ------------------------------------------------------------------ landmarks
