@@ -1,0 +1,175 @@
+"""template_bones core: analytic oracles on tiny meshes, then one coarse real fit."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tasks.errors import MeshError
+from tasks.template_bones import core
+from tests.conftest import make_icosphere
+
+
+# ------------------------------------------------------------------ no sources needed
+def test_tps_identity():
+    rng = np.random.default_rng(0)
+    P = rng.normal(size=(12, 3))
+    X = rng.normal(size=(50, 3))
+    assert np.array_equal(core.tps_warp(P, P, X), X)
+    # an affine map is reproduced exactly by the degree-1 part
+    A = np.array([[1.1, 0.1, 0], [0, 0.9, 0.05], [0.02, 0, 1.2]])
+    Y = core.tps_warp(P, P @ A.T + 0.3, X)
+    assert np.allclose(Y, X @ A.T + 0.3, atol=1e-8)
+
+
+def test_tps_bad_input():
+    with pytest.raises(MeshError):
+        core.tps_warp(np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((1, 3)))
+
+
+def test_similarity_fit():
+    rng = np.random.default_rng(1)
+    P = rng.normal(size=(10, 3))
+    th = 0.3
+    R = np.array([[np.cos(th), -np.sin(th), 0], [np.sin(th), np.cos(th), 0], [0, 0, 1]])
+    s, R2, t = core.similarity_fit(P, 1.7 * P @ R.T + [1, 2, 3])
+    assert np.isclose(s, 1.7) and np.allclose(R2, R) and np.allclose(t, [1, 2, 3])
+
+
+def test_prepare_bone_welds_soup():
+    V, F = make_icosphere(1)
+    soup = V[F].reshape(-1, 3)
+    Fs = np.arange(len(soup)).reshape(-1, 3)
+    # plus a tiny separate triangle that must be dropped
+    soup = np.concatenate([soup, [[5, 5, 5], [5.1, 5, 5], [5, 5.1, 5]]])
+    Fs = np.concatenate([Fs, [[len(soup) - 3, len(soup) - 2, len(soup) - 1]]])
+    V2, F2, vmap = core.prepare_bone(soup, Fs)
+    assert len(V2) == len(V) and len(F2) == len(F) and core.is_watertight(F2)
+    assert (vmap[-3:] == -1).all() and np.allclose(V2[vmap[:-3]], soup[:-3])
+    with pytest.raises(MeshError):
+        core.prepare_bone(np.zeros((0, 3)), Fs)
+
+
+def test_symmetric_extract_sphere():
+    c = np.array([0.01, 0.02, 0.003])  # off the plane: the field is symmetrized first
+    g = core.symmetric_grid([-0.05, -0.05, -0.05], [0.05, 0.05, 0.05], 0.004)
+    G = g.points().reshape(g.shape + (3,))
+    phi = np.linalg.norm(G - c, axis=-1) - 0.03
+    phi = 0.5 * (phi + phi[:, :, ::-1])
+    V, F = core.symmetric_extract(phi, g, target_faces=600)
+    assert core.is_watertight(F) and core.signed_volume(V, F) > 0
+    assert core.mirror_error(V, F) == 0.0
+    assert np.abs(np.linalg.norm(V - c * [1, 1, 0], axis=1) - 0.03).max() < 0.004
+
+
+def test_mirror_error_detects_asymmetry():
+    V, F = make_icosphere(2)
+    assert core.mirror_error(V, F) < 1e-12
+    V2 = V.copy()
+    V2[int(np.argmax(V[:, 2])), 0] += 0.01
+    assert core.mirror_error(V2, F) > 0.005
+
+
+def test_condyle_axis_symmetric():
+    V = np.array([[0, 1, 0.5], [0, 1, -0.5], [1, -1, 0.3], [1, -1, -0.3], [0.1, 0.5, 0.4]])
+    r, l = core.condyle_axis(V)
+    assert np.array_equal(r, [0, 1, 0.5]) and np.array_equal(l, [0, 1, -0.5])
+
+
+# ------------------------------------------------------------------ real meshes (coarse)
+UPPER_LATERAL = {"vertex", "glabella", "nasion", "opisthocranion", "frontal_eminence",
+                 "supraorbital", "suborbital", "malar", "euryon", "gonion", "mid_ramus",
+                 "occlusal_line"}
+
+
+@pytest.fixture(scope="module")
+def fit():
+    from tasks.heads.core import NEUTRAL_SPEC, load_head_data, make_head
+    from tasks.sources.core import acquire
+    from tasks.template_bones import recipe
+
+    cache = os.environ.get("ANATOMORPH_CACHE")
+    root = Path(cache) / "sources" if cache else Path(__file__).resolve().parents[2] / "cache" / "sources"
+    data = load_head_data(acquire("anny", root))
+    h = make_head(data, NEUTRAL_SPEC)
+    V, F = h.V[: h.n_skin], h.F[: data.skin_faces]
+    hv = data.hm08_vid[: h.n_skin]
+    myo = acquire("myo-sim", root) / "myo_sim" / "models" / "meshes"
+    SV, SF, _ = recipe.load_stl(myo / "hat_skull.stl")
+    JV, JF, _ = recipe.load_stl(myo / "hat_jaw.stl")
+    r = recipe.resolve(recipe.load_table(), V, F, hv, h.landmarks, data.base, SV, JV)
+    res = core.fit_bones(V, F, SV, SF, JV, JF, skin_pts=r["skin_pts"], skin_nrm=r["skin_nrm"],
+                         depth_m=r["depth_m"], bone_part=r["bone_part"], bone_vid=r["bone_vid"],
+                         dental_src_part=r["dental_src_part"], dental_src_vid=r["dental_src_vid"],
+                         dental_dst=r["dental_dst"], eye_centres=r["eye_centres"],
+                         eye_radius=r["eye_radius"], grid_h=0.004, n_outer=0,
+                         cranium_faces=8000, jaw_faces=3000)
+    return dict(V=V, F=F, r=r, res=res)
+
+
+@pytest.mark.sources
+@pytest.mark.slow
+def test_symmetric_watertight(fit):
+    res, V = fit["res"], fit["V"]
+    size = np.linalg.norm(V.max(0) - V.min(0))
+    for BV, BF in ((res.V_cranium, res.F_cranium), (res.V_jaw, res.F_jaw)):
+        assert core.is_watertight(BF)
+        assert core.signed_volume(BV, BF) > 0
+        assert core.mirror_error(BV, BF) <= 1e-6 * size
+    assert np.array_equal(res.condyle_left, res.condyle_right * [1, 1, -1])
+
+
+@pytest.mark.sources
+@pytest.mark.slow
+def test_inside_skin_and_apart(fit):
+    res, V, F = fit["res"], fit["V"], fit["F"]
+    cV, cF = core.cap_boundaries(V, F)
+    for BV in (res.V_cranium, res.V_jaw):
+        assert (core._winding(cV, cF, BV) > 0.5).all()
+        assert core._dist(V, F, BV).min() >= 0.001 - 1e-9  # inner pockets: 1 mm; outer: 2 mm
+        assert core._dist(V, F[core.outer_faces(V, F)], BV).min() >= 0.002 - 1e-9
+    # jaw and cranium: no vertex of one inside the other, clear by the gap (minus grid slack)
+    assert (core._winding(res.V_cranium, res.F_cranium, res.V_jaw) < 0.5).all()
+    assert (core._winding(res.V_jaw, res.F_jaw, res.V_cranium) < 0.5).all()
+    assert core._dist(res.V_cranium, res.F_cranium, res.V_jaw).min() > 0.001
+
+
+@pytest.mark.sources
+@pytest.mark.slow
+def test_eyes_in_orbits(fit):
+    """No bone inside the eyeballs, and the ray forward (+X) from each eye centre meets no
+    bone before leaving the skin: the eye looks out through the orbit opening."""
+    import trimesh
+
+    res, r = fit["res"], fit["r"]
+    for BV, BF in ((res.V_cranium, res.F_cranium), (res.V_jaw, res.F_jaw)):
+        for c in r["eye_centres"]:
+            assert np.linalg.norm(BV - c, axis=1).min() > r["eye_radius"]
+    m = trimesh.Trimesh(res.V_cranium, res.F_cranium, process=False)
+    assert not m.ray.intersects_any(r["eye_centres"], np.tile([1.0, 0, 0], (2, 1))).any()
+    # and the orbit surrounds the eye: rays up (roof), down (floor), back and medially
+    # hit the cranium (laterally the orbit is open behind the rim, as in real skulls)
+    for c in r["eye_centres"]:
+        dirs = np.array([[0, 1, 0], [0, -1, 0], [-1, 0, 0], [0, 0, -np.sign(c[2])]], float)
+        assert m.ray.intersects_any(np.tile(c, (4, 1)), dirs).all()
+
+
+@pytest.mark.sources
+@pytest.mark.slow
+def test_depths_upper_and_lateral(fit):
+    res, names = fit["res"], fit["r"]["names"]
+    for n, a, b in zip(names, res.depth_target_mm, res.depth_achieved_mm):
+        if n.removesuffix("_right").removesuffix("_left") in UPPER_LATERAL:
+            assert abs(a - b) <= 2.0, f"{n}: table {a:.1f} mm, achieved {b:.1f} mm"
+
+
+@pytest.mark.sources
+@pytest.mark.slow
+@pytest.mark.xfail(reason="perioral/chin/nasal/arch depths not met yet: HM08's mouth bag fills "
+                          "the mandible's space (see the step report)", strict=False)
+def test_depths_all(fit):
+    res = fit["res"]
+    assert np.abs(res.depth_achieved_mm - res.depth_target_mm).max() <= 2.0
