@@ -1,0 +1,627 @@
+"""The 18 landmarks of §6, each with a confidence: pure core, arrays in, arrays out.
+
+Input is a cleaned target (outer shell, holes closed) already in the **canonical frame**:
+metres at template size, +X forward through the nose, +Y up, +Z the subject's right ear,
+symmetry plane Z = 0 ("left" = the subject's left = -Z).
+
+Rules (paper §6; our reading and our additions marked *)
+-------------------------------------------------------
+profile
+    The section of the mesh with Z = 0 (or the ``profile`` polyline given by orient), the
+    longest closed loop, resampled every 0.5 mm.
+nose_tip
+    The X-axis intersection, i.e. the most forward point of the profile. *Our canonical
+    origin is not on the tip's height (template: the bounding-box centre), so we take the
+    forward-most local maximum of X of the profile that has a nose shape around it (a
+    bridge minimum above, a base minimum below).
+nose_bridge, subnasale
+    First local minimum of X of the profile above / below the tip (*a minimum counts when
+    the profile comes forward again by ``MIN_RISE`` after it).
+head_top
+    First visible point along the centre, top to bottom, looking along -X: *with an
+    orthographic view this is the highest point of the profile (a perspective camera at
+    (1, 0, 0) would see a point about 1 cm further forward on a round skull).
+chin
+    Profile points below the nose, in the forward 30 % of the bounding box, whose normal
+    points downward (*the 2-D profile normal, n_y < -0.5, seen from far in front-below so
+    not inside the mouth, at most 12 cm below the tip); the one farthest from the origin,
+    *measured along the front-down direction at -50 deg (independent of where orient puts
+    the origin; a shoulder/chest cut is excluded).
+neck_start
+    The front-most profile point 0.02 below the chin.
+side_extreme_left/right
+    The vertices with the least / greatest Z above the chin.
+eye corners
+    Vertices in the top 10 % of |k1| + |k2| among the front vertices (X > 0) inside a box
+    at the nose bridge (fractions :data:`EYE_BOX` of the head box); each eye in its half
+    box; inner / outer corner = the candidate closest to the bottom-rear-inner /
+    bottom-rear-outer corner of the half box.
+mouth corners
+    Box from below the nose to the chin in Y, from the inner eye a fraction of the way to
+    the outer eye in Z (expanded in Z until a candidate exists), X from the chin to the
+    nose expanded by 1/6 of the head-box depth; curvature above the 95th percentile of the
+    front; the outermost candidate (ties within 1 mm: the lowest).
+upper_lip, lower_lip
+    The mouth occlusion curve (camera at (0.7, 0, 0)) intersected with the symmetry plane.
+    *Lower lip: walking up from the chin, the visible->hidden change just below the upper
+    lip (the labiomental fold gives an earlier one).
+    *A ray from a camera on Z = 0 to a point on Z = 0 stays in that plane, so it meets the
+    surface only on the profile: the visibility of profile points is exactly a 2-D test on
+    the profile polygon (front facing and not occluded). The occlusion curve crosses the
+    plane where the visibility changes; upper lip = the last visible point before the
+    first hidden run below the subnasale, lower lip = the first visible point after it.
+    Fallback (paper): halfway between the mouth corners, 2 mm up / down.
+alar_left/right
+    *Instead of the occlusion curve from below we use the front-visible contour of the
+    horizontal section 2 mm below the nose-tip height (what a camera far in front sees of that
+    section): candidates are the local minima of position . (0.2, 0, +-1) between the eyes'
+    midpoints; the one closest to the paper's proportional guess (tip height, inner-eye
+    depth, 0.2 of the way from the inner to the outer eye) wins.
+
+*The curvature |k1|+|k2| is symmetrised across Z = 0 (mean with the mirror-nearest vertex)
+before thresholding, so a symmetric head gives mirror-image left/right points.
+
+A rule without a candidate falls back to a proportional guess with a low confidence and
+says so in ``rule``. When the profile or the nose cannot be found at all we raise
+:class:`~tasks.errors.MeshError` (the user can then give the landmarks by hand).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import gaussian_filter1d
+
+from tasks.errors import MeshError
+
+__all__ = ["Landmark", "LANDMARK_NAMES", "detect_landmarks", "profile_loops", "HAND_HINT"]
+
+LANDMARK_NAMES = (
+    "head_top", "nose_bridge", "nose_tip", "subnasale", "upper_lip", "lower_lip", "chin",
+    "neck_start", "side_extreme_left", "side_extreme_right", "eye_inner_left",
+    "eye_inner_right", "eye_outer_left", "eye_outer_right", "mouth_corner_left",
+    "mouth_corner_right", "alar_left", "alar_right",
+)
+HAND_HINT = "landmarks can be given by hand in OUT/<name>/landmarks.json"
+
+DS = 0.0005            #: profile resampling step (m)
+MIN_RISE = 0.001       #: a profile minimum counts when X comes back by this much (m)
+NECK_DROP = 0.02       #: neck_start below the chin (m, paper)
+CHIN_FRONT = 0.30      #: chin: forward fraction of the head box (paper)
+CHIN_NORMAL_Y = -0.5   #: chin: profile normal y below this counts as "downward"
+CHIN_MAX_DROP = 0.12  #: *chin candidates at most this far below the nose tip (m)
+#: chin: "farthest from the origin" measured along this front-down direction (-50 deg)
+CHIN_DIR = np.array([np.cos(np.radians(-50.0)), np.sin(np.radians(-50.0))])
+EYE_TOP_FRACTION = 0.10  #: eye corners: top 10 % of |k1|+|k2| on the front (paper)
+#: eye box at the nose bridge, fractions of the head box (dx, dy, dz) = (depth, height,
+#: width): rear extent, bottom extent, half width; top / front extents below.
+EYE_BOX = dict(rear=0.08, front=0.04, bottom=0.04, top=0.04, half_width=0.25, inner=0.0)
+MOUTH_Z_FRACTION = 0.5   #: mouth box: from the inner eye this far toward the outer eye
+MOUTH_PERCENTILE = 95.0  #: mouth corners: curvature above this percentile of the front
+LIP_CAMERA = np.array([0.7, 0.0])
+LIP_FALLBACK_OFFSET = 0.002
+
+
+@dataclass(frozen=True)
+class Landmark:
+    """One detected landmark.
+
+    Attributes
+    ----------
+    position : (3,) float64
+        Canonical frame.
+    vertex : int
+        Index of the mesh vertex it sits on, or -1 (a point on an edge / a guess).
+    confidence : float
+        In [0, 1]; below 0.3 means a fallback was used.
+    rule : str
+        Which rule (or fallback) produced it.
+    """
+
+    position: np.ndarray
+    vertex: int
+    confidence: float
+    rule: str
+
+
+# --------------------------------------------------------------------------- profile
+def _section_segments(V, F, axis=2, value=0.0):
+    """Segments of the section of the mesh with the plane ``V[:, axis] == value``.
+
+    Returns ``(P, keys, seg)``: crossing points (k, 3), their edge keys (k,) and the
+    segments as index pairs into ``P`` (s, 2)."""
+    d = V[:, axis] - value
+    pos = d >= 0.0  # vertices exactly on the plane count as positive
+    E = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    cross = pos[E[:, 0]] != pos[E[:, 1]]
+    m = len(F)
+    fid = np.tile(np.arange(m), 3)
+    Ec, fc = np.sort(E[cross], axis=1), fid[cross]
+    if len(Ec) == 0:
+        return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 2), np.int64)
+    keys, inv = np.unique(Ec[:, 0] * (len(V) + 1) + Ec[:, 1], return_inverse=True)
+    a = keys // (len(V) + 1)
+    b = keys % (len(V) + 1)
+    da, db = d[a], d[b]
+    t = np.where(da != db, da / np.where(da != db, da - db, 1.0), 0.0)[:, None]
+    P = V[a] + t * (V[b] - V[a])
+    P[:, axis] = value
+    order = np.argsort(fc, kind="stable")
+    fs, ps = fc[order], inv[order]
+    ok = np.flatnonzero((fs[:-1] == fs[1:]))
+    seg = np.stack([ps[ok], ps[ok + 1]], axis=1)
+    seg = seg[seg[:, 0] != seg[:, 1]]
+    return P, keys, seg
+
+
+def _chain(n, seg):
+    """Chain segments (index pairs) into polylines; returns a list of (index array, closed)."""
+    adj = [[] for _ in range(n)]
+    for i, (a, b) in enumerate(seg):
+        adj[a].append(b)
+        adj[b].append(a)
+    seen = np.zeros(n, bool)
+    out = []
+    deg = np.array([len(x) for x in adj])
+    starts = list(np.flatnonzero(deg == 1)) + list(np.flatnonzero(deg >= 2))
+    for s in starts:
+        if seen[s] or deg[s] == 0:
+            continue
+        path = [s]
+        seen[s] = True
+        prev, cur = -1, s
+        while True:
+            nxt = [x for x in adj[cur] if x != prev and not seen[x]]
+            if not nxt:
+                break
+            prev, cur = cur, nxt[0]
+            seen[cur] = True
+            path.append(cur)
+        closed = len(path) > 2 and s in adj[path[-1]]
+        out.append((np.array(path), closed))
+    return out
+
+
+def profile_loops(V, F):
+    """Polylines of the section with Z = 0, longest first: list of ((k, 3), closed)."""
+    P, _, seg = _section_segments(V, F, 2, 0.0)
+    loops = [(P[idx], closed) for idx, closed in _chain(len(P), seg) if len(idx) >= 3]
+
+    def length(item):
+        Q, c = item
+        d = np.diff(np.vstack([Q, Q[:1]]) if c else Q, axis=0)
+        return np.linalg.norm(d, axis=1).sum()
+
+    loops.sort(key=length, reverse=True)
+    return loops
+
+
+def _resample(Q, closed, ds):
+    Qc = np.vstack([Q, Q[:1]]) if closed else Q
+    s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(Qc, axis=0), axis=1))])
+    n = max(int(s[-1] / ds), 8)
+    t = np.linspace(0, s[-1], n, endpoint=not closed)
+    return np.stack([np.interp(t, s, Qc[:, k]) for k in range(Qc.shape[1])], axis=1)
+
+
+class _Profile:
+    """The resampled profile (x, y) with helpers to walk along it."""
+
+    def __init__(self, Q, closed):
+        self.P = _resample(Q[:, :2], closed, DS)
+        self.closed = closed
+        self.n = len(self.P)
+        mode = "wrap" if closed else "nearest"
+        self.Ps = np.stack([gaussian_filter1d(self.P[:, k], 2.0, mode=mode) for k in (0, 1)], 1)
+        T = np.gradient(self.Ps, axis=0)
+        if closed:
+            T[0] = self.Ps[1] - self.Ps[-1]
+            T[-1] = self.Ps[0] - self.Ps[-2]
+        T /= np.maximum(np.linalg.norm(T, axis=1, keepdims=True), 1e-15)
+        # outward normal: the loop's orientation from its signed area
+        x, y = self.P[:, 0], self.P[:, 1]
+        area = 0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y) if closed else 1.0
+        Nn = np.stack([T[:, 1], -T[:, 0]], 1)  # right normal: outward for a CCW loop
+        if area < 0:
+            Nn = -Nn
+        if not closed:  # orient by "forward at the front-most point"
+            if Nn[np.argmax(x), 0] < 0:
+                Nn = -Nn
+        self.N = Nn
+
+    def idx(self, i):
+        return i % self.n if self.closed else int(np.clip(i, 0, self.n - 1))
+
+    def walk(self, i0, step, max_len):
+        k = int(max_len / DS)
+        ids = [i0 + step * j for j in range(k)]
+        if self.closed:
+            return np.array([i % self.n for i in ids])
+        return np.array([i for i in ids if 0 <= i < self.n])
+
+    def pt3(self, i):
+        return np.array([self.P[i, 0], self.P[i, 1], 0.0])
+
+
+def _first_min(x, rise=MIN_RISE, skip=0):
+    """Index of the first local minimum of ``x`` (after ``skip``) that x rises from by ``rise``."""
+    best, bi = np.inf, -1
+    for j in range(skip, len(x)):
+        if x[j] < best:
+            best, bi = x[j], j
+        elif x[j] > best + rise:
+            return bi, float(rise)
+    return -1, 0.0
+
+
+def _nose_on_profile(prof, head_height):
+    """(tip, bridge, base) indices and rise strengths, best candidate; or raise."""
+    x = prof.Ps[:, 0]
+    n = prof.n
+    w = max(int(0.01 / DS), 3)
+    # local maxima of X with a neighbourhood of +-1 cm
+    cand = []
+    for i in np.argsort(-x, kind="stable")[: max(n // 4, 1)]:
+        nb = prof.walk(i - w, 1, 2 * w * DS) if prof.closed else np.arange(max(i - w, 0), min(i + w, n))
+        if x[i] >= x[nb].max() - 1e-12 and all(abs(i - c) > w for c in cand):
+            cand.append(int(i))
+        if len(cand) >= 6:
+            break
+    out = []
+    for i in cand:
+        res = {}
+        for step in (1, -1):
+            ids = prof.walk(i, step, 0.12)
+            dy = prof.Ps[ids[min(len(ids) - 1, 20)], 1] - prof.Ps[i, 1]
+            res[step] = (ids, dy)
+        up = 1 if res[1][1] > res[-1][1] else -1
+        ids_up, ids_dn = res[up][0], res[-up][0]
+        yt = prof.Ps[i, 1]
+        # bridge: first min of X walking up, at least 1.5 cm above the tip
+        skip_up = int(np.argmax(prof.Ps[ids_up, 1] > yt + 0.012)) if np.any(prof.Ps[ids_up, 1] > yt + 0.012) else len(ids_up)
+        jb, _ = _first_min(x[ids_up], rise=0.0003, skip=skip_up)
+        if jb < 0 and skip_up < len(ids_up):  # no dip: the most concave point of the dorsum
+            seg_x = x[ids_up[skip_up: skip_up + int(0.05 / DS)]]
+            if len(seg_x) > 10:
+                jb = skip_up + int(np.argmin(gaussian_filter1d(np.gradient(np.gradient(-seg_x)), 3)))
+        jd, _ = _first_min(x[ids_dn[: int(0.05 / DS)]], rise=0.0005)
+        if jb < 0 or jd < 0:
+            out.append((-1e9, i, -1, -1, up))
+            continue
+        b, d = ids_up[jb], ids_dn[jd]
+        hb = prof.Ps[b, 1] - yt
+        hd = yt - prof.Ps[d, 1]
+        depth_b = x[i] - x[b]
+        depth_d = x[i] - x[d]
+        ok = (0.015 < hb < 0.09) and (0.003 < hd < 0.04) and depth_b > 0.005 and depth_d > 0.004
+        score = x[i] + (0.0 if ok else -1.0)
+        out.append((score, i, b, d, up))
+    out.sort(key=lambda t: -t[0])
+    if not out or out[0][0] < -0.5:
+        raise MeshError("no nose found on the profile curve (symmetry plane section); "
+                        + HAND_HINT)
+    return out[0][1:]
+
+
+# --------------------------------------------------------------------------- helpers
+def _vertex_normals(V, F):
+    N = np.zeros_like(V)
+    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    for k in range(3):
+        np.add.at(N, F[:, k], fn)
+    return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300)
+
+
+def _front_at_height(V, F, y):
+    """Front-most point of the Z = 0 section at height ``y`` (or None)."""
+    P, _, seg = _section_segments(V, F, 2, 0.0)
+    if len(seg) == 0:
+        return None
+    a, b = P[seg[:, 0]], P[seg[:, 1]]
+    ya, yb = a[:, 1] - y, b[:, 1] - y
+    m = (ya * yb <= 0) & (ya != yb)
+    if not m.any():
+        return None
+    t = (ya[m] / (ya[m] - yb[m]))[:, None]
+    Q = a[m] + t * (b[m] - a[m])
+    return Q[np.argmax(Q[:, 0])]
+
+
+def _lm(p, v=-1, c=1.0, rule=""):
+    return Landmark(np.asarray(p, dtype=np.float64).copy(), int(v), float(np.clip(c, 0, 1)), rule)
+
+
+def _visible_2d(prof, ids, cam, direction=None):
+    """Visibility of profile points ``ids`` from ``cam`` (2,) inside the profile's plane
+    (or from infinitely far along ``direction``)."""
+    P = prof.P
+    A = P
+    B = np.roll(P, -1, axis=0) if prof.closed else np.vstack([P[1:], P[-1:]])
+    vis = np.zeros(len(ids), bool)
+    for k, i in enumerate(ids):
+        p = P[i]
+        d = cam - p if direction is None else 10.0 * np.asarray(direction)
+        if np.dot(prof.N[i], d) <= 0:
+            continue
+        # segment p->cam against all profile segments (skip the neighbours of p)
+        e = B - A
+        den = d[0] * e[:, 1] - d[1] * e[:, 0]
+        ap = A - p
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (ap[:, 0] * e[:, 1] - ap[:, 1] * e[:, 0]) / den
+            u = (ap[:, 0] * d[1] - ap[:, 1] * d[0]) / den
+        hit = (np.abs(den) > 1e-18) & (t > 1e-9) & (t < 1) & (u >= 0) & (u <= 1)
+        near = np.abs(((np.arange(len(A)) - i + prof.n // 2) % prof.n) - prof.n // 2) <= 2
+        vis[k] = not np.any(hit & ~near & (t * np.linalg.norm(d) > 2e-4))
+    return vis
+
+
+# --------------------------------------------------------------------------- main
+def detect_landmarks(V, F, *, curvature=None, profile=None):
+    """Detect the 18 landmarks of §6 on a head in the canonical frame.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+        Vertices, canonical frame (metres at template size, +X forward, +Y up, +Z right).
+    F : (m, 3) int64
+        Triangles (cleaned: outer shell, closed, outward).
+    curvature : tasks.curvature.core.Curvature, optional
+        Per-vertex ``abs_sum`` and ``normal``; computed with the 5 mm stencil when absent.
+    profile : (k, 3) float64, optional
+        Ordered closed profile polyline on Z = 0 (orient's); computed when absent.
+
+    Returns
+    -------
+    dict str -> Landmark
+        The 18 :data:`LANDMARK_NAMES`, positions in the canonical frame.
+
+    Raises
+    ------
+    MeshError
+        Malformed arrays, no profile curve, or no nose on it.
+    """
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
+    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
+        raise MeshError("landmarks: V must be (n, 3) and F (m, 3) with m > 0")
+    if not np.isfinite(V).all() or F.min() < 0 or F.max() >= len(V):
+        raise MeshError("landmarks: non-finite vertices or face indices out of range")
+
+    # ---- profile
+    if profile is not None:
+        Q = np.asarray(profile, dtype=np.float64)
+        if Q.ndim != 2 or Q.shape[1] != 3 or len(Q) < 8:
+            raise MeshError("landmarks: profile must be a (k, 3) polyline; " + HAND_HINT)
+        closed = True
+    else:
+        loops = profile_loops(V, F)
+        if not loops:
+            raise MeshError("no profile curve: the mesh does not cross the symmetry plane "
+                            "Z = 0; " + HAND_HINT)
+        Q, closed = loops[0]
+    if np.ptp(Q[:, 1]) < 0.05:
+        raise MeshError("profile curve too short for a head (under 5 cm high); " + HAND_HINT)
+    prof = _Profile(Q, closed)
+    used = np.unique(F)
+    Vu = V[used]
+    head_h = np.ptp(Vu[:, 1])
+    it, ib, isub, up = _nose_on_profile(prof, head_h)
+    x, y = prof.Ps[:, 0], prof.Ps[:, 1]
+    out: dict[str, Landmark] = {}
+    tip = prof.pt3(it)
+    out["nose_tip"] = _lm(tip, c=0.9, rule="profile: forward-most X maximum with a nose shape")
+    bridge = prof.pt3(ib)
+    out["nose_bridge"] = _lm(bridge, c=0.85, rule="profile: first X minimum above the tip")
+    subn = prof.pt3(isub)
+    out["subnasale"] = _lm(subn, c=0.85, rule="profile: first X minimum below the tip")
+
+    # ---- head top (orthographic front view: highest profile point)
+    iht = int(np.argmax(prof.P[:, 1]))
+    out["head_top"] = _lm(prof.pt3(iht), c=0.9,
+                          rule="profile: first visible point from the front, top down")
+
+    # ---- chin on the profile
+    below = np.arange(prof.n)
+    box_lo = Vu.min(axis=0)
+    box_hi = Vu.max(axis=0)
+    xfront = box_hi[0] - CHIN_FRONT * (box_hi[0] - box_lo[0])
+    ids = below[(prof.P[below, 1] < subn[1] - 0.02) & (prof.P[below, 0] > xfront)
+                & (prof.N[below, 1] < CHIN_NORMAL_Y) & (prof.P[below, 1] > tip[1] - CHIN_MAX_DROP)]
+    if len(ids):  # seen from far in front-below (not inside the mouth)
+        far = np.array([1.0, -1.0]) / np.sqrt(2.0)
+        ids = ids[_visible_2d(prof, ids, None, direction=far)]
+    if len(ids):
+        ic = ids[np.argmax(prof.P[ids] @ CHIN_DIR)]
+        chin = prof.pt3(ic)
+        out["chin"] = _lm(chin, c=0.8, rule="profile: downward normal in the forward 30 %, "
+                          "farthest from the origin (along the front-down direction)")
+    else:
+        ic = isub
+        chin = tip + np.array([-0.025, -0.075, 0.0])
+        out["chin"] = _lm(chin, c=0.1, rule="fallback: no downward-facing front profile point; "
+                          "typical offset from the nose tip")
+    # ---- neck start
+    p = _front_at_height(V, F, chin[1] - NECK_DROP)
+    if p is None:
+        out["neck_start"] = _lm(chin - [0.0, NECK_DROP, 0.0], c=0.1,
+                                rule="fallback: profile ends above; 0.02 straight below the chin")
+    else:
+        out["neck_start"] = _lm(p, c=0.9, rule="profile: front-most point 0.02 below the chin")
+    # head box: above the neck start
+    head = used[V[used, 1] > chin[1] - NECK_DROP]
+    Hlo, Hhi = V[head].min(axis=0), V[head].max(axis=0)
+    D = Hhi - Hlo
+
+    # ---- side extremes
+    above = used[V[used, 1] > chin[1]]
+    il, ir = above[np.argmin(V[above, 2])], above[np.argmax(V[above, 2])]
+    out["side_extreme_left"] = _lm(V[il], il, 0.9, "least Z above the chin")
+    out["side_extreme_right"] = _lm(V[ir], ir, 0.9, "greatest Z above the chin")
+
+    # ---- curvature
+    if curvature is None:
+        from tasks.curvature.core import stencil_curvature
+        curvature = stencil_curvature(V, F)
+    ks = np.nan_to_num(np.asarray(curvature.abs_sum, dtype=np.float64), nan=0.0)
+    # *symmetrise the feature measure across Z = 0 (mirror nearest vertex): the stencil walk
+    # is not exactly mirror-symmetric, and §6 assumes a left/right symmetric face anyway
+    from scipy.spatial import cKDTree
+    _, mj = cKDTree(V[used]).query(V[used] * np.array([1.0, 1.0, -1.0]))
+    ku = ks[used]
+    ks = ks.copy()
+    ks[used] = 0.5 * (ku + ku[mj])
+    front = used[V[used, 0] > 0.0]
+    if len(front) < 10:
+        front = used
+    thr_eye = np.quantile(ks[front], 1.0 - EYE_TOP_FRACTION)
+    hot = front[ks[front] >= thr_eye]
+
+    # ---- eye corners
+    _eye_corners(V, hot, bridge, D, out)
+    # ---- lips: visibility change on the profile between the subnasale and the chin
+    got = False
+    ids_dn = prof.walk(isub, -up, 0.08)
+    ids_up = prof.walk(ic, up, 0.08) if out["chin"].confidence > 0.2 else ids_dn[:0]
+    if len(ids_dn) > 4 and len(ids_up) > 4:
+        vd = _visible_2d(prof, ids_dn, LIP_CAMERA)
+        vu = _visible_2d(prof, ids_up, LIP_CAMERA)
+        s0 = int(np.argmax(vd)) if vd.any() else len(vd)
+        hd = np.flatnonzero(~vd[s0:]) + s0
+        hu = np.flatnonzero(~vu)
+        if len(hd) and len(hu) and hd[0] > 0:
+            iu = ids_dn[hd[0] - 1]
+            # lower lip: walking up from the chin, the visible->hidden change just below the
+            # upper lip (the labiomental fold gives an earlier one; the mouth slit this one)
+            tr = np.flatnonzero(vu[:-1] & ~vu[1:])
+            pu = prof.P[iu]
+            tr = [ids_up[j] for j in tr if prof.P[ids_up[j], 1] < pu[1] + 0.002
+                  and prof.P[ids_up[j], 0] > pu[0] - 0.012 and pu[1] - prof.P[ids_up[j], 1] < 0.02]
+            il2 = max(tr, key=lambda j: prof.P[j, 1]) if tr else -1
+            if il2 >= 0 and prof.P[il2, 1] > chin[1] + 0.01:
+                out["upper_lip"] = _lm(prof.pt3(iu), c=0.7, rule="mouth occlusion curve "
+                                       "(camera (0.7,0,0)) on the profile: upper edge")
+                out["lower_lip"] = _lm(prof.pt3(il2), c=0.7, rule="mouth occlusion curve "
+                                       "(camera (0.7,0,0)) on the profile: lower edge")
+                got = True
+    ylip = (0.5 * (out["upper_lip"].position[1] + out["lower_lip"].position[1])
+            if got else None)
+    # ---- mouth corners
+    corners = _mouth_corners(V, ks, front, tip, subn, chin, D, out, ylip=ylip)
+    if not got:
+        mid = 0.5 * (corners["left"] + corners["right"])
+        mid[2] = 0.0
+        pm = _front_at_height(V, F, mid[1])
+        if pm is not None:
+            mid[0] = pm[0]
+        out["upper_lip"] = _lm(mid + [0, LIP_FALLBACK_OFFSET, 0], c=0.2,
+                               rule="fallback: no mouth occlusion curve; between the mouth corners, up")
+        out["lower_lip"] = _lm(mid - [0, LIP_FALLBACK_OFFSET, 0], c=0.2,
+                               rule="fallback: no mouth occlusion curve; between the mouth corners, down")
+
+    # ---- alar points
+    _alar(V, F, out, tip, prof)
+    return {k: out[k] for k in LANDMARK_NAMES}
+
+
+def _mouth_corners(V, ks, front, tip, subn, chin, D, out, pct=None, frac0=None, ylip=None,
+                   band=(0.012, 0.008)):
+    pct = MOUTH_PERCENTILE if pct is None else pct
+    frac0 = MOUTH_Z_FRACTION if frac0 is None else frac0
+    zi = 0.5 * (abs(out["eye_inner_left"].position[2]) + abs(out["eye_inner_right"].position[2]))
+    zo = 0.5 * (abs(out["eye_outer_left"].position[2]) + abs(out["eye_outer_right"].position[2]))
+    thr_m = np.percentile(ks[front], pct)
+    ytop = subn[1] - 0.25 * (subn[1] - chin[1])
+    ybot = chin[1] + 0.2 * (subn[1] - chin[1])
+    if ylip is not None:  # *the lip line from the profile narrows the box in Y
+        ytop, ybot = min(ytop, ylip + band[1]), max(ybot, ylip - band[0])
+    mx0 = min(chin[0], tip[0]) - D[0] / 6.0
+    mx1 = max(chin[0], tip[0]) + D[0] / 6.0
+    mc = front[(ks[front] >= thr_m) & (V[front, 1] < ytop) & (V[front, 1] > ybot)
+               & (V[front, 0] > mx0) & (V[front, 0] < mx1)]
+    corners = {}
+    for side, sgn in (("left", -1.0), ("right", 1.0)):
+        name = f"mouth_corner_{side}"
+        zz = sgn * V[mc, 2]
+        frac = frac0
+        found = None
+        while frac <= 1.5 and found is None:
+            zmax = zi + frac * (zo - zi)
+            c = mc[(zz > 0.5 * zi) & (zz < zmax)]
+            if len(c):
+                zc = sgn * V[c, 2]
+                close = c[zc > zc.max() - 0.001]
+                found = close[np.argmin(V[close, 1])]
+            frac += 0.1
+        if found is not None:
+            out[name] = _lm(V[found], found, 0.7 if frac <= frac0 + 0.11 else 0.4,
+                            "mouth box: outermost vertex above the curvature threshold")
+        else:
+            g = np.array([0.5 * (subn[0] + chin[0]), subn[1] - 0.3 * (subn[1] - chin[1]),
+                          sgn * 0.9 * zi])
+            out[name] = _lm(g, -1, 0.1, "fallback: no high-curvature vertex in the mouth box")
+        corners[side] = out[name].position
+    return corners
+
+
+def _eye_corners(V, hot, bridge, D, out, box=None):
+    eb = EYE_BOX if box is None else box
+    x0, x1 = bridge[0] - eb["rear"] * D[0], bridge[0] + eb["front"] * D[0]
+    y0, y1 = bridge[1] - eb["bottom"] * D[1], bridge[1] + eb["top"] * D[1]
+    zw = eb["half_width"] * D[2]
+    for side, sgn in (("left", -1.0), ("right", 1.0)):
+        c = hot[(V[hot, 0] > x0) & (V[hot, 0] < x1) & (V[hot, 1] > y0) & (V[hot, 1] < y1)
+                & (sgn * V[hot, 2] > eb.get("inner", 0.0) * D[2]) & (sgn * V[hot, 2] < zw)]
+        for kind, zc, guess in (("inner", 0.0, [-0.015, -0.005, 0.020]),
+                                ("outer", sgn * zw, [-0.017, -0.005, 0.045])):
+            name = f"eye_{kind}_{side}"
+            corner = np.array([x0, y0, zc])
+            if len(c):
+                j = c[np.argmin(np.linalg.norm(V[c] - corner, axis=1))]
+                out[name] = _lm(V[j], j, 0.7, f"top 10 % curvature in the {side} half box at "
+                                f"the bridge, closest to its bottom-rear-{kind} corner")
+            else:
+                g = bridge + np.array([guess[0], guess[1], sgn * guess[2]])
+                out[name] = _lm(g, -1, 0.1, "fallback: no high-curvature vertex in the eye "
+                                "box; typical offset from the bridge")
+
+
+def _alar(V, F, out, tip, prof):
+    ya = tip[1] - 0.002
+    P, _, seg = _section_segments(V, F, 1, ya)
+    ein = {s: out[f"eye_inner_{s}"].position for s in ("left", "right")}
+    eout = {s: out[f"eye_outer_{s}"].position for s in ("left", "right")}
+    for side, sgn in (("left", -1.0), ("right", 1.0)):
+        name = f"alar_{side}"
+        zi, zo = abs(ein[side][2]), abs(eout[side][2])
+        guess = np.array([ein[side][0], tip[1], sgn * (zi + 0.2 * (zo - zi))])
+        zmid = 0.5 * (zi + zo)
+        found = None
+        if len(seg):
+            # front-visible contour of the section: max X per Z bin
+            a, b = P[seg[:, 0]], P[seg[:, 1]]
+            zs = np.arange(0.0, zmid, 0.0005)
+            best = np.full(len(zs), -np.inf)
+            za, zb = sgn * a[:, 2], sgn * b[:, 2]
+            for k, z in enumerate(zs):
+                m = ((za - z) * (zb - z) <= 0) & (za != zb)
+                if m.any():
+                    t = (z - za[m]) / (zb[m] - za[m])
+                    xs = a[m, 0] + t * (b[m, 0] - a[m, 0])
+                    best[k] = xs.max()
+            ok = np.isfinite(best)
+            if ok.sum() > 10:
+                zs, xs = zs[ok], gaussian_filter1d(best[ok], 1.0)
+                f = 0.2 * xs + zs
+                cand = [k for k in range(1, len(f) - 1) if f[k] <= f[k - 1] and f[k] < f[k + 1]]
+                cand = [k for k in cand if zs[k] > 0.003]
+                if cand:
+                    pts = np.array([[xs[k], ya, sgn * zs[k]] for k in cand])
+                    found = pts[np.argmin(np.linalg.norm(pts - guess, axis=1))]
+        if found is not None:
+            out[name] = _lm(found, -1, 0.6, "front contour at the tip height: local minimum of "
+                            "p.(0.2,0,+-1) closest to the proportional guess")
+        else:
+            out[name] = _lm(guess, -1, 0.1, "fallback: proportional guess (tip height, "
+                            "inner-eye depth, 0.2 from inner to outer eye)")

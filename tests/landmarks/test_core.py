@@ -1,0 +1,102 @@
+"""Landmark detection (§6): HM08 heads with ground truth, mirror symmetry, error cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from tasks.errors import MeshError
+from tasks.landmarks.core import LANDMARK_NAMES, Landmark, detect_landmarks
+
+#: landmarks the rules place reliably within a few mm on HM08 heads (bench/landmarks.py)
+RELIABLE = ("nose_tip", "nose_bridge", "subnasale", "upper_lip", "lower_lip", "chin",
+            "mouth_corner_left", "mouth_corner_right")
+#: the weaker rules (eye corners, alar points): looser bounds, see bench/landmarks.py
+LOOSE = ("eye_inner_left", "eye_inner_right", "eye_outer_left", "eye_outer_right")
+
+
+@pytest.fixture(scope="module")
+def head_data():
+    from tasks.heads.core import load_head_data
+    from tasks.sources.core import acquire
+    return load_head_data(acquire("anny", "cache/sources"))
+
+
+def _canonical_case(data, spec):
+    from tasks.clean.core import clean_mesh
+    from tasks.heads.core import make_head
+    h = make_head(data, spec)
+    T = h.T_canonical_to_target
+    A, t = T[:3, :3], T[:3, 3]
+    Vc = np.linalg.solve(A, (h.V - t).T).T
+    gt = {k: np.linalg.solve(A, p - t) for k, p in h.landmarks.items()}
+    c = clean_mesh(Vc, h.F)
+    return c.V, c.F, gt
+
+
+def _err_mm(L, gt, names):
+    return {k: 1000 * float(np.linalg.norm(L[k].position - gt[k])) for k in names}
+
+
+@pytest.mark.sources
+def test_neutral_head_fixed_landmarks(head_data):
+    from tasks.heads.core import NEUTRAL_SPEC
+    V, F, gt = _canonical_case(head_data, NEUTRAL_SPEC)
+    L = detect_landmarks(V, F)
+    assert tuple(L) == LANDMARK_NAMES
+    for k, lm in L.items():
+        assert isinstance(lm, Landmark) and lm.position.shape == (3,)
+        assert 0.0 <= lm.confidence <= 1.0 and lm.rule
+    e = _err_mm(L, gt, RELIABLE + ("head_top", "neck_start"))
+    assert max(e.values()) < 4.0, e
+    e = _err_mm(L, gt, LOOSE)
+    assert max(e.values()) < 10.0, e
+
+
+@pytest.mark.sources
+def test_neutral_head_mirror_symmetric(head_data):
+    from tasks.heads.core import NEUTRAL_SPEC
+    V, F, _ = _canonical_case(head_data, NEUTRAL_SPEC)
+    L = detect_landmarks(V, F)
+    M = np.array([1.0, 1.0, -1.0])
+    for k in LANDMARK_NAMES:
+        if k.endswith("_left"):
+            r = k[: -len("_left")] + "_right"
+            d = 1000 * np.linalg.norm(L[k].position * M - L[r].position)
+            assert d < 1.0, (k, d)
+        elif not k.endswith("_right"):
+            assert abs(L[k].position[2]) < 1e-3, k
+
+
+@pytest.mark.sources
+@pytest.mark.parametrize("seed,remesh", [(11, False), (12, True)])
+def test_random_heads(head_data, seed, remesh):
+    from tasks.heads.core import random_spec
+    spec = random_spec(seed, remesh=remesh, pose="random", modifiers=head_data.modifiers)
+    V, F, gt = _canonical_case(head_data, spec)
+    L = detect_landmarks(V, F)
+    e = _err_mm(L, gt, RELIABLE)
+    assert np.median(list(e.values())) < 3.0, e
+    assert max(e.values()) < 10.0, e
+
+
+def test_no_nose_raises():
+    # an ellipsoid "head": symmetric, no nose on the profile
+    m = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
+    V = np.asarray(m.vertices) * np.array([0.1, 0.12, 0.08])
+    F = np.asarray(m.faces, dtype=np.int64)
+    with pytest.raises(MeshError, match="landmarks.json"):
+        detect_landmarks(V, F)
+
+
+def test_no_profile_raises():
+    m = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    V = np.asarray(m.vertices) + np.array([0.0, 0.0, 0.3])  # entirely off Z = 0
+    with pytest.raises(MeshError, match="landmarks.json"):
+        detect_landmarks(V, np.asarray(m.faces, dtype=np.int64))
+
+
+def test_bad_arrays_raise():
+    with pytest.raises(MeshError):
+        detect_landmarks(np.zeros((3, 2)), np.zeros((1, 3), dtype=np.int64))
