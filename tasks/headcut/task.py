@@ -1,0 +1,31 @@
+"""Cached ``headcut`` step: the head of a body or bust, cut below the neck and closed."""
+
+from __future__ import annotations
+
+from tasks._step import step
+from tasks._store import Ref
+from tasks.headcut import core
+
+
+@step("headcut", 1)
+def headcut(ctx, mesh: Ref, *, n_bins: int = 100, shoulder_ratio: float = 1.25,
+            neck_ratio: float = 0.9, min_head_frac: float = 0.06,
+            max_head_frac: float = 0.8) -> dict:
+    """Find the head (long-axis girth profile, neck = narrowest section before the
+    shoulders) and cut there; a head-only input comes back unchanged."""
+    V, F, _ = ctx.store.load_mesh(mesh)
+    r = core.extract_head(V, F, n_bins=n_bins, shoulder_ratio=shoulder_ratio,
+                          neck_ratio=neck_ratio, min_head_frac=min_head_frac,
+                          max_head_frac=max_head_frac)
+    ctx.log(r.description)
+    report = {"cut": r.cut, "description": r.description,
+              "area_removed_frac": r.area_removed_frac,
+              "plane_point": r.plane_point.tolist() if r.cut else None,
+              "plane_normal": r.plane_normal.tolist() if r.cut else None,
+              "input_faces": int(len(F)), "faces": int(len(r.F))}
+    return {
+        "mesh": ctx.store.put_mesh(r.V, r.F, orig_vid=r.orig_vid),
+        "maps": ctx.store.put_arrays(orig_vid=r.orig_vid, orig_fid=r.orig_fid,
+                                     kept_faces=r.kept_faces),
+        "report": ctx.store.put_json(report),
+    }

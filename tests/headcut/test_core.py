@@ -1,0 +1,112 @@
+"""tasks.headcut: find the head on a body/bust and cut at the neck."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from tasks.errors import MeshError
+from tasks.headcut import core
+
+
+def _revolve(profile, sections=48):
+    """Closed surface of revolution about +Z from (radius, z) points (ends on the axis)."""
+    m = trimesh.creation.revolve(np.asarray(profile, dtype=np.float64), sections=sections)
+    V = np.asarray(m.vertices, dtype=np.float64)
+    F = np.asarray(m.faces, dtype=np.int64)
+    if m.volume < 0:
+        F = F[:, ::-1]
+    return V, F
+
+
+def _head_neck_torso(neck_top=0.09, neck_bottom=0.0):
+    # torso (r 0.18) from z -0.6 to -0.05, shoulders to the neck (r 0.05), head sphere r 0.1
+    prof = [(0.0, -0.6), (0.18, -0.6), (0.18, -0.08), (0.12, -0.03), (0.05, neck_bottom)]
+    prof += [(0.05, neck_top)]
+    c = neck_top + np.sqrt(0.1 ** 2 - 0.05 ** 2)
+    # sphere arc from the neck join (angle below the equator) to the top
+    a0 = -np.arccos(0.05 / 0.1)
+    for a in np.linspace(a0, np.pi / 2, 30)[1:]:
+        prof.append((max(0.1 * np.cos(a), 0.0), c + 0.1 * np.sin(a)))
+    prof[-1] = (0.0, prof[-1][1])
+    return _revolve(prof), c
+
+
+def _random_rigid(V, seed, scale=1.0):
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    t = rng.uniform(-1, 1, 3)
+    return scale * V @ R.T + t, R, t
+
+
+def test_cut_lies_on_the_neck_any_pose():
+    (V, F), c = _head_neck_torso()
+    for seed, s in ((0, 1.0), (1, 37.0), (2, 0.01)):
+        Vt, R, t = _random_rigid(V, seed, s)
+        r = core.extract_head(Vt, F)
+        assert r.cut
+        z = R.T @ ((r.plane_point - t) / s)  # back to the model frame
+        nz = R.T @ r.plane_normal
+        assert -0.005 <= z[2] <= 0.1, z
+        assert nz[2] > 0.99  # normal toward the head (+Z)
+        Vk = ((r.V - t) / s) @ R
+        assert Vk[:, 2].min() > -0.01 and Vk[:, 2].max() == pytest.approx(c + 0.1, abs=1e-3)
+        assert 0.5 < r.area_removed_frac < 0.95 and "cut" in r.description
+        # closed, index maps consistent
+        E = np.sort(np.concatenate([r.F[:, [0, 1]], r.F[:, [1, 2]], r.F[:, [2, 0]]]), 1)
+        _, cnt = np.unique(E, axis=0, return_counts=True)
+        assert (cnt == 2).all()
+        ok = r.orig_vid >= 0
+        assert np.array_equal(r.V[ok], Vt[r.orig_vid[ok]])
+        assert r.kept_faces.sum() == (r.orig_fid >= 0).sum()
+
+
+def test_head_only_is_unchanged():
+    # sphere on a short neck stub, nothing below: already a head
+    a0 = -np.arccos(0.05 / 0.1)
+    c = 0.09 + np.sqrt(0.1 ** 2 - 0.05 ** 2)
+    prof = [(0.0, 0.0), (0.05, 0.0), (0.05, 0.09)]
+    prof += [(max(0.1 * np.cos(a), 0.0), c + 0.1 * np.sin(a)) for a in np.linspace(a0, np.pi / 2, 30)[1:]]
+    prof[-1] = (0.0, prof[-1][1])
+    V, F = _revolve(prof)
+    r = core.extract_head(V, F)
+    assert not r.cut and r.area_removed_frac == 0.0 and "nothing cut" in r.description
+    assert np.array_equal(r.V, V) and np.array_equal(r.F, F)
+
+
+def test_sphere_and_errors(make_sphere):
+    V, F = make_sphere(3)
+    assert not core.extract_head(V, F).cut
+    with pytest.raises(MeshError):
+        core.extract_head(V, F[:2])
+
+
+@pytest.fixture(scope="module")
+def anny_tree(tmp_path_factory):
+    from tasks.sources.core import acquire
+
+    cache = os.environ.get("ANATOMORPH_CACHE")
+    root = Path(cache) / "sources" if cache else tmp_path_factory.mktemp("sources")
+    return acquire("anny", root)
+
+
+@pytest.mark.sources
+def test_hm08_head_nothing_big_cut(anny_tree):
+    from tasks.clean.core import clean_mesh
+    from tasks.heads import core as heads
+
+    data = heads.load_head_data(anny_tree)
+    for seed in (3, 4):
+        h = heads.make_head(data, heads.random_spec(seed, pose="random", modifiers=data.modifiers))
+        cl = clean_mesh(h.V, h.F)
+        r = core.extract_head(cl.V, cl.F)
+        assert r.area_removed_frac < 0.05, r.description
