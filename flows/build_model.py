@@ -1,5 +1,9 @@
 """Per-target flow (DESIGN.md, "Steps"): wiring only — the order of the steps and what
-feeds what. Steps that exist so far: ingest -> clean -> levelset."""
+feeds what. Steps that exist so far:
+
+    ingest -> clean -> headcut -> levelset
+                              -> orient -> curvature -> landmarks
+"""
 
 from __future__ import annotations
 
@@ -10,10 +14,14 @@ from prefect import flow
 from tasks._step import FileInput
 from tasks._store import Ref
 from tasks.clean.task import clean, levelset
+from tasks.curvature.task import curvature
+from tasks.headcut.task import headcut
 from tasks.ingest.task import ingest
+from tasks.landmarks.task import landmarks
+from tasks.orient.task import orient
 
 #: Steps of the per-target DAG, in order; ``--set STEP.PARAM=VALUE`` names them.
-STEPS = (ingest, clean, levelset)
+STEPS = (ingest, clean, headcut, levelset, orient, curvature, landmarks)
 
 
 def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]]) -> dict[str, Ref]:
@@ -21,12 +29,20 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]]) -> dic
     p = {s.name: dict(params.get(s.name, {})) for s in STEPS}
     raw = ingest(scan=scan, **p["ingest"])
     cl = clean(mesh=raw["mesh"], **p["clean"])
-    ls = levelset(mesh=cl["mesh"], **p["levelset"])
+    hc = headcut(mesh=cl["mesh"], **p["headcut"])
+    ls = levelset(mesh=hc["mesh"], **p["levelset"])
+    ori = orient(mesh=hc["mesh"], **p["orient"])
+    cv = curvature(mesh=hc["mesh"], orientation=ori["orientation"], **p["curvature"])
+    lm = landmarks(mesh=hc["mesh"], orientation=ori["orientation"], curvature=cv["curvature"],
+                   profile=ori["profile"], **p["landmarks"])
     return {"input": raw["mesh"], "clean": cl["mesh"], "clean_maps": cl["maps"],
-            "clean_report": cl["report"], "levelset": ls["levelset"]}
+            "clean_report": cl["report"], "head": hc["mesh"], "headcut_report": hc["report"],
+            "levelset": ls["levelset"], "orientation": ori["orientation"], "profile": ori["profile"],
+            "curvature": cv["curvature"], "landmarks": lm["landmarks"]}
 
 
 @flow(name="build-model", log_prints=False, validate_parameters=False)
 def build_model(scan: FileInput, params: dict) -> dict[str, Ref]:
-    """Build the model of one scan (so far: ingest, clean, level set)."""
+    """Build the model of one scan (so far: ingest, clean, head cut, level set,
+    orientation, curvature, landmarks)."""
     return model_steps(scan, params)

@@ -61,7 +61,15 @@ def _report(name: str, scan: str, fr, store, outs: dict) -> dict:
         "steps": [{"step": e.step, "status": e.status, "seconds": round(e.seconds, 4),
                    "why": e.why, "outputs": e.outputs} for e in fr.events],
         "clean": store.load_json(outs["clean_report"]),
+        "headcut": store.load_json(outs["headcut_report"]),
+        "orientation": _orientation_summary(store.load_json(outs["orientation"])),
+        "landmark_confidence": store.load_json(outs["landmarks"])["confidence"],
     }
+
+
+def _orientation_summary(o: dict) -> dict:
+    return {"confidence": o["confidence"], "scale_to_template": o["scale"],
+            "nose_tip": o["nose_tip"], "symmetry_plane_normal": o["plane_normal"]}
 
 
 def _run_target(args, flow_obj, kwargs: dict, name: str, scan_label: str, files, preflight=None) -> int:
@@ -86,6 +94,11 @@ def _run_target(args, flow_obj, kwargs: dict, name: str, scan_label: str, files,
     return EXIT_OK
 
 
+#: user-facing files of a target run: file name -> output of the flow
+_TARGET_FILES = {"clean.ply": "clean", "head.ply": "head", "levelset.npz": "levelset",
+                 "landmarks.json": "landmarks", "orientation.json": "orientation"}
+
+
 def cmd_run(args) -> int:
     from flows.build_model import STEPS, build_model
     from tasks.ingest.task import read_scan, scan_input
@@ -95,8 +108,7 @@ def cmd_run(args) -> int:
     scan = scan_input(args.scan)
     name = args.name or Path(args.scan).stem
     return _run_target(args, build_model, {"scan": scan, "params": params}, name, str(args.scan),
-                       {"clean.ply": "clean", "levelset.npz": "levelset"},
-                       preflight=lambda: read_scan(scan))
+                       _TARGET_FILES, preflight=lambda: read_scan(scan))
 
 
 def cmd_demo(args) -> int:
@@ -106,8 +118,7 @@ def cmd_demo(args) -> int:
     params = _parse_set(args.set)
     _check_params(params, STEPS + DEMO_STEPS)
     return _run_target(args, demo, {"params": params}, "demo", "built-in demo head",
-                       {"demo_head.ply": "head", "truth.json": "truth", "clean.ply": "clean",
-                        "levelset.npz": "levelset"})
+                       {"demo_head.ply": "demo_head", "truth.json": "truth", **_TARGET_FILES})
 
 
 class _StderrHandler(logging.StreamHandler):
@@ -128,6 +139,82 @@ def _setup_logging() -> None:
         log.addHandler(h)
 
 
+def _template_outputs(args, *, build: bool):
+    from flows.build_template import TEMPLATE_STEPS, build_template
+    from flows.runner import run_flow
+    from tasks._step import NeedsCompute, resolving
+    from tasks._store import Store
+
+    store = Store(args.cache) if args.cache else Store()
+    params = _parse_set(getattr(args, "set", []))
+    _check_params(params, TEMPLATE_STEPS)
+    if build:
+        print(f"anatomorph: template; cache {store.root}", file=sys.stderr, flush=True)
+        fr = run_flow(build_template, {"params": params}, store=store, slot="template",
+                      orchestrate=args.orchestrate, on_event=_echo_event)
+        n_reused = sum(e.status == "reused" for e in fr.events)
+        print(f"anatomorph: template ready in {fr.seconds:.1f} s: {len(fr.events) - n_reused} steps ran, "
+              f"{n_reused} reused", file=sys.stderr)
+        return store, fr.outputs, fr.events
+    with resolving(store, "template") as rc:
+        try:
+            outs = build_template.fn(params=params)
+        except NeedsCompute as e:
+            from tasks.errors import AnatomorphError
+
+            raise AnatomorphError(f"the template is not built (step {e.step}: {e.why}); "
+                                  "run `anatomorph template build`") from None
+    return store, outs, rc.events
+
+
+def template_summary(store, outs: dict, events) -> dict:
+    """What `anatomorph template info` prints: counts, symmetry, bone-to-skin depths,
+    digests, build times."""
+    skin = store.load_json(outs["skin_report"])
+    bones = store.load_json(outs["bones_report"])
+    rec = {e.step: store.read_record(e.key) for e in events}
+    return {
+        "skin": skin["skin"],
+        "parts": skin["parts"],
+        "bones": bones,
+        "digests": {k: str(v) for k, v in outs.items()},
+        "build_seconds": {k: (r or {}).get("seconds") for k, r in rec.items()},
+    }
+
+
+def cmd_template_build(args) -> int:
+    store, outs, events = _template_outputs(args, build=True)
+    print(json.dumps({k: str(v) for k, v in outs.items()}, indent=2))
+    return EXIT_OK
+
+
+def cmd_template_info(args) -> int:
+    store, outs, events = _template_outputs(args, build=False)
+    info = template_summary(store, outs, events)
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return EXIT_OK
+    sk = info["skin"]
+    print(f"skin      {sk['vertices']} vertices, {sk['triangles']} triangles, symmetry error "
+          f"{sk['symmetry_error']:.2e} m, boundary loops after cap {sk['boundary_loops_after_cap']}")
+    for name, p in info["parts"].items():
+        print(f"  {name:<12} {p['vertices']:>6} vertices {p['triangles']:>6} triangles, "
+              f"symmetry error {p['symmetry_error']:.2e} m")
+    b = info["bones"]
+    for k, v in b.items():
+        if k != "landmarks":
+            print(f"bones     {k}: {json.dumps(v)}")
+    if "landmarks" in b:
+        print("tissue depth at the craniofacial landmarks (mm): target / achieved")
+        for row in b["landmarks"]:
+            print(f"  {row['name']:<24} {row['target_mm']:6.1f} / {row['achieved_mm']:6.1f}")
+    print("digests:")
+    for k, v in info["digests"].items():
+        print(f"  {k:<14} {v}")
+    print("build seconds: " + ", ".join(f"{k} {v}" for k, v in info["build_seconds"].items()))
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--cache", metavar="DIR", default=None,
@@ -144,24 +231,37 @@ def build_parser() -> argparse.ArgumentParser:
     target.add_argument("--set", metavar="STEP.PARAM=VALUE", action="append", default=[],
                         help="override a step parameter, e.g. --set clean.min_component_area_frac=0.02 "
                              "(repeatable; VALUE is JSON or a plain string)")
-    target.add_argument("--orchestrate", choices=("auto", "always"), default="auto",
-                        help="auto: skip Prefect when every step is already cached and no Prefect "
-                             "server is configured; always: run every step as a Prefect task")
+    target_orch = argparse.ArgumentParser(add_help=False)
+    target_orch.add_argument("--orchestrate", choices=("auto", "always"), default="auto",
+                             help="auto: skip Prefect when every step is already cached and no Prefect "
+                                  "server is configured; always: run every step as a Prefect task")
 
     p = argparse.ArgumentParser(
         prog="anatomorph",
         description="Build a simulatable anatomical face model from one head surface mesh.")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    r = sub.add_parser("run", parents=[common, target], help="build the model of one scan",
+    r = sub.add_parser("run", parents=[common, target, target_orch], help="build the model of one scan",
                        description="Build the model of one head mesh (OBJ, PLY, STL, OFF or GLB; any "
                                    "pose, units and resolution). Steps already in the cache are reused.")
     r.add_argument("scan", metavar="SCAN", help="the head mesh file")
     r.add_argument("--name", default=None, help="output name (default: the file name without extension)")
     r.set_defaults(func=cmd_run)
-    d = sub.add_parser("demo", parents=[common, target], help="run on the built-in demo head",
+    d = sub.add_parser("demo", parents=[common, target, target_orch], help="run on the built-in demo head",
                        description="Build the built-in demo head (a MakeHuman HM08 variant made from the "
                                    "pinned CC0 sources) and run the whole pipeline on it.")
     d.set_defaults(func=cmd_demo)
+    t = sub.add_parser("template", help="build or describe the default anatomical template",
+                       description="The default anatomical template, built once from the pinned sources "
+                                   "and cached; every target run refers to it by digest.")
+    tsub = t.add_subparsers(dest="template_command", metavar="ACTION", required=True)
+    orch = argparse.ArgumentParser(add_help=False)
+    orch.add_argument("--set", metavar="STEP.PARAM=VALUE", action="append", default=[],
+                      help="override a template step parameter (repeatable)")
+    tb = tsub.add_parser("build", parents=[common, orch, target_orch], help="build (or reuse) the template")
+    tb.set_defaults(func=cmd_template_build)
+    ti = tsub.add_parser("info", parents=[common, orch], help="counts, symmetry, tissue depths, digests")
+    ti.add_argument("--json", action="store_true", help="print JSON")
+    ti.set_defaults(func=cmd_template_info)
     return p
 
 

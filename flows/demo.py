@@ -22,4 +22,4 @@ def demo(params: dict) -> dict[str, Ref]:
     store = current_run().store
     scan = FileInput(path=str(store.path(h["mesh"])), digest=h["mesh"].digest)
     outs = model_steps(scan, params)
-    return {"head": h["mesh"], "truth": h["truth"], **outs}
+    return {**outs, "demo_head": h["mesh"], "truth": h["truth"]}

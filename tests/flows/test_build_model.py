@@ -11,22 +11,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import trimesh
 
 from flows.cli import main
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _scan(path: Path) -> Path:
-    """A closed blob plus a small floating part (0.4 % of the area) — written as OBJ."""
-    big = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
-    big.vertices[:, 0] *= 1.2
-    small = trimesh.creation.icosphere(subdivisions=1, radius=0.0065)
-    small.apply_translation([0.3, 0, 0])
-    m = trimesh.util.concatenate([big, small])
-    m.export(path)
+def _scan(path: Path, head_ply: Path) -> Path:
+    """A copy of the test head under another name."""
+    path.write_bytes(head_ply.read_bytes())
     return path
+
+
+MODEL = ("ingest", "clean", "headcut", "levelset", "orient", "curvature", "landmarks")
 
 
 def _steps(out: Path, name: str) -> dict[str, dict]:
@@ -34,31 +31,34 @@ def _steps(out: Path, name: str) -> dict[str, dict]:
     return {s["step"]: s for s in rep["steps"]}
 
 
-def test_parameter_change_reruns_clean_and_what_follows_only(tmp_path, prefect_server, capsys):
-    scan = _scan(tmp_path / "blob.obj")
+@pytest.mark.sources
+def test_parameter_change_reruns_clean_and_what_follows_only(tmp_path, prefect_server, capsys, head_ply):
+    scan = _scan(tmp_path / "blob.ply", head_ply)
     args = ["run", str(scan), "--out", str(tmp_path / "out"), "--cache", str(tmp_path / "cache")]
     assert main(args) == 0
     first = _steps(tmp_path / "out", "blob")
-    assert [first[s]["status"] for s in ("ingest", "clean", "levelset")] == ["ran"] * 3
+    assert [first[s]["status"] for s in MODEL] == ["ran"] * len(MODEL)
     assert main(args) == 0
     again = _steps(tmp_path / "out", "blob")
-    assert [again[s]["status"] for s in ("ingest", "clean", "levelset")] == ["reused"] * 3
+    assert [again[s]["status"] for s in MODEL] == ["reused"] * len(MODEL)
     capsys.readouterr()
-    assert main(args + ["--set", "clean.min_component_area_frac=0.001"]) == 0
+    assert main(args + ["--set", "clean.remove_inner=false"]) == 0
     err = capsys.readouterr().err
     changed = _steps(tmp_path / "out", "blob")
     assert changed["ingest"]["status"] == "reused"
-    assert changed["clean"]["status"] == "ran" and changed["levelset"]["status"] == "ran"
-    assert "parameter 'min_component_area_frac' 0.01 -> 0.001" in changed["clean"]["why"]
-    assert "input 'mesh' changed" in changed["levelset"]["why"]
-    assert "clean      running  (parameter 'min_component_area_frac'" in err
+    assert all(changed[s]["status"] == "ran" for s in MODEL[1:])
+    assert "parameter 'remove_inner' true -> false" in changed["clean"]["why"]
+    assert "input 'mesh' changed" in changed["headcut"]["why"]
+    assert "clean      running  (parameter 'remove_inner'" in err
     rep = json.loads((tmp_path / "out" / "blob" / "report.json").read_text())
     assert rep["orchestrated_by_prefect"] is True  # a server is configured: always Prefect
-    # the floating part is kept with the lower threshold
-    assert rep["clean"]["small_components"] == 0
+    assert rep["clean"]["inner_faces"] == 0  # the occluded mouth-bag triangles were kept
+    lm = json.loads((tmp_path / "out" / "blob" / "landmarks.json").read_text())
+    assert len(lm["landmarks"]) == 18
 
 
-def test_cached_steps_are_prefect_tasks_in_state_cached(tmp_path, prefect_server):
+@pytest.mark.sources
+def test_cached_steps_are_prefect_tasks_in_state_cached(tmp_path, prefect_server, head_ply):
     from prefect.client.orchestration import get_client
     from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
 
@@ -67,7 +67,7 @@ def test_cached_steps_are_prefect_tasks_in_state_cached(tmp_path, prefect_server
     from tasks.ingest.task import scan_input
     from tasks._store import Store
 
-    scan = scan_input(_scan(tmp_path / "b.obj"))
+    scan = scan_input(_scan(tmp_path / "b.ply", head_ply))
     store = Store(tmp_path / "cache")
     run_flow(build_model, {"scan": scan, "params": {}}, store=store, slot="b")
     from flows._runtime import prefect_api
@@ -81,16 +81,17 @@ def test_cached_steps_are_prefect_tasks_in_state_cached(tmp_path, prefect_server
             for _ in range(100):  # task-run states are recorded asynchronously
                 runs = client.read_task_runs(flow_run_filter=FlowRunFilter(
                     id=FlowRunFilterId(any_=[state.state_details.flow_run_id])))
-                if len(runs) == 3 and all(r.state is not None and r.state.is_final() for r in runs):
+                if len(runs) == len(MODEL) and all(r.state is not None and r.state.is_final() for r in runs):
                     break
                 time.sleep(0.2)
     assert state.is_completed()
     names = {r.name: r.state.name for r in runs}
-    assert names == {"ingest": "Cached", "clean": "Cached", "levelset": "Cached"}
+    assert names == {s: "Cached" for s in MODEL}
 
 
-def test_two_concurrent_runs_same_target_same_cache(tmp_path, prefect_server):
-    scan = _scan(tmp_path / "c.obj")
+@pytest.mark.sources
+def test_two_concurrent_runs_same_target_same_cache(tmp_path, prefect_server, head_ply):
+    scan = _scan(tmp_path / "c.ply", head_ply)
     cache = tmp_path / "cache"
     cmd = [sys.executable, "-m", "flows.cli", "run", str(scan), "--cache", str(cache)]
     env = dict(os.environ)
@@ -102,7 +103,7 @@ def test_two_concurrent_runs_same_target_same_cache(tmp_path, prefect_server):
     r = subprocess.run(cmd + ["--out", str(tmp_path / "seq")], cwd=ROOT, env=env, capture_output=True,
                        text=True, timeout=600)
     assert r.returncode == 0, r.stderr
-    for f in ("clean.ply", "levelset.npz"):
+    for f in ("clean.ply", "levelset.npz", "landmarks.json", "orientation.json"):
         assert (tmp_path / "out" / "c" / f).read_bytes() == (tmp_path / "seq" / "c" / f).read_bytes()
     assert all(s["status"] == "reused" for s in _steps(tmp_path / "seq", "c").values())
 
@@ -121,17 +122,16 @@ def test_demo_cold_then_warm_reuses_every_step_without_a_server(tmp_path, source
     rep = json.loads((tmp_path / "out" / "demo" / "report.json").read_text())
     assert rep["orchestrated_by_prefect"] is False
     assert {s["step"]: s["status"] for s in rep["steps"]} == {
-        "sources": "reused", "head": "reused", "ingest": "reused", "clean": "reused", "levelset": "reused"}
+        s: "reused" for s in ("sources", "head") + MODEL}
     truth = json.loads((tmp_path / "out" / "demo" / "truth.json").read_text())
     assert len(truth["landmarks"]) == 18
 
 
-def test_killed_run_then_rerun_matches_an_uninterrupted_run(tmp_path, prefect_server):
+@pytest.mark.sources
+def test_killed_run_then_rerun_matches_an_uninterrupted_run(tmp_path, prefect_server, head_ply):
     import signal
 
-    m = trimesh.creation.icosphere(subdivisions=6, radius=0.1)
-    scan = tmp_path / "k.ply"
-    m.export(scan)
+    scan = _scan(tmp_path / "k.ply", head_ply)
     base = [sys.executable, "-m", "flows.cli", "run", str(scan)]
     p = subprocess.Popen(base + ["--cache", str(tmp_path / "c1"), "--out", str(tmp_path / "o1")], cwd=ROOT,
                          env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -149,5 +149,5 @@ def test_killed_run_then_rerun_matches_an_uninterrupted_run(tmp_path, prefect_se
     assert r1.returncode == 0 and r2.returncode == 0, (r1.stderr, r2.stderr)
     st = _steps(tmp_path / "o1", "k")
     assert st["ingest"]["status"] == "reused" and st["clean"]["status"] == "ran"
-    for f in ("clean.ply", "levelset.npz"):
+    for f in ("clean.ply", "levelset.npz", "landmarks.json"):
         assert (tmp_path / "o1" / "k" / f).read_bytes() == (tmp_path / "o2" / "k" / f).read_bytes()

@@ -1,0 +1,38 @@
+"""Template flow (DESIGN.md, "Template"): built once, cached; every per-target run refers
+to its artifacts by digest. Wiring only.
+
+Steps that exist so far: sources (anny, myo-sim) -> template_skin -> template_bones.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+from prefect import flow
+
+from tasks._store import Ref
+from tasks.sources.task import pin_params, sources
+from tasks.template_bones.task import template_bones
+from tasks.template_skin.task import template_skin
+
+#: Steps of the template DAG, in order (``--set STEP.PARAM=VALUE`` names them).
+TEMPLATE_STEPS = (sources, template_skin, template_bones)
+
+
+def template_steps(params: Mapping[str, Mapping[str, Any]]) -> dict[str, Ref]:
+    p = {s.name: dict(params.get(s.name, {})) for s in TEMPLATE_STEPS}
+    anny = sources(**pin_params("anny"))["manifest"]
+    myo = sources(**pin_params("myo-sim"))["manifest"]
+    skin = template_skin(sources=anny, **p["template_skin"])
+    bones = template_bones(skin=skin["skin"], landmarks=skin["landmarks"],
+                           sources={"anny": anny, "myo-sim": myo}, **p["template_bones"])
+    return {"skin": skin["skin"], "parts": skin["parts"], "mirror": skin["mirror"],
+            "landmarks": skin["landmarks"], "skin_report": skin["report"],
+            "cranium": bones["cranium"], "jaw": bones["jaw"], "joint": bones["joint"],
+            "bones_report": bones["report"]}
+
+
+@flow(name="build-template", log_prints=False, validate_parameters=False)
+def build_template(params: dict) -> dict[str, Ref]:
+    """Build (or reuse) the default anatomical template."""
+    return template_steps(params)

@@ -1,0 +1,40 @@
+"""Cached ``landmarks`` step (§6): the 18 landmarks of DESIGN.md with confidences, found in
+the canonical frame and reported in the target's own frame and units."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tasks._step import step
+from tasks._store import Ref
+from tasks.curvature.core import Curvature
+from tasks.curvature.task import to_canonical
+from tasks.landmarks import core
+
+
+@step("landmarks", 1)
+def landmarks(ctx, mesh: Ref, orientation: Ref, curvature: Ref, profile: Ref) -> dict:
+    """``landmarks`` JSON: ``landmarks`` {name: [x, y, z]} in the target frame, the same in
+    ``canonical``, and per landmark ``confidence``, ``rule`` and ``vertex`` (of the cleaned
+    mesh; -1 when the point is not a vertex)."""
+    V, F, _ = ctx.store.load_mesh(mesh)
+    o = ctx.store.load_json(orientation)
+    c = ctx.store.load_arrays(curvature)
+    prof = ctx.store.load_arrays(profile)["profile_canonical"]
+    Vc = to_canonical(V, o["T_target_to_canonical"])
+    curv = Curvature(**{k: c[k] for k in ("k1", "k2", "d1", "normal", "abs_sum", "n_arms")})
+    lm = core.detect_landmarks(Vc, F, curvature=curv, profile=prof if len(prof) else None)
+    low = [k for k, v in lm.items() if v.confidence < 0.3]
+    if low:
+        ctx.log(f"low confidence: {', '.join(low)}")
+    P = np.array([lm[k].position for k in core.LANDMARK_NAMES])
+    Pt = to_canonical(P, o["T_canonical_to_target"])
+    out = {
+        "frame": "target (the scan's own frame and units)",
+        "landmarks": {k: Pt[i].tolist() for i, k in enumerate(core.LANDMARK_NAMES)},
+        "canonical": {k: P[i].tolist() for i, k in enumerate(core.LANDMARK_NAMES)},
+        "confidence": {k: float(lm[k].confidence) for k in core.LANDMARK_NAMES},
+        "rule": {k: lm[k].rule for k in core.LANDMARK_NAMES},
+        "vertex": {k: int(lm[k].vertex) for k in core.LANDMARK_NAMES},
+    }
+    return {"landmarks": ctx.store.put_json(out)}
