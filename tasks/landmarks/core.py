@@ -13,10 +13,16 @@ nose_tip
     The X-axis intersection, i.e. the most forward point of the profile. *Our canonical
     origin is not on the tip's height (template: the bounding-box centre), so we take the
     forward-most local maximum of X of the profile that has a nose shape around it (a
-    bridge minimum above, a base minimum below).
+    bridge minimum above that is a real dip, not just where the search starts; a base at
+    least :data:`NOSE_BASE_DEPTH` behind the tip below), scored by X minus
+    :data:`NOSE_PRIOR_WEIGHT` times the height difference to the tip of orient's reference
+    profile (full lips or a chin can be as far forward as a short nose).
 nose_bridge, subnasale
     First local minimum of X of the profile above / below the tip (*a minimum counts when
-    the profile comes forward again by ``MIN_RISE`` after it).
+    the profile comes forward again by ``MIN_RISE`` after it; a retruded upper lip that
+    never comes forward: the most concave point within 3 cm below the tip). This is the
+    template's nasion/sellion (templates/hm08_landmarks.json); ICT's (Multi-PIE) bridge
+    point is lower on the dorsum, a different definition we do not follow.
 head_top
     First visible point along the centre, top to bottom, looking along -X: *with an
     orthographic view this is the highest point of the profile (a perspective camera at
@@ -27,15 +33,22 @@ chin
     not inside the mouth, at most 12 cm below the tip); the one farthest from the origin,
     *measured along the front-down direction at -50 deg (independent of where orient puts
     the origin; a shoulder/chest cut is excluded).
+    This is the template's gnathion (front-lower point); ICT's chin (the lowest point of
+    the chin outline, menton) lies a few mm further down and back: we keep the template's
+    definition because the landmarks feed the template correspondence.
 neck_start
     The front-most profile point 0.02 below the chin.
 side_extreme_left/right
     The vertices with the least / greatest Z above the chin.
 eye corners
     Vertices in the top 10 % of |k1| + |k2| among the front vertices (X > 0) inside a box
-    at the nose bridge (fractions :data:`EYE_BOX` of the head box); each eye in its half
-    box; inner / outer corner = the candidate closest to the bottom-rear-inner /
-    bottom-rear-outer corner of the half box.
+    at the nose bridge (fractions :data:`EYE_BOX` of the head box), each eye in its half
+    box. *The eye opening is a loop of such vertices around the eyeball: we keep the
+    forward-facing ones (normal X > 0, not the inner lid sheets of a socket), take their
+    mesh-connected component widest along Z (the loop, not a brow or nose-side patch), and
+    within the band of ``band`` x its half height around its mid height take inner = the
+    end nearest the midline (``|z| + rear_weight * (x - x_min)``: the paper's "closest to
+    the rear corner", which keeps it off the side of the nose) and outer = the farthest.
 mouth corners
     Box from below the nose to the chin in Y, from the inner eye a fraction of the way to
     the outer eye in Z (expanded in Z until a candidate exists), X from the chin to the
@@ -57,6 +70,9 @@ alar_left/right
     section): candidates are the local minima of position . (0.2, 0, +-1) between the eyes'
     midpoints; the one closest to the paper's proportional guess (tip height, inner-eye
     depth, 0.2 of the way from the inner to the outer eye) wins.
+    This is the template's alar curvature point (the crease at nose-tip height, as in the
+    paper); ICT's alar points (Multi-PIE 32/36, the outer nostril points at subnasale
+    height) are a different definition we do not follow.
 
 *The curvature |k1|+|k2| is symmetrised across Z = 0 (mean with the mirror-nearest vertex)
 before thresholding, so a symmetric head gives mirror-image left/right points.
@@ -87,6 +103,13 @@ HAND_HINT = "landmarks can be given by hand in OUT/<name>/landmarks.json"
 
 DS = 0.0005            #: profile resampling step (m)
 MIN_RISE = 0.001       #: a profile minimum counts when X comes back by this much (m)
+#: nose shape: the subnasale at least this far behind the tip (m; short noses over full lips
+#: have 2-3 mm)
+NOSE_BASE_DEPTH = 0.0015
+#: nose tip choice: score = X - this * |y - reference tip height|
+NOSE_PRIOR_WEIGHT = 0.25
+#: subnasale fallback: least smoothed d2X/ds2 (m per sample^2) of a concave corner
+CONCAVE_MIN = 2e-6
 NECK_DROP = 0.02       #: neck_start below the chin (m, paper)
 CHIN_FRONT = 0.30      #: chin: forward fraction of the head box (paper)
 CHIN_NORMAL_Y = -0.5   #: chin: profile normal y below this counts as "downward"
@@ -96,7 +119,8 @@ CHIN_DIR = np.array([np.cos(np.radians(-50.0)), np.sin(np.radians(-50.0))])
 EYE_TOP_FRACTION = 0.10  #: eye corners: top 10 % of |k1|+|k2| on the front (paper)
 #: eye box at the nose bridge, fractions of the head box (dx, dy, dz) = (depth, height,
 #: width): rear extent, bottom extent, half width; top / front extents below.
-EYE_BOX = dict(rear=0.08, front=0.04, bottom=0.04, top=0.04, half_width=0.25, inner=0.0)
+EYE_BOX = dict(rear=0.10, front=0.04, bottom=0.08, top=0.05, half_width=0.30, inner=0.04,
+               band=0.35, rear_weight=3.0)
 MOUTH_Z_FRACTION = 0.5   #: mouth box: from the inner eye this far toward the outer eye
 MOUTH_PERCENTILE = 95.0  #: mouth corners: curvature above this percentile of the front
 LIP_CAMERA = np.array([0.7, 0.0])
@@ -255,11 +279,21 @@ def _first_min(x, rise=MIN_RISE, skip=0):
     return -1, 0.0
 
 
+def _reference_tip_y():
+    """Height of the nose tip of orient's reference profile (canonical m), or None."""
+    try:
+        from tasks.orient.core import REFERENCE_PROFILE
+        return float(REFERENCE_PROFILE["nose_tip"][1])
+    except Exception:  # noqa: BLE001 - orient's reference missing or broken: no prior
+        return None
+
+
 def _nose_on_profile(prof, head_height):
     """(tip, bridge, base) indices and rise strengths, best candidate; or raise."""
     x = prof.Ps[:, 0]
     n = prof.n
     w = max(int(0.01 / DS), 3)
+    tip_y_ref = _reference_tip_y()
     # local maxima of X with a neighbourhood of +-1 cm
     cand = []
     for i in np.argsort(-x, kind="stable")[: max(n // 4, 1)]:
@@ -286,6 +320,17 @@ def _nose_on_profile(prof, head_height):
             if len(seg_x) > 10:
                 jb = skip_up + int(np.argmin(gaussian_filter1d(np.gradient(np.gradient(-seg_x)), 3)))
         jd, _ = _first_min(x[ids_dn[: int(0.05 / DS)]], rise=0.0005)
+        if jd < 0:  # *no forward rise below (a retruded upper lip): the most concave point
+            seg_x = x[ids_dn[: int(0.03 / DS)]]
+            low = prof.Ps[ids_dn[: len(seg_x)], 1] < yt - 0.003
+            if len(seg_x) > 10 and low.any():
+                cv = gaussian_filter1d(np.gradient(np.gradient(seg_x)), 3)
+                j = int(np.argmax(np.where(low, cv, -np.inf)))
+                jd = j if cv[j] > CONCAVE_MIN else -1  # a real corner, not a round cap
+        if 0 <= jb <= skip_up + 1 and skip_up < len(ids_up):
+            # *X only grows from where the bridge search starts: that is a lip (the nose
+            # is above it), not a nose tip
+            jb = -1
         if jb < 0 or jd < 0:
             out.append((-1e9, i, -1, -1, up))
             continue
@@ -294,8 +339,11 @@ def _nose_on_profile(prof, head_height):
         hd = yt - prof.Ps[d, 1]
         depth_b = x[i] - x[b]
         depth_d = x[i] - x[d]
-        ok = (0.015 < hb < 0.09) and (0.003 < hd < 0.04) and depth_b > 0.005 and depth_d > 0.004
-        score = x[i] + (0.0 if ok else -1.0)
+        ok = (0.015 < hb < 0.09) and (0.003 < hd < 0.04) and depth_b > 0.005 and depth_d > NOSE_BASE_DEPTH
+        # *soft prior: the canonical frame puts the tip near the reference profile's tip
+        # height (full lips or a chin can be as far forward as a short nose)
+        prior = 0.0 if tip_y_ref is None else NOSE_PRIOR_WEIGHT * abs(prof.Ps[i, 1] - tip_y_ref)
+        score = x[i] - prior + (0.0 if ok else -1.0)
         out.append((score, i, b, d, up))
     out.sort(key=lambda t: -t[0])
     if not out or out[0][0] < -0.5:
@@ -475,11 +523,9 @@ def detect_landmarks(V, F, *, curvature=None, profile=None):
     front = used[V[used, 0] > 0.0]
     if len(front) < 10:
         front = used
-    thr_eye = np.quantile(ks[front], 1.0 - EYE_TOP_FRACTION)
-    hot = front[ks[front] >= thr_eye]
 
     # ---- eye corners
-    _eye_corners(V, hot, bridge, D, out)
+    _eye_corners(V, F, ks, front, getattr(curvature, "normal", None), bridge, D, out)
     # ---- lips: visibility change on the profile between the subnasale and the chin
     got = False
     ids_dn = prof.walk(isub, -up, 0.08)
@@ -565,23 +611,48 @@ def _mouth_corners(V, ks, front, tip, subn, chin, D, out, pct=None, frac0=None, 
     return corners
 
 
-def _eye_corners(V, hot, bridge, D, out, box=None):
+def _eye_corners(V, F, ks, front, normal, bridge, D, out, box=None):
+    """*Eye corners from the eye-opening loop (see the module docstring)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
     eb = EYE_BOX if box is None else box
+    thr = np.quantile(ks[front], 1.0 - EYE_TOP_FRACTION)
+    hot = np.zeros(len(V), bool)
+    hot[front[ks[front] >= thr]] = True
+    if normal is not None:
+        hot &= np.nan_to_num(np.asarray(normal)[:, 0]) > 0.0
     x0, x1 = bridge[0] - eb["rear"] * D[0], bridge[0] + eb["front"] * D[0]
     y0, y1 = bridge[1] - eb["bottom"] * D[1], bridge[1] + eb["top"] * D[1]
-    zw = eb["half_width"] * D[2]
+    box_m = hot & (V[:, 0] > x0) & (V[:, 0] < x1) & (V[:, 1] > y0) & (V[:, 1] < y1)
+    E = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
     for side, sgn in (("left", -1.0), ("right", 1.0)):
-        c = hot[(V[hot, 0] > x0) & (V[hot, 0] < x1) & (V[hot, 1] > y0) & (V[hot, 1] < y1)
-                & (sgn * V[hot, 2] > eb.get("inner", 0.0) * D[2]) & (sgn * V[hot, 2] < zw)]
-        for kind, zc, guess in (("inner", 0.0, [-0.015, -0.005, 0.020]),
-                                ("outer", sgn * zw, [-0.017, -0.005, 0.045])):
+        inb = box_m & (sgn * V[:, 2] > eb["inner"] * D[2]) & (sgn * V[:, 2] < eb["half_width"] * D[2])
+        ids = np.flatnonzero(inb)
+        m = None
+        if len(ids):
+            e = E[inb[E[:, 0]] & inb[E[:, 1]]]
+            G = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(V), len(V)))
+            _, lab = connected_components(G, directed=False)
+            best = -1.0
+            for lb in np.unique(lab[ids]):  # the loop: the component widest along Z
+                mm = ids[lab[ids] == lb]
+                if np.ptp(V[mm, 2]) > best:
+                    best, m = float(np.ptp(V[mm, 2])), mm
+        for kind in ("inner", "outer"):
             name = f"eye_{kind}_{side}"
-            corner = np.array([x0, y0, zc])
-            if len(c):
-                j = c[np.argmin(np.linalg.norm(V[c] - corner, axis=1))]
-                out[name] = _lm(V[j], j, 0.7, f"top 10 % curvature in the {side} half box at "
-                                f"the bridge, closest to its bottom-rear-{kind} corner")
+            if m is not None and len(m) >= 2:
+                yc = 0.5 * (V[m, 1].min() + V[m, 1].max())
+                dy = np.abs(V[m, 1] - yc)
+                band = m[dy <= max(eb["band"] * 0.5 * np.ptp(V[m, 1]), dy.min()) + 1e-9]
+                zz = sgn * V[band, 2]
+                if kind == "inner":
+                    j = band[np.argmin(zz + eb["rear_weight"] * (V[band, 0] - V[band, 0].min()))]
+                else:
+                    j = band[np.argmax(zz)]
+                out[name] = _lm(V[j], j, 0.7, f"{side} eye-opening loop (top 10 % curvature, "
+                                f"half box at the bridge): {kind} end at the loop's mid height")
             else:
+                guess = [-0.015, -0.005, 0.020] if kind == "inner" else [-0.017, -0.005, 0.045]
                 g = bridge + np.array([guess[0], guess[1], sgn * guess[2]])
                 out[name] = _lm(g, -1, 0.1, "fallback: no high-curvature vertex in the eye "
                                 "box; typical offset from the bridge")

@@ -1,0 +1,181 @@
+"""Landmark detection error per landmark (median / 95th percentile, mm).
+
+(a) 30 varied HM08 heads (half remeshed, random pose), put into the canonical frame with
+    their ground-truth transform, cleaned with ``clean_mesh``; ground truth = their fixed
+    vertex ids / geometric rules (tasks/heads).
+(b) the ICT heads in ../shared/data (14 landmarks each), rotated into the canonical frame
+    with the inverse of ``T_ict_cm_to_target`` and the ICT->canonical axis change, then
+    scaled and shifted the way orient does it: a trimmed 2-D similarity ICP (scale +
+    translation, no rotation) of the head's Z = 0 profile onto the HM08 neutral reference
+    profile (``tasks/orient/reference_profile.json``). Size measure = the scale of that
+    profile fit. Errors for (b) are reported in the subject's own millimetres (canonical
+    error / fitted scale).
+
+Run: ``.venv/bin/python bench/landmarks.py [--n 30] [--no-ict]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from tasks.clean.core import clean_mesh  # noqa: E402
+from tasks.landmarks.core import LANDMARK_NAMES, detect_landmarks, profile_loops  # noqa: E402
+
+DATA = ROOT.parent / "shared" / "data"
+if not DATA.exists():
+    DATA = Path("/work/shared/data")
+
+
+def hm08_case(data, spec):
+    from tasks.heads.core import make_head
+    h = make_head(data, spec)
+    T = h.T_canonical_to_target
+    A, t = T[:3, :3], T[:3, 3]
+    Vc = np.linalg.solve(A, (h.V - t).T).T
+    gt = {k: np.linalg.solve(A, p - t) for k, p in h.landmarks.items()}
+    c = clean_mesh(Vc, h.F)
+    return c.V, c.F, gt, 1.0
+
+
+def _icp_scale_shift(P, R, tip_p, tip_r, iters=40, keep=0.8):
+    """Scale s and shift t with s*P + t ~ R (2-D, trimmed nearest neighbours)."""
+    from scipy.spatial import cKDTree
+    tree = cKDTree(R)
+    s, t = 1.0, tip_r - tip_p
+    # only the face part of the target profile near the reference's extent
+    for _ in range(iters):
+        X = s * P + t
+        d, j = tree.query(X)
+        m = d <= np.quantile(d, keep)
+        A, B = P[m], R[j[m]]
+        ma, mb = A.mean(0), B.mean(0)
+        s = float(np.sum((A - ma) * (B - mb)) / np.sum((A - ma) ** 2))
+        t = mb - s * ma
+    return s, t
+
+
+_REF = None
+
+
+def reference_profile():
+    """orient's REFERENCE_PROFILE; when it is missing or broken, our own: the Z = 0 profile
+    of the HM08 neutral head in the canonical frame (same keys: ``P``, ``nose_tip``)."""
+    global _REF
+    if _REF is not None:
+        return _REF
+    try:
+        from tasks.orient.core import REFERENCE_PROFILE as R
+        R = {"P": np.asarray(R["P"], dtype=np.float64)[:, :2],
+             "nose_tip": np.asarray(R["nose_tip"], dtype=np.float64)[:2]}
+        if len(R["P"]) < 10 or not np.isfinite(R["P"]).all():
+            raise ValueError("degenerate reference profile")
+    except Exception as e:  # noqa: BLE001 - fall back to our own scale reference
+        print(f"  (orient's REFERENCE_PROFILE unusable: {type(e).__name__}: {e}; "
+              "using the HM08 neutral head's profile)")
+        from tasks.heads.core import NEUTRAL_SPEC, load_head_data
+        from tasks.sources.core import acquire
+        data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
+        V, F, _, _ = hm08_case(data, NEUTRAL_SPEC)
+        P = profile_loops(V, F)[0][0][:, :2]
+        R = {"P": P, "nose_tip": P[np.argmax(P[:, 0])]}
+    _REF = R
+    return R
+
+
+def ict_case(folder):
+    import trimesh
+    REFERENCE_PROFILE = reference_profile()
+    d = json.loads((folder / "gt.json").read_text())
+    m = trimesh.load(folder / "target.ply", process=False)
+    V = np.asarray(m.vertices, dtype=np.float64)
+    F = np.asarray(m.faces, dtype=np.int64)
+    T = np.array(d["T_ict_cm_to_target"])
+    A, t = T[:3, :3], T[:3, 3]
+
+    def to_can(X):
+        Xi = np.linalg.solve(A, (np.atleast_2d(X) - t).T).T
+        return np.c_[Xi[:, 2], Xi[:, 1], -Xi[:, 0]] * 0.01
+
+    Vc = to_can(V)
+    gt = {k: to_can(np.array(p))[0] for k, p in d["landmarks"].items()}
+    c = clean_mesh(Vc, F)
+    Vc, F = c.V, c.F
+    Q, _ = profile_loops(Vc, F)[0]
+    P = Q[:, :2]
+    R = REFERENCE_PROFILE["P"]
+    # start: nose tips (forward-most points), restrict the target to the reference's height
+    tip_p = P[np.argmax(P[:, 0])]
+    tip_r = REFERENCE_PROFILE["nose_tip"]
+    sel = (P[:, 1] > tip_p[1] + R[:, 1].min() - tip_r[1]) & (P[:, 1] < tip_p[1] + R[:, 1].max() - tip_r[1])
+    s, sh = _icp_scale_shift(P[sel], R, tip_p, tip_r)
+    Vc = Vc * s
+    Vc[:, :2] += sh
+    gt = {k: np.r_[p[:2] * s + sh, p[2] * s] for k, p in gt.items()}
+    return Vc, F, gt, s
+
+
+def table(rows, names, title):
+    print(f"\n{title}")
+    print(f"{'landmark':22s} {'n':>3s} {'median':>7s} {'p95':>7s} {'max':>7s}  goal")
+    for k in names:
+        e = np.array([r[k] for r in rows if k in r])
+        if len(e) == 0:
+            continue
+        med, p95 = np.median(e), np.percentile(e, 95)
+        print(f"{k:22s} {len(e):3d} {med:7.2f} {p95:7.2f} {e.max():7.2f}  "
+              f"{'ok' if med <= 2.5 else 'MISS'}")
+
+
+def run(cases, label):
+    rows, times, confs = [], [], []
+    for name, (V, F, gt, s) in cases:
+        t0 = time.perf_counter()
+        try:
+            L = detect_landmarks(V, F)
+        except Exception as e:  # noqa: BLE001 - a bench reports every failure
+            print(f"  {name}: FAILED {type(e).__name__}: {e}")
+            continue
+        times.append(time.perf_counter() - t0)
+        rows.append({k: 1000.0 * np.linalg.norm(L[k].position - gt[k]) / s
+                     for k in gt if k in L})
+        confs.append({k: L[k].confidence for k in L})
+    table(rows, LANDMARK_NAMES, f"{label}: error (mm), {len(rows)} heads")
+    if times:
+        print(f"time per head (detect_landmarks incl. curvature): median {np.median(times):.2f} s, "
+              f"max {np.max(times):.2f} s")
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--n", type=int, default=30)
+    ap.add_argument("--no-ict", action="store_true")
+    ap.add_argument("--no-hm08", action="store_true")
+    a = ap.parse_args(argv)
+    if not a.no_hm08:
+        from tasks.heads.core import load_head_data, random_spec
+        from tasks.sources.core import acquire
+        data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
+
+        def gen():
+            for i in range(a.n):
+                spec = random_spec(1000 + i, remesh=(i % 2 == 1), pose="random",
+                                   modifiers=data.modifiers)
+                yield f"hm08_{i}", hm08_case(data, spec)
+        run(gen(), "(a) HM08 varied heads (half remeshed)")
+    if not a.no_ict and DATA.exists():
+        folders = sorted(DATA.glob("ict_dev_*"))
+        run(((f.name, ict_case(f)) for f in folders), "(b) ICT heads (shared/data)")
+
+
+if __name__ == "__main__":
+    main()

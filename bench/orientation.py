@@ -1,0 +1,133 @@
+"""Orientation accuracy (§5, issue 4): 50 HM08 heads in random poses + the shared/data heads.
+
+Prints per-head axis error (max over X, Y, Z of the angle between recovered and true
+canonical axes), the summary (fraction <= 2 deg, count > 10 deg, median, time per head), the
+four ICT heads against gt.json, and confidence for the statue/creature, whose oriented
+meshes (front + side) are saved to /tmp/orient_png/.
+
+Run: ``.venv/bin/python bench/orientation.py [N]``
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tasks.clean.core import clean_mesh
+from tasks.errors import MeshError
+from tasks.headcut.core import extract_head
+from tasks.heads import core as heads
+from tasks.ingest.core import parse_mesh
+from tasks.orient.core import orient
+from tasks.sources.core import acquire
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+PNG = Path("/tmp/orient_png")
+# ICT frame (Y up, face +Z, subject's left +X) -> canonical (+X face, +Y up, +Z right)
+ICT_TO_CANON = np.array([[0, 0, 1.0], [0, 1.0, 0], [-1.0, 0, 0]])
+
+
+def axis_errors(A, R_true_t2c):
+    """Degrees between rows of the recovered rotation (target -> canonical) and the truth."""
+    Rr = A / np.cbrt(np.linalg.det(A))
+    return np.degrees(np.arccos(np.clip((Rr * R_true_t2c).sum(1), -1, 1)))
+
+
+def pipeline(V, F):
+    cl = clean_mesh(V, F)
+    hc = extract_head(cl.V, cl.F)
+    return hc, orient(hc.V, hc.F)
+
+
+def render(V, F, o, path, title):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from tasks.heads.preview import _panel
+
+    T = o.T_target_to_canonical
+    Vc = V @ T[:3, :3].T + T[:3, 3]
+    fig, axs = plt.subplots(1, 2, figsize=(12, 6))
+    L = {"nose_tip": o.nose_tip_canonical}
+    _panel(axs[0], Vc, F, L, "front", f"{title} front (canonical, conf {o.confidence:.2f})")
+    _panel(axs[1], Vc, F, L, "side", f"{title} right side (+X forward)")
+    axs[1].plot(o.profile[:, 0], o.profile[:, 1], "c-", lw=0.6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main(n=50):
+    data = heads.load_head_data(acquire("anny", os.environ.get(
+        "ANATOMORPH_SOURCES", str(Path(__file__).resolve().parents[1] / "cache" / "sources"))))
+    rows = []
+    print(f"{'seed':>4} {'remesh':>6} {'faces':>6} {'err_deg':>8} {'conf':>5} {'s_ratio':>7} {'sec':>5}")
+    for seed in range(n):
+        spec = heads.random_spec(seed, remesh=(seed % 2 == 1), pose="random",
+                                 modifiers=data.modifiers)
+        h = heads.make_head(data, spec)
+        t0 = time.time()
+        try:
+            hc, o = pipeline(h.V, h.F)
+        except MeshError as e:
+            print(f"{seed:>4} ERROR {e}")
+            rows.append((seed, 180.0, 0.0, time.time() - t0))
+            continue
+        dt = time.time() - t0
+        T = h.T_canonical_to_target
+        s = np.cbrt(np.linalg.det(T[:3, :3]))
+        e = axis_errors(o.T_target_to_canonical[:3, :3], (T[:3, :3] / s).T).max()
+        rows.append((seed, e, o.confidence, dt))
+        print(f"{seed:>4} {str(seed % 2 == 1):>6} {len(h.F):>6} {e:8.2f} {o.confidence:5.2f} "
+              f"{o.scale * s:7.3f} {dt:5.2f}", flush=True)
+    err = np.array([r[1] for r in rows])
+    print(f"\nHM08 x{len(rows)}: <=2 deg {100 * np.mean(err <= 2):.0f} % (goal >= 95 %), "
+          f">10 deg {int((err > 10).sum())} (goal 0), median {np.median(err):.2f}, "
+          f"worst {err.max():.2f}, time/head {np.mean([r[3] for r in rows]):.2f} s "
+          f"(clean + headcut + orient)")
+    if not DATA.exists():
+        return
+    PNG.mkdir(parents=True, exist_ok=True)
+    for k in range(4):
+        d = DATA / f"ict_dev_{k}"
+        if not d.exists():
+            continue
+        V, F = parse_mesh((d / "target.ply").read_bytes(), "ply")
+        gt = json.loads((d / "gt.json").read_text())
+        Ti = np.asarray(gt["T_ict_cm_to_target"])
+        Ri = Ti[:3, :3] / np.cbrt(np.linalg.det(Ti[:3, :3]))
+        t0 = time.time()
+        try:
+            hc, o = pipeline(V, F)
+        except MeshError as e:
+            print(f"ict_dev_{k}: ERROR {e}")
+            continue
+        # canonical -> target rotation = Ri @ ICT_TO_CANON.T; target -> canonical = its T
+        e = axis_errors(o.T_target_to_canonical[:3, :3], (Ri @ ICT_TO_CANON.T).T)
+        print(f"ict_dev_{k}: axis errors X/Y/Z {np.round(e, 2)} deg, conf {o.confidence:.2f}, "
+              f"{hc.description}, {time.time() - t0:.1f} s")
+        render(hc.V, hc.F, o, PNG / f"ict_dev_{k}.png", f"ict_dev_{k}")
+    for name in ("statue_igea", "creature_beast"):
+        d = DATA / name
+        if not d.exists():
+            continue
+        V, F = parse_mesh((d / "target.ply").read_bytes(), "ply")
+        t0 = time.time()
+        try:
+            hc, o = pipeline(V, F)
+        except MeshError as e:
+            print(f"{name}: ERROR {e}")
+            continue
+        print(f"{name}: conf {o.confidence:.2f} {o.details['confidence_parts']}, "
+              f"{hc.description}, {time.time() - t0:.1f} s -> {PNG / (name + '.png')}")
+        render(hc.V, hc.F, o, PNG / f"{name}.png", name)
+
+
+if __name__ == "__main__":
+    main(int(sys.argv[1]) if len(sys.argv) > 1 else 50)
