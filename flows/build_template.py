@@ -24,9 +24,12 @@ def template_steps(params: Mapping[str, Mapping[str, Any]]) -> dict[str, Ref]:
     anny = sources(**pin_params("anny"))["manifest"]
     myo = sources(**pin_params("myo-sim"))["manifest"]
     skin = template_skin(sources=anny, **p["template_skin"])
-    bones = template_bones(skin=skin["skin"], landmarks=skin["landmarks"],
+    bones = template_bones(skin=skin["skin"], landmarks=skin["landmarks"], parts=skin["parts"],
                            sources={"anny": anny, "myo-sim": myo}, **p["template_bones"])
-    return {"skin": skin["skin"], "parts": skin["parts"], "mirror": skin["mirror"],
+    # template_bones adapts the mouth bag to make room for the jaw: its skin and tongue
+    # supersede template_skin's
+    return {"skin": bones["skin"], "tongue": bones["tongue"], "skin_unadapted": skin["skin"],
+            "parts": skin["parts"], "mirror": skin["mirror"],
             "landmarks": skin["landmarks"], "skin_report": skin["report"],
             "cranium": bones["cranium"], "jaw": bones["jaw"], "joint": bones["joint"],
             "bones_report": bones["report"]}

@@ -53,7 +53,7 @@ __all__ = [
     "prepare_bone", "similarity_fit", "tps_warp", "vertex_normals", "cap_boundaries",
     "SymGrid", "symmetric_grid", "mesh_sdf", "symmetric_extract", "edge_counts",
     "is_watertight", "mirror_error", "condyle_axis", "BonesResult", "fit_bones",
-    "measure_depths",
+    "measure_depths", "outer_faces", "mouth_bag_faces", "adapt_mouth_bag", "BagResult",
 ]
 
 
@@ -179,13 +179,24 @@ def _canon_faces(F):
 def outer_faces(V, F, *, eps: float = 1e-5):
     """(m,) bool: faces that see the outside (a ray from the face centre along its
     outward normal leaves without hitting the mesh again). False for inner pockets:
-    the HM08 mouth bag, eye pockets, nostrils."""
-    import trimesh
+    the HM08 mouth bag, eye pockets, nostrils.
 
-    m = trimesh.Trimesh(V, F, process=False)
-    n = m.face_normals
-    o = m.triangles_center + eps * n
-    return ~m.ray.intersects_any(o, n)
+    Rays are cast with libigl's Embree intersector (float32 BVH, ~0.5 s for 34k faces;
+    trimesh's pure-Python ray casting took ~145 s for the same mesh)."""
+    import igl.embree
+
+    V = np.asarray(V, np.float64)
+    F = np.asarray(F, np.int64)
+    T = V[F]
+    n = np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    o = (T.mean(1) + eps * n).astype(np.float32)
+    n = n.astype(np.float32)
+    ei = igl.embree.EmbreeIntersector()
+    ei.init(np.asfortranarray(V, np.float32), np.asfortranarray(F, np.int32))
+    hit = np.fromiter((ei.intersectRay_first(o[i], n[i], 0.0)[0] >= 0 for i in range(len(F))),
+                      dtype=bool, count=len(F))
+    return ~hit
 
 
 def mirror_error(V, F) -> float:
@@ -487,7 +498,7 @@ def fit_bones(skin_V, skin_F, skull_V, skull_F, jaw_V, jaw_F, *,
               grid_h: float = 0.001, margin: float = 0.002, eye_margin: float = 0.001,
               gap: float = 0.002, inner_margin: float = 0.001, n_refine: int = 6, n_outer: int = 1,
               cranium_faces: int = 40000, jaw_faces: int = 16000,
-              progress=None) -> BonesResult:
+              is_outer=None, progress=None) -> BonesResult:
     """Warp, refine, constrain and symmetrize the skull and jaw into a skin.
 
     Parameters
@@ -581,7 +592,7 @@ def fit_bones(skin_V, skin_F, skull_V, skull_F, jaw_V, jaw_F, *,
 
     # constraints on a symmetric grid
     cap_V, cap_F = cap_boundaries(skin_V, skin_F)
-    is_outer = outer_faces(skin_V, skin_F)
+    is_outer = outer_faces(skin_V, skin_F) if is_outer is None else np.asarray(is_outer, bool)
     margin_clip = margin + 0.5 * grid_h
     ec = None
     if eye_centres is not None:
@@ -635,3 +646,192 @@ def fit_bones(skin_V, skin_F, skull_V, skull_F, jaw_V, jaw_F, *,
         "margin_clip_m": margin_clip,
     }
     return BonesResult(Vc, Fc, Vj, Fj, cr, cl, depth_m * 1e3, ach * 1e3, report)
+
+
+# ------------------------------------------------------------------ mouth bag
+
+@dataclass
+class BagResult:
+    """Output of :func:`adapt_mouth_bag`.
+
+    Attributes
+    ----------
+    V : (n, 3) float64
+        Skin vertices with the mouth bag's gums raised/lowered to the teeth (same order,
+        same faces; exactly mirror symmetric if the input was).
+    tongue_V : (t, 3) float64
+        Tongue vertices moved by the same map (so tongue and bag keep their relation).
+    bag_faces : (m,) bool
+        Faces of the skin that belong to the mouth bag.
+    moved : (n,) bool
+    report : dict
+    """
+
+    V: np.ndarray
+    tongue_V: np.ndarray
+    bag_faces: np.ndarray
+    moved: np.ndarray
+    report: dict = field(default_factory=dict)
+
+
+def _sample_tris(V, F, k: int = 4):
+    """Points on every triangle: the barycentric grid with ``k`` steps per edge."""
+    ij = [(i, j) for i in range(k + 1) for j in range(k + 1 - i)]
+    B = np.array([(i / k, j / k, 1 - (i + j) / k) for i, j in ij])
+    T = V[F]
+    return np.einsum("bk,tkd->tbd", B, T).reshape(-1, 3)
+
+
+def mouth_bag_faces(V, F, is_outer, tongue_V):
+    """(m,) bool: the connected set of inner (not outward-seeing) skin faces nearest the
+    tongue (the HM08 mouth bag; the eye pockets and nostrils are other components)."""
+    inner = np.flatnonzero(~np.asarray(is_outer, bool))
+    if len(inner) == 0:
+        raise MeshError("skin has no inner faces: no mouth bag")
+    Fi = F[inner]
+    n = len(V)
+    A = coo_matrix((np.ones(3 * len(Fi)), (Fi.ravel(), np.roll(Fi, 1, axis=1).ravel())),
+                   shape=(n, n))
+    _, lab = connected_components(A, directed=False)
+    c = np.asarray(tongue_V, np.float64).mean(0)
+    fl = lab[Fi[:, 0]]
+    d = np.linalg.norm(V[Fi].mean(1) - c, axis=1)
+    want = fl[int(np.argmin(d))]
+    out = np.zeros(len(F), bool)
+    out[inner[fl == want]] = True
+    return out
+
+
+def _column_map(Pb, Pt, Pall, h, lo, shape, clearance, max_frac, grow):
+    """Height maps for one arch, as functions of (x, |z|): ``G`` (gum level: just below
+    the lowest point of *any* tooth in the column and its neighbours), ``Fl`` (bag floor
+    below it) and ``L`` (lift, non-zero only around this arch's footprint ``Pt``).
+    ``Pb`` bag samples, ``Pt`` this arch's teeth samples, ``Pall`` all teeth samples,
+    columns (x, |z|, height)."""
+    def colmin(P):
+        ij = np.floor((P[:, :2] - lo) / h + 0.5).astype(int)
+        ok = (ij >= 0).all(1) & (ij[:, 0] < shape[0]) & (ij[:, 1] < shape[1])
+        M = np.full(shape, np.inf)
+        np.minimum.at(M, (ij[ok, 0], ij[ok, 1]), P[ok, 2])
+        return M
+
+    # extend to every column (nearest filled column), then take the 3x3 minimum so that
+    # bilinear interpolation never puts G above a tooth or Fl above the bag
+    def extend(M):
+        ok = np.isfinite(M)
+        if not ok.any():
+            return np.zeros_like(M)
+        _, (a, b) = ndimage.distance_transform_edt(~ok, return_indices=True)
+        return ndimage.minimum_filter(M[a, b], size=3, mode="nearest")
+
+    foot = np.isfinite(colmin(Pt))
+    Ga = colmin(Pall)
+    G = np.where(np.isfinite(Ga), Ga, np.inf)
+    G = extend(G) - clearance
+    Fl = extend(colmin(Pb))
+    R = np.where(foot, np.maximum(G - Fl, 0.0), 0.0)
+    L = ndimage.grey_dilation(R, size=(2 * grow + 1, 2 * grow + 1), mode="nearest")
+    L = ndimage.gaussian_filter(L, sigma=max(grow / 2.0, 0.5), mode="nearest")
+    L = np.clip(np.minimum(L, max_frac * (G - Fl)), 0.0, None)
+    return G, Fl, L
+
+
+def _interp(M, h, lo, X):
+    c = (X - lo) / h
+    return ndimage.map_coordinates(M, c.T, order=1, mode="nearest")
+
+
+def _apply_column_map(P, maps, h, lo, sign):
+    """Monotone per-column map of the height ``sign * y``: [Fl, G] -> [Fl + L, G], below Fl
+    shifted by L, above G identity. ``(x, z)`` unchanged and the map depends on |z| only,
+    so it is a homeomorphism of space and keeps exact mirror symmetry."""
+    G, Fl, L = maps
+    X = np.stack([P[:, 0], np.abs(P[:, 2])], 1)
+    g, f, l = (_interp(M, h, lo, X) for M in (G, Fl, L))
+    y = sign * P[:, 1]
+    span = np.maximum(g - f, 1e-12)
+    dy = np.where(y <= f, l, np.where(y < g, l * (g - y) / span, 0.0))
+    dy = np.where(l > 0, dy, 0.0)
+    Q = P.copy()
+    Q[:, 1] = sign * (y + dy)
+    return Q, dy
+
+
+def adapt_mouth_bag(V, F, teeth_upper, teeth_lower, tongue_V, *, is_outer=None,
+                    clearance: float = 0.0005, cell: float = 0.001, grow: int = 3,
+                    max_frac: float = 0.9) -> BagResult:
+    """Bring the HM08 mouth bag's gums to the teeth so the alveolar bone can reach them.
+
+    HM08's mouth bag (the oral lining, part of the closed skin) is a wide sac: laterally
+    the teeth hang ~1 cm above its floor and below its roof, so bone kept outside the bag
+    cannot carry them. Under the lower teeth (and above the upper teeth) the bag's floor
+    (roof) is raised (lowered) to ``clearance`` from the teeth roots, with a smooth
+    falloff ``grow`` cells around the teeth footprint: in every vertical column, heights
+    between the floor and the gum level are compressed monotonically towards the gum
+    level. The map moves only heights (per column of (x, |z|)), is monotone in the height
+    and continuous, hence a homeomorphism of space: the bag cannot fold onto itself and
+    the tongue (moved by the same map) keeps its place in the bag. Teeth lie where the map
+    is the identity and are not moved. Vertices shared with the outer skin stay put.
+
+    Parameters
+    ----------
+    V : (n, 3) float64, F : (m, 3) int64
+        Closed template skin (canonical frame), exactly mirror symmetric about Z = 0.
+    teeth_upper, teeth_lower : ((a, 3) float64, (b, 3) int64)
+    tongue_V : (t, 3) float64
+    is_outer : (m,) bool, optional
+        :func:`outer_faces` of the skin (computed if omitted).
+    clearance : float
+        Gum-to-root clearance (m).
+    cell : float
+        Column grid spacing (m).
+    grow : int
+        Falloff of the lift around the teeth footprint, in cells.
+    max_frac : float
+        At most this fraction of the floor-to-gum height is removed (keeps the map
+        strictly monotone).
+    """
+    V = np.asarray(V, np.float64)
+    F = np.asarray(F, np.int64)
+    if is_outer is None:
+        is_outer = outer_faces(V, F)
+    bag = mouth_bag_faces(V, F, is_outer, tongue_V)
+    vb = np.zeros(len(V), bool)
+    vb[F[bag].ravel()] = True
+    vb[F[~bag].ravel()] = False  # the lip rim (shared with the outer skin) stays
+    teeth = [(np.asarray(a, np.float64), np.asarray(b, np.int64)) for a, b in (teeth_upper, teeth_lower)]
+    Pt = np.concatenate([_sample_tris(a, b) for a, b in teeth] + [a for a, _ in teeth])
+    Pb = np.concatenate([_sample_tris(V, F[bag]), V[vb]])
+    col = lambda P, sgn: np.stack([P[:, 0], np.abs(P[:, 2]), sgn * P[:, 1]], 1)  # noqa: E731
+    lo = np.array([min(Pt[:, 0].min(), Pb[:, 0].min()) - 4 * cell, 0.0])
+    hi = np.array([max(Pt[:, 0].max(), Pb[:, 0].max()) + 4 * cell,
+                   max(np.abs(Pt[:, 2]).max(), np.abs(Pb[:, 2]).max()) + 4 * cell])
+    shape = tuple(int(s) for s in np.ceil((hi - lo) / cell).astype(int) + 1)
+    Vn = V.copy()
+    Tn = np.asarray(tongue_V, np.float64).copy()
+    rep = {}
+    arch = {"upper": np.concatenate([_sample_tris(*teeth[0]), teeth[0][0]]),
+            "lower": np.concatenate([_sample_tris(*teeth[1]), teeth[1][0]])}
+    for name, sign in (("lower", 1.0), ("upper", -1.0)):
+        maps = _column_map(col(Pb, sign), col(arch[name], sign), col(Pt, sign), cell, lo,
+                           shape, clearance, max_frac, grow)
+        Q, dy = _apply_column_map(Vn[vb], maps, cell, lo, sign)
+        Vn[vb] = Q
+        Tn, _ = _apply_column_map(Tn, maps, cell, lo, sign)
+        Pb = np.concatenate([_sample_tris(Vn, F[bag]), Vn[vb]])
+        rep[name] = {"max_shift_mm": float(dy.max() * 1e3),
+                     "vertices_moved": int((dy > 1e-9).sum())}
+    moved = np.any(Vn != V, axis=1)
+    rep["bag_faces"] = int(bag.sum())
+    return BagResult(Vn, Tn, bag, moved, rep)
+
+
+def teeth_root_gap(TV, TF, bones):
+    """(r,) float64: distance (m) from every root (open-rim) vertex of a teeth shell to the
+    nearest bone surface of ``bones`` (list of ``(V, F)``). HM08's teeth are open
+    horseshoe shells whose boundary loop is the gum line / root end."""
+    from tasks.heads.core import boundary_loops
+
+    TF = np.asarray(TF, np.int64)
+    rim = np.unique(np.concatenate([np.asarray(l, np.int64) for l in boundary_loops(TF)]))
+    return measure_depths(np.asarray(TV, np.float64)[rim], bones)

@@ -55,15 +55,59 @@ def cut_skin(V, F, view):
     return F[c[:, 0] < c[:, 0].min() + 0.45 * (c[:, 0].max() - c[:, 0].min())]
 
 
-def render_bones(path, skin, cranium, jaw, *, extra=(), title=""):
-    """Write a 2-panel PNG (front, side). ``skin``/``cranium``/``jaw`` are ``(V, F)``;
-    ``extra`` is a list of ``(V, F, rgb)`` (eyes, teeth)."""
+def plane_section(V, F, z: float = 0.0):
+    """(s, 2, 2) float64: the (x, y) segments where the triangles cross the plane Z = z."""
+    V = np.asarray(V, np.float64)
+    F = np.asarray(F, np.int64)
+    d = V[:, 2] - z
+    D = d[F]
+    T = F[(D.min(1) < 0) & (D.max(1) > 0)]
+    segs = []
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        pa, pb = T[:, a], T[:, b]
+        cross = (d[pa] < 0) != (d[pb] < 0)
+        t = np.where(cross, d[pa] / np.where(cross, d[pa] - d[pb], 1.0), 0.0)
+        segs.append((V[pa] + t[:, None] * (V[pb] - V[pa]))[:, :2])
+        segs.append(cross)
+    P = np.stack(segs[0::2], 1)
+    C = np.stack(segs[1::2], 1)
+    out = [P[i][C[i]][:2] for i in range(len(T)) if C[i].sum() >= 2]
+    return np.array(out).reshape(-1, 2, 2)
+
+
+def render_section(ax, items, *, z: float = 1e-6):
+    """Mid-sagittal section: ``items`` is a list of ``(V, F, colour, label)``. The plane sits
+    1 micron off Z = 0 because symmetric meshes have their seam vertices exactly on it."""
+    from matplotlib.collections import LineCollection
+
+    allp = []
+    for V, F, col, lab in items:
+        S = plane_section(V, F, z)
+        if len(S):
+            ax.add_collection(LineCollection(S, colors=col, linewidths=1.2, label=lab))
+            allp.append(S.reshape(-1, 2))
+    P = np.concatenate(allp)
+    ax.set_xlim(P[:, 0].min() - 0.005, P[:, 0].max() + 0.005)
+    ax.set_ylim(P[:, 1].min() - 0.005, P[:, 1].max() + 0.005)
+    ax.set_aspect("equal")
+    ax.legend(loc="lower left", fontsize=7)
+    ax.grid(True, lw=0.3)
+
+
+def render_bones(path, skin, cranium, jaw, *, extra=(), title="", section=None):
+    """Write a PNG: front and side cut-away views, plus a mid-sagittal section panel when
+    ``section`` (a list of ``(V, F, colour, label)``) is given. ``skin``/``cranium``/``jaw``
+    are ``(V, F)``; ``extra`` is a list of ``(V, F, rgb)`` (eyes, teeth)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(12, 7), dpi=110)
+    n = 3 if section else 2
+    fig, axes = plt.subplots(1, n, figsize=(6 * n, 7), dpi=110)
+    if section:
+        render_section(axes[2], section)
+        axes[2].set_title(f"{title} mid-sagittal section (Z = 0)")
     for ax, view in zip(axes, ("front", "side")):
         sV, sF = skin
         parts = [(sV, cut_skin(sV, sF, view), (0.95, 0.78, 0.68), 0.35),

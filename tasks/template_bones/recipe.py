@@ -55,7 +55,7 @@ def helper_points(base, group, off):
     return hm08.hm_to_canonical(base.V[u]) + off, Fg, u
 
 
-def resolve(table, skin_V, skin_F, skin_hm08, landmarks, base, skull_V, jaw_V):
+def resolve(table, skin_V, skin_F, skin_hm08, landmarks, base, skull_V, jaw_V, parts=None):
     """Arrays for :func:`fit_bones` from the table.
 
     Parameters
@@ -65,6 +65,10 @@ def resolve(table, skin_V, skin_F, skin_hm08, landmarks, base, skull_V, jaw_V):
     landmarks : dict name -> (3,) canonical template landmarks
     base : hm08.BaseMesh
     skull_V, jaw_V : bone vertices (source frame), for id range checks
+    parts : dict, optional
+        The refined skin's parts (``tasks.template_skin`` ``TemplateSkin.parts``: ``eye_l``,
+        ``eye_r``, ``teeth_upper``, ``teeth_lower`` with ``V``, ``F``); when given, eyes and
+        teeth come from them instead of the raw HM08 helpers.
 
     Returns
     -------
@@ -107,8 +111,20 @@ def resolve(table, skin_V, skin_F, skin_hm08, landmarks, base, skull_V, jaw_V):
     off = hm08_offset(skin_V, skin_hm08, base.V)
     eyes = []
     rad = 0.0
+    PARTKEY = {"helper-r-eye": "eye_r", "helper-l-eye": "eye_l",
+               "helper-upper-teeth": "teeth_upper", "helper-lower-teeth": "teeth_lower"}
+
+    def group(g):
+        if parts is not None:
+            p = parts[PARTKEY[g]]
+            return np.asarray(p["V"], np.float64), np.asarray(p["F"], np.int64)
+        P, Fg, u = helper_points(base, g, off)
+        loc = np.full(base.V.shape[0], -1, dtype=np.int64)
+        loc[u] = np.arange(len(u))
+        return P, loc[Fg]
+
     for g in ("helper-r-eye", "helper-l-eye"):
-        P, _, _ = helper_points(base, g, off)
+        P, _ = group(g)
         c = P.mean(0)
         eyes.append(c)
         rad = max(rad, float(np.linalg.norm(P - c, axis=1).max()))
@@ -117,11 +133,12 @@ def resolve(table, skin_V, skin_F, skin_hm08, landmarks, base, skull_V, jaw_V):
     for key, d in sorted(table.get("dental", {}).items()):
         if not isinstance(d, dict) or "vid" not in d:
             continue
-        P, Fg, u = helper_points(base, d["hm08_group"], off)
-        loc = np.full(base.V.shape[0], -1, dtype=np.int64)
-        loc[u] = np.arange(len(u))
-        teeth[d["hm08_group"]] = (P, loc[Fg])
-        sel = (P[:, 0] >= P[:, 0].max() - 0.003) & (np.abs(P[:, 2]) <= 0.003)
+        P, Fl = group(d["hm08_group"])
+        teeth[d["hm08_group"]] = (P, Fl)
+        mid = np.abs(P[:, 2]) <= 0.003
+        if not mid.any():
+            raise MeshError(f"{d['hm08_group']}: no vertex within 3 mm of the mid-plane")
+        sel = mid & (P[:, 0] >= P[mid, 0].max() - 0.003)
         Q = P[sel]
         q = Q[np.argmin(Q[:, 1])] if d["edge"] == "lowest" else Q[np.argmax(Q[:, 1])]
         q = q.copy()

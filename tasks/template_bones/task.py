@@ -32,15 +32,21 @@ def _landmarks(obj) -> dict:
     return out
 
 
-@step("template_bones", 1, extra_modules=(str(recipe.TABLE_PATH),))
-def template_bones(ctx, skin: Ref, landmarks: Ref, sources: dict, *, grid_mm: float = 2.0,
+@step("template_bones", 2, extra_modules=(str(recipe.TABLE_PATH),))
+def template_bones(ctx, skin: Ref, landmarks: Ref, sources: dict, parts: Ref | None = None, *,
+                   grid_mm: float = 2.0, gum_clearance_mm: float = 2.0,
                    margin_mm: float = 2.0, inner_margin_mm: float = 1.0,
                    eye_margin_mm: float = 1.0, gap_mm: float = 2.0, n_refine: int = 6,
-                   n_outer: int = 1, cranium_faces: int = 40000, jaw_faces: int = 16000) -> dict:
+                   n_outer: int = 0, cranium_faces: int = 40000, jaw_faces: int = 16000) -> dict:
     """Cranium and jaw warped into ``skin`` (canonical metres, vertex field ``hm08_vid``),
     symmetrized and made watertight; jaw joint axis; report.
 
-    ``sources`` maps ``"myo-sim"`` and ``"anny"`` to their ``sources`` step manifests.
+    ``sources`` maps ``"myo-sim"`` and ``"anny"`` to their ``sources`` step manifests;
+    ``parts`` is the ``template_skin`` parts NPZ (refined eyes, teeth, tongue). With
+    ``parts``, the skin's mouth bag is first adapted to the teeth
+    (:func:`core.adapt_mouth_bag`: gums raised/lowered to the teeth roots so the
+    alveolar bone can reach them); the adapted skin and tongue are outputs of this step
+    (``skin``, ``tongue``) and replace the template_skin ones downstream.
     """
     for k in ("myo-sim", "anny"):
         ctx.store.get_bytes(sources[k])  # must exist and verify
@@ -54,7 +60,24 @@ def template_bones(ctx, skin: Ref, landmarks: Ref, sources: dict, *, grid_mm: fl
     SV, SF, _ = recipe.load_stl(myo / "hat_skull.stl")
     JV, JF, _ = recipe.load_stl(myo / "hat_jaw.stl")
     table = recipe.load_table()
-    r = recipe.resolve(table, V, F, hv, lms, base, SV, JV)
+    is_outer = core.outer_faces(V, F)
+    P = None
+    bag_rep = None
+    out_extra = {}
+    if parts is not None:
+        A = ctx.store.load_arrays(parts)
+        P = {k: {"V": A[f"{k}_V"], "F": A[f"{k}_F"]} for k in
+             ("eye_l", "eye_r", "teeth_upper", "teeth_lower", "tongue")}
+        B = core.adapt_mouth_bag(V, F, (P["teeth_upper"]["V"], P["teeth_upper"]["F"]),
+                                 (P["teeth_lower"]["V"], P["teeth_lower"]["F"]),
+                                 P["tongue"]["V"], is_outer=is_outer,
+                                 clearance=gum_clearance_mm * 1e-3, max_frac=0.8)
+        V = B.V
+        bag_rep = B.report
+        out_extra = {"skin": ctx.store.put_mesh(V, F, **{k: np.asarray(v) for k, v in fields.items()
+                                                          if len(np.asarray(v)) == len(V)}),
+                     "tongue": ctx.store.put_mesh(B.tongue_V, P["tongue"]["F"])}
+    r = recipe.resolve(table, V, F, hv, lms, base, SV, JV, parts=P)
     res = core.fit_bones(
         V, F, SV, SF, JV, JF, skin_pts=r["skin_pts"], skin_nrm=r["skin_nrm"],
         depth_m=r["depth_m"], bone_part=r["bone_part"], bone_vid=r["bone_vid"],
@@ -63,7 +86,7 @@ def template_bones(ctx, skin: Ref, landmarks: Ref, sources: dict, *, grid_mm: fl
         grid_h=grid_mm * 1e-3, margin=margin_mm * 1e-3, inner_margin=inner_margin_mm * 1e-3,
         eye_margin=eye_margin_mm * 1e-3, gap=gap_mm * 1e-3, n_refine=n_refine,
         n_outer=n_outer, cranium_faces=cranium_faces, jaw_faces=jaw_faces,
-        progress=ctx.progress)
+        is_outer=is_outer, progress=ctx.progress)
     size = float(np.linalg.norm(V.max(0) - V.min(0)))
     cap_V, cap_F = core.cap_boundaries(V, F)
     min_clear = {}
@@ -84,7 +107,13 @@ def template_bones(ctx, skin: Ref, landmarks: Ref, sources: dict, *, grid_mm: fl
         "counts": {"cranium": [len(res.V_cranium), len(res.F_cranium)],
                    "jaw": [len(res.V_jaw), len(res.F_jaw)]},
         "fit": res.report,
+        "mouth_bag": bag_rep,
     }
+    if P is not None:
+        report["teeth_root_to_bone_mm"] = {
+            k: core.teeth_root_gap(P[k]["V"], P[k]["F"], [(res.V_cranium, res.F_cranium)]
+                                   if k == "teeth_upper" else [(res.V_jaw, res.F_jaw)]).tolist()
+            for k in ("teeth_upper", "teeth_lower")}
     axis = res.condyle_right - res.condyle_left
     joint = {"condyle_right": res.condyle_right.tolist(), "condyle_left": res.condyle_left.tolist(),
              "axis": (axis / np.linalg.norm(axis)).tolist(), "range_deg": list(JAW_RANGE_DEG),
@@ -95,4 +124,4 @@ def template_bones(ctx, skin: Ref, landmarks: Ref, sources: dict, *, grid_mm: fl
     return {"cranium": ctx.store.put_mesh(res.V_cranium, res.F_cranium),
             "jaw": ctx.store.put_mesh(res.V_jaw, res.F_jaw),
             "joint": ctx.store.put_json(joint),
-            "report": ctx.store.put_json(report)}
+            "report": ctx.store.put_json(report), **out_extra}

@@ -1,0 +1,34 @@
+"""`anatomorph template build` / `template info` through the CLI (coarse bone grid)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from flows.cli import main
+
+
+@pytest.mark.sources
+@pytest.mark.slow
+def test_template_build_then_info_then_reuse(tmp_path, sources_dir, monkeypatch, capsys):
+    monkeypatch.delenv("PREFECT_API_URL", raising=False)
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    (cache / "sources").symlink_to(sources_dir, target_is_directory=True)
+    coarse = ["--set", "template_bones.grid_mm=4", "--cache", str(cache)]
+    assert main(["template", "info", *coarse]) == 2  # not built yet: a clear error
+    assert "run `anatomorph template build`" in capsys.readouterr().err
+    assert main(["template", "build", *coarse]) == 0
+    digests = json.loads(capsys.readouterr().out)
+    assert set(digests) >= {"skin", "cranium", "jaw", "joint", "landmarks"}
+    assert main(["template", "info", "--json", *coarse]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert 15000 <= info["skin"]["vertices"] <= 20000
+    assert info["skin"]["symmetry_error"] == 0.0
+    assert info["bones"]["symmetry_error"]["cranium"] == 0.0 and info["bones"]["symmetry_error"]["jaw"] == 0.0
+    assert info["bones"]["watertight"] == {"cranium": True, "jaw": True}
+    assert info["digests"]["skin"] == digests["skin"]
+    assert main(["template", "build", *coarse]) == 0
+    err = capsys.readouterr().err
+    assert "0 steps ran" in err
