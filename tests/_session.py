@@ -52,3 +52,17 @@ def prefect_server():
 def sources_dir():
     """The folder holding the unpacked pinned sources, shared by the whole session."""
     return _SOURCES
+
+
+@pytest.fixture(scope="session")
+def coarse_template():
+    """The default template built once per session at a coarse bone grid (4 mm) into the
+    session store: ``(store, outputs)`` with the refs of ``flows.build_template``."""
+    from flows.build_template import template_steps
+    from tasks._step import run_context
+    from tasks._store import Store
+
+    store = Store()
+    with run_context(store, "template-coarse", mode="direct"):
+        outs = template_steps({"template_bones": {"grid_mm": 4.0}})
+    return store, outs

@@ -1,0 +1,76 @@
+"""Cached ``template_muscles`` step (issue 3, item 3): the ~41 facial muscles of
+``templates/muscles.json`` as B-spline solids inside the template flesh."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tasks._step import step
+from tasks._store import Ref
+from tasks.template_muscles import core
+
+TABLE_PATH = Path(__file__).resolve().parents[2] / "templates" / "muscles.json"
+
+
+def load_table(path=TABLE_PATH) -> dict:
+    return json.loads(Path(path).read_text(encoding="utf-8"))
+
+
+def _landmarks(obj) -> dict:
+    d = obj.get("landmarks", obj) if isinstance(obj, dict) else {}
+    return core.landmark_points(d)
+
+
+def build(table, skin_V, skin_F, cranium, jaw, landmarks, *, n_samples=2000, res=(24, 6, 3)):
+    """Muscles, surfaces, bone landmarks and report (shared by the step and the preview)."""
+    t0 = time.perf_counter()
+    layer = core.skin_layer(skin_V, skin_F, [cranium, jaw])
+    bl = core.locate_bone_landmarks(table, landmarks, cranium, jaw)
+    ms = core.build_muscles(table, skin_V, skin_F, cranium, jaw, landmarks, bl, layer=layer)
+    t_build = time.perf_counter() - t0
+    fr = core.inside_fractions(ms, skin_V, skin_F, [cranium, jaw], n=n_samples, res=res)
+    exc = {d["name"]: d["inside_exception"] for d in table["muscles"] if "inside_exception" in d}
+    size = float(np.linalg.norm(skin_V.max(0) - skin_V.min(0)))
+    report = {
+        "count": len(ms),
+        "names": [m.name for m in ms],
+        "symmetry_error_m": core.symmetry_error(ms),
+        "symmetry_error_rel": core.symmetry_error(ms) / size,
+        "inside_flesh": fr,
+        "inside_exceptions": exc,
+        "min_inside_samples": min(v["samples"] for v in fr.values()),
+        "bone_landmarks": {k: v.tolist() for k, v in bl.items()},
+        "build_seconds": round(t_build, 2),
+        "total_seconds": round(time.perf_counter() - t0, 2),
+    }
+    return ms, bl, report
+
+
+@step("template_muscles", 1, extra_modules=(str(TABLE_PATH),))
+def template_muscles(ctx, skin: Ref, landmarks: Ref, cranium: Ref, jaw: Ref, *,
+                     n_samples: int = 2000, surface_res: tuple = (24, 6, 3)) -> dict:
+    """Muscle lattices (JSON), their surface meshes (NPZ) and a report (JSON), canonical
+    frame, metres."""
+    V, F, _ = ctx.store.load_mesh(skin)
+    CV, CF, _ = ctx.store.load_mesh(cranium)
+    JV, JF, _ = ctx.store.load_mesh(jaw)
+    lms = _landmarks(ctx.store.load_json(landmarks))
+    table = load_table()
+    res = tuple(int(x) for x in surface_res)
+    ms, bl, report = build(table, V, F, (CV, CF), (JV, JF), lms, n_samples=n_samples, res=res)
+    arrays = {}
+    for m in ms:
+        SV, SF = core.surface_mesh(m, res)
+        arrays[f"{m.name}_V"], arrays[f"{m.name}_F"] = SV, SF
+    ctx.log(f"{len(ms)} muscles in {report['build_seconds']} s, symmetry error "
+            f"{report['symmetry_error_m']:.3g} m, min inside {report['min_inside_samples']:.3f}")
+    return {
+        "muscles": ctx.store.put_json({"frame": "canonical, metres", "table": table.get("about", ""),
+                                       "muscles": [m.to_json() for m in ms]}),
+        "surfaces": ctx.store.put_arrays(**arrays),
+        "report": ctx.store.put_json(report),
+    }
