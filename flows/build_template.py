@@ -1,7 +1,8 @@
 """Template flow (DESIGN.md, "Template"): built once, cached; every per-target run refers
 to its artifacts by digest. Wiring only.
 
-Steps that exist so far: sources (anny, myo-sim) -> template_skin -> template_bones.
+Steps that exist so far: sources (anny, myo-sim) -> template_skin -> template_bones
+-> template_muscles.
 """
 
 from __future__ import annotations
@@ -13,10 +14,11 @@ from prefect import flow
 from tasks._store import Ref
 from tasks.sources.task import pin_params, sources
 from tasks.template_bones.task import template_bones
+from tasks.template_muscles.task import template_muscles
 from tasks.template_skin.task import template_skin
 
 #: Steps of the template DAG, in order (``--set STEP.PARAM=VALUE`` names them).
-TEMPLATE_STEPS = (sources, template_skin, template_bones)
+TEMPLATE_STEPS = (sources, template_skin, template_bones, template_muscles)
 
 
 def template_steps(params: Mapping[str, Mapping[str, Any]]) -> dict[str, Ref]:
@@ -28,7 +30,10 @@ def template_steps(params: Mapping[str, Mapping[str, Any]]) -> dict[str, Ref]:
                            sources={"anny": anny, "myo-sim": myo}, **p["template_bones"])
     # template_bones adapts the mouth bag to make room for the jaw: its skin and tongue
     # supersede template_skin's
-    return {"skin": bones["skin"], "tongue": bones["tongue"], "skin_unadapted": skin["skin"],
+    mus = template_muscles(skin=bones["skin"], landmarks=skin["landmarks"], cranium=bones["cranium"],
+                           jaw=bones["jaw"], **p["template_muscles"])
+    return {"muscles": mus["muscles"], "muscle_surfaces": mus["surfaces"],
+            "muscles_report": mus["report"],"skin": bones["skin"], "tongue": bones["tongue"], "skin_unadapted": skin["skin"],
             "parts": skin["parts"], "mirror": skin["mirror"],
             "landmarks": skin["landmarks"], "skin_report": skin["report"],
             "cranium": bones["cranium"], "jaw": bones["jaw"], "joint": bones["joint"],

@@ -121,6 +121,21 @@ def cmd_demo(args) -> int:
                        {"demo_head.ply": "demo_head", "truth.json": "truth", **_TARGET_FILES})
 
 
+def cmd_batch(args) -> int:
+    """``anatomorph batch DIR``: see :mod:`flows.batch`."""
+    from flows.batch import format_table, run_batch
+
+    if args.jobs is not None and args.jobs < 1:
+        raise SystemExit("anatomorph: error: --jobs must be at least 1")
+    summary = run_batch(args.dir, args.out, jobs=args.jobs, cache=args.cache, sets=args.set,
+                        recursive=args.recursive, orchestrate=args.orchestrate)
+    out = Path(args.out)
+    print(format_table(summary["targets"]), end="")
+    print(f"index:   {out / 'index.html'}")
+    print(f"summary: {out / 'summary.json'}")
+    return summary["exit_code"]
+
+
 class _StderrHandler(logging.StreamHandler):
     """Writes to whatever ``sys.stderr`` is at the time (tests swap it)."""
 
@@ -177,6 +192,7 @@ def template_summary(store, outs: dict, events) -> dict:
         "skin": skin["skin"],
         "parts": skin["parts"],
         "bones": bones,
+        "muscles": store.load_json(outs["muscles_report"]),
         "digests": {k: str(v) for k, v in outs.items()},
         "build_seconds": {k: (r or {}).get("seconds") for k, r in rec.items()},
     }
@@ -208,6 +224,9 @@ def cmd_template_info(args) -> int:
         print("tissue depth at the craniofacial landmarks (mm): target / achieved")
         for row in b["landmarks"]:
             print(f"  {row['name']:<24} {row['target_mm']:6.1f} / {row['achieved_mm']:6.1f}")
+    m = info["muscles"]
+    print(f"muscles   {m['count']}, symmetry error {m['symmetry_error_m']:.2e} m, smallest fraction "
+          f"of samples inside the flesh {m['min_inside_samples']:.3f}: {', '.join(m['names'])}")
     print("digests:")
     for k, v in info["digests"].items():
         print(f"  {k:<14} {v}")
@@ -250,6 +269,34 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Build the built-in demo head (a MakeHuman HM08 variant made from the "
                                    "pinned CC0 sources) and run the whole pipeline on it.")
     d.set_defaults(func=cmd_demo)
+    b = sub.add_parser(
+        "batch", parents=[common, target, target_orch], help="build the model of every scan in a folder",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Run every supported mesh (OBJ, PLY, STL, OFF, GLB) in DIR as one target, in\n"
+                    "parallel worker processes; each target does what `anatomorph run SCAN` does,\n"
+                    "its outputs in OUT/<name>/ (name: the file name without extension, made safe;\n"
+                    "scans sharing a name get their extension appended). Hidden files (.*) and\n"
+                    "partial ones (*.part, *.tmp) are skipped. Steps already in the cache are\n"
+                    "reused, so a re-run only computes new or edited scans. One temporary Prefect\n"
+                    "server serves the whole batch (none if PREFECT_API_URL is set, or if nothing\n"
+                    "needs computing); one line per target as it starts and ends, then a summary.",
+        epilog="outputs:\n"
+               "  OUT/<name>/            each target's files and report (as `anatomorph run`)\n"
+               "  OUT/<name>.error.log   a failed target's log (and traceback, for an internal error)\n"
+               "  OUT/summary.json       every target: status, seconds, steps ran/reused, quality\n"
+               "  OUT/index.html         the same table, linking each target's report.html\n"
+               "\nexit codes:\n"
+               "  0  every target succeeded\n"
+               "  3  some targets failed (the others are done)\n"
+               "  4  every target failed\n"
+               "  2  nothing was run: bad DIR, no mesh files in it, or a bad option\n"
+               "  1  internal error of the batch itself; 130 interrupted")
+    b.add_argument("dir", metavar="DIR", help="folder of head meshes")
+    b.add_argument("--jobs", "-j", type=int, default=None, metavar="N",
+                   help="targets run at the same time, each in its own process (default: the "
+                        "number of CPUs, at most the number of targets)")
+    b.add_argument("--recursive", "-r", action="store_true", help="also look in sub-folders")
+    b.set_defaults(func=cmd_batch)
     t = sub.add_parser("template", help="build or describe the default anatomical template",
                        description="The default anatomical template, built once from the pinned sources "
                                    "and cached; every target run refers to it by digest.")

@@ -56,13 +56,21 @@ def sources_dir():
 
 @pytest.fixture(scope="session")
 def coarse_template():
-    """The default template built once per session at a coarse bone grid (4 mm) into the
-    session store: ``(store, outputs)`` with the refs of ``flows.build_template``."""
-    from flows.build_template import template_steps
+    """Skin and bones of the default template, built once per session at a coarse bone
+    grid (4 mm) into the session store: ``(store, outputs)`` (the muscle step's own tests
+    build muscles from these)."""
     from tasks._step import run_context
     from tasks._store import Store
+    from tasks.sources.task import pin_params, sources
+    from tasks.template_bones.task import template_bones
+    from tasks.template_skin.task import template_skin
 
     store = Store()
     with run_context(store, "template-coarse", mode="direct"):
-        outs = template_steps({"template_bones": {"grid_mm": 4.0}})
-    return store, outs
+        anny = sources(**pin_params("anny"))["manifest"]
+        myo = sources(**pin_params("myo-sim"))["manifest"]
+        skin = template_skin(sources=anny)
+        bones = template_bones(skin=skin["skin"], landmarks=skin["landmarks"], parts=skin["parts"],
+                               sources={"anny": anny, "myo-sim": myo}, grid_mm=4.0)
+    return store, {"skin": bones["skin"], "landmarks": skin["landmarks"], "parts": skin["parts"],
+                   "mirror": skin["mirror"], "cranium": bones["cranium"], "jaw": bones["jaw"]}
