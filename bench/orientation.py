@@ -5,7 +5,7 @@ canonical axes), the summary (fraction <= 2 deg, count > 10 deg, median, time pe
 four ICT heads against gt.json, and confidence for the statue/creature, whose oriented
 meshes (front + side) are saved to /tmp/orient_png/.
 
-Run: ``.venv/bin/python bench/orientation.py [N]``
+Run: ``.venv/bin/python bench/orientation.py [N [WORKERS]]`` (N = 0: only shared/data)
 """
 
 from __future__ import annotations
@@ -63,34 +63,53 @@ def render(V, F, o, path, title):
     plt.close(fig)
 
 
-def main(n=50):
-    data = heads.load_head_data(acquire("anny", os.environ.get(
+_DATA = None  # HeadData, set by main (inherited by forked workers)
+
+
+def _one(seed):
+    data = _DATA
+    spec = heads.random_spec(seed, remesh=(seed % 2 == 1), pose="random",
+                             modifiers=data.modifiers)
+    h = heads.make_head(data, spec)
+    t0 = time.time()
+    try:
+        hc, o = pipeline(h.V, h.F)
+    except MeshError as e:
+        return seed, 180.0, 0.0, time.time() - t0, f"{seed:>4} ERROR {e}"
+    dt = time.time() - t0
+    T = h.T_canonical_to_target
+    s = np.cbrt(np.linalg.det(T[:3, :3]))
+    e = axis_errors(o.T_target_to_canonical[:3, :3], (T[:3, :3] / s).T).max()
+    return seed, e, o.confidence, dt, (f"{seed:>4} {str(seed % 2 == 1):>6} {len(h.F):>6} "
+                                       f"{e:8.2f} {o.confidence:5.2f} {o.scale * s:7.3f} {dt:5.2f}")
+
+
+def main(n=50, workers=1):
+    global _DATA
+    data = _DATA = heads.load_head_data(acquire("anny", os.environ.get(
         "ANATOMORPH_SOURCES", str(Path(__file__).resolve().parents[1] / "cache" / "sources"))))
     rows = []
     print(f"{'seed':>4} {'remesh':>6} {'faces':>6} {'err_deg':>8} {'conf':>5} {'s_ratio':>7} {'sec':>5}")
-    for seed in range(n):
-        spec = heads.random_spec(seed, remesh=(seed % 2 == 1), pose="random",
-                                 modifiers=data.modifiers)
-        h = heads.make_head(data, spec)
-        t0 = time.time()
-        try:
-            hc, o = pipeline(h.V, h.F)
-        except MeshError as e:
-            print(f"{seed:>4} ERROR {e}")
-            rows.append((seed, 180.0, 0.0, time.time() - t0))
-            continue
-        dt = time.time() - t0
-        T = h.T_canonical_to_target
-        s = np.cbrt(np.linalg.det(T[:3, :3]))
-        e = axis_errors(o.T_target_to_canonical[:3, :3], (T[:3, :3] / s).T).max()
-        rows.append((seed, e, o.confidence, dt))
-        print(f"{seed:>4} {str(seed % 2 == 1):>6} {len(h.F):>6} {e:8.2f} {o.confidence:5.2f} "
-              f"{o.scale * s:7.3f} {dt:5.2f}", flush=True)
+    jobs = list(range(n))
+    if workers > 1:
+        from multiprocessing import Pool
+
+        with Pool(workers) as pool:
+            it = pool.imap(_one, jobs)
+            for r in it:
+                print(r[4], flush=True)
+                rows.append(r[:4])
+    else:
+        for job in jobs:
+            r = _one(job)
+            print(r[4], flush=True)
+            rows.append(r[:4])
     err = np.array([r[1] for r in rows])
-    print(f"\nHM08 x{len(rows)}: <=2 deg {100 * np.mean(err <= 2):.0f} % (goal >= 95 %), "
-          f">10 deg {int((err > 10).sum())} (goal 0), median {np.median(err):.2f}, "
-          f"worst {err.max():.2f}, time/head {np.mean([r[3] for r in rows]):.2f} s "
-          f"(clean + headcut + orient)")
+    if len(rows):
+        print(f"\nHM08 x{len(rows)}: <=2 deg {100 * np.mean(err <= 2):.0f} % (goal >= 95 %), "
+              f">10 deg {int((err > 10).sum())} (goal 0), median {np.median(err):.2f}, "
+              f"worst {err.max():.2f}, time/head {np.mean([r[3] for r in rows]):.2f} s "
+              f"(clean + headcut + orient; {workers} worker(s))")
     if not DATA.exists():
         return
     PNG.mkdir(parents=True, exist_ok=True)
@@ -130,4 +149,5 @@ def main(n=50):
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 50)
+    main(int(sys.argv[1]) if len(sys.argv) > 1 else 50,
+         int(sys.argv[2]) if len(sys.argv) > 2 else 1)

@@ -18,6 +18,13 @@ Rule
    ``max_head_frac`` of it.
    The shoulders must come within 1.5 blob lengths of the neck, and the neck slab must be
    one piece (two ankles are two pieces: feet do not qualify).
+3b. *Shoulder stub* (a bust cut just below the shoulders has less area beyond the neck
+   than the head has): if rule 3 fails, a local girth minimum at most ``stub_neck_ratio``
+   of the blob's largest girth, at least ``stub_min_head_frac`` of the length from the end,
+   beyond which (the closing cap excepted) some slab is ``stub_width_ratio`` times wider
+   than the blob's widest slab, is the neck, if it is narrower than 0.85 times the blob's
+   widest slab. A head with a plain neck stub has nothing
+   wider than the head below its neck.
 4. If both ends qualify, the rounder blob (width/length nearer 1) is the head.
    If none qualifies, nothing is cut: the input already is a head (a neck stub without
    shoulders beyond it is kept).
@@ -131,6 +138,52 @@ def _pieces(P2, r):
     return int(big.sum())
 
 
+def _slab_widths(S, t, axis, n_bins):
+    """Largest 2-D extent of the samples of each slab across ``axis``: (n_bins,)."""
+    u = np.cross(axis, [1.0, 0, 0] if abs(axis[0]) < 0.9 else [0, 1.0, 0])
+    u /= np.linalg.norm(u)
+    w = np.cross(axis, u)
+    P2 = np.stack([S @ u, S @ w], 1)
+    b = np.clip(((t - t.min()) / (np.ptp(t) + 1e-300) * n_bins).astype(int), 0, n_bins - 1)
+    out = np.zeros(n_bins)
+    for i in range(n_bins):
+        Q = P2[b == i]
+        if len(Q) >= 3:
+            out[i] = max(np.ptp(Q[:, 0]), np.ptp(Q[:, 1]),
+                         np.ptp(Q @ [0.7071, 0.7071]), np.ptp(Q @ [0.7071, -0.7071]))
+    return out
+
+
+def _stub_candidate(g, wd, *, stub_neck_ratio, stub_width_ratio, min_head_frac,
+                    max_head_frac, end_bins=2):
+    """The shoulder-stub rule: a bust cut just below the shoulders has less area beyond
+    the neck than the head, but its cross-sections there are *wider* than the head's widest.
+    Scan local girth minima beyond the head blob's first maximum, narrowest first; the
+    neck qualifies when it is at most ``stub_neck_ratio`` of the blob's largest girth and
+    some slab beyond it (the last ``end_bins`` excepted: a closing cap) is at least
+    ``stub_width_ratio`` times wider than any slab of the blob, and the neck is narrower
+    than 0.85 times the blob's widest slab (a head narrows to its neck; a neck stub on a
+    cap does not). Returns the neck index or None."""
+    n = len(g)
+    imax = next((i for i in range(1, n - 1) if g[i] >= g[i - 1] and g[i] >= g[i + 1]
+                 and g[i] > 0), None)
+    if imax is None:
+        return None
+    mins = [i for i in range(imax + 1, n - end_bins - 1) if g[i] <= g[i - 1] and g[i] <= g[i + 1]]
+    for i in sorted(mins, key=lambda i: g[i]):
+        frac = (i + 0.5) / n
+        if not (min_head_frac <= frac <= max_head_frac):
+            continue
+        if g[i] > stub_neck_ratio * g[: i + 1].max():
+            continue
+        if wd[i] > 0.85 * wd[end_bins: i + 1].max():  # a head narrows to its neck
+            continue
+        beyond = wd[i + 1: min(n - end_bins, i + 1 + int(1.5 * (i + 1)))]
+        if len(beyond) and beyond.max() >= stub_width_ratio * wd[: i + 1].max():
+            return i
+    return None
+
+
 def _end_candidate(tc, g, *, shoulder_ratio, neck_ratio, min_head_frac, max_head_frac):
     """Scan the girth profile from index 0 inward. Returns (neck index, blob max index) or None."""
     n = len(g)
@@ -162,7 +215,8 @@ def _end_candidate(tc, g, *, shoulder_ratio, neck_ratio, min_head_frac, max_head
 def extract_head(V: np.ndarray, F: np.ndarray, *, n_bins: int = 100, n_samples: int = 60000,
                  shoulder_ratio: float = 1.25, neck_ratio: float = 0.9,
                  min_head_frac: float = 0.06, max_head_frac: float = 0.8,
-                 seed: int = 0) -> HeadCut:
+                 stub_neck_ratio: float = 0.75, stub_width_ratio: float = 1.05,
+                 stub_min_head_frac: float = 0.35, seed: int = 0) -> HeadCut:
     """Find the head and cut below the neck (see the module docstring for the rule).
 
     Parameters
@@ -181,6 +235,10 @@ def extract_head(V: np.ndarray, F: np.ndarray, *, n_bins: int = 100, n_samples: 
         Largest neck girth relative to the head's widest girth.
     min_head_frac, max_head_frac : float
         Head blob length (end to neck) as a fraction of the long-axis length.
+    stub_neck_ratio, stub_width_ratio, stub_min_head_frac : float
+        The shoulder-stub rule (rule 3b of the module docstring): largest neck girth
+        relative to the head's, least width of a slab beyond the neck relative to the
+        head's widest slab, least head length as a fraction of the long axis.
     seed : int
 
     Returns
@@ -198,28 +256,52 @@ def extract_head(V: np.ndarray, F: np.ndarray, *, n_bins: int = 100, n_samples: 
     L = tc[-1] - tc[0]
     opts = dict(shoulder_ratio=shoulder_ratio, neck_ratio=neck_ratio,
                 min_head_frac=min_head_frac, max_head_frac=max_head_frac)
+    wd = _slab_widths(S, t, ax, n_bins)
     ends = []
     for sign in (+1, -1):
         gg = g[::-1] if sign > 0 else g  # +1: the head at the +axis end
         tt = tc[::-1] if sign > 0 else tc
         r = _end_candidate(tt, gg, **opts)
+        rule = "shoulders"
+        if r is None:
+            i = _stub_candidate(gg, wd[::-1] if sign > 0 else wd,
+                                stub_neck_ratio=stub_neck_ratio,
+                                stub_width_ratio=stub_width_ratio,
+                                min_head_frac=stub_min_head_frac, max_head_frac=max_head_frac)
+            r = None if i is None else (i, int(np.argmax(gg[: i + 1])))
+            rule = "shoulder stub"
         if r is None:
             continue
         ineck, imax = r
         # pieces of the neck slab: a neck is one piece (two ankles are two)
         half = 0.5 * L / n_bins
-        sl = np.abs(t - tt[ineck]) <= half
         u = np.cross(ax, [1.0, 0, 0] if abs(ax[0]) < 0.9 else [0, 1.0, 0])
         u /= np.linalg.norm(u)
         w = np.cross(ax, u)
-        P2 = np.stack([S[sl] @ u, S[sl] @ w], 1)
         spacing = np.sqrt(ar.sum() / n_samples)
-        pieces = _pieces(P2, 3.0 * spacing)
+
+        def n_pieces(i):
+            sl = np.abs(t - tt[i]) <= half
+            return _pieces(np.stack([S[sl] @ u, S[sl] @ w], 1), 3.0 * spacing)
+
+        pieces = n_pieces(ineck)
+        neck_lim = stub_neck_ratio if rule == "shoulder stub" else neck_ratio
+        if pieces != 1 and (rule == "shoulder stub" or gg[ineck] <= 0.6 * gg[: ineck + 1].max()):
+            # a clear neck, tilted: the slab may graze the chin, and thin slabs sample a ring
+            # sparsely; take the nearest one-piece slab, toward the shoulders first
+            for off in (1, 2, 3, -1, -2):
+                i = ineck + off
+                if 0 < i < n_bins - 2 and gg[i] <= neck_lim * gg[: ineck + 1].max() \
+                        and n_pieces(i) == 1:
+                    ineck, pieces = i, 1
+                    break
+        sl = np.abs(t - tt[ineck]) <= half
+        P2 = np.stack([S[sl] @ u, S[sl] @ w], 1)
         width = np.ptp(P2, axis=0).max() if len(P2) else 0.0
         length = abs(tt[ineck] - tt[0])
         if pieces != 1:
             continue
-        ends.append({"sign": sign, "t_neck": float(tt[ineck]), "pieces": pieces,
+        ends.append({"sign": sign, "t_neck": float(tt[ineck]), "pieces": pieces, "rule": rule,
                      "roundness": float(min(width, length) / max(width, length, 1e-300)),
                      "neck_girth_rel": float(gg[ineck] / gg[: ineck + 1].max())})
     details = {"long_axis": ax.tolist(), "ends_qualifying": len(ends)}

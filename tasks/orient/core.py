@@ -33,6 +33,16 @@ Method (§5, with the additions marked *)
    (:data:`REFERENCE_PROFILE`, canonical metres) with a trimmed 2-D similarity ICP
    (rotation about Z, translation in X/Y, scale), started from the nose tips. The
    scale of that fit is the scale to template size (the whole profile is a robust size).
+7. *Shape-model fit* (:mod:`tasks.orient.shape_model`). The profile fit has a floor of
+   about ±3° because head shapes differ by deformations that tilt the profile. We fit a
+   symmetric HM08 shape model (mean head + 10 principal deformations, 800 points) with a
+   similarity about the symmetry-plane normal (rotation, X/Y translation, scale) by
+   trimmed point-to-plane Gauss-Newton, from 8 in-plane angles on both sides of the
+   plane (this covers upside-down and backward frames), and keep the best. It replaces
+   the in-plane rotation, the scale and up/forward when enough of the model lies on the
+   surface (>= 60 % of its points within 4 mm) and the best start is clearly better
+   (cost ratio > 1.5) than any start ending more than 30° away; else steps 4-6 stand
+   (a creature, a statue far from human proportions).
 
 Frames: canonical = metres, +X forward through the nose, +Y up, +Z the subject's right ear,
 symmetry plane Z = 0 (shared/DESIGN.md).
@@ -49,6 +59,7 @@ from scipy.signal import find_peaks
 from scipy.spatial import cKDTree
 
 from tasks.errors import MeshError
+from tasks.orient.shape_model import fit_shape_model, load_shape_model, rodrigues
 
 __all__ = ["Orientation", "orient", "thin_shell_inertia", "symmetry_error", "plane_section",
            "profile_loop", "sample_surface", "REFERENCE_PROFILE", "reference_profile_from_head",
@@ -69,6 +80,14 @@ def _load_reference():
 #: HM08 neutral head, canonical metres: ``P`` (k, 2) the (x, y) of its Z = 0 profile
 #: (open at the neck cut), ``nose_tip`` (2,), ``centroid`` (2,) of the skin surface.
 REFERENCE_PROFILE = _load_reference()
+
+#: HM08 head-shape model (mean + principal deformations), see tasks.orient.shape_model
+SHAPE_MODEL = load_shape_model()
+
+#: the four frames that keep the symmetry plane: identity and the 180° turns about Z
+#: (upside down and backward), X (upside down) and Y (backward)
+_FLIPS = (np.eye(3), np.diag([-1.0, -1.0, 1.0]), np.diag([1.0, -1.0, -1.0]),
+          np.diag([-1.0, 1.0, -1.0]))
 
 
 @dataclass
@@ -434,7 +453,7 @@ def _fit_reference(Q2, ref, starts=(0.0,)):
 def orient(V: np.ndarray, F: np.ndarray, *, n_samples: int = 40000, n_query: int = 1500,
            n_directions: int = 160, ambiguity_ratio: float = 2.0,
            max_symmetry_error: float = 0.03, refine: bool = True, align_to_reference: bool = True,
-           n_nose_fits: int = 3, seed: int = 0) -> Orientation:
+           n_nose_fits: int = 3, fit_model: bool = True, seed: int = 0) -> Orientation:
     """Find the symmetry plane, the nose and the similarity into the canonical frame.
 
     Parameters
@@ -617,6 +636,21 @@ def orient(V: np.ndarray, F: np.ndarray, *, n_samples: int = 40000, n_query: int
         s = 0.2 / np.linalg.norm(P - Ptip, axis=1).max()  # HM08: ~0.2 m tip to back
         A = s * Rf
         t = -A @ Ptip
+    # --- 7: the shape-model fit (in-plane rotation, scale, flips)
+    mfit = None
+    if fit_model and SHAPE_MODEL is not None:
+        mfit = _fit_model_multistart(S, Sn, A, t, seed=seed)
+        if mfit["use"]:
+            Rm, sm, tm = mfit["R"], mfit["s"], mfit["t"]
+            A = (Rm.T / sm) @ A
+            t = Rm.T @ (t - tm) / sm
+            s = float(np.cbrt(np.linalg.det(A)))
+            if mfit["flip"] != 0:  # the nose frame was flipped: the tip is the front-most
+                Pc = P @ A.T + t  # profile point at nose height
+                band = (Pc[:, 1] > -0.07) & (Pc[:, 1] < 0.01)
+                cand_i = np.flatnonzero(band) if band.any() else np.arange(len(P))
+                best = {**best, "i": int(cand_i[np.argmax(Pc[cand_i, 0])])}
+                Ptip = P[best["i"]]
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = A, t
     Ti = np.linalg.inv(T)
@@ -626,7 +660,12 @@ def orient(V: np.ndarray, F: np.ndarray, *, n_samples: int = 40000, n_query: int
     margin = best.get("total", best["score"]) - second if np.isfinite(second) else 5.0
     c_nose = float(np.clip(np.exp(best["score"] / 6.0) * (1 - np.exp(-max(margin, 0))), 0, 1))
     c_fit = float(np.clip(1 - fit_res / 0.008, 0, 1)) if np.isfinite(fit_res) else 0.5
-    conf = float(np.clip((c_sym * c_nose * c_fit) ** (1 / 3), 0, 1))
+    parts = {"symmetry": c_sym, "nose": c_nose, "profile_fit": c_fit}
+    if mfit is not None:
+        parts["model_fit"] = mfit["conf"]
+        if mfit["use"]:  # the model fit replaces the nose score and the profile fit
+            parts["nose"] = max(c_nose, mfit["conf"])
+    conf = float(np.clip(np.prod(list(parts.values())) ** (1 / len(parts)), 0, 1))
     details = {"symmetry_error_rel": float(sym_err_final), "symmetry_error_initial_rel": e_sym,
                "second_plane_error_rel": float(e_second) if np.isfinite(e_second) else None,
                "nose_score": float(best["score"]),
@@ -635,11 +674,51 @@ def orient(V: np.ndarray, F: np.ndarray, *, n_samples: int = 40000, n_query: int
                "nose_candidates": len(cand),
                "profile_fit_median_m": float(fit_res) if np.isfinite(fit_res) else None,
                "scale": float(s),
-               "confidence_parts": {"symmetry": c_sym, "nose": c_nose, "profile_fit": c_fit}}
+               "model_fit": None if mfit is None else
+               {k: mfit[k] for k in ("use", "flip", "frac", "cost_rel_other_flips", "conf")},
+               "confidence_parts": parts}
     return Orientation(T_target_to_canonical=T, T_canonical_to_target=Ti, scale=float(s),
                        plane_point=origin, plane_normal=Rf[2].copy(),
                        profile=P @ A.T + t, nose_tip=Ptip, nose_tip_canonical=Ptip @ A.T + t,
                        confidence=conf, details=details)
+
+
+# ------------------------------------------------------------------ shape-model fit
+def _fit_model_multistart(S, Sn, A0, t0, *, n_angles=8, screen_iters=8, seed=0,
+                          n_points=12000, min_frac=0.6, min_ratio=1.5):
+    """Fit :data:`SHAPE_MODEL` to the surface samples ``S``/``Sn`` (target frame) mapped
+    by the estimate ``x -> A0 x + t0``. Screens ``n_angles`` in-plane angles on both sides
+    of the symmetry plane (every frame that keeps the plane; this covers the flips) on a
+    quarter of the model points, then polishes the best. Returns the fit (model ->
+    estimate frame), whether the estimate's up/forward was flipped, whether to use the
+    fit (enough of the model lies on the surface and the best start is clearly better
+    than any start that ends more than 30° away) and a confidence."""
+    model = SHAPE_MODEL
+    s0 = float(np.cbrt(np.linalg.det(A0)))
+    rng = np.random.default_rng(seed + 3)
+    k = rng.choice(len(S), size=min(n_points, len(S)), replace=False)
+    Y = S[k] @ A0.T + t0
+    Yn = Sn[k] @ (A0 / s0).T
+    tree = cKDTree(Y)
+    pts = np.arange(0, len(model["M"]), 4)
+    screen = []
+    for Fl in (_FLIPS[0], _FLIPS[2]):
+        for ang in np.arange(n_angles) * 360.0 / n_angles:
+            R0 = rodrigues(np.radians(ang) * np.array([0, 0, 1.0])) @ Fl
+            r = fit_shape_model(Y, Yn, tree, model, R0, iters=screen_iters, points=pts)
+            screen.append((r["cost"], r))
+    screen.sort(key=lambda q: q[0])
+    r0 = screen[0][1]
+    r = fit_shape_model(Y, Yn, tree, model, r0["R"], s0=r0["s"], t0=r0["t"], a0=r0["a"])
+    far = [c for c, q in screen
+           if np.trace(q["R"].T @ r0["R"]) < 1 + 2 * np.cos(np.radians(30))]
+    other = min(far, default=np.inf)
+    ratio = float(other / max(r0["cost"], 1e-300))
+    conf = float(np.clip((r["frac"] - 0.4) / 0.5, 0, 1) * np.clip((ratio - 1) / 2, 0, 1))
+    use = bool(r["frac"] >= min_frac and ratio > min_ratio)
+    flipped = bool(np.trace(r["R"]) < 1 + 2 * np.cos(np.radians(10)))  # tip to redo
+    return {**r, "flip": int(flipped), "use": use, "conf": conf,
+            "cost_rel_other_flips": ratio if np.isfinite(ratio) else None}
 
 
 # ------------------------------------------------------------------ reference profile

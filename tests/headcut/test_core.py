@@ -83,6 +83,38 @@ def test_head_only_is_unchanged():
     assert np.array_equal(r.V, V) and np.array_equal(r.F, F)
 
 
+def test_shoulder_stub_is_cut():
+    # a bust cut just below the shoulders: a steep, short cone (less area per length than
+    # the head, but wider than it) below the neck, closed by a disk
+    a0 = -np.arccos(0.05 / 0.1)
+    c = 0.09 + np.sqrt(0.1 ** 2 - 0.05 ** 2)
+    prof = [(0.0, -0.15), (0.11, -0.15), (0.05, 0.0), (0.05, 0.09)]
+    prof += [(max(0.1 * np.cos(a), 0.0), c + 0.1 * np.sin(a))
+             for a in np.linspace(a0, np.pi / 2, 30)[1:]]
+    prof[-1] = (0.0, prof[-1][1])
+    V, F = _revolve(prof)
+    Vt, R, t = _random_rigid(V, 3, 2.0)
+    r = core.extract_head(Vt, F)
+    assert r.cut, r.details  # (the closing disk alone may count as shoulders: rule 3)
+    z = R.T @ ((r.plane_point - t) / 2.0)
+    assert -0.03 <= z[2] <= 0.09, z  # on the neck
+    assert (R.T @ r.plane_normal)[2] > 0.99
+
+
+def test_stub_rule_on_profiles():
+    # from the head end: a head (girth up to 10, width up to 1.0), a neck (girth 5, width
+    # 0.5), then a stub wider than the head (1.2) with less girth (8), then the closing cap
+    g = np.array([2, 6, 9, 10, 10, 9, 8, 6, 5, 5, 6, 7, 8, 8, 8, 30.0])
+    wd = np.array([.3, .7, .9, 1., 1., .95, .8, .6, .5, .5, .7, .9, 1.1, 1.2, 1.2, 1.2])
+    opts = dict(stub_neck_ratio=0.75, stub_width_ratio=1.05, min_head_frac=0.35,
+                max_head_frac=0.8)
+    assert core._stub_candidate(g, wd, **opts) == 8
+    # nothing below the neck wider than the head: no stub (a head on a neck stub)
+    assert core._stub_candidate(g, np.minimum(wd, 0.9), **opts) is None
+    # no narrowing (a neck stub read from its capped end): no stub
+    assert core._stub_candidate(g, np.maximum(wd, 0.95), **opts) is None
+
+
 def test_sphere_and_errors(make_sphere):
     V, F = make_sphere(3)
     assert not core.extract_head(V, F).cut
@@ -105,7 +137,7 @@ def test_hm08_head_nothing_big_cut(anny_tree):
     from tasks.heads import core as heads
 
     data = heads.load_head_data(anny_tree)
-    for seed in (3, 4):
+    for seed in (3, 4, 8):  # 8: a near-neck slab of two pieces must stay rejected
         h = heads.make_head(data, heads.random_spec(seed, pose="random", modifiers=data.modifiers))
         cl = clean_mesh(h.V, h.F)
         r = core.extract_head(cl.V, cl.F)

@@ -69,7 +69,7 @@ def test_synthetic_head_any_pose_axes_within_1_degree():
         R = _rotation(seed)
         t = np.random.default_rng(seed).uniform(-2, 2, 3) * s
         Vt = s * V @ R.T + t
-        o = core.orient(Vt, F, align_to_reference=False)
+        o = core.orient(Vt, F, align_to_reference=False, fit_model=False)
         err = _axis_errors(o.T_target_to_canonical[:3, :3], truth @ R.T)
         assert err.max() < 1.0, err
         assert np.allclose(o.T_target_to_canonical @ o.T_canonical_to_target, np.eye(4), atol=1e-9)
@@ -133,17 +133,21 @@ def test_hm08_heads_random_pose(head_data):
     from tasks.clean.core import clean_mesh
     from tasks.heads import core as heads
 
-    for seed in (0, 4):
-        h = heads.make_head(head_data, heads.random_spec(seed, remesh=False, pose="random",
+    # seed 3: wide blunt nose (the nose frame was 46° off); seed 15 (remeshed): the nose
+    # frame was upside down and backward. Both must come out within 2° (issue 4's goal).
+    for seed in (3, 15):
+        h = heads.make_head(head_data, heads.random_spec(seed, remesh=(seed % 2 == 1),
+                                                        pose="random",
                                                         modifiers=head_data.modifiers))
         cl = clean_mesh(h.V, h.F)
         o = core.orient(cl.V, cl.F)
         T = h.T_canonical_to_target
         s = np.cbrt(np.linalg.det(T[:3, :3]))
         err = _axis_errors(o.T_target_to_canonical[:3, :3], (T[:3, :3] / s).T)
-        assert err.max() < 3.0, err
-        assert 0.8 < o.scale * s < 1.25  # template size vs this head's size
+        assert err.max() < 2.0, err
+        assert 0.9 < o.scale * s < 1.1  # template size vs this head's size
         assert np.linalg.norm(o.nose_tip - h.landmarks["nose_tip"]) < 0.01 * s
+        assert o.details["model_fit"]["use"]
 
 
 @pytest.mark.sources
@@ -156,3 +160,24 @@ def test_reference_profile_matches_the_neutral_head(head_data):
     ref = core.reference_profile_from_head(Vc, Fs, np.asarray(h.landmarks["nose_tip"]))
     assert np.allclose(ref["nose_tip"], core.REFERENCE_PROFILE["nose_tip"], atol=1e-6)
     assert np.abs(np.asarray(ref["profile"]) - core.REFERENCE_PROFILE["P"]).max() < 1e-5
+
+
+# ------------------------------------------------------------------ shape model
+def test_shape_model_is_symmetric_and_fit_recovers_a_similarity():
+    from scipy.spatial import cKDTree
+
+    from tasks.orient.shape_model import fit_shape_model, rodrigues
+
+    m = core.SHAPE_MODEL
+    assert m is not None and m["M"].shape[1] == 3 and m["B"].shape[1:] == m["M"].shape
+    # left/right symmetric: the mirrored mean lies on the mean
+    d, _ = cKDTree(m["M"]).query(m["M"] * [1, 1, -1])
+    assert np.median(d) < 0.004
+    a = np.zeros(len(m["B"]))
+    a[:3] = (0.8, -0.5, 0.3)
+    R = rodrigues(np.radians(6.0) * np.array([0, 0, 1.0]))
+    Y = 1.08 * (m["M"] + np.tensordot(a, m["B"], 1)) @ R.T + [0.004, -0.003, 0]
+    r = fit_shape_model(Y, m["Mn"] @ R.T, cKDTree(Y), m, np.eye(3), keep=1.0)
+    ang = np.degrees(np.arctan2(r["R"][1, 0], r["R"][0, 0]))
+    assert abs(ang - 6.0) < 0.2 and abs(r["s"] - 1.08) < 0.01
+    assert r["frac"] > 0.95
