@@ -2,7 +2,7 @@
 to its artifacts by digest. Wiring only.
 
 Steps that exist so far: sources (anny, myo-sim) -> template_skin -> template_bones
--> template_muscles.
+-> template_muscles, template_tets (flesh between skin and bones).
 """
 
 from __future__ import annotations
@@ -15,10 +15,11 @@ from tasks._store import Ref
 from tasks.sources.task import pin_params, sources
 from tasks.template_bones.task import template_bones
 from tasks.template_muscles.task import template_muscles
+from tasks.template_tets.task import template_tets
 from tasks.template_skin.task import template_skin
 
 #: Steps of the template DAG, in order (``--set STEP.PARAM=VALUE`` names them).
-TEMPLATE_STEPS = (sources, template_skin, template_bones, template_muscles)
+TEMPLATE_STEPS = (sources, template_skin, template_bones, template_muscles, template_tets)
 
 
 def template_steps(params: Mapping[str, Mapping[str, Any]]) -> dict[str, Ref]:
@@ -32,7 +33,9 @@ def template_steps(params: Mapping[str, Mapping[str, Any]]) -> dict[str, Ref]:
     # supersede template_skin's
     mus = template_muscles(skin=bones["skin"], landmarks=skin["landmarks"], cranium=bones["cranium"],
                            jaw=bones["jaw"], **p["template_muscles"])
-    return {"muscles": mus["muscles"], "muscle_surfaces": mus["surfaces"],
+    tets = template_tets(skin=bones["skin"], cranium=bones["cranium"], jaw=bones["jaw"], **p["template_tets"])
+    return {"tets": tets["tets"], "tets_npz": tets["tets_npz"], "tets_report": tets["report"],
+            "muscles": mus["muscles"], "muscle_surfaces": mus["surfaces"],
             "muscles_report": mus["report"],"skin": bones["skin"], "tongue": bones["tongue"], "skin_unadapted": skin["skin"],
             "parts": skin["parts"], "mirror": skin["mirror"],
             "landmarks": skin["landmarks"], "skin_report": skin["report"],

@@ -193,6 +193,7 @@ def template_summary(store, outs: dict, events) -> dict:
         "parts": skin["parts"],
         "bones": bones,
         "muscles": store.load_json(outs["muscles_report"]),
+        "tets": store.load_json(outs["tets_report"]),
         "digests": {k: str(v) for k, v in outs.items()},
         "build_seconds": {k: (r or {}).get("seconds") for k, r in rec.items()},
     }
@@ -227,6 +228,9 @@ def cmd_template_info(args) -> int:
     m = info["muscles"]
     print(f"muscles   {m['count']}, symmetry error {m['symmetry_error_m']:.2e} m, smallest fraction "
           f"of samples inside the flesh {m['min_inside_samples']:.3f}: {', '.join(m['names'])}")
+    q = info["tets"]["quality"]
+    print(f"flesh     {info['tets']['counts']}, inverted {q['n_inverted']}, dihedral angles (deg) "
+          f"{json.dumps(q['min_dihedral_deg'])}; asymmetry {json.dumps(info['tets']['asymmetry'])}")
     print("digests:")
     for k, v in info["digests"].items():
         print(f"  {k:<14} {v}")

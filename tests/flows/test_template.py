@@ -17,7 +17,9 @@ def test_template_build_then_info_then_reuse(tmp_path, sources_dir, monkeypatch,
     cache.mkdir()
     (cache / "sources").symlink_to(sources_dir, target_is_directory=True)
     coarse = ["--set", "template_bones.grid_mm=4", "--set", "template_muscles.n_samples=300",
-              "--set", "template_muscles.surface_res=[8,3,2]", "--cache", str(cache)]
+              "--set", "template_muscles.surface_res=[8,3,2]", "--set", "template_tets.edge_length_mm=16",
+              "--set", "template_tets.epsilon_rel=0.004", "--set", "template_tets.num_opt_iter=10",
+              "--cache", str(cache)]
     assert main(["template", "info", *coarse]) == 2  # not built yet: a clear error
     assert "run `anatomorph template build`" in capsys.readouterr().err
     assert main(["template", "build", *coarse]) == 0
@@ -31,6 +33,8 @@ def test_template_build_then_info_then_reuse(tmp_path, sources_dir, monkeypatch,
     assert info["bones"]["watertight"] == {"cranium": True, "jaw": True}
     assert info["digests"]["skin"] == digests["skin"]
     assert info["muscles"]["count"] == 41 and info["muscles"]["symmetry_error_m"] == 0.0
+    assert info["tets"]["quality"]["n_inverted"] == 0
+    assert info["tets"]["quality"]["min_dihedral_deg"]["min"] >= 5.0
     assert main(["template", "build", *coarse]) == 0
     err = capsys.readouterr().err
     assert "0 steps ran" in err
