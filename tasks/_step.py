@@ -338,19 +338,60 @@ def _in_prefect_flow() -> bool:
     return FlowRunContext.get() is not None
 
 
+_TASKS_ROOT = Path(__file__).resolve().parent
+#: infrastructure modules whose edits must not invalidate every cached result
+_NOT_HASHED = {"_store.py", "_step.py", "errors.py", "__init__.py"}
+
+
+def _imported_files(path: Path) -> list[Path]:
+    """Project files named by the ``tasks.*`` imports of one source file."""
+    import ast
+
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        names = []
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "tasks":
+            names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+        elif isinstance(node, ast.Import):
+            names = [a.name for a in node.names if a.name.split(".")[0] == "tasks"]
+        for mod in names:
+            parts = mod.split(".")[1:]
+            if not parts:  # ``from tasks import x``: only x names a module
+                continue
+            rel = Path(*parts)
+            for cand in (_TASKS_ROOT / rel.with_suffix(".py"), _TASKS_ROOT / rel / "__init__.py"):
+                if cand.is_file() and cand.name not in _NOT_HASHED:
+                    out.append(cand.resolve())
+    return out
+
+
+def project_sources(files: list[Path]) -> list[Path]:
+    """``files`` plus every project module they import, transitively (stable order)."""
+    seen: dict[Path, None] = {}
+    todo = [Path(f).resolve() for f in files]
+    while todo:
+        f = todo.pop(0)
+        if f in seen:
+            continue
+        seen[f] = None
+        todo.extend(_imported_files(f))
+    return list(seen)
+
+
 def step(name: str, version: int, *, extra_modules: tuple[ModuleType | str, ...] = (),
          libs: tuple[str, ...] = DEFAULT_LIBS) -> Callable[[Callable[..., dict[str, Ref]]], Step]:
     """Make a cached step from ``fn(ctx, **inputs) -> dict[str, Ref]``.
 
     The code hash covers every ``.py`` file in the folder of the module that defines
-    ``fn`` (``tasks/<step>/``: task, core and helpers) and ``extra_modules`` (modules or
-    file paths); bump ``version`` for changes the code hash cannot see (data files, shared
-    helpers elsewhere).
+    ``fn`` (``tasks/<step>/``: task, core and helpers), every ``tasks.*`` module those
+    files import (transitively; the store/step/error infrastructure excepted), and
+    ``extra_modules`` (modules or file paths, e.g. data files); bump ``version`` for
+    changes the code hash cannot see.
     """
 
     def deco(fn: Callable[..., dict[str, Ref]]) -> Step:
         src = Path(inspect.getsourcefile(fn)).resolve()
-        files = sorted(src.parent.glob("*.py"))  # the step's own folder: task, core, helpers
+        files = project_sources(sorted(src.parent.glob("*.py")))  # own folder + what it imports
         for m in extra_modules:
             p = Path(m if isinstance(m, str) else inspect.getsourcefile(m)).resolve()
             if p not in files:

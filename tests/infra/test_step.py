@@ -190,3 +190,13 @@ def test_killed_run_leaves_nothing_trusted(tmp_path, mode, marker):
     for f in store.objects.rglob("*"):
         if f.is_file() and not f.name.startswith("."):
             assert hashlib.sha256(f.read_bytes()).hexdigest() == f.name.split(".")[0]
+
+
+def test_code_hash_follows_project_imports():
+    """A step's key covers the project modules its folder imports (here landmarks ->
+    curvature, orient), not only its own folder; infrastructure modules stay out."""
+    from tasks.landmarks.task import landmarks
+
+    files = {Path(f).relative_to(Path(__file__).resolve().parents[2]).as_posix() for f in landmarks.code}
+    assert {"tasks/landmarks/core.py", "tasks/curvature/core.py", "tasks/orient/core.py"} <= files
+    assert not files & {"tasks/_store.py", "tasks/_step.py", "tasks/errors.py"}
