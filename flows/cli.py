@@ -72,19 +72,33 @@ def _orientation_summary(o: dict) -> dict:
             "nose_tip": o["nose_tip"], "symmetry_plane_normal": o["plane_normal"]}
 
 
-def _run_target(args, flow_obj, kwargs: dict, name: str, scan_label: str, files, preflight=None) -> int:
+def _run_target(args, flow_obj, kwargs: dict, name: str, scan_label: str, files, preflight=None,
+                *, scan_digest: str = "", kind: str = "run") -> int:
+    from flows.outdir import find_edits, write_run_record
     from flows.runner import run_flow
     from tasks._store import Store
     from tasks.export.publish import publish, safe_name
 
     store = Store(args.cache) if args.cache else Store()
     out_name = safe_name(name)
+    folder = Path(args.out) / out_name
+    edits = find_edits(folder, scan_digest)
+    kwargs = {**kwargs, "edits": edits}
     print(f"anatomorph: {out_name} ({scan_label}); cache {store.root}", file=sys.stderr, flush=True)
+    if edits:
+        print(f"anatomorph: using the edited {', '.join(sorted(edits))} in {folder}", file=sys.stderr)
     fr = run_flow(flow_obj, kwargs, store=store, slot=f"{out_name}", orchestrate=args.orchestrate,
                   on_event=_echo_event, preflight=preflight)
     outs = fr.outputs
     report = _report(out_name, scan_label, fr, store, outs)
-    dest = publish(store, args.out, out_name, {fname: outs[key] for fname, key in files.items()}, report)
+    report["edited"] = {k: store.load_json(outs[k]).get("edited", []) for k in sorted(edits) if k in outs}
+    # an edited file stays as the person wrote it (the store has the applied version)
+    keep = {f for f, key in files.items() if key in edits}
+    dest = publish(store, args.out, out_name,
+                   {fname: outs[key] for fname, key in files.items() if fname not in keep and key in outs},
+                   report)
+    write_run_record(dest, scan=scan_label, scan_digest=scan_digest, name=out_name,
+                     params=kwargs.get("params", {}), edits=edits, kind=kind)
     n_reused = sum(e.status == "reused" for e in fr.events)
     how = "Prefect" if fr.orchestrated else "cache only, no orchestration needed"
     print(f"anatomorph: done in {fr.seconds:.2f} s: {len(fr.events) - n_reused} steps ran, "
@@ -107,8 +121,16 @@ def cmd_run(args) -> int:
     _check_params(params, STEPS)
     scan = scan_input(args.scan)
     name = args.name or Path(args.scan).stem
-    return _run_target(args, build_model, {"scan": scan, "params": params}, name, str(args.scan),
-                       _TARGET_FILES, preflight=lambda: read_scan(scan))
+    return _run_target(args, build_model, {"scan": scan, "params": params}, name,
+                       str(Path(args.scan).resolve()), _TARGET_FILES, preflight=lambda: read_scan(scan),
+                       scan_digest=scan.digest, kind="run")
+
+
+def _demo_digest() -> str:
+    from tasks._store import canonical_json, sha256_bytes
+    from tasks.heads.task import DEMO_SPEC_DICT
+
+    return "demo:" + sha256_bytes(canonical_json(DEMO_SPEC_DICT))
 
 
 def cmd_demo(args) -> int:
@@ -118,7 +140,34 @@ def cmd_demo(args) -> int:
     params = _parse_set(args.set)
     _check_params(params, STEPS + DEMO_STEPS)
     return _run_target(args, demo, {"params": params}, "demo", "built-in demo head",
-                       {"demo_head.ply": "demo_head", "truth.json": "truth", **_TARGET_FILES})
+                       {"demo_head.ply": "demo_head", "truth.json": "truth", **_TARGET_FILES},
+                       scan_digest=_demo_digest(), kind="demo")
+
+
+def cmd_rerun(args) -> int:
+    """``anatomorph rerun OUT/<name>``: the run that made the folder, again, with the
+    person's edits of landmarks.json / curves.json (only what depends on them runs)."""
+    from flows.outdir import RUN_FILE, read_run_record
+    from tasks.errors import AnatomorphError
+
+    folder = Path(args.folder)
+    rec = read_run_record(folder)
+    if rec is None:
+        raise AnatomorphError(f"{folder}: no readable {RUN_FILE}; this is not an output folder made by "
+                              "`anatomorph run` (run that first)")
+    args.out = str(folder.parent)
+    args.name = rec.get("name") or folder.name
+    if folder.name != args.name:
+        raise AnatomorphError(f"{folder}: {RUN_FILE} belongs to target {args.name!r}; rerun its own folder")
+    args.set = [f"{s}.{k}={json.dumps(v)}" for s, kv in rec.get("params", {}).items() for k, v in kv.items()]
+    if rec.get("kind") == "demo":
+        return cmd_demo(args)
+    scan = rec.get("scan", "")
+    if not Path(scan).is_file():
+        raise AnatomorphError(f"{folder / RUN_FILE}: the scan it was made from, {scan}, is gone; run "
+                              f"`anatomorph run SCAN --out {args.out} --name {args.name}` with the scan")
+    args.scan = scan
+    return cmd_run(args)
 
 
 def cmd_batch(args) -> int:
@@ -301,6 +350,17 @@ def build_parser() -> argparse.ArgumentParser:
                         "number of CPUs, at most the number of targets)")
     b.add_argument("--recursive", "-r", action="store_true", help="also look in sub-folders")
     b.set_defaults(func=cmd_batch)
+    rr = sub.add_parser(
+        "rerun", parents=[common, target_orch], help="run a target again after editing its landmarks/curves",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Run the target that made OUT/<name>/ again (the same scan and --set values,\n"
+                    "from OUT/<name>/run.json), using the person's edits of landmarks.json and\n"
+                    "curves.json in that folder: the steps before the edited result are reused,\n"
+                    "the ones after it run again. An edit stays in force on later runs; delete\n"
+                    "the file to get the detected result back. A bad edit fails with one line\n"
+                    "naming the landmark or curve and point, and the folder is left as it was.")
+    rr.add_argument("folder", metavar="OUT/NAME", help="a target's output folder")
+    rr.set_defaults(func=cmd_rerun)
     t = sub.add_parser("template", help="build or describe the default anatomical template",
                        description="The default anatomical template, built once from the pinned sources "
                                    "and cached; every target run refers to it by digest.")

@@ -1,0 +1,117 @@
+"""A person edits OUT/<name>/landmarks.json, runs `anatomorph rerun`: only what follows
+the landmarks runs again; a bad edit fails with one line and leaves the folder intact."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flows.cli import main
+from tasks.edits import core
+
+BEFORE = ("ingest", "clean", "headcut", "levelset", "orient", "curvature", "landmarks")
+
+
+def _steps(folder: Path) -> dict[str, str]:
+    rep = json.loads((folder / "report.json").read_text())
+    return {s["step"]: s["status"] for s in rep["steps"]}
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+@pytest.mark.sources
+def test_landmark_edit_reruns_only_what_follows(tmp_path, prefect_server, capsys, head_ply):
+    scan = tmp_path / "edit me.ply"
+    scan.write_bytes(head_ply.read_bytes())
+    out = tmp_path / "out"
+    common = ["--cache", str(tmp_path / "cache")]
+    assert main(["run", str(scan), "--out", str(out), *common]) == 0
+    folder = out / "edit_me"
+    rec = json.loads((folder / "run.json").read_text())
+    assert rec["scan"] == str(scan.resolve()) and rec["edited"] == {}
+
+    lm = json.loads((folder / "landmarks.json").read_text())
+    o = json.loads((folder / "orientation.json").read_text())
+    scale = np.linalg.norm(np.asarray(o["T_canonical_to_target"])[:3, 0])  # target units per metre
+    chin = np.asarray(lm["landmarks"]["chin"])
+    lm["landmarks"]["chin"] = (chin + [0, -0.003 * scale, 0]).tolist()  # 3 mm down
+    (folder / "landmarks.json").write_text(json.dumps(lm, indent=1))
+    edited_bytes = (folder / "landmarks.json").read_bytes()
+
+    assert main(["rerun", str(folder), *common]) == 0
+    st = _steps(folder)
+    assert all(st[s] == "reused" for s in BEFORE), st
+    assert st["landmarks_edit"] == "ran"
+    rep = json.loads((folder / "report.json").read_text())
+    assert rep["edited"] == {"landmarks": ["chin"]}
+    assert (folder / "landmarks.json").read_bytes() == edited_bytes  # the person's file is kept
+    assert json.loads((folder / "run.json").read_text())["edited"] == {"landmarks.json": True}
+
+    # the edit stays in force: a plain `run` of the same scan reuses everything, edit included
+    assert main(["run", str(scan), "--out", str(out), *common]) == 0
+    st = _steps(folder)
+    assert set(st.values()) == {"reused"} and "landmarks_edit" in st
+
+    # a bad edit: one line naming the file and the landmark; nothing in the folder changes
+    bad = json.loads(edited_bytes)
+    bad["landmarks"]["nose_tipp"] = [0, 0, 0]
+    (folder / "landmarks.json").write_text(json.dumps(bad))
+    before = _snapshot(folder)
+    capsys.readouterr()
+    assert main(["rerun", str(folder), *common]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "landmarks.json" in err and "unknown landmark 'nose_tipp'" in err
+    assert _snapshot(folder) == before
+
+    (folder / "landmarks.json").write_text("{ not json")
+    assert main(["rerun", str(folder), *common]) == 2
+    assert "not valid JSON" in capsys.readouterr().err
+
+    # deleting the file brings the detected landmarks back
+    (folder / "landmarks.json").unlink()
+    assert main(["rerun", str(folder), *common]) == 0
+    assert "landmarks_edit" not in _steps(folder)
+    assert json.loads((folder / "landmarks.json").read_text())["rule"]["chin"] != "user edit"
+
+
+def test_rerun_of_a_folder_without_run_record_is_a_clear_error(tmp_path, capsys):
+    (tmp_path / "x").mkdir()
+    assert main(["rerun", str(tmp_path / "x")]) == 2
+    assert "no readable run.json" in capsys.readouterr().err
+
+
+def _cube():
+    V = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float) * 0.1
+    F = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    return V, F
+
+
+def test_curve_edits_validate_and_project():
+    V, F = _cube()
+    T = np.eye(4)
+    det = {"curves": {"a": {"canonical": [[0, 0.02, 0.02], [0, 0.05, 0.05]], "face": [0, 0],
+                            "bary": [[0.6, 0.2, 0.2], [0.5, 0.25, 0.25]], "points": [], "source": "plane"}}}
+    # move a point slightly off the face: it is projected back (x = 0 plane)
+    ed = {"curves": {"a": {"points": [[0.003, 0.02, 0.02], [0.0, 0.08, 0.03]]}}}
+    out, changed = core.apply_curve_edits(det, ed, V, F, T, ["a", "b"])
+    assert changed == ["a"]
+    assert np.allclose(out["curves"]["a"]["canonical"], [[0, 0.02, 0.02], [0, 0.08, 0.03]])
+    B = np.asarray(out["curves"]["a"]["bary"])
+    fi = np.asarray(out["curves"]["a"]["face"])
+    assert np.allclose(np.einsum("ij,ijk->ik", B, V[F[fi]]), out["curves"]["a"]["canonical"])
+    # deleting the curve is a change; an unknown name, a face out of range, a far point are errors
+    assert core.apply_curve_edits(det, {"curves": {}}, V, F, T, ["a"])[1] == ["a"]
+    with pytest.raises(core.MeshError, match="unknown curve 'c'"):
+        core.apply_curve_edits(det, {"curves": {"c": {"points": [[0, 0, 0], [0, 0, 0.1]]}}}, V, F, T, ["a"])
+    with pytest.raises(core.MeshError, match="curve 'a' point 1: face id 99 out of range"):
+        core.apply_curve_edits(det, {"curves": {"a": {"face": [0, 99], "bary": [[1, 0, 0]] * 2}}},
+                               V, F, T, ["a"])
+    with pytest.raises(core.MeshError, match="curve 'a' point 0 is 50.0 mm"):
+        core.apply_curve_edits(det, {"curves": {"a": {"points": [[-0.05, 0.05, 0.05], [0, 0, 0]]}}},
+                               V, F, T, ["a"])
