@@ -22,6 +22,38 @@ from tasks.template_skin.task import template_skin
 TEMPLATE_STEPS = (sources, template_skin, template_bones, template_muscles, template_tets)
 
 
+#: Named template settings (``--template NAME`` or ``$ANATOMORPH_TEMPLATE``): each is a set
+#: of ``--set`` values for the template steps; ``--set`` given by hand overrides them.
+#: "coarse" is for tests and quick looks (a 4 mm bone grid, 16 mm flesh tets): minutes
+#: less to build, the same kind of model.
+PROFILES: dict[str, dict[str, dict[str, Any]]] = {
+    "default": {},
+    "coarse": {
+        "template_bones": {"grid_mm": 4.0},
+        "template_muscles": {"n_samples": 300, "surface_res": [8, 3, 2]},
+        "template_tets": {"edge_length_mm": 16.0, "epsilon_rel": 0.004, "num_opt_iter": 10},
+    },
+}
+
+
+def profile_params(name: str, params: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """The profile's settings with ``params`` (from ``--set``) on top."""
+    from tasks.errors import AnatomorphError
+
+    if name not in PROFILES:
+        raise AnatomorphError(f"--template: unknown template {name!r} (known: {', '.join(PROFILES)})")
+    out = {k: dict(v) for k, v in PROFILES[name].items()}
+    for k, v in params.items():
+        out.setdefault(k, {}).update(v)
+    return out
+
+
+def template_params(params: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """The part of a run's parameters that belongs to template steps."""
+    names = {s.name for s in TEMPLATE_STEPS}
+    return {k: dict(v) for k, v in params.items() if k in names}
+
+
 def template_steps(params: Mapping[str, Mapping[str, Any]]) -> dict[str, Ref]:
     p = {s.name: dict(params.get(s.name, {})) for s in TEMPLATE_STEPS}
     anny = sources(**pin_params("anny"))["manifest"]

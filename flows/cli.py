@@ -47,6 +47,16 @@ def _check_params(params: dict, steps) -> None:
                                       f"(parameters: {', '.join(opts) or 'none'})")
 
 
+def _params(args, steps) -> dict:
+    """``--template`` settings with ``--set`` on top, checked against ``steps`` and the
+    template's steps."""
+    from flows.build_template import TEMPLATE_STEPS, profile_params
+
+    params = profile_params(getattr(args, "template", "default"), _parse_set(getattr(args, "set", [])))
+    _check_params(params, tuple(steps) + tuple(s for s in TEMPLATE_STEPS if s not in steps))
+    return params
+
+
 def _echo_event(ev) -> None:
     why = f"  ({ev.why})" if ev.why and ev.status == "reused" else ""
     print(f"  {ev.step:<10} {ev.status:<8} {ev.seconds:8.3f} s{why}", file=sys.stderr, flush=True)
@@ -99,6 +109,10 @@ def _run_target(args, flow_obj, kwargs: dict, name: str, scan_label: str, files,
                    report)
     write_run_record(dest, scan=scan_label, scan_digest=scan_digest, name=out_name,
                      params=kwargs.get("params", {}), edits=edits, kind=kind)
+    if fr.flow_run_id:  # a Prefect flow run: the dashboard gets its summary, preview, step table
+        from flows.dashboard import publish_target_artifacts
+
+        publish_target_artifacts(fr.flow_run_id, report, store, outs)
     n_reused = sum(e.status == "reused" for e in fr.events)
     how = "Prefect" if fr.orchestrated else "cache only, no orchestration needed"
     print(f"anatomorph: done in {fr.seconds:.2f} s: {len(fr.events) - n_reused} steps ran, "
@@ -117,8 +131,7 @@ def cmd_run(args) -> int:
     from flows.build_model import STEPS, build_model
     from tasks.ingest.task import read_scan, scan_input
 
-    params = _parse_set(args.set)
-    _check_params(params, STEPS)
+    params = _params(args, STEPS)
     scan = scan_input(args.scan)
     name = args.name or Path(args.scan).stem
     return _run_target(args, build_model, {"scan": scan, "params": params}, name,
@@ -137,8 +150,7 @@ def cmd_demo(args) -> int:
     from flows.build_model import STEPS
     from flows.demo import DEMO_STEPS, demo
 
-    params = _parse_set(args.set)
-    _check_params(params, STEPS + DEMO_STEPS)
+    params = _params(args, STEPS + DEMO_STEPS)
     return _run_target(args, demo, {"params": params}, "demo", "built-in demo head",
                        {"demo_head.ply": "demo_head", "truth.json": "truth", **_TARGET_FILES},
                        scan_digest=_demo_digest(), kind="demo")
@@ -177,7 +189,7 @@ def cmd_batch(args) -> int:
     if args.jobs is not None and args.jobs < 1:
         raise SystemExit("anatomorph: error: --jobs must be at least 1")
     summary = run_batch(args.dir, args.out, jobs=args.jobs, cache=args.cache, sets=args.set,
-                        recursive=args.recursive, orchestrate=args.orchestrate)
+                        recursive=args.recursive, orchestrate=args.orchestrate, dask=args.dask)
     out = Path(args.out)
     print(format_table(summary["targets"]), end="")
     print(f"index:   {out / 'index.html'}")
@@ -210,8 +222,7 @@ def _template_outputs(args, *, build: bool):
     from tasks._store import Store
 
     store = Store(args.cache) if args.cache else Store()
-    params = _parse_set(getattr(args, "set", []))
-    _check_params(params, TEMPLATE_STEPS)
+    params = _params(args, TEMPLATE_STEPS)
     if build:
         print(f"anatomorph: template; cache {store.root}", file=sys.stderr, flush=True)
         fr = run_flow(build_template, {"params": params}, store=store, slot="template",
@@ -297,6 +308,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="folder holding the pinned template source wheels (anny, myo-sim) for "
                              "offline use; the same as ANATOMORPH_WHEELS (their sha256 is checked either way)")
     common.add_argument("-v", "--verbose", action="store_true", help="also show Prefect's own log")
+    common.add_argument("--template", metavar="NAME", default=os.environ.get("ANATOMORPH_TEMPLATE", "default"),
+                        help="template settings: default, or coarse (quick, for tests); the same as "
+                             "ANATOMORPH_TEMPLATE")
     target = argparse.ArgumentParser(add_help=False)
     target.add_argument("--out", metavar="DIR", default="out",
                         help="output folder; results go to DIR/<name>/ (default: ./out)")
@@ -349,7 +363,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="targets run at the same time, each in its own process (default: the "
                         "number of CPUs, at most the number of targets)")
     b.add_argument("--recursive", "-r", action="store_true", help="also look in sub-folders")
+    b.add_argument("--dask", metavar="ADDRESS", default=None,
+                   help="run the targets on the Dask cluster at ADDRESS (e.g. tcp://host:8786), or "
+                        "'local' for a local cluster of --jobs worker processes; the cache and OUT must "
+                        "be on a file system every worker shares")
     b.set_defaults(func=cmd_batch)
+    from flows import dashboard, serve  # `anatomorph dashboard`, `anatomorph serve`
+
+    dashboard.add_parser(sub, [common])
+    serve.add_parser(sub, [common, target])
     rr = sub.add_parser(
         "rerun", parents=[common, target_orch], help="run a target again after editing its landmarks/curves",
         formatter_class=argparse.RawDescriptionHelpFormatter,

@@ -15,6 +15,9 @@ _TMP = Path(tempfile.mkdtemp(prefix="anatomorph-test-"))
 os.environ["ANATOMORPH_STATE"] = str(_TMP / "state")
 os.environ.pop("PREFECT_API_URL", None)
 os.environ.pop("PREFECT_HOME", None)
+# every run in the tests uses the coarse template (flows/build_template.py PROFILES), built
+# once per session into the session store
+os.environ["ANATOMORPH_TEMPLATE"] = "coarse"
 
 # Tests never write into a real cache: the session gets its own store, whose sources/
 # links to the checkout's cache/sources so the pinned wheels are downloaded only once

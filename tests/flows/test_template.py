@@ -13,15 +13,13 @@ from flows.cli import main
 @pytest.mark.slow
 def test_template_build_then_info_then_reuse(tmp_path, sources_dir, monkeypatch, capsys):
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
-    cache = tmp_path / "cache"
-    cache.mkdir()
-    (cache / "sources").symlink_to(sources_dir, target_is_directory=True)
-    coarse = ["--set", "template_bones.grid_mm=4", "--set", "template_muscles.n_samples=300",
-              "--set", "template_muscles.surface_res=[8,3,2]", "--set", "template_tets.edge_length_mm=16",
-              "--set", "template_tets.epsilon_rel=0.004", "--set", "template_tets.num_opt_iter=10",
-              "--cache", str(cache)]
-    assert main(["template", "info", *coarse]) == 2  # not built yet: a clear error
+    empty = tmp_path / "cache"
+    empty.mkdir()
+    (empty / "sources").symlink_to(sources_dir, target_is_directory=True)
+    assert main(["template", "info", "--template", "coarse", "--cache", str(empty)]) == 2  # not built yet
     assert "run `anatomorph template build`" in capsys.readouterr().err
+    # the session store: later tests (the per-target flow) reuse this coarse template
+    coarse = ["--template", "coarse"]
     assert main(["template", "build", *coarse]) == 0
     digests = json.loads(capsys.readouterr().out)
     assert set(digests) >= {"skin", "cranium", "jaw", "joint", "landmarks"}
