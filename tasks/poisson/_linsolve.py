@@ -6,8 +6,10 @@ Methods
     Direct: SuperLU (``scipy.sparse.linalg.splu``) with the symmetric minimum-degree
     ordering on ``A + A^T``, no pivoting (the matrix is SPD). The factors ``L``, ``U`` and
     the permutations are serialisable; a restored solver solves by two sparse triangular
-    solves (``spsolve_triangular``) and never refactorizes ``A``. Measured: that is 2-10x
-    slower than the live SuperLU solve, but far cheaper than refactorizing (wrapping the
+    solves and never refactorizes ``A``: one call of SuperLU's own ``gstrs`` when scipy has it
+    (as fast as the live solve; ``to_arrays(factor_format="gstrs")`` stores the factor in its
+    layout so nothing is converted on restore), else ``spsolve_triangular`` (measured 2-10x
+    slower than the live SuperLU solve, but far cheaper than refactorizing; wrapping the
     restored ``L``, ``U`` in SuperLU objects again costs more than one such solve). Best for surface meshes and 2D grids (fill ~ n log n).
 ``"cg-amg"``
     Conjugate gradients preconditioned by a pyamg smoothed-aggregation hierarchy
@@ -45,6 +47,42 @@ def csr_to_arrays(A, prefix: str) -> dict:
 def csr_from_arrays(d: dict, prefix: str) -> sp.csr_matrix:
     return sp.csr_matrix((d[f"{prefix}_data"], d[f"{prefix}_indices"], d[f"{prefix}_indptr"]),
                          shape=tuple(int(s) for s in d[f"{prefix}_shape"]))
+
+
+def gstrs_factor(L, U):
+    """SuperLU's own factor layout for ``gstrs`` from ``L`` (unit lower) and ``U`` (upper):
+    ``Ls`` = strict lower part of ``L`` with ``U``'s diagonal, ``Us`` = strict upper part
+    of ``U``; both sorted CSC."""
+    L, U = sp.csc_matrix(L), sp.csc_matrix(U)
+    L.sort_indices()
+    U.sort_indices()
+    n = L.shape[0]
+    first, last = L.indptr[:-1], U.indptr[1:] - 1
+    cols = np.arange(n)
+    if ((np.diff(L.indptr) > 0).all() and (np.diff(U.indptr) > 0).all()
+            and (L.indices[first] == cols).all() and (U.indices[last] == cols).all()):
+        # sorted CSC: L's diagonal is each column's first entry, U's its last
+        d = L.data.copy()
+        d[first] = U.data[last]
+        Ls = sp.csc_matrix((d, L.indices, L.indptr), shape=L.shape)
+        keep = np.ones(U.nnz, bool)
+        keep[last] = False
+        Us = sp.csc_matrix((U.data[keep], U.indices[keep], U.indptr - np.arange(n + 1)),
+                           shape=U.shape)
+    else:  # pragma: no cover - a factor with a structurally missing diagonal
+        Ls = sp.csc_matrix(sp.tril(L, k=-1, format="csc") + sp.diags(U.diagonal(), format="csc"))
+        Us = sp.csc_matrix(sp.triu(U, k=1, format="csc"))
+        Ls.sort_indices()
+        Us.sort_indices()
+    return Ls, Us
+
+
+def gstrs_unfactor(Ls, Us):
+    """Inverse of :func:`gstrs_factor`: ``(L, U)`` csr."""
+    dg = Ls.diagonal()
+    L = sp.tril(Ls, k=-1, format="csr") + sp.eye(Ls.shape[0], format="csr")
+    U = sp.csr_matrix(Us) + sp.diags(dg, format="csr")
+    return sp.csr_matrix(L), sp.csr_matrix(U)
 
 
 class SPDSolver:
@@ -128,10 +166,47 @@ class SPDSolver:
             L, U, pr, pc = self._tri
             pb = np.empty_like(b)
             pb[pr] = b
-            y = sla.spsolve_triangular(L, pb, lower=True, unit_diagonal=True)
-            z = sla.spsolve_triangular(U, y, lower=False)
+            z = self._gstrs_solve(pb)
+            if z is None:
+                if getattr(self, "_tri_gstrs", False):
+                    L, U = gstrs_unfactor(L, U)
+                y = sla.spsolve_triangular(L, pb, lower=True, unit_diagonal=True)
+                z = sla.spsolve_triangular(U, y, lower=False)
             return z[pc]
         raise AssertionError("no LU factor")
+
+    def _gstrs_solve(self, pb):
+        """Both triangular solves of a restored factor in one call of SuperLU's ``gstrs``
+        (what ``spsolve_triangular`` calls, without its per-call copies, diagonal edits and
+        index casts: measured 0.17 s instead of 2.0 s for a 17M-non-zero 3D grid factor, 3
+        right-hand sides). ``gstrs`` takes the factor as SuperLU stores it: the diagonal of
+        ``U`` on ``L``'s diagonal (``L`` unit lower), ``U`` strictly upper. Returns ``None``
+        when this scipy has no such entry point (then the caller uses spsolve_triangular)."""
+        if getattr(self, "_gs", None) is None:
+            try:
+                from scipy.sparse.linalg._dsolve import _superlu
+            except ImportError:  # pragma: no cover - depends on scipy internals
+                self._gs = False
+                return None
+            if getattr(self, "_tri_gstrs", False):
+                Ls, Us = self._tri[0], self._tri[1]
+            else:
+                Ls, Us = gstrs_factor(self._tri[0], self._tri[1])
+            self._gs = (_superlu, Ls, np.asarray(Ls.indices, np.intc), np.asarray(Ls.indptr, np.intc),
+                        Us, np.asarray(Us.indices, np.intc), np.asarray(Us.indptr, np.intc))
+        if self._gs is False:
+            return None
+        slu, Ls, Li, Lp, Us, Ui, Up = self._gs
+        n = Ls.shape[0]
+        try:
+            x, info = slu.gstrs("N", n, Ls.nnz, Ls.data, Li, Lp, n, Us.nnz, Us.data, Ui, Up,
+                                np.array(pb, dtype=np.float64, order="F"))
+        except Exception:  # pragma: no cover - a changed private signature
+            self._gs = False
+            return None
+        if info:
+            raise MeshError("the restored factor is singular")
+        return x
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """Solve ``A x = b``; ``b : (n,)`` or ``(n, k)``; returns the same shape."""
@@ -174,8 +249,13 @@ class SPDSolver:
         return x, info, count[0]
 
     # -- serialisation ---------------------------------------------------------------
-    def to_arrays(self, prefix: str = "K") -> dict:
-        """``{name: array}``: the matrix, and for ``splu``/``cg-ilu`` the factors."""
+    def to_arrays(self, prefix: str = "K", factor_format: str = "csr") -> dict:
+        """``{name: array}``: the matrix, and for ``splu``/``cg-ilu`` the factors.
+
+        ``factor_format="gstrs"`` stores the factor in SuperLU's solve layout
+        (:func:`gstrs_factor`, CSC, int32 indices): a restored solver then solves with no
+        conversion at all (3D grids: the conversion costs ~10x the solve itself).
+        """
         d = csr_to_arrays(self.A, prefix)
         d[f"{prefix}_method"] = np.array(self.method)
         d[f"{prefix}_params"] = np.array([self.rtol, self.drop_tol, self.fill_factor])
@@ -184,19 +264,45 @@ class SPDSolver:
             tri = (self._lu.L, self._lu.U, self._lu.perm_r, self._lu.perm_c)
         elif self._tri is not None:
             tri = self._tri
-        if tri is not None:
+            if getattr(self, "_tri_gstrs", False):
+                if factor_format == "gstrs":
+                    tri = None
+                    self._put_gstrs(d, prefix, self._tri)
+                else:
+                    tri = gstrs_unfactor(self._tri[0], self._tri[1]) + tuple(self._tri[2:])
+        if tri is not None and factor_format == "gstrs":
+            Ls, Us = gstrs_factor(tri[0], tri[1])
+            self._put_gstrs(d, prefix, (Ls, Us, tri[2], tri[3]))
+        elif tri is not None:
             d.update(csr_to_arrays(tri[0], f"{prefix}_L"))
             d.update(csr_to_arrays(tri[1], f"{prefix}_U"))
             d[f"{prefix}_perm_r"] = np.asarray(tri[2], np.int64)
             d[f"{prefix}_perm_c"] = np.asarray(tri[3], np.int64)
         return d
 
+    @staticmethod
+    def _put_gstrs(d, prefix, tri):
+        for key, M in (("Gl", tri[0]), ("Gu", tri[1])):
+            d[f"{prefix}_{key}_data"] = np.asarray(M.data, np.float64)
+            d[f"{prefix}_{key}_indices"] = np.asarray(M.indices, np.int32)
+            d[f"{prefix}_{key}_indptr"] = np.asarray(M.indptr, np.int32)
+        d[f"{prefix}_G_n"] = np.array([tri[0].shape[0]], np.int64)
+        d[f"{prefix}_perm_r"] = np.asarray(tri[2], np.int64)
+        d[f"{prefix}_perm_c"] = np.asarray(tri[3], np.int64)
+
     @classmethod
     def from_arrays(cls, d: dict, prefix: str = "K") -> "SPDSolver":
         rtol, drop_tol, fill = (float(x) for x in d[f"{prefix}_params"])
-        s = cls(csr_from_arrays(d, prefix), method=str(d[f"{prefix}_method"]), rtol=rtol,
+        method = str(np.asarray(d[f"{prefix}_method"]).reshape(-1)[0])  # the store writes 0-d as (1,)
+        s = cls(csr_from_arrays(d, prefix), method=method, rtol=rtol,
                 drop_tol=drop_tol, fill_factor=fill, factorize=False)
         if f"{prefix}_L_data" in d:
             s._tri = (csr_from_arrays(d, f"{prefix}_L"), csr_from_arrays(d, f"{prefix}_U"),
                       np.asarray(d[f"{prefix}_perm_r"]), np.asarray(d[f"{prefix}_perm_c"]))
+        elif f"{prefix}_Gl_data" in d:
+            n = int(np.asarray(d[f"{prefix}_G_n"]).reshape(-1)[0])
+            Ls, Us = (sp.csc_matrix((d[f"{prefix}_{k}_data"], d[f"{prefix}_{k}_indices"],
+                                     d[f"{prefix}_{k}_indptr"]), shape=(n, n)) for k in ("Gl", "Gu"))
+            s._tri = (Ls, Us, np.asarray(d[f"{prefix}_perm_r"]), np.asarray(d[f"{prefix}_perm_c"]))
+            s._tri_gstrs = True
         return s

@@ -19,6 +19,17 @@ exact for linear displacements and second order for smooth ones. Solving the out
 region too would need a box boundary condition and ~3× more unknowns, and Neumann-type
 outer conditions would spoil linear exactness at the skin.
 
+Exterior band (``exterior_cells > 0``)
+--------------------------------------
+Points that sit in the skin's *cavities* (eyes in the eye pockets, teeth and tongue in the
+mouth bag: outside the closed skin's volume) need the field there too. With
+``exterior_cells = k`` the outside nodes within ``k`` cells of an inside node are unknowns
+as well (Gibou conditions on both sides of every skin crossing; the inside and outside
+problems stay decoupled), and the ring of nodes just beyond them gets Dirichlet values
+from the least-squares *affine* fit of the skin displacements (``fit @ U``): the far field
+of the air around the head, exact for constant/linear displacements, so the whole field
+stays exact for them. Ring nodes also have values for interpolation.
+
 Crossing detection is vectorised: for each axis every grid line parallel to it is tested
 against every triangle whose projection covers it (a rasterisation of the projected
 triangles onto the grid lines, with a half-open edge rule so that a line through a shared
@@ -53,6 +64,10 @@ class GridSystem:
     R : (n_inside, n_skin) csr — right-hand side ``K u = R U``
     Eu : (n_band, n_inside) csr, Eg : (n_band, n_skin) csr — band values ``Eu u + Eg U``
     n_crossings, n_dropped : diagnostics (crossings found; inconsistent arms, 0 if watertight)
+    Br, ring_X, fit, n_exterior : the exterior band (module docstring; ``None`` / 0 without
+        it). With it, ``n_inside`` counts every unknown (inside and exterior), the ring
+        nodes' values are the last ``n_ring`` field rows, and ``vid_out`` maps the grid
+        nodes for points *outside* the skin (``interpolate(..., side="outside")``).
     """
 
     origin: np.ndarray
@@ -66,21 +81,32 @@ class GridSystem:
     Eg: sp.csr_matrix
     n_crossings: int = 0
     n_dropped: int = 0
+    Br: sp.csr_matrix | None = None      # (n_unknown, n_ring): ring Dirichlet columns
+    ring_X: np.ndarray | None = None     # (n_ring, 4): [1, x, y, z] of the ring nodes
+    fit: np.ndarray | None = None        # (4, n_skin): least-squares affine fit of U
+    n_exterior: int = 0                  # outside-skin unknowns (included in n_inside)
+    vid_out: np.ndarray | None = None    # (nx*ny*nz,) rows for points outside the skin
 
     @property
     def n_skin(self) -> int:
         return self.R.shape[1]
 
     @property
+    def n_ring(self) -> int:
+        return 0 if self.ring_X is None else len(self.ring_X)
+
+    @property
     def n_values(self) -> int:
-        return self.n_inside + self.Eu.shape[0]
+        return self.n_inside + self.Eu.shape[0] + self.n_ring
 
     def node_positions(self) -> np.ndarray:
         """``(n_values, 3)`` positions of the field rows."""
-        nodes = np.flatnonzero(self.vid >= 0)
-        rows = self.vid[nodes]
         P = np.empty((self.n_values, 3))
-        P[rows] = np.stack(np.unravel_index(nodes, tuple(self.shape)), 1) * self.h + self.origin
+        for vid in (self.vid, self.vid_out):
+            if vid is None:
+                continue
+            nodes = np.flatnonzero(vid >= 0)
+            P[vid[nodes]] = np.stack(np.unravel_index(nodes, tuple(self.shape)), 1) * self.h + self.origin
         return P
 
     def to_arrays(self) -> dict:
@@ -88,19 +114,35 @@ class GridSystem:
              "shape": np.asarray(self.shape, np.int64), "vid": np.asarray(self.vid, np.int64),
              "n_inside": np.array(self.n_inside, np.int64),
              "diag": np.array([self.n_crossings, self.n_dropped], np.int64)}
-        d.update(self.solver.to_arrays("K"))
+        d.update(self.solver.to_arrays("K", factor_format="gstrs"))
         d.update(csr_to_arrays(self.R, "R"))
         d.update(csr_to_arrays(self.Eu, "Eu"))
         d.update(csr_to_arrays(self.Eg, "Eg"))
+        if self.ring_X is not None:
+            d.update(csr_to_arrays(self.Br, "Br"))
+            d["ring_X"] = np.asarray(self.ring_X, np.float64)
+            d["fit"] = np.asarray(self.fit, np.float64)
+            d["n_exterior"] = np.array(self.n_exterior, np.int64)
+            d["vid_out"] = np.asarray(self.vid_out, np.int64)
         return d
 
     @classmethod
     def from_arrays(cls, d: dict) -> "GridSystem":
+        # the store writes 0-d arrays as (1,) (np.ascontiguousarray): back to scalars
+        d = dict(d)
+        for k in ("h", "n_inside", "n_exterior", "K_method"):
+            if k in d:
+                d[k] = np.asarray(d[k]).reshape(())
         return cls(origin=np.asarray(d["origin"]), h=float(d["h"]), shape=np.asarray(d["shape"]),
                    vid=np.asarray(d["vid"]), n_inside=int(d["n_inside"]),
                    solver=SPDSolver.from_arrays(d, "K"), R=csr_from_arrays(d, "R"),
                    Eu=csr_from_arrays(d, "Eu"), Eg=csr_from_arrays(d, "Eg"),
-                   n_crossings=int(d["diag"][0]), n_dropped=int(d["diag"][1]))
+                   n_crossings=int(d["diag"][0]), n_dropped=int(d["diag"][1]),
+                   Br=csr_from_arrays(d, "Br") if "ring_X" in d else None,
+                   ring_X=np.asarray(d["ring_X"]) if "ring_X" in d else None,
+                   fit=np.asarray(d["fit"]) if "ring_X" in d else None,
+                   n_exterior=int(d["n_exterior"]) if "ring_X" in d else 0,
+                   vid_out=np.asarray(d["vid_out"]) if "ring_X" in d else None)
 
 
 def _edge_fn(ay, az, by, bz, py, pz):
@@ -161,7 +203,7 @@ def axis_crossings(V: np.ndarray, F: np.ndarray, origin, h: float, shape, ax: in
 
 def build_grid_system(V: np.ndarray, F: np.ndarray, *, spacing: float, margin: int = 2,
                       band: int = 1, method: str = "auto", rtol: float = 1e-10,
-                      origin_offset: float = ORIGIN_OFFSET) -> GridSystem:
+                      origin_offset: float = ORIGIN_OFFSET, exterior_cells: int = 0) -> GridSystem:
     """Precompute the 3D grid Poisson system over a closed skin mesh.
 
     Parameters
@@ -173,6 +215,8 @@ def build_grid_system(V: np.ndarray, F: np.ndarray, *, spacing: float, margin: i
     method : ``"splu"``, ``"cg-amg"``, ``"cg-ilu"`` or ``"auto"`` (splu below 40k inside
         nodes, else cg-amg when pyamg is installed, else cg-ilu)
     rtol : CG relative residual
+    exterior_cells : also solve outside the skin up to this many cells from the inside
+        nodes (cavities: eyes, teeth, tongue); 0 = inside only (module docstring)
     """
     V = np.asarray(V, np.float64)
     F = np.asarray(F, np.int64)
@@ -183,6 +227,10 @@ def build_grid_system(V: np.ndarray, F: np.ndarray, *, spacing: float, margin: i
     if not spacing > 0:
         raise MeshError("grid spacing must be positive")
     h = float(spacing)
+    exterior_cells = int(exterior_cells)
+    if exterior_cells < 0:
+        raise MeshError("exterior_cells must be >= 0")
+    margin = max(int(margin), exterior_cells + 2)
     lo, hi = V.min(0), V.max(0)
     origin = lo - (margin + origin_offset) * h
     shape = np.ceil((hi - origin) / h).astype(np.int64) + margin + 1
@@ -212,28 +260,79 @@ def build_grid_system(V: np.ndarray, F: np.ndarray, *, spacing: float, margin: i
         raise MeshError("no grid node lies inside the skin; use a finer grid spacing")
     W = sp.csr_matrix((bary.ravel(), (np.repeat(np.arange(nc), 3), F[tri].ravel())),
                       shape=(nc, len(V)))
-    K, B, uid, n_dropped = _grid.assemble(shape, inside, arm_a, axis, s, np.arange(nc), nc)
-    n_in = int(inside.sum())
-    R = (B @ W).tocsr()
+    src = np.arange(nc)
+    unknown = inside
+    ring = np.zeros(0, np.int64)
+    if exterior_cells > 0:
+        from scipy.ndimage import distance_transform_edt
+        ins3 = inside.reshape(tuple(shape))
+        dist = distance_transform_edt(~ins3)
+        unknown = ((dist <= exterior_cells) | ins3).ravel()
+        six = np.zeros((3, 3, 3), bool)
+        six[1, 1, :] = six[1, :, 1] = six[:, 1, 1] = True
+        ring = np.flatnonzero(binary_dilation(unknown.reshape(tuple(shape)), structure=six).ravel()
+                              & ~unknown)
+        # ring nodes as Dirichlet "crossings" at the ring node itself (theta = 1)
+        ring_src = np.full(N, -1, np.int64)
+        ring_src[ring] = nc + np.arange(len(ring))
+        ra, rax, rs, rsrc = [], [], [], []
+        for ax in range(3):
+            coord = np.unravel_index(ring, tuple(shape))[ax]
+            up = ring[coord < shape[ax] - 1]           # ring node is the lower end a
+            m = unknown[up + st[ax]]
+            ra.append(up[m]); rax.append(np.full(m.sum(), ax)); rs.append(np.zeros(m.sum()))
+            rsrc.append(ring_src[up[m]])
+            dn = ring[coord > 0]                       # ring node is the upper end b
+            m = unknown[dn - st[ax]]
+            ra.append(dn[m] - st[ax]); rax.append(np.full(m.sum(), ax)); rs.append(np.ones(m.sum()))
+            rsrc.append(ring_src[dn[m]])
+        arm_a = np.concatenate([arm_a] + ra); axis = np.concatenate([axis] + rax)
+        s = np.concatenate([s] + rs); src = np.concatenate([src] + rsrc)
+    K, B, uid, n_dropped = _grid.assemble(shape, unknown, arm_a, axis, s, src, nc + len(ring))
+    n_in = int(unknown.sum())
+    R = (B[:, :nc] @ W).tocsr()
 
-    # extension band outside the skin
-    ins3 = inside.reshape(tuple(shape))
-    bandm = binary_dilation(ins3, structure=np.ones((3, 3, 3), bool), iterations=band)
-    vc = np.clip(np.floor((V - origin) / h).astype(np.int64), 0, shape - 2)
-    for corner in range(8):
-        bits = np.array([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1])
-        bandm[tuple((vc + bits).T)] = True
-    bandm = bandm.ravel() & ~inside
-    band_nodes = np.flatnonzero(bandm)
+    # extension bands: outside nodes get inside-data values (and, with the exterior
+    # band, inside nodes get exterior-data values), so each side interpolates its own
+    # smooth field across the skin
     pos = lambda nodes: np.stack(np.unravel_index(nodes, tuple(shape)), 1) * h + origin
-    in_nodes = np.flatnonzero(inside)
     cross_pts = np.einsum("ci,cij->cj", bary, V[F[tri]])
-    E = _grid.ls_extension(pos(band_nodes), np.vstack([pos(in_nodes), cross_pts]), h)
-    Eu = E[:, :n_in].tocsr()
-    Eg = (E[:, n_in:] @ W).tocsr()
+    vc = np.clip(np.floor((V - origin) / h).astype(np.int64), 0, shape - 2)
+
+    def side_band(own: np.ndarray, other: np.ndarray):
+        m = binary_dilation(own.reshape(tuple(shape)), structure=np.ones((3, 3, 3), bool),
+                            iterations=band)
+        for corner in range(8):
+            bits = np.array([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1])
+            m[tuple((vc + bits).T)] = True
+        nodes = np.flatnonzero(m.ravel() & other)
+        data = np.flatnonzero(own)
+        E = _grid.ls_extension(pos(nodes), np.vstack([pos(data), cross_pts]), h).tocsr()
+        Ed = E[:, :len(data)].tocsr()
+        Eu = sp.csr_matrix((Ed.data, uid[data][Ed.indices], Ed.indptr), shape=(len(nodes), n_in))
+        return nodes, Eu, (E[:, len(data):] @ W).tocsr()
+
+    ring_m = np.zeros(N, bool)
+    ring_m[ring] = True
+    band_nodes, Eu, Eg = side_band(inside, ~inside & ~ring_m)
     vid = np.full(N, -1, np.int64)
-    vid[in_nodes] = uid[in_nodes]
+    vid[inside] = uid[inside]
     vid[band_nodes] = n_in + np.arange(len(band_nodes))
+    ext = {}
+    if exterior_cells > 0:
+        outside_unk = unknown & ~inside
+        band2, Eu2, Eg2 = side_band(outside_unk, inside)
+        n_b = len(band_nodes) + len(band2)
+        Eu, Eg = sp.vstack([Eu, Eu2]).tocsr(), sp.vstack([Eg, Eg2]).tocsr()
+        vid_out = np.full(N, -1, np.int64)
+        vid_out[outside_unk] = uid[outside_unk]
+        vid_out[band2] = n_in + len(band_nodes) + np.arange(len(band2))
+        vid_out[ring] = n_in + n_b + np.arange(len(ring))
+        Va = np.hstack([np.ones((len(V), 1)), V - V.mean(0)])
+        fit = np.linalg.pinv(Va)                                  # (4, n_skin)
+        ring_X = np.hstack([np.ones((len(ring), 1)), pos(ring) - V.mean(0)])
+        ext = dict(Br=B[:, nc:].tocsr(), ring_X=ring_X, fit=fit, vid_out=vid_out,
+                   n_exterior=int(n_in - inside.sum()))
 
     if method == "auto":
         if n_in < 40000:
@@ -246,7 +345,7 @@ def build_grid_system(V: np.ndarray, F: np.ndarray, *, spacing: float, margin: i
                 method = "cg-ilu"
     solver = SPDSolver(K, method=method, rtol=rtol)
     return GridSystem(origin=origin, h=h, shape=shape, vid=vid, n_inside=n_in, solver=solver,
-                      R=R, Eu=Eu, Eg=Eg, n_crossings=nc, n_dropped=n_dropped)
+                      R=R, Eu=Eu, Eg=Eg, n_crossings=nc, n_dropped=n_dropped, **ext)
 
 
 def solve(system: GridSystem, U: np.ndarray) -> np.ndarray:
@@ -266,18 +365,36 @@ def solve(system: GridSystem, U: np.ndarray) -> np.ndarray:
     if U2.shape[0] != system.n_skin or not np.isfinite(U2).all():
         raise MeshError(f"expected finite displacements for {system.n_skin} skin vertices, "
                         f"got shape {U.shape}")
-    u_in = system.solver.solve(system.R @ U2)
+    rhs = system.R @ U2
+    parts = []
+    if system.ring_X is not None:
+        g_ring = system.ring_X @ (system.fit @ U2)
+        rhs = rhs + system.Br @ g_ring
+        parts = [g_ring]
+    u_in = system.solver.solve(rhs)
     u_band = system.Eu @ u_in + system.Eg @ U2
-    out = np.vstack([u_in, u_band])
+    out = np.vstack([u_in, u_band] + parts)
     return out[:, 0] if one else out
 
 
 def interpolate(system: GridSystem, field: np.ndarray, P: np.ndarray, *,
-                outside: str = "nan") -> np.ndarray:
+                outside: str = "nan", side: str = "inside") -> np.ndarray:
     """Trilinear interpolation of ``field (n_values, k)`` at points ``P (m, 3)`` → ``(m, k)``.
+
+    ``side="inside"`` uses the inside solution (extended one band across the skin);
+    ``side="outside"`` the exterior one (systems built with ``exterior_cells > 0``), for
+    points in the skin's cavities.
 
     Points in cells with a corner outside the inside+band region get NaN
     (``outside="nan"``) or raise :class:`MeshError` (``outside="raise"``).
     """
-    return _grid.interpolate(system.origin, system.h, tuple(system.shape), system.vid, field, P,
+    if side == "inside":
+        vid = system.vid
+    elif side == "outside":
+        if system.vid_out is None:
+            raise MeshError("this grid system has no exterior band (exterior_cells=0)")
+        vid = system.vid_out
+    else:
+        raise MeshError(f"side must be 'inside' or 'outside', got {side!r}")
+    return _grid.interpolate(system.origin, system.h, tuple(system.shape), vid, field, P,
                              outside=outside)
