@@ -1,0 +1,278 @@
+"""Surface morph (§8, §9.1, §8.1) on varied HM08 heads with synthetic exact curves.
+
+For each head: random spec (half remeshed, random pose), target mesh = ``clean_mesh`` of
+the head in its own frame, level set = ``shrinkwrap_levelset`` (resolution 96), the
+ground-truth similarity as the orientation, curvature = the stencil curvature (for the ear
+boxes), ground-truth landmarks. Curves: tasks/surface_morph/synthetic.py on the template;
+target curves through the same HM08 ids of the *unremeshed* head (exact).
+
+Figures (millimetres, the head's canonical frame ≈ template size):
+skin->target over the morphed outer skin (ear boxes excluded, reported separately),
+target->skin over the face (target points within 30 mm of a ground-truth face landmark),
+inverted triangles (first pass / final), landmark transfer (template landmark vids on the
+morphed skin vs ground truth; fixed-vertex landmarks only), HM08 vertex error (morphed
+template vertex with an HM08 id vs the head vertex with that id), time of the step with
+the cached factorization vs factorising anew.
+
+Run: ``nice -n 10 .venv/bin/python bench/surface_fit.py [--n 30] [--front] [--interior]``.
+
+Columns: ``s2t`` skin->target (outer skin, ear boxes excluded), ``ear_mean`` the same inside
+the ear boxes (not snapped), ``t2s`` target->skin over the face (target points within 30
+mm of a ground-truth face landmark and at most 2 mm inside the target's shrink-wrap),
+``inv0`` inverted triangles of the snapped skin after the first snap, ``inv_rep`` after the
+repair passes (same set), ``inv`` final count over the whole outer skin outside the ear
+boxes (includes triangles touching vertices that were not snapped: eyelid and lip rims,
+the repair's fallback), ``lm`` landmark transfer (14 fixed face landmarks), ``vert`` error
+of every outer template vertex with an HM08 id against the head vertex with that id (a
+correspondence error, not a distance), ``step_s`` the morph (ear boxes, Poisson, snap,
+repair, second solve) with the cached factorization, ``poisson_s`` the cached solve alone.
+
+Last run 2026-12-12, 2-core box shared with ~6 engineers (load 9-14), template skin
+17064 v / 34124 f, 15 synthetic curves along template edges (854 curve vertices, 0
+crossings), factorization 0.27-0.66 s (so factorising anew per target would add < 1 s):
+
+    30 heads      s2t_mean  s2t_p95  ear_mean  t2s_mean  t2s_p95  inv0  inv_rep   inv  lm_med  lm_max  vert_med  vert_p95  step_s
+    mean             0.086    0.380     1.274     0.276    1.444   499      141   364   0.541   3.903     2.593    13.756     9.1
+    max              0.214    0.727     1.477     0.350    2.246   706      302   570   1.717   7.794     3.916    17.452    17.9
+
+(landmark transfer is flattered: the synthetic curves run through most face landmarks,
+which are then curve-constrained vertices.) Front-only cut (x > 0 of head 0, cleaned
+first, the level set of the hole-filled front, the open scan as snap target): 13/15
+curves, snapped 9775 of 13431 outer vertices, fit on the part that exists 0.033 mm,
+target->skin on the face 0.274 / p95 1.427 mm, inverted 1685 -> 418 (snapped) / 1528 over the
+whole outer skin (333 on the Poisson-completed back, ~480 along the seam), 14.4 s. With
+``--interior`` (the same curves through face interiors: 2325 Gibou crossings, no curve
+vertices; building them takes ~10 s), first 6 heads:
+
+    6 heads       s2t_mean  s2t_p95  ear_mean  t2s_mean  t2s_p95  inv0  inv_rep   inv  lm_med  lm_max  vert_med  vert_p95  step_s
+    mean             0.079    0.409     1.201     0.278    1.446   506      173   405   1.213   5.384     2.446    11.892    15.0
+    max              0.105    0.596     1.297     0.343    2.104   643      281   544   2.176   7.408     3.251    15.212    28.5
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from tasks.surface_morph import core, synthetic  # noqa: E402
+
+FACE_LMS = ("nose_bridge", "nose_tip", "subnasale", "upper_lip", "lower_lip", "chin",
+            "eye_inner_left", "eye_inner_right", "eye_outer_left", "eye_outer_right",
+            "mouth_corner_left", "mouth_corner_right", "alar_left", "alar_right")
+
+
+def load_template(store=None):
+    from tasks._step import resolving
+    from tasks._store import Store
+    from tasks.sources.task import pin_params, sources
+    from tasks.template_bones.task import template_bones
+    from tasks.template_skin.task import template_skin
+
+    store = store or Store()
+    with resolving(store, "template"):
+        anny = sources(**pin_params("anny"))["manifest"]
+        myo = sources(**pin_params("myo-sim"))["manifest"]
+        skin = template_skin(sources=anny)
+        bones = template_bones(skin=skin["skin"], landmarks=skin["landmarks"], parts=skin["parts"],
+                               sources={"anny": anny, "myo-sim": myo})
+    V, F, fields = store.load_mesh(bones["skin"])
+    lms = store.load_json(skin["landmarks"])["landmarks"]
+    parts = store.load_arrays(skin["parts"])
+    fields["eyes"] = [(parts[f"{e}_V"], parts[f"{e}_F"]) for e in ("eye_l", "eye_r")]
+    return V, F, fields, {k: int(v["vid"]) for k, v in lms.items()}
+
+
+def prepare_template(V, F, fields, lvid, interior=False):
+    t0 = time.perf_counter()
+    outer, check = core.outer_skin_mask(V, F, is_cap=fields["is_cap"], eyes=fields["eyes"])
+    fields["check"] = check
+    curves = synthetic.template_curves(V, F, lvid, outer, hm08_vid=fields["hm08_vid"])
+    cons = core.curve_constraints(V, F, synthetic.interior_curves(F, curves) if interior else curves)
+    t1 = time.perf_counter()
+    system = core.template_system(V, F, cons)
+    t2 = time.perf_counter()
+    return outer, curves, cons, system, {"constraints_s": t1 - t0, "factorize_s": t2 - t1}
+
+
+def head_case(data, spec):
+    import dataclasses
+    from tasks.clean.core import clean_mesh
+    from tasks.clean.levelset import shrinkwrap_levelset
+    from tasks.heads.core import make_head
+
+    h = make_head(data, spec)
+    h0 = make_head(data, dataclasses.replace(spec, remesh_edge=None)) if spec.remesh_edge else h
+    T = h.T_canonical_to_target
+    A, t = T[:3, :3], T[:3, 3]
+    c = clean_mesh(h.V, h.F)
+    ls = shrinkwrap_levelset(c.V, c.F, resolution=96)
+    Vc = np.linalg.solve(A, (c.V - t).T).T
+    gt_lm = {k: np.linalg.solve(A, p - t) for k, p in h.landmarks.items()}
+    return dict(Vt=Vc, Ft=c.F, ls=ls, T=T, gt_lm=gt_lm, Vc0=h0.canonical(), hm0=h0.hm08_vid,
+                n_skin0=h0.n_skin)
+
+
+def normal_fn_of(ls, T):
+    from tasks.surface_morph.task import levelset_fns
+
+    return levelset_fns(ls, T)[0]
+
+
+def phi_fn_of(ls, T):
+    from tasks.surface_morph.task import levelset_fns
+
+    return levelset_fns(ls, T)[1]
+
+
+def run_case(tpl, case, *, with_boxes=True, curv=None):
+    from tasks.curvature.core import stencil_curvature
+
+    V, F, fields, lvid, outer, curves, cons, system = tpl
+    tc = synthetic.target_curves(curves, fields["hm08_vid"], case["hm0"], case["Vc0"])
+    t0 = time.perf_counter()
+    boxes = {}
+    tcurv = 0.0
+    if with_boxes:
+        tb = time.perf_counter()
+        k = stencil_curvature(case["Vt"], case["Ft"]).abs_sum if curv is None else curv
+        tcurv = time.perf_counter() - tb
+        boxes = core.ear_boxes(case["Vt"], case["Ft"], k, case["gt_lm"])
+    r = core.morph_surface(V, F, system, cons, tc, case["Vt"], case["Ft"], outer=outer,
+                           check=fields["check"], normal_fn=normal_fn_of(case["ls"], case["T"]),
+                           phi_fn=phi_fn_of(case["ls"], case["T"]),
+                           boxes=boxes)
+    dt = time.perf_counter() - t0 - tcurv
+    return r, dt
+
+
+def metrics(tpl, case, r):
+    V, F, fields, lvid, outer, *_ = tpl
+    mm = 1000.0
+    m_out = outer & ~r.in_ear_box
+    d_skin = r.distance[m_out] * mm
+    d_ear = r.distance[outer & r.in_ear_box] * mm
+    # target -> skin over the face
+    L = np.array([case["gt_lm"][k] for k in FACE_LMS])
+    from scipy.spatial import cKDTree
+    dl, _ = cKDTree(L).query(case["Vt"])
+    face = dl <= 0.030
+    # the visible face: the target's outer shell (the cleaned HM08 heads keep parts of
+    # their mouth bag and eye pockets, deep inside the shrink-wrap)
+    phi = phi_fn_of(case["ls"], case["T"])(case["Vt"])
+    face &= phi > -0.002
+    dts, _, _, _ = core.closest_points(case["Vt"][face], r.V, F)
+    dts *= mm
+    # landmark transfer (fixed landmarks)
+    le = [np.linalg.norm(r.V[lvid[k]] - case["gt_lm"][k]) * mm for k in FACE_LMS if lvid.get(k, -1) >= 0]
+    # hm08 vertex error over the outer skin
+    hm = fields["hm08_vid"]
+    inv = np.full(max(hm.max(), case["hm0"].max()) + 1, -1)
+    inv[case["hm0"][: case["n_skin0"]]] = np.arange(case["n_skin0"])
+    sel = np.flatnonzero((hm >= 0) & m_out)
+    hv = inv[hm[sel]]
+    ok = hv >= 0
+    ve = np.linalg.norm(r.V[sel[ok]] - case["Vc0"][hv[ok]], axis=1) * mm
+    return dict(s2t_mean=d_skin.mean(), s2t_p95=np.percentile(d_skin, 95),
+                ear_mean=d_ear.mean() if len(d_ear) else np.nan,
+                t2s_mean=dts.mean(), t2s_p95=np.percentile(dts, 95),
+                inv0=r.inverted_per_iter[0], inv_rep=r.info["inverted_snapped_after_repair"],
+                inv=r.inverted_final,
+                lm_med=np.median(le), lm_max=np.max(le), vert_med=np.median(ve),
+                vert_p95=np.percentile(ve, 95), boxes=len(r.boxes))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--n", type=int, default=30)
+    ap.add_argument("--front", action="store_true", help="also a front-only cut of head 0")
+    ap.add_argument("--front-only", action="store_true", help="only the front-only case")
+    ap.add_argument("--interior", action="store_true",
+                    help="curves through face interiors (Gibou crossings) instead of along edges")
+    a = ap.parse_args(argv)
+    from tasks.heads.core import load_head_data, random_spec
+    from tasks.sources.core import acquire
+
+    V, F, fields, lvid = load_template()
+    outer, curves, cons, system, tt = prepare_template(V, F, fields, lvid, interior=a.interior)
+    print(f"template {len(V)} v / {len(F)} f, {len(curves)} curves, {len(cons.crossings.edges)} "
+          f"crossings, {len(cons.dvert)} curve vertices; constraints {tt['constraints_s']:.1f} s, "
+          f"factorize {tt['factorize_s']:.2f} s")
+    tpl = (V, F, fields, lvid, outer, curves, cons, system)
+    data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
+    if a.front_only:
+        return front_case(tpl, data)
+    rows = []
+    cols = ("s2t_mean", "s2t_p95", "ear_mean", "t2s_mean", "t2s_p95", "inv0", "inv_rep", "inv", "lm_med",
+            "lm_max", "vert_med", "vert_p95", "boxes")
+    print("   i  remesh " + " ".join(f"{c:>9}" for c in cols) + "   step_s  poisson_s")
+    for i in range(a.n):
+        spec = random_spec(1000 + i, remesh=(i % 2 == 1), pose="random", modifiers=data.modifiers)
+        case = head_case(data, spec)
+        r, dt = run_case(tpl, case)
+        m = metrics(tpl, case, r)
+        m["step_s"] = dt
+        m["poisson_s"] = r.timings["poisson"]
+        rows.append(m)
+        print(f"{i:4d}  {str(spec.remesh_edge is not None):>6} " + " ".join(
+            f"{m[c]:9.3f}" if isinstance(m[c], float) else f"{m[c]:9d}" for c in cols)
+              + f"  {dt:7.1f}  {m['poisson_s']:8.3f}", flush=True)
+    if rows:
+        print("mean  " + "       " + " ".join(
+            f"{np.nanmean([r_[c] for r_ in rows]):9.3f}" for c in cols)
+              + f"  {np.mean([r_['step_s'] for r_ in rows]):7.1f}")
+        print("max   " + "       " + " ".join(
+            f"{np.nanmax([r_[c] for r_ in rows]):9.3f}" for c in cols)
+              + f"  {np.max([r_['step_s'] for r_ in rows]):7.1f}")
+    t0 = time.perf_counter()
+    core.template_system(V, F, cons)
+    print(f"factorising anew: {time.perf_counter() - t0:.2f} s (cached solve above: poisson_s)")
+    if a.front:
+        front_case(tpl, data)
+
+
+def front_case(tpl, data):
+    """Front-only cut (X > cut) of one HM08 head: completes to a whole head."""
+    from tasks.clean.core import clean_mesh
+    from tasks.clean.levelset import shrinkwrap_levelset
+    from tasks.heads.core import random_spec, make_head
+
+    V, F, fields, lvid, outer, curves, cons, system = tpl
+    spec = random_spec(1000, pose="identity", modifiers=data.modifiers)
+    h = make_head(data, spec)
+    Vc = h.canonical()
+    c = clean_mesh(Vc, h.F)            # outer shell first (as the pipeline does)
+    Vcl, hm_cl = c.V, np.where(c.orig_vid >= 0, h.hm08_vid[np.maximum(c.orig_vid, 0)], -1)
+    Fk = c.F[(Vcl[c.F][:, :, 0] > 0.0).all(1)]
+    used = np.unique(Fk)
+    remap = np.full(len(Vcl), -1); remap[used] = np.arange(len(used))
+    Vt, Ft = Vcl[used], remap[Fk]
+    # the level set of the front scan closed by clean's hole filling (§4 closes the
+    # surface); the snap target is the open scan (its boundary marks what is missing)
+    cc = clean_mesh(Vt, Ft)
+    ls = shrinkwrap_levelset(cc.V, cc.F, resolution=96)
+    case = dict(Vt=Vt, Ft=Ft, ls=ls, T=np.eye(4),
+                gt_lm={k: v for k, v in h.landmarks.items()}, Vc0=Vc, hm0=h.hm08_vid, n_skin0=h.n_skin)
+    tc = synthetic.target_curves(curves, fields["hm08_vid"], hm_cl[used], Vt)
+    tc = {k: v for k, v in tc.items() if (v[:, 0] > 0.0).all()}
+    t0 = time.perf_counter()
+    r = core.morph_surface(V, F, system, cons, tc, Vt, Ft, outer=outer, check=fields["check"],
+                           normal_fn=normal_fn_of(ls, np.eye(4)), phi_fn=phi_fn_of(ls, np.eye(4)))
+    dt = time.perf_counter() - t0
+    m = metrics(tpl, case, r)
+    part = r.snapped
+    print(f"front-only: {len(tc)}/{len(cons.names)} curves, snapped {part.sum()} of {outer.sum()} outer "
+          f"vertices; fit on the part that exists: mean {r.distance[part].mean()*1000:.3f} mm; "
+          f"t2s face mean {m['t2s_mean']:.3f} p95 {m['t2s_p95']:.3f}; landmarks med {m['lm_med']:.2f} mm; "
+          f"inverted {r.inverted_per_iter} -> {r.inverted_final} (outer skin); whole-head HM08 vertex error "
+          f"median {m['vert_med']:.2f} p95 {m['vert_p95']:.2f} mm; {dt:.1f} s")
+
+
+if __name__ == "__main__":
+    main()

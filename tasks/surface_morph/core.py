@@ -1,0 +1,819 @@
+"""§8, §8.1, §9.1: morph the template skin onto a target surface (pure core).
+
+Pipeline (:func:`morph_surface`), everything in the canonical frame:
+
+1. **Curve Poisson.** Template curves are polylines on the template skin (face,
+   barycentric points). :func:`curve_constraints` turns them into Dirichlet data of the
+   surface Poisson system of :mod:`tasks.poisson.surface`: every edge a curve crosses
+   becomes a Gibou crossing (value interpolated along the curve), and curve points that
+   sit on a vertex (curves drawn along template edges) make that vertex a Dirichlet
+   vertex. Each constraint carries its curve and its *normalised arc length* ``s`` on
+   the template curve, so per target only the values change:
+   ``u = target_curve(s) - x_template`` (:func:`constraint_values`); the factorization is
+   the template's (:func:`template_system`).
+2. **Two-way snap** (Fig. 10, :func:`snap`): target samples (vertices and face centroids)
+   are projected onto the morphed template (barycentric correspondences); each template
+   vertex moves by the barycentrically weighted mean of the offsets of the samples that
+   landed on its triangles (a vertex no sample reached gets the graph-harmonic
+   interpolation of its neighbours' offsets), and finally onto the target along its
+   normal. Only *snappable* vertices move: outer
+   skin (not the mouth bag, eye pockets or neck cap), outside the ear boxes, and (partial
+   scans, §8.1) with a counterpart on the target: closest point within ``max_dist``, not
+   on the scan's open boundary, normals agreeing.
+3. **Inversion repair** (:func:`repair_inversions`): a triangle is inverted when its
+   normal points against the target level-set normal at its barycentre; a region of a
+   few rings around the inverted triangles is relaxed with zero-length springs (uniform
+   graph Laplacian, region boundary fixed) and re-snapped; repeated a bounded number of
+   times with a growing region.
+4. **Second Poisson solve**: the snapped vertices become Dirichlet vertices; everything
+   else (inner surfaces, ear boxes, the part of a partial scan that is missing) follows
+   from the curve crossings and the snapped seam, so there is no discontinuity.
+
+Ear/horn boxes (§9.1, :func:`ear_boxes`): from each side-extreme landmark, the connected
+set of target vertices with |k1|+|k2| > 140 (canonical 1/m) reachable from it; then the box
+is lowered to the chin's Y and the high-curvature components inside it (big enough) are
+merged in.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from tasks.errors import MeshError
+from tasks.poisson.surface import (Crossings, SurfaceSystem, build_surface_system,
+                                   curve_crossings, solve)
+
+VERTEX_BARY = 1.0 - 1e-7
+
+
+# ------------------------------------------------------------------ small helpers
+def face_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Unit face normals ``(m, 3)`` (zero for degenerate faces)."""
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+
+
+def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals ``(n, 3)``."""
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    N = np.zeros_like(V)
+    for k in range(3):
+        np.add.at(N, F[:, k], n)
+    return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300)
+
+
+def adjacency(F: np.ndarray, n: int) -> sp.csr_matrix:
+    """Symmetric vertex adjacency ``(n, n)`` (ones)."""
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    A = ((A + A.T) > 0).astype(np.float64)
+    return A.tocsr()
+
+
+def grow(mask: np.ndarray, A: sp.csr_matrix, rings: int) -> np.ndarray:
+    """``mask`` grown by ``rings`` vertex rings over adjacency ``A``."""
+    m = mask.copy()
+    for _ in range(rings):
+        m = m | (A @ m.astype(np.float64) > 0)
+    return m
+
+
+def boundary_vertex_mask(F: np.ndarray, n: int) -> np.ndarray:
+    """Vertices on an edge used by exactly one face."""
+    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    u, c = np.unique(E, axis=0, return_counts=True)
+    m = np.zeros(n, bool)
+    m[u[c == 1].ravel()] = True
+    return m
+
+
+def closest_points(P: np.ndarray, V: np.ndarray, F: np.ndarray):
+    """Closest points of ``P (k, 3)`` on mesh ``(V, F)``: ``dist (k,)``, ``face (k,)``,
+    ``bary (k, 3)``, ``C (k, 3)`` (libigl AABB tree)."""
+    import igl
+
+    P = np.ascontiguousarray(P, np.float64)
+    if len(P) == 0:
+        return np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+    d2, fi, C = igl.point_mesh_squared_distance(P, np.ascontiguousarray(V, np.float64),
+                                                np.ascontiguousarray(F, np.int64))
+    fi = np.asarray(fi, np.int64).ravel()
+    C = np.asarray(C, np.float64)
+    T = V[F[fi]]
+    e1, e2, r = T[:, 1] - T[:, 0], T[:, 2] - T[:, 0], C - T[:, 0]
+    d00 = np.einsum("ij,ij->i", e1, e1); d01 = np.einsum("ij,ij->i", e1, e2)
+    d11 = np.einsum("ij,ij->i", e2, e2); d20 = np.einsum("ij,ij->i", r, e1)
+    d21 = np.einsum("ij,ij->i", r, e2)
+    den = np.maximum(d00 * d11 - d01 * d01, 1e-300)
+    v = (d11 * d20 - d01 * d21) / den
+    w = (d00 * d21 - d01 * d20) / den
+    B = np.clip(np.stack([1 - v - w, v, w], 1), 0.0, 1.0)
+    B /= np.maximum(B.sum(1, keepdims=True), 1e-300)
+    return np.sqrt(np.maximum(np.asarray(d2).ravel(), 0.0)), fi, B, C
+
+
+def outer_skin_mask(V: np.ndarray, F: np.ndarray, *, is_cap: np.ndarray | None = None,
+                    eyes=(), tol: float = 0.002, resolution: int = 128, min_cos: float = 0.3):
+    """The template's outer skin.
+
+    Returns
+    -------
+    outer : (n,) bool — vertices within ``tol`` of the shrink-wrapped level set of the skin
+        together with the eyeballs ``eyes`` (list of ``(V, F)``), not on the neck cap. False
+        for the mouth bag and the eye pockets behind the eyeballs (they are not snapped;
+        they follow the Poisson field).
+    checkable : (m,) bool — outer faces whose normal agrees with that level set's normal
+        (cos > ``min_cos``): only these can be tested for inversion against a target's
+        level set (the inner sides of eyelids and lips face away from it on the template
+        itself).
+    """
+    from tasks.clean.levelset import sample_normals, sample_phi, shrinkwrap_levelset
+
+    V = np.asarray(V, np.float64)
+    F = np.asarray(F, np.int64)
+    VV, FF, off = [V], [F], len(V)
+    for Ve, Fe in eyes:
+        VV.append(np.asarray(Ve, np.float64)); FF.append(np.asarray(Fe, np.int64) + off)
+        off += len(Ve)
+    ls = shrinkwrap_levelset(np.vstack(VV), np.vstack(FF), resolution=resolution)
+    m = np.abs(sample_phi(ls, V)) < tol
+    if is_cap is not None:
+        m &= ~np.asarray(is_cap, bool)
+    fo = m[F].all(1)
+    idx = np.flatnonzero(fo)
+    c = np.einsum("ij,ij->i", face_normals(V, F[idx]), sample_normals(ls, V[F[idx]].mean(1)))
+    chk = np.zeros(len(F), bool)
+    chk[idx[c > min_cos]] = True
+    return m, chk
+
+
+def project_along_normals(X: np.ndarray, N: np.ndarray, Vt: np.ndarray, Ft: np.ndarray, *,
+                          slack: float = 3.0, tol: float = 0.001) -> np.ndarray:
+    """Move points ``X (k, 3)`` onto the mesh ``(Vt, Ft)`` along the lines ``X + t N``
+    (nearest hit either way, libigl/Embree); a point whose hit is missing or more than
+    ``slack * closest distance + tol`` away takes its closest point instead. Moving along
+    the normals keeps the tangential spacing (closest points bunch up at creases and
+    fold triangles)."""
+    import igl.embree
+
+    X = np.ascontiguousarray(X, np.float64)
+    if len(X) == 0:
+        return X.copy()
+    d, _, _, C = closest_points(X, Vt, Ft)
+    R = igl.embree.line_mesh_intersection(X, np.ascontiguousarray(N, np.float64),
+                                          np.ascontiguousarray(Vt, np.float64),
+                                          np.ascontiguousarray(Ft, np.int64))
+    f = R[:, 0].astype(np.int64)
+    ok = f >= 0
+    fs = np.where(ok, f, 0)
+    # Embree works in float32: intersect the hit triangle's plane again in float64
+    N = np.asarray(N, np.float64)
+    T0 = Vt[Ft[fs, 0]]
+    nf = np.cross(Vt[Ft[fs, 1]] - T0, Vt[Ft[fs, 2]] - T0)
+    den = np.einsum("ij,ij->i", nf, N)
+    good = np.abs(den) > 1e-12 * np.linalg.norm(nf, axis=1) * np.linalg.norm(N, axis=1)
+    tt = np.where(good, np.einsum("ij,ij->i", nf, T0 - X) / np.where(good, den, 1.0), 0.0)
+    u, v = R[:, 1:2], R[:, 2:3]
+    H32 = (1 - u - v) * T0 + u * Vt[Ft[fs, 1]] + v * Vt[Ft[fs, 2]]
+    H = np.where(good[:, None], X + tt[:, None] * N, H32)
+    ok &= np.linalg.norm(H - X, axis=1) <= slack * d + tol
+    return np.where(ok[:, None], H, C)
+
+
+# ------------------------------------------------------------------ curves
+def arclength(P: np.ndarray, closed: bool = False) -> np.ndarray:
+    """Normalised cumulative arc length ``(p,)`` of a polyline (0 at the first point;
+    a closed curve reaches 1 back at the first point, so its last point is < 1)."""
+    P = np.asarray(P, np.float64)
+    Q = np.vstack([P, P[:1]]) if closed else P
+    seg = np.linalg.norm(np.diff(Q, axis=0), axis=1)
+    cum = np.r_[0.0, np.cumsum(seg)]
+    tot = cum[-1]
+    if not tot > 0:
+        raise MeshError("a curve has zero length")
+    return (cum / tot)[: len(P)]
+
+
+def eval_curve(P: np.ndarray, s: np.ndarray, closed: bool = False) -> np.ndarray:
+    """Points ``(k, 3)`` at normalised arc lengths ``s (k,)`` of polyline ``P (p, 3)``."""
+    P = np.asarray(P, np.float64)
+    Q = np.vstack([P, P[:1]]) if closed else P
+    t = arclength(Q, closed=False)
+    s = np.clip(np.asarray(s, np.float64), 0.0, 1.0)
+    return np.stack([np.interp(s, t, Q[:, a]) for a in range(3)], axis=1)
+
+
+@dataclass
+class CurveConstraints:
+    """Where the template curves constrain the template skin.
+
+    names : curve names (order of ``curve`` indices)
+    closed : (k,) bool per curve
+    crossings : Crossings (edges, theta, point)
+    cross_curve : (c,) int64, cross_s : (c,) float64 — curve and arc length of each crossing
+    dvert : (d,) int64 sorted — vertices a curve passes through
+    dvert_curve : (d,) int64, dvert_s : (d,) float64
+    """
+
+    names: list
+    closed: np.ndarray
+    crossings: Crossings
+    cross_curve: np.ndarray
+    cross_s: np.ndarray
+    dvert: np.ndarray
+    dvert_curve: np.ndarray
+    dvert_s: np.ndarray
+
+    def to_arrays(self) -> dict:
+        return {"cc_names": np.array(self.names), "cc_closed": self.closed.astype(np.int64),
+                "cc_edges": self.crossings.edges, "cc_theta": self.crossings.theta,
+                "cc_point": self.crossings.point, "cc_curve": self.cross_curve,
+                "cc_s": self.cross_s, "cc_dvert": self.dvert, "cc_dvert_curve": self.dvert_curve,
+                "cc_dvert_s": self.dvert_s}
+
+    @classmethod
+    def from_arrays(cls, d: dict) -> "CurveConstraints":
+        return cls(names=[str(x) for x in np.asarray(d["cc_names"]).ravel()],
+                   closed=np.asarray(d["cc_closed"]).astype(bool),
+                   crossings=Crossings(np.asarray(d["cc_edges"]).reshape(-1, 2),
+                                       np.asarray(d["cc_theta"]),
+                                       point=np.asarray(d["cc_point"]).reshape(-1, 3)),
+                   cross_curve=np.asarray(d["cc_curve"]), cross_s=np.asarray(d["cc_s"]),
+                   dvert=np.asarray(d["cc_dvert"]), dvert_curve=np.asarray(d["cc_dvert_curve"]),
+                   dvert_s=np.asarray(d["cc_dvert_s"]))
+
+    def subset(self, keep_names) -> "CurveConstraints":
+        """The constraints of the curves named in ``keep_names`` only."""
+        keep = np.array([nm in keep_names for nm in self.names], bool)
+        newid = np.cumsum(keep) - 1
+        cm = keep[self.cross_curve] if len(self.cross_curve) else np.zeros(0, bool)
+        dm = keep[self.dvert_curve] if len(self.dvert_curve) else np.zeros(0, bool)
+        return CurveConstraints([nm for nm, k in zip(self.names, keep) if k], self.closed[keep],
+                                Crossings(self.crossings.edges[cm], self.crossings.theta[cm],
+                                          point=self.crossings.point[cm]),
+                                newid[self.cross_curve[cm]], self.cross_s[cm], self.dvert[dm],
+                                newid[self.dvert_curve[dm]], self.dvert_s[dm])
+
+
+def _edge_set(F):
+    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    return set(map(tuple, np.unique(E, axis=0).tolist()))
+
+
+def curve_constraints(V: np.ndarray, F: np.ndarray, curves: dict) -> CurveConstraints:
+    """Crossings and vertex constraints of template curves on ``(V, F)``.
+
+    Parameters
+    ----------
+    V : (n, 3) float64, F : (m, 3) int64 — the template skin
+    curves : {name: {"face": (p,) int, "bary": (p, 3) float, "closed": bool (optional)}}
+
+    A point whose barycentric coordinates put it on a vertex (max ≥ 1 - 1e-7) constrains
+    that vertex; a segment between two such points along a mesh edge crosses nothing;
+    every other segment is walked across the triangles (:func:`curve_crossings`).
+    """
+    V = np.asarray(V, np.float64)
+    F = np.asarray(F, np.int64)
+    E = _edge_set(F)
+    names = sorted(curves)
+    closed = np.array([bool(curves[k].get("closed", False)) for k in names])
+    ce, ct, cp, cc, cs = [], [], [], [], []
+    dv: dict[int, tuple[int, float]] = {}
+    for ci, name in enumerate(names):
+        c = curves[name]
+        fa = np.asarray(c["face"], np.int64).ravel()
+        ba = np.asarray(c["bary"], np.float64).reshape(-1, 3)
+        if len(fa) != len(ba) or len(fa) < 2:
+            raise MeshError(f"curve {name!r}: needs at least two points with one face and one "
+                            "barycentric triple each")
+        if fa.min() < 0 or fa.max() >= len(F):
+            raise MeshError(f"curve {name!r}: face index out of range")
+        X = np.einsum("pi,pij->pj", ba, V[F[fa]])
+        s = arclength(X, closed=closed[ci])
+        vid = np.where(ba.max(1) >= VERTEX_BARY, F[fa, np.argmax(ba, 1)], -1)
+        for p in np.flatnonzero(vid >= 0):
+            dv.setdefault(int(vid[p]), (ci, float(s[p])))
+        p_n = len(fa)
+        if (vid < 0).all():
+            # one walk for the whole curve (the adjacency is built once per call)
+            try:
+                cr = curve_crossings(V, F, fa, ba, closed=bool(closed[ci]))
+            except MeshError as exc:
+                raise MeshError(f"curve {name!r}: {exc}") from None
+            W = cr.W.tocsr()
+            for r in range(len(cr.edges)):
+                cols = W.indices[W.indptr[r]:W.indptr[r + 1]]
+                vals = W.data[W.indptr[r]:W.indptr[r + 1]]
+                a, b = int(cols.min()), int(cols.max())
+                if closed[ci] and a == 0 and b == p_n - 1 and p_n > 2:
+                    a, b = p_n - 1, 0
+                tb = float(vals[cols == b].sum()) if a != b else 0.0
+                sb = s[b] if b > a else 1.0
+                ce.append(cr.edges[r]); ct.append(cr.theta[r]); cp.append(cr.point[r])
+                cc.append(ci); cs.append(s[a] + tb * (sb - s[a]))
+            continue
+        segs = [(a, a + 1) for a in range(p_n - 1)] + ([(p_n - 1, 0)] if closed[ci] else [])
+        for a, b in segs:
+            sa, sb = s[a], (s[b] if b > a else 1.0)
+            if vid[a] >= 0 and vid[b] >= 0 and (vid[a] == vid[b] or
+                                                  (min(vid[a], vid[b]), max(vid[a], vid[b])) in E):
+                continue
+            fb, bb = fa[[a, b]], ba[[a, b]].copy()
+            # nudge vertex points into their face so the walk has a direction
+            for q in range(2):
+                if bb[q].max() >= VERTEX_BARY:
+                    bb[q] = 0.98 * bb[q] + 0.01
+            try:
+                cr = curve_crossings(V, F, fb, bb)
+            except MeshError as exc:
+                raise MeshError(f"curve {name!r}, segment {a}->{b}: {exc}") from None
+            if len(cr.edges) == 0:
+                continue
+            t = np.asarray(cr.W[:, 1].todense()).ravel()
+            for r in range(len(cr.edges)):
+                ce.append(cr.edges[r]); ct.append(cr.theta[r]); cp.append(cr.point[r])
+                cc.append(ci); cs.append(sa + t[r] * (sb - sa))
+    dk = np.array(sorted(dv), np.int64)
+    # a crossing on an edge touching a constrained vertex only acts on the other end (the
+    # constrained vertex's row is eliminated)
+    return CurveConstraints(
+        names=names, closed=closed,
+        crossings=Crossings(np.asarray(ce, np.int64).reshape(-1, 2), np.asarray(ct, np.float64),
+                            point=np.asarray(cp, np.float64).reshape(-1, 3)),
+        cross_curve=np.asarray(cc, np.int64), cross_s=np.asarray(cs, np.float64),
+        dvert=dk, dvert_curve=np.array([dv[k][0] for k in dk.tolist()], np.int64),
+        dvert_s=np.array([dv[k][1] for k in dk.tolist()], np.float64))
+
+
+def template_system(V: np.ndarray, F: np.ndarray, cons: CurveConstraints, *,
+                    method: str = "splu") -> SurfaceSystem:
+    """The template's factorised curve-Poisson system (built once per template)."""
+    return build_surface_system(V, F, crossings=cons.crossings, dirichlet_vertices=cons.dvert,
+                                method=method)
+
+
+def constraint_values(V: np.ndarray, cons: CurveConstraints, target_curves: dict):
+    """Displacements at the crossings ``(c, 3)`` and constrained vertices ``(d, 3)``.
+
+    ``target_curves``: {name: (q, 3) canonical points}, matched to the template curve of
+    the same name by normalised arc length.
+    """
+    missing = [k for k in cons.names if k not in target_curves]
+    if missing:
+        raise MeshError(f"target curves missing: {', '.join(missing)}")
+    gc = np.zeros((len(cons.cross_s), 3))
+    gd = np.zeros((len(cons.dvert), 3))
+    for ci, name in enumerate(cons.names):
+        P = np.asarray(target_curves[name], np.float64).reshape(-1, 3)
+        if len(P) < 2 or not np.isfinite(P).all():
+            raise MeshError(f"target curve {name!r}: needs at least two finite points")
+        m = cons.cross_curve == ci
+        if m.any():
+            gc[m] = eval_curve(P, cons.cross_s[m], closed=bool(cons.closed[ci])) - cons.crossings.point[m]
+        m = cons.dvert_curve == ci
+        if m.any():
+            gd[m] = eval_curve(P, cons.dvert_s[m], closed=bool(cons.closed[ci])) - V[cons.dvert[m]]
+    return gc, gd
+
+
+# ------------------------------------------------------------------ snapping
+@dataclass
+class SnapResult:
+    V : np.ndarray          # (n, 3) snapped positions (unsnapped vertices unchanged)
+    snapped: np.ndarray     # (n,) bool
+    n_samples: int          # target samples that found a correspondence
+    n_fallback: int         # snapped vertices no sample reached (interpolated offsets)
+
+
+_SAMPLE_BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6],
+                         [1 / 6, 1 / 6, 2 / 3]])
+
+
+def _target_samples(Vt, Ft, valid_t):
+    """Target vertices and four points per face (so a coarse target still reaches every
+    template vertex), with their normals."""
+    fv = valid_t[Ft].all(1)
+    Fv = Ft[fv]
+    C = np.einsum("sk,fkj->fsj", _SAMPLE_BARY, Vt[Fv]).reshape(-1, 3)
+    fn = np.repeat(face_normals(Vt, Fv), len(_SAMPLE_BARY), axis=0)
+    P = np.vstack([Vt[valid_t], C])
+    N = np.vstack([vertex_normals(Vt, Ft)[valid_t], fn])
+    return P, N
+
+
+def _harmonic_fill(D: np.ndarray, A: sp.csr_matrix, known: np.ndarray, region: np.ndarray) -> np.ndarray:
+    """Values ``D`` on ``region & ~known`` replaced by the graph-harmonic interpolation of
+    the ``known`` values (uniform weights, only through region vertices)."""
+    import scipy.sparse.linalg as sla
+
+    unk = np.flatnonzero(region & ~known)
+    if len(unk) == 0:
+        return D
+    Ar = A.multiply(region[:, None]).multiply(region[None, :]).tocsr()
+    deg = np.asarray(Ar.sum(1)).ravel()
+    L = (sp.diags(deg) - Ar).tocsr()
+    kn = np.flatnonzero(region & known)
+    Luu = L[unk][:, unk] + sp.eye(len(unk)) * 1e-9
+    rhs = -(L[unk][:, kn] @ D[kn]) + 1e-9 * D[unk]
+    out = D.copy()
+    out[unk] = sla.splu(Luu.tocsc()).solve(np.ascontiguousarray(rhs))
+    return out
+
+
+def snap(Vm: np.ndarray, F: np.ndarray, snappable: np.ndarray, Vt: np.ndarray, Ft: np.ndarray, *,
+         target_valid: np.ndarray | None = None, max_dist: float = 0.02, min_cos: float = 0.0,
+         boundary_clearance: float = 0.002) -> SnapResult:
+    """Two-way snap of the morphed template ``(Vm, F)`` onto the target ``(Vt, Ft)``.
+
+    Parameters
+    ----------
+    Vm : (n, 3) float64 — morphed template; F : (m, 3) int64
+    snappable : (n,) bool — vertices allowed to move
+    Vt : (nt, 3) float64, Ft : (mt, 3) int64 — target (canonical)
+    target_valid : (nt,) bool — target vertices that may be used (ear boxes excluded)
+    max_dist : a correspondence farther than this is ignored
+    min_cos : normals of the two surfaces must agree better than this
+    boundary_clearance : a template vertex whose closest target point lies within this of
+        the target's open boundary has no counterpart (partial scans)
+    """
+    Vm = np.asarray(Vm, np.float64)
+    n = len(Vm)
+    if target_valid is None:
+        target_valid = np.ones(len(Vt), bool)
+    sf = snappable[F].all(1)
+    out = Vm.copy()
+    if not sf.any():
+        return SnapResult(out, np.zeros(n, bool), 0, 0)
+    Fs = F[sf]
+    fn_m = face_normals(Vm, Fs)
+    # (1) target -> morphed template: barycentric correspondences
+    P, N = _target_samples(Vt, Ft, target_valid)
+    d, fi, B, C = closest_points(P, Vm, Fs)
+    ok = (d <= max_dist) & (np.einsum("ij,ij->i", N, fn_m[fi]) > min_cos)
+    off = (P - C)[ok]
+    W = B[ok]
+    tri = Fs[fi[ok]]
+    wsum = np.zeros(n)
+    dsum = np.zeros((n, 3))
+    for k in range(3):
+        np.add.at(wsum, tri[:, k], W[:, k])
+        np.add.at(dsum, tri[:, k], W[:, k, None] * off)
+    # (2) which template vertices have a counterpart on the target
+    Ftv = Ft[target_valid[Ft].all(1)]
+    if len(Ftv) == 0:
+        return SnapResult(out, np.zeros(n, bool), 0, 0)
+    cand = np.flatnonzero(snappable)
+    dt, ft, Bt, Ct = closest_points(Vm[cand], Vt, Ftv)
+    vn_m = vertex_normals(Vm, F)[cand]
+    has = (dt <= max_dist) & (np.einsum("ij,ij->i", vn_m, face_normals(Vt, Ftv)[ft]) > min_cos)
+    bmask = boundary_vertex_mask(Ftv, len(Vt))
+    if bmask.any():
+        # closest point on the open boundary of the scan: no counterpart
+        E = np.sort(np.concatenate([Ftv[:, [1, 2]], Ftv[:, [2, 0]], Ftv[:, [0, 1]]]), 1)
+        u, inv, cnt = np.unique(E, axis=0, return_inverse=True, return_counts=True)
+        bedge = (cnt[inv.ravel()] == 1).reshape(3, -1).T          # (faces, 3): edge opposite k
+        on_edge = (bedge[ft] & (Bt < 1e-9)).any(1)
+        corner = np.take_along_axis(Ftv[ft], np.argmax(Bt, 1)[:, None], 1)[:, 0]
+        on_vert = (Bt.max(1) > 1 - 1e-9) & bmask[corner]
+        near = np.zeros(len(cand), bool)
+        if boundary_clearance > 0:
+            be = u[cnt == 1]
+            ts = np.linspace(0, 1, 9)[:, None, None]
+            BP = (Vt[be[:, 0]][None] * (1 - ts) + Vt[be[:, 1]][None] * ts).reshape(-1, 3)
+            db, _ = cKDTree(BP).query(Ct)
+            near = db <= boundary_clearance
+        has &= ~(on_edge | on_vert | near)
+    snapped = np.zeros(n, bool)
+    snapped[cand[has]] = True
+    reached = snapped & (wsum > 1e-3)
+    D = np.zeros((n, 3))
+    D[reached] = dsum[reached] / wsum[reached, None]
+    # vertices no sample reached: harmonic interpolation of their neighbours' offsets
+    D = _harmonic_fill(D, adjacency(F, n), reached, snapped)
+    out[snapped] = Vm[snapped] + D[snapped]
+    # (3) onto the target surface, along the normals
+    idx = np.flatnonzero(snapped)
+    out[idx] = project_along_normals(out[idx], vertex_normals(out, F)[idx], Vt, Ftv)
+    return SnapResult(out, snapped, int(ok.sum()), int((snapped & ~reached).sum()))
+
+
+# ------------------------------------------------------------------ inversions
+def inverted_faces(V: np.ndarray, F: np.ndarray, normal_fn, face_mask: np.ndarray | None = None,
+                   *, phi_fn=None, depth: float = 0.003) -> np.ndarray:
+    """(m,) bool: face normal · level-set normal at the barycentre <= 0 (within ``face_mask``).
+
+    With ``phi_fn`` (points -> signed distance), faces whose barycentre is deeper than
+    ``depth`` inside the shrink-wrap are not tested: there (the bottom of a pocket the wrap
+    bridges, the mouth bag of a scan) the level-set normal is not a surface normal.
+    """
+    m = np.ones(len(F), bool) if face_mask is None else face_mask.copy()
+    if not m.any():
+        return m
+    idx = np.flatnonzero(m)
+    fn = np.cross(V[F[idx, 1]] - V[F[idx, 0]], V[F[idx, 2]] - V[F[idx, 0]])
+    c = V[F[idx]].mean(1)
+    ln = normal_fn(c)
+    bad = np.einsum("ij,ij->i", fn, ln) <= 0.0
+    if phi_fn is not None:
+        bad &= phi_fn(c) > -depth
+    m[idx] = bad
+    return m
+
+
+def relax_springs(V: np.ndarray, A: sp.csr_matrix, region: np.ndarray) -> np.ndarray:
+    """Zero-length springs (uniform graph Laplacian) over ``region`` with every
+    non-region neighbour fixed: each free vertex goes to the mean of its neighbours."""
+    free = np.flatnonzero(region)
+    if len(free) == 0:
+        return V.copy()
+    deg = np.asarray(A.sum(1)).ravel()
+    L = (sp.diags(deg) - A).tocsr()
+    fixed = ~region
+    Lff = L[free][:, free].tocsc()
+    rhs = -(L[free][:, np.flatnonzero(fixed)] @ V[fixed])
+    import scipy.sparse.linalg as sla
+    X = V.copy()
+    # a region without a fixed neighbour would be singular: regularise lightly
+    Lff = Lff + sp.eye(len(free)) * 1e-9
+    X[free] = sla.splu(Lff).solve(np.ascontiguousarray(rhs + 1e-9 * V[free]))
+    return X
+
+
+def repair_inversions(V: np.ndarray, F: np.ndarray, movable: np.ndarray, normal_fn, resnap, *,
+                      check: np.ndarray | None = None, phi_fn=None, rings: int = 1,
+                      max_iter: int = 8, grow_rings: bool = False, base: np.ndarray | None = None):
+    """Relax-and-resnap the regions around inverted faces (Fig. 10 inset).
+
+    Parameters
+    ----------
+    movable : (n,) bool — vertices the repair may move (snapped outer skin)
+    check : (m,) bool — faces that can be tested (default: all)
+    grow_rings : widen the region by one ring per pass
+    base : (n, 3) or None — relax the offsets from this shape (e.g. the Poisson morph)
+        instead of the positions (zero-length springs on ``V - base``)
+    normal_fn : (k, 3) canonical points -> (k, 3) unit level-set normals
+    resnap : callable ``(V, region_mask) -> V`` putting the region's vertices back on the target
+
+    Returns
+    -------
+    V : (n, 3) the pass with the fewest inverted faces, counts : list of inverted-face
+        counts (before each pass, and after the last)
+    """
+    n = len(V)
+    A = adjacency(F, n)
+    fmask = movable[F].all(1)
+    if check is not None:
+        fmask &= check
+    counts = []
+    X = V.copy()
+    best, best_n = X, None
+    for it in range(max_iter):
+        inv = inverted_faces(X, F, normal_fn, fmask, phi_fn=phi_fn)
+        counts.append(int(inv.sum()))
+        if best_n is None or counts[-1] < best_n:
+            best, best_n = X, counts[-1]
+        if not inv.any():
+            break
+        seed = np.zeros(n, bool)
+        seed[F[inv].ravel()] = True
+        region = grow(seed, A, rings + (it if grow_rings else 0)) & movable
+        if base is None:
+            Xr = relax_springs(X, A, region)
+        else:
+            Xr = base + relax_springs(X - base, A, region)
+        Y = resnap(Xr, region)
+        # keep the relaxed (unsnapped) position where the re-snap folds a triangle again
+        bad = inverted_faces(Y, F, normal_fn, fmask & region[F].any(1), phi_fn=phi_fn)
+        back = np.zeros(n, bool)
+        back[F[bad].ravel()] = True
+        back &= region
+        Y[back] = Xr[back]
+        X = Y
+    else:
+        counts.append(int(inverted_faces(X, F, normal_fn, fmask, phi_fn=phi_fn).sum()))
+        if best_n is None or counts[-1] < best_n:
+            best, best_n = X, counts[-1]
+    return best, counts
+
+
+def reference_normals(normal_fn, Vt: np.ndarray, Ft: np.ndarray):
+    """Normal function for the inversion test: the level-set normal, except where it
+    disagrees with the target's own closest face (the level-set grid cannot resolve
+    folds thinner than a cell, e.g. eyelids, lip corners): there the face normal."""
+    fnt = face_normals(Vt, Ft)
+
+    def fn(P):
+        n = normal_fn(P)
+        _, fi, _, _ = closest_points(P, Vt, Ft)
+        nt = fnt[fi]
+        return np.where((np.einsum("ij,ij->i", n, nt) > 0.0)[:, None], n, nt)
+    return fn
+
+
+# ------------------------------------------------------------------ ear boxes
+def _high_component(seed: int, high: np.ndarray, A: sp.csr_matrix) -> np.ndarray:
+    allowed = high.copy()
+    allowed[seed] = True
+    sub = np.flatnonzero(allowed)
+    As = A[sub][:, sub]
+    _, lab = connected_components(As, directed=False)
+    k = lab[np.searchsorted(sub, seed)]
+    out = np.zeros(len(high), bool)
+    out[sub[lab == k]] = True
+    return out
+
+
+def ear_boxes(Vt: np.ndarray, Ft: np.ndarray, abs_curv: np.ndarray, landmarks: dict, *,
+              threshold: float = 140.0, seed_radius: float = 0.01, max_reach: float = 0.06,
+              min_region: int = 20, margin: float = 0.004) -> dict:
+    """Axis-aligned ear/horn boxes (canonical) from side extrema and curvature (§9.1).
+
+    Returns ``{side: (lo (3,), hi (3,))}`` for ``side`` in left/right where a
+    high-curvature region touches the side extreme; absent sides have no box.
+    """
+    Vt = np.asarray(Vt, np.float64)
+    n = len(Vt)
+    A = adjacency(np.asarray(Ft, np.int64), n)
+    curv = np.nan_to_num(np.asarray(abs_curv, np.float64), nan=0.0)
+    high = curv > threshold
+    tree = cKDTree(Vt)
+    chin_y = float(np.asarray(landmarks["chin"])[1]) if "chin" in landmarks else None
+    boxes = {}
+    for side in ("left", "right"):
+        key = f"side_extreme_{side}"
+        if key not in landmarks:
+            continue
+        L = np.asarray(landmarks[key], np.float64)
+        near = np.asarray(tree.query_ball_point(L, seed_radius), np.int64)
+        if len(near) == 0:
+            near = np.array([tree.query(L)[1]])
+        close = np.linalg.norm(Vt - L, axis=1) <= max_reach
+        hi_c = high & close
+        seeds = near[hi_c[near]]
+        if len(seeds) == 0:
+            continue
+        reg = np.zeros(n, bool)
+        for s in seeds:
+            if not reg[s]:
+                reg |= _high_component(int(s), hi_c, A)
+        if reg.sum() < min_region:
+            continue
+        lo, hi = Vt[reg].min(0), Vt[reg].max(0)
+        if chin_y is not None and chin_y < lo[1]:
+            lo2 = lo.copy(); lo2[1] = chin_y
+            inbox = (Vt >= lo2).all(1) & (Vt <= hi).all(1) & high
+            if inbox.any():
+                sub = np.flatnonzero(inbox)
+                _, lab = connected_components(A[sub][:, sub], directed=False)
+                cnt = np.bincount(lab)
+                for k in np.flatnonzero(cnt >= min_region):
+                    pts = Vt[sub[lab == k]]
+                    lo = np.minimum(lo, pts.min(0)); hi = np.maximum(hi, pts.max(0))
+        boxes[side] = (lo - margin, hi + margin)
+    return boxes
+
+
+def in_boxes(P: np.ndarray, boxes: dict) -> np.ndarray:
+    m = np.zeros(len(P), bool)
+    for lo, hi in boxes.values():
+        m |= (P >= lo).all(1) & (P <= hi).all(1)
+    return m
+
+
+# ------------------------------------------------------------------ the whole morph
+@dataclass
+class MorphResult:
+    V_poisson: np.ndarray      # (n, 3) after the curve Poisson solve
+    V: np.ndarray              # (n, 3) final morphed skin (canonical)
+    snapped: np.ndarray        # (n,) bool
+    in_ear_box: np.ndarray     # (n,) bool
+    distance: np.ndarray       # (n,) distance of each vertex to the target (canonical)
+    inverted_per_iter: list
+    inverted_final: int
+    boxes: dict
+    timings: dict = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+
+
+def morph_surface(V: np.ndarray, F: np.ndarray, system: SurfaceSystem, cons: CurveConstraints,
+                  target_curves: dict, Vt: np.ndarray, Ft: np.ndarray, *, outer: np.ndarray,
+                  check: np.ndarray | None = None, normal_fn, phi_fn=None,
+                  boxes: dict | None = None, max_dist: float = 0.02,
+                  min_cos: float = 0.0, rings: int = 1, max_iter: int = 8,
+                  relax_offsets: bool = False, grow_rings: bool = False,
+                  unsnap_residual: bool = True,
+                  method: str = "splu") -> MorphResult:
+    """Morph the template skin ``(V, F)`` onto the target ``(Vt, Ft)`` (canonical frame).
+
+    Parameters
+    ----------
+    system, cons : the template's factorised system and its curve constraints
+    target_curves : {name: (q, 3)} target curves (canonical); a template curve the target
+        lacks is dropped (then the system is rebuilt and factorised here)
+    outer : (n,) bool — outer skin vertices (snappable); the rest follow the Poisson field
+    check : (m,) bool — faces testable for inversion (:func:`outer_skin_mask`)
+    normal_fn : points (k, 3) -> unit outward target level-set normals (k, 3)
+    phi_fn : points (k, 3) -> target signed distance (k,) (canonical), or None
+    boxes : ear boxes from :func:`ear_boxes` (no snapping inside)
+    unsnap_residual : triangles still inverted after the repair passes are unsnapped (with
+        one ring) and filled in by the second Poisson solve
+    """
+    V = np.asarray(V, np.float64)
+    F = np.asarray(F, np.int64)
+    Vt = np.asarray(Vt, np.float64)
+    Ft = np.asarray(Ft, np.int64)
+    boxes = boxes or {}
+    tm = {}
+    t0 = time.perf_counter()
+    info = {}
+    present = [k for k in cons.names if k in target_curves]
+    if not present:
+        raise MeshError("no target curve matches a template curve")
+    if len(present) < len(cons.names):
+        info["curves_missing"] = [k for k in cons.names if k not in target_curves]
+        cons = cons.subset(set(present))
+        system = template_system(V, F, cons, method=method)
+        tm["refactorize"] = time.perf_counter() - t0
+    gc, gd = constraint_values(V, cons, target_curves)
+    U = solve(system, gc if len(gc) else None, gd if len(gd) else None)
+    Vp = V + U
+    tm["poisson"] = time.perf_counter() - t0
+    # snap
+    t1 = time.perf_counter()
+    box_t = in_boxes(Vt, boxes)
+    box_m = in_boxes(Vp, boxes)
+    snappable = outer & ~box_m
+    sr = snap(Vp, F, snappable, Vt, Ft, target_valid=~box_t, max_dist=max_dist, min_cos=min_cos)
+    info["snap_samples"] = sr.n_samples
+    info["snap_fallback_vertices"] = sr.n_fallback
+    tm["snap"] = time.perf_counter() - t1
+    # inversions
+    t2 = time.perf_counter()
+    Ftv = Ft[(~box_t)[Ft].all(1)]
+    raw_normal_fn = normal_fn
+    normal_fn = reference_normals(raw_normal_fn, Vt, Ft)
+
+    def resnap(X, region):
+        idx = np.flatnonzero(region & sr.snapped)
+        Y = X.copy()
+        if len(idx):
+            Y[idx] = project_along_normals(X[idx], vertex_normals(X, F)[idx], Vt, Ftv)
+        return Y
+
+    fsn0 = sr.snapped[F].all(1) & (check if check is not None else True)
+    inv_poisson = int(inverted_faces(Vp, F, normal_fn, fsn0, phi_fn=phi_fn).sum())
+    Vs, counts = repair_inversions(sr.V, F, sr.snapped, normal_fn, resnap, check=check,
+                                   phi_fn=phi_fn, rings=rings, max_iter=max_iter,
+                                   grow_rings=grow_rings, base=Vp if relax_offsets else None)
+    # last resort: triangles still inverted are unsnapped (with one ring) and filled in by
+    # the second Poisson solve from their snapped surroundings
+    snapped = sr.snapped.copy()
+    fsn = snapped[F].all(1) & (check if check is not None else True)
+    left = inverted_faces(Vs, F, normal_fn, fsn, phi_fn=phi_fn)
+    info["inverted_snapped_after_repair"] = int(left.sum())
+    if left.any() and unsnap_residual:
+        seed = np.zeros(len(V), bool)
+        seed[F[left].ravel()] = True
+        snapped &= ~grow(seed, adjacency(F, len(V)), 1)
+    info["unsnapped_by_repair"] = int((sr.snapped & ~snapped).sum())
+    tm["inversions"] = time.perf_counter() - t2
+    # second Poisson solve: snapped vertices are Dirichlet data
+    t3 = time.perf_counter()
+    free_left = int((~snapped).sum())
+    if free_left:
+        dv = np.union1d(np.flatnonzero(snapped), cons.dvert[~snapped[cons.dvert]])
+        sys2 = build_surface_system(V, F, crossings=cons.crossings, dirichlet_vertices=dv,
+                                    method=method)
+        vals = Vs - V
+        # curve vertices not snapped keep their curve value
+        nd = ~snapped[cons.dvert]
+        vals[cons.dvert[nd]] = gd[nd]
+        U2 = solve(sys2, gc if len(gc) else None, vals[sys2.dvert])
+        Vf = V + U2
+        Vf[snapped] = Vs[snapped]
+    else:
+        Vf = Vs
+    tm["poisson2"] = time.perf_counter() - t3
+    # the test applies to the outer skin outside the ear boxes (snapped, or filled in)
+    fo = outer[F].all(1) & ~box_m[F].any(1) & (check if check is not None else True)
+    inv_final = int(inverted_faces(Vf, F, normal_fn, fo, phi_fn=phi_fn).sum())
+    info["inverted_final_snapped"] = int(inverted_faces(
+        Vf, F, normal_fn, fo & snapped[F].all(1), phi_fn=phi_fn).sum())
+    info["inverted_final_levelset_only"] = int(inverted_faces(Vf, F, raw_normal_fn, fo,
+                                                              phi_fn=phi_fn).sum())
+    # the rest (inner surfaces, ear boxes): flipped against the Poisson morph
+    rest = ~fo
+    info["flipped_rest_vs_poisson"] = int(
+        (rest & (np.einsum("ij,ij->i", face_normals(Vf, F), face_normals(Vp, F)) < 0)).sum())
+    dist, _, _, _ = closest_points(Vf, Vt, Ft)
+    tm["total"] = time.perf_counter() - t0
+    info["free_after_snap"] = free_left
+    return MorphResult(V_poisson=Vp, V=Vf, snapped=snapped, in_ear_box=box_m, distance=dist,
+                       inverted_per_iter=counts, inverted_final=inv_final, boxes=boxes,
+                       timings=tm, info=info)

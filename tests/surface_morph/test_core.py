@@ -1,0 +1,203 @@
+"""Surface morph core (§8, §8.1): analytic oracles on tiny meshes made in code."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse.linalg as sla
+import trimesh
+
+from tasks.errors import MeshError
+from tasks.poisson.surface import SurfaceSystem, build_surface_system, solve
+from tasks.surface_morph import core
+
+
+def grid(n, jitter=0.0, seed=0):
+    """Planar triangulated square [-1, 1]^2 (z = 0), ``n`` cells a side; with ``jitter``
+    the interior points are moved at random and re-triangulated (Delaunay, so every
+    interior dual length is >= 0)."""
+    x = np.linspace(-1, 1, n + 1)
+    X, Y = np.meshgrid(x, x, indexing="ij")
+    V = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], 1)
+    if jitter:
+        rng = np.random.default_rng(seed)
+        inner = (np.abs(V[:, 0]) < 1 - 1e-9) & (np.abs(V[:, 1]) < 1 - 1e-9)
+        V[inner, :2] += rng.uniform(-jitter, jitter, (inner.sum(), 2)) * (2.0 / n)
+    if jitter:
+        from scipy.spatial import Delaunay
+        F = np.asarray(Delaunay(V[:, :2]).simplices, np.int64)
+        e1, e2 = V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]
+        flip = (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) < 0
+        F[flip] = F[flip][:, ::-1]
+        return V, F
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    F = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return V, F
+
+
+def boundary(V):
+    return np.flatnonzero((np.abs(V[:, 0]) > 1 - 1e-9) | (np.abs(V[:, 1]) > 1 - 1e-9))
+
+
+def curve_on(V, F, P):
+    """(face, bary) of points P lying on the mesh."""
+    _, f, B, _ = core.closest_points(P, V, F)
+    return {"face": f, "bary": B}
+
+
+def circle(r, k, c=(0.05, -0.03)):
+    t = np.linspace(0, 2 * np.pi, k, endpoint=False) + 0.1
+    return np.stack([c[0] + r * np.cos(t), c[1] + r * np.sin(t), np.zeros(k)], 1)
+
+
+def test_linear_displacement_reproduced_exactly():
+    V, F = grid(12, jitter=0.3)
+    cons = core.curve_constraints(V, F, {"loop": {**curve_on(V, F, circle(0.55, 40)), "closed": True}})
+    assert len(cons.crossings.edges) > 20
+    M = np.array([[0.2, -0.1, 0.0], [0.05, 0.3, 0.0], [0.4, -0.7, 0.0]])
+    b = np.array([0.1, -0.2, 0.3])
+    u = lambda P: P @ M.T + b  # noqa: E731
+    bd = boundary(V)
+    sys_ = build_surface_system(V, F, crossings=cons.crossings, dirichlet_vertices=bd)
+    U = solve(sys_, u(cons.crossings.point), u(V[sys_.dvert]))
+    assert np.abs(U - u(V)).max() < 1e-10
+    # through the arc-length matching: a similarity target curve is matched exactly
+    R = np.array([[np.cos(0.3), -np.sin(0.3), 0], [np.sin(0.3), np.cos(0.3), 0], [0, 0, 1]]) * 1.2
+    X = np.einsum("pi,pij->pj", np.asarray(curve_on(V, F, circle(0.55, 40))["bary"]),
+                  V[F[curve_on(V, F, circle(0.55, 40))["face"]]])
+    gc, _ = core.constraint_values(V, cons, {"loop": X @ R.T + b})
+    lin = lambda P: P @ (R - np.eye(3)).T + b  # noqa: E731
+    assert np.abs(gc - lin(cons.crossings.point)).max() < 1e-10
+
+
+def test_crossing_dirichlet_is_second_order():
+    u = lambda P: P[:, 0] ** 2 - P[:, 1] ** 2 + 0.5 * np.exp(P[:, 0]) * np.sin(P[:, 1])  # noqa: E731
+    errs = []
+    for n in (16, 32):
+        V, F = grid(n)
+        cons = core.curve_constraints(V, F, {"loop": {**curve_on(V, F, circle(0.61, 200)), "closed": True}})
+        sys_ = build_surface_system(V, F, crossings=cons.crossings, dirichlet_vertices=boundary(V))
+        U = solve(sys_, u(cons.crossings.point), u(V[sys_.dvert]))
+        inside = np.linalg.norm(V[:, :2] - [0.05, -0.03], axis=1) < 0.61
+        errs.append(np.abs(U - u(V))[inside].max())
+    ratio = errs[0] / errs[1]
+    assert errs[1] < 1e-3
+    assert 3.0 < ratio < 6.0, (errs, ratio)
+
+
+def test_snap_onto_itself_is_identity():
+    m = trimesh.creation.icosphere(subdivisions=3)
+    V = np.asarray(m.vertices) * [1.0, 0.8, 0.6]
+    F = np.asarray(m.faces, np.int64)
+    r = core.snap(V, F, np.ones(len(V), bool), V, F)
+    assert r.snapped.all()
+    assert np.abs(r.V - V).max() < 1e-12
+
+
+def test_cached_factorization_equals_spsolve():
+    m = trimesh.creation.icosphere(subdivisions=3)
+    V = np.asarray(m.vertices, np.float64)
+    F = np.asarray(m.faces, np.int64)
+    t = np.linspace(0, 2 * np.pi, 60, endpoint=False)
+    ring = np.stack([0.3 * np.ones_like(t), 0.95 * np.cos(t), 0.95 * np.sin(t)], 1)
+    ring /= np.linalg.norm(ring, axis=1, keepdims=True)
+    cons = core.curve_constraints(V, F, {"ring": {**curve_on(V, F, ring), "closed": True}})
+    system = core.template_system(V, F, cons)
+    restored = SurfaceSystem.from_arrays(system.to_arrays())   # what the NPZ artifact holds
+    rng = np.random.default_rng(3)
+    gc = rng.normal(size=(len(cons.crossings.edges), 3))
+    U = solve(restored, gc)
+    rhs = system.Bc @ gc
+    ref = np.zeros_like(U)
+    ref[system.free] = sla.spsolve(system.solver.A.tocsc(), rhs)
+    assert np.abs(U - ref).max() < 1e-9 * np.abs(ref).max()
+
+
+def test_inverted_patch_is_repaired():
+    m = trimesh.creation.icosphere(subdivisions=3)
+    V = np.asarray(m.vertices, np.float64)
+    F = np.asarray(m.faces, np.int64)
+    normal_fn = lambda P: P / np.linalg.norm(P, axis=1, keepdims=True)  # noqa: E731
+    X = V.copy()
+    # fold a patch: push one vertex far across its one-ring (on the sphere)
+    i = int(np.argmax(V[:, 0]))
+    nb = np.unique(F[(F == i).any(1)])
+    j = nb[nb != i][0]
+    X[i] = V[i] + 2.5 * (V[j] - V[i])
+    X[i] /= np.linalg.norm(X[i])
+    assert core.inverted_faces(X, F, normal_fn).sum() > 0
+    resnap = lambda Y, region: np.where(region[:, None], Y / np.linalg.norm(Y, axis=1, keepdims=True), Y)  # noqa: E731
+    Y, counts = core.repair_inversions(X, F, np.ones(len(V), bool), normal_fn, resnap)
+    assert counts[0] > 0 and counts[-1] == 0
+    assert core.inverted_faces(Y, F, normal_fn).sum() == 0
+    assert np.abs(np.linalg.norm(Y, axis=1) - 1).max() < 1e-9
+
+
+def test_front_only_target_completes_to_whole_head():
+    """Ellipsoid template, deformed half-ellipsoid target (x > -0.1): the front snaps,
+    the back follows the second Poisson solve close to the true whole shape."""
+    m = trimesh.creation.icosphere(subdivisions=3)
+    ax_t = np.array([1.0, 0.8, 0.7])
+    V = np.asarray(m.vertices) * ax_t
+    F = np.asarray(m.faces, np.int64)
+    S = np.array([1.1, 0.9, 1.05])                  # template -> target: axis scaling
+    mt = trimesh.creation.icosphere(subdivisions=4)
+    Vfull = np.asarray(mt.vertices) * ax_t * S
+    keep = (Vfull[mt.faces][:, :, 0] > -0.1).all(1)
+    Fk = np.asarray(mt.faces)[keep]
+    used = np.unique(Fk)
+    remap = -np.ones(len(Vfull), np.int64); remap[used] = np.arange(len(used))
+    Vt, Ft = Vfull[used], remap[Fk]
+    curves, tgt = {}, {}
+    for k, x0 in enumerate((0.2, 0.6)):
+        t = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+        r = np.sqrt(1 - x0 ** 2)
+        P = np.stack([x0 * np.ones_like(t), 0.8 * r * np.cos(t), 0.7 * r * np.sin(t)], 1)
+        P /= np.linalg.norm(P / ax_t, axis=1, keepdims=True)  # onto the ellipsoid
+        c = curve_on(V, F, P)
+        X = np.einsum("pi,pij->pj", c["bary"], V[F[c["face"]]])
+        curves[f"ring{k}"] = {**c, "closed": True}
+        tgt[f"ring{k}"] = X * S
+    cons = core.curve_constraints(V, F, curves)
+    system = core.template_system(V, F, cons)
+    ax_g = ax_t * S
+    normal_fn = lambda P: (lambda g: g / np.linalg.norm(g, axis=1, keepdims=True))(P / ax_g ** 2)  # noqa: E731
+    r = core.morph_surface(V, F, system, cons, tgt, Vt, Ft, outer=np.ones(len(V), bool),
+                           normal_fn=normal_fn, max_dist=0.2)
+    assert np.isfinite(r.V).all()
+    back = V[:, 0] < -0.3
+    assert r.snapped[V[:, 0] > 0.2].all() and not r.snapped[back].any()
+    assert r.distance[r.snapped].max() < 1e-9
+    # the back (no data: a smooth harmonic continuation of the snapped front) stays near
+    # the true whole ellipsoid (axes 0.7..1.1), and the seam is continuous
+    true_back = V[back] * S
+    assert np.abs(r.V[back] - true_back).max() < 0.15
+    assert r.inverted_final == 0
+    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), 1)
+    seam = E[r.snapped[E[:, 0]] != r.snapped[E[:, 1]]]
+    U = r.V - V
+    assert len(seam) and np.linalg.norm(U[seam[:, 0]] - U[seam[:, 1]], axis=1).max() < 0.05
+
+
+def test_missing_target_curve_names_it():
+    V, F = grid(6)
+    cons = core.curve_constraints(V, F, {"loop": {**curve_on(V, F, circle(0.5, 20)), "closed": True}})
+    with pytest.raises(MeshError, match="loop"):
+        core.constraint_values(V, cons, {"other": np.zeros((3, 3))})
+
+
+def test_ear_box_from_side_extreme_high_curvature():
+    m = trimesh.creation.icosphere(subdivisions=4)
+    V = np.asarray(m.vertices) * 0.09
+    F = np.asarray(m.faces, np.int64)
+    k = np.full(len(V), 20.0)
+    ear = (V[:, 2] < -0.07) & (np.abs(V[:, 1]) < 0.03) & (np.abs(V[:, 0]) < 0.02)
+    k[ear] = 500.0
+    lms = {"side_extreme_left": np.array([0.0, 0.0, -0.09]), "side_extreme_right": np.array([0.0, 0.0, 0.09]),
+           "chin": np.array([0.08, -0.05, 0.0])}
+    boxes = core.ear_boxes(V, F, k, lms, min_region=5)
+    assert set(boxes) == {"left"}
+    lo, hi = boxes["left"]
+    assert core.in_boxes(V[ear], boxes).all()
+    assert hi[2] < -0.05
