@@ -5,7 +5,30 @@ run as a real ``anatomorph batch`` subprocess, each job count with a fresh cache
 folder, no ``PREFECT_API_URL`` (so the figure includes the batch's one temporary Prefect
 server and the worker processes' start-up). Then a warm re-run of the last one.
 
-    .venv/bin/python bench/batch.py [--heads N] [--jobs 1 2]
+    .venv/bin/python bench/batch.py [--heads N] [--jobs 1 2] [--dask]
+
+Last figures (2026-12-12, 2 cores shared with ~6 engineers' test runs: load average 5.6
+at the start, 12-14 during the runs; another engineer's edits of tasks/landmarks and
+tasks/orient landed mid-run, so the "warm" row recomputed landmarks):
+
+    bench/batch.py --heads 4 --jobs 1 2 --dask
+    jobs   wall s  targets/h   mean s/target (in worker)
+       1    136.2        106                        26.0
+       2    394.3         37                       143.0   (load ~12: my own tests ran alongside)
+    dask    598.6         24                       230.1   (--dask local, 2 workers; load ~13)
+    warm re-run (--jobs 2): 115.3 s (landmarks re-ran: its code had changed meanwhile)
+
+A second pass (``--jobs 2 1``, load 10.5 at the start): --jobs 2 211.0 s, 68 targets/h,
+71.1 s per target in its worker; the --jobs 1 pass was not comparable (the per-target DAG
+had just grown to include the template and the morphs, so a fresh cache builds the whole
+template first; it then failed in the template curves step) and was stopped.
+
+These are dominated by the machine's load, not by the batch: on an idle 2-core machine a
+head takes ~20-25 s in a worker (orient ~10 s, levelset ~5 s), so --jobs 2 should approach
+2x until the two workers' Prefect/numpy start-up (~5-10 s each) and the one temporary
+server (~5-10 s) are amortised. Re-measure when the machine is quiet. Now that build-model contains the template steps,
+each job count's fresh cache also builds the template once (minutes): to measure target
+throughput alone, pre-build the template into each cache (or share one template cache).
 """
 
 from __future__ import annotations
@@ -53,11 +76,11 @@ def make_heads(folder: Path, n: int) -> None:
         (folder / f"head_{i:02d}.ply").write_bytes(encode_ply(h.V, h.F))
 
 
-def run_batch(scans: Path, work: Path, jobs: int) -> tuple[float, dict]:
+def run_batch(scans: Path, work: Path, jobs: int, dask: str | None = None) -> tuple[float, dict]:
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
     env["ANATOMORPH_STATE"] = str(work / "state")
     cmd = [sys.executable, "-m", "flows.cli", "batch", str(scans), "--out", str(work / "out"),
-           "--cache", str(work / "cache"), "--jobs", str(jobs)]
+           "--cache", str(work / "cache"), "--jobs", str(jobs)] + (["--dask", dask] if dask else [])
     t0 = time.perf_counter()
     r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
     dt = time.perf_counter() - t0
@@ -70,6 +93,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--heads", type=int, default=4)
     ap.add_argument("--jobs", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--dask", action="store_true", help="also --dask local with the last --jobs workers")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="anatomorph-bench-batch-") as tmp:
         tmp = Path(tmp)
@@ -86,6 +110,17 @@ def main() -> None:
             per = sum(t["seconds"] for t in s["targets"]) / len(s["targets"])
             rows[j] = dt
             print(f"{j:>4}  {dt:7.1f}  {a.heads / dt * 3600:9.0f}  {per:26.1f}", flush=True)
+        if a.dask:
+            j = a.jobs[-1]
+            dt, s = run_batch(tmp / "scans", tmp / f"dask{j}", j, dask="local")
+            per = sum(t["seconds"] for t in s["targets"]) / len(s["targets"])
+            print(f"{'dask':>4}  {dt:7.1f}  {a.heads / dt * 3600:9.0f}  {per:26.1f}   (--dask local, {j} workers)",
+                  flush=True)
+        try:
+            load = os.getloadavg()[0]
+        except OSError:
+            load = float("nan")
+        print(f"load average {load:.1f} after the cold runs")
         j = a.jobs[-1]
         dt, s = run_batch(tmp / "scans", tmp / f"j{j}", j)
         ran = {t["name"]: [(st["step"], st["why"]) for st in json.loads(

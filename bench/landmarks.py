@@ -11,7 +11,27 @@
     profile fit. Errors for (b) are reported in the subject's own millimetres (canonical
     error / fitted scale).
 
+Both pass ``filled`` (the triangles clean's hole filler added, ``orig_fid < 0``) the way
+flows do (the landmarks step gets clean's and headcut's ``maps``).
+
 Run: ``.venv/bin/python bench/landmarks.py [--n 30] [--no-ict]``.
+
+Last figures (2026-12-12, 2 cores at load ~12, so times are inflated), median / p95 mm,
+before -> after this session's changes (eye rule on hole-filled eye openings, mouth
+corner moved onto the visible lip surface, mouth box from the lip line / stomion, alar
+points seeded by the nose occlusion curve)::
+
+    landmark            (a) HM08 x30               (b) ICT x4
+    eye_inner_left      1.98/10.06 -> 1.98/10.06   5.26/26.31 -> 3.32/4.12
+    eye_inner_right     2.14/11.45 -> 2.14/11.45   5.65/8.16  -> 2.98/4.06
+    eye_outer_left      2.43/4.90  -> 2.43/4.90    3.51/4.42  -> 1.47/2.14
+    eye_outer_right     1.80/6.72  -> 1.80/6.72    4.79/6.32  -> 1.22/1.60
+    mouth_corner_left   1.71/14.78 -> 1.36/11.80   3.60/5.07  -> 2.20/3.84
+    mouth_corner_right  1.54/14.64 -> 1.31/12.04   5.14/5.85  -> 2.48/3.33
+    alar_left           8.40/15.98 -> 4.16/13.35   17.19/23.47 -> 13.39/18.82
+    alar_right          8.00/15.91 -> 4.92/10.96   17.68/25.00 -> 13.77/19.24
+    (all other landmarks unchanged; HM08 all <= 2.5 mm except alar; ICT misses:
+    nose_bridge 5.55, chin 3.78, alar 13.4/13.8 (definitions), eye_inner 3.3/3.0)
 """
 
 from __future__ import annotations
@@ -43,6 +63,7 @@ def hm08_case(data, spec):
     Vc = np.linalg.solve(A, (h.V - t).T).T
     gt = {k: np.linalg.solve(A, p - t) for k, p in h.landmarks.items()}
     c = clean_mesh(Vc, h.F)
+    FILLED[id(c.F)] = c.orig_fid < 0
     return c.V, c.F, gt, 1.0
 
 
@@ -64,6 +85,7 @@ def _icp_scale_shift(P, R, tip_p, tip_r, iters=40, keep=0.8):
 
 
 _REF = None
+FILLED = {}  #: id(F) -> triangles added by clean's hole filling (as flows pass them)
 
 
 def reference_profile():
@@ -109,6 +131,7 @@ def ict_case(folder):
     gt = {k: to_can(np.array(p))[0] for k, p in d["landmarks"].items()}
     c = clean_mesh(Vc, F)
     Vc, F = c.V, c.F
+    FILLED[id(F)] = c.orig_fid < 0
     Q, _ = profile_loops(Vc, F)[0]
     P = Q[:, :2]
     R = REFERENCE_PROFILE["P"]
@@ -140,7 +163,7 @@ def run(cases, label):
     for name, (V, F, gt, s) in cases:
         t0 = time.perf_counter()
         try:
-            L = detect_landmarks(V, F)
+            L = detect_landmarks(V, F, filled=FILLED.get(id(F)))
         except Exception as e:  # noqa: BLE001 - a bench reports every failure
             print(f"  {name}: FAILED {type(e).__name__}: {e}")
             continue

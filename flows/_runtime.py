@@ -55,21 +55,43 @@ def _free_port() -> int:
 
 
 class LocalServer:
-    """A temporary Prefect API server in a subprocess, its output in a log file."""
+    """A Prefect API server in a subprocess on 127.0.0.1, its output in a log file.
 
-    def __init__(self) -> None:
+    Default: a temporary one (a free port, no UI, only the services an ephemeral server
+    runs, the shared state database). ``ui=True`` makes it a full server — the UI, the
+    scheduler and the other services — with its own SQLite database ``database`` (what
+    ``anatomorph dashboard`` runs, and what a served deployment needs for its schedule).
+    """
+
+    def __init__(self, *, ui: bool = False, port: int | None = None, database: str | Path | None = None,
+                 log_name: str = "server.log") -> None:
         self.proc: subprocess.Popen | None = None
         self.url = ""
-        self.log_path = state_dir() / "prefect" / "server.log"
+        self.ui = ui
+        self.port = port
+        self.database = Path(database) if database else None
+        self.log_path = state_dir() / "prefect" / log_name
+
+    @property
+    def ui_url(self) -> str:
+        return self.url[: -len("/api")] if self.url.endswith("/api") else self.url
 
     def start(self, timeout: float | None = None) -> str:
         import httpx
 
         timeout = timeout or float(os.environ.get("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180"))
-        port = _free_port()
+        port = self.port or _free_port()
         self.url = f"http://127.0.0.1:{port}/api"
-        env = {**os.environ, "PREFECT_UI_ENABLED": "0", "PREFECT__SERVER_EPHEMERAL": "1",
-               "PREFECT__SERVER_FINAL": "1"}
+        if self.ui:
+            env = {**os.environ, "PREFECT_UI_ENABLED": "1", "PREFECT_SERVER_UI_ENABLED": "1",
+                   "PREFECT_UI_API_URL": self.url, "PREFECT__SERVER_FINAL": "1"}
+            env.pop("PREFECT__SERVER_EPHEMERAL", None)
+        else:
+            env = {**os.environ, "PREFECT_UI_ENABLED": "0", "PREFECT__SERVER_EPHEMERAL": "1",
+                   "PREFECT__SERVER_FINAL": "1"}
+        if self.database:
+            self.database.parent.mkdir(parents=True, exist_ok=True)
+            env["PREFECT_SERVER_DATABASE_CONNECTION_URL"] = f"sqlite+aiosqlite:///{self.database}"
         env.pop("PREFECT_API_URL", None)
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         logf = open(self.log_path, "ab")

@@ -15,6 +15,13 @@ Prefect flow run ``build-model`` of its own), its terminal output captured. The 
 3. prints one line when a target starts and when it ends, and an overall line with an
    ETA; then a summary table, also written as ``OUT/index.html`` and ``OUT/summary.json``.
 
+With ``dask`` (``--dask ADDRESS`` or ``--dask local``) the targets go to a Dask cluster
+instead (:func:`_execute_dask`): one task per target through ``distributed.Client``, one
+target at a time per worker process, the cache and OUT given to the workers as absolute
+paths (they must be on a file system all workers share), start notices through Dask's
+event topics. ``local`` starts a ``LocalCluster`` of ``jobs`` single-threaded worker
+processes for the batch.
+
 A failed target (bad file, or a bug) is reported with a one-line reason; its captured log
 (and the traceback, for an unexpected exception) goes to ``OUT/<name>.error.log``, never
 to the terminal, and nothing is written to ``OUT/<name>/``. The others go on.
@@ -375,6 +382,112 @@ def _execute(targets: list[Target], job_of: Callable[[Target], dict], jobs: int,
     return results
 
 
+# -- Dask ------------------------------------------------------------------------------
+
+_DASK_TOPIC = "anatomorph-batch-start"
+_DASK_LOCK = threading.Lock()  # one target at a time per worker process (env, stdout)
+_DASK_READY = False
+
+
+class _DaskNotices:
+    """Stands in for the start queue in a Dask worker: start notices go to the client
+    as Dask events."""
+
+    def put(self, msg) -> None:
+        from distributed import get_worker
+
+        get_worker().log_event(_DASK_TOPIC, list(msg))
+
+
+def run_target_dask(job: dict) -> dict:
+    """:func:`run_target` in a Dask worker (any number of threads: targets in one
+    worker process run one after the other)."""
+    global _QUEUE, _DASK_READY
+    with _DASK_LOCK:
+        if not _DASK_READY:
+            from flows import _runtime, cli
+
+            _runtime.configure()
+            cli._setup_logging()
+            _DASK_READY = True
+        _QUEUE = _DaskNotices()
+        try:
+            return run_target(job)
+        finally:
+            _QUEUE = None
+
+
+def _dask_client(address: str, jobs: int):
+    """``(client, cluster)``; ``cluster`` is the LocalCluster started for ``local``."""
+    import logging
+
+    from distributed import Client, LocalCluster
+
+    from flows._runtime import state_dir
+    from tasks.errors import AnatomorphError
+
+    if address == "local":
+        scratch = state_dir() / "dask"
+        scratch.mkdir(parents=True, exist_ok=True)
+        cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None,
+                               local_directory=str(scratch), silence_logs=logging.ERROR)
+        return Client(cluster), cluster
+    try:
+        return Client(address, timeout="20s"), None
+    except (OSError, TimeoutError, ValueError) as e:
+        raise AnatomorphError(f"--dask {address}: cannot reach the Dask scheduler ({_one_line(e)})") from None
+
+
+def _execute_dask(targets: list[Target], job_of: Callable[[Target], dict], jobs: int, address: str,
+                  progress: _Progress, start_server: Callable[[], str] | None) -> dict[int, dict]:
+    """Like :func:`_execute`, one Dask task per target."""
+    import uuid
+
+    from distributed import as_completed
+
+    results: dict[int, dict] = {}
+    by_index = {t.index: t for t in targets}
+    client, cluster = _dask_client(address, jobs)
+    seen: set[int] = set()
+
+    def on_start(event) -> None:
+        msg = event[1] if isinstance(event, tuple) else event
+        i = int(msg[1])
+        if i in by_index and i not in seen:
+            seen.add(i)
+            progress.started(by_index[i])
+
+    try:
+        client.subscribe_topic(_DASK_TOPIC, on_start)
+        run = uuid.uuid4().hex[:8]
+        futs = {}
+        url = ""
+        for t in sorted(targets, key=lambda t: (t.needs_compute, t.index)):
+            if t.needs_compute and not t.api_url and start_server is not None:
+                url = url or start_server()
+                t.api_url = url
+            t.attempts += 1
+            futs[client.submit(run_target_dask, job_of(t), key=f"anatomorph-{run}-{t.index}", pure=False,
+                               retries=_MAX_ATTEMPTS - 1)] = t
+        for f in as_completed(list(futs)):
+            t = futs[f]
+            try:
+                r = f.result()
+            except Exception as e:  # the worker died twice, or the job could not be sent
+                r = _result(job_of(t), "failed", 0.0, reason=_one_line(f"Dask: {type(e).__name__}: {e}"))
+            results[t.index] = r
+            progress.finished(r)
+    finally:
+        try:
+            client.unsubscribe_topic(_DASK_TOPIC)
+        except Exception:
+            pass
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    return results
+
+
 def _summary_rows(results: list[dict]) -> list[list[str]]:
     rows = []
     for r in results:
@@ -436,8 +549,9 @@ def exit_code(results: Sequence[dict]) -> int:
 
 def run_batch(folder: str | Path, out: str | Path, *, jobs: int | None = None, cache: str | None = None,
               sets: Sequence[str] = (), recursive: bool = False, orchestrate: str = "auto",
-              emit: Callable[[str], None] | None = None) -> dict:
-    """Run every scan in ``folder``; returns the summary (also written to OUT)."""
+              emit: Callable[[str], None] | None = None, dask: str | None = None) -> dict:
+    """Run every scan in ``folder``; returns the summary (also written to OUT).
+    ``dask``: a Dask scheduler address, or ``"local"`` (see :func:`_execute_dask`)."""
     from flows import _runtime
     from flows.build_model import STEPS
     from flows.cli import _check_params, _parse_set
@@ -471,7 +585,8 @@ def run_batch(folder: str | Path, out: str | Path, *, jobs: int | None = None, c
         for t in targets:
             t.needs_compute = needs_compute(t.path, t.name, store, params)
     n_compute = sum(t.needs_compute for t in targets)
-    emit(f"batch: {len(targets)} scans in {folder}, {jobs} jobs, cache {store.root}; "
+    where = f"Dask {dask}" if dask and dask != "local" else f"{jobs} {'Dask workers' if dask else 'jobs'}"
+    emit(f"batch: {len(targets)} scans in {folder}, {where}, cache {store.root}; "
          f"{n_compute} to compute, {len(targets) - n_compute} answered from the cache")
     server = None
 
@@ -482,6 +597,10 @@ def run_batch(folder: str | Path, out: str | Path, *, jobs: int | None = None, c
         return server.start()
 
     def job_of(t: Target) -> dict:
+        if dask:  # other processes, maybe other machines: absolute paths, the cache named
+            return {"index": t.index, "name": t.name, "path": str(Path(t.path).resolve()),
+                    "out": str(out.resolve()), "cache": str(store.root.resolve()), "set": list(sets),
+                    "orchestrate": orchestrate, "api_url": t.api_url}
         return {"index": t.index, "name": t.name, "path": t.path, "out": str(out), "cache": cache,
                 "set": list(sets), "orchestrate": orchestrate, "api_url": t.api_url}
 
@@ -489,7 +608,10 @@ def run_batch(folder: str | Path, out: str | Path, *, jobs: int | None = None, c
     progress = _Progress(len(targets), emit)
     started = time.strftime("%Y-%m-%d %H:%M:%S")
     try:
-        res = _execute(targets, job_of, jobs, progress, None if user_url else start_server)
+        if dask:
+            res = _execute_dask(targets, job_of, jobs, dask, progress, None if user_url else start_server)
+        else:
+            res = _execute(targets, job_of, jobs, progress, None if user_url else start_server)
     finally:
         if server is not None:
             server.stop()
@@ -498,7 +620,7 @@ def run_batch(folder: str | Path, out: str | Path, *, jobs: int | None = None, c
     summary = {
         "dir": str(folder), "out": str(out), "cache": str(store.root), "started": started,
         "finished": time.strftime("%Y-%m-%d %H:%M:%S"), "seconds": round(time.monotonic() - t0, 3),
-        "jobs": jobs, "exit_code": code,
+        "jobs": jobs, "dask": dask or None, "exit_code": code,
         "counts": {"total": len(results), "done": sum(r["status"] == "done" for r in results),
                    "failed": sum(r["status"] == "failed" for r in results)},
         "targets": results,

@@ -25,6 +25,7 @@ class FlowRun:
     orchestrated: bool = False
     seconds: float = 0.0
     first_miss: str = ""
+    flow_run_id: str = ""  # the Prefect flow run (orchestrated runs only)
 
 
 def run_flow(flow_obj: Any, kwargs: dict, *, store: Store, slot: str, orchestrate: str = "auto",
@@ -54,5 +55,7 @@ def run_flow(flow_obj: Any, kwargs: dict, *, store: Store, slot: str, orchestrat
 
     with prefect_api():
         with run_context(store, slot, on_event=on_event) as rc:
-            outs = flow_obj(**kwargs)
-    return FlowRun(outs, rc.events, True, time.perf_counter() - t0, first_miss)
+            state = flow_obj(**kwargs, return_state=True)
+            outs = state.result()  # raises the flow's exception, as a plain call would
+    return FlowRun(outs, rc.events, True, time.perf_counter() - t0, first_miss,
+                   str(state.state_details.flow_run_id or ""))

@@ -121,13 +121,11 @@ def _reports(out: Path, names) -> dict[str, dict]:
     return {n: json.loads((out / n / "report.json").read_text()) for n in names}
 
 
-@pytest.mark.slow
-@pytest.mark.sources
-def test_batch_partial_failure_summary_and_rerun_reuses_everything(tmp_path, batch_heads, capsys, monkeypatch):
-    monkeypatch.delenv("PREFECT_API_URL", raising=False)  # the batch starts its own server
-    d = tmp_path / "scans dir"
+def _write_scans(d: Path, batch_heads) -> None:
+    """The 6 + 1 batch of issue #8: 5 small HM08 heads and 1 broken file (plus files
+    the batch must skip)."""
     d.mkdir()
-    files = {"head a.ply": "a", "tête b.ply": "b", "head_c.ply": "c", "head_d.ply": "d"}
+    files = {"head a.ply": "a", "tête b.ply": "b", "head_c.ply": "c", "head_d.ply": "d", "head_e.ply": "e"}
     for fname, k in files.items():
         (d / fname).write_bytes(encode_ply(*batch_heads[k]))
     (d / "head_c.obj").write_bytes(NAN_OBJ)  # broken, and shares its stem with head_c.ply
@@ -136,9 +134,23 @@ def test_batch_partial_failure_summary_and_rerun_reuses_everything(tmp_path, bat
     (d / "notes.txt").write_text("not a mesh")
     (d / "sub").mkdir()
     (d / "sub" / "f.ply").write_bytes(encode_ply(*batch_heads["e"]))
-    out, cache = tmp_path / "out", tmp_path / "cache"
-    args = ["batch", str(d), "--out", str(out), "--cache", str(cache), "--jobs", "2"]
-    good = ["head_a", "head_c_ply", "head_d", "t_te_b"]
+
+
+ALL = ["head_a", "head_c_obj", "head_c_ply", "head_d", "head_e", "t_te_b"]
+GOOD = ["head_a", "head_c_ply", "head_d", "head_e", "t_te_b"]
+
+
+@pytest.mark.slow
+@pytest.mark.sources
+def test_batch_6_with_1_broken_summary_and_rerun_reuses_everything(tmp_path, batch_heads, capsys, monkeypatch):
+    """Issue #8: 6 heads, 1 broken: 5 succeed, 1 fails with a clear reason, exit code 3,
+    the summary is right; the second run reuses everything. The session store is the
+    cache (so tests/dashboard finds these heads computed)."""
+    monkeypatch.delenv("PREFECT_API_URL", raising=False)  # the batch starts its own server
+    d = tmp_path / "scans dir"
+    _write_scans(d, batch_heads)
+    out = tmp_path / "out"
+    args = ["batch", str(d), "--out", str(out), "--jobs", "2"]
 
     t0 = time.perf_counter()
     rc = main(args)
@@ -147,25 +159,30 @@ def test_batch_partial_failure_summary_and_rerun_reuses_everything(tmp_path, bat
     assert rc == 3, cap.err
     assert cap.err.count("starting a temporary Prefect API server") == 1  # one for the batch
     assert "Traceback" not in cap.err + cap.out
-    assert re.search(r"\[2/5\] head_c_obj … failed: .*head_c\.obj: .*NaN", cap.err), cap.err
-    assert re.search(r"\[1/5\] head_a … done in [\d.]+ s \(7 ran, 0 reused\)", cap.err), cap.err
-    for i, n in enumerate(["head_a", "head_c_obj", "head_c_ply", "head_d", "t_te_b"], 1):
-        assert f"[{i}/5] {n} … started" in cap.err
-    assert "batch: 4/5 done, 1 failed, finished in" in cap.err
+    assert re.search(r"\[2/6\] head_c_obj … failed: .*head_c\.obj: .*NaN", cap.err), cap.err
+    assert re.search(r"\[1/6\] head_a … done in [\d.]+ s \([1-9]\d* ran, \d+ reused\)", cap.err), cap.err
+    for i, n in enumerate(ALL, 1):
+        assert f"[{i}/6] {n} … started" in cap.err
+    assert re.search(r"batch: \d/6 done, [01] failed, ETA ", cap.err)  # overall progress
+    assert "batch: 5/6 done, 1 failed, finished in" in cap.err
     assert re.search(r"^head_c_obj\s+failed\s", cap.out, re.M) and f"index:   {out / 'index.html'}" in cap.out
 
     s = json.loads((out / "summary.json").read_text())
-    assert s["exit_code"] == 3 and s["counts"] == {"total": 5, "done": 4, "failed": 1} and s["jobs"] == 2
+    assert s["exit_code"] == 3 and s["counts"] == {"total": 6, "done": 5, "failed": 1} and s["jobs"] == 2
     by = {t["name"]: t for t in s["targets"]}
-    assert list(by) == ["head_a", "head_c_obj", "head_c_ply", "head_d", "t_te_b"]
+    assert list(by) == ALL
     bad = by["head_c_obj"]
-    assert bad["status"] == "failed" and "head_c.obj" in bad["reason"] and "\n" not in bad["reason"]
+    assert bad["status"] == "failed" and "head_c.obj" in bad["reason"] and "NaN" in bad["reason"]
+    assert "\n" not in bad["reason"]
     assert bad["log"] == "head_c_obj.error.log" and (out / bad["log"]).exists()
     assert not (out / "head_c_obj").exists()  # nothing published for the failed target
     assert by["t_te_b"]["input"] == str(d / "tête b.ply")
-    for n in good:
+    for n in GOOD:
         t = by[n]
-        assert t["status"] == "done" and t["steps_ran"] == 7 and t["steps_reused"] == 0
+        # its own steps ran (template steps in the DAG may be reused from another target)
+        steps = {st["step"]: st["status"] for st in _reports(out, [n])[n]["steps"]}
+        assert t["status"] == "done" and all(steps[m] == "ran" for m in MODEL if m in steps), steps
+        assert t["steps_ran"] >= len(MODEL) and t["steps_ran"] + t["steps_reused"] == len(steps)
         assert t["report"] == f"{n}/report.html" and (out / t["report"]).exists()
         q = t["quality"]
         assert 0 < q["orientation_confidence"] <= 1
@@ -173,12 +190,12 @@ def test_batch_partial_failure_summary_and_rerun_reuses_everything(tmp_path, bat
         assert q["clean_watertight"] is True and q["head_cut"] is False
         assert _reports(out, [n])[n]["orchestrated_by_prefect"] is True
     page = (out / "index.html").read_text()
-    for n in good:
+    for n in GOOD:
         assert f"href='{n}/report.html'" in page
     assert "href='head_c_obj/report.html'" not in page and "head_c_obj.error.log" in page
     assert "NaN" in page
     # nothing outside OUT, nothing unexpected inside it
-    assert sorted(p.name for p in out.iterdir()) == sorted(good + ["head_c_obj.error.log", "index.html",
+    assert sorted(p.name for p in out.iterdir()) == sorted(GOOD + ["head_c_obj.error.log", "index.html",
                                                                   "summary.json"])
 
     # second run: everything is answered from the cache, no Prefect server needed
@@ -187,26 +204,70 @@ def test_batch_partial_failure_summary_and_rerun_reuses_everything(tmp_path, bat
     warm = time.perf_counter() - t0
     cap = capsys.readouterr()
     with capsys.disabled():  # shown with -s
-        print(f"\nbatch of 5 (4 heads + 1 broken), 2 jobs: cold {cold:.1f} s, warm re-run {warm:.1f} s")
+        print(f"\nbatch of 6 (5 heads + 1 broken), 2 jobs: cold {cold:.1f} s, warm re-run {warm:.1f} s")
     assert rc == 3
     assert "starting a temporary Prefect" not in cap.err
-    for n, rep in _reports(out, good).items():
-        assert {st["step"]: st["status"] for st in rep["steps"]} == {m: "reused" for m in MODEL}, n
+    for n, rep in _reports(out, GOOD).items():
+        assert {st["status"] for st in rep["steps"]} == {"reused"} and set(MODEL) <= {st["step"] for st in rep["steps"]}, n
     s2 = json.loads((out / "summary.json").read_text())
-    assert [(t["name"], t["status"]) for t in s2["targets"]] == [(t["name"], t["status"]) for t in s["targets"]]
+    assert [(t["name"], t["status"], t.get("reason")) for t in s2["targets"]] == \
+        [(t["name"], t["status"], t.get("reason")) for t in s["targets"]]
+    assert all(t["steps_ran"] == 0 for t in s2["targets"] if t["status"] == "done")
 
-    # the broken scan is replaced by a good one: only it runs; now every target succeeds
+    # the broken scan is replaced by a good one (head e's geometry, as OBJ): only it runs,
+    # and only its ingest — the ingested mesh is head_e's, so every later step is a hit
     (d / "head_c.obj").write_bytes(_obj(*batch_heads["e"]))
     t0 = time.perf_counter()
     rc = main(args)
     fixed = time.perf_counter() - t0
     cap = capsys.readouterr()
-    with capsys.disabled():
-        print(f"after fixing the broken scan: {fixed:.1f} s (1 target computed, 4 reused)")
-    assert rc == 0, cap.err
     s3 = json.loads((out / "summary.json").read_text())
     by3 = {t["name"]: t for t in s3["targets"]}
-    assert by3["head_c_obj"]["status"] == "done" and by3["head_c_obj"]["steps_ran"] == 7
-    assert all(by3[n]["steps_ran"] == 0 and by3[n]["steps_reused"] == 7 for n in good)
+    with capsys.disabled():
+        print(f"after fixing the broken scan: {fixed:.1f} s (head_c_obj: {by3['head_c_obj'].get('steps_ran')} "
+              f"ran, {by3['head_c_obj'].get('steps_reused')} reused; 5 targets reused)")
+    assert rc == 0, cap.err
+    assert by3["head_c_obj"]["status"] == "done" and by3["head_c_obj"]["steps_ran"] >= 1
+    assert all(by3[n]["steps_ran"] == 0 and by3[n]["steps_reused"] >= len(MODEL) for n in GOOD)
     assert not (out / "head_c_obj.error.log").exists()
-    assert "[2/5] head_c_obj … done in" in cap.err and "batch: 5/5 done, 0 failed" in cap.err
+    assert "[2/6] head_c_obj … done in" in cap.err and "batch: 6/6 done, 0 failed" in cap.err
+
+
+_FILES = ("clean.ply", "head.ply", "levelset.npz", "landmarks.json", "orientation.json")
+
+
+@pytest.mark.slow
+@pytest.mark.sources
+def test_dask_local_cluster_of_2_workers_gives_the_local_digests(tmp_path, batch_heads, capsys, monkeypatch):
+    """``--dask local --jobs 2``, with a fresh cache: a good head computed in a Dask
+    worker (the broken file fails on the other) has byte-identical outputs to the local
+    run's (session store: computed by the test above, else here)."""
+    from tasks._store import sha256_file
+
+    monkeypatch.delenv("PREFECT_API_URL", raising=False)
+    d = tmp_path / "scans"
+    d.mkdir()
+    (d / "head a.ply").write_bytes(encode_ply(*batch_heads["a"]))
+    (d / "head_c.obj").write_bytes(NAN_OBJ)
+    # the local run (in this process; answered from the session store when the test above ran)
+    assert main(["run", str(d / "head a.ply"), "--out", str(tmp_path / "local")]) == 0
+    capsys.readouterr()
+    t0 = time.perf_counter()
+    rc = main(["batch", str(d), "--out", str(tmp_path / "dask"), "--cache", str(tmp_path / "dask-cache"),
+               "--dask", "local", "--jobs", "2"])
+    dt = time.perf_counter() - t0
+    cap = capsys.readouterr()
+    with capsys.disabled():
+        print(f"\nDask local cluster, 2 workers, 1 head + 1 broken, fresh cache: {dt:.1f} s")
+    assert rc == 3, cap.err
+    assert "2 Dask workers" in cap.err and "[1/2] head_a … started" in cap.err
+    assert re.search(r"\[2/2\] head_c … failed: .*NaN", cap.err), cap.err
+    s = json.loads((tmp_path / "dask" / "summary.json").read_text())
+    assert s["dask"] == "local" and s["counts"] == {"total": 2, "done": 1, "failed": 1}
+    t = s["targets"][0]
+    assert t["name"] == "head_a" and t["steps_ran"] >= len(MODEL)  # computed in the cluster
+    assert (tmp_path / "dask-cache" / "steps").is_dir()  # the cache the workers were given
+    for f in _FILES:
+        assert sha256_file(tmp_path / "dask" / "head_a" / f) == sha256_file(tmp_path / "local" / "head_a" / f), f
+    rep_l, rep_d = (json.loads((tmp_path / w / "head_a" / "report.json").read_text()) for w in ("local", "dask"))
+    assert [st["outputs"] for st in rep_l["steps"]] == [st["outputs"] for st in rep_d["steps"]]
