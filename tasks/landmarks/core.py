@@ -49,27 +49,50 @@ eye corners
     within the band of ``band`` x its half height around its mid height take inner = the
     end nearest the midline (``|z| + rear_weight * (x - x_min)``: the paper's "closest to
     the rear corner", which keeps it off the side of the nose) and outer = the farthest.
+    *Open eyes (a scan without eyeballs, the opening closed by ``clean``'s hole filler,
+    ``filled`` triangles): the curvature loop around the flat patch is a broad band, but
+    the patch's rim is the eye opening itself; the corners are the ends of the rim along
+    its principal direction (a patch at least 18 mm wide and 80 mm^2 seen from the front,
+    mostly filling its box; ICT heads: outer corner 3.5/4.8 -> 1.5/1.2 mm, inner 5.3/5.7
+    -> 3.3/3.0 mm; the ICT opening stops ~3 mm short of the inner canthus).
 mouth corners
     Box from below the nose to the chin in Y, from the inner eye a fraction of the way to
     the outer eye in Z (expanded in Z until a candidate exists), X from the chin to the
     nose expanded by 1/6 of the head-box depth; curvature above the 95th percentile of the
-    front; the outermost candidate (ties within 1 mm: the lowest).
+    front; the outermost candidate (ties within 1 mm: the lowest). *That vertex is then moved
+    forward (along +X, at its height and depth) onto the first surface a camera in front
+    sees: the high-curvature vertices reach into the mouth slit, 3-5 mm behind the lips'
+    corner (ICT heads: median 3.6/5.1 -> 2.2/2.5 mm; HM08 1.7/1.5 -> 1.4/1.2 mm).
 upper_lip, lower_lip
     The mouth occlusion curve (camera at (0.7, 0, 0)) intersected with the symmetry plane.
     *Lower lip: walking up from the chin, the visible->hidden change just below the upper
-    lip (the labiomental fold gives an earlier one).
+    lip (the labiomental fold gives an earlier one): within 2 cm below and 12 mm behind
+    the upper lip, else (an open mouth) the highest one within 6 cm below and 3 cm behind.
     *A ray from a camera on Z = 0 to a point on Z = 0 stays in that plane, so it meets the
     surface only on the profile: the visibility of profile points is exactly a 2-D test on
     the profile polygon (front facing and not occluded). The occlusion curve crosses the
     plane where the visibility changes; upper lip = the last visible point before the
     first hidden run below the subnasale, lower lip = the first visible point after it.
-    Fallback (paper): halfway between the mouth corners, 2 mm up / down.
+    Fallback (paper): halfway between the mouth corners, 2 mm up / down. *Before that: the
+    stomion on the profile (walking down from the subnasale, the first X minimum after the
+    upper lip's X maximum), 2 mm up / down on the front of the profile; its height also
+    narrows the mouth-corner box (a statue's closed lips: the box otherwise reaches the
+    chin's creases).
 alar_left/right
-    *Instead of the occlusion curve from below we use the front-visible contour of the
-    horizontal section 2 mm below the nose-tip height (what a camera far in front sees of that
-    section): candidates are the local minima of position . (0.2, 0, +-1) between the eyes'
-    midpoints; the one closest to the paper's proportional guess (tip height, inner-eye
-    depth, 0.2 of the way from the inner to the outer eye) wins.
+    The nose occlusion curve (:func:`nose_occlusion_curve`, paper §6): a camera on the
+    symmetry plane below and in front of the chin (chin + (0.10, -0.20, 0)) looks up; only
+    the surface above a horizontal plane 5 mm below the nose tip counts; the curve is the
+    boundary of the completely visible triangles (across the front of the nose and down the
+    sides of the nose wings). Candidates: its local minima of p . (0.2, 0, +-1) between
+    the eyes' midpoints and at most 5 mm above the tip; the one closest to the paper's
+    proportional guess (tip height, inner-eye depth, 0.2 of the way from the inner to the
+    outer eye). *That point lies on the wing's silhouette, 2-3 mm inside the crease, so it
+    seeds the final search: the front-visible contour of the horizontal section 2 mm below
+    the tip (what a camera far in front sees of that section), whose local minima of
+    p . (0.2, 0, +-1) are the valleys beside the nose; the one closest to the occlusion
+    candidate wins (without one: closest to the proportional guess). HM08 heads (30,
+    bench/landmarks.py): median 8.4/8.0 mm with the section rule alone, 7.9/6.7 mm with the
+    occlusion candidate alone, 4.2/4.9 mm combined.
     This is the template's alar curvature point (the crease at nose-tip height, as in the
     paper); ICT's alar points (Multi-PIE 32/36, the outer nostril points at subnasale
     height) are a different definition we do not follow.
@@ -99,7 +122,9 @@ LANDMARK_NAMES = (
     "eye_inner_right", "eye_outer_left", "eye_outer_right", "mouth_corner_left",
     "mouth_corner_right", "alar_left", "alar_right",
 )
-HAND_HINT = "landmarks can be given by hand in OUT/<name>/landmarks.json"
+HAND_HINT = ("give the landmarks by hand: edit OUT/<name>/landmarks.json (\"landmarks\": "
+             "{name: [x, y, z]} in the scan's own frame and units) and run "
+             "`anatomorph rerun OUT/<name>`")
 
 DS = 0.0005            #: profile resampling step (m)
 MIN_RISE = 0.001       #: a profile minimum counts when X comes back by this much (m)
@@ -123,8 +148,12 @@ EYE_BOX = dict(rear=0.10, front=0.04, bottom=0.08, top=0.05, half_width=0.30, in
                band=0.35, rear_weight=3.0)
 MOUTH_Z_FRACTION = 0.5   #: mouth box: from the inner eye this far toward the outer eye
 MOUTH_PERCENTILE = 95.0  #: mouth corners: curvature above this percentile of the front
+#: *mouth corners: move the corner vertex forward onto the visible lip surface (the
+#: high-curvature vertices reach into the mouth slit, 3-5 mm behind the lips' corner)
+MOUTH_TO_FRONT = True
 LIP_CAMERA = np.array([0.7, 0.0])
 LIP_FALLBACK_OFFSET = 0.002
+LIP_OPEN_MAX_GAP = 0.06  #: *open mouth: the lower lip at most this far below the upper (m)
 
 
 @dataclass(frozen=True)
@@ -406,7 +435,7 @@ def _visible_2d(prof, ids, cam, direction=None):
 
 
 # --------------------------------------------------------------------------- main
-def detect_landmarks(V, F, *, curvature=None, profile=None):
+def detect_landmarks(V, F, *, curvature=None, profile=None, filled=None):
     """Detect the 18 landmarks of §6 on a head in the canonical frame.
 
     Parameters
@@ -419,6 +448,10 @@ def detect_landmarks(V, F, *, curvature=None, profile=None):
         Per-vertex ``abs_sum`` and ``normal``; computed with the 5 mm stencil when absent.
     profile : (k, 3) float64, optional
         Ordered closed profile polyline on Z = 0 (orient's); computed when absent.
+    filled : (m,) bool or "guess", optional
+        Triangles added by hole filling (``clean``'s ``orig_fid == -1``): an eye opening
+        closed by the filler gives the eye corners (its rim's ends). ``"guess"``: find such
+        triangles from the geometry (:func:`_fill_faces`; less reliable). None: no rule.
 
     Returns
     -------
@@ -526,6 +559,14 @@ def detect_landmarks(V, F, *, curvature=None, profile=None):
 
     # ---- eye corners
     _eye_corners(V, F, ks, front, getattr(curvature, "normal", None), bridge, D, out)
+    # *open eyes / mouth closed by clean's hole filler: the filled patch's rim is the opening
+    if isinstance(filled, str) and filled == "guess":
+        fill = _fill_faces(V, F)
+    else:
+        fill = np.zeros(len(F), bool) if filled is None else np.asarray(filled, bool)
+    if fill.shape != (len(F),):
+        raise MeshError("landmarks: filled must be one bool per triangle")
+    _eye_corners_from_fill(V, F, fill, bridge, D, out)
     # ---- lips: visibility change on the profile between the subnasale and the chin
     got = False
     ids_dn = prof.walk(isub, -up, 0.08)
@@ -540,22 +581,42 @@ def detect_landmarks(V, F, *, curvature=None, profile=None):
             iu = ids_dn[hd[0] - 1]
             # lower lip: walking up from the chin, the visible->hidden change just below the
             # upper lip (the labiomental fold gives an earlier one; the mouth slit this one)
-            tr = np.flatnonzero(vu[:-1] & ~vu[1:])
+            tr0 = np.flatnonzero(vu[:-1] & ~vu[1:])
             pu = prof.P[iu]
-            tr = [ids_up[j] for j in tr if prof.P[ids_up[j], 1] < pu[1] + 0.002
+            c_low, rule_low = 0.7, ""
+            tr = [ids_up[j] for j in tr0 if prof.P[ids_up[j], 1] < pu[1] + 0.002
                   and prof.P[ids_up[j], 0] > pu[0] - 0.012 and pu[1] - prof.P[ids_up[j], 1] < 0.02]
+            if not tr:  # *an open mouth: the lower lip is far below and behind the upper
+                tr = [ids_up[j] for j in tr0 if prof.P[ids_up[j], 1] < pu[1] - 0.002
+                      and prof.P[ids_up[j], 0] > pu[0] - 0.03
+                      and pu[1] - prof.P[ids_up[j], 1] < LIP_OPEN_MAX_GAP]
+                c_low, rule_low = 0.5, " (open mouth)"
             il2 = max(tr, key=lambda j: prof.P[j, 1]) if tr else -1
             if il2 >= 0 and prof.P[il2, 1] > chin[1] + 0.01:
-                out["upper_lip"] = _lm(prof.pt3(iu), c=0.7, rule="mouth occlusion curve "
-                                       "(camera (0.7,0,0)) on the profile: upper edge")
-                out["lower_lip"] = _lm(prof.pt3(il2), c=0.7, rule="mouth occlusion curve "
-                                       "(camera (0.7,0,0)) on the profile: lower edge")
+                out["upper_lip"] = _lm(prof.pt3(iu), c=c_low, rule="mouth occlusion curve "
+                                       "(camera (0.7,0,0)) on the profile: upper edge" + rule_low)
+                out["lower_lip"] = _lm(prof.pt3(il2), c=c_low, rule="mouth occlusion curve "
+                                       "(camera (0.7,0,0)) on the profile: lower edge" + rule_low)
                 got = True
     ylip = (0.5 * (out["upper_lip"].position[1] + out["lower_lip"].position[1])
             if got else None)
+    ist = -1
+    if not got:  # *closed lips the camera sees entirely: the stomion on the profile
+        ist = _stomion(prof, isub, up, chin)
+        if ist >= 0:
+            ylip = float(prof.P[ist, 1])
     # ---- mouth corners
-    corners = _mouth_corners(V, ks, front, tip, subn, chin, D, out, ylip=ylip)
-    if not got:
+    corners = _mouth_corners(V, ks, front, tip, subn, chin, D, out, ylip=ylip, F=F,
+                             band=(0.006, 0.006) if ist >= 0 else (0.012, 0.008))
+    if not got and ist >= 0:
+        mid = prof.pt3(ist)
+        for nm, sg, what in (("upper_lip", 1.0, "up"), ("lower_lip", -1.0, "down")):
+            pm = _front_at_height(V, F, mid[1] + sg * LIP_FALLBACK_OFFSET)
+            q = pm if pm is not None else mid + [0, sg * LIP_FALLBACK_OFFSET, 0]
+            out[nm] = _lm(q, c=0.3, rule="fallback: no mouth occlusion curve; profile "
+                          f"stomion (X minimum between the lips), {LIP_FALLBACK_OFFSET * 1000:g} "
+                          f"mm {what}")
+    elif not got:
         mid = 0.5 * (corners["left"] + corners["right"])
         mid[2] = 0.0
         pm = _front_at_height(V, F, mid[1])
@@ -567,12 +628,44 @@ def detect_landmarks(V, F, *, curvature=None, profile=None):
                                rule="fallback: no mouth occlusion curve; between the mouth corners, down")
 
     # ---- alar points
-    _alar(V, F, out, tip, prof)
+    _alar(V, F, out, tip, prof, chin)
     return {k: out[k] for k in LANDMARK_NAMES}
 
 
+def _stomion(prof, isub, up, chin, rise=0.0003):
+    """*Walking down the profile from the subnasale: the first X maximum (the upper lip)
+    and the first X minimum after it (where the lips meet), above the chin; index or -1."""
+    ids = prof.walk(isub, -up, 0.06)
+    ids = ids[prof.P[ids, 1] > chin[1] + 0.01]
+    if len(ids) < 10:
+        return -1
+    x = prof.Ps[ids, 0]
+    jm, _ = _first_min(-x, rise=rise)  # first maximum of x
+    if jm < 0:
+        return -1
+    js, _ = _first_min(x, rise=rise, skip=jm)
+    return int(ids[js]) if js > jm else -1
+
+
+def _front_hit(V, F, p):
+    """*The first surface point hit by the ray from far in front (+X) toward ``p`` along
+    -X (the visible surface at p's height and depth), or None."""
+    A, B, C = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    y, z = p[1], p[2]
+    # barycentric coordinates in the (y, z) projection
+    d = (B[:, 1] - A[:, 1]) * (C[:, 2] - A[:, 2]) - (C[:, 1] - A[:, 1]) * (B[:, 2] - A[:, 2])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = ((y - A[:, 1]) * (C[:, 2] - A[:, 2]) - (C[:, 1] - A[:, 1]) * (z - A[:, 2])) / d
+        v = ((B[:, 1] - A[:, 1]) * (z - A[:, 2]) - (y - A[:, 1]) * (B[:, 2] - A[:, 2])) / d
+        ok = (np.abs(d) > 1e-18) & (u >= 0) & (v >= 0) & (u + v <= 1)
+    if not ok.any():
+        return None
+    x = A[ok, 0] + u[ok] * (B[ok, 0] - A[ok, 0]) + v[ok] * (C[ok, 0] - A[ok, 0])
+    return np.array([x.max(), y, z])
+
+
 def _mouth_corners(V, ks, front, tip, subn, chin, D, out, pct=None, frac0=None, ylip=None,
-                   band=(0.012, 0.008)):
+                   band=(0.012, 0.008), F=None):
     pct = MOUTH_PERCENTILE if pct is None else pct
     frac0 = MOUTH_Z_FRACTION if frac0 is None else frac0
     zi = 0.5 * (abs(out["eye_inner_left"].position[2]) + abs(out["eye_inner_right"].position[2]))
@@ -580,8 +673,8 @@ def _mouth_corners(V, ks, front, tip, subn, chin, D, out, pct=None, frac0=None, 
     thr_m = np.percentile(ks[front], pct)
     ytop = subn[1] - 0.25 * (subn[1] - chin[1])
     ybot = chin[1] + 0.2 * (subn[1] - chin[1])
-    if ylip is not None:  # *the lip line from the profile narrows the box in Y
-        ytop, ybot = min(ytop, ylip + band[1]), max(ybot, ylip - band[0])
+    if ylip is not None:  # *the lip line from the profile sets the box in Y
+        ytop, ybot = ylip + band[1], ylip - band[0]
     mx0 = min(chin[0], tip[0]) - D[0] / 6.0
     mx1 = max(chin[0], tip[0]) + D[0] / 6.0
     mc = front[(ks[front] >= thr_m) & (V[front, 1] < ytop) & (V[front, 1] > ybot)
@@ -601,14 +694,105 @@ def _mouth_corners(V, ks, front, tip, subn, chin, D, out, pct=None, frac0=None, 
                 found = close[np.argmin(V[close, 1])]
             frac += 0.1
         if found is not None:
-            out[name] = _lm(V[found], found, 0.7 if frac <= frac0 + 0.11 else 0.4,
-                            "mouth box: outermost vertex above the curvature threshold")
+            p = V[found]
+            hit = _front_hit(V, F, p) if (MOUTH_TO_FRONT and F is not None) else None
+            rule = "mouth box: outermost vertex above the curvature threshold"
+            if hit is not None and 0.0 < hit[0] - p[0] < 0.01:
+                p, found = hit, -1
+                rule += ", moved forward onto the visible lip surface"
+            out[name] = _lm(p, found, 0.7 if frac <= frac0 + 0.11 else 0.4, rule)
         else:
             g = np.array([0.5 * (subn[0] + chin[0]), subn[1] - 0.3 * (subn[1] - chin[1]),
                           sgn * 0.9 * zi])
             out[name] = _lm(g, -1, 0.1, "fallback: no high-curvature vertex in the mouth box")
         corners[side] = out[name].position
     return corners
+
+
+FILL_EDGE_RATIO = 5.0   #: *fill face: longest edge > this x the shortest edge at its corners
+FILL_MIN_EDGE = 0.004   #: *... and longer than this (canonical m)
+FILL_EYE_MIN_WIDTH = 0.018    #: *a filled eye opening is at least this wide (m) ...
+FILL_EYE_MIN_AREA = 8e-5      #: *... has at least this area seen from the front (m^2) ...
+FILL_MIN_BOX_FRAC = 0.45     #: *... and its filled area covers this much of its box
+
+
+def _fill_faces(V, F, ratio=FILL_EDGE_RATIO, min_edge=FILL_MIN_EDGE):
+    """*Triangles that look like hole filling (no new vertices: long edges spanning an
+    opening between vertices whose own edges are short). (m,) bool."""
+    E = np.linalg.norm(V[F[:, [1, 2, 0]]] - V[F], axis=2)
+    m_v = np.full(len(V), np.inf)
+    for j in range(3):
+        np.minimum.at(m_v, F[:, j], E[:, j])
+        np.minimum.at(m_v, F[:, (j + 1) % 3], E[:, j])
+    lmax = E.max(1)
+    return (lmax > ratio * m_v[F].max(1)) & (lmax > min_edge)
+
+
+def _fill_patches(V, F, mask):
+    """Vertex sets of the vertex-connected components of the faces ``mask``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    Fm = F[mask]
+    if len(Fm) == 0:
+        return []
+    u, inv = np.unique(Fm, return_inverse=True)
+    inv = inv.reshape(-1, 3)
+    e = np.concatenate([inv[:, [0, 1]], inv[:, [1, 2]]])
+    G = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(u), len(u)))
+    _, lab = connected_components(G, directed=False)
+    return [u[lab == c] for c in np.unique(lab)]
+
+
+def _covers_centre(V, Fm, p):
+    """*Whether the faces ``Fm`` touching vertex set ``p`` cover (seen from the front,
+    (z, y)) the centre of the bounding box of ``p`` and most of the box: an opening
+    closed by a filled disk (an open eye), not a sliver filled along a lid (small gaps
+    between a lid and the eyeball: 12-13 mm wide, ~30 mm^2 on remeshed HM08 heads; the
+    ICT eye openings: 23-25 mm, 190-270 mm^2)."""
+    c = 0.5 * (V[p][:, [2, 1]].min(0) + V[p][:, [2, 1]].max(0))
+    f = Fm[np.isin(Fm, p).all(1)]
+    A, B, C = (V[f[:, k]][:, [2, 1]] for k in range(3))
+
+    def cr(P, Q, R):
+        return (Q[:, 0] - P[:, 0]) * (R[:, 1] - P[:, 1]) - (Q[:, 1] - P[:, 1]) * (R[:, 0] - P[:, 0])
+    c1 = cr(A, B, np.broadcast_to(c, A.shape))
+    c2 = cr(B, C, np.broadcast_to(c, A.shape))
+    c3 = cr(C, A, np.broadcast_to(c, A.shape))
+    inside = ((c1 >= 0) & (c2 >= 0) & (c3 >= 0)) | ((c1 <= 0) & (c2 <= 0) & (c3 <= 0))
+    # ... and fill most of it (a lens-shaped opening fills ~2/3 of its box, a sliver along
+    # a lid much less)
+    area = 0.5 * np.abs(cr(A, B, C)).sum()
+    box = np.prod(V[p][:, [2, 1]].max(0) - V[p][:, [2, 1]].min(0))
+    return bool(inside.any()) and area >= max(FILL_MIN_BOX_FRAC * box, FILL_EYE_MIN_AREA)
+
+
+def _eye_corners_from_fill(V, F, fill, bridge, D, out, box=None):
+    """*An open eye closed by hole filling: the corners are the ends of the filled
+    patch's rim along its principal direction (the curvature loop around such a patch is
+    a broad band, the rim is exact)."""
+    if not fill.any():
+        return
+    eb = EYE_BOX if box is None else box
+    C = V[F].mean(1)
+    x0, x1 = bridge[0] - 1.5 * eb["rear"] * D[0], bridge[0] + eb["front"] * D[0]
+    y0, y1 = bridge[1] - 1.2 * eb["bottom"] * D[1], bridge[1] + eb["top"] * D[1]
+    for side, sgn in (("left", -1.0), ("right", 1.0)):
+        m = fill & (C[:, 0] > x0) & (C[:, 0] < x1) & (C[:, 1] > y0) & (C[:, 1] < y1) \
+            & (sgn * C[:, 2] > 0.0) & (sgn * C[:, 2] < eb["half_width"] * D[2])
+        pats = [p for p in _fill_patches(V, F, m) if np.ptp(V[p, 2]) > FILL_EYE_MIN_WIDTH
+                and _covers_centre(V, F[m], p)]
+        if not pats:
+            continue
+        R = max(pats, key=lambda p: np.ptp(V[p, 2]))
+        Q = V[R][:, [2, 1]] * np.array([sgn, 1.0])
+        Qc = Q - Q.mean(0)
+        a = np.linalg.svd(Qc, full_matrices=False)[2][0]
+        if a[0] < 0:
+            a = -a
+        t = Qc @ a
+        for kind, j in (("inner", R[np.argmin(t)]), ("outer", R[np.argmax(t)])):
+            out[f"eye_{kind}_{side}"] = _lm(V[j], j, 0.8, f"{side} eye opening (hole-filled "
+                                            f"patch): {kind} end of its rim")
 
 
 def _eye_corners(V, F, ks, front, normal, bridge, D, out, box=None):
@@ -658,7 +842,17 @@ def _eye_corners(V, F, ks, front, normal, bridge, D, out, box=None):
                                 "box; typical offset from the bridge")
 
 
-def _alar(V, F, out, tip, prof):
+def _alar(V, F, out, tip, prof, chin=None):
+    occ = {}
+    if ALAR_RULE in ("occlusion", "combo") and chin is not None:
+        r = _alar_from_occlusion(V, F, out, tip, chin)
+        occ = r
+        if ALAR_RULE == "occlusion" and all(v is not None for v in r.values()):
+            for side, p in r.items():
+                out[f"alar_{side}"] = _lm(p, -1, 0.6, "nose occlusion curve (camera below "
+                                          "the chin): local minimum of p.(0.2,0,+-1) "
+                                          "closest to the proportional guess")
+            return
     ya = tip[1] - 0.002
     P, _, seg = _section_segments(V, F, 1, ya)
     ein = {s: out[f"eye_inner_{s}"].position for s in ("left", "right")}
@@ -667,6 +861,9 @@ def _alar(V, F, out, tip, prof):
         name = f"alar_{side}"
         zi, zo = abs(ein[side][2]), abs(eout[side][2])
         guess = np.array([ein[side][0], tip[1], sgn * (zi + 0.2 * (zo - zi))])
+        if occ.get(side) is not None:
+            guess = occ[side].copy()
+            guess[1] = ya
         zmid = 0.5 * (zi + zo)
         found = None
         if len(seg):
@@ -696,3 +893,133 @@ def _alar(V, F, out, tip, prof):
         else:
             out[name] = _lm(guess, -1, 0.1, "fallback: proportional guess (tip height, "
                             "inner-eye depth, 0.2 from inner to outer eye)")
+
+
+# --------------------------------------------------------------------------- nose occlusion
+#: nose occlusion curve: camera on the symmetry plane, this offset from the chin (m)
+NOSE_CAMERA_OFFSET = (0.10, -0.20)
+#: alar rule: "combo" = the occlusion-curve candidate seeds the section-contour valley
+#: search (HM08 median 4.2/4.9 mm); "occlusion" = the occlusion-curve candidate itself
+#: (7.9/6.7 mm); "section" = the section contour with the proportional guess (8.4/8.0 mm)
+ALAR_RULE = "combo"
+ALAR_BAND_UP = 0.005  #: occlusion-curve candidates at most this far above the tip (m)
+NOSE_PLANE_BELOW_TIP = 0.005  #: only geometry above the nose tip height minus this (m)
+
+
+def _ray_hits(O, D, A, B, C, eps=1e-9):
+    """Whether the segments O -> O + D (k, 3) from one origin O (3,) hit any triangle
+    (A, B, C) (t, 3) strictly inside: (k,) bool. Moeller-Trumbore, in chunks."""
+    out = np.zeros(len(D), bool)
+    e1, e2 = B - A, C - A
+    for s in range(0, len(D), 256):
+        d = D[s:s + 256][:, None, :]
+        p = np.cross(d, e2[None])
+        det = np.einsum("kti,ti->kt", p, e1)
+        ok = np.abs(det) > 1e-20
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+        tv = (O[None, :] - A)[None]  # (1, t, 3): one origin for all rays
+        u = (tv * p).sum(-1) * inv
+        q = np.cross(tv, e1[None])
+        v = (d * q).sum(-1) * inv
+        t = (q * e2[None]).sum(-1) * inv
+        hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-6) & (t < 1 - 1e-4)
+        out[s:s + 256] = hit.any(1)
+    return out
+
+
+def nose_occlusion_curve(V, F, tip, chin, *, half_width=None, camera=None,
+                         plane_below_tip=NOSE_PLANE_BELOW_TIP):
+    """The nose occlusion curve of §6/§7 (canonical frame).
+
+    A camera on the symmetry plane offset from the chin looks up at the face; only the
+    surface above a horizontal plane slightly below the nose tip counts (the mouth would
+    hide the nose). The curve is the boundary of the completely visible triangles: it
+    wraps across the front of the nose and runs along the creases where the nose wings
+    hide the cheek.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+        Canonical frame (+X forward, +Y up, +Z right).
+    F : (m, 3) int64
+    tip, chin : (3,) float64
+        Nose tip and chin landmarks.
+    half_width : float, optional
+        Keep |z| below this (default 4 cm).
+    camera : (3,) float64, optional
+        Camera position (default ``chin + (0.10, -0.20, 0)``).
+    plane_below_tip : float
+
+    Returns
+    -------
+    list of (k, 3) float64
+        Polylines (edges between visible and not visible triangles, chained), longest
+        first; each runs through mesh vertices.
+    """
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
+    tip = np.asarray(tip, dtype=np.float64)
+    chin = np.asarray(chin, dtype=np.float64)
+    hw = 0.04 if half_width is None else float(half_width)
+    cam = (np.array([chin[0] + NOSE_CAMERA_OFFSET[0], chin[1] + NOSE_CAMERA_OFFSET[1], 0.0])
+           if camera is None else np.asarray(camera, dtype=np.float64))
+    y0 = tip[1] - plane_below_tip
+    Cf = V[F].mean(1)
+    above = (V[F, 1] > y0).all(1)
+    near = above & (np.abs(Cf[:, 2]) < hw) & (Cf[:, 1] < tip[1] + 0.03) \
+        & (Cf[:, 0] > tip[0] - 0.05)
+    occ = above & (Cf[:, 0] > tip[0] - 0.07) & (np.abs(Cf[:, 2]) < hw + 0.02) \
+        & (Cf[:, 1] < tip[1] + 0.05)
+    fi = np.flatnonzero(near)
+    if len(fi) == 0:
+        return []
+    vid = np.unique(F[fi])
+    A, B, C = V[F[occ, 0]], V[F[occ, 1]], V[F[occ, 2]]
+    hidden = np.zeros(len(V), bool)
+    hidden[vid] = _ray_hits(cam, V[vid] - cam, A, B, C)
+    n = np.cross(V[F[fi, 1]] - V[F[fi, 0]], V[F[fi, 2]] - V[F[fi, 0]])
+    facing = np.einsum("ij,ij->i", n, cam - Cf[fi]) > 0
+    vis = np.zeros(len(F), bool)
+    vis[fi] = facing & ~hidden[F[fi]].any(1)
+    # boundary edges: between a visible triangle and a non-visible one of the region
+    E = np.concatenate([F[fi][:, [0, 1]], F[fi][:, [1, 2]], F[fi][:, [2, 0]]])
+    fe = np.tile(fi, 3)
+    Es = np.sort(E, axis=1)
+    key = Es[:, 0] * len(V) + Es[:, 1]
+    order = np.argsort(key, kind="stable")
+    key, fe, Es = key[order], fe[order], Es[order]
+    same = np.flatnonzero(key[:-1] == key[1:])
+    bnd = Es[same][vis[fe[same]] != vis[fe[same + 1]]]
+    if len(bnd) == 0:
+        return []
+    u, inv = np.unique(bnd, return_inverse=True)
+    chains = _chain(len(u), inv.reshape(-1, 2))
+    lines = [V[u[idx]] for idx, _ in chains if len(idx) >= 2]
+    lines.sort(key=lambda L: -np.linalg.norm(np.diff(L, axis=0), axis=1).sum())
+    return lines
+
+
+def _alar_from_occlusion(V, F, out, tip, chin):
+    """*Alar points from the nose occlusion curve (paper §6): local minima of
+    p . (0.2, 0, +-1) along the curve between the eyes' midpoints, the one closest to the
+    proportional guess. Returns {side: (3,) or None}."""
+    ein = {s: out[f"eye_inner_{s}"].position for s in ("left", "right")}
+    eout = {s: out[f"eye_outer_{s}"].position for s in ("left", "right")}
+    zmid = max(0.5 * (abs(ein[s][2]) + abs(eout[s][2])) for s in ein)
+    lines = nose_occlusion_curve(V, F, tip, chin, half_width=zmid)
+    res = {}
+    for side, sgn in (("left", -1.0), ("right", 1.0)):
+        zi, zo = abs(ein[side][2]), abs(eout[side][2])
+        guess = np.array([ein[side][0], tip[1], sgn * (zi + 0.2 * (zo - zi))])
+        zm = 0.5 * (zi + zo)
+        cand = []
+        for L in lines:
+            f = 0.2 * L[:, 0] + sgn * L[:, 2]
+            for k in range(len(L)):
+                if not (0.003 < sgn * L[k, 2] < zm and L[k, 1] < tip[1] + ALAR_BAND_UP):
+                    continue
+                lo, hi = max(k - 3, 0), min(k + 4, len(L))
+                if f[k] <= f[lo:hi].min() + 1e-12:
+                    cand.append(L[k])
+        res[side] = (min(cand, key=lambda p: np.linalg.norm(p - guess)) if cand else None)
+    return res

@@ -12,18 +12,41 @@ from tasks.curvature.task import to_canonical
 from tasks.landmarks import core
 
 
-@step("landmarks", 1)
-def landmarks(ctx, mesh: Ref, orientation: Ref, curvature: Ref, profile: Ref) -> dict:
+def filled_faces(clean_orig_fid, head_orig_fid):
+    """Triangles of the head mesh added by hole filling (clean's or headcut's): (m,) bool."""
+    cf = np.asarray(clean_orig_fid, dtype=np.int64)
+    hf = np.asarray(head_orig_fid, dtype=np.int64)
+    out = hf < 0
+    ok = ~out & (hf < len(cf))
+    out[ok] = cf[hf[ok]] < 0
+    return out
+
+
+@step("landmarks", 2)
+def landmarks(ctx, mesh: Ref, orientation: Ref, curvature: Ref, profile: Ref,
+              clean_maps: Ref | None = None, head_maps: Ref | None = None) -> dict:
     """``landmarks`` JSON: ``landmarks`` {name: [x, y, z]} in the target frame, the same in
     ``canonical``, and per landmark ``confidence``, ``rule`` and ``vertex`` (of the cleaned
-    mesh; -1 when the point is not a vertex)."""
+    mesh; -1 when the point is not a vertex). With ``clean_maps`` and ``head_maps`` (the
+    ``maps`` of clean and headcut) the triangles added by hole filling are known exactly
+    (open eyes / mouth); without them they are guessed from the geometry."""
+    from tasks.errors import InputError, MeshError
     V, F, _ = ctx.store.load_mesh(mesh)
+    filled = None
+    if clean_maps is not None and head_maps is not None:
+        hf = ctx.store.load_arrays(head_maps)["orig_fid"]
+        if len(hf) == len(F):
+            filled = filled_faces(ctx.store.load_arrays(clean_maps)["orig_fid"], hf)
     o = ctx.store.load_json(orientation)
     c = ctx.store.load_arrays(curvature)
     prof = ctx.store.load_arrays(profile)["profile_canonical"]
     Vc = to_canonical(V, o["T_target_to_canonical"])
     curv = Curvature(**{k: c[k] for k in ("k1", "k2", "d1", "normal", "abs_sum", "n_arms")})
-    lm = core.detect_landmarks(Vc, F, curvature=curv, profile=prof if len(prof) else None)
+    try:
+        lm = core.detect_landmarks(Vc, F, curvature=curv, profile=prof if len(prof) else None,
+                                   filled=filled)
+    except MeshError as e:
+        raise InputError("landmarks (head mesh after clean/headcut/orient)", str(e)) from None
     low = [k for k, v in lm.items() if v.confidence < 0.3]
     if low:
         ctx.log(f"low confidence: {', '.join(low)}")

@@ -65,8 +65,9 @@ __all__ = ["Orientation", "orient", "thin_shell_inertia", "symmetry_error", "pla
            "profile_loop", "sample_surface", "REFERENCE_PROFILE", "reference_profile_from_head",
            "HAND_HINT"]
 
-HAND_HINT = ("supply the landmarks by hand in OUT/<name>/landmarks.json "
-             "(same names as shared/DESIGN.md) and re-run")
+HAND_HINT = ("supply the landmarks by hand: write OUT/<name>/landmarks.json ({\"landmarks\": "
+             "{name: [x, y, z]}} in the scan's own frame and units, the 18 names of "
+             "shared/DESIGN.md) and run `anatomorph rerun OUT/<name>`")
 
 
 def _load_reference():
@@ -83,6 +84,11 @@ REFERENCE_PROFILE = _load_reference()
 
 #: HM08 head-shape model (mean + principal deformations), see tasks.orient.shape_model
 SHAPE_MODEL = load_shape_model()
+
+#: *a model fit is usable only with a scale (model -> profile-fit estimate) in this range
+MODEL_SCALE_RANGE = (0.6, 1.7)
+#: *face half of the shape model (canonical X above this, m) for partial scans
+FACE_MODEL_X = 0.02
 
 #: the four frames that keep the symmetry plane: identity and the 180° turns about Z
 #: (upside down and backward), X (upside down) and Y (backward)
@@ -453,7 +459,8 @@ def _fit_reference(Q2, ref, starts=(0.0,)):
 def orient(V: np.ndarray, F: np.ndarray, *, n_samples: int = 40000, n_query: int = 1500,
            n_directions: int = 160, ambiguity_ratio: float = 2.0,
            max_symmetry_error: float = 0.03, refine: bool = True, align_to_reference: bool = True,
-           n_nose_fits: int = 3, fit_model: bool = True, seed: int = 0) -> Orientation:
+           n_nose_fits: int = 3, fit_model: bool = True, min_confidence: float = 0.15,
+           seed: int = 0) -> Orientation:
     """Find the symmetry plane, the nose and the similarity into the canonical frame.
 
     Parameters
@@ -481,6 +488,12 @@ def orient(V: np.ndarray, F: np.ndarray, *, n_samples: int = 40000, n_query: int
     n_nose_fits : int
         The best this-many nose candidates are each fitted to the reference profile; the
         fit residual joins the nose score (chin and nose tip look alike in 2-D).
+    min_confidence : float
+        When the confidence of the symmetry plane or of the nose (``details
+        ["confidence_parts"]``) is below this, the orientation counts as not found
+        (MeshError saying which), never passed on as silent garbage. (The overall
+        confidence also holds the profile and model fits, which are low for heads far
+        from human proportions: the creature in shared/data has 0.00 with a usable frame.)
     seed : int
 
     Returns
@@ -640,6 +653,13 @@ def orient(V: np.ndarray, F: np.ndarray, *, n_samples: int = 40000, n_query: int
     mfit = None
     if fit_model and SHAPE_MODEL is not None:
         mfit = _fit_model_multistart(S, Sn, A, t, seed=seed)
+        mfit["partial"] = False
+        if not mfit["use"]:
+            # *a partial (front-only) scan: fit the face half of the model alone
+            face = np.flatnonzero(SHAPE_MODEL["M"][:, 0] > FACE_MODEL_X)
+            m2 = _fit_model_multistart(S, Sn, A, t, seed=seed, points=face)
+            if m2["use"]:
+                mfit = {**m2, "partial": True}
         if mfit["use"]:
             Rm, sm, tm = mfit["R"], mfit["s"], mfit["t"]
             A = (Rm.T / sm) @ A
@@ -665,7 +685,13 @@ def orient(V: np.ndarray, F: np.ndarray, *, n_samples: int = 40000, n_query: int
         parts["model_fit"] = mfit["conf"]
         if mfit["use"]:  # the model fit replaces the nose score and the profile fit
             parts["nose"] = max(c_nose, mfit["conf"])
+            parts["profile_fit"] = max(c_fit, mfit["conf"])
     conf = float(np.clip(np.prod(list(parts.values())) ** (1 / len(parts)), 0, 1))
+    for part, what in (("symmetry", "the left/right symmetry plane"),
+                       ("nose", "the nose on the symmetry-plane profile")):
+        if parts[part] < min_confidence:
+            raise MeshError(f"{what} was not found reliably (confidence {parts[part]:.2f} < "
+                            f"orient.min_confidence {min_confidence:g}); " + HAND_HINT)
     details = {"symmetry_error_rel": float(sym_err_final), "symmetry_error_initial_rel": e_sym,
                "second_plane_error_rel": float(e_second) if np.isfinite(e_second) else None,
                "nose_score": float(best["score"]),
@@ -675,7 +701,8 @@ def orient(V: np.ndarray, F: np.ndarray, *, n_samples: int = 40000, n_query: int
                "profile_fit_median_m": float(fit_res) if np.isfinite(fit_res) else None,
                "scale": float(s),
                "model_fit": None if mfit is None else
-               {k: mfit[k] for k in ("use", "flip", "frac", "cost_rel_other_flips", "conf")},
+               {k: mfit[k] for k in ("use", "flip", "frac", "cost_rel_other_flips", "conf",
+                                     "partial")},
                "confidence_parts": parts}
     return Orientation(T_target_to_canonical=T, T_canonical_to_target=Ti, scale=float(s),
                        plane_point=origin, plane_normal=Rf[2].copy(),
@@ -685,7 +712,7 @@ def orient(V: np.ndarray, F: np.ndarray, *, n_samples: int = 40000, n_query: int
 
 # ------------------------------------------------------------------ shape-model fit
 def _fit_model_multistart(S, Sn, A0, t0, *, n_angles=8, screen_iters=8, seed=0,
-                          n_points=12000, min_frac=0.6, min_ratio=1.5):
+                          n_points=12000, min_frac=0.6, min_ratio=1.5, points=None):
     """Fit :data:`SHAPE_MODEL` to the surface samples ``S``/``Sn`` (target frame) mapped
     by the estimate ``x -> A0 x + t0``. Screens ``n_angles`` in-plane angles on both sides
     of the symmetry plane (every frame that keeps the plane; this covers the flips) on a
@@ -700,7 +727,8 @@ def _fit_model_multistart(S, Sn, A0, t0, *, n_angles=8, screen_iters=8, seed=0,
     Y = S[k] @ A0.T + t0
     Yn = Sn[k] @ (A0 / s0).T
     tree = cKDTree(Y)
-    pts = np.arange(0, len(model["M"]), 4)
+    allp = np.arange(len(model["M"])) if points is None else np.asarray(points)
+    pts = allp[::4]
     screen = []
     for Fl in (_FLIPS[0], _FLIPS[2]):
         for ang in np.arange(n_angles) * 360.0 / n_angles:
@@ -709,13 +737,16 @@ def _fit_model_multistart(S, Sn, A0, t0, *, n_angles=8, screen_iters=8, seed=0,
             screen.append((r["cost"], r))
     screen.sort(key=lambda q: q[0])
     r0 = screen[0][1]
-    r = fit_shape_model(Y, Yn, tree, model, r0["R"], s0=r0["s"], t0=r0["t"], a0=r0["a"])
+    r = fit_shape_model(Y, Yn, tree, model, r0["R"], s0=r0["s"], t0=r0["t"], a0=r0["a"],
+                        points=None if points is None else allp)
     far = [c for c, q in screen
            if np.trace(q["R"].T @ r0["R"]) < 1 + 2 * np.cos(np.radians(30))]
     other = min(far, default=np.inf)
     ratio = float(other / max(r0["cost"], 1e-300))
     conf = float(np.clip((r["frac"] - 0.4) / 0.5, 0, 1) * np.clip((ratio - 1) / 2, 0, 1))
-    use = bool(r["frac"] >= min_frac and ratio > min_ratio)
+    # *a fit that shrinks the model (toward a point on the surface) is no fit
+    use = bool(r["frac"] >= min_frac and ratio > min_ratio
+               and MODEL_SCALE_RANGE[0] < r["s"] < MODEL_SCALE_RANGE[1])
     flipped = bool(np.trace(r["R"]) < 1 + 2 * np.cos(np.radians(10)))  # tip to redo
     return {**r, "flip": int(flipped), "use": use, "conf": conf,
             "cost_rel_other_flips": ratio if np.isfinite(ratio) else None}

@@ -4,17 +4,22 @@ from __future__ import annotations
 
 from tasks._step import step
 from tasks._store import Ref
+from tasks.errors import InputError, MeshError
 from tasks.orient import core
 
 
-@step("orient", 1)
+@step("orient", 2)
 def orient(ctx, mesh: Ref, *, n_samples: int = 40000, refine: bool = True,
-           align_to_reference: bool = True, seed: int = 0) -> dict:
+           align_to_reference: bool = True, min_confidence: float = 0.15, seed: int = 0) -> dict:
     """Orientation of the (head-cut, cleaned) target: ``orientation`` JSON (matrices as
     lists, symmetry plane, nose tip, confidence) and the ``profile`` polyline."""
     V, F, _ = ctx.store.load_mesh(mesh)
-    o = core.orient(V, F, n_samples=n_samples, refine=refine,
-                    align_to_reference=align_to_reference, seed=seed)
+    try:
+        o = core.orient(V, F, n_samples=n_samples, refine=refine,
+                        align_to_reference=align_to_reference, min_confidence=min_confidence,
+                        seed=seed)
+    except MeshError as e:
+        raise InputError("orient (head mesh after clean/headcut)", str(e)) from None
     ctx.log(f"scale {o.scale:.4g}, confidence {o.confidence:.2f}, symmetry error "
             f"{100 * o.details['symmetry_error_rel']:.2f} %")
     out = {"T_target_to_canonical": o.T_target_to_canonical.tolist(),

@@ -116,3 +116,18 @@ def test_no_profile_raises():
 def test_bad_arrays_raise():
     with pytest.raises(MeshError):
         detect_landmarks(np.zeros((3, 2)), np.zeros((1, 3), dtype=np.int64))
+
+
+def test_filled_faces_from_maps():
+    from tasks.landmarks.task import filled_faces
+    clean_fid = np.array([0, 1, -1, 3, -1])   # clean: faces 2 and 4 filled holes
+    head_fid = np.array([0, 2, 3, -1, 4])     # headcut: kept faces + one cap face
+    assert filled_faces(clean_fid, head_fid).tolist() == [False, True, False, True, True]
+
+
+def test_render_landmarks_png(tmp_path):
+    from tasks.landmarks.preview import render_landmarks
+    m = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
+    p = render_landmarks(np.asarray(m.vertices), np.asarray(m.faces), {"nose_tip": [0.1, 0, 0]},
+                         tmp_path / "l.png", truth={"nose_tip": [0.1, 0.01, 0]}, zoom=True)
+    assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
