@@ -422,10 +422,22 @@ def flesh_tets(skin, bones, *, edge_length_rel: float = 0.02, epsilon_rel: float
     AF = np.vstack(parts)
     diag = float(np.linalg.norm(AV.max(0) - AV.min(0)))
     edge_abs = edge_length_rel * diag
-    TV, TT = pytetwild.tetrahedralize(
-        AV, np.ascontiguousarray(AF, np.int32), edge_length_abs=edge_abs, epsilon=epsilon_rel,
-        stop_energy=stop_energy, num_opt_iter=num_opt_iter, simplify=simplify,
-        coarsen=coarsen, num_threads=num_threads, loglevel=loglevel, quiet=loglevel >= 6)
+    # fTetWild writes __tracked_surface.stl into the working directory: run it in a
+    # temporary one (process-wide chdir, restored at once)
+    import os
+    import tempfile
+
+    cwd = os.getcwd()
+    with tempfile.TemporaryDirectory(prefix="anatomorph-tetwild-") as tmp:
+        os.chdir(tmp)
+        try:
+            TV, TT = pytetwild.tetrahedralize(
+                AV, np.ascontiguousarray(AF, np.int32), edge_length_abs=edge_abs,
+                epsilon=epsilon_rel, stop_energy=stop_energy, num_opt_iter=num_opt_iter,
+                simplify=simplify, coarsen=coarsen, num_threads=num_threads,
+                loglevel=loglevel, quiet=loglevel >= 6)
+        finally:
+            os.chdir(cwd)
     t_tetwild = time.perf_counter() - t0
     TV = np.asarray(TV, np.float64)
     TT = np.asarray(TT, np.int64)

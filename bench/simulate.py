@@ -1,0 +1,114 @@
+"""Quasistatic muscle simulation on the default template tets: time per preset, Newton
+iterations, CG iterations, residual, inverted tets, mouth-corner and brow motion.
+
+Usage::
+
+    .venv/bin/python bench/simulate.py [--cache cache] [--presets smile,brow_raise] \
+        [--sheet /tmp/sheet.png] [--blas-threads 1]
+
+The template is taken from the store in resolve mode (build it first with
+``anatomorph template build``); the embedding is computed here (core, ~4 s) and every
+preset is solved by the core directly (no cache), so the times are real. ``--sheet``
+also writes the preset sheet PNG through the cached flow (flows/simulate.py, "all").
+Wall-clock on a shared machine says little; the CPU column is this process's user+sys.
+
+Last figures (2026-12-12 ~21:00 UTC, the 2-core dev box shared by ~6 engineers, load
+average 9-12, so wall >> CPU; template 64,702 tets / 15,858 nodes / ~33k free dofs,
+AMG(smoothed aggregation, rigid-body modes)-preconditioned CG, one BLAS thread;
+head diagonal 0.373 m; corner = mouth-corner skin vertex displacement (x forward,
+y up); brow dy = median vertical displacement of the left brow band)::
+
+      preset  wall s   cpu s newton  cg its  rel res  inv  min J  max mm asym rel  corner L mm (x,y)  corner R mm (x,y) brow dy mm
+     neutral    26.9     4.3      0       0  0.0e+00    0  1.000    0.00  0.0e+00     (+0.00, +0.00)     (+0.00, +0.00)       0.00
+   eyes_open    92.6    13.9      3      52  2.4e-09    0  0.804    1.25  2.2e-03     (-0.00, +0.00)     (-0.00, +0.00)      -0.02
+ eyes_closed    74.1    18.5      4      87  1.6e-09    0  0.711    4.92  2.0e-03     (+0.01, +0.03)     (+0.01, +0.03)      -0.43
+       smile    57.4    17.5      3      80  3.4e-07    0  0.702    7.73  3.3e-03     (-3.19, +3.92)     (-3.11, +3.63)      -0.67
+  brow_raise   138.1    27.4      6     132  3.1e-08    0  0.449    8.14  7.7e-03     (+0.00, +0.00)     (+0.00, +0.00)       3.29
+       frown   112.9    16.0      3      62  8.5e-09    0  0.667    4.96  5.3e-03     (+0.01, +0.02)     (+0.01, +0.02)      -0.38
+
+(before the fix that frees the bone nodes of tets touching both bones; pucker and
+jaw_open from the cached flow afterwards: pucker 5 Newton iterations, rel residual
+4.4e-7, 0 inverted, max 12.9 mm, 153 s wall; jaw_open 15 deg needs load-step halving
+near 12.5 deg and is slow - see the issue 7 report.) The 1e-3 symmetry goal is not met:
+2e-3 to 8e-3 of the head size (fTetWild's tets are 1.5e-2 asymmetric at 7 mm).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cache", default=str(Path(__file__).resolve().parents[1] / "cache"))
+    ap.add_argument("--presets", default="")
+    ap.add_argument("--sheet", default="")
+    ap.add_argument("--blas-threads", default="1")
+    a = ap.parse_args(argv)
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", a.blas_threads)
+    os.environ.setdefault("OMP_NUM_THREADS", a.blas_threads)
+    import numpy as np
+
+    from flows.simulate import template_refs
+    from tasks._store import Store
+    from tasks.simulate import core, task as st
+    from tasks.template_embed import core as ec
+    from tasks.template_embed.task import embed_all
+
+    store = Store(a.cache)
+    outs = template_refs(store)
+    A = store.load_arrays(outs["tets_npz"])
+    V, F, _ = store.load_mesh(outs["skin"])
+    lms = store.load_json(outs["landmarks"])["landmarks"]
+    mir = store.load_arrays(outs["mirror"])["mirror"]
+    J = store.load_json(outs["joint"])
+    ms = ec.muscles_from_json(store.load_json(outs["muscles"]))
+    t0 = time.perf_counter()
+    E, rep = embed_all(A["TV"], A["TT"], A["bface"], A["bface_label"], ms, V, F,
+                       spacing_mm=1.0, max_per_tet=2)
+    size = float(np.linalg.norm(V.max(0) - V.min(0)))
+    print(f"template: {len(A['TT'])} tets, {len(A['TV'])} nodes; head diagonal {size:.3f} m; "
+          f"embedding {time.perf_counter() - t0:.1f} s, {rep['tets_with_muscle']} tets hold "
+          f"muscle, without tets: {rep['muscles_without_tets'] or 'none'}", flush=True)
+    presets = a.presets.split(",") if a.presets else st.list_presets()
+    hdr = (f"{'preset':>12} {'wall s':>7} {'cpu s':>7} {'newton':>6} {'cg its':>7} {'rel res':>8} "
+           f"{'inv':>4} {'min J':>6} {'max mm':>7} {'asym rel':>8} {'corner L mm (x,y)':>18} "
+           f"{'corner R mm (x,y)':>18} {'brow dy mm':>10}")
+    print(hdr, flush=True)
+    for p in presets:
+        pr = st.load_preset(p)
+        t0, c0 = time.perf_counter(), time.process_time()
+        res, Us, dmask, act, a_m = st.run(A, E, rep["names"], J, V, activations=pr["activations"],
+                                          jaw_deg=pr["jaw_deg"], tol=1e-6, max_iter=30,
+                                          fix_neck=True, material=core.Material())
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        r = res.report
+        Vd = V + Us
+        asym = np.linalg.norm(Vd - Vd[mir] * [1, 1, -1], axis=1).max() / size
+        cl = Us[lms["mouth_corner_left"]["vid"]] * 1000
+        cr = Us[lms["mouth_corner_right"]["vid"]] * 1000
+        e = 0.5 * (np.asarray(lms["eye_inner_left"]["position"]) + np.asarray(lms["eye_outer_left"]["position"]))
+        brow = ((V[:, 1] > e[1] + 0.012) & (V[:, 1] < e[1] + 0.025) & (np.abs(V[:, 2] - e[2]) < 0.015)
+                & (V[:, 0] > e[0] - 0.01))
+        bdy = float(np.median(Us[brow, 1])) * 1000
+        print(f"{p:>12} {wall:7.1f} {cpu:7.1f} {r['newton_iterations']:6d} {sum(r['cg_iterations']):7d} "
+              f"{r['rel_residual']:8.1e} {r['n_inverted']:4d} {r['min_J']:6.3f} "
+              f"{np.linalg.norm(Us, axis=1).max() * 1000:7.2f} {asym:8.1e} "
+              f"{f'({cl[0]:+.2f}, {cl[1]:+.2f})':>18} {f'({cr[0]:+.2f}, {cr[1]:+.2f})':>18} {bdy:10.2f}",
+              flush=True)
+    if a.sheet:
+        from flows.simulate import simulate_model
+
+        out = simulate_model(store, outs, "all")
+        Path(a.sheet).write_bytes(store.get_bytes(out["sheet"]))
+        print(f"sheet: {a.sheet}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,214 @@
+"""Cached ``simulate`` and ``preset_sheet`` steps (issue 7): quasistatic muscle-driven
+flesh (see :mod:`tasks.simulate.core`), the deformed skin in template vertex order, the
+deformed tets, a report and previews; presets are data in ``templates/presets/``.
+
+``simulate`` outputs
+--------------------
+``skin``      PLY: the deformed skin (template skin vertex order and faces), vertex field
+              ``disp_mm`` (displacement magnitude).
+``tets``      VTU (meshio): deformed nodes, point data ``displacement`` (n, 3),
+              ``dirichlet`` (0 free, 1 cranium/neck fixed, 2 jaw), cell data ``muscle_id``
+              (slot 0, -1 none), ``muscle_weight``, ``activation``, ``fibre`` (rest),
+              ``J`` (volume ratio).
+``report``    JSON: activations per muscle, jaw angle, Newton iterations per load step,
+              relative residual and tolerance, iteration cap, inverted tets, timings.
+``preview``   PNG: front and side views coloured by displacement.
+
+Output frame: canonical metres, unless ``to_target`` (a 4x4 similarity, canonical ->
+target frame and units) is given.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tasks._step import step
+from tasks._store import Ref
+from tasks.errors import InputError, MeshError
+from tasks.simulate import core, preview
+
+PRESETS_DIR = Path(__file__).resolve().parents[2] / "templates" / "presets"
+PRESET_FILES = tuple(sorted(str(p) for p in PRESETS_DIR.glob("*.json")))
+#: the order of the preset sheet (Fig. 1 style)
+PRESET_ORDER = ("neutral", "eyes_open", "eyes_closed", "smile", "brow_raise", "frown",
+                "pucker", "jaw_open")
+BONE_CRANIUM, BONE_JAW = 0, 1
+
+
+def list_presets() -> list[str]:
+    names = [p.stem for p in sorted(PRESETS_DIR.glob("*.json"))]
+    return [n for n in PRESET_ORDER if n in names] + [n for n in names if n not in PRESET_ORDER]
+
+
+def load_preset(name: str) -> dict:
+    """``{"activations": {muscle: a}, "jaw_deg": float, ...}`` of a preset (InputError
+    naming the known presets when there is none)."""
+    p = PRESETS_DIR / f"{name}.json"
+    if not p.is_file():
+        raise InputError(f"preset {name!r}", f"no such preset; known: {', '.join(list_presets())}")
+    d = json.loads(p.read_text(encoding="utf-8"))
+    return {"name": name, "activations": dict(d.get("activations", {})),
+            "jaw_deg": float(d.get("jaw_deg", 0.0)), "description": d.get("description", "")}
+
+
+def load_activations_file(path) -> dict:
+    """An activation file: JSON ``{muscle: activation}`` (or ``{"activations": {...},
+    "jaw_deg": x}``)."""
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise InputError(p, f"cannot read activations JSON: {e}") from None
+    if not isinstance(d, dict):
+        raise InputError(p, "activations must be a JSON object {muscle name: activation}")
+    return d
+
+
+def muscle_activations(activations: dict, names: list[str], *, source="activations") -> np.ndarray:
+    """Per-muscle activation ``(len(names),)`` from ``{name: a}``; a table name (without
+    ``_left`` / ``_right``) sets both sides. Unknown names or values outside [0, 1]
+    raise InputError."""
+    a = np.zeros(len(names))
+    idx = {n: i for i, n in enumerate(names)}
+    for k in sorted(activations):
+        v = activations[k]
+        try:
+            v = float(v)
+        except (TypeError, ValueError):
+            raise InputError(source, f"activation of {k!r} is not a number: {v!r}") from None
+        if not (0.0 <= v <= 1.0):
+            raise InputError(source, f"activation of {k!r} is {v}, must be in [0, 1]")
+        hit = [idx[k]] if k in idx else [idx[n] for n in (k + "_left", k + "_right") if n in idx]
+        if not hit:
+            raise InputError(source, f"unknown muscle {k!r}; muscles: {', '.join(sorted(idx))}")
+        a[hit] = v
+    return a
+
+
+def _apply(T, X):
+    if T is None:
+        return X
+    T = np.asarray(T, np.float64)
+    return X @ T[:3, :3].T + T[:3, 3]
+
+
+def run(A, E, names, joint, skin_V, *, activations, jaw_deg, tol, max_iter, fix_neck,
+        material, log=None):
+    """The simulation on loaded arrays: ``(X, U_skin, dirichlet, act_tet, result)``."""
+    TV, TT = A["TV"], A["TT"]
+    bn, bid = A["bone_nodes"], A["bone_id"]
+    fixed = bn[bid == BONE_CRANIUM]
+    jaw = bn[bid == BONE_JAW]
+    # tets touching both bones (the joint, teeth in contact) would be sheared by the
+    # Dirichlet data alone: their bone nodes are left free (soft joint capsule)
+    isc = np.zeros(len(TV), bool); isc[fixed] = True
+    isj = np.zeros(len(TV), bool); isj[jaw] = True
+    bridge = isc[TT].any(1) & isj[TT].any(1)
+    if bridge.any():
+        loose = np.unique(TT[bridge])
+        fixed = np.setdiff1d(fixed, loose)
+        jaw = np.setdiff1d(jaw, loose)
+    if fix_neck and "skin_on_cap" in A:
+        cap = A["skin_nodes"][A["skin_on_cap"].astype(bool)]
+        fixed = np.union1d(fixed, np.setdiff1d(cap, jaw))
+    a_m = muscle_activations(activations, names)
+    mid = E["muscle_id"]
+    act = np.where(mid >= 0, a_m[np.maximum(mid, 0)], 0.0)
+    p0 = 0.5 * (np.asarray(joint["condyle_left"]) + np.asarray(joint["condyle_right"]))
+    from threadpoolctl import threadpool_limits
+
+    # one BLAS thread: the solve is memory-bound vector work; several BLAS threads on
+    # shared cores spin against each other (a 33k-entry norm took 20 ms under load)
+    with threadpool_limits(limits=1, user_api="blas"):
+        res = _solve(TV, TT, fixed, jaw, p0, joint, jaw_deg, E, act, material, tol, max_iter, log)
+    U = res.X - TV
+    Us = np.einsum("pk,pkj->pj", E["skin_tri_bary"], U[E["skin_tri"]])
+    dmask = np.zeros(len(TV), np.int64)
+    dmask[fixed] = 1
+    dmask[jaw] = 2
+    res.report["n_bridge_tets_released"] = int(bridge.sum())
+    return res, Us, dmask, act, a_m
+
+
+def _solve(TV, TT, fixed, jaw, p0, joint, jaw_deg, E, act, material, tol, max_iter, log):
+    return core.solve(TV, TT, fixed_nodes=fixed, jaw_nodes=jaw, jaw_point=p0,
+                      jaw_axis=joint["axis"], jaw_deg=jaw_deg, fib=E["fibre"], fib_w=E["weight"],
+                      fib_act=act, material=material, tol=tol, max_iter=max_iter, log=log)
+
+
+@step("simulate", 1, extra_modules=PRESET_FILES)
+def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin: Ref, *,
+             activations: dict | None = None, jaw_deg: float = 0.0, label: str = "",
+             tol: float = 1e-6, max_iter: int = 30, fix_neck: bool = True,
+             youngs_pa: float = core.Material.youngs_pa, poisson: float = core.Material.poisson,
+             fibre_pa: float = core.Material.fibre_pa,
+             passive_fibre_pa: float = core.Material.passive_fibre_pa,
+             max_contraction: float = core.Material.max_contraction,
+             to_target: list | None = None) -> dict:
+    """Quasistatic equilibrium under ``activations`` ({muscle: a in [0, 1]}) and a jaw
+    opening of ``jaw_deg`` degrees; canonical frame unless ``to_target`` is given."""
+    t0 = time.perf_counter()
+    A = ctx.store.load_arrays(tets_npz)
+    E = ctx.store.load_arrays(embed)
+    names = ctx.store.load_json(embed_report)["names"]
+    J = ctx.store.load_json(joint)
+    V, F, _ = ctx.store.load_mesh(skin)
+    if len(E["skin_tri"]) != len(V):
+        raise InputError(f"embedding {embed}", f"binds {len(E['skin_tri'])} skin vertices, the skin has {len(V)}")
+    mat = core.Material(youngs_pa=youngs_pa, poisson=poisson, fibre_pa=fibre_pa,
+                        passive_fibre_pa=passive_fibre_pa,
+                        max_contraction=max_contraction)
+    try:
+        res, Us, dmask, act, a_m = run(A, E, names, J, V, activations=activations or {},
+                                       jaw_deg=float(jaw_deg), tol=tol, max_iter=max_iter,
+                                       fix_neck=fix_neck, material=mat, log=ctx.log)
+    except MeshError as e:
+        raise InputError(f"template tets {tets_npz}", str(e)) from e
+    t_solve = time.perf_counter() - t0
+    TV, TT = A["TV"], A["TT"]
+    Vd = V + Us
+    disp_mm = np.linalg.norm(Us, axis=1) * 1000
+    Xo, Vo = _apply(to_target, res.X), _apply(to_target, Vd)
+    from tasks.template_tets.task import vtu_bytes
+
+    Jt = core.tet_volumes(res.X, TT) / core.tet_volumes(TV, TT)
+    pd = {"displacement": _apply(to_target, res.X) - _apply(to_target, TV), "dirichlet": dmask}
+    cd = {"muscle_id": E["muscle_id"][:, 0], "muscle_weight": E["weight"][:, 0],
+          "activation": act[:, 0], "fibre": E["fibre"][:, 0], "J": Jt}
+    rep = dict(res.report)
+    rep.update({
+        "label": label,
+        "activations": {n: float(a) for n, a in zip(names, a_m) if a > 0},
+        "jaw_deg": float(jaw_deg),
+        "fix_neck": bool(fix_neck),
+        "n_dirichlet": {"fixed": int((dmask == 1).sum()), "jaw": int((dmask == 2).sum())},
+        "skin_max_displacement_mm": float(disp_mm.max()),
+        "frame": "target" if to_target is not None else "canonical, metres",
+    })
+    png = preview.preview_png(Vd, F, V, title=f"{label or 'simulation'}: max skin displacement "
+                              f"{disp_mm.max():.1f} mm, {rep['newton_iterations']} Newton its, "
+                              f"rel residual {rep['rel_residual']:.1e}")
+    rep["seconds"]["step_total"] = round(time.perf_counter() - t0, 3)
+    rep["seconds"]["solve_and_load"] = round(t_solve, 3)
+    ctx.log(f"{label}: {rep['newton_iterations']} Newton iterations, rel residual "
+            f"{rep['rel_residual']:.2e}, {rep['n_inverted']} inverted, max skin displacement "
+            f"{disp_mm.max():.1f} mm, {rep['seconds']['total']:.1f} s")
+    return {"skin": ctx.store.put_mesh(Vo, F, disp_mm=disp_mm),
+            "tets": ctx.store.put_bytes(vtu_bytes(Xo, TT, pd, cd), "file", ".vtu"),
+            "report": ctx.store.put_json(rep),
+            "preview": ctx.store.put_bytes(png, "image", ".png")}
+
+
+@step("preset_sheet", 1)
+def preset_sheet(ctx, skins: dict, rest: Ref, *, order: list | None = None, title: str = "") -> dict:
+    """One PNG with every preset's skin (front and side), ``skins`` = {preset: skin Ref}
+    (same frame as ``rest``)."""
+    V0, F, _ = ctx.store.load_mesh(rest)
+    names = list(order or sorted(skins))
+    results = [(n, ctx.store.load_mesh(skins[n])[0]) for n in names if n in skins]
+    png = preview.sheet_png(results, F, V0, title=title)
+    return {"sheet": ctx.store.put_bytes(png, "image", ".png")}
