@@ -1,8 +1,12 @@
 """Per-target flow (DESIGN.md, "Steps"): wiring only — the order of the steps and what
 feeds what. Steps that exist so far:
 
-    ingest -> clean -> headcut -> levelset
-                              -> orient -> curvature -> landmarks
+    ingest -> clean -> headcut -> levelset ----------------------------.
+                              -> orient -> curvature -> landmarks [-> landmarks_edit]
+                                 -> curves [-> curves_edit] -> surface_morph -> volume_morph
+
+The template (flows/build_template.py) is part of the DAG: its steps are cache hits once
+it is built (``--template`` / ``--set template_*.X=Y`` choose its settings).
 """
 
 from __future__ import annotations
@@ -15,14 +19,19 @@ from tasks._step import FileInput
 from tasks._store import Ref
 from tasks.clean.task import clean, levelset
 from tasks.curvature.task import curvature
-from tasks.edits.task import landmarks_edit
+from tasks.curves.task import curves
+from tasks.edits.task import curves_edit, landmarks_edit
 from tasks.headcut.task import headcut
 from tasks.ingest.task import ingest
 from tasks.landmarks.task import landmarks
 from tasks.orient.task import orient
+from tasks.surface_morph.task import surface_morph
+from tasks.volume_morph.task import volume_morph
+from flows.build_template import template_params, template_steps
 
 #: Steps of the per-target DAG, in order; ``--set STEP.PARAM=VALUE`` names them.
-STEPS = (ingest, clean, headcut, levelset, orient, curvature, landmarks, landmarks_edit)
+STEPS = (ingest, clean, headcut, levelset, orient, curvature, landmarks, landmarks_edit, curves,
+         curves_edit, surface_morph, volume_morph)
 
 
 def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
@@ -32,6 +41,7 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
     that result for every step after it."""
     edits = dict(edits or {})
     p = {s.name: dict(params.get(s.name, {})) for s in STEPS}
+    T = template_steps(template_params(params))
     raw = ingest(scan=scan, **p["ingest"])
     cl = clean(mesh=raw["mesh"], **p["clean"])
     hc = headcut(mesh=cl["mesh"], **p["headcut"])
@@ -39,14 +49,33 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
     ori = orient(mesh=hc["mesh"], **p["orient"])
     cv = curvature(mesh=hc["mesh"], orientation=ori["orientation"], **p["curvature"])
     lm = landmarks(mesh=hc["mesh"], orientation=ori["orientation"], curvature=cv["curvature"],
-                   profile=ori["profile"], **p["landmarks"])
+                   profile=ori["profile"], clean_maps=cl["maps"], head_maps=hc["maps"], **p["landmarks"])
     if "landmarks" in edits:
         lm = landmarks_edit(landmarks=lm["landmarks"], edited=edits["landmarks"], mesh=hc["mesh"],
                             orientation=ori["orientation"])
+    cu = curves(mesh=hc["mesh"], orientation=ori["orientation"], landmarks=lm["landmarks"],
+                template_curves=T["curves"], template_image=T["curves_image"],
+                image_system=T["curves_image_system"], **p["curves"])
+    cur = cu["curves"]
+    if "curves" in edits:
+        cur = curves_edit(curves=cur, edited=edits["curves"], mesh=hc["mesh"],
+                          orientation=ori["orientation"], template_curves=T["curves"])["curves"]
+    sm = surface_morph(template_skin=T["skin"], template_curves=T["curves"], system=T["surface_system"],
+                       mesh=hc["mesh"], orientation=ori["orientation"], levelset=ls["levelset"],
+                       landmarks=lm["landmarks"], curvature=cv["curvature"], curves=cur,
+                       **p["surface_morph"])
+    vm = volume_morph(skin=T["skin"], tets_npz=T["tets_npz"], cranium=T["cranium"], jaw=T["jaw"],
+                      joint=T["joint"], parts=T["parts"], muscles=T["muscles"], tongue=T["tongue"],
+                      morphed_skin=sm["skin"], system=T["grid_system"], **p["volume_morph"])
     return {"input": raw["mesh"], "clean": cl["mesh"], "clean_maps": cl["maps"],
             "clean_report": cl["report"], "head": hc["mesh"], "headcut_report": hc["report"],
             "levelset": ls["levelset"], "orientation": ori["orientation"], "profile": ori["profile"],
-            "curvature": cv["curvature"], "landmarks": lm["landmarks"]}
+            "curvature": cv["curvature"], "landmarks": lm["landmarks"],
+            "curves": cur, "curves_report": cu["report"], "curves_preview": cu.get("preview"),
+            "curves_preview_2d": cu.get("preview_2d"),
+            "surface": sm["surface"], "surface_canonical": sm["skin"], "surface_report": sm["report"],
+            "surface_preview": sm.get("preview"),
+            "volume": vm["tets_npz"], "volume_report": vm["report"]}
 
 
 @flow(name="build-model", log_prints=False, validate_parameters=False)

@@ -1,8 +1,11 @@
 """Template flow (DESIGN.md, "Template"): built once, cached; every per-target run refers
 to its artifacts by digest. Wiring only.
 
-Steps that exist so far: sources (anny, myo-sim) -> template_skin -> template_bones
--> template_muscles, template_tets (flesh between skin and bones).
+    sources (anny, myo-sim) -> template_skin -> template_bones -> template_muscles
+                                                           -> template_tets -> template_embed (muscles in tets)
+                                                           -> template_grid_system (3D Poisson, §8)
+                                            -> template_curves (§7, 2D image system)
+                                               -> template_surface_system (surface Poisson, §8)
 """
 
 from __future__ import annotations
@@ -13,13 +16,18 @@ from prefect import flow
 
 from tasks._store import Ref
 from tasks.sources.task import pin_params, sources
+from tasks.surface_morph.task import template_surface_system
 from tasks.template_bones.task import template_bones
+from tasks.template_curves.task import template_curves
+from tasks.template_embed.task import template_embed
 from tasks.template_muscles.task import template_muscles
 from tasks.template_tets.task import template_tets
 from tasks.template_skin.task import template_skin
+from tasks.volume_morph.template_grid.task import template_grid_system
 
 #: Steps of the template DAG, in order (``--set STEP.PARAM=VALUE`` names them).
-TEMPLATE_STEPS = (sources, template_skin, template_bones, template_muscles, template_tets)
+TEMPLATE_STEPS = (sources, template_skin, template_bones, template_muscles, template_tets,
+                  template_grid_system, template_curves, template_surface_system, template_embed)
 
 
 #: Named template settings (``--template NAME`` or ``$ANATOMORPH_TEMPLATE``): each is a set
@@ -32,6 +40,7 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         "template_bones": {"grid_mm": 4.0},
         "template_muscles": {"n_samples": 300, "surface_res": [8, 3, 2]},
         "template_tets": {"edge_length_mm": 16.0, "epsilon_rel": 0.004, "num_opt_iter": 10},
+        "template_grid_system": {"spacing_mm": 10.0},
     },
 }
 
@@ -66,7 +75,18 @@ def template_steps(params: Mapping[str, Mapping[str, Any]]) -> dict[str, Ref]:
     mus = template_muscles(skin=bones["skin"], landmarks=skin["landmarks"], cranium=bones["cranium"],
                            jaw=bones["jaw"], **p["template_muscles"])
     tets = template_tets(skin=bones["skin"], cranium=bones["cranium"], jaw=bones["jaw"], **p["template_tets"])
-    return {"tets": tets["tets"], "tets_npz": tets["tets_npz"], "tets_report": tets["report"],
+    emb = template_embed(tets_npz=tets["tets_npz"], muscles=mus["muscles"], skin=bones["skin"],
+                         **p["template_embed"])
+    grid = template_grid_system(skin=bones["skin"], **p["template_grid_system"])
+    cur = template_curves(skin=bones["skin"], landmarks=skin["landmarks"], parts=skin["parts"],
+                          mirror=skin["mirror"], **p["template_curves"])
+    surf = template_surface_system(skin=bones["skin"], curves=cur["curves"], parts=skin["parts"],
+                                   **p["template_surface_system"])
+    return {"grid_system": grid["system"], "grid_report": grid["report"],
+            "curves": cur["curves"], "curves_image": cur["image"],
+            "curves_image_system": cur["image_system"], "curves_report": cur["report"],
+            "surface_system": surf["system"], "embed": emb["embed"], "embed_report": emb["report"],
+            "tets": tets["tets"], "tets_npz": tets["tets_npz"], "tets_report": tets["report"],
             "muscles": mus["muscles"], "muscle_surfaces": mus["surfaces"],
             "muscles_report": mus["report"],"skin": bones["skin"], "tongue": bones["tongue"], "skin_unadapted": skin["skin"],
             "parts": skin["parts"], "mirror": skin["mirror"],

@@ -74,6 +74,8 @@ def _report(name: str, scan: str, fr, store, outs: dict) -> dict:
         "headcut": store.load_json(outs["headcut_report"]),
         "orientation": _orientation_summary(store.load_json(outs["orientation"])),
         "landmark_confidence": store.load_json(outs["landmarks"])["confidence"],
+        **{k: store.load_json(outs[r]) for k, r in (("curves", "curves_report"), ("surface_morph", "surface_report"),
+                                                     ("volume_morph", "volume_report")) if outs.get(r) is not None},
     }
 
 
@@ -105,7 +107,8 @@ def _run_target(args, flow_obj, kwargs: dict, name: str, scan_label: str, files,
     # an edited file stays as the person wrote it (the store has the applied version)
     keep = {f for f, key in files.items() if key in edits}
     dest = publish(store, args.out, out_name,
-                   {fname: outs[key] for fname, key in files.items() if fname not in keep and key in outs},
+                   {fname: outs[key] for fname, key in files.items()
+                    if fname not in keep and outs.get(key) is not None},
                    report)
     write_run_record(dest, scan=scan_label, scan_digest=scan_digest, name=out_name,
                      params=kwargs.get("params", {}), edits=edits, kind=kind)
@@ -124,7 +127,10 @@ def _run_target(args, flow_obj, kwargs: dict, name: str, scan_label: str, files,
 
 #: user-facing files of a target run: file name -> output of the flow
 _TARGET_FILES = {"clean.ply": "clean", "head.ply": "head", "levelset.npz": "levelset",
-                 "landmarks.json": "landmarks", "orientation.json": "orientation"}
+                 "landmarks.json": "landmarks", "orientation.json": "orientation",
+                 "curves.json": "curves", "curves.png": "curves_preview",
+                 "curves_2d.png": "curves_preview_2d", "surface.ply": "surface",
+                 "surface.png": "surface_preview"}
 
 
 def cmd_run(args) -> int:

@@ -9,17 +9,12 @@ put back onto the target surface (closest point); a point farther than ``max_off
 unknown name, a malformed entry or a face id out of range. Errors name the file, the
 landmark or curve, and the point.
 
-Curves: a point may carry ``face`` + ``bary`` (a point on the surface) and/or ``xyz`` (in
-``points``). If both are given and disagree, ``points`` wins (a person moved it) and the
-point is re-projected; a point given only by its face id and barycentric coordinates (no
-``points`` entry for it) is evaluated on the mesh. Deleting a curve deletes that
-correspondence; adding a curve needs a name the template knows.
+Curves are validated by the curves step's own ``apply_edit`` (tasks/curves/task.py).
 """
 
 from __future__ import annotations
 
 import json
-from typing import Iterable
 
 import numpy as np
 
@@ -116,77 +111,4 @@ def apply_landmark_edits(detected: dict, edited: dict, V: np.ndarray, F: np.ndar
         out["rule"][k] = "user edit"
         out["vertex"][k] = -1
         changed.append(k)
-    return out, changed
-
-
-def apply_curve_edits(detected: dict, edited: dict, V: np.ndarray, F: np.ndarray,
-                      T_target_to_canonical: np.ndarray, known_names: Iterable[str], *,
-                      what: str = "curves.json",
-                      max_off_surface: float = MAX_OFF_SURFACE) -> tuple[dict, list[str]]:
-    """The curves JSON after a person's edit (see the module docstring); ``V`` is the target
-    mesh in the canonical frame. Returns the new JSON and the names of curves that changed
-    (added, moved or deleted)."""
-    if not isinstance(edited, dict) or not isinstance(edited.get("curves"), dict):
-        raise MeshError(f"{what}: expected an object with a \"curves\" object {{name: curve}}")
-    T = np.asarray(T_target_to_canonical, np.float64)
-    Tinv = np.linalg.inv(T)
-    known = set(known_names)
-    det = detected.get("curves", {})
-    out_curves: dict = {}
-    changed: list[str] = []
-    for name, c in edited["curves"].items():
-        if name not in known:
-            raise MeshError(f"{what}: unknown curve {name!r} (the template has: {', '.join(sorted(known))})")
-        if not isinstance(c, dict):
-            raise MeshError(f"{what}: curve {name!r}: expected an object with \"points\" and/or \"face\"/\"bary\"")
-        pts, faces, bary = c.get("points"), c.get("face"), c.get("bary")
-        n = len(pts) if isinstance(pts, list) else len(faces) if isinstance(faces, list) else 0
-        if n < 2:
-            raise MeshError(f"{what}: curve {name!r} needs at least 2 points")
-        if faces is not None and (not isinstance(faces, list) or bary is None or not isinstance(bary, list)
-                                  or len(bary) != len(faces)):
-            raise MeshError(f"{what}: curve {name!r}: \"face\" and \"bary\" must be lists of the same length")
-        if pts is not None and not isinstance(pts, list):
-            raise MeshError(f"{what}: curve {name!r}: \"points\" must be a list of [x, y, z]")
-        P = np.zeros((n, 3))
-        for i in range(n):
-            have_xyz = pts is not None and i < len(pts)
-            have_fb = faces is not None and i < len(faces)
-            fb = None
-            if have_fb:
-                f = faces[i]
-                if not isinstance(f, int) or isinstance(f, bool) or not 0 <= f < len(F):
-                    raise MeshError(f"{what}: curve {name!r} point {i}: face id {f!r} out of range "
-                                    f"(the mesh has {len(F)} faces)")
-                b = np.asarray(bary[i], np.float64) if isinstance(bary[i], list) else np.full(1, np.nan)
-                if b.shape != (3,) or not np.isfinite(b).all() or (b < -1e-6).any() or abs(b.sum() - 1) > 1e-4:
-                    raise MeshError(f"{what}: curve {name!r} point {i}: \"bary\" must be three numbers "
-                                    f">= 0 summing to 1, got {json.dumps(bary[i])[:60]}")
-                fb = b @ V[F[f]]
-            if have_xyz:
-                P[i] = _apply(T, _finite_point(pts[i], f"{what}: curve {name!r} point {i}"))[0]
-                if fb is not None and np.linalg.norm(P[i] - fb) <= 1e-6:
-                    P[i] = fb
-            elif fb is not None:
-                P[i] = fb
-            else:
-                raise MeshError(f"{what}: curve {name!r} point {i} has neither xyz nor face/bary")
-        d, fi, C, B = closest_on_mesh(V, F, P)
-        bad = np.flatnonzero(d > max_off_surface)
-        if len(bad):
-            i = int(bad[0])
-            raise MeshError(f"{what}: curve {name!r} point {i} is {d[i] * 1000:.1f} mm (template scale) "
-                            f"off the surface; the limit is {max_off_surface * 1000:.0f} mm")
-        new = {"canonical": C.tolist(), "face": fi.tolist(), "bary": B.tolist(),
-               "points": _apply(Tinv, C).tolist(), "source": "user"}
-        old = det.get(name)
-        if old is not None and len(old.get("canonical", [])) == n and \
-                np.abs(np.asarray(old["canonical"], np.float64) - C).max() <= UNCHANGED_TOL:
-            out_curves[name] = old  # untouched: keep the detected entry (and its source)
-        else:
-            out_curves[name] = new
-            changed.append(name)
-    changed += sorted(set(det) - set(edited["curves"]))
-    out = {k: v for k, v in detected.items() if k != "curves"}
-    out["curves"] = out_curves
     return out, changed

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from tasks._step import FileInput, step
 from tasks._store import Ref, sha256_bytes
 from tasks.curvature.task import to_canonical
@@ -57,15 +59,19 @@ def landmarks_edit(ctx, landmarks: Ref, edited: FileInput, mesh: Ref, orientatio
 def curves_edit(ctx, curves: Ref, edited: FileInput, mesh: Ref, orientation: Ref,
                 template_curves: Ref) -> dict:
     """The curves JSON after a person's edit of ``curves.json`` (points moved, added or
-    deleted; curves deleted), every point put back onto the head surface."""
+    deleted; curves deleted), validated against the head mesh and every point put back onto
+    it (tasks/curves/task.py ``apply_edit``); ``edited`` lists the curves that changed."""
+    from tasks.curves.task import apply_edit
+
     obj = read_edit(edited)
-    Vc, F, T = _mesh_canonical(ctx, mesh, orientation)
-    known = ctx.store.load_json(template_curves)["curves"].keys()
-    try:
-        out, changed = core.apply_curve_edits(ctx.store.load_json(curves), obj, Vc, F, T, known,
-                                              what=Path(edited.path).name)
-    except MeshError as e:
-        raise InputError(edited.path, str(e).split(": ", 1)[-1]) from None
+    V, F, _ = ctx.store.load_mesh(mesh)
+    T = ctx.store.load_json(orientation)["T_target_to_canonical"]
+    out = apply_edit(V, F, obj, T, name=edited.path)
+    det = ctx.store.load_json(curves)["curves"]
+    changed = sorted(k for k, c in out["curves"].items()
+                     if k not in det or len(det[k]["canonical"]) != len(c["canonical"])
+                     or float(np.abs(np.subtract(det[k]["canonical"], c["canonical"])).max()) > core.UNCHANGED_TOL)
+    changed += sorted(set(det) - set(out["curves"]))
     ctx.log(f"edited: {', '.join(changed) or 'nothing'}")
     out["edited"] = changed
     return {"curves": ctx.store.put_json(out)}

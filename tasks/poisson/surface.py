@@ -272,8 +272,23 @@ def solve(system: SurfaceSystem, crossing_values: np.ndarray | None = None,
     return u[:, 0] if one else u
 
 
+_ADJ_CACHE: dict[bytes, tuple[int, dict]] = {}
+
+
 def _face_adjacency(F):
-    """Map sorted edge key -> up to two faces."""
+    """Map sorted edge key -> up to two faces (memoised per face array: a curve walked
+    segment by segment asks for the same mesh's adjacency many times)."""
+    import hashlib
+
+    h = hashlib.sha1(np.ascontiguousarray(F, np.int64).tobytes()).digest()
+    if h not in _ADJ_CACHE:
+        if len(_ADJ_CACHE) > 4:
+            _ADJ_CACHE.clear()
+        _ADJ_CACHE[h] = _face_adjacency_uncached(F)
+    return _ADJ_CACHE[h]
+
+
+def _face_adjacency_uncached(F):
     n = int(F.max()) + 1
     E = np.concatenate([np.sort(F[:, [1, 2]], 1), np.sort(F[:, [2, 0]], 1), np.sort(F[:, [0, 1]], 1)])
     fid = np.tile(np.arange(len(F)), 3)
@@ -294,7 +309,8 @@ def _bary_in_plane(Tf, x):
 
 
 def curve_crossings(V: np.ndarray, F: np.ndarray, faces: np.ndarray, bary: np.ndarray, *,
-                    closed: bool = False, max_steps: int = 100000) -> Crossings:
+                    closed: bool = False, max_steps: int = 100000,
+                    skipped: list | None = None) -> Crossings:
     """Edges crossed by a polyline on the surface, with ``θ`` and interpolation weights.
 
     The polyline's points are ``(faces[p], bary[p])``; between consecutive points the walk
@@ -306,6 +322,8 @@ def curve_crossings(V: np.ndarray, F: np.ndarray, faces: np.ndarray, bary: np.nd
     ----------
     faces : (p,) int64, bary : (p, 3) float64
     closed : join the last point to the first
+    skipped : if a list, a segment that cannot be walked (it crosses a fold of the mesh) is
+        left out and its ``(a, b)`` appended, instead of raising :class:`MeshError`
     """
     V, F = _check_mesh(V, F)
     faces = np.asarray(faces, np.int64)
@@ -318,62 +336,68 @@ def curve_crossings(V: np.ndarray, F: np.ndarray, faces: np.ndarray, bary: np.nd
     edges, theta, pts, wr, wc, wv = [], [], [], [], [], []
     segs = [(a, a + 1) for a in range(p - 1)] + ([(p - 1, 0)] if closed else [])
     for a, b in segs:
-        f, beta, fb, xb = int(faces[a]), bary[a].copy(), int(faces[b]), X[b]
-        entry = -1
-        walked, xcur = 0.0, X[a]
-        seg_cross = []
-        steps = 0
-        while f != fb:
-            steps += 1
-            if steps > max_steps:
-                raise MeshError(f"curve segment {a}->{b} could not be walked across the mesh")
-            Tf = V[F[f]]
-            bq = _bary_in_plane(Tf, xb)
-            dbeta = bq - beta
-            s = np.full(3, np.inf)
-            for k in range(3):
-                if k != entry and dbeta[k] < -1e-15:
-                    s[k] = beta[k] / -dbeta[k]
-            k = int(np.argmin(s))
-            i, j = int(F[f, (k + 1) % 3]), int(F[f, (k + 2) % 3])
-            key = min(i, j) * n + max(i, j)
-            nbrs = [g for g in adj.get(key, []) if g != f]
-            if not np.isfinite(s[k]) or s[k] >= 1.0:
-                # the projected target lies in this face: step into fb if it is adjacent
-                shared = None
-                for kk in range(3):
-                    ii, jj = int(F[f, (kk + 1) % 3]), int(F[f, (kk + 2) % 3])
-                    if fb in adj.get(min(ii, jj) * n + max(ii, jj), []):
-                        shared = kk
-                if shared is None:
-                    raise MeshError(f"curve segment {a}->{b} leaves the surface; resample the curve")
-                k = shared
+        try:
+            f, beta, fb, xb = int(faces[a]), bary[a].copy(), int(faces[b]), X[b]
+            entry = -1
+            walked, xcur = 0.0, X[a]
+            seg_cross = []
+            steps = 0
+            while f != fb:
+                steps += 1
+                if steps > max_steps:
+                    raise MeshError(f"curve segment {a}->{b} could not be walked across the mesh")
+                Tf = V[F[f]]
+                bq = _bary_in_plane(Tf, xb)
+                dbeta = bq - beta
+                s = np.full(3, np.inf)
+                for k in range(3):
+                    if k != entry and dbeta[k] < -1e-15:
+                        s[k] = beta[k] / -dbeta[k]
+                k = int(np.argmin(s))
                 i, j = int(F[f, (k + 1) % 3]), int(F[f, (k + 2) % 3])
                 key = min(i, j) * n + max(i, j)
-                nbrs = [fb]
-                e = Tf[(k + 2) % 3] - Tf[(k + 1) % 3]
-                tj = np.clip((xb - Tf[(k + 1) % 3]) @ e / (e @ e), 1e-9, 1 - 1e-9)
-                newb = np.zeros(3); newb[(k + 1) % 3] = 1 - tj; newb[(k + 2) % 3] = tj
-            else:
-                newb = beta + s[k] * dbeta
-                newb[k] = 0.0
-                newb = np.maximum(newb, 0.0)
-                newb /= newb.sum()
-            if not nbrs:
-                raise MeshError(f"curve segment {a}->{b} runs off a boundary edge")
-            xc = newb @ Tf
-            walked += np.linalg.norm(xc - xcur)
-            xcur = xc
-            tj = newb[(k + 2) % 3] / (newb[(k + 1) % 3] + newb[(k + 2) % 3])
-            seg_cross.append((i, j, tj, xc, walked))
-            g = nbrs[0]
-            # barycentrics of the crossing point in the new face
-            beta = np.zeros(3)
-            loc = {int(v): m for m, v in enumerate(F[g])}
-            beta[loc[i]] = 1 - tj
-            beta[loc[j]] = tj
-            entry = 3 - loc[i] - loc[j]
-            f = g
+                nbrs = [g for g in adj.get(key, []) if g != f]
+                if not np.isfinite(s[k]) or s[k] >= 1.0:
+                    # the projected target lies in this face: step into fb if it is adjacent
+                    shared = None
+                    for kk in range(3):
+                        ii, jj = int(F[f, (kk + 1) % 3]), int(F[f, (kk + 2) % 3])
+                        if fb in adj.get(min(ii, jj) * n + max(ii, jj), []):
+                            shared = kk
+                    if shared is None:
+                        raise MeshError(f"curve segment {a}->{b} leaves the surface; resample the curve")
+                    k = shared
+                    i, j = int(F[f, (k + 1) % 3]), int(F[f, (k + 2) % 3])
+                    key = min(i, j) * n + max(i, j)
+                    nbrs = [fb]
+                    e = Tf[(k + 2) % 3] - Tf[(k + 1) % 3]
+                    tj = np.clip((xb - Tf[(k + 1) % 3]) @ e / (e @ e), 1e-9, 1 - 1e-9)
+                    newb = np.zeros(3); newb[(k + 1) % 3] = 1 - tj; newb[(k + 2) % 3] = tj
+                else:
+                    newb = beta + s[k] * dbeta
+                    newb[k] = 0.0
+                    newb = np.maximum(newb, 0.0)
+                    newb /= newb.sum()
+                if not nbrs:
+                    raise MeshError(f"curve segment {a}->{b} runs off a boundary edge")
+                xc = newb @ Tf
+                walked += np.linalg.norm(xc - xcur)
+                xcur = xc
+                tj = newb[(k + 2) % 3] / (newb[(k + 1) % 3] + newb[(k + 2) % 3])
+                seg_cross.append((i, j, tj, xc, walked))
+                g = nbrs[0]
+                # barycentrics of the crossing point in the new face
+                beta = np.zeros(3)
+                loc = {int(v): m for m, v in enumerate(F[g])}
+                beta[loc[i]] = 1 - tj
+                beta[loc[j]] = tj
+                entry = 3 - loc[i] - loc[j]
+                f = g
+        except MeshError:
+            if skipped is None:
+                raise
+            skipped.append((a, b))
+            continue
         total = walked + np.linalg.norm(xb - xcur)
         for i, j, tj, xc, wl in seg_cross:
             t = wl / total if total > 0 else 0.5

@@ -266,6 +266,46 @@ def _edge_set(F):
     return set(map(tuple, np.unique(E, axis=0).tolist()))
 
 
+def densify_on_surface(V: np.ndarray, F: np.ndarray, FN: np.ndarray, fa: np.ndarray, ba: np.ndarray, *,
+                       closed: bool, max_len: float) -> tuple[np.ndarray, np.ndarray]:
+    """The curve given by ``(fa, ba)`` with points inserted so that no segment is longer than
+    ``max_len``; each inserted point is the closest point of the chord on the faces that face
+    the same way as the two end faces (so a lip curve stays on the outer lip, not the mouth
+    bag behind it) near the segment."""
+    import igl
+
+    X = np.einsum("pi,pij->pj", ba, V[F[fa]])
+    C = V[F].mean(1)
+    out_f, out_b = [int(fa[0])], [ba[0]]
+    n = len(fa)
+    pairs = [(i, i + 1) for i in range(n - 1)] + ([(n - 1, 0)] if closed else [])
+    for i, j in pairs:
+        L = float(np.linalg.norm(X[j] - X[i]))
+        k = int(np.ceil(L / max_len))
+        if k > 1:
+            t = (np.arange(1, k) / k)[:, None]
+            P = X[i] + t * (X[j] - X[i])
+            nref = FN[fa[i]] + FN[fa[j]]
+            mid = 0.5 * (X[i] + X[j])
+            cand = np.flatnonzero((FN @ nref > 0) & (np.linalg.norm(C - mid, axis=1) < 0.5 * L + 4 * max_len))
+            if len(cand):
+                _, fi, Q = igl.point_mesh_squared_distance(np.ascontiguousarray(P), V,
+                                                           np.ascontiguousarray(F[cand]))
+                fq = cand[np.asarray(fi, np.int64)]
+                Tq = V[F[fq]]
+                for m in range(len(P)):
+                    a, b, c = Tq[m]
+                    M = np.stack([b - a, c - a], 1)
+                    uv = np.linalg.lstsq(M, Q[m] - a, rcond=None)[0]
+                    bq = np.clip(np.array([1 - uv.sum(), uv[0], uv[1]]), 0, 1)
+                    out_f.append(int(fq[m]))
+                    out_b.append(bq / bq.sum())
+        if j != 0 or not closed:
+            out_f.append(int(fa[j]))
+            out_b.append(ba[j])
+    return np.asarray(out_f, np.int64), np.asarray(out_b, np.float64)
+
+
 def curve_constraints(V: np.ndarray, F: np.ndarray, curves: dict) -> CurveConstraints:
     """Crossings and vertex constraints of template curves on ``(V, F)``.
 
@@ -285,15 +325,16 @@ def curve_constraints(V: np.ndarray, F: np.ndarray, curves: dict) -> CurveConstr
     closed = np.array([bool(curves[k].get("closed", False)) for k in names])
     ce, ct, cp, cc, cs = [], [], [], [], []
     dv: dict[int, tuple[int, float]] = {}
-    for ci, name in enumerate(names):
-        c = curves[name]
-        fa = np.asarray(c["face"], np.int64).ravel()
-        ba = np.asarray(c["bary"], np.float64).reshape(-1, 3)
-        if len(fa) != len(ba) or len(fa) < 2:
-            raise MeshError(f"curve {name!r}: needs at least two points with one face and one "
-                            "barycentric triple each")
-        if fa.min() < 0 or fa.max() >= len(F):
-            raise MeshError(f"curve {name!r}: face index out of range")
+    FN = face_normals(V, F)
+    med_edge = float(np.median(np.linalg.norm(V[F[:, 1]] - V[F[:, 0]], axis=1)))
+
+    skipped: list[str] = []
+
+    def one(ci, name, fa, ba, tolerant=False):
+        if tolerant:  # one walk for the whole curve, leaving out pieces across folds
+            ba = np.where(ba.max(1, keepdims=True) >= VERTEX_BARY, 0.98 * ba + 0.01, ba)
+        ce, ct, cp, cc, cs = [], [], [], [], []
+        dv: dict[int, tuple[int, float]] = {}
         X = np.einsum("pi,pij->pj", ba, V[F[fa]])
         s = arclength(X, closed=closed[ci])
         vid = np.where(ba.max(1) >= VERTEX_BARY, F[fa, np.argmax(ba, 1)], -1)
@@ -302,10 +343,12 @@ def curve_constraints(V: np.ndarray, F: np.ndarray, curves: dict) -> CurveConstr
         p_n = len(fa)
         if (vid < 0).all():
             # one walk for the whole curve (the adjacency is built once per call)
+            sk: list | None = [] if tolerant else None
             try:
-                cr = curve_crossings(V, F, fa, ba, closed=bool(closed[ci]))
+                cr = curve_crossings(V, F, fa, ba, closed=bool(closed[ci]), skipped=sk)
             except MeshError as exc:
                 raise MeshError(f"curve {name!r}: {exc}") from None
+            skipped.extend(f"{name} {a}->{b}" for a, b in (sk or []))
             W = cr.W.tocsr()
             for r in range(len(cr.edges)):
                 cols = W.indices[W.indptr[r]:W.indptr[r + 1]]
@@ -317,7 +360,7 @@ def curve_constraints(V: np.ndarray, F: np.ndarray, curves: dict) -> CurveConstr
                 sb = s[b] if b > a else 1.0
                 ce.append(cr.edges[r]); ct.append(cr.theta[r]); cp.append(cr.point[r])
                 cc.append(ci); cs.append(s[a] + tb * (sb - s[a]))
-            continue
+            return ce, ct, cp, cc, cs, dv
         segs = [(a, a + 1) for a in range(p_n - 1)] + ([(p_n - 1, 0)] if closed[ci] else [])
         for a, b in segs:
             sa, sb = s[a], (s[b] if b > a else 1.0)
@@ -332,13 +375,48 @@ def curve_constraints(V: np.ndarray, F: np.ndarray, curves: dict) -> CurveConstr
             try:
                 cr = curve_crossings(V, F, fb, bb)
             except MeshError as exc:
-                raise MeshError(f"curve {name!r}, segment {a}->{b}: {exc}") from None
+                if not tolerant:
+                    raise MeshError(f"curve {name!r}, segment {a}->{b}: {exc}") from None
+                # a short piece across a fold of the mesh (an eyelid rim): its neighbours'
+                # crossings constrain the field there already
+                skipped.append(f"{name} {a}->{b}")
+                continue
             if len(cr.edges) == 0:
                 continue
             t = np.asarray(cr.W[:, 1].todense()).ravel()
             for r in range(len(cr.edges)):
                 ce.append(cr.edges[r]); ct.append(cr.theta[r]); cp.append(cr.point[r])
                 cc.append(ci); cs.append(sa + t[r] * (sb - sa))
+        return ce, ct, cp, cc, cs, dv
+
+    ce, ct, cp, cc, cs = [], [], [], [], []
+    dv: dict[int, tuple[int, float]] = {}
+    for ci, name in enumerate(names):
+        c = curves[name]
+        fa = np.asarray(c["face"], np.int64).ravel()
+        ba = np.asarray(c["bary"], np.float64).reshape(-1, 3)
+        if len(fa) != len(ba) or len(fa) < 2:
+            raise MeshError(f"curve {name!r}: needs at least two points with one face and one "
+                            "barycentric triple each")
+        if fa.min() < 0 or fa.max() >= len(F):
+            raise MeshError(f"curve {name!r}: face index out of range")
+        try:
+            res = one(ci, name, fa, ba)
+        except MeshError:
+            # points too far apart for a walk across the triangles (a curve sampled more
+            # coarsely than the mesh): insert points on the surface between them, retry
+            fd, bd = densify_on_surface(V, F, FN, fa, ba, closed=bool(closed[ci]), max_len=0.5 * med_edge)
+            res = one(ci, name, fd, bd, tolerant=True)
+        for acc, part in zip((ce, ct, cp, cc, cs), res[:5]):
+            acc.extend(part)
+        for k, v in res[5].items():
+            dv.setdefault(k, v)
+    if skipped:
+        import logging
+
+        logging.getLogger("anatomorph").info(
+            f"  surface system: {len(skipped)} short curve pieces across mesh folds have no crossing "
+            f"({', '.join(skipped[:4])}{' ...' if len(skipped) > 4 else ''})")
     dk = np.array(sorted(dv), np.int64)
     # a crossing on an edge touching a constrained vertex only acts on the other end (the
     # constrained vertex's row is eliminated)

@@ -83,35 +83,3 @@ def test_rerun_of_a_folder_without_run_record_is_a_clear_error(tmp_path, capsys)
     (tmp_path / "x").mkdir()
     assert main(["rerun", str(tmp_path / "x")]) == 2
     assert "no readable run.json" in capsys.readouterr().err
-
-
-def _cube():
-    V = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float) * 0.1
-    F = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
-    return V, F
-
-
-def test_curve_edits_validate_and_project():
-    V, F = _cube()
-    T = np.eye(4)
-    det = {"curves": {"a": {"canonical": [[0, 0.02, 0.02], [0, 0.05, 0.05]], "face": [0, 0],
-                            "bary": [[0.6, 0.2, 0.2], [0.5, 0.25, 0.25]], "points": [], "source": "plane"}}}
-    # move a point slightly off the face: it is projected back (x = 0 plane)
-    ed = {"curves": {"a": {"points": [[0.003, 0.02, 0.02], [0.0, 0.08, 0.03]]}}}
-    out, changed = core.apply_curve_edits(det, ed, V, F, T, ["a", "b"])
-    assert changed == ["a"]
-    assert np.allclose(out["curves"]["a"]["canonical"], [[0, 0.02, 0.02], [0, 0.08, 0.03]])
-    B = np.asarray(out["curves"]["a"]["bary"])
-    fi = np.asarray(out["curves"]["a"]["face"])
-    assert np.allclose(np.einsum("ij,ijk->ik", B, V[F[fi]]), out["curves"]["a"]["canonical"])
-    # deleting the curve is a change; an unknown name, a face out of range, a far point are errors
-    assert core.apply_curve_edits(det, {"curves": {}}, V, F, T, ["a"])[1] == ["a"]
-    with pytest.raises(core.MeshError, match="unknown curve 'c'"):
-        core.apply_curve_edits(det, {"curves": {"c": {"points": [[0, 0, 0], [0, 0, 0.1]]}}}, V, F, T, ["a"])
-    with pytest.raises(core.MeshError, match="curve 'a' point 1: face id 99 out of range"):
-        core.apply_curve_edits(det, {"curves": {"a": {"face": [0, 99], "bary": [[1, 0, 0]] * 2}}},
-                               V, F, T, ["a"])
-    with pytest.raises(core.MeshError, match="curve 'a' point 0 is 50.0 mm"):
-        core.apply_curve_edits(det, {"curves": {"a": {"points": [[-0.05, 0.05, 0.05], [0, 0, 0]]}}},
-                               V, F, T, ["a"])
