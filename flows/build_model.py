@@ -75,7 +75,12 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
             "curves_preview_2d": cu.get("preview_2d"),
             "surface": sm["surface"], "surface_canonical": sm["skin"], "surface_report": sm["report"],
             "surface_preview": sm.get("preview"),
-            "volume": vm["tets_npz"], "volume_report": vm["report"]}
+            "volume": vm["tets_npz"], "volume_report": vm["report"], "volume_tets": vm["tets"],
+            "model_cranium": vm["cranium"], "model_jaw": vm["jaw"], "model_joint": vm["joint"],
+            "model_parts": vm["parts"], "model_muscles": vm["muscles"],
+            "model_muscle_surfaces": vm["muscle_surfaces"],
+            # the muscle embedding of the template's tets: the morph keeps their topology
+            "embed": T["embed"], "embed_report": T["embed_report"]}
 
 
 @flow(name="build-model", log_prints=False, validate_parameters=False)

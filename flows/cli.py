@@ -188,6 +188,61 @@ def cmd_rerun(args) -> int:
     return cmd_run(args)
 
 
+def _resolve_target(args, folder: Path):
+    """(store, outputs, run record) of the run that made ``folder``, from the cache only."""
+    from flows.outdir import RUN_FILE, find_edits, read_run_record
+    from tasks._step import NeedsCompute, resolving
+    from tasks._store import Store
+    from tasks.errors import AnatomorphError
+
+    rec = read_run_record(folder)
+    if rec is None:
+        raise AnatomorphError(f"{folder}: no readable {RUN_FILE}; run `anatomorph run SCAN` first")
+    store = Store(args.cache) if args.cache else Store()
+    params = rec.get("params", {})
+    edits = find_edits(folder, rec.get("scan_digest", ""))
+    if rec.get("kind") == "demo":
+        from flows.demo import demo as flow_obj
+
+        kwargs = {"params": params, "edits": edits}
+    else:
+        from flows.build_model import build_model as flow_obj
+        from tasks.ingest.task import scan_input
+
+        kwargs = {"scan": scan_input(rec["scan"]), "params": params, "edits": edits}
+    with resolving(store, rec.get("name", folder.name)):
+        try:
+            outs = flow_obj.fn(**kwargs)
+        except NeedsCompute as e:
+            raise AnatomorphError(f"{folder}: the model is not complete in the cache (step {e.step}: "
+                                  f"{e.why}); run `anatomorph rerun {folder}` first") from None
+    return store, outs, rec
+
+
+def cmd_simulate(args) -> int:
+    """``anatomorph simulate OUT/<name> --preset P | --activations FILE [--jaw DEG]``."""
+    from flows.simulate import export_simulation, simulate_model
+    from tasks.simulate.task import load_activations_file
+
+    folder = Path(args.folder)
+    store, outs, rec = _resolve_target(args, folder)
+    refs = {"tets_npz": outs["volume"], "muscles": outs["model_muscles"], "skin": outs["surface_canonical"],
+            "joint": outs["model_joint"], "embed": outs["embed"], "embed_report": outs["embed_report"]}
+    T = store.load_json(outs["orientation"])["T_canonical_to_target"]
+    acts = load_activations_file(args.activations) if args.activations else None
+    preset = args.preset or ("smile" if acts is None else None)
+    label = preset or Path(args.activations).stem
+    print(f"anatomorph: simulate {label} on {folder}", file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    res = simulate_model(store, refs, preset or None, activations=acts, jaw_deg=args.jaw,
+                         params={"simulate": {"to_target": T}}, mode="direct")
+    dest = folder / "simulate" / label
+    export_simulation(store, res, dest)
+    print(f"anatomorph: simulated in {time.perf_counter() - t0:.1f} s")
+    print(f"outputs: {dest}")
+    return EXIT_OK
+
+
 def cmd_batch(args) -> int:
     """``anatomorph batch DIR``: see :mod:`flows.batch`."""
     from flows.batch import format_table, run_batch
@@ -389,6 +444,19 @@ def build_parser() -> argparse.ArgumentParser:
                     "naming the landmark or curve and point, and the folder is left as it was.")
     rr.add_argument("folder", metavar="OUT/NAME", help="a target's output folder")
     rr.set_defaults(func=cmd_rerun)
+    sm = sub.add_parser(
+        "simulate", parents=[common], help="make an expression on a built model",
+        description="Drive a built model (OUT/<name>/, from `anatomorph run`) with muscle activations: "
+                    "a named preset from templates/presets/ (neutral, eyes_open, eyes_closed, smile, "
+                    "brow_raise, frown, pucker, jaw_open; 'all' makes every preset and a sheet), or an "
+                    "activation file; results in OUT/<name>/simulate/<preset>/ (skin.ply in template vertex "
+                    "order, tets.vtu, report.json, preview.png), in the scan's frame and units.")
+    sm.add_argument("folder", metavar="OUT/NAME", help="a target's output folder")
+    sm.add_argument("--preset", default="", help="a preset name, or 'all' (default: smile, unless --activations)")
+    sm.add_argument("--activations", metavar="FILE", default=None,
+                    help="JSON {muscle name: activation in [0, 1]} (or {\"activations\": {...}, \"jaw_deg\": x})")
+    sm.add_argument("--jaw", metavar="DEG", type=float, default=None, help="jaw rotation in degrees (opening > 0)")
+    sm.set_defaults(func=cmd_simulate)
     t = sub.add_parser("template", help="build or describe the default anatomical template",
                        description="The default anatomical template, built once from the pinned sources "
                                    "and cached; every target run refers to it by digest.")
