@@ -4,6 +4,7 @@ feeds what. Steps that exist so far:
     ingest -> clean -> headcut -> levelset ----------------------------.
                               -> orient -> curvature -> landmarks [-> landmarks_edit]
                                  -> curves [-> curves_edit] -> surface_morph -> volume_morph
+                                    -> collisions -> remesh -> export_model (OUT/<name>/model/)
 
 The template (flows/build_template.py) is part of the DAG: its steps are cache hits once
 it is built (``--template`` / ``--set template_*.X=Y`` choose its settings).
@@ -27,11 +28,14 @@ from tasks.landmarks.task import landmarks
 from tasks.orient.task import orient
 from tasks.surface_morph.task import surface_morph
 from tasks.volume_morph.task import volume_morph
+from tasks.collisions.task import collisions
+from tasks.remesh.task import remesh
+from tasks.export.model import export_model
 from flows.build_template import template_params, template_steps
 
 #: Steps of the per-target DAG, in order; ``--set STEP.PARAM=VALUE`` names them.
 STEPS = (ingest, clean, headcut, levelset, orient, curvature, landmarks, landmarks_edit, curves,
-         curves_edit, surface_morph, volume_morph)
+         curves_edit, surface_morph, volume_morph, collisions, remesh, export_model)
 
 
 def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
@@ -67,7 +71,18 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
     vm = volume_morph(skin=T["skin"], tets_npz=T["tets_npz"], cranium=T["cranium"], jaw=T["jaw"],
                       joint=T["joint"], parts=T["parts"], muscles=T["muscles"], tongue=T["tongue"],
                       morphed_skin=sm["skin"], system=T["grid_system"], **p["volume_morph"])
-    return {"input": raw["mesh"], "clean": cl["mesh"], "clean_maps": cl["maps"],
+    co = collisions(morphed_skin=sm["skin"], cranium=vm["cranium"], jaw=vm["jaw"], parts=vm["parts"],
+                    tongue=vm["tongue"], **p["collisions"])
+    rm = remesh(tets_npz=vm["tets_npz"], morphed_skin=sm["skin"], cranium=co["cranium"], jaw=co["jaw"],
+                joint=vm["joint"], embed=T["embed"], muscles=T["muscles"], **p["remesh"])
+    ex = export_model(tets_npz=rm["tets_npz"], cranium=co["cranium"], jaw=co["jaw"], joint=vm["joint"],
+                      parts=co["parts"], muscles=vm["muscles"], muscle_surfaces=vm["muscle_surfaces"],
+                      orientation=ori["orientation"], skin=sm["skin"], tongue=co["tongue"],
+                      template={k: T[k] for k in ("skin", "tets_npz", "muscles", "cranium", "jaw",
+                                                  "grid_system", "surface_system", "curves")},
+                      **p["export_model"])
+    return {"model_files": ex, "collisions_report": co["report"], "remesh_report": rm["report"],
+            "input": raw["mesh"], "clean": cl["mesh"], "clean_maps": cl["maps"],
             "clean_report": cl["report"], "head": hc["mesh"], "headcut_report": hc["report"],
             "levelset": ls["levelset"], "orientation": ori["orientation"], "profile": ori["profile"],
             "curvature": cv["curvature"], "landmarks": lm["landmarks"],

@@ -32,8 +32,8 @@ TEMPLATE_STEPS = (sources, template_skin, template_bones, template_muscles, temp
 
 #: Named template settings (``--template NAME`` or ``$ANATOMORPH_TEMPLATE``): each is a set
 #: of ``--set`` values for the template steps; ``--set`` given by hand overrides them.
-#: "coarse" is for tests and quick looks (a 4 mm bone grid, 16 mm flesh tets): minutes
-#: less to build, the same kind of model.
+#: "coarse" is for tests and quick looks (a 4 mm bone grid, 16 mm flesh tets, also when
+#: the target's flesh is remeshed): minutes less to build, the same kind of model.
 PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     "default": {},
     "coarse": {
@@ -41,6 +41,8 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         "template_muscles": {"n_samples": 300, "surface_res": [8, 3, 2]},
         "template_tets": {"edge_length_mm": 16.0, "epsilon_rel": 0.004, "num_opt_iter": 10},
         "template_grid_system": {"spacing_mm": 10.0},
+        # per-target steps too: the flesh re-tetrahedralised as coarsely as the template's
+        "remesh": {"edge_length_mm": 16.0, "num_opt_iter": 5},
     },
 }
 

@@ -52,9 +52,12 @@ def _params(args, steps) -> dict:
     template's steps."""
     from flows.build_template import TEMPLATE_STEPS, profile_params
 
-    params = profile_params(getattr(args, "template", "default"), _parse_set(getattr(args, "set", [])))
-    _check_params(params, tuple(steps) + tuple(s for s in TEMPLATE_STEPS if s not in steps))
-    return params
+    allowed = tuple(steps) + tuple(s for s in TEMPLATE_STEPS if s not in steps)
+    names = {s.name for s in allowed}
+    user = _parse_set(getattr(args, "set", []))
+    _check_params(user, allowed)
+    params = profile_params(getattr(args, "template", "default"), user)
+    return {k: v for k, v in params.items() if k in names}
 
 
 def _echo_event(ev) -> None:
@@ -75,7 +78,9 @@ def _report(name: str, scan: str, fr, store, outs: dict) -> dict:
         "orientation": _orientation_summary(store.load_json(outs["orientation"])),
         "landmark_confidence": store.load_json(outs["landmarks"])["confidence"],
         **{k: store.load_json(outs[r]) for k, r in (("curves", "curves_report"), ("surface_morph", "surface_report"),
-                                                     ("volume_morph", "volume_report")) if outs.get(r) is not None},
+                                                     ("volume_morph", "volume_report"),
+                                                     ("collisions", "collisions_report"),
+                                                     ("remesh", "remesh_report")) if outs.get(r) is not None},
     }
 
 
@@ -107,8 +112,9 @@ def _run_target(args, flow_obj, kwargs: dict, name: str, scan_label: str, files,
     # an edited file stays as the person wrote it (the store has the applied version)
     keep = {f for f, key in files.items() if key in edits}
     dest = publish(store, args.out, out_name,
-                   {fname: outs[key] for fname, key in files.items()
-                    if fname not in keep and outs.get(key) is not None},
+                   {**{fname: outs[key] for fname, key in files.items()
+                       if fname not in keep and outs.get(key) is not None},
+                    **dict(outs.get("model_files") or {})},
                    report)
     write_run_record(dest, scan=scan_label, scan_digest=scan_digest, name=out_name,
                      params=kwargs.get("params", {}), edits=edits, kind=kind)

@@ -33,7 +33,10 @@ def publish(store: Store, out_dir: str | Path, name: str, files: Mapping[str, Re
     blobs = {fname: store.get_bytes(ref) for fname, ref in files.items()}  # verified first
     out.mkdir(parents=True, exist_ok=True)
     for fname, data in blobs.items():
+        if Path(fname).is_absolute() or ".." in Path(fname).parts:
+            raise ValueError(f"output file name {fname!r} would leave {out}")
         dest = out / fname
+        dest.parent.mkdir(parents=True, exist_ok=True)
         if not (dest.exists() and dest.stat().st_size == len(data) and dest.read_bytes() == data):
             atomic_write_bytes(dest, data)
     atomic_write_bytes(out / "report.json", json.dumps(json.loads(canonical_json(report)), indent=2).encode())

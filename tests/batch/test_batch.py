@@ -180,9 +180,10 @@ def test_batch_6_with_1_broken_summary_and_rerun_reuses_everything(tmp_path, bat
     for n in GOOD:
         t = by[n]
         # its own steps ran (template steps in the DAG may be reused from another target)
-        steps = {st["step"]: st["status"] for st in _reports(out, [n])[n]["steps"]}
+        listed = _reports(out, [n])[n]["steps"]  # ("sources" is listed once per pinned source)
+        steps = {st["step"]: st["status"] for st in listed}
         assert t["status"] == "done" and all(steps[m] == "ran" for m in MODEL if m in steps), steps
-        assert t["steps_ran"] >= len(MODEL) and t["steps_ran"] + t["steps_reused"] == len(steps)
+        assert t["steps_ran"] >= len(MODEL) and t["steps_ran"] + t["steps_reused"] == len(listed)
         assert t["report"] == f"{n}/report.html" and (out / t["report"]).exists()
         q = t["quality"]
         assert 0 < q["orientation_confidence"] <= 1

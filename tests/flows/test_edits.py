@@ -13,6 +13,7 @@ from flows.cli import main
 from tasks.edits import core
 
 BEFORE = ("ingest", "clean", "headcut", "levelset", "orient", "curvature", "landmarks")
+AFTER_CURVES = ("surface_morph", "volume_morph")
 
 
 def _steps(folder: Path) -> dict[str, str]:
@@ -47,6 +48,7 @@ def test_landmark_edit_reruns_only_what_follows(tmp_path, prefect_server, capsys
     st = _steps(folder)
     assert all(st[s] == "reused" for s in BEFORE), st
     assert st["landmarks_edit"] == "ran"
+    assert all(st[s] == "ran" for s in ("curves",) + AFTER_CURVES), st
     rep = json.loads((folder / "report.json").read_text())
     assert rep["edited"] == {"landmarks": ["chin"]}
     assert (folder / "landmarks.json").read_bytes() == edited_bytes  # the person's file is kept
@@ -83,3 +85,46 @@ def test_rerun_of_a_folder_without_run_record_is_a_clear_error(tmp_path, capsys)
     (tmp_path / "x").mkdir()
     assert main(["rerun", str(tmp_path / "x")]) == 2
     assert "no readable run.json" in capsys.readouterr().err
+
+
+@pytest.mark.sources
+def test_curve_edit_reruns_only_what_follows_and_bad_edits_leave_the_folder(tmp_path, prefect_server,
+                                                                             capsys, head_ply):
+    scan = tmp_path / "c.ply"
+    scan.write_bytes(head_ply.read_bytes())
+    out = tmp_path / "out"
+    assert main(["run", str(scan), "--out", str(out)]) == 0
+    folder = out / "c"
+    cj = json.loads((folder / "curves.json").read_text())
+    name = "jaw_left" if "jaw_left" in cj["curves"] else sorted(cj["curves"])[0]
+    c = cj["curves"][name]
+    o = json.loads((folder / "orientation.json").read_text())
+    scale = np.linalg.norm(np.asarray(o["T_canonical_to_target"])[:3, 0])
+    mid = len(c["points"]) // 2
+    c["points"][mid] = (np.asarray(c["points"][mid]) + [0, 0.002 * scale, 0]).tolist()  # 2 mm up
+    del c["face"], c["bary"]  # a person edits xyz only
+    (folder / "curves.json").write_text(json.dumps(cj, indent=1))
+
+    assert main(["rerun", str(folder)]) == 0
+    st = _steps(folder)
+    assert all(st[s] == "reused" for s in BEFORE + ("curves",)), st
+    assert st["curves_edit"] == "ran" and all(st[s] == "ran" for s in AFTER_CURVES), st
+    assert json.loads((folder / "report.json").read_text())["edited"] == {"curves": [name]}
+
+    good = (folder / "curves.json").read_bytes()
+    for mutate, expect in (
+            (lambda d: d["curves"].__setitem__("no_such_curve", d["curves"][name]), "no_such_curve"),
+            (lambda d: d["curves"][name].__setitem__("face", [10 ** 9] * len(d["curves"][name]["points"])),
+             "out of range"),
+            (lambda d: d["curves"][name]["points"].__setitem__(1, [1e6, 1e6, 1e6]), f"curve '{name}' point 1")):
+        d = json.loads(good)
+        if "face" not in d["curves"][name]:
+            d["curves"][name]["bary"] = [[1, 0, 0]] * len(d["curves"][name]["points"])
+        mutate(d)
+        (folder / "curves.json").write_text(json.dumps(d))
+        before = _snapshot(folder)
+        capsys.readouterr()
+        assert main(["rerun", str(folder)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert "curves.json" in err and expect in err, err
+        assert _snapshot(folder) == before

@@ -1,0 +1,230 @@
+"""From the morphed skin to the exported model, per target: volume_morph -> collisions ->
+remesh -> export_model, per-step and total wall time, peak memory, and the model checks.
+
+    nice -n 10 .venv/bin/python bench/end_to_end.py [--heads 2] [--embed] [--open-deg 3]
+        [--set remesh.num_opt_iter=10 ...]
+
+The template comes from the store (resolve mode: build it first with ``anatomorph template
+build``). Until the surface morph lands, the morphed skin of each varied HM08 head
+(tasks/heads, canonical pose) is the exact oracle of bench/volume_morph.py; the lead will
+switch this to the real pipeline (ingest ... surface_morph). ``--embed`` also runs the
+template_embed step (muscle ids and fibres per tet; a template step, cached after the
+first run). The export uses a known similarity (scale 10, a rotation, a translation:
+HM08's decimetres) as ``T_canonical_to_target``. Every step is the cached step in
+direct mode on the shared store, with fresh inputs per head (so each one runs); the
+second pass of a head (``--again``) shows the cache-hit time.
+
+Columns: seconds per step; ``peak MB`` = the process's VmHWM after the head (monotonic
+over the heads: the largest one counts); ``inv``/``min dih`` of the volume-morphed tets
+and of the remeshed ones; ``across`` = inner-surface samples still across the skin after
+the collisions step; ``skin dev mm`` = max distance of the remeshed skin nodes from the
+morphed skin; ``mus out`` = fraction of muscle-surface vertices outside the skin.
+
+Measured 2026-12-12 21:00-21:35 UTC on the 2-core dev box, heavily shared (load average
+9-11: this process got ~20 % of one core, so wall times are ~5x CPU times); HM08 head 0,
+template 64702 tets; export with a scale-10 similarity; no embedding (--embed not run):
+
+    run                                  vmorph collis remesh export  peak MB  tets   inv min dih <5  skin dev mm
+    A  eps 2e-3, 20 passes, 8 thr, 3 deg   8.6   40.8 1085.2   14.1    587   65211   8   0.16  15    1.07
+    B  eps 4e-3, 10 passes, 1 thr, 0 deg   0.2*   0.0* 654.5    9.0    430   45225   0  13.24   0    2.38
+    C  eps 4e-3, 10 passes, 1 thr, 3 deg   0.2*  151.3  405.2    5.0    468   45607   0   5.15   0    2.68
+    D  head 1, final code (defaults)       0.1*   49.7  109.7    1.7    395   49927   0   6.19   0    3.01
+    (* cache hits; A and B ran before the closing repair (peeling); D is the committed
+     code: eps 4e-3, 10 passes, 1 thread, 3 deg opening ("auto": the template's lips are
+     < 0.5 mm apart at 77 skin vertices), jaw nodes rotated back, cranium nodes kept.
+     An intermediate version that projected cranium nodes onto the cranium gave 10
+     inverted tets on head 1 -- all-cranium-node tets flattened.)
+D: remesh seconds open 5.9, tetwild 99.9, close+relax 3.5 (the box was less loaded);
+collisions: cranium 108 -> 0 samples across (largest move 4.8 mm), lower teeth 17 -> 0,
+upper teeth 166 -> 59, tongue 20 -> 0.
+
+CPU time of run B (whole process, remesh ~ all of it): 142 s user. fTetWild dominates
+(remesh seconds in C: open 37, tetwild 352, close+relax 15). Volume-morphed tets: 3
+inverted, min dihedral 0.05 deg; collisions (C): cranium 105 -> 0 samples across the
+skin (largest move 10 mm, before capping the margin growth at 8x), eyes 184/180 -> 0,
+lower teeth 37 -> 0, upper teeth 137 -> 51 (not resolved), tongue 4 -> 0; 3.8 % of the
+muscle-surface vertices lie outside the morphed skin (not handled here).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from tasks._step import resolving, run_context  # noqa: E402
+from tasks._store import Store  # noqa: E402
+
+
+def peak_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return float(line.split()[1]) / 1e3
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3
+
+
+def template_refs(store):
+    """The template artifacts this bench needs (resolve mode: nothing is computed). Only
+    the steps it needs are resolved, so a template step added later and not built yet
+    does not stop it."""
+    from flows.build_template import template_steps
+    from tasks._step import NeedsCompute
+
+    try:
+        with resolving(store, "template"):
+            return template_steps({})
+    except NeedsCompute:
+        pass
+    from tasks.sources.task import pin_params, sources
+    from tasks.template_bones.task import template_bones
+    from tasks.template_muscles.task import template_muscles
+    from tasks.template_skin.task import template_skin
+    from tasks.template_tets.task import template_tets
+    from tasks.volume_morph.template_grid.task import template_grid_system
+
+    with resolving(store, "template"):
+        anny = sources(**pin_params("anny"))["manifest"]
+        myo = sources(**pin_params("myo-sim"))["manifest"]
+        skin = template_skin(sources=anny)
+        bones = template_bones(skin=skin["skin"], landmarks=skin["landmarks"], parts=skin["parts"],
+                               sources={"anny": anny, "myo-sim": myo})
+        mus = template_muscles(skin=bones["skin"], landmarks=skin["landmarks"],
+                               cranium=bones["cranium"], jaw=bones["jaw"])
+        tets = template_tets(skin=bones["skin"], cranium=bones["cranium"], jaw=bones["jaw"])
+        grid = template_grid_system(skin=bones["skin"])
+    return {"grid_system": grid["system"], "tets_npz": tets["tets_npz"], "muscles": mus["muscles"],
+            "skin": bones["skin"], "tongue": bones["tongue"], "parts": skin["parts"],
+            "cranium": bones["cranium"], "jaw": bones["jaw"], "joint": bones["joint"]}
+
+
+def parse_set(items):
+    out = {}
+    for it in items:
+        k, v = it.split("=", 1)
+        s, p = k.split(".", 1)
+        try:
+            v = json.loads(v)
+        except ValueError:
+            pass
+        out.setdefault(s, {})[p] = v
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cache", default=str(ROOT / "cache"))
+    ap.add_argument("--heads", type=int, default=2)
+    ap.add_argument("--first", type=int, default=0)
+    ap.add_argument("--embed", action="store_true")
+    ap.add_argument("--again", action="store_true")
+    ap.add_argument("--out", default="")
+    ap.add_argument("--set", action="append", default=[])
+    ap.add_argument("--template-refs", default="",
+                    help="JSON of template Refs (when the template in the store is being rebuilt)")
+    a = ap.parse_args(argv)
+    sets = parse_set(a.set)
+    from tasks.collisions.task import collisions
+    from tasks.export.model import export_model
+    from tasks.heads.core import load_head_data, random_spec
+    from tasks.remesh.task import remesh
+    from tasks.sources.core import acquire
+    from tasks.template_tets import core as tc
+    from tasks.volume_morph.task import volume_morph
+    from volume_morph import oracle_skin
+    from tests.remesh.shapes import similarity
+
+    store = Store(a.cache)
+    if a.template_refs:   # a JSON {name: {kind, digest, ext}} of an earlier build
+        from tasks._store import Ref
+        tpl = {k: Ref(**v) for k, v in json.loads(Path(a.template_refs).read_text()).items()}
+    else:
+        tpl = template_refs(store)
+    emb = None
+    if a.embed:
+        from tasks.template_embed.task import template_embed
+        t0 = time.perf_counter()
+        with run_context(store, "template", mode="direct"):
+            emb = template_embed(tets_npz=tpl["tets_npz"], muscles=tpl["muscles"], skin=tpl["skin"])
+        print(f"template_embed: {time.perf_counter() - t0:.1f} s (cached after the first run)")
+    V, F, fields = store.load_mesh(tpl["skin"])
+    hv = np.asarray(fields["hm08_vid"]).astype(np.int64)
+    data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
+    T = similarity(angle=0.4, axis=(0.2, 1.0, 0.1), scale=10.0, t=(0.1, 1.5, -0.2))
+    ori = store.put_json({"T_canonical_to_target": T.tolist(),
+                          "T_target_to_canonical": np.linalg.inv(T).tolist()})
+    hdr = (f"{'head':>4} {'vmorph':>6} {'collis':>6} {'remesh':>6} {'export':>6} {'total':>6} "
+           f"{'peak MB':>7} {'vm inv':>6} {'vm dih':>6} {'across':>6} {'tets':>6} {'inv':>3} "
+           f"{'min dih':>7} {'<5':>3} {'skin dev mm':>11} {'mus out':>7}")
+    print(hdr)
+    for seed in range(a.first, a.first + a.heads):
+        spec = random_spec(seed, pose="identity", modifiers=data.modifiers)
+        Vn = oracle_skin(V, F, hv, data, spec)
+        mref = store.put_mesh(Vn, F)
+        for rep in range(2 if a.again else 1):
+            sec = {}
+            with run_context(store, f"e2e-{seed}", mode="direct"):
+                t0 = time.perf_counter()
+                vm = volume_morph(skin=tpl["skin"], tets_npz=tpl["tets_npz"], cranium=tpl["cranium"],
+                                  jaw=tpl["jaw"], joint=tpl["joint"], parts=tpl["parts"],
+                                  muscles=tpl["muscles"], morphed_skin=mref, system=tpl["grid_system"],
+                                  tongue=tpl["tongue"], **sets.get("volume_morph", {}))
+                sec["volume_morph"] = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                co = collisions(morphed_skin=mref, cranium=vm["cranium"], jaw=vm["jaw"],
+                                parts=vm["parts"], tongue=vm["tongue"], **sets.get("collisions", {}))
+                sec["collisions"] = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                rm = remesh(tets_npz=vm["tets_npz"], morphed_skin=mref, cranium=co["cranium"],
+                            jaw=co["jaw"], joint=vm["joint"], embed=emb["embed"] if emb else None,
+                            muscles=tpl["muscles"], **sets.get("remesh", {}))
+                sec["remesh"] = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                ex = export_model(tets_npz=rm["tets_npz"], cranium=co["cranium"], jaw=co["jaw"],
+                                  joint=vm["joint"], parts=co["parts"], muscles=vm["muscles"],
+                                  muscle_surfaces=vm["muscle_surfaces"], orientation=ori,
+                                  skin=mref, tongue=co["tongue"],
+                                  template={k: tpl[k] for k in ("skin", "tets_npz", "muscles",
+                                                                "cranium", "jaw", "grid_system")},
+                                  name=f"hm08-{seed}", **sets.get("export_model", {}))
+                sec["export"] = time.perf_counter() - t0
+            vr = store.load_json(vm["report"])
+            cr = store.load_json(co["report"])
+            rr = store.load_json(rm["report"])
+            R = store.load_arrays(rm["tets_npz"])
+            d, _, _ = tc._closest(Vn, F, R["TV"][R["skin_nodes"]])
+            MS = store.load_arrays(vm["muscle_surfaces"])
+            P = np.vstack([MS[k] for k in sorted(MS) if k.endswith("_V")])
+            mout = float((tc.winding(Vn, F, P) < 0.5).mean())
+            q = rr["quality"]
+            across = sum(r["after"]["samples_across"] for r in cr.values())
+            print(f"{seed:4d} {sec['volume_morph']:6.1f} {sec['collisions']:6.1f} {sec['remesh']:6.1f} "
+                  f"{sec['export']:6.1f} {sum(sec.values()):6.1f} {peak_mb():7.0f} "
+                  f"{vr['tets_after']['n_inverted']:6d} {vr['tets_after']['min_dihedral_deg']['min']:6.2f} "
+                  f"{across:6d} {q['n_tets']:6d} {q['n_inverted']:3d} {q['min_dihedral_deg']['min']:7.2f} "
+                  f"{q['n_below_5deg']:3d} {1e3 * d.max():11.3f} {mout:7.3f}", flush=True)
+            if rep == 0:
+                print("      remesh seconds", rr["seconds"], "open quality min",
+                      round(rr["quality_open"]["min_dihedral_deg"]["min"], 2),
+                      "collisions", {k: (v["before"]["samples_across"], v["after"]["samples_across"],
+                                         round(1e3 * v["max_move_m"], 2)) for k, v in cr.items()},
+                      flush=True)
+        if a.out:
+            od = Path(a.out) / f"hm08-{seed}"
+            for k, r in ex.items():
+                p = od / k
+                p.parent.mkdir(parents=True, exist_ok=True)
+                p.write_bytes(store.get_bytes(r))
+            print("      wrote", od)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,54 @@
+"""Cached ``collisions`` step (§8 end, issue 6 item 2): the inner surfaces (cranium, jaw,
+eyes, teeth, tongue) moved clear of the morphed skin. See :mod:`tasks.collisions.core`.
+
+Inputs (canonical frame, metres): ``morphed_skin``, the volume morph's ``cranium``,
+``jaw``, ``parts`` (NPZ ``<name>_V`` / ``<name>_F``) and optionally its ``tongue``.
+
+Outputs: ``cranium``, ``jaw`` (PLY, same faces), ``parts`` (NPZ, same keys, ``*_V``
+corrected), ``tongue`` (when given), ``report`` (JSON: per surface, side, violations
+before / after, largest move). The flesh is rebuilt from these surfaces by the remesh
+step, which is the paper's "recompute with the corrected boundary" for the tets.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tasks._step import step
+from tasks._store import Ref
+from tasks.collisions import core
+from tasks.errors import InputError, MeshError
+
+PART_KEYS = ("eye_l", "eye_r", "teeth_upper", "teeth_lower", "tongue")
+
+
+@step("collisions", 1)
+def collisions(ctx, morphed_skin: Ref, cranium: Ref, jaw: Ref, parts: Ref,
+               tongue: Ref | None = None, *, margin_mm: float = 0.5) -> dict:
+    """Separate every inner surface from the skin by ``margin_mm`` (see the module docstring)."""
+    SV, SF, _ = ctx.store.load_mesh(morphed_skin)
+    m = margin_mm * 1e-3
+    report = {}
+    out = {}
+    try:
+        for name, ref in (("cranium", cranium), ("jaw", jaw)):
+            V, F, _ = ctx.store.load_mesh(ref)
+            X, report[name] = core.separate(SV, SF, V, F, side=-1, margin=m)
+            out[name] = ctx.store.put_mesh(X, F)
+        P = dict(ctx.store.load_arrays(parts))
+        for k in PART_KEYS:
+            if f"{k}_V" in P:
+                X, report[k] = core.separate(SV, SF, P[f"{k}_V"], P[f"{k}_F"], margin=m)
+                P[f"{k}_V"] = X
+        out["parts"] = ctx.store.put_arrays(**P)
+        if tongue is not None:
+            V, F, _ = ctx.store.load_mesh(tongue)
+            X, report["tongue_adapted"] = core.separate(SV, SF, V, F, margin=m)
+            out["tongue"] = ctx.store.put_mesh(X, F)
+    except MeshError as e:
+        raise InputError(f"morphed skin {morphed_skin}", str(e)) from e
+    n_bad = sum(r["after"]["samples_across"] for r in report.values())
+    ctx.log(f"moved {sum(r['moved_vertices'] for r in report.values())} inner vertices; "
+            f"{n_bad} samples still across the skin")
+    out["report"] = ctx.store.put_json(report)
+    return out

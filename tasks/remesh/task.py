@@ -1,0 +1,116 @@
+"""Cached ``remesh`` step (§9, issue 6 item 3): new flesh tets from the morphed skin and
+bones, with the mouth opened during meshing. See :mod:`tasks.remesh.core`.
+
+Inputs (canonical frame, metres): ``tets_npz`` (the volume morph's: ``TV`` morphed,
+``TV_template``, ``TT``, ``bface``/``bface_label`` of the template connectivity),
+``morphed_skin`` (template vertex order), ``cranium``, ``jaw`` (collision-free ones when
+the collisions step ran), ``joint`` (the morphed joint: condyles, axis), optional
+``embed`` (template_embed: per template tet ``muscle_id``, ``weight``, ``fibre``) and
+``muscles`` (names, for the eyelid region).
+
+Outputs
+-------
+``tets`` VTU (point data ``surface_label``, ``skin_bound``; cell data ``volume_m3``,
+``min_dihedral_deg``, ``muscle_id`` when the embedding is given), ``tets_npz`` (the
+template_tets NPZ layout — ``TV``, ``TT``, ``bface``, ``bface_tet``, ``bface_label``,
+skin and bone bindings (``skin_face`` indexes the morphed skin's triangles),
+``tet_min_dihedral`` — plus ``muscle_id`` (t, K), ``weight`` (t, K) and ``fibre``
+(t, K, 3) in the morphed frame when the embedding is given), ``report`` (JSON).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tasks._step import step
+from tasks._store import Ref
+from tasks.errors import InputError, MeshError
+from tasks.remesh import core
+from tasks.template_tets import core as tets_core
+from tasks.template_tets.task import outputs, vtu_bytes
+
+#: fTetWild settings for the per-target remesh (bench/end_to_end.py, HM08 head 0, one
+#: fTetWild thread): 7 mm edge, envelope 4e-3 of the bounding-box diagonal (~1.5 mm),
+#: 10 optimisation passes: ~130 CPU-s, 45k tets, 0 inverted, min dihedral 13.2 deg. The
+#: template's 2e-3 envelope and 20 passes (+ 8 threads) took ~200 CPU-s (1034 s wall on
+#: the shared box). fTetWild's time is set mostly by the envelope.
+DEFAULT_EDGE_MM = 7.0
+DEFAULT_EPSILON_REL = 4e-3
+DEFAULT_OPT_ITER = 10
+DEFAULT_OPEN_DEG = 3.0
+SKIN, CRANIUM, JAW = 1, 2, 3
+
+
+def deformed_fibres(TV0, TV1, TT, fibre):
+    from tasks.export.model import deformed_fibres as f
+    return f(TV0, TV1, TT, fibre)
+
+
+@step("remesh", 1)
+def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint: Ref,
+           embed: Ref | None = None, muscles: Ref | None = None, *,
+           open_deg: float = DEFAULT_OPEN_DEG, open_mode: str = "auto", eyelid_shrink: float = 1.0,
+           edge_length_mm: float = DEFAULT_EDGE_MM, epsilon_rel: float = DEFAULT_EPSILON_REL,
+           num_opt_iter: int = DEFAULT_OPT_ITER, min_dihedral_deg: float = 5.0) -> dict:
+    """Re-tetrahedralize the morphed flesh (see the module docstring)."""
+    A = ctx.store.load_arrays(tets_npz)
+    TV, TT = np.asarray(A["TV"], np.float64), np.asarray(A["TT"], np.int64)
+    SV, SF, _ = ctx.store.load_mesh(morphed_skin)
+    CV, CF, _ = ctx.store.load_mesh(cranium)
+    JV, JF, _ = ctx.store.load_mesh(jaw)
+    J = ctx.store.load_json(joint)
+    if "bface" in A:
+        bf, bl = A["bface"], A["bface_label"]
+    else:
+        bf, _, _ = tets_core.boundary_faces(TT)
+        bl = np.zeros(len(bf), np.int64)
+    cn = np.unique(bf[bl == CRANIUM].ravel())
+    jn = np.unique(bf[bl == JAW].ravel())
+    jt = None
+    if "condyle_left" in J and "condyle_right" in J:
+        cl, cr = np.asarray(J["condyle_left"], float), np.asarray(J["condyle_right"], float)
+        jt = ((cl + cr) / 2, cr - cl)
+    cell = {}
+    names = []
+    if embed is not None:
+        E = ctx.store.load_arrays(embed)
+        if len(E["muscle_id"]) != len(TT):
+            raise InputError(f"muscle embedding {embed}", f"has {len(E['muscle_id'])} tets, "
+                             f"the morphed flesh {len(TT)}")
+        fib = E["fibre"]
+        if "TV_template" in A:
+            fib = deformed_fibres(np.asarray(A["TV_template"], np.float64), TV, TT, fib)
+        cell = {"muscle_id": E["muscle_id"], "weight": E["weight"], "fibre": fib}
+    shrink = None
+    if eyelid_shrink != 1.0 and embed is not None and muscles is not None:
+        names = [m["name"] for m in ctx.store.load_json(muscles)["muscles"]]
+        lid = [i for i, n in enumerate(names) if "orbicularis_oculi" in n]
+        in_lid = np.isin(cell["muscle_id"][:, 0], lid)
+        node_lid = np.zeros(len(TV), bool)
+        node_lid[TT[in_lid].ravel()] = True
+        E2 = core.springs(TV, TT).edges
+        shrink = np.where(node_lid[E2].all(1), float(eyelid_shrink), 1.0)
+    try:
+        r = core.remesh(TV, TT, skin=(SV, SF), cranium=(CV, CF), jaw=(JV, JF), cranium_nodes=cn,
+                        jaw_nodes=jn, joint=jt, open_deg=float(open_deg), open_mode=open_mode,
+                        shrink=shrink,
+                        cell_data=cell, edge_length_m=edge_length_mm * 1e-3,
+                        epsilon_rel=epsilon_rel, num_opt_iter=num_opt_iter,
+                        min_dihedral_deg=min_dihedral_deg)
+    except MeshError as e:
+        raise InputError(f"morphed flesh {tets_npz}", str(e)) from e
+    pd, cd, arrays = outputs(r.TV, r.TT, r.info)
+    arrays["tet_min_dihedral"] = tets_core.dihedral_angles(r.TV, r.TT).min(1)
+    cd["min_dihedral_deg"] = arrays["tet_min_dihedral"]
+    cd["volume_m3"] = tets_core.tet_volumes(r.TV, r.TT)
+    for k, v in r.cell_data.items():
+        arrays[k] = v
+    if "muscle_id" in r.cell_data:
+        cd["muscle_id"] = np.asarray(r.cell_data["muscle_id"])[:, 0]
+    rep = dict(r.report)
+    q = rep["quality"]
+    ctx.log(f"{q['n_tets']} tets, {q['n_inverted']} inverted, min dihedral "
+            f"{q['min_dihedral_deg']['min']:.1f} deg, {rep['seconds']['total']:.0f} s")
+    return {"tets": ctx.store.put_bytes(vtu_bytes(r.TV, r.TT, pd, cd), "file", ".vtu"),
+            "tets_npz": ctx.store.put_arrays(**arrays),
+            "report": ctx.store.put_json(rep)}

@@ -1,0 +1,78 @@
+"""Collision repair on synthetic shapes: a "bone" sphere poking out of an ellipsoid "skin"
+and an "eye" sphere poking into it are separated by moving only the inner surface."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tasks.collisions import core
+from tests.remesh.shapes import ellipsoid, sphere
+
+
+def _tri_intersections(V1, F1, V2, F2):
+    """Pairs of intersecting triangles (exact libigl test on bounding-box candidates)."""
+    import igl
+    from scipy.spatial import cKDTree
+
+    c1, c2 = V1[F1].mean(1), V2[F2].mean(1)
+    r1 = np.linalg.norm(V1[F1] - c1[:, None], axis=2).max(1)
+    r2 = np.linalg.norm(V2[F2] - c2[:, None], axis=2).max(1)
+    tree = cKDTree(c2)
+    n = 0
+    for i, js in enumerate(tree.query_ball_point(c1, r1 + r2.max())):
+        for j in js:
+            a, b = V1[F1[i]][:, None], V2[F2[j]][:, None]
+            if igl.tri_tri_intersection_test_3d(*(x.reshape(1, 3) for x in (a[0], a[1], a[2], b[0], b[1], b[2])))[0]:
+                n += 1
+    return n
+
+
+def test_bone_pushed_inside():
+    SV, SF = ellipsoid((0.1, 0.12, 0.08), 3)
+    BV, BF = sphere(0.04, 3, (0.0, 0.0, 0.055))   # pokes ~15 mm out through z = 0.08
+    assert core.side_of(SV, SF, BV) == -1
+    v0 = core.violations(SV, SF, BV, BF, -1)
+    assert v0["vertices_across"] > 0 and _tri_intersections(SV, SF, BV, BF) > 0
+    X, rep = core.separate(SV, SF, BV, BF, margin=1e-3)
+    assert rep["after"]["samples_across"] == 0 and rep["after"]["vertices_within_margin"] == 0
+    assert _tri_intersections(SV, SF, X, BF) == 0
+    d, _, _ = core.signed_distance(SV, SF, X)
+    assert d.max() <= -1e-3 * 0.99
+    # vertices that were well inside did not move
+    d0, _, _ = core.signed_distance(SV, SF, BV)
+    assert np.abs(X[d0 < -0.01] - BV[d0 < -0.01]).max() < 2e-4   # smoothing fades out
+    assert np.abs(X[d0 < -0.03] - BV[d0 < -0.03]).max() == 0.0
+    assert rep["side"] == "inside" and rep["max_move_m"] < 0.02
+
+
+def test_eye_pushed_outside_and_clean_pair_untouched():
+    SV, SF = ellipsoid((0.1, 0.12, 0.08), 3)
+    EV, EF = sphere(0.02, 2, (0.112, 0.0, 0.0))    # mostly outside, dips 8 mm into the skin
+    assert core.side_of(SV, SF, EV) == 1
+    X, rep = core.separate(SV, SF, EV, EF, margin=5e-4)
+    assert rep["before"]["vertices_across"] > 0 and rep["after"]["samples_across"] == 0
+    assert _tri_intersections(SV, SF, X, EF) == 0
+    CV, CF = sphere(0.03, 2)
+    Y, rep2 = core.separate(SV, SF, CV, CF)
+    assert np.array_equal(Y, CV) and rep2["moved_vertices"] == 0
+
+
+def test_collisions_step(tmp_path):
+    from tasks._step import run_context
+    from tasks._store import Store
+    from tasks.collisions.task import collisions
+
+    store = Store(tmp_path / "cache")
+    SV, SF = ellipsoid((0.1, 0.12, 0.08), 3)
+    BV, BF = sphere(0.04, 2, (0.0, 0.0, 0.055))
+    EV, EF = sphere(0.02, 2, (0.112, 0.0, 0.0))
+    refs = dict(morphed_skin=store.put_mesh(SV, SF), cranium=store.put_mesh(BV, BF),
+                jaw=store.put_mesh(BV * 0.3, BF), parts=store.put_arrays(eye_l_V=EV, eye_l_F=EF))
+    with run_context(store, "t", mode="direct"):
+        out = collisions(**refs, margin_mm=1.0)
+    rep = store.load_json(out["report"])
+    assert rep["cranium"]["before"]["vertices_across"] > 0
+    assert all(r["after"]["samples_across"] == 0 for r in rep.values())
+    assert rep["eye_l"]["side"] == "outside" and rep["jaw"]["moved_vertices"] == 0
+    P = store.load_arrays(out["parts"])
+    assert P["eye_l_F"].shape == EF.shape and not np.array_equal(P["eye_l_V"], EV)

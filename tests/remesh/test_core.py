@@ -1,0 +1,161 @@
+"""Remesh (§9) on synthetic shapes: a distorted ellipsoid "head" with two inner "bones"
+comes back with 0 inverted tets, min dihedral >= 5 deg and its skin nodes on the skin;
+a closed slit "mouth" stays open through the remesh when the jaw is opened first."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tasks.remesh import core as rc
+from tasks.template_tets import core as tc
+from tests.remesh.shapes import ellipsoid, slit_model, sphere
+
+
+def _warp(X):
+    return X + 0.01 * np.sin(np.asarray(X) * 25.0)
+
+
+@pytest.fixture(scope="module")
+def head():
+    SV, SF = ellipsoid((0.1, 0.12, 0.08), 3)
+    CV, CF = sphere(0.04, 2, (0.0, 0.04, 0.0))
+    JV, JF = sphere(0.03, 2, (0.03, -0.06, 0.0))
+    TV, TT, info = tc.flesh_tets((SV, SF), [(CV, CF), (JV, JF)], edge_length_rel=0.08,
+                                 epsilon_rel=2e-3, num_opt_iter=10)
+    return dict(skin=(SV, SF), cranium=(CV, CF), jaw=(JV, JF), TV=TV, TT=TT, info=info)
+
+
+def test_springs_rest_is_equilibrium(head):
+    S = rc.springs(head["TV"], head["TT"])
+    fixed = np.zeros(len(head["TV"]), bool)
+    fixed[:10] = True
+    X, _ = rc.relax(S, head["TV"], fixed, iters=5)
+    assert np.abs(X - head["TV"]).max() < 1e-9
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("open_deg", [0.0, 5.0])
+def test_remesh_quality_and_surface(head, open_deg):
+    TV = _warp(head["TV"])
+    TV[head["TT"][0, 0]] = TV[head["TT"][0, 1:]].mean(0) * 1.0   # degenerate one tet
+    assert tc.quality(TV, head["TT"])["n_below_5deg"] > 0
+    SV, SF = head["skin"]
+    SVw = _warp(SV)
+    lab = head["info"].bface_label
+    bf = head["info"].bface
+    r = rc.remesh(TV, head["TT"], skin=(SVw, SF), cranium=(_warp(head["cranium"][0]), head["cranium"][1]),
+                  jaw=(_warp(head["jaw"][0]), head["jaw"][1]),
+                  cranium_nodes=np.unique(bf[lab == 2]), jaw_nodes=np.unique(bf[lab == 3]),
+                  joint=(np.array([0.0, -0.03, 0.0]), np.array([0.0, 0.0, 1.0])), open_deg=open_deg,
+                  open_mode="always",
+                  cell_data={"tet": np.arange(len(head["TT"]))}, edge_length_m=0.02, num_opt_iter=10)
+    q = r.report["quality"]
+    assert q["n_inverted"] == 0 and q["min_dihedral_deg"]["min"] >= 5.0
+    # skin nodes exactly on the (closed) skin; the skin within the envelope of the new boundary
+    d, _, _ = tc._closest(SVw, SF, r.TV[r.info.skin_nodes])
+    assert d.max() < 1e-9
+    BF, _, _ = tc.boundary_faces(r.TT)
+    d2, _, _ = tc._closest(r.TV, BF, SVw)
+    diag = float(np.linalg.norm(SVw.max(0) - SVw.min(0)))
+    assert d2.max() < 3 * 2e-3 * diag
+    assert abs(tc.tet_volumes(r.TV, r.TT).sum() / tc.tet_volumes(TV, head["TT"]).sum() - 1) < 0.03
+    # carried cell data: the old tet (in the opened old mesh) containing each new centroid
+    t = r.cell_data["tet"]
+    assert t.shape == (len(r.TT),) and t.min() >= 0
+    if open_deg:
+        assert r.report["opened"] and r.report["open_max_displacement_m"] > 1e-3
+
+
+@pytest.mark.slow
+def test_closed_mouth_stays_open():
+    """The slit (1 mm gap) is thinner than the fTetWild envelope (1.5 mm): meshed as it is,
+    it fuses; opened by 8 degrees first, the remeshed and re-closed flesh keeps it open."""
+    M = slit_model(gap=1e-3)
+    kw = dict(open_mode="always", skin=M["skin"], cranium=M["cranium"], jaw=M["jaw"], cranium_nodes=M["cranium_nodes"],
+              jaw_nodes=M["jaw_nodes"], joint=M["joint"], edge_length_m=0.008, epsilon_rel=0.015,
+              num_opt_iter=5)
+    _, _, ins0 = rc.locate_bary(M["TV"], M["TT"], M["slit"])
+    assert ins0.sum() == 0                                   # the input slit is open
+    fused = rc.remesh(M["TV"], M["TT"], open_deg=0.0, **kw)
+    opened = rc.remesh(M["TV"], M["TT"], open_deg=8.0, **kw)
+    _, _, ins_f = rc.locate_bary(fused.TV, fused.TT, M["slit"])
+    _, _, ins_o = rc.locate_bary(opened.TV, opened.TT, M["slit"])
+    n = len(M["slit"])
+    assert ins_f.sum() > n // 2            # meshing the closed mouth fuses most of it
+    assert ins_o.sum() <= n // 4           # opened first: the gap survives (but near the
+    assert ins_f.sum() > 2 * ins_o.sum()   # hinge, at the slit's end, where it opens least)
+    # the gap itself, measured on the new closed mesh: the slit samples' distance to the
+    # new flesh boundary (half the gap where the lips are apart)
+    BF, _, _ = tc.boundary_faces(opened.TT)
+    d, _, _ = tc._closest(opened.TV, BF, M["slit"][~ins_o])
+    assert np.median(d) == pytest.approx(M["gap"] / 2, rel=0.05)
+    q = opened.report["quality"]
+    assert q["n_inverted"] == 0 and q["min_dihedral_deg"]["min"] >= 5.0
+
+
+def test_fusion_risk_finds_closed_lips():
+    M = slit_model(gap=1e-3)
+    SV, SF = M["skin"]
+    r = rc.fusion_risk(SV, SF, 2e-3)
+    lips = (np.abs(SV[:, 1]) < 1e-3) & (SV[:, 0] > -1e-6)
+    assert r.any() and r[~lips].sum() == 0 and r[lips].sum() > 0
+    assert not rc.fusion_risk(SV, SF, 0.5e-3).any()
+    assert not rc.fusion_risk(*ellipsoid(), 5e-3).any()
+
+
+def test_peel_bad_keeps_manifold():
+    from tests.remesh.shapes import tet_block
+    TV, TT = tet_block(3, 0.03)
+    bad = np.zeros(len(TT), bool)
+    bad[:40] = True
+    keep = rc.peel_bad(TV, TT, bad)
+    assert (~keep).sum() > 0 and keep[40:].all()
+    BF, _, _ = tc.boundary_faces(TT[keep])
+    E = np.sort(np.vstack([BF[:, [0, 1]], BF[:, [1, 2]], BF[:, [2, 0]]]), axis=1)
+    _, cnt = np.unique(E, axis=0, return_counts=True)
+    assert (cnt == 2).all()                    # every boundary edge in exactly two faces
+
+
+@pytest.mark.slow
+def test_remesh_step_through_store(tmp_path, head):
+    """The cached step: NPZ layout of template_tets plus carried muscle data (fibres
+    deformed by the morph), VTU that meshio reads, a cache hit on the second call."""
+    import meshio
+
+    from tasks._step import run_context
+    from tasks._store import Store
+    from tasks.remesh.task import remesh
+
+    store = Store(tmp_path / "cache")
+    TV0, TT = head["TV"], head["TT"]
+    A = np.diag([1.1, 0.95, 1.0])
+    TV = TV0 @ A.T
+    nT = len(TT)
+    fib = np.zeros((nT, 2, 3))
+    fib[:, 0] = [1.0, 0.0, 0.0]
+    mid = np.stack([np.zeros(nT, np.int64), -np.ones(nT, np.int64)], 1)
+    refs = dict(
+        tets_npz=store.put_arrays(TV=TV, TV_template=TV0, TT=TT, bface=head["info"].bface,
+                                  bface_label=head["info"].bface_label),
+        morphed_skin=store.put_mesh(head["skin"][0] @ A.T, head["skin"][1]),
+        cranium=store.put_mesh(head["cranium"][0] @ A.T, head["cranium"][1]),
+        jaw=store.put_mesh(head["jaw"][0] @ A.T, head["jaw"][1]),
+        joint=store.put_json({"condyle_left": [0.0, -0.03, -0.05], "condyle_right": [0.0, -0.03, 0.05]}),
+        embed=store.put_arrays(muscle_id=mid, weight=np.ones((nT, 2)), fibre=fib))
+    with run_context(store, "t", mode="direct") as rc_:
+        out = remesh(**refs, edge_length_mm=20.0, num_opt_iter=10)
+        again = remesh(**refs, edge_length_mm=20.0, num_opt_iter=10)
+    assert again == out and rc_.events[-1].status == "reused"
+    R = store.load_arrays(out["tets_npz"])
+    for k in ("TV", "TT", "bface", "bface_label", "skin_nodes", "skin_face", "skin_bary",
+              "bone_nodes", "bone_id", "muscle_id", "weight", "fibre"):
+        assert k in R, k
+    assert (R["muscle_id"][:, 0] == 0).all()
+    assert np.abs(R["fibre"][:, 0] - [1.0, 0.0, 0.0]).max() < 1e-12   # (1.1 x, ...) normalised
+    rep = store.load_json(out["report"])
+    assert rep["quality"]["n_inverted"] == 0 and not rep["opened"]    # an ellipsoid: no lips
+    p = tmp_path / "t.vtu"
+    p.write_bytes(store.get_bytes(out["tets"]))
+    m = meshio.read(p)
+    assert len(m.cells_dict["tetra"]) == len(R["TT"])
