@@ -204,7 +204,8 @@ def run_target(job: dict) -> dict:
     out = Path(job["out"])
     errlog = out / f"{job['name']}.error.log"
     ns = argparse.Namespace(scan=job["path"], name=job["name"], out=str(out), cache=job.get("cache"),
-                            set=list(job.get("set") or []), orchestrate=job.get("orchestrate", "auto"))
+                            set=list(job.get("set") or []), orchestrate=job.get("orchestrate", "auto"),
+                            until=job.get("until"), template=os.environ.get("ANATOMORPH_TEMPLATE", "default"))
     buf = io.StringIO()
     t0 = time.perf_counter()
     reason = tb = ""
@@ -549,7 +550,8 @@ def exit_code(results: Sequence[dict]) -> int:
 
 def run_batch(folder: str | Path, out: str | Path, *, jobs: int | None = None, cache: str | None = None,
               sets: Sequence[str] = (), recursive: bool = False, orchestrate: str = "auto",
-              emit: Callable[[str], None] | None = None, dask: str | None = None) -> dict:
+              emit: Callable[[str], None] | None = None, dask: str | None = None,
+              until: str | None = None) -> dict:
     """Run every scan in ``folder``; returns the summary (also written to OUT).
     ``dask``: a Dask scheduler address, or ``"local"`` (see :func:`_execute_dask`)."""
     from flows import _runtime
@@ -559,8 +561,10 @@ def run_batch(folder: str | Path, out: str | Path, *, jobs: int | None = None, c
     from tasks.errors import AnatomorphError
 
     emit = emit or (lambda s: print(s, file=sys.stderr, flush=True))
+    from flows.build_template import TEMPLATE_STEPS
+
     params = _parse_set(list(sets))
-    _check_params(params, STEPS)
+    _check_params(params, tuple(STEPS) + tuple(TEMPLATE_STEPS))
     folder, out = Path(folder), Path(out)
     if not folder.is_dir():
         raise AnatomorphError(f"{folder}: {'not a folder' if folder.exists() else 'no such folder'}")
@@ -600,9 +604,9 @@ def run_batch(folder: str | Path, out: str | Path, *, jobs: int | None = None, c
         if dask:  # other processes, maybe other machines: absolute paths, the cache named
             return {"index": t.index, "name": t.name, "path": str(Path(t.path).resolve()),
                     "out": str(out.resolve()), "cache": str(store.root.resolve()), "set": list(sets),
-                    "orchestrate": orchestrate, "api_url": t.api_url}
+                    "orchestrate": orchestrate, "api_url": t.api_url, "until": until}
         return {"index": t.index, "name": t.name, "path": t.path, "out": str(out), "cache": cache,
-                "set": list(sets), "orchestrate": orchestrate, "api_url": t.api_url}
+                "set": list(sets), "orchestrate": orchestrate, "api_url": t.api_url, "until": until}
 
     out.mkdir(parents=True, exist_ok=True)
     progress = _Progress(len(targets), emit)

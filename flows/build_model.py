@@ -38,14 +38,22 @@ STEPS = (ingest, clean, headcut, levelset, orient, curvature, landmarks, landmar
          curves_edit, surface_morph, volume_morph, collisions, remesh, export_model)
 
 
+#: where a run may stop (``--until``): the last step of each stage
+UNTIL = ("landmarks", "curves", "surface_morph", "volume_morph", "export_model")
+
+
 def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
-                edits: Mapping[str, FileInput] | None = None) -> dict[str, Ref]:
+                edits: Mapping[str, FileInput] | None = None, until: str | None = None) -> dict[str, Ref]:
     """The per-target DAG. ``params`` maps step name -> keyword overrides; ``edits`` maps
     "landmarks" / "curves" to a person's edited file (flows/outdir.py), which replaces
-    that result for every step after it."""
+    that result for every step after it; ``until`` (one of :data:`UNTIL`) stops after that
+    stage (the template is only needed from "curves" on)."""
+    from tasks.errors import AnatomorphError
+
+    if until is not None and until not in UNTIL:
+        raise AnatomorphError(f"--until: unknown stage {until!r} (stages: {', '.join(UNTIL)})")
     edits = dict(edits or {})
     p = {s.name: dict(params.get(s.name, {})) for s in STEPS}
-    T = template_steps(template_params(params))
     raw = ingest(scan=scan, **p["ingest"])
     cl = clean(mesh=raw["mesh"], **p["clean"])
     hc = headcut(mesh=cl["mesh"], **p["headcut"])
@@ -57,6 +65,13 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
     if "landmarks" in edits:
         lm = landmarks_edit(landmarks=lm["landmarks"], edited=edits["landmarks"], mesh=hc["mesh"],
                             orientation=ori["orientation"])
+    out = {"input": raw["mesh"], "clean": cl["mesh"], "clean_maps": cl["maps"],
+           "clean_report": cl["report"], "head": hc["mesh"], "headcut_report": hc["report"],
+           "levelset": ls["levelset"], "orientation": ori["orientation"], "profile": ori["profile"],
+           "curvature": cv["curvature"], "landmarks": lm["landmarks"]}
+    if until == "landmarks":
+        return out
+    T = template_steps(template_params(params))
     cu = curves(mesh=hc["mesh"], orientation=ori["orientation"], landmarks=lm["landmarks"],
                 template_curves=T["curves"], template_image=T["curves_image"],
                 image_system=T["curves_image_system"], **p["curves"])
@@ -64,13 +79,29 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
     if "curves" in edits:
         cur = curves_edit(curves=cur, edited=edits["curves"], mesh=hc["mesh"],
                           orientation=ori["orientation"], template_curves=T["curves"])["curves"]
+    out.update({"curves": cur, "curves_report": cu["report"], "curves_preview": cu.get("preview"),
+                "curves_preview_2d": cu.get("preview_2d")})
+    if until == "curves":
+        return out
     sm = surface_morph(template_skin=T["skin"], template_curves=T["curves"], system=T["surface_system"],
                        mesh=hc["mesh"], orientation=ori["orientation"], levelset=ls["levelset"],
                        landmarks=lm["landmarks"], curvature=cv["curvature"], curves=cur,
                        **p["surface_morph"])
+    out.update({"surface": sm["surface"], "surface_canonical": sm["skin"], "surface_report": sm["report"],
+                "surface_preview": sm.get("preview")})
+    if until == "surface_morph":
+        return out
     vm = volume_morph(skin=T["skin"], tets_npz=T["tets_npz"], cranium=T["cranium"], jaw=T["jaw"],
                       joint=T["joint"], parts=T["parts"], muscles=T["muscles"], tongue=T["tongue"],
                       morphed_skin=sm["skin"], system=T["grid_system"], **p["volume_morph"])
+    out.update({"volume": vm["tets_npz"], "volume_report": vm["report"], "volume_tets": vm["tets"],
+                "model_cranium": vm["cranium"], "model_jaw": vm["jaw"], "model_joint": vm["joint"],
+                "model_parts": vm["parts"], "model_muscles": vm["muscles"],
+                "model_muscle_surfaces": vm["muscle_surfaces"],
+                # the muscle embedding of the template's tets: the morph keeps their topology
+                "embed": T["embed"], "embed_report": T["embed_report"]})
+    if until == "volume_morph":
+        return out
     co = collisions(morphed_skin=sm["skin"], cranium=vm["cranium"], jaw=vm["jaw"], parts=vm["parts"],
                     tongue=vm["tongue"], **p["collisions"])
     rm = remesh(tets_npz=vm["tets_npz"], morphed_skin=sm["skin"], cranium=co["cranium"], jaw=co["jaw"],
@@ -81,25 +112,12 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
                       template={k: T[k] for k in ("skin", "tets_npz", "muscles", "cranium", "jaw",
                                                   "grid_system", "surface_system", "curves")},
                       **p["export_model"])
-    return {"model_files": ex, "collisions_report": co["report"], "remesh_report": rm["report"],
-            "input": raw["mesh"], "clean": cl["mesh"], "clean_maps": cl["maps"],
-            "clean_report": cl["report"], "head": hc["mesh"], "headcut_report": hc["report"],
-            "levelset": ls["levelset"], "orientation": ori["orientation"], "profile": ori["profile"],
-            "curvature": cv["curvature"], "landmarks": lm["landmarks"],
-            "curves": cur, "curves_report": cu["report"], "curves_preview": cu.get("preview"),
-            "curves_preview_2d": cu.get("preview_2d"),
-            "surface": sm["surface"], "surface_canonical": sm["skin"], "surface_report": sm["report"],
-            "surface_preview": sm.get("preview"),
-            "volume": vm["tets_npz"], "volume_report": vm["report"], "volume_tets": vm["tets"],
-            "model_cranium": vm["cranium"], "model_jaw": vm["jaw"], "model_joint": vm["joint"],
-            "model_parts": vm["parts"], "model_muscles": vm["muscles"],
-            "model_muscle_surfaces": vm["muscle_surfaces"],
-            # the muscle embedding of the template's tets: the morph keeps their topology
-            "embed": T["embed"], "embed_report": T["embed_report"]}
+    out.update({"model_files": ex, "collisions_report": co["report"], "remesh_report": rm["report"]})
+    return out
 
 
 @flow(name="build-model", log_prints=False, validate_parameters=False)
-def build_model(scan: FileInput, params: dict, edits: dict | None = None) -> dict[str, Ref]:
-    """Build the model of one scan (so far: ingest, clean, head cut, level set,
-    orientation, curvature, landmarks)."""
-    return model_steps(scan, params, edits)
+def build_model(scan: FileInput, params: dict, edits: dict | None = None,
+                until: str | None = None) -> dict[str, Ref]:
+    """Build the anatomical model of one scan (or its first stages, ``until``)."""
+    return model_steps(scan, params, edits, until)

@@ -117,7 +117,7 @@ def _run_target(args, flow_obj, kwargs: dict, name: str, scan_label: str, files,
                     **dict(outs.get("model_files") or {})},
                    report)
     write_run_record(dest, scan=scan_label, scan_digest=scan_digest, name=out_name,
-                     params=kwargs.get("params", {}), edits=edits, kind=kind)
+                     params=kwargs.get("params", {}), edits=edits, kind=kind, until=kwargs.get("until"))
     if fr.flow_run_id:  # a Prefect flow run: the dashboard gets its summary, preview, step table
         from flows.dashboard import publish_target_artifacts
 
@@ -146,7 +146,8 @@ def cmd_run(args) -> int:
     params = _params(args, STEPS)
     scan = scan_input(args.scan)
     name = args.name or Path(args.scan).stem
-    return _run_target(args, build_model, {"scan": scan, "params": params}, name,
+    return _run_target(args, build_model, {"scan": scan, "params": params,
+                                           "until": getattr(args, "until", None)}, name,
                        str(Path(args.scan).resolve()), _TARGET_FILES, preflight=lambda: read_scan(scan),
                        scan_digest=scan.digest, kind="run")
 
@@ -163,7 +164,8 @@ def cmd_demo(args) -> int:
     from flows.demo import DEMO_STEPS, demo
 
     params = _params(args, STEPS + DEMO_STEPS)
-    return _run_target(args, demo, {"params": params}, "demo", "built-in demo head",
+    return _run_target(args, demo, {"params": params, "until": getattr(args, "until", None)},
+                       "demo", "built-in demo head",
                        {"demo_head.ply": "demo_head", "truth.json": "truth", **_TARGET_FILES},
                        scan_digest=_demo_digest(), kind="demo")
 
@@ -184,6 +186,7 @@ def cmd_rerun(args) -> int:
     if folder.name != args.name:
         raise AnatomorphError(f"{folder}: {RUN_FILE} belongs to target {args.name!r}; rerun its own folder")
     args.set = [f"{s}.{k}={json.dumps(v)}" for s, kv in rec.get("params", {}).items() for k, v in kv.items()]
+    args.until = rec.get("until")
     if rec.get("kind") == "demo":
         return cmd_demo(args)
     scan = rec.get("scan", "")
@@ -210,12 +213,13 @@ def _resolve_target(args, folder: Path):
     if rec.get("kind") == "demo":
         from flows.demo import demo as flow_obj
 
-        kwargs = {"params": params, "edits": edits}
+        kwargs = {"params": params, "edits": edits, "until": rec.get("until")}
     else:
         from flows.build_model import build_model as flow_obj
         from tasks.ingest.task import scan_input
 
-        kwargs = {"scan": scan_input(rec["scan"]), "params": params, "edits": edits}
+        kwargs = {"scan": scan_input(rec["scan"]), "params": params, "edits": edits,
+                  "until": rec.get("until")}
     with resolving(store, rec.get("name", folder.name)):
         try:
             outs = flow_obj.fn(**kwargs)
@@ -232,6 +236,11 @@ def cmd_simulate(args) -> int:
 
     folder = Path(args.folder)
     store, outs, rec = _resolve_target(args, folder)
+    if "volume" not in outs:
+        from tasks.errors import AnatomorphError
+
+        raise AnatomorphError(f"{folder}: the model was built only until {rec.get('until')}; run "
+                              "`anatomorph run SCAN` without --until first")
     refs = {"tets_npz": outs["volume"], "muscles": outs["model_muscles"], "skin": outs["surface_canonical"],
             "joint": outs["model_joint"], "embed": outs["embed"], "embed_report": outs["embed_report"]}
     T = store.load_json(outs["orientation"])["T_canonical_to_target"]
@@ -255,7 +264,9 @@ def cmd_batch(args) -> int:
 
     if args.jobs is not None and args.jobs < 1:
         raise SystemExit("anatomorph: error: --jobs must be at least 1")
-    summary = run_batch(args.dir, args.out, jobs=args.jobs, cache=args.cache, sets=args.set,
+    if getattr(args, "template", "default") != "default":
+        os.environ["ANATOMORPH_TEMPLATE"] = args.template  # the workers read it
+    summary = run_batch(args.dir, args.out, jobs=args.jobs, cache=args.cache, sets=args.set, until=args.until,
                         recursive=args.recursive, orchestrate=args.orchestrate, dask=args.dask)
     out = Path(args.out)
     print(format_table(summary["targets"]), end="")
@@ -384,6 +395,10 @@ def build_parser() -> argparse.ArgumentParser:
     target.add_argument("--set", metavar="STEP.PARAM=VALUE", action="append", default=[],
                         help="override a step parameter, e.g. --set clean.min_component_area_frac=0.02 "
                              "(repeatable; VALUE is JSON or a plain string)")
+    target.add_argument("--until", metavar="STAGE", default=None,
+                        choices=("landmarks", "curves", "surface_morph", "volume_morph", "export_model"),
+                        help="stop after this stage: landmarks (analysis only, no template needed), "
+                             "curves, surface_morph, volume_morph, or export_model (the default: all)")
     target_orch = argparse.ArgumentParser(add_help=False)
     target_orch.add_argument("--orchestrate", choices=("auto", "always"), default="auto",
                              help="auto: skip Prefect when every step is already cached and no Prefect "

@@ -15,11 +15,11 @@ DEMO_STEPS = (sources, head)
 
 
 @flow(name="demo", log_prints=False, validate_parameters=False)
-def demo(params: dict, edits: dict | None = None) -> dict[str, Ref]:
+def demo(params: dict, edits: dict | None = None, until: str | None = None) -> dict[str, Ref]:
     """Demo head (HM08 variant with known landmarks) -> the per-target DAG."""
     src = sources(**pin_params("anny"))
     h = head(sources=src["manifest"], spec=DEMO_SPEC_DICT)
     store = current_run().store
     scan = FileInput(path=str(store.path(h["mesh"])), digest=h["mesh"].digest)
-    outs = model_steps(scan, params, edits)
+    outs = model_steps(scan, params, edits, until)
     return {**outs, "demo_head": h["mesh"], "truth": h["truth"]}

@@ -64,7 +64,7 @@ def find_edits(folder: Path, scan_digest: str) -> dict[str, FileInput]:
 
 
 def write_run_record(folder: Path, *, scan: str, scan_digest: str, name: str, params: dict,
-                     edits: dict[str, FileInput], kind: str) -> None:
+                     edits: dict[str, FileInput], kind: str, until: str | None = None) -> None:
     folder = Path(folder)
     applied = set(edits)
     rec = {
@@ -73,6 +73,7 @@ def write_run_record(folder: Path, *, scan: str, scan_digest: str, name: str, pa
         "scan_digest": scan_digest,
         "name": name,
         "params": params,
+        "until": until,
         "written": {f: sha256_file(folder / f) for f in EDITABLE if (folder / f).is_file()},
         "edited": {f: True for f, k in EDITABLE.items() if k in applied},
         "note": "written by anatomorph; edit landmarks.json / curves.json, then run "

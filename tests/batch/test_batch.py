@@ -102,7 +102,7 @@ def test_every_target_broken_exits_4(tmp_path, capsys, monkeypatch):
     (d / "nan.obj").write_bytes(NAN_OBJ)
     (d / "empty.ply").write_bytes(b"")
     out = tmp_path / "out"
-    rc = main(["batch", str(d), "--out", str(out), "--cache", str(tmp_path / "cache")])
+    rc = main(["batch", str(d), "--out", str(out), "--cache", str(tmp_path / "cache"), "--until", "landmarks"])
     cap = capsys.readouterr()
     assert rc == 4
     assert "starting a temporary Prefect" not in cap.err  # bad files fail before Prefect
@@ -150,7 +150,7 @@ def test_batch_6_with_1_broken_summary_and_rerun_reuses_everything(tmp_path, bat
     d = tmp_path / "scans dir"
     _write_scans(d, batch_heads)
     out = tmp_path / "out"
-    args = ["batch", str(d), "--out", str(out), "--jobs", "2"]
+    args = ["batch", str(d), "--out", str(out), "--jobs", "2", "--until", "landmarks"]  # orchestration, not geometry
 
     t0 = time.perf_counter()
     rc = main(args)
@@ -251,10 +251,10 @@ def test_dask_local_cluster_of_2_workers_gives_the_local_digests(tmp_path, batch
     (d / "head a.ply").write_bytes(encode_ply(*batch_heads["a"]))
     (d / "head_c.obj").write_bytes(NAN_OBJ)
     # the local run (in this process; answered from the session store when the test above ran)
-    assert main(["run", str(d / "head a.ply"), "--out", str(tmp_path / "local")]) == 0
+    assert main(["run", str(d / "head a.ply"), "--out", str(tmp_path / "local"), "--until", "landmarks"]) == 0
     capsys.readouterr()
     t0 = time.perf_counter()
-    rc = main(["batch", str(d), "--out", str(tmp_path / "dask"), "--cache", str(tmp_path / "dask-cache"),
+    rc = main(["batch", str(d), "--out", str(tmp_path / "dask"), "--cache", str(tmp_path / "dask-cache"), "--until", "landmarks",
                "--dask", "local", "--jobs", "2"])
     dt = time.perf_counter() - t0
     cap = capsys.readouterr()

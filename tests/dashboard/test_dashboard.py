@@ -176,7 +176,7 @@ def test_dashboard_shows_the_flow_run_and_its_artifacts_in_chromium(tmp_path, ba
         scan = tmp_path / "head a.ply"
         scan.write_bytes(encode_ply(*batch_heads["a"]))
         monkeypatch.setenv("PREFECT_API_URL", f"{ui}/api")
-        assert main(["run", str(scan), "--out", str(tmp_path / "out")]) == 0
+        assert main(["run", str(scan), "--out", str(tmp_path / "out"), "--until", "landmarks"]) == 0
         capsys.readouterr()
 
         with _client_for(f"{ui}/api") as c:

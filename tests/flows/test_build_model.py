@@ -34,7 +34,7 @@ def _steps(out: Path, name: str) -> dict[str, dict]:
 @pytest.mark.sources
 def test_parameter_change_reruns_clean_and_what_follows_only(tmp_path, prefect_server, capsys, head_ply):
     scan = _scan(tmp_path / "blob.ply", head_ply)
-    args = ["run", str(scan), "--out", str(tmp_path / "out"), "--cache", str(tmp_path / "cache")]
+    args = ["run", str(scan), "--out", str(tmp_path / "out"), "--cache", str(tmp_path / "cache"), "--until", "landmarks"]
     assert main(args) == 0
     first = _steps(tmp_path / "out", "blob")
     assert [first[s]["status"] for s in MODEL] == ["ran"] * len(MODEL)
@@ -69,14 +69,14 @@ def test_cached_steps_are_prefect_tasks_in_state_cached(tmp_path, prefect_server
 
     scan = scan_input(_scan(tmp_path / "b.ply", head_ply))
     store = Store(tmp_path / "cache")
-    run_flow(build_model, {"scan": scan, "params": {}}, store=store, slot="b")
+    run_flow(build_model, {"scan": scan, "params": {}, "until": "landmarks"}, store=store, slot="b")
     from flows._runtime import prefect_api
     from tasks._step import run_context
 
     import time
 
     with prefect_api(), run_context(store, "b"):
-        state = build_model(scan=scan, params={}, return_state=True)
+        state = build_model(scan=scan, params={}, until="landmarks", return_state=True)
         with get_client(sync_client=True) as client:
             for _ in range(100):  # task-run states are recorded asynchronously
                 runs = client.read_task_runs(flow_run_filter=FlowRunFilter(
@@ -93,7 +93,7 @@ def test_cached_steps_are_prefect_tasks_in_state_cached(tmp_path, prefect_server
 def test_two_concurrent_runs_same_target_same_cache(tmp_path, prefect_server, head_ply):
     scan = _scan(tmp_path / "c.ply", head_ply)
     cache = tmp_path / "cache"
-    cmd = [sys.executable, "-m", "flows.cli", "run", str(scan), "--cache", str(cache)]
+    cmd = [sys.executable, "-m", "flows.cli", "run", str(scan), "--cache", str(cache), "--until", "landmarks"]
     env = dict(os.environ)
     procs = [subprocess.Popen(cmd + ["--out", str(tmp_path / "out")], cwd=ROOT, env=env,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
@@ -111,18 +111,22 @@ def test_two_concurrent_runs_same_target_same_cache(tmp_path, prefect_server, he
 @pytest.mark.sources
 def test_demo_cold_then_warm_reuses_every_step_without_a_server(tmp_path, sources_dir, monkeypatch, capsys):
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
-    cache = tmp_path / "cache"
-    cache.mkdir()
-    (cache / "sources").symlink_to(sources_dir, target_is_directory=True)
-    args = ["demo", "--out", str(tmp_path / "out"), "--cache", str(cache)]
+    # the whole model (the session store's coarse template, shared with other tests)
+    args = ["demo", "--out", str(tmp_path / "out")]
     assert main(args) == 0
     out = capsys.readouterr().out
     assert f"outputs: {tmp_path / 'out' / 'demo'}" in out
     assert main(args) == 0
     rep = json.loads((tmp_path / "out" / "demo" / "report.json").read_text())
     assert rep["orchestrated_by_prefect"] is False
-    assert {s["step"]: s["status"] for s in rep["steps"]} == {
-        s: "reused" for s in ("sources", "head") + MODEL}
+    st = {s["step"]: s["status"] for s in rep["steps"]}
+    assert set(st.values()) == {"reused"}
+    assert set(st) >= {"sources", "head", *MODEL, "curves", "surface_morph", "volume_morph", "collisions",
+                       "remesh", "export_model"}
+    model = tmp_path / "out" / "demo" / "model"
+    for f in ("flesh.vtu", "skin.ply", "cranium.ply", "jaw.ply", "joint.json", "muscles.json", "model.json"):
+        assert (model / f).stat().st_size > 0, f
+    assert rep["remesh"]["quality"]["n_inverted"] == 0
     truth = json.loads((tmp_path / "out" / "demo" / "truth.json").read_text())
     assert len(truth["landmarks"]) == 18
 
@@ -132,7 +136,7 @@ def test_killed_run_then_rerun_matches_an_uninterrupted_run(tmp_path, prefect_se
     import signal
 
     scan = _scan(tmp_path / "k.ply", head_ply)
-    base = [sys.executable, "-m", "flows.cli", "run", str(scan)]
+    base = [sys.executable, "-m", "flows.cli", "run", str(scan), "--until", "landmarks"]
     p = subprocess.Popen(base + ["--cache", str(tmp_path / "c1"), "--out", str(tmp_path / "o1")], cwd=ROOT,
                          env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     for line in p.stderr:  # kill while clean is computing
