@@ -135,7 +135,8 @@ class Target:
     attempts: int = 0
 
 
-def needs_compute(path: str, name: str, store, params: dict) -> bool:
+def needs_compute(path: str, name: str, store, params: dict, until: str | None = None,
+                  out: str | Path | None = None) -> bool:
     """Whether any step of this target is missing from the cache (a cache-only replay of
     the flow, no Prefect). A bad file counts as nothing to compute: it fails at once."""
     from flows.build_model import build_model
@@ -147,9 +148,12 @@ def needs_compute(path: str, name: str, store, params: dict) -> bool:
         scan = scan_input(path)
     except InputError:
         return False
+    from flows.outdir import find_edits
+
+    edits = find_edits(Path(out) / name, scan.digest) if out is not None else {}
     try:
         with resolving(store, name) as rc:
-            build_model.fn(scan=scan, params=params)
+            build_model.fn(scan=scan, params=params, edits=edits, until=until)
     except NeedsCompute:
         if not rc.events:  # a new file: if it is unreadable it fails at once, no Prefect needed
             try:
@@ -563,8 +567,14 @@ def run_batch(folder: str | Path, out: str | Path, *, jobs: int | None = None, c
     emit = emit or (lambda s: print(s, file=sys.stderr, flush=True))
     from flows.build_template import TEMPLATE_STEPS
 
+    from flows.build_template import profile_params
+
     params = _parse_set(list(sets))
     _check_params(params, tuple(STEPS) + tuple(TEMPLATE_STEPS))
+    # what each worker's `anatomorph run` will use (flows/cli.py _params)
+    run_params = profile_params(os.environ.get("ANATOMORPH_TEMPLATE", "default"), params)
+    names_ok = {s.name for s in tuple(STEPS) + tuple(TEMPLATE_STEPS)}
+    run_params = {k: v for k, v in run_params.items() if k in names_ok}
     folder, out = Path(folder), Path(out)
     if not folder.is_dir():
         raise AnatomorphError(f"{folder}: {'not a folder' if folder.exists() else 'no such folder'}")
@@ -587,7 +597,7 @@ def run_batch(folder: str | Path, out: str | Path, *, jobs: int | None = None, c
         pass  # all need the batch server
     else:
         for t in targets:
-            t.needs_compute = needs_compute(t.path, t.name, store, params)
+            t.needs_compute = needs_compute(t.path, t.name, store, run_params, until, out)
     n_compute = sum(t.needs_compute for t in targets)
     where = f"Dask {dask}" if dask and dask != "local" else f"{jobs} {'Dask workers' if dask else 'jobs'}"
     emit(f"batch: {len(targets)} scans in {folder}, {where}, cache {store.root}; "
