@@ -77,8 +77,11 @@ def test_cached_steps_are_prefect_tasks_in_state_cached(tmp_path, prefect_server
 
     with prefect_api(), run_context(store, "b"):
         state = build_model(scan=scan, params={}, until="landmarks", return_state=True)
+        from flows._runtime import flush_prefect
+
+        flush_prefect()  # task runs reach the server as events, asynchronously
         with get_client(sync_client=True) as client:
-            for _ in range(100):  # task-run states are recorded asynchronously
+            for _ in range(300):  # task-run states are recorded asynchronously
                 runs = client.read_task_runs(flow_run_filter=FlowRunFilter(
                     id=FlowRunFilterId(any_=[state.state_details.flow_run_id])))
                 if len(runs) == len(MODEL) and all(r.state is not None and r.state.is_final() for r in runs):
