@@ -175,9 +175,13 @@ def test_dashboard_shows_the_flow_run_and_its_artifacts_in_chromium(tmp_path, ba
 
         scan = tmp_path / "head a.ply"
         scan.write_bytes(encode_ply(*batch_heads["a"]))
-        monkeypatch.setenv("PREFECT_API_URL", f"{ui}/api")
-        assert main(["run", str(scan), "--out", str(tmp_path / "out"), "--until", "landmarks"]) == 0
-        capsys.readouterr()
+        # in a process of its own: Prefect's process-wide event and log workers would stay
+        # bound to this dashboard (gone after the test) and lose later tests' task runs
+        env = {**os.environ, "PREFECT_API_URL": f"{ui}/api"}
+        r = subprocess.run([sys.executable, "-m", "flows.cli", "run", str(scan), "--out", str(tmp_path / "out"),
+                            "--until", "landmarks"], cwd=ROOT, env=env, capture_output=True, text=True,
+                           timeout=900)
+        assert r.returncode == 0, r.stderr[-3000:]
 
         with _client_for(f"{ui}/api") as c:
             from prefect.client.schemas.filters import FlowFilter, FlowFilterName
