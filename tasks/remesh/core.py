@@ -231,56 +231,9 @@ def fusion_risk(SV, SF, gap: float) -> np.ndarray:
 
 def peel_bad(TV, TT, bad, *, max_passes: int = 6):
     """Remove the tets flagged ``bad`` (inverted or slivers) that touch the boundary with
-    a face, keeping the boundary a manifold (the rule of
-    :func:`tasks.template_tets.core.peel_slivers`, for any flag, not only slivers);
-    repeated while it removes some. Returns ``keep (t,) bool``."""
-    TT = np.asarray(TT, np.int64)
-    keep = np.ones(len(TT), bool)
-    bad = np.asarray(bad, bool).copy()
-    n = len(TV)
-    for _ in range(max_passes):
-        if not bad[keep].any():
-            break
-        kid = np.nonzero(keep)[0]
-        BF, bt, bl = tets_core.boundary_faces(TT[kid])
-        bt = kid[bt]
-        isb = np.zeros((len(TT), 4), bool)
-        isb[bt, bl] = True
-        cand = np.nonzero(keep & bad & isb.any(1))[0]
-        if len(cand) == 0:
-            break
-        E = np.sort(np.vstack([BF[:, [0, 1]], BF[:, [1, 2]], BF[:, [2, 0]]]), axis=1)
-        bedge = set((E[:, 0] * n + E[:, 1]).tolist())
-        bvert = np.zeros(n, bool)
-        bvert[BF.ravel()] = True
-        taken = np.zeros(n, bool)
-        removed = 0
-        for t in cand:
-            vs = TT[t]
-            if taken[vs].any():
-                continue
-            onf = np.zeros(4, bool)
-            inedge = set()
-            for f in np.nonzero(isb[t])[0]:
-                loc = [x for x in range(4) if x != f]
-                onf[loc] = True
-                inedge.update({(loc[0], loc[1]), (loc[0], loc[2]), (loc[1], loc[2])})
-            if bvert[vs[~onf]].any():
-                continue
-            ok = True
-            for i, j in _EDGES:
-                a, b = sorted((int(vs[i]), int(vs[j])))
-                if (i, j) not in inedge and a * n + b in bedge:
-                    ok = False
-                    break
-            if not ok:
-                continue
-            keep[t] = False
-            taken[vs] = True
-            removed += 1
-        if removed == 0:
-            break
-    return keep
+    a face, keeping the boundary a manifold (:func:`tasks.template_tets.core.peel_flagged`,
+    the rule of ``peel_slivers`` for any flag). Returns ``keep (t,) bool``."""
+    return tets_core.peel_flagged(TV, TT, bad, max_passes=max_passes)
 
 
 def _rebuild(TV, TT, surfaces, tol):

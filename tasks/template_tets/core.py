@@ -44,7 +44,7 @@ from tasks.errors import MeshError
 
 __all__ = [
     "LABEL_NONE", "LABEL_SKIN", "tet_volumes", "orient_tets", "dihedral_angles",
-    "boundary_faces", "peel_slivers", "winding", "label_faces", "bind_points",
+    "boundary_faces", "peel_slivers", "peel_flagged", "winding", "label_faces", "bind_points",
     "quality", "mirror_asymmetry", "TetInfo", "flesh_tets",
 ]
 
@@ -165,7 +165,18 @@ def peel_slivers(TV, TT, *, min_dihedral: float = 5.0, max_passes: int = 5):
     if len(TT) == 0:
         return keep, 0
     mind = dihedral_angles(TV, TT).min(1)
-    bad = mind < min_dihedral
+    keep = peel_flagged(TV, TT, mind < min_dihedral, max_passes=max_passes, score=mind)
+    return keep, int((~keep).sum())
+
+
+def peel_flagged(TV, TT, bad, *, max_passes: int = 5, score=None) -> np.ndarray:
+    """Remove the tets flagged ``bad`` that touch the boundary with a face, keeping the
+    boundary a manifold (the rule of :func:`peel_slivers`); tets peeled in one pass share
+    no vertex, the lowest ``score`` first (default: in index order); repeated up to
+    ``max_passes`` times. Returns ``keep (t,) bool``."""
+    TT = np.asarray(TT, dtype=np.int64)
+    keep = np.ones(len(TT), bool)
+    bad = np.asarray(bad, bool)
     n = len(TV)
     for _ in range(max_passes):
         if not bad[keep].any():
@@ -183,7 +194,7 @@ def peel_slivers(TV, TT, *, min_dihedral: float = 5.0, max_passes: int = 5):
         bvert[BF.ravel()] = True
         taken = np.zeros(n, bool)
         removed = 0
-        for t in cand[np.argsort(mind[cand], kind="stable")]:
+        for t in (cand if score is None else cand[np.argsort(score[cand], kind="stable")]):
             vs = TT[t]
             if taken[vs].any():
                 continue
@@ -207,10 +218,9 @@ def peel_slivers(TV, TT, *, min_dihedral: float = 5.0, max_passes: int = 5):
             removed += 1
         if removed == 0:
             break
-    return keep, int((~keep).sum())
+    return keep
 
 
-# ------------------------------------------------------------------ surfaces
 def winding(V, F, P):
     """Generalized winding number of (V, F) at the points P (fast, libigl)."""
     import igl
