@@ -188,11 +188,189 @@ def metrics(tpl, case, r):
                 vert_p95=np.percentile(ve, 95), boxes=len(r.boxes))
 
 
+def truth_inversions(tpl, case, r):
+    """The inversion test on the exact correspondence: every template vertex with an HM08
+    id at the head's vertex with that id, the others (refinement vertices) by harmonic
+    interpolation of the offsets. Returns (level-set test alone, with the template prior)."""
+    V, F, fields, lvid, outer, *_ = tpl
+    hm = fields["hm08_vid"]
+    inv = np.full(max(hm.max(), case["hm0"].max()) + 1, -1)
+    inv[case["hm0"][: case["n_skin0"]]] = np.arange(case["n_skin0"])
+    known = (hm >= 0) & (inv[np.maximum(hm, 0)] >= 0)
+    D = np.zeros_like(V)
+    D[known] = case["Vc0"][inv[hm[known]]] - V[known]
+    G = V + core._harmonic_fill(D, core.adjacency(F, len(V)), known, np.ones(len(V), bool))
+    nf = core.reference_normals(normal_fn_of(case["ls"], case["T"]), case["Vt"], case["Ft"])
+    phi = phi_fn_of(case["ls"], case["T"])
+    fo = outer[F].all(1) & ~r.in_ear_box[F].any(1) & fields["check"]
+    a = int(core.inverted_faces(G, F, nf, fo, phi_fn=phi).sum())
+    b = int(core.inverted_faces(G, F, nf, fo, phi_fn=phi, prior=core.face_normals(V, F)).sum())
+    return a, b
+
+
+DATA = ROOT.parent / "shared" / "data"
+
+
+def _run_pipeline(scan, out, extra=()):
+    """``anatomorph run SCAN --until surface_morph`` (default cache, so the template is a
+    cache hit); returns the published folder."""
+    import subprocess
+
+    cmd = [sys.executable, "-m", "flows.cli", "run", str(scan), "--out", str(out),
+           "--until", "surface_morph", *extra]
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"{scan}: {(r.stderr or r.stdout).strip().splitlines()[-1]}")
+    return Path(out) / Path(scan).stem
+
+
+def real_metrics(folder, scan, gt, lvid, outer, F):
+    """Fit of a published surface.ply (target frame and units) against the scan, in mm."""
+    import json
+    import trimesh
+    from scipy.spatial import cKDTree
+    from tasks._store import decode_ply
+
+    upm = float(gt["target_units_per_mm"]) if gt else None
+    Vs, _, fl = decode_ply((folder / "surface.ply").read_bytes())
+    Vh, Fh, _ = decode_ply((folder / "head.ply").read_bytes())
+    rep = json.loads((folder / "report.json").read_text())["surface_morph"]
+    if upm is None:   # no ground truth: template-size millimetres (the canonical frame)
+        upm = rep["target_scale"] / 1000.0
+    box = fl["in_ear_box"].astype(bool)
+    sn = fl["snapped"].astype(bool)
+    d = core.closest_points(Vs[outer & ~box], Vh, Fh)[0] / upm
+    dsn = core.closest_points(Vs[sn], Vh, Fh)[0] / upm
+    out = dict(s2t_mean=d.mean(), s2t_p95=np.percentile(d, 95), snap_mean=dsn.mean(),
+               snap_p95=np.percentile(dsn, 95), snapped=int(sn.sum()),
+               ear_mean=float(np.mean(core.closest_points(Vs[outer & box], Vh, Fh)[0] / upm))
+               if (outer & box).any() else np.nan,
+               inv=int(rep["inverted_triangles"]["final"]),
+               inv_ls=rep["inverted_triangles"].get("final_levelset_test"),
+               step_s=float(rep["timings_s"]["total"]))
+    if gt:
+        names = [k for k in FACE_LMS if k in gt["landmarks"] and lvid.get(k, -1) >= 0]
+        L = np.array([gt["landmarks"][k] for k in names], np.float64)
+        le = np.linalg.norm(Vs[[lvid[k] for k in names]] - L, axis=1) / upm
+        t = trimesh.load(scan, process=False)
+        Vt = np.asarray(t.vertices, np.float64)
+        face = cKDTree(L).query(Vt)[0] / upm <= 30.0
+        # the visible face, as for the HM08 heads: at most 2 mm (template size) inside the
+        # target's shrink-wrap (not the nostrils' or the mouth's insides)
+        face &= _target_phi(folder)(Vt) > -0.002
+        dts = core.closest_points(Vt[face], Vs, F[outer[F].all(1)])[0] / upm
+        out.update(t2s_mean=dts.mean(), t2s_p95=np.percentile(dts, 95), lm_med=np.median(le),
+                   lm_max=le.max(), per_lm=dict(zip(names, np.round(le, 1).tolist())))
+    return out
+
+
+def _target_phi(folder):
+    """Target points (target frame) -> the target's shrink-wrap signed distance (canonical m)."""
+    import json
+    from tasks._store import decode_npz
+    from tasks.clean.levelset import LevelSet
+    from tasks.surface_morph.task import levelset_fns
+
+    la = decode_npz((folder / "levelset.npz").read_bytes())
+    ls = LevelSet(origin=np.asarray(la["origin"], np.float64),
+                  spacing=float(np.asarray(la["spacing"]).reshape(-1)[0]), phi=np.asarray(la["phi"]))
+    o = json.loads((folder / "orientation.json").read_text())
+    T = np.asarray(o["T_canonical_to_target"], np.float64)
+    Ti = np.asarray(o["T_target_to_canonical"], np.float64)
+    phi = levelset_fns(ls, T)[1]
+    return lambda P: phi(P @ Ti[:3, :3].T + Ti[:3, 3])
+
+
+def front_cut(scan, gt, dst, behind_cm=9.0):
+    """A face-only version of an ICT head: the part in front of a plane ``behind_cm``
+    behind the outer eye corners (ICT frame, +Z forward), down to 4 cm below the chin."""
+    import trimesh
+
+    m = trimesh.load(scan, process=False)
+    T = np.asarray(gt["T_ict_cm_to_target"], np.float64)
+    Ti = np.linalg.inv(T)
+    V = np.asarray(m.vertices, np.float64)
+    P = V @ Ti[:3, :3].T + Ti[:3, 3]
+    L = {k: Ti[:3, :3] @ np.asarray(v) + Ti[:3, 3] for k, v in gt["landmarks"].items()}
+    z0 = 0.5 * (L["eye_outer_left"][2] + L["eye_outer_right"][2]) - behind_cm
+    keep = ((P[m.faces][:, :, 2] > z0).all(1) & (P[m.faces][:, :, 1] > L["chin"][1] - 4.0).all(1))
+    sub = trimesh.Trimesh(V, m.faces[keep], process=False)
+    sub.remove_unreferenced_vertices()
+    sub.export(dst)
+    return dst
+
+
+def gt_frame(gt, V, lvid):
+    """Target -> canonical similarity fitted to the ground-truth landmarks (Umeyama)."""
+    from tasks.template_bones.core import similarity_fit
+
+    names = [k for k in FACE_LMS if k in gt["landmarks"] and lvid.get(k, -1) >= 0]
+    s, R, t = similarity_fit(np.array([gt["landmarks"][k] for k in names], np.float64),
+                             V[[lvid[k] for k in names]])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = s * R, t
+    return T
+
+
+def real_heads(V, F, fields, lvid, folders=None):
+    """The pipeline (orient -> ... -> surface_morph) on every head in shared/data; then a
+    face-only cut of ict_dev_0, automatic and with the ground-truth frame given."""
+    import json
+    import tempfile
+
+    outer, _ = core.outer_skin_mask(V, F, is_cap=fields["is_cap"], eyes=fields["eyes"])
+    cols = ("s2t_mean", "s2t_p95", "t2s_mean", "t2s_p95", "lm_med", "lm_max", "inv", "inv_ls",
+            "ear_mean", "snap_mean", "snapped", "step_s")
+    print("\nreal heads (the whole pipeline from the scan; mm; ICT: gt.json units; statue and "
+          "creature: template-size mm)")
+    print(f"{'head':<26}" + "".join(f"{c:>10}" for c in cols))
+    tmp = Path(tempfile.mkdtemp(prefix="surface_fit_"))
+    cases = []
+    for d in sorted(DATA.iterdir()) if DATA.exists() else []:
+        if (d / "target.ply").exists() and (folders is None or d.name in folders):
+            gt = json.loads((d / "gt.json").read_text()) if (d / "gt.json").exists() else None
+            scan = tmp / f"{d.name}.ply"
+            scan.write_bytes((d / "target.ply").read_bytes())
+            cases.append((d.name, scan, gt, ()))
+    g0 = DATA / "ict_dev_0" / "gt.json"
+    if g0.exists() and (folders is None or "front" in folders):
+        gt = json.loads(g0.read_text())
+        cut = front_cut(DATA / "ict_dev_0" / "target.ply", gt, tmp / "ict_dev_0_front.ply")
+        cases.append(("ict_dev_0 front (auto)", cut, gt, ()))
+        fr = json.dumps(gt_frame(gt, V, lvid).tolist())
+        cut2 = tmp / "ict_dev_0_front_gtframe.ply"
+        cut2.write_bytes(cut.read_bytes())
+        cases.append(("ict_dev_0 front (gt frame)", cut2, gt, ("--set", f"orient.frame={fr}")))
+    rows = []
+    for name, scan, gt, extra in cases:
+        try:
+            folder = _run_pipeline(scan, tmp / "out", extra)
+            m = real_metrics(folder, scan, gt, lvid, outer, F)
+        except Exception as exc:  # noqa: BLE001 - a failure is a result here
+            print(f"{name:<26} failed: {exc}")
+            continue
+        rows.append((name, m))
+        print(f"{name:<26}" + "".join(
+            f"{'-':>10}" if m.get(c) is None else (f"{m[c]:10d}" if isinstance(m[c], int) else f"{m[c]:10.3f}")
+            for c in cols), flush=True)
+        if "per_lm" in m:
+            print(" " * 26 + "landmarks: " + ", ".join(f"{k} {v}" for k, v in m["per_lm"].items()))
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=30)
     ap.add_argument("--front", action="store_true", help="also a front-only cut of head 0")
     ap.add_argument("--front-only", action="store_true", help="only the front-only case")
+    ap.add_argument("--real", action="store_true",
+                    help="also the real heads in shared/data through the pipeline, and a "
+                         "face-only cut of ict_dev_0")
+    ap.add_argument("--real-only", nargs="*", default=None, metavar="FOLDER",
+                    help="only the real heads (all, or these shared/data folders; 'front' for "
+                         "the face-only cut)")
+    ap.add_argument("--truth", action="store_true",
+                    help="also count the inversion test's hits on the exact correspondence")
     ap.add_argument("--interior", action="store_true",
                     help="curves through face interiors (Gibou crossings) instead of along edges")
     a = ap.parse_args(argv)
@@ -200,6 +378,9 @@ def main(argv=None):
     from tasks.sources.core import acquire
 
     V, F, fields, lvid = load_template()
+    if a.real_only is not None:
+        real_heads(V, F, fields, lvid, folders=a.real_only or None)
+        return
     outer, curves, cons, system, tt = prepare_template(V, F, fields, lvid, interior=a.interior)
     print(f"template {len(V)} v / {len(F)} f, {len(curves)} curves, {len(cons.crossings.edges)} "
           f"crossings, {len(cons.dvert)} curve vertices; constraints {tt['constraints_s']:.1f} s, "
@@ -219,10 +400,14 @@ def main(argv=None):
         m = metrics(tpl, case, r)
         m["step_s"] = dt
         m["poisson_s"] = r.timings["poisson"]
+        m["inv_ls"] = r.info["inverted_final_levelset_test"]
+        if a.truth:
+            m["truth_ls"], m["truth"] = truth_inversions(tpl, case, r)
         rows.append(m)
         print(f"{i:4d}  {str(spec.remesh_edge is not None):>6} " + " ".join(
             f"{m[c]:9.3f}" if isinstance(m[c], float) else f"{m[c]:9d}" for c in cols)
-              + f"  {dt:7.1f}  {m['poisson_s']:8.3f}", flush=True)
+              + f"  {dt:7.1f}  {m['poisson_s']:8.3f}  inv(level-set test alone) {m['inv_ls']}"
+              + (f"  truth: {m['truth_ls']} / {m['truth']}" if a.truth else ""), flush=True)
     if rows:
         print("mean  " + "       " + " ".join(
             f"{np.nanmean([r_[c] for r_ in rows]):9.3f}" for c in cols)
@@ -235,6 +420,8 @@ def main(argv=None):
     print(f"factorising anew: {time.perf_counter() - t0:.2f} s (cached solve above: poisson_s)")
     if a.front:
         front_case(tpl, data)
+    if a.real:
+        real_heads(V, F, fields, lvid)
 
 
 def front_case(tpl, data):
@@ -272,6 +459,7 @@ def front_case(tpl, data):
           f"t2s face mean {m['t2s_mean']:.3f} p95 {m['t2s_p95']:.3f}; landmarks med {m['lm_med']:.2f} mm; "
           f"inverted {r.inverted_per_iter} -> {r.inverted_final} (outer skin); whole-head HM08 vertex error "
           f"median {m['vert_med']:.2f} p95 {m['vert_p95']:.2f} mm; {dt:.1f} s")
+    print("  ", {k: v for k, v in r.info.items() if k.startswith("inverted") or k.startswith("unsnap") or k.startswith("curve")})
 
 
 if __name__ == "__main__":

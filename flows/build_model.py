@@ -56,7 +56,7 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
     p = {s.name: dict(params.get(s.name, {})) for s in STEPS}
     raw = ingest(scan=scan, **p["ingest"])
     cl = clean(mesh=raw["mesh"], **p["clean"])
-    hc = headcut(mesh=cl["mesh"], **p["headcut"])
+    hc = headcut(mesh=cl["mesh"], clean_maps=cl["maps"], **p["headcut"])
     ls = levelset(mesh=hc["mesh"], **p["levelset"])
     ori = orient(mesh=hc["mesh"], **p["orient"])
     cv = curvature(mesh=hc["mesh"], orientation=ori["orientation"], **p["curvature"])
@@ -86,7 +86,7 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
     sm = surface_morph(template_skin=T["skin"], template_curves=T["curves"], system=T["surface_system"],
                        mesh=hc["mesh"], orientation=ori["orientation"], levelset=ls["levelset"],
                        landmarks=lm["landmarks"], curvature=cv["curvature"], curves=cur,
-                       **p["surface_morph"])
+                       clean_maps=cl["maps"], head_maps=hc["maps"], **p["surface_morph"])
     out.update({"surface": sm["surface"], "surface_canonical": sm["skin"], "surface_report": sm["report"],
                 "surface_preview": sm.get("preview")})
     if until == "surface_morph":

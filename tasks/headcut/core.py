@@ -45,7 +45,7 @@ from scipy.spatial import cKDTree
 
 from tasks.errors import MeshError
 
-__all__ = ["HeadCut", "extract_head", "girth_profile"]
+__all__ = ["HeadCut", "extract_head", "girth_profile", "keep_all"]
 
 
 @dataclass
@@ -216,7 +216,8 @@ def extract_head(V: np.ndarray, F: np.ndarray, *, n_bins: int = 100, n_samples: 
                  shoulder_ratio: float = 1.25, neck_ratio: float = 0.9,
                  min_head_frac: float = 0.06, max_head_frac: float = 0.8,
                  stub_neck_ratio: float = 0.75, stub_width_ratio: float = 1.05,
-                 stub_min_head_frac: float = 0.35, seed: int = 0) -> HeadCut:
+                 stub_min_head_frac: float = 0.35, filled: np.ndarray | None = None,
+                 face_only_fill_frac: float = 0.12, seed: int = 0) -> HeadCut:
     """Find the head and cut below the neck (see the module docstring for the rule).
 
     Parameters
@@ -239,6 +240,11 @@ def extract_head(V: np.ndarray, F: np.ndarray, *, n_bins: int = 100, n_samples: 
         The shoulder-stub rule (rule 3b of the module docstring): largest neck girth
         relative to the head's, least width of a slab beyond the neck relative to the
         head's widest slab, least head length as a fraction of the long axis.
+    filled : (m,) bool or None
+        Faces that ``clean`` added to close holes. A filled opening of at least
+        ``face_only_fill_frac`` of the area that faces sideways of the long axis (the open
+        back of a face-only scan; a bust's open bottom faces along it) makes the input a
+        face-only scan: nothing is cut (rule 0).
     seed : int
 
     Returns
@@ -251,6 +257,12 @@ def extract_head(V: np.ndarray, F: np.ndarray, *, n_bins: int = 100, n_samples: 
         raise MeshError("headcut: the mesh has fewer than 4 triangles")
     ar = _areas(V, F)
     cen, ax = _long_axis(V, F)
+    if filled is not None:
+        fo = face_only_opening(V, F, np.asarray(filled, bool), ax, min_frac=face_only_fill_frac)
+        if fo is not None:
+            return keep_all(V, F, f"nothing cut: a face-only scan (its open back, "
+                                  f"{100 * fo['area_frac']:.0f} % of the area, was filled)",
+                            {"long_axis": ax.tolist(), "face_only": fo})
     S = _samples(V, F, n_samples, seed)
     tc, g, t = girth_profile(S, ax, n_bins)
     L = tc[-1] - tc[0]
@@ -302,16 +314,13 @@ def extract_head(V: np.ndarray, F: np.ndarray, *, n_bins: int = 100, n_samples: 
         if pieces != 1:
             continue
         ends.append({"sign": sign, "t_neck": float(tt[ineck]), "pieces": pieces, "rule": rule,
+
                      "roundness": float(min(width, length) / max(width, length, 1e-300)),
                      "neck_girth_rel": float(gg[ineck] / gg[: ineck + 1].max())})
     details = {"long_axis": ax.tolist(), "ends_qualifying": len(ends)}
     if not ends:
-        return HeadCut(V=V, F=F, orig_vid=np.arange(len(V)), orig_fid=np.arange(len(F)),
-                       kept_faces=np.ones(len(F), bool), cut=False,
-                       plane_point=np.full(3, np.nan), plane_normal=np.full(3, np.nan),
-                       area_removed_frac=0.0,
-                       description="nothing cut: already a head (no shoulders or torso "
-                                   "beyond a neck)", details=details)
+        return keep_all(V, F, "nothing cut: already a head (no shoulders or torso beyond a "
+                              "neck)", details)
     ends.sort(key=lambda e: -e["roundness"])
     e = ends[0]
     normal = e["sign"] * ax
@@ -344,6 +353,44 @@ def extract_head(V: np.ndarray, F: np.ndarray, *, n_bins: int = 100, n_samples: 
                    description=f"cut {100 * frac:.0f} % of the area below a plane at the neck "
                                f"(neck girth {100 * e['neck_girth_rel']:.0f} % of the head's)",
                    details=details)
+
+
+def face_only_opening(V: np.ndarray, F: np.ndarray, filled: np.ndarray, axis: np.ndarray, *,
+                      min_frac: float = 0.12, max_cos: float = 0.5) -> dict | None:
+    """The biggest filled opening if it marks a face-only scan (rule 0), else None: a
+    connected set of filled faces with at least ``min_frac`` of the total area whose mean
+    normal makes an angle of more than ``acos(max_cos)`` with the long axis."""
+    idx = np.flatnonzero(filled)
+    if len(idx) == 0:
+        return None
+    ar = _areas(V, F)
+    Fk = F[idx]
+    E = np.concatenate([Fk[:, [0, 1]], Fk[:, [1, 2]], Fk[:, [2, 0]]])
+    G = sparse.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(len(V), len(V)))
+    _, lab = connected_components(G, directed=False)
+    comp = lab[Fk[:, 0]]
+    total = ar.sum()
+    best = None
+    for c in np.unique(comp):
+        sel = idx[comp == c]
+        a = ar[sel].sum() / total
+        if a < min_frac:
+            continue
+        n = np.cross(V[F[sel, 1]] - V[F[sel, 0]], V[F[sel, 2]] - V[F[sel, 0]]).sum(0)
+        cos = abs(float(n @ axis)) / max(float(np.linalg.norm(n)), 1e-300)
+        if cos < max_cos and (best is None or a > best["area_frac"]):
+            best = {"area_frac": float(a), "cos_to_long_axis": cos, "faces": int(len(sel))}
+    return best
+
+
+def keep_all(V: np.ndarray, F: np.ndarray, description: str, details: dict | None = None) -> HeadCut:
+    """The input unchanged, as a :class:`HeadCut` that cut nothing."""
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
+    return HeadCut(V=V, F=F, orig_vid=np.arange(len(V)), orig_fid=np.arange(len(F)),
+                   kept_faces=np.ones(len(F), bool), cut=False,
+                   plane_point=np.full(3, np.nan), plane_normal=np.full(3, np.nan),
+                   area_removed_frac=0.0, description=description, details=details or {})
 
 
 def _boundary_loops(F):

@@ -8,21 +8,31 @@ from tasks.headcut import core
 
 
 @step("headcut", 1)
-def headcut(ctx, mesh: Ref, *, n_bins: int = 100, shoulder_ratio: float = 1.25,
+def headcut(ctx, mesh: Ref, clean_maps: Ref | None = None, *, n_bins: int = 100, shoulder_ratio: float = 1.25,
             neck_ratio: float = 0.9, min_head_frac: float = 0.06,
-            max_head_frac: float = 0.8) -> dict:
+            max_head_frac: float = 0.8, cut: bool = True) -> dict:
     """Find the head (long-axis girth profile, neck = narrowest section before the
-    shoulders) and cut there; a head-only input comes back unchanged."""
+    shoulders) and cut there; a head-only input comes back unchanged. ``cut=False``
+    keeps the whole input (a face-only scan has no neck: ``--set headcut.cut=false``)."""
     V, F, _ = ctx.store.load_mesh(mesh)
-    r = core.extract_head(V, F, n_bins=n_bins, shoulder_ratio=shoulder_ratio,
-                          neck_ratio=neck_ratio, min_head_frac=min_head_frac,
-                          max_head_frac=max_head_frac)
+    filled = None
+    if clean_maps is not None:
+        ofid = ctx.store.load_arrays(clean_maps)["orig_fid"]
+        if len(ofid) == len(F):
+            filled = ofid < 0
+    if cut:
+        r = core.extract_head(V, F, n_bins=n_bins, shoulder_ratio=shoulder_ratio,
+                              neck_ratio=neck_ratio, min_head_frac=min_head_frac,
+                              max_head_frac=max_head_frac, filled=filled)
+    else:
+        r = core.keep_all(V, F, "nothing cut (headcut.cut=false)")
     ctx.log(r.description)
     report = {"cut": r.cut, "description": r.description,
               "area_removed_frac": r.area_removed_frac,
               "plane_point": r.plane_point.tolist() if r.cut else None,
               "plane_normal": r.plane_normal.tolist() if r.cut else None,
-              "input_faces": int(len(F)), "faces": int(len(r.F))}
+              "input_faces": int(len(F)), "faces": int(len(r.F)),
+              "face_only": r.details.get("face_only")}
     return {
         "mesh": ctx.store.put_mesh(r.V, r.F, orig_vid=r.orig_vid),
         "maps": ctx.store.put_arrays(orig_vid=r.orig_vid, orig_fid=r.orig_fid,

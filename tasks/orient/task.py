@@ -10,10 +10,17 @@ from tasks.orient import core
 
 @step("orient", 2)
 def orient(ctx, mesh: Ref, *, n_samples: int = 40000, refine: bool = True,
-           align_to_reference: bool = True, min_confidence: float = 0.15, seed: int = 0) -> dict:
+           align_to_reference: bool = True, min_confidence: float = 0.15, seed: int = 0,
+           frame: list | None = None) -> dict:
     """Orientation of the (head-cut, cleaned) target: ``orientation`` JSON (matrices as
-    lists, symmetry plane, nose tip, confidence) and the ``profile`` polyline."""
+    lists, symmetry plane, nose tip, confidence) and the ``profile`` polyline.
+
+    ``frame``: a known 4x4 similarity from the target's frame to the canonical one (rows
+    as lists; e.g. scans from a calibrated rig, or a face-only scan whose frame the
+    estimate misses): used as given, nothing is estimated."""
     V, F, _ = ctx.store.load_mesh(mesh)
+    if frame is not None:
+        return _given_frame(ctx, V, frame)
     try:
         o = core.orient(V, F, n_samples=n_samples, refine=refine,
                         align_to_reference=align_to_reference, min_confidence=min_confidence,
@@ -30,3 +37,30 @@ def orient(ctx, mesh: Ref, *, n_samples: int = 40000, refine: bool = True,
            "confidence": o.confidence, "details": o.details}
     return {"orientation": ctx.store.put_json(out),
             "profile": ctx.store.put_arrays(profile_canonical=o.profile)}
+
+
+def _given_frame(ctx, V, frame) -> dict:
+    import numpy as np
+
+    try:
+        T = np.asarray(frame, np.float64)
+    except (TypeError, ValueError):
+        T = np.zeros(0)
+    if T.shape != (4, 4) or not np.isfinite(T).all() or np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-9:
+        raise InputError("orient.frame", "must be a 4x4 matrix (rows as lists) with last row 0 0 0 1")
+    A = T[:3, :3]
+    d = float(np.linalg.det(A))
+    s = abs(d) ** (1 / 3)
+    if not d > 0 or np.abs(A.T @ A / s ** 2 - np.eye(3)).max() > 1e-3:
+        raise InputError("orient.frame", "is not a similarity (rotation times a positive scale)")
+    Ti = np.linalg.inv(T)
+    nose_c = np.array([0.0, 0.0, 0.0])
+    ctx.log(f"given frame, scale {s:.4g}")
+    out = {"T_target_to_canonical": T.tolist(), "T_canonical_to_target": Ti.tolist(),
+           "scale": s, "plane_point": Ti[:3, 3].tolist(),
+           "plane_normal": (Ti[:3, :3] @ [0.0, 0.0, 1.0] / s).tolist(),
+           "nose_tip": (Ti[:3, :3] @ nose_c + Ti[:3, 3]).tolist(),
+           "nose_tip_canonical": nose_c.tolist(), "confidence": 1.0,
+           "details": {"given_frame": True}}
+    return {"orientation": ctx.store.put_json(out),
+            "profile": ctx.store.put_arrays(profile_canonical=np.zeros((0, 3)))}

@@ -583,12 +583,22 @@ def snap(Vm: np.ndarray, F: np.ndarray, snappable: np.ndarray, Vt: np.ndarray, F
 
 # ------------------------------------------------------------------ inversions
 def inverted_faces(V: np.ndarray, F: np.ndarray, normal_fn, face_mask: np.ndarray | None = None,
-                   *, phi_fn=None, depth: float = 0.003) -> np.ndarray:
+                   *, phi_fn=None, depth: float = 0.003, far: float = 0.005,
+                   prior: np.ndarray | None = None) -> np.ndarray:
     """(m,) bool: face normal · level-set normal at the barycentre <= 0 (within ``face_mask``).
 
     With ``phi_fn`` (points -> signed distance), faces whose barycentre is deeper than
     ``depth`` inside the shrink-wrap are not tested: there (the bottom of a pocket the wrap
     bridges, the mouth bag of a scan) the level-set normal is not a surface normal.
+
+    With ``prior`` ((m, 3) face normals of the template in the same frame), a face counts
+    as inverted only when it points against its prior normal too. The level-set normal
+    alone is no surface normal where the skin creases more tightly than the grid resolves
+    (lip line, mouth and eye corners): there the exact correspondence of an HM08 head fails
+    the level-set test on 67-318 triangles, and passes the combined test with 0-1
+    (bench/surface_fit.py ``--truth``). Faces more than ``far`` outside the shrink-wrap
+    (with ``phi_fn``; the completed part of a partial scan) are tested against the prior
+    alone.
     """
     m = np.ones(len(F), bool) if face_mask is None else face_mask.copy()
     if not m.any():
@@ -599,7 +609,15 @@ def inverted_faces(V: np.ndarray, F: np.ndarray, normal_fn, face_mask: np.ndarra
     ln = normal_fn(c)
     bad = np.einsum("ij,ij->i", fn, ln) <= 0.0
     if phi_fn is not None:
-        bad &= phi_fn(c) > -depth
+        ph = phi_fn(c)
+        bad &= ph > -depth
+    if prior is not None:
+        against_prior = np.einsum("ij,ij->i", fn, np.asarray(prior)[idx]) <= 0.0
+        bad &= against_prior
+        if phi_fn is not None:
+            # away from the target (the part of a partial scan the second Poisson solve
+            # completes) the level set says nothing: the prior alone decides
+            bad |= against_prior & (ph > far)
     m[idx] = bad
     return m
 
@@ -625,7 +643,8 @@ def relax_springs(V: np.ndarray, A: sp.csr_matrix, region: np.ndarray) -> np.nda
 
 def repair_inversions(V: np.ndarray, F: np.ndarray, movable: np.ndarray, normal_fn, resnap, *,
                       check: np.ndarray | None = None, phi_fn=None, rings: int = 1,
-                      max_iter: int = 8, grow_rings: bool = False, base: np.ndarray | None = None):
+                      max_iter: int = 8, grow_rings: bool = False, base: np.ndarray | None = None,
+                      prior: np.ndarray | None = None):
     """Relax-and-resnap the regions around inverted faces (Fig. 10 inset).
 
     Parameters
@@ -633,6 +652,7 @@ def repair_inversions(V: np.ndarray, F: np.ndarray, movable: np.ndarray, normal_
     movable : (n,) bool — vertices the repair may move (snapped outer skin)
     check : (m,) bool — faces that can be tested (default: all)
     grow_rings : widen the region by one ring per pass
+    prior : (m, 3) or None — template face normals (see :func:`inverted_faces`)
     base : (n, 3) or None — relax the offsets from this shape (e.g. the Poisson morph)
         instead of the positions (zero-length springs on ``V - base``)
     normal_fn : (k, 3) canonical points -> (k, 3) unit level-set normals
@@ -652,7 +672,7 @@ def repair_inversions(V: np.ndarray, F: np.ndarray, movable: np.ndarray, normal_
     X = V.copy()
     best, best_n = X, None
     for it in range(max_iter):
-        inv = inverted_faces(X, F, normal_fn, fmask, phi_fn=phi_fn)
+        inv = inverted_faces(X, F, normal_fn, fmask, phi_fn=phi_fn, prior=prior)
         counts.append(int(inv.sum()))
         if best_n is None or counts[-1] < best_n:
             best, best_n = X, counts[-1]
@@ -667,14 +687,14 @@ def repair_inversions(V: np.ndarray, F: np.ndarray, movable: np.ndarray, normal_
             Xr = base + relax_springs(X - base, A, region)
         Y = resnap(Xr, region)
         # keep the relaxed (unsnapped) position where the re-snap folds a triangle again
-        bad = inverted_faces(Y, F, normal_fn, fmask & region[F].any(1), phi_fn=phi_fn)
+        bad = inverted_faces(Y, F, normal_fn, fmask & region[F].any(1), phi_fn=phi_fn, prior=prior)
         back = np.zeros(n, bool)
         back[F[bad].ravel()] = True
         back &= region
         Y[back] = Xr[back]
         X = Y
     else:
-        counts.append(int(inverted_faces(X, F, normal_fn, fmask, phi_fn=phi_fn).sum()))
+        counts.append(int(inverted_faces(X, F, normal_fn, fmask, phi_fn=phi_fn, prior=prior).sum()))
         if best_n is None or counts[-1] < best_n:
             best, best_n = X, counts[-1]
     return best, counts
@@ -779,13 +799,70 @@ class MorphResult:
     info: dict = field(default_factory=dict)
 
 
+def _template_patch(V: np.ndarray, X: np.ndarray, A: sp.csr_matrix, region: np.ndarray) -> np.ndarray:
+    """``X`` with ``region`` replaced by the template's own patch ``V[region]``, moved by the
+    similarity that best fits the patch's one-ring outside the region onto ``X``, then
+    blended into the surroundings by a harmonic correction of the seam mismatch. A
+    similarity turning less than 90 degrees keeps every face of the patch along its
+    template normal."""
+    from scipy.sparse.csgraph import connected_components
+    from tasks.template_bones.core import similarity_fit
+
+    Y = X.copy()
+    idx = np.flatnonzero(region)
+    if len(idx) == 0:
+        return Y
+    _, lab = connected_components(A[idx][:, idx], directed=False)
+    for c in range(lab.max() + 1):                  # one similarity per patch
+        reg = np.zeros(len(X), bool)
+        reg[idx[lab == c]] = True
+        ring = grow(reg, A, 1) & ~reg
+        if ring.sum() < 3:
+            continue
+        s, R, t = similarity_fit(V[ring], X[ring])
+        both = reg | ring
+        P = s * V @ R.T + t
+        # the ring's mismatch, spread harmonically into the patch (ring vertices stay on X)
+        D = np.zeros_like(X)
+        D[ring] = X[ring] - P[ring]
+        D = _harmonic_fill(D, A, ring, both)
+        Y[reg] = P[reg] + D[reg]
+    return Y
+
+
+def _fill_unsnapped(V, F, Vs, snapped, cons, gc, gd, method, released=None):
+    """Second Poisson solve: the snapped vertices (and curve vertices) are Dirichlet data,
+    everything else (inner surfaces, ear boxes, a partial scan's missing part, unsnapped
+    repairs) follows from them and the curve crossings. ``released`` (n,) bool: curve
+    vertices and crossings there lose their curve value (inside a fold's repair region)."""
+    if snapped.all():
+        return Vs.copy()
+    rel = np.zeros(len(V), bool) if released is None else released
+    keep_d = ~snapped[cons.dvert] & ~rel[cons.dvert]   # curve vertices keep their curve value
+    dv = np.union1d(np.flatnonzero(snapped), cons.dvert[keep_d])
+    cr = cons.crossings
+    ck = ~(rel[cr.edges].any(1)) if len(cr.edges) else np.zeros(0, bool)
+    if len(cr.edges) and not ck.all():
+        cr = type(cr)(**{f: (None if getattr(cr, f) is None else getattr(cr, f)[ck])
+                         for f in cr.__dataclass_fields__})
+        gc = gc[ck]
+    sys2 = build_surface_system(V, F, crossings=cr, dirichlet_vertices=dv, method=method)
+    vals = Vs - V
+    vals[cons.dvert[keep_d]] = gd[keep_d]
+    U2 = solve(sys2, gc if len(gc) else None, vals[sys2.dvert])
+    Vf = V + U2
+    Vf[snapped] = Vs[snapped]
+    return Vf
+
+
 def morph_surface(V: np.ndarray, F: np.ndarray, system: SurfaceSystem, cons: CurveConstraints,
                   target_curves: dict, Vt: np.ndarray, Ft: np.ndarray, *, outer: np.ndarray,
                   check: np.ndarray | None = None, normal_fn, phi_fn=None,
                   boxes: dict | None = None, max_dist: float = 0.02,
                   min_cos: float = 0.0, rings: int = 1, max_iter: int = 8,
                   relax_offsets: bool = False, grow_rings: bool = False,
-                  unsnap_residual: bool = True,
+                  unsnap_residual: bool = True, max_unsnap: int = 6, max_untangle: int = 4,
+                  use_prior: bool = True,
                   method: str = "splu") -> MorphResult:
     """Morph the template skin ``(V, F)`` onto the target ``(Vt, Ft)`` (canonical frame).
 
@@ -799,8 +876,13 @@ def morph_surface(V: np.ndarray, F: np.ndarray, system: SurfaceSystem, cons: Cur
     normal_fn : points (k, 3) -> unit outward target level-set normals (k, 3)
     phi_fn : points (k, 3) -> target signed distance (k,) (canonical), or None
     boxes : ear boxes from :func:`ear_boxes` (no snapping inside)
-    unsnap_residual : triangles still inverted after the repair passes are unsnapped (with
-        one ring) and filled in by the second Poisson solve
+    unsnap_residual : triangles still inverted after the second Poisson solve are unsnapped
+        (with k rings at pass k, at most ``max_unsnap`` passes) and filled in again
+    max_untangle : passes (growing region) over what is still inverted after that: the
+        template patch fitted to the region's surroundings or zero-length springs, each kept
+        only if fewer triangles are inverted
+    use_prior : a triangle is inverted only if it also points against its template normal
+        (see :func:`inverted_faces`)
     """
     V = np.asarray(V, np.float64)
     F = np.asarray(F, np.int64)
@@ -844,45 +926,72 @@ def morph_surface(V: np.ndarray, F: np.ndarray, system: SurfaceSystem, cons: Cur
             Y[idx] = project_along_normals(X[idx], vertex_normals(X, F)[idx], Vt, Ftv)
         return Y
 
+    prior = face_normals(V, F) if use_prior else None
     fsn0 = sr.snapped[F].all(1) & (check if check is not None else True)
-    inv_poisson = int(inverted_faces(Vp, F, normal_fn, fsn0, phi_fn=phi_fn).sum())
+    inv_poisson = int(inverted_faces(Vp, F, normal_fn, fsn0, phi_fn=phi_fn, prior=prior).sum())
+    info["inverted_poisson"] = inv_poisson
     Vs, counts = repair_inversions(sr.V, F, sr.snapped, normal_fn, resnap, check=check,
                                    phi_fn=phi_fn, rings=rings, max_iter=max_iter,
-                                   grow_rings=grow_rings, base=Vp if relax_offsets else None)
-    # last resort: triangles still inverted are unsnapped (with one ring) and filled in by
-    # the second Poisson solve from their snapped surroundings
+                                   grow_rings=grow_rings, base=Vp if relax_offsets else None,
+                                   prior=prior)
     snapped = sr.snapped.copy()
     fsn = snapped[F].all(1) & (check if check is not None else True)
-    left = inverted_faces(Vs, F, normal_fn, fsn, phi_fn=phi_fn)
-    info["inverted_snapped_after_repair"] = int(left.sum())
-    if left.any() and unsnap_residual:
+    info["inverted_snapped_after_repair"] = int(
+        inverted_faces(Vs, F, normal_fn, fsn, phi_fn=phi_fn, prior=prior).sum())
+    tm["inversions"] = time.perf_counter() - t2
+    # second Poisson solve: snapped vertices are Dirichlet data. Last resort: triangles of
+    # the outer skin still inverted (snapped or filled in) are unsnapped with a growing
+    # ring and filled in again from their snapped surroundings, a bounded number of times
+    t3 = time.perf_counter()
+    fo = outer[F].all(1) & ~box_m[F].any(1) & (check if check is not None else True)
+    A = adjacency(F, len(V))
+    unsnap_counts = []
+    released = np.zeros(len(V), bool)
+    for k in range(max(1, max_unsnap + 1 if unsnap_residual else 1)):
+        Vf = _fill_unsnapped(V, F, Vs, snapped, cons, gc, gd, method, released)
+        left = inverted_faces(Vf, F, normal_fn, fo, phi_fn=phi_fn, prior=prior)
+        unsnap_counts.append(int(left.sum()))
+        if not left.any() or not unsnap_residual or k == max_unsnap:
+            break
         seed = np.zeros(len(V), bool)
         seed[F[left].ravel()] = True
-        snapped &= ~grow(seed, adjacency(F, len(V)), 1)
+        region = grow(seed, A, k + 1)
+        snapped &= ~region
+        released |= region
+    # what is still inverted (creases the template and the target fold differently, e.g. a
+    # mouth corner): a small region around it is replaced by the template's own patch fitted
+    # to its surroundings, or relaxed with zero-length springs (whichever leaves fewer),
+    # kept only if the count goes down
+    untangle = []
+    left = inverted_faces(Vf, F, normal_fn, fo, phi_fn=phi_fn, prior=prior)
+    for k in range(max_untangle if left.any() else 0):
+        seed = np.zeros(len(V), bool)
+        seed[F[left].ravel()] = True
+        region = grow(seed, A, 1 + k) & outer & ~box_m
+        best_y = None
+        for Y in (_template_patch(V, Vf, A, region), relax_springs(Vf, A, region)):
+            ly = inverted_faces(Y, F, normal_fn, fo, phi_fn=phi_fn, prior=prior)
+            if best_y is None or ly.sum() < best_y[1].sum():
+                best_y = (Y, ly)
+        Y, left_y = best_y
+        untangle.append(int(left_y.sum()))
+        if left_y.sum() < left.sum():
+            Vf, left = Y, left_y
+            snapped &= ~region
+        if not left.any():
+            break
+    info["inverted_per_untangle"] = untangle
+    info["inverted_per_unsnap"] = unsnap_counts
+    info["curve_vertices_released"] = int(released[cons.dvert].sum())
     info["unsnapped_by_repair"] = int((sr.snapped & ~snapped).sum())
-    tm["inversions"] = time.perf_counter() - t2
-    # second Poisson solve: snapped vertices are Dirichlet data
-    t3 = time.perf_counter()
-    free_left = int((~snapped).sum())
-    if free_left:
-        dv = np.union1d(np.flatnonzero(snapped), cons.dvert[~snapped[cons.dvert]])
-        sys2 = build_surface_system(V, F, crossings=cons.crossings, dirichlet_vertices=dv,
-                                    method=method)
-        vals = Vs - V
-        # curve vertices not snapped keep their curve value
-        nd = ~snapped[cons.dvert]
-        vals[cons.dvert[nd]] = gd[nd]
-        U2 = solve(sys2, gc if len(gc) else None, vals[sys2.dvert])
-        Vf = V + U2
-        Vf[snapped] = Vs[snapped]
-    else:
-        Vf = Vs
     tm["poisson2"] = time.perf_counter() - t3
     # the test applies to the outer skin outside the ear boxes (snapped, or filled in)
-    fo = outer[F].all(1) & ~box_m[F].any(1) & (check if check is not None else True)
-    inv_final = int(inverted_faces(Vf, F, normal_fn, fo, phi_fn=phi_fn).sum())
+    inv_final = int(inverted_faces(Vf, F, normal_fn, fo, phi_fn=phi_fn, prior=prior).sum())
     info["inverted_final_snapped"] = int(inverted_faces(
-        Vf, F, normal_fn, fo & snapped[F].all(1), phi_fn=phi_fn).sum())
+        Vf, F, normal_fn, fo & snapped[F].all(1), phi_fn=phi_fn, prior=prior).sum())
+    # the level-set test alone (no prior): includes creases the grid cannot resolve
+    info["inverted_final_levelset_test"] = int(inverted_faces(Vf, F, normal_fn, fo,
+                                                              phi_fn=phi_fn).sum())
     info["inverted_final_levelset_only"] = int(inverted_faces(Vf, F, raw_normal_fn, fo,
                                                               phi_fn=phi_fn).sum())
     # the rest (inner surfaces, ear boxes): flipped against the Poisson morph
@@ -891,7 +1000,7 @@ def morph_surface(V: np.ndarray, F: np.ndarray, system: SurfaceSystem, cons: Cur
         (rest & (np.einsum("ij,ij->i", face_normals(Vf, F), face_normals(Vp, F)) < 0)).sum())
     dist, _, _, _ = closest_points(Vf, Vt, Ft)
     tm["total"] = time.perf_counter() - t0
-    info["free_after_snap"] = free_left
+    info["free_after_snap"] = int((~snapped).sum())
     return MorphResult(V_poisson=Vp, V=Vf, snapped=snapped, in_ear_box=box_m, distance=dist,
                        inverted_per_iter=counts, inverted_final=inv_final, boxes=boxes,
                        timings=tm, info=info)

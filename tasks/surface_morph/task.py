@@ -131,12 +131,35 @@ def _landmarks_canonical(obj) -> dict:
             if isinstance(v, (list, tuple)) and len(v) == 3}
 
 
+def filled_faces(store, Ft, clean_maps, head_maps) -> np.ndarray:
+    """(m,) bool: faces of the head mesh that hole filling added (clean's, then headcut's
+    neck cap); all False without the maps."""
+    out = np.zeros(len(Ft), bool)
+    if head_maps is None:
+        return out
+    hf = np.asarray(store.load_arrays(head_maps)["orig_fid"], np.int64).reshape(-1)
+    if len(hf) != len(Ft):
+        raise InputError("headcut maps", f"{len(hf)} faces for a head mesh of {len(Ft)}")
+    out = hf < 0
+    if clean_maps is not None:
+        cf = np.asarray(store.load_arrays(clean_maps)["orig_fid"], np.int64).reshape(-1)
+        ok = (hf >= 0) & (hf < len(cf))
+        out[ok] = cf[hf[ok]] < 0
+    return out
+
+
 @step("surface_morph", 1, extra_modules=_EXTRA)
 def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, mesh: Ref,
-                  orientation: Ref, levelset: Ref, landmarks: Ref, curvature: Ref, curves: Ref, *,
+                  orientation: Ref, levelset: Ref, landmarks: Ref, curvature: Ref, curves: Ref,
+                  clean_maps: Ref | None = None, head_maps: Ref | None = None, *,
                   max_dist_mm: float = 20.0, ear_curvature: float = 140.0, ear_boxes: bool = True,
-                  rings: int = 1, max_iter: int = 8) -> dict:
-    """Morph the template skin onto the target (canonical frame and target frame)."""
+                  rings: int = 1, max_iter: int = 8, snap_filled: bool = False) -> dict:
+    """Morph the template skin onto the target (canonical frame and target frame).
+
+    Triangles that ``clean`` or ``headcut`` added to close holes (with ``clean_maps`` and
+    ``head_maps``) are not scan data: nothing snaps onto them (§8.1: only vertices with a
+    counterpart on the scan are snapped; the open back of a face-only scan, eye and mouth
+    openings and the neck cut follow the second Poisson solve), unless ``snap_filled``."""
     from tasks.clean.levelset import LevelSet
 
     t0 = time.perf_counter()
@@ -151,6 +174,7 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
     if sysm.n != len(V) or len(outer) != len(V):
         raise InputError("surface system", "was built for another template skin")
     Vt_tgt, Ft, _ = ctx.store.load_mesh(mesh)
+    filled = filled_faces(ctx.store, Ft, clean_maps, head_maps)
     o = ctx.store.load_json(orientation)
     T_t2c = np.asarray(o["T_target_to_canonical"], np.float64)
     T_c2t = np.asarray(o["T_canonical_to_target"], np.float64)
@@ -168,8 +192,11 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
             raise InputError("curvature", f"{len(k)} values for a mesh of {len(Vt)} vertices")
         boxes = core.ear_boxes(Vt, Ft, k, lms, threshold=ear_curvature)
     t_load = time.perf_counter() - t0
+    Fs = Ft if snap_filled or not filled.any() else Ft[~filled]
+    if len(Fs) == 0:
+        raise InputError("head mesh", "every triangle was added by hole filling: no scan data")
     try:
-        r = core.morph_surface(V, F, sysm, cons, tc, Vt, Ft, outer=outer, check=check,
+        r = core.morph_surface(V, F, sysm, cons, tc, Vt, Fs, outer=outer, check=check,
                                normal_fn=normal_fn, phi_fn=phi_fn, boxes=boxes,
                                max_dist=max_dist_mm / 1000.0, rings=rings, max_iter=max_iter)
     except MeshError as exc:
@@ -195,6 +222,10 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
             "final": r.inverted_final,
             "final_snapped": r.info.get("inverted_final_snapped"),
             "final_levelset_only": r.info.get("inverted_final_levelset_only"),
+            "final_levelset_test": r.info.get("inverted_final_levelset_test"),
+            "per_unsnap_pass": r.info.get("inverted_per_unsnap"),
+            "per_untangle_pass": r.info.get("inverted_per_untangle"),
+            "curve_vertices_released": r.info.get("curve_vertices_released"),
             "flipped_rest_vs_poisson": r.info.get("flipped_rest_vs_poisson")},
         "ear_boxes": {k: {"lo": lo.tolist(), "hi": hi.tolist()} for k, (lo, hi) in r.boxes.items()},
         "snapped_vertices": int(r.snapped.sum()), "outer_vertices": int(outer.sum()),
@@ -203,6 +234,7 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
         "timings_s": {"load": t_load, **{k: float(v) for k, v in r.timings.items()},
                       "template_factorize": float(sa.get("factorize_s", np.nan))},
         "target_scale": s,
+        "filled_triangles_not_snapped": 0 if snap_filled else int(filled.sum()),
     }
     ctx.log(f"skin->target mean {report['distance_mm_canonical']['outer_skin']['mean']:.3f} mm, "
             f"inverted {r.inverted_per_iter} -> {r.inverted_final}, {r.timings['total']:.1f} s")

@@ -142,3 +142,23 @@ def test_hm08_head_nothing_big_cut(anny_tree):
         cl = clean_mesh(h.V, h.F)
         r = core.extract_head(cl.V, cl.F)
         assert r.area_removed_frac < 0.05, r.description
+
+
+def test_face_only_scan_is_not_cut():
+    """The front half of a head on shoulders, its open back closed by hole filling: the
+    filled opening faces sideways of the long axis, so nothing is cut (rule 0); a whole
+    bust with its open bottom filled is still cut at the neck."""
+    from tasks.clean.core import clean_mesh
+
+    (V, F), _ = _head_neck_torso()
+    front = F[V[F].mean(1)[:, 0] > 0.0]
+    c = clean_mesh(V, front)
+    filled = c.orig_fid < 0
+    assert filled.any()
+    r = core.extract_head(c.V, c.F, filled=filled)
+    assert not r.cut and "face-only" in r.description
+    assert r.details["face_only"]["area_frac"] > 0.12
+    bust = F[V[F].mean(1)[:, 2] > -0.55]            # open at the bottom of the torso
+    c2 = clean_mesh(V, bust)
+    r2 = core.extract_head(c2.V, c2.F, filled=c2.orig_fid < 0)
+    assert r2.cut and "face_only" not in r2.details

@@ -134,6 +134,30 @@ def test_inverted_patch_is_repaired():
     assert np.abs(np.linalg.norm(Y, axis=1) - 1).max() < 1e-9
 
 
+def test_prior_normal_separates_creases_from_folds():
+    """A triangle facing away from the level-set normal but along its template normal (a
+    crease the grid cannot resolve) is not inverted with the prior; a folded one is."""
+    m = trimesh.creation.icosphere(subdivisions=2)
+    V = np.asarray(m.vertices, np.float64)
+    F = np.asarray(m.faces, np.int64)
+    prior = core.face_normals(V, F)
+    # a level set whose normal is wrong on the +x cap (as in an unresolved crease)
+    def normal_fn(P):
+        N = P / np.linalg.norm(P, axis=1, keepdims=True)
+        N[P[:, 0] > 0.8] *= -1.0
+        return N
+    cap = (V[F].mean(1)[:, 0] > 0.8)
+    assert cap.sum() > 0
+    assert core.inverted_faces(V, F, normal_fn).sum() == cap.sum()
+    assert core.inverted_faces(V, F, normal_fn, prior=prior).sum() == 0
+    Fl = F.copy()
+    Fl[cap] = Fl[cap][:, ::-1]                   # really inverted there
+    Fl[~cap & (V[F].mean(1)[:, 0] < -0.8)] = Fl[~cap & (V[F].mean(1)[:, 0] < -0.8)][:, ::-1]
+    back = (V[F].mean(1)[:, 0] < -0.8)
+    got = core.inverted_faces(V, Fl, normal_fn, prior=prior)
+    assert got[back].all() and not got[~back].any()   # the cap flipped twice: level set and prior disagree
+
+
 def test_front_only_target_completes_to_whole_head():
     """Ellipsoid template, deformed half-ellipsoid target (x > -0.1): the front snaps,
     the back follows the second Poisson solve close to the true whole shape."""
