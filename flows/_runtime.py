@@ -11,6 +11,7 @@ never in the source tree.
 from __future__ import annotations
 
 import atexit
+import logging
 import os
 import socket
 import subprocess
@@ -119,6 +120,10 @@ class LocalServer:
     def stop(self) -> None:
         if self.proc and self.proc.poll() is None:
             flush_prefect()
+            # what Prefect's background services still try to send once the server is
+            # gone fails; that is shutdown noise ("Service 'EventsWorker' failed"), not
+            # an error of the run
+            logging.getLogger("prefect._internal.concurrency").setLevel(logging.CRITICAL)
             self.proc.terminate()
             try:
                 self.proc.wait(timeout=10)
