@@ -906,9 +906,67 @@ ALAR_BAND_UP = 0.005  #: occlusion-curve candidates at most this far above the t
 NOSE_PLANE_BELOW_TIP = 0.005  #: only geometry above the nose tip height minus this (m)
 
 
-def _ray_hits(O, D, A, B, C, eps=1e-9):
+def _ray_hits(O, D, A, B, C, eps=1e-9, *, cells=64):
     """Whether the segments O -> O + D (k, 3) from one origin O (3,) hit any triangle
-    (A, B, C) (t, 3) strictly inside: (k,) bool. Moeller-Trumbore, in chunks."""
+    (A, B, C) (t, 3) strictly inside: (k,) bool.
+
+    All segments share their origin, so triangles and segment ends are projected
+    (gnomonic, about the mean direction) onto a plane in front of ``O`` and binned in a
+    ``cells`` x ``cells`` grid; each segment is tested (Moeller-Trumbore) only against the
+    triangles whose projected box covers its cell: the same answer as testing every pair
+    (:func:`_ray_hits_all`), in about O(k + t) instead of O(k t). Triangles reaching
+    behind the projection plane are tested against every segment."""
+    O = np.asarray(O, np.float64)
+    D = np.asarray(D, np.float64)
+    out = np.zeros(len(D), bool)
+    if len(D) == 0 or len(A) == 0:
+        return out
+    w = D.sum(0)
+    if not np.linalg.norm(w) > 0:
+        return _ray_hits_all(O, D, A, B, C, eps)
+    w /= np.linalg.norm(w)
+    e1 = np.cross(w, [1.0, 0, 0] if abs(w[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(w, e1)
+    dq = D @ w
+    if not (dq > 1e-12).all():
+        return _ray_hits_all(O, D, A, B, C, eps)
+    uq = np.stack([D @ e1, D @ e2], 1) / dq[:, None]
+    T3 = np.stack([A, B, C], 1) - O                       # (t, 3, 3)
+    dt = T3 @ w
+    front = (dt > 1e-12 * max(1.0, float(np.abs(T3).max()))).all(1)
+    ut = np.stack([T3 @ e1, T3 @ e2], 2) / np.where(front[:, None], dt, 1.0)[:, :, None]
+    lo_q, hi_q = uq.min(0), uq.max(0)
+    span = np.maximum(hi_q - lo_q, 1e-12)
+    g = lambda x, k: np.clip(np.floor((x - lo_q[k]) / span[k] * cells).astype(np.int64), 0, cells - 1)  # noqa: E731
+    tri = np.flatnonzero(front)
+    bl, bh = ut[tri].min(1), ut[tri].max(1)
+    inside = (bh[:, 0] >= lo_q[0]) & (bl[:, 0] <= hi_q[0]) & (bh[:, 1] >= lo_q[1]) & (bl[:, 1] <= hi_q[1])
+    tri, bl, bh = tri[inside], bl[inside], bh[inside]
+    x0, x1, y0, y1 = g(bl[:, 0], 0), g(bh[:, 0], 0), g(bl[:, 1], 1), g(bh[:, 1], 1)
+    nx, ny = x1 - x0 + 1, y1 - y0 + 1
+    cnt = nx * ny
+    rep = np.repeat(np.arange(len(tri)), cnt)
+    off = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    cx = x0[rep] + off % nx[rep]
+    cy = y0[rep] + off // nx[rep]
+    cell_t = cx * cells + cy
+    order = np.argsort(cell_t, kind="stable")
+    cell_t, tri_c = cell_t[order], tri[rep[order]]
+    start = np.searchsorted(cell_t, np.arange(cells * cells))
+    stop = np.searchsorted(cell_t, np.arange(cells * cells), side="right")
+    cq = g(uq[:, 0], 0) * cells + g(uq[:, 1], 1)
+    back = np.flatnonzero(~front)                        # always tested
+    for c in np.unique(cq):
+        qi = np.flatnonzero(cq == c)
+        ti = np.concatenate([tri_c[start[c]:stop[c]], back])
+        if len(ti):
+            out[qi] = _ray_hits_all(O, D[qi], A[ti], B[ti], C[ti], eps)
+    return out
+
+
+def _ray_hits_all(O, D, A, B, C, eps=1e-9):
+    """:func:`_ray_hits` by testing every segment against every triangle (in chunks)."""
     out = np.zeros(len(D), bool)
     e1, e2 = B - A, C - A
     for s in range(0, len(D), 256):

@@ -131,3 +131,19 @@ def test_render_landmarks_png(tmp_path):
     p = render_landmarks(np.asarray(m.vertices), np.asarray(m.faces), {"nose_tip": [0.1, 0, 0]},
                          tmp_path / "l.png", truth={"nose_tip": [0.1, 0.01, 0]}, zoom=True)
     assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_binned_ray_hits_match_testing_every_triangle():
+    """The gridded visibility test gives exactly the all-pairs answer (random triangles,
+    rays from one origin; some triangles reach behind the origin)."""
+    from tasks.landmarks.core import _ray_hits, _ray_hits_all
+
+    rng = np.random.default_rng(5)
+    C0 = rng.normal(size=(3000, 3)) * 0.05 + [0.0, 0.2, 0.0]
+    A, B, C = (C0 + rng.normal(size=C0.shape) * 0.01 for _ in range(3))
+    A[:20] = rng.normal(size=(20, 3)) * 0.3          # long triangles, some behind
+    O = np.zeros(3)
+    D = rng.normal(size=(800, 3)) * 0.06 + [0.0, 0.25, 0.0]
+    got = _ray_hits(O, D, A, B, C, cells=16)
+    assert 0 < got.sum() < len(D)
+    assert np.array_equal(got, _ray_hits_all(O, D, A, B, C))
