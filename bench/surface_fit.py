@@ -27,26 +27,54 @@ of every outer template vertex with an HM08 id against the head vertex with that
 correspondence error, not a distance), ``step_s`` the morph (ear boxes, Poisson, snap,
 repair, second solve) with the cached factorization, ``poisson_s`` the cached solve alone.
 
-Last run 2026-12-12, 2-core box shared with ~6 engineers (load 9-14), template skin
-17064 v / 34124 f, 15 synthetic curves along template edges (854 curve vertices, 0
-crossings), factorization 0.27-0.66 s (so factorising anew per target would add < 1 s):
+Inverted triangles (``inv``) use the surface morph's own test: against the target's
+level-set normal *and* against the triangle's template normal (``inverted_faces(...,
+prior=)``). ``--truth`` shows why the level-set test alone cannot be the criterion: on the
+exact correspondence of each HM08 head (template vertices at their HM08 counterparts,
+refinement vertices interpolated) it flags 24-318 triangles at the lip line and the mouth
+and eye corners, which the combined test flags on 0-4.
+
+Last run 2026-12-13 00:15-00:40 UTC, 2-core box shared with 2 other engineers (load 4-6),
+template skin 17064 v / 34124 f, 15 synthetic curves along template edges (854 curve
+vertices), factorization 0.18-0.55 s (factorising anew per target would add < 1 s):
 
     30 heads      s2t_mean  s2t_p95  ear_mean  t2s_mean  t2s_p95  inv0  inv_rep   inv  lm_med  lm_max  vert_med  vert_p95  step_s
-    mean             0.086    0.380     1.274     0.276    1.444   499      141   364   0.541   3.903     2.593    13.756     9.1
-    max              0.214    0.727     1.477     0.350    2.246   706      302   570   1.717   7.794     3.916    17.452    17.9
+    mean             0.099    0.449     1.274     0.280    1.490   414       26     0   0.762   3.874     2.593    13.701     8.4
+    max              0.210    0.964     1.477     0.379    2.153   604       99     0   1.873   7.794     3.975    17.452    14.6
 
-(landmark transfer is flattered: the synthetic curves run through most face landmarks,
-which are then curve-constrained vertices.) Front-only cut (x > 0 of head 0, cleaned
-first, the level set of the hole-filled front, the open scan as snap target): 13/15
-curves, snapped 9775 of 13431 outer vertices, fit on the part that exists 0.033 mm,
-target->skin on the face 0.274 / p95 1.427 mm, inverted 1685 -> 418 (snapped) / 1528 over the
-whole outer skin (333 on the Poisson-completed back, ~480 along the seam), 14.4 s. With
-``--interior`` (the same curves through face interiors: 2325 Gibou crossings, no curve
-vertices; building them takes ~10 s), first 6 heads:
+(every one of the 30 heads: 0 inverted; the level-set test alone: 232-568 per head; on the
+truth: level-set test alone 24-318, combined 0-4. Landmark transfer is flattered: the
+synthetic curves run through most face landmarks.) Front-only HM08 cut (x > 0, exact
+curves): fit on the part that exists 0.030 mm, t2s face 0.383 / p95 1.904 mm, **96
+inverted** (at the nose and lips, where the unsnapped Poisson fill folds), 7.2 s.
 
-    6 heads       s2t_mean  s2t_p95  ear_mean  t2s_mean  t2s_p95  inv0  inv_rep   inv  lm_med  lm_max  vert_med  vert_p95  step_s
-    mean             0.079    0.409     1.201     0.278    1.446   506      173   405   1.213   5.384     2.446    11.892    15.0
-    max              0.105    0.596     1.297     0.343    2.104   643      281   544   2.176   7.408     3.251    15.212    28.5
+``--real`` (the whole pipeline from the scan file in its own pose and units: orient,
+curvature, landmarks, curves, surface_morph; mm; ICT in real mm from gt.json, statue and
+creature in template-size mm; ``snap_mean`` the snapped vertices, i.e. the fit on the
+part of the scan that exists; ``step_s`` the surface_morph step):
+
+    head                        s2t_mean   s2t_p95  t2s_mean   t2s_p95    lm_med    lm_max       inv    inv_ls  ear_mean snap_mean   snapped    step_s
+    ict_dev_0                      0.221     1.481     0.185     0.735     2.584    14.907         0       184     2.856     0.019      9006     5.0
+    ict_dev_1                      0.281     1.574     0.263     1.168     2.011    11.790         0       366     1.909     0.019      8760     5.2
+    ict_dev_2                      0.436     1.752     0.225     1.071     2.786    16.770         0       278     2.721     0.021      8540     8.5
+    ict_dev_3                      0.178     0.959     0.157     0.603     3.264    10.776         0       390     2.799     0.016      9122    11.4
+    statue_igea                    0.825     3.602         -         -         -         -         0      1647     3.184     0.175      9672    47.9
+    creature_beast                 4.745    22.555         -         -         -         -         6      3127       nan     0.615      6628    20.1
+    ict_dev_0 front (auto)         4.722    42.030     1.680     9.328    72.616    84.756         2      1057     3.033     0.158      6092     6.1
+    ict_dev_0 front (gt frame)     5.318    49.183     0.183     0.993     6.465    14.963         0      1042     2.911     0.025      7809     3.7
+
+ICT landmark medians include the two alar points (10.7-16.8 mm: ICT's alar points are the
+nostril-base points of Multi-PIE-68, not the template's alar crest; see bench/peers.py) and
+the nose bridge (3.3-6.6 mm: a definition difference too). The creature: 6 triangles at
+its mouth and outer eye corners stay inverted; its neck was cut higher than the template's,
+so the template neck below the cut has no scan (s2t). The face-only cut of ict_dev_0
+(everything 9 cm in front of the outer eye corners, to 4 cm below the chin): `headcut`
+keeps it whole (rule 0) and nothing snaps onto its filled back, but the automatic
+orientation misses its frame (72 mm landmark error: a wrong pose, reported with confidence
+0.00); with the ground-truth frame given (``--set orient.frame=...``) it completes to a
+whole head: fit on the part that exists 0.025 mm (snapped vertices), t2s over the face
+0.183 / p95 0.993 mm, 0 inverted; the automatic eye-corner landmarks on the face-only scan
+are 9-14 mm off.
 """
 
 from __future__ import annotations

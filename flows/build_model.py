@@ -71,7 +71,7 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
            "curvature": cv["curvature"], "landmarks": lm["landmarks"]}
     if until == "landmarks":
         return out
-    T = template_steps(template_params(params))
+    T = template_steps(template_params(params), surface_only=until in ("curves", "surface_morph"))
     cu = curves(mesh=hc["mesh"], orientation=ori["orientation"], landmarks=lm["landmarks"],
                 template_curves=T["curves"], template_image=T["curves_image"],
                 image_system=T["curves_image_system"], **p["curves"])

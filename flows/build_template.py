@@ -65,13 +65,25 @@ def template_params(params: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[s
     return {k: dict(v) for k, v in params.items() if k in names}
 
 
-def template_steps(params: Mapping[str, Mapping[str, Any]]) -> dict[str, Ref]:
+def template_steps(params: Mapping[str, Mapping[str, Any]], *,
+                   surface_only: bool = False) -> dict[str, Ref]:
+    """The template DAG; ``surface_only``: just what the curves and the surface morph
+    need (skin, bones, curves, surface system), not muscles, tets, embedding or grid."""
     p = {s.name: dict(params.get(s.name, {})) for s in TEMPLATE_STEPS}
     anny = sources(**pin_params("anny"))["manifest"]
     myo = sources(**pin_params("myo-sim"))["manifest"]
     skin = template_skin(sources=anny, **p["template_skin"])
     bones = template_bones(skin=skin["skin"], landmarks=skin["landmarks"], parts=skin["parts"],
                            sources={"anny": anny, "myo-sim": myo}, **p["template_bones"])
+    if surface_only:
+        cur = template_curves(skin=bones["skin"], landmarks=skin["landmarks"], parts=skin["parts"],
+                              mirror=skin["mirror"], **p["template_curves"])
+        surf = template_surface_system(skin=bones["skin"], curves=cur["curves"], parts=skin["parts"],
+                                       **p["template_surface_system"])
+        return {"curves": cur["curves"], "curves_image": cur["image"],
+                "curves_image_system": cur["image_system"], "curves_report": cur["report"],
+                "surface_system": surf["system"], "skin": bones["skin"], "parts": skin["parts"],
+                "mirror": skin["mirror"], "landmarks": skin["landmarks"]}
     # template_bones adapts the mouth bag to make room for the jaw: its skin and tongue
     # supersede template_skin's
     mus = template_muscles(skin=bones["skin"], landmarks=skin["landmarks"], cranium=bones["cranium"],
