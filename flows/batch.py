@@ -185,8 +185,13 @@ def _worker_init(queue, log_path: str) -> None:
     except OSError:
         pass
     from flows import cli
+    from tasks import _limits
 
     cli._setup_logging()
+    try:
+        _limits.apply_memory_limit()  # --max-memory: per worker
+    except Exception:  # a bad value was refused by the parent already
+        pass
 
 
 def _one_line(s: str) -> str:
@@ -213,14 +218,34 @@ def run_target(job: dict) -> dict:
     buf = io.StringIO()
     t0 = time.perf_counter()
     reason = tb = ""
+    from tasks import _limits
+
+    def last_words(msg: str) -> None:  # the step-time watchdog is about to end this process
+        from tasks._store import atomic_write_bytes
+
+        try:
+            atomic_write_bytes(errlog, (f"{time.ctime()}\ntarget {job['name']} ({job['path']}) failed: "
+                                        f"{msg}\n\n--- log ---\n{buf.getvalue()}").encode())
+        finally:
+            if _QUEUE is not None and hasattr(_QUEUE, "join_thread"):
+                _QUEUE.put(("fatal", job["index"], msg))
+                _QUEUE.close()
+                _QUEUE.join_thread()  # flushed before os._exit
+
+    _limits.on_hard_exit = last_words
     try:
         with redirect_stdout(buf), redirect_stderr(buf):
             cmd_run(ns)
     except AnatomorphError as e:
         reason = _one_line(e)
+    except MemoryError:
+        reason = _one_line(f"{job['path']}: {_limits.memory_message()}")
     except Exception as e:  # a bug: one line for the table, the traceback in the log file
-        reason = _one_line(f"{type(e).__name__}: {e}")
-        tb = traceback.format_exc()
+        env = _limits.environment_error(e)
+        reason = _one_line(env or f"{type(e).__name__}: {e}")
+        tb = "" if env else traceback.format_exc()
+    finally:
+        _limits.on_hard_exit = None
     seconds = time.perf_counter() - t0
     from tasks._store import atomic_write_bytes
 
@@ -316,6 +341,7 @@ def _execute(targets: list[Target], job_of: Callable[[Target], dict], jobs: int,
 
     results: dict[int, dict] = {}
     by_index = {t.index: t for t in targets}
+    fatal: dict[int, str] = {}  # target index -> why its worker ended itself
     pending = sorted(targets, key=lambda t: (t.needs_compute, t.index))
     url = ""
     ctx = mp.get_context("spawn")  # the parent may hold threads and Prefect state: no fork
@@ -330,6 +356,9 @@ def _execute(targets: list[Target], job_of: Callable[[Target], dict], jobs: int,
                 msg = queue.get()
                 if msg is None:
                     return
+                if msg[0] == "fatal":  # the worker ends itself: a step exceeded its time limit
+                    fatal[msg[1]] = msg[2]
+                    continue
                 started.add(msg[1])
                 progress.started(by_index[msg[1]])
 
@@ -376,7 +405,12 @@ def _execute(targets: list[Target], job_of: Callable[[Target], dict], jobs: int,
         for t in broken:
             if t.index not in started:
                 t.attempts -= 1
-            if t.attempts >= _MAX_ATTEMPTS:
+            if t.index in fatal:  # killed over its time limit: not retried
+                r = _result(job_of(t), "failed", 0.0, reason=_one_line(f"{t.path}: {fatal[t.index]}"),
+                            log=f"{t.name}.error.log")
+                results[t.index] = r
+                progress.finished(r)
+            elif t.attempts >= _MAX_ATTEMPTS:
                 r = _result(job_of(t), "failed", 0.0,
                             reason="the worker process died while running this target (crash or out of memory)")
                 results[t.index] = r

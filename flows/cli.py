@@ -141,15 +141,23 @@ _TARGET_FILES = {"clean.ply": "clean", "head.ply": "head", "levelset.npz": "leve
 
 def cmd_run(args) -> int:
     from flows.build_model import STEPS, build_model
-    from tasks.ingest.task import read_scan, scan_input
+    from tasks.ingest.task import check_size, read_scan, scan_input
+
+    from tasks.errors import AnatomorphError, InputError
 
     params = _params(args, STEPS)
     scan = scan_input(args.scan)
     name = args.name or Path(args.scan).stem
-    return _run_target(args, build_model, {"scan": scan, "params": params,
-                                           "until": getattr(args, "until", None)}, name,
-                       str(Path(args.scan).resolve()), _TARGET_FILES, preflight=lambda: read_scan(scan),
-                       scan_digest=scan.digest, kind="run")
+    try:
+        return _run_target(args, build_model, {"scan": scan, "params": params,
+                                               "until": getattr(args, "until", None)}, name,
+                           str(Path(args.scan).resolve()), _TARGET_FILES, preflight=lambda: check_size(
+                               scan.path, len(read_scan(scan)[1]), **params.get("ingest", {})),
+                           scan_digest=scan.digest, kind="run")
+    except AnatomorphError as e:  # every one-line error names the file it is about
+        if args.scan in str(e) or scan.path in str(e) or (isinstance(e, InputError) and Path(e.path).is_file()):
+            raise
+        raise AnatomorphError(f"{args.scan}: {e}") from None
 
 
 def _demo_digest() -> str:
@@ -399,6 +407,14 @@ def build_parser() -> argparse.ArgumentParser:
                         choices=("landmarks", "curves", "surface_morph", "volume_morph", "export_model"),
                         help="stop after this stage: landmarks (analysis only, no template needed), "
                              "curves, surface_morph, volume_morph, or export_model (the default: all)")
+    target.add_argument("--step-timeout", metavar="SECONDS", type=float, default=None,
+                        help="fail a step that computes for longer than this (default: "
+                             "$ANATOMORPH_STEP_TIMEOUT, else 1800; 0: no limit); in a batch only that "
+                             "target fails")
+    target.add_argument("--max-memory", metavar="GB", type=float, default=None,
+                        help="address-space limit of the run (of each batch worker): a step needing "
+                             "more fails with one line instead of exhausting the machine (default: "
+                             "$ANATOMORPH_MAX_MEMORY, else none)")
     target_orch = argparse.ArgumentParser(add_help=False)
     target_orch.add_argument("--orchestrate", choices=("auto", "always"), default="auto",
                              help="auto: skip Prefect when every step is already cached and no Prefect "
@@ -503,24 +519,60 @@ def main(argv: list[str] | None = None) -> int:
         os.environ["ANATOMORPH_WHEELS"] = str(Path(args.wheels).expanduser().resolve())
     _setup_logging()
 
+    from tasks import _limits
     from tasks.errors import AnatomorphError
 
+    saved_env = {k: os.environ.get(k) for k in (_limits.ENV_TIMEOUT, _limits.ENV_MEMORY)}
+    saved_rlimit = None
     try:
+        if getattr(args, "step_timeout", None) is not None:
+            os.environ[_limits.ENV_TIMEOUT] = repr(max(0.0, args.step_timeout))
+        if getattr(args, "max_memory", None) is not None:
+            os.environ[_limits.ENV_MEMORY] = repr(args.max_memory)
+        _limits.step_timeout(), _limits.memory_limit_gb()  # a bad value: one line, now
+        if args.func is not cmd_batch and _limits.memory_limit_gb() is not None:
+            import resource
+
+            saved_rlimit = resource.getrlimit(resource.RLIMIT_AS)
+            _limits.apply_memory_limit()  # batch: each worker applies it
         return args.func(args)
     except AnatomorphError as e:
         print(f"anatomorph: error: {e}", file=sys.stderr)
+        return EXIT_INPUT
+    except MemoryError:
+        print(f"anatomorph: error: {_limits.memory_message()}", file=sys.stderr)
+        return EXIT_INPUT
+    except OSError as e:
+        msg = _limits.environment_error(e)
+        if msg is None:
+            return _internal_error(args, e)
+        print(f"anatomorph: error: {msg}", file=sys.stderr)
         return EXIT_INPUT
     except KeyboardInterrupt:
         print("anatomorph: interrupted", file=sys.stderr)
         return 130
     except Exception as e:  # a bug: one line on the terminal, the traceback in a file
-        logf = _runtime.state_dir() / "last-error.log"
-        logf.parent.mkdir(parents=True, exist_ok=True)
-        logf.write_text(f"{time.ctime()}\n{traceback.format_exc()}")
-        print(f"anatomorph: internal error: {type(e).__name__}: {e} (traceback in {logf})", file=sys.stderr)
-        if args.verbose:
-            traceback.print_exc()
-        return EXIT_FAIL
+        return _internal_error(args, e)
+    finally:
+        for k, v in saved_env.items():  # in-process callers (tests) get their environment back
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        if saved_rlimit is not None:
+            import resource
+
+            resource.setrlimit(resource.RLIMIT_AS, saved_rlimit)
+
+
+def _internal_error(args, e: BaseException) -> int:
+    logf = _runtime.state_dir() / "last-error.log"
+    logf.parent.mkdir(parents=True, exist_ok=True)
+    logf.write_text(f"{time.ctime()}\n{traceback.format_exc()}")
+    print(f"anatomorph: internal error: {type(e).__name__}: {e} (traceback in {logf})", file=sys.stderr)
+    if args.verbose:
+        traceback.print_exc()
+    return EXIT_FAIL
 
 
 if __name__ == "__main__":

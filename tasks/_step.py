@@ -264,7 +264,10 @@ class Step:
                 else:
                     why = explain(self._previous(store, rc.slot), comps)
                     log.info("  %-10s running  (%s)", self.name, why)
-                    outs = self.fn(StepContext(self, store), **inputs)
+                    from tasks._limits import step_guard
+
+                    with step_guard(self.name):  # time limit, MemoryError -> one line
+                        outs = self.fn(StepContext(self, store), **inputs)
                     if not isinstance(outs, dict) or not all(isinstance(v, Ref) for v in outs.values()):
                         raise StepError(f"step {self.name} must return a dict of Refs")
                     store.write_record(key, {"step": self.name, "components": comps,

@@ -116,11 +116,13 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
             os.fsync(f.fileno())
         os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the usual permissions
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(e, OSError) and e.filename is None and e.errno:  # say which file (disk full)
+            raise OSError(e.errno, e.strerror or os.strerror(e.errno), str(path)) from None
         raise
 
 
@@ -304,6 +306,25 @@ class Store:
         if not ok:
             self.discard(ref)
         return ok
+
+    def verify_objects(self) -> tuple[int, list[Path]]:
+        """Re-hash every object in the store (nothing is removed): ``(number checked,
+        paths whose bytes do not hash to their name)``. Temporary files are skipped."""
+        n, bad = 0, []
+        if not self.objects.exists():
+            return 0, []
+        for p in sorted(self.objects.rglob("*")):
+            if not p.is_file() or p.name.startswith("."):
+                continue
+            n += 1
+            digest = p.name[:64]  # the sha256 hex digest, then the extension (as put)
+            try:
+                ok = sha256_file(p) == digest and p.parent.name == digest[:2]
+            except FileNotFoundError:  # removed meanwhile (a corrupt one discarded)
+                continue
+            if not ok:
+                bad.append(p)
+        return n, bad
 
     def discard(self, ref: Ref) -> None:
         try:

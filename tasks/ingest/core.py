@@ -154,8 +154,13 @@ def parse_mesh(data: bytes, file_type: str) -> tuple[np.ndarray, np.ndarray]:
     except Exception as err:  # noqa: BLE001
         msg = " ".join(str(err).split()) or type(err).__name__
         raise MeshError(f"cannot read {ft.upper()} data ({msg[:120]})") from None
-    V = np.ascontiguousarray(np.asarray(V, dtype=np.float64).reshape(-1, 3))
-    F = np.ascontiguousarray(np.asarray(F, dtype=np.int64).reshape(-1, 3))
+    try:
+        V = np.ascontiguousarray(np.asarray(V, dtype=np.float64).reshape(-1, 3))
+        F = np.ascontiguousarray(np.asarray(F, dtype=np.int64).reshape(-1, 3))
+    except (ValueError, TypeError, OverflowError) as err:  # e.g. a truncated last line
+        msg = " ".join(str(err).split())
+        raise MeshError(f"cannot read {ft.upper()} data: the vertices or faces are not triples "
+                        f"(is the file truncated? {msg[:80]})") from None
     if len(V) == 0 and len(F) == 0:
         raise MeshError(f"cannot read {ft.upper()} data: the file holds no vertices or faces")
     return V, F
@@ -216,3 +221,48 @@ def validate(V: np.ndarray, F: np.ndarray, *, min_faces: int = MIN_FACES) -> Non
     diag = float(np.linalg.norm(Vf.max(axis=0) - Vf.min(axis=0)))
     if diag == 0.0 or not (area2 > (1e-12 * diag) ** 2).any():
         raise MeshError(f"all {len(F)} triangles are degenerate (zero area)")
+
+
+#: Default size limit (triangles): larger targets are decimated first (or refused).
+MAX_FACES = 2_000_000
+OVERSIZE = ("decimate", "refuse")
+
+
+def decimate(V: np.ndarray, F: np.ndarray, target_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """Quadric edge collapse (pymeshlab) down to at most ``target_faces`` triangles.
+
+    Deterministic for the same input. The vertex order of the result is pymeshlab's
+    (the topology changes, so there is no map back to the input vertices).
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+    F : (m, 3) int64
+    target_faces : int
+        At most this many triangles in the result.
+
+    Returns
+    -------
+    V : (n', 3) float64
+    F : (m', 3) int64, ``m' <= target_faces``
+    """
+    import pymeshlab
+
+    if len(F) <= target_faces:
+        return V, F
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(V, dtype=np.float64),
+                               face_matrix=np.asarray(F, dtype=np.int32)))
+    goal = int(target_faces)
+    for _ in range(3):  # the collapse may stop a little above the goal
+        ms.meshing_decimation_quadric_edge_collapse(targetfacenum=goal, preservetopology=False,
+                                                    qualitythr=0.3, planarquadric=True, autoclean=True)
+        if ms.current_mesh().face_number() <= target_faces:
+            break
+        goal = max(4, int(goal * 0.98))
+    m = ms.current_mesh()
+    Vd = np.ascontiguousarray(m.vertex_matrix(), dtype=np.float64)
+    Fd = np.ascontiguousarray(m.face_matrix(), dtype=np.int64)
+    if len(Fd) > target_faces:
+        raise MeshError(f"decimation stopped at {len(Fd)} triangles, above the limit of {target_faces}")
+    return Vd, Fd

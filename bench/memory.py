@@ -1,0 +1,203 @@
+"""Peak memory of ``anatomorph run`` on a ~2M-triangle input (issue 9).
+
+The input: a generated HM08 head (tasks/heads, 8,788 triangles, cm) subdivided 4 times
+(midpoint subdivision, every triangle into 4): 2,249,728 triangles, written as a binary
+PLY into a temporary folder (never committed). Each configuration runs in its own
+process with its own fresh cache (everything computed), ``--until landmarks`` (the whole
+pipeline on a 2M-triangle scan takes far more than the ~10 minutes this bench may use on
+the shared 2-core machine; from ``curves`` on the cost no longer depends on the scan's
+size, because the template is morphed onto the head-cut mesh). Peak RSS is the process's
+``ru_maxrss`` from ``os.wait4`` (the run process; its temporary Prefect server is a
+separate, smaller process); the per-step seconds come from ``OUT/<name>/report.json``.
+
+Configurations:
+
+- ``default``: ``ingest.max_faces`` = 2,000,000 (the default): the scan is decimated to
+  2M triangles first (quadric edge collapse), with a warning;
+- ``raised``: ``--set ingest.max_faces=3000000``: the 2.25M triangles go through as they are;
+- ``refuse``: ``--set ingest.oversize=refuse``: refused with one line (exit 2).
+
+    nice -n 10 .venv/bin/python bench/memory.py [--configs default,raised,refuse]
+
+Last figures (2026-12-12/13, 2 shared cores at load 4-8 from other work, niced; input
+2,249,728 triangles, 1,125,237 vertices, 54 MB PLY; ``--until landmarks``, coarse
+template irrelevant before curves). Seconds per step (from the run log), peak RSS (GB,
+sampled every 0.2 s, the run process only):
+
+    config   exit faces in   peak RSS  wall s   ingest  clean  headcut levelset orient curvature landmarks
+    refuse      2        -     0.66      15      (refused in the preflight, one line, nothing computed)
+    500k        0  499,999     3.63    2019    124.8   25.7     2.9    14.7   14.5     42.2   1766.2
+                 (peak RSS per step: ingest 1.18, clean 0.69, curvature 0.86, landmarks 3.63)
+    default     -  2,000,000  >18.1     >600    18.6   91.5     5.5    23.2    4.4    191.0   (stopped)
+
+``default`` (decimated to 2,000,000 with the warning) was an earlier run of this script
+without ``--max-memory``: its landmarks step had reached 18.1 GB RSS after ~4 minutes
+(the machine has 23 GB, shared), so it was stopped by hand; ``raised`` (2.25M as is) was
+not run for the same reason, and the ``default``/``raised`` re-runs under
+``--max-memory 8`` were stopped for time (they need >2 h: see below). The culprit is
+``tasks/landmarks/core.py:_ray_hits`` (the nose occlusion test): chunks of 256 rays against
+*all* t triangles above the nose plane build several (256, t, 3) float64 temporaries, 6 GB
+each for t ~ 1M, and its time grows as rays x triangles (1766 s at 500k triangles).
+Everything before the landmarks is modest (at most 1.2 GB at 500k; 0.96 GB seen during
+clean at 2M, that run was not sampled throughout). So today a 2M-triangle scan
+is impractical past the landmarks, and ``ingest.max_faces`` of about 200k-500k is the
+practical limit until ``_ray_hits`` bounds its chunk by triangles (e.g. ``256 * 2e5 // t``
+rays per chunk) or culls triangles per ray.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+CONFIGS = {
+    "default": [],
+    "raised": ["--set", "ingest.max_faces=3000000"],
+    "500k": ["--set", "ingest.max_faces=500000"],
+    "refuse": ["--set", "ingest.oversize=refuse"],
+}
+
+
+def make_input(path: Path, levels: int = 4) -> int:
+    import numpy as np
+    import trimesh
+
+    from tasks._store import encode_ply
+    from tasks.heads.core import Spec, load_head_data, make_head
+    from tasks.sources.core import acquire
+    from tasks._store import default_root
+
+    data = load_head_data(acquire("anny", default_root() / "sources"))
+    h = make_head(data, Spec(gender=0.5, age=0.5, unit="cm"))
+    V, F = np.asarray(h.V, float), np.asarray(h.F, np.int64)
+    for _ in range(levels):
+        V, F = trimesh.remesh.subdivide(V, F)
+    path.write_bytes(encode_ply(np.asarray(V, float), np.asarray(F, np.int64)))
+    return len(F)
+
+
+def _rss_gb(pid: int) -> float:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for ln in f:
+                if ln.startswith("VmRSS:"):
+                    return int(ln.split()[1]) / 2 ** 20
+    except OSError:
+        pass
+    return 0.0
+
+
+def run(cfg: str, scan: Path, tmp: Path, until: str | None, max_memory: float | None) -> dict:
+    """One configuration in its own process and cache: exit code, wall time, peak RSS
+    (``ru_maxrss``) and the peak RSS sampled (0.2 s) during each step."""
+    import threading
+
+    out, cache = tmp / f"out-{cfg}", tmp / f"cache-{cfg}"
+    cmd = [sys.executable, "-m", "flows.cli", "run", str(scan), "--out", str(out), "--cache", str(cache),
+           "--name", "big", *CONFIGS[cfg]]
+    if until:
+        cmd += ["--until", until]
+    if max_memory:
+        cmd += ["--max-memory", str(max_memory)]
+    env = dict(os.environ)
+    env.setdefault("ANATOMORPH_STATE", str(tmp / "state"))
+    t0 = time.perf_counter()
+    p = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    cur = {"step": "start-up"}
+    peak: dict[str, float] = {}
+
+    def read() -> None:
+        for ln in p.stderr:
+            lines.append(ln)
+            parts = ln.split()
+            if len(parts) >= 2 and parts[1] == "running":
+                cur["step"] = parts[0]
+
+    th = threading.Thread(target=read, daemon=True)
+    th.start()
+    while True:
+        pid, status, ru = os.wait4(p.pid, os.WNOHANG)
+        if pid:
+            break
+        r = _rss_gb(p.pid)
+        peak[cur["step"]] = max(peak.get(cur["step"], 0.0), r)
+        time.sleep(0.2)
+    p.returncode = os.waitstatus_to_exitcode(status)
+    th.join(timeout=10)
+    wall = time.perf_counter() - t0
+    ru_children = ru.ru_maxrss / 2 ** 20  # this run's process (and what it waited for)
+    err = "".join(lines)
+    (tmp / f"{cfg}.stderr").write_text(err)
+    res = {"config": cfg, "rc": p.returncode, "wall_s": round(wall, 1),
+           "peak_rss_gb": round(max(max(peak.values(), default=0.0), ru_children), 2),
+           "ru_maxrss_gb": round(ru_children, 2),
+           "step_peak_rss_gb": {k: round(v, 2) for k, v in peak.items()},
+           "steps": {}, "warning": "", "error": ""}
+    for ln in err.splitlines():
+        if ln.startswith("anatomorph: warning"):
+            res["warning"] = ln
+        if ln.startswith("anatomorph: error"):
+            res["error"] = ln
+        parts = ln.split()
+        if len(parts) >= 3 and parts[1] == "ran":  # "  clean      ran   91.473 s"
+            res["steps"][parts[0]] = float(parts[2])
+    rep = out / "big" / "report.json"
+    res["faces_after_ingest"] = None
+    if rep.exists():
+        r = json.loads(rep.read_text())
+        try:
+            from tasks._store import decode_ply
+
+            ing = next(s for s in r["steps"] if s["step"] == "ingest")["outputs"]["mesh"].split(":")[1]
+            obj = next((cache / "objects" / ing[:2]).glob(ing + "*"))
+            res["faces_after_ingest"] = len(decode_ply(obj.read_bytes())[1])
+        except Exception:
+            pass
+    return res
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--configs", default="refuse,500k,default,raised")
+    ap.add_argument("--until", default="landmarks")
+    ap.add_argument("--levels", type=int, default=4)
+    ap.add_argument("--max-memory", type=float, default=8.0,
+                    help="--max-memory GB of every run (guards the shared machine; 0: none)")
+    a = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="anatomorph-membench-"))
+    scan = tmp / "big.ply"
+    t0 = time.perf_counter()
+    n = make_input(scan, a.levels)
+    print(f"input: {n:,} triangles, {scan.stat().st_size / 2 ** 20:.0f} MB ({time.perf_counter() - t0:.0f} s to make)",
+          flush=True)
+    rows = []
+    for cfg in a.configs.split(","):
+        r = run(cfg, scan, tmp, a.until or None, a.max_memory or None)
+        rows.append(r)
+        print(json.dumps(r), flush=True)
+    order = ["start-up", "ingest", "clean", "headcut", "levelset", "orient", "curvature", "landmarks"]
+    print(f"\n{'config':<8} {'exit':>4} {'faces in':>10} {'peak RSS GB':>11} {'wall s':>7}  per step: seconds / peak RSS GB")
+    for r in rows:
+        fa = r.get("faces_after_ingest")
+        cells = [f"{s} {r['steps'].get(s, float('nan')):.1f}/{r['step_peak_rss_gb'].get(s, float('nan')):.2f}"
+                 for s in order if s in r["steps"] or s in r["step_peak_rss_gb"]]
+        print(f"{r['config']:<8} {r['rc']:>4} {fa if fa is not None else '-':>10} {r['peak_rss_gb']:>11.2f} "
+              f"{r['wall_s']:>7.1f}  " + ", ".join(cells))
+    for r in rows:
+        if r["warning"] or r["error"]:
+            print(f"{r['config']}: {(r['error'] or r['warning'])[:400]}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,91 @@
+"""Fuzz the input: hostile meshes through the CLI (in process, ``--until landmarks``).
+
+Every case must end with exit 0 and the outputs, or exit 2 and exactly one
+``anatomorph: error:`` line naming the file; never a traceback, never a step past the time
+limit, and every object in the store still hashes to its name afterwards (see
+:func:`tests.hardening.meshgen.check_case`). Hypothesis draws the cases (derandomized:
+the same cases every run); the count is printed at the end (``-s`` shows it).
+"""
+
+from __future__ import annotations
+
+import itertools
+import sys
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, Phase, example, given, settings
+
+from tests.hardening import meshgen
+
+TALLY = {"cases": 0, "ok": 0, "error": 0, "tracebacks": 0, "hangs": 0, "corrupt": 0, "objects": 0}
+_COUNTER = itertools.count()
+
+
+@pytest.fixture(scope="module")
+def fuzz_root(tmp_path_factory) -> Path:
+    """One folder (and one store, ``cache/``) for every case."""
+    return tmp_path_factory.mktemp("fuzz")
+
+
+def _run(case: dict, root: Path) -> dict:
+    i = next(_COUNTER)
+    data, ext = meshgen.make_case(case)
+    d = root / f"c{i:03d}"
+    d.mkdir()
+    scan = d / f"{meshgen.case_name(i, case)}.{ext}"
+    scan.write_bytes(data)
+    TALLY["cases"] += 1
+    try:
+        r = meshgen.check_case(scan, d / "out", root / "cache")
+    except AssertionError as e:
+        TALLY["tracebacks"] += "Traceback" in str(e) or "internal error" in str(e)
+        raise AssertionError(f"case {case}: {e}") from None
+    TALLY["ok" if r["rc"] == 0 else "error"] += 1
+    TALLY["hangs"] += r["hang"]
+    TALLY["objects"] = r["objects"]
+    assert not r["hang"], (case, r)
+    return r
+
+
+_SETTINGS = settings(max_examples=16, derandomize=True, deadline=None, database=None, print_blob=True,
+                     phases=(Phase.explicit, Phase.reuse, Phase.generate),  # no shrinking: bounded time
+                     suppress_health_check=list(HealthCheck))
+
+
+@_SETTINGS
+@given(case=meshgen.case_strategy(max_size=2))
+# the corners hypothesis may not reach in a few examples: extreme scales, a big mesh,
+# a partial head, inside-out, truncated files of each format
+@example(case={"shape": "headlike", "size": 3, "defects": [], "scale": 1e6, "offset": (5.0, -3.0, 100.0),
+               "fmt": "ply", "truncate": None, "seed": 1})
+@example(case={"shape": "partial_head", "size": 3, "defects": ["holes"], "scale": 1e-6,
+               "offset": (0.0, 0.0, 0.0), "fmt": "obj", "truncate": None, "seed": 2})
+@example(case={"shape": "sphere", "size": 4, "defects": ["inside_out", "duplicate"], "scale": 1.0,
+               "offset": (0.0, 0.0, 0.0), "fmt": "stl", "truncate": None, "seed": 3})
+@example(case={"shape": "blob", "size": 3, "defects": ["nonmanifold", "self_intersect", "degenerate"],
+               "scale": 1e3, "offset": (0.0, 0.0, 0.0), "fmt": "off", "truncate": None, "seed": 4})
+@example(case={"shape": "components", "size": 1, "defects": ["bowtie"], "scale": 1.0,
+               "offset": (0.0, 0.0, 0.0), "fmt": "ply_ascii", "truncate": None, "seed": 5})
+@example(case={"shape": "headlike", "size": 3, "defects": [], "scale": 1.0, "offset": (0.0, 0.0, 0.0),
+               "fmt": "ply", "truncate": 0.6, "seed": 6})
+@example(case={"shape": "cube", "size": 2, "defects": [], "scale": 1.0, "offset": (0.0, 0.0, 0.0),
+               "fmt": "obj", "truncate": 0.5, "seed": 7})
+@example(case={"shape": "torus", "size": 2, "defects": ["many_components"], "scale": 1.0,
+               "offset": (0.0, 0.0, 0.0), "fmt": "stl", "truncate": 0.3, "seed": 8})
+@example(case={"shape": "sheet", "size": 0, "defects": ["nan"], "scale": 1.0, "offset": (0.0, 0.0, 0.0),
+               "fmt": "off", "truncate": None, "seed": 9})
+def test_fuzz_inputs_give_a_model_or_one_line(case, fuzz_root):
+    _run(case, fuzz_root)
+
+
+def test_fuzz_tally():
+    """The closing figures (run after the fuzz test above)."""
+    t = TALLY
+    line = (f"fuzz: {t['cases']} cases ({t['ok']} ran to landmarks, {t['error']} one-line errors), "
+            f"{t['tracebacks']} tracebacks, {t['hangs']} hangs, {t['corrupt']} corrupted objects "
+            f"({t['objects']} objects verified in the store)")
+    sys.__stderr__.write("\n" + line + "\n")
+    if t["cases"] == 0:
+        pytest.skip("the fuzz test did not run")
+    assert t["cases"] >= 25 and t["tracebacks"] == t["hangs"] == t["corrupt"] == 0, line
