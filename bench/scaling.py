@@ -19,22 +19,23 @@ input does not grow with the scan's resolution, so they are constant in this tab
 bench/end_to_end.py for their seconds: ~3 min, most of it fTetWild in remesh). They are
 not re-run here (``--until surface_morph``).
 
-Last figures (2026-12-13 00:14-00:32 UTC, 2-core VM shared by three engineers, load
-average 5.2 -> 7.2, bench/cache.py alongside for 4 min; the 1M run was stopped after 9.4
-min in the landmarks step -- rerun: ``--timeout`` does that now -- so curves and
-surface_morph did not run at 1M; its peak MB is VmHWM when stopped):
+Last figures (2026-12-13 00:42-00:50 UTC, 2-core VM shared with two other jobs, load
+average 3.3-4.7), after the landmarks visibility test became a gridded one (before it,
+landmarks took 118.6 s at 100k triangles and did not finish in 9.4 min at 1M: an
+all-pairs ray test):
 
      triangles    ingest     clean   headcut  levelset    orient curvature landmarks    curves surface_m    total  peak MB
-         10000      0.89      2.86      0.25      8.02     13.37      0.42      2.57      3.31     10.63     42.3      362
-         99999      1.13      5.54      0.61      8.65     11.64      7.16    118.59      3.96     16.07    173.3     1183
-       1000000      3.48     37.48      2.02     12.95      5.63     95.34      >564         -         -   >721.2     6443
-      exponent      0.30      0.56      0.45      0.10     -0.19      1.18      1.66      0.08      0.18     0.61     0.63
-    (exponent: slope of log seconds over log triangles over the sizes where the step finished; total: complete rows only)
-    where the time goes at 99999 triangles: landmarks 68 %, surface_morph 9 %, orient 7 %, levelset 5 %
+         10000      0.70      1.87      0.09      5.20      5.13      0.23      0.22      1.25      5.55     20.2      417
+         99999      0.78      3.98      0.27      5.62      6.42      4.32      1.31      5.91     17.68     46.3      608
+       1000000      2.32     35.66      2.40     18.26      8.85     69.87      7.95      8.20    137.39    290.9     1953
+      exponent      0.26      0.64      0.71      0.27      0.12      1.24      0.78      0.41      0.70     0.58     0.34
 
-The landmarks step's ``_ray_hits`` (nose occlusion visibility: every ray against every
-triangle) is 190 of its 191 s at 100k (cProfile): rays x triangles ~ n^2. Discussion:
-bench/README.md.
+(exponent: slope of log seconds over log triangles, 10k to 1M.) Where the time goes at 1M
+triangles: surface_morph 47 % (snapping: closest points of 1M target samples onto the
+template and back), curvature 24 % (the folded stencil per vertex, ~n^1.2), clean 12 %,
+levelset 6 %. At 100k: 46 s through surface_morph.
+
+The steps after surface_morph do not depend on the scan's size (see above).
 """
 
 from __future__ import annotations
