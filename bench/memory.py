@@ -19,30 +19,22 @@ Configurations:
 
     nice -n 10 .venv/bin/python bench/memory.py [--configs default,raised,refuse]
 
-Last figures (2026-12-12/13, 2 shared cores at load 4-8 from other work, niced; input
-2,249,728 triangles, 1,125,237 vertices, 54 MB PLY; ``--until landmarks``, coarse
-template irrelevant before curves). Seconds per step (from the run log), peak RSS (GB,
-sampled every 0.2 s, the run process only):
+Last figures (2026-12-13 00:54-01:04 UTC, 2 shared cores at load 2.7-3.4, niced; input
+2,249,728 triangles, 1,125,237 vertices, 54 MB PLY; ``--until landmarks``), after the
+landmarks visibility test became a gridded one. Seconds / peak RSS (GB) per step, peak RSS
+of the run process (sampled every 0.2 s):
 
-    config   exit faces in   peak RSS  wall s   ingest  clean  headcut levelset orient curvature landmarks
-    refuse      2        -     0.66      15      (refused in the preflight, one line, nothing computed)
-    500k        0  499,999     3.63    2019    124.8   25.7     2.9    14.7   14.5     42.2   1766.2
-                 (peak RSS per step: ingest 1.18, clean 0.69, curvature 0.86, landmarks 3.63)
-    default     -  2,000,000  >18.1     >600    18.6   91.5     5.5    23.2    4.4    191.0   (stopped)
+    config   exit   faces in  peak RSS  wall s   ingest      clean      headcut   levelset  orient    curvature   landmarks
+    default     0  2,000,000      1.94   261.6   14.7/1.11  47.8/1.34  3.1/0.79  17.2/1.27  5.4/0.90  134.5/1.94  15.9/1.01
+    raised      0  2,249,728      2.07   282.0    3.2/0.60  46.8/1.47  3.6/0.62  21.5/1.32  5.0/0.90  163.1/2.05  20.2/1.12
+    refuse      2          -      0.66      15   (refused in the preflight, one line, nothing computed; earlier run)
 
-``default`` (decimated to 2,000,000 with the warning) was an earlier run of this script
-without ``--max-memory``: its landmarks step had reached 18.1 GB RSS after ~4 minutes
-(the machine has 23 GB, shared), so it was stopped by hand; ``raised`` (2.25M as is) was
-not run for the same reason, and the ``default``/``raised`` re-runs under
-``--max-memory 8`` were stopped for time (they need >2 h: see below). The culprit is
-``tasks/landmarks/core.py:_ray_hits`` (the nose occlusion test): chunks of 256 rays against
-*all* t triangles above the nose plane build several (256, t, 3) float64 temporaries, 6 GB
-each for t ~ 1M, and its time grows as rays x triangles (1766 s at 500k triangles).
-Everything before the landmarks is modest (at most 1.2 GB at 500k; 0.96 GB seen during
-clean at 2M, that run was not sampled throughout). So today a 2M-triangle scan
-is impractical past the landmarks, and ``ingest.max_faces`` of about 200k-500k is the
-practical limit until ``_ray_hits`` bounds its chunk by triangles (e.g. ``256 * 2e5 // t``
-rays per chunk) or culls triangles per ray.
+``default`` decimates to 2,000,000 triangles first (quadric edge collapse) with the
+warning; ``raised`` is ``--set ingest.max_faces=3000000``. From ``curves`` on, the cost
+does not depend on the scan's size (bench/scaling.py: 1M triangles through surface_morph
+in 291 s). Before the gridded visibility test (an earlier run of this script), the
+landmarks step reached 18.1 GB after ~4 minutes on the 2M input and 1766 s at 500k
+triangles: every ray against every triangle in (256, t, 3) temporaries.
 """
 
 from __future__ import annotations
