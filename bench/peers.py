@@ -64,7 +64,7 @@ that head, then orient and landmarks failed: "no nose found on the profile curve
 peers were not run there. ICT lm_p95 / lm_max: the two alar points (a definition mismatch
 with ICT's Multi-PIE points: ~9-10 mm already at the landmark-fitted start). ``inv`` here
 is measured on the pipeline's head mesh *with* its hole-filling faces (the surface morph
-itself does not snap onto those), so ours shows 0-8 where its own report says 0.
+itself does not snap onto those), so ours shows up to 8 on ICT where its own report says 0.
 Discussion: bench/README.md.
 
     == HM08: 10 targets (mm; per-target values aggregated: median over targets; 'max' rows: worst target) ==
