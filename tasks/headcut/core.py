@@ -28,6 +28,9 @@ Rule
 4. If both ends qualify, the rounder blob (width/length nearer 1) is the head.
    If none qualifies, nothing is cut: the input already is a head (a neck stub without
    shoulders beyond it is kept).
+4b. A cut that would remove more than 70 % of the area needs something clearly wider than
+   the head beyond the neck (1.3 times its widest slab: a torso); otherwise nothing is
+   cut (a head with a wide neck is not cut through the face).
 5. Cut with the plane through the neck section perpendicular to the long axis; keep the
    connected part on the head side that holds the head end (raised arms are dropped);
    close each cut loop with a fan around its centroid.
@@ -216,7 +219,8 @@ def extract_head(V: np.ndarray, F: np.ndarray, *, n_bins: int = 100, n_samples: 
                  shoulder_ratio: float = 1.25, neck_ratio: float = 0.9,
                  min_head_frac: float = 0.06, max_head_frac: float = 0.8,
                  stub_neck_ratio: float = 0.75, stub_width_ratio: float = 1.05,
-                 stub_min_head_frac: float = 0.35, filled: np.ndarray | None = None,
+                 stub_min_head_frac: float = 0.35, max_removed_frac: float = 0.7,
+                 body_width_ratio: float = 1.3, filled: np.ndarray | None = None,
                  face_only_fill_frac: float = 0.12, seed: int = 0) -> HeadCut:
     """Find the head and cut below the neck (see the module docstring for the rule).
 
@@ -240,6 +244,10 @@ def extract_head(V: np.ndarray, F: np.ndarray, *, n_bins: int = 100, n_samples: 
         The shoulder-stub rule (rule 3b of the module docstring): largest neck girth
         relative to the head's, least width of a slab beyond the neck relative to the
         head's widest slab, least head length as a fraction of the long axis.
+    max_removed_frac, body_width_ratio : float
+        A cut that would remove more than ``max_removed_frac`` of the area needs a body
+        beyond the neck: its widest slab at least ``body_width_ratio`` times the head's
+        widest (rule 4b); otherwise nothing is cut.
     filled : (m,) bool or None
         Faces that ``clean`` added to close holes. A filled opening of at least
         ``face_only_fill_frac`` of the area that faces sideways of the long axis (the open
@@ -313,7 +321,11 @@ def extract_head(V: np.ndarray, F: np.ndarray, *, n_bins: int = 100, n_samples: 
         length = abs(tt[ineck] - tt[0])
         if pieces != 1:
             continue
+        wdd = wd[::-1] if sign > 0 else wd
+        beyond = float(wdd[ineck + 1:].max() / max(float(wdd[: ineck + 1].max()), 1e-300)) \
+            if ineck + 1 < len(wdd) else 0.0
         ends.append({"sign": sign, "t_neck": float(tt[ineck]), "pieces": pieces, "rule": rule,
+                     "beyond_width_ratio": beyond,
 
                      "roundness": float(min(width, length) / max(width, length, 1e-300)),
                      "neck_girth_rel": float(gg[ineck] / gg[: ineck + 1].max())})
@@ -347,6 +359,13 @@ def extract_head(V: np.ndarray, F: np.ndarray, *, n_bins: int = 100, n_samples: 
     orig_vid = np.concatenate([used, np.full(len(V3) - len(V2), -1, np.int64)])
     orig_fid = np.concatenate([keep_f, np.full(len(F3) - len(F2), -1, np.int64)])
     frac = 1.0 - float(ar[kept].sum() / ar.sum())
+    if frac > max_removed_frac and e["beyond_width_ratio"] < body_width_ratio:
+        # most of the surface would go, yet what lies beyond the "neck" is no wider than
+        # the head: a head with a wide neck cut through the face, not a head on a body
+        return keep_all(V, F, f"nothing cut: the part below the narrowest section "
+                              f"({100 * frac:.0f} % of the area) is no wider than the head "
+                              f"({e['beyond_width_ratio']:.2f}x), so it is not a body",
+                        {**details, "rejected_end": e})
     details.update({"end": e, "ends": ends, "cut_loops_closed": int(len(V3) - len(V2))})
     return HeadCut(V=V3, F=F3, orig_vid=orig_vid, orig_fid=orig_fid, kept_faces=kept, cut=True,
                    plane_point=p0, plane_normal=normal, area_removed_frac=frac,

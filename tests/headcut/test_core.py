@@ -137,7 +137,9 @@ def test_hm08_head_nothing_big_cut(anny_tree):
     from tasks.heads import core as heads
 
     data = heads.load_head_data(anny_tree)
-    for seed in (3, 4, 8):  # 8: a near-neck slab of two pieces must stay rejected
+    # 8: a near-neck slab of two pieces must stay rejected; 2008: a wide neck, where the
+    # narrowest section runs through the face (rule 4b: what lies beyond is no body)
+    for seed in (3, 4, 8, 2008):
         h = heads.make_head(data, heads.random_spec(seed, pose="random", modifiers=data.modifiers))
         cl = clean_mesh(h.V, h.F)
         r = core.extract_head(cl.V, cl.F)
