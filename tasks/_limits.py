@@ -56,18 +56,24 @@ class StepMemoryError(StepError):
     """A step needed more memory than the process may have."""
 
 
-def step_timeout() -> float:
-    """The per-step limit in seconds from the environment; 0 means none."""
-    raw = os.environ.get(ENV_TIMEOUT, "").strip()
+def _env_number(name: str, what: str) -> tuple[str, float | None]:
+    """``(raw text, its value)`` of a numeric environment setting (value None when unset);
+    text that is no number is one clear error naming ``what``."""
+    raw = os.environ.get(name, "").strip()
     if not raw:
-        return DEFAULT_STEP_TIMEOUT
+        return raw, None
     try:
-        v = float(raw)
+        return raw, float(raw)
     except ValueError:
         from tasks.errors import AnatomorphError
 
-        raise AnatomorphError(f"{ENV_TIMEOUT}={raw!r}: not a number of seconds") from None
-    return max(0.0, v)
+        raise AnatomorphError(f"{what}={raw!r}: not a number") from None
+
+
+def step_timeout() -> float:
+    """The per-step limit in seconds from the environment; 0 means none."""
+    _, v = _env_number(ENV_TIMEOUT, f"{ENV_TIMEOUT} (seconds)")
+    return DEFAULT_STEP_TIMEOUT if v is None else max(0.0, v)
 
 
 def timeout_message(step: str, limit: float) -> str:
@@ -169,15 +175,9 @@ def step_guard(step: str, limit: float | None = None, grace: float | None = None
 # -- memory ----------------------------------------------------------------------------
 
 def memory_limit_gb() -> float | None:
-    raw = os.environ.get(ENV_MEMORY, "").strip()
-    if not raw:
+    raw, v = _env_number(ENV_MEMORY, f"--max-memory / {ENV_MEMORY} (GB)")
+    if v is None:
         return None
-    try:
-        v = float(raw)
-    except ValueError:
-        from tasks.errors import AnatomorphError
-
-        raise AnatomorphError(f"--max-memory / {ENV_MEMORY}={raw!r}: not a number of GB") from None
     if v <= 0:
         from tasks.errors import AnatomorphError
 
