@@ -45,8 +45,10 @@ vertices), factorization 0.18-0.55 s (factorising anew per target would add < 1 
 (every one of the 30 heads: 0 inverted; the level-set test alone: 232-568 per head; on the
 truth: level-set test alone 24-318, combined 0-4. Landmark transfer is flattered: the
 synthetic curves run through most face landmarks.) Front-only HM08 cut (x > 0, exact
-curves): fit on the part that exists 0.030 mm, t2s face 0.383 / p95 1.904 mm, **96
-inverted** (at the nose and lips, where the unsnapped Poisson fill folds), 7.2 s.
+curves): fit on the part that exists 0.030 mm, t2s face 0.383 / p95 1.904 mm, 96
+inverted (at the nose and lips, where the unsnapped Poisson fill folds), 7.2 s; since
+``untangle_region`` (2026-12-13 02:56, load ~8): 0.030 mm, 0.382 / 1.902 mm, **0
+inverted** (the 96 go in the first untangle pass), 25.6 s.
 
 ``--real`` (the whole pipeline from the scan file in its own pose and units: orient,
 curvature, landmarks, curves, surface_morph; mm; ICT in real mm from gt.json, statue and
@@ -59,19 +61,44 @@ part of the scan that exists; ``step_s`` the surface_morph step):
     ict_dev_2                      0.436     1.752     0.225     1.071     2.786    16.770         0       278     2.721     0.021      8540     8.5
     ict_dev_3                      0.178     0.959     0.157     0.603     3.264    10.776         0       390     2.799     0.016      9122    11.4
     statue_igea                    0.825     3.602         -         -         -         -         0      1647     3.184     0.175      9672    47.9
-    creature_beast                 4.745    22.555         -         -         -         -         6      3127       nan     0.615      6628    20.1
-    ict_dev_0 front (auto)         4.722    42.030     1.680     9.328    72.616    84.756         2      1057     3.033     0.158      6092     6.1
+    creature_beast                 4.744    22.555         -         -         -         -         0      3109       nan     0.615      6628     7.0
+    ict_dev_0 front (auto)         6.919    56.963     0.302     1.930     3.372    13.864         0      1197     2.275     0.058      6949     9.9
     ict_dev_0 front (gt frame)     5.318    49.183     0.183     0.993     6.465    14.963         0      1042     2.911     0.025      7809     3.7
 
 ICT landmark medians include the two alar points (10.7-16.8 mm: ICT's alar points are the
 nostril-base points of Multi-PIE-68, not the template's alar crest; see bench/peers.py) and
-the nose bridge (3.3-6.6 mm: a definition difference too). The creature: 6 triangles at
-its mouth and outer eye corners stay inverted; its neck was cut higher than the template's,
-so the template neck below the cut has no scan (s2t). The face-only cut of ict_dev_0
+the nose bridge (3.3-6.6 mm: a definition difference too). The creature (re-run
+2026-12-13 02:40-02:50 UTC, load 7-10; HM08 30 and ICT/statue rows unchanged by it, to the
+digit): 0 inverted (was 6). The 6 were triangles of the
+second Poisson solve (unsnapped by all 6 unsnap passes) at both mouth corners and the left
+outer eye corner, squeezed to 5-42 % of their template area and nearly edge-on (cos -0.06 to
+-0.24 with their template normal); 1 mm from the target inside the beast's mouth crease the
+reference normal flips between the two lips (the closest target face is the opposite lip),
+so the template patch and the springs, moving them by millimetres, flagged 10-16 instead of
+6 and were never kept. ``core.untangle_region`` (an untangling by optimisation: every
+triangle of the region gets a projected area >= 1/4 of its template area along its
+reference or its template normal, with a smooth displacement) removes them in the first
+untangle pass, moving no vertex more than 0.16 mm; they then face along their template
+normal (cos 0.43-0.72, 35-59 % of their template area). ``--breakdown`` shows where the
+creature's s2t comes from (mm, template size; share of the summed distance):
+
+    region       n   mean    p95  share | snapped n  mean | unsnapped mean
+    face      6981   0.75   3.23   0.08 |      3687  0.11 |   1.47
+    ears      2562   6.57  15.88   0.26 |       961  3.62 |   8.34
+    neck       193  63.49  94.88   0.19 |         0     - |  63.49
+    cranium   3695   7.95  38.92   0.46 |      1980  0.10 |  17.01
+
+i.e. 92 % of it is outside the face, mostly on vertices not snapped: the template's throat and
+lower back of the head hang below the creature's neck cut (its head mesh ends 10 mm above
+the template's chin height in the canonical frame; 525 of the 1802 unsnapped vertices
+farther than 10 mm lie below the cut), and the human ears, not boxed on the creature (no
+ear box found), snap and fold and are unsnapped by the repair (1191 of their 2562 vertices).
+The face alone: 0.75 mean / 3.23 p95. The face-only cut of ict_dev_0
 (everything 9 cm in front of the outer eye corners, to 4 cm below the chin): `headcut`
-keeps it whole (rule 0) and nothing snaps onto its filled back, but the automatic
-orientation misses its frame (72 mm landmark error: a wrong pose, reported with confidence
-0.00); with the ground-truth frame given (``--set orient.frame=...``) it completes to a
+keeps it whole (rule 0) and nothing snaps onto its filled back; the automatic
+orientation used to miss its frame (72 mm landmark error, row 4.722 ... 2 inverted), on
+the 02:58 re-run (upstream steps changed by others) it finds it (landmark median 3.4 mm,
+t2s 0.302 / 1.930, 0 inverted; the untangle passes did not run); with the ground-truth frame given (``--set orient.frame=...``) it completes to a
 whole head: fit on the part that exists 0.025 mm (snapped vertices), t2s over the face
 0.183 / p95 0.993 mm, 0 inverted; the automatic eye-corner landmarks on the face-only scan
 are 9-14 mm off.
@@ -292,6 +319,44 @@ def real_metrics(folder, scan, gt, lvid, outer, F):
     return out
 
 
+def region_breakdown(folder, V, lvid, outer, upm=None):
+    """Where a published morph's skin->target distance comes from: per template region
+    (``face`` within 30 mm of a face landmark, ``ears`` within 35 mm of a side extreme,
+    ``neck`` more than 10 mm below the chin, ``cranium`` the rest; outer skin outside the
+    ear boxes), split into snapped and not snapped vertices. Rows ``(region, n, mean, p95,
+    share of the summed distance, snapped n, snapped mean, unsnapped mean)`` in mm."""
+    import json
+    from scipy.spatial import cKDTree
+    from tasks._store import decode_ply
+
+    Vs, _, fl = decode_ply((folder / "surface.ply").read_bytes())
+    Vh, Fh, _ = decode_ply((folder / "head.ply").read_bytes())
+    if upm is None:
+        upm = json.loads((folder / "report.json").read_text())["surface_morph"]["target_scale"] / 1000.0
+    m = outer & ~fl["in_ear_box"].astype(bool)
+    sn = fl["snapped"].astype(bool)
+    d = np.zeros(len(Vs))
+    d[m] = core.closest_points(Vs[m], Vh, Fh)[0] / upm
+    L = np.array([V[lvid[k]] for k in FACE_LMS if lvid.get(k, -1) >= 0])
+    neck = V[:, 1] < V[lvid["chin"], 1] - 0.010
+    ear = np.zeros(len(V), bool)
+    for k in ("side_extreme_left", "side_extreme_right"):
+        if lvid.get(k, -1) >= 0:
+            ear |= np.linalg.norm(V - V[lvid[k]], axis=1) < 0.035
+    ear &= ~neck
+    face = (cKDTree(L).query(V)[0] < 0.030) & ~neck & ~ear
+    tot = d[m].sum()
+    rows = []
+    for name, g in (("face", face), ("ears", ear), ("neck", neck), ("cranium", ~(face | ear | neck))):
+        g = g & m
+        if not g.any():
+            continue
+        rows.append((name, int(g.sum()), d[g].mean(), np.percentile(d[g], 95), d[g].sum() / tot,
+                     int((g & sn).sum()), d[g & sn].mean() if (g & sn).any() else np.nan,
+                     d[g & ~sn].mean() if (g & ~sn).any() else np.nan))
+    return rows
+
+
 def _target_phi(folder):
     """Target points (target frame) -> the target's shrink-wrap signed distance (canonical m)."""
     import json
@@ -340,7 +405,7 @@ def gt_frame(gt, V, lvid):
     return T
 
 
-def real_heads(V, F, fields, lvid, folders=None):
+def real_heads(V, F, fields, lvid, folders=None, breakdown=False):
     """The pipeline (orient -> ... -> surface_morph) on every head in shared/data; then a
     face-only cut of ict_dev_0, automatic and with the ground-truth frame given."""
     import json
@@ -383,6 +448,12 @@ def real_heads(V, F, fields, lvid, folders=None):
             for c in cols), flush=True)
         if "per_lm" in m:
             print(" " * 26 + "landmarks: " + ", ".join(f"{k} {v}" for k, v in m["per_lm"].items()))
+        if breakdown:
+            upm = float(gt["target_units_per_mm"]) if gt else None
+            print(" " * 26 + "s2t by template region: region n mean p95 share | snapped n mean | unsnapped mean")
+            for row in region_breakdown(folder, V, lvid, outer, upm):
+                print(" " * 28 + f"{row[0]:<8}{row[1]:6d}{row[2]:8.2f}{row[3]:8.2f}{row[4]:6.2f} |"
+                      f"{row[5]:6d}{row[6]:7.2f} |{row[7]:7.2f}")
     return rows
 
 
@@ -397,6 +468,9 @@ def main(argv=None):
     ap.add_argument("--real-only", nargs="*", default=None, metavar="FOLDER",
                     help="only the real heads (all, or these shared/data folders; 'front' for "
                          "the face-only cut)")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="with --real/--real-only: the skin->target distance per template "
+                         "region (face, ears, neck, cranium), snapped and not")
     ap.add_argument("--truth", action="store_true",
                     help="also count the inversion test's hits on the exact correspondence")
     ap.add_argument("--interior", action="store_true",
@@ -407,7 +481,7 @@ def main(argv=None):
 
     V, F, fields, lvid = load_template()
     if a.real_only is not None:
-        real_heads(V, F, fields, lvid, folders=a.real_only or None)
+        real_heads(V, F, fields, lvid, folders=a.real_only or None, breakdown=a.breakdown)
         return
     outer, curves, cons, system, tt = prepare_template(V, F, fields, lvid, interior=a.interior)
     print(f"template {len(V)} v / {len(F)} f, {len(curves)} curves, {len(cons.crossings.edges)} "
@@ -449,7 +523,7 @@ def main(argv=None):
     if a.front:
         front_case(tpl, data)
     if a.real:
-        real_heads(V, F, fields, lvid)
+        real_heads(V, F, fields, lvid, breakdown=a.breakdown)
 
 
 def front_case(tpl, data):

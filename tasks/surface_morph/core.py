@@ -28,6 +28,10 @@ Pipeline (:func:`morph_surface`), everything in the canonical frame:
 4. **Second Poisson solve**: the snapped vertices become Dirichlet vertices; everything
    else (inner surfaces, ear boxes, the part of a partial scan that is missing) follows
    from the curve crossings and the snapped seam, so there is no discontinuity.
+   Triangles still inverted are unsnapped with a growing ring and filled in again; what
+   remains (a crease the template and the target fold differently) is untangled locally:
+   template patch, springs, or :func:`untangle_region` (optimisation: every triangle gets
+   a positive projected area along its target or template normal).
 
 Ear/horn boxes (§9.1, :func:`ear_boxes`): from each side-extreme landmark, the connected
 set of target vertices with |k1|+|k2| > 140 (canonical 1/m) reachable from it; then the box
@@ -830,6 +834,88 @@ def _template_patch(V: np.ndarray, X: np.ndarray, A: sp.csr_matrix, region: np.n
     return Y
 
 
+
+def untangle_region(V: np.ndarray, X: np.ndarray, F: np.ndarray, region: np.ndarray,
+                    face_normal_fn, *, prior: np.ndarray | None = None,
+                    min_area_frac: float = 0.25, smooth: float = 0.1,
+                    rounds: int = 3, maxiter: int = 300) -> np.ndarray:
+    """``X`` with the ``region`` vertices moved so that every triangle touching them faces
+    its reference direction: a direct untangling by optimisation (in the spirit of
+    Knupp's and Escobar's mesh untangling), for folds no relaxation removes.
+
+    Minimises, over the free vertices (everything outside ``region`` fixed at ``X``),
+    ``sum_f max(0, eps_f - a_f)^2 / eps_f^2 + smooth * sum_edges |d_ij - d0_ij|^2 / h^2``
+    where ``a_f`` is triangle ``f``'s area projected on its reference normal
+    (``face_normal_fn(centroids, face_ids)``: unit vectors, re-evaluated each round),
+    ``eps_f = min_area_frac`` times its template area (``V``), ``d_ij`` the edge vectors
+    and ``d0_ij`` those of ``X`` (the fold is pulled out with a smooth displacement, the
+    rest of the patch keeps its shape), ``h`` the median template edge. L-BFGS-B with the
+    analytic gradient; ``rounds`` restarts with the normals re-evaluated where the
+    triangles moved to.
+
+    With ``prior`` ((m, 3) template face normals), ``a_f`` is the larger of the two
+    projected areas (on the reference normal and on the prior): the inversion test
+    (:func:`inverted_faces` with ``prior``) flags a triangle only when it points against
+    both, and inside a crease the target's reference normal flips between the two sides
+    of the crease as the triangle moves (the lips of a mouth corner thinner than the
+    level-set grid: the closest target face is on the opposite lip), while the prior does
+    not move. The margin ``eps_f`` makes the repaired triangle face that way by a real
+    amount (a quarter of its template area projected), not by a rounding error.
+    """
+    from scipy.optimize import minimize
+
+    Y = np.asarray(X, np.float64).copy()
+    free = np.flatnonzero(region)
+    if len(free) == 0:
+        return Y
+    fsel = np.flatnonzero(region[F].any(1))
+    Fr = F[fsel]
+    tv = np.cross(V[Fr[:, 1]] - V[Fr[:, 0]], V[Fr[:, 2]] - V[Fr[:, 0]])
+    eps = min_area_frac * 0.5 * np.linalg.norm(tv, axis=1)
+    eps = np.maximum(eps, 1e-12)
+    E = np.unique(np.sort(np.concatenate([Fr[:, [0, 1]], Fr[:, [1, 2]], Fr[:, [2, 0]]]), 1), axis=0)
+    h2 = float(np.median(np.sum((V[E[:, 0]] - V[E[:, 1]]) ** 2, 1)))
+    Np = None if prior is None else np.asarray(prior, np.float64)[fsel]
+    for _ in range(rounds):
+        Nf = face_normal_fn(Y[Fr].mean(1), fsel)
+        D0 = Y[E[:, 0]] - Y[E[:, 1]]
+        base = Y.copy()
+
+        def fun(z):
+            P = base.copy()
+            P[free] = z.reshape(-1, 3)
+            e1 = P[Fr[:, 1]] - P[Fr[:, 0]]
+            e2 = P[Fr[:, 2]] - P[Fr[:, 0]]
+            cr = np.cross(e1, e2)
+            a = 0.5 * np.einsum("ij,ij->i", Nf, cr)
+            Nu = Nf
+            if Np is not None:   # either orientation passes: pull towards the nearer one
+                ap = 0.5 * np.einsum("ij,ij->i", Np, cr)
+                use_p = ap > a
+                a = np.where(use_p, ap, a)
+                Nu = np.where(use_p[:, None], Np, Nf)
+            viol = np.maximum(eps - a, 0.0) / eps
+            f = float(np.sum(viol ** 2))
+            ga = -2.0 * viol / eps                      # d f / d a
+            g1 = 0.5 * np.cross(e2, Nu) * ga[:, None]
+            g2 = 0.5 * np.cross(Nu, e1) * ga[:, None]
+            G = np.zeros_like(P)
+            np.add.at(G, Fr[:, 1], g1)
+            np.add.at(G, Fr[:, 2], g2)
+            np.add.at(G, Fr[:, 0], -(g1 + g2))
+            R = (P[E[:, 0]] - P[E[:, 1]]) - D0
+            f += smooth * float(np.sum(R ** 2)) / h2
+            gr = 2.0 * smooth * R / h2
+            np.add.at(G, E[:, 0], gr)
+            np.add.at(G, E[:, 1], -gr)
+            return f, G[free].ravel()
+
+        res = minimize(fun, Y[free].ravel(), jac=True, method="L-BFGS-B",
+                       options={"maxiter": maxiter})
+        Y[free] = res.x.reshape(-1, 3)
+    return Y
+
+
 def _fill_unsnapped(V, F, Vs, snapped, cons, gc, gd, method, released=None):
     """Second Poisson solve: the snapped vertices (and curve vertices) are Dirichlet data,
     everything else (inner surfaces, ear boxes, a partial scan's missing part, unsnapped
@@ -879,7 +965,8 @@ def morph_surface(V: np.ndarray, F: np.ndarray, system: SurfaceSystem, cons: Cur
     unsnap_residual : triangles still inverted after the second Poisson solve are unsnapped
         (with k rings at pass k, at most ``max_unsnap`` passes) and filled in again
     max_untangle : passes (growing region) over what is still inverted after that: the
-        template patch fitted to the region's surroundings or zero-length springs, each kept
+        template patch fitted to the region's surroundings, zero-length springs, or the
+        untangling by optimisation (:func:`untangle_region`), whichever leaves fewer, kept
         only if fewer triangles are inverted
     use_prior : a triangle is inverted only if it also points against its template normal
         (see :func:`inverted_faces`)
@@ -960,16 +1047,26 @@ def morph_surface(V: np.ndarray, F: np.ndarray, system: SurfaceSystem, cons: Cur
         released |= region
     # what is still inverted (creases the template and the target fold differently, e.g. a
     # mouth corner): a small region around it is replaced by the template's own patch fitted
-    # to its surroundings, or relaxed with zero-length springs (whichever leaves fewer),
-    # kept only if the count goes down
+    # to its surroundings, relaxed with zero-length springs, or untangled by optimisation
+    # (whichever leaves fewer), kept only if the count goes down
     untangle = []
+
+    def untangle_normals(C, fids, far=0.005):
+        # the reference of the inversion test: the target's normal, the prior alone away
+        # from the target (see :func:`inverted_faces`)
+        n = normal_fn(C)
+        if phi_fn is not None and prior is not None:
+            n = np.where((phi_fn(C) > far)[:, None], prior[fids], n)
+        return n
+
     left = inverted_faces(Vf, F, normal_fn, fo, phi_fn=phi_fn, prior=prior)
     for k in range(max_untangle if left.any() else 0):
         seed = np.zeros(len(V), bool)
         seed[F[left].ravel()] = True
         region = grow(seed, A, 1 + k) & outer & ~box_m
         best_y = None
-        for Y in (_template_patch(V, Vf, A, region), relax_springs(Vf, A, region)):
+        for Y in (_template_patch(V, Vf, A, region), relax_springs(Vf, A, region),
+                  untangle_region(V, Vf, F, region, untangle_normals, prior=prior)):
             ly = inverted_faces(Y, F, normal_fn, fo, phi_fn=phi_fn, prior=prior)
             if best_y is None or ly.sum() < best_y[1].sum():
                 best_y = (Y, ly)

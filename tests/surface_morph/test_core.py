@@ -225,3 +225,62 @@ def test_ear_box_from_side_extreme_high_curvature():
     lo, hi = boxes["left"]
     assert core.in_boxes(V[ear], boxes).all()
     assert hi[2] < -0.05
+
+
+def _folded_grid():
+    """Planar grid (+z up) with one interior vertex pushed across its one-ring: the faces
+    around it fold over (face normal -z)."""
+    V, F = grid(10)
+    i = int(np.argmin(np.linalg.norm(V[:, :2] - [0.1, 0.1], axis=1)))
+    X = V.copy()
+    X[i, 0] += 1.6 * (2.0 / 10)
+    return V, F, X, i
+
+
+def _proj_area(X, F, n):
+    return 0.5 * np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]]) @ n
+
+
+def test_untangle_region_unfolds_a_fold():
+    V, F, X, i = _folded_grid()
+    up = lambda P: np.tile([0.0, 0.0, 1.0], (len(P), 1))  # noqa: E731
+    bad = core.inverted_faces(X, F, up)
+    assert bad.sum() >= 2
+    A = core.adjacency(F, len(V))
+    seed = np.zeros(len(V), bool)
+    seed[F[bad].ravel()] = True
+    region = core.grow(seed, A, 1) & ~np.isin(np.arange(len(V)), boundary(V))
+    Y = core.untangle_region(V, X, F, region, lambda C, fids: up(C))
+    assert core.inverted_faces(Y, F, up).sum() == 0
+    # every triangle touching the region faces +z by the margin (a quarter of its
+    # template area, up to the optimiser's tolerance); nothing outside the region moved
+    touch = region[F].any(1)
+    a0 = _proj_area(V, F, np.array([0.0, 0.0, 1.0]))
+    assert (_proj_area(Y, F, np.array([0.0, 0.0, 1.0]))[touch] > 0.2 * a0[touch]).all()
+    assert np.array_equal(Y[~region], X[~region])
+
+
+def test_untangle_region_follows_the_prior_where_the_reference_flips():
+    """Inside a crease the target's reference normal flips sign (here: -z on a disc, as
+    when the closest target face is on the opposite lip); the test flags a triangle only
+    against both the reference and its template normal, so the untangling pulls the fold
+    back along the template normal there instead of chasing the flipping reference."""
+    V, F, X, i = _folded_grid()
+    prior = core.face_normals(V, F)                       # +z
+    c = V[i, :2]
+
+    def ref(P):
+        N = np.tile([0.0, 0.0, 1.0], (len(P), 1))
+        N[np.linalg.norm(P[:, :2] - c, axis=1) < 0.15] *= -1.0
+        return N
+
+    bad = core.inverted_faces(X, F, ref, prior=prior)
+    assert bad.sum() >= 1
+    A = core.adjacency(F, len(V))
+    seed = np.zeros(len(V), bool)
+    seed[F[bad].ravel()] = True
+    region = core.grow(seed, A, 1) & ~np.isin(np.arange(len(V)), boundary(V))
+    Y = core.untangle_region(V, X, F, region, lambda C, fids: ref(C), prior=prior)
+    assert core.inverted_faces(Y, F, ref, prior=prior).sum() == 0
+    touch = region[F].any(1)
+    assert (np.einsum("ij,ij->i", core.face_normals(Y, F)[touch], prior[touch]) > 0).all()
