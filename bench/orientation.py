@@ -6,6 +6,13 @@ four ICT heads against gt.json, and confidence for the statue/creature, whose or
 meshes (front + side) are saved to /tmp/orient_png/.
 
 Run: ``.venv/bin/python bench/orientation.py [N [WORKERS]]`` (N = 0: only shared/data)
+
+Face-only mode (issues 4 and 11): ``.venv/bin/python bench/orientation.py front [N]`` cuts
+the four ICT heads to their front 40 / 55 / 70 % of the head depth (in the true ICT frame:
+keep z_ict above the cut and y_ict above chin - 4 cm) and N HM08 heads (random pose, odd
+seeds remeshed; seed k keeps the front 40 / 55 / 70 % for k mod 3 = 0 / 1 / 2) and prints
+the axis error of clean -> headcut -> orient (the face-only path: headcut rule 0 finds the
+filled open back, orient fits the shape model to the face alone).
 """
 
 from __future__ import annotations
@@ -39,9 +46,93 @@ def axis_errors(A, R_true_t2c):
 
 
 def pipeline(V, F):
+    """clean -> headcut -> orient as flows/build_model.py runs them (the filled faces are
+    passed to orient when headcut finds a face-only scan)."""
     cl = clean_mesh(V, F)
-    hc = extract_head(cl.V, cl.F)
-    return hc, orient(hc.V, hc.F)
+    hc = extract_head(cl.V, cl.F, filled=cl.orig_fid < 0)
+    filled = None
+    if hc.details.get("face_only") is not None:
+        j = hc.orig_fid
+        filled = (j < 0) | (cl.orig_fid[np.maximum(j, 0)] < 0)
+    return hc, orient(hc.V, hc.F, filled=filled)
+
+
+# ------------------------------------------------------------------ face-only cuts
+FRONT_FRACS = (0.4, 0.55, 0.7)
+
+
+def _keep(V, F, m):
+    u, inv = np.unique(F[m], return_inverse=True)
+    return V[u], inv.reshape(-1, 3)
+
+
+def ict_front(k, frac):
+    """ICT head k cut to the front ``frac`` of its depth: V, F (target frame), the true
+    target -> canonical rotation."""
+    d = DATA / f"ict_dev_{k}"
+    V, F = parse_mesh((d / "target.ply").read_bytes(), "ply")
+    gt = json.loads((d / "gt.json").read_text())
+    T = np.asarray(gt["T_ict_cm_to_target"])
+    Ti = np.linalg.inv(T)
+    P = V @ Ti[:3, :3].T + Ti[:3, 3]
+    chin = np.asarray(gt["landmarks"]["chin"]) @ Ti[:3, :3].T + Ti[:3, 3]
+    head = P[:, 1] > chin[1]
+    zmax, zmin = P[head, 2].max(), P[head, 2].min()
+    zc = zmax - frac * (zmax - zmin)
+    Pf = P[F]
+    Vk, Fk = _keep(V, F, (Pf[:, :, 2] > zc).all(1) & (Pf[:, :, 1] > chin[1] - 4.0).all(1))
+    R = T[:3, :3] / np.cbrt(np.linalg.det(T[:3, :3]))
+    return Vk, Fk, (R @ ICT_TO_CANON.T).T
+
+
+def hm08_front(data, seed, frac):
+    """HM08 head ``random_spec(seed)`` (random pose, odd seeds remeshed), skin only, cut to
+    the front ``frac`` of its depth (canonical X): V, F, true target -> canonical rotation."""
+    h = heads.make_head(data, heads.random_spec(seed, remesh=(seed % 2 == 1), pose="random",
+                                                modifiers=data.modifiers))
+    Vc = h.canonical()
+    Fs = h.F[(h.F < h.n_skin).all(1)]
+    x = Vc[: h.n_skin, 0]
+    xc = x.max() - frac * (x.max() - x.min())
+    Vk, Fk = _keep(h.V, Fs, (Vc[Fs][:, :, 0] > xc).all(1))
+    T = h.T_canonical_to_target
+    return Vk, Fk, (T[:3, :3] / np.cbrt(np.linalg.det(T[:3, :3]))).T
+
+
+def _front_row(name, frac, V, F, Rt):
+    t0 = time.time()
+    try:
+        hc, o = pipeline(V, F)
+    except MeshError as e:
+        return 180.0, f"{name:>10} {frac:5.2f} {len(F):>6} ERROR {str(e)[:70]}"
+    e = axis_errors(o.T_target_to_canonical[:3, :3], Rt)
+    fo = "yes" if o.details.get("face_only") else "no"
+    return e.max(), (f"{name:>10} {frac:5.2f} {len(F):>6} {fo:>9} {e[0]:6.2f} {e[1]:6.2f} "
+                     f"{e[2]:6.2f} {o.confidence:5.2f} {time.time() - t0:5.1f}")
+
+
+def main_front(n=12):
+    print(f"{'head':>10} {'front':>5} {'faces':>6} {'face_only':>9} {'err_X':>6} {'err_Y':>6} "
+          f"{'err_Z':>6} {'conf':>5} {'sec':>5}")
+    res = {"ICT": [], "HM08": []}
+    if DATA.exists():
+        for k in range(4):
+            for frac in FRONT_FRACS:
+                e, line = _front_row(f"ict_dev_{k}", frac, *ict_front(k, frac))
+                print(line, flush=True)
+                res["ICT"].append(e)
+    data = heads.load_head_data(acquire("anny", os.environ.get(
+        "ANATOMORPH_SOURCES", str(Path(__file__).resolve().parents[1] / "cache" / "sources"))))
+    for seed in range(n):
+        frac = FRONT_FRACS[seed % 3]
+        e, line = _front_row(f"hm08_{seed}", frac, *hm08_front(data, seed, frac))
+        print(line, flush=True)
+        res["HM08"].append(e)
+    for name, err in res.items():
+        if err:
+            err = np.asarray(err)
+            print(f"{name} front cuts x{len(err)}: <=5 deg {int((err <= 5).sum())}, <=2 deg "
+                  f"{int((err <= 2).sum())}, median {np.median(err):.2f}, worst {err.max():.2f}")
 
 
 def render(V, F, o, path, title):
@@ -81,7 +172,9 @@ def _one(seed):
     s = np.cbrt(np.linalg.det(T[:3, :3]))
     e = axis_errors(o.T_target_to_canonical[:3, :3], (T[:3, :3] / s).T).max()
     return seed, e, o.confidence, dt, (f"{seed:>4} {str(seed % 2 == 1):>6} {len(h.F):>6} "
-                                       f"{e:8.2f} {o.confidence:5.2f} {o.scale * s:7.3f} {dt:5.2f}")
+                                       f"{e:8.2f} {o.confidence:5.2f} {o.scale * s:7.3f} {dt:5.2f}"
+                                       + ("  face-only path" if o.details.get("face_only")
+                                          else ""))
 
 
 def main(n=50, workers=1):
@@ -149,5 +242,8 @@ def main(n=50, workers=1):
 
 
 if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "front":
+        main_front(int(sys.argv[2]) if len(sys.argv) > 2 else 12)
+        sys.exit()
     main(int(sys.argv[1]) if len(sys.argv) > 1 else 50,
          int(sys.argv[2]) if len(sys.argv) > 2 else 1)

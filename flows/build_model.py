@@ -58,7 +58,8 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
     cl = clean(mesh=raw["mesh"], **p["clean"])
     hc = headcut(mesh=cl["mesh"], clean_maps=cl["maps"], **p["headcut"])
     ls = levelset(mesh=hc["mesh"], **p["levelset"])
-    ori = orient(mesh=hc["mesh"], **p["orient"])
+    ori = orient(mesh=hc["mesh"], clean_maps=cl["maps"], head_maps=hc["maps"],
+                 headcut_report=hc["report"], **p["orient"])
     cv = curvature(mesh=hc["mesh"], orientation=ori["orientation"], **p["curvature"])
     lm = landmarks(mesh=hc["mesh"], orientation=ori["orientation"], curvature=cv["curvature"],
                    profile=ori["profile"], clean_maps=cl["maps"], head_maps=hc["maps"], **p["landmarks"])

@@ -43,6 +43,16 @@ Method (§5, with the additions marked *)
    surface (>= 60 % of its points within 4 mm) and the best start is clearly better
    (cost ratio > 1.5) than any start ending more than 30° away; else steps 4-6 stand
    (a creature, a statue far from human proportions).
+8. *Face-only scans* (issues 4, 11; :func:`_orient_face_only`). When the caller passes
+   the faces that hole filling added (``filled``) and they are a large part of the
+   surface (headcut rule 0: the closed open back of a face mask), steps 3-7 are replaced
+   after the symmetry plane: the profile and the inertia of a face mask say little about
+   the in-plane rotation, and the closed back looks like the back of a head. The shape
+   model is fitted to the real (not filled) part alone, from 12 in-plane angles x both
+   sides x 3 scales, with starts facing into the opening dropped (the face looks away
+   from its open back), ranked by a two-way cost, then polished in all 7 DOF.
+   Measured (bench/orientation.py front): HM08 face cuts (40-70 % of the depth) <= 2°,
+   ICT face cuts 1-9° (the HM08 model's face alone tilts ICT faces by up to ~9°).
 
 Frames: canonical = metres, +X forward through the nose, +Y up, +Z the subject's right ear,
 symmetry plane Z = 0 (shared/DESIGN.md).
@@ -460,6 +470,7 @@ def orient(V: np.ndarray, F: np.ndarray, *, n_samples: int = 40000, n_query: int
            n_directions: int = 160, ambiguity_ratio: float = 2.0,
            max_symmetry_error: float = 0.03, refine: bool = True, align_to_reference: bool = True,
            n_nose_fits: int = 3, fit_model: bool = True, min_confidence: float = 0.15,
+           filled: np.ndarray | None = None, face_only_min_filled: float = 0.12,
            seed: int = 0) -> Orientation:
     """Find the symmetry plane, the nose and the similarity into the canonical frame.
 
@@ -494,6 +505,13 @@ def orient(V: np.ndarray, F: np.ndarray, *, n_samples: int = 40000, n_query: int
         (MeshError saying which), never passed on as silent garbage. (The overall
         confidence also holds the profile and model fits, which are low for heads far
         from human proportions: the creature in shared/data has 0.00 with a usable frame.)
+    filled : (m,) bool, optional
+        *Faces that hole filling added (``clean``'s ``orig_fid < 0``). When they hold at
+        least ``face_only_min_filled`` of the area, the scan is face-only (its open back
+        was closed): after the symmetry plane, the frame comes from the partial
+        shape-model fit of :func:`_orient_face_only` (the profile and nose steps 4-6
+        assume a whole head); if that fit is not usable, steps 3-7 run as usual.
+    face_only_min_filled : float
     seed : int
 
     Returns
@@ -559,6 +577,18 @@ def orient(V: np.ndarray, F: np.ndarray, *, n_samples: int = 40000, n_query: int
         raise MeshError("no unique left/right symmetry plane (planes far apart fit equally "
                         f"well: errors {100 * e_sym:.2f} % and {100 * e_second:.2f} % of the "
                         "size); " + HAND_HINT)
+
+    if filled is not None and fit_model and SHAPE_MODEL is not None:
+        filled = np.asarray(filled, bool)
+        if filled.shape != (len(F),):
+            raise MeshError(f"orient: filled has {filled.shape} entries for {len(F)} faces")
+        ar = _areas_normals(V, F)[0]
+        ffrac = float(ar[filled].sum() / ar.sum())
+        if ffrac >= face_only_min_filled:
+            fo = _orient_face_only(V, F, filled, S, n_sym, p_sym, seed=seed)
+            if fo is not None and fo["use"]:
+                return _face_only_result(V, F, fo, Pq, tree, diag, e_sym, e_second,
+                                         max_symmetry_error, min_confidence, ffrac)
 
     def section(p0, n):
         P, closed, length = profile_loop(V, F, p0, n, n=800)
@@ -764,3 +794,168 @@ def reference_profile_from_head(V_can: np.ndarray, F: np.ndarray, nose_tip: np.n
     c, _, _ = thin_shell_inertia(V_can, F)
     return {"profile": P[:, :2].round(6).tolist(), "nose_tip": nose_tip[:2].round(6).tolist(),
             "centroid": c[:2].round(6).tolist(), "closed": bool(closed[0])}
+
+
+# ------------------------------------------------------------------ face-only scans
+def _sample_faces(V, F, n, seed=0):
+    """Like :func:`sample_surface`, also returning the face of each sample."""
+    ar, nf = _areas_normals(V, F)
+    rng = np.random.default_rng(seed)
+    fi = rng.choice(len(F), size=n, p=ar / ar.sum())
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    a, b, c = V[F[fi, 0]], V[F[fi, 1]], V[F[fi, 2]]
+    return a + u[:, None] * (b - a) + v[:, None] * (c - a), nf[fi], fi
+
+
+def _target_to_model_cost(Yr, p, pn, keep=0.85):
+    """Trimmed mean of min(d, 1 cm)² from real target samples ``Yr`` to the model points
+    ``p`` (point-to-plane on the closest model point's normal ``pn`` when it is within
+    1.5 cm, else point-to-point), and the fraction within 4 mm."""
+    d, j = cKDTree(p).query(Yr)
+    dp = np.abs(((Yr - p[j]) * pn[j]).sum(1))
+    d = np.minimum(np.where(d < 0.015, dp, d), 0.01)
+    q = np.sort(d)[: max(int(keep * len(d)), 1)]
+    return float(np.mean(q ** 2)), float(np.mean(d < 0.004))
+
+
+def _orient_face_only(V, F, filled, S_all, n_sym, p_sym, *, seed=0, n_angles=12,
+                      screen_iters=8, n_points=12000, min_frac=0.5, min_ratio=1.3,
+                      full_rot=True, rim=0.008, y_min=None, sigma=0.002):
+    """*Orientation of a face-only (front-only) scan from the shape model alone.
+
+    ``filled`` (m,) bool: faces that hole filling added (the open back, closed). The
+    symmetry plane (``n_sym``, ``p_sym``) stands; the in-plane rotation, scale and
+    translation come from a multi-start fit of :data:`SHAPE_MODEL` (12 in-plane angles x
+    both sides x 3 scales) in which model points whose closest scan sample lies on a
+    filled face are left out, ranked by a two-way cost (model -> real scan samples, and
+    real scan samples -> model, so that the model cannot drift off the data). The
+    opening is a cue: the face looks away from it, so starts whose forward axis points
+    into the opening's half-space are dropped. ``rim`` (canonical m): samples this close
+    to a filled one are not trusted either; ``y_min``: fit only model points above this
+    canonical height; ``sigma``: residual scale against the shape prior; ``full_rot``:
+    a last polish in all rotations (the symmetry plane too). Returns a dict (``A``, ``t``
+    target -> canonical, ``use``, figures) or None when the fit is unusable."""
+    model = SHAPE_MODEL
+    M = model["M"]
+    Z = n_sym / np.linalg.norm(n_sym)
+    ar, nf = _areas_normals(V, F)
+    n_open = (nf[filled] * ar[filled, None]).sum(0)
+    o = n_open - (n_open @ Z) * Z
+    cue = bool(np.linalg.norm(o) > 0.3 * max(np.linalg.norm(n_open), 1e-300))
+    if cue:
+        X0 = -o / np.linalg.norm(o)
+    else:
+        X0 = _basis(Z)[0]
+    Y0 = np.cross(Z, X0)
+    Rf = np.stack([X0, Y0, Z])
+    S, Sn, fi = _sample_faces(V, F, n_points, seed + 7)
+    ok = ~filled[fi]
+    if ok.sum() < 200:
+        return None
+    cr = S[ok].mean(0)
+    cr = cr - ((cr - p_sym) @ Z) * Z
+    # rough scale: RMS radius of the real data against that of the model's front half
+    front = M[:, 0] > M[:, 0].max() - 0.55 * (M[:, 0].max() - M[:, 0].min())
+    rms_m = np.sqrt(((M[front] - M[front].mean(0)) ** 2).sum(1).mean())
+    rms_t = np.sqrt(((S[ok] - S[ok].mean(0)) ** 2).sum(1).mean())
+    s0 = rms_m / max(rms_t, 1e-300)
+    A0 = s0 * Rf
+    t0 = -A0 @ cr
+    Y = S @ A0.T + t0
+    Yn = Sn @ Rf.T
+    tree = cKDTree(Y)
+    if rim > 0 and (~ok).any():  # samples near the opening's rim are not trusted either
+        ok &= cKDTree(Y[~ok]).query(Y, distance_upper_bound=rim)[0] > rim
+    rng = np.random.default_rng(seed + 8)
+    Yr = Y[ok][rng.choice(int(ok.sum()), size=min(3000, int(ok.sum())), replace=False)]
+    cMf = M[front].mean(0)
+    allp = np.arange(len(M)) if y_min is None else np.flatnonzero(M[:, 1] > y_min)
+    pts = allp[::4]
+
+    def cost(r):
+        m = model["M"] + np.tensordot(r["a"], model["B"], 1)
+        p = r["s"] * m @ r["R"].T + r["t"]
+        c2, f2 = _target_to_model_cost(Yr, p, model["Mn"] @ r["R"].T)
+        return r["cost"] + c2, f2
+
+    screen = []
+    for Fl in (_FLIPS[0], _FLIPS[2]):
+        for ang in np.arange(n_angles) * 360.0 / n_angles:
+            R0 = rodrigues(np.radians(ang) * np.array([0, 0, 1.0])) @ Fl
+            if cue and R0[0, 0] < 0.2:  # model forward (R0 @ e_x) into the opening side
+                continue
+            for sc in (0.8, 1.0, 1.25):
+                r = fit_shape_model(Y, Yn, tree, model, R0, s0=sc, t0=-sc * R0 @ cMf,
+                                    iters=screen_iters, points=pts, Yok=ok,
+                                    sigma=sigma)
+                if cue and r["R"][0, 0] < 0.2:
+                    continue
+                screen.append((cost(r)[0], r))
+    if not screen:
+        return None
+    screen.sort(key=lambda q: q[0])
+    r0 = screen[0][1]
+    r = fit_shape_model(Y, Yn, tree, model, r0["R"], s0=r0["s"], t0=r0["t"], a0=r0["a"],
+                        Yok=ok, points=allp, sigma=sigma)
+    if full_rot:
+        r = fit_shape_model(Y, Yn, tree, model, r["R"], s0=r["s"], t0=r["t"], a0=r["a"],
+                            Yok=ok, full_rot=True, points=allp, sigma=sigma)
+    c_best, frac_t = cost(r)
+    far = [c for c, q in screen
+           if np.trace(q["R"].T @ r0["R"]) < 1 + 2 * np.cos(np.radians(30))]
+    other = min(far, default=np.inf)
+    ratio = float(other / max(screen[0][0], 1e-300))
+    frac = min(r["frac"], frac_t)
+    conf = float(np.clip((frac - 0.4) / 0.5, 0, 1) * np.clip((ratio - 1) / 1.5, 0, 1))
+    use = bool(frac >= min_frac and ratio > min_ratio and 0.5 < r["s"] < 2.0)
+    Rm, sm, tm = r["R"], r["s"], r["t"]
+    A = (Rm.T / sm) @ A0
+    t = Rm.T @ (t0 - tm) / sm
+    return {"A": A, "t": t, "use": use, "conf": conf, "frac": float(r["frac"]),
+            "frac_target": frac_t, "cost_rel_other_starts": ratio if np.isfinite(ratio) else None,
+            "opening_cue": cue, "starts": len(screen)}
+
+
+def _face_only_result(V, F, fo, Pq, tree, diag, e_sym, e_second, max_symmetry_error,
+                      min_confidence, ffrac):
+    """The :class:`Orientation` of a usable :func:`_orient_face_only` fit."""
+    A, t = fo["A"], fo["t"]
+    s = float(np.cbrt(np.linalg.det(A)))
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = A, t
+    Ti = np.linalg.inv(T)
+    Rr = A / s
+    origin = Ti[:3, 3].copy()
+    normal = Rr[2].copy()
+    P, _, _ = profile_loop(V, F, origin, normal, n=800)
+    Pc = P @ A.T + t
+    band = (Pc[:, 1] > -0.07) & (Pc[:, 1] < 0.01)
+    cand_i = np.flatnonzero(band) if band.any() else np.arange(len(P))
+    i_tip = int(cand_i[np.argmax(Pc[cand_i, 0])])
+    sym = symmetry_error(Pq, tree, origin, normal) / diag
+    c_sym = float(np.clip(1 - sym / (0.5 * max_symmetry_error), 0, 1))
+    parts = {"symmetry": c_sym, "nose": fo["conf"], "profile_fit": fo["conf"],
+             "model_fit": fo["conf"]}
+    conf = float(np.clip(np.prod(list(parts.values())) ** (1 / len(parts)), 0, 1))
+    for part, what in (("symmetry", "the left/right symmetry plane"),
+                       ("nose", "the face (shape-model fit of a face-only scan)")):
+        if parts[part] < min_confidence:
+            raise MeshError(f"{what} was not found reliably (confidence {parts[part]:.2f} < "
+                            f"orient.min_confidence {min_confidence:g}); " + HAND_HINT)
+    mf = {"use": True, "flip": 0, "frac": fo["frac"],
+          "cost_rel_other_flips": fo["cost_rel_other_starts"], "conf": fo["conf"],
+          "partial": True}
+    details = {"symmetry_error_rel": float(sym), "symmetry_error_initial_rel": e_sym,
+               "second_plane_error_rel": float(e_second) if np.isfinite(e_second) else None,
+               "nose_score": None, "nose_total": None, "nose_total_second": None,
+               "nose_candidates": 0, "profile_fit_median_m": None, "scale": s,
+               "model_fit": mf,
+               "face_only": {"filled_area_frac": ffrac, "frac_target": fo["frac_target"],
+                             "opening_cue": fo["opening_cue"], "starts": fo["starts"]},
+               "confidence_parts": parts}
+    return Orientation(T_target_to_canonical=T, T_canonical_to_target=Ti, scale=s,
+                       plane_point=origin, plane_normal=normal, profile=Pc,
+                       nose_tip=P[i_tip], nose_tip_canonical=Pc[i_tip], confidence=conf,
+                       details=details)

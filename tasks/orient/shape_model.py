@@ -122,7 +122,8 @@ def rodrigues(w: np.ndarray) -> np.ndarray:
 def fit_shape_model(Y: np.ndarray, Yn: np.ndarray, tree, model: dict, R0: np.ndarray, *,
                     s0: float = 1.0, t0: np.ndarray | None = None, a0: np.ndarray | None = None,
                     iters: int = 30, full_rot: bool = False, points: np.ndarray | None = None,
-                    sigma: float = 0.002, keep: float = 0.85, dmax: float = 0.02) -> dict:
+                    sigma: float = 0.002, keep: float = 0.85, dmax: float = 0.02,
+                    Yok: np.ndarray | None = None) -> dict:
     """Gauss-Newton point-to-plane fit of the model to target samples.
 
     Parameters
@@ -148,6 +149,11 @@ def fit_shape_model(Y: np.ndarray, Yn: np.ndarray, tree, model: dict, R0: np.nda
     keep, dmax : float
         Trimming: pairs farther than ``dmax`` or with opposed normals are dropped, then
         the worst ``1 - keep`` of the rest.
+    Yok : (n,) bool, optional
+        Target samples that are real data (a partial scan: False on the faces that
+        hole filling added). Model points whose closest sample is not real data are
+        left out of the fit, of ``cost`` and of ``frac`` (they lie where the scan has
+        nothing).
 
     Returns
     -------
@@ -169,6 +175,8 @@ def fit_shape_model(Y: np.ndarray, Yn: np.ndarray, tree, model: dict, R0: np.nda
         d, j = tree.query(p)
         q, n = Y[j], Yn[j]
         ok = (d < dmax) & (((Mn @ R.T) * n).sum(1) > 0.3)
+        if Yok is not None:
+            ok &= Yok[j]
         if ok.sum() < 20:
             break
         ok &= d <= np.quantile(d[ok], keep)
@@ -197,6 +205,10 @@ def fit_shape_model(Y: np.ndarray, Yn: np.ndarray, tree, model: dict, R0: np.nda
         if np.abs(w).max() < 1e-7 and np.abs(dt).max() < 1e-7 and abs(dls) < 1e-7:
             break
     p = s * (M + np.tensordot(a, B, 1)) @ R.T + t
-    d, _ = tree.query(p)
+    d, j = tree.query(p)
+    if Yok is not None:
+        d = d[Yok[j]]
+        if len(d) == 0:
+            d = np.full(1, 0.01)
     return {"R": R, "s": s, "t": t, "a": a, "cost": float(np.mean(np.minimum(d, 0.01) ** 2)),
             "frac": float(np.mean(d < 0.004))}

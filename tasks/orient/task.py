@@ -8,27 +8,46 @@ from tasks.errors import InputError, MeshError
 from tasks.orient import core
 
 
-@step("orient", 2)
-def orient(ctx, mesh: Ref, *, n_samples: int = 40000, refine: bool = True,
+@step("orient", 3)
+def orient(ctx, mesh: Ref, clean_maps: Ref | None = None, head_maps: Ref | None = None,
+           headcut_report: Ref | None = None, *, n_samples: int = 40000, refine: bool = True,
            align_to_reference: bool = True, min_confidence: float = 0.15, seed: int = 0,
-           frame: list | None = None) -> dict:
+           frame: list | None = None, face_only: bool | None = None) -> dict:
     """Orientation of the (head-cut, cleaned) target: ``orientation`` JSON (matrices as
     lists, symmetry plane, nose tip, confidence) and the ``profile`` polyline.
 
     ``frame``: a known 4x4 similarity from the target's frame to the canonical one (rows
     as lists; e.g. scans from a calibrated rig, or a face-only scan whose frame the
-    estimate misses): used as given, nothing is estimated."""
+    estimate misses): used as given, nothing is estimated.
+
+    Face-only scans: with ``clean_maps`` and ``head_maps`` (the ``maps`` of clean and
+    headcut) the faces that hole filling added are known; when ``headcut_report`` says
+    the scan is face-only (headcut rule 0: a large filled opening facing sideways), or
+    ``face_only=True`` is set, the core fits the frame from the face alone (see
+    ``tasks.orient.core._orient_face_only``). ``face_only=False`` turns that off."""
     V, F, _ = ctx.store.load_mesh(mesh)
     if frame is not None:
         return _given_frame(ctx, V, frame)
+    filled = None
+    if face_only is None and headcut_report is not None:
+        face_only = ctx.store.load_json(headcut_report).get("face_only") is not None
+    if face_only and clean_maps is not None and head_maps is not None:
+        import numpy as np
+        hf = np.asarray(ctx.store.load_arrays(head_maps)["orig_fid"], np.int64)
+        if len(hf) == len(F):  # added by hole filling: clean's (orig_fid < 0) or headcut's
+            cf = np.asarray(ctx.store.load_arrays(clean_maps)["orig_fid"], np.int64)
+            filled = hf < 0
+            ok = ~filled & (hf < len(cf))
+            filled[ok] = cf[hf[ok]] < 0
     try:
         o = core.orient(V, F, n_samples=n_samples, refine=refine,
                         align_to_reference=align_to_reference, min_confidence=min_confidence,
-                        seed=seed)
+                        filled=filled, seed=seed)
     except MeshError as e:
         raise InputError("orient (head mesh after clean/headcut)", str(e)) from None
     ctx.log(f"scale {o.scale:.4g}, confidence {o.confidence:.2f}, symmetry error "
-            f"{100 * o.details['symmetry_error_rel']:.2f} %")
+            f"{100 * o.details['symmetry_error_rel']:.2f} %"
+            + (", face-only fit" if o.details.get("face_only") else ""))
     out = {"T_target_to_canonical": o.T_target_to_canonical.tolist(),
            "T_canonical_to_target": o.T_canonical_to_target.tolist(),
            "scale": o.scale, "plane_point": o.plane_point.tolist(),
