@@ -61,7 +61,9 @@ part of the scan that exists; ``step_s`` the surface_morph step):
     ict_dev_2                      0.436     1.752     0.225     1.071     2.786    16.770         0       278     2.721     0.021      8540     8.5
     ict_dev_3                      0.178     0.959     0.157     0.603     3.264    10.776         0       390     2.799     0.016      9122    11.4
     statue_igea                    0.825     3.602         -         -         -         -         0      1647     3.184     0.175      9672    47.9
-    creature_beast                 4.744    22.555         -         -         -         -         0      3109       nan     0.615      6628     7.0
+    creature_beast                 4.700    26.401         -         -         -         -         0      2537     4.110     0.131      5686    25.3
+    (creature before the head-ball side extremes, no ear box:
+                                   4.744    22.555         -         -         -         -         0      3109       nan     0.615      6628     7.0)
     ict_dev_0 front (auto)         6.919    56.963     0.302     1.930     3.372    13.864         0      1197     2.275     0.058      6949     9.9
     ict_dev_0 front (gt frame)     5.318    49.183     0.183     0.993     6.465    14.963         0      1042     2.911     0.025      7809     3.7
 
@@ -93,6 +95,34 @@ lower back of the head hang below the creature's neck cut (its head mesh ends 10
 the template's chin height in the canonical frame; 525 of the 1802 unsnapped vertices
 farther than 10 mm lie below the cut), and the human ears, not boxed on the creature (no
 ear box found), snap and fold and are unsnapped by the repair (1191 of their 2562 vertices).
+No box was found because the creature's head cut keeps its shoulders: the side-extreme
+landmarks (least/greatest Z above the chin) sit on the shoulder tips, (-169, 23, -157) and
+(-170, 22, 156) canonical mm, 1.18 chin-to-top distances from the chin/top midpoint (ICT,
+statue and 30 HM08 heads: 0.38-0.56). ``core.head_side_extremes`` (2026-12-13 03:10) keeps
+a side extreme within 0.7 of that distance and otherwise takes the head ball's own extreme:
+on the creature its pointed ears' tips (-11, 60, +-83) (the ball's extremes stay the ear
+tips up to a radius of 0.75; shoulders from 0.8). Boxes now (canonical mm): left
+(-29, -5, -87)..(10, 73, -52), right (-29, -4, 52)..(11, 73, 87), around each ear (checked
+on a render); ICT 0-3, statue and HM08 boxes unchanged to the bit (their extremes are inside
+the ball). ``tasks/ears_horns`` core on them: 145 / 168 grid nodes, 8954 / 10702 mm^3, one
+component each. Breakdown after (``ears+box``: the ear region with its boxed vertices, the
+figure comparable with the 2562 above):
+
+    region       n   mean    p95  share | snapped n  mean | unsnapped mean
+    face      6981   0.74   3.32   0.09 |      3755  0.09 |   1.50
+    ears      1366   7.36  14.88   0.18 |       139  1.36 |   8.04
+    neck       193  63.46  94.87   0.22 |         0     - |  63.46
+    cranium   3555   8.26  39.29   0.52 |      1792  0.13 |  16.52
+    ears+box  2562   6.00  14.39   0.27 |       139  1.36 |   6.27
+
+The 1336 boxed outer vertices (1196 of them in the ear region) follow the second Poisson
+solve, 4.11 mm from the target; the 1366 ear-region vertices outside the boxes are mostly
+unsnapped (7.36 mm): the template's human ear lands lower (Y -45..20 mm) than the
+creature's (Y -5..73), so its lobe is outside the box and folds on the cheek. Since the
+ears are boxed, s2t over the rest is 4.700 / p95 26.4 (the neck's share grows), 0 inverted.
+Re-run with this rule 2026-12-13 03:06-03:19 UTC (load 4-6): ``--n 30`` mean/max rows and the
+ICT 0-3 and statue rows above identical to the digit (every HM08 head 0 inverted, 2 boxes),
+except step_s (12-57 s per real head under the load).
 The face alone: 0.75 mean / 3.23 p95. The face-only cut of ict_dev_0
 (everything 9 cm in front of the outer eye corners, to 4 cm below the chin): `headcut`
 keeps it whole (rule 0) and nothing snaps onto its filled back; the automatic
@@ -302,7 +332,10 @@ def real_metrics(folder, scan, gt, lvid, outer, F):
                if (outer & box).any() else np.nan,
                inv=int(rep["inverted_triangles"]["final"]),
                inv_ls=rep["inverted_triangles"].get("final_levelset_test"),
-               step_s=float(rep["timings_s"]["total"]))
+               step_s=float(rep["timings_s"]["total"]),
+               boxes={k: (np.round(np.asarray(v["lo"]) * 1000).astype(int).tolist(),
+                          np.round(np.asarray(v["hi"]) * 1000).astype(int).tolist())
+                      for k, v in (rep.get("ear_boxes") or {}).items()})
     if gt:
         names = [k for k in FACE_LMS if k in gt["landmarks"] and lvid.get(k, -1) >= 0]
         L = np.array([gt["landmarks"][k] for k in names], np.float64)
@@ -323,7 +356,7 @@ def region_breakdown(folder, V, lvid, outer, upm=None):
     """Where a published morph's skin->target distance comes from: per template region
     (``face`` within 30 mm of a face landmark, ``ears`` within 35 mm of a side extreme,
     ``neck`` more than 10 mm below the chin, ``cranium`` the rest; outer skin outside the
-    ear boxes), split into snapped and not snapped vertices. Rows ``(region, n, mean, p95,
+    ear boxes; ``ears+box`` the ear region with the vertices inside the boxes), split into snapped and not snapped vertices. Rows ``(region, n, mean, p95,
     share of the summed distance, snapped n, snapped mean, unsnapped mean)`` in mm."""
     import json
     from scipy.spatial import cKDTree
@@ -336,7 +369,7 @@ def region_breakdown(folder, V, lvid, outer, upm=None):
     m = outer & ~fl["in_ear_box"].astype(bool)
     sn = fl["snapped"].astype(bool)
     d = np.zeros(len(Vs))
-    d[m] = core.closest_points(Vs[m], Vh, Fh)[0] / upm
+    d[outer] = core.closest_points(Vs[outer], Vh, Fh)[0] / upm
     L = np.array([V[lvid[k]] for k in FACE_LMS if lvid.get(k, -1) >= 0])
     neck = V[:, 1] < V[lvid["chin"], 1] - 0.010
     ear = np.zeros(len(V), bool)
@@ -347,8 +380,9 @@ def region_breakdown(folder, V, lvid, outer, upm=None):
     face = (cKDTree(L).query(V)[0] < 0.030) & ~neck & ~ear
     tot = d[m].sum()
     rows = []
-    for name, g in (("face", face), ("ears", ear), ("neck", neck), ("cranium", ~(face | ear | neck))):
-        g = g & m
+    for name, g in (("face", face), ("ears", ear), ("neck", neck), ("cranium", ~(face | ear | neck)),
+                    ("ears+box", ear & outer)):   # the last: ear region with its boxed vertices
+        g = g & (outer if name == "ears+box" else m)
         if not g.any():
             continue
         rows.append((name, int(g.sum()), d[g].mean(), np.percentile(d[g], 95), d[g].sum() / tot,
@@ -446,6 +480,8 @@ def real_heads(V, F, fields, lvid, folders=None, breakdown=False):
         print(f"{name:<26}" + "".join(
             f"{'-':>10}" if m.get(c) is None else (f"{m[c]:10d}" if isinstance(m[c], int) else f"{m[c]:10.3f}")
             for c in cols), flush=True)
+        print(" " * 26 + "ear boxes (canonical mm, lo..hi): " + (", ".join(
+            f"{k} {lo}..{hi}" for k, (lo, hi) in sorted(m["boxes"].items())) or "none"))
         if "per_lm" in m:
             print(" " * 26 + "landmarks: " + ", ".join(f"{k} {v}" for k, v in m["per_lm"].items()))
         if breakdown:

@@ -36,7 +36,9 @@ Pipeline (:func:`morph_surface`), everything in the canonical frame:
 Ear/horn boxes (§9.1, :func:`ear_boxes`): from each side-extreme landmark, the connected
 set of target vertices with |k1|+|k2| > 140 (canonical 1/m) reachable from it; then the box
 is lowered to the chin's Y and the high-curvature components inside it (big enough) are
-merged in.
+merged in. A side extreme that is not on the head (a bust or full-body scan whose head cut
+keeps the shoulders: the least/greatest Z above the chin is a shoulder) is replaced by the
+side extreme of the head ball (:func:`head_side_extremes`).
 """
 
 from __future__ import annotations
@@ -731,11 +733,42 @@ def _high_component(seed: int, high: np.ndarray, A: sp.csr_matrix) -> np.ndarray
     return out
 
 
+def head_side_extremes(Vt: np.ndarray, landmarks: dict, *, head_radius: float = 0.7) -> dict:
+    """``{side: (3,) point}``: the side extremes of the *head* for the ear boxes.
+
+    The head ball is centred midway between ``chin`` and ``head_top`` with radius
+    ``head_radius`` times their distance (canonical frame). A ``side_extreme_<side>``
+    landmark inside the ball is kept as it is (an edited landmark is respected); one outside
+    it, or a missing one, is replaced by the least (left) / greatest (right) Z among the
+    target vertices inside the ball and above the chin. Measured (landmark distance to the
+    centre / chin-top distance): 0.43-0.56 on ICT, statue and HM08 heads (the ears); 1.18 on
+    the creature, whose head cut keeps the shoulders (the extremes land on them), and its
+    pointed ears are the extremes of the ball up to a radius of 0.75 (shoulders from 0.8).
+    Without ``chin`` or ``head_top`` the landmarks are returned as they are."""
+    out = {s: np.asarray(landmarks[f"side_extreme_{s}"], np.float64)
+           for s in ("left", "right") if f"side_extreme_{s}" in landmarks}
+    if "chin" not in landmarks or "head_top" not in landmarks:
+        return out
+    Vt = np.asarray(Vt, np.float64)
+    chin, top = (np.asarray(landmarks[k], np.float64) for k in ("chin", "head_top"))
+    c, r = 0.5 * (chin + top), head_radius * float(np.linalg.norm(top - chin))
+    inside = (np.linalg.norm(Vt - c, axis=1) <= r) & (Vt[:, 1] >= chin[1])
+    if not inside.any():
+        return out
+    ids = np.flatnonzero(inside)
+    for side, pick in (("left", np.argmin), ("right", np.argmax)):
+        L = out.get(side)
+        if L is None or np.linalg.norm(L - c) > r:
+            out[side] = Vt[ids[pick(Vt[ids, 2])]].copy()
+    return out
+
+
 def ear_boxes(Vt: np.ndarray, Ft: np.ndarray, abs_curv: np.ndarray, landmarks: dict, *,
               threshold: float = 140.0, seed_radius: float = 0.01, max_reach: float = 0.06,
-              min_region: int = 20, margin: float = 0.004) -> dict:
+              min_region: int = 20, margin: float = 0.004, head_radius: float = 0.7) -> dict:
     """Axis-aligned ear/horn boxes (canonical) from side extrema and curvature (§9.1).
 
+    The side extrema are the head's (:func:`head_side_extremes`, ``head_radius``).
     Returns ``{side: (lo (3,), hi (3,))}`` for ``side`` in left/right where a
     high-curvature region touches the side extreme; absent sides have no box.
     """
@@ -746,12 +779,12 @@ def ear_boxes(Vt: np.ndarray, Ft: np.ndarray, abs_curv: np.ndarray, landmarks: d
     high = curv > threshold
     tree = cKDTree(Vt)
     chin_y = float(np.asarray(landmarks["chin"])[1]) if "chin" in landmarks else None
+    extremes = head_side_extremes(Vt, landmarks, head_radius=head_radius)
     boxes = {}
     for side in ("left", "right"):
-        key = f"side_extreme_{side}"
-        if key not in landmarks:
+        if side not in extremes:
             continue
-        L = np.asarray(landmarks[key], np.float64)
+        L = extremes[side]
         near = np.asarray(tree.query_ball_point(L, seed_radius), np.int64)
         if len(near) == 0:
             near = np.array([tree.query(L)[1]])

@@ -153,13 +153,17 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
                   orientation: Ref, levelset: Ref, landmarks: Ref, curvature: Ref, curves: Ref,
                   clean_maps: Ref | None = None, head_maps: Ref | None = None, *,
                   max_dist_mm: float = 20.0, ear_curvature: float = 140.0, ear_boxes: bool = True,
+                  ear_head_radius: float = 0.7,
                   rings: int = 1, max_iter: int = 8, snap_filled: bool = False) -> dict:
     """Morph the template skin onto the target (canonical frame and target frame).
 
     Triangles that ``clean`` or ``headcut`` added to close holes (with ``clean_maps`` and
     ``head_maps``) are not scan data: nothing snaps onto them (§8.1: only vertices with a
     counterpart on the scan are snapped; the open back of a face-only scan, eye and mouth
-    openings and the neck cut follow the second Poisson solve), unless ``snap_filled``."""
+    openings and the neck cut follow the second Poisson solve), unless ``snap_filled``.
+    ``ear_head_radius``: side-extreme landmarks farther than this fraction of the chin to
+    head-top distance from their midpoint are not on the head (a kept shoulder); the ear
+    boxes then start from the head's own side extremes (:func:`core.head_side_extremes`)."""
     from tasks.clean.levelset import LevelSet
 
     t0 = time.perf_counter()
@@ -190,7 +194,7 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
         k = ctx.store.load_arrays(curvature)["abs_sum"]
         if len(k) != len(Vt):
             raise InputError("curvature", f"{len(k)} values for a mesh of {len(Vt)} vertices")
-        boxes = core.ear_boxes(Vt, Ft, k, lms, threshold=ear_curvature)
+        boxes = core.ear_boxes(Vt, Ft, k, lms, threshold=ear_curvature, head_radius=ear_head_radius)
     t_load = time.perf_counter() - t0
     Fs = Ft if snap_filled or not filled.any() else Ft[~filled]
     if len(Fs) == 0:

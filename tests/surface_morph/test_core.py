@@ -227,6 +227,54 @@ def test_ear_box_from_side_extreme_high_curvature():
     assert hi[2] < -0.05
 
 
+
+def _bust_with_ears():
+    """A head (sphere r 0.09 m) with two high-curvature ear patches at z = +-0.09, on wide
+    shoulders (a flat ellipsoid, 0.30 m across, below and behind it) that stick out
+    sideways beyond the ears: the least/greatest Z above the chin is a shoulder tip."""
+    head = trimesh.creation.icosphere(subdivisions=4)
+    Vh = np.asarray(head.vertices) * 0.09
+    sh = trimesh.creation.icosphere(subdivisions=4)
+    Vs = np.asarray(sh.vertices) * [0.06, 0.03, 0.15] + [-0.12, -0.06, 0.0]
+    V = np.vstack([Vh, Vs])
+    F = np.vstack([np.asarray(head.faces), np.asarray(sh.faces) + len(Vh)]).astype(np.int64)
+    k = np.full(len(V), 20.0)
+    ears = {s: (np.arange(len(V)) < len(Vh)) & (sgn * V[:, 2] > 0.07) & (np.abs(V[:, 1]) < 0.03)
+            & (np.abs(V[:, 0]) < 0.02) for s, sgn in (("left", -1.0), ("right", 1.0))}
+    for m in ears.values():
+        k[m] = 500.0
+    # the shoulder rims are sharp too (a cut)
+    k[len(Vh):][np.abs(Vs[:, 2]) > 0.13] = 500.0
+    lms = {"chin": np.array([0.08, -0.08, 0.0]), "head_top": np.array([0.0, 0.09, 0.0])}
+    for side, sgn in (("left", -1.0), ("right", 1.0)):
+        lms[f"side_extreme_{side}"] = V[np.argmin(V[:, 2]) if sgn < 0 else np.argmax(V[:, 2])]
+    return V, F, k, lms, ears
+
+
+def test_ear_boxes_ignore_side_extremes_off_the_head():
+    V, F, k, lms, ears = _bust_with_ears()
+    assert abs(lms["side_extreme_left"][2]) > 0.14          # the landmark is a shoulder tip
+    ext = core.head_side_extremes(V, lms)
+    for side, sgn in (("left", -1.0), ("right", 1.0)):
+        assert sgn * ext[side][2] == pytest.approx(0.09, abs=1e-3)   # the head's extreme
+    boxes = core.ear_boxes(V, F, k, lms, min_region=5)
+    assert set(boxes) == {"left", "right"}
+    for side, sgn in (("left", -1.0), ("right", 1.0)):
+        lo, hi = boxes[side]
+        assert core.in_boxes(V[ears[side]], {side: boxes[side]}).all()
+        assert hi[2] - lo[2] < 0.05                            # an ear, not a shoulder
+        assert (sgn * np.array([lo[2], hi[2]]) > 0.05).all()
+        assert lo[0] > -0.06                                   # not reaching back to the shoulders
+
+
+def test_head_side_extremes_keep_landmarks_on_the_head():
+    V, F, k, lms, ears = _bust_with_ears()
+    edited = dict(lms, side_extreme_left=np.array([0.01, 0.005, -0.088]))
+    ext = core.head_side_extremes(V, edited)
+    assert np.array_equal(ext["left"], edited["side_extreme_left"])
+    without = {kk: v for kk, v in lms.items() if kk not in ("chin", "head_top")}
+    assert np.array_equal(core.head_side_extremes(V, without)["left"], lms["side_extreme_left"])
+
 def _folded_grid():
     """Planar grid (+z up) with one interior vertex pushed across its one-ring: the faces
     around it fold over (face normal -z)."""
