@@ -16,10 +16,28 @@ flows do (the landmarks step gets clean's and headcut's ``maps``).
 
 Run: ``.venv/bin/python bench/landmarks.py [--n 30] [--no-ict]``.
 
-Last figures (2026-12-12, 2 cores at load ~12, so times are inflated), median / p95 mm,
-before -> after this session's changes (eye rule on hole-filled eye openings, mouth
-corner moved onto the visible lip surface, mouth box from the lip line / stomion, alar
-points seeded by the nose occlusion curve)::
+Last figures (2026-12-13, 2 cores at load ~8), median / p95 mm, before -> after adopting
+the Multi-PIE-68 definitions of the ICT ground truth for nose_bridge (point 27: 5.5 mm
+down the dorsum from the sellion; template HM08 vertex 132 -> 133), subnasale (33: the
+columella-lip junction, the profile's concave corner; 5072 -> 317) and the alar points
+(31/35: the alar base at the subnasale's height; 11753/5139 -> 7121/360), and extending
+a hole-filled eye opening's inner end to where its lid lines meet::
+
+    landmark            (a) HM08 x30               (b) ICT x4
+    nose_bridge         0.82/5.97 -> 2.27/5.08     5.55/6.49  -> 0.40/1.51
+    subnasale           1.06/3.96 -> 0.64/2.36     2.18/7.16  -> 1.85/2.51
+    eye_inner_left      1.98/10.06 (same)          3.32/4.12  -> 1.39/2.01
+    eye_inner_right     2.14/11.45 (same)          2.98/4.06  -> 1.30/1.64
+    alar_left           4.16/13.35 -> 2.22/4.02    13.39/18.82 -> 1.92/2.31
+    alar_right          4.92/10.96 -> 2.15/3.77    13.77/19.24 -> 1.58/2.30
+    (all other landmarks unchanged; every HM08 median <= 2.5 mm (nose_tip 2.30,
+    eye_outer_left 2.43); ICT: every median <= 2.5 mm except chin 3.78 / 4.45: the ICT
+    chin vertex is not at a fixed profile normal (-40 .. -60 deg) and on ict_dev_0 sits
+    3.2 mm off the symmetry plane, see tasks/landmarks/core.py)
+
+Earlier figures (2026-12-12), before -> after that session's changes (eye rule on
+hole-filled eye openings, mouth corner moved onto the visible lip surface, mouth box from
+the lip line / stomion, alar points seeded by the nose occlusion curve)::
 
     landmark            (a) HM08 x30               (b) ICT x4
     eye_inner_left      1.98/10.06 -> 1.98/10.06   5.26/26.31 -> 3.32/4.12
@@ -30,8 +48,6 @@ points seeded by the nose occlusion curve)::
     mouth_corner_right  1.54/14.64 -> 1.31/12.04   5.14/5.85  -> 2.48/3.33
     alar_left           8.40/15.98 -> 4.16/13.35   17.19/23.47 -> 13.39/18.82
     alar_right          8.00/15.91 -> 4.92/10.96   17.68/25.00 -> 13.77/19.24
-    (all other landmarks unchanged; HM08 all <= 2.5 mm except alar; ICT misses:
-    nose_bridge 5.55, chin 3.78, alar 13.4/13.8 (definitions), eye_inner 3.3/3.0)
 """
 
 from __future__ import annotations

@@ -282,6 +282,11 @@ def curve_record(V, F, P, face, source):
 
 
 # ----------------------------------------------------------------------------- landmark curves
+#: *nose curves: the plane passes this fraction of the alar points' drop below the nose
+#: tip above them (see :func:`landmark_curves`)
+NOSE_ALAR_LIFT = 0.5
+
+
 def _lm(L, k):
     return np.asarray(L[k], np.float64)
 
@@ -365,10 +370,13 @@ def section_curves(V, F, L, *, defs=None, mouth_lift=0.15):
         _midline_pair(out, warn, V, F, side, p0, nrm, _lm(L, key),
                       lambda p, z=zl: p[2] - z, lambda p, z=zr: z - p[2], scale,
                       turn_tol=0.004 * scale, front_within=0.03 * scale)
-    # nose: plane through both alar points and the nose tip
+    # nose: plane through both alar points and the nose tip; *the alar points (Multi-PIE
+    # 31/35, the alar base at the subnasale's height, under the nose wings) lifted by
+    # NOSE_ALAR_LIFT x their drop below the tip: a plane through them cuts the nostrils
     al, ar, tip = _lm(L, "alar_left"), _lm(L, "alar_right"), _lm(L, "nose_tip")
+    lift = np.array([0.0, NOSE_ALAR_LIFT * (tip[1] - 0.5 * (al[1] + ar[1])), 0.0])
     try:
-        p0, nrm = _plane3(al, ar, tip)
+        p0, nrm = _plane3(al + lift, ar + lift, tip)
         _midline_pair(out, warn, V, F, "nose", p0, nrm, tip,
                       lambda p: p[2] - al[2], lambda p: ar[2] - p[2], scale,
                       turn_tol=0.004 * scale, front_within=0.03 * scale)

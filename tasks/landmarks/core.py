@@ -18,11 +18,23 @@ nose_tip
     :data:`NOSE_PRIOR_WEIGHT` times the height difference to the tip of orient's reference
     profile (full lips or a chin can be as far forward as a short nose).
 nose_bridge, subnasale
-    First local minimum of X of the profile above / below the tip (*a minimum counts when
-    the profile comes forward again by ``MIN_RISE`` after it; a retruded upper lip that
-    never comes forward: the most concave point within 3 cm below the tip). This is the
-    template's nasion/sellion (templates/hm08_landmarks.json); ICT's (Multi-PIE) bridge
-    point is lower on the dorsum, a different definition we do not follow.
+    *Convention: the Multi-PIE-68 / iBUG 300-W markup (Gross et al., "Multi-PIE", 2010;
+    Sagonas et al., "300 Faces in-the-Wild", 2013; 0-based indices), the one of the ICT
+    heads' ground truth and of most face-landmark data: nose_bridge = point 27, the top
+    of the nasal ridge line; subnasale = point 33, the junction of the columella and the
+    upper lip. templates/hm08_landmarks.json gives the template vertices of the same
+    points. Sellion: the first local minimum of X of the profile above the tip (*a
+    minimum counts when the profile comes forward again after it; no dip: the most
+    concave point of the dorsum); it places the eye box. *nose_bridge: the profile point
+    :data:`BRIDGE_BELOW_SELLION` (5.5 mm arc length) down the dorsum from the sellion (the
+    ICT ground truth lies 4.2-6.5 mm, median 5.4 mm, below it; at the sellion: ICT median
+    5.55 mm -> 0.40 mm). Subnasale: the first X minimum below the tip (rising by
+    0.5 mm after it; a retruded upper lip that never comes forward: the most concave
+    point within 3 cm below the tip), *then the concave corner above it
+    (:func:`_concave_corner`: the largest turning between 2 mm chords, from 3 mm below
+    the tip down to 2 mm past the minimum): on a
+    lip sloping back the X minimum lies up to 9 mm below the junction (ICT median 2.18 /
+    p95 7.16 -> 1.85 / 2.51 mm).
 head_top
     First visible point along the centre, top to bottom, looking along -X: *with an
     orthographic view this is the highest point of the profile (a perspective camera at
@@ -35,7 +47,12 @@ chin
     the origin; a shoulder/chest cut is excluded).
     This is the template's gnathion (front-lower point); ICT's chin (the lowest point of
     the chin outline, menton) lies a few mm further down and back: we keep the template's
-    definition because the landmarks feed the template correspondence.
+    definition because the landmarks feed the template correspondence. *Checked against
+    Multi-PIE 8 on the ICT heads: their chin vertex is not the menton either: its
+    profile normal points -54/-40/-45/-60 deg (ours -50 deg by construction, menton would
+    be -90), and on ict_dev_0 it sits 3.2 mm off the symmetry plane; the support point
+    at -40/-60/-70 deg is worse (ICT medians 4.2/6.2/16.2 mm vs 3.8 mm), so this is the
+    spread of where the ICT model puts its vertex, not a definition shift we can adopt.
 neck_start
     The front-most profile point 0.02 below the chin.
 side_extreme_left/right
@@ -54,7 +71,12 @@ eye corners
     the patch's rim is the eye opening itself; the corners are the ends of the rim along
     its principal direction (a patch at least 18 mm wide and 80 mm^2 seen from the front,
     mostly filling its box; ICT heads: outer corner 3.5/4.8 -> 1.5/1.2 mm, inner 5.3/5.7
-    -> 3.3/3.0 mm; the ICT opening stops ~3 mm short of the inner canthus).
+    -> 3.3/3.0 mm; the ICT opening stops ~3 mm short of the inner canthus). *The inner
+    end is then extended to where lines fitted to the upper and the lower rim (within
+    6 mm of the end) meet, when that is at most 5 mm beyond it
+    (:func:`_lid_lines_meet`; the hole excludes the caruncle, the lid lines converge on
+    the canthus): ICT inner corners 3.3/3.0 -> 1.4/1.3 mm (the outer end reaches its
+    corner: extending it there made it worse, 1.5/1.2 -> 2.6/2.5 mm).
 mouth corners
     Box from below the nose to the chin in Y, from the inner eye a fraction of the way to
     the outer eye in Z (expanded in Z until a candidate exists), X from the chin to the
@@ -79,23 +101,21 @@ upper_lip, lower_lip
     narrows the mouth-corner box (a statue's closed lips: the box otherwise reaches the
     chin's creases).
 alar_left/right
-    The nose occlusion curve (:func:`nose_occlusion_curve`, paper §6): a camera on the
-    symmetry plane below and in front of the chin (chin + (0.10, -0.20, 0)) looks up; only
-    the surface above a horizontal plane 5 mm below the nose tip counts; the curve is the
-    boundary of the completely visible triangles (across the front of the nose and down the
-    sides of the nose wings). Candidates: its local minima of p . (0.2, 0, +-1) between
-    the eyes' midpoints and at most 5 mm above the tip; the one closest to the paper's
-    proportional guess (tip height, inner-eye depth, 0.2 of the way from the inner to the
-    outer eye). *That point lies on the wing's silhouette, 2-3 mm inside the crease, so it
-    seeds the final search: the front-visible contour of the horizontal section 2 mm below
-    the tip (what a camera far in front sees of that section), whose local minima of
-    p . (0.2, 0, +-1) are the valleys beside the nose; the one closest to the occlusion
-    candidate wins (without one: closest to the proportional guess). HM08 heads (30,
-    bench/landmarks.py): median 8.4/8.0 mm with the section rule alone, 7.9/6.7 mm with the
-    occlusion candidate alone, 4.2/4.9 mm combined.
-    This is the template's alar curvature point (the crease at nose-tip height, as in the
-    paper); ICT's alar points (Multi-PIE 32/36, the outer nostril points at subnasale
-    height) are a different definition we do not follow.
+    *Multi-PIE-68 points 31 / 35 (right / left): the outer ends of the lower nose contour,
+    where the nose wings meet the upper lip (subalare), at the subnasale's height
+    (ICT ground truth: 0.5 mm above the subnasale, 8 mm behind it, |z| = 0.27-0.29 x the
+    outer eye corners' |z|). Rule: at the detected subnasale's height +
+    :data:`ALAR_ABOVE_SUBNASALE`, |z| = :data:`ALAR_Z_EYE_OUTER` x the detected outer eye
+    corners' mean |z|, on the first surface seen from the front (:func:`_front_hit`).
+    This is a proportional rule anchored on two detected features: a crease or curvature
+    feature at the alar base (checked: |k1|, |k2| maps, the front-view occlusion of the
+    lip by the wings) is not distinct on the ICT heads nor on HM08. ICT median 13.4/13.8
+    -> 1.9/1.6 mm, HM08 (template vertices 7121/360) 4.2/4.9 -> 2.2/2.2 mm.
+    ``ALAR_RULE = "combo"`` keeps the former rule (the paper's alar curvature point at
+    the nose-tip height from the nose occlusion curve, :func:`nose_occlusion_curve`,
+    seeding the front-contour valley at the tip height), which measured 10-17 mm off on
+    the ICT heads because it is a different point (the crease 11 mm higher, 4-8 mm further
+    out and 2-10 mm further back), not a detection error.
 
 *The curvature |k1|+|k2| is symmetrised across Z = 0 (mean with the mirror-nearest vertex)
 before thresholding, so a symmetric head gives mirror-image left/right points.
@@ -127,6 +147,9 @@ HAND_HINT = ("give the landmarks by hand: edit OUT/<name>/landmarks.json (\"land
              "`anatomorph rerun OUT/<name>`")
 
 DS = 0.0005            #: profile resampling step (m)
+#: *nose_bridge = Multi-PIE 27 (top of the nasal ridge line): this far (arc length, m)
+#: down the dorsum from the sellion (ICT heads: 4.2-6.5 mm, median 5.4 mm)
+BRIDGE_BELOW_SELLION = 0.0055
 MIN_RISE = 0.001       #: a profile minimum counts when X comes back by this much (m)
 #: nose shape: the subnasale at least this far behind the tip (m; short noses over full lips
 #: have 2-3 mm)
@@ -135,6 +158,10 @@ NOSE_BASE_DEPTH = 0.0015
 NOSE_PRIOR_WEIGHT = 0.25
 #: subnasale fallback: least smoothed d2X/ds2 (m per sample^2) of a concave corner
 CONCAVE_MIN = 2e-6
+#: *subnasale: the most concave profile point above the first X minimum below the tip,
+#: when that minimum is more than this (arc length, m) below it (a lip sloping back; ICT
+#: heads 3.6 / 7.4 mm; 0 = always the concave point, a negative value = never)
+SUBNASALE_CORNER = 0.0
 NECK_DROP = 0.02       #: neck_start below the chin (m, paper)
 CHIN_FRONT = 0.30      #: chin: forward fraction of the head box (paper)
 CHIN_NORMAL_Y = -0.5   #: chin: profile normal y below this counts as "downward"
@@ -308,6 +335,39 @@ def _first_min(x, rise=MIN_RISE, skip=0):
     return -1, 0.0
 
 
+CORNER_CHORD = 0.002   #: *concave corner: turning between chords of this length (m)
+CORNER_MIN_TURN = 0.15  #: *... at least this sin(turning angle)
+#: *... the first local maximum turning this fraction of the largest (1.0: the largest;
+#: 0.5 picks a kink on the columella of one ICT head, 6.2 mm off, HM08 0.64 -> 0.55 mm)
+CORNER_REL_TURN = 1.0
+
+
+def _concave_corner(prof, ids, y_max):
+    """*Position in ``ids`` (a walk along the profile) of the concave corner below
+    height ``y_max``: the largest turning between the chords ``CORNER_CHORD`` before and
+    after (cross product, positive = concave for the outward-facing profile), the first
+    local maximum at least ``CORNER_REL_TURN`` x the largest; -1 when no point turns by
+    ``CORNER_MIN_TURN``."""
+    k = max(int(round(CORNER_CHORD / DS)), 1)
+    if len(ids) < 2 * k + 3:
+        return -1
+    P = prof.P[ids]
+    a = P[k:-k] - P[:-2 * k]
+    b = P[2 * k:] - P[k:-k]
+    t = (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) / np.maximum(
+        np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-18)
+    t = np.where(P[k:-k, 1] < y_max, t, -np.inf)
+    if not t.max() >= CORNER_MIN_TURN:
+        return -1
+    # the first (nearest the start of the walk) strong corner: a local maximum turning at
+    # least CORNER_REL_TURN x the strongest one (the lower end of a lip sloping back can
+    # turn more sharply than the junction above it)
+    lim = max(CORNER_MIN_TURN, CORNER_REL_TURN * float(t.max()))
+    tp = np.r_[-np.inf, t, -np.inf]
+    pk = np.flatnonzero((t >= lim) & (t >= tp[:-2]) & (t >= tp[2:]))
+    return int(pk[0]) + k
+
+
 def _reference_tip_y():
     """Height of the nose tip of orient's reference profile (canonical m), or None."""
     try:
@@ -356,6 +416,13 @@ def _nose_on_profile(prof, head_height):
                 cv = gaussian_filter1d(np.gradient(np.gradient(seg_x)), 3)
                 j = int(np.argmax(np.where(low, cv, -np.inf)))
                 jd = j if cv[j] > CONCAVE_MIN else -1  # a real corner, not a round cap
+        if jd > 0 and SUBNASALE_CORNER >= 0:
+            # *the columella-lip junction: the most concave point of the profile between
+            # 3 mm below the tip and that X minimum (a lip sloping back has its X minimum
+            # far below the junction)
+            j = _concave_corner(prof, ids_dn[: jd + int(0.002 / DS) + 1], yt - 0.003)
+            if j >= 0 and (jd - j) * DS > SUBNASALE_CORNER:
+                jd = j
         if 0 <= jb <= skip_up + 1 and skip_up < len(ids_up):
             # *X only grows from where the bridge search starts: that is a lip (the nose
             # is above it), not a nose tip
@@ -493,8 +560,11 @@ def detect_landmarks(V, F, *, curvature=None, profile=None, filled=None):
     out: dict[str, Landmark] = {}
     tip = prof.pt3(it)
     out["nose_tip"] = _lm(tip, c=0.9, rule="profile: forward-most X maximum with a nose shape")
-    bridge = prof.pt3(ib)
-    out["nose_bridge"] = _lm(bridge, c=0.85, rule="profile: first X minimum above the tip")
+    bridge = prof.pt3(ib)  # sellion: the eye box is placed at it
+    ids_b = prof.walk(ib, -up, BRIDGE_BELOW_SELLION)
+    out["nose_bridge"] = _lm(prof.pt3(ids_b[-1]) if len(ids_b) else bridge, c=0.85,
+                             rule="profile: first X minimum above the tip (sellion), then "
+                             f"{BRIDGE_BELOW_SELLION * 1000:g} mm down the dorsum (Multi-PIE 27)")
     subn = prof.pt3(isub)
     out["subnasale"] = _lm(subn, c=0.85, rule="profile: first X minimum below the tip")
 
@@ -628,7 +698,10 @@ def detect_landmarks(V, F, *, curvature=None, profile=None, filled=None):
                                rule="fallback: no mouth occlusion curve; between the mouth corners, down")
 
     # ---- alar points
-    _alar(V, F, out, tip, prof, chin)
+    if ALAR_RULE == "multipie":
+        _alar_multipie(V, F, out, subn)
+    else:
+        _alar(V, F, out, tip, prof, chin)
     return {k: out[k] for k in LANDMARK_NAMES}
 
 
@@ -791,8 +864,48 @@ def _eye_corners_from_fill(V, F, fill, bridge, D, out, box=None):
             a = -a
         t = Qc @ a
         for kind, j in (("inner", R[np.argmin(t)]), ("outer", R[np.argmax(t)])):
-            out[f"eye_{kind}_{side}"] = _lm(V[j], j, 0.8, f"{side} eye opening (hole-filled "
-                                            f"patch): {kind} end of its rim")
+            p, rule = V[j], f"{side} eye opening (hole-filled patch): {kind} end of its rim"
+            if kind in EYE_FILL_EXTEND:
+                q = _lid_lines_meet(Qc, a, t, kind)
+                if q is not None:
+                    zy = (q + Q.mean(0)) * np.array([sgn, 1.0])
+                    hit = _front_hit(V, F, np.array([V[j, 0], zy[1], zy[0]]))
+                    if hit is not None and abs(hit[0] - V[j, 0]) < 0.01:
+                        p, j = hit, -1
+                        rule += ", extended to where its upper and lower lid lines meet"
+            out[f"eye_{kind}_{side}"] = _lm(p, j, 0.8, rule)
+
+
+#: *hole-filled eye openings: extend these ends of the rim to where the lid lines meet (a
+#: scan's eye hole can stop short of the canthus: ICT heads ~3 mm at the inner end)
+EYE_FILL_EXTEND = ("inner",)
+EYE_LID_FIT = 0.006     #: *... fitting the lid lines on the rim this far (m) from the end
+EYE_LID_MAX_EXT = 0.005  #: *... and extending by at most this (m)
+
+
+def _lid_lines_meet(Qc, a, t, kind):
+    """*Where the lines fitted to the upper and the lower rim points near one end of an
+    eye opening meet, (2,) in the centred (z, y) coordinates ``Qc``; None when that is not
+    beyond the end (by at most ``EYE_LID_MAX_EXT``)."""
+    sg = -1.0 if kind == "inner" else 1.0
+    tt = sg * t                      # grows toward the end
+    te = tt.max()
+    b = np.array([-a[1], a[0]])
+    u = Qc @ b
+    near = tt > te - EYE_LID_FIT
+    ue = u[np.argmax(tt)]
+    lines = []
+    for m in (near & (u > ue + 1e-4), near & (u < ue - 1e-4)):
+        if m.sum() < 2 or np.ptp(tt[m]) < 1e-3:
+            return None
+        lines.append(np.polyfit(tt[m], u[m], 1))
+    (k1, c1), (k2, c2) = lines
+    if abs(k1 - k2) < 1e-6:
+        return None
+    ts = (c2 - c1) / (k1 - k2)
+    if not (te < ts <= te + EYE_LID_MAX_EXT):
+        return None
+    return sg * ts * a + (k1 * ts + c1) * b
 
 
 def _eye_corners(V, F, ks, front, normal, bridge, D, out, box=None):
@@ -898,10 +1011,38 @@ def _alar(V, F, out, tip, prof, chin=None):
 # --------------------------------------------------------------------------- nose occlusion
 #: nose occlusion curve: camera on the symmetry plane, this offset from the chin (m)
 NOSE_CAMERA_OFFSET = (0.10, -0.20)
-#: alar rule: "combo" = the occlusion-curve candidate seeds the section-contour valley
-#: search (HM08 median 4.2/4.9 mm); "occlusion" = the occlusion-curve candidate itself
-#: (7.9/6.7 mm); "section" = the section contour with the proportional guess (8.4/8.0 mm)
-ALAR_RULE = "combo"
+#: alar rule: "multipie" (default) = Multi-PIE 31/35, the alar base at the subnasale's
+#: height (:func:`_alar_multipie`; HM08 median 2.2/2.2 mm against template vertices
+#: 7121/360, ICT 1.9/1.6 mm). The former rules find a different point, the alar crease at
+#: the nose-tip height (measured against the former template vertices 11753/5139):
+#: "combo" = the occlusion-curve candidate seeds the section-contour valley search (HM08
+#: median 4.2/4.9 mm); "occlusion" = the occlusion-curve candidate itself (7.9/6.7 mm);
+#: "section" = the section contour with the proportional guess (8.4/8.0 mm)
+ALAR_RULE = "multipie"
+#: *Multi-PIE alar points: at the subnasale's height plus this (m) ...
+ALAR_ABOVE_SUBNASALE = 0.0005
+#: *... this fraction of the outer eye corners' mean |z| out from the midline
+ALAR_Z_EYE_OUTER = 0.28
+
+
+def _alar_multipie(V, F, out, subn):
+    """*Multi-PIE 31/35 (the outer ends of the lower nose contour, where the alar base
+    meets the upper lip): at the subnasale's height, ``ALAR_Z_EYE_OUTER`` x the outer eye
+    corners' mean |z| from the midline, on the first surface seen from the front."""
+    zo = 0.5 * (abs(out["eye_outer_left"].position[2]) + abs(out["eye_outer_right"].position[2]))
+    y = subn[1] + ALAR_ABOVE_SUBNASALE
+    for side, sgn in (("left", -1.0), ("right", 1.0)):
+        p = np.array([subn[0], y, sgn * ALAR_Z_EYE_OUTER * zo])
+        hit = _front_hit(V, F, p)
+        conf = min(out["eye_outer_left"].confidence, out["eye_outer_right"].confidence,
+                   out["subnasale"].confidence)
+        if hit is not None and abs(hit[0] - subn[0]) < 0.03:
+            out[f"alar_{side}"] = _lm(hit, -1, 0.8 * conf, "subnasale height, "
+                                      f"{ALAR_Z_EYE_OUTER:g} x the outer eye corners' |z|, "
+                                      "on the surface seen from the front (Multi-PIE 31/35)")
+        else:
+            out[f"alar_{side}"] = _lm(p + [-0.008, 0, 0], -1, 0.1, "fallback: no surface in "
+                                      "front at the subnasale height; typical offset")
 ALAR_BAND_UP = 0.005  #: occlusion-curve candidates at most this far above the tip (m)
 NOSE_PLANE_BELOW_TIP = 0.005  #: only geometry above the nose tip height minus this (m)
 

@@ -21,7 +21,7 @@ TOL = {"nose_tip": 4.0, "nose_bridge": 5.0, "subnasale": 4.0, "upper_lip": 4.0,
        "side_extreme_left": 6.0, "side_extreme_right": 6.0,
        "eye_inner_left": 5.0, "eye_inner_right": 5.0, "eye_outer_left": 5.0,
        "eye_outer_right": 5.0, "mouth_corner_left": 4.0, "mouth_corner_right": 4.0,
-       "alar_left": 12.0, "alar_right": 12.0}
+       "alar_left": 5.0, "alar_right": 5.0}
 POSE = dict(rotation=trimesh.transformations.rotation_matrix(
     0.7, [0.3, 1.0, -0.4])[:3, :3].tolist(), unit="mm", offset=[12.0, -30.0, 250.0])
 
