@@ -18,22 +18,23 @@ Run: ``nice -n 10 .venv/bin/python bench/curves.py [--n 30] [--no-ict] [--png DI
 ``--scan MESH --png DIR`` runs ingest..landmarks and the curves step on a scan (main cache)
 and writes its preview PNGs.
 
-Last figures (2026-12-12 21:05 UTC, load average ~10 on 2 cores; the landmarks module was
-being edited at the same time, so the alar / eye figures move with it). Median / p95 mm:
+Last figures (2026-12-13 03:25 UTC, load ~5 on 2 cores; landmarks now follow Multi-PIE-68:
+nose bridge 27, subnasale 33, alar base 31/35). Median / p95 mm:
 
 (a) 30 HM08 heads (seeds 1000-1029, random pose, no remesh), GT contour points -> curve:
-    eye_lower L/R 1.05/2.97, 0.95/3.22   eye_upper L/R 1.80/4.16, 1.77/4.48
-    jaw L/R 6.29/12.61, 6.27/12.58 (MISS) mouth_lower L/R 0.54/2.24, 0.57/2.00
-    mouth_upper L/R 2.75/6.27, 2.74/6.31  nose L/R 2.06/4.48, 1.87/3.29
-    profile_* 0.00-0.13 median (p95 0.6-18.6: the segment ends follow the landmarks)
+    eye_lower L/R 1.05/2.97, 0.99/3.12   eye_upper L/R 1.87/4.14, 1.78/4.44
+    jaw L/R 6.50/12.84, 6.49/12.89 (MISS) mouth_lower L/R 0.72/1.90, 0.65/1.93
+    mouth_upper L/R 2.79/6.53, 2.73/6.21  nose L/R 2.12/3.42, 2.00/3.44
+    profile_* 0.00-0.13 median (p95 0.3-18.6: the segment ends follow the landmarks)
     top_head L/R 3.27/11.61, 3.21/11.61 (MISS; 12.8 mm with the paper's plane at head_top.x)
-    omitted (length check): mouth_upper_left 1, nose_left 2, nose_right 3 of 30.
-    GT landmarks -> their curve: all <= 1.0 mm median except alar 3.05 / 2.51.
+    omitted: none.
+    GT landmarks -> their curve: all <= 1.0 mm median.
 (b) 4 ICT heads, GT landmarks -> their curve (subject mm): chin 0.88, lower_lip 0.72,
-    upper_lip 1.50, nose_tip 0.59, nose_bridge 0.29, subnasale 0.67, mouth corners
-    2.20 / 2.48, eye_outer 1.43 / 1.89, eye_inner 4.32 / 5.25 (MISS), alar 13.1 / 12.9 (MISS:
-    the nose curve runs through the detected alar points, which are off on these scans).
-detect_curves: median 0.39 s per head (after landmarks; template data cached).
+    upper_lip 1.50, nose_tip 0.59, nose_bridge 0.29, subnasale 0.65, mouth corners
+    2.20 / 2.48, eye_outer 1.40 / 1.93, eye_inner 4.27 / 5.15 (MISS: the eyelid curves of
+    the 2-D transfer stop short of the inner corners, which the landmarks step now finds at
+    1.3-1.4 mm).
+detect_curves: median 0.09 s per head (after landmarks; template data cached).
 """
 
 from __future__ import annotations
@@ -65,8 +66,10 @@ ON_CURVE = {
     "subnasale": ("profile_columella", "profile_upper_lip"),
     "nose_bridge": ("profile_forehead", "profile_nose"),
     "chin": ("profile_lower_lip", "profile_neck", "jaw_left", "jaw_right"),
-    "alar_left": ("nose_left",), "alar_right": ("nose_right",),
 }
+# (the alar points are not on a curve since they follow Multi-PIE-68's alar base, 31/35,
+# under the nose wings: the nose curves' plane passes above them, tasks/curves
+# NOSE_ALAR_LIFT; measured with them, 2026-12-13: HM08 13.1 / 13.1, ICT 16.4 / 17.3 mm)
 
 
 def point_polyline_dist(Q, P):
