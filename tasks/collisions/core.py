@@ -9,17 +9,27 @@ interior surface"). Each inner surface lies on one side of the closed skin: the 
 pockets and the mouth bag, which are part of the closed skin surface); the side is the
 majority vote of the generalized winding number of its vertices, or given.
 
-:func:`separate`: every vertex must lie on its side of the skin by at least ``margin``
-(signed distance from libigl, sign by the fast winding number). A violating vertex is
-moved along the line from its closest skin point through itself (or along the skin
-normal when it sits on the skin) to ``margin`` on its side; the corrections are spread
-over the inner mesh by a few Jacobi smoothing passes (so the bone is dented smoothly,
-never spiked; a smoothed correction never undoes a needed one: per vertex the larger
-one along its own direction is kept) and repeated until no vertex violates; then, if a triangle's centroid or an edge midpoint
-is still closer than ``margin / 2`` (or across), the margin of its vertices is doubled
-(at most 8x) and the loop goes on, up to ``max_iter`` passes in all. The check
-(:func:`violations`) also samples each triangle's centroid and edge midpoints, so a
-triangle whose vertices clear the skin but whose interior crosses it is counted.
+:func:`separate`: every sample of the inner surface (vertex, triangle centroid, edge
+midpoint) must lie on its side of the skin, vertices by at least ``margin``, the other
+samples by ``margin / 2`` (signed distance from libigl, sign by the fast winding number).
+A violating sample's target is ``margin`` beyond its closest skin point, on the line from
+that point through the sample (or along the skin normal when it sits on the skin) -- except
+when the sample is across the skin and that move points out of the part (the sample is in
+a flesh wall thinner than its depth, closest to the wall's far face: the upper incisors
+in the lip): then it is dented along the part's own inward normal by its distance to
+the skin plus the margin. A sample moves exactly by its correction when all its vertices
+do, so each vertex takes the largest correction asked by any of its samples; the
+corrections are spread over the inner mesh by a few Jacobi smoothing passes (so the bone
+is dented smoothly, never spiked; a smoothed correction never undoes a needed one: per
+vertex the larger one is kept) and repeated until no sample violates, up to ``max_iter``
+passes. A vertex asked to move in opposite directions by its samples (a part wedged in
+a slot narrower than itself: the upper incisors' edge between lip and gum) takes the mean
+of the asks instead of the largest. Options: ``prefit`` translation passes of the whole
+part first (kept while the total correction shrinks), ``max_move`` a cap on any vertex's
+move (both measured on the HM08 upper teeth: no gain, the step uses neither; see
+bench/end_to_end.py). The check
+(:func:`violations`) samples the same points, so a triangle whose vertices clear the skin
+but whose interior crosses it is counted.
 """
 
 from __future__ import annotations
@@ -75,6 +85,46 @@ def violations(SV, SF, V, F, side: int, *, margin: float = 0.0) -> dict:
             "worst_m": float(max(depth.max(), 0.0)) if len(depth) else 0.0}
 
 
+def _sample_normals(X, F, owners):
+    """Unit outward normals of the inner surface at its samples (vertices: area-weighted
+    vertex normals; centroids and edge midpoints: the mean of their vertices')."""
+    fn = np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
+    VN = np.zeros_like(X)
+    for i in range(3):
+        np.add.at(VN, F[:, i], fn)
+    out = np.vstack([VN[own].sum(1) for own in owners])
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-300)
+
+
+def _needed(SV, SF, fn, X, F, owners, req, side, margin):
+    """Per sample ``(bad (s,) bool, Ds (s, 3), P (s, 3))``: the move that brings each
+    violating sample to ``margin`` on its side of the skin (zero elsewhere)."""
+    Ps = _samples(X, F)
+    d, C, fi = signed_distance(SV, SF, Ps)
+    bad = side * d < req * 0.999
+    if not bad.any():
+        return bad, np.zeros_like(Ps), Ps
+    r = Ps - C
+    nr = np.linalg.norm(r, axis=1, keepdims=True)
+    # unit direction from the skin towards the sample's own side
+    u = np.where(nr > 1e-9 * (1 + margin), r / np.maximum(nr, 1e-300) * np.sign(d)[:, None] * side,
+                 side * fn[fi])
+    u = np.where((np.abs(d) < 1e-12)[:, None], side * fn[fi], u)
+    target = C + (float(margin) * 1.05) * u
+    # a sample across a flesh wall thinner than its own depth is closest to the wall's
+    # far side: the move towards it would push the part through the wall (the upper
+    # incisors through the lip; tests/collisions: a thin-wall case left 12 samples
+    # across after 20 passes). There, dent the part instead:
+    # along its own inward normal, by the distance to the skin plus the margin (the
+    # distance is a lower bound along any direction; the loop repeats).
+    across = side * d < 0
+    inward = -_sample_normals(X, F, owners)
+    flip = across & (np.einsum("ij,ij->i", u, inward) < 0)
+    if flip.any():
+        target[flip] = Ps[flip] + (np.abs(d[flip]) + 1.05 * float(margin))[:, None] * inward[flip]
+    return bad, np.where(bad[:, None], target - Ps, 0.0), Ps
+
+
 def _adjacency(F, n):
     E = np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
     A = sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(n, n)).tocsr()
@@ -84,10 +134,13 @@ def _adjacency(F, n):
 
 
 def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
-             max_iter: int = 20, smooth_passes: int = 3):
+             max_iter: int = 20, smooth_passes: int = 3, prefit: int = 0,
+             max_move: float | None = None):
     """Move the inner surface ``(V, F)`` to its side of the skin ``(SV, SF)`` by at least
-    ``margin`` (module docstring). Returns ``(V_new (n, 3), report)``; the report has the
-    violations before and after, the side, iterations and the largest vertex move."""
+    ``margin`` (module docstring). ``prefit`` > 0: up to that many translation pre-passes
+    of the whole part before the local moves. Returns
+    ``(V_new (n, 3), report)``; the report has the violations before and after, the side,
+    iterations and the largest vertex move."""
     SV = np.asarray(SV, np.float64)
     SF = np.asarray(SF, np.int64)
     V0 = np.asarray(V, np.float64)
@@ -101,41 +154,79 @@ def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
     fn = np.cross(SV[SF[:, 1]] - SV[SF[:, 0]], SV[SF[:, 2]] - SV[SF[:, 0]])
     fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
     X = V0.copy()
-    mv = np.full(len(X), float(margin))   # per-vertex margin, raised where a triangle's
-    it = 0                                # interior still crosses (checked at samples)
+    nv = len(X)
     E = np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-    for it in range(1, max_iter + 1):
-        d, C, fi = signed_distance(SV, SF, X)
-        bad = side * d < mv * 0.999
-        if not bad.any():
-            # vertices clear: do the triangles' centroids and edge midpoints clear too?
-            dc, _, _ = signed_distance(SV, SF, np.vstack([X[F].mean(1), X[E].mean(1)]))
-            bs = side * dc < 0.5 * margin
-            if not bs.any():
-                it -= 1
+    # every sample (vertex, centroid, edge midpoint) and the vertices that carry it
+    owners = [np.arange(nv)[:, None], F, E]
+    req = np.concatenate([np.full(nv, float(margin)), np.full(len(F) + len(E), 0.5 * margin)])
+    n_pre = 0
+    if prefit:
+        # translation pre-pass (an option): the whole part moved by the mean of the
+        # violating samples' corrections, kept only while the total correction needed
+        # shrinks, so a part set slightly off moves as a whole before any local dent (a
+        # scale term was tried on the HM08 upper teeth: it shrank them by 2-4 % a pass)
+        bad, Ds, _ = _needed(SV, SF, fn, X, F, owners, req, side, margin)
+        cost = float(np.linalg.norm(Ds[bad], axis=1).sum())
+        for _ in range(prefit):
+            if not bad.any():
                 break
-            nf = len(F)
-            verts = np.unique(np.concatenate([F[bs[:nf]].ravel(), E[bs[nf:]].ravel()]))
-            mv[verts] = np.minimum(mv[verts] * 2.0, 8.0 * margin)   # at most 8x the margin
-            bad = side * d < mv * 0.999
-        r = X - C
-        nr = np.linalg.norm(r, axis=1, keepdims=True)
-        # unit direction from the skin towards the vertex's own side
-        u = np.where(nr > 1e-9 * (1 + margin), r / np.maximum(nr, 1e-300) * np.sign(d)[:, None] * side,
-                     side * fn[fi])
-        u = np.where((np.abs(d) < 1e-12)[:, None], side * fn[fi], u)
-        target = C + (mv[:, None] * 1.05) * u
-        D = np.zeros_like(X)
-        D[bad] = target[bad] - X[bad]
-        need = D.copy()
+            Xt = X + Ds[bad].mean(0)
+            bad_t, Ds_t, _ = _needed(SV, SF, fn, Xt, F, owners, req, side, margin)
+            cost_t = float(np.linalg.norm(Ds_t[bad_t], axis=1).sum())
+            if cost_t >= cost:
+                break
+            X, bad, Ds, cost = Xt, bad_t, Ds_t, cost_t
+            n_pre += 1
+    it = 0
+    for it in range(1, max_iter + 1):
+        bad, Ds, Ps = _needed(SV, SF, fn, X, F, owners, req, side, margin)
+        if not bad.any():
+            it -= 1
+            break
+        # a sample moves exactly by Ds when all its vertices do: per vertex, the largest
+        # move asked by any of its samples
+        need = np.zeros_like(X)
+        nn = np.zeros(nv)
+        acc = np.zeros_like(X)
+        cnt = np.zeros(nv)
+        o = 0
+        for own in owners:
+            k = len(own)
+            Dk, bk = Ds[o:o + k], bad[o:o + k]
+            o += k
+            idx = np.flatnonzero(bk)
+            if not len(idx):
+                continue
+            nk = np.linalg.norm(Dk[idx], axis=1)
+            order = np.argsort(nk, kind="stable")     # ascending: the largest write wins
+            for j in range(own.shape[1]):
+                vv, n_o, D_o = own[idx, j][order], nk[order], Dk[idx][order]
+                upd = n_o > nn[vv]
+                need[vv[upd]] = D_o[upd]
+                np.maximum.at(nn, vv[upd], n_o[upd])
+                np.add.at(acc, vv, D_o)
+                np.add.at(cnt, vv, 1.0)
+        # a vertex asked to move in opposite directions (the ridge of a part wedged in a
+        # slot narrower than itself: the incisors' edge between lip and gum) takes the
+        # mean of the asks, which keeps only their common part (out of the slot), instead
+        # of the largest (measured: ridge vertices driven 19 mm through the gum)
+        mean = acc / np.maximum(cnt, 1.0)[:, None]
+        conflict = np.linalg.norm(mean, axis=1) < 0.5 * nn
+        need[conflict] = mean[conflict]
+        D = need.copy()
         for _ in range(smooth_passes):
             S = Wm @ D
             # keep, per vertex, the larger of its own needed move and the smoothed one
             keep = np.linalg.norm(S, axis=1) > np.linalg.norm(need, axis=1)
             D = np.where(keep[:, None], S, need)
         X = X + D
+        if max_move is not None:
+            # no vertex further than ``max_move`` from where it started
+            R_ = X - V0
+            nR = np.linalg.norm(R_, axis=1, keepdims=True)
+            X = V0 + R_ * np.minimum(1.0, float(max_move) / np.maximum(nR, 1e-300))
     after = violations(SV, SF, X, F, side, margin=0.0)
+    mv = np.linalg.norm(X - V0, axis=1)
     return X, {"side": "inside" if side < 0 else "outside", "margin_m": margin,
-               "before": before, "after": after, "iterations": it,
-               "max_move_m": float(np.linalg.norm(X - V0, axis=1).max()),
-               "moved_vertices": int((np.linalg.norm(X - V0, axis=1) > 0).sum())}
+               "before": before, "after": after, "iterations": it, "prefit_passes": n_pre,
+               "max_move_m": float(mv.max()), "moved_vertices": int((mv > 0).sum())}

@@ -20,9 +20,11 @@ from tasks.collisions import core
 from tasks.errors import InputError, MeshError
 
 PART_KEYS = ("eye_l", "eye_r", "teeth_upper", "teeth_lower", "tongue")
+#: collision passes for the teeth (tasks.collisions.core.separate ``max_iter``)
+TEETH_MAX_ITER = 40
 
 
-@step("collisions", 1)
+@step("collisions", 2)
 def collisions(ctx, morphed_skin: Ref, cranium: Ref, jaw: Ref, parts: Ref,
                tongue: Ref | None = None, *, margin_mm: float = 0.5) -> dict:
     """Separate every inner surface from the skin by ``margin_mm`` (see the module docstring)."""
@@ -38,7 +40,11 @@ def collisions(ctx, morphed_skin: Ref, cranium: Ref, jaw: Ref, parts: Ref,
         P = dict(ctx.store.load_arrays(parts))
         for k in PART_KEYS:
             if f"{k}_V" in P:
-                X, report[k] = core.separate(SV, SF, P[f"{k}_V"], P[f"{k}_F"], margin=m)
+                # teeth: more passes (measured on HM08 heads 0/1: the upper incisors'
+                # edge sits in a slot of the mouth bag narrower than itself; 40 passes
+                # reach 0 samples across where 20 left 1)
+                X, report[k] = core.separate(SV, SF, P[f"{k}_V"], P[f"{k}_F"], margin=m,
+                                             max_iter=TEETH_MAX_ITER if k.startswith("teeth") else 20)
                 P[f"{k}_V"] = X
         out["parts"] = ctx.store.put_arrays(**P)
         if tongue is not None:

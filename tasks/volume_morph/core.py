@@ -29,6 +29,14 @@ template position).
   an unmorphed solid up to round-off. This is the paper's tet-volume route without the
   tets: the samples are points of the solid, not control points (which can lie outside
   the flesh, where the field has its kink).
+- Muscles inside the flesh (``muscle_margin``, :func:`confine_lattices`): the refitted
+  solids that come out outside the morphed skin or closer than the margin (HM08 heads
+  0/1: 3.8 / 4.0 % of the surface-mesh vertices, most of them the levator palpebrae,
+  which lie in the template's own eye pockets) are pulled back in by refitting to
+  samples moved inside along the skin normal, then by moving control points directly
+  where the least-squares fit cannot (0 surface vertices outside after, largest sample
+  move 4.1 mm). A target's skin is not mirror symmetric, so no left/right pairing is
+  imposed.
 """
 
 from __future__ import annotations
@@ -45,6 +53,7 @@ from tasks.template_tets import core as tets_core
 
 __all__ = ["build_system", "side_of", "affine_fit", "displacement", "morph_points", "sample_grid",
            "evaluate_grid", "refit_lattice", "morph_lattice", "triangle_flips", "signed_volume",
+           "confine_params", "confine_lattices",
            "MorphResult", "morph"]
 
 
@@ -183,6 +192,126 @@ def morph_lattice(lattice, degree, periodic_u, knots, move, *, factor: int = 2):
     return L, rms
 
 
+def confine_params(lattice_shape, periodic_u, check_res, *, factor: int = 2):
+    """Fit grid for :func:`confine_lattice`: per axis the union of the refit samples
+    (:func:`sample_grid`) and the parameters of the surface mesh checked afterwards
+    (``check_res``, as :func:`tasks.template_muscles.core.surface_mesh` lays them out)."""
+    base = sample_grid(lattice_shape, None, periodic_u, factor=factor)
+    out = []
+    for a, r in enumerate(check_res):
+        c = np.linspace(0.0, 1.0, int(r), endpoint=not (a == 0 and periodic_u))
+        out.append(np.unique(np.round(np.concatenate([base[a], c]), 12)))
+    return tuple(out)
+
+
+def _skin_sd(SV, SF, P):
+    import igl
+
+    d, fi, C, _ = igl.signed_distance(np.ascontiguousarray(P, np.float64), SV, SF,
+                                      sign_type=igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
+    return np.asarray(d), np.asarray(fi, np.int64), np.asarray(C)
+
+
+def confine_lattices(solids, params, SV, SF, *, margin: float, max_iter: int = 20):
+    """Pull B-spline solids inside the closed skin ``(SV, SF)``.
+
+    ``solids`` : sequence of ``(lattice, degree, periodic_u, knots)``; ``params`` : one
+    tensor grid per solid (:func:`confine_params`). Each solid is sampled on its grid;
+    every sample outside the skin or closer than ``margin / 2`` to it gets a target
+    ``1.05 margin`` inside, at its closest skin point along the skin normal; the lattice
+    is refitted to the targets (least squares, :func:`refit_lattice`) and the loop repeats
+    with the corrections accumulated, so the samples that were well inside stay where the
+    morph put them as far as the fit allows. All solids share one distance query per
+    pass. Returns ``(lattices, reports)``, a report per solid: samples outside / within
+    ``margin / 2`` before and after, passes, the largest sample move.
+    """
+    SV = np.ascontiguousarray(SV, np.float64)
+    SF = np.ascontiguousarray(SF, np.int64)
+    fn = np.cross(SV[SF[:, 1]] - SV[SF[:, 0]], SV[SF[:, 2]] - SV[SF[:, 0]])
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+    Ls = [np.asarray(s[0], np.float64) for s in solids]
+    X0 = [evaluate_grid(L, s[1], s[2], s[3], p).reshape(-1, 3) for L, s, p in zip(Ls, solids, params)]
+    off = np.cumsum([0] + [len(x) for x in X0])
+    Y = np.vstack(X0) if X0 else np.zeros((0, 3))
+    Z = Y.copy()
+    passes = np.zeros(len(Ls), np.int64)
+    before = None
+    d = np.zeros(len(Z))
+    fi = np.zeros(len(Z), np.int64)
+    C = np.zeros_like(Z)
+    stale = np.ones(len(Z), bool)         # samples whose solid was refitted: query again
+    for _ in range(max_iter):
+        if stale.any():
+            d[stale], fi[stale], C[stale] = _skin_sd(SV, SF, Z[stale])
+        stale[:] = False
+        bad = d > -0.5 * margin
+        if before is None:
+            before = (d > 0, bad.copy())
+        if not bad.any():
+            break
+        r = Z - C
+        nr = np.linalg.norm(r, axis=1, keepdims=True)
+        out_dir = np.where(nr > 1e-12, r / np.maximum(nr, 1e-300) * np.sign(d)[:, None], fn[fi])
+        tgt = C - (1.05 * margin) * out_dir
+        Y[bad] += tgt[bad] - Z[bad]
+        for i, (L, s, p) in enumerate(zip(Ls, solids, params)):
+            if not bad[off[i]:off[i + 1]].any():
+                continue
+            passes[i] += 1
+            stale[off[i]:off[i + 1]] = True
+            shp = tuple(len(q) for q in p) + (3,)
+            Ls[i] = refit_lattice(Y[off[i]:off[i + 1]].reshape(shp), L.shape, s[1], s[2], s[3], p)
+            Z[off[i]:off[i + 1]] = evaluate_grid(Ls[i], s[1], s[2], s[3], p).reshape(-1, 3)
+    # what the least-squares refit could not place (a solid thicker than the flesh it
+    # lies in: levator labii superioris under the nose): move the control points
+    # directly, each by the largest correction asked by a sample it weighs on (> 5 %)
+    # (a B-spline point is a convex combination of its control points, so a sample
+    # whose weighing control points all move by D moves by D)
+    n_direct = np.zeros(len(Ls), np.int64)
+    for _ in range(max_iter):
+        if stale.any():
+            d[stale], fi[stale], C[stale] = _skin_sd(SV, SF, Z[stale])
+        stale[:] = False
+        bad = d > -0.5 * margin
+        if not bad.any():
+            break
+        r = Z - C
+        nr = np.linalg.norm(r, axis=1, keepdims=True)
+        out_dir = np.where(nr > 1e-12, r / np.maximum(nr, 1e-300) * np.sign(d)[:, None], fn[fi])
+        Dn = (C - (1.05 * margin) * out_dir) - Z
+        for i, (L, s, p) in enumerate(zip(Ls, solids, params)):
+            bi = np.flatnonzero(bad[off[i]:off[i + 1]])
+            if not len(bi):
+                continue
+            n_direct[i] += 1
+            Bu, Bv, Bw = _bases(L.shape, s[1], s[2], s[3], p)
+            a, b, c = np.unravel_index(bi, tuple(len(q) for q in p))
+            W = np.einsum("si,sj,sk->sijk", Bu[a], Bv[b], Bw[c])       # (bad, nu, nv, nw)
+            Ds = Dn[off[i] + bi]
+            nD = np.linalg.norm(Ds, axis=1)
+            best = np.zeros(L.shape[:3])
+            dL = np.zeros_like(L)
+            for q in np.argsort(nD, kind="stable"):          # ascending: the largest wins
+                m = W[q] > 0.05
+                dL[m] = Ds[q]
+                best[m] = nD[q]
+            Ls[i] = L + dL
+            Z[off[i]:off[i + 1]] = evaluate_grid(Ls[i], s[1], s[2], s[3], p).reshape(-1, 3)
+            stale[off[i]:off[i + 1]] = True
+    if stale.any():
+        d[stale] = _skin_sd(SV, SF, Z[stale])[0]
+    reps = []
+    for i in range(len(Ls)):
+        sl = slice(off[i], off[i + 1])
+        reps.append({"samples": int(off[i + 1] - off[i]),
+                     "before": {"outside": int(before[0][sl].sum()), "within_margin": int(before[1][sl].sum())},
+                     "after": {"outside": int((d[sl] > 0).sum()),
+                               "within_margin": int((d[sl] > -0.5 * margin).sum())},
+                     "passes": int(passes[i]), "direct_passes": int(n_direct[i]),
+                     "max_move_m": float(np.linalg.norm(Z[sl] - X0[i], axis=1).max())})
+    return Ls, reps
+
+
 # ------------------------------------------------------------------ checks
 def triangle_flips(V0, V1, F) -> int:
     """Triangles whose normal turned by more than 90 degrees (or collapsed)."""
@@ -213,7 +342,8 @@ class MorphResult:
 
 def morph(system: grid3d.GridSystem, skin_V, skin_F, skin_V_new, *, TV, TT, cranium, jaw,
           parts: dict | None = None, points: dict | None = None, muscles=(),
-          skin_binding=None, snap_skin: bool = False, muscle_factor: int = 2) -> MorphResult:
+          skin_binding=None, snap_skin: bool = False, muscle_factor: int = 2,
+          muscle_margin: float | None = None, muscle_check_res=(24, 6, 3)) -> MorphResult:
     """Morph the template anatomy by the volume field of the skin displacement.
 
     Parameters
@@ -224,6 +354,9 @@ def morph(system: grid3d.GridSystem, skin_V, skin_F, skin_V_new, *, TV, TT, cran
     parts : {name: (k, 3) vertices} (eyes, teeth, tongue: usually in the cavities)
     points : {name: (k, 3)} loose points (joint condyles)
     muscles : sequence of ``(lattice, degree, periodic_u, knots)``
+    muscle_margin : when given (m), every muscle is pulled inside the morphed skin by this
+        margin after the refit (:func:`confine_lattice`, checked on a grid that contains
+        the ``muscle_check_res`` surface-mesh parameters)
     skin_binding : optional ``(skin_nodes (k,), skin_face (k,), skin_bary (k, 3))`` of the
         flesh tets (template_tets): reports how far the field leaves those nodes from the
         morphed skin, and with ``snap_skin`` moves them onto it (see the code comment)
@@ -304,6 +437,23 @@ def morph(system: grid3d.GridSystem, skin_V, skin_F, skin_V_new, *, TV, TT, cran
             Z = evaluate_grid(Ln, deg, per, kn, prm)
             lats.append(Ln)
             rms.append(float(np.sqrt(np.mean(np.sum((Z - Y) ** 2, axis=-1)))))
+    confine = None
+    if muscle_margin is not None and lats:
+        # the field carries muscles that hug the skin (eyelids, lips) partly outside the
+        # morphed skin (3.8 % of the surface vertices on HM08 head 0; the template's own
+        # levator palpebrae lie mostly in the eye pockets): pull them back in
+        confine = {"margin_m": float(muscle_margin), "per_muscle": []}
+        prms = [confine_params(np.shape(L), per, muscle_check_res, factor=muscle_factor)
+                for L, deg, per, kn in muscles]
+        lats, pm = confine_lattices([(Ln,) + tuple(m[1:]) for Ln, m in zip(lats, muscles)], prms,
+                                    skin_V_new, skin_F, margin=float(muscle_margin))
+        confine["per_muscle"] = pm
+        pm = confine["per_muscle"]
+        confine.update({k: sum(r[w][k2] for r in pm) for k, w, k2 in (
+            ("samples_outside_before", "before", "outside"), ("samples_outside_after", "after", "outside"),
+            ("samples_within_margin_after", "after", "within_margin"))})
+        confine["samples"] = sum(r["samples"] for r in pm)
+        confine["max_move_m"] = max(r["max_move_m"] for r in pm)
     t["muscles"] = time.perf_counter() - t2
     t3 = time.perf_counter()
     q0 = tets_core.quality(np.asarray(TV, np.float64), np.asarray(TT, np.int64))
@@ -323,6 +473,7 @@ def morph(system: grid3d.GridSystem, skin_V, skin_F, skin_V_new, *, TV, TT, cran
         },
         "muscle_refit_rms_m": {"max": float(max(rms)) if rms else 0.0,
                                "mean": float(np.mean(rms)) if rms else 0.0},
+        "muscles_confined": confine,
         "points_outside_band": fallback,
         "seconds": {k: round(v, 4) for k, v in t.items()},
     }

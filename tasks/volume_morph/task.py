@@ -55,10 +55,11 @@ def _muscle_tuple(m: dict):
     return L, tuple(int(x) for x in m["degree"]), bool(m["periodic_u"]), kn
 
 
-@step("volume_morph", 1)
+@step("volume_morph", 2)
 def volume_morph(ctx, skin: Ref, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: Ref,
                  muscles: Ref, morphed_skin: Ref, system: Ref, tongue: Ref | None = None, *,
-                 muscle_res: tuple = (24, 6, 3), snap_skin: bool = False) -> dict:
+                 muscle_res: tuple = (24, 6, 3), snap_skin: bool = False,
+                 muscle_margin_mm: float | None = 0.5) -> dict:
     """Morph the template anatomy onto the target (see the module docstring)."""
     t0 = time.perf_counter()
     V, F, _ = ctx.store.load_mesh(skin)
@@ -86,7 +87,9 @@ def volume_morph(ctx, skin: Ref, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: R
         res = core.morph(S, V, F, Vn, TV=T["TV"], TT=T["TT"], cranium=(CV, CF), jaw=(JV, JF),
                          parts=pv, points=pts, muscles=[_muscle_tuple(m) for m in M["muscles"]],
                          skin_binding=(T["skin_nodes"], T["skin_face"], T["skin_bary"]),
-                         snap_skin=bool(snap_skin))
+                         snap_skin=bool(snap_skin),
+                         muscle_margin=None if muscle_margin_mm is None else float(muscle_margin_mm) * 1e-3,
+                         muscle_check_res=tuple(int(x) for x in muscle_res))
     except MeshError as e:
         raise InputError(f"morphed skin {morphed_skin}", str(e)) from e
     t1 = time.perf_counter()

@@ -40,7 +40,8 @@ def test_bone_pushed_inside():
     assert d.max() <= -1e-3 * 0.99
     # vertices that were well inside did not move
     d0, _, _ = core.signed_distance(SV, SF, BV)
-    assert np.abs(X[d0 < -0.01] - BV[d0 < -0.01]).max() < 2e-4   # smoothing fades out
+    # smoothing fades out (centroid and edge-midpoint samples move their vertices too)
+    assert np.abs(X[d0 < -0.01] - BV[d0 < -0.01]).max() < 3e-4
     assert np.abs(X[d0 < -0.03] - BV[d0 < -0.03]).max() == 0.0
     assert rep["side"] == "inside" and rep["max_move_m"] < 0.02
 
@@ -76,3 +77,31 @@ def test_collisions_step(tmp_path):
     assert rep["eye_l"]["side"] == "outside" and rep["jaw"]["moved_vertices"] == 0
     P = store.load_arrays(out["parts"])
     assert P["eye_l_F"].shape == EF.shape and not np.array_equal(P["eye_l_V"], EV)
+
+
+def test_part_across_thin_wall_is_dented_not_pushed_through():
+    """A "tooth" (outside the skin) deep in the rim of a flesh wall thinner than its
+    penetration (the upper incisors in the lip): its samples are closest to the wall's
+    far face. The move towards that face used to push it through (12 samples still across
+    after 20 passes, 5.6 mm moves); the part is dented along its own inward normal."""
+    SV, SF = ellipsoid((0.03, 0.03, 0.004), 4)           # an 8 mm thick "lip"
+    TV, TF = sphere(0.006, 2, (0.0, 0.032, 0.0035))
+    assert _tri_intersections(SV, SF, TV, TF) > 0
+    X, rep = core.separate(SV, SF, TV, TF, side=1, margin=5e-4)
+    assert rep["before"]["samples_across"] > 50
+    assert rep["after"]["samples_across"] == 0 and _tri_intersections(SV, SF, X, TF) == 0
+    assert rep["max_move_m"] < 4e-3 and rep["iterations"] < 10
+
+
+def test_teeth_prefit_moves_the_part_as_a_whole():
+    """``prefit``: a part set 5 mm into the skin is moved out nearly rigidly (translation
+    passes) instead of being dented."""
+    SV, SF = ellipsoid((0.1, 0.12, 0.08), 3)
+    EV, EF = sphere(0.01, 2, (0.105, 0.0, 0.0))
+    X0, rep0 = core.separate(SV, SF, EV, EF, side=1, margin=5e-4)
+    X, rep = core.separate(SV, SF, EV, EF, side=1, margin=5e-4, prefit=10)
+    for Y, r in ((X0, rep0), (X, rep)):
+        assert r["before"]["samples_across"] > 100 and r["after"]["samples_across"] == 0
+        assert _tri_intersections(SV, SF, Y, EF) == 0
+    spread = lambda Y: np.linalg.norm((Y - EV) - (Y - EV).mean(0), axis=1).max()  # noqa: E731
+    assert rep["prefit_passes"] >= 1 and spread(X) < 5e-4 < 3e-3 < spread(X0)
