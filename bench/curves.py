@@ -31,10 +31,10 @@ nose bridge 27, subnasale 33, alar base 31/35). Median / p95 mm:
     GT landmarks -> their curve: all <= 1.0 mm median.
 (b) 4 ICT heads, GT landmarks -> their curve (subject mm): chin 0.88, lower_lip 0.72,
     upper_lip 1.50, nose_tip 0.59, nose_bridge 0.29, subnasale 0.65, mouth corners
-    2.20 / 2.48, eye_outer 1.40 / 1.93, eye_inner 4.27 / 5.15 (MISS: the eyelid curves of
-    the 2-D transfer stop short of the inner corners, which the landmarks step now finds at
-    1.3-1.4 mm).
-detect_curves: median 0.09 s per head (after landmarks; template data cached).
+    2.20 / 2.48, eye_outer 0.63 / 0.61, eye_inner 1.79 / 1.85 (this bench now passes the
+    hole-filled triangles to the landmarks as the flow does; without them the inner eye
+    corners of the open ICT eyes were 4-30 mm off and the table gave 4.27 / 5.15 MISS).
+detect_curves: median 0.16 s per head (after landmarks; template data cached).
 """
 
 from __future__ import annotations
@@ -233,7 +233,7 @@ def main(argv=None):
             gtl = {k: np.linalg.solve(A, p - t) for k, p in h.landmarks.items()}
             c = clean_mesh(Vc, h.F)
             try:
-                Ld = detect_landmarks(c.V, c.F)
+                Ld = detect_landmarks(c.V, c.F, filled=c.orig_fid < 0)
                 L = {k: v.position for k, v in Ld.items()}
                 C = run_one(f"hm08_{i}", c.V, c.F, L, {k: v.confidence for k, v in Ld.items()})
             except Exception as e:  # noqa: BLE001 - a bench reports every failure
@@ -246,12 +246,13 @@ def main(argv=None):
         table(rows, f"(a) HM08 heads ({len(rows)}): GT contour points -> detected curve (mm)")
         table(lrows, f"(a) HM08 heads ({len(lrows)}): GT landmarks -> their curve (mm)")
     if not a.no_ict:
-        from landmarks import DATA, ict_case
+        from landmarks import DATA, FILLED, ict_case
         rows = []
         for f in sorted(DATA.glob("ict_dev_*")):
             V, F, gt, s = ict_case(f)
             try:
-                Ld = detect_landmarks(V, F)
+                # with the triangles clean's hole filling added, as the flow passes them
+                Ld = detect_landmarks(V, F, filled=FILLED.get(id(F)))
                 L = {k: v.position for k, v in Ld.items()}
                 C = run_one(f.name, V, F, L, {k: v.confidence for k, v in Ld.items()})
             except Exception as e:  # noqa: BLE001
