@@ -26,7 +26,9 @@ nose bridge 27, subnasale 33, alar base 31/35). Median / p95 mm:
     jaw L/R 6.50/12.84, 6.49/12.89 (MISS) mouth_lower L/R 0.72/1.90, 0.65/1.93
     mouth_upper L/R 2.79/6.53, 2.73/6.21  nose L/R 2.12/3.42, 2.00/3.44
     profile_* 0.00-0.13 median (p95 0.3-18.6: the segment ends follow the landmarks)
-    top_head L/R 3.27/11.61, 3.21/11.61 (MISS; 12.8 mm with the paper's plane at head_top.x)
+    top_head L/R 2.86/8.16, 2.96/8.15 (plane at TOP_HEAD_FRACTION between the back of
+    the head and the eye corners; 3.27/11.61, 3.21/11.61 MISS with a fixed 85.1 mm behind the
+    eye corners, 12.8 mm with the paper's plane at head_top.x)
     omitted: none.
     GT landmarks -> their curve: all <= 1.0 mm median.
 (b) 4 ICT heads, GT landmarks -> their curve (subject mm): chin 0.88, lower_lip 0.72,

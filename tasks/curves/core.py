@@ -29,6 +29,12 @@ CAMERA_X = 1.0
 #: the template's curve lie 84.8 +- 3.0 mm behind the eye corners but 11.7 mm (mean) behind
 #: the detected head_top (bench/curves.py; the highest point slides on a flat crown).
 TOP_HEAD_BEHIND_EYES = 0.0851
+#: *the plane's place between the back of the head and the eye corners: 0.5127 on the
+#: default template (where it gives the same plane as TOP_HEAD_BEHIND_EYES); on 16 HM08
+#: heads the template curve's mean X is predicted with a residual of 2.7 mm this way
+#: against 3.2 mm by the eye corners alone
+TOP_HEAD_FRACTION = 0.5127
+TOP_HEAD_MAX_SHIFT = 0.015
 #: lower-jaw plane: how far (canonical m) below the mouth corners' height the jaw origin
 #: sits; 0 = the paper's rule. (Moving it, or tying its X to the chin, changed the median
 #: distance to the HM08 ground truth by less than the spread between heads: 6.5 -> 5.1 mm
@@ -299,6 +305,23 @@ def _plane3(a, b, c):
     return a, n / nn
 
 
+def _top_head_x(V, L):
+    """X of the top-of-head plane: :data:`TOP_HEAD_FRACTION` of the way from the back of
+    the head (the rearmost point 2 cm above the eyes) to the outer eye corners, kept within
+    :data:`TOP_HEAD_MAX_SHIFT` of :data:`TOP_HEAD_BEHIND_EYES` behind the eye corners (a
+    face-only scan's filled back is not the back of its head)."""
+    eo = 0.5 * (_lm(L, "eye_outer_left")[0] + _lm(L, "eye_outer_right")[0])
+    x_eye = eo - TOP_HEAD_BEHIND_EYES
+    eye_y = float(np.mean([_lm(L, k)[1] for k in ("eye_inner_left", "eye_inner_right",
+                                                  "eye_outer_left", "eye_outer_right")]))
+    up = V[:, 1] > eye_y + 0.02
+    if not up.any():
+        return x_eye
+    back = float(V[up, 0].min())
+    x = back + TOP_HEAD_FRACTION * (eo - back)
+    return float(np.clip(x, x_eye - TOP_HEAD_MAX_SHIFT, x_eye + TOP_HEAD_MAX_SHIFT))
+
+
 def section_curves(V, F, L, *, defs=None, mouth_lift=0.15):
     """The landmark-bootstrapped curves (§7) as chains: ``{name: Chain}``; a curve that is
     not found is absent, ``warnings {name: reason}`` says why.
@@ -345,7 +368,7 @@ def section_curves(V, F, L, *, defs=None, mouth_lift=0.15):
     eye_y = eye_y + 0.1 * (ht[1] - eye_y)  # a little above the eyes: clear of the ears
     # the plane's X: TOP_HEAD_BEHIND_EYES behind the outer eye corners (= head_top.x on the
     # template); head_top itself (the highest midline point) slides along a flat crown
-    xo = 0.5 * (_lm(L, "eye_outer_left")[0] + _lm(L, "eye_outer_right")[0]) - TOP_HEAD_BEHIND_EYES
+    xo = _top_head_x(V, L)
     _midline_pair(out, warn, V, F, "top_head", np.array([xo, 0, 0]), np.array([1.0, 0, 0]), ht,
                   lambda p: p[1] - eye_y, lambda p: p[1] - eye_y, scale)
     # lower jaw: plane through chin and the jaw origin (0, y_mouth_corner, 0), containing Z

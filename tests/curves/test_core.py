@@ -176,3 +176,30 @@ def test_hm08_head_curves_follow_template(coarse_template):
             assert np.linalg.norm(P[0] - L[f"eye_inner_{side}"]) < 0.004
             assert np.linalg.norm(P[-1] - L[f"eye_outer_{side}"]) < 0.004
             assert np.all(np.abs(P[:, 1] - L[f"eye_inner_{side}"][1]) < 0.012)
+
+
+def test_top_head_plane_follows_the_head_length():
+    """The top-of-head plane sits a fixed fraction of the way from the back of the head to
+    the eye corners: the same plane as the fixed offset on a template-long head, further
+    back on a longer head, and never more than TOP_HEAD_MAX_SHIFT from the fixed offset (a
+    face-only scan's filled back lies close behind the face)."""
+    import numpy as np
+
+    from tasks.curves import core as cc
+
+    L = {"eye_outer_left": np.array([0.07, 0.03, -0.045]), "eye_outer_right": np.array([0.07, 0.03, 0.045]),
+         "eye_inner_left": np.array([0.08, 0.03, -0.015]), "eye_inner_right": np.array([0.08, 0.03, 0.015])}
+    x_eye = 0.07 - cc.TOP_HEAD_BEHIND_EYES
+
+    def head(back):
+        y = np.linspace(-0.1, 0.12, 23)
+        return np.c_[np.full(23, back), y, np.zeros(23)], np.c_[np.full(23, 0.1), y, np.zeros(23)]
+
+    tpl_back = 0.07 - cc.TOP_HEAD_BEHIND_EYES / (1 - cc.TOP_HEAD_FRACTION)
+    V = np.vstack(head(tpl_back))
+    assert abs(cc._top_head_x(V, L) - x_eye) < 1e-9
+    V = np.vstack(head(tpl_back - 0.02))           # 2 cm longer
+    x = cc._top_head_x(V, L)
+    assert abs(x - (x_eye - 0.02 * (1 - cc.TOP_HEAD_FRACTION))) < 1e-9 and x < x_eye
+    V = np.vstack(head(0.0))                       # a face-only scan closed 7 cm behind the eyes
+    assert abs(cc._top_head_x(V, L) - (x_eye + cc.TOP_HEAD_MAX_SHIFT)) < 1e-12
