@@ -5,6 +5,7 @@ feeds what. Steps that exist so far:
                               -> orient -> curvature -> landmarks [-> landmarks_edit]
                                  -> curves [-> curves_edit] -> surface_morph -> volume_morph
                                     -> collisions -> remesh -> export_model (OUT/<name>/model/)
+                                 surface_morph + levelset -> ears_horns -> remesh
 
 The template (flows/build_template.py) is part of the DAG: its steps are cache hits once
 it is built (``--template`` / ``--set template_*.X=Y`` choose its settings).
@@ -30,12 +31,13 @@ from tasks.surface_morph.task import surface_morph
 from tasks.volume_morph.task import volume_morph
 from tasks.collisions.task import collisions
 from tasks.remesh.task import remesh
+from tasks.ears_horns.task import ears_horns
 from tasks.export.model import export_model
 from flows.build_template import template_params, template_steps
 
 #: Steps of the per-target DAG, in order; ``--set STEP.PARAM=VALUE`` names them.
 STEPS = (ingest, clean, headcut, levelset, orient, curvature, landmarks, landmarks_edit, curves,
-         curves_edit, surface_morph, volume_morph, collisions, remesh, export_model)
+         curves_edit, surface_morph, volume_morph, ears_horns, collisions, remesh, export_model)
 
 
 #: where a run may stop (``--until``): the last step of each stage
@@ -103,17 +105,21 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
                 "embed": T["embed"], "embed_report": T["embed_report"]})
     if until == "volume_morph":
         return out
+    eh = ears_horns(levelset=ls["levelset"], orientation=ori["orientation"], skin=sm["skin"],
+                    surface_report=sm["report"], **p["ears_horns"])
     co = collisions(morphed_skin=sm["skin"], cranium=vm["cranium"], jaw=vm["jaw"], parts=vm["parts"],
                     tongue=vm["tongue"], **p["collisions"])
     rm = remesh(tets_npz=vm["tets_npz"], morphed_skin=sm["skin"], cranium=co["cranium"], jaw=co["jaw"],
-                joint=vm["joint"], embed=T["embed"], muscles=T["muscles"], **p["remesh"])
+                joint=vm["joint"], embed=T["embed"], muscles=T["muscles"], ears=eh["region"], parts=co["parts"],
+                **p["remesh"])
     ex = export_model(tets_npz=rm["tets_npz"], cranium=co["cranium"], jaw=co["jaw"], joint=vm["joint"],
                       parts=co["parts"], muscles=vm["muscles"], muscle_surfaces=vm["muscle_surfaces"],
                       orientation=ori["orientation"], skin=sm["skin"], tongue=co["tongue"],
                       template={k: T[k] for k in ("skin", "tets_npz", "muscles", "cranium", "jaw",
                                                   "grid_system", "surface_system", "curves")},
                       **p["export_model"])
-    out.update({"model_files": ex, "collisions_report": co["report"], "remesh_report": rm["report"]})
+    out.update({"model_files": ex, "collisions_report": co["report"], "remesh_report": rm["report"],
+                "ears_horns_report": eh["report"]})
     return out
 
 

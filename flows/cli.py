@@ -80,6 +80,7 @@ def _report(name: str, scan: str, fr, store, outs: dict) -> dict:
         **{k: store.load_json(outs[r]) for k, r in (("curves", "curves_report"), ("surface_morph", "surface_report"),
                                                      ("volume_morph", "volume_report"),
                                                      ("collisions", "collisions_report"),
+                                                     ("ears_horns", "ears_horns_report"),
                                                      ("remesh", "remesh_report")) if outs.get(r) is not None},
     }
 

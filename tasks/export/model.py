@@ -14,7 +14,7 @@ outward (the orientation step never returns one, but it is checked and reported)
 Files (keys of the returned dict, relative to ``OUT/<name>/``)
 --------------------------------------------------------------
 ``model/flesh.vtu``
-    tets; point data ``surface_label`` (0 interior, 1 skin, 2 cranium, 3 jaw),
+    tets; point data ``surface_label`` (0 interior, 1 skin, 2 cranium, 3 jaw, 4 ears/horns),
     ``skin_face`` (index of the ``model/skin.ply`` triangle a skin node is bound to,
     -1 for other nodes) and ``skin_bary`` (3 barycentric coordinates in it);
     cell data ``muscle_id`` (index into ``model.json`` ``muscles``, -1 none; the
@@ -48,7 +48,7 @@ from tasks.errors import InputError, MeshError
 #: template parts NPZ prefix -> exported file stem
 PART_FILES = {"eye_l": "eye_left", "eye_r": "eye_right", "teeth_upper": "teeth_upper",
               "teeth_lower": "teeth_lower", "tongue": "tongue"}
-LABEL_NAMES = {0: "interior", 1: "skin", 2: "cranium", 3: "jaw"}
+LABEL_NAMES = {0: "interior", 1: "skin", 2: "cranium", 3: "jaw", 4: "ears_horns"}
 
 
 # ------------------------------------------------------------------ pure part
