@@ -44,6 +44,69 @@ inverted, min dihedral 0.05 deg; collisions (C): cranium 105 -> 0 samples across
 skin (largest move 10 mm, before capping the margin growth at 8x), eyes 184/180 -> 0,
 lower teeth 37 -> 0, upper teeth 137 -> 51 (not resolved), tongue 4 -> 0; 3.8 % of the
 muscle-surface vertices lie outside the morphed skin (not handled here).
+
+2026-12-13 02:46-03:21 UTC (issue 6 quality work: muscles confined to the skin in
+volume_morph, collisions driven by all samples, remesh quality pass), HM08 heads 0 and 1,
+defaults, no embedding; the box shared (load 8-10 in run 1, 4-5 in runs 2-3):
+
+    run                                  vmorph collis remesh export  peak MB  tets   inv min dih <5  across mus out
+    1  head 0, muscles+collisions new,    42.8   49.1#  336.5   3.1    582   47229   0    0.49   2     0   0.000
+       remesh of before (no quality pass)
+    1  head 1, same                       35.2   31.3#  431.3   6.4    669   50044   0    9.33   0     0   0.000
+    2  head 0, final code (quality pass)   0.0*   0.0*  136.0   1.3    469   47783   0    6.05   0     0   0.000
+    2  head 1, final code                  0.0*   0.0*  134.2   1.9    561   49548   0    9.17   0     0   0.000
+    3  head 0, final code (+ pass 4c)     0.0*   0.0*   99.8   1.8    470   45232   0    5.63   0     0   0.000
+    3  head 1, final code                  0.0*   0.0*  100.4   1.3    553   49536   0    9.99   0     0   0.000
+    (* cache hits; # collisions seconds of the same step run just before, in a script.
+     Runs 2 and 3 have identical remesh inputs yet 47783 vs 45232 tets on head 0:
+     fTetWild's output varies from run to run even with one thread, so the minimum
+     dihedral does too: 0.49 / 6.05 / 5.63 deg on head 0 over three runs; an offline
+     re-run of run 1's head 0 inputs gave 47195 tets, min 10.7 deg.)
+Before (the committed code, above): across 51 / 59 (upper teeth), mus out 0.038 (head 0),
+0.040 (head 1), min dihedral 5.15 / 6.19. Run 2's cranium differs a little from run 1's
+(the collisions code changed in between), so fTetWild's meshes differ; in run 2 the
+quality pass found 3 / 4 tets under 5 deg after closing (run 3: 3 / 0), all inverted
+with no free node (nothing to move): the existing closing peel removed them. Run 1 head
+0's 0.49 deg is on a mesh where the peel left 2 tets under 5 deg; the pass after the
+peel (4c) targets such tets, but that mesh could not be reproduced, so its effect on
+real heads is not measured (on the volume-morphed tets of head 0: 3 -> 1 under 5 deg,
+the one left has no free node).
+Collisions in run 2: head 0 cranium 105 -> 0 samples across (largest move 1.64 mm),
+eyes 184 / 180 -> 0, lower teeth 37 -> 0 (2.39 mm), upper teeth 137 -> 0 (12.1 mm),
+tongue 4 -> 0; head 1 cranium 108 -> 0 (1.89 mm), lower teeth 17 -> 0, upper teeth 166
+-> 0 (20.9 mm), tongue 20 -> 0. The upper teeth need 12-21 mm dents at the incisors'
+edge (wedged between lip and gum, a slot narrower than the teeth): the template's own
+upper teeth cross its skin (57 samples across, up to 4.2 mm; lower teeth 15 samples,
+0.8 mm). Muscles: 4671 / 5297 grid samples outside before, 0 / 1 after; 0 surface
+vertices outside; largest sample move 4.0 / 4.1 mm (levator palpebrae, mostly in the
+template's eye pockets: 568 of the template's own 3.5 % outside); the confinement costs
+33-39 s of the volume morph on this loaded box; 0.14 % of the muscle vertices are inside
+the cranium or jaw (not handled).
+
+2026-12-13 03:30-03:51 UTC (issue 6: eyelids lifted apart during the remesh; remesh step
+v3, ``parts=co["parts"]`` passed so the eyelid region is the skin within the eye radius +
+8 mm of each eye), HM08 heads 0 and 1, defaults, no embedding, load 1.2-3. Columns of the
+``eyelids`` line: ``risk`` = skin vertices of the eyelid region at fusion risk (facing
+skin within twice the envelope); ``risk_opened`` = the same on the opened skin; probes at
+the middle of each such vertex's gap (normal ray to the facing lid, ``gap_probes`` of
+them); ``fused`` = probes covered by a new tet (0 = the gap is open there); ``d med`` =
+the probes' median distance to the new boundary; off = ``--set remesh.lid_open_rel=0``
+(jaw opening only: the code before):
+
+    head  lids  lift mm  risk  risk_opened  fused/probes  gap med mm  d med mm  tets   inv  min dih  <5  remesh s
+    0     off   -        25    -            2 / 24        1.87        0.554     45769  0     1.58    1    110
+    0     on    1.39     25    1            0 / 24        1.87        0.586     44796  0     5.06    0    232*
+    1     off   -        22    -            6 / 22        2.69        0.459     49418  0     6.57    0    109
+    1     on    1.48     22    15           5 / 22        2.69        0.814     51616  0    11.10    0    253*
+    (* heads 0 and 1 "on" ran in parallel.) An earlier "on" variant (each lid vertex
+    pushed along its own normal, no harmonic extension) gave head 0: 17 / 25 probes 0.1
+    mm outside the skin covered (off: 1 / 25), risk_opened 12; head 1: 5 / 22 fused,
+    risk_opened 31 (the per-vertex push folded the skin at the lid margins). Head 1 is
+    not solved: 15 of its 22 lid vertices stay at risk on the opened skin, 5 gap probes
+    are meshed over (the gaps there are 2.5-2.9 mm, just under the 2.8 mm test; a
+    bigger push, 1.5x / 2x, made the opened skin's risk worse offline: 26 / 39). The
+    head 0 "off" min dihedral 1.58 (1 tet < 5 deg) is fTetWild's run-to-run variance on
+    the code before (earlier runs of it: 0.49 / 6.05 / 5.63 / 1.05).
 """
 
 from __future__ import annotations
@@ -104,6 +167,56 @@ def template_refs(store):
     return {"grid_system": grid["system"], "tets_npz": tets["tets_npz"], "muscles": mus["muscles"],
             "skin": bones["skin"], "tongue": bones["tongue"], "parts": skin["parts"],
             "cranium": bones["cranium"], "jaw": bones["jaw"], "joint": bones["joint"]}
+
+
+def eyelid_gap(store, rm, co, Vn, F, rr):
+    """Eyelid figures of one remesh: skin vertices at fusion risk in the eyelid region
+    (``risk``; ``lifted``, ``lift_mm`` per side; ``risk_opened``: still at risk on the
+    opened skin), and the gap on the closed result: for each of them whose normal ray
+    meets facing skin (the other lid) within twice the envelope, the probe at the middle
+    of that gap: ``fused`` = probes some new tet covers (0 = the lids stay apart there),
+    ``gap_med_mm`` the median skin gap at those probes, ``d_med_mm`` / ``d_min_mm`` the
+    probes' median / min distance to the new boundary (half the gap where open)."""
+    import trimesh
+
+    from tasks.remesh import core as rc
+    from tasks.remesh.task import eyelid_region
+    from tasks.template_tets import core as tc
+
+    P = store.load_arrays(co["parts"])
+    R = store.load_arrays(rm["tets_npz"])
+    TV, TT = R["TV"], R["TT"]
+    allV = np.vstack([Vn, store.load_mesh(co["cranium"])[0], store.load_mesh(co["jaw"])[0]])
+    eps = rr["settings"]["epsilon_rel"] * float(np.linalg.norm(np.ptp(allV, axis=0)))
+    reg = eyelid_region(Vn, [P["eye_l_V"], P["eye_r_V"]], 8e-3)
+    at = np.flatnonzero(reg & rc.fusion_risk(Vn, F, 2.0 * eps))
+    out = {"region": int(reg.sum()), "risk": int(len(at)), "lifted": rr.get("lid_lifted_vertices"),
+           "lift_mm": round(1e3 * rr.get("lid_open_m", 0.0), 2),
+           "risk_opened": rr.get("lid_risk_vertices_opened")}
+    if not len(at):
+        return out
+    N = rc.vertex_normals(Vn, F)
+    m = trimesh.Trimesh(Vn, F, process=False)
+    loc, ri, ti = m.ray.intersects_location(Vn[at] + 1e-7 * N[at], N[at], multiple_hits=True)
+    g = np.full(len(at), np.inf)
+    for k in range(len(at)):
+        s = np.flatnonzero(ri == k)
+        dist = np.linalg.norm(loc[s] - Vn[at[k]], axis=1)
+        ok = (dist > 1e-6) & (m.face_normals[ti[s]] @ N[at[k]] < -0.2)
+        if ok.any():
+            g[k] = dist[ok].min()
+    sel = g < 2.0 * eps
+    out["gap_probes"] = int(sel.sum())
+    if not sel.any():
+        return out
+    q = Vn[at[sel]] + 0.5 * g[sel, None] * N[at[sel]]
+    _, _, ins = rc.locate_bary(TV, TT, q)
+    BF, _, _ = tc.boundary_faces(TT)
+    d, _, _ = tc._closest(TV, BF, q)
+    out.update(fused=int(ins.sum()), gap_med_mm=round(1e3 * float(np.median(g[sel])), 3),
+               d_med_mm=round(1e3 * float(np.median(d)), 3),
+               d_min_mm=round(1e3 * float(d[~ins].min()), 3) if (~ins).any() else None)
+    return out
 
 
 def parse_set(items):
@@ -185,7 +298,7 @@ def main(argv=None):
                 t0 = time.perf_counter()
                 rm = remesh(tets_npz=vm["tets_npz"], morphed_skin=mref, cranium=co["cranium"],
                             jaw=co["jaw"], joint=vm["joint"], embed=emb["embed"] if emb else None,
-                            muscles=tpl["muscles"], **sets.get("remesh", {}))
+                            muscles=tpl["muscles"], parts=co["parts"], **sets.get("remesh", {}))
                 sec["remesh"] = time.perf_counter() - t0
                 t0 = time.perf_counter()
                 ex = export_model(tets_npz=rm["tets_npz"], cranium=co["cranium"], jaw=co["jaw"],
@@ -211,6 +324,7 @@ def main(argv=None):
                   f"{vr['tets_after']['n_inverted']:6d} {vr['tets_after']['min_dihedral_deg']['min']:6.2f} "
                   f"{across:6d} {q['n_tets']:6d} {q['n_inverted']:3d} {q['min_dihedral_deg']['min']:7.2f} "
                   f"{q['n_below_5deg']:3d} {1e3 * d.max():11.3f} {mout:7.3f}", flush=True)
+            print("      eyelids", eyelid_gap(store, rm, co, Vn, F, rr), flush=True)
             if rep == 0:
                 print("      remesh seconds", rr["seconds"], "open quality min",
                       round(rr["quality_open"]["min_dihedral_deg"]["min"], 2),

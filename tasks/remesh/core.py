@@ -11,7 +11,13 @@ eyelids) come out with inverted tets and slivers. The flesh is rebuilt from its 
    on the morphed tets (edge springs + tet altitude springs, :class:`Springs`, solved by
    local-global iterations, :func:`relax`) opens them: the jaw-bound nodes are rotated
    about the joint axis by a small angle (the cranium-bound nodes stay), and the springs
-   inside an eyelid region may get shorter rest lengths (``shrink``).
+   inside an eyelid region may get shorter rest lengths (``shrink``). The eyelids are
+   lifted apart (:func:`lid_push`): the skin vertices of ``lid_region`` at fusion risk
+   move by a small displacement (along ``lid_axis``, the up direction, or against their
+   normal: the upper lid up, the lower lid down), extended harmonically over the rest of
+   the region on the skin; the old tets' boundary nodes next to the moved skin are
+   Dirichlet nodes of the same spring solve, and the opened skin takes the displacement
+   exactly in the region (closed again exactly by the skin binding, step 3).
 2. **Re-tetrahedralize** (:func:`remesh`): the skin (the morphed skin, moved by the
    opening displacement carried from the tets) and the bones (cranium; jaw rotated) are
    meshed anew by :func:`tasks.template_tets.core.flesh_tets` (fTetWild, sliver peeling,
@@ -41,7 +47,7 @@ from tasks.errors import MeshError
 from tasks.template_tets import core as tets_core
 
 __all__ = ["Springs", "springs", "relax", "rotation_about", "locate_bary", "interpolate",
-           "open_flesh", "RemeshResult", "remesh"]
+           "open_flesh", "lid_push", "vertex_normals", "improve_quality", "RemeshResult", "remesh", "LABEL_EARS"]
 
 _EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
 
@@ -215,17 +221,94 @@ def open_flesh(TV, TT, *, fixed_nodes, moved_nodes, moved_to, shrink=None,
     return X, S
 
 
-def fusion_risk(SV, SF, gap: float) -> np.ndarray:
-    """Skin vertices facing another part of the skin across less than ``gap`` of outside
-    space (closed lips, eyelids): the point ``gap`` out along the vertex normal lies
-    inside the closed skin again. Returns ``(n,) bool``."""
+def vertex_normals(SV, SF) -> np.ndarray:
+    """Area-weighted unit vertex normals ``(n, 3)`` of the closed outward mesh."""
     SV = np.asarray(SV, np.float64)
     SF = np.asarray(SF, np.int64)
     n = np.cross(SV[SF[:, 1]] - SV[SF[:, 0]], SV[SF[:, 2]] - SV[SF[:, 0]])
     VN = np.zeros_like(SV)
     for i in range(3):
         np.add.at(VN, SF[:, i], n)
-    VN /= np.maximum(np.linalg.norm(VN, axis=1, keepdims=True), 1e-300)
+    return VN / np.maximum(np.linalg.norm(VN, axis=1, keepdims=True), 1e-300)
+
+
+def lid_push(TV, TT, SV, SF, lift, delta: float, *, region=None, exclude_nodes=(),
+             taper: float = 0.0, axis=None):
+    """Eyelid opening constraints: the skin vertices ``lift`` (bool (n_s,), those at fusion
+    risk in the eyelid region) move by ``-delta`` along their outward normal (two lids
+    facing each other across a closed slit move apart, ``2 delta`` wider). With
+    ``region`` (bool (n_s,), containing ``lift``) that push is extended harmonically
+    over the region's other vertices on the skin's edge graph (zero on the region's
+    border), so each lid moves as a whole (the two lids' pushes do not mix: they are
+    apart on the skin). The Dirichlet nodes for the spring solve are the boundary nodes
+    of the old tets ``(TV, TT)`` (not ``exclude_nodes``, e.g. bone nodes) within ``4
+    delta`` of a moved skin vertex, with the displacement of their nearest skin vertex.
+    With ``taper > 0`` the push is scaled by ``min(1, d / (taper delta))``, ``d`` the
+    distance to the nearest skin vertex not lifted. With ``axis`` (3,) (the head's up
+    direction) every lifted vertex moves by ``delta`` along ``+axis`` or ``-axis`` (the
+    side its normal faces away from: the upper lid up, the lower lid down) instead of
+    along its own normal, and lifted vertices whose normal is within 17 degrees of
+    perpendicular to ``axis`` are left to the harmonic extension (normals vary fast
+    over a lid margin; pushing each vertex along its own normal was measured to fold
+    the skin on HM08 head 1). Returns ``(nodes (k,), node_disp (k, 3), skin_disp
+    (n_s, 3))`` (zero off ``region``)."""
+    from scipy.spatial import cKDTree
+
+    SV = np.asarray(SV, np.float64)
+    SF = np.asarray(SF, np.int64)
+    lift = np.asarray(lift, bool)
+    D = np.zeros_like(SV)
+    if not lift.any() or delta <= 0:
+        return np.zeros(0, np.int64), np.zeros((0, 3)), D
+    N = vertex_normals(SV, SF)
+    if axis is not None:
+        a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+        c = N @ a
+        lift = lift & (np.abs(c) > 0.3)
+        if not lift.any():
+            return np.zeros(0, np.int64), np.zeros((0, 3)), D
+        D[lift] = -float(delta) * np.sign(c[lift])[:, None] * a
+    else:
+        D[lift] = -float(delta) * N[lift]
+    if taper > 0 and (~lift).any():
+        # optional fade-out towards the ends of the lifted region (off by default: on the
+        # HM08 lids the margin's own non-lifted vertices are < 1 mm away, so this taper
+        # all but cancels the push)
+        d, _ = cKDTree(SV[~lift]).query(SV[lift])
+        D[lift] *= np.clip(d / (taper * float(delta)), 0.0, 1.0)[:, None]
+    moved = lift.copy()
+    if region is not None:
+        region = np.asarray(region, bool) | lift
+        free = region & ~lift
+        if free.any():
+            from scipy.sparse.linalg import spsolve
+
+            E = np.unique(np.sort(SF[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+            n = len(SV)
+            A = sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(n, n)).tocsr()
+            A = A + A.T
+            Lap = (sp.diags(np.asarray(A.sum(1)).ravel()) - A).tocsr()
+            fi = np.flatnonzero(free)
+            ci = np.flatnonzero(~free)
+            Lff = Lap[fi][:, fi].tocsc()
+            rhs = -(Lap[fi][:, ci] @ D[ci])
+            D[fi] = np.column_stack([spsolve(Lff, rhs[:, k]) for k in range(3)])
+        moved = region
+    TT = np.asarray(TT, np.int64)
+    BF, _, _ = tets_core.boundary_faces(TT)
+    bn = np.setdiff1d(np.unique(BF.ravel()), np.asarray(exclude_nodes, np.int64))
+    mi = np.flatnonzero(moved)
+    d, j = cKDTree(SV[mi]).query(np.asarray(TV, np.float64)[bn])
+    ok = d < 4.0 * float(delta)
+    return bn[ok], D[mi[j[ok]]], D
+
+
+def fusion_risk(SV, SF, gap: float) -> np.ndarray:
+    """Skin vertices facing another part of the skin across less than ``gap`` of outside
+    space (closed lips, eyelids): the point ``gap`` out along the vertex normal lies
+    inside the closed skin again. Returns ``(n,) bool``."""
+    SV = np.asarray(SV, np.float64)
+    VN = vertex_normals(SV, SF)
     return tets_core.winding(SV, SF, SV + gap * VN) > 0.5
 
 
@@ -234,6 +317,20 @@ def peel_bad(TV, TT, bad, *, max_passes: int = 6):
     a face, keeping the boundary a manifold (:func:`tasks.template_tets.core.peel_flagged`,
     the rule of ``peel_slivers`` for any flag). Returns ``keep (t,) bool``."""
     return tets_core.peel_flagged(TV, TT, bad, max_passes=max_passes)
+
+
+#: boundary label of the ear / horn surface (after the skin 1 and the bones 2, 3)
+LABEL_EARS = 4
+
+
+def _label_extra(TV, info, extra, tol):
+    """Unlabelled boundary faces of ``info`` that lie on the ``extra`` surface (every
+    vertex and the centroid within ``tol``) get :data:`LABEL_EARS` (in place)."""
+    free = np.flatnonzero(info.bface_label == tets_core.LABEL_NONE)
+    if not len(free):
+        return
+    lab, _ = tets_core.label_faces(TV, info.bface[free], [extra], tol=tol)
+    info.bface_label[free[lab == tets_core.LABEL_SKIN]] = LABEL_EARS
 
 
 def _rebuild(TV, TT, surfaces, tol):
@@ -264,6 +361,96 @@ def _rebuild(TV, TT, surfaces, tol):
     return TV, TT, info, used
 
 
+def _tet_score(TV, TT):
+    """Per tet: the minimum dihedral angle (degrees), -1 when inverted or flat."""
+    s = tets_core.dihedral_angles(TV, TT).min(1)
+    return np.where(tets_core.tet_volumes(TV, TT) > 0, s, -1.0)
+
+
+def improve_quality(TV, TT, fixed, *, min_dihedral_deg: float = 5.0, passes: int = 8,
+                    ring: int = 1, seed: int = 0):
+    """Final quality pass: move the free nodes of the tets whose minimum dihedral angle is
+    below ``min_dihedral_deg`` (and of their ``ring``-neighbourhood) to improve the worst
+    tet around each, the ``fixed`` nodes (the boundary) untouched.
+
+    Per node, candidates are the current position moved by 1, 1/2, 1/4 towards (a) the
+    mean of the ideal apexes of its tets (over each opposite face, at the height of a
+    regular tet, on the node's side) and (b) the centroid of its edge neighbours, and 18
+    fixed-seed random probes at 0.3, 0.1, 0.03 of the local edge length; the best
+    candidate is taken when it raises the minimum of the incident tets' scores (minimum
+    dihedral; inverted counts as -1). Gauss-Seidel over the nodes, ``passes`` times.
+    Monotone: no incident tet gets a worse minimum. Returns ``(TV_new, report)``.
+    """
+    TV = np.array(TV, np.float64)
+    TT = np.asarray(TT, np.int64)
+    fixed = np.asarray(fixed, bool)
+    n = len(TV)
+    t = len(TT)
+    inc = sp.csr_matrix((np.ones(4 * t), (TT.ravel(), np.repeat(np.arange(t), 4))), shape=(n, t))
+    rng = np.random.default_rng(seed)
+    score = _tet_score(TV, TT)
+    before = {"min_deg": float(score.min()) if t else 0.0,
+              "n_below": int((score < min_dihedral_deg).sum())}
+    n_moved = 0
+    p = 0
+    for p in range(1, passes + 1):
+        bad = np.flatnonzero(score < min_dihedral_deg)
+        if not len(bad):
+            p -= 1
+            break
+        nodes = np.unique(TT[bad].ravel())
+        for _ in range(ring):
+            nodes = np.unique(TT[inc[nodes].indices].ravel())
+        nodes = nodes[~fixed[nodes]]
+        # worst first
+        worst = np.full(n, np.inf)
+        np.minimum.at(worst, TT.ravel(), np.repeat(score, 4))
+        nodes = nodes[np.argsort(worst[nodes], kind="stable")]
+        moved = 0
+        for v in nodes:
+            tets = inc.indices[inc.indptr[v]:inc.indptr[v + 1]]
+            cur = score[tets].min()
+            if cur >= 60.0:
+                continue
+            T4 = TT[tets]
+            # ideal apexes: for each tet, over the face opposite v
+            pos = np.argmax(T4 == v, axis=1)
+            opp = np.array([[k for k in range(4) if k != q] for q in range(4)])[pos]
+            F3 = np.take_along_axis(T4, opp, axis=1)
+            A, B, C = TV[F3[:, 0]], TV[F3[:, 1]], TV[F3[:, 2]]
+            nrm = np.cross(B - A, C - A)
+            area2 = np.linalg.norm(nrm, axis=1)
+            nrm = nrm / np.maximum(area2, 1e-300)[:, None]
+            side = np.sign(np.einsum("ij,ij->i", TV[v] - A, nrm))
+            side[side == 0] = 1.0
+            edge = (np.linalg.norm(B - A, axis=1) + np.linalg.norm(C - B, axis=1)
+                    + np.linalg.norm(A - C, axis=1)) / 3
+            apex = (A + B + C) / 3 + (side * np.sqrt(2.0 / 3.0) * edge)[:, None] * nrm
+            g1 = apex.mean(0)
+            g2 = TV[np.unique(F3.ravel())].mean(0)
+            x0 = TV[v].copy()
+            best, bx = cur, None
+            h = float(edge.mean())
+            cands = [x0 + a * (g - x0) for g in (g1, g2) for a in (1.0, 0.5, 0.25)]
+            # and a few fixed-seed random probes around the node (local search)
+            cands += list(x0 + (rng.normal(size=(18, 3)) * np.repeat([0.3, 0.1, 0.03], 6)[:, None]) * h)
+            for x in cands:
+                TV[v] = x
+                s = _tet_score(TV, T4).min()
+                if s > best + 1e-9:
+                    best, bx = s, x.copy()
+            TV[v] = x0 if bx is None else bx
+            if bx is not None:
+                score[tets] = _tet_score(TV, T4)
+                moved += 1
+        n_moved += moved
+        if not moved:
+            break
+    return TV, {"before": before, "after": {"min_deg": float(score.min()) if t else 0.0,
+                                            "n_below": int((score < min_dihedral_deg).sum())},
+                "passes": int(p), "moves": int(n_moved)}
+
+
 @dataclass
 class RemeshResult:
     """New flesh (closed state, canonical frame) and what was carried to it."""
@@ -282,7 +469,9 @@ def remesh(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=
            open_deg: float = 0.0, shrink=None, cell_data=None, edge_length_m: float = 0.007,
            epsilon_rel: float = 2e-3, num_opt_iter: int = 20, stop_energy: float = 10.0,
            min_dihedral_deg: float = 5.0, relax_iters: int = 30,
-           num_threads: int = 1, open_mode: str = "auto") -> RemeshResult:
+           num_threads: int = 1, open_mode: str = "auto", extra=None,
+           quality_pass: bool = True, lid_region=None, lid_open_rel: float = 1.0,
+           lid_taper: float = 0.0, lid_axis=None) -> RemeshResult:
     """Rebuild the flesh tets (module docstring).
 
     Parameters
@@ -299,8 +488,21 @@ def remesh(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=
     open_mode : ``"auto"`` opens only when some skin vertex faces skin across less than
         twice the fTetWild envelope (:func:`fusion_risk`: closed lips or eyelids that the
         remesh could fuse); ``"always"``; ``"never"``
+    lid_region : optional (n_s,) bool, the skin vertices around the eyes; those of them at
+        fusion risk are pushed apart by ``lid_open_rel`` times the fTetWild envelope per
+        side (:func:`lid_push`) during the opening (``open_mode`` "auto": only when some
+        vertex is at risk); ``None`` or ``lid_open_rel = 0``: no eyelid opening;
+        ``lid_axis``: the up direction, the lids then move along it (:func:`lid_push`);
+        ``lid_taper``: the push fades out over that many pushes' lengths towards the
+        region's ends (:func:`lid_push`)
+    quality_pass : the final node-smoothing pass on the tets under ``min_dihedral_deg``
+        (:func:`improve_quality`, boundary fixed) before the closing peel
     num_threads : fTetWild threads (1: deterministic output; with several threads
         fTetWild's result varies run to run, and was seen to come back empty once)
+    extra : optional ``(V, F)`` closed surface of flesh beyond the skin (the ears / horns
+        of :mod:`tasks.ears_horns`, overlapping the skin a little): meshed together with
+        the flesh (the union of both volumes), its outer faces labelled
+        :data:`LABEL_EARS`; the skin binding stays on the skin's own triangles
     """
     t = {}
     t0 = time.perf_counter()
@@ -311,10 +513,19 @@ def remesh(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=
     JV, JF = (np.asarray(jaw[0], np.float64), np.asarray(jaw[1], np.int64))
     if len(TT) == 0:
         raise MeshError("the flesh has no tets")
+    EV = EF = EVo = None
+    if extra is not None and len(extra[1]):
+        EV, EF = np.asarray(extra[0], np.float64), np.asarray(extra[1], np.int64)
+    else:
+        extra = None
     allV0 = np.vstack([SV, CV, JV])
     eps_abs = epsilon_rel * float(np.linalg.norm(allV0.max(0) - allV0.min(0)))
     risk = fusion_risk(SV, SF, 2.0 * eps_abs)
-    opening = bool((open_deg != 0.0 and joint is not None and len(jaw_nodes)) or shrink is not None)
+    lift = np.zeros(len(SV), bool)
+    if lid_region is not None and lid_open_rel > 0 and open_mode != "never":
+        lift = np.asarray(lid_region, bool) & risk     # only the lid vertices at risk move
+    opening = bool((open_deg != 0.0 and joint is not None and len(jaw_nodes)) or shrink is not None
+                   or lift.any())
     if open_mode == "never" or (open_mode == "auto" and not risk.any()):
         opening = False
     ang = -np.deg2rad(open_deg)
@@ -326,16 +537,34 @@ def remesh(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=
             JVo = rotation_about(JV, joint[0], joint[1], ang)
         else:
             to, JVo = TV[jn], JV
-        TVo, _ = open_flesh(TV, TT, fixed_nodes=np.setdiff1d(np.asarray(cranium_nodes, np.int64), jn),
-                            moved_nodes=jn, moved_to=to, shrink=shrink, iters=relax_iters)
+        cn = np.setdiff1d(np.asarray(cranium_nodes, np.int64), jn)
+        ln, lu, SD = lid_push(TV, TT, SV, SF, lift, lid_open_rel * eps_abs,
+                              region=None if lid_region is None else np.asarray(lid_region, bool),
+                              exclude_nodes=np.concatenate([cn, jn]), taper=lid_taper,
+                              axis=lid_axis)
+        TVo, _ = open_flesh(TV, TT, fixed_nodes=cn,
+                            moved_nodes=np.concatenate([jn, ln]),
+                            moved_to=np.vstack([np.reshape(to, (-1, 3)), TV[ln] + lu]),
+                            shrink=shrink, iters=relax_iters)
         U = TVo - TV
         st, sb, s_in = locate_bary(TV, TT, SV)
         SVo = SV + interpolate(TT, st, sb, U)
+        # the eyelid region's skin takes its push exactly (the old tets, coarser than the
+        # lid gap, span both lids and would mix their pushes)
+        n_lifted = int((np.abs(SD[lift]).max(1) > 0).sum()) if lift.any() else 0
+        if lift.any():
+            reg = np.asarray(lid_region, bool) | lift
+            SVo[reg] = SV[reg] + SD[reg]
+        if extra is not None:
+            et, eb, _ = locate_bary(TV, TT, EV)
+            EVo = EV + interpolate(TT, et, eb, U)
         if not np.isfinite(SVo).all():
             raise MeshError("opening the flesh gave non-finite skin positions")
     else:
         TVo, SVo, JVo, U = TV, SV, JV, np.zeros_like(TV)
+        n_lifted = 0
         s_in = np.ones(len(SV), bool)
+        EVo = EV
     t["open"] = time.perf_counter() - t0
     # 2. re-tetrahedralize the opened flesh
     t1 = time.perf_counter()
@@ -344,7 +573,9 @@ def remesh(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=
     eps = epsilon_rel
     for attempt in range(3):
         try:
-            NV, NT, info = tets_core.flesh_tets((SVo, SF), [(CV, CF), (JVo, JF)],
+            outer = (SVo, SF) if extra is None else (np.vstack([SVo, EVo]),
+                                                     np.vstack([SF, EF + len(SVo)]))
+            NV, NT, info = tets_core.flesh_tets(outer, [(CV, CF), (JVo, JF)],
                                                 edge_length_rel=edge_length_m / diag,
                                                 epsilon_rel=eps, stop_energy=stop_energy,
                                                 num_opt_iter=num_opt_iter,
@@ -355,6 +586,14 @@ def remesh(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=
             if attempt == 2:
                 raise
             eps *= 0.8   # fTetWild gave nothing usable: retry with a tighter envelope
+    if extra is not None:
+        # the union's outer surface: relabel against the skin alone (binding on its own
+        # triangles); what lies on the ear surface instead gets LABEL_EARS
+        tol = float(info.report["settings"]["label_tol_m"])
+        rep0 = info.report
+        NV, NT, info, _ = _rebuild(NV, NT, [(SVo, SF), (CV, CF), (JVo, JF)], tol)
+        info.report = rep0
+        _label_extra(NV, info, (EVo, EF), tol)
     t["tetwild"] = time.perf_counter() - t1
     # 3. close
     t2 = time.perf_counter()
@@ -371,7 +610,18 @@ def remesh(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=
     # was measured to flatten tets whose four nodes lie on it (HM08 head 1: 10 inverted).
     if opening:
         if len(info.skin_nodes):
-            NVc[info.skin_nodes] = np.einsum("ki,kij->kj", info.skin_bary, SV[SF[info.skin_face]])
+            sk = np.ones(len(info.skin_nodes), bool)
+            if extra is not None:
+                # skin nodes near the ear seam follow the interpolated closing like the
+                # ear nodes next to them (projecting only them flattened the seam's tets)
+                en = np.unique(info.bface[info.bface_label == LABEL_EARS].ravel())
+                if len(en):
+                    from scipy.spatial import cKDTree
+
+                    d, _ = cKDTree(NVo[en]).query(NVo[info.skin_nodes])
+                    sk = d > 2.0 * edge_length_m
+            NVc[info.skin_nodes[sk]] = np.einsum("ki,kij->kj", info.skin_bary[sk],
+                                                 SV[SF[info.skin_face[sk]]])
         m = info.bone_id == 1
         if m.any():
             jb = info.bone_nodes[m]
@@ -385,6 +635,12 @@ def remesh(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=
     n_it = 0
     if np.abs(NVc - NVo).max() > 0:
         NVc, n_it = relax(springs(NVo, NT), NVc, fixed, iters=relax_iters)
+    # 4b. final quality pass, boundary fixed: the free nodes of the tets under
+    # ``min_dihedral_deg`` (fTetWild's output after peeling, or the relaxed closing)
+    # moved to better positions (measured: HM08 heads with 1-15 tets under 5 deg)
+    q_pass = None
+    if quality_pass:
+        NVc, q_pass = improve_quality(NVc, NT, fixed, min_dihedral_deg=min_dihedral_deg)
     # closing can flatten or invert a few tets (a lip one tet thick whose nodes are all
     # on the skin): peel those on the boundary and relabel / rebind
     bad = (tets_core.tet_volumes(NVc, NT) <= 0) | \
@@ -397,8 +653,36 @@ def remesh(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=
         if n_peeled:
             tol = float(info.report["settings"]["label_tol_m"])
             NVc, NT2, info, used = _rebuild(NVc, NT[keep], [(SV, SF), (CV, CF), (JV, JF)], tol)
+            if extra is not None:
+                _label_extra(NVc, info, (EV, EF), tol)
             NVo = NVo[used]
             NT = NT2
+    # 4c. what the peel left under the threshold (tets it could not peel), with the
+    # final boundary fixed
+    q_pass2 = None
+    if quality_pass and (tets_core.dihedral_angles(NVc, NT).min(1) < min_dihedral_deg).any():
+        fixed2 = np.zeros(len(NVc), bool)
+        fixed2[np.unique(info.bface.ravel())] = True
+        NVc, q_pass2 = improve_quality(NVc, NT, fixed2, min_dihedral_deg=min_dihedral_deg)
+    # 4d. tets still inverted / under the threshold after all that (a lip tet whose four
+    # nodes are skin nodes, projected onto the closed skin from different sides): their
+    # skin nodes take the interpolated closing (as the interior did) instead of the
+    # projection, kept only if fewer tets are bad
+    n_unprojected = 0
+    if opening:
+        def _bad(X):
+            return (tets_core.tet_volumes(X, NT) <= 0) | \
+                (tets_core.dihedral_angles(X, NT).min(1) < min_dihedral_deg)
+
+        bad = _bad(NVc)
+        if bad.any() and len(info.skin_nodes):
+            ot, ob, _ = locate_bary(TVo, TT, NVo)
+            gen = NVo - interpolate(TT, ot, ob, U)
+            nodes = np.intersect1d(np.unique(NT[bad].ravel()), info.skin_nodes)
+            trial = NVc.copy()
+            trial[nodes] = gen[nodes]
+            if _bad(trial).sum() < bad.sum():
+                NVc, n_unprojected = trial, int(len(nodes))
     t["close_relax"] = time.perf_counter() - t2
     # 5. per-tet data
     t3 = time.perf_counter()
@@ -417,10 +701,19 @@ def remesh(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=
     report = {
         "opened": bool(opening), "open_deg": float(open_deg), "open_mode": open_mode,
         "fusion_risk_vertices": int(risk.sum()),
+        "lid_region_vertices": int(np.sum(lid_region)) if lid_region is not None else 0,
+        "lid_risk_vertices": int((risk & np.asarray(lid_region, bool)).sum()) if lid_region is not None else 0,
+        "lid_lifted_vertices": n_lifted,
+        "lid_open_m": float(lid_open_rel * eps_abs) if lift.any() else 0.0,
+        "lid_risk_vertices_opened": (int((fusion_risk(SVo, SF, 2.0 * eps_abs)
+                                          & np.asarray(lid_region, bool)).sum())
+                                     if (lid_region is not None and opening) else None),
         "bad_after_closing": n_bad_closed, "peeled_after_closing": n_peeled,
         "open_max_displacement_m": float(np.linalg.norm(U, axis=1).max()) if len(U) else 0.0,
         "skin_vertices_outside_old_tets": int((~s_in).sum()),
         "quality_open": q_open, "quality": q, "relax_iterations": int(n_it),
+        "quality_pass": q_pass, "quality_pass_after_peel": q_pass2,
+        "skin_nodes_closed_by_interpolation": n_unprojected,
         "new_tets_centroid_outside_old": n_cd_out,
         "tetwild": info.report,
         "settings": {"edge_length_m": edge_length_m, "epsilon_rel": epsilon_rel,
@@ -428,6 +721,10 @@ def remesh(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=
                      "num_opt_iter": num_opt_iter, "stop_energy": stop_energy,
                      "min_dihedral_deg": min_dihedral_deg},
         "seconds": {k: round(v, 3) for k, v in t.items()},
+        "ears_horns": ({"boundary_faces": int((info.bface_label == LABEL_EARS).sum()),
+                        "input_triangles": int(len(EF)),
+                        "tets_beyond_skin": int((tets_core.winding(SV, SF, NVc[NT].mean(1)) < 0.5).sum())}
+                       if extra is not None else None),
     }
     return RemeshResult(TV=NVc, TT=NT, info=info, cell_data=cd, TV_open=NVo, skin_open=SVo,
                         jaw_open=JVo, report=report)

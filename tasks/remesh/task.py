@@ -6,7 +6,12 @@ Inputs (canonical frame, metres): ``tets_npz`` (the volume morph's: ``TV`` morph
 ``morphed_skin`` (template vertex order), ``cranium``, ``jaw`` (collision-free ones when
 the collisions step ran), ``joint`` (the morphed joint: condyles, axis), optional
 ``embed`` (template_embed: per template tet ``muscle_id``, ``weight``, ``fibre``) and
-``muscles`` (names, for the eyelid region).
+``muscles`` (names, for the eyelid region), optional ``ears`` (tasks/ears_horns ``region``
+NPZ: the ear / horn volume beyond the skin, meshed with the flesh; label 4), optional
+``parts`` (the collisions step's parts NPZ: ``eye_l_V`` / ``eye_r_V``): the eyelid region
+is the skin within the eye radius + ``eyelid_margin_mm`` of each eye's centre, and its
+vertices at fusion risk are pushed apart by ``lid_open_rel`` times the fTetWild envelope
+per side during the remesh (:func:`tasks.remesh.core.lid_push`), then closed again.
 
 Outputs
 -------
@@ -39,6 +44,9 @@ DEFAULT_EPSILON_REL = 4e-3
 DEFAULT_OPT_ITER = 10
 DEFAULT_OPEN_DEG = 3.0
 SKIN, CRANIUM, JAW = 1, 2, 3
+#: the canonical frame's up direction (HM08 canonical: mouth at y = -47 mm, eyes at
+#: y = +12..17 mm, the face towards +x): the eyelids are pushed apart along it
+CANONICAL_UP = (0.0, 1.0, 0.0)
 
 
 def deformed_fibres(TV0, TV1, TT, fibre):
@@ -46,12 +54,29 @@ def deformed_fibres(TV0, TV1, TT, fibre):
     return f(TV0, TV1, TT, fibre)
 
 
-@step("remesh", 1)
+def eyelid_region(SV, eyes, margin_m: float) -> np.ndarray:
+    """Skin vertices within (radius + ``margin_m``) of an eye's centre; ``eyes`` a list of
+    eye vertex arrays (centre: the mean, radius: the max distance to it)."""
+    m = np.zeros(len(SV), bool)
+    for E in eyes:
+        E = np.asarray(E, np.float64).reshape(-1, 3)
+        if not len(E):
+            continue
+        c = E.mean(0)
+        r = float(np.linalg.norm(E - c, axis=1).max())
+        m |= np.linalg.norm(SV - c, axis=1) < r + margin_m
+    return m
+
+
+@step("remesh", 3)
 def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint: Ref,
-           embed: Ref | None = None, muscles: Ref | None = None, *,
+           embed: Ref | None = None, muscles: Ref | None = None, ears: Ref | None = None,
+           parts: Ref | None = None, *, lid_open_rel: float = 1.0, eyelid_margin_mm: float = 8.0,
+           lid_along_up: bool = True,
            open_deg: float = DEFAULT_OPEN_DEG, open_mode: str = "auto", eyelid_shrink: float = 1.0,
            edge_length_mm: float = DEFAULT_EDGE_MM, epsilon_rel: float = DEFAULT_EPSILON_REL,
-           num_opt_iter: int = DEFAULT_OPT_ITER, min_dihedral_deg: float = 5.0) -> dict:
+           num_opt_iter: int = DEFAULT_OPT_ITER, min_dihedral_deg: float = 5.0,
+           quality_pass: bool = True) -> dict:
     """Re-tetrahedralize the morphed flesh (see the module docstring)."""
     A = ctx.store.load_arrays(tets_npz)
     TV, TT = np.asarray(A["TV"], np.float64), np.asarray(A["TT"], np.int64)
@@ -90,13 +115,26 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
         node_lid[TT[in_lid].ravel()] = True
         E2 = core.springs(TV, TT).edges
         shrink = np.where(node_lid[E2].all(1), float(eyelid_shrink), 1.0)
+    extra = None
+    if ears is not None:
+        ea = ctx.store.load_arrays(ears)
+        extra = (np.asarray(ea["V"], np.float64).reshape(-1, 3), np.asarray(ea["F"], np.int64).reshape(-1, 3))
+        if len(extra[1]) == 0:
+            extra = None
+    lid_region = None
+    if parts is not None and lid_open_rel > 0:
+        P = ctx.store.load_arrays(parts)
+        eyes = [P[k] for k in ("eye_l_V", "eye_r_V") if k in P]
+        if eyes:
+            lid_region = eyelid_region(SV, eyes, eyelid_margin_mm * 1e-3)
     try:
-        r = core.remesh(TV, TT, skin=(SV, SF), cranium=(CV, CF), jaw=(JV, JF), cranium_nodes=cn,
+        r = core.remesh(TV, TT, skin=(SV, SF), cranium=(CV, CF), jaw=(JV, JF), extra=extra, cranium_nodes=cn,
                         jaw_nodes=jn, joint=jt, open_deg=float(open_deg), open_mode=open_mode,
-                        shrink=shrink,
+                        shrink=shrink, lid_region=lid_region, lid_open_rel=float(lid_open_rel),
+                        lid_axis=CANONICAL_UP if lid_along_up else None,
                         cell_data=cell, edge_length_m=edge_length_mm * 1e-3,
                         epsilon_rel=epsilon_rel, num_opt_iter=num_opt_iter,
-                        min_dihedral_deg=min_dihedral_deg)
+                        min_dihedral_deg=min_dihedral_deg, quality_pass=bool(quality_pass))
     except MeshError as e:
         raise InputError(f"morphed flesh {tets_npz}", str(e)) from e
     pd, cd, arrays = outputs(r.TV, r.TT, r.info)
@@ -109,6 +147,9 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
         cd["muscle_id"] = np.asarray(r.cell_data["muscle_id"])[:, 0]
     rep = dict(r.report)
     q = rep["quality"]
+    if lid_region is not None:
+        ctx.log(f"eyelids: {rep['lid_risk_vertices']} skin vertices at fusion risk, "
+                f"{rep['lid_lifted_vertices']} lifted by {1e3 * rep['lid_open_m']:.2f} mm")
     ctx.log(f"{q['n_tets']} tets, {q['n_inverted']} inverted, min dihedral "
             f"{q['min_dihedral_deg']['min']:.1f} deg, {rep['seconds']['total']:.0f} s")
     return {"tets": ctx.store.put_bytes(vtu_bytes(r.TV, r.TT, pd, cd), "file", ".vtu"),

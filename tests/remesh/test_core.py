@@ -168,3 +168,81 @@ def test_remesh_step_through_store(tmp_path, head):
     p.write_bytes(store.get_bytes(out["tets"]))
     m = meshio.read(p)
     assert len(m.cells_dict["tetra"]) == len(R["TT"])
+
+
+def _lid_kw(M):
+    return dict(open_mode="auto", skin=M["skin"], cranium=M["cranium"], jaw=M["jaw"],
+                cranium_nodes=M["cranium_nodes"], jaw_nodes=M["jaw_nodes"], joint=M["joint"],
+                edge_length_m=0.008, epsilon_rel=0.015, num_opt_iter=5, open_deg=0.0)
+
+
+def test_lid_push_moves_the_lids_apart():
+    """The eyelid constraints on the slit: the upper lid (facing down) moves up, the lower
+    one down, by ``delta`` in the middle of the region and less towards its ends."""
+    M = slit_model(gap=1e-3)
+    SV, SF = M["skin"]
+    zmax = SV[:, 2].max()
+    lift = rc.fusion_risk(SV, SF, 3e-3) & (np.abs(SV[:, 2]) < 0.5 * zmax)
+    nodes, U, D = rc.lid_push(M["TV"], M["TT"], SV, SF, lift, 1.5e-3, taper=3.0,
+                              exclude_nodes=M["cranium_nodes"])
+    assert lift.sum() > 10 and len(nodes) >= lift.sum() and not np.isin(nodes, M["cranium_nodes"]).any()
+    assert (D[~lift] == 0).all()
+    up, lo = lift & (SV[:, 1] > 0), lift & (SV[:, 1] < 0)
+    assert (D[up, 1] >= 0).all() and (D[lo, 1] <= 0).all()
+    assert np.abs(D[lift]).max() == pytest.approx(1.5e-3, rel=1e-6)
+    mid = lift & (np.abs(SV[:, 2]) < 1e-9) & (np.abs(SV[:, 0] - 0.016) < 1e-9)
+    assert mid.sum() == 2 and np.allclose(np.abs(D[mid, 1]), 1.5e-3)
+    # along the up axis, extended over a region: each lid moves as a whole, the upper
+    # one up, the lower one down, zero on the region's border
+    region = np.abs(SV[:, 2]) < 0.9 * zmax
+    nodes, U, D = rc.lid_push(M["TV"], M["TT"], SV, SF, lift, 1.5e-3, region=region,
+                              axis=(0.0, 2.0, 0.0), exclude_nodes=M["cranium_nodes"])
+    N = rc.vertex_normals(SV, SF)
+    ax = lift & (np.abs(N[:, 1]) > 0.3)
+    assert np.allclose(D[ax & up], [0.0, 1.5e-3, 0.0]) and np.allclose(D[ax & lo], [0.0, -1.5e-3, 0.0])
+    assert (D[~region] == 0).all() and np.abs(D[region & ~ax]).max() <= 1.5e-3 + 1e-12
+    assert len(nodes) and np.abs(U).max() <= 1.5e-3 + 1e-12
+
+
+@pytest.mark.slow
+def test_closed_eyelids_stay_open():
+    """An eyelid-like slit (1 mm gap, thinner than the 1.5 mm fTetWild envelope, no jaw
+    opening): meshed as it is, it fuses; with the lids in the middle half of the slit
+    lifted apart first (1.5 mm per side, the springs carrying it off towards the slit's
+    closed ends, like an eye's corners), the remeshed and re-closed flesh keeps the gap
+    open there (measured: the mid-plane samples stay half the gap from the new boundary).
+    fTetWild's output varies from run to run even with one thread: over ~40 runs min
+    dihedral 4.96-10.6 deg, so the quality bound here is 4 deg (the tests/remesh quality
+    test and the model checks keep 5)."""
+    M = slit_model(gap=1e-3)
+    SV = M["skin"][0]
+    zmax = SV[:, 2].max()
+    fused = rc.remesh(M["TV"], M["TT"], **_lid_kw(M))
+    lifted = rc.remesh(M["TV"], M["TT"], lid_region=np.abs(SV[:, 2]) < 0.5 * zmax,
+                       lid_open_rel=1.0, lid_axis=(0.0, 1.0, 0.0), **_lid_kw(M))
+    rep = lifted.report
+    assert not fused.report["opened"] and rep["opened"] and rep["lid_lifted_vertices"] > 10
+    assert rep["lid_risk_vertices_opened"] == 0 and rep["lid_open_m"] == pytest.approx(1.5e-3, rel=0.05)
+    _, _, ins_f = rc.locate_bary(fused.TV, fused.TT, M["slit"])
+    _, _, ins_l = rc.locate_bary(lifted.TV, lifted.TT, M["slit"])
+    n = len(M["slit"])
+    mid = np.abs(M["slit"][:, 2]) < 0.35 * zmax          # the lifted part of the slit
+    assert ins_f.sum() > n // 2 and ins_f[mid].sum() > mid.sum() // 2   # fuses as it is
+    assert ins_l[mid].sum() == 0 and ins_l.sum() <= n // 4             # lifted: open
+    # the gap on the new closed mesh: the mid-plane samples are half the gap from it
+    BF, _, _ = tc.boundary_faces(lifted.TT)
+    d, _, _ = tc._closest(lifted.TV, BF, M["slit"][mid])
+    assert d.min() > 0.25 * M["gap"] and np.median(d) == pytest.approx(M["gap"] / 2, rel=0.05)
+    q = rep["quality"]
+    assert q["n_inverted"] == 0 and q["min_dihedral_deg"]["min"] >= 4.0
+
+
+def test_eyelid_region_around_the_eyes():
+    from tasks.remesh.task import eyelid_region
+
+    SV, _ = ellipsoid((0.1, 0.12, 0.08), 3)
+    eye, _ = sphere(0.012, 2, (0.09, 0.03, 0.03))
+    m = eyelid_region(SV, [eye], 0.008)
+    d = np.linalg.norm(SV - (0.09, 0.03, 0.03), axis=1)
+    assert m.any() and (d[m] < 0.02 + 1e-9).all() and not m[d > 0.0201].any()
+    assert not eyelid_region(SV, [np.zeros((0, 3))], 0.008).any()
