@@ -17,11 +17,11 @@ TEST_MUSCLES = ("zygomaticus_major", "orbicularis_oculi_orbital", "risorius", "f
 def _muscles(store, outs):
     """The template_muscles artifact format for the TEST_MUSCLES entries of the table."""
     from tasks.template_muscles import core as mc
-    from tasks.template_muscles.task import _landmarks, load_table
+    from tasks.template_muscles.task import _landmarks, anatomical_points, load_table
 
-    V, F, _ = store.load_mesh(outs["skin"])
+    V, F, fields = store.load_mesh(outs["skin"])
     cr, jw = store.load_mesh(outs["cranium"])[:2], store.load_mesh(outs["jaw"])[:2]
-    lms = _landmarks(store.load_json(outs["landmarks"]))
+    lms = {**_landmarks(store.load_json(outs["landmarks"])), **anatomical_points(V, fields.get("hm08_vid"))}
     tab = load_table()
     tab = dict(tab, muscles=[m for m in tab["muscles"] if m["name"] in TEST_MUSCLES])
     layer = mc.skin_layer(V, F, [cr, jw])

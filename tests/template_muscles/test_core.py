@@ -156,11 +156,15 @@ def test_table_names_and_count():
 def _inputs(coarse_template):
     """Skin, landmarks and bones of the session's coarse template build."""
     st, outs = coarse_template
-    V, F, _ = st.load_mesh(outs["skin"])
+    from tasks.template_muscles.task import anatomical_points
+
+    V, F, fields = st.load_mesh(outs["skin"])
     lms = st.load_json(outs["landmarks"])["landmarks"]
     CV, CF, _ = st.load_mesh(outs["cranium"])
     JV, JF, _ = st.load_mesh(outs["jaw"])
-    return V, F, {k: v["position"] for k, v in lms.items()}, (CV, CF), (JV, JF)
+    pts = {k: v["position"] for k, v in lms.items()}
+    pts.update(anatomical_points(V, fields["hm08_vid"]))
+    return V, F, pts, (CV, CF), (JV, JF)
 
 
 @pytest.fixture(scope="module")
