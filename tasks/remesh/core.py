@@ -664,15 +664,15 @@ def remesh(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=
         fixed2 = np.zeros(len(NVc), bool)
         fixed2[np.unique(info.bface.ravel())] = True
         NVc, q_pass2 = improve_quality(NVc, NT, fixed2, min_dihedral_deg=min_dihedral_deg)
-    # 4d. tets still inverted / under the threshold after all that (a lip tet whose four
-    # nodes are skin nodes, projected onto the closed skin from different sides): their
-    # skin nodes take the interpolated closing (as the interior did) instead of the
-    # projection, kept only if fewer tets are bad
+    # 4d. tets still inverted after all that (a lip tet whose four nodes are skin nodes,
+    # projected onto the closed skin from different sides): their skin nodes take the
+    # interpolated closing (as the interior did) instead of the projection, kept only if
+    # fewer tets are inverted (slivers are left to the quality passes: moving skin nodes
+    # off the skin for them would narrow the openings)
     n_unprojected = 0
     if opening:
         def _bad(X):
-            return (tets_core.tet_volumes(X, NT) <= 0) | \
-                (tets_core.dihedral_angles(X, NT).min(1) < min_dihedral_deg)
+            return tets_core.tet_volumes(X, NT) <= 0
 
         bad = _bad(NVc)
         if bad.any() and len(info.skin_nodes):
