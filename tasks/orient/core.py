@@ -184,14 +184,8 @@ def thin_shell_inertia(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.nda
 
 def sample_surface(V, F, n, seed=0):
     """``n`` area-weighted random points on the surface and their face normals."""
-    ar, nf = _areas_normals(V, F)
-    rng = np.random.default_rng(seed)
-    fi = rng.choice(len(F), size=n, p=ar / ar.sum())
-    u, v = rng.random(n), rng.random(n)
-    flip = u + v > 1
-    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
-    a, b, c = V[F[fi, 0]], V[F[fi, 1]], V[F[fi, 2]]
-    return a + u[:, None] * (b - a) + v[:, None] * (c - a), nf[fi]
+    P, N, _ = _sample_faces(V, F, n, seed)
+    return P, N
 
 
 def _reflect(P, p0, n):
@@ -798,7 +792,7 @@ def reference_profile_from_head(V_can: np.ndarray, F: np.ndarray, nose_tip: np.n
 
 # ------------------------------------------------------------------ face-only scans
 def _sample_faces(V, F, n, seed=0):
-    """Like :func:`sample_surface`, also returning the face of each sample."""
+    """``n`` area-weighted random points on the surface, their face normals and faces."""
     ar, nf = _areas_normals(V, F)
     rng = np.random.default_rng(seed)
     fi = rng.choice(len(F), size=n, p=ar / ar.sum())
