@@ -18,7 +18,29 @@ Run: ``nice -n 10 .venv/bin/python bench/curves.py [--n 30] [--no-ict] [--png DI
 ``--scan MESH --png DIR`` runs ingest..landmarks and the curves step on a scan (main cache)
 and writes its preview PNGs.
 
-Last figures (2026-12-13 03:25 UTC, load ~5 on 2 cores; landmarks now follow Multi-PIE-68:
+Last figures (2026-12-13 06:05 UTC, load ~4-5 on 2 cores), median / p95 mm, before -> after
+the chin rule of tasks/landmarks (``CHIN_TURN``) and the jaw origin lowered by the
+lower-face width (tasks/curves/core.py ``JAW_WIDTH_DROP``, 0 on the template, so the
+template's jaw curve = the ground truth is unchanged):
+
+(a) 30 HM08 heads: jaw L/R 6.50/12.84, 6.49/12.89 (MISS) -> with the new chin only
+    5.28/12.13, 5.29/12.05 (MISS) -> with the width rule 2.63/9.05, 2.73/9.15 (ok).
+    Diagnosis: the ground-truth curve lies within 1.2-4.9 mm (max) of its own best
+    plane; the best plane through the chin containing Z leaves 1.05 mm median residual,
+    but its slope is 0.27 +- 0.13 against the paper plane's 0.48 (template 0.52): the
+    ground truth ran 0.7-10.6 mm (mean per head) below our plane, the error (median per
+    fifth of the curve) 0.3-6.5 mm at the chin (the chin detection), 3-15 mm in the middle
+    fifth, 0.2-13 mm at the back end; the best free plane tilts 6-37 deg from ours; the slope
+    correlates with gender -0.70 and the lower-face width -0.47, not with the landmark
+    heights. Independent seeds 2000-2029 (same code): 5.70 -> 2.53 mm.
+    Other curves: eye curves 1.04/0.99/1.88/1.79 -> 1.07/1.04/1.90/1.75 (the jaw curves
+    are correspondence curves of the 2-D transfer), every other curve unchanged.
+(b) 4 ICT heads, GT landmark -> curve: chin 0.88 -> 0.32, lower_lip 0.72 -> 0.71,
+    eye_inner 1.79/1.85 -> 1.74/1.79, eye_outer 0.63/0.61 -> 0.81/0.67, the rest unchanged
+    (upper_lip 1.50, nose_tip 0.59, nose_bridge 0.29, subnasale 0.65, mouth corners
+    2.20 / 2.48).
+
+Earlier figures (2026-12-13 03:25 UTC, load ~5 on 2 cores; landmarks now follow Multi-PIE-68:
 nose bridge 27, subnasale 33, alar base 31/35). Median / p95 mm:
 
 (a) 30 HM08 heads (seeds 1000-1029, random pose, no remesh), GT contour points -> curve:

@@ -16,7 +16,26 @@ flows do (the landmarks step gets clean's and headcut's ``maps``).
 
 Run: ``.venv/bin/python bench/landmarks.py [--n 30] [--no-ict]``.
 
-Last figures (2026-12-13, 2 cores at load ~8), median / p95 mm, before -> after adopting
+Last figures (2026-12-13 06:08 UTC, 2 cores at load ~4-5), median / p95 mm, before -> after
+the chin rule that follows the chin's underside (tasks/landmarks/core.py ``CHIN_TURN``:
+the support point along 2/3 of the submental tangent's angle instead of the fixed
+-50 deg direction)::
+
+    landmark            (a) HM08 x30               (b) ICT x4
+    chin                1.61/8.39 -> 1.15/5.68     3.78/4.45 -> 2.01/3.08
+    neck_start          1.44/6.15 -> 0.82/3.68     (no ground truth)
+    (ICT chin per head 3.36/4.19/1.25/4.49 -> 3.26/2.03/1.98/1.32 mm; ict_dev_0's ground
+    truth is 3.2 mm off the symmetry plane. Every other landmark unchanged, same numbers
+    as below: HM08 head_top 0.35, nose_bridge 2.27, nose_tip 2.30, subnasale 0.64,
+    upper/lower_lip 0.96/1.42, side_extreme L/R 0.88/0.86, eye_inner L/R 1.98/2.14,
+    eye_outer L/R 2.43/1.80, mouth_corner L/R 1.36/1.31, alar L/R 2.22/2.15; ICT
+    nose_bridge 0.40, nose_tip 2.43, subnasale 1.85, upper/lower_lip 1.50/0.96, eye_inner
+    L/R 1.39/1.30, eye_outer L/R 1.47/1.22, mouth_corner L/R 2.20/2.48, alar L/R
+    1.92/1.58.) Every median of both sets <= 2.5 mm. On 30 other heads (tuning seeds
+    100-129, not used to choose the rule) the chin went 3.32/8.17 -> 1.17/5.45 mm; the
+    HM08 neutral head 0.28 -> 3.29 mm (tests/landmarks: < 4 mm).
+
+Earlier figures (2026-12-13, 2 cores at load ~8), median / p95 mm, before -> after adopting
 the Multi-PIE-68 definitions of the ICT ground truth for nose_bridge (point 27: 5.5 mm
 down the dorsum from the sellion; template HM08 vertex 132 -> 133), subnasale (33: the
 columella-lip junction, the profile's concave corner; 5072 -> 317) and the alar points

@@ -36,10 +36,32 @@ TOP_HEAD_BEHIND_EYES = 0.0851
 TOP_HEAD_FRACTION = 0.5127
 TOP_HEAD_MAX_SHIFT = 0.015
 #: lower-jaw plane: how far (canonical m) below the mouth corners' height the jaw origin
-#: sits; 0 = the paper's rule. (Moving it, or tying its X to the chin, changed the median
-#: distance to the HM08 ground truth by less than the spread between heads: 6.5 -> 5.1 mm
-#: on seeds 2000-2011, so the paper's rule stays.)
+#: sits besides the width rule below; 0 = the paper's rule. (A fixed drop, or tying its X
+#: to the chin, changed the median distance to the HM08 ground truth by less than the
+#: spread between heads: 6.5 -> 5.1 mm on seeds 2000-2011.)
 JAW_ORIGIN_DROP = 0.0
+#: *lower-jaw plane: the jaw origin also drops by this times the excess of the target's
+#: lower-face width (:func:`lower_face_width`) over the template's
+#: (:data:`JAW_WIDTH_REF`). Reason (bench/curves.py, 30 HM08 heads, seeds 1000-1029):
+#: the template's jaw curve carried to a head by vertex correspondence is planar to ~1 mm
+#: in a plane containing Z through the chin (best such plane: 1.05 mm median residual), but
+#: that plane rises more gently than the paper's (slope 0.27 +- 0.13 against 0.48 from the
+#: mouth corners; the template's own 0.52); the error sits in the back two thirds of the
+#: curve (our curve 5-10 mm above), not at the chin. The slope follows the jaw's shape, not
+#: the landmark heights: correlation with gender -0.70, head fat -0.49, the lower-face
+#: width -0.47, every landmark height or depth |r| <= 0.6 and no pair of them predicting it
+#: (leave-one-out sd 0.10-0.12 against 0.126); a wide, square lower face has a flatter,
+#: lower jaw border. Same rule on the template (drop 0 there, so the template's curve and
+#: the ground truth are unchanged) and on a target: jaw median 5.3 -> 2.7 mm on seeds
+#: 1000-1029 and 5.7 -> 2.5 mm on the independent seeds 2000-2029 (0.6 / 0.9: 3.1 / 2.5
+#: and 2.4 / 2.7 mm).
+JAW_WIDTH_DROP = 0.75
+#: *the default template's :func:`lower_face_width` (anny 0.6.2 HM08, refined skin, m; the
+#: float exactly as measured, so the drop is exactly 0 there and the default template's
+#: curves, and the steps after them, stay as they were)
+JAW_WIDTH_REF = 0.0906616208791209
+#: *the width drop is clipped to [-0.25, 0.5] x the mouth corners' height above the chin
+JAW_DROP_CLIP = (-0.25, 0.5)
 
 
 # ----------------------------------------------------------------------------- chains
@@ -371,9 +393,11 @@ def section_curves(V, F, L, *, defs=None, mouth_lift=0.15):
     xo = _top_head_x(V, L)
     _midline_pair(out, warn, V, F, "top_head", np.array([xo, 0, 0]), np.array([1.0, 0, 0]), ht,
                   lambda p: p[1] - eye_y, lambda p: p[1] - eye_y, scale)
-    # lower jaw: plane through chin and the jaw origin (0, y_mouth_corner, 0), containing Z
+    # lower jaw: plane through chin and the jaw origin (0, y_mouth_corner, 0), containing Z;
+    # *the origin lowered on a lower face wider than the template's (JAW_WIDTH_DROP)
     ch = _lm(L, "chin")
-    yo = 0.5 * (_lm(L, "mouth_corner_left")[1] + _lm(L, "mouth_corner_right")[1]) - JAW_ORIGIN_DROP
+    ymc = 0.5 * (_lm(L, "mouth_corner_left")[1] + _lm(L, "mouth_corner_right")[1])
+    yo = ymc - JAW_ORIGIN_DROP - _jaw_width_drop(V, F, ch, ymc)
     O = np.array([0.0, yo, 0.0])
     n = np.cross(ch - O, np.array([0.0, 0.0, 1.0]))
     if np.linalg.norm(n) > 0:
@@ -406,6 +430,33 @@ def section_curves(V, F, L, *, defs=None, mouth_lift=0.15):
     except MeshError as e:
         warn["nose_left"] = warn["nose_right"] = str(e)
     return out, warn
+
+
+def lower_face_width(V, F, chin, y_mouth) -> float | None:
+    """*Width (extent in Z, m) of the front half (X > 0) of the section of the mesh with the
+    horizontal plane halfway between the chin's and the mouth corners' heights; None when
+    the plane misses the front of the mesh."""
+    y0 = 0.5 * (float(chin[1]) + float(y_mouth))
+    chs = plane_section(V, F, np.array([0.0, y0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    if not chs:
+        return None
+    P = np.concatenate([c.P for c in chs])
+    P = P[P[:, 0] > 0]
+    if len(P) < 2:
+        return None
+    return float(P[:, 2].max() - P[:, 2].min())
+
+
+def _jaw_width_drop(V, F, chin, y_mouth) -> float:
+    """*How far the jaw origin drops for the lower-face width (:data:`JAW_WIDTH_DROP`)."""
+    if JAW_WIDTH_DROP == 0:
+        return 0.0
+    w = lower_face_width(V, F, chin, y_mouth)
+    if w is None:
+        return 0.0
+    h = max(float(y_mouth) - float(chin[1]), 0.0)
+    lo, hi = JAW_DROP_CLIP
+    return float(np.clip(JAW_WIDTH_DROP * (w - JAW_WIDTH_REF), lo * h, hi * h))
 
 
 def _midline_pair(out, warn, V, F, base, p0, n, anchor, g_left, g_right, scale, turn_tol=None,

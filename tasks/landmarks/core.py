@@ -44,15 +44,30 @@ chin
     points downward (*the 2-D profile normal, n_y < -0.5, seen from far in front-below so
     not inside the mouth, at most 12 cm below the tip); the one farthest from the origin,
     *measured along the front-down direction at -50 deg (independent of where orient puts
-    the origin; a shoulder/chest cut is excluded).
-    This is the template's gnathion (front-lower point); ICT's chin (the lowest point of
-    the chin outline, menton) lies a few mm further down and back: we keep the template's
-    definition because the landmarks feed the template correspondence. *Checked against
-    Multi-PIE 8 on the ICT heads: their chin vertex is not the menton either: its
-    profile normal points -54/-40/-45/-60 deg (ours -50 deg by construction, menton would
-    be -90), and on ict_dev_0 it sits 3.2 mm off the symmetry plane; the support point
-    at -40/-60/-70 deg is worse (ICT medians 4.2/6.2/16.2 mm vs 3.8 mm), so this is the
-    spread of where the ICT model puts its vertex, not a definition shift we can adopt.
+    the origin; a shoulder/chest cut is excluded). *That first estimate is then refined
+    by the chin's own shape: the submental tangent (:func:`_submental_angle`: the most
+    downward-facing normal of the profile, smoothed with sigma 3 mm, on the chin's
+    underside from the estimate to 2 cm below it, at most -90) has the angle th (-60 ..
+    -90 deg on our heads); the chin is the support point of the profile (smoothed with sigma
+    2 mm) along the direction at :data:`CHIN_TURN` x th, i.e. the point where the outline
+    has turned 2/3 of the way from the face front (vertical, normal +X) to the underside.
+    Reason: neither ground truth sits at a fixed profile normal -- the template's gnathion
+    (HM08 vertex 5225) lies at -50 .. -67 deg on the 30 bench heads and ICT's Multi-PIE-68
+    point 8 at -40 .. -60 deg on the 4 ICT heads -- but both follow the underside: the
+    normal at the ground truth over the submental angle is 0.56 .. 0.85 (HM08) and
+    0.59 .. 0.75 (ICT); a flat chin underside (ICT dev_2, -60 deg) puts the chin higher,
+    a steep one (dev_3, -90 deg) lower, which no fixed direction can follow (fixed -40 /
+    -60 / -70 deg: ICT medians 4.2 / 6.2 / 16.2 mm). The soft-tissue gnathion of
+    cephalometry is the bisector (1/2) of the facial and the submental lines; both
+    ground truths sit lower, between it and the menton. Result (bench/landmarks.py):
+    HM08 1.61 / 8.39 -> 1.15 / 5.68 mm (median / p95), ICT 3.78 -> 2.01 mm; flat for
+    CHIN_TURN 0.64 .. 0.70 (ICT 1.90 .. 2.18, HM08 1.15 .. 1.49). The template's chin
+    vertex stays 5225 (the rule finds it better than the -50 deg point did). On
+    ict_dev_0 the ground truth sits 3.2 mm off the symmetry plane (its error stays
+    3.3 mm: no profile point can reach it). On 30 other varied HM08 heads (the tuning
+    seeds 100-129, not used to choose the rule): 3.32 / 8.17 -> 1.17 / 5.45 mm; the one
+    head where it is worse is the neutral HM08 head (0.3 -> 3.3 mm: its chin front is
+    vertical down to a tight corner, ground truth at 0.5 of the turn).
 neck_start
     The front-most profile point 0.02 below the chin.
 side_extreme_left/right
@@ -166,8 +181,18 @@ NECK_DROP = 0.02       #: neck_start below the chin (m, paper)
 CHIN_FRONT = 0.30      #: chin: forward fraction of the head box (paper)
 CHIN_NORMAL_Y = -0.5   #: chin: profile normal y below this counts as "downward"
 CHIN_MAX_DROP = 0.12  #: *chin candidates at most this far below the nose tip (m)
-#: chin: "farthest from the origin" measured along this front-down direction (-50 deg)
+#: chin: "farthest from the origin" measured along this front-down direction (-50 deg);
+#: *a first estimate that the submental rule below refines
 CHIN_DIR = np.array([np.cos(np.radians(-50.0)), np.sin(np.radians(-50.0))])
+#: *chin: the point where the profile has turned this fraction of the way from the face
+#: front (normal +X) to the submental tangent (0 = keep the -50 deg support point)
+CHIN_TURN = 2.0 / 3.0
+CHIN_SMOOTH = 0.002      #: *chin: profile smoothing (sigma, m) for that support point
+CHIN_SUB_SMOOTH = 0.003  #: *submental tangent: profile smoothing (sigma, m)
+CHIN_SUB_WALK = 0.06     #: *submental tangent: at most this far (arc length, m) below the chin
+#: *submental tangent angle clip (deg below +X): at most straight down (an underside rising
+#: toward the throat counts as horizontal: HM08 neutral head -95 deg, chin 4.3 -> 3.3 mm)
+CHIN_SUB_MIN, CHIN_SUB_MAX = 55.0, 90.0
 EYE_TOP_FRACTION = 0.10  #: eye corners: top 10 % of |k1|+|k2| on the front (paper)
 #: eye box at the nose bridge, fractions of the head box (dx, dy, dz) = (depth, height,
 #: width): rear extent, bottom extent, half width; top / front extents below.
@@ -585,9 +610,15 @@ def detect_landmarks(V, F, *, curvature=None, profile=None, filled=None):
         ids = ids[_visible_2d(prof, ids, None, direction=far)]
     if len(ids):
         ic = ids[np.argmax(prof.P[ids] @ CHIN_DIR)]
+        rule = "farthest along the front-down direction"
+        ic2, th = _chin_refine(prof, ids, ic, -up)
+        if th is not None:
+            ic = ic2
+            rule = (f"{CHIN_TURN:.2f} of the turn from the face front to the submental "
+                    f"tangent ({np.degrees(th):.0f} deg)")
         chin = prof.pt3(ic)
         out["chin"] = _lm(chin, c=0.8, rule="profile: downward normal in the forward 30 %, "
-                          "farthest from the origin (along the front-down direction)")
+                          + rule)
     else:
         ic = isub
         chin = tip + np.array([-0.025, -0.075, 0.0])
@@ -703,6 +734,53 @@ def detect_landmarks(V, F, *, curvature=None, profile=None, filled=None):
     else:
         _alar(V, F, out, tip, prof, chin)
     return {k: out[k] for k in LANDMARK_NAMES}
+
+
+def _smoothed(prof, sigma):
+    """The profile points (n, 2) smoothed with a Gaussian of ``sigma`` (arc length, m)."""
+    mode = "wrap" if prof.closed else "nearest"
+    return np.stack([gaussian_filter1d(prof.P[:, k], sigma / DS, mode=mode) for k in (0, 1)], 1)
+
+
+def _submental_angle(prof, ic, down):
+    """*Angle (rad, of the 2-D outward normal from +X, negative = downward) of the submental
+    tangent: the most downward-facing normal of the profile smoothed with
+    :data:`CHIN_SUB_SMOOTH`, walking ``down`` from the chin estimate ``ic`` over the
+    chin's underside until :data:`NECK_DROP` below it (at most :data:`CHIN_SUB_WALK` of arc
+    length); clipped to [-CHIN_SUB_MAX, -CHIN_SUB_MIN] deg; None when the walk is too
+    short (the profile ends at the chin)."""
+    ids = prof.walk(ic, down, CHIN_SUB_WALK)
+    y0 = prof.P[ic, 1]
+    if len(ids) < 8:
+        return None
+    stop = np.flatnonzero(prof.P[ids, 1] < y0 - NECK_DROP)
+    ids = ids[: stop[0]] if len(stop) else ids
+    if len(ids) < 8:
+        return None
+    Ps = _smoothed(prof, CHIN_SUB_SMOOTH)
+    T = np.gradient(Ps[ids], axis=0)
+    N = np.stack([T[:, 1], -T[:, 0]], 1)
+    if np.sum(N * prof.N[ids]) < 0:  # outward, as the profile's own normals
+        N = -N
+    a = np.arctan2(N[:, 1], N[:, 0])
+    a = np.where(a > 0.5 * np.pi, a - 2 * np.pi, a)  # facing back-down: below -90 deg
+    th = float(a.min())
+    return float(np.clip(th, -np.radians(CHIN_SUB_MAX), -np.radians(CHIN_SUB_MIN)))
+
+
+def _chin_refine(prof, ids, ic, down):
+    """*The chin among the candidate profile indices ``ids`` from the first estimate ``ic``:
+    the support point (on the profile smoothed with :data:`CHIN_SMOOTH`) along the
+    direction at :data:`CHIN_TURN` x the submental tangent's angle (:func:`_submental_angle`,
+    walking ``down`` = the index step toward the neck). Returns ``(index, angle)``, or
+    ``(ic, None)`` when there is no submental tangent or ``CHIN_TURN`` is 0."""
+    th = _submental_angle(prof, ic, down) if CHIN_TURN > 0 else None
+    if th is None:
+        return ic, None
+    a = CHIN_TURN * th
+    Pw = _smoothed(prof, CHIN_SMOOTH)
+    ids = np.asarray(ids)
+    return int(ids[np.argmax(Pw[ids] @ np.array([np.cos(a), np.sin(a)]))]), th
 
 
 def _stomion(prof, isub, up, chin, rise=0.0003):

@@ -135,7 +135,8 @@ def test_template_vertices_follow_the_rules_on_hm08_heads():
     data = load_head_data(acquire("anny", "cache/sources"))
     hv = {k: data.landmark_hm08[k] for k in ("alar_left", "alar_right")}
     assert int(data.mirror[hv["alar_left"]]) == hv["alar_right"]
-    err = {k: [] for k in ("nose_bridge", "subnasale", "alar_left", "alar_right")}
+    # (+ the chin: the template's gnathion, HM08 5225, and the submental-turn rule)
+    err = {k: [] for k in ("nose_bridge", "subnasale", "alar_left", "alar_right", "chin")}
     for i in range(3):
         h = make_head(data, random_spec(7000 + i, remesh=False, pose="random",
                                         modifiers=data.modifiers))
