@@ -82,10 +82,10 @@ def template_steps(params: Mapping[str, Mapping[str, Any]], *,
                                        **p["template_surface_system"])
         return {"curves": cur["curves"], "curves_image": cur["image"],
                 "curves_image_system": cur["image_system"], "curves_report": cur["report"],
-                "surface_system": surf["system"], "skin": bones["skin"], "parts": skin["parts"],
+                "surface_system": surf["system"], "skin": bones["skin"], "parts": bones["parts"],
                 "mirror": skin["mirror"], "landmarks": skin["landmarks"]}
-    # template_bones adapts the mouth bag to make room for the jaw: its skin and tongue
-    # supersede template_skin's
+    # template_bones adapts the mouth bag to make room for the jaw and cuts the teeth back
+    # to the mouth: its skin, tongue and parts supersede template_skin's
     mus = template_muscles(skin=bones["skin"], landmarks=skin["landmarks"], cranium=bones["cranium"],
                            jaw=bones["jaw"], **p["template_muscles"])
     tets = template_tets(skin=bones["skin"], cranium=bones["cranium"], jaw=bones["jaw"], **p["template_tets"])
@@ -103,7 +103,7 @@ def template_steps(params: Mapping[str, Mapping[str, Any]], *,
             "tets": tets["tets"], "tets_npz": tets["tets_npz"], "tets_report": tets["report"],
             "muscles": mus["muscles"], "muscle_surfaces": mus["surfaces"],
             "muscles_report": mus["report"],"skin": bones["skin"], "tongue": bones["tongue"], "skin_unadapted": skin["skin"],
-            "parts": skin["parts"], "mirror": skin["mirror"],
+            "parts": bones["parts"], "mirror": skin["mirror"],
             "landmarks": skin["landmarks"], "skin_report": skin["report"],
             "cranium": bones["cranium"], "jaw": bones["jaw"], "joint": bones["joint"],
             "bones_report": bones["report"]}

@@ -54,6 +54,7 @@ __all__ = [
     "SymGrid", "symmetric_grid", "mesh_sdf", "symmetric_extract", "edge_counts",
     "is_watertight", "mirror_error", "condyle_axis", "BonesResult", "fit_bones",
     "measure_depths", "outer_faces", "mouth_bag_faces", "adapt_mouth_bag", "BagResult",
+    "surface_crossings", "clip_teeth",
 ]
 
 
@@ -494,6 +495,7 @@ def _mirror_pairs(P, tol):
 def fit_bones(skin_V, skin_F, skull_V, skull_F, jaw_V, jaw_F, *,
               skin_pts, skin_nrm, depth_m, bone_part, bone_vid,
               dental_src_part=None, dental_src_vid=None, dental_dst=None,
+              warp_target=None, to_teeth=None, teeth=(),
               eye_centres=None, eye_radius: float = 0.0,
               grid_h: float = 0.001, margin: float = 0.002, eye_margin: float = 0.001,
               gap: float = 0.002, inner_margin: float = 0.001, n_refine: int = 6, n_outer: int = 1,
@@ -520,6 +522,16 @@ def fit_bones(skin_V, skin_F, skull_V, skull_F, jaw_V, jaw_F, *,
         Bone vertex of each landmark (index into skull_V or jaw_V).
     dental_src_part, dental_src_vid : (d,) int64, dental_dst : (d, 3) float64, optional
         Extra warp pairs (bone vertex -> canonical point), e.g. incisors to HM08 teeth.
+    warp_target : (k,) bool, optional
+        Landmarks whose bone vertex is a warp pair (default all). A landmark that is not
+        is only measured: e.g. the lip margins, whose bone vertex (the alveolar crest) is
+        placed by the dental pairs; as a warp pair too it would squeeze the incisors
+        between two targets and fold the maxilla.
+    to_teeth : (k,) bool, optional
+        Landmarks whose achieved depth is measured to the nearest hard tissue, bone or
+        ``teeth`` (a list of ``(V, F)``), not to bone alone: the lip margins, where the
+        published depth ends on the incisors' labial surface (default none). The warp's
+        own corrections always aim the bone at the table depth.
     eye_centres : (2, 3) float64, optional
         Eyeball centres; bone is kept ``eye_radius + eye_margin`` away from them.
     grid_h : float
@@ -565,26 +577,38 @@ def fit_bones(skin_V, skin_F, skull_V, skull_F, jaw_V, jaw_F, *,
         ddst = np.asarray(dental_dst, np.float64)
     else:
         dsrc, ddst = np.zeros((0, 3)), np.zeros((0, 3))
-    src_all = np.concatenate([src0, dsrc])
+    wt = np.ones(k, bool) if warp_target is None else np.asarray(warp_target, bool)
+    tt = np.zeros(k, bool) if to_teeth is None else np.asarray(to_teeth, bool)
+    if wt.shape != (k,) or tt.shape != (k,):
+        raise MeshError("warp_target / to_teeth must have one entry per landmark")
+    teeth = [(np.asarray(V, np.float64), np.asarray(F, np.int64)) for V, F in teeth]
+    src_all = np.concatenate([src0[wt], dsrc])
 
     # 1. rough similarity
     tgt = skin_pts - depth_m[:, None] * skin_nrm
-    s, R, t = similarity_fit(src_all, np.concatenate([tgt, ddst]))
+    s, R, t = similarity_fit(src_all, np.concatenate([tgt[wt], ddst]))
     sim = lambda X: s * X @ R.T + t  # noqa: E731
     P0 = [sim(parts[0]), sim(parts[1])]
     src = sim(src_all)
 
     def warp(d_eff):
-        dst = np.concatenate([skin_pts - d_eff[:, None] * skin_nrm, ddst])
+        dst = np.concatenate([(skin_pts - d_eff[:, None] * skin_nrm)[wt], ddst])
         return [tps_warp(src, dst, X) for X in P0]
+
+    def measure(meshes):
+        d = measure_depths(skin_pts, meshes)
+        if tt.any() and teeth:
+            d[tt] = np.minimum(d[tt], measure_depths(skin_pts[tt], teeth))
+        return d
 
     # 2-3. TPS + target correction on the raw warped meshes
     d_eff = depth_m.copy()
     hist = []
     for it in range(max(n_refine, 0) + 1):
         W = warp(d_eff)
+        # the warp moves bone only: aim the bone at the table depth (the teeth do not move)
         ach = measure_depths(skin_pts, [(W[0], facesP[0]), (W[1], facesP[1])])
-        hist.append(float(np.abs(ach - depth_m).max()))
+        hist.append(float(np.abs(ach - depth_m)[wt].max()))
         if it < n_refine:
             d_eff = d_eff + (depth_m - ach)
     ach_warp = ach
@@ -631,7 +655,7 @@ def fit_bones(skin_V, skin_F, skull_V, skull_F, jaw_V, jaw_F, *,
         say(0.5 + 0.4 * outer / (n_outer + 1), f"grid {grid.shape}, extracting")
         Vc, Fc = symmetric_extract(phiC, grid, target_faces=cranium_faces)
         Vj, Fj = symmetric_extract(phiJ, grid, target_faces=jaw_faces)
-        ach = measure_depths(skin_pts, [(Vc, Fc), (Vj, Fj)])
+        ach = measure([(Vc, Fc), (Vj, Fj)])
         err = ach - depth_m
         out = (Vc, Fc, Vj, Fj, ach, grid)
         if outer < n_outer:
@@ -835,3 +859,159 @@ def teeth_root_gap(TV, TF, bones):
     TF = np.asarray(TF, np.int64)
     rim = np.unique(np.concatenate([np.asarray(l, np.int64) for l in boundary_loops(TF)]))
     return measure_depths(np.asarray(TV, np.float64)[rim], bones)
+
+
+# ------------------------------------------------------------------ teeth on the gums
+def _seg_tri_pairs(V, F, A, B, *, eps: float = 1e-12):
+    """(segment index, triangle index) pairs where segment A[i]-B[i] crosses triangle F[j]
+    of (V, F) strictly inside both (Moller-Trumbore, vectorised; candidate pairs from a
+    k-d tree of triangle centres within reach of each segment's midpoint)."""
+    from scipy.spatial import cKDTree
+
+    A = np.asarray(A, np.float64)
+    B = np.asarray(B, np.float64)
+    if len(A) == 0 or len(F) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    T = V[F]
+    slo, shi = np.minimum(A, B), np.maximum(A, B)
+    tlo, thi = T.min(1), T.max(1)
+    tk = np.flatnonzero(((thi >= slo.min(0)) & (tlo <= shi.max(0))).all(1))
+    sk = np.flatnonzero(((shi >= tlo.min(0)) & (slo <= thi.max(0))).all(1)) if len(tk) else tk
+    if len(tk) == 0 or len(sk) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    c = T[tk].mean(1)
+    rt = np.linalg.norm(T[tk] - c[:, None], axis=2).max(1)
+    mid = 0.5 * (A[sk] + B[sk])
+    rs = float(0.5 * np.linalg.norm(B[sk] - A[sk], axis=1).max())
+    tree = cKDTree(mid)
+    si, ti = [], []
+    for j0 in range(0, len(tk), 4096):
+        sel = np.arange(j0, min(j0 + 4096, len(tk)))
+        lists = tree.query_ball_point(c[sel], rt[sel] + rs)
+        n = np.fromiter((len(x) for x in lists), np.int64, len(lists))
+        if n.sum():
+            ti.append(tk[np.repeat(sel, n)])
+            si.append(sk[np.fromiter((k for x in lists for k in x), np.int64, int(n.sum()))])
+    if not si:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    si, ti = np.concatenate(si), np.concatenate(ti)
+    o, dvec = A[si], B[si] - A[si]
+    v0, e1, e2 = T[ti, 0], T[ti, 1] - T[ti, 0], T[ti, 2] - T[ti, 0]
+    p = np.cross(dvec, e2)
+    det = np.einsum("ij,ij->i", e1, p)
+    ok = np.abs(det) > eps * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1) * np.linalg.norm(dvec, axis=1)
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    tv = o - v0
+    u = np.einsum("ij,ij->i", tv, p) * inv
+    q = np.cross(tv, e1)
+    w = np.einsum("ij,ij->i", dvec, q) * inv
+    t = np.einsum("ij,ij->i", e2, q) * inv
+    hit = ok & (u > 0) & (w > 0) & (u + w < 1) & (t > 0) & (t < 1)
+    return si[hit], ti[hit]
+
+
+def _segment_hits(V, F, A, B):
+    """(len(A),) bool: segment A[i]-B[i] crosses a triangle of (V, F) strictly inside."""
+    hit = np.zeros(len(A), bool)
+    s, _ = _seg_tri_pairs(np.asarray(V, np.float64), np.asarray(F, np.int64), A, B)
+    hit[s] = True
+    return hit
+
+
+def _edges(F):
+    return np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+
+
+def surface_crossings(V1, F1, V2, F2) -> int:
+    """Number of edges of either mesh that cross a triangle of the other (0: the surfaces
+    do not intersect, apart from touching)."""
+    n = 0
+    for (Va, Fa, Vb, Fb) in ((V1, F1, V2, F2), (V2, F2, V1, F1)):
+        E = _edges(np.asarray(Fa, np.int64))
+        lo, hi = np.asarray(Vb).min(0), np.asarray(Vb).max(0)
+        Va = np.asarray(Va, np.float64)
+        keep = ((np.maximum(Va[E[:, 0]], Va[E[:, 1]]) >= lo) & (np.minimum(Va[E[:, 0]], Va[E[:, 1]]) <= hi)).all(1)
+        E = E[keep]
+        n += int(_segment_hits(np.asarray(Vb, np.float64), np.asarray(Fb, np.int64), Va[E[:, 0]], Va[E[:, 1]]).sum())
+    return n
+
+
+def _crossed_faces(V, F, A, B):
+    """Indices of the triangles of (V, F) that a segment A[i]-B[i] crosses strictly inside."""
+    _, t = _seg_tri_pairs(np.asarray(V, np.float64), np.asarray(F, np.int64), A, B)
+    return np.unique(t)
+
+
+def clip_teeth(skin_V, skin_F, TV, TF, *, levels: int = 2, min_part: float = 0.02,
+               max_rounds: int = 4):
+    """A teeth shell cut back to the part that lies in the mouth.
+
+    HM08's open teeth shells reach with their rims (the root ends) into the gums, and at
+    the front the upper rim runs up through the upper lip and out of its outer surface.
+    The shell is midpoint-subdivided ``levels`` times (``trimesh.remesh.subdivide``) and
+    every triangle is dropped that has a vertex inside the flesh (generalized winding
+    number of the capped skin), an edge crossing the skin, or is crossed by a skin edge
+    (a gum bulge through a crown), until nothing crosses; then small islands (below
+    ``min_part`` of the faces) go. The kept crowns end at the gum line. A triangle goes
+    with its mirror image, so a mirror-symmetric input stays exactly symmetric.
+
+    Returns
+    -------
+    TV, TF : the clipped shell (vertices renumbered)
+    report : dict with the crossings before and after, faces kept, rounds
+    """
+    import trimesh
+    from scipy.sparse import coo_matrix as _coo
+    from scipy.sparse.csgraph import connected_components as _cc
+    from scipy.spatial import cKDTree
+
+    V = np.asarray(skin_V, np.float64)
+    F = np.asarray(skin_F, np.int64)
+    T = np.asarray(TV, np.float64)
+    G = np.asarray(TF, np.int64)
+    before = surface_crossings(V, F, T, G)
+    for _ in range(levels):
+        T, G = trimesh.remesh.subdivide(T, G)
+    d, M = cKDTree(T).query(T * np.array([1.0, 1.0, -1.0]))
+    mirror_face = None
+    if d.max() <= 1e-12:
+        key = {tuple(sorted(f)): i for i, f in enumerate(G.tolist())}
+        mirror_face = np.array([key.get(tuple(sorted(f)), i) for i, f in enumerate(M[G].tolist())])
+    capV, capF = cap_boundaries(V, F)
+    bad = (_winding(capV, capF, T) > 0.5)[G].any(1)
+    lo, hi = T.min(0), T.max(0)
+    SE = _edges(F)
+    near = ((np.maximum(V[SE[:, 0]], V[SE[:, 1]]) >= lo) & (np.minimum(V[SE[:, 0]], V[SE[:, 1]]) <= hi)).all(1)
+    SE = SE[near]
+    rounds = 0
+    for rounds in range(1, max_rounds + 1):
+        if mirror_face is not None:
+            bad = bad | bad[mirror_face]
+        keep = np.flatnonzero(~bad)
+        A = np.concatenate([T[G[keep, i]] for i in range(3)])
+        B = np.concatenate([T[G[keep, (i + 1) % 3]] for i in range(3)])
+        hit = _segment_hits(V, F, A, B).reshape(3, -1).any(0)
+        new = np.zeros(len(G), bool)
+        new[keep[hit]] = True
+        sub = G[keep]
+        new[keep[_crossed_faces(T, sub, V[SE[:, 0]], V[SE[:, 1]])]] = True
+        if not new.any():
+            break
+        bad |= new
+    if mirror_face is not None:
+        bad = bad | bad[mirror_face]
+    G = G[~bad]
+    if len(G):
+        n = len(T)
+        A_ = _coo((np.ones(3 * len(G)), (np.repeat(np.arange(len(G)), 3), G.ravel())),
+                  shape=(len(G), n)).tocsr()
+        ncomp, lab = _cc(A_ @ A_.T, directed=False)
+        size = np.bincount(lab, minlength=ncomp)
+        G = G[size[lab] >= min_part * len(G)]
+    used = np.unique(G)
+    remap = np.full(len(T), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    T, G = T[used], remap[G]
+    T[np.abs(T[:, 2]) < 1e-12, 2] = 0.0
+    return T, G, {"crossings_before": before, "crossings_after": surface_crossings(V, F, T, G),
+                  "faces": int(len(G)), "rounds": rounds, "levels": levels}

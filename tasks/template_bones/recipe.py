@@ -73,12 +73,18 @@ def resolve(table, skin_V, skin_F, skin_hm08, landmarks, base, skull_V, jaw_V, p
     Returns
     -------
     dict with names, skin_pts, skin_nrm, depth_m, bone_part, bone_vid, dental_*,
-    eye_centres, eye_radius, teeth (dict group -> (V, F) canonical)
+    warp_target, to_teeth (per landmark: its bone vertex is a warp pair; its depth is
+    measured to the teeth too: table fields ``warp`` and ``measured_to``), teeth_meshes
+    (upper and lower teeth ``(V, F)``), eye_centres, eye_radius, teeth (dict group ->
+    (V, F) canonical, the dental groups)
     """
     N = vertex_normals(skin_V, skin_F)
     names, pts, nrm, dep, part, bvid = [], [], [], [], [], []
+    warp, to_teeth = [], []
 
     def add(name, sidx, pos, row, bid):
+        warp.append(bool(row.get("warp", True)))
+        to_teeth.append(row.get("measured_to", "bone") == "teeth_or_bone")
         names.append(name)
         pts.append(pos)
         nrm.append(N[sidx])
@@ -146,8 +152,17 @@ def resolve(table, skin_V, skin_F, skin_hm08, landmarks, base, skull_V, jaw_V, p
         dsrc_part.append(PART[d["bone_part"]])
         dsrc_vid.append(int(d["vid"]))
         ddst.append(q)
-    return dict(names=names, skin_pts=np.array(pts), skin_nrm=np.array(nrm),
+    hard = [group(g) for g in ("helper-upper-teeth", "helper-lower-teeth")]
+    return dict(names=names, warp_target=np.array(warp, bool), to_teeth=np.array(to_teeth, bool),
+                teeth_meshes=hard, skin_pts=np.array(pts), skin_nrm=np.array(nrm),
                 depth_m=np.array(dep), bone_part=np.array(part, np.int64),
                 bone_vid=np.array(bvid, np.int64), dental_src_part=np.array(dsrc_part, np.int64),
                 dental_src_vid=np.array(dsrc_vid, np.int64), dental_dst=np.array(ddst).reshape(-1, 3),
                 eye_centres=np.array(eyes), eye_radius=rad, teeth=teeth)
+
+
+def fit_kwargs(r: dict) -> dict:
+    """The per-landmark keyword arguments of :func:`fit_bones` from :func:`resolve`'s dict."""
+    keys = ("skin_pts", "skin_nrm", "depth_m", "bone_part", "bone_vid", "dental_src_part",
+            "dental_src_vid", "dental_dst", "eye_centres", "eye_radius", "warp_target", "to_teeth")
+    return {**{k: r[k] for k in keys}, "teeth": r["teeth_meshes"]}

@@ -32,7 +32,7 @@ def _landmarks(obj) -> dict:
     return out
 
 
-@step("template_bones", 2, extra_modules=(str(recipe.TABLE_PATH),))
+@step("template_bones", 3, extra_modules=(str(recipe.TABLE_PATH),))
 def template_bones(ctx, skin: Ref, landmarks: Ref, sources: dict, parts: Ref | None = None, *,
                    grid_mm: float = 2.0, gum_clearance_mm: float = 2.0,
                    margin_mm: float = 2.0, inner_margin_mm: float = 1.0,
@@ -45,8 +45,10 @@ def template_bones(ctx, skin: Ref, landmarks: Ref, sources: dict, parts: Ref | N
     ``parts`` is the ``template_skin`` parts NPZ (refined eyes, teeth, tongue). With
     ``parts``, the skin's mouth bag is first adapted to the teeth
     (:func:`core.adapt_mouth_bag`: gums raised/lowered to the teeth roots so the
-    alveolar bone can reach them); the adapted skin and tongue are outputs of this step
-    (``skin``, ``tongue``) and replace the template_skin ones downstream.
+    alveolar bone can reach them) and the teeth are cut back to what lies in the mouth
+    (:func:`core.clip_teeth`); the adapted skin, tongue and the parts with the clipped
+    teeth are outputs of this step (``skin``, ``tongue``, ``parts``) and replace the
+    template_skin ones downstream.
     """
     for k in ("myo-sim", "anny"):
         ctx.store.get_bytes(sources[k])  # must exist and verify
@@ -74,15 +76,22 @@ def template_bones(ctx, skin: Ref, landmarks: Ref, sources: dict, parts: Ref | N
                                  clearance=gum_clearance_mm * 1e-3, max_frac=0.8)
         V = B.V
         bag_rep = B.report
+        # the teeth cut back to the mouth: HM08's rims reach into the gums and, at the
+        # front, up through the upper lip
+        teeth_rep = {}
+        for k in ("teeth_upper", "teeth_lower"):
+            TV, TF, teeth_rep[k] = core.clip_teeth(V, F, P[k]["V"], P[k]["F"])
+            P[k] = {"V": TV, "F": TF}
+        bag_rep = {**B.report, "teeth_clipped": teeth_rep}
         out_extra = {"skin": ctx.store.put_mesh(V, F, **{k: np.asarray(v) for k, v in fields.items()
                                                           if len(np.asarray(v)) == len(V)}),
-                     "tongue": ctx.store.put_mesh(B.tongue_V, P["tongue"]["F"])}
+                     "tongue": ctx.store.put_mesh(B.tongue_V, P["tongue"]["F"]),
+                     "parts": ctx.store.put_arrays(**{**dict(A),
+                                                      **{f"{k}_{x}": P[k][x] for k in ("teeth_upper", "teeth_lower")
+                                                         for x in ("V", "F")}})}
     r = recipe.resolve(table, V, F, hv, lms, base, SV, JV, parts=P)
     res = core.fit_bones(
-        V, F, SV, SF, JV, JF, skin_pts=r["skin_pts"], skin_nrm=r["skin_nrm"],
-        depth_m=r["depth_m"], bone_part=r["bone_part"], bone_vid=r["bone_vid"],
-        dental_src_part=r["dental_src_part"], dental_src_vid=r["dental_src_vid"],
-        dental_dst=r["dental_dst"], eye_centres=r["eye_centres"], eye_radius=r["eye_radius"],
+        V, F, SV, SF, JV, JF, **recipe.fit_kwargs(r),
         grid_h=grid_mm * 1e-3, margin=margin_mm * 1e-3, inner_margin=inner_margin_mm * 1e-3,
         eye_margin=eye_margin_mm * 1e-3, gap=gap_mm * 1e-3, n_refine=n_refine,
         n_outer=n_outer, cranium_faces=cranium_faces, jaw_faces=jaw_faces,
@@ -96,8 +105,10 @@ def template_bones(ctx, skin: Ref, landmarks: Ref, sources: dict, parts: Ref | N
         min_clear[name] = float(np.where(w > 0.5, d, -d).min())
     report = {
         "landmarks": [{"name": n, "target_mm": float(a), "achieved_mm": float(b),
-                       "error_mm": float(b - a)} for n, a, b in
-                      zip(r["names"], res.depth_target_mm, res.depth_achieved_mm)],
+                       "error_mm": float(b - a), "measured_to": "teeth_or_bone" if t else "bone",
+                       "warp_pair": bool(w)} for n, a, b, t, w in
+                      zip(r["names"], res.depth_target_mm, res.depth_achieved_mm,
+                          r["to_teeth"], r["warp_target"])],
         "symmetry_error": {"cranium": core.mirror_error(res.V_cranium, res.F_cranium) / size,
                            "jaw": core.mirror_error(res.V_jaw, res.F_jaw) / size,
                            "unit": "fraction of the skin bounding-box diagonal"},

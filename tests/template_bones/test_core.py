@@ -139,18 +139,42 @@ def fit():
                              (P["teeth_lower"]["V"], P["teeth_lower"]["F"]), P["tongue"]["V"],
                              is_outer=o, clearance=0.002, max_frac=0.8)
     V = B.V
+    raw = {k: dict(P[k]) for k in ("teeth_upper", "teeth_lower")}
+    P = dict(P)
+    clip = {}
+    for k in ("teeth_upper", "teeth_lower"):  # as the step does
+        TV, TF, clip[k] = core.clip_teeth(V, F, P[k]["V"], P[k]["F"])
+        P[k] = {"V": TV, "F": TF}
     myo = acquire("myo-sim", root) / "myo_sim" / "models" / "meshes"
     SV, SF, _ = recipe.load_stl(myo / "hat_skull.stl")
     JV, JF, _ = recipe.load_stl(myo / "hat_jaw.stl")
     lms = {k: np.asarray(v["position"]) for k, v in T.landmarks.items()}
     r = recipe.resolve(recipe.load_table(), V, F, T.hm08_vid, lms, base, SV, JV, parts=P)
-    res = core.fit_bones(V, F, SV, SF, JV, JF, skin_pts=r["skin_pts"], skin_nrm=r["skin_nrm"],
-                         depth_m=r["depth_m"], bone_part=r["bone_part"], bone_vid=r["bone_vid"],
-                         dental_src_part=r["dental_src_part"], dental_src_vid=r["dental_src_vid"],
-                         dental_dst=r["dental_dst"], eye_centres=r["eye_centres"],
-                         eye_radius=r["eye_radius"], grid_h=0.004, n_outer=0,
+    res = core.fit_bones(V, F, SV, SF, JV, JF, **recipe.fit_kwargs(r), grid_h=0.004, n_outer=0,
                          cranium_faces=8000, jaw_faces=3000, is_outer=o)
-    return dict(V=V, F=F, V0=V0, r=r, res=res, bag=B, parts=P, mirror=T.mirror)
+    return dict(V=V, F=F, V0=V0, r=r, res=res, bag=B, parts=P, mirror=T.mirror, raw_teeth=raw,
+                clip=clip)
+
+
+@pytest.mark.sources
+@pytest.mark.slow
+def test_teeth_clipped_to_the_mouth(fit):
+    """HM08's raw teeth cross the adapted skin (their rims run into the gums and, at the
+    front, up through the upper lip); clipped, neither crosses it, both stay exactly
+    mirror symmetric, and the crowns are kept (most of the subdivided faces)."""
+    from tasks.template_skin.core import meshes_intersect
+
+    V, F, P, raw = fit["V"], fit["F"], fit["parts"], fit["raw_teeth"]
+    assert meshes_intersect(V, F, raw["teeth_upper"]["V"], raw["teeth_upper"]["F"]) > 0
+    for k in ("teeth_upper", "teeth_lower"):
+        TV, TF = P[k]["V"], P[k]["F"]
+        assert meshes_intersect(V, F, TV, TF) == 0, k
+        assert fit["clip"][k]["crossings_after"] == 0
+        assert len(TF) >= 0.9 * 16 * len(raw[k]["F"]), (k, len(TF))
+        d, _ = __import__("scipy.spatial", fromlist=["cKDTree"]).cKDTree(TV).query(TV * [1, 1, -1])
+        assert d.max() == 0.0, k
+        cV, cF = core.cap_boundaries(V, F)
+        assert (core._winding(cV, cF, TV) < 0.5).all(), k  # nothing left in the flesh
 
 
 @pytest.mark.sources
@@ -223,14 +247,41 @@ def test_depths_upper_and_lateral(fit):
             assert abs(a - b) <= 2.0, f"{n}: table {a:.1f} mm, achieved {b:.1f} mm"
 
 
+def _attainable(table):
+    out = {}
+    for row in table["landmarks"]:
+        for suf in (("",) if row["side"] == "midline" else ("_right", "_left")):
+            out[row["name"] + suf] = row.get("attainable", True)
+    return out
+
+
 @pytest.mark.sources
 @pytest.mark.slow
-@pytest.mark.xfail(reason="mid-philtrum / supradentale / infradentale not met yet: the warped "
-                          "alveolar processes are clipped by the mouth bag (see the report)",
-                   strict=False)
 def test_depths_all(fit):
-    res = fit["res"]
-    assert np.abs(res.depth_achieved_mm - res.depth_target_mm).max() <= 2.0
+    """Every tissue-depth landmark the table does not mark unattainable is within 2 mm
+    (the lip margins measured to the teeth or bone, as the table says)."""
+    from tasks.template_bones import recipe
+
+    ok = _attainable(recipe.load_table())
+    res, names = fit["res"], fit["r"]["names"]
+    bad = [f"{n}: table {a:.1f} mm, achieved {b:.1f} mm" for n, a, b in
+           zip(names, res.depth_target_mm, res.depth_achieved_mm) if ok[n] and abs(a - b) > 2.0]
+    assert not bad, bad
+    assert sum(not v for v in ok.values()) <= 1
+
+
+@pytest.mark.sources
+@pytest.mark.slow
+@pytest.mark.xfail(reason="mid-philtrum: HM08's upper lip is 7 mm thick to the mouth bag and the "
+                          "incisors are 8 mm away, so no hard tissue can be 11.5 mm deep (table why_not)",
+                   strict=False)
+def test_depths_unattainable(fit):
+    from tasks.template_bones import recipe
+
+    ok = _attainable(recipe.load_table())
+    res, names = fit["res"], fit["r"]["names"]
+    err = {n: abs(a - b) for n, a, b in zip(names, res.depth_target_mm, res.depth_achieved_mm)}
+    assert all(err[n] <= 2.0 for n, v in ok.items() if not v)
 
 
 @pytest.mark.sources
@@ -245,3 +296,26 @@ def test_teeth_on_bone(fit):
                              [(res.V_jaw, res.F_jaw)])
     assert np.median(lo) <= ROOT_GAP_MEDIAN and np.median(up) <= ROOT_GAP_MEDIAN, \
         (np.median(up), np.median(lo))
+
+
+def test_clip_teeth_synthetic():
+    """A flat grid shell half inside a closed box "skin": what is kept lies outside, crosses
+    nothing, and the cut follows the box face (analytic: x <= 0 side kept)."""
+    import trimesh
+
+    box = trimesh.creation.box(extents=(2.0, 2.0, 2.0))
+    box.apply_translation((1.0, 0.0, 0.0))  # occupies x in [0, 2]
+    n = 9
+    g = np.linspace(-0.9, 0.9, n)
+    X, Y = np.meshgrid(np.linspace(-1.0, 0.75, n), g, indexing="ij")
+    TV = np.stack([X.ravel(), Y.ravel(), np.zeros(n * n)], 1)
+    idx = np.arange(n * n).reshape(n, n)
+    TF = np.concatenate([np.stack([idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()], 1),
+                         np.stack([idx[:-1, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()], 1)])
+    BV, BF = np.asarray(box.vertices, float), np.asarray(box.faces, np.int64)
+    assert core.surface_crossings(BV, BF, TV, TF) > 0
+    CV, CF, rep = core.clip_teeth(BV, BF, TV, TF, levels=1)
+    assert rep["crossings_before"] > 0 and rep["crossings_after"] == 0
+    assert core.surface_crossings(BV, BF, CV, CF) == 0
+    assert CV[:, 0].max() <= 1e-12 and CV[:, 0].min() == -1.0
+    assert len(CF) > 0.5 * 4 * len(TF)

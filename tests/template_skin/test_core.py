@@ -203,15 +203,6 @@ def test_parts_do_not_intersect_the_skin(T):
 
 
 @pytest.mark.sources
-@pytest.mark.xfail(reason="HM08's upper-teeth rim is sunk into the gums; moving its vertices "
-                          "out leaves long rim edges crossing the gum bulge (open issue)",
-                   strict=False)
-def test_upper_teeth_do_not_intersect_the_skin(T):
-    p = T.parts["teeth_upper"]
-    assert core.meshes_intersect(T.V, T.F, p["V"], p["F"]) == 0
-
-
-@pytest.mark.sources
 def test_landmarks(T):
     L = T.landmarks
     assert list(L) == list(heads_core.LANDMARK_NAMES)
