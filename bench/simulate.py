@@ -29,8 +29,33 @@ y up); brow dy = median vertical displacement of the left brow band)::
 (before the fix that frees the bone nodes of tets touching both bones; pucker and
 jaw_open from the cached flow afterwards: pucker 5 Newton iterations, rel residual
 4.4e-7, 0 inverted, max 12.9 mm, 153 s wall; jaw_open 15 deg needs load-step halving
-near 12.5 deg and is slow - see the issue 7 report.) The 1e-3 symmetry goal is not met:
+near 12.5 deg and is slow - see the issue 7 report.) The 1e-3 symmetry goal was not met:
 2e-3 to 8e-3 of the head size (fTetWild's tets are 1.5e-2 asymmetric at 7 mm).
+
+With exactly mirror-symmetric tets (template_tets v2: half meshed and mirrored; the
+embedding and skin binding mirrored, template_embed v2) and the inversion barrier
+(Material.barrier_j = 0.1), 2026-12-13 ~06:27 UTC, same box, load ~2; template 68,926
+tets / 16,769 nodes (the final build in the cache)::
+
+      preset  wall s   cpu s newton  cg its  rel res  inv  min J  max mm asym rel  corner L mm (x,y)  corner R mm (x,y) brow dy mm
+     neutral     5.7     5.5      0       0  0.0e+00    0  1.000    0.00  0.0e+00     (+0.00, +0.00)     (+0.00, +0.00)       0.00
+   eyes_open    10.6    10.4      3      65  8.6e-12    0  0.777    1.01  1.4e-15     (-0.00, +0.00)     (-0.00, +0.00)      -0.01
+ eyes_closed     9.7     9.6      4      97  7.9e-10    0  0.587    4.89  2.4e-13     (+0.01, +0.04)     (+0.01, +0.04)      -0.41
+       smile     6.6     6.5      3      86  1.5e-07    0  0.524    8.30  5.9e-10     (-3.08, +4.09)     (-3.08, +4.09)      -0.67
+  brow_raise    14.0    12.7      4      95  2.7e-08    0  0.386    6.85  3.8e-11     (+0.00, +0.00)     (+0.00, +0.00)       3.76
+       frown     8.8     8.3      3      67  1.5e-08    0  0.657    4.42  4.9e-12     (+0.00, +0.01)     (+0.00, +0.01)      -0.25
+      pucker    18.5    17.4      5     180  8.0e-07    0  0.719   13.35  9.1e-11     (-1.07, -0.10)     (-1.07, -0.10)      -0.00
+    jaw_open    61.8    59.4     19     667  2.6e-09    0  0.014   28.82  6.7e-14    (-11.93, -6.28)    (-11.93, -6.28)      -0.00
+
+(the same day on main's cache, old asymmetric 67,279-tet mesh: smile asym 3.8e-3,
+brow_raise 7.3e-3, jaw_open 9.5e-3.) The left/right asymmetry is now the solver's
+round-off (<= 6e-10 of the head size; the node displacements themselves are mirrored to
+~5e-15 at rel residual 1e-10). fTetWild differs from run to run: here the jaw squeezes
+one mirror pair of tets to J = 0.014, held off J = 0 by the barrier. On an earlier
+symmetric mesh (67,448 tets) jaw_open without the barrier stalled in the line search at
+rel residual 4.2e-3 with one mirror pair of tets at J ~ 1e-13 (a small tet on the mouth
+bag next to the upper teeth, squeezed by the jaw); with the barrier it converged (18
+Newton iterations, rel residual 9.8e-10, min J 0.050).
 """
 
 from __future__ import annotations
@@ -71,7 +96,9 @@ def main(argv=None):
     ms = ec.muscles_from_json(store.load_json(outs["muscles"]))
     t0 = time.perf_counter()
     E, rep = embed_all(A["TV"], A["TT"], A["bface"], A["bface_label"], ms, V, F,
-                       spacing_mm=1.0, max_per_tet=2)
+                       spacing_mm=1.0, max_per_tet=2,
+                       tmirror=A["tmirror"] if "tmirror" in A else None,
+                       tet_mirror=A["tet_mirror"] if "tet_mirror" in A else None)
     size = float(np.linalg.norm(V.max(0) - V.min(0)))
     print(f"template: {len(A['TT'])} tets, {len(A['TV'])} nodes; head diagonal {size:.3f} m; "
           f"embedding {time.perf_counter() - t0:.1f} s, {rep['tets_with_muscle']} tets hold "

@@ -21,6 +21,11 @@ Energy (per tet, rest volume ``vol``, deformation gradient ``F = Ds Dm^-1``)
   the activation (``c_max`` the maximal contraction); at zero activation only the
   (default zero) passive fibre stiffness remains, with zero stress at rest, so zero
   activation gives exactly zero displacement.
+* Inversion barrier (``Material.barrier_j``, default 0.1): ``lam * -(J - J_b)^2 log(J /
+  J_b)`` for ``J < J_b``, zero above (C2; as the IPC barrier of Li et al. 2020, on the
+  volume ratio). The stable neo-Hookean energy is finite at ``J = 0``, so without it a tet
+  squeezed by the Dirichlet data (the jaw opening) can have its minimum past inversion,
+  where the line search (which rejects ``J <= 0``) stalls.
 
 Solver (:func:`solve`)
 ----------------------
@@ -67,6 +72,13 @@ class Material:
     fibre_pa : active fibre stiffness (per unit muscle volume fraction and activation)
     passive_fibre_pa : passive fibre stiffness (0: a resting muscle is as soft as flesh)
     max_contraction : ``c_max``, fibre rest length at full activation is ``1 - c_max``
+    barrier_j : inversion barrier threshold: tets compressed below this volume ratio get
+        the extra energy ``lam * -(J - J_b)^2 log(J / J_b)`` (``lam`` the neo-Hookean
+        one; zero above ``J_b``, so it changes nothing in a state whose tets all keep
+        ``J >= J_b``; 0 disables). The stable neo-Hookean energy alone stays finite at
+        ``J = 0``, so where the Dirichlet data squeeze a tet (jaw opening) the unconstrained
+        minimum may be inverted and the line search stalls at ``J -> 0``; the barrier
+        keeps the minimum inside ``J > 0``.
 
     The fibre spring constant of a muscle slot is ``k_f = passive_fibre_pa + act *
     fibre_pa``, times its volume fraction.
@@ -77,6 +89,7 @@ class Material:
     fibre_pa: float = 1e6
     passive_fibre_pa: float = 0.0
     max_contraction: float = 0.3
+    barrier_j: float = 0.1
 
 
 def lame(mat: Material) -> tuple[float, float]:
@@ -139,7 +152,7 @@ def _psd_project(H):
 
 
 def energy_grad_hess(X, TT, G, vol, mu, lam, fib=None, fib_w=None, fib_target=None,
-                     k_f=0.0, *, need_hess=True, need_grad=True, project=True):
+                     k_f=0.0, *, need_hess=True, need_grad=True, project=True, barrier=None):
     """Total energy, nodal gradient and (projected) element Hessians.
 
     Parameters
@@ -148,6 +161,9 @@ def energy_grad_hess(X, TT, G, vol, mu, lam, fib=None, fib_w=None, fib_target=No
     mu, lam : stable neo-Hookean constants (:func:`lame`)
     fib : (t, K, 3) unit rest fibre directions; fib_w : (t, K) volume fractions (0: none)
     fib_target : (t, K) fibre target stretch ``1 - act c_max``; k_f : fibre stiffness
+    barrier : (J_b, k_b), optional: the inversion barrier ``k_b b(J)`` with
+        ``b(J) = -(J - J_b)^2 log(J / J_b)`` for ``J < J_b`` (0 above; C2 at ``J_b``,
+        infinite at ``J = 0``), see :class:`Material`
 
     Returns
     -------
@@ -170,6 +186,21 @@ def energy_grad_hess(X, TT, G, vol, mu, lam, fib=None, fib_w=None, fib_target=No
         c9 = cof.reshape(-1, 9)
         H = lam * c9[:, :, None] * c9[:, None, :] + (lam * (J - 1) - mu)[:, None, None] * HJ
         H[:, np.arange(9), np.arange(9)] += mu
+    if barrier is not None and barrier[0] > 0 and barrier[1] > 0:
+        jb, kb = float(barrier[0]), float(barrier[1])
+        on = J < jb
+        if on.any():
+            Jo = J[on]
+            d = Jo - jb
+            lg = np.log(Jo / jb)
+            psi[on] += -kb * d * d * lg
+            b1 = kb * (-2.0 * d * lg - d * d / Jo)
+            P[on] += b1[:, None, None] * cof[on]
+            if need_hess:
+                b2 = kb * (-2.0 * lg - 4.0 * d / Jo + d * d / (Jo * Jo))
+                co = c9[on]
+                H[on] += b2[:, None, None] * co[:, :, None] * co[:, None, :] + b1[:, None, None] * HJ[on]
+    if need_hess:
         H = H.reshape(-1, 3, 3, 3, 3)
     if fib is not None and k_f > 0:
         for s in range(fib.shape[1]):
@@ -313,7 +344,7 @@ class SimResult:
 
 
 def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref, tol,
-            max_iter, lin, log, exact_below: float = 1e-2):
+            max_iter, lin, log, exact_below: float = 1e-2, barrier=None):
     """Newton iterations of one load step. Element Hessians are eigenvalue-clamped while
     the relative residual is above ``exact_below``; below it the exact Hessian is tried
     first (clamping the zero-energy rotation modes of stressed elements costs quadratic
@@ -322,7 +353,7 @@ def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref
     its, hist, ls_total, n_exact = 0, [], 0, 0
     log = log or (lambda m: None)
     args = (TT, G, vol, mu, lam, fib, fib_w, target, k_f)
-    E, g, _, J = energy_grad_hess(X, *args, need_hess=False)
+    E, g, _, J = energy_grad_hess(X, *args, need_hess=False, barrier=barrier)
     if not np.isfinite(E):
         raise MeshError("inverted tets in the starting state of a load step")
     while True:
@@ -334,7 +365,7 @@ def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref
         rtol = 1e-2 * min(1.0, rel)
         d, slope = None, 0.0
         if rel < exact_below:
-            _, _, Ke, _ = energy_grad_hess(X, *args, project=False)
+            _, _, Ke, _ = energy_grad_hess(X, *args, project=False, barrier=barrier)
             d = -lin(asm.matrix(Ke), r, rtol)
             slope = float(r @ d)
             if lin.ok and slope < 0:
@@ -342,7 +373,7 @@ def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref
             else:
                 d = None
         if d is None:
-            _, _, Ke, _ = energy_grad_hess(X, *args)
+            _, _, Ke, _ = energy_grad_hess(X, *args, barrier=barrier)
             K = asm.matrix(Ke)
             d = -lin(K, r, rtol)
             slope = float(r @ d)
@@ -353,7 +384,8 @@ def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref
         D[free] = d.reshape(-1, 3)
         alpha, ok = 1.0, False
         for _ in range(40):
-            En, _g, _k, _j = energy_grad_hess(X + alpha * D, *args, need_hess=False, need_grad=False)
+            En, _g, _k, _j = energy_grad_hess(X + alpha * D, *args, need_hess=False, need_grad=False,
+                                                barrier=barrier)
             ls_total += 1
             if np.isfinite(En) and En <= E + 1e-4 * alpha * slope + 1e-14 * abs(E):
                 ok = True
@@ -364,7 +396,7 @@ def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref
             log(f"line search failed at iteration {its} (rel residual {rel:.2e})")
             break
         X = X + alpha * D
-        E, g, _, J = energy_grad_hess(X, *args, need_hess=False)
+        E, g, _, J = energy_grad_hess(X, *args, need_hess=False, barrier=barrier)
     return X, {"iterations": its, "rel_residual": hist[-1], "history": hist,
                "line_search_evals": ls_total, "exact_hessian_iterations": n_exact,
                "energy": E, "min_J": float(J.min())}
@@ -400,6 +432,7 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
     n = len(TV)
     G, vol = rest_geometry(TV, TT)
     mu, lam = lame(material)
+    barrier = (material.barrier_j, lam) if material.barrier_j > 0 else None
     dmask = np.zeros(n, bool)
     fixed_nodes = np.asarray(fixed_nodes, np.int64)
     jaw_nodes = np.asarray(jaw_nodes, np.int64)
@@ -445,7 +478,8 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
             Xn[jaw_nodes] = jaw_positions(TV[jaw_nodes], jaw_point, jaw_axis, s * jaw_deg)
         Xn[fixed_nodes] = TV[fixed_nodes]
         dD = Xn - X
-        E, g, Ke, J = energy_grad_hess(X, TT, G, vol, mu, lam, fib, fib_k, target, 1.0)
+        E, g, Ke, J = energy_grad_hess(X, TT, G, vol, mu, lam, fib, fib_k, target, 1.0,
+                                       barrier=barrier)
         # load of this step: free residual with the Dirichlet nodes moved (linearised)
         r0 = g[free].ravel() + _free_rows_times(Ke, TT, dD, free, asm)
         r_ref = max(r_ref, float(np.linalg.norm(r0)))
@@ -472,7 +506,7 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
             continue
         X, info = _newton(Xs, TT, G, vol, mu, lam, fib, fib_k, target, 1.0,
                           free, asm, r_ref=r_ref, tol=tol, max_iter=max_iter, lin=lin,
-                          log=log)
+                          log=log, barrier=barrier)
         k += 1
         info["step"], info["load"] = k, s
         steps.append(info)

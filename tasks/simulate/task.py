@@ -148,6 +148,7 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
              fibre_pa: float = core.Material.fibre_pa,
              passive_fibre_pa: float = core.Material.passive_fibre_pa,
              max_contraction: float = core.Material.max_contraction,
+             barrier_j: float = core.Material.barrier_j,
              to_target: list | None = None) -> dict:
     """Quasistatic equilibrium under ``activations`` ({muscle: a in [0, 1]}) and a jaw
     opening of ``jaw_deg`` degrees; canonical frame unless ``to_target`` is given."""
@@ -161,7 +162,7 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
         raise InputError(f"embedding {embed}", f"binds {len(E['skin_tri'])} skin vertices, the skin has {len(V)}")
     mat = core.Material(youngs_pa=youngs_pa, poisson=poisson, fibre_pa=fibre_pa,
                         passive_fibre_pa=passive_fibre_pa,
-                        max_contraction=max_contraction)
+                        max_contraction=max_contraction, barrier_j=barrier_j)
     try:
         res, Us, dmask, act, a_m = run(A, E, names, J, V, activations=activations or {},
                                        jaw_deg=float(jaw_deg), tol=tol, max_iter=max_iter,

@@ -18,10 +18,17 @@ axis, not a vector). ``weight = muscle volume in the tet / tet volume`` (clipped
 Samples outside every tet (in a bone, outside the skin, in a cavity) are dropped and
 counted. Each tet keeps its ``max_per_tet`` heaviest muscles.
 
-The tets are not mirror symmetric (fTetWild), so no exact left/right pairing of tets is
-possible; the muscles themselves are exactly mirrored, and every side is sampled with
-the same parameter grid, so the embedding is symmetric up to the tets' asymmetry
-(reported per left/right pair as the relative difference of embedded volumes).
+Mirror symmetry
+---------------
+The muscles are exactly mirrored and every side is sampled with the same parameter grid.
+When the tets are exactly mirror symmetric (``tet_mirror`` from template_tets: the Z >= 0
+half meshed and mirrored), the per-(tet, muscle) volumes and fibre sums are averaged
+with those of the mirror tet and mirror muscle (fibre z component negated, sign-aligned),
+so weights are exactly equal and fibres exactly mirrored on mirror tets (the raw
+sampling differs only where samples fall on shared faces; that difference is reported);
+the skin binding is made exactly mirrored too (:func:`mirror_binding`). Without a tet
+mirror map the embedding is symmetric up to the tets' asymmetry (reported per left/right
+pair as the relative difference of embedded volumes).
 """
 
 from __future__ import annotations
@@ -33,7 +40,38 @@ from tasks.template_muscles import bspline
 from tasks.template_muscles.core import Muscle
 
 __all__ = ["muscles_from_json", "sample_muscle", "locate_points", "embed_muscles",
-           "bind_surface"]
+           "bind_surface", "muscle_mirror", "mirror_binding"]
+
+_MZ = np.array([1.0, 1.0, -1.0])
+
+
+def muscle_mirror(names) -> np.ndarray:
+    """Index of each muscle's mirror image: ``*_left`` <-> ``*_right``, others themselves."""
+    idx = {n: i for i, n in enumerate(names)}
+    out = np.arange(len(names))
+    for i, n in enumerate(names):
+        for a, b in (("_left", "_right"), ("_right", "_left")):
+            if n.endswith(a) and n[: -len(a)] + b in idx:
+                out[i] = idx[n[: -len(a)] + b]
+    return out
+
+
+def _symmetrize_entries(T_, M_, V_, Fv, tet_mirror, mmap, nm):
+    """Average the (tet, muscle) entries with those of (mirror tet, mirror muscle):
+    volumes and sign-aligned, z-negated fibre sums. Returns (T, M, V, F, max mismatch
+    volume mismatch before, per entry, in m^3)."""
+    key = T_ * nm + M_
+    mkey = tet_mirror[T_] * nm + mmap[M_]
+    allk = np.union1d(key, mkey)
+    ia = np.searchsorted(allk, key)
+    ib = np.searchsorted(allk, mkey)
+    v_own = np.zeros(len(allk)); v_mir = np.zeros(len(allk))
+    f_own = np.zeros((len(allk), 3)); f_mir = np.zeros((len(allk), 3))
+    v_own[ia] = V_; f_own[ia] = Fv
+    v_mir[ib] = V_; f_mir[ib] = Fv * _MZ
+    s = np.where(np.einsum("ij,ij->i", f_own, f_mir) < 0, -1.0, 1.0)
+    return (allk // nm, allk % nm, 0.5 * (v_own + v_mir), 0.5 * (f_own + s[:, None] * f_mir),
+            np.abs(v_own - v_mir))
 
 
 def muscles_from_json(obj: dict) -> list[Muscle]:
@@ -118,13 +156,17 @@ def locate_points(TV, TT, P, *, k: int = 16, tol: float = 1e-9, tree=None):
 
 
 def embed_muscles(TV, TT, muscles: list[Muscle], *, spacing: float = 1e-3,
-                  max_per_tet: int = 2):
+                  max_per_tet: int = 2, tet_mirror=None):
     """Per-tet muscle ids, volume fractions and fibre directions.
 
     Parameters
     ----------
     TV : (n, 3) float64; TT : (t, 4) int64 (positive volumes); muscles : list of Muscle
     spacing : sample spacing (m); max_per_tet : muscle slots per tet (``K``)
+    tet_mirror : (t,) int64, optional, the mirror image of each tet (exactly symmetric
+        tets): the result is then made exactly symmetric (weights equal, fibres mirrored
+        on mirror tets, for mirror muscles ``*_left`` <-> ``*_right``); ``stats`` gains
+        ``"_mirror"`` with the volume / weight mismatch before symmetrizing
 
     Returns
     -------
@@ -167,13 +209,28 @@ def embed_muscles(TV, TT, muscles: list[Muscle], *, spacing: float = 1e-3,
     wgt = np.zeros((t, K))
     fibre = np.zeros((t, K, 3))
     total = np.zeros(t)
+    mmap = muscle_mirror([m.name for m in muscles])
     if rows_t:
         T_ = np.concatenate(rows_t); M_ = np.concatenate(rows_m)
-        W_ = np.concatenate(rows_v) / tvol[np.concatenate(rows_t)]
+        V_ = np.concatenate(rows_v)
         Fv = np.concatenate(rows_f)
+        if tet_mirror is not None:
+            tet_mirror = np.asarray(tet_mirror, np.int64)
+            if tet_mirror.shape != (t,):
+                raise MeshError(f"tet_mirror has shape {tet_mirror.shape}, expected ({t},)")
+            T_, M_, V_, Fv, mism = _symmetrize_entries(T_, M_, V_, Fv, tet_mirror, mmap,
+                                                       len(muscles))
+            wm = mism / tvol[T_]
+            stats["_mirror"] = {"symmetrized": True,
+                                "max_volume_mismatch_m3": float(mism.max()) if len(mism) else 0.0,
+                                "max_weight_mismatch": float(wm.max()) if len(wm) else 0.0,
+                                "entries_mismatched": int((wm > 1e-12).sum()),
+                                "entries": int(len(wm))}
+        W_ = V_ / tvol[T_]
         np.add.at(total, T_, W_)
-        # heaviest first within each tet (stable: ties by muscle index)
-        order = np.lexsort((M_, -W_, T_))
+        # heaviest first within each tet (ties by mirror pair, then muscle index: the
+        # same choice on mirror tets)
+        order = np.lexsort((M_, np.minimum(M_, mmap[M_]), -W_, T_))
         T_, M_, W_, Fv = T_[order], M_[order], W_[order], Fv[order]
         first = np.r_[0, np.flatnonzero(np.diff(T_)) + 1]
         rank = np.arange(len(T_)) - np.repeat(first, np.diff(np.r_[first, len(T_)]))
@@ -239,6 +296,72 @@ def bind_surface(TV, bface, V, *, VN=None, k: int = 24):
             dist[r] = dd[ok, j[ok]]
             n_re = int(ok.sum())
     return bface[fi], bary, dist, n_re
+
+
+def mirror_binding(tri, bary, dist, V, TV, tmirror, bface=None, *, VN=None, k: int = 8):
+    """Make a surface-to-tets binding exactly mirror symmetric.
+
+    ``V`` must be exactly symmetric (:func:`tasks.template_tets.core.exact_mirror_map`)
+    and ``tmirror`` the tets' node mirror map. Each vertex at Z < 0 gets the mirrored
+    binding of its mirror vertex (same barycentrics on the mirror nodes). Each vertex on
+    Z = 0 is bound to the closest point of the edges of ``bface`` (the faces it may bind
+    to) that lie on Z = 0 (of its own face when ``bface`` is None), so its displacement is
+    that of the mirror plane (symmetric: no Z component); with unit normals ``VN``, only
+    edges of faces whose normal agrees with the vertex's (the right lip, as
+    :func:`bind_surface`) when there is one among the ``k`` nearest. Returns ``(tri, bary, dist,
+    n_changed)``, or the input unchanged (n_changed = -1) when ``V`` is not symmetric.
+    """
+    from scipy.spatial import cKDTree
+
+    from tasks.template_tets.core import exact_mirror_map
+
+    vmap = exact_mirror_map(V)
+    if vmap is None:
+        return tri, bary, dist, -1
+    tri, bary, dist = tri.copy(), bary.copy(), dist.copy()
+    tmirror = np.asarray(tmirror, np.int64)
+    neg = np.flatnonzero((V[:, 2] < 0) & (vmap != np.arange(len(V))))
+    src = vmap[neg]
+    tri[neg] = tmirror[tri[src]]
+    bary[neg] = bary[src]
+    dist[neg] = dist[src]
+    n = len(neg)
+    mid = np.flatnonzero(vmap == np.arange(len(V)))
+    faces = np.asarray(bface if bface is not None else tri[mid], np.int64)
+    if len(mid) == 0 or len(faces) == 0:
+        return tri, bary, dist, n
+    onp = TV[faces, 2] == 0.0
+    # the plane edges (i, j local slots) of every face
+    cand_f, cand_a, cand_b = [], [], []
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        sel = np.flatnonzero(onp[:, a] & onp[:, b])
+        cand_f.append(sel); cand_a.append(np.full(len(sel), a)); cand_b.append(np.full(len(sel), b))
+    cf, ca, cb = (np.concatenate(x) for x in (cand_f, cand_a, cand_b))
+    if len(cf) == 0:
+        return tri, bary, dist, n
+    A = TV[faces[cf, ca]]
+    Bq = TV[faces[cf, cb]]
+    _, near = cKDTree(0.5 * (A + Bq)).query(V[mid], k=min(k, len(cf)))
+    near = near.reshape(len(mid), -1)
+    e = Bq[near] - A[near]  # (m, k, 3)
+    tt = np.clip(np.einsum("mkj,mkj->mk", V[mid][:, None] - A[near], e)
+                 / np.maximum(np.einsum("mkj,mkj->mk", e, e), 1e-300), 0.0, 1.0)
+    d = np.linalg.norm(A[near] + tt[..., None] * e - V[mid][:, None], axis=2)
+    if VN is not None:
+        P0, P1, P2 = (TV[faces[cf, i]] for i in range(3))
+        fn = np.cross(P1 - P0, P2 - P0)
+        agree = np.einsum("mkj,mj->mk", fn[near], np.asarray(VN)[mid]) > 0
+        d = np.where(agree.any(1, keepdims=True) & ~agree, np.inf, d)
+    j = np.argmin(d, axis=1)
+    r = np.arange(len(mid))
+    c = near[r, j]
+    nb = np.zeros((len(mid), 3))
+    nb[r, ca[c]] = 1.0 - tt[r, j]
+    nb[r, cb[c]] = tt[r, j]
+    tri[mid] = faces[cf[c]]
+    bary[mid] = nb
+    dist[mid] = d[r, j]
+    return tri, bary, dist, n + len(mid)
 
 
 def _tri_bary(A, B, C, P):

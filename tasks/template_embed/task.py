@@ -40,16 +40,24 @@ def vertex_normals(V, F):
     return VN / np.maximum(np.linalg.norm(VN, axis=1, keepdims=True), 1e-300)
 
 
-def embed_all(TV, TT, bface, bface_label, muscles, skin_V, skin_F, *, spacing_mm, max_per_tet):
-    """(arrays, report) of the step (shared with tests and benches)."""
+def embed_all(TV, TT, bface, bface_label, muscles, skin_V, skin_F, *, spacing_mm, max_per_tet,
+              tmirror=None, tet_mirror=None):
+    """(arrays, report) of the step (shared with tests and benches). ``tmirror`` /
+    ``tet_mirror`` (template_tets, symmetric tets): make the embedding and the skin
+    binding exactly mirror symmetric."""
     t0 = time.perf_counter()
     arrays, stats = core.embed_muscles(TV, TT, muscles, spacing=spacing_mm * 1e-3,
-                                       max_per_tet=max_per_tet)
+                                       max_per_tet=max_per_tet, tet_mirror=tet_mirror)
+    mirror_stats = stats.pop("_mirror", None)
     t1 = time.perf_counter()
     bf = bface[bface_label == SKIN_LABEL]
     if len(bf) == 0:
         raise MeshError("no tet boundary face is labelled skin")
-    tri, bary, dist, n_re = core.bind_surface(TV, bf, skin_V, VN=vertex_normals(skin_V, skin_F))
+    VN = vertex_normals(skin_V, skin_F)
+    tri, bary, dist, n_re = core.bind_surface(TV, bf, skin_V, VN=VN)
+    n_mb = None
+    if tmirror is not None:
+        tri, bary, dist, n_mb = core.mirror_binding(tri, bary, dist, skin_V, TV, tmirror, bf, VN=VN)
     arrays.update(skin_tri=tri, skin_tri_bary=bary, skin_bind_dist=dist)
     names = [m.name for m in muscles]
     asym = {}
@@ -68,13 +76,14 @@ def embed_all(TV, TT, bface, bface_label, muscles, skin_V, skin_F, *, spacing_mm
         "left_right_volume_asymmetry": asym,
         "skin_binding": {"n_vertices": int(len(skin_V)), "max_dist_m": float(dist.max()),
                          "p99_dist_m": float(np.percentile(dist, 99)),
-                         "rebound_by_normal": n_re},
+                         "rebound_by_normal": n_re, "mirrored": n_mb},
+        "mirror": mirror_stats or {"symmetrized": False},
         "seconds": {"embed": round(t1 - t0, 3), "bind": round(time.perf_counter() - t1, 3)},
     }
     return arrays, report
 
 
-@step("template_embed", 1)
+@step("template_embed", 2)
 def template_embed(ctx, tets_npz: Ref, muscles: Ref, skin: Ref, *,
                    spacing_mm: float = DEFAULT_SPACING_MM,
                    max_per_tet: int = DEFAULT_MAX_PER_TET) -> dict:
@@ -84,7 +93,9 @@ def template_embed(ctx, tets_npz: Ref, muscles: Ref, skin: Ref, *,
     V, F, _ = ctx.store.load_mesh(skin)
     try:
         arrays, report = embed_all(A["TV"], A["TT"], A["bface"], A["bface_label"], ms, V, F,
-                                   spacing_mm=spacing_mm, max_per_tet=max_per_tet)
+                                   spacing_mm=spacing_mm, max_per_tet=max_per_tet,
+                                   tmirror=A["tmirror"] if "tmirror" in A else None,
+                                   tet_mirror=A["tet_mirror"] if "tet_mirror" in A else None)
     except MeshError as e:
         raise InputError(f"template tets {tets_npz}", str(e)) from e
     ctx.log(f"{report['tets_with_muscle']}/{report['n_tets']} tets hold muscle; "

@@ -14,9 +14,15 @@ Outputs
     ``skin_face``, ``skin_bary`` (3 columns, on the skin's faces), ``skin_on_cap`` (the
     nearest skin triangle is on the neck cap: a face touching an ``is_cap`` vertex);
     bone binding ``bone_nodes``, ``bone_id`` (0 cranium, 1 jaw), ``bone_face``,
-    ``bone_bary``; ``tet_min_dihedral``.
+    ``bone_bary``; ``tet_min_dihedral``; when the tets are mirror symmetric (the default
+    for the exactly symmetric template: the Z >= 0 half meshed and mirrored), the node
+    mirror map ``tmirror`` (n,) with ``TV[tmirror] == TV * (1, 1, -1)`` exactly and the
+    tet mirror map ``tet_mirror`` (t,) (``tmirror[TT[tet_mirror[i]]]`` is ``TT[i]`` up to
+    vertex order); both absent for non-symmetric input.
 ``report``
-    JSON: counts, quality (before and after sliver peeling), asymmetry, timings.
+    JSON: counts, quality (before and after sliver peeling), asymmetry (0 when
+    symmetric; ``asymmetry.exact_node_mirror_map``), ``symmetry`` (half/cap figures and
+    the conformity checks of the mirrored mesh), timings.
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ import tempfile
 
 import numpy as np
 
-from tasks._step import step
+from tasks._step import DEFAULT_LIBS, step
 from tasks._store import Ref
 from tasks.errors import InputError, MeshError
 from tasks.template_tets import core
@@ -34,12 +40,28 @@ from tasks.template_tets import core
 #: default ideal edge length (mm), fTetWild envelope (fraction of the bounding-box
 #: diagonal, ~0.37 m for the template: 2e-3 is 0.75 mm) and optimisation passes. Chosen
 #: from bench/template_tets.py (table in its docstring): ~2 CPU-minutes, ~69k tets, min
-#: dihedral ~11 deg. fTetWild's time is set mostly by the envelope, not the edge length.
+#: dihedral ~11 deg; with the mirror-symmetric construction (half meshed, then mirrored)
+#: ~1 CPU-minute, ~67k tets, min dihedral ~12 deg. fTetWild's time is set mostly by the
+#: envelope, not the edge length.
 DEFAULT_EDGE_MM = 7.0
 DEFAULT_EPSILON_REL = 2e-3
 DEFAULT_OPT_ITER = 40
 
 LABEL_NAMES = {0: "none", 1: "skin", 2: "cranium", 3: "jaw"}
+
+
+def _symmetric_flag(v):
+    """``symmetric`` parameter -> :func:`core.flesh_tets` argument."""
+    if isinstance(v, bool):
+        return v
+    s = str(v).strip().lower()
+    if s in ("auto",):
+        return "auto"
+    if s in ("true", "1", "yes", "on"):
+        return True
+    if s in ("false", "0", "no", "off"):
+        return False
+    raise InputError("template_tets.symmetric", f"must be auto, true or false, got {v!r}")
 
 
 def vtu_bytes(TV, TT, point_data: dict, cell_data: dict) -> bytes:
@@ -78,18 +100,25 @@ def outputs(TV, TT, info: core.TetInfo, skin_cap_face=None) -> tuple[dict, dict,
               "skin_on_cap": on_cap.astype(np.int8), "bone_nodes": info.bone_nodes,
               "bone_id": info.bone_id, "bone_face": info.bone_face, "bone_bary": info.bone_bary,
               "tet_min_dihedral": info.tet_min_dihedral}
+    if info.tmirror is not None:
+        arrays["tmirror"] = np.asarray(info.tmirror, np.int64)
+        arrays["tet_mirror"] = np.asarray(info.tet_mirror, np.int64)
+        point_data["tmirror"] = arrays["tmirror"]
     return point_data, cell_data, arrays
 
 
-@step("template_tets", 1)
+@step("template_tets", 2, libs=DEFAULT_LIBS + ("manifold3d",))
 def template_tets(ctx, skin: Ref, cranium: Ref, jaw: Ref, *,
                   edge_length_mm: float = DEFAULT_EDGE_MM,
                   epsilon_rel: float = DEFAULT_EPSILON_REL, stop_energy: float = 10.0,
-                  num_opt_iter: int = DEFAULT_OPT_ITER, min_dihedral_deg: float = 5.0) -> dict:
+                  num_opt_iter: int = DEFAULT_OPT_ITER, min_dihedral_deg: float = 5.0,
+                  symmetric: str = "auto") -> dict:
     """Flesh tets inside ``skin`` and outside ``cranium`` and ``jaw`` (canonical metres).
 
     ``skin`` is the closed template skin (the mouth bag adapted by template_bones), with
-    the vertex field ``is_cap`` (neck cap) when present.
+    the vertex field ``is_cap`` (neck cap) when present. ``symmetric``: "auto" meshes the
+    Z >= 0 half and mirrors it when skin and bones are exactly mirror symmetric (they are
+    for the template), "true" requires it, "false" meshes the whole domain at once.
     """
     V, F, fields = ctx.store.load_mesh(skin)
     CV, CF, _ = ctx.store.load_mesh(cranium)
@@ -101,7 +130,8 @@ def template_tets(ctx, skin: Ref, cranium: Ref, jaw: Ref, *,
                                        edge_length_rel=edge_length_mm * 1e-3 / diag,
                                        epsilon_rel=epsilon_rel, stop_energy=stop_energy,
                                        num_opt_iter=num_opt_iter,
-                                       min_dihedral_deg=min_dihedral_deg)
+                                       min_dihedral_deg=min_dihedral_deg,
+                                       symmetric=_symmetric_flag(symmetric))
     except MeshError as e:
         raise InputError(f"template skin {skin}", str(e)) from e
     cap_face = None
@@ -114,6 +144,7 @@ def template_tets(ctx, skin: Ref, cranium: Ref, jaw: Ref, *,
     q = report["quality"]
     ctx.log(f"{q['n_tets']} tets, {q['n_nodes']} nodes, min dihedral "
             f"{q['min_dihedral_deg']['min']:.1f} deg, {q['n_inverted']} inverted, "
+            f"{'mirror symmetric' if info.tmirror is not None else 'asymmetry max ' + format(report['asymmetry']['all_nodes']['max_rel'], '.1e')}, "
             f"{report['seconds']['total']:.0f} s")
     return {"tets": ctx.store.put_bytes(vtu_bytes(TV, TT, pd, cd), "file", ".vtu"),
             "tets_npz": ctx.store.put_arrays(**arrays),

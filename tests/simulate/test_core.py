@@ -48,6 +48,42 @@ def test_energy_derivatives_match_finite_differences():
     assert np.linalg.eigvalsh(Ke).min() > -1e-9 * np.abs(Ke).max()
 
 
+def test_barrier_derivatives_match_finite_differences():
+    """The inversion barrier (active below J = J_b): energy, gradient and exact Hessian
+    against central differences on a strongly compressed block; zero above J_b."""
+    TV, TT = block(1, 1, 1)
+    G, vol = core.rest_geometry(TV, TT)
+    mu, lam = core.lame(core.Material())
+    X = TV * [1.0, 1.0, 0.06] + 1e-4 * np.random.default_rng(1).standard_normal(TV.shape)
+    bar = (0.1, lam)
+    E0, _, _, J = core.energy_grad_hess(X, TT, G, vol, mu, lam)
+    E, g, Ke, _ = core.energy_grad_hess(X, TT, G, vol, mu, lam, barrier=bar, project=False)
+    assert (J < 0.1).all() and E > E0
+    h = 1e-8
+    x = X.ravel()
+    f = lambda y: core.energy_grad_hess(y.reshape(-1, 3), TT, G, vol, mu, lam, barrier=bar,  # noqa: E731
+                                        need_hess=False)
+    gfd = np.array([(f(x + h * e)[0] - f(x - h * e)[0]) / (2 * h) for e in np.eye(len(x))])
+    np.testing.assert_allclose(g.ravel(), gfd, rtol=1e-4, atol=1e-6 * np.abs(gfd).max())
+    # Hessian of one element against differences of the gradient
+    t = 0
+    dof = (3 * TT[t][:, None] + np.arange(3)).ravel()
+    Hfd = np.zeros((12, 12))
+    for c, d_ in enumerate(dof):
+        e = np.zeros_like(x); e[d_] = 1e-9
+        gp = core.energy_grad_hess((x + e).reshape(-1, 3), TT[t:t + 1], G[t:t + 1], vol[t:t + 1], mu,
+                                   lam, barrier=bar, need_hess=False)[1].ravel()
+        gm = core.energy_grad_hess((x - e).reshape(-1, 3), TT[t:t + 1], G[t:t + 1], vol[t:t + 1], mu,
+                                   lam, barrier=bar, need_hess=False)[1].ravel()
+        Hfd[:, c] = (gp - gm)[dof] / 2e-9
+    np.testing.assert_allclose(Ke[t], Hfd, rtol=1e-4, atol=1e-5 * np.abs(Hfd).max())
+    # no effect where every J >= J_b
+    Y = TV * [1.0, 1.0, 0.5]
+    a = core.energy_grad_hess(Y, TT, G, vol, mu, lam)
+    b = core.energy_grad_hess(Y, TT, G, vol, mu, lam, barrier=bar)
+    assert a[0] == b[0] and np.array_equal(a[1], b[1]) and np.array_equal(a[2], b[2])
+
+
 def test_zero_activation_zero_displacement(beam):
     TV, TT = beam
     fixed = np.flatnonzero(TV[:, 0] < 1e-9)

@@ -144,17 +144,19 @@ def test_jaw_open_rotates_jaw_nodes_exactly(sim):
 
 def test_symmetric_activation_gives_symmetric_face(sim):
     """Skin vertex i against the mirror image of its exact mirror partner (the skin is
-    exactly symmetric; the 16 mm tets are not: their nodes are 2.7e-2 of the head size
-    from their mirror images, bench/template_tets.py). At 16 mm the result is symmetric
-    within 2e-2 of the head size (measured 4.3e-3 to 4.5e-3 smile, 7.1e-3 to 1.15e-2
-    brow_raise, 6.4e-3 jaw_open; fTetWild's tets differ from run to run); the 1e-3 goal
-    is measured on the default 7 mm tets in bench/simulate.py (not met: 2e-3 to 8e-3)."""
+    exactly symmetric, and so are the tets: template_tets meshes the Z >= 0 half and
+    mirrors it; the embedding and the skin binding are mirrored too). Issue 7 asks for
+    1e-3 of the head size; what is left is the solver's round-off (measured ~1e-14 on
+    the default 7 mm template, bench/simulate.py)."""
     store, refs, V, _, _, out, _ = sim
     mir = store.load_arrays(refs["mirror"])["mirror"]
+    A = store.load_arrays(refs["tets_npz"])
+    assert "tmirror" in A and np.array_equal(A["TV"][A["tmirror"]], A["TV"] * [1, 1, -1])
     size = float(np.linalg.norm(V.max(0) - V.min(0)))
+    err0 = np.linalg.norm(V - V[mir] * [1, 1, -1], axis=1).max()
+    assert err0 < 1e-9 * size
     for p in ("smile", "brow_raise", "jaw_open"):
         Vd = out[p][0]
         err = np.linalg.norm(Vd - Vd[mir] * [1, 1, -1], axis=1).max()
-        err0 = np.linalg.norm(V - V[mir] * [1, 1, -1], axis=1).max()
-        assert err0 < 1e-9 * size
-        assert err < 2e-2 * size, (p, err / size)
+        assert err < 1e-3 * size, (p, err / size)
+        assert err < 1e-6 * size, (p, err / size)  # in fact: round-off of the solver

@@ -127,3 +127,88 @@ def test_bind_surface_prefers_faces_facing_the_point():
     tri, bary, dist, n_re = core.bind_surface(TVa, BF, p, VN=np.array([[0, 0, -1.0]]))
     assert n_re == 1
     assert np.allclose(TVa[tri][0, :, 2], 0.005)
+
+
+# ------------------------------------------------------------------ mirror symmetry
+def _mirrored_block():
+    """A block z in [0, 20] mm and its mirror image z in [-20, 0] mm sharing the z = 0
+    nodes: exactly mirror symmetric tets (``tmirror``, ``tet_mirror``), as template_tets
+    makes them."""
+    TV, TT = block(4, 4, 2, size=(0.04, 0.04, 0.02))
+    nh, th = len(TV), len(TT)
+    on = TV[:, 2] == 0.0
+    off = np.flatnonzero(~on)
+    mid = np.arange(nh)
+    mid[off] = nh + np.arange(len(off))
+    TVf = np.r_[TV, TV[off] * [1, 1, -1]]
+    TTf = np.r_[TT, mid[TT][:, [0, 1, 3, 2]]]
+    tmirror = np.r_[mid, off]
+    tet_mirror = np.r_[np.arange(th) + th, np.arange(th)]
+    assert np.array_equal(TVf[tmirror], TVf * [1, 1, -1])
+    return TVf, TTf, tmirror, tet_mirror
+
+
+def _mirror_muscle(m, name):
+    return Muscle(name=name, side="right", shape=m.shape, lattice=m.lattice * [1, 1, -1],
+                  degree=m.degree, periodic_u=m.periodic_u, table=m.table)
+
+
+def test_muscle_mirror_names():
+    mm = core.muscle_mirror(["a_left", "procerus", "a_right", "b_left"])
+    assert mm.tolist() == [2, 1, 0, 3]
+
+
+def test_embedding_is_exactly_mirrored_on_mirrored_tets():
+    TV, TT, tmirror, tet_mirror = _mirrored_block()
+    left = _box_muscle([0.003, 0.004, 0.002], [0.031, 0.027, 0.013], axis=0, name="m_left")
+    right = _mirror_muscle(left, "m_right")
+    # a midline muscle across z = 0 with its fibres along z (mirror fibre: -z)
+    mid = _box_muscle([0.012, 0.013, -0.011], [0.027, 0.029, 0.011], axis=2, name="mid")
+    ms = [left, right, mid]
+    raw, _ = core.embed_muscles(TV, TT, ms, spacing=1e-3)
+    arr, st = core.embed_muscles(TV, TT, ms, spacing=1e-3, tet_mirror=tet_mirror)
+    assert st["_mirror"]["symmetrized"]
+    mm = core.muscle_mirror([m.name for m in ms])
+    ids = arr["muscle_id"]
+    mirrored_ids = np.where(ids[tet_mirror] >= 0, mm[np.maximum(ids[tet_mirror], 0)], -1)
+    assert np.array_equal(mirrored_ids, ids)
+    assert np.array_equal(arr["weight"][tet_mirror], arr["weight"])
+    on = ids >= 0
+    f, fm = arr["fibre"], arr["fibre"][tet_mirror] * [1, 1, -1]
+    s = np.sign(np.einsum("tkj,tkj->tk", f, fm))
+    assert (s[on] != 0).all() and np.array_equal((fm * s[..., None])[on], f[on])
+    # the symmetrized embedding is the raw one where that was already symmetric
+    same = on & (raw["muscle_id"] == ids)
+    assert same.sum() >= 0.9 * on.sum()
+    np.testing.assert_allclose(arr["weight"][same], raw["weight"][same], atol=0.1)
+    np.testing.assert_allclose(np.abs(np.einsum("tkj,tkj->tk", arr["fibre"], raw["fibre"]))[same], 1.0,
+                               atol=1e-9)
+    with pytest.raises(MeshError):
+        core.embed_muscles(TV, TT, ms, tet_mirror=tet_mirror[:-1])
+
+
+def test_mirror_binding_of_a_symmetric_surface():
+    from tasks.template_tets.core import boundary_faces, exact_mirror_map
+
+    TV, TT, tmirror, _ = _mirrored_block()
+    BF, _, _ = boundary_faces(TT)
+    rng = np.random.default_rng(5)
+    # points on the y = 0.04 side face, exactly symmetric, some on z = 0
+    h = np.c_[rng.random((15, 1)) * 0.04, np.full(15, 0.04), rng.random((15, 1)) * 0.02]
+    z0 = np.c_[rng.random((5, 1)) * 0.04, np.full(5, 0.04), np.zeros(5)]
+    P = np.r_[h, h * [1, 1, -1], z0]
+    N = np.tile([0, 1.0, 0], (len(P), 1))
+    tri, bary, dist, _ = core.bind_surface(TV, BF, P, VN=N)
+    tri2, bary2, dist2, n = core.mirror_binding(tri, bary, dist, P, TV, tmirror, BF)
+    vmap = exact_mirror_map(P)
+    neg = P[:, 2] < 0
+    assert n >= neg.sum()
+    assert np.array_equal(tri2[neg], tmirror[tri2[vmap[neg]]]) and np.array_equal(bary2[neg], bary2[vmap[neg]])
+    # points still reproduced; those on z = 0 from nodes on z = 0 only
+    np.testing.assert_allclose(np.einsum("pk,pkj->pj", bary2, TV[tri2]), P, atol=1e-12)
+    m0 = P[:, 2] == 0
+    assert (TV[tri2[m0]][..., 2][bary2[m0] > 0] == 0).all()
+    # an asymmetric surface is left as it is
+    Q = P + [0, 0, 1e-4]
+    t3, b3, d3, n3 = core.mirror_binding(tri, bary, dist, Q, TV, tmirror)
+    assert n3 == -1 and np.array_equal(t3, tri)

@@ -177,4 +177,121 @@ def test_template_tets_coarse(coarse_template):
     by = rep["counts"]["boundary_faces_by_label"]
     assert by["1"] > 0 and by["2"] > 0 and by["3"] > 0
     assert by["0"] <= 0.01 * sum(by.values())
-    assert rep["asymmetry"]["all_nodes"]["max_rel"] < 0.1
+    # exactly mirror symmetric (the template skin and bones are): the node mirror map
+    tm, te = A["tmirror"], A["tet_mirror"]
+    assert np.array_equal(TV[tm], TV * [1, 1, -1]) and np.array_equal(tm[tm], np.arange(len(TV)))
+    assert np.array_equal(np.sort(tm[TT[te]], axis=1), np.sort(TT, axis=1))
+    assert rep["asymmetry"]["exact_node_mirror_map"] and rep["asymmetry"]["all_nodes"]["max_rel"] == 0.0
+    c = core.mesh_checks(TT)
+    assert c["manifold"] and c["closed"]
+    # the Dirichlet node sets of the simulation (bone nodes by bone, skin nodes) are symmetric
+    for ids in (A["bone_nodes"][A["bone_id"] == 0], A["bone_nodes"][A["bone_id"] == 1], A["skin_nodes"],
+                A["skin_nodes"][A["skin_on_cap"].astype(bool)]):
+        assert np.array_equal(np.sort(tm[ids]), np.sort(ids))
+
+
+# ------------------------------------------------------------------ exact mirror symmetry
+def _symmetric_sphere(sub, r):
+    """An icosphere made exactly mirror symmetric about Z = 0 (pairs matched, one side
+    copied with z negated, the midline at z = 0)."""
+    from scipy.spatial import cKDTree
+
+    m = trimesh.creation.icosphere(sub, r)
+    V = np.array(m.vertices, np.float64)
+    F = np.array(m.faces, np.int64)
+    _, j = cKDTree(V).query(V * [1, 1, -1])
+    assert (j[j] == np.arange(len(V))).all()
+    V[j[V[:, 2] < 0]] = V[V[:, 2] < 0] * [1, 1, -1]  # the z > 0 side from the z < 0 side
+    V[j == np.arange(len(V)), 2] = 0.0
+    assert core.exact_mirror_map(V) is not None
+    return V, F
+
+
+def test_exact_mirror_map_and_surface_mirror():
+    V, F = _symmetric_sphere(1, 1.0)
+    m = core.exact_mirror_map(V)
+    assert np.array_equal(V[m], V * [1, 1, -1]) and (m[m] == np.arange(len(V))).all()
+    vmap, fmap, perm = core.surface_mirror(V, F)
+    for f in range(len(F)):
+        assert list(F[fmap[f]]) == [vmap[F[f, p]] for p in perm[f]]
+    W = V.copy()
+    W[0, 2] += 1e-12
+    assert core.exact_mirror_map(W) is None and core.surface_mirror(W, F) is None
+
+
+def test_mesh_checks_on_two_tets():
+    TV = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], np.float64)
+    TT, _ = core.orient_tets(TV, np.array([[0, 1, 2, 3], [1, 2, 3, 4]]))
+    c = core.mesh_checks(TT)
+    assert c["manifold"] and c["closed"] and c["nonmanifold_boundary_edges"] == 0
+    # two tets glued along an edge only: closed, but that edge is in 4 boundary faces
+    TV2 = np.r_[TV, [[2, 2, 2], [2, 1, 1]]]
+    T2, _ = core.orient_tets(TV2, np.array([[0, 1, 2, 3], [1, 2, 5, 6]]))
+    c2 = core.mesh_checks(T2)
+    assert c2["closed"] and c2["nonmanifold_boundary_edges"] == 1
+
+
+@pytest.fixture(scope="module")
+def sym_shell():
+    so = _symmetric_sphere(3, R_OUT)
+    si = _symmetric_sphere(2, R_IN)
+    TV, TT, info = core.flesh_tets(so, [si], edge_length_rel=0.15, epsilon_rel=3e-3,
+                                   num_opt_iter=20, num_threads=2, symmetric=True)
+    return so, si, TV, TT, info
+
+
+def _assert_exact_mirror(TV, TT, info):
+    tm, te = info.tmirror, info.tet_mirror
+    assert np.array_equal(TV[tm], TV * [1, 1, -1])          # exact, floating-point equality
+    assert np.array_equal(tm[tm], np.arange(len(TV)))        # an involution
+    assert np.array_equal(np.sort(tm[TT[te]], axis=1), np.sort(TT, axis=1))  # tets -> tets
+    assert (te != np.arange(len(TT))).all() and np.array_equal(te[te], np.arange(len(TT)))
+    assert (core.tet_volumes(TV, TT) > 0).all()
+    c = core.mesh_checks(TT)
+    assert c["manifold"] and c["closed"]
+    # node labels (which surfaces a node's boundary faces lie on) are mirror symmetric
+    lab = np.zeros(len(TV), np.int64)
+    for k in range(int(info.bface_label.max()) + 1):
+        lab[np.unique(info.bface[info.bface_label == k])] |= 1 << k
+    assert np.array_equal(lab[tm], lab)
+    a = info.report["asymmetry"]
+    assert a["exact_node_mirror_map"] and a["all_nodes"]["max"] == 0.0
+    assert info.report["symmetry"]["checks"]["closed"]
+
+
+@pytest.mark.slow
+def test_symmetric_shell_exact_mirror(sym_shell):
+    so, si, TV, TT, info = sym_shell
+    _assert_exact_mirror(TV, TT, info)
+    vol = core.tet_volumes(TV, TT)
+    assert vol.sum() == pytest.approx(_poly_volume(*so) - _poly_volume(*si), rel=0.01)
+    assert core.dihedral_angles(TV, TT).min() >= 5.0
+    assert set(info.bface_label.tolist()) <= {1, 2}
+    # the skin binding of mirror nodes is the mirror binding (face, barycentrics)
+    V, F = so
+    P = np.einsum("pk,pkj->pj", info.skin_bary, V[F[info.skin_face]])
+    j = np.searchsorted(info.skin_nodes, info.tmirror[info.skin_nodes])
+    assert np.array_equal(info.skin_nodes[j], info.tmirror[info.skin_nodes])
+    pair = info.tmirror[info.skin_nodes] != info.skin_nodes  # (a cap node binds to either side)
+    assert pair.sum() > 0.8 * len(pair)
+    np.testing.assert_allclose(P[j][pair], (P * [1, 1, -1])[pair], atol=1e-15)
+    # the task's outputs carry the mirror maps
+    from tasks.template_tets import task
+
+    _, _, arrays = task.outputs(TV, TT, info)
+    assert np.array_equal(arrays["tmirror"], info.tmirror)
+    assert np.array_equal(arrays["tet_mirror"], info.tet_mirror)
+
+
+@pytest.mark.slow
+def test_symmetric_needs_symmetric_input():
+    V, F = _symmetric_sphere(1, R_OUT)
+    W = V.copy()
+    W[np.argmax(W[:, 2]), 2] += 1e-3
+    with pytest.raises(MeshError, match="not symmetric"):
+        core.flesh_tets((W, F), [], symmetric=True)
+    # "auto" meshes the whole domain instead, and says why
+    TV, TT, info = core.flesh_tets((W, F), [], edge_length_rel=0.3, epsilon_rel=3e-3,
+                                   num_opt_iter=5, num_threads=2, symmetric="auto")
+    assert info.tmirror is None and len(TT) > 0
+    assert "not exactly" in info.report["symmetry"]["reason"]
