@@ -385,6 +385,57 @@ def cmd_template_info(args) -> int:
     return EXIT_OK
 
 
+def cmd_template_preview(args) -> int:
+    """``anatomorph template preview``: three PNGs of the built template in ``--out``:
+    skin.png (front and side, landmarks and curves), anatomy.png (cranium, jaw, eyes,
+    teeth, tongue and muscles inside a cut-away skin), muscles.png (muscles on the skull)."""
+    import numpy as np
+
+    from tasks.curves.preview import render_curves_png
+    from tasks.export.model import PART_FILES
+    from tasks.export.model_preview import anatomy_png
+    from tasks.template_embed.core import muscles_from_json
+    from tasks.template_muscles.preview import render_png
+
+    store, outs, _ = _template_outputs(args, build=False)
+    out = Path(args.out).expanduser()
+    out.mkdir(parents=True, exist_ok=True)
+
+    def write(name: str, data: bytes) -> Path:  # atomic: a reader never sees half a PNG
+        p = out / name
+        tmp = out / f".{name}.{os.getpid()}.tmp"
+        tmp.write_bytes(data)
+        os.replace(tmp, p)
+        print(p)
+        return p
+
+    SV, SF, _ = store.load_mesh(outs["skin"])
+    lms = {k: np.asarray(v["position"], np.float64)
+           for k, v in store.load_json(outs["landmarks"])["landmarks"].items()}
+    curves = {k: np.asarray(v["canonical"] if isinstance(v, dict) else v, np.float64)
+              for k, v in store.load_json(outs["curves"])["curves"].items()}
+    write("skin.png", render_curves_png(SV, SF, curves, lms))
+
+    cranium, jaw = store.load_mesh(outs["cranium"])[:2], store.load_mesh(outs["jaw"])[:2]
+    layers = [("skin", SV, SF), ("cranium", *cranium), ("jaw", *jaw)]
+    P = store.load_arrays(outs["parts"])
+    for key, stem in PART_FILES.items():
+        if stem == "tongue" and "tongue" in outs:
+            layers.append(("tongue", *store.load_mesh(outs["tongue"])[:2]))
+        elif f"{key}_V" in P:
+            layers.append(("eye" if stem.startswith("eye") else stem.split("_")[0],
+                           P[f"{key}_V"], P[f"{key}_F"]))
+    mjson = store.load_json(outs["muscles"])
+    MS = store.load_arrays(outs["muscle_surfaces"])
+    for m in mjson["muscles"]:
+        if f"{m['name']}_V" in MS:
+            layers.append(("muscle", MS[f"{m['name']}_V"], MS[f"{m['name']}_F"]))
+    write("anatomy.png", anatomy_png(layers, title=f"anatomorph template ({args.template})"))
+
+    write("muscles.png", render_png(muscles_from_json(mjson), cranium, jaw))
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--cache", metavar="DIR", default=None,
@@ -507,6 +558,11 @@ def build_parser() -> argparse.ArgumentParser:
     ti = tsub.add_parser("info", parents=[common, orch], help="counts, symmetry, tissue depths, digests")
     ti.add_argument("--json", action="store_true", help="print JSON")
     ti.set_defaults(func=cmd_template_info)
+    tp = tsub.add_parser("preview", parents=[common, orch],
+                         help="write preview PNGs: skin with landmarks and curves, anatomy, muscles")
+    tp.add_argument("--out", metavar="DIR", default="template_preview",
+                    help="folder for skin.png, anatomy.png and muscles.png (default: ./template_preview)")
+    tp.set_defaults(func=cmd_template_preview)
     return p
 
 

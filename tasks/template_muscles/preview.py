@@ -38,8 +38,8 @@ def render(muscles, cranium, jaw, path, *, res=(20, 5, 2), dpi=110):
         if view == 0:   # screen x = -Z (subject's right on the viewer's left), y = Y, depth = X
             P2 = T[..., [2, 1]] * [-1, 1]; d = T[..., 0].mean(1); vdir = np.array([1.0, 0, 0])
             P2 = T[..., [2, 1]]; P2[..., 0] *= 1.0
-        else:           # screen x = X, y = Y, depth = -Z
-            P2 = T[..., [0, 1]]; d = -T[..., 2].mean(1); vdir = np.array([0, 0, -1.0])
+        else:           # seen from the subject's left: the face (+X) points to the viewer's left
+            P2 = T[..., [0, 1]] * [-1, 1]; d = -T[..., 2].mean(1); vdir = np.array([0, 0, -1.0])
         if view == 0:
             P2 = np.stack([T[..., 2], T[..., 1]], -1)  # viewer facing the subject: subject's right (+Z) on the viewer's left
             P2[..., 0] *= -1
@@ -53,7 +53,7 @@ def render(muscles, cranium, jaw, path, *, res=(20, 5, 2), dpi=110):
         for nm in LABELS:
             if nm in surf:
                 c3 = surf[nm].mean(0)
-                xy = ((-c3[2], c3[1]) if view == 0 else (c3[0], c3[1]))
+                xy = ((-c3[2], c3[1]) if view == 0 else (-c3[0], c3[1]))
                 facing = (view == 0) or (c3[2] < 0)
                 if facing:
                     ax.annotate(nm.replace("_left", " L").replace("_right", " R"), np.array(xy) * 1000,
@@ -66,3 +66,13 @@ def render(muscles, cranium, jaw, path, *, res=(20, 5, 2), dpi=110):
     fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
+
+
+def render_png(muscles, cranium, jaw, **kw) -> bytes:
+    """:func:`render` as PNG bytes (``muscles``: :class:`core.Muscle` list; ``cranium``,
+    ``jaw``: ``(V, F)``)."""
+    import io
+
+    buf = io.BytesIO()
+    render(muscles, cranium, jaw, buf, **kw)  # a file object: matplotlib's default format, PNG
+    return buf.getvalue()
