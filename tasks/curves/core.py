@@ -41,8 +41,9 @@ TOP_HEAD_MAX_SHIFT = 0.015
 #: spread between heads: 6.5 -> 5.1 mm on seeds 2000-2011.)
 JAW_ORIGIN_DROP = 0.0
 #: *lower-jaw plane: the jaw origin also drops by this times the excess of the target's
-#: lower-face width (:func:`lower_face_width`) over the template's
-#: (:data:`JAW_WIDTH_REF`). Reason (bench/curves.py, 30 HM08 heads, seeds 1000-1029):
+#: lower-face width (:func:`lower_face_width`) over the template's (measured on the
+#: template skin by :func:`build_template_curves`, stored in the template image as
+#: ``lower_face_width``, so the drop is exactly 0 on the template itself). Reason (bench/curves.py, 30 HM08 heads, seeds 1000-1029):
 #: the template's jaw curve carried to a head by vertex correspondence is planar to ~1 mm
 #: in a plane containing Z through the chin (best such plane: 1.05 mm median residual), but
 #: that plane rises more gently than the paper's (slope 0.27 +- 0.13 against 0.48 from the
@@ -56,10 +57,6 @@ JAW_ORIGIN_DROP = 0.0
 #: 1000-1029 and 5.7 -> 2.5 mm on the independent seeds 2000-2029 (0.6 / 0.9: 3.1 / 2.5
 #: and 2.4 / 2.7 mm).
 JAW_WIDTH_DROP = 0.75
-#: *the default template's :func:`lower_face_width` (anny 0.6.2 HM08, refined skin, m; the
-#: float exactly as measured, so the drop is exactly 0 there and the default template's
-#: curves, and the steps after them, stay as they were)
-JAW_WIDTH_REF = 0.0906616208791209
 #: *the width drop is clipped to [-0.25, 0.5] x the mouth corners' height above the chin
 JAW_DROP_CLIP = (-0.25, 0.5)
 
@@ -344,7 +341,7 @@ def _top_head_x(V, L):
     return float(np.clip(x, x_eye - TOP_HEAD_MAX_SHIFT, x_eye + TOP_HEAD_MAX_SHIFT))
 
 
-def section_curves(V, F, L, *, defs=None, mouth_lift=0.15):
+def section_curves(V, F, L, *, defs=None, mouth_lift=0.15, width_ref=None):
     """The landmark-bootstrapped curves (§7) as chains: ``{name: Chain}``; a curve that is
     not found is absent, ``warnings {name: reason}`` says why.
 
@@ -397,7 +394,7 @@ def section_curves(V, F, L, *, defs=None, mouth_lift=0.15):
     # *the origin lowered on a lower face wider than the template's (JAW_WIDTH_DROP)
     ch = _lm(L, "chin")
     ymc = 0.5 * (_lm(L, "mouth_corner_left")[1] + _lm(L, "mouth_corner_right")[1])
-    yo = ymc - JAW_ORIGIN_DROP - _jaw_width_drop(V, F, ch, ymc)
+    yo = ymc - JAW_ORIGIN_DROP - _jaw_width_drop(V, F, ch, ymc, width_ref)
     O = np.array([0.0, yo, 0.0])
     n = np.cross(ch - O, np.array([0.0, 0.0, 1.0]))
     if np.linalg.norm(n) > 0:
@@ -447,16 +444,17 @@ def lower_face_width(V, F, chin, y_mouth) -> float | None:
     return float(P[:, 2].max() - P[:, 2].min())
 
 
-def _jaw_width_drop(V, F, chin, y_mouth) -> float:
-    """*How far the jaw origin drops for the lower-face width (:data:`JAW_WIDTH_DROP`)."""
-    if JAW_WIDTH_DROP == 0:
+def _jaw_width_drop(V, F, chin, y_mouth, width_ref) -> float:
+    """*How far the jaw origin drops for the lower-face width (:data:`JAW_WIDTH_DROP`) in
+    excess of ``width_ref`` (the template's; None: no drop)."""
+    if JAW_WIDTH_DROP == 0 or width_ref is None:
         return 0.0
     w = lower_face_width(V, F, chin, y_mouth)
     if w is None:
         return 0.0
     h = max(float(y_mouth) - float(chin[1]), 0.0)
     lo, hi = JAW_DROP_CLIP
-    return float(np.clip(JAW_WIDTH_DROP * (w - JAW_WIDTH_REF), lo * h, hi * h))
+    return float(np.clip(JAW_WIDTH_DROP * (w - float(width_ref)), lo * h, hi * h))
 
 
 def _midline_pair(out, warn, V, F, base, p0, n, anchor, g_left, g_right, scale, turn_tol=None,
@@ -871,7 +869,9 @@ def build_template_curves(V, F, L, eyeV, eyeF, face_mirror, defs):
     V = np.asarray(V, np.float64)
     F = np.asarray(F, np.int64)
     sp = float(defs.get("spacing_mm", 2.0)) * 1e-3
-    chains, warn = section_curves(V, F, L)
+    chains, warn = section_curves(V, F, L)  # no width reference: the template's own jaw plane
+    ymc = 0.5 * (L["mouth_corner_left"][1] + L["mouth_corner_right"][1])
+    width = lower_face_width(V, F, L["chin"], ymc)
     if warn:
         raise MeshError("template curves not found: " + "; ".join(f"{k}: {v}" for k, v in sorted(warn.items())))
     counts = {k: max(3, int(round(c.length / sp)) + 1) for k, c in chains.items()}
@@ -896,7 +896,8 @@ def build_template_curves(V, F, L, eyeV, eyeF, face_mirror, defs):
     image = {"camera": [cam_x, 0.0, 0.0], "correspondence_names": names, "counts": ccounts,
              "correspondence": {k: v.tolist() for k, v in corr.items()},
              "hard": {k: v.tolist() for k, v in hard.items()},
-             "grid": {"origin": origin.tolist(), "spacing": h, "shape": [int(x) for x in shape]}}
+             "grid": {"origin": origin.tolist(), "spacing": h, "shape": [int(x) for x in shape]},
+             "lower_face_width": width}
     return curves, image, system, {}
 
 
@@ -919,7 +920,7 @@ def detect_curves(V, F, L, tpl_curves, image, system=None, *, confidence=None, m
     V = np.asarray(V, np.float64)
     F = np.asarray(F, np.int64)
     conf = confidence or {}
-    chains, warn = section_curves(V, F, L)
+    chains, warn = section_curves(V, F, L, width_ref=image.get("lower_face_width"))
     counts = {k: len(tpl_curves[k]["canonical"]) for k in chains if k in tpl_curves}
     curves = sample_curves(V, F, {k: c for k, c in chains.items() if k in counts}, counts)
     cam_x = float(image["camera"][0])

@@ -207,20 +207,23 @@ def test_top_head_plane_follows_the_head_length():
 
 def test_lower_face_width_and_jaw_drop_on_a_cylinder():
     """A vertical cylinder of radius R: the lower-face width is 2 R; the jaw origin drops
-    by JAW_WIDTH_DROP x (2 R - JAW_WIDTH_REF), clipped by the chin-mouth height."""
+    by JAW_WIDTH_DROP x (2 R - the template's width), clipped by the chin-mouth height;
+    no reference width, no drop."""
     import trimesh
-    R = 0.5 * core.JAW_WIDTH_REF + 0.005  # 1 cm wider than the template's lower face
+    ref = 0.0906616  # the default template's lower-face width (m)
+    R = 0.5 * ref + 0.005  # 1 cm wider than the template's lower face
     m = trimesh.creation.cylinder(radius=R, height=0.3, sections=90)
     V = np.asarray(m.vertices, np.float64)[:, [0, 2, 1]]  # axis along Y
     F = np.asarray(m.faces, np.int64)
     chin = np.array([R, -0.08, 0.0])
     w = core.lower_face_width(V, F, chin, -0.04)
     assert w == pytest.approx(2 * R, rel=0.01)
-    d = core._jaw_width_drop(V, F, chin, -0.04)
-    assert d == pytest.approx(core.JAW_WIDTH_DROP * (w - core.JAW_WIDTH_REF), abs=1e-9)
+    d = core._jaw_width_drop(V, F, chin, -0.04, ref)
+    assert d == pytest.approx(core.JAW_WIDTH_DROP * (w - ref), abs=1e-9)
     assert 0.006 < d < 0.009
     # clipped at half the mouth corners' height above the chin (here 5 mm)
-    assert core._jaw_width_drop(V, F, chin, -0.07) == pytest.approx(0.005)
+    assert core._jaw_width_drop(V, F, chin, -0.07, ref) == pytest.approx(0.005)
+    assert core._jaw_width_drop(V, F, chin, -0.04, None) == 0.0
     # a plane missing the mesh: no drop
     assert core.lower_face_width(V, F, np.array([R, 1.0, 0.0]), 1.2) is None
-    assert core._jaw_width_drop(V, F, np.array([R, 1.0, 0.0]), 1.2) == 0.0
+    assert core._jaw_width_drop(V, F, np.array([R, 1.0, 0.0]), 1.2, ref) == 0.0
