@@ -56,6 +56,20 @@ symmetric mesh (67,448 tets) jaw_open without the barrier stalled in the line se
 rel residual 4.2e-3 with one mirror pair of tets at J ~ 1e-13 (a small tet on the mouth
 bag next to the upper teeth, squeezed by the jaw); with the barrier it converged (18
 Newton iterations, rel residual 9.8e-10, min J 0.050).
+
+Main's cache after this session's template (bones refitted, teeth clipped, symmetric tets:
+64,902 tets / 15,959 nodes), 2026-12-13 06:48-06:51 UTC, load ~4 (the test suite running
+alongside)::
+
+      preset  wall s   cpu s newton  cg its  rel res  inv  min J  max mm asym rel  corner L mm (x,y)  corner R mm (x,y) brow dy mm
+     neutral     6.6     4.5      0       0  0.0e+00    0  1.000    0.00  0.0e+00     (+0.00, +0.00)     (+0.00, +0.00)       0.00
+   eyes_open     9.7     8.5      3      59  2.1e-11    0  0.763    1.11  4.5e-15     (-0.00, +0.00)     (-0.00, +0.00)       0.00
+ eyes_closed    10.2     9.6      4      88  6.7e-11    0  0.459    5.11  2.3e-14     (-0.00, +0.01)     (-0.00, +0.01)      -0.46
+       smile    13.6    12.2      3      89  1.9e-07    0  0.676    8.22  2.6e-09     (-3.15, +3.67)     (-3.15, +3.67)      -0.75
+  brow_raise    18.9    10.4      4      89  1.4e-07    0  0.507    7.70  5.6e-11     (+0.00, +0.00)     (+0.00, +0.00)       3.52
+       frown    12.1    10.9      3      58  2.7e-08    0  0.686    3.70  7.7e-12     (+0.00, +0.00)     (+0.00, +0.00)      -0.38
+      pucker    45.0    19.0      6     172  5.3e-09    0  0.639   13.94  3.3e-13     (-0.68, +0.31)     (-0.68, +0.31)      -0.00
+    jaw_open    74.4    35.1     10     365  5.9e-07    0  0.262   28.98  2.1e-11    (-13.21, -6.69)    (-13.21, -6.69)      -0.00
 """
 
 from __future__ import annotations
