@@ -4,7 +4,7 @@ iterations, CG iterations, residual, inverted tets, mouth-corner and brow motion
 Usage::
 
     .venv/bin/python bench/simulate.py [--cache cache] [--presets smile,brow_raise] \
-        [--sheet /tmp/sheet.png] [--blas-threads 1]
+        [--sheet /tmp/sheet.png] [--blas-threads 1] [--tet-edge-mm 6]
 
 The template is taken from the store in resolve mode (build it first with
 ``anatomorph template build``); the embedding is computed here (core, ~4 s) and every
@@ -70,6 +70,20 @@ alongside)::
        frown    12.1    10.9      3      58  2.7e-08    0  0.686    3.70  7.7e-12     (+0.00, +0.00)     (+0.00, +0.00)      -0.38
       pucker    45.0    19.0      6     172  5.3e-09    0  0.639   13.94  3.3e-13     (-0.68, +0.31)     (-0.68, +0.31)      -0.00
     jaw_open    74.4    35.1     10     365  5.9e-07    0  0.262   28.98  2.1e-11    (-13.21, -6.69)    (-13.21, -6.69)      -0.00
+
+``--tet-edge-mm 6`` (a ~100k-tet template: 92576 tets, 21737 nodes), the same
+template otherwise, 2026-12-13 06:55-07:04 UTC, load ~5 (the test suite and target runs
+alongside, so wall is 2-3x the CPU seconds; one BLAS thread, one process)::
+
+          preset  wall s   cpu s newton  cg its  rel res  inv  min J  max mm asym rel  corner L mm (x,y)  corner R mm (x,y) brow dy mm
+         neutral    11.2     3.4      0       0  0.0e+00    0  1.000    0.00  0.0e+00     (+0.00, +0.00)     (+0.00, +0.00)       0.00
+       eyes_open    23.5    12.0      3      56  5.8e-11    0  0.836    1.29  3.1e-14     (-0.00, +0.00)     (-0.00, +0.00)      -0.01
+     eyes_closed    31.0    15.1      4      93  1.5e-11    0  0.709    5.19  3.5e-15     (-0.00, +0.01)     (-0.00, +0.01)      -0.44
+           smile    27.7    12.8      3      90  1.7e-07    0  0.634    8.00  2.4e-09     (-3.11, +3.78)     (-3.11, +3.78)      -0.74
+      brow_raise    29.6    13.8      4      89  1.4e-07    0  0.301    7.99  6.7e-11     (-0.00, +0.00)     (-0.00, +0.00)       3.80
+           frown    24.6    10.2      3      58  5.1e-09    0  0.732    3.25  1.3e-12     (+0.00, +0.00)     (+0.00, +0.00)      -0.22
+          pucker    77.1    25.4      6     205  6.5e-10    0  0.644   13.16  5.0e-13     (-0.31, +0.26)     (-0.31, +0.26)      -0.00
+        jaw_open   131.3    43.2     10     339  3.6e-07    0  0.378   28.85  1.2e-11    (-13.27, -6.55)    (-13.27, -6.55)      -0.00
 """
 
 from __future__ import annotations
@@ -89,6 +103,9 @@ def main(argv=None):
     ap.add_argument("--presets", default="")
     ap.add_argument("--sheet", default="")
     ap.add_argument("--blas-threads", default="1")
+    ap.add_argument("--tet-edge-mm", type=float, default=None,
+                    help="template tets with this fTetWild edge length (built here if not cached; "
+                         "6 mm gives ~100k tets), instead of the default template's")
     a = ap.parse_args(argv)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", a.blas_threads)
     os.environ.setdefault("OMP_NUM_THREADS", a.blas_threads)
@@ -101,7 +118,10 @@ def main(argv=None):
     from tasks.template_embed.task import embed_all
 
     store = Store(a.cache)
-    outs = template_refs(store)
+    if a.tet_edge_mm:
+        outs = template_refs(store, {"template_tets": {"edge_length_mm": a.tet_edge_mm}}, mode="direct")
+    else:
+        outs = template_refs(store)
     A = store.load_arrays(outs["tets_npz"])
     V, F, _ = store.load_mesh(outs["skin"])
     lms = store.load_json(outs["landmarks"])["landmarks"]
