@@ -68,7 +68,8 @@ def simulate_steps(refs: Mapping[str, Ref], preset: str | None, *, activations: 
             out[name] = one(name, p["activations"], p["jaw_deg"])
         rest = refs["skin"] if "to_target" not in sp else out["neutral"]["skin"]
         out["sheet"] = preset_sheet(skins={n: out[n]["skin"] for n in list_presets()}, rest=rest,
-                                    order=list_presets(), title="anatomorph presets")["sheet"]
+                                    order=list_presets(), title="anatomorph presets",
+                                    to_target=sp.get("to_target"))["sheet"]
         return out
     p = load_preset(preset) if preset else {"activations": {}, "jaw_deg": 0.0}
     acts = dict(p["activations"])

@@ -205,11 +205,16 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
 
 
 @step("preset_sheet", 1)
-def preset_sheet(ctx, skins: dict, rest: Ref, *, order: list | None = None, title: str = "") -> dict:
+def preset_sheet(ctx, skins: dict, rest: Ref, *, order: list | None = None, title: str = "",
+                 to_target: list | None = None) -> dict:
     """One PNG with every preset's skin (front and side), ``skins`` = {preset: skin Ref}
-    (same frame as ``rest``)."""
+    (same frame as ``rest``). ``to_target``: the canonical -> target similarity the skins
+    were written with; they are drawn back in the canonical frame (front view along -X,
+    millimetres of the template-size head), as the single-preset previews are."""
+    back = None if to_target is None else np.linalg.inv(np.asarray(to_target, np.float64))
     V0, F, _ = ctx.store.load_mesh(rest)
+    V0 = _apply(back, V0)
     names = list(order or sorted(skins))
-    results = [(n, ctx.store.load_mesh(skins[n])[0]) for n in names if n in skins]
+    results = [(n, _apply(back, ctx.store.load_mesh(skins[n])[0])) for n in names if n in skins]
     png = preview.sheet_png(results, F, V0, title=title)
     return {"sheet": ctx.store.put_bytes(png, "image", ".png")}
