@@ -8,6 +8,14 @@ Usage::
 Runs the built-in demo head through ``anatomorph demo`` (the template is built first if
 the cache lacks it; that time is printed separately) and prints one row per run: wall
 seconds, steps that ran, steps reused, and which ran. Figures depend on the machine's load.
+
+Last figures (2026-12-13 07:47-07:52 UTC, 2 cores, load ~2, coarse template, main cache)::
+
+    run                                            wall s  ran reused  steps that ran
+    template build (or reuse)                        78.9
+    demo, first run                                  53.7   12     14  head, ingest, headcut, orient, landmarks, curves, surface_morph, volume_morph, ears_horns, collisions, remesh, export_model
+    rerun, nothing edited                             0.1    0     26
+    rerun after moving 1 point of jaw_left by 2 mm   48.6    7     20  curves_edit, surface_morph, volume_morph, ears_horns, collisions, remesh, export_model
 """
 
 from __future__ import annotations
