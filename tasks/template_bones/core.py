@@ -928,11 +928,8 @@ def surface_crossings(V1, F1, V2, F2) -> int:
     n = 0
     for (Va, Fa, Vb, Fb) in ((V1, F1, V2, F2), (V2, F2, V1, F1)):
         E = _edges(np.asarray(Fa, np.int64))
-        lo, hi = np.asarray(Vb).min(0), np.asarray(Vb).max(0)
         Va = np.asarray(Va, np.float64)
-        keep = ((np.maximum(Va[E[:, 0]], Va[E[:, 1]]) >= lo) & (np.minimum(Va[E[:, 0]], Va[E[:, 1]]) <= hi)).all(1)
-        E = E[keep]
-        n += int(_segment_hits(np.asarray(Vb, np.float64), np.asarray(Fb, np.int64), Va[E[:, 0]], Va[E[:, 1]]).sum())
+        n += int(_segment_hits(Vb, Fb, Va[E[:, 0]], Va[E[:, 1]]).sum())
     return n
 
 
@@ -961,8 +958,6 @@ def clip_teeth(skin_V, skin_F, TV, TF, *, levels: int = 2, min_part: float = 0.0
     report : dict with the crossings before and after, faces kept, rounds
     """
     import trimesh
-    from scipy.sparse import coo_matrix as _coo
-    from scipy.sparse.csgraph import connected_components as _cc
     from scipy.spatial import cKDTree
 
     V = np.asarray(skin_V, np.float64)
@@ -979,10 +974,7 @@ def clip_teeth(skin_V, skin_F, TV, TF, *, levels: int = 2, min_part: float = 0.0
         mirror_face = np.array([key.get(tuple(sorted(f)), i) for i, f in enumerate(M[G].tolist())])
     capV, capF = cap_boundaries(V, F)
     bad = (_winding(capV, capF, T) > 0.5)[G].any(1)
-    lo, hi = T.min(0), T.max(0)
-    SE = _edges(F)
-    near = ((np.maximum(V[SE[:, 0]], V[SE[:, 1]]) >= lo) & (np.minimum(V[SE[:, 0]], V[SE[:, 1]]) <= hi)).all(1)
-    SE = SE[near]
+    SE = _edges(F)  # (segments far from the teeth are pruned by _seg_tri_pairs)
     rounds = 0
     for rounds in range(1, max_rounds + 1):
         if mirror_face is not None:
@@ -1003,9 +995,9 @@ def clip_teeth(skin_V, skin_F, TV, TF, *, levels: int = 2, min_part: float = 0.0
     G = G[~bad]
     if len(G):
         n = len(T)
-        A_ = _coo((np.ones(3 * len(G)), (np.repeat(np.arange(len(G)), 3), G.ravel())),
-                  shape=(len(G), n)).tocsr()
-        ncomp, lab = _cc(A_ @ A_.T, directed=False)
+        A_ = coo_matrix((np.ones(3 * len(G)), (np.repeat(np.arange(len(G)), 3), G.ravel())),
+                        shape=(len(G), n)).tocsr()
+        ncomp, lab = connected_components(A_ @ A_.T, directed=False)
         size = np.bincount(lab, minlength=ncomp)
         G = G[size[lab] >= min_part * len(G)]
     used = np.unique(G)

@@ -162,6 +162,8 @@ def test_teeth_clipped_to_the_mouth(fit):
     """HM08's raw teeth cross the adapted skin (their rims run into the gums and, at the
     front, up through the upper lip); clipped, neither crosses it, both stay exactly
     mirror symmetric, and the crowns are kept (most of the subdivided faces)."""
+    from scipy.spatial import cKDTree
+
     from tasks.template_skin.core import meshes_intersect
 
     V, F, P, raw = fit["V"], fit["F"], fit["parts"], fit["raw_teeth"]
@@ -171,7 +173,7 @@ def test_teeth_clipped_to_the_mouth(fit):
         assert meshes_intersect(V, F, TV, TF) == 0, k
         assert fit["clip"][k]["crossings_after"] == 0
         assert len(TF) >= 0.9 * 16 * len(raw[k]["F"]), (k, len(TF))
-        d, _ = __import__("scipy.spatial", fromlist=["cKDTree"]).cKDTree(TV).query(TV * [1, 1, -1])
+        d, _ = cKDTree(TV).query(TV * [1, 1, -1])
         assert d.max() == 0.0, k
         cV, cF = core.cap_boundaries(V, F)
         assert (core._winding(cV, cF, TV) < 0.5).all(), k  # nothing left in the flesh
