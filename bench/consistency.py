@@ -79,6 +79,49 @@ forehead is pulled DOWN ~4 mm (hm08_7002 / ict_dev_3 from ``anatomorph simulate
 OUT/<name> --preset brow_raise``). eyes_closed brings the lids ~2.8 mm together (upper
 lid -1.1..-1.3, lower +1.4..+1.8 mm): narrowed, not closed; eyes_open moves the upper lid
 0.12-0.14 mm DOWN (tiny, wrong sign).
+
+brow_raise after the fix (2026-12-13 08:45-09:15 UTC, load 4-6; ``simulate`` step v2:
+the template fibres carried by each tet's morph gradient, the frontalis's origin end
+(fibre parameter u < 0.15) anchored to the cranium; tasks/simulate/core.py docstring).
+``anatomorph simulate`` refused these folders by then ("not complete in the cache (step
+surface_morph: step code changed)"), so the models' own arrays (volume_morph tets,
+template embedding, morphed muscles: the cache records of the target's slot; rest skin
+checked identical to the folder's ``simulate/neutral/skin.ply``) went through
+``tasks.simulate.task.run`` directly; ``brow_bands`` as above, left eye (right)::
+
+                  before (v1)                      after (v2)
+    template      +3.53 +3.52 +2.30 -0.03          +3.93 +4.42 +3.18 +0.92  (R same)
+    ict_dev_1     +0.30 +0.00 -3.93 -3.88          +3.84 +2.70 +2.61 +0.48  (R +3.96 +2.50 +2.63 +0.48)
+    ict_dev_3     +2.35 +1.71 -0.23 -2.71          +4.09 +4.47 +4.15 +1.75  (R +4.12 +4.82 +4.09 +1.77)
+    hm08_7002     +5.16 +4.51 +3.84 +0.76          +4.86 +4.21 +3.43 +0.59  (R +4.46 +3.87 +3.42 +0.59)
+    hm08_7003*    +4.27 +4.77 +2.85 +0.40          +3.52 +3.88 +3.24 +0.74  (R +3.70 +2.77 +1.89 +0.30)
+                  (R +2.59 +1.27 -0.10 -0.90)
+
+(*) the cache's slot "hm08_7003" now holds another engineer's head of that name (scan
+digest 3968012e..., not /tmp/consistency's 0cc269e0...); the before/after pair is on
+that model. Before/after of the other rows reproduce the CLI figures above exactly.
+Every band of every model rises after the fix; 12-25 mm band 2.50-4.82 mm (template
+4.42). All converged (rel residual <= 9.9e-7), no inverted tets, min J >= 0.079.
+
+Root cause: targets were simulated with the template's fibre directions on morphed tets.
+On ict_dev_1's sloped forehead they tilt out of the skin plane (median n.a +0.16..+0.35
+against the skin normal; +0.03..+0.07 once carried by the morph, as on the template), and
+in the thin (4-8 mm) flesh layer bonded to the cranium such a fibre shortens by shearing
+the layer, which moves the skin DOWN. Fibres carried alone: ict_dev_1 +3.22 +1.83 +1.81
+-0.20, ict_dev_3 +3.57 +3.76 +3.09 +0.72, hm08_7002 +4.07 +3.21 +2.60 -0.19; the origin
+anchor (galea held) then removes the pull-down of the upper forehead that a uniformly
+contracting sheet has everywhere (template 60-80 mm band -1.8..-2.5 mm before). Anchor
+threshold on ict_dev_1: u < 0.10: +3.62 +2.66 +3.39 +2.24; 0.15: above; 0.25: +3.34 +2.39
++2.79 +0.47.
+
+smile, v2 vs v1 on the same arrays (canonical; face = outer eye corners of the rest skin):
+|d|/face L/R ict_dev_1 0.0655/0.0664 (was 0.0647/0.0653), ict_dev_3 0.0648/0.0660
+(0.0574/0.0574), hm08_7002 0.0740/0.0747 (0.0723/0.0733), hm08_7003* 0.0635/0.0617
+(0.0569/0.0567), template 0.0649 (unchanged). max/min - 1 of the per-target means over
+these 4: 28.2 % -> 18.8 %; up and back > 0 everywhere. The other presets with v2 on
+ict_dev_1, hm08_7003* and the template: converged (rel residual <= 6.6e-7), 0 inverted,
+min J >= 0.21 (jaw_open). eyes_closed / eyes_open do not change (ict_dev_1 upper / lower
+lid dy -1.44 / +1.97 and -0.19 / 0.00 mm).
 """
 
 from __future__ import annotations

@@ -58,7 +58,8 @@ def simulate_steps(refs: Mapping[str, Ref], preset: str | None, *, activations: 
 
     def one(name, acts, jaw):
         return simulate(tets_npz=refs["tets_npz"], embed=emb["embed"], embed_report=emb["embed_report"],
-                        joint=refs["joint"], skin=refs["skin"], activations=acts,
+                        joint=refs["joint"], skin=refs["skin"], muscles=refs.get("muscles"),
+                        activations=acts,
                         jaw_deg=float(jaw), label=name, **sp)
 
     if preset == "all":

@@ -27,6 +27,24 @@ Energy (per tet, rest volume ``vol``, deformation gradient ``F = Ds Dm^-1``)
   squeezed by the Dirichlet data (the jaw opening) can have its minimum past inversion,
   where the line search (which rejects ``J <= 0``) stalls.
 
+Fibres and muscle origins (used by ``tasks/simulate/task.py``)
+-------------------------------------------------------------
+* A morphed model carries the template's muscle embedding (same tet topology); its fibre
+  directions are the template's and must turn with the flesh: :func:`push_fibres` maps
+  them by each tet's morph gradient. Left in the template frame, a fibre that was
+  tangent to the template's forehead is tilted by 10-20 degrees out of a more sloped
+  forehead (ict_dev_1: median ``n . a`` = +0.16..+0.35 against the skin normal, instead
+  of +0.03..+0.07); in the 4-8 mm flesh layer bonded to the cranium such a fibre
+  shortens most cheaply by shearing the layer, which moves the skin DOWN (issue 7:
+  brow_raise pulled ict_dev_1's forehead down ~4 mm).
+* A muscle whose origin end is held by an aponeurosis rather than by a bone under it
+  (the frontalis: the galea aponeurotica, tethered by the occipitalis) gets its origin
+  end anchored to the cranium: the nodes of the tets whose mean fibre parameter ``u``
+  (0 = origin, :func:`tet_fibre_parameter`) is below a threshold are fixed
+  (:func:`origin_anchor_nodes`). Without it a uniformly activated sheet shortens
+  towards its middle, pulling its upper end (the upper forehead) down as much as it
+  lifts the brow.
+
 Solver (:func:`solve`)
 ----------------------
 Dirichlet nodes (cranium fixed, jaw moved rigidly) are imposed exactly; the free nodes
@@ -54,7 +72,8 @@ import scipy.sparse as sp
 from tasks.errors import MeshError
 
 __all__ = ["Material", "SimResult", "rest_geometry", "lame", "energy_grad_hess", "solve",
-           "rotation_about_axis", "jaw_positions", "tet_volumes", "displacement_at"]
+           "rotation_about_axis", "jaw_positions", "tet_volumes", "displacement_at",
+           "push_fibres", "tet_fibre_parameter", "origin_anchor_nodes"]
 
 _EPS = np.zeros((3, 3, 3))
 _EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
@@ -550,6 +569,78 @@ def _free_rows_times(Ke, TT, dD, free, asm):
     f = np.zeros_like(dD)
     np.add.at(f, TT.ravel(), fe)
     return f[free].ravel()
+
+
+def push_fibres(TV_ref, TV, TT, fib) -> np.ndarray:
+    """Fibre directions given on the tets in a reference configuration (the template),
+    carried to the tets' rest configuration ``TV`` (a morphed model with the same
+    topology) by each tet's affine map ``F = Ds Dm^-1``: ``a' = F a / |F a|``.
+
+    A fibre is a material direction: the volume morph moves the muscles with the flesh,
+    so their fibres turn with it. Zero rows (no muscle) stay zero.
+
+    Parameters
+    ----------
+    TV_ref, TV : (n, 3) the nodes in the reference and in the rest configuration
+    TT : (t, 4); fib : (t, K, 3) unit fibres in the reference configuration
+
+    Returns
+    -------
+    (t, K, 3) unit fibres in the rest configuration
+    """
+    TT = np.asarray(TT, np.int64)
+    D0 = np.stack([TV_ref[TT[:, i]] - TV_ref[TT[:, 0]] for i in (1, 2, 3)], axis=2)
+    D1 = np.stack([TV[TT[:, i]] - TV[TT[:, 0]] for i in (1, 2, 3)], axis=2)
+    if not (np.abs(np.linalg.det(D0)) > 0).all():
+        raise MeshError("degenerate reference tets: cannot carry the fibres")
+    Fm = D1 @ np.linalg.inv(D0)
+    f = np.einsum("tij,tkj->tki", Fm, np.asarray(fib, np.float64))
+    n = np.linalg.norm(f, axis=2, keepdims=True)
+    return np.where(n > 0, f / np.maximum(n, 1e-300), 0.0)
+
+
+def tet_fibre_parameter(TV, TT, lattice, knots, *, spacing: float = 1e-3,
+                        max_per_axis=(200, 60, 8), tree=None) -> np.ndarray:
+    """Mean fibre parameter ``u`` (0 at the origin end, 1 at the insertion) of a B-spline
+    muscle solid in each tet it occupies (``nan`` elsewhere): the solid sampled on a
+    cell-centred ``(u, v, w)`` grid about ``spacing`` apart, the samples located in the
+    tets, ``u`` averaged per tet.
+
+    Parameters
+    ----------
+    TV : (n, 3); TT : (t, 4); lattice : (nu, nv, nw, 3) open control lattice; knots : its
+    three knot vectors (``tasks.template_muscles.core.Muscle.open_lattice`` / ``knots``)
+
+    Returns
+    -------
+    (t,) float64
+    """
+    from tasks.template_embed.core import locate_points
+    from tasks.template_muscles import bspline
+
+    L = np.asarray(lattice, np.float64)
+    lens = [float(np.linalg.norm(np.diff(L, axis=a), axis=-1).sum(axis=a).max()) for a in range(3)]
+    n = [int(np.clip(np.ceil(ln / spacing), 2, mx)) for ln, mx in zip(lens, max_per_axis)]
+    u, v, w = ((np.arange(k) + 0.5) / k for k in n)
+    Bu, Bv, Bw = (bspline.basis(knots[a], L.shape[a], t) for a, t in enumerate((u, v, w)))
+    P = np.einsum("ai,bj,ck,ijkd->abcd", Bu, Bv, Bw, L, optimize=True).reshape(-1, 3)
+    U = np.broadcast_to(u[:, None, None], n).ravel()
+    tet = locate_points(TV, TT, P, tree=tree)
+    ok = tet >= 0
+    s = np.bincount(tet[ok], weights=U[ok], minlength=len(TT))
+    c = np.bincount(tet[ok], minlength=len(TT))
+    return np.where(c > 0, s / np.maximum(c, 1), np.nan)
+
+
+def origin_anchor_nodes(TT, tet_u, u_max: float, *, tet_mirror=None) -> np.ndarray:
+    """Nodes of the tets whose mean fibre parameter is below ``u_max`` (the muscle's
+    origin end), plus those of their mirror tets when ``tet_mirror`` is given (so a
+    mirrored pair of muscles anchors a mirrored node set). Returns sorted node ids."""
+    TT = np.asarray(TT, np.int64)
+    sel = np.flatnonzero(np.nan_to_num(tet_u, nan=np.inf) < u_max)
+    if tet_mirror is not None and len(sel):
+        sel = np.union1d(sel, np.asarray(tet_mirror, np.int64)[sel])
+    return np.unique(TT[sel])
 
 
 def displacement_at(TV, TT, U, P, *, k: int = 12):

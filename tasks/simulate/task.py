@@ -8,8 +8,9 @@ deformed tets, a report and previews; presets are data in ``templates/presets/``
               ``disp_mm`` (displacement magnitude).
 ``tets``      VTU (meshio): deformed nodes, point data ``displacement`` (n, 3),
               ``dirichlet`` (0 free, 1 cranium/neck fixed, 2 jaw), cell data ``muscle_id``
-              (slot 0, -1 none), ``muscle_weight``, ``activation``, ``fibre`` (rest),
-              ``J`` (volume ratio).
+              (slot 0, -1 none), ``muscle_weight``, ``activation``, ``fibre`` (rest,
+              in the model's rest frame: carried by the morph on a morphed model),
+              ``J`` (volume ratio); ``dirichlet`` 1 includes the origin anchors.
 ``report``    JSON: activations per muscle, jaw angle, Newton iterations per load step,
               relative residual and tolerance, iteration cap, inverted tets, timings.
 ``preview``   PNG: front and side views coloured by displacement.
@@ -96,13 +97,77 @@ def _apply(T, X):
     return X @ T[:3, :3].T + T[:3, 3]
 
 
+#: muscles whose origin end is anchored to the cranium: table name -> the fibre parameter
+#: ``u`` below which their tets' nodes are fixed (u = 0 at the origin, 1 at the insertion).
+#: The frontalis arises from the galea aponeurotica, which the occipitalis holds: its
+#: upper end stays while the brow end rises (paper Fig. 14; issue 7).
+ANCHOR_ORIGINS = {"frontalis": 0.15}
+
+
+def model_fibres(A, E, *, morph_fibres=True):
+    """The embedding's fibres in the model's rest configuration ``(fibre, report)``: on a
+    morphed model (``TV_template`` in the tets) carried by each tet's morph gradient
+    (:func:`core.push_fibres`); on the template itself unchanged."""
+    fib = np.asarray(E["fibre"], np.float64)
+    if not morph_fibres or "TV_template" not in A:
+        return fib, {"fibres": "as embedded" + ("" if "TV_template" in A else " (template tets)")}
+    new = core.push_fibres(A["TV_template"], A["TV"], A["TT"], fib)
+    on = np.linalg.norm(fib, axis=2) > 0.5
+    ang = np.degrees(np.arccos(np.clip(np.abs(np.einsum("tki,tki->tk", fib, new)[on]), 0, 1)))
+    return new, {"fibres": "template fibres carried by the morph gradient",
+                 "fibre_turn_deg": {"median": float(np.median(ang)) if ang.size else 0.0,
+                                    "p95": float(np.percentile(ang, 95)) if ang.size else 0.0}}
+
+
+def anchor_nodes(A, muscles_obj, anchor_origins):
+    """Nodes fixed at the origin ends of the ``anchor_origins`` muscles ``(nodes, report)``
+    (see :data:`ANCHOR_ORIGINS`); ``muscles_obj`` is the model's ``muscles`` artifact
+    (B-spline lattices in the tets' frame)."""
+    if not anchor_origins:
+        return np.zeros(0, np.int64), {}
+    if muscles_obj is None:
+        return np.zeros(0, np.int64), {"skipped": "no muscles artifact given"}
+    from scipy.spatial import cKDTree
+
+    from tasks.template_embed.core import muscles_from_json
+
+    TV, TT = A["TV"], A["TT"]
+    ms = {m.name: m for m in muscles_from_json(muscles_obj)}
+    tree = cKDTree(TV[TT].mean(1))
+    tmir = A["tet_mirror"] if "tet_mirror" in A else None
+    out, rep = [], {}
+    for tab in sorted(anchor_origins):
+        u_max = float(anchor_origins[tab])
+        hit = [n for n in sorted(ms) if n == tab or n in (tab + "_left", tab + "_right")]
+        if not hit:
+            raise InputError(f"anchor_origins {tab!r}", f"no such muscle; muscles: {', '.join(sorted(ms))}")
+        for n in hit:
+            m = ms[n]
+            tu = core.tet_fibre_parameter(TV, TT, m.open_lattice(), m.knots, tree=tree)
+            nodes = core.origin_anchor_nodes(TT, tu, u_max, tet_mirror=tmir)
+            out.append(nodes)
+            rep[n] = {"u_max": u_max, "tets": int((np.nan_to_num(tu, nan=np.inf) < u_max).sum()),
+                      "nodes_incl_mirror_tets": int(len(nodes))}
+    return (np.unique(np.concatenate(out)) if out else np.zeros(0, np.int64)), rep
+
+
 def run(A, E, names, joint, skin_V, *, activations, jaw_deg, tol, max_iter, fix_neck,
-        material, log=None):
-    """The simulation on loaded arrays: ``(X, U_skin, dirichlet, act_tet, result)``."""
+        material, log=None, muscles=None, anchor_origins=None, morph_fibres=True):
+    """The simulation on loaded arrays: ``(result, U_skin, dirichlet, act_tet, act_muscle)``.
+
+    ``muscles``: the model's muscles artifact (for ``anchor_origins``, default
+    :data:`ANCHOR_ORIGINS`; ``{}`` anchors nothing); ``morph_fibres``: carry the
+    template fibres by the morph gradient on a morphed model (:func:`model_fibres`)."""
     TV, TT = A["TV"], A["TT"]
     bn, bid = A["bone_nodes"], A["bone_id"]
     fixed = bn[bid == BONE_CRANIUM]
     jaw = bn[bid == BONE_JAW]
+    fib, fib_rep = model_fibres(A, E, morph_fibres=morph_fibres)
+    E = dict(E, fibre=fib)
+    anc, anc_rep = anchor_nodes(A, muscles, ANCHOR_ORIGINS if anchor_origins is None
+                                else anchor_origins)
+    anc = np.setdiff1d(anc, jaw)
+    fixed = np.union1d(fixed, anc)
     # tets touching both bones (the joint, teeth in contact) would be sheared by the
     # Dirichlet data alone: their bone nodes are left free (soft joint capsule)
     isc = np.zeros(len(TV), bool); isc[fixed] = True
@@ -131,6 +196,8 @@ def run(A, E, names, joint, skin_V, *, activations, jaw_deg, tol, max_iter, fix_
     dmask[fixed] = 1
     dmask[jaw] = 2
     res.report["n_bridge_tets_released"] = int(bridge.sum())
+    res.report["origin_anchors"] = dict(anc_rep, n_nodes=int(len(anc)))
+    res.report.update(fib_rep)
     return res, Us, dmask, act, a_m
 
 
@@ -140,8 +207,9 @@ def _solve(TV, TT, fixed, jaw, p0, joint, jaw_deg, E, act, material, tol, max_it
                       fib_act=act, material=material, tol=tol, max_iter=max_iter, log=log)
 
 
-@step("simulate", 1, extra_modules=PRESET_FILES)
-def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin: Ref, *,
+@step("simulate", 2, extra_modules=PRESET_FILES)
+def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin: Ref,
+             muscles: Ref | None = None, *,
              activations: dict | None = None, jaw_deg: float = 0.0, label: str = "",
              tol: float = 1e-6, max_iter: int = 30, fix_neck: bool = True,
              youngs_pa: float = core.Material.youngs_pa, poisson: float = core.Material.poisson,
@@ -149,9 +217,14 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
              passive_fibre_pa: float = core.Material.passive_fibre_pa,
              max_contraction: float = core.Material.max_contraction,
              barrier_j: float = core.Material.barrier_j,
+             anchor_origins: dict | None = None, morph_fibres: bool = True,
              to_target: list | None = None) -> dict:
     """Quasistatic equilibrium under ``activations`` ({muscle: a in [0, 1]}) and a jaw
-    opening of ``jaw_deg`` degrees; canonical frame unless ``to_target`` is given."""
+    opening of ``jaw_deg`` degrees; canonical frame unless ``to_target`` is given.
+
+    ``muscles`` (the model's muscles artifact, same frame as the tets) enables the origin
+    anchors ``anchor_origins`` ({table muscle name: u_max}; None = :data:`ANCHOR_ORIGINS`,
+    ``{}`` = none); ``morph_fibres``: see :func:`model_fibres`."""
     t0 = time.perf_counter()
     A = ctx.store.load_arrays(tets_npz)
     E = ctx.store.load_arrays(embed)
@@ -166,7 +239,9 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
     try:
         res, Us, dmask, act, a_m = run(A, E, names, J, V, activations=activations or {},
                                        jaw_deg=float(jaw_deg), tol=tol, max_iter=max_iter,
-                                       fix_neck=fix_neck, material=mat, log=ctx.log)
+                                       fix_neck=fix_neck, material=mat, log=ctx.log,
+                                       muscles=None if muscles is None else ctx.store.load_json(muscles),
+                                       anchor_origins=anchor_origins, morph_fibres=morph_fibres)
     except MeshError as e:
         raise InputError(f"template tets {tets_npz}", str(e)) from e
     t_solve = time.perf_counter() - t0
@@ -178,8 +253,9 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
 
     Jt = core.tet_volumes(res.X, TT) / core.tet_volumes(TV, TT)
     pd = {"displacement": _apply(to_target, res.X) - _apply(to_target, TV), "dirichlet": dmask}
+    fib0 = model_fibres(A, E, morph_fibres=morph_fibres)[0][:, 0]
     cd = {"muscle_id": E["muscle_id"][:, 0], "muscle_weight": E["weight"][:, 0],
-          "activation": act[:, 0], "fibre": E["fibre"][:, 0], "J": Jt}
+          "activation": act[:, 0], "fibre": fib0, "J": Jt}
     rep = dict(res.report)
     rep.update({
         "label": label,
