@@ -29,7 +29,13 @@ part first (kept while the total correction shrinks), ``max_move`` a cap on any 
 move (both measured on the HM08 upper teeth: no gain, the step uses neither; see
 bench/end_to_end.py). The check
 (:func:`violations`) samples the same points, so a triangle whose vertices clear the skin
-but whose interior crosses it is counted.
+but whose interior crosses it is counted. Samples cannot see every crossing of two
+triangle meshes (a long edge of a coarse eye passing through the skin between its
+samples, or a skin edge cutting a facet of the part between two skin vertices that clear
+it: bench/models.py found 3-21 such edge crossings of the skin with the eyes and the
+cranium on finished models), so each pass also tests the edges of each surface against
+the other's triangles (:func:`crossings`) and moves the vertices involved by the margin
+(``edge_check``); the report gives ``edge_crossings`` before and after.
 """
 
 from __future__ import annotations
@@ -125,6 +131,89 @@ def _needed(SV, SF, fn, X, F, owners, req, side, margin):
     return bad, np.where(bad[:, None], target - Ps, 0.0), Ps
 
 
+def _unique_edges(F):
+    return np.unique(np.sort(np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+
+
+def _dist_to(V, F, P):
+    import igl
+
+    P = np.ascontiguousarray(np.asarray(P, np.float64).reshape(-1, 3))
+    if not len(P):
+        return np.zeros(0)
+    d2, _, _ = igl.point_mesh_squared_distance(P, np.ascontiguousarray(V, np.float64),
+                                               np.ascontiguousarray(F, np.int64))
+    return np.sqrt(np.asarray(d2))
+
+
+def crossings(SV, SF, X, F, *, skin_edges=None, edges=None):
+    """Edge/triangle crossings between the skin and an inner surface, both ways:
+    ``(inner_edge_idx, skin_tri_idx, skin_edge_idx, inner_tri_idx)`` -- inner edges that
+    pass through a skin triangle, and skin edges that pass through an inner triangle (a
+    coarse part's facet cut by the skin between two skin vertices that clear it: no
+    sample of the part sees that one). Only edges with an end closer to the other
+    surface than the edge is long can cross it; the others are not tested."""
+    from tasks.template_bones.core import _seg_tri_pairs
+
+    X = np.asarray(X, np.float64)
+    E = _unique_edges(F) if edges is None else edges
+    SE = _unique_edges(SF) if skin_edges is None else skin_edges
+    SF = np.asarray(SF, np.int64)
+    F = np.asarray(F, np.int64)
+    # each vertex's distance to the other surface: an edge can only cross the other
+    # surface if one of its ends is closer to it than the edge is long, and a triangle can
+    # only be crossed if one of its vertices is closer to the other surface than the
+    # triangle's longest edge
+    near = {0: _dist_to(SV, SF, X), 1: _dist_to(X, F, SV)}
+    out = []
+    for (Va, Ea, na, Vb, Fb, nb) in ((X, E, near[0], SV, SF, near[1]), (SV, SE, near[1], X, F, near[0])):
+        L = np.linalg.norm(Va[Ea[:, 0]] - Va[Ea[:, 1]], axis=1)
+        cand = np.flatnonzero(np.minimum(na[Ea[:, 0]], na[Ea[:, 1]]) <= L * 1.0001)
+        T = Vb[Fb]
+        Lt = np.linalg.norm(T - np.roll(T, 1, axis=1), axis=2).max(1)
+        tsel = np.flatnonzero(nb[Fb].min(1) <= Lt * 1.0001)
+        if not len(cand) or not len(tsel):
+            out += [np.zeros(0, np.int64), np.zeros(0, np.int64)]
+            continue
+        i, j = _seg_tri_pairs(Vb, Fb[tsel], Va[Ea[cand, 0]], Va[Ea[cand, 1]])
+        out += [cand[i], tsel[j]]
+    return tuple(out)
+
+
+_T = np.linspace(0.0, 1.0, 9)
+
+
+def _crossing_asks(SV, SF, fn, SVN, SE, X, F, E, side, margin):
+    """Per inner vertex, a move to the part's side of the skin for every vertex of an
+    inner edge through the skin (along the crossed skin triangle's normal) and of an
+    inner triangle a skin edge passes through (along that edge's mean vertex normal),
+    by the margin plus the depth of the crossing: the largest distance to the surface
+    crossed of 9 points along the edge that lie on its wrong side (a skin fold or a
+    long chord of a coarse cap pushed into a bone); ``(moves (n, 3), n_crossings)``."""
+    from tasks.template_tets.core import winding
+
+    a, b, c, d = crossings(SV, SF, X, F, skin_edges=SE, edges=E)
+    ask = np.zeros_like(X)
+    if len(a):
+        P = X[E[a, 0]][:, None] + _T[None, :, None] * (X[E[a, 1]] - X[E[a, 0]])[:, None]
+        sd, _, _ = signed_distance(SV, SF, P.reshape(-1, 3))
+        depth = np.maximum(-side * sd, 0.0).reshape(len(a), -1).max(1)
+        u = side * fn[b]
+        mag = depth + 1.05 * margin
+        for j in range(2):
+            ask[E[a, j]] = u * mag[:, None]
+    if len(c):
+        u = side * (SVN[SE[c, 0]] + SVN[SE[c, 1]])
+        u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-300)
+        P = (SV[SE[c, 0]][:, None] + _T[None, :, None] * (SV[SE[c, 1]] - SV[SE[c, 0]])[:, None]).reshape(-1, 3)
+        inside_part = winding(X, F, P) > 0.5
+        depth = np.where(inside_part, _dist_to(X, F, P), 0.0).reshape(len(c), -1).max(1)
+        mag = depth + 1.05 * margin
+        for j in range(3):
+            ask[F[d, j]] = u * mag[:, None]
+    return ask, int(len(a) + len(c))
+
+
 def _adjacency(F, n):
     E = np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
     A = sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(n, n)).tocsr()
@@ -135,7 +224,7 @@ def _adjacency(F, n):
 
 def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
              max_iter: int = 20, smooth_passes: int = 3, prefit: int = 0,
-             max_move: float | None = None):
+             max_move: float | None = None, edge_check: bool = True):
     """Move the inner surface ``(V, F)`` to its side of the skin ``(SV, SF)`` by at least
     ``margin`` (module docstring). ``prefit`` > 0: up to that many translation pre-passes
     of the whole part before the local moves. Returns
@@ -159,6 +248,15 @@ def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
     # every sample (vertex, centroid, edge midpoint) and the vertices that carry it
     owners = [np.arange(nv)[:, None], F, E]
     req = np.concatenate([np.full(nv, float(margin)), np.full(len(F) + len(E), 0.5 * margin)])
+    # the skin's edges and vertex normals, for the edge/triangle crossing check
+    SE = _unique_edges(SF)
+    SVN = np.zeros_like(SV)
+    for i in range(3):
+        np.add.at(SVN, SF[:, i], fn)
+    SVN /= np.maximum(np.linalg.norm(SVN, axis=1, keepdims=True), 1e-300)
+    Ein = _unique_edges(F)
+    n_cross0 = crossings(SV, SF, V0, F, skin_edges=SE, edges=Ein)
+    n_cross0 = int(len(n_cross0[0]) + len(n_cross0[2]))
     n_pre = 0
     if prefit:
         # translation pre-pass (an option): the whole part moved by the mean of the
@@ -180,7 +278,10 @@ def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
     it = 0
     for it in range(1, max_iter + 1):
         bad, Ds, Ps = _needed(SV, SF, fn, X, F, owners, req, side, margin)
-        if not bad.any():
+        # the edge/triangle crossings no sample sees, once the samples are all clear
+        ask, n_cross = (_crossing_asks(SV, SF, fn, SVN, SE, X, F, Ein, side, margin)
+                        if edge_check and not bad.any() else (None, 0))
+        if not bad.any() and not n_cross:
             it -= 1
             break
         # a sample moves exactly by Ds when all its vertices do: per vertex, the largest
@@ -213,6 +314,12 @@ def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
         mean = acc / np.maximum(cnt, 1.0)[:, None]
         conflict = np.linalg.norm(mean, axis=1) < 0.5 * nn
         need[conflict] = mean[conflict]
+        if n_cross:
+            # edges through the skin that no sample sees: the vertices involved move
+            # by at least the margin to the part's side (the loop repeats until none)
+            na = np.linalg.norm(ask, axis=1)
+            more = na > np.linalg.norm(need, axis=1)
+            need[more] = ask[more]
         D = need.copy()
         for _ in range(smooth_passes):
             S = Wm @ D
@@ -226,6 +333,9 @@ def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
             nR = np.linalg.norm(R_, axis=1, keepdims=True)
             X = V0 + R_ * np.minimum(1.0, float(max_move) / np.maximum(nR, 1e-300))
     after = violations(SV, SF, X, F, side, margin=0.0)
+    cr = crossings(SV, SF, X, F, skin_edges=SE, edges=Ein)
+    before["edge_crossings"] = n_cross0
+    after["edge_crossings"] = int(len(cr[0]) + len(cr[2]))
     mv = np.linalg.norm(X - V0, axis=1)
     return X, {"side": "inside" if side < 0 else "outside", "margin_m": margin,
                "before": before, "after": after, "iterations": it, "prefit_passes": n_pre,

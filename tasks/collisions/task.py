@@ -24,7 +24,7 @@ PART_KEYS = ("eye_l", "eye_r", "teeth_upper", "teeth_lower", "tongue")
 TEETH_MAX_ITER = 40
 
 
-@step("collisions", 2)
+@step("collisions", 3)
 def collisions(ctx, morphed_skin: Ref, cranium: Ref, jaw: Ref, parts: Ref,
                tongue: Ref | None = None, *, margin_mm: float = 0.5) -> dict:
     """Separate every inner surface from the skin by ``margin_mm`` (see the module docstring)."""
@@ -54,7 +54,8 @@ def collisions(ctx, morphed_skin: Ref, cranium: Ref, jaw: Ref, parts: Ref,
     except MeshError as e:
         raise InputError(f"morphed skin {morphed_skin}", str(e)) from e
     n_bad = sum(r["after"]["samples_across"] for r in report.values())
+    n_x = sum(r["after"].get("edge_crossings", 0) for r in report.values())
     ctx.log(f"moved {sum(r['moved_vertices'] for r in report.values())} inner vertices; "
-            f"{n_bad} samples still across the skin")
+            f"{n_bad} samples still across the skin, {n_x} edge crossings")
     out["report"] = ctx.store.put_json(report)
     return out

@@ -105,3 +105,33 @@ def test_teeth_prefit_moves_the_part_as_a_whole():
         assert _tri_intersections(SV, SF, Y, EF) == 0
     spread = lambda Y: np.linalg.norm((Y - EV) - (Y - EV).mean(0), axis=1).max()  # noqa: E731
     assert rep["prefit_passes"] >= 1 and spread(X) < 5e-4 < 3e-3 < spread(X0)
+
+
+def test_skin_fold_through_a_coarse_part_between_its_samples():
+    """A thin inward spike of the skin (a long-edged fold, like a capped nostril's fan)
+    through a facet of a coarse bone: every sample of the bone (vertices, centroids, edge
+    midpoints) is inside the skin, yet the surfaces intersect. The edge/triangle check
+    must find and remove it; the samples alone cannot."""
+    SV, SF = ellipsoid((0.1, 0.12, 0.08), 3)
+    SV = SV.copy()
+    SV[int(np.argmax(SV[:, 2])), 2] = 0.03           # the top vertex pulled 5 cm inward
+    BV, BF = sphere(0.055, 0, (0.008, 0.003, 0.0))   # an icosahedron, its top facet pierced
+    assert core.violations(SV, SF, BV, BF, -1)["samples_across"] == 0
+    assert _tri_intersections(SV, SF, BV, BF) > 0
+    Y, rep0 = core.separate(SV, SF, BV, BF, side=-1, margin=5e-4, edge_check=False)
+    assert rep0["after"]["edge_crossings"] > 0 and _tri_intersections(SV, SF, Y, BF) > 0
+    X, rep = core.separate(SV, SF, BV, BF, side=-1, margin=5e-4)
+    assert rep["before"]["edge_crossings"] > 0
+    assert rep["after"]["edge_crossings"] == 0 and rep["after"]["samples_across"] == 0
+    assert _tri_intersections(SV, SF, X, BF) == 0
+    assert sum(len(c) for c in core.crossings(SV, SF, X, BF)) == 0
+
+
+def test_crossings_agree_with_exact_triangle_tests():
+    """The pruned edge/triangle test finds a crossing exactly when libigl's triangle-pair
+    test does, on shifted pairs of spheres (touching, crossing, apart)."""
+    SV, SF = ellipsoid((0.1, 0.12, 0.08), 3)
+    for dz, expect in ((0.0, False), (0.045, True), (0.07, True), (0.2, False)):
+        BV, BF = sphere(0.04, 2, (0.0, 0.0, dz))
+        n = sum(len(c) for c in core.crossings(SV, SF, BV, BF))
+        assert (n > 0) == expect == (_tri_intersections(SV, SF, BV, BF) > 0), dz
