@@ -103,13 +103,15 @@ def _sample_normals(X, F, owners):
 
 
 def _needed(SV, SF, fn, X, F, owners, req, side, margin):
-    """Per sample ``(bad (s,) bool, Ds (s, 3), P (s, 3))``: the move that brings each
-    violating sample to ``margin`` on its side of the skin (zero elsewhere)."""
+    """Per sample ``(bad (s,) bool, Ds (s, 3), P (s, 3), n_across)``: the move that
+    brings each violating sample to ``margin`` on its side of the skin (zero elsewhere),
+    and how many samples are across the skin."""
     Ps = _samples(X, F)
     d, C, fi = signed_distance(SV, SF, Ps)
     bad = side * d < req * 0.999
+    n_across = int((side * d < 0).sum())
     if not bad.any():
-        return bad, np.zeros_like(Ps), Ps
+        return bad, np.zeros_like(Ps), Ps, n_across
     r = Ps - C
     nr = np.linalg.norm(r, axis=1, keepdims=True)
     # unit direction from the skin towards the sample's own side
@@ -128,7 +130,7 @@ def _needed(SV, SF, fn, X, F, owners, req, side, margin):
     flip = across & (np.einsum("ij,ij->i", u, inward) < 0)
     if flip.any():
         target[flip] = Ps[flip] + (np.abs(d[flip]) + 1.05 * float(margin))[:, None] * inward[flip]
-    return bad, np.where(bad[:, None], target - Ps, 0.0), Ps
+    return bad, np.where(bad[:, None], target - Ps, 0.0), Ps, n_across
 
 
 def _unique_edges(F):
@@ -263,26 +265,31 @@ def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
         # violating samples' corrections, kept only while the total correction needed
         # shrinks, so a part set slightly off moves as a whole before any local dent (a
         # scale term was tried on the HM08 upper teeth: it shrank them by 2-4 % a pass)
-        bad, Ds, _ = _needed(SV, SF, fn, X, F, owners, req, side, margin)
+        bad, Ds, _, _ = _needed(SV, SF, fn, X, F, owners, req, side, margin)
         cost = float(np.linalg.norm(Ds[bad], axis=1).sum())
         for _ in range(prefit):
             if not bad.any():
                 break
             Xt = X + Ds[bad].mean(0)
-            bad_t, Ds_t, _ = _needed(SV, SF, fn, Xt, F, owners, req, side, margin)
+            bad_t, Ds_t, _, _ = _needed(SV, SF, fn, Xt, F, owners, req, side, margin)
             cost_t = float(np.linalg.norm(Ds_t[bad_t], axis=1).sum())
             if cost_t >= cost:
                 break
             X, bad, Ds, cost = Xt, bad_t, Ds_t, cost_t
             n_pre += 1
     it = 0
+    best = None        # (samples across, pass, X): kept when the passes do not converge
+    converged = False
     for it in range(1, max_iter + 1):
-        bad, Ds, Ps = _needed(SV, SF, fn, X, F, owners, req, side, margin)
+        bad, Ds, Ps, n_across = _needed(SV, SF, fn, X, F, owners, req, side, margin)
+        if best is None or n_across < best[0]:
+            best = (n_across, it - 1, X.copy())
         # the edge/triangle crossings no sample sees, once the samples are all clear
         ask, n_cross = (_crossing_asks(SV, SF, fn, SVN, SE, X, F, Ein, side, margin)
                         if edge_check and not bad.any() else (None, 0))
         if not bad.any() and not n_cross:
             it -= 1
+            converged = True
             break
         # a sample moves exactly by Ds when all its vertices do: per vertex, the largest
         # move asked by any of its samples
@@ -332,6 +339,15 @@ def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
             R_ = X - V0
             nR = np.linalg.norm(R_, axis=1, keepdims=True)
             X = V0 + R_ * np.minimum(1.0, float(max_move) / np.maximum(nR, 1e-300))
+    kept_pass = None
+    if not converged and max_iter > 0:
+        # not converged (a part wedged in a slot narrower than itself): keep the pass
+        # with the fewest samples across, never one worse than where it started (the
+        # repeated dents of the HM08 upper incisors ran 25-182 mm away)
+        n_across = _needed(SV, SF, fn, X, F, owners, req, side, margin)[3]
+        if n_across >= best[0]:
+            kept_pass = best[1]
+            X = best[2]
     after = violations(SV, SF, X, F, side, margin=0.0)
     cr = crossings(SV, SF, X, F, skin_edges=SE, edges=Ein)
     before["edge_crossings"] = n_cross0
@@ -339,4 +355,5 @@ def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
     mv = np.linalg.norm(X - V0, axis=1)
     return X, {"side": "inside" if side < 0 else "outside", "margin_m": margin,
                "before": before, "after": after, "iterations": it, "prefit_passes": n_pre,
+               "converged": converged, "kept_pass": kept_pass,
                "max_move_m": float(mv.max()), "moved_vertices": int((mv > 0).sum())}

@@ -22,11 +22,19 @@ from tasks.errors import InputError, MeshError
 PART_KEYS = ("eye_l", "eye_r", "teeth_upper", "teeth_lower", "tongue")
 #: collision passes for the teeth (tasks.collisions.core.separate ``max_iter``)
 TEETH_MAX_ITER = 40
+#: no tooth vertex moves further than this (mm, canonical): where the passes do not
+#: converge (a tooth wedged between lip and gum on a morphed head) the repeated dents ran
+#: away, 25-182 mm on 4 of 11 finished models (session 6). With the cap and the
+#: best-pass rule of :func:`tasks.collisions.core.separate`, HM08 head 7006's upper teeth
+#: keep their shape (max edge 2.2 mm) with 80 samples <= 0.5 mm across the lip (the
+#: morphed input's own state); uncapped, the best pass had 59 across but 8 mm dents
+TEETH_MAX_MOVE_MM = 3.0
 
 
 @step("collisions", 3)
 def collisions(ctx, morphed_skin: Ref, cranium: Ref, jaw: Ref, parts: Ref,
-               tongue: Ref | None = None, *, margin_mm: float = 0.5) -> dict:
+               tongue: Ref | None = None, *, margin_mm: float = 0.5,
+               teeth_max_move_mm: float = TEETH_MAX_MOVE_MM) -> dict:
     """Separate every inner surface from the skin by ``margin_mm`` (see the module docstring)."""
     SV, SF, _ = ctx.store.load_mesh(morphed_skin)
     m = margin_mm * 1e-3
@@ -43,8 +51,10 @@ def collisions(ctx, morphed_skin: Ref, cranium: Ref, jaw: Ref, parts: Ref,
                 # teeth: more passes (measured on HM08 heads 0/1: the upper incisors'
                 # edge sits in a slot of the mouth bag narrower than itself; 40 passes
                 # reach 0 samples across where 20 left 1)
+                teeth = k.startswith("teeth")
                 X, report[k] = core.separate(SV, SF, P[f"{k}_V"], P[f"{k}_F"], margin=m,
-                                             max_iter=TEETH_MAX_ITER if k.startswith("teeth") else 20)
+                                             max_iter=TEETH_MAX_ITER if teeth else 20,
+                                             max_move=teeth_max_move_mm * 1e-3 if teeth else None)
                 P[f"{k}_V"] = X
         out["parts"] = ctx.store.put_arrays(**P)
         if tongue is not None:

@@ -135,3 +135,17 @@ def test_crossings_agree_with_exact_triangle_tests():
         BV, BF = sphere(0.04, 2, (0.0, 0.0, dz))
         n = sum(len(c) for c in core.crossings(SV, SF, BV, BF))
         assert (n > 0) == expect == (_tri_intersections(SV, SF, BV, BF) > 0), dz
+
+
+def test_max_move_caps_every_vertex():
+    """``max_move`` (the step uses it for the teeth, whose dents ran away where the passes
+    did not converge): no vertex moves further, and what is left across is reported."""
+    SV, SF = ellipsoid((0.03, 0.03, 0.004), 4)
+    TV, TF = sphere(0.006, 2, (0.0, 0.032, 0.0035))
+    X, rep = core.separate(SV, SF, TV, TF, side=1, margin=5e-4, max_move=1e-3)
+    assert np.linalg.norm(X - TV, axis=1).max() <= 1e-3 * (1 + 1e-9)
+    assert rep["max_move_m"] <= 1e-3 * (1 + 1e-9)
+    assert rep["after"]["samples_across"] > 0     # 1 mm is not enough here: reported
+    # not converged: the pass kept is never worse than the start
+    assert rep["converged"] is False
+    assert rep["after"]["samples_across"] <= rep["before"]["samples_across"]
