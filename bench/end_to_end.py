@@ -107,6 +107,59 @@ the probes' median distance to the new boundary; off = ``--set remesh.lid_open_r
     bigger push, 1.5x / 2x, made the opened skin's risk worse offline: 26 / 39). The
     head 0 "off" min dihedral 1.58 (1 tet < 5 deg) is fTetWild's run-to-run variance on
     the code before (earlier runs of it: 0.49 / 6.05 / 5.63 / 1.05).
+
+2026-12-13 08:49-09:50 UTC (issue 6: quality guarantee + eyelid partners; remesh v3 code
+changed), HM08 heads 0 and 1, defaults, no embedding; the box heavily shared (load 4-8:
+the lead's 16-head batch, another engineer's runs; wall times ~3x CPU). New lines:
+``mouth`` = the eyelid figures for the skin at risk outside the eyelid region (the lips),
+``quality`` = the remesh attempts (tets, inverted, min dihedral, < 5 deg) and the sliver
+repair's report. Runs: R = sliver repair only (old eyelid code); P = + facing partners
+lifted; F = + the fold guard of the opened skin (final code):
+
+    run head  collis remesh  tets   inv  min dih  <5  eyelids fused/probes  risk_opened  lifted (partners)  mouth fused/probes
+    R   0     173.4   91.6   46483  0    10.04    0   0 / 24                1            25                 -
+    R   1     726.0  231.2   49552  0     8.22    0   4 / 22                15           22                 -
+    P   0      67.7  264.0   48602  0     9.80    0   0 / 24                0            60 (35)            112 / 265
+    P   1     129.0  338.3   49901  0     5.27    0   2 / 22                7            69 (47)            108 / 347
+    F   0     158.7  265.8   47021  0    10.46    0   0 / 24                0            60 (35)             82 / 265
+    F   1      99.2  242.4   50114  0     7.56    0   3 / 22                4            69 (47)            119 / 347
+    (collisions re-ran in every run: its code changed meanwhile -- not this work; its
+     "across" figures, 36-256 upper-teeth samples, are that step's.) Peak MB 480-6280.
+The P and F runs needed no sliver repair and no retry (``quality`` line: one attempt,
+sliver_repair None; R's reports were not printed). The repair was measured on remesh
+outputs that had tets under 5 deg:
+- offline replays of HM08 head 0 (the step's inputs of 08:38, fTetWild output saved and
+  replayed; old code -> new): run b 1 tet 4.56 deg -> min 7.57 (one boundary node slid on
+  the skin), run c 1 inverted tet -> min 7.61 (a face flip + a slide); both tets at the
+  lips (x 84, y -48 mm), four skin nodes, one boundary face, 23 / 38 deg opened, crushed
+  by the closing. (A version without the flatness guard on boundary edge flips fixed both
+  by flipping a surface edge at the lip margin; the guard now forbids that there.)
+- the lead's batch (old code, /tmp/s6/out, min dihedral / tets < 5): creature_beast 2.70 /
+  7, hm08_7000 1.46 / 3, hm08_7002 1.68 / 3, hm08_7004 3.13 / 1, hm08_7006 2.61 / 1,
+  ict_dev_2 4.31 / 1 (9 other heads >= 5). The new remesh step run on the same cached
+  inputs (fresh fTetWild draws): hm08_7000 14 tets under 5 (incl. inverted) before the
+  repair -> 0, min 5.04; hm08_7002 8 (min 0.12) -> 0, min 5.02; ict_dev_1 1 (4.02) -> 0,
+  min 9.37; hm08_7006 2 (2.55) -> 0, min 6.33; creature_beast (ears/horns) 5.64,
+  hm08_7004 5.08, ict_dev_2 6.67, ict_dev_3 5.32, demo 5.52 (no repair needed). 0
+  inverted everywhere; no attempt needed an fTetWild retry. statue_igea was not run (the
+  batch had not reached its remesh). (The repair's own time was not measured separately
+  on the heads; the tiny-mesh tests take < 0.1 s each.)
+Eyelids, HM08 head 1: none of the 22 lid vertices at risk had its facing lid at risk
+(fusion_risk is one-sided), so only one lid moved; lifting the facing skin too
+(core.facing_partners, offline on the opening alone) opens every probe's ray gap to >=
+3.7 mm on the opened skin (before: 3 of 22 under the 2.95 mm of twice the envelope). In
+an offline remesh with partners (no fold guard) the 4 probes still meshed over were all
+at y 15-17 mm, z +-32..40 mm: the upper lid's hooding crease (closed gaps 0.34 - 1.57 mm,
+5-6 mm above the fissure), not the palpebral fissure (y 10-12 mm, open); the 3 of run F
+(new ``fused_at_mm`` key) are at (72.0, 17.1, 32.5), (72.0, 17.4, -32.5), (69.0, 15.7,
+-39.7) mm: the same crease.
+Pushing the crease's floor 1.5 mm down folded the opened skin (triangles turned > 90
+deg); the fold guard (core.lid_push ``max_fold_deg`` 60) halves the push there until no
+triangle turns > 60 deg, which leaves the crease nearly unlifted (0.02 mm, offline: 4 of
+22 ray gaps under 2.95 mm on the opened skin, all in the crease): those probes stay
+meshed over. Head 1 eyelids are therefore NOT at fused = 0 (3 / 22 in run F). Mouth probes: ~90-112 of 265 are covered with the old code too
+(offline, head 0 runs a/b/c); their closed gaps are 0.6 mm median, under the sag of 7 mm
+boundary faces on the lips, so the probe test cannot tell fusion from sag there.
 """
 
 from __future__ import annotations
@@ -169,14 +222,17 @@ def template_refs(store):
             "cranium": bones["cranium"], "jaw": bones["jaw"], "joint": bones["joint"]}
 
 
-def eyelid_gap(store, rm, co, Vn, F, rr):
+def eyelid_gap(store, rm, co, Vn, F, rr, mouth=False):
     """Eyelid figures of one remesh: skin vertices at fusion risk in the eyelid region
     (``risk``; ``lifted``, ``lift_mm`` per side; ``risk_opened``: still at risk on the
     opened skin), and the gap on the closed result: for each of them whose normal ray
     meets facing skin (the other lid) within twice the envelope, the probe at the middle
     of that gap: ``fused`` = probes some new tet covers (0 = the lids stay apart there),
     ``gap_med_mm`` the median skin gap at those probes, ``d_med_mm`` / ``d_min_mm`` the
-    probes' median / min distance to the new boundary (half the gap where open)."""
+    probes' median / min distance to the new boundary (half the gap where open). With
+    ``mouth``: the same for the skin at fusion risk outside the eyelid region (the lips;
+    their closed gaps are mostly < 0.5 mm, under the chordal error of 7 mm tets, so a
+    "fused" probe there may only be the new surface's sag)."""
     import trimesh
 
     from tasks.remesh import core as rc
@@ -189,10 +245,14 @@ def eyelid_gap(store, rm, co, Vn, F, rr):
     allV = np.vstack([Vn, store.load_mesh(co["cranium"])[0], store.load_mesh(co["jaw"])[0]])
     eps = rr["settings"]["epsilon_rel"] * float(np.linalg.norm(np.ptp(allV, axis=0)))
     reg = eyelid_region(Vn, [P["eye_l_V"], P["eye_r_V"]], 8e-3)
+    if mouth:
+        reg = ~reg
     at = np.flatnonzero(reg & rc.fusion_risk(Vn, F, 2.0 * eps))
-    out = {"region": int(reg.sum()), "risk": int(len(at)), "lifted": rr.get("lid_lifted_vertices"),
-           "lift_mm": round(1e3 * rr.get("lid_open_m", 0.0), 2),
-           "risk_opened": rr.get("lid_risk_vertices_opened")}
+    out = {"region": int(reg.sum()), "risk": int(len(at))}
+    if not mouth:
+        out.update(lifted=rr.get("lid_lifted_vertices"), partners=rr.get("lid_partner_vertices"),
+                   lift_mm=round(1e3 * rr.get("lid_open_m", 0.0), 2),
+                   risk_opened=rr.get("lid_risk_vertices_opened"))
     if not len(at):
         return out
     N = rc.vertex_normals(Vn, F)
@@ -216,6 +276,8 @@ def eyelid_gap(store, rm, co, Vn, F, rr):
     out.update(fused=int(ins.sum()), gap_med_mm=round(1e3 * float(np.median(g[sel])), 3),
                d_med_mm=round(1e3 * float(np.median(d)), 3),
                d_min_mm=round(1e3 * float(d[~ins].min()), 3) if (~ins).any() else None)
+    if not mouth and ins.any():   # where the lids' probes are meshed over (canonical mm)
+        out["fused_at_mm"] = [np.round(1e3 * Vn[v], 1).tolist() for v in at[sel][ins][:10]]
     return out
 
 
@@ -325,6 +387,10 @@ def main(argv=None):
                   f"{across:6d} {q['n_tets']:6d} {q['n_inverted']:3d} {q['min_dihedral_deg']['min']:7.2f} "
                   f"{q['n_below_5deg']:3d} {1e3 * d.max():11.3f} {mout:7.3f}", flush=True)
             print("      eyelids", eyelid_gap(store, rm, co, Vn, F, rr), flush=True)
+            print("      mouth", eyelid_gap(store, rm, co, Vn, F, rr, mouth=True), flush=True)
+            print("      quality", {"attempts": [(a["n_tets"], a["n_inverted"], round(a["min_dihedral_deg"], 2),
+                                                  a["n_below"]) for a in rr.get("attempts", [])],
+                                    "sliver_repair": rr.get("sliver_repair")}, flush=True)
             if rep == 0:
                 print("      remesh seconds", rr["seconds"], "open quality min",
                       round(rr["quality_open"]["min_dihedral_deg"]["min"], 2),

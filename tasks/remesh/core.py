@@ -13,7 +13,7 @@ eyelids) come out with inverted tets and slivers. The flesh is rebuilt from its 
    about the joint axis by a small angle (the cranium-bound nodes stay), and the springs
    inside an eyelid region may get shorter rest lengths (``shrink``). The eyelids are
    lifted apart (:func:`lid_push`): the skin vertices of ``lid_region`` at fusion risk
-   move by a small displacement (along ``lid_axis``, the up direction, or against their
+   and the skin facing them across the gap (:func:`facing_partners`) move by a small displacement (along ``lid_axis``, the up direction, or against their
    normal: the upper lid up, the lower lid down), extended harmonically over the rest of
    the region on the skin; the old tets' boundary nodes next to the moved skin are
    Dirichlet nodes of the same spring solve, and the opened skin takes the displacement
@@ -30,7 +30,12 @@ eyelids) come out with inverted tets and slivers. The flesh is rebuilt from its 
 4. **Relax** the interior with the boundary fixed (mass-spring, rest lengths of the new
    opened mesh, which fTetWild made well shaped).
    Tets that closing flattens or inverts (and slivers) on the boundary are peeled
-   (:func:`peel_bad`), the boundary relabelled and rebound.
+   (:func:`peel_bad`), the boundary relabelled and rebound. What is still under
+   ``min_dihedral_deg`` (tets with no free node, e.g. four skin nodes at the lips) is
+   repaired locally (:mod:`tasks.remesh.repair`: edge removal / flips, boundary nodes slid
+   along their own surface), and :func:`remesh` re-runs fTetWild (bounded, deterministic
+   settings) or fails loudly when a tet is still under the threshold: the result has 0
+   inverted tets and every minimum dihedral angle >= ``min_dihedral_deg``.
 5. Per-tet data of the old tets (muscle ids, weights, fibres) is carried to each new tet
    from the old tet containing its centroid (nearest when none).
 """
@@ -47,7 +52,7 @@ from tasks.errors import MeshError
 from tasks.template_tets import core as tets_core
 
 __all__ = ["Springs", "springs", "relax", "rotation_about", "locate_bary", "interpolate",
-           "open_flesh", "lid_push", "vertex_normals", "improve_quality", "RemeshResult", "remesh", "LABEL_EARS"]
+           "open_flesh", "lid_push", "vertex_normals", "improve_quality", "facing_partners", "fusion_risk", "RemeshResult", "remesh", "LABEL_EARS"]
 
 _EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
 
@@ -233,7 +238,8 @@ def vertex_normals(SV, SF) -> np.ndarray:
 
 
 def lid_push(TV, TT, SV, SF, lift, delta: float, *, region=None, exclude_nodes=(),
-             taper: float = 0.0, axis=None):
+             taper: float = 0.0, axis=None, max_fold_deg: float | None = 60.0,
+             fold_iters: int = 6):
     """Eyelid opening constraints: the skin vertices ``lift`` (bool (n_s,), those at fusion
     risk in the eyelid region) move by ``-delta`` along their outward normal (two lids
     facing each other across a closed slit move apart, ``2 delta`` wider). With
@@ -250,8 +256,10 @@ def lid_push(TV, TT, SV, SF, lift, delta: float, *, region=None, exclude_nodes=(
     along its own normal, and lifted vertices whose normal is within 17 degrees of
     perpendicular to ``axis`` are left to the harmonic extension (normals vary fast
     over a lid margin; pushing each vertex along its own normal was measured to fold
-    the skin on HM08 head 1). Returns ``(nodes (k,), node_disp (k, 3), skin_disp
-    (n_s, 3))`` (zero off ``region``)."""
+    the skin on HM08 head 1). With ``max_fold_deg``: where a skin triangle of the opened
+    skin turns by more than that against the closed one (a fold), the push of the lifted
+    vertices within two rings of it is halved, up to ``fold_iters`` times. Returns
+    ``(nodes (k,), node_disp (k, 3), skin_disp (n_s, 3))`` (zero off ``region``)."""
     from scipy.spatial import cKDTree
 
     SV = np.asarray(SV, np.float64)
@@ -277,23 +285,48 @@ def lid_push(TV, TT, SV, SF, lift, delta: float, *, region=None, exclude_nodes=(
         d, _ = cKDTree(SV[~lift]).query(SV[lift])
         D[lift] *= np.clip(d / (taper * float(delta)), 0.0, 1.0)[:, None]
     moved = lift.copy()
+    D0 = D.copy()
+    n = len(SV)
+    E = np.unique(np.sort(SF[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+    A = sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(n, n)).tocsr()
+    A = (A + A.T).tocsr()
+    lu = fi = ci = Lap = None
     if region is not None:
         region = np.asarray(region, bool) | lift
         free = region & ~lift
+        moved = region
         if free.any():
-            from scipy.sparse.linalg import spsolve
+            from scipy.sparse.linalg import splu
 
-            E = np.unique(np.sort(SF[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
-            n = len(SV)
-            A = sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(n, n)).tocsr()
-            A = A + A.T
             Lap = (sp.diags(np.asarray(A.sum(1)).ravel()) - A).tocsr()
             fi = np.flatnonzero(free)
             ci = np.flatnonzero(~free)
-            Lff = Lap[fi][:, fi].tocsc()
+            lu = splu(Lap[fi][:, fi].tocsc())
+
+    def face_normals(X):
+        nf = np.cross(X[SF[:, 1]] - X[SF[:, 0]], X[SF[:, 2]] - X[SF[:, 0]])
+        return nf / np.maximum(np.linalg.norm(nf, axis=1, keepdims=True), 1e-300)
+
+    N0 = face_normals(SV)
+    scale = np.ones(n)
+    for _ in range(fold_iters + 1):
+        D = D0 * scale[:, None]
+        if lu is not None:
             rhs = -(Lap[fi][:, ci] @ D[ci])
-            D[fi] = np.column_stack([spsolve(Lff, rhs[:, k]) for k in range(3)])
-        moved = region
+            D[fi] = np.column_stack([lu.solve(np.ascontiguousarray(rhs[:, k])) for k in range(3)])
+        if max_fold_deg is None:
+            break
+        # the opened skin must not fold: where a triangle turns by more than
+        # ``max_fold_deg`` (a lid crease pushed 1.5 mm next to skin that hardly moves,
+        # measured on HM08 head 1), the push of the lifted vertices around it is halved
+        bad = np.einsum("ij,ij->i", N0, face_normals(SV + D)) < np.cos(np.deg2rad(max_fold_deg))
+        if not bad.any():
+            break
+        bv = np.zeros(n, bool)
+        bv[SF[bad].ravel()] = True
+        for _ in range(2):
+            bv = bv | (A @ bv.astype(np.float64) > 0)
+        scale[bv & lift] *= 0.5
     TT = np.asarray(TT, np.int64)
     BF, _, _ = tets_core.boundary_faces(TT)
     bn = np.setdiff1d(np.unique(BF.ravel()), np.asarray(exclude_nodes, np.int64))
@@ -310,6 +343,43 @@ def fusion_risk(SV, SF, gap: float) -> np.ndarray:
     SV = np.asarray(SV, np.float64)
     VN = vertex_normals(SV, SF)
     return tets_core.winding(SV, SF, SV + gap * VN) > 0.5
+
+
+def facing_partners(SV, SF, idx, gap: float, *, iters: int = 14, min_facing: float = 0.2):
+    """The skin across the gap from the vertices ``idx``: for each whose outward normal ray
+    re-enters the skin within ``gap`` (found by bisection of the winding number along
+    the ray), the three vertices of the skin triangle it re-enters through, when that
+    triangle faces back (its normal against the ray's by more than ``min_facing``).
+    :func:`fusion_risk` is one-sided: across an eyelid slit the facing lid's own normals
+    often miss the other lid (measured on HM08 head 1: none of the 22 lid vertices at risk
+    had a facing vertex at risk), so lifting only the vertices at risk moved one lid.
+    Returns ``(n_s,) bool``."""
+    SV = np.asarray(SV, np.float64)
+    SF = np.asarray(SF, np.int64)
+    out = np.zeros(len(SV), bool)
+    idx = np.asarray(idx, np.int64)
+    if not len(idx) or gap <= 0:
+        return out
+    N = vertex_normals(SV, SF)
+    P0, n = SV[idx], N[idx]
+    lo = np.full(len(idx), 1e-3 * gap)
+    hi = np.full(len(idx), float(gap))
+    ok = tets_core.winding(SV, SF, P0 + hi[:, None] * n) > 0.5
+    ok &= tets_core.winding(SV, SF, P0 + lo[:, None] * n) < 0.5
+    if not ok.any():
+        return out
+    P0, n, lo, hi = P0[ok], n[ok], lo[ok], hi[ok]
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        w = tets_core.winding(SV, SF, P0 + mid[:, None] * n) > 0.5
+        hi = np.where(w, mid, hi)
+        lo = np.where(w, lo, mid)
+    _, fi, _ = tets_core._closest(SV, SF, P0 + hi[:, None] * n)
+    fn = np.cross(SV[SF[fi, 1]] - SV[SF[fi, 0]], SV[SF[fi, 2]] - SV[SF[fi, 0]])
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+    face = np.einsum("ij,ij->i", fn, n) < -min_facing
+    out[SF[fi[face]].ravel()] = True
+    return out
 
 
 def peel_bad(TV, TT, bad, *, max_passes: int = 6):
@@ -359,6 +429,32 @@ def _rebuild(TV, TT, surfaces, tol):
                              bone_bary=np.concatenate(bbar),
                              tet_min_dihedral=tets_core.dihedral_angles(TV, TT).min(1))
     return TV, TT, info, used
+
+
+def _repair(NVc, NT, info, NVo, surfs, tol, min_deg, has_extra, flip_tol):
+    """:func:`tasks.remesh.repair.repair_slivers` on the closed mesh (boundary faces keep
+    their labels; a boundary node slides on its label's surface of ``surfs``), then the
+    boundary relabelled and rebound when anything changed (a flipped boundary edge's new
+    chord within ``flip_tol``, the fTetWild envelope, of the surface); ``NVo`` (opened positions)
+    takes the same node displacements. Returns ``(NVc, NT, info, NVo, report)``."""
+    from tasks.remesh import repair as rp
+
+    key = {tuple(sorted(f)): int(l) for f, l in zip(info.bface.tolist(), info.bface_label.tolist())}
+
+    def face_label(BF):
+        return np.array([key.get(tuple(sorted(f)), 0) for f in np.asarray(BF).tolist()], np.int64)
+
+    X, T2, rep = rp.repair_slivers(NVc, NT, surfaces=surfs, face_label=face_label,
+                                   min_dihedral_deg=min_deg, surface_tol=flip_tol)
+    if np.any(X != NVc) or not np.array_equal(T2, NT):
+        NVo = NVo + (X - NVc)
+        rep0 = info.report
+        X, T2, info, used = _rebuild(X, T2, surfs[:3], tol)
+        if has_extra:
+            _label_extra(X, info, surfs[3], tol)
+        info.report = rep0
+        NVo = NVo[used]
+    return X, T2, info, NVo, rep
 
 
 def _tet_score(TV, TT):
@@ -465,14 +561,61 @@ class RemeshResult:
     report: dict = field(default_factory=dict)
 
 
-def remesh(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=None,
+def remesh(TV, TT, *, retries: int = 2, strict: bool = True, **kw) -> RemeshResult:
+    """Rebuild the flesh tets (module docstring; the keyword arguments of
+    :func:`_remesh_once`) and guarantee the quality: 0 inverted tets and every minimum
+    dihedral angle >= ``min_dihedral_deg``. fTetWild's output varies from run to run (even
+    with one thread), and the local repairs (quality passes, peel, :mod:`tasks.remesh.repair`)
+    may leave a tet under the threshold; then fTetWild is re-run, up to ``retries`` times,
+    with the edge length ``edge_length_m`` 3 % longer each time (deterministic settings).
+    ``report["attempts"]`` lists every attempt's figures. When no attempt meets the
+    threshold: MeshError with ``strict`` (the figures and where the worst tet is), else the
+    last result with ``report["quality_ok"] = False``. With ``quality_pass=False`` nothing
+    is enforced (one attempt)."""
+    thr = float(kw.get("min_dihedral_deg", 5.0))
+    e0 = float(kw.get("edge_length_m", 0.007))
+    enforce = bool(kw.get("quality_pass", True))
+    attempts = []
+    r = None
+    ok = False
+    for k in range(int(retries) + 1 if enforce else 1):
+        e = e0 * (1.0 + 0.03 * k)
+        r = _remesh_once(TV, TT, **dict(kw, edge_length_m=e))
+        q = r.report["quality"]
+        s = _tet_score(r.TV, r.TT)
+        ok = bool(q["n_inverted"] == 0 and (s >= thr).all())
+        w = int(np.argmin(s)) if len(s) else 0
+        attempts.append({"edge_length_m": e, "n_tets": int(q["n_tets"]),
+                         "n_inverted": int(q["n_inverted"]),
+                         "min_dihedral_deg": float(q["min_dihedral_deg"]["min"]),
+                         "n_below": int((s < thr).sum()), "ok": ok,
+                         "worst_tet_centroid_m": r.TV[r.TT[w]].mean(0).round(5).tolist()
+                         if len(s) else None,
+                         "seconds": r.report["seconds"]["total"]})
+        if ok:
+            break
+    r.report["attempts"] = attempts
+    r.report["quality_ok"] = ok
+    if enforce and not ok and strict:
+        a = attempts[-1]
+        raise MeshError(
+            f"remesh: after {len(attempts)} fTetWild runs (edge {1e3 * e0:.2f} mm + 3 % per "
+            f"retry) and the local repairs, {a['n_below']} tets are still under "
+            f"{thr:g} deg (worst {a['min_dihedral_deg']:.2f} deg at {a['worst_tet_centroid_m']} "
+            f"m), {a['n_inverted']} inverted; per attempt: "
+            + "; ".join(f"{x['n_below']} under, min {x['min_dihedral_deg']:.2f} deg"
+                        for x in attempts))
+    return r
+
+
+def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=None,
            open_deg: float = 0.0, shrink=None, cell_data=None, edge_length_m: float = 0.007,
            epsilon_rel: float = 2e-3, num_opt_iter: int = 20, stop_energy: float = 10.0,
            min_dihedral_deg: float = 5.0, relax_iters: int = 30,
            num_threads: int = 1, open_mode: str = "auto", extra=None,
            quality_pass: bool = True, lid_region=None, lid_open_rel: float = 1.0,
-           lid_taper: float = 0.0, lid_axis=None) -> RemeshResult:
-    """Rebuild the flesh tets (module docstring).
+           lid_taper: float = 0.0, lid_axis=None, lid_partners: bool = True) -> RemeshResult:
+    """Rebuild the flesh tets once (module docstring; :func:`remesh` adds the retries).
 
     Parameters
     ----------
@@ -494,7 +637,9 @@ def remesh(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=
         vertex is at risk); ``None`` or ``lid_open_rel = 0``: no eyelid opening;
         ``lid_axis``: the up direction, the lids then move along it (:func:`lid_push`);
         ``lid_taper``: the push fades out over that many pushes' lengths towards the
-        region's ends (:func:`lid_push`)
+        region's ends (:func:`lid_push`); ``lid_partners``: the skin facing those vertices
+        across their gap (:func:`facing_partners`, in the region) is lifted too, so both
+        lids move apart
     quality_pass : the final node-smoothing pass on the tets under ``min_dihedral_deg``
         (:func:`improve_quality`, boundary fixed) before the closing peel
     num_threads : fTetWild threads (1: deterministic output; with several threads
@@ -522,8 +667,15 @@ def remesh(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=
     eps_abs = epsilon_rel * float(np.linalg.norm(allV0.max(0) - allV0.min(0)))
     risk = fusion_risk(SV, SF, 2.0 * eps_abs)
     lift = np.zeros(len(SV), bool)
+    n_partners = 0
     if lid_region is not None and lid_open_rel > 0 and open_mode != "never":
         lift = np.asarray(lid_region, bool) & risk     # only the lid vertices at risk move
+        if lid_partners and lift.any():
+            # ... and the lid facing them across the gap (both lids move apart)
+            fp = np.asarray(lid_region, bool) & facing_partners(SV, SF, np.flatnonzero(lift),
+                                                                2.0 * eps_abs) & ~lift
+            n_partners = int(fp.sum())
+            lift |= fp
     opening = bool((open_deg != 0.0 and joint is not None and len(jaw_nodes)) or shrink is not None
                    or lift.any())
     if open_mode == "never" or (open_mode == "auto" and not risk.any()):
@@ -586,6 +738,8 @@ def remesh(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=
             if attempt == 2:
                 raise
             eps *= 0.8   # fTetWild gave nothing usable: retry with a tighter envelope
+    label_tol = float(info.report["settings"]["label_tol_m"])
+    envelope_m = float(info.report["settings"]["epsilon_m"])
     if extra is not None:
         # the union's outer surface: relabel against the skin alone (binding on its own
         # triangles); what lies on the ear surface instead gets LABEL_EARS
@@ -652,7 +806,9 @@ def remesh(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=
         n_peeled = int((~keep).sum())
         if n_peeled:
             tol = float(info.report["settings"]["label_tol_m"])
+            rep0 = info.report
             NVc, NT2, info, used = _rebuild(NVc, NT[keep], [(SV, SF), (CV, CF), (JV, JF)], tol)
+            info.report = rep0
             if extra is not None:
                 _label_extra(NVc, info, (EV, EF), tol)
             NVo = NVo[used]
@@ -683,6 +839,16 @@ def remesh(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=
             trial[nodes] = gen[nodes]
             if _bad(trial).sum() < bad.sum():
                 NVc, n_unprojected = trial, int(len(nodes))
+    # 4e. local repair of what is left under the threshold (tets with no free node: four
+    # skin nodes at the lips after closing, measured on HM08 head 0): edge removal / flips
+    # and boundary nodes slid along their own surface (:mod:`tasks.remesh.repair`)
+    q_repair = None
+    if quality_pass and (_tet_score(NVc, NT) < min_dihedral_deg).any():
+        tol = label_tol
+        surfs = [(SV, SF), (CV, CF), (JV, JF)] + ([(EV, EF)] if extra is not None else [])
+        NVc, NT, info, NVo, q_repair = _repair(NVc, NT, info, NVo, surfs, tol,
+                                               min_dihedral_deg, extra is not None,
+                                               envelope_m)
     t["close_relax"] = time.perf_counter() - t2
     # 5. per-tet data
     t3 = time.perf_counter()
@@ -703,7 +869,7 @@ def remesh(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=
         "fusion_risk_vertices": int(risk.sum()),
         "lid_region_vertices": int(np.sum(lid_region)) if lid_region is not None else 0,
         "lid_risk_vertices": int((risk & np.asarray(lid_region, bool)).sum()) if lid_region is not None else 0,
-        "lid_lifted_vertices": n_lifted,
+        "lid_lifted_vertices": n_lifted, "lid_partner_vertices": n_partners,
         "lid_open_m": float(lid_open_rel * eps_abs) if lift.any() else 0.0,
         "lid_risk_vertices_opened": (int((fusion_risk(SVo, SF, 2.0 * eps_abs)
                                           & np.asarray(lid_region, bool)).sum())
@@ -712,7 +878,7 @@ def remesh(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), joint=
         "open_max_displacement_m": float(np.linalg.norm(U, axis=1).max()) if len(U) else 0.0,
         "skin_vertices_outside_old_tets": int((~s_in).sum()),
         "quality_open": q_open, "quality": q, "relax_iterations": int(n_it),
-        "quality_pass": q_pass, "quality_pass_after_peel": q_pass2,
+        "quality_pass": q_pass, "quality_pass_after_peel": q_pass2, "sliver_repair": q_repair,
         "skin_nodes_closed_by_interpolation": n_unprojected,
         "new_tets_centroid_outside_old": n_cd_out,
         "tetwild": info.report,

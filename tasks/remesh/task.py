@@ -10,8 +10,17 @@ the collisions step ran), ``joint`` (the morphed joint: condyles, axis), optiona
 NPZ: the ear / horn volume beyond the skin, meshed with the flesh; label 4), optional
 ``parts`` (the collisions step's parts NPZ: ``eye_l_V`` / ``eye_r_V``): the eyelid region
 is the skin within the eye radius + ``eyelid_margin_mm`` of each eye's centre, and its
-vertices at fusion risk are pushed apart by ``lid_open_rel`` times the fTetWild envelope
-per side during the remesh (:func:`tasks.remesh.core.lid_push`), then closed again.
+vertices at fusion risk and the skin facing them (``lid_partners``) are pushed apart by
+``lid_open_rel`` times the fTetWild envelope per side during the remesh
+(:func:`tasks.remesh.core.lid_push`), then closed again. With ``lips`` (default) the
+lips' slit in front of the incisors (:func:`mouth_region`, from the parts' teeth) is
+treated the same way.
+
+Quality guarantee: 0 inverted tets and every minimum dihedral angle >=
+``min_dihedral_deg`` (local repairs, then up to ``retries`` fTetWild re-runs with a 3 %
+longer edge each; :func:`tasks.remesh.core.remesh`), else the step fails with an
+InputError naming the worst tet (report keys ``attempts``, ``quality_ok``,
+``sliver_repair``).
 
 Outputs
 -------
@@ -68,6 +77,21 @@ def eyelid_region(SV, eyes, margin_m: float) -> np.ndarray:
     return m
 
 
+def mouth_region(SV, teeth, *, half_height_m: float = 6e-3, half_width_m: float = 30e-3,
+                 behind_m: float = 2e-3) -> np.ndarray:
+    """The lips' slit: skin vertices in front of the incisors (x beyond the most anterior
+    tooth point minus ``behind_m``), within ``half_height_m`` of the level midway between
+    the upper and lower incisors' front points and ``half_width_m`` of the midline
+    (canonical frame: x forward, y up, z lateral); ``teeth`` = (upper V, lower V)."""
+    U, L = (np.asarray(t, np.float64).reshape(-1, 3) for t in teeth)
+    if not len(U) or not len(L):
+        return np.zeros(len(SV), bool)
+    fu, fl = U[np.argmax(U[:, 0])], L[np.argmax(L[:, 0])]
+    x0, y0 = max(fu[0], fl[0]), 0.5 * (fu[1] + fl[1])
+    return ((SV[:, 0] > x0 - behind_m) & (np.abs(SV[:, 1] - y0) < half_height_m)
+            & (np.abs(SV[:, 2]) < half_width_m))
+
+
 @step("remesh", 3)
 def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint: Ref,
            embed: Ref | None = None, muscles: Ref | None = None, ears: Ref | None = None,
@@ -76,7 +100,8 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
            open_deg: float = DEFAULT_OPEN_DEG, open_mode: str = "auto", eyelid_shrink: float = 1.0,
            edge_length_mm: float = DEFAULT_EDGE_MM, epsilon_rel: float = DEFAULT_EPSILON_REL,
            num_opt_iter: int = DEFAULT_OPT_ITER, min_dihedral_deg: float = 5.0,
-           quality_pass: bool = True) -> dict:
+           quality_pass: bool = True, lid_partners: bool = True, retries: int = 2,
+           lips: bool = True) -> dict:
     """Re-tetrahedralize the morphed flesh (see the module docstring)."""
     A = ctx.store.load_arrays(tets_npz)
     TV, TT = np.asarray(A["TV"], np.float64), np.asarray(A["TT"], np.int64)
@@ -127,6 +152,12 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
         eyes = [P[k] for k in ("eye_l_V", "eye_r_V") if k in P]
         if eyes:
             lid_region = eyelid_region(SV, eyes, eyelid_margin_mm * 1e-3)
+        if lips and "teeth_upper_V" in P and "teeth_lower_V" in P:
+            # the lips' slit is opened like the lids (the old tets span both lips, so the
+            # jaw opening alone moves both alike): bench/models.py mouth probes fused on
+            # HM08 7004 / 7000, 72 / 151 -> 7 / 151 and 16 / 115 -> 3 / 115
+            mr = mouth_region(SV, (P["teeth_upper_V"], P["teeth_lower_V"]))
+            lid_region = mr if lid_region is None else (lid_region | mr)
     try:
         r = core.remesh(TV, TT, skin=(SV, SF), cranium=(CV, CF), jaw=(JV, JF), extra=extra, cranium_nodes=cn,
                         jaw_nodes=jn, joint=jt, open_deg=float(open_deg), open_mode=open_mode,
@@ -134,7 +165,8 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
                         lid_axis=CANONICAL_UP if lid_along_up else None,
                         cell_data=cell, edge_length_m=edge_length_mm * 1e-3,
                         epsilon_rel=epsilon_rel, num_opt_iter=num_opt_iter,
-                        min_dihedral_deg=min_dihedral_deg, quality_pass=bool(quality_pass))
+                        min_dihedral_deg=min_dihedral_deg, quality_pass=bool(quality_pass),
+                        lid_partners=bool(lid_partners), retries=int(retries))
     except MeshError as e:
         raise InputError(f"morphed flesh {tets_npz}", str(e)) from e
     pd, cd, arrays = outputs(r.TV, r.TT, r.info)

@@ -248,3 +248,17 @@ def test_eyelid_region_around_the_eyes():
     d = np.linalg.norm(SV - (0.09, 0.03, 0.03), axis=1)
     assert m.any() and (d[m] < 0.02 + 1e-9).all() and not m[d > 0.0201].any()
     assert not eyelid_region(SV, [np.zeros((0, 3))], 0.008).any()
+
+
+def test_mouth_region_is_the_slit_in_front_of_the_incisors():
+    from tasks.remesh.task import mouth_region
+
+    U = np.array([[0.08, -0.040, 0.0], [0.06, -0.038, 0.02]])     # upper incisors' front at x 80 mm
+    L = np.array([[0.078, -0.050, 0.0], [0.06, -0.052, -0.02]])   # lower: y0 = -45 mm
+    SV = np.array([[0.09, -0.045, 0.0],     # the lips' slit: in
+                   [0.09, -0.045, 0.025],   # towards a corner: in
+                   [0.09, -0.045, 0.035],   # beyond 30 mm from the midline: out
+                   [0.09, -0.030, 0.0],     # 15 mm above: out (the nose)
+                   [0.07, -0.045, 0.0]])    # behind the incisors: out (mouth bag)
+    assert mouth_region(SV, (U, L)).tolist() == [True, True, False, False, False]
+    assert not mouth_region(SV, (U[:0], L)).any()
