@@ -24,7 +24,7 @@ PART_KEYS = ("eye_l", "eye_r", "teeth_upper", "teeth_lower", "tongue")
 TEETH_MAX_ITER = 40
 #: no tooth vertex moves further than this (mm, canonical): where the passes do not
 #: converge (a tooth wedged between lip and gum on a morphed head) the repeated dents ran
-#: away, 25-182 mm on 4 of 11 finished models (session 6). With the cap and the
+#: away, 25-208 mm on 9 of 15 batch models (session 6). With the cap and the
 #: best-pass rule of :func:`tasks.collisions.core.separate`, HM08 head 7006's upper teeth
 #: keep their shape (max edge 2.2 mm) with 80 samples <= 0.5 mm across the lip (the
 #: morphed input's own state); uncapped, the best pass had 59 across but 8 mm dents

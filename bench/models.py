@@ -1,0 +1,242 @@
+"""Checks of finished models (issue 6 "must show"), read from the output folders that
+``anatomorph run`` / ``anatomorph batch`` wrote: one row per ``OUT/<name>/``.
+
+    nice -n 10 .venv/bin/python bench/models.py OUT [OUT/<name> ...] [--json FILE]
+
+Everything is read from the exported files (``model/*.ply``, ``model/flesh.vtu``,
+``model/model.json``, ``report.json``), as a user's tools would see them, and mapped to the
+model's canonical frame (``T_target_to_canonical``: metres at template size) so the
+thresholds mean the same on every head. Columns:
+
+- ``tets`` / ``inv`` / ``min dih`` / ``<5``: flesh tets, tets with volume <= 0, the smallest
+  dihedral angle (deg) and how many tets have one under 5 deg;
+- ``X``: edge/triangle crossings (tasks.collisions.core.crossings, both ways) summed over
+  the pairs skin-cranium, skin-jaw, skin-eyes, cranium-jaw, cranium-eyes, jaw-eyes (0: no
+  intersection among skin, cranium, jaw and eyes); the flesh's own inner surfaces are
+  checked by ``in bone``: flesh tets whose centroid lies inside the cranium, jaw or an eye
+  (winding number > 0.5);
+- ``mus in``: fraction of the muscle-surface vertices (model/muscles/*.ply) inside a flesh
+  tet, and ``mus in 1mm``: inside or within 1 mm of the flesh (the exported muscle
+  surfaces are the refitted B-spline solids' boundaries; the flesh is fTetWild's
+  approximation of the region within its envelope); muscles whose fraction (within 1 mm)
+  is under the template's own rule (templates/muscles.json ``min_inside``, default 0.99,
+  minus 0.02, as tests/template_muscles applies to the template) are listed;
+- ``mouth`` / ``lids``: the openings after the remesh. Skin vertices of the mouth slit
+  (between the lips, 3 mm short of each corner: :func:`mouth_region`) / of the palpebral
+  fissures (within the eye radius + 8 mm of an eye's centre, in front of it and within 5 mm
+  of its height: the lid margins, not the lid crease folds) whose normal ray meets facing
+  skin within 3 mm (closed lips and lids) are gap probes, placed in the middle of each such gap; ``fused/probes`` counts the probes some
+  flesh tet covers (0: the opening stayed open everywhere);
+- ``ears``: tets of the flesh beyond the morphed skin in the ear / horn boxes
+  (``report.json`` remesh.ears_horns.tets_beyond_skin) and the ear/horn volume (cm^3,
+  canonical) that the ears_horns step filled;
+- ``teeth``: the longest teeth edge (mm, canonical; the template's are 2.2 / 2.4 mm): a
+  collision repair that ran away shows here (session 6: 25-208 mm on 9 of the 15 models
+  before the teeth moves were capped).
+
+Last figures: see the issue 6 closing note (this script is new in session 6).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+GAP_M = 3e-3
+PAIRS = [("skin", "cranium"), ("skin", "jaw"), ("skin", "eye_left"), ("skin", "eye_right"),
+         ("cranium", "jaw"), ("cranium", "eye_left"), ("cranium", "eye_right"),
+         ("jaw", "eye_left"), ("jaw", "eye_right")]
+
+
+def _apply(T, P):
+    T = np.asarray(T, np.float64)
+    return np.asarray(P, np.float64) @ T[:3, :3].T + T[:3, 3]
+
+
+def load_mesh(p: Path, T):
+    import trimesh
+
+    m = trimesh.load(p, process=False, force="mesh")
+    return _apply(T, m.vertices), np.asarray(m.faces, np.int64)
+
+
+def gap_probes(SV, SF, region):
+    """Skin vertices in ``region`` facing other skin within GAP_M along their normal: the
+    middle points of those gaps (k, 3)."""
+    import trimesh
+
+    from tasks.remesh import core as rc
+
+    at = np.flatnonzero(region & rc.fusion_risk(SV, SF, GAP_M))
+    if not len(at):
+        return np.zeros((0, 3))
+    N = rc.vertex_normals(SV, SF)
+    m = trimesh.Trimesh(SV, SF, process=False)
+    loc, ri, ti = m.ray.intersects_location(SV[at] + 1e-7 * N[at], N[at], multiple_hits=True)
+    g = np.full(len(at), np.inf)
+    for k in range(len(at)):
+        s = np.flatnonzero(ri == k)
+        d = np.linalg.norm(loc[s] - SV[at[k]], axis=1)
+        ok = (d > 1e-6) & (m.face_normals[ti[s]] @ N[at[k]] < -0.2)
+        if ok.any():
+            g[k] = d[ok].min()
+    sel = g < GAP_M
+    return SV[at[sel]] + 0.5 * g[sel, None] * N[at[sel]]
+
+
+_MOUTH = {}
+
+
+def mouth_region(n: int) -> np.ndarray:
+    """The lips' contact region, on the template (model/skin.ply is in template vertex
+    order): skin vertices between the mouth corners (excluding the last 3 mm at each
+    corner, where the lips join: the commissure), from 4 mm below the lower
+    lip's landmark to 4 mm above the upper lip's, and at most 12 mm behind the corners
+    (the lips and the front of the mouth slit; not the deeper mouth bag or the nostrils)."""
+    if n not in _MOUTH:
+        from flows.simulate import template_refs
+        from tasks._store import Store
+
+        store = Store(ROOT / "cache")
+        outs = template_refs(store)
+        V = store.load_mesh(outs["skin"])[0]
+        lm = {k: V[int(v["vid"])] for k, v in store.load_json(outs["landmarks"])["landmarks"].items()}
+        if len(V) != n:
+            raise ValueError(f"model skin has {n} vertices, the template {len(V)}")
+        zc = max(abs(lm["mouth_corner_left"][2]), abs(lm["mouth_corner_right"][2]))
+        xc = min(lm["mouth_corner_left"][0], lm["mouth_corner_right"][0])
+        _MOUTH[n] = ((np.abs(V[:, 2]) < zc - 3e-3) & (V[:, 1] > lm["lower_lip"][1] - 4e-3)
+                     & (V[:, 1] < lm["upper_lip"][1] + 4e-3) & (V[:, 0] > xc - 12e-3))
+    return _MOUTH[n]
+
+
+def check(folder: Path) -> dict:
+    import meshio
+
+    from tasks.remesh import core as rc
+    from tasks.collisions.core import crossings
+    from tasks.template_tets import core as tc
+
+    folder = Path(folder)
+    md = folder / "model"
+    mj = json.loads((md / "model.json").read_text())
+    T = np.asarray(mj["T_target_to_canonical"], np.float64)
+    rep = json.loads((folder / "report.json").read_text()) if (folder / "report.json").is_file() else {}
+    vt = meshio.read(md / "flesh.vtu")
+    TV = _apply(T, vt.points)
+    TT = np.asarray(vt.cells_dict["tetra"], np.int64)
+    if np.linalg.det(T[:3, :3]) < 0:   # a mirroring frame map flips every tet
+        TT = TT[:, [0, 2, 1, 3]]
+    vol = tc.tet_volumes(TV, TT)
+    dih = tc.dihedral_angles(TV, TT)
+    dmin = dih.min(axis=1)
+    mesh = {k: load_mesh(md / f"{k}.ply", T) for k in ("skin", "cranium", "jaw", "eye_left", "eye_right")}
+    cross = {f"{a}-{b}": sum(len(c) for c in crossings(*mesh[a], *mesh[b])[::2]) for a, b in PAIRS}
+    C = TV[TT].mean(1)
+    inbone = {k: int((tc.winding(*mesh[k], C) > 0.5).sum()) for k in ("cranium", "jaw", "eye_left", "eye_right")}
+    mfiles = sorted((md / "muscles").glob("*.ply"))
+    Ms = [load_mesh(p, T)[0] for p in mfiles]
+    MP = np.vstack(Ms)
+    _, _, ins = rc.locate_bary(TV, TT, MP, clip=False)
+    BF, _, _ = tc.boundary_faces(TT)
+    near = ins.copy()
+    if (~ins).any():
+        d, _, _ = tc._closest(TV, BF, MP[~ins])
+        near[~ins] = d < 1e-3
+    # per muscle, against the template's own rule (tests/template_muscles
+    # test_real_inside_flesh: surface vertices >= the table's min_inside (default 0.99)
+    # - 0.02), here counting vertices inside the flesh or within 1 mm of it
+    need = {m["name"]: m.get("inside_exception", {}).get("min_inside", 0.99)
+            for m in json.loads((ROOT / "templates" / "muscles.json").read_text())["muscles"]}
+    per, o = {}, 0
+    for p, M_ in zip(mfiles, Ms):
+        f = float(near[o:o + len(M_)].mean())
+        o += len(M_)
+        tab = p.stem[:-5] if p.stem.endswith("_left") else p.stem[:-6] if p.stem.endswith("_right") else p.stem
+        per[p.stem] = (round(f, 3), need.get(tab, 0.99) - 0.02)
+    mus_fail = {k: v for k, v in per.items() if v[0] < v[1]}
+    SV, SF = mesh["skin"]
+    lm = {}
+    try:
+        from tasks.remesh.task import eyelid_region
+
+        E = [mesh["eye_left"][0], mesh["eye_right"][0]]
+        lids = np.zeros(len(SV), bool)
+        for Ee in E:   # the fissure: near the eye, in front of it, +-5 mm of its centre
+            c = Ee.mean(0)
+            lids |= eyelid_region(SV, [Ee], 8e-3) & (np.abs(SV[:, 1] - c[1]) < 5e-3) & (SV[:, 0] > c[0])
+    except Exception:   # noqa: BLE001 - figures only
+        lids = np.zeros(len(SV), bool)
+    mouth = mouth_region(len(SV))
+    for key, reg in (("mouth", mouth), ("lids", lids)):
+        q = gap_probes(SV, SF, reg)
+        if len(q):
+            _, _, cov = rc.locate_bary(TV, TT, q, clip=False)
+            lm[key] = (int(cov.sum()), int(len(q)))
+        else:
+            lm[key] = (0, 0)
+    teeth_edge = 0.0
+    for k in ("teeth_upper", "teeth_lower"):
+        if (md / f"{k}.ply").is_file():
+            V_, F_ = load_mesh(md / f"{k}.ply", T)
+            teeth_edge = max(teeth_edge, float(np.linalg.norm(V_[F_] - V_[np.roll(F_, 1, axis=1)], axis=2).max()))
+    eh = (rep.get("remesh") or {}).get("ears_horns") or {}
+    ehv = (rep.get("ears_horns") or {}).get("per_box") or {}
+    return {"name": folder.name, "tets": int(len(TT)), "inv": int((vol <= 0).sum()),
+            "min_dih": float(dmin.min()), "below5": int((dmin < 5).sum()),
+            "crossings": cross, "X": int(sum(cross.values())), "in_bone": inbone,
+            "in_bone_total": int(sum(inbone.values())),
+            "muscle_in": float(ins.mean()), "muscle_in_1mm": float(near.mean()),
+            "muscles_below_rule": mus_fail,
+            "mouth": lm["mouth"], "lids": lm["lids"],
+            "ears_tets": eh.get("tets_beyond_skin"),
+            "ears_cm3": round(sum(v.get("volume_mm3_canonical", 0.0) for v in ehv.values()) / 1e3, 2),
+            "teeth_max_edge_mm": round(1e3 * teeth_edge, 1),
+            "seconds": rep.get("seconds"),
+            "triangles": (rep.get("clean") or {}).get("input_faces")}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("paths", nargs="+", help="OUT folders or OUT/<name> folders")
+    ap.add_argument("--json", default="")
+    a = ap.parse_args(argv)
+    folders = []
+    for p in map(Path, a.paths):
+        if (p / "model" / "model.json").is_file():
+            folders.append(p)
+        else:
+            folders += sorted(q.parent.parent for q in p.glob("*/model/model.json"))
+    print(f"{'model':>16} {'tri':>7} {'run s':>6} {'tets':>6} {'inv':>3} {'min dih':>7} {'<5':>3} {'X':>3} "
+          f"{'in bone':>7} {'mus in':>6} {'in 1mm':>6} {'mouth':>7} {'lids':>7} {'ears':>5} {'cm3':>6} {'teeth':>5}",
+          flush=True)
+    rows = []
+    for f in folders:
+        try:
+            r = check(f)
+        except Exception as e:   # noqa: BLE001 - one bad folder must not stop the table
+            print(f"{f.name:>16}  failed: {type(e).__name__}: {e}", flush=True)
+            continue
+        rows.append(r)
+        print(f"{r['name']:>16} {r['triangles'] or 0:7d} {r['seconds'] or 0:6.0f} {r['tets']:6d} {r['inv']:3d} "
+              f"{r['min_dih']:7.2f} {r['below5']:3d} {r['X']:3d} {r['in_bone_total']:7d} "
+              f"{r['muscle_in']:6.3f} {r['muscle_in_1mm']:6.3f} {'%d/%d' % r['mouth']:>7} "
+              f"{'%d/%d' % r['lids']:>7} {r['ears_tets'] if r['ears_tets'] is not None else '-':>5} "
+              f"{r['ears_cm3']:6.2f} {r['teeth_max_edge_mm']:5.1f}", flush=True)
+        if r["X"]:
+            print("      crossings", {k: v for k, v in r["crossings"].items() if v}, flush=True)
+        if r["muscles_below_rule"]:
+            print("      muscles under the inside rule (fraction, needed)", r["muscles_below_rule"], flush=True)
+    if a.json:
+        Path(a.json).write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
