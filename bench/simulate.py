@@ -84,6 +84,23 @@ alongside, so wall is 2-3x the CPU seconds; one BLAS thread, one process)::
            frown    24.6    10.2      3      58  5.1e-09    0  0.732    3.25  1.3e-12     (+0.00, +0.00)     (+0.00, +0.00)      -0.22
           pucker    77.1    25.4      6     205  6.5e-10    0  0.644   13.16  5.0e-13     (-0.31, +0.26)     (-0.31, +0.26)      -0.00
         jaw_open   131.3    43.2     10     339  3.6e-07    0  0.378   28.85  1.2e-11    (-13.27, -6.55)    (-13.27, -6.55)      -0.00
+
+The same ``--tet-edge-mm 6`` run on a quiet box (2026-12-13 08:35-08:37 UTC, load 0.6-1.1,
+nothing else running; simulate step v1, before the frontalis origin anchor, which changes
+only brow_raise)::
+
+          preset  wall s   cpu s newton  cg its  rel res  inv  min J  max mm asym rel  corner L mm (x,y)  corner R mm (x,y) brow dy mm
+         neutral     7.5     7.4      0       0  0.0e+00    0  1.000    0.00  0.0e+00     (+0.00, +0.00)     (+0.00, +0.00)       0.00
+       eyes_open    11.9    11.7      3      56  5.8e-11    0  0.836    1.29  3.1e-14     (-0.00, +0.00)     (-0.00, +0.00)      -0.01
+     eyes_closed    15.0    14.8      4      93  1.5e-11    0  0.709    5.19  3.5e-15     (-0.00, +0.01)     (-0.00, +0.01)      -0.44
+           smile    12.8    12.6      3      90  1.7e-07    0  0.634    8.00  2.4e-09     (-3.11, +3.78)     (-3.11, +3.78)      -0.74
+      brow_raise    10.5    10.3      4      89  1.4e-07    0  0.301    7.99  6.7e-11     (-0.00, +0.00)     (-0.00, +0.00)       3.80
+           frown     9.9     9.8      3      58  5.1e-09    0  0.732    3.25  1.3e-12     (+0.00, +0.00)     (+0.00, +0.00)      -0.22
+          pucker    20.8    20.5      6     205  6.5e-10    0  0.644   13.16  5.0e-13     (-0.31, +0.26)     (-0.31, +0.26)      -0.00
+        jaw_open    34.9    34.6     10     339  3.6e-07    0  0.378   28.85  1.2e-11    (-13.27, -6.55)    (-13.27, -6.55)      -0.00
+
+So on 2 idle cores a ~100k-tet model takes 7.5-35 s per preset (jaw_open the longest,
+10 Newton iterations), within the 60 s goal; wall = CPU (one BLAS thread).
 """
 
 from __future__ import annotations
