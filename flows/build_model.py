@@ -119,7 +119,10 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
                                                   "grid_system", "surface_system", "curves")},
                       **p["export_model"])
     out.update({"model_files": ex, "collisions_report": co["report"], "remesh_report": rm["report"],
-                "ears_horns_report": eh["report"]})
+                "ears_horns_report": eh["report"],
+                # the exported flesh (model/flesh.vtu): what `anatomorph simulate` runs on;
+                # the template skin's `is_cap` field marks its neck cap
+                "model_tets": rm["tets_npz"], "model_flesh": rm["tets"], "template_skin": T["skin"]})
     return out
 
 

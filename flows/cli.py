@@ -245,13 +245,21 @@ def cmd_simulate(args) -> int:
 
     folder = Path(args.folder)
     store, outs, rec = _resolve_target(args, folder)
-    if "volume" not in outs:
+    if "model_tets" not in outs:
         from tasks.errors import AnatomorphError
 
-        raise AnatomorphError(f"{folder}: the model was built only until {rec.get('until')}; run "
-                              "`anatomorph run SCAN` without --until first")
-    refs = {"tets_npz": outs["volume"], "muscles": outs["model_muscles"], "skin": outs["surface_canonical"],
-            "joint": outs["model_joint"], "embed": outs["embed"], "embed_report": outs["embed_report"]}
+        if rec.get("until"):
+            raise AnatomorphError(f"{folder}: the model was built only until {rec.get('until')}; run "
+                                  "`anatomorph run SCAN` without --until first")
+        raise AnatomorphError(f"{folder}: the run record has no remeshed flesh (model_tets); run "
+                              f"`anatomorph rerun {folder}` first")
+    # the exported flesh (model/flesh.vtu: the remeshed, quality-checked tets) with the
+    # morphed muscles, skin and joint; no embedding given: template_embed computes the
+    # muscle embedding and skin binding of these tets (cached)
+    refs = {"tets_npz": outs["model_tets"], "muscles": outs["model_muscles"],
+            "skin": outs["surface_canonical"], "joint": outs["model_joint"]}
+    if "template_skin" in outs:
+        refs["cap_skin"] = outs["template_skin"]  # its is_cap field: the neck cap nodes
     T = store.load_json(outs["orientation"])["T_canonical_to_target"]
     acts = load_activations_file(args.activations) if args.activations else None
     preset = args.preset or ("smile" if acts is None else None)

@@ -15,9 +15,19 @@ For the CLI (``anatomorph simulate OUT/<name> --preset smile``) call
 ``muscles``, ``skin``, ``joint`` (``flows.build_template.template_steps`` returns all of
 them); a per-target model passes its morphed ones under the same names, plus optionally
 ``embed`` / ``embed_report`` (else they are computed by ``template_embed``) and
-``to_target`` is a parameter (4x4 canonical -> target similarity) for outputs in the
-target's frame. It returns ``{"skin", "tets", "report", "preview"}`` Refs for one preset
-(``skin`` PLY in template vertex order, ``tets`` VTU, ``report`` JSON, ``preview`` PNG),
+``cap_skin`` (the template skin, whose ``is_cap`` field marks the neck cap, for tets
+without their own ``skin_on_cap``: a target's remeshed flesh); ``to_target`` is a
+parameter (4x4 canonical -> target similarity) for outputs in the target's frame.
+
+A target (``anatomorph simulate OUT/<name>``, :func:`flows.cli.cmd_simulate`) is
+simulated on its exported flesh, the remeshed tets (``model_tets`` of
+:func:`flows.build_model.model_steps`, the mesh of ``model/flesh.vtu``), with its
+morphed muscles (``model_muscles``), morphed skin (``surface_canonical``) and joint
+(``model_joint``); the muscle embedding of those tets is computed here by
+``template_embed`` (cached per model, a few seconds).
+
+:func:`simulate_model` returns ``{"skin", "tets", "report", "preview"}`` Refs for one
+preset (``skin`` PLY in template vertex order, ``tets`` VTU, ``report`` JSON, ``preview`` PNG),
 or for ``"all"``: ``{preset: {...}, "sheet": Ref}``. :func:`export_simulation` writes
 them into an output folder (``skin.ply``, ``tets.vtu``, ``report.json``,
 ``preview.png``; ``"all"``: a sub-folder per preset and ``sheet.png``).
@@ -59,7 +69,7 @@ def simulate_steps(refs: Mapping[str, Ref], preset: str | None, *, activations: 
     def one(name, acts, jaw):
         return simulate(tets_npz=refs["tets_npz"], embed=emb["embed"], embed_report=emb["embed_report"],
                         joint=refs["joint"], skin=refs["skin"], muscles=refs.get("muscles"),
-                        activations=acts,
+                        cap_skin=refs.get("cap_skin"), activations=acts,
                         jaw_deg=float(jaw), label=name, **sp)
 
     if preset == "all":

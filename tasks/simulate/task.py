@@ -107,10 +107,12 @@ ANCHOR_ORIGINS = {"frontalis": 0.15}
 def model_fibres(A, E, *, morph_fibres=True):
     """The embedding's fibres in the model's rest configuration ``(fibre, report)``: on a
     morphed model (``TV_template`` in the tets) carried by each tet's morph gradient
-    (:func:`core.push_fibres`); on the template itself unchanged."""
+    (:func:`core.push_fibres`); on the template itself, and on a target's remeshed flesh
+    (embedded from the morphed muscles, no ``TV_template``), unchanged."""
     fib = np.asarray(E["fibre"], np.float64)
     if not morph_fibres or "TV_template" not in A:
-        return fib, {"fibres": "as embedded" + ("" if "TV_template" in A else " (template tets)")}
+        return fib, {"fibres": "as embedded" + ("" if "TV_template" in A
+                                                 else " (the embedding of these tets' own muscles)")}
     new = core.push_fibres(A["TV_template"], A["TV"], A["TT"], fib)
     on = np.linalg.norm(fib, axis=2) > 0.5
     ang = np.degrees(np.arccos(np.clip(np.abs(np.einsum("tki,tki->tk", fib, new)[on]), 0, 1)))
@@ -149,6 +151,20 @@ def anchor_nodes(A, muscles_obj, anchor_origins):
             rep[n] = {"u_max": u_max, "tets": int((np.nan_to_num(tu, nan=np.inf) < u_max).sum()),
                       "nodes_incl_mirror_tets": int(len(nodes))}
     return (np.unique(np.concatenate(out)) if out else np.zeros(0, np.int64)), rep
+
+
+def neck_cap_nodes(A, is_cap, F) -> np.ndarray:
+    """``skin_on_cap`` (p,) int8 of the tets' skin nodes from a vertex field ``is_cap``
+    of a skin with the faces ``F`` that the tets' ``skin_face`` indexes (the template
+    skin's topology): a node is on the neck cap when its bound triangle touches a cap
+    vertex (the rule of :func:`tasks.template_tets.task.template_tets`)."""
+    is_cap = np.asarray(is_cap).astype(bool)
+    F = np.asarray(F, np.int64)
+    sf = np.asarray(A["skin_face"], np.int64)
+    if len(is_cap) != int(F.max()) + 1 or (len(sf) and sf.max() >= len(F)):
+        raise MeshError(f"the neck cap field has {len(is_cap)} vertices / {len(F)} faces, the tets' skin "
+                        f"binding needs faces up to {int(sf.max()) if len(sf) else -1}")
+    return is_cap[F].any(1)[sf].astype(np.int8)
 
 
 def run(A, E, names, joint, skin_V, *, activations, jaw_deg, tol, max_iter, fix_neck,
@@ -207,9 +223,9 @@ def _solve(TV, TT, fixed, jaw, p0, joint, jaw_deg, E, act, material, tol, max_it
                       fib_act=act, material=material, tol=tol, max_iter=max_iter, log=log)
 
 
-@step("simulate", 2, extra_modules=PRESET_FILES)
+@step("simulate", 3, extra_modules=PRESET_FILES)
 def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin: Ref,
-             muscles: Ref | None = None, *,
+             muscles: Ref | None = None, cap_skin: Ref | None = None, *,
              activations: dict | None = None, jaw_deg: float = 0.0, label: str = "",
              tol: float = 1e-6, max_iter: int = 30, fix_neck: bool = True,
              youngs_pa: float = core.Material.youngs_pa, poisson: float = core.Material.poisson,
@@ -224,9 +240,21 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
 
     ``muscles`` (the model's muscles artifact, same frame as the tets) enables the origin
     anchors ``anchor_origins`` ({table muscle name: u_max}; None = :data:`ANCHOR_ORIGINS`,
-    ``{}`` = none); ``morph_fibres``: see :func:`model_fibres`."""
+    ``{}`` = none); ``morph_fibres``: see :func:`model_fibres`. ``cap_skin``: a skin of the
+    same topology as ``skin`` with the vertex field ``is_cap`` (the template skin): the
+    neck-cap nodes (``fix_neck``) are then recomputed from it and the tets' ``skin_face``
+    (:func:`neck_cap_nodes`), replacing the tets' own ``skin_on_cap`` (a target's remeshed
+    flesh has none set; on the template tets both agree)."""
     t0 = time.perf_counter()
     A = ctx.store.load_arrays(tets_npz)
+    if cap_skin is not None:
+        _, CF, cfields = ctx.store.load_mesh(cap_skin)
+        if "is_cap" not in cfields:
+            raise InputError(f"cap skin {cap_skin}", "has no vertex field 'is_cap' (the neck cap)")
+        try:
+            A = dict(A, skin_on_cap=neck_cap_nodes(A, cfields["is_cap"], CF))
+        except MeshError as e:
+            raise InputError(f"cap skin {cap_skin}", str(e)) from e
     E = ctx.store.load_arrays(embed)
     names = ctx.store.load_json(embed_report)["names"]
     J = ctx.store.load_json(joint)
@@ -262,6 +290,8 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
         "activations": {n: float(a) for n, a in zip(names, a_m) if a > 0},
         "jaw_deg": float(jaw_deg),
         "fix_neck": bool(fix_neck),
+        "neck_cap_nodes": int(np.asarray(A["skin_on_cap"]).astype(bool).sum()) if "skin_on_cap" in A else 0,
+        "neck_cap_from": "cap_skin" if cap_skin is not None else "tets",
         "n_dirichlet": {"fixed": int((dmask == 1).sum()), "jaw": int((dmask == 2).sum())},
         "skin_max_displacement_mm": float(disp_mm.max()),
         "frame": "target" if to_target is not None else "canonical, metres",
