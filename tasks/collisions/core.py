@@ -278,15 +278,18 @@ def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
             X, bad, Ds, cost = Xt, bad_t, Ds_t, cost_t
             n_pre += 1
     it = 0
-    best = None        # (samples across, pass, X): kept when the passes do not converge
+    # ((samples across, edge crossings), pass, X): the best state, kept when the passes do
+    # not converge (crossings are counted once the samples are clear, else unknown = inf)
+    best = None
     converged = False
     for it in range(1, max_iter + 1):
         bad, Ds, Ps, n_across = _needed(SV, SF, fn, X, F, owners, req, side, margin)
-        if best is None or n_across < best[0]:
-            best = (n_across, it - 1, X.copy())
         # the edge/triangle crossings no sample sees, once the samples are all clear
         ask, n_cross = (_crossing_asks(SV, SF, fn, SVN, SE, X, F, Ein, side, margin)
-                        if edge_check and not bad.any() else (None, 0))
+                        if edge_check and not bad.any() else (None, None))
+        score = (n_across, np.inf if n_cross is None else n_cross)
+        if best is None or score < best[0]:
+            best = (score, it - 1, X.copy())
         if not bad.any() and not n_cross:
             it -= 1
             converged = True
@@ -342,10 +345,17 @@ def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
     kept_pass = None
     if not converged and max_iter > 0:
         # not converged (a part wedged in a slot narrower than itself): keep the pass
-        # with the fewest samples across, never one worse than where it started (the
-        # repeated dents of the HM08 upper incisors ran 25-182 mm away)
+        # with the fewest samples across, then the fewest edge crossings, never one worse
+        # than where it started (the repeated dents of the HM08 upper incisors ran 25-182
+        # mm away; on HM08 7003 the cranium's edge crossings went 402 -> 74 by the first
+        # pass with all samples clear, which a samples-only rule kept)
         n_across = _needed(SV, SF, fn, X, F, owners, req, side, margin)[3]
-        if n_across >= best[0]:
+        if edge_check and n_across == 0:
+            c = crossings(SV, SF, X, F, skin_edges=SE, edges=Ein)
+            final = (0, len(c[0]) + len(c[2]))
+        else:
+            final = (n_across, np.inf)
+        if best[0] < final:
             kept_pass = best[1]
             X = best[2]
     after = violations(SV, SF, X, F, side, margin=0.0)
