@@ -34,7 +34,49 @@ thresholds mean the same on every head. Columns:
   collision repair that ran away shows here (session 6: 25-208 mm on 9 of the 15 models
   before the teeth moves were capped).
 
-Last figures: see the issue 6 closing note (this script is new in session 6).
+Last figures (2026-12-13 10:05-10:40 UTC, load 5-8): the 16 heads of issue 6 (10 varied
+HM08 heads from bench/consistency.py's generator, seeds 7000-7009, random pose, units and
+scale, every second one remeshed; the 6 heads of shared/data) through ``anatomorph batch
+/tmp/s6/scans --out /tmp/s6/out2 --jobs 2`` at commit c7245ac (collisions v3 with the
+edge check and the teeth cap, remesh with the quality guarantee and the lips opened);
+``run s`` is the batch's wall time for the steps it ran (collisions, remesh, export; 1 s
+where another process had built them)::
+
+               model     tri  run s   tets inv min dih  <5   X in bone mus in in 1mm   mouth    lids  ears    cm3 teeth
+      creature_beast   64618    173  49976   0    8.77   0 244       5  0.963  0.983   18/31    0/11  1250  23.07   4.8
+          crossings {'skin-eye_left': 170, 'skin-eye_right': 74}
+          muscles under the inside rule (fraction, needed) {'orbicularis_oculi_palpebral_left': (0.826, 0.9), 'orbicularis_oculi_palpebral_right': (0.769, 0.9)}
+           hm08_7000    8788    133  51853   0    5.46   0   0       1  0.968  0.977   2/115    2/18   375   5.09   2.4
+           hm08_7001   11820    415  53273   0   10.53   0  30       4  0.970  0.979    2/34    3/17   154   2.25   2.4
+          crossings {'skin-eye_left': 30}
+           hm08_7002    8788    521  51966   0    8.00   0   0       8  0.974  0.987    3/59     5/9   388   7.25   2.4
+           hm08_7003   10592    552  54636   0   10.78   0  74       1  0.967  0.981    0/42    4/34  1248  21.56   2.4
+          crossings {'skin-cranium': 74}
+           hm08_7004    8788    441  41005   0    6.22   0   0       3  0.968  0.976  20/151    1/24   574   7.96   2.4
+           hm08_7005   10710    740  48612   0   12.75   0   0       2  0.979  0.989    1/17    5/38   590   9.80   2.4
+           hm08_7006    8788    733  49266   0   10.25   0  24       0  0.973  0.982    2/74    5/20   723  10.22   2.4
+          crossings {'skin-cranium': 24}
+           hm08_7007   11861    165  59894   0    9.31   0   0       5  0.977  0.990     0/5    7/29   319   5.07   2.4
+           hm08_7008    8788    135  53280   0    5.40   0   0       1  0.971  0.984    9/19    6/23    76   1.79   2.3
+           hm08_7009   16109    182  61501   0    6.67   0  44       1  0.976  0.987    1/11    1/36   192   4.16   2.4
+          crossings {'skin-eye_right': 44}
+           ict_dev_0   67058    134  75136   0    5.33   0   0       2  0.986  0.995    4/77     0/0  1215  28.74   2.4
+          muscles under the inside rule (fraction, needed) {'orbicularis_oris_lower': (0.903, 0.97)}
+           ict_dev_1   22288      1  63835   0    7.19   0   0       2  0.978  0.992  13/109    2/30  1057  17.09   2.3
+          muscles under the inside rule (fraction, needed) {'levator_labii_superioris_alaeque_nasi_left': (0.894, 0.9299999999999999)}
+           ict_dev_2   22288    205  64074   0    8.74   0  32       6  0.974  0.993   5/131    2/11  1063  11.45   2.4
+          crossings {'skin-cranium': 32}
+           ict_dev_3   56719      1  68444   0   10.98   0   0       3  0.994  0.999  15/108     1/3   505  11.28   2.3
+
+Met on all 16: 0 inverted tets, minimum dihedral >= 5 deg (lowest 5.33, ict_dev_0), teeth
+intact, ears/horns in the flesh (the creature's 1250 tets beyond its skin, 23 cm^3).
+Not met: edge crossings of the skin with the eyes or the cranium on 7 of 16 (the eye
+pockets' deep skin and capped fans reaching into the orbit: the repair's 20 passes do
+not converge there; the statue's carved eyes are inside its cranium); 0-8 flesh tets with
+their centroid in a bone; 4 heads with a muscle under the inside rule (the palpebral
+orbicularis oculi on the creature and the statue, orbicularis oris lower on ict_dev_0,
+levator labii superioris alaeque nasi on ict_dev_1); some lip and lid gap probes meshed
+over on most heads.
 """
 
 from __future__ import annotations
