@@ -67,6 +67,9 @@ where another process had built them)::
            ict_dev_2   22288    205  64074   0    8.74   0  32       6  0.974  0.993   5/131    2/11  1063  11.45   2.4
           crossings {'skin-cranium': 32}
            ict_dev_3   56719      1  68444   0   10.98   0   0       3  0.994  0.999  15/108     1/3   505  11.28   2.3
+         statue_igea  268686    231  46302   0   10.93   0 1039       3  0.961  0.982   20/64     5/8   654  12.04   2.4
+          crossings {'skin-cranium': 832, 'cranium-eye_left': 128, 'cranium-eye_right': 79}
+          muscles under the inside rule (fraction, needed) {'orbicularis_oculi_palpebral_left': (0.671, 0.9), 'orbicularis_oculi_palpebral_right': (0.676, 0.9)}
 
 Met on all 16: 0 inverted tets, minimum dihedral >= 5 deg (lowest 5.33, ict_dev_0), teeth
 intact, ears/horns in the flesh (the creature's 1250 tets beyond its skin, 23 cm^3).
