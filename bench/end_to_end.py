@@ -233,8 +233,7 @@ def eyelid_gap(store, rm, co, Vn, F, rr, mouth=False):
     ``mouth``: the same for the skin at fusion risk outside the eyelid region (the lips;
     their closed gaps are mostly < 0.5 mm, under the chordal error of 7 mm tets, so a
     "fused" probe there may only be the new surface's sag)."""
-    import trimesh
-
+    from models import facing_gaps
     from tasks.remesh import core as rc
     from tasks.remesh.task import eyelid_region
     from tasks.template_tets import core as tc
@@ -255,16 +254,7 @@ def eyelid_gap(store, rm, co, Vn, F, rr, mouth=False):
                    risk_opened=rr.get("lid_risk_vertices_opened"))
     if not len(at):
         return out
-    N = rc.vertex_normals(Vn, F)
-    m = trimesh.Trimesh(Vn, F, process=False)
-    loc, ri, ti = m.ray.intersects_location(Vn[at] + 1e-7 * N[at], N[at], multiple_hits=True)
-    g = np.full(len(at), np.inf)
-    for k in range(len(at)):
-        s = np.flatnonzero(ri == k)
-        dist = np.linalg.norm(loc[s] - Vn[at[k]], axis=1)
-        ok = (dist > 1e-6) & (m.face_normals[ti[s]] @ N[at[k]] < -0.2)
-        if ok.any():
-            g[k] = dist[ok].min()
+    g, N = facing_gaps(Vn, F, at)
     sel = g < 2.0 * eps
     out["gap_probes"] = int(sel.sum())
     if not sel.any():

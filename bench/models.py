@@ -112,26 +112,36 @@ def load_mesh(p: Path, T):
     return _apply(T, m.vertices), np.asarray(m.faces, np.int64)
 
 
-def gap_probes(SV, SF, region):
-    """Skin vertices in ``region`` facing other skin within GAP_M along their normal: the
-    middle points of those gaps (k, 3)."""
+def facing_gaps(SV, SF, at):
+    """For the skin vertices ``at``: the distance along the outward normal to the first
+    skin triangle that faces back (the other lip or lid; inf where none), and the vertex
+    normals ``(g (k,), N (n, 3))``."""
     import trimesh
 
     from tasks.remesh import core as rc
 
-    at = np.flatnonzero(region & rc.fusion_risk(SV, SF, GAP_M))
-    if not len(at):
-        return np.zeros((0, 3))
     N = rc.vertex_normals(SV, SF)
+    g = np.full(len(at), np.inf)
+    if not len(at):
+        return g, N
     m = trimesh.Trimesh(SV, SF, process=False)
     loc, ri, ti = m.ray.intersects_location(SV[at] + 1e-7 * N[at], N[at], multiple_hits=True)
-    g = np.full(len(at), np.inf)
     for k in range(len(at)):
         s = np.flatnonzero(ri == k)
         d = np.linalg.norm(loc[s] - SV[at[k]], axis=1)
         ok = (d > 1e-6) & (m.face_normals[ti[s]] @ N[at[k]] < -0.2)
         if ok.any():
             g[k] = d[ok].min()
+    return g, N
+
+
+def gap_probes(SV, SF, region):
+    """Skin vertices in ``region`` facing other skin within GAP_M along their normal: the
+    middle points of those gaps (k, 3)."""
+    from tasks.remesh import core as rc
+
+    at = np.flatnonzero(region & rc.fusion_risk(SV, SF, GAP_M))
+    g, N = facing_gaps(SV, SF, at)
     sel = g < GAP_M
     return SV[at[sel]] + 0.5 * g[sel, None] * N[at[sel]]
 
