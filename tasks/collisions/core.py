@@ -134,18 +134,15 @@ def _needed(SV, SF, fn, X, F, owners, req, side, margin):
 
 
 def _unique_edges(F):
-    return np.unique(np.sort(np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+    from tasks.template_bones.core import _edges
+
+    return _edges(np.asarray(F, np.int64))
 
 
 def _dist_to(V, F, P):
-    import igl
+    from tasks.template_tets.core import _closest
 
-    P = np.ascontiguousarray(np.asarray(P, np.float64).reshape(-1, 3))
-    if not len(P):
-        return np.zeros(0)
-    d2, _, _ = igl.point_mesh_squared_distance(P, np.ascontiguousarray(V, np.float64),
-                                               np.ascontiguousarray(F, np.int64))
-    return np.sqrt(np.asarray(d2))
+    return _closest(V, F, np.asarray(P, np.float64).reshape(-1, 3))[0]
 
 
 def crossings(SV, SF, X, F, *, skin_edges=None, edges=None):
@@ -343,6 +340,9 @@ def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
             nR = np.linalg.norm(R_, axis=1, keepdims=True)
             X = V0 + R_ * np.minimum(1.0, float(max_move) / np.maximum(nR, 1e-300))
     kept_pass = None
+    cr = None          # the crossings of the returned state, when already counted
+    if converged and edge_check:
+        cr = 0         # the loop stopped because there were none
     if not converged and max_iter > 0:
         # not converged (a part wedged in a slot narrower than itself): keep the pass
         # with the fewest samples across, then the fewest edge crossings, never one worse
@@ -352,16 +352,20 @@ def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
         n_across = _needed(SV, SF, fn, X, F, owners, req, side, margin)[3]
         if edge_check and n_across == 0:
             c = crossings(SV, SF, X, F, skin_edges=SE, edges=Ein)
-            final = (0, len(c[0]) + len(c[2]))
+            cr = len(c[0]) + len(c[2])
+            final = (0, cr)
         else:
             final = (n_across, np.inf)
         if best[0] < final:
             kept_pass = best[1]
             X = best[2]
+            cr = None
     after = violations(SV, SF, X, F, side, margin=0.0)
-    cr = crossings(SV, SF, X, F, skin_edges=SE, edges=Ein)
+    if cr is None:
+        c = crossings(SV, SF, X, F, skin_edges=SE, edges=Ein)
+        cr = len(c[0]) + len(c[2])
     before["edge_crossings"] = n_cross0
-    after["edge_crossings"] = int(len(cr[0]) + len(cr[2]))
+    after["edge_crossings"] = int(cr)
     mv = np.linalg.norm(X - V0, axis=1)
     return X, {"side": "inside" if side < 0 else "outside", "margin_m": margin,
                "before": before, "after": after, "iterations": it, "prefit_passes": n_pre,
