@@ -382,6 +382,17 @@ def facing_partners(SV, SF, idx, gap: float, *, iters: int = 14, min_facing: flo
     return out
 
 
+def in_bone(TV, TT, bones) -> np.ndarray:
+    """``(t,) bool``: tets whose centroid lies inside one of the closed ``bones``
+    (``[(V, F), ...]``; generalized winding number > 0.5)."""
+    C = np.asarray(TV, np.float64)[np.asarray(TT, np.int64)].mean(1)
+    out = np.zeros(len(C), bool)
+    for BV, BF in bones:
+        if len(BF):
+            out |= tets_core.winding(BV, BF, C) > 0.5
+    return out
+
+
 def peel_bad(TV, TT, bad, *, max_passes: int = 6):
     """Remove the tets flagged ``bad`` (inverted or slivers) that touch the boundary with
     a face, keeping the boundary a manifold (:func:`tasks.template_tets.core.peel_flagged`,
@@ -800,6 +811,12 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
     bad = (tets_core.tet_volumes(NVc, NT) <= 0) | \
         (tets_core.dihedral_angles(NVc, NT).min(1) < min_dihedral_deg)
     n_bad_closed = int(bad.sum())
+    # ... and the tets whose centroid lies inside a bone (fTetWild's boundary is only
+    # within its envelope of the bone surface: flat tets on the jaw or cranium, 0-8 per
+    # head on the 16 heads of session 6); their nodes are all bone nodes, held by the bone
+    inb = in_bone(NVc, NT, [(CV, CF), (JV, JF)])
+    n_in_bone = int(inb.sum())
+    bad |= inb
     n_peeled = 0
     if bad.any():
         keep = peel_bad(NVc, NT, bad)
@@ -849,6 +866,20 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
         NVc, NT, info, NVo, q_repair = _repair(NVc, NT, info, NVo, surfs, tol,
                                                min_dihedral_deg, extra is not None,
                                                envelope_m)
+    # 4f. tets in a bone that the repairs left or made: peeled (boundary kept a manifold)
+    inb = in_bone(NVc, NT, [(CV, CF), (JV, JF)])
+    n_peeled_bone = 0
+    if inb.any():
+        keep = peel_bad(NVc, NT, inb)
+        n_peeled_bone = int((~keep).sum())
+        if n_peeled_bone:
+            rep0 = info.report
+            NVc, NT, info, used = _rebuild(NVc, NT[keep], [(SV, SF), (CV, CF), (JV, JF)], label_tol)
+            info.report = rep0
+            if extra is not None:
+                _label_extra(NVc, info, (EV, EF), label_tol)
+            NVo = NVo[used]
+    n_in_bone_final = int(in_bone(NVc, NT, [(CV, CF), (JV, JF)]).sum())
     t["close_relax"] = time.perf_counter() - t2
     # 5. per-tet data
     t3 = time.perf_counter()
@@ -875,6 +906,8 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
                                           & np.asarray(lid_region, bool)).sum())
                                      if (lid_region is not None and opening) else None),
         "bad_after_closing": n_bad_closed, "peeled_after_closing": n_peeled,
+        "tets_in_bone_after_closing": n_in_bone, "tets_in_bone_peeled_late": n_peeled_bone,
+        "tets_in_bone": n_in_bone_final,
         "open_max_displacement_m": float(np.linalg.norm(U, axis=1).max()) if len(U) else 0.0,
         "skin_vertices_outside_old_tets": int((~s_in).sum()),
         "quality_open": q_open, "quality": q, "relax_iterations": int(n_it),

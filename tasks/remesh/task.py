@@ -92,7 +92,7 @@ def mouth_region(SV, teeth, *, half_height_m: float = 6e-3, half_width_m: float 
             & (np.abs(SV[:, 2]) < half_width_m))
 
 
-@step("remesh", 3)
+@step("remesh", 4)
 def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint: Ref,
            embed: Ref | None = None, muscles: Ref | None = None, ears: Ref | None = None,
            parts: Ref | None = None, *, lid_open_rel: float = 1.0, eyelid_margin_mm: float = 8.0,

@@ -74,6 +74,31 @@ def test_remesh_quality_and_surface(head, open_deg):
     assert t.shape == (len(r.TT),) and t.min() >= 0
     if open_deg:
         assert r.report["opened"] and r.report["open_max_displacement_m"] > 1e-3
+    # no flesh tet has its centroid inside a bone (checked with a signed distance, not the
+    # winding number the step uses)
+    import igl
+
+    C = r.TV[r.TT].mean(1)
+    for BV, BF_ in ((_warp(head["cranium"][0]), head["cranium"][1]), (_warp(head["jaw"][0]), head["jaw"][1])):
+        sd = igl.signed_distance(C, np.ascontiguousarray(BV), np.ascontiguousarray(BF_, np.int64))[0]
+        assert (sd > 0).all(), int((sd <= 0).sum())
+    assert r.report["tets_in_bone"] == 0
+
+
+def test_in_bone_matches_the_sphere():
+    """Analytic: a tet's centroid is inside a sphere bone iff it is closer to the centre
+    than the radius (away from the faceted surface)."""
+    from tests.remesh.shapes import tet_block
+
+    TV, TT = tet_block(6, 0.06)
+    BV, BF = sphere(0.018, 4, (0.003, -0.002, 0.001))
+    C = TV[TT].mean(1)
+    r = np.linalg.norm(C - np.array([0.003, -0.002, 0.001]), axis=1)
+    got = rc.in_bone(TV, TT, [(BV, BF)])
+    clear = np.abs(r - 0.018) > 5e-4
+    assert got[clear].tolist() == (r[clear] < 0.018).tolist()
+    assert got.sum() > 0 and (~got).sum() > 0
+    assert not rc.in_bone(TV, TT, [(BV + 1.0, BF)]).any()
 
 
 @pytest.mark.slow
