@@ -34,52 +34,65 @@ thresholds mean the same on every head. Columns:
   collision repair that ran away shows here (session 6: 25-208 mm on 9 of the 15 models
   before the teeth moves were capped).
 
-Last figures (2026-12-13 10:05-10:40 UTC, load 5-8): the 16 heads of issue 6 (10 varied
-HM08 heads from bench/consistency.py's generator, seeds 7000-7009, random pose, units and
-scale, every second one remeshed; the 6 heads of shared/data) through ``anatomorph batch
-/tmp/s6/scans --out /tmp/s6/out2 --jobs 2`` at commit c7245ac (collisions v3 with the
-edge check and the teeth cap, remesh with the quality guarantee and the lips opened);
-``run s`` is the batch's wall time for the steps it ran (collisions, remesh, export; 1 s
-where another process had built them)::
+Last figures (2026-12-13 11:48-12:45 UTC): the 16 heads of issue 6 (10 varied HM08 heads
+from bench/consistency.py's generator, seeds 7000-7009, random pose, units and scale, every
+second one remeshed; the 6 heads of shared/data) through ``nice -n 5 anatomorph batch
+/tmp/s6/scans --out /tmp/s7/out --jobs 2`` at commit 21ad72e plus the remesh peel of tets
+in a bone (remesh v4); ``run s`` is the batch's wall time for the steps it ran (remesh,
+export)::
 
                model     tri  run s   tets inv min dih  <5   X in bone mus in in 1mm   mouth    lids  ears    cm3 teeth
-      creature_beast   64618    173  49976   0    8.77   0 244       5  0.963  0.983   18/31    0/11  1250  23.07   4.8
-          crossings {'skin-eye_left': 170, 'skin-eye_right': 74}
-          muscles under the inside rule (fraction, needed) {'orbicularis_oculi_palpebral_left': (0.826, 0.9), 'orbicularis_oculi_palpebral_right': (0.769, 0.9)}
-           hm08_7000    8788    133  51853   0    5.46   0   0       1  0.968  0.977   2/115    2/18   375   5.09   2.4
-           hm08_7001   11820    415  53273   0   10.53   0  30       4  0.970  0.979    2/34    3/17   154   2.25   2.4
-          crossings {'skin-eye_left': 30}
-           hm08_7002    8788    521  51966   0    8.00   0   0       8  0.974  0.987    3/59     5/9   388   7.25   2.4
-           hm08_7003   10592    552  54636   0   10.78   0  74       1  0.967  0.981    0/42    4/34  1248  21.56   2.4
-          crossings {'skin-cranium': 74}
-           hm08_7004    8788    441  41005   0    6.22   0   0       3  0.968  0.976  20/151    1/24   574   7.96   2.4
-           hm08_7005   10710    740  48612   0   12.75   0   0       2  0.979  0.989    1/17    5/38   590   9.80   2.4
-           hm08_7006    8788    733  49266   0   10.25   0  24       0  0.973  0.982    2/74    5/20   723  10.22   2.4
-          crossings {'skin-cranium': 24}
-           hm08_7007   11861    165  59894   0    9.31   0   0       5  0.977  0.990     0/5    7/29   319   5.07   2.4
-           hm08_7008    8788    135  53280   0    5.40   0   0       1  0.971  0.984    9/19    6/23    76   1.79   2.3
-           hm08_7009   16109    182  61501   0    6.67   0  44       1  0.976  0.987    1/11    1/36   192   4.16   2.4
-          crossings {'skin-eye_right': 44}
-           ict_dev_0   67058    134  75136   0    5.33   0   0       2  0.986  0.995    4/77     0/0  1215  28.74   2.4
-          muscles under the inside rule (fraction, needed) {'orbicularis_oris_lower': (0.903, 0.97)}
-           ict_dev_1   22288      1  63835   0    7.19   0   0       2  0.978  0.992  13/109    2/30  1057  17.09   2.3
-          muscles under the inside rule (fraction, needed) {'levator_labii_superioris_alaeque_nasi_left': (0.894, 0.9299999999999999)}
-           ict_dev_2   22288    205  64074   0    8.74   0  32       6  0.974  0.993   5/131    2/11  1063  11.45   2.4
+      creature_beast   64618    193  49845   0    8.40   0 202       3  0.963  0.982   16/31    0/11  1246  23.07   4.8
+          crossings {'skin-eye_left': 180, 'skin-eye_right': 22}
+          muscles under the inside rule (fraction, needed) {'depressor_labii_inferioris_left': (0.958, 0.97), 'orbicularis_oculi_palpebral_left': (0.785, 0.9), 'orbicularis_oculi_palpebral_right': (0.812, 0.9)}
+           hm08_7000    8788    160  52372   0    5.17   0   0       3  0.965  0.978   2/115    1/18   394   5.09   2.4
+           hm08_7001   11820    194  51754   0    6.18   0   8       1  0.970  0.979    6/34    3/17   127   2.25   2.4
+          crossings {'skin-eye_left': 8}
+           hm08_7002    8788    257  53279   0    5.53   0   0       1  0.975  0.984    5/59     4/9   348   7.25   2.4
+           hm08_7003   10592    185  55300   0    5.73   0  60       5  0.969  0.979    0/42    2/34  1428  21.56   2.4
+          crossings {'skin-cranium': 60}
+           hm08_7004    8788    164  41419   0    5.58   0   0       1  0.970  0.978  28/151    1/24   514   7.96   2.4
+           hm08_7005   10710    163  49344   0    8.98   0   0       4  0.979  0.989    0/17    4/38   613   9.80   2.4
+           hm08_7006    8788    198  47271   0   12.41   0  18       2  0.973  0.983    4/74    5/20   639  10.22   2.4
+          crossings {'skin-cranium': 18}
+           hm08_7007   11861    165  58285   0   11.28   0   0       2  0.974  0.985     0/5    4/29   328   5.07   2.4
+           hm08_7008    8788    196  50303   0   10.25   0   0       1  0.972  0.984    5/19    8/23    69   1.79   2.3
+           hm08_7009   16109    162  59403   0    5.33   0  10       2  0.974  0.987    1/11    6/36   157   4.16   2.4
+          crossings {'skin-eye_right': 10}
+           ict_dev_0   67058    188  76233   0    5.18   0   0       2  0.988  0.997    9/77     0/0  1162  28.74   2.4
+          muscles under the inside rule (fraction, needed) {'orbicularis_oris_lower': (0.961, 0.97)}
+           ict_dev_1   22288    153  63404   0    7.38   0   0       2  0.976  0.991  13/109    7/30   892  17.09   2.3
+          muscles under the inside rule (fraction, needed) {'levator_labii_superioris_alaeque_nasi_left': (0.896, 0.9299999999999999)}
+           ict_dev_2   22288    177  64105   0    6.71   0  32       4  0.978  0.996   7/131    1/11   814  11.45   2.4
           crossings {'skin-cranium': 32}
-           ict_dev_3   56719      1  68444   0   10.98   0   0       3  0.994  0.999  15/108     1/3   505  11.28   2.3
-         statue_igea  268686    231  46302   0   10.93   0 1039       3  0.961  0.982   20/64     5/8   654  12.04   2.4
+           ict_dev_3   56719    153  67424   0   13.19   0   0       0  0.993  0.999  11/108     0/3   590  11.28   2.3
+         statue_igea  268686    136  49130   0    5.95   0 1039       2  0.970  0.986   35/64     4/8   713  12.04   2.4
           crossings {'skin-cranium': 832, 'cranium-eye_left': 128, 'cranium-eye_right': 79}
-          muscles under the inside rule (fraction, needed) {'orbicularis_oculi_palpebral_left': (0.671, 0.9), 'orbicularis_oculi_palpebral_right': (0.676, 0.9)}
+          muscles under the inside rule (fraction, needed) {'orbicularis_oculi_palpebral_left': (0.671, 0.9), 'orbicularis_oculi_palpebral_right': (0.819, 0.9)}
 
-Met on all 16: 0 inverted tets, minimum dihedral >= 5 deg (lowest 5.33, ict_dev_0), teeth
-intact, ears/horns in the flesh (the creature's 1250 tets beyond its skin, 23 cm^3).
-Not met: edge crossings of the skin with the eyes or the cranium on 7 of 16 (the eye
-pockets' deep skin and capped fans reaching into the orbit: the repair's 20 passes do
-not converge there; the statue's carved eyes are inside its cranium); 0-8 flesh tets with
-their centroid in a bone; 4 heads with a muscle under the inside rule (the palpebral
-orbicularis oculi on the creature and the statue, orbicularis oris lower on ict_dev_0,
-levator labii superioris alaeque nasi on ict_dev_1); some lip and lid gap probes meshed
-over on most heads.
+The columns added afterwards (same folders, 8 heads): skin self-intersecting triangles
+(:func:`skin_self_intersections`) 83 (hm08_7000), 330 (7001), 146 (7003), 124 (7006), 269
+(7009), 133 (ict_dev_2), 1372 (creature), 1130 (statue); the skin crossings that touch one of
+them: 7001 8 of 8, 7006 18 of 18, 7009 10 of 10, 7003 42 of 60, ict_dev_2 17 of 32, creature
+98 of 202, statue 131 of 832; the in-bone centroids lie at most 0.01-0.35 mm inside the bone
+(the fTetWild envelope is ~1.5 mm).
+
+Met on all 16: 0 inverted tets, minimum dihedral >= 5 deg (lowest 5.17, hm08_7000), teeth
+intact, ears/horns in the flesh (the creature's 1246 tets beyond its skin, 23 cm^3).
+Not met: edge crossings of the skin with the eyes or the cranium on 7 of 16. The morphed
+skin crosses itself on every head (83-1372 triangles: the eyelids and eye pockets, the lips,
+the nostrils), and most of the remaining crossings are at those places, where the side
+of the skin an inner surface must keep to is not defined and the repair does not
+converge (the fix belongs to surface_morph: two local pushes tried offline in session 7
+made the count grow). The statue's carved eyes
+are inside its cranium. 1-5 flesh tets per head have their centroid inside a bone, at
+most 0.35 mm deep (peeling them keeps the boundary a manifold only where they touch it;
+the rest are within fTetWild's envelope of the bone surface). 4 heads have a muscle under
+the inside rule (the palpebral orbicularis oculi on the creature and the statue, in lids
+whose skin crosses itself, where the confinement of :mod:`tasks.volume_morph` did not
+converge in its 20 + 20 passes on the creature;
+depressor labii inferioris on the creature; orbicularis oris lower on ict_dev_0; LLSAN on
+ict_dev_1). Some lip and lid gap probes are meshed over on most heads.
 """
 
 from __future__ import annotations
@@ -172,6 +185,17 @@ def mouth_region(n: int) -> np.ndarray:
     return _MOUTH[n]
 
 
+def skin_self_intersections(SV, SF) -> np.ndarray:
+    """``(m,) bool``: the skin triangles that cross another skin triangle (pymeshlab's
+    per-face self-intersection test)."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(np.ascontiguousarray(SV, np.float64), np.ascontiguousarray(SF, np.int32)))
+    ms.compute_selection_by_self_intersections_per_face()
+    return np.asarray(ms.current_mesh().face_selection_array(), bool)
+
+
 def check(folder: Path) -> dict:
     import meshio
 
@@ -193,9 +217,28 @@ def check(folder: Path) -> dict:
     dih = tc.dihedral_angles(TV, TT)
     dmin = dih.min(axis=1)
     mesh = {k: load_mesh(md / f"{k}.ply", T) for k in ("skin", "cranium", "jaw", "eye_left", "eye_right")}
-    cross = {f"{a}-{b}": sum(len(c) for c in crossings(*mesh[a], *mesh[b])[::2]) for a, b in PAIRS}
+    from tasks.template_bones.core import _edges
+
+    SV0, SF0 = mesh["skin"]
+    sx = skin_self_intersections(SV0, SF0)
+    sxv = np.zeros(len(SV0), bool)
+    sxv[SF0[sx].ravel()] = True
+    SE0 = _edges(SF0)
+    cross, cross_at_sx = {}, {}
+    for a, b in PAIRS:
+        c = crossings(*mesh[a], *mesh[b])
+        cross[f"{a}-{b}"] = len(c[0]) + len(c[2])
+        if a == "skin":
+            # crossings whose skin triangle / skin edge touches a self-intersecting skin
+            # triangle: there the skin crosses itself, and no inner surface can clear it
+            cross_at_sx[f"{a}-{b}"] = int(sxv[SF0[c[1]]].any(1).sum() + sxv[SE0[c[2]]].any(1).sum())
     C = TV[TT].mean(1)
-    inbone = {k: int((tc.winding(*mesh[k], C) > 0.5).sum()) for k in ("cranium", "jaw", "eye_left", "eye_right")}
+    inbone, depth = {}, 0.0
+    for k in ("cranium", "jaw", "eye_left", "eye_right"):
+        m = tc.winding(*mesh[k], C) > 0.5
+        inbone[k] = int(m.sum())
+        if m.any():   # how deep inside the bone those centroids lie
+            depth = max(depth, float(tc._closest(*mesh[k], C[m])[0].max()))
     mfiles = sorted((md / "muscles").glob("*.ply"))
     Ms = [load_mesh(p, T)[0] for p in mfiles]
     MP = np.vstack(Ms)
@@ -247,7 +290,8 @@ def check(folder: Path) -> dict:
     return {"name": folder.name, "tets": int(len(TT)), "inv": int((vol <= 0).sum()),
             "min_dih": float(dmin.min()), "below5": int((dmin < 5).sum()),
             "crossings": cross, "X": int(sum(cross.values())), "in_bone": inbone,
-            "in_bone_total": int(sum(inbone.values())),
+            "in_bone_total": int(sum(inbone.values())), "in_bone_max_depth_mm": round(1e3 * depth, 2),
+            "skin_self_x_faces": int(sx.sum()), "crossings_at_skin_self_x": cross_at_sx,
             "muscle_in": float(ins.mean()), "muscle_in_1mm": float(near.mean()),
             "muscles_below_rule": mus_fail,
             "mouth": lm["mouth"], "lids": lm["lids"],
@@ -285,8 +329,12 @@ def main(argv=None):
               f"{r['muscle_in']:6.3f} {r['muscle_in_1mm']:6.3f} {'%d/%d' % r['mouth']:>7} "
               f"{'%d/%d' % r['lids']:>7} {r['ears_tets'] if r['ears_tets'] is not None else '-':>5} "
               f"{r['ears_cm3']:6.2f} {r['teeth_max_edge_mm']:5.1f}", flush=True)
+        print(f"      skin self-intersecting triangles {r['skin_self_x_faces']}; in-bone centroids at most "
+              f"{r['in_bone_max_depth_mm']:.2f} mm deep", flush=True)
         if r["X"]:
-            print("      crossings", {k: v for k, v in r["crossings"].items() if v}, flush=True)
+            print("      crossings", {k: v for k, v in r["crossings"].items() if v},
+                  "of which at skin self-intersections",
+                  {k: v for k, v in r["crossings_at_skin_self_x"].items() if v}, flush=True)
         if r["muscles_below_rule"]:
             print("      muscles under the inside rule (fraction, needed)", r["muscles_below_rule"], flush=True)
     if a.json:
