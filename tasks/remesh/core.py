@@ -442,6 +442,24 @@ def _rebuild(TV, TT, surfaces, tol):
     return TV, TT, info, used
 
 
+def _peel_rebuild(NVc, NT, NVo, info, flag, surfaces, tol, extra):
+    """Peel the ``flag``-ged tets that :func:`peel_bad` can take (the boundary stays a
+    manifold), then relabel and rebind (:func:`_rebuild`; ``extra``: the ear / horn
+    surface). Returns ``(NVc, NT, info, NVo, n_peeled)``."""
+    if not np.any(flag):
+        return NVc, NT, info, NVo, 0
+    keep = peel_bad(NVc, NT, flag)
+    n = int((~keep).sum())
+    if n:
+        rep0 = info.report
+        NVc, NT, info, used = _rebuild(NVc, NT[keep], surfaces, tol)
+        info.report = rep0
+        if extra is not None:
+            _label_extra(NVc, info, extra, tol)
+        NVo = NVo[used]
+    return NVc, NT, info, NVo, n
+
+
 def _repair(NVc, NT, info, NVo, surfs, tol, min_deg, has_extra, flip_tol):
     """:func:`tasks.remesh.repair.repair_slivers` on the closed mesh (boundary faces keep
     their labels; a boundary node slides on its label's surface of ``surfs``), then the
@@ -817,19 +835,10 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
     inb = in_bone(NVc, NT, [(CV, CF), (JV, JF)])
     n_in_bone = int(inb.sum())
     bad |= inb
-    n_peeled = 0
-    if bad.any():
-        keep = peel_bad(NVc, NT, bad)
-        n_peeled = int((~keep).sum())
-        if n_peeled:
-            tol = float(info.report["settings"]["label_tol_m"])
-            rep0 = info.report
-            NVc, NT2, info, used = _rebuild(NVc, NT[keep], [(SV, SF), (CV, CF), (JV, JF)], tol)
-            info.report = rep0
-            if extra is not None:
-                _label_extra(NVc, info, (EV, EF), tol)
-            NVo = NVo[used]
-            NT = NT2
+    surfs_closed = [(SV, SF), (CV, CF), (JV, JF)]
+    ext_closed = None if extra is None else (EV, EF)
+    NVc, NT, info, NVo, n_peeled = _peel_rebuild(NVc, NT, NVo, info, bad, surfs_closed,
+                                                 label_tol, ext_closed)
     # 4c. what the peel left under the threshold (tets it could not peel), with the
     # final boundary fixed
     q_pass2 = None
@@ -868,18 +877,10 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
                                                envelope_m)
     # 4f. tets in a bone that the repairs left or made: peeled (boundary kept a manifold)
     inb = in_bone(NVc, NT, [(CV, CF), (JV, JF)])
-    n_peeled_bone = 0
-    if inb.any():
-        keep = peel_bad(NVc, NT, inb)
-        n_peeled_bone = int((~keep).sum())
-        if n_peeled_bone:
-            rep0 = info.report
-            NVc, NT, info, used = _rebuild(NVc, NT[keep], [(SV, SF), (CV, CF), (JV, JF)], label_tol)
-            info.report = rep0
-            if extra is not None:
-                _label_extra(NVc, info, (EV, EF), label_tol)
-            NVo = NVo[used]
-    n_in_bone_final = int(in_bone(NVc, NT, [(CV, CF), (JV, JF)]).sum())
+    NVc, NT, info, NVo, n_peeled_bone = _peel_rebuild(NVc, NT, NVo, info, inb, surfs_closed,
+                                                      label_tol, ext_closed)
+    n_in_bone_final = (int(in_bone(NVc, NT, [(CV, CF), (JV, JF)]).sum()) if n_peeled_bone
+                       else int(inb.sum()))
     t["close_relax"] = time.perf_counter() - t2
     # 5. per-tet data
     t3 = time.perf_counter()
