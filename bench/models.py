@@ -71,8 +71,9 @@ export)::
           muscles under the inside rule (fraction, needed) {'orbicularis_oculi_palpebral_left': (0.671, 0.9), 'orbicularis_oculi_palpebral_right': (0.819, 0.9)}
 
 The columns added afterwards (same folders, 8 heads): skin self-intersecting triangles
-(:func:`skin_self_intersections`) 83 (hm08_7000), 330 (7001), 146 (7003), 124 (7006), 269
-(7009), 133 (ict_dev_2), 1372 (creature), 1130 (statue); the skin crossings that touch one of
+(:func:`tasks.export.model.self_intersecting_faces`) 83 (hm08_7000), 330 (7001), 146
+(7003), 124 (7006), 269 (7009), 133 (ict_dev_2), 1372 (creature), 1130 (statue); the skin
+crossings that touch one of
 them: 7001 8 of 8, 7006 18 of 18, 7009 10 of 10, 7003 42 of 60, ict_dev_2 17 of 32, creature
 98 of 202, statue 131 of 832; the in-bone centroids lie at most 0.01-0.35 mm inside the bone
 (the fTetWild envelope is ~1.5 mm).
@@ -185,17 +186,6 @@ def mouth_region(n: int) -> np.ndarray:
     return _MOUTH[n]
 
 
-def skin_self_intersections(SV, SF) -> np.ndarray:
-    """``(m,) bool``: the skin triangles that cross another skin triangle (pymeshlab's
-    per-face self-intersection test)."""
-    import pymeshlab
-
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(np.ascontiguousarray(SV, np.float64), np.ascontiguousarray(SF, np.int32)))
-    ms.compute_selection_by_self_intersections_per_face()
-    return np.asarray(ms.current_mesh().face_selection_array(), bool)
-
-
 def check(folder: Path) -> dict:
     import meshio
 
@@ -217,10 +207,11 @@ def check(folder: Path) -> dict:
     dih = tc.dihedral_angles(TV, TT)
     dmin = dih.min(axis=1)
     mesh = {k: load_mesh(md / f"{k}.ply", T) for k in ("skin", "cranium", "jaw", "eye_left", "eye_right")}
+    from tasks.export.model import self_intersecting_faces
     from tasks.template_bones.core import _edges
 
     SV0, SF0 = mesh["skin"]
-    sx = skin_self_intersections(SV0, SF0)
+    sx = self_intersecting_faces(SV0, SF0)
     sxv = np.zeros(len(SV0), bool)
     sxv[SF0[sx].ravel()] = True
     SE0 = _edges(SF0)

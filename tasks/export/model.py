@@ -32,7 +32,8 @@ the target frame: a B-spline solid maps exactly under an affine map of its contr
 ``model/model.json``: units, frames, transforms, counts, muscle names, template and input
 digests, the step version and code hash.
 ``model/preview.png``: the anatomy inside a cut-away skin (canonical orientation).
-``model/report.json``: quality of the exported tets and the checks made here.
+``model/report.json``: quality of the exported tets and the checks made here (with the
+skin: ``skin_self_intersecting_triangles``, and a warning when it is not 0).
 """
 
 from __future__ import annotations
@@ -116,6 +117,18 @@ def rotate_directions(T, D) -> np.ndarray:
     out = D @ np.asarray(T, np.float64)[:3, :3].T
     n = np.linalg.norm(out, axis=-1, keepdims=True)
     return np.where(n > 1e-300, out / np.maximum(n, 1e-300), 0.0)
+
+
+def self_intersecting_faces(V, F) -> np.ndarray:
+    """``(m,) bool``: the triangles that cross another triangle of the same mesh
+    (pymeshlab's per-face self-intersection test; triangles sharing a vertex or an edge
+    count only when they overlap beyond it)."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(np.ascontiguousarray(V, np.float64), np.ascontiguousarray(F, np.int32)))
+    ms.compute_selection_by_self_intersections_per_face()
+    return np.asarray(ms.current_mesh().face_selection_array(), bool)
 
 
 def node_skin_map(n_nodes: int, skin_nodes, skin_face, skin_bary):
@@ -220,10 +233,18 @@ def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: 
 
     meshes = {}  # stem -> (V, F) target frame; and canonical copies for the preview
     canon = []
+    n_self_x = None
     if skin is not None:
         SV, SF, _ = st.load_mesh(skin)
         meshes["skin"] = transform_mesh(T, SV, SF)
         canon.append(("skin", SV, SF))
+        n_self_x = int(self_intersecting_faces(SV, SF).sum())
+        if n_self_x:
+            # measured on the 16 development heads of issue 6: 83-1372 triangles at the
+            # eyelids, lips and nostrils (bench/models.py); the collision repair cannot
+            # separate the eyes and bones from the skin where it crosses itself
+            warnings.append(f"the skin crosses itself at {n_self_x} triangles (eyelids, lips or "
+                            "nostrils): the eyes and bones may cross it there")
     for stem, ref in (("cranium", cranium), ("jaw", jaw)):
         V, F, _ = st.load_mesh(ref)
         meshes[stem] = transform_mesh(T, V, F)
@@ -278,7 +299,8 @@ def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: 
     report = {"tets": q, "flipped_orientation": flipped, "similarity_error": sim["error"],
               "scale": s, "warnings": warnings,
               "muscle_tets": int((mid[:, 0] >= 0).sum()) if mid is not None else 0,
-              "skin_bound_nodes": int((sface >= 0).sum())}
+              "skin_bound_nodes": int((sface >= 0).sum()),
+              "skin_self_intersecting_triangles": n_self_x}
     files["model/report.json"] = st.put_json(report)
     model = {
         "format": "anatomorph model 1",

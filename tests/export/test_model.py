@@ -131,6 +131,8 @@ def test_export_roundtrip(tmp_path, mirror):
     assert mj["template"] == {"skin": refs["skin"].digest}
     assert np.allclose(mj["T_canonical_to_target"], T)
     assert bool(mj["warnings"]) == mirror
+    rep = json.loads((out / "model/report.json").read_text())
+    assert rep["skin_self_intersecting_triangles"] == 0      # the block's boundary
     from PIL import Image
     im = Image.open(io.BytesIO(store.get_bytes(files["model/preview.png"])))
     assert im.size[0] > 500
@@ -153,3 +155,21 @@ def test_bad_orientation(tmp_path):
     refs["orientation"] = store.put_json({"T_canonical_to_target": np.zeros((4, 4)).tolist()})
     with run_context(store, "t", mode="direct"), pytest.raises(InputError, match="singular"):
         em.export_model(**refs)
+
+
+def test_self_intersecting_faces():
+    """A closed sphere crosses nothing; one vertex pulled through to the far side makes its
+    fan cross the far side's triangles (and only triangles there or in the fan)."""
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=2)
+    V, F = np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
+    assert not em.self_intersecting_faces(V, F).any()
+    i = int(np.argmax(V[:, 0]))
+    W = V.copy()
+    W[i] = (-1.3, 0.0, 0.0)                    # through the sphere and out of the far side
+    bad = em.self_intersecting_faces(W, F)
+    fan = (F == i).any(1)
+    far = V[F].mean(1)[:, 0] < -0.5
+    assert bad[fan].any() and bad[far].any()
+    assert not bad[~fan & ~far].any()
