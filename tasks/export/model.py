@@ -240,9 +240,9 @@ def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: 
         canon.append(("skin", SV, SF))
         n_self_x = int(self_intersecting_faces(SV, SF).sum())
         if n_self_x:
-            # measured on the 16 development heads of issue 6: 83-1372 triangles at the
-            # eyelids, lips and nostrils (bench/models.py); the collision repair cannot
-            # separate the eyes and bones from the skin where it crosses itself
+            # measured on 8 of the development heads of issue 6: 83-1372 triangles at the
+            # eyelids, lips and nostrils (bench/models.py); where the skin crosses itself
+            # the collision repair does not converge
             warnings.append(f"the skin crosses itself at {n_self_x} triangles (eyelids, lips or "
                             "nostrils): the eyes and bones may cross it there")
     for stem, ref in (("cranium", cranium), ("jaw", jaw)):

@@ -830,13 +830,14 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
         (tets_core.dihedral_angles(NVc, NT).min(1) < min_dihedral_deg)
     n_bad_closed = int(bad.sum())
     # ... and the tets whose centroid lies inside a bone (fTetWild's boundary is only
-    # within its envelope of the bone surface: flat tets on the jaw or cranium, 0-8 per
-    # head on the 16 heads of session 6); their nodes are all bone nodes, held by the bone
-    inb = in_bone(NVc, NT, [(CV, CF), (JV, JF)])
+    # within its envelope of the bone surface: 0-8 per head on the 16 heads of session 6,
+    # flat tets on the jaw or cranium and interior tets 0.01-0.35 mm inside it)
+    surfs_closed = [(SV, SF), (CV, CF), (JV, JF)]
+    bones_closed = surfs_closed[1:]
+    ext_closed = None if extra is None else (EV, EF)
+    inb = in_bone(NVc, NT, bones_closed)
     n_in_bone = int(inb.sum())
     bad |= inb
-    surfs_closed = [(SV, SF), (CV, CF), (JV, JF)]
-    ext_closed = None if extra is None else (EV, EF)
     NVc, NT, info, NVo, n_peeled = _peel_rebuild(NVc, NT, NVo, info, bad, surfs_closed,
                                                  label_tol, ext_closed)
     # 4c. what the peel left under the threshold (tets it could not peel), with the
@@ -875,11 +876,12 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
         NVc, NT, info, NVo, q_repair = _repair(NVc, NT, info, NVo, surfs, tol,
                                                min_dihedral_deg, extra is not None,
                                                envelope_m)
-    # 4f. tets in a bone that the repairs left or made: peeled (boundary kept a manifold)
-    inb = in_bone(NVc, NT, [(CV, CF), (JV, JF)])
+    # 4f. tets in a bone that the repairs left or made: peeled (boundary kept a manifold;
+    # on the 16 heads of session 7 this removed none, the count is reported)
+    inb = in_bone(NVc, NT, bones_closed)
     NVc, NT, info, NVo, n_peeled_bone = _peel_rebuild(NVc, NT, NVo, info, inb, surfs_closed,
                                                       label_tol, ext_closed)
-    n_in_bone_final = (int(in_bone(NVc, NT, [(CV, CF), (JV, JF)]).sum()) if n_peeled_bone
+    n_in_bone_final = (int(in_bone(NVc, NT, bones_closed).sum()) if n_peeled_bone
                        else int(inb.sum()))
     t["close_relax"] = time.perf_counter() - t2
     # 5. per-tet data
