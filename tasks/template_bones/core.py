@@ -26,13 +26,18 @@ Pipeline (:func:`fit_bones`)
    molars to the HM08 teeth) so the teeth sit in the mouth.
 3. Refinement: measure the achieved depth (distance from the skin point to the nearest
    point of the bone surface), move each target along the normal by the error, re-warp
-   (``n_refine`` times); then once more after symmetrization (``n_outer``).
+   (``n_refine`` times). Then ``n_outer`` full rounds of steps 4-5, each correcting the
+   targets by the error measured on the clipped, extracted bone: the clip removes warped
+   bone that lies in the mouth bag or too near the skin, so the warp's own measure can
+   sit on bone that is gone (the mid-philtrum: 14.1 mm achieved with none, within 1 mm
+   with 2).
 4. Symmetric signed distance: a grid with a node plane exactly at Z = 0 and Z nodes
    symmetric about it; bone SDF (sign by winding number, exact distance in a band)
    clipped by the constraints (inside the skin by ``margin``, outside the eyeballs by
    ``eye_margin``, jaw at least ``gap`` from the cranium), averaged with its mirror.
 5. Marching cubes on the Z >= 0 half; quadric decimation of the half with its Z = 0
-   boundary locked; mirror and weld the seam: exactly symmetric, watertight, outward.
+   boundary locked; mirror and weld the seam: exactly symmetric, watertight, outward;
+   crumbs under 1 % of the faces dropped.
 6. Jaw joint: condyle tops (highest points of the back third of each ramus), axis
    through them (parallel to Z by construction), opening range.
 """
@@ -393,12 +398,14 @@ def _boundary_vertices(F):
     return np.unique(u[c == 1])
 
 
-def symmetric_extract(phi, grid: SymGrid, *, target_faces: int | None = None):
+def symmetric_extract(phi, grid: SymGrid, *, target_faces: int | None = None,
+                      min_part: float = 0.01):
     """Exactly mirror-symmetric, watertight, outward surface of ``{phi < 0}``.
 
     ``phi`` must be symmetric (``phi == phi[:, :, ::-1]``). The Z >= 0 half is
     extracted (and decimated to ``target_faces / 2`` with its boundary locked), its
-    boundary is put exactly on Z = 0, mirrored and welded.
+    boundary is put exactly on Z = 0, mirrored and welded; parts with fewer than
+    ``min_part`` of the faces are dropped (:func:`_drop_small_parts`).
 
     Returns
     -------
@@ -426,9 +433,30 @@ def symmetric_extract(phi, grid: SymGrid, *, target_faces: int | None = None):
     remap = np.full(len(Vall), -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
     Vout, Fout = Vall[used], remap[Fall]
+    Vout, Fout = _drop_small_parts(Vout, Fout, min_part)
     if signed_volume(Vout, Fout) < 0:
         Fout = Fout[:, ::-1].copy()
     return Vout, Fout
+
+
+def _drop_small_parts(V, F, min_part: float):
+    """Drop the connected parts with fewer than ``min_part`` of the faces: the clip can
+    leave bone crumbs in thin flesh wedges (4-44 faces of 40,000 on the default cranium),
+    which are not anatomy and would count as the nearest bone. A mirror pair of parts has
+    equal sizes, so symmetry is kept."""
+    if min_part <= 0 or len(F) == 0:
+        return V, F
+    n = len(V)
+    A = coo_matrix((np.ones(3 * len(F)), (np.repeat(np.arange(len(F)), 3), F.ravel())),
+                   shape=(len(F), n)).tocsr()
+    _, lab = connected_components(A.T @ A, directed=False)
+    flab = lab[F[:, 0]]
+    size = np.bincount(flab)
+    Fk = F[size[flab] >= min_part * len(F)]
+    used = np.unique(Fk)
+    remap = np.full(n, -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    return V[used], remap[Fk]
 
 
 # ------------------------------------------------------------------ joint
@@ -498,7 +526,7 @@ def fit_bones(skin_V, skin_F, skull_V, skull_F, jaw_V, jaw_F, *,
               warp_target=None, to_teeth=None, teeth=(),
               eye_centres=None, eye_radius: float = 0.0,
               grid_h: float = 0.001, margin: float = 0.002, eye_margin: float = 0.001,
-              gap: float = 0.002, inner_margin: float = 0.001, n_refine: int = 6, n_outer: int = 1,
+              gap: float = 0.002, inner_margin: float = 0.001, n_refine: int = 6, n_outer: int = 2,
               cranium_faces: int = 40000, jaw_faces: int = 16000,
               is_outer=None, progress=None) -> BonesResult:
     """Warp, refine, constrain and symmetrize the skull and jaw into a skin.

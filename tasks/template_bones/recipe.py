@@ -74,7 +74,9 @@ def resolve(table, skin_V, skin_F, skin_hm08, landmarks, base, skull_V, jaw_V, p
     -------
     dict with names, skin_pts, skin_nrm, depth_m, bone_part, bone_vid, dental_*,
     warp_target, to_teeth (per landmark: its bone vertex is a warp pair; its depth is
-    measured to the teeth too: table fields ``warp`` and ``measured_to``), teeth_meshes
+    measured to the teeth too: table fields ``warp`` and ``measured_to``), skin_nrm (the
+    outward skin normal, or for a midline row with ``aim_deg`` the direction the bone is
+    aimed along), teeth_meshes
     (upper and lower teeth ``(V, F)``), eye_centres, eye_radius, teeth (dict group ->
     (V, F) canonical, the dental groups)
     """
@@ -105,6 +107,11 @@ def resolve(table, skin_V, skin_F, skin_hm08, landmarks, base, skull_V, jaw_V, p
             p[2] = 0.0
             n = N[i].copy()
             n[2] = 0.0
+            if "aim_deg" in row:
+                # the bone is aimed into the head at this angle above the horizontal
+                # (canonical -X, in the mid-sagittal plane) instead of along the normal
+                a = np.radians(float(row["aim_deg"]))
+                n = np.array([np.cos(a), -np.sin(a), 0.0])
             add(row["name"], i, p, row, row["bone"]["vid"])
             nrm[-1] = n / np.linalg.norm(n)
         else:

@@ -32,12 +32,12 @@ def _landmarks(obj) -> dict:
     return out
 
 
-@step("template_bones", 3, extra_modules=(str(recipe.TABLE_PATH),))
+@step("template_bones", 4, extra_modules=(str(recipe.TABLE_PATH),))
 def template_bones(ctx, skin: Ref, landmarks: Ref, sources: dict, parts: Ref | None = None, *,
                    grid_mm: float = 2.0, gum_clearance_mm: float = 2.0,
                    margin_mm: float = 2.0, inner_margin_mm: float = 1.0,
                    eye_margin_mm: float = 1.0, gap_mm: float = 2.0, n_refine: int = 6,
-                   n_outer: int = 0, cranium_faces: int = 40000, jaw_faces: int = 16000) -> dict:
+                   n_outer: int = 2, cranium_faces: int = 40000, jaw_faces: int = 16000) -> dict:
     """Cranium and jaw warped into ``skin`` (canonical metres, vertex field ``hm08_vid``),
     symmetrized and made watertight; jaw joint axis; report.
 

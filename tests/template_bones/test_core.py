@@ -65,6 +65,19 @@ def test_symmetric_extract_sphere():
     assert np.abs(np.linalg.norm(V - c * [1, 1, 0], axis=1) - 0.03).max() < 0.004
 
 
+def test_symmetric_extract_drops_crumbs():
+    """A one-cell crumb beside a sphere is dropped; the sphere is kept whole."""
+    g = core.symmetric_grid([-0.05, -0.05, -0.05], [0.05, 0.05, 0.05], 0.004)
+    G = g.points().reshape(g.shape + (3,))
+    big = np.linalg.norm(G, axis=-1) - 0.03
+    crumb = np.linalg.norm(G - [0.042, 0.0, 0.0], axis=-1) - 0.003
+    phi = np.minimum(big, crumb)
+    V, F = core.symmetric_extract(phi, g)
+    assert V[:, 0].max() < 0.035 and core.is_watertight(F)
+    V0, F0 = core.symmetric_extract(phi, g, min_part=0.0)
+    assert V0[:, 0].max() > 0.038 and len(F0) > len(F)
+
+
 def test_mirror_error_detects_asymmetry():
     V, F = make_icosphere(2)
     assert core.mirror_error(V, F) < 1e-12
@@ -150,7 +163,7 @@ def fit():
     JV, JF, _ = recipe.load_stl(myo / "hat_jaw.stl")
     lms = {k: np.asarray(v["position"]) for k, v in T.landmarks.items()}
     r = recipe.resolve(recipe.load_table(), V, F, T.hm08_vid, lms, base, SV, JV, parts=P)
-    res = core.fit_bones(V, F, SV, SF, JV, JF, **recipe.fit_kwargs(r), grid_h=0.004, n_outer=0,
+    res = core.fit_bones(V, F, SV, SF, JV, JF, **recipe.fit_kwargs(r), grid_h=0.004, n_outer=2,
                          cranium_faces=8000, jaw_faces=3000, is_outer=o)
     return dict(V=V, F=F, V0=V0, r=r, res=res, bag=B, parts=P, mirror=T.mirror, raw_teeth=raw,
                 clip=clip)
@@ -249,41 +262,43 @@ def test_depths_upper_and_lateral(fit):
             assert abs(a - b) <= 2.0, f"{n}: table {a:.1f} mm, achieved {b:.1f} mm"
 
 
-def _attainable(table):
-    out = {}
-    for row in table["landmarks"]:
-        for suf in (("",) if row["side"] == "midline" else ("_right", "_left")):
-            out[row["name"] + suf] = row.get("attainable", True)
-    return out
-
-
 @pytest.mark.sources
 @pytest.mark.slow
 def test_depths_all(fit):
-    """Every tissue-depth landmark the table does not mark unattainable is within 2 mm
-    (the lip margins measured to the teeth or bone, as the table says)."""
+    """Every tissue-depth landmark is within 2 mm of its table value (the lip margins
+    measured to the teeth or bone, as the table says; the rest to bone)."""
     from tasks.template_bones import recipe
 
-    ok = _attainable(recipe.load_table())
+    table = recipe.load_table()
+    assert not any("attainable" in row for row in table["landmarks"])
     res, names = fit["res"], fit["r"]["names"]
+    assert len(names) == 29
     bad = [f"{n}: table {a:.1f} mm, achieved {b:.1f} mm" for n, a, b in
-           zip(names, res.depth_target_mm, res.depth_achieved_mm) if ok[n] and abs(a - b) > 2.0]
+           zip(names, res.depth_target_mm, res.depth_achieved_mm) if abs(a - b) > 2.0]
     assert not bad, bad
-    assert sum(not v for v in ok.values()) <= 1
 
 
 @pytest.mark.sources
 @pytest.mark.slow
-@pytest.mark.xfail(reason="mid-philtrum: HM08's upper lip is 7 mm thick to the mouth bag and the "
-                          "incisors are 8 mm away, so no hard tissue can be 11.5 mm deep (table why_not)",
-                   strict=False)
-def test_depths_unattainable(fit):
-    from tasks.template_bones import recipe
+def test_mid_philtrum_bone_is_the_maxilla(fit):
+    """The mid-philtrum's nearest bone is the main cranium part above the vestibule, not a
+    crumb, and lies behind the upper lip's inner surface (the mouth bag), not in the lip."""
+    import trimesh
 
-    ok = _attainable(recipe.load_table())
-    res, names = fit["res"], fit["r"]["names"]
-    err = {n: abs(a - b) for n, a, b in zip(names, res.depth_target_mm, res.depth_achieved_mm)}
-    assert all(err[n] <= 2.0 for n, v in ok.items() if not v)
+    res, r, V, F = fit["res"], fit["r"], fit["V"], fit["F"]
+    i = r["names"].index("mid_philtrum")
+    p = r["skin_pts"][i]
+    m = trimesh.Trimesh(res.V_cranium, res.F_cranium, process=False)
+    assert len(m.split(only_watertight=False)) == 1
+    q, d, _ = trimesh.proximity.closest_point(m, p[None])
+    assert abs(d[0] * 1e3 - 11.5) <= 2.0, d
+    # the segment from the skin point to that bone point crosses the skin (into the
+    # vestibule or past its top), i.e. the bone is not inside the lip's flesh
+    assert q[0, 1] > p[1]  # above the skin point (the subspinale is above the lip)
+    skin = trimesh.Trimesh(V, F, process=False)
+    hits = skin.ray.intersects_location([p + 1e-5 * (q[0] - p)], [(q[0] - p) / d[0]],
+                                        multiple_hits=True)[0]
+    assert (np.linalg.norm(hits - p, axis=1) < d[0]).any() or q[0, 0] < p[0] - 0.007
 
 
 @pytest.mark.sources
