@@ -360,6 +360,19 @@ def cmd_template_build(args) -> int:
     return EXIT_OK
 
 
+def _short_lists(v, n: int = 8):
+    """``v`` with every list of more than ``n`` numbers replaced by its count, median and
+    range (the text view of ``template info``; ``--json`` keeps the lists)."""
+    if isinstance(v, dict):
+        return {k: _short_lists(x, n) for k, x in v.items()}
+    if isinstance(v, list) and len(v) > n and all(isinstance(x, (int, float)) for x in v):
+        a = sorted(v)
+        return {"count": len(a), "median": a[len(a) // 2], "min": a[0], "max": a[-1]}
+    if isinstance(v, list):
+        return [_short_lists(x, n) for x in v]
+    return v
+
+
 def cmd_template_info(args) -> int:
     store, outs, events = _template_outputs(args, build=False)
     info = template_summary(store, outs, events)
@@ -375,11 +388,12 @@ def cmd_template_info(args) -> int:
     b = info["bones"]
     for k, v in b.items():
         if k != "landmarks":
-            print(f"bones     {k}: {json.dumps(v)}")
+            print(f"bones     {k}: {json.dumps(_short_lists(v))}")
     if "landmarks" in b:
-        print("tissue depth at the craniofacial landmarks (mm): target / achieved")
+        print("tissue depth at the craniofacial landmarks (mm): target / achieved (measured to)")
         for row in b["landmarks"]:
-            print(f"  {row['name']:<24} {row['target_mm']:6.1f} / {row['achieved_mm']:6.1f}")
+            print(f"  {row['name']:<24} {row['target_mm']:6.1f} / {row['achieved_mm']:6.1f}"
+                  f"  ({row.get('measured_to', 'bone')})")
     m = info["muscles"]
     print(f"muscles   {m['count']}, symmetry error {m['symmetry_error_m']:.2e} m, smallest fraction "
           f"of samples inside the flesh {m['min_inside_samples']:.3f}: {', '.join(m['names'])}")
