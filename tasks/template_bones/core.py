@@ -29,8 +29,8 @@ Pipeline (:func:`fit_bones`)
    (``n_refine`` times). Then ``n_outer`` full rounds of steps 4-5, each correcting the
    targets by the error measured on the clipped, extracted bone: the clip removes warped
    bone that lies in the mouth bag or too near the skin, so the warp's own measure can
-   sit on bone that is gone (the mid-philtrum: 14.1 mm achieved with none, within 1 mm
-   with 2).
+   sit on bone that is gone (the mid-philtrum, table 11.5 mm: 13.7 mm achieved with no
+   round, 12.3 mm with 2; the zygomatic arch, 8.0 mm: 9.6 -> 7.6 mm).
 4. Symmetric signed distance: a grid with a node plane exactly at Z = 0 and Z nodes
    symmetric about it; bone SDF (sign by winding number, exact distance in a band)
    clipped by the constraints (inside the skin by ``margin``, outside the eyeballs by

@@ -122,8 +122,8 @@ def template_bones(ctx, skin: Ref, landmarks: Ref, sources: dict, parts: Ref | N
     }
     if P is not None:
         report["teeth_root_to_bone_mm"] = {
-            k: core.teeth_root_gap(P[k]["V"], P[k]["F"], [(res.V_cranium, res.F_cranium)]
-                                   if k == "teeth_upper" else [(res.V_jaw, res.F_jaw)]).tolist()
+            k: (1e3 * core.teeth_root_gap(P[k]["V"], P[k]["F"], [(res.V_cranium, res.F_cranium)]
+                                          if k == "teeth_upper" else [(res.V_jaw, res.F_jaw)])).tolist()
             for k in ("teeth_upper", "teeth_lower")}
     axis = res.condyle_right - res.condyle_left
     joint = {"condyle_right": res.condyle_right.tolist(), "condyle_left": res.condyle_left.tolist(),
