@@ -160,6 +160,23 @@ triangle turns > 60 deg, which leaves the crease nearly unlifted (0.02 mm, offli
 meshed over. Head 1 eyelids are therefore NOT at fused = 0 (3 / 22 in run F). Mouth probes: ~90-112 of 265 are covered with the old code too
 (offline, head 0 runs a/b/c); their closed gaps are 0.6 mm median, under the sag of 7 mm
 boundary faces on the lips, so the probe test cannot tell fusion from sag there.
+
+2026-12-13 16:08-16:12 UTC (session 8: template_bones v4, the refitted maxilla), HM08
+heads 0 and 1, defaults, no embedding, box otherwise idle (load ~1):
+``.venv/bin/python bench/end_to_end.py --heads 2`` (3 min 45 s wall in all)::
+
+    head vmorph collis remesh export  total peak MB vm inv vm dih across   tets inv min dih  <5
+       0    7.0   23.8   68.0    1.7  100.6     588      1   0.22     84  45863   0    9.03   0
+       1    5.7   30.3   79.0    1.3  116.3     715      0   4.51    256  49758   0    7.33   0
+    eyelid probes fused 0 / 24 and 4 / 22; mouth probes 67 / 265 and 144 / 347; remesh:
+    fTetWild 60.9 / 71.2 s of 67.7 / 78.7 s, one attempt each, no sliver repair.
+
+The whole real pipeline on a real head, same session: ``/usr/bin/time -v anatomorph run``
+on ict_dev_0 scaled x1.0013 (67,058 triangles, so nothing was cached; template built),
+load 0.5 -> 1.2: **158.7 s** (166.8 s wall with start-up), **847 MB** peak RSS. Steps:
+ingest 0.04, clean 1.7, headcut 0.3, levelset 2.9, orient 2.6, curvature 0.4, landmarks
+0.1, curves 1.9, surface_morph 4.3, volume_morph 9.4, ears_horns 0.1, collisions 19.3,
+remesh 106.9, export 1.4 s. (Goal: <= 5 min for ~100k triangles on 2 cores.)
 """
 
 from __future__ import annotations
