@@ -440,23 +440,22 @@ def symmetric_extract(phi, grid: SymGrid, *, target_faces: int | None = None,
 
 
 def _drop_small_parts(V, F, min_part: float):
-    """Drop the connected parts with fewer than ``min_part`` of the faces: the clip can
-    leave bone crumbs in thin flesh wedges (4-44 faces of 40,000 on the default cranium),
-    which are not anatomy and would count as the nearest bone. A mirror pair of parts has
-    equal sizes, so symmetry is kept."""
-    if min_part <= 0 or len(F) == 0:
-        return V, F
+    """Drop the connected parts (faces sharing a vertex) with fewer than ``min_part`` of
+    the faces, and the unused vertices: the bone clip can leave crumbs in thin flesh wedges
+    (4-44 faces of 40,000 on the default cranium), which are not anatomy and would count as
+    the nearest bone; :func:`clip_teeth` drops cut-off teeth pieces. A mirror pair of
+    parts has equal sizes, so symmetry is kept."""
     n = len(V)
-    A = coo_matrix((np.ones(3 * len(F)), (np.repeat(np.arange(len(F)), 3), F.ravel())),
-                   shape=(len(F), n)).tocsr()
-    _, lab = connected_components(A.T @ A, directed=False)
-    flab = lab[F[:, 0]]
-    size = np.bincount(flab)
-    Fk = F[size[flab] >= min_part * len(F)]
-    used = np.unique(Fk)
+    if min_part > 0 and len(F):
+        A = coo_matrix((np.ones(3 * len(F)), (np.repeat(np.arange(len(F)), 3), F.ravel())),
+                       shape=(len(F), n)).tocsr()
+        ncomp, lab = connected_components(A @ A.T, directed=False)
+        size = np.bincount(lab, minlength=ncomp)
+        F = F[size[lab] >= min_part * len(F)]
+    used = np.unique(F)
     remap = np.full(n, -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
-    return V[used], remap[Fk]
+    return V[used], remap[F]
 
 
 # ------------------------------------------------------------------ joint
@@ -1020,18 +1019,7 @@ def clip_teeth(skin_V, skin_F, TV, TF, *, levels: int = 2, min_part: float = 0.0
         bad |= new
     if mirror_face is not None:
         bad = bad | bad[mirror_face]
-    G = G[~bad]
-    if len(G):
-        n = len(T)
-        A_ = coo_matrix((np.ones(3 * len(G)), (np.repeat(np.arange(len(G)), 3), G.ravel())),
-                        shape=(len(G), n)).tocsr()
-        ncomp, lab = connected_components(A_ @ A_.T, directed=False)
-        size = np.bincount(lab, minlength=ncomp)
-        G = G[size[lab] >= min_part * len(G)]
-    used = np.unique(G)
-    remap = np.full(len(T), -1, np.int64)
-    remap[used] = np.arange(len(used))
-    T, G = T[used], remap[G]
+    T, G = _drop_small_parts(T, G[~bad], min_part)
     T[np.abs(T[:, 2]) < 1e-12, 2] = 0.0
     return T, G, {"crossings_before": before, "crossings_after": surface_crossings(V, F, T, G),
                   "faces": int(len(G)), "rounds": rounds, "levels": levels}
