@@ -10,20 +10,23 @@ two source wheels (anny, myo-sim) come from pip's download cache when it has the
 from the package registry. Prints each step's seconds (from the CLI's own lines), the
 wall time, and the machine's load before and after. Goal: <= 20 minutes on 2 cores.
 
-Last figures (2026-12-13 15:04-15:09 UTC, 2 cores, default template, load 0.7 -> 3.0:
-a fresh-clone ``.ci/run`` ran alongside)::
+Last figures (2026-12-13 16:39-16:42 UTC, 2 cores, default template, box otherwise idle,
+load 0.0 -> 1.4): ``nice -n 5 .venv/bin/python bench/template_build.py``::
 
     sources (anny)               1.7 s
-    sources (myo-sim)            1.0 s
-    template_skin                4.7 s
-    template_bones              50.0 s
-    template_muscles           147.0 s
-    template_tets               65.0 s
-    template_embed               4.1 s
+    sources (myo-sim)            0.9 s
+    template_skin                3.9 s
+    template_bones              32.8 s
+    template_muscles            87.4 s
+    template_tets               33.8 s
+    template_embed               4.0 s
     template_grid_system         3.8 s
     template_curves              0.4 s
-    template_surface_system      6.2 s
-    CLI total                  296.4 s   (wall with start-up 300.8 s)
+    template_surface_system      5.2 s
+    CLI total                  191.4 s   (wall with start-up 196.8 s)
+
+The same build by hand (``ANATOMORPH_CACHE=<empty> anatomorph template build``, 15:04 UTC)
+with a fresh-clone ``.ci/run`` alongside (load 0.7 -> 3.0): 296.4 s.
 """
 
 from __future__ import annotations
