@@ -213,16 +213,18 @@ def test_real_inside_head_volume(built):
     what the table's inside exception allows for an origin attached there (nasalis: 3.8 %
     on the coarse template's 4 mm bone grid). The eye pockets are inside the head but not
     flesh, which is why levator palpebrae has an in-flesh exception and not this one."""
-    from tasks.template_bones.core import _winding, outer_faces
+    from tasks.template_bones.core import outer_faces
 
     V, F = built["V"], built["F"]
     o = outer_faces(V, F)
-    exc = {k: v["min_inside"] for k, v in built["report"]["inside_exceptions"].items()}
+    rep = built["report"]
+    exc = {k: v["min_inside"] for k, v in rep["inside_exceptions"].items()}
     low = {}
     for m in built["ms"]:
-        P = core.sample_points(m, 1000, seed=0)
-        head = (_winding(V, F[o], P) > 0.5).mean()
-        bone = ((_winding(*built["cr"], P) > 0.5) | (_winding(*built["jw"], P) > 0.5)).mean()
+        head = (core._wn(V, F[o], core.sample_points(m, 1000, seed=0)) > 0.5).mean()
+        # in the skin and in a bone: the report's two in-skin fractions (same samples)
+        got = rep["inside_flesh"][m.name]
+        bone = got["samples_in_skin"] - got["samples"]
         if head < 0.99 or bone > max(0.01, 1.0 - exc.get(m.table, 1.0)):
             low[m.name] = (round(float(head), 4), round(float(bone), 4))
     assert not low, low
