@@ -45,6 +45,7 @@ import numpy as np
 from tasks._step import _code_hash, step
 from tasks._store import Ref, canonical_json, encode_ply
 from tasks.errors import InputError, MeshError
+from tasks.surface_morph.core import self_intersecting_faces  # noqa: F401 (re-exported)
 
 #: template parts NPZ prefix -> exported file stem
 PART_FILES = {"eye_l": "eye_left", "eye_r": "eye_right", "teeth_upper": "teeth_upper",
@@ -117,18 +118,6 @@ def rotate_directions(T, D) -> np.ndarray:
     out = D @ np.asarray(T, np.float64)[:3, :3].T
     n = np.linalg.norm(out, axis=-1, keepdims=True)
     return np.where(n > 1e-300, out / np.maximum(n, 1e-300), 0.0)
-
-
-def self_intersecting_faces(V, F) -> np.ndarray:
-    """``(m,) bool``: the triangles that cross another triangle of the same mesh
-    (pymeshlab's per-face self-intersection test; triangles sharing a vertex or an edge
-    count only when they overlap beyond it)."""
-    import pymeshlab
-
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(np.ascontiguousarray(V, np.float64), np.ascontiguousarray(F, np.int32)))
-    ms.compute_selection_by_self_intersections_per_face()
-    return np.asarray(ms.current_mesh().face_selection_array(), bool)
 
 
 def node_skin_map(n_nodes: int, skin_nodes, skin_face, skin_bary):

@@ -32,6 +32,10 @@ Pipeline (:func:`morph_surface`), everything in the canonical frame:
    remains (a crease the template and the target fold differently) is untangled locally:
    template patch, springs, or :func:`untangle_region` (optimisation: every triangle gets
    a positive projected area along its target or template normal).
+5. **Self-intersections** (:func:`separate_self_intersections`): where the skin crosses
+   itself (closed lips and lids snapped onto the one surface of a closed mouth or eye,
+   nostrils, ear folds), the displacement is replaced by its Gaussian mean in template
+   space, so both sides of the template's gap move together.
 
 Ear/horn boxes (§9.1, :func:`ear_boxes`): from each side-extreme landmark, the connected
 set of target vertices with |k1|+|k2| > 140 (canonical 1/m) reachable from it; then the box
@@ -949,6 +953,77 @@ def untangle_region(V: np.ndarray, X: np.ndarray, F: np.ndarray, region: np.ndar
     return Y
 
 
+def self_intersecting_faces(V, F) -> np.ndarray:
+    """``(m,) bool``: the triangles that cross another triangle of the same mesh
+    (pymeshlab's per-face self-intersection test; triangles sharing a vertex or an edge
+    count only when they overlap beyond it)."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(np.ascontiguousarray(V, np.float64), np.ascontiguousarray(F, np.int32)))
+    ms.compute_selection_by_self_intersections_per_face()
+    return np.asarray(ms.current_mesh().face_selection_array(), bool)
+
+
+def _smoothed_displacement(V: np.ndarray, D: np.ndarray, idx: np.ndarray, sigma: float,
+                           tree: cKDTree) -> np.ndarray:
+    """Gaussian mean (in template space, width ``sigma``) of the displacements ``D`` around
+    the template vertices ``V[idx]``."""
+    out = np.empty((len(idx), 3))
+    for k, js in enumerate(tree.query_ball_point(V[idx], 3.0 * sigma)):
+        js = np.asarray(js, np.int64)
+        w = np.exp(-np.sum((V[js] - V[idx[k]]) ** 2, 1) / (2.0 * sigma * sigma))
+        out[k] = w @ D[js] / w.sum()
+    return out
+
+
+def separate_self_intersections(V: np.ndarray, X: np.ndarray, F: np.ndarray, *,
+                                sigma: float = 1e-3, rings: int = 2, max_iter: int = 8,
+                                A: sp.csr_matrix | None = None) -> tuple[np.ndarray, list[int]]:
+    """``(Y, counts)``: the morphed skin ``X`` with its self-intersections removed by
+    smoothing the displacement ``X - V`` *in template space* where they are.
+
+    The template skin ``V`` does not cross itself, but its closed lips and eyelids are
+    0.07 mm apart (and its nostrils and ear folds a few mm): where both sides snap onto
+    the one surface of a target's closed mouth or eyes (or onto a crease the level set
+    does not resolve), a displacement that differs across that gap by more than the gap
+    pushes one side through the other. A map ``x -> x + d(x)`` is one-to-one where the
+    gradient of ``d`` is small, so in a region around the crossing triangles (``rings``
+    rings of their vertices, growing by one per pass) the displacement is replaced by
+    its Gaussian mean over every template vertex within 3 ``sigma`` *in space* (both lips,
+    both lids: they then move together and keep their template gap), blended back into
+    the unchanged displacement over two more rings. Repeated while triangles still cross
+    (pymeshlab's test, :func:`self_intersecting_faces`), ``sigma`` 1.5x wider per pass,
+    up to ``max_iter`` passes; the pass with the fewest crossings is returned. A skin
+    that does not cross itself comes back unchanged (the same array values).
+    ``counts``: crossing triangles before each pass (and after the last)."""
+    V = np.asarray(V, np.float64)
+    Y = np.asarray(X, np.float64).copy()
+    A = adjacency(F, len(V)) if A is None else A
+    tree = cKDTree(V)
+    si = self_intersecting_faces(Y, F)
+    counts = [int(si.sum())]
+    best = (counts[0], Y.copy())
+    for it in range(max_iter if si.any() else 0):
+        seed = np.zeros(len(V), bool)
+        seed[F[si].ravel()] = True
+        core_ = grow(seed, A, rings + it)
+        r1 = grow(core_, A, 1) & ~core_
+        r2 = grow(core_ | r1, A, 1) & ~(core_ | r1)
+        idx = np.flatnonzero(core_ | r1 | r2)
+        D = Y - V
+        Ds = _smoothed_displacement(V, D, idx, sigma * 1.5 ** it, tree)
+        a = np.where(core_[idx], 1.0, np.where(r1[idx], 2.0 / 3.0, 1.0 / 3.0))[:, None]
+        Y[idx] = V[idx] + a * Ds + (1.0 - a) * D[idx]
+        si = self_intersecting_faces(Y, F)
+        counts.append(int(si.sum()))
+        if counts[-1] < best[0]:
+            best = (counts[-1], Y.copy())
+        if not si.any():
+            break
+    return best[1], counts
+
+
 def _fill_unsnapped(V, F, Vs, snapped, cons, gc, gd, method, released=None):
     """Second Poisson solve: the snapped vertices (and curve vertices) are Dirichlet data,
     everything else (inner surfaces, ear boxes, a partial scan's missing part, unsnapped
@@ -981,7 +1056,7 @@ def morph_surface(V: np.ndarray, F: np.ndarray, system: SurfaceSystem, cons: Cur
                   min_cos: float = 0.0, rings: int = 1, max_iter: int = 8,
                   relax_offsets: bool = False, grow_rings: bool = False,
                   unsnap_residual: bool = True, max_unsnap: int = 6, max_untangle: int = 4,
-                  use_prior: bool = True,
+                  use_prior: bool = True, self_x_sigma: float = 1e-3, self_x_passes: int = 8,
                   method: str = "splu") -> MorphResult:
     """Morph the template skin ``(V, F)`` onto the target ``(Vt, Ft)`` (canonical frame).
 
@@ -1003,6 +1078,9 @@ def morph_surface(V: np.ndarray, F: np.ndarray, system: SurfaceSystem, cons: Cur
         only if fewer triangles are inverted
     use_prior : a triangle is inverted only if it also points against its template normal
         (see :func:`inverted_faces`)
+    self_x_sigma, self_x_passes : last, the skin's own crossings are removed by smoothing
+        the displacement in space there (:func:`separate_self_intersections`: width, passes;
+        0 passes: not done)
     """
     V = np.asarray(V, np.float64)
     F = np.asarray(F, np.int64)
@@ -1110,6 +1188,36 @@ def morph_surface(V: np.ndarray, F: np.ndarray, system: SurfaceSystem, cons: Cur
             snapped &= ~region
         if not left.any():
             break
+    # the skin must not cross itself (closed lips and lids both snapped onto the one
+    # target surface, nostrils, ear folds): the displacement is smoothed in space there
+    if self_x_passes:
+        t4 = time.perf_counter()
+        Y, sx = separate_self_intersections(V, Vf, F, sigma=self_x_sigma, max_iter=self_x_passes, A=A)
+        moved = np.any(Y != Vf, axis=1)
+        info["self_intersecting_per_pass"] = sx
+        info["self_intersecting_final"] = min(sx)
+        info["self_intersection_moved_vertices"] = int(moved.sum())
+        info["self_intersection_max_move"] = float(np.linalg.norm(Y - Vf, axis=1).max())
+        # triangles the smoothing turned against the target (a fold smoothed across):
+        # untangled by optimisation, kept only if the skin still does not cross itself more
+        inv_y = inverted_faces(Y, F, normal_fn, fo, phi_fn=phi_fn, prior=prior)
+        inv_f = inverted_faces(Vf, F, normal_fn, fo, phi_fn=phi_fn, prior=prior)
+        info["self_intersection_inverted"] = [int(inv_y.sum())]
+        for k in range(2 if inv_y.sum() > inv_f.sum() else 0):
+            seed = np.zeros(len(V), bool)
+            seed[F[inv_y].ravel()] = True
+            region = grow(seed, A, 1 + k) & outer & ~box_m
+            Z = untangle_region(V, Y, F, region, untangle_normals, prior=prior)
+            inv_z = inverted_faces(Z, F, normal_fn, fo, phi_fn=phi_fn, prior=prior)
+            if inv_z.sum() < inv_y.sum() and self_intersecting_faces(Z, F).sum() <= min(sx):
+                Y, inv_y = Z, inv_z
+                moved |= region
+            info["self_intersection_inverted"].append(int(inv_y.sum()))
+            if inv_y.sum() <= inv_f.sum():
+                break
+        Vf = Y
+        snapped &= ~moved
+        tm["self_intersections"] = time.perf_counter() - t4
     info["inverted_per_untangle"] = untangle
     info["inverted_per_unsnap"] = unsnap_counts
     info["curve_vertices_released"] = int(released[cons.dvert].sum())

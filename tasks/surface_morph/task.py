@@ -154,7 +154,8 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
                   clean_maps: Ref | None = None, head_maps: Ref | None = None, *,
                   max_dist_mm: float = 20.0, ear_curvature: float = 140.0, ear_boxes: bool = True,
                   ear_head_radius: float = 0.7,
-                  rings: int = 1, max_iter: int = 8, snap_filled: bool = False) -> dict:
+                  rings: int = 1, max_iter: int = 8, snap_filled: bool = False,
+                  self_x_sigma_mm: float = 1.0, self_x_passes: int = 8) -> dict:
     """Morph the template skin onto the target (canonical frame and target frame).
 
     Triangles that ``clean`` or ``headcut`` added to close holes (with ``clean_maps`` and
@@ -163,7 +164,11 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
     openings and the neck cut follow the second Poisson solve), unless ``snap_filled``.
     ``ear_head_radius``: side-extreme landmarks farther than this fraction of the chin to
     head-top distance from their midpoint are not on the head (a kept shoulder); the ear
-    boxes then start from the head's own side extremes (:func:`core.head_side_extremes`)."""
+    boxes then start from the head's own side extremes (:func:`core.head_side_extremes`).
+    ``self_x_sigma_mm`` / ``self_x_passes`` (canonical mm / passes; 0 passes: off): where
+    the morphed skin crosses itself, its displacement is smoothed in space that wide
+    (:func:`core.separate_self_intersections`); the report's ``self_intersections`` gives
+    the crossing triangles per pass and the largest move."""
     from tasks.clean.levelset import LevelSet
 
     t0 = time.perf_counter()
@@ -202,7 +207,8 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
     try:
         r = core.morph_surface(V, F, sysm, cons, tc, Vt, Fs, outer=outer, check=check,
                                normal_fn=normal_fn, phi_fn=phi_fn, boxes=boxes,
-                               max_dist=max_dist_mm / 1000.0, rings=rings, max_iter=max_iter)
+                               max_dist=max_dist_mm / 1000.0, rings=rings, max_iter=max_iter,
+                               self_x_sigma=self_x_sigma_mm / 1000.0, self_x_passes=self_x_passes)
     except MeshError as exc:
         raise InputError("curves.json", str(exc)) from None
     s = float(np.cbrt(abs(np.linalg.det(T_c2t[:3, :3]))))
@@ -231,6 +237,13 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
             "per_untangle_pass": r.info.get("inverted_per_untangle"),
             "curve_vertices_released": r.info.get("curve_vertices_released"),
             "flipped_rest_vs_poisson": r.info.get("flipped_rest_vs_poisson")},
+        "self_intersections": {
+            "triangles_per_pass": r.info.get("self_intersecting_per_pass"),
+            "final": r.info.get("self_intersecting_final"),
+            "moved_vertices": r.info.get("self_intersection_moved_vertices"),
+            "inverted_after_smoothing": r.info.get("self_intersection_inverted"),
+            "max_move_mm_canonical": (None if r.info.get("self_intersection_max_move") is None
+                                      else 1000.0 * r.info["self_intersection_max_move"])},
         "ear_boxes": {k: {"lo": lo.tolist(), "hi": hi.tolist()} for k, (lo, hi) in r.boxes.items()},
         "snapped_vertices": int(r.snapped.sum()), "outer_vertices": int(outer.sum()),
         "curves_used": [k for k in cons.names if k in tc],
@@ -241,7 +254,8 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
         "filled_triangles_not_snapped": 0 if snap_filled else int(filled.sum()),
     }
     ctx.log(f"skin->target mean {report['distance_mm_canonical']['outer_skin']['mean']:.3f} mm, "
-            f"inverted {r.inverted_per_iter} -> {r.inverted_final}, {r.timings['total']:.1f} s")
+            f"inverted {r.inverted_per_iter} -> {r.inverted_final}, self-intersecting triangles "
+            f"{r.info.get('self_intersecting_per_pass')}, {r.timings['total']:.1f} s")
     png = preview.distance_png(r.V, F, d_mm, face_mask=outer[F].all(1),
                                title="morphed skin: distance to target (canonical mm)")
     fields = dict(distance=r.distance, snapped=r.snapped.astype(np.int32),

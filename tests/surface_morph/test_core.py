@@ -332,3 +332,39 @@ def test_untangle_region_follows_the_prior_where_the_reference_flips():
     assert core.inverted_faces(Y, F, ref, prior=prior).sum() == 0
     touch = region[F].any(1)
     assert (np.einsum("ij,ij->i", core.face_normals(Y, F)[touch], prior[touch]) > 0).all()
+
+
+def _thin_slab(gap=2e-4, size=0.02, n=24):
+    """A closed slab ``size`` x ``size`` x ``gap`` (metres) with ``n`` x ``n`` vertices per
+    big face: the template's closed lips or lids in miniature (two sheets ``gap`` apart)."""
+    box = trimesh.creation.box(extents=(size, size, gap))
+    V, F = trimesh.remesh.subdivide_to_size(box.vertices, box.faces, max_edge=size / n)
+    m = trimesh.Trimesh(V, F, process=True)
+    return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+
+
+def test_self_intersections_are_separated_by_smoothing_in_space():
+    V, F = _thin_slab()
+    assert not core.self_intersecting_faces(V, F).any()
+    # the top sheet dips through the bottom one in the middle (both "snapped" onto one
+    # target surface with a displacement that differs across the 0.2 mm gap)
+    r = np.linalg.norm(V[:, :2], axis=1)
+    X = V.copy()
+    top = V[:, 2] > 0
+    X[top, 2] -= 5e-4 * np.exp(-(r[top] / 3e-3) ** 2)
+    before = core.self_intersecting_faces(X, F)
+    assert before.sum() > 20
+    Y, counts = core.separate_self_intersections(V, X, F)
+    assert counts[0] == before.sum() and counts[-1] == 0
+    assert not core.self_intersecting_faces(Y, F).any()
+    # away from the crossing (beyond the smoothed rings and the kernel) nothing moved
+    far = r > 9e-3
+    np.testing.assert_array_equal(Y[far], X[far])
+    # both sheets moved together: the gap is kept where they crossed
+    mid = r < 1e-3
+    assert np.all(Y[mid & top, 2] > Y[mid & ~top, 2].max())
+    # a skin that does not cross itself comes back unchanged; so does a translated one
+    W = V + np.array([0.01, -0.02, 0.03])
+    Z, c = core.separate_self_intersections(V, W, F)
+    assert c == [0]
+    np.testing.assert_array_equal(Z, W)
