@@ -25,8 +25,13 @@ thresholds mean the same on every head. Columns:
   (between the lips, 3 mm short of each corner: :func:`mouth_region`) / of the palpebral
   fissures (within the eye radius + 8 mm of an eye's centre, in front of it and within 5 mm
   of its height: the lid margins, not the lid crease folds) whose normal ray meets facing
-  skin within 3 mm (closed lips and lids) are gap probes, placed in the middle of each such gap; ``fused/probes`` counts the probes some
-  flesh tet covers (0: the opening stayed open everywhere);
+  skin within 3 mm (closed lips and lids) are gap probes: the segment from the vertex to
+  that facing skin. ``fused/probes`` counts the gaps flesh spans from end to end (19
+  points along the segment, 5 % short of either end, all in flesh tets: the two lips or
+  lids are joined there; 0: the opening stayed open everywhere), and "gap middles in
+  flesh" the gaps whose middle point alone is in a flesh tet (the measure until session
+  8: a gap narrower than twice fTetWild's ~1.5 mm envelope can be covered at its middle by
+  one side's flesh bulging into it without being bridged, :func:`gap_state`);
 - ``ears``: tets of the flesh beyond the morphed skin in the ear / horn boxes
   (``report.json`` remesh.ears_horns.tets_beyond_skin) and the ear/horn volume (cm^3,
   canonical) that the ears_horns step filled;
@@ -151,13 +156,36 @@ def facing_gaps(SV, SF, at):
 
 def gap_probes(SV, SF, region):
     """Skin vertices in ``region`` facing other skin within GAP_M along their normal: the
-    middle points of those gaps (k, 3)."""
+    gaps as segments from the vertex to the facing skin, ``(start (k, 3), end (k, 3))``."""
     from tasks.remesh import core as rc
 
     at = np.flatnonzero(region & rc.fusion_risk(SV, SF, GAP_M))
     g, N = facing_gaps(SV, SF, at)
     sel = g < GAP_M
-    return SV[at[sel]] + 0.5 * g[sel, None] * N[at[sel]]
+    return SV[at[sel]], SV[at[sel]] + g[sel, None] * N[at[sel]]
+
+
+#: points along a gap segment tested for flesh (the 5 % at either end excluded)
+GAP_SAMPLES = np.linspace(0.05, 0.95, 19)
+
+
+def gap_state(TV, TT, start, end):
+    """``(covered (k,) bool, bridged (k,) bool)`` per gap: its middle point lies in a flesh
+    tet / every one of :data:`GAP_SAMPLES` along it does (flesh spans the whole gap: the two
+    lips or lids are joined there). A gap narrower than twice fTetWild's envelope (~1.5 mm)
+    can be covered at its middle by the flesh of one side bulging into it (session 9: on
+    the creature the 20 covered mouth probes were 0.9-1.7 mm gaps covered 0.01-0.45 mm
+    deep) without being bridged."""
+    from tasks.remesh import core as rc
+
+    k = len(start)
+    if not k:
+        return np.zeros(0, bool), np.zeros(0, bool)
+    t = GAP_SAMPLES[None, :, None]
+    P = (start[:, None, :] * (1.0 - t) + end[:, None, :] * t).reshape(-1, 3)
+    _, _, ins = rc.locate_bary(TV, TT, P, clip=False)
+    ins = ins.reshape(k, len(GAP_SAMPLES))
+    return ins[:, len(GAP_SAMPLES) // 2], ins.all(1)
 
 
 _MOUTH = {}
@@ -265,12 +293,9 @@ def check(folder: Path) -> dict:
         lids = np.zeros(len(SV), bool)
     mouth = mouth_region(len(SV))
     for key, reg in (("mouth", mouth), ("lids", lids)):
-        q = gap_probes(SV, SF, reg)
-        if len(q):
-            _, _, cov = rc.locate_bary(TV, TT, q, clip=False)
-            lm[key] = (int(cov.sum()), int(len(q)))
-        else:
-            lm[key] = (0, 0)
+        cov, bri = gap_state(TV, TT, *gap_probes(SV, SF, reg))
+        lm[key] = (int(bri.sum()), int(len(cov)))
+        lm[key + "_mid_covered"] = int(cov.sum())
     teeth_edge = 0.0
     for k in ("teeth_upper", "teeth_lower"):
         if (md / f"{k}.ply").is_file():
@@ -286,6 +311,7 @@ def check(folder: Path) -> dict:
             "muscle_in": float(ins.mean()), "muscle_in_1mm": float(near.mean()),
             "muscles_below_rule": mus_fail,
             "mouth": lm["mouth"], "lids": lm["lids"],
+            "mouth_mid_covered": lm["mouth_mid_covered"], "lids_mid_covered": lm["lids_mid_covered"],
             "ears_tets": eh.get("tets_beyond_skin"),
             "ears_cm3": round(sum(v.get("volume_mm3_canonical", 0.0) for v in ehv.values()) / 1e3, 2),
             "teeth_max_edge_mm": round(1e3 * teeth_edge, 1),
@@ -321,7 +347,8 @@ def main(argv=None):
               f"{'%d/%d' % r['lids']:>7} {r['ears_tets'] if r['ears_tets'] is not None else '-':>5} "
               f"{r['ears_cm3']:6.2f} {r['teeth_max_edge_mm']:5.1f}", flush=True)
         print(f"      skin self-intersecting triangles {r['skin_self_x_faces']}; in-bone centroids at most "
-              f"{r['in_bone_max_depth_mm']:.2f} mm deep", flush=True)
+              f"{r['in_bone_max_depth_mm']:.2f} mm deep; gap middles in flesh: mouth "
+              f"{r['mouth_mid_covered']}, lids {r['lids_mid_covered']}", flush=True)
         if r["X"]:
             print("      crossings", {k: v for k, v in r["crossings"].items() if v},
                   "of which at skin self-intersections",

@@ -13,8 +13,8 @@ is the skin within the eye radius + ``eyelid_margin_mm`` of each eye's centre, a
 vertices at fusion risk and the skin facing them (``lid_partners``) are pushed apart by
 ``lid_open_rel`` times the fTetWild envelope per side during the remesh
 (:func:`tasks.remesh.core.lid_push`), then closed again. With ``lips`` (default) the
-lips' slit in front of the incisors (:func:`mouth_region`, from the parts' teeth) is
-treated the same way.
+lips' slit (:func:`mouth_region`, from the parts' teeth: from ``lips_behind_mm`` behind
+the most anterior incisor point forwards) is treated the same way.
 
 Quality guarantee: 0 inverted tets and every minimum dihedral angle >=
 ``min_dihedral_deg`` (local repairs, then up to ``retries`` fTetWild re-runs with a 3 %
@@ -53,6 +53,11 @@ DEFAULT_EPSILON_REL = 4e-3
 DEFAULT_OPT_ITER = 10
 DEFAULT_OPEN_DEG = 3.0
 SKIN, CRANIUM, JAW = 1, 2, 3
+#: the lips' slit opened during the remesh reaches this far behind the front of the
+#: incisors (mm, canonical), i.e. to the mouth corners: at 2 mm (only in front of the
+#: incisors) 1-10 lip gaps per head stayed bridged by flesh 3-6 mm from the corners
+#: (bench/models.py, session 9: creature 7 / 248 -> 1, ict_dev_1 10 / 136 -> 0 at 12 mm)
+LIPS_BEHIND_MM = 12.0
 #: the canonical frame's up direction (HM08 canonical: mouth at y = -47 mm, eyes at
 #: y = +12..17 mm, the face towards +x): the eyelids are pushed apart along it
 CANONICAL_UP = (0.0, 1.0, 0.0)
@@ -101,7 +106,7 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
            edge_length_mm: float = DEFAULT_EDGE_MM, epsilon_rel: float = DEFAULT_EPSILON_REL,
            num_opt_iter: int = DEFAULT_OPT_ITER, min_dihedral_deg: float = 5.0,
            quality_pass: bool = True, lid_partners: bool = True, retries: int = 2,
-           lips: bool = True) -> dict:
+           lips: bool = True, lips_behind_mm: float = LIPS_BEHIND_MM) -> dict:
     """Re-tetrahedralize the morphed flesh (see the module docstring)."""
     A = ctx.store.load_arrays(tets_npz)
     TV, TT = np.asarray(A["TV"], np.float64), np.asarray(A["TT"], np.int64)
@@ -156,7 +161,8 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
             # the lips' slit is opened like the lids (the old tets span both lips, so the
             # jaw opening alone moves both alike): bench/models.py mouth probes fused on
             # HM08 7004 / 7000, 72 / 151 -> 7 / 151 and 16 / 115 -> 3 / 115
-            mr = mouth_region(SV, (P["teeth_upper_V"], P["teeth_lower_V"]))
+            mr = mouth_region(SV, (P["teeth_upper_V"], P["teeth_lower_V"]),
+                              behind_m=lips_behind_mm * 1e-3)
             lid_region = mr if lid_region is None else (lid_region | mr)
     try:
         r = core.remesh(TV, TT, skin=(SV, SF), cranium=(CV, CF), jaw=(JV, JF), extra=extra, cranium_nodes=cn,

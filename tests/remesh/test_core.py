@@ -287,3 +287,9 @@ def test_mouth_region_is_the_slit_in_front_of_the_incisors():
                    [0.07, -0.045, 0.0]])    # behind the incisors: out (mouth bag)
     assert mouth_region(SV, (U, L)).tolist() == [True, True, False, False, False]
     assert not mouth_region(SV, (U[:0], L)).any()
+    # the remesh step's default reaches 12 mm behind the incisors' front (the mouth
+    # corners): the vertex 10 mm behind is in, the others as before
+    from tasks.remesh.task import LIPS_BEHIND_MM
+
+    assert mouth_region(SV, (U, L), behind_m=LIPS_BEHIND_MM * 1e-3).tolist() == [True, True, False, False, True]
+    assert not mouth_region(SV[4:], (U, L), behind_m=9e-3).any()
