@@ -177,6 +177,16 @@ load 0.5 -> 1.2: **158.7 s** (166.8 s wall with start-up), **847 MB** peak RSS. 
 ingest 0.04, clean 1.7, headcut 0.3, levelset 2.9, orient 2.6, curvature 0.4, landmarks
 0.1, curves 1.9, surface_morph 4.3, volume_morph 9.4, ears_horns 0.1, collisions 19.3,
 remesh 106.9, export 1.4 s. (Goal: <= 5 min for ~100k triangles on 2 cores.)
+
+A ~100k-triangle head alone, session 9 (commit 75db4a2, 2026-12-13 18:59-19:02 UTC, box
+otherwise idle, load 0.8 -> 1.1): the statue of shared/data decimated to 100,000 triangles
+(pymeshlab ``meshing_decimation_quadric_edge_collapse``), ``/usr/bin/time -v anatomorph
+run statue_100k.ply`` with the template built: **172.0 s** in the CLI (180.3 s wall with
+start-up), **900 MB** peak RSS. Steps: ingest 0.05, clean 1.7, headcut 0.2, levelset 2.8,
+orient 2.5, curvature 0.8, landmarks 0.3, curves 2.9, surface_morph 9.8, volume_morph
+10.3, ears_horns 0.1, collisions 20.0, remesh 112.5, export 1.7 s. Its model (bench/models.py):
+45,706 tets, 0 inverted, min dihedral 6.38 deg, 0 crossings, mouth 0/89 and lids 0/2 gaps
+bridged.
 """
 
 from __future__ import annotations

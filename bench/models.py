@@ -39,66 +39,47 @@ thresholds mean the same on every head. Columns:
   collision repair that ran away shows here (session 6: 25-208 mm on 9 of the 15 models
   before the teeth moves were capped).
 
-Last figures (2026-12-13 11:48-12:45 UTC): the 16 heads of issue 6 (10 varied HM08 heads
-from bench/consistency.py's generator, seeds 7000-7009, random pose, units and scale, every
-second one remeshed; the 6 heads of shared/data) through ``nice -n 5 anatomorph batch
-/tmp/s6/scans --out /tmp/s7/out --jobs 2`` at commit 21ad72e plus the remesh peel of tets
-in a bone (remesh v4); ``run s`` is the batch's wall time for the steps it ran (remesh,
-export)::
+Last figures (2026-12-13 18:27-18:56 UTC, session 9, commit 75db4a2): the 16 heads of
+issue 6 (10 varied HM08 heads from bench/consistency.py's generator, seeds 7000-7009,
+random pose, units and scale, every second one remeshed; the 6 heads of shared/data)
+through ``nice -n 5 anatomorph batch SCANS --out OUT --jobs 2`` (a fresh-clone ``.ci/run``
+alongside for most of it); ``run s`` is the batch's wall time for the steps it ran::
 
                model     tri  run s   tets inv min dih  <5   X in bone mus in in 1mm   mouth    lids  ears    cm3 teeth
-      creature_beast   64618    193  49845   0    8.40   0 202       3  0.963  0.982   16/31    0/11  1246  23.07   4.8
-          crossings {'skin-eye_left': 180, 'skin-eye_right': 22}
-          muscles under the inside rule (fraction, needed) {'depressor_labii_inferioris_left': (0.958, 0.97), 'orbicularis_oculi_palpebral_left': (0.785, 0.9), 'orbicularis_oculi_palpebral_right': (0.812, 0.9)}
-           hm08_7000    8788    160  52372   0    5.17   0   0       3  0.965  0.978   2/115    1/18   394   5.09   2.4
-           hm08_7001   11820    194  51754   0    6.18   0   8       1  0.970  0.979    6/34    3/17   127   2.25   2.4
-          crossings {'skin-eye_left': 8}
-           hm08_7002    8788    257  53279   0    5.53   0   0       1  0.975  0.984    5/59     4/9   348   7.25   2.4
-           hm08_7003   10592    185  55300   0    5.73   0  60       5  0.969  0.979    0/42    2/34  1428  21.56   2.4
-          crossings {'skin-cranium': 60}
-           hm08_7004    8788    164  41419   0    5.58   0   0       1  0.970  0.978  28/151    1/24   514   7.96   2.4
-           hm08_7005   10710    163  49344   0    8.98   0   0       4  0.979  0.989    0/17    4/38   613   9.80   2.4
-           hm08_7006    8788    198  47271   0   12.41   0  18       2  0.973  0.983    4/74    5/20   639  10.22   2.4
-          crossings {'skin-cranium': 18}
-           hm08_7007   11861    165  58285   0   11.28   0   0       2  0.974  0.985     0/5    4/29   328   5.07   2.4
-           hm08_7008    8788    196  50303   0   10.25   0   0       1  0.972  0.984    5/19    8/23    69   1.79   2.3
-           hm08_7009   16109    162  59403   0    5.33   0  10       2  0.974  0.987    1/11    6/36   157   4.16   2.4
-          crossings {'skin-eye_right': 10}
-           ict_dev_0   67058    188  76233   0    5.18   0   0       2  0.988  0.997    9/77     0/0  1162  28.74   2.4
-          muscles under the inside rule (fraction, needed) {'orbicularis_oris_lower': (0.961, 0.97)}
-           ict_dev_1   22288    153  63404   0    7.38   0   0       2  0.976  0.991  13/109    7/30   892  17.09   2.3
-          muscles under the inside rule (fraction, needed) {'levator_labii_superioris_alaeque_nasi_left': (0.896, 0.9299999999999999)}
-           ict_dev_2   22288    177  64105   0    6.71   0  32       4  0.978  0.996   7/131    1/11   814  11.45   2.4
-          crossings {'skin-cranium': 32}
-           ict_dev_3   56719    153  67424   0   13.19   0   0       0  0.993  0.999  11/108     0/3   590  11.28   2.3
-         statue_igea  268686    136  49130   0    5.95   0 1039       2  0.970  0.986   35/64     4/8   713  12.04   2.4
-          crossings {'skin-cranium': 832, 'cranium-eye_left': 128, 'cranium-eye_right': 79}
-          muscles under the inside rule (fraction, needed) {'orbicularis_oculi_palpebral_left': (0.671, 0.9), 'orbicularis_oculi_palpebral_right': (0.819, 0.9)}
+      creature_beast   64618    265  50097   0    5.76   0   0       3  0.979  0.989   0/248    0/42  1277  24.08   2.4
+           hm08_7000    8788    214  52072   0    7.92   0   0       2  0.976  0.984   1/122     0/4   538   7.74   2.4
+           hm08_7001   11820    176  52859   0    6.24   0   0       3  0.977  0.986    0/30     2/3   120   2.34   2.4
+           hm08_7002    8788    190  51223   0    8.37   0   0       5  0.981  0.988    0/53     0/0   458   7.65   2.3
+           hm08_7003   10592    277  54976   0   12.69   0   0       3  0.976  0.991    0/50     0/4  1054  18.91   2.4
+           hm08_7004    8788    239  42008   0    5.28   0   0       1  0.982  0.990   0/174     1/2   838  10.95   2.4
+           hm08_7005   10710    195  48781   0   12.25   0   0       1  0.980  0.988    0/26    0/15   622  10.27   2.4
+           hm08_7006    8788    161  49256   0    6.16   0   0       4  0.978  0.986    0/73    2/19   745  10.27   2.4
+           hm08_7007   11861    288  59335   0    6.45   0   0       4  0.979  0.988    0/19    0/20   449   7.72   2.4
+           hm08_7008    8788    208  50567   0    5.25   0   0       3  0.976  0.984   0/261     0/6    94   2.17   2.3
+           hm08_7009   16109    273  59382   0    7.36   0   0       1  0.976  0.988    0/35     0/2   400   7.68   2.4
+           ict_dev_0   67058    268  74833   0    6.57   0   0       2  0.995  1.000   0/103     0/1  1093  27.02   2.4
+           ict_dev_1   22288    242  64486   0    9.20   0   0       0  0.978  0.987   0/136    0/10   728  10.71   2.6
+           ict_dev_2   22288    182  61898   0    5.23   0   0       1  0.992  1.000   0/137     0/1   641  10.63   2.4
+           ict_dev_3   56719    125  67760   0    8.96   0   0       2  0.991  0.997   0/126     0/1   396   9.40   2.3
+         statue_igea  268686     99  46166   0    6.86   0 351       2  0.991  1.000   0/186    8/16   646  12.19   2.4
+          crossings {'skin-cranium': 293, 'cranium-eye_left': 58}
 
-The columns added afterwards (same folders, 8 heads): skin self-intersecting triangles
-(:func:`tasks.export.model.self_intersecting_faces`) 83 (hm08_7000), 330 (7001), 146
-(7003), 124 (7006), 269 (7009), 133 (ict_dev_2), 1372 (creature), 1130 (statue); the skin
-crossings that touch one of
-them: 7001 8 of 8, 7006 18 of 18, 7009 10 of 10, 7003 42 of 60, ict_dev_2 17 of 32, creature
-98 of 202, statue 131 of 832; the in-bone centroids lie at most 0.01-0.35 mm inside the bone
-(the fTetWild envelope is ~1.5 mm).
-
-Met on all 16: 0 inverted tets, minimum dihedral >= 5 deg (lowest 5.17, hm08_7000), teeth
-intact, ears/horns in the flesh (the creature's 1246 tets beyond its skin, 23 cm^3).
-Not met: edge crossings of the skin with the eyes or the cranium on 7 of 16. The morphed
-skin crosses itself on every head (83-1372 triangles: the eyelids and eye pockets, the lips,
-the nostrils), and most of the remaining crossings are at those places, where the side
-of the skin an inner surface must keep to is not defined and the repair does not
-converge (the fix belongs to surface_morph: two local pushes tried offline in session 7
-made the count grow). The statue's carved eyes
-are inside its cranium. 1-5 flesh tets per head have their centroid inside a bone, at
-most 0.35 mm deep (peeling them keeps the boundary a manifold only where they touch it;
-the rest are within fTetWild's envelope of the bone surface). 4 heads have a muscle under
-the inside rule (the palpebral orbicularis oculi on the creature and the statue, in lids
-whose skin crosses itself, where the confinement of :mod:`tasks.volume_morph` did not
-converge in its 20 + 20 passes on the creature;
-depressor labii inferioris on the creature; orbicularis oris lower on ict_dev_0; LLSAN on
-ict_dev_1). Some lip and lid gap probes are meshed over on most heads.
+The skin crosses itself on none of them (0 self-intersecting triangles; 83-1372 per head
+before the surface morph's :func:`tasks.surface_morph.core.separate_self_intersections`),
+no muscle is under the inside rule, and the in-bone centroids lie at most 0.16 mm inside
+a bone (within fTetWild's ~1.5 mm envelope). The gaps whose middle point alone is in
+flesh (the old measure): mouth 0-13 per head, lids 0-10. Not met: the statue's 351
+crossings. Its morphed skin's nostril tubes (template y -22..-26 mm, not snapped: they
+follow the Poisson field up into the nose of a statue whose nostrils are shallow) and the
+floors of its eye pockets reach 1.5-2 mm into the cranium, and the collision repair's
+dents of the cranium do not converge there (20 passes, the best one kept: 959 -> 293 edge
+crossings). The same statue decimated to 100k triangles (pymeshlab quadric edge
+collapse) has 0 crossings. Bridged lid gaps remain on 4 heads (1-8 per head), and one
+mouth gap on hm08_7000. In this session's first batch (before the lips' slit reached the
+mouth corners) the bridged lid gaps sat 7-10 mm to the side of the eye centre (towards
+the canthi) on hm08_7001/7004/7005 and mid-lid on hm08_7006, where the upper-lid margin
+vertex's normal is within 17 deg of horizontal, so the lid push leaves it to the harmonic
+extension (its partner on the lower lid moves).
 """
 
 from __future__ import annotations
