@@ -45,7 +45,7 @@ import numpy as np
 from tasks._step import _code_hash, step
 from tasks._store import Ref, canonical_json, encode_ply
 from tasks.errors import InputError, MeshError
-from tasks.surface_morph.core import self_intersecting_faces  # noqa: F401 (re-exported)
+from tasks.surface_morph.core import self_intersecting_faces
 
 #: template parts NPZ prefix -> exported file stem
 PART_FILES = {"eye_l": "eye_left", "eye_r": "eye_right", "teeth_upper": "teeth_upper",
