@@ -1170,7 +1170,7 @@ def morph_surface(V: np.ndarray, F: np.ndarray, system: SurfaceSystem, cons: Cur
             n = np.where((phi_fn(C) > far)[:, None], prior[fids], n)
         return n
 
-    left = inverted_faces(Vf, F, normal_fn, fo, phi_fn=phi_fn, prior=prior)
+    # ``left``: the unsnap loop's last count, of this ``Vf``
     for k in range(max_untangle if left.any() else 0):
         seed = np.zeros(len(V), bool)
         seed[F[left].ravel()] = True
@@ -1200,10 +1200,10 @@ def morph_surface(V: np.ndarray, F: np.ndarray, system: SurfaceSystem, cons: Cur
         info["self_intersection_max_move"] = float(np.linalg.norm(Y - Vf, axis=1).max())
         # triangles the smoothing turned against the target (a fold smoothed across):
         # untangled by optimisation, kept only if the skin still does not cross itself more
+        # (``left``: the triangles inverted before the smoothing, as the untangle left them)
         inv_y = inverted_faces(Y, F, normal_fn, fo, phi_fn=phi_fn, prior=prior)
-        inv_f = inverted_faces(Vf, F, normal_fn, fo, phi_fn=phi_fn, prior=prior)
         info["self_intersection_inverted"] = [int(inv_y.sum())]
-        for k in range(2 if inv_y.sum() > inv_f.sum() else 0):
+        for k in range(2 if inv_y.sum() > left.sum() else 0):
             seed = np.zeros(len(V), bool)
             seed[F[inv_y].ravel()] = True
             region = grow(seed, A, 1 + k) & outer & ~box_m
@@ -1213,9 +1213,9 @@ def morph_surface(V: np.ndarray, F: np.ndarray, system: SurfaceSystem, cons: Cur
                 Y, inv_y = Z, inv_z
                 moved |= region
             info["self_intersection_inverted"].append(int(inv_y.sum()))
-            if inv_y.sum() <= inv_f.sum():
+            if inv_y.sum() <= left.sum():
                 break
-        Vf = Y
+        Vf, left = Y, inv_y
         snapped &= ~moved
         tm["self_intersections"] = time.perf_counter() - t4
     info["inverted_per_untangle"] = untangle
@@ -1224,7 +1224,7 @@ def morph_surface(V: np.ndarray, F: np.ndarray, system: SurfaceSystem, cons: Cur
     info["unsnapped_by_repair"] = int((sr.snapped & ~snapped).sum())
     tm["poisson2"] = time.perf_counter() - t3
     # the test applies to the outer skin outside the ear boxes (snapped, or filled in)
-    inv_final = int(inverted_faces(Vf, F, normal_fn, fo, phi_fn=phi_fn, prior=prior).sum())
+    inv_final = int(left.sum())   # ``left`` follows ``Vf`` through the untangle and the smoothing
     info["inverted_final_snapped"] = int(inverted_faces(
         Vf, F, normal_fn, fo & snapped[F].all(1), phi_fn=phi_fn, prior=prior).sum())
     # the level-set test alone (no prior): includes creases the grid cannot resolve
