@@ -94,7 +94,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-GAP_M = 3e-3
+from tasks.remesh.core import GAP_M  # noqa: E402  (the widest gap looked at, m)
 PAIRS = [("skin", "cranium"), ("skin", "jaw"), ("skin", "eye_left"), ("skin", "eye_right"),
          ("cranium", "jaw"), ("cranium", "eye_left"), ("cranium", "eye_right"),
          ("jaw", "eye_left"), ("jaw", "eye_right")]
@@ -113,60 +113,24 @@ def load_mesh(p: Path, T):
 
 
 def facing_gaps(SV, SF, at):
-    """For the skin vertices ``at``: the distance along the outward normal to the first
-    skin triangle that faces back (the other lip or lid; inf where none), and the vertex
-    normals ``(g (k,), N (n, 3))``."""
-    import trimesh
-
+    """:func:`tasks.remesh.core.facing_gaps` (the remesh peels the tets in these gaps)."""
     from tasks.remesh import core as rc
 
-    N = rc.vertex_normals(SV, SF)
-    g = np.full(len(at), np.inf)
-    if not len(at):
-        return g, N
-    m = trimesh.Trimesh(SV, SF, process=False)
-    loc, ri, ti = m.ray.intersects_location(SV[at] + 1e-7 * N[at], N[at], multiple_hits=True)
-    for k in range(len(at)):
-        s = np.flatnonzero(ri == k)
-        d = np.linalg.norm(loc[s] - SV[at[k]], axis=1)
-        ok = (d > 1e-6) & (m.face_normals[ti[s]] @ N[at[k]] < -0.2)
-        if ok.any():
-            g[k] = d[ok].min()
-    return g, N
+    return rc.facing_gaps(SV, SF, at)
 
 
 def gap_probes(SV, SF, region):
-    """Skin vertices in ``region`` facing other skin within GAP_M along their normal: the
-    gaps as segments from the vertex to the facing skin, ``(start (k, 3), end (k, 3))``."""
+    """:func:`tasks.remesh.core.gap_probes` with ``GAP_M``."""
     from tasks.remesh import core as rc
 
-    at = np.flatnonzero(region & rc.fusion_risk(SV, SF, GAP_M))
-    g, N = facing_gaps(SV, SF, at)
-    sel = g < GAP_M
-    return SV[at[sel]], SV[at[sel]] + g[sel, None] * N[at[sel]]
-
-
-#: points along a gap segment tested for flesh (the 5 % at either end excluded)
-GAP_SAMPLES = np.linspace(0.05, 0.95, 19)
+    return rc.gap_probes(SV, SF, region, GAP_M)
 
 
 def gap_state(TV, TT, start, end):
-    """``(covered (k,) bool, bridged (k,) bool)`` per gap: its middle point lies in a flesh
-    tet / every one of :data:`GAP_SAMPLES` along it does (flesh spans the whole gap: the two
-    lips or lids are joined there). A gap narrower than twice fTetWild's envelope (~1.5 mm)
-    can be covered at its middle by the flesh of one side bulging into it (session 9: on
-    the creature the 20 covered mouth probes were 0.9-1.7 mm gaps covered 0.01-0.45 mm
-    deep) without being bridged."""
+    """:func:`tasks.remesh.core.gap_state`: ``(covered, bridged)`` per gap segment."""
     from tasks.remesh import core as rc
 
-    k = len(start)
-    if not k:
-        return np.zeros(0, bool), np.zeros(0, bool)
-    t = GAP_SAMPLES[None, :, None]
-    P = (start[:, None, :] * (1.0 - t) + end[:, None, :] * t).reshape(-1, 3)
-    _, _, ins = rc.locate_bary(TV, TT, P, clip=False)
-    ins = ins.reshape(k, len(GAP_SAMPLES))
-    return ins[:, len(GAP_SAMPLES) // 2], ins.all(1)
+    return rc.gap_state(TV, TT, start, end)
 
 
 _MOUTH = {}

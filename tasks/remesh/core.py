@@ -239,7 +239,7 @@ def vertex_normals(SV, SF) -> np.ndarray:
 
 def lid_push(TV, TT, SV, SF, lift, delta: float, *, region=None, exclude_nodes=(),
              taper: float = 0.0, axis=None, max_fold_deg: float | None = 60.0,
-             fold_iters: int = 6):
+             fold_iters: int = 6, fold_min_altitude: float = 0.3):
     """Eyelid opening constraints: the skin vertices ``lift`` (bool (n_s,), those at fusion
     risk in the eyelid region) move by ``-delta`` along their outward normal (two lids
     facing each other across a closed slit move apart, ``2 delta`` wider). With
@@ -258,7 +258,11 @@ def lid_push(TV, TT, SV, SF, lift, delta: float, *, region=None, exclude_nodes=(
     over a lid margin; pushing each vertex along its own normal was measured to fold
     the skin on HM08 head 1). With ``max_fold_deg``: where a skin triangle of the opened
     skin turns by more than that against the closed one (a fold), the push of the lifted
-    vertices within two rings of it is halved, up to ``fold_iters`` times. Returns
+    vertices within two rings of it is halved, up to ``fold_iters`` times; only triangles
+    whose smallest altitude is at least ``fold_min_altitude`` times ``delta`` count (a
+    sliver of the lid margin, 0.2 mm across, turns by 60-170 degrees under any push that
+    varies over it: on HM08 head 7006 all 40 folds were such slivers, and halving the
+    push around them left the lids 0.35 mm apart instead of 1.4 mm). Returns
     ``(nodes (k,), node_disp (k, 3), skin_disp (n_s, 3))`` (zero off ``region``)."""
     from scipy.spatial import cKDTree
 
@@ -308,6 +312,10 @@ def lid_push(TV, TT, SV, SF, lift, delta: float, *, region=None, exclude_nodes=(
         return nf / np.maximum(np.linalg.norm(nf, axis=1, keepdims=True), 1e-300)
 
     N0 = face_normals(SV)
+    T0 = SV[SF]
+    alt = (np.linalg.norm(np.cross(T0[:, 1] - T0[:, 0], T0[:, 2] - T0[:, 0]), axis=1)
+           / np.maximum(np.linalg.norm(T0 - np.roll(T0, 1, axis=1), axis=2).max(1), 1e-300))
+    counts = alt >= float(fold_min_altitude) * float(delta)
     scale = np.ones(n)
     for _ in range(fold_iters + 1):
         D = D0 * scale[:, None]
@@ -319,7 +327,8 @@ def lid_push(TV, TT, SV, SF, lift, delta: float, *, region=None, exclude_nodes=(
         # the opened skin must not fold: where a triangle turns by more than
         # ``max_fold_deg`` (a lid crease pushed 1.5 mm next to skin that hardly moves,
         # measured on HM08 head 1), the push of the lifted vertices around it is halved
-        bad = np.einsum("ij,ij->i", N0, face_normals(SV + D)) < np.cos(np.deg2rad(max_fold_deg))
+        bad = counts & (np.einsum("ij,ij->i", N0, face_normals(SV + D))
+                        < np.cos(np.deg2rad(max_fold_deg)))
         if not bad.any():
             break
         bv = np.zeros(n, bool)
@@ -379,6 +388,81 @@ def facing_partners(SV, SF, idx, gap: float, *, iters: int = 14, min_facing: flo
     fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
     face = np.einsum("ij,ij->i", fn, n) < -min_facing
     out[SF[fi[face]].ravel()] = True
+    return out
+
+
+#: the widest lid / lip gap looked at (m, canonical): skin facing skin across less
+#: than this along its normal is a closed slit (bench/models.py measures the same gaps)
+GAP_M = 3e-3
+#: points along a gap segment tested for flesh (the 5 % at either end excluded)
+GAP_SAMPLES = np.linspace(0.05, 0.95, 19)
+
+
+def facing_gaps(SV, SF, at):
+    """For the skin vertices ``at``: the distance along the outward normal to the first
+    skin triangle that faces back (the other lip or lid; inf where none), and the vertex
+    normals ``(g (k,), N (n, 3))``."""
+    import trimesh
+
+    SV = np.asarray(SV, np.float64)
+    SF = np.asarray(SF, np.int64)
+    N = vertex_normals(SV, SF)
+    g = np.full(len(at), np.inf)
+    if not len(at):
+        return g, N
+    m = trimesh.Trimesh(SV, SF, process=False)
+    loc, ri, ti = m.ray.intersects_location(SV[at] + 1e-7 * N[at], N[at], multiple_hits=True)
+    for k in range(len(at)):
+        s = np.flatnonzero(ri == k)
+        d = np.linalg.norm(loc[s] - SV[at[k]], axis=1)
+        ok = (d > 1e-6) & (m.face_normals[ti[s]] @ N[at[k]] < -0.2)
+        if ok.any():
+            g[k] = d[ok].min()
+    return g, N
+
+
+def gap_probes(SV, SF, region, gap: float = GAP_M):
+    """Skin vertices in ``region`` facing other skin within ``gap`` along their normal
+    (a closed lid or lip slit): the gaps as segments from the vertex to the facing skin,
+    ``(start (k, 3), end (k, 3))``. Every point strictly inside a segment is outside
+    the closed skin: in the air of the slit."""
+    SV = np.asarray(SV, np.float64)
+    at = np.flatnonzero(np.asarray(region, bool) & fusion_risk(SV, SF, gap))
+    g, N = facing_gaps(SV, SF, at)
+    sel = g < gap
+    return SV[at[sel]], SV[at[sel]] + g[sel, None] * N[at[sel]]
+
+
+def _gap_points(start, end):
+    t = GAP_SAMPLES[None, :, None]
+    return (start[:, None, :] * (1.0 - t) + end[:, None, :] * t).reshape(-1, 3)
+
+
+def gap_state(TV, TT, start, end):
+    """``(covered (k,) bool, bridged (k,) bool)`` per gap segment: its middle point lies in
+    a tet / every one of :data:`GAP_SAMPLES` along it does (flesh spans the whole gap:
+    the two lips or lids are joined there). A gap narrower than twice fTetWild's
+    envelope (~1.5 mm) can be covered at its middle by the flesh of one side bulging
+    into it (session 9: on the creature the 20 covered mouth probes were 0.9-1.7 mm gaps
+    covered 0.01-0.45 mm deep) without being bridged."""
+    k = len(start)
+    if not k:
+        return np.zeros(0, bool), np.zeros(0, bool)
+    _, _, ins = locate_bary(TV, TT, _gap_points(start, end), clip=False)
+    ins = ins.reshape(k, len(GAP_SAMPLES))
+    return ins[:, len(GAP_SAMPLES) // 2], ins.all(1)
+
+
+def gap_tets(TV, TT, start, end) -> np.ndarray:
+    """``(t,) bool``: the tets that reach into the air of the gap segments ``(start,
+    end)`` (:func:`gap_probes`): they contain one of its :data:`GAP_SAMPLES` points. Such
+    a tet is flesh outside the closed skin, between two lids or lips; where the tets of
+    both sides meet in it, the slit is bridged."""
+    out = np.zeros(len(TT), bool)
+    if not len(start):
+        return out
+    tet, _, ins = locate_bary(TV, TT, _gap_points(start, end), clip=False)
+    out[tet[ins]] = True
     return out
 
 
@@ -643,7 +727,8 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
            min_dihedral_deg: float = 5.0, relax_iters: int = 30,
            num_threads: int = 1, open_mode: str = "auto", extra=None,
            quality_pass: bool = True, lid_region=None, lid_open_rel: float = 1.0,
-           lid_taper: float = 0.0, lid_axis=None, lid_partners: bool = True) -> RemeshResult:
+           lid_taper: float = 0.0, lid_axis=None, lid_partners: bool = True,
+           gap_peel: bool = True) -> RemeshResult:
     """Rebuild the flesh tets once (module docstring; :func:`remesh` adds the retries).
 
     Parameters
@@ -669,6 +754,10 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
         region's ends (:func:`lid_push`); ``lid_partners``: the skin facing those vertices
         across their gap (:func:`facing_partners`, in the region) is lifted too, so both
         lids move apart
+    gap_peel : with ``lid_region``, the tets that reach into the air of a lid or lip gap of
+        the closed skin (:func:`gap_probes` of the region, :func:`gap_tets`) are peeled
+        with the bad tets after closing and again after the repairs (boundary kept a
+        manifold); the report's ``gaps`` gives the gaps bridged before and after
     quality_pass : the final node-smoothing pass on the tets under ``min_dihedral_deg``
         (:func:`improve_quality`, boundary fixed) before the closing peel
     num_threads : fTetWild threads (1: deterministic output; with several threads
@@ -838,6 +927,17 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
     inb = in_bone(NVc, NT, bones_closed)
     n_in_bone = int(inb.sum())
     bad |= inb
+    # ... and the tets in the air of a closed lid or lip slit (fTetWild joined the two
+    # sides across the opened gap, or a coarse tet of one side reaches over it: HM08 head
+    # 7006, one tet 3.5-6 mm across with nodes on both lids of a 0.56 mm gap)
+    gaps = None
+    if gap_peel and lid_region is not None:
+        probes = gap_probes(SV, SF, np.asarray(lid_region, bool))
+        gaps = {"probes": int(len(probes[0])),
+                "bridged_closed": int(gap_state(NVc, NT, *probes)[1].sum())}
+        gt = gap_tets(NVc, NT, *probes)
+        gaps["tets_in_gaps"] = int(gt.sum())
+        bad |= gt
     NVc, NT, info, NVo, n_peeled = _peel_rebuild(NVc, NT, NVo, info, bad, surfs_closed,
                                                  label_tol, ext_closed)
     # 4c. what the peel left under the threshold (tets it could not peel), with the
@@ -879,10 +979,18 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
     # 4f. tets in a bone that the repairs left or made: peeled (boundary kept a manifold;
     # on the 16 heads of session 7 this removed none, the count is reported)
     inb = in_bone(NVc, NT, bones_closed)
-    NVc, NT, info, NVo, n_peeled_bone = _peel_rebuild(NVc, NT, NVo, info, inb, surfs_closed,
+    late = inb.copy()
+    if gaps is not None:
+        gl = gap_tets(NVc, NT, *probes)
+        gaps["tets_in_gaps_late"] = int((gl & ~inb).sum())
+        late |= gl
+    NVc, NT, info, NVo, n_peeled_bone = _peel_rebuild(NVc, NT, NVo, info, late, surfs_closed,
                                                       label_tol, ext_closed)
     n_in_bone_final = (int(in_bone(NVc, NT, bones_closed).sum()) if n_peeled_bone
                        else int(inb.sum()))
+    if gaps is not None:
+        gaps["bridged"] = int(gap_state(NVc, NT, *probes)[1].sum())
+        gaps["tets_in_gaps_left"] = int(gap_tets(NVc, NT, *probes).sum())
     t["close_relax"] = time.perf_counter() - t2
     # 5. per-tet data
     t3 = time.perf_counter()
@@ -910,7 +1018,7 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
                                      if (lid_region is not None and opening) else None),
         "bad_after_closing": n_bad_closed, "peeled_after_closing": n_peeled,
         "tets_in_bone_after_closing": n_in_bone, "tets_in_bone_peeled_late": n_peeled_bone,
-        "tets_in_bone": n_in_bone_final,
+        "tets_in_bone": n_in_bone_final, "gaps": gaps,
         "open_max_displacement_m": float(np.linalg.norm(U, axis=1).max()) if len(U) else 0.0,
         "skin_vertices_outside_old_tets": int((~s_in).sum()),
         "quality_open": q_open, "quality": q, "relax_iterations": int(n_it),

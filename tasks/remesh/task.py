@@ -14,7 +14,9 @@ vertices at fusion risk and the skin facing them (``lid_partners``) are pushed a
 ``lid_open_rel`` times the fTetWild envelope per side during the remesh
 (:func:`tasks.remesh.core.lid_push`), then closed again. With ``lips`` (default) the
 lips' slit (:func:`mouth_region`, from the parts' teeth: from ``lips_behind_mm`` behind
-the most anterior incisor point forwards) is treated the same way.
+the most anterior incisor point forwards) is treated the same way. With ``gap_peel``
+(default) the new tets that reach into the air of a lid or lip slit of the closed skin
+are peeled (:func:`tasks.remesh.core.gap_tets`; report ``gaps``).
 
 Quality guarantee: 0 inverted tets and every minimum dihedral angle >=
 ``min_dihedral_deg`` (local repairs, then up to ``retries`` fTetWild re-runs with a 3 %
@@ -106,7 +108,7 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
            edge_length_mm: float = DEFAULT_EDGE_MM, epsilon_rel: float = DEFAULT_EPSILON_REL,
            num_opt_iter: int = DEFAULT_OPT_ITER, min_dihedral_deg: float = 5.0,
            quality_pass: bool = True, lid_partners: bool = True, retries: int = 2,
-           lips: bool = True, lips_behind_mm: float = LIPS_BEHIND_MM) -> dict:
+           lips: bool = True, lips_behind_mm: float = LIPS_BEHIND_MM, gap_peel: bool = True) -> dict:
     """Re-tetrahedralize the morphed flesh (see the module docstring)."""
     A = ctx.store.load_arrays(tets_npz)
     TV, TT = np.asarray(A["TV"], np.float64), np.asarray(A["TT"], np.int64)
@@ -172,7 +174,8 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
                         cell_data=cell, edge_length_m=edge_length_mm * 1e-3,
                         epsilon_rel=epsilon_rel, num_opt_iter=num_opt_iter,
                         min_dihedral_deg=min_dihedral_deg, quality_pass=bool(quality_pass),
-                        lid_partners=bool(lid_partners), retries=int(retries))
+                        lid_partners=bool(lid_partners), retries=int(retries),
+                        gap_peel=bool(gap_peel))
     except MeshError as e:
         raise InputError(f"morphed flesh {tets_npz}", str(e)) from e
     pd, cd, arrays = outputs(r.TV, r.TT, r.info)
@@ -188,6 +191,10 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
     if lid_region is not None:
         ctx.log(f"eyelids: {rep['lid_risk_vertices']} skin vertices at fusion risk, "
                 f"{rep['lid_lifted_vertices']} lifted by {1e3 * rep['lid_open_m']:.2f} mm")
+    if rep.get("gaps"):
+        g = rep["gaps"]
+        ctx.log(f"lid / lip gaps: {g['bridged']} of {g['probes']} bridged by flesh "
+                f"({g['bridged_closed']} after closing, before the gap peel)")
     ctx.log(f"{q['n_tets']} tets, {q['n_inverted']} inverted, min dihedral "
             f"{q['min_dihedral_deg']['min']:.1f} deg, {rep['seconds']['total']:.0f} s")
     return {"tets": ctx.store.put_bytes(vtu_bytes(r.TV, r.TT, pd, cd), "file", ".vtu"),

@@ -262,6 +262,44 @@ def test_closed_eyelids_stay_open():
     assert d.min() > 0.25 * M["gap"] and np.median(d) == pytest.approx(M["gap"] / 2, rel=0.05)
     q = rep["quality"]
     assert q["n_inverted"] == 0 and q["min_dihedral_deg"]["min"] >= 4.0
+    # the gap peel: the slit's probes (both faces of the lifted part) are all open at the
+    # end (over 8 runs: 0-5 bridged after closing, 0 after the peel, every time)
+    g = rep["gaps"]
+    assert g["probes"] >= 10 and g["bridged"] == 0 and fused.report["gaps"] is None
+
+
+def test_gap_tets_find_the_tet_that_bridges_a_slit():
+    """Analytic: the slit model's own tets leave its 1 mm slit empty, so none of the gap
+    probes (skin facing skin across the slit, both faces) is covered; one extra tet,
+    based on the slit's floor around a probe's start and with its apex just above the
+    facing ceiling, bridges that probe's gap and the reverse one and is the only tet
+    :func:`gap_tets` flags."""
+    M = slit_model(gap=1e-3)
+    SV, SF = M["skin"]
+    A, B = rc.gap_probes(SV, SF, np.ones(len(SV), bool))
+    assert len(A) >= 10
+    g = np.linalg.norm(B - A, axis=1)
+    assert (g >= M["gap"] * (1 - 1e-9)).all() and (g < 1.1 * M["gap"]).all()   # across the slit
+    cov, bri = rc.gap_state(M["TV"], M["TT"], A, B)
+    assert not cov.any() and not bri.any()
+    assert not rc.gap_tets(M["TV"], M["TT"], A, B).any()
+    # a floor probe straight across (away from the slit's ends), nearest the middle
+    straight = (np.abs(g - M["gap"]) < 1e-9) & (A[:, 1] < 0)
+    k = int(np.argmin(np.where(straight, np.abs(A[:, 2]) + np.abs(A[:, 0] - A[straight, 0].mean()), np.inf)))
+    a, b = A[k], B[k]
+    ang = np.deg2rad([0.0, 120.0, 240.0])
+    base = a + 2e-3 * np.stack([np.cos(ang), np.zeros(3), np.sin(ang)], 1)
+    TV = np.vstack([M["TV"], base, b + (0.0, 0.5e-3, 0.0)])
+    n = len(M["TV"])
+    tet = np.array([n, n + 1, n + 2, n + 3])
+    if tc.tet_volumes(TV, tet[None])[0] < 0:
+        tet = tet[[0, 2, 1, 3]]
+    TT = np.vstack([M["TT"], tet])
+    cov, bri = rc.gap_state(TV, TT, A, B)
+    hit = np.flatnonzero(bri)
+    assert len(hit) == 2 and cov[hit].all() and cov.sum() == 2
+    assert {tuple(np.round(A[i], 9)) for i in hit} == {tuple(np.round(a, 9)), tuple(np.round(b, 9))}
+    assert np.flatnonzero(rc.gap_tets(TV, TT, A, B)).tolist() == [len(TT) - 1]
 
 
 def test_eyelid_region_around_the_eyes():
