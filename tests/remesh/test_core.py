@@ -231,6 +231,28 @@ def test_lid_push_moves_the_lids_apart():
     assert len(nodes) and np.abs(U).max() <= 1.5e-3 + 1e-12
 
 
+def test_lid_push_fold_check_skips_slivers():
+    """Analytic: a flat sheet (normal +y) of a 0.1 mm sliver ACB and a large triangle ABD.
+    Pushing C down by 1 mm turns the sliver by 84 deg: with ``fold_min_altitude=0`` that
+    counts as a fold and the push is halved until the sliver turns by less than 60 deg
+    (tan 60 deg = 4 d / 0.4 mm: d = 1/8 mm); by default (altitude 0.1 mm < 0.3 x 1 mm) it
+    does not count and C moves the full 1 mm. Pushing D (altitude 4 mm) down by 8 mm
+    turns ABD by 63 deg, a fold either way: halved once, to 4 mm (45 deg)."""
+    SV = np.array([[0.0, 0.0, 0.0], [4e-3, 0.0, 0.0], [2e-3, 0.0, 1e-4], [2e-3, 0.0, -4e-3]])
+    SF = np.array([[0, 2, 1], [0, 1, 3]])
+    TT = np.array([[0, 1, 2, 3]])
+    assert (rc.vertex_normals(SV, SF)[:, 1] > 0.99).all()
+    lift = np.array([False, False, True, False])
+    _, _, D = rc.lid_push(SV, TT, SV, SF, lift, 1e-3, axis=(0.0, 1.0, 0.0))
+    assert D[2] == pytest.approx([0.0, -1e-3, 0.0]) and (D[[0, 1, 3]] == 0).all()
+    _, _, D = rc.lid_push(SV, TT, SV, SF, lift, 1e-3, axis=(0.0, 1.0, 0.0), fold_min_altitude=0.0)
+    assert D[2] == pytest.approx([0.0, -1e-3 / 8, 0.0])
+    lift = np.array([False, False, False, True])
+    for fma in (0.0, 0.3):
+        _, _, D = rc.lid_push(SV, TT, SV, SF, lift, 8e-3, axis=(0.0, 1.0, 0.0), fold_min_altitude=fma)
+        assert D[3] == pytest.approx([0.0, -4e-3, 0.0])
+
+
 @pytest.mark.slow
 def test_closed_eyelids_stay_open():
     """An eyelid-like slit (1 mm gap, thinner than the 1.5 mm fTetWild envelope, no jaw
