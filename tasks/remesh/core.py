@@ -438,17 +438,51 @@ def _gap_points(start, end):
     return (start[:, None, :] * (1.0 - t) + end[:, None, :] * t).reshape(-1, 3)
 
 
+def tets_containing(TV, TT, P, *, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+    """Exact point-in-tet for every pair: ``(inside (p,) bool, tet_has (t,) bool)`` -- the
+    points ``P`` inside some tet (barycentric coordinates all > ``tol``) and the tets that
+    contain one of them. (:func:`locate_bary` looks only among the 16 tets with the
+    nearest centroids, which can miss a point in a long tet.)"""
+    from scipy.spatial import cKDTree
+
+    TV = np.asarray(TV, np.float64)
+    TT = np.asarray(TT, np.int64)
+    P = np.asarray(P, np.float64).reshape(-1, 3)
+    ins = np.zeros(len(P), bool)
+    has = np.zeros(len(TT), bool)
+    if not len(P) or not len(TT):
+        return ins, has
+    A = TV[TT]
+    C = A.mean(1)
+    R = np.linalg.norm(A - C[:, None], axis=2).max(1)
+    cand = cKDTree(P).query_ball_point(C, R * (1 + 1e-9))
+    ti = np.repeat(np.arange(len(TT)), [len(c) for c in cand])
+    if not len(ti):
+        return ins, has
+    pi = np.concatenate([np.asarray(c, np.int64) for c in cand if len(c)])
+    D = np.stack([A[ti, 1] - A[ti, 0], A[ti, 2] - A[ti, 0], A[ti, 3] - A[ti, 0]], axis=-1)
+    det = np.linalg.det(D)
+    ok = np.abs(det) > 1e-30
+    lam = np.zeros((len(ti), 3))
+    lam[ok] = np.linalg.solve(D[ok], (P[pi[ok]] - A[ti[ok], 0])[..., None])[..., 0]
+    b = np.column_stack([1.0 - lam.sum(1), lam])
+    hit = ok & (b.min(1) > tol)
+    ins[pi[hit]] = True
+    has[ti[hit]] = True
+    return ins, has
+
+
 def gap_state(TV, TT, start, end):
     """``(covered (k,) bool, bridged (k,) bool)`` per gap segment: its middle point lies in
     a tet / every one of :data:`GAP_SAMPLES` along it does (flesh spans the whole gap:
-    the two lips or lids are joined there). A gap narrower than twice fTetWild's
-    envelope (~1.5 mm) can be covered at its middle by the flesh of one side bulging
-    into it (session 9: on the creature the 20 covered mouth probes were 0.9-1.7 mm gaps
-    covered 0.01-0.45 mm deep) without being bridged."""
+    the two lips or lids are joined there; exact point-in-tet, :func:`tets_containing`).
+    A gap narrower than twice fTetWild's envelope (~1.5 mm) can be covered at its middle
+    by the flesh of one side bulging into it (session 9: on the creature the 20 covered
+    mouth probes were 0.9-1.7 mm gaps covered 0.01-0.45 mm deep) without being bridged."""
     k = len(start)
     if not k:
         return np.zeros(0, bool), np.zeros(0, bool)
-    _, _, ins = locate_bary(TV, TT, _gap_points(start, end), clip=False)
+    ins, _ = tets_containing(TV, TT, _gap_points(start, end))
     ins = ins.reshape(k, len(GAP_SAMPLES))
     return ins[:, len(GAP_SAMPLES) // 2], ins.all(1)
 
@@ -458,12 +492,94 @@ def gap_tets(TV, TT, start, end) -> np.ndarray:
     end)`` (:func:`gap_probes`): they contain one of its :data:`GAP_SAMPLES` points. Such
     a tet is flesh outside the closed skin, between two lids or lips; where the tets of
     both sides meet in it, the slit is bridged."""
-    out = np.zeros(len(TT), bool)
     if not len(start):
-        return out
-    tet, _, ins = locate_bary(TV, TT, _gap_points(start, end), clip=False)
-    out[tet[ins]] = True
-    return out
+        return np.zeros(len(TT), bool)
+    return tets_containing(TV, TT, _gap_points(start, end))[1]
+
+
+def tet_components(TT) -> np.ndarray:
+    """``(t,) int``: the connected component of each tet (tets joined through shared
+    faces), 0 the largest."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    TT = np.asarray(TT, np.int64)
+    if not len(TT):
+        return np.zeros(0, np.int64)
+    key = np.sort(TT[:, tets_core._FACES].reshape(-1, 3), axis=1)
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    owner = np.repeat(np.arange(len(TT)), 4)
+    order = np.argsort(inv, kind="stable")
+    a, b = order[:-1], order[1:]
+    same = inv[a] == inv[b]
+    A = coo_matrix((np.ones(int(same.sum())), (owner[a[same]], owner[b[same]])),
+                   shape=(len(TT), len(TT)))
+    nc, lab = connected_components(A, directed=False)
+    rank = np.argsort(-np.bincount(lab, minlength=nc), kind="stable")
+    remap = np.empty(nc, np.int64)
+    remap[rank] = np.arange(nc)
+    return remap[lab]
+
+
+#: the most tets :func:`_remesh_once` drops as pieces cut off the flesh when it removes
+#: the tets in the lid / lip gaps (more: it removes nothing)
+MAX_FRAGMENT_TETS = 20
+
+
+def split_pinched_nodes(TT, nodes=None) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes whose tets fall into several groups that share no face at the node (two
+    lids left touching at one node after the tets between them were removed) are split:
+    the largest group keeps the node, each other one gets its own copy. ``nodes``: the nodes to
+    look at (default: all). Returns ``(TT_new, source (m,))``: ``source[j]`` is the old
+    node each new node ``n + j`` copies."""
+    TT = np.array(TT, np.int64)
+    n = int(TT.max()) + 1 if len(TT) else 0
+    look = np.arange(n) if nodes is None else np.unique(np.asarray(nodes, np.int64))
+    look = look[look < n]
+    src = []
+    if not len(look):
+        return TT, np.zeros(0, np.int64)
+    want = np.zeros(n, bool)
+    want[look] = True
+    rows, cols = np.nonzero(want[TT])
+    order = np.argsort(TT[rows, cols], kind="stable")
+    rows, cols = rows[order], cols[order]
+    vals = TT[rows, cols]
+    cuts = np.flatnonzero(np.diff(vals)) + 1
+    for tets, v in zip(np.split(rows, cuts), vals[np.r_[0, cuts]] if len(vals) else []):
+        if len(tets) < 2:
+            continue
+        # union-find over the tets of the node, joined through shared faces at the node
+        par = list(range(len(tets)))
+
+        def find(x):
+            while par[x] != x:
+                par[x] = par[par[x]]
+                x = par[x]
+            return x
+
+        seen = {}
+        for k, t in enumerate(tets):
+            others = [int(x) for x in TT[t] if x != v]
+            for a in range(3):
+                f = tuple(sorted(others[:a] + others[a + 1:]))
+                if f in seen:
+                    par[find(k)] = find(seen[f])
+                else:
+                    seen[f] = k
+        groups = [find(k) for k in range(len(tets))]
+        # the largest group keeps the node (then the one with the first tet)
+        roots = sorted(set(groups), key=lambda r: (-groups.count(r), groups.index(r)))
+        if len(roots) < 2:
+            continue
+        for r in roots[1:]:
+            new = n + len(src)
+            src.append(int(v))
+            for k, t in enumerate(tets):
+                if find(k) == r:
+                    TT[t][TT[t] == v] = new
+    return TT, np.asarray(src, np.int64)
 
 
 def in_bone(TV, TT, bones) -> np.ndarray:
@@ -989,6 +1105,44 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
     n_in_bone_final = (int(in_bone(NVc, NT, bones_closed).sum()) if n_peeled_bone
                        else int(inb.sum()))
     if gaps is not None:
+        # 4g. what the peel could not take (one tet with a face on one lid and its apex on
+        # the other: removing it alone would pinch the apex, so the manifold rule keeps
+        # it; HM08 7001, a tet 5.6-9.2 mm across): every tet still in a gap's air is
+        # removed at once, and a node the two sides then share alone is split in two
+        gl = gap_tets(NVc, NT, *probes)
+        gaps["tets_removed_together"] = 0
+        gaps["nodes_split"] = 0
+        gaps["fragment_tets_dropped"] = 0
+        gaps["removal_skipped"] = None
+        if gl.any():
+            touched = np.unique(NT[gl].ravel())
+            NT2, src = split_pinched_nodes(NT[~gl], touched)
+            # pieces the removal cuts off the flesh they belonged to would float free in
+            # a simulation: a few tets left alone in a gap are dropped (counted); a
+            # larger piece (a whole lid) means the gap is not a bridge to cut: nothing
+            # is removed then (the report says so)
+            c0 = tet_components(NT)[~gl]
+            comp = tet_components(NT2)
+            frag = np.zeros(len(NT2), bool)
+            for c in np.unique(comp[comp > 0]):
+                m = comp == c
+                if len(np.unique(c0[m])) == 1 and (comp[c0 == c0[m][0]] != c).any():
+                    frag |= m
+            if frag.sum() > MAX_FRAGMENT_TETS:
+                gaps["removal_skipped"] = f"would cut off {int(frag.sum())} tets"
+                gl[:] = False
+            else:
+                gaps["tets_removed_together"] = int(gl.sum())
+                gaps["nodes_split"] = int(len(src))
+                gaps["fragment_tets_dropped"] = int(frag.sum())
+                NT2 = NT2[~frag]
+        if gl.any():
+            rep0 = info.report
+            NVc, NT, info, used = _rebuild(np.vstack([NVc, NVc[src]]), NT2, surfs_closed, label_tol)
+            info.report = rep0
+            if ext_closed is not None:
+                _label_extra(NVc, info, ext_closed, label_tol)
+            NVo = np.vstack([NVo, NVo[src]])[used]
         gaps["bridged"] = int(gap_state(NVc, NT, *probes)[1].sum())
         gaps["tets_in_gaps_left"] = int(gap_tets(NVc, NT, *probes).sum())
     t["close_relax"] = time.perf_counter() - t2

@@ -324,6 +324,46 @@ def test_gap_tets_find_the_tet_that_bridges_a_slit():
     assert np.flatnonzero(rc.gap_tets(TV, TT, A, B)).tolist() == [len(TT) - 1]
 
 
+def test_tets_containing_matches_brute_force():
+    """Exact point-in-tet on the slit model's Kuhn tets against every (point, tet) pair
+    by barycentric coordinates, including points in the slit (in no tet) and outside."""
+    M = slit_model(gap=1e-3)
+    TV, TT = M["TV"], M["TT"]
+    rng = np.random.default_rng(0)
+    lo, hi = TV.min(0) - 2e-3, TV.max(0) + 2e-3
+    P = np.vstack([rng.uniform(lo, hi, size=(300, 3)), M["slit"]])
+    ins, has = rc.tets_containing(TV, TT, P)
+    A = TV[TT]
+    D = np.stack([A[:, 1] - A[:, 0], A[:, 2] - A[:, 0], A[:, 3] - A[:, 0]], -1)
+    lam = np.einsum("tij,ptj->pti", np.linalg.inv(D), P[:, None, :] - A[None, :, 0])
+    b = np.concatenate([1 - lam.sum(-1, keepdims=True), lam], -1).min(-1) > 1e-9
+    assert (ins == b.any(1)).all() and (has == b.any(0)).all()
+    assert 0 < ins.sum() < len(P) and not ins[300:].any()     # the slit is empty
+
+
+def test_split_pinched_nodes():
+    """Two tets sharing only node 0 (a pinch): node 0 is split, the second tet gets the
+    copy; two tets sharing a face, or an edge ring closed through faces, stay as they are."""
+    TT = np.array([[0, 1, 2, 3], [0, 4, 5, 6]])
+    T2, src = rc.split_pinched_nodes(TT)
+    assert src.tolist() == [0] and T2.tolist() == [[0, 1, 2, 3], [7, 4, 5, 6]]
+    T2, src = rc.split_pinched_nodes(np.array([[0, 1, 2, 3], [0, 1, 2, 4]]))
+    assert len(src) == 0
+    # sharing only an edge (0, 1): both nodes pinched, each split once
+    T2, src = rc.split_pinched_nodes(np.array([[0, 1, 2, 3], [0, 1, 4, 5]]))
+    assert sorted(src.tolist()) == [0, 1] and T2[0].tolist() == [0, 1, 2, 3]
+    assert set(T2[1].tolist()) == {6, 7, 4, 5}
+    # only the nodes asked about
+    T2, src = rc.split_pinched_nodes(TT, nodes=[1, 2])
+    assert len(src) == 0 and (T2 == TT).all()
+    # components join through faces only, the largest is 0: the pinched tet is its own
+    T3 = np.array([[0, 5, 6, 7], [0, 1, 2, 3], [0, 1, 2, 4]])
+    assert rc.tet_components(T3).tolist() == [1, 0, 0]
+    T4, src = rc.split_pinched_nodes(T3)
+    assert src.tolist() == [0] and rc.tet_components(T4).tolist() == [1, 0, 0]
+    assert T4[1:].tolist() == [[0, 1, 2, 3], [0, 1, 2, 4]] and T4[0].tolist() == [8, 5, 6, 7]
+
+
 def test_eyelid_region_around_the_eyes():
     from tasks.remesh.task import eyelid_region
 
