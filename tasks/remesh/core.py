@@ -1105,11 +1105,15 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
     n_in_bone_final = (int(in_bone(NVc, NT, bones_closed).sum()) if n_peeled_bone
                        else int(inb.sum()))
     if gaps is not None:
-        # 4g. what the peel could not take (one tet with a face on one lid and its apex on
-        # the other: removing it alone would pinch the apex, so the manifold rule keeps
-        # it; HM08 7001, a tet 5.6-9.2 mm across): every tet still in a gap's air is
-        # removed at once, and a node the two sides then share alone is split in two
-        gl = gap_tets(NVc, NT, *probes)
+        # 4g. the bridges the peel could not take (one tet with a face on one lid and its
+        # apex on the other: removing it alone would pinch the apex, so the manifold rule
+        # keeps it; HM08 7001, a tet 5.6-9.2 mm across): the tets in the air of the gaps
+        # still bridged end to end are removed at once, and a node the two sides then
+        # share alone is split in two. Only those: the tets that bridge are 5-8.5 mm
+        # across and 0-36 % air (measured on 3 heads); removing every tet that reaches
+        # into a gap took 25 % of the statue's upper orbicularis oris out of the flesh
+        bri = gap_state(NVc, NT, *probes)[1]
+        gl = gap_tets(NVc, NT, probes[0][bri], probes[1][bri])
         gaps["tets_removed_together"] = 0
         gaps["nodes_split"] = 0
         gaps["fragment_tets_dropped"] = 0
