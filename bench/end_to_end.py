@@ -187,6 +187,16 @@ orient 2.5, curvature 0.8, landmarks 0.3, curves 2.9, surface_morph 9.8, volume_
 10.3, ears_horns 0.1, collisions 20.0, remesh 112.5, export 1.7 s. Its model (bench/models.py):
 45,706 tets, 0 inverted, min dihedral 6.38 deg, 0 crossings, mouth 0/89 and lids 0/2 gaps
 bridged.
+
+Session 10 (commit 1cac38a, 21:47-21:49 UTC, box idle, load 0.5 -> 0.9): only the remesh
+changed (the lid push's sliver rule, the gap peel and the removal of bridging tets), so
+the same head re-run (a copy of the PLY with one more header comment: new ingest, every
+step before the remesh reused) measures it alone: remesh **89.1 s** (fTetWild 80.1, open
+3.0, close/relax/peel 4.7, carry 0.7), export 1.4 s, 102.5 s wall for the CLI with
+start-up, 524 MB peak RSS. The steps before the remesh took 51.5 s in session 9 (their
+code is unchanged); with them and session 9's 6.4 s of CLI overhead the whole run is
+~148 s. Its model: 46,044 tets, 0 inverted, min dihedral 5.86 deg, 0
+crossings, mouth 0/89 and lids 0/2 bridged (21 gaps bridged after closing, 0 at the end).
 """
 
 from __future__ import annotations

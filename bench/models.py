@@ -27,7 +27,8 @@ thresholds mean the same on every head. Columns:
   of its height: the lid margins, not the lid crease folds) whose normal ray meets facing
   skin within 3 mm (closed lips and lids) are gap probes: the segment from the vertex to
   that facing skin. ``fused/probes`` counts the gaps flesh spans from end to end (19
-  points along the segment, 5 % short of either end, all in flesh tets: the two lips or
+  points along the segment, 5 % short of either end, all in flesh tets -- exact
+  point-in-tet since session 10, :func:`tasks.remesh.core.tets_containing`: the two lips or
   lids are joined there; 0: the opening stayed open everywhere), and "gap middles in
   flesh" the gaps whose middle point alone is in a flesh tet (the measure until session
   8: a gap narrower than twice fTetWild's ~1.5 mm envelope can be covered at its middle by
@@ -39,47 +40,59 @@ thresholds mean the same on every head. Columns:
   collision repair that ran away shows here (session 6: 25-208 mm on 9 of the 15 models
   before the teeth moves were capped).
 
-Last figures (2026-12-13 18:27-18:56 UTC, session 9, commit 75db4a2): the 16 heads of
+Last figures (2026-12-13 21:13-21:42 UTC, session 10, commit 1cac38a): the 16 heads of
 issue 6 (10 varied HM08 heads from bench/consistency.py's generator, seeds 7000-7009,
 random pose, units and scale, every second one remeshed; the 6 heads of shared/data)
 through ``nice -n 5 anatomorph batch SCANS --out OUT --jobs 2`` (a fresh-clone ``.ci/run``
-alongside for most of it); ``run s`` is the batch's wall time for the steps it ran::
+alongside all of it, so ``run s`` -- the batch's wall time for the steps it ran, here
+remesh and export -- is about twice the quiet figure)::
 
                model     tri  run s   tets inv min dih  <5   X in bone mus in in 1mm   mouth    lids  ears    cm3 teeth
-      creature_beast   64618    265  50097   0    5.76   0   0       3  0.979  0.989   0/248    0/42  1277  24.08   2.4
-           hm08_7000    8788    214  52072   0    7.92   0   0       2  0.976  0.984   1/122     0/4   538   7.74   2.4
-           hm08_7001   11820    176  52859   0    6.24   0   0       3  0.977  0.986    0/30     2/3   120   2.34   2.4
-           hm08_7002    8788    190  51223   0    8.37   0   0       5  0.981  0.988    0/53     0/0   458   7.65   2.3
-           hm08_7003   10592    277  54976   0   12.69   0   0       3  0.976  0.991    0/50     0/4  1054  18.91   2.4
-           hm08_7004    8788    239  42008   0    5.28   0   0       1  0.982  0.990   0/174     1/2   838  10.95   2.4
-           hm08_7005   10710    195  48781   0   12.25   0   0       1  0.980  0.988    0/26    0/15   622  10.27   2.4
-           hm08_7006    8788    161  49256   0    6.16   0   0       4  0.978  0.986    0/73    2/19   745  10.27   2.4
-           hm08_7007   11861    288  59335   0    6.45   0   0       4  0.979  0.988    0/19    0/20   449   7.72   2.4
-           hm08_7008    8788    208  50567   0    5.25   0   0       3  0.976  0.984   0/261     0/6    94   2.17   2.3
-           hm08_7009   16109    273  59382   0    7.36   0   0       1  0.976  0.988    0/35     0/2   400   7.68   2.4
-           ict_dev_0   67058    268  74833   0    6.57   0   0       2  0.995  1.000   0/103     0/1  1093  27.02   2.4
-           ict_dev_1   22288    242  64486   0    9.20   0   0       0  0.978  0.987   0/136    0/10   728  10.71   2.6
-           ict_dev_2   22288    182  61898   0    5.23   0   0       1  0.992  1.000   0/137     0/1   641  10.63   2.4
-           ict_dev_3   56719    125  67760   0    8.96   0   0       2  0.991  0.997   0/126     0/1   396   9.40   2.3
-         statue_igea  268686     99  46166   0    6.86   0 351       2  0.991  1.000   0/186    8/16   646  12.19   2.4
+      creature_beast   64618    297  49034   0    6.41   0   0       3  0.981  0.992   0/248    0/42  1292  24.08   2.4
+           hm08_7000    8788    258  49994   0    5.46   0   0       2  0.976  0.985   0/122     0/4   591   7.74   2.4
+           hm08_7001   11820    234  51696   0    5.80   0   0       0  0.979  0.987    0/30     0/3   131   2.34   2.4
+           hm08_7002    8788    193  51514   0   11.37   0   0       1  0.979  0.986    0/53     0/0   433   7.65   2.3
+           hm08_7003   10592    226  55701   0   10.92   0   0       0  0.976  0.991    0/50     0/4  1193  18.91   2.4
+           hm08_7004    8788    190  40927   0   13.11   0   0       3  0.981  0.989   0/174     0/2   818  10.95   2.4
+           hm08_7005   10710    169  48546   0    7.60   0   0       2  0.979  0.988    0/26    0/15   693  10.27   2.4
+           hm08_7006    8788    176  47025   0    5.14   0   0       2  0.978  0.985    0/73    0/19   773  10.27   2.4
+           hm08_7007   11861    185  56891   0    5.68   0   0       0  0.982  0.991    0/19    0/20   339   7.72   2.4
+           hm08_7008    8788    254  50825   0    8.33   0   0       0  0.981  0.988   0/261     0/6   123   2.17   2.3
+           hm08_7009   16109    213  60414   0    8.57   0   0       3  0.976  0.986    0/35     0/5   432   7.68   2.4
+           ict_dev_0   67058    225  75194   0    6.89   0   0       0  0.998  0.999   0/103     0/1  1291  27.02   2.4
+           ict_dev_1   22288    336  59033   0   11.09   0   0       5  0.979  0.990   0/136    0/10   671  10.71   2.6
+           ict_dev_2   22288    128  61548   0    5.18   0   0       3  0.994  0.999   0/137     0/1   660  10.63   2.4
+           ict_dev_3   56719    150  68991   0   10.03   0   0       2  0.990  0.997   0/126     0/3   461   9.40   2.3
+         statue_igea  268686    102  46026   0    6.81   0 351       2  0.985  0.999   0/186    0/16   654  12.19   2.4
           crossings {'skin-cranium': 293, 'cranium-eye_left': 58}
 
-The skin crosses itself on none of them (0 self-intersecting triangles; 83-1372 per head
-before the surface morph's :func:`tasks.surface_morph.core.separate_self_intersections`),
-no muscle is under the inside rule, and the in-bone centroids lie at most 0.16 mm inside
-a bone (within fTetWild's ~1.5 mm envelope). The gaps whose middle point alone is in
-flesh (the old measure): mouth 0-13 per head, lids 0-10. Not met: the statue's 351
-crossings. Its morphed skin's nostril tubes (template y -22..-26 mm, not snapped: they
-follow the Poisson field up into the nose of a statue whose nostrils are shallow) and the
-floors of its eye pockets reach 1.5-2 mm into the cranium, and the collision repair's
-dents of the cranium do not converge there (20 passes, the best one kept: 959 -> 293 edge
-crossings). The same statue decimated to 100k triangles (pymeshlab quadric edge
-collapse) has 0 crossings. Bridged lid gaps remain on 4 heads (1-8 per head), and one
-mouth gap on hm08_7000. In this session's first batch (before the lips' slit reached the
-mouth corners) the bridged lid gaps sat 7-10 mm to the side of the eye centre (towards
-the canthi) on hm08_7001/7004/7005 and mid-lid on hm08_7006, where the upper-lid margin
-vertex's normal is within 17 deg of horizontal, so the lid push leaves it to the harmonic
-extension (its partner on the lower lid moves).
+No lid or lip gap is bridged by flesh on any head (session 9: 1-8 lid gaps on 4 heads, one
+mouth gap): the remesh's lid push no longer halves itself around 0.2 mm slivers of the lid
+margin, and the tets of a gap still bridged after the closing peel are removed together
+(report ``remesh.gaps``: 0-22 gaps bridged after closing per head, 0 at the end; 0-9 tets
+removed together, 0-2 nodes split, no piece cut off). The cost: hm08_7003's right
+palpebral orbicularis oculi is under its rule (0.866 within 1 mm, rule 0.90; 0.995 with
+the peel alone, in this session's first batch); every other muscle is within its rule.
+Removing every tet that reached into a gap (not only those of bridged gaps) cost more:
+the statue's upper orbicularis oris fell to 0.954 (rule 0.97). hm08_7009's exported skin
+has 2 triangles that touch: 0 self-intersections on the surface morph's own skin, 2 on
+the exported one mapped back (the two differ by 6e-14 mm). In-bone centroids at most 0.19
+mm inside a bone (within fTetWild's ~1.5 mm envelope); gap middles in flesh (the old
+measure): mouth 0, lids 0-1 per head.
+
+Not met: the statue's 351 crossings (the same as session 9: the collisions step did not
+change). Measured this session: the template's nasal passage, mouth bag and pharynx are
+one unsnapped part of the skin (3597 vertices, template y -94..-22 mm) that moves almost
+rigidly with the surface morph's Poisson field; on the statue it moves up by 26.7 mm
+(canonical), its snapped nostril rims by 11-13 mm, and the cranium's nasal walls 5-9 mm
+from it in the template by 16-19 mm, so the passage engulfs them (3.5 mm plates of bone
+with air on both sides); on the same statue decimated to 100k triangles the passage moves
+13.1 mm and there are 0 crossings. The cranium dents then fold the bone (164
+self-intersecting cranium faces after 2 passes) and diverge (largest move 11 m by pass
+20); the best pass is kept (959 -> 293 edge crossings). Tried and not adopted: dents along
+fixed inward normals (1081 crossings), spatial instead of graph smoothing of the dents
+(208 crossings, 98 cranium self-intersections), cranium vertices near a cavity following
+its displacement (154 crossings, 258 cranium self-intersections).
 """
 
 from __future__ import annotations
