@@ -107,7 +107,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tasks.remesh.core import GAP_M  # noqa: E402  (the widest gap looked at, m)
+from tasks.remesh import core as rc  # noqa: E402
+from tasks.remesh.core import GAP_M, facing_gaps, gap_state  # noqa: E402,F401  (end_to_end.py uses facing_gaps)
 PAIRS = [("skin", "cranium"), ("skin", "jaw"), ("skin", "eye_left"), ("skin", "eye_right"),
          ("cranium", "jaw"), ("cranium", "eye_left"), ("cranium", "eye_right"),
          ("jaw", "eye_left"), ("jaw", "eye_right")]
@@ -125,25 +126,10 @@ def load_mesh(p: Path, T):
     return _apply(T, m.vertices), np.asarray(m.faces, np.int64)
 
 
-def facing_gaps(SV, SF, at):
-    """:func:`tasks.remesh.core.facing_gaps` (the remesh peels the tets in these gaps)."""
-    from tasks.remesh import core as rc
-
-    return rc.facing_gaps(SV, SF, at)
-
-
 def gap_probes(SV, SF, region):
-    """:func:`tasks.remesh.core.gap_probes` with ``GAP_M``."""
-    from tasks.remesh import core as rc
-
+    """:func:`tasks.remesh.core.gap_probes` with ``GAP_M`` (the remesh removes the flesh
+    it finds bridging these gaps)."""
     return rc.gap_probes(SV, SF, region, GAP_M)
-
-
-def gap_state(TV, TT, start, end):
-    """:func:`tasks.remesh.core.gap_state`: ``(covered, bridged)`` per gap segment."""
-    from tasks.remesh import core as rc
-
-    return rc.gap_state(TV, TT, start, end)
 
 
 _MOUTH = {}
@@ -175,7 +161,6 @@ def mouth_region(n: int) -> np.ndarray:
 def check(folder: Path) -> dict:
     import meshio
 
-    from tasks.remesh import core as rc
     from tasks.collisions.core import crossings
     from tasks.template_tets import core as tc
 

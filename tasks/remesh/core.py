@@ -530,9 +530,9 @@ MAX_FRAGMENT_TETS = 20
 def split_pinched_nodes(TT, nodes=None) -> tuple[np.ndarray, np.ndarray]:
     """Nodes whose tets fall into several groups that share no face at the node (two
     lids left touching at one node after the tets between them were removed) are split:
-    the largest group keeps the node, each other one gets its own copy. ``nodes``: the nodes to
-    look at (default: all). Returns ``(TT_new, source (m,))``: ``source[j]`` is the old
-    node each new node ``n + j`` copies."""
+    the largest group keeps the node, each other one gets its own copy. ``nodes``: the
+    nodes to look at (default: all). Returns ``(TT_new, source (m,))``: ``source[j]`` is
+    the old node each new node ``n + j`` copies."""
     TT = np.array(TT, np.int64)
     n = int(TT.max()) + 1 if len(TT) else 0
     look = np.arange(n) if nodes is None else np.unique(np.asarray(nodes, np.int64))
@@ -873,7 +873,10 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
     gap_peel : with ``lid_region``, the tets that reach into the air of a lid or lip gap of
         the closed skin (:func:`gap_probes` of the region, :func:`gap_tets`) are peeled
         with the bad tets after closing and again after the repairs (boundary kept a
-        manifold); the report's ``gaps`` gives the gaps bridged before and after
+        manifold); then the tets of the gaps still bridged end to end are removed
+        together (:func:`split_pinched_nodes` for the nodes the two sides then share
+        alone, at most :data:`MAX_FRAGMENT_TETS` cut off); the report's ``gaps`` gives
+        the gaps bridged after closing and at the end, and what was removed
     quality_pass : the final node-smoothing pass on the tets under ``min_dihedral_deg``
         (:func:`improve_quality`, boundary fixed) before the closing peel
     num_threads : fTetWild threads (1: deterministic output; with several threads

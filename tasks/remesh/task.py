@@ -16,7 +16,8 @@ vertices at fusion risk and the skin facing them (``lid_partners``) are pushed a
 lips' slit (:func:`mouth_region`, from the parts' teeth: from ``lips_behind_mm`` behind
 the most anterior incisor point forwards) is treated the same way. With ``gap_peel``
 (default) the new tets that reach into the air of a lid or lip slit of the closed skin
-are peeled (:func:`tasks.remesh.core.gap_tets`; report ``gaps``).
+are peeled (:func:`tasks.remesh.core.gap_tets`) and those of a slit still bridged are
+removed (report ``gaps``).
 
 Quality guarantee: 0 inverted tets and every minimum dihedral angle >=
 ``min_dihedral_deg`` (local repairs, then up to ``retries`` fTetWild re-runs with a 3 %
@@ -108,7 +109,8 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
            edge_length_mm: float = DEFAULT_EDGE_MM, epsilon_rel: float = DEFAULT_EPSILON_REL,
            num_opt_iter: int = DEFAULT_OPT_ITER, min_dihedral_deg: float = 5.0,
            quality_pass: bool = True, lid_partners: bool = True, retries: int = 2,
-           lips: bool = True, lips_behind_mm: float = LIPS_BEHIND_MM, gap_peel: bool = True) -> dict:
+           lips: bool = True, lips_behind_mm: float = LIPS_BEHIND_MM,
+           gap_peel: bool = True) -> dict:
     """Re-tetrahedralize the morphed flesh (see the module docstring)."""
     A = ctx.store.load_arrays(tets_npz)
     TV, TT = np.asarray(A["TV"], np.float64), np.asarray(A["TT"], np.int64)
