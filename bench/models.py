@@ -70,11 +70,16 @@ No lid or lip gap is bridged by flesh on any head (session 9: 1-8 lid gaps on 4 
 mouth gap): the remesh's lid push no longer halves itself around 0.2 mm slivers of the lid
 margin, and the tets of a gap still bridged after the closing peel are removed together
 (report ``remesh.gaps``: 0-22 gaps bridged after closing per head, 0 at the end; 0-9 tets
-removed together, 0-2 nodes split, no piece cut off). The cost: hm08_7003's right
-palpebral orbicularis oculi is under its rule (0.866 within 1 mm, rule 0.90; 0.995 with
-the peel alone, in this session's first batch); every other muscle is within its rule.
-Removing every tet that reached into a gap (not only those of bridged gaps) cost more:
-the statue's upper orbicularis oris fell to 0.954 (rule 0.97). hm08_7009's exported skin
+removed together, 0-2 nodes split, no piece cut off). hm08_7003's right palpebral
+orbicularis oculi is under its rule (0.866 within 1 mm, rule 0.90; 0.995 in this
+session's first batch, with the gap peel but before the removal): its 58 vertices out of
+the flesh lie 0.4-0.6 mm under the skin of the lower lid, where the flesh boundary is up
+to 3.6 mm short, and 14-17 mm from any gap sample point, so not where tets were removed
+for a gap; that run peeled 33 tets after closing (35 bad after closing; the first batch
+26 and 28). Cause not established (fTetWild's output varies from run to run). Every other
+muscle is within its rule. Removing every tet that reached into a gap (not only those of
+bridged gaps, an earlier version) took the statue's upper orbicularis oris to 0.954 (rule
+0.97). hm08_7009's exported skin
 has 2 triangles that touch: 0 self-intersections on the surface morph's own skin, 2 on
 the exported one mapped back (the two differ by 6e-14 mm). In-bone centroids at most 0.19
 mm inside a bone (within fTetWild's ~1.5 mm envelope); gap middles in flesh (the old
