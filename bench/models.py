@@ -113,7 +113,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from tasks.remesh import core as rc  # noqa: E402
-from tasks.remesh.core import GAP_M, facing_gaps, gap_state  # noqa: E402,F401  (end_to_end.py uses facing_gaps)
+# the gap probes are the remesh's (it removes the flesh it finds bridging them; GAP_M is
+# their default width); end_to_end.py uses facing_gaps from here
+from tasks.remesh.core import GAP_M, facing_gaps, gap_probes, gap_state  # noqa: E402,F401
 PAIRS = [("skin", "cranium"), ("skin", "jaw"), ("skin", "eye_left"), ("skin", "eye_right"),
          ("cranium", "jaw"), ("cranium", "eye_left"), ("cranium", "eye_right"),
          ("jaw", "eye_left"), ("jaw", "eye_right")]
@@ -129,12 +131,6 @@ def load_mesh(p: Path, T):
 
     m = trimesh.load(p, process=False, force="mesh")
     return _apply(T, m.vertices), np.asarray(m.faces, np.int64)
-
-
-def gap_probes(SV, SF, region):
-    """:func:`tasks.remesh.core.gap_probes` with ``GAP_M`` (the remesh removes the flesh
-    it finds bridging these gaps)."""
-    return rc.gap_probes(SV, SF, region, GAP_M)
 
 
 _MOUTH = {}

@@ -438,27 +438,24 @@ def _gap_points(start, end):
     return (start[:, None, :] * (1.0 - t) + end[:, None, :] * t).reshape(-1, 3)
 
 
-def tets_containing(TV, TT, P, *, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
-    """Exact point-in-tet for every pair: ``(inside (p,) bool, tet_has (t,) bool)`` -- the
-    points ``P`` inside some tet (barycentric coordinates all > ``tol``) and the tets that
-    contain one of them. (:func:`locate_bary` looks only among the 16 tets with the
-    nearest centroids, which can miss a point in a long tet.)"""
+def _containing_pairs(TV, TT, P, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+    """Exact point-in-tet: the ``(point, tet)`` index pairs with the point inside the tet
+    (barycentric coordinates all > ``tol``); candidates from the tets' bounding spheres."""
     from scipy.spatial import cKDTree
 
     TV = np.asarray(TV, np.float64)
     TT = np.asarray(TT, np.int64)
     P = np.asarray(P, np.float64).reshape(-1, 3)
-    ins = np.zeros(len(P), bool)
-    has = np.zeros(len(TT), bool)
+    none = (np.zeros(0, np.int64), np.zeros(0, np.int64))
     if not len(P) or not len(TT):
-        return ins, has
+        return none
     A = TV[TT]
     C = A.mean(1)
     R = np.linalg.norm(A - C[:, None], axis=2).max(1)
     cand = cKDTree(P).query_ball_point(C, R * (1 + 1e-9))
     ti = np.repeat(np.arange(len(TT)), [len(c) for c in cand])
     if not len(ti):
-        return ins, has
+        return none
     pi = np.concatenate([np.asarray(c, np.int64) for c in cand if len(c)])
     D = np.stack([A[ti, 1] - A[ti, 0], A[ti, 2] - A[ti, 0], A[ti, 3] - A[ti, 0]], axis=-1)
     det = np.linalg.det(D)
@@ -467,24 +464,52 @@ def tets_containing(TV, TT, P, *, tol: float = 1e-9) -> tuple[np.ndarray, np.nda
     lam[ok] = np.linalg.solve(D[ok], (P[pi[ok]] - A[ti[ok], 0])[..., None])[..., 0]
     b = np.column_stack([1.0 - lam.sum(1), lam])
     hit = ok & (b.min(1) > tol)
-    ins[pi[hit]] = True
-    has[ti[hit]] = True
+    return pi[hit], ti[hit]
+
+
+def tets_containing(TV, TT, P, *, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+    """Exact point-in-tet for every pair: ``(inside (p,) bool, tet_has (t,) bool)`` -- the
+    points ``P`` inside some tet (barycentric coordinates all > ``tol``) and the tets that
+    contain one of them. (:func:`locate_bary` looks only among the 16 tets with the
+    nearest centroids, which can miss a point in a long tet.)"""
+    P = np.asarray(P, np.float64).reshape(-1, 3)
+    pi, ti = _containing_pairs(TV, TT, P, tol)
+    ins = np.zeros(len(P), bool)
+    has = np.zeros(len(TT), bool)
+    ins[pi] = True
+    has[ti] = True
     return ins, has
 
 
+def gap_hits(TV, TT, start, end):
+    """The gap segments ``(start, end)`` (:func:`gap_probes`) against the tets, once:
+    ``(covered (k,), bridged (k,), tets_of(sel) -> (t,) bool)``. A segment is covered when
+    its middle point lies in a tet and bridged when every one of :data:`GAP_SAMPLES`
+    along it does (flesh spans the whole gap: the two lips or lids are joined there);
+    ``tets_of(sel)`` gives the tets that contain a sample of the segments ``sel`` (bool
+    (k,); None: all), the flesh in those gaps' air. Exact point-in-tet
+    (:func:`tets_containing`). A gap narrower than twice fTetWild's envelope (~1.5 mm)
+    can be covered at its middle by the flesh of one side bulging into it (session 9: on
+    the creature the 20 covered mouth probes were 0.9-1.7 mm gaps covered 0.01-0.45 mm
+    deep) without being bridged."""
+    k, n_s = len(start), len(GAP_SAMPLES)
+    pi, ti = _containing_pairs(TV, TT, _gap_points(start, end)) if k else (
+        np.zeros(0, np.int64), np.zeros(0, np.int64))
+    ins = np.zeros(k * n_s, bool)
+    ins[pi] = True
+    ins = ins.reshape(k, n_s)
+
+    def tets_of(sel=None):
+        out = np.zeros(len(TT), bool)
+        out[ti if sel is None else ti[np.asarray(sel, bool)[pi // n_s]]] = True
+        return out
+
+    return ins[:, n_s // 2], ins.all(1), tets_of
+
+
 def gap_state(TV, TT, start, end):
-    """``(covered (k,) bool, bridged (k,) bool)`` per gap segment: its middle point lies in
-    a tet / every one of :data:`GAP_SAMPLES` along it does (flesh spans the whole gap:
-    the two lips or lids are joined there; exact point-in-tet, :func:`tets_containing`).
-    A gap narrower than twice fTetWild's envelope (~1.5 mm) can be covered at its middle
-    by the flesh of one side bulging into it (session 9: on the creature the 20 covered
-    mouth probes were 0.9-1.7 mm gaps covered 0.01-0.45 mm deep) without being bridged."""
-    k = len(start)
-    if not k:
-        return np.zeros(0, bool), np.zeros(0, bool)
-    ins, _ = tets_containing(TV, TT, _gap_points(start, end))
-    ins = ins.reshape(k, len(GAP_SAMPLES))
-    return ins[:, len(GAP_SAMPLES) // 2], ins.all(1)
+    """``(covered (k,) bool, bridged (k,) bool)`` per gap segment (:func:`gap_hits`)."""
+    return gap_hits(TV, TT, start, end)[:2]
 
 
 def gap_tets(TV, TT, start, end) -> np.ndarray:
@@ -492,9 +517,7 @@ def gap_tets(TV, TT, start, end) -> np.ndarray:
     end)`` (:func:`gap_probes`): they contain one of its :data:`GAP_SAMPLES` points. Such
     a tet is flesh outside the closed skin, between two lids or lips; where the tets of
     both sides meet in it, the slit is bridged."""
-    if not len(start):
-        return np.zeros(len(TT), bool)
-    return tets_containing(TV, TT, _gap_points(start, end))[1]
+    return gap_hits(TV, TT, start, end)[2]()
 
 
 def tet_components(TT) -> np.ndarray:
@@ -1052,9 +1075,9 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
     gaps = None
     if gap_peel and lid_region is not None:
         probes = gap_probes(SV, SF, np.asarray(lid_region, bool))
-        gaps = {"probes": int(len(probes[0])),
-                "bridged_closed": int(gap_state(NVc, NT, *probes)[1].sum())}
-        gt = gap_tets(NVc, NT, *probes)
+        _, bri, tets_of = gap_hits(NVc, NT, *probes)
+        gaps = {"probes": int(len(probes[0])), "bridged_closed": int(bri.sum())}
+        gt = tets_of()
         gaps["tets_in_gaps"] = int(gt.sum())
         bad |= gt
     NVc, NT, info, NVo, n_peeled = _peel_rebuild(NVc, NT, NVo, info, bad, surfs_closed,
@@ -1115,8 +1138,8 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
         # share alone is split in two. Only those: the tets that bridge are 5-8.5 mm
         # across and 0-36 % air (measured on 3 heads); removing every tet that reaches
         # into a gap took 25 % of the statue's upper orbicularis oris out of the flesh
-        bri = gap_state(NVc, NT, *probes)[1]
-        gl = gap_tets(NVc, NT, probes[0][bri], probes[1][bri])
+        _, bri, tets_of = gap_hits(NVc, NT, *probes)
+        gl = tets_of(bri)
         gaps["tets_removed_together"] = 0
         gaps["nodes_split"] = 0
         gaps["fragment_tets_dropped"] = 0
@@ -1150,8 +1173,9 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
             if ext_closed is not None:
                 _label_extra(NVc, info, ext_closed, label_tol)
             NVo = np.vstack([NVo, NVo[src]])[used]
-        gaps["bridged"] = int(gap_state(NVc, NT, *probes)[1].sum())
-        gaps["tets_in_gaps_left"] = int(gap_tets(NVc, NT, *probes).sum())
+        _, bri, tets_of = gap_hits(NVc, NT, *probes)
+        gaps["bridged"] = int(bri.sum())
+        gaps["tets_in_gaps_left"] = int(tets_of().sum())
     t["close_relax"] = time.perf_counter() - t2
     # 5. per-tet data
     t3 = time.perf_counter()
