@@ -205,6 +205,11 @@ MOUTH_PERCENTILE = 95.0  #: mouth corners: curvature above this percentile of th
 MOUTH_TO_FRONT = True
 LIP_CAMERA = np.array([0.7, 0.0])
 LIP_FALLBACK_OFFSET = 0.002
+#: *stomion fallback: at least this fraction of the subnasale-to-chin height below the
+#: subnasale (adults: the upper lip is about a third of it; the full-resolution statue's
+#: profile dips 0.4 mm just below its subnasale, which made the nose base the "stomion"
+#: 1.9 mm below it, and its mouth corners beside the nostrils)
+STOMION_MIN_BELOW = 0.15
 LIP_OPEN_MAX_GAP = 0.06  #: *open mouth: the lower lip at most this far below the upper (m)
 
 
@@ -783,19 +788,29 @@ def _chin_refine(prof, ids, ic, down):
     return int(ids[np.argmax(Pw[ids] @ np.array([np.cos(a), np.sin(a)]))]), th
 
 
-def _stomion(prof, isub, up, chin, rise=0.0003):
+def _stomion(prof, isub, up, chin, rise=0.0003, min_below=STOMION_MIN_BELOW):
     """*Walking down the profile from the subnasale: the first X maximum (the upper lip)
-    and the first X minimum after it (where the lips meet), above the chin; index or -1."""
+    and the first X minimum after it (where the lips meet), above the chin, at least
+    ``min_below`` x the subnasale-to-chin height below the subnasale (a minimum closer to
+    it is the nose-lip concavity the subnasale sits on, and the walk goes on past it);
+    index or -1."""
     ids = prof.walk(isub, -up, 0.06)
     ids = ids[prof.P[ids, 1] > chin[1] + 0.01]
     if len(ids) < 10:
         return -1
     x = prof.Ps[ids, 0]
-    jm, _ = _first_min(-x, rise=rise)  # first maximum of x
-    if jm < 0:
-        return -1
-    js, _ = _first_min(x, rise=rise, skip=jm)
-    return int(ids[js]) if js > jm else -1
+    y_min = prof.P[isub, 1] - min_below * (prof.P[isub, 1] - chin[1])
+    skip = 0
+    while True:
+        jm, _ = _first_min(-x, rise=rise, skip=skip)  # the next maximum of x
+        if jm < 0:
+            return -1
+        js, _ = _first_min(x, rise=rise, skip=jm)
+        if js <= jm:
+            return -1
+        if prof.P[ids[js], 1] <= y_min:
+            return int(ids[js])
+        skip = js
 
 
 def _front_hit(V, F, p):

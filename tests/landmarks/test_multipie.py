@@ -149,3 +149,38 @@ def test_template_vertices_follow_the_rules_on_hm08_heads():
             err[k].append(1000 * np.linalg.norm(L[k].position - np.linalg.solve(A, h.landmarks[k] - t)))
     med = {k: float(np.median(v)) for k, v in err.items()}
     assert all(m < 3.5 for m in med.values()), med
+
+
+def _lip_profile(dip):
+    """An open (x, y) profile from the nose tip down to the chin, top to bottom: the
+    subnasale S = (0.0899, -0.0318), then (with ``dip``) a 0.5 mm concavity 1.7 mm below
+    it, the upper lip's front at y = -0.039, the stomion at (0.0858, -0.046), the lower lip
+    at y = -0.051, the labiomental fold and the chin at y = -0.076 (the full-resolution
+    statue's profile, rounded)."""
+    pts = [(0.0999, -0.0148), (0.0930, -0.0290), (0.0899, -0.0318)]
+    if dip:
+        pts += [(0.0894, -0.0335)]
+    pts += [(0.0902, -0.0390), (0.0898, -0.0420), (0.0858, -0.0460), (0.0873, -0.0510),
+            (0.0843, -0.0580), (0.0857, -0.0660), (0.0800, -0.0760)]
+    out = []
+    for a, b in zip(pts[:-1], pts[1:]):
+        for t in np.linspace(0.0, 1.0, 20, endpoint=False):
+            out.append((1 - t) * np.array(a) + t * np.array(b))
+    out.append(pts[-1])
+    return _profile(out, closed=False)
+
+
+@pytest.mark.parametrize("dip", [False, True])
+def test_stomion_is_between_the_lips_not_below_the_nose(dip):
+    # the profile walked down from the subnasale (index step +1 on this open profile):
+    # the stomion is the X minimum between the lips, also when the profile dips just below
+    # the subnasale (a scan's nose-lip concavity: its X maximum is the walk's start)
+    prof = _lip_profile(dip)
+    isub = int(np.argmin(np.linalg.norm(prof.P - [0.0899, -0.0318], axis=1)))
+    chin = np.array([0.08, -0.076, 0.0])
+    ist = core._stomion(prof, isub, -1, chin)
+    assert ist >= 0
+    assert np.linalg.norm(prof.P[ist] - [0.0858, -0.046]) < 0.0015, prof.P[ist]
+    if dip:  # without the height rule the dip is taken for the stomion
+        bad = core._stomion(prof, isub, -1, chin, min_below=0.0)
+        assert prof.P[bad, 1] > -0.036, prof.P[bad]
