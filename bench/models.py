@@ -138,24 +138,24 @@ _MOUTH = {}
 
 def mouth_region(n: int) -> np.ndarray:
     """The lips' contact region, on the template (model/skin.ply is in template vertex
-    order): skin vertices between the mouth corners (excluding the last 3 mm at each
-    corner, where the lips join: the commissure), from 4 mm below the lower
-    lip's landmark to 4 mm above the upper lip's, and at most 12 mm behind the corners
-    (the lips and the front of the mouth slit; not the deeper mouth bag or the nostrils)."""
+    order): :func:`tasks.remesh.task.lips_contact_region` -- skin vertices between the
+    mouth corners (excluding the last 3 mm at each corner, where the lips join: the
+    commissure), from 4 mm below the lower lip's landmark to 4 mm above the upper lip's,
+    and at most 12 mm behind the corners (the lips and the front of the mouth slit; not
+    the deeper mouth bag or the nostrils). Since session 11 the remesh opens and probes
+    this region too."""
     if n not in _MOUTH:
         from flows.simulate import template_refs
         from tasks._store import Store
+        from tasks.remesh.task import lips_contact_region, template_landmark_positions
 
         store = Store(ROOT / "cache")
         outs = template_refs(store)
         V = store.load_mesh(outs["skin"])[0]
-        lm = {k: V[int(v["vid"])] for k, v in store.load_json(outs["landmarks"])["landmarks"].items()}
         if len(V) != n:
             raise ValueError(f"model skin has {n} vertices, the template {len(V)}")
-        zc = max(abs(lm["mouth_corner_left"][2]), abs(lm["mouth_corner_right"][2]))
-        xc = min(lm["mouth_corner_left"][0], lm["mouth_corner_right"][0])
-        _MOUTH[n] = ((np.abs(V[:, 2]) < zc - 3e-3) & (V[:, 1] > lm["lower_lip"][1] - 4e-3)
-                     & (V[:, 1] < lm["upper_lip"][1] + 4e-3) & (V[:, 0] > xc - 12e-3))
+        lm = template_landmark_positions(V, store.load_json(outs["landmarks"])["landmarks"])
+        _MOUTH[n] = lips_contact_region(V, lm)
     return _MOUTH[n]
 
 

@@ -111,7 +111,7 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
                     tongue=vm["tongue"], **p["collisions"])
     rm = remesh(tets_npz=vm["tets_npz"], morphed_skin=sm["skin"], cranium=co["cranium"], jaw=co["jaw"],
                 joint=vm["joint"], embed=T["embed"], muscles=T["muscles"], ears=eh["region"], parts=co["parts"],
-                **p["remesh"])
+                template_skin=T["skin"], template_landmarks=T["landmarks"], **p["remesh"])
     ex = export_model(tets_npz=rm["tets_npz"], cranium=co["cranium"], jaw=co["jaw"], joint=vm["joint"],
                       parts=co["parts"], muscles=vm["muscles"], muscle_surfaces=vm["muscle_surfaces"],
                       orientation=ori["orientation"], skin=sm["skin"], tongue=co["tongue"],

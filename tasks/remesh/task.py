@@ -14,7 +14,9 @@ vertices at fusion risk and the skin facing them (``lid_partners``) are pushed a
 ``lid_open_rel`` times the fTetWild envelope per side during the remesh
 (:func:`tasks.remesh.core.lid_push`), then closed again. With ``lips`` (default) the
 lips' slit (:func:`mouth_region`, from the parts' teeth: from ``lips_behind_mm`` behind
-the most anterior incisor point forwards) is treated the same way. With ``gap_peel``
+the most anterior incisor point forwards; with ``template_skin`` and
+``template_landmarks`` also the template's lip contact region,
+:func:`lips_contact_region`) is treated the same way. With ``gap_peel``
 (default) the new tets that reach into the air of a lid or lip slit of the closed skin
 are peeled (:func:`tasks.remesh.core.gap_tets`) and those of a slit still bridged are
 removed (report ``gaps``).
@@ -85,6 +87,32 @@ def eyelid_region(SV, eyes, margin_m: float) -> np.ndarray:
     return m
 
 
+def template_landmark_positions(V0, landmarks: dict) -> dict:
+    """{name: (3,)} from the template skin's landmarks JSON (``{name: {"vid", "position"}}``):
+    the vertex's position on ``V0``, or the stored position for a point that is no vertex."""
+    return {k: (np.asarray(V0[int(v["vid"])], np.float64) if int(v["vid"]) >= 0
+                else np.asarray(v["position"], np.float64)) for k, v in landmarks.items()}
+
+
+def lips_contact_region(V0, landmarks: dict, *, corner_m: float = 3e-3, beyond_m: float = 4e-3,
+                        behind_m: float = 12e-3) -> np.ndarray:
+    """The lips' contact region on the template skin ``V0`` (canonical; a morphed skin is in
+    template vertex order, so the mask carries over): vertices between the mouth corners
+    except the last ``corner_m`` at each (the commissure), from ``beyond_m`` below the
+    lower lip's landmark to ``beyond_m`` above the upper lip's, and at most ``behind_m``
+    behind the corners (the lips and the front of the slit, not the deeper mouth bag or
+    the nostrils). ``landmarks``: {name: (3,) template position}. bench/models.py probes
+    the mouth gaps in this region."""
+    V0 = np.asarray(V0, np.float64)
+    cl, cr = (np.asarray(landmarks[k], np.float64) for k in ("mouth_corner_left", "mouth_corner_right"))
+    zc = max(abs(cl[2]), abs(cr[2]))
+    xc = min(cl[0], cr[0])
+    return ((np.abs(V0[:, 2]) < zc - corner_m)
+            & (V0[:, 1] > float(landmarks["lower_lip"][1]) - beyond_m)
+            & (V0[:, 1] < float(landmarks["upper_lip"][1]) + beyond_m)
+            & (V0[:, 0] > xc - behind_m))
+
+
 def mouth_region(SV, teeth, *, half_height_m: float = 6e-3, half_width_m: float = 30e-3,
                  behind_m: float = 2e-3) -> np.ndarray:
     """The lips' slit: skin vertices in front of the incisors (x beyond the most anterior
@@ -103,7 +131,8 @@ def mouth_region(SV, teeth, *, half_height_m: float = 6e-3, half_width_m: float 
 @step("remesh", 4)
 def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint: Ref,
            embed: Ref | None = None, muscles: Ref | None = None, ears: Ref | None = None,
-           parts: Ref | None = None, *, lid_open_rel: float = 1.0, eyelid_margin_mm: float = 8.0,
+           parts: Ref | None = None, template_skin: Ref | None = None,
+           template_landmarks: Ref | None = None, *, lid_open_rel: float = 1.0, eyelid_margin_mm: float = 8.0,
            lid_along_up: bool = True,
            open_deg: float = DEFAULT_OPEN_DEG, open_mode: str = "auto", eyelid_shrink: float = 1.0,
            edge_length_mm: float = DEFAULT_EDGE_MM, epsilon_rel: float = DEFAULT_EPSILON_REL,
@@ -167,6 +196,14 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
             # HM08 7004 / 7000, 72 / 151 -> 7 / 151 and 16 / 115 -> 3 / 115
             mr = mouth_region(SV, (P["teeth_upper_V"], P["teeth_lower_V"]),
                               behind_m=lips_behind_mm * 1e-3)
+            if template_skin is not None and template_landmarks is not None:
+                # ... and the template's lips (the slit beside the incisors' band: on the
+                # statue its lower lip's corners lie 7 mm under that band, and one gap
+                # there stayed bridged)
+                V0 = ctx.store.load_mesh(template_skin)[0]
+                if len(V0) == len(SV):
+                    lmj = ctx.store.load_json(template_landmarks)["landmarks"]
+                    mr = mr | lips_contact_region(V0, template_landmark_positions(V0, lmj))
             lid_region = mr if lid_region is None else (lid_region | mr)
     try:
         r = core.remesh(TV, TT, skin=(SV, SF), cranium=(CV, CF), jaw=(JV, JF), extra=extra, cranium_nodes=cn,

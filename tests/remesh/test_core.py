@@ -393,3 +393,28 @@ def test_mouth_region_is_the_slit_in_front_of_the_incisors():
 
     assert mouth_region(SV, (U, L), behind_m=LIPS_BEHIND_MM * 1e-3).tolist() == [True, True, False, False, True]
     assert not mouth_region(SV[4:], (U, L), behind_m=9e-3).any()
+
+
+def test_lips_contact_region_is_the_template_lips_between_the_corners():
+    from tasks.remesh.task import lips_contact_region, template_landmark_positions
+
+    # template landmarks: corners at (80, -46, +-25) mm, upper lip y -42, lower lip y -50
+    V0 = np.array([[0.090, -0.046, 0.0],     # between the lips: in
+                   [0.085, -0.053, 0.015],   # 3 mm under the lower lip, 10 mm from a corner: in
+                   [0.085, -0.046, 0.023],   # 2 mm from a corner (the commissure): out
+                   [0.090, -0.0545, 0.0],    # 4.5 mm under the lower lip: out
+                   [0.090, -0.0375, 0.0],    # 4.5 mm above the upper lip: out
+                   [0.070, -0.046, 0.0],     # 10 mm behind the corners: in
+                   [0.066, -0.046, 0.0],     # 14 mm behind them (the mouth bag): out
+                   [0.080, -0.046, 0.025],   # the corners and lips themselves (vertices)
+                   [0.080, -0.046, -0.025],
+                   [0.092, -0.042, 0.0],
+                   [0.091, -0.050, 0.0]])
+    js = {"mouth_corner_left": {"vid": 8, "position": [0, 0, 0]},
+          "mouth_corner_right": {"vid": 7, "position": [0, 0, 0]},
+          "upper_lip": {"vid": 9, "position": [0, 0, 0]},
+          "lower_lip": {"vid": -1, "position": [0.091, -0.050, 0.0]}}   # not a vertex
+    lm = template_landmark_positions(V0, js)
+    assert np.allclose(lm["mouth_corner_left"], V0[8]) and np.allclose(lm["lower_lip"], V0[10])
+    m = lips_contact_region(V0, lm)
+    assert m.tolist() == [True, True, False, False, False, True, False, False, False, True, True]
