@@ -484,15 +484,32 @@ _SAMPLE_BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2
 
 
 def _target_samples(Vt, Ft, valid_t):
-    """Target vertices and four points per face (so a coarse target still reaches every
-    template vertex), with their normals."""
+    """Target vertices of the valid faces and four points per face (so a coarse target
+    still reaches every template vertex), with their normals (a vertex no valid face uses,
+    e.g. one that only hole filling or the scan's inner surfaces use, is no sample)."""
     fv = valid_t[Ft].all(1)
     Fv = Ft[fv]
+    used = np.zeros(len(Vt), bool)
+    used[Fv.ravel()] = True
     C = np.einsum("sk,fkj->fsj", _SAMPLE_BARY, Vt[Fv]).reshape(-1, 3)
     fn = np.repeat(face_normals(Vt, Fv), len(_SAMPLE_BARY), axis=0)
-    P = np.vstack([Vt[valid_t], C])
-    N = np.vstack([vertex_normals(Vt, Ft)[valid_t], fn])
+    P = np.vstack([Vt[used], C])
+    N = np.vstack([vertex_normals(Vt, Ft)[used], fn])
     return P, N
+
+
+def envelope_faces(Vt: np.ndarray, Ft: np.ndarray, phi_fn, offset: float) -> np.ndarray:
+    """(m,) bool: the target triangles on the scan's outer envelope -- the point ``offset``
+    out along the face normal is outside the shrink-wrapped level set ``phi_fn`` (> 0).
+    The others face an enclosed or slit-narrow space: a scan's own mouth bag, eye sockets,
+    the back of a nostril. The outer skin must not snap onto them: on HM08 head 7008 the
+    cheek snapped onto the scan's mouth bag 20 mm inside, a fold of the skin that cut the
+    jaw (12 skin-jaw crossings)."""
+    Vt = np.asarray(Vt, np.float64)
+    Ft = np.asarray(Ft, np.int64)
+    if len(Ft) == 0:
+        return np.zeros(0, bool)
+    return np.asarray(phi_fn(Vt[Ft].mean(1) + float(offset) * face_normals(Vt, Ft))) > 0.0
 
 
 def _harmonic_fill(D: np.ndarray, A: sp.csr_matrix, known: np.ndarray, region: np.ndarray) -> np.ndarray:

@@ -155,7 +155,8 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
                   max_dist_mm: float = 20.0, ear_curvature: float = 140.0, ear_boxes: bool = True,
                   ear_head_radius: float = 0.7,
                   rings: int = 1, max_iter: int = 8, snap_filled: bool = False,
-                  self_x_sigma_mm: float = 1.0, self_x_passes: int = 8) -> dict:
+                  self_x_sigma_mm: float = 1.0, self_x_passes: int = 8,
+                  envelope_mm: float = 3.0) -> dict:
     """Morph the template skin onto the target (canonical frame and target frame).
 
     Triangles that ``clean`` or ``headcut`` added to close holes (with ``clean_maps`` and
@@ -168,7 +169,11 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
     ``self_x_sigma_mm`` / ``self_x_passes`` (canonical mm / passes; 0 passes: off): where
     the morphed skin crosses itself, its displacement is smoothed in space that wide
     (:func:`core.separate_self_intersections`); the report's ``self_intersections`` gives
-    the crossing triangles per pass and the largest move."""
+    the crossing triangles per pass and the largest move. ``envelope_mm`` (canonical mm;
+    0: off): only the scan's outer envelope is snapped onto -- triangles whose point that
+    far out along the normal is inside the shrink-wrapped level set (the scan's own mouth
+    bag, eye sockets) are left out (:func:`core.envelope_faces`; report
+    ``target_faces_off_envelope``)."""
     from tasks.clean.levelset import LevelSet
 
     t0 = time.perf_counter()
@@ -204,6 +209,12 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
     Fs = Ft if snap_filled or not filled.any() else Ft[~filled]
     if len(Fs) == 0:
         raise InputError("head mesh", "every triangle was added by hole filling: no scan data")
+    n_off = 0
+    if envelope_mm > 0:
+        env = core.envelope_faces(Vt, Fs, phi_fn, envelope_mm / 1000.0)
+        if env.any():
+            n_off = int((~env).sum())
+            Fs = Fs[env]
     try:
         r = core.morph_surface(V, F, sysm, cons, tc, Vt, Fs, outer=outer, check=check,
                                normal_fn=normal_fn, phi_fn=phi_fn, boxes=boxes,
@@ -252,6 +263,7 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
                       "template_factorize": float(sa.get("factorize_s", np.nan))},
         "target_scale": s,
         "filled_triangles_not_snapped": 0 if snap_filled else int(filled.sum()),
+        "target_faces_off_envelope": n_off,
     }
     ctx.log(f"skin->target mean {report['distance_mm_canonical']['outer_skin']['mean']:.3f} mm, "
             f"inverted {r.inverted_per_iter} -> {r.inverted_final}, self-intersecting triangles "

@@ -368,3 +368,23 @@ def test_self_intersections_are_separated_by_smoothing_in_space():
     Z, c = core.separate_self_intersections(V, W, F)
     assert c == [0]
     np.testing.assert_array_equal(Z, W)
+
+
+def test_envelope_faces_leave_out_an_enclosed_cavity():
+    # a ball of radius 0.1 with a cavity of radius 0.03 inside it (the cavity's wall faces
+    # into the cavity, as a scan's mouth bag faces its air); the level set is the
+    # shrink-wrapped ball's signed distance, negative inside, cavity included
+    outer = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
+    cav = trimesh.creation.icosphere(subdivisions=1, radius=0.03)
+    V = np.vstack([outer.vertices, cav.vertices])
+    F = np.vstack([outer.faces, cav.faces[:, ::-1] + len(outer.vertices)])
+
+    def phi(P):
+        return np.linalg.norm(P, axis=1) - 0.1
+
+    keep = core.envelope_faces(V, F, phi, 0.003)
+    assert keep[:len(outer.faces)].all() and not keep[len(outer.faces):].any()
+    # the snap's target samples: only the vertices of the faces it may use
+    P, N = core._target_samples(V, F[keep], np.ones(len(V), bool))
+    assert np.abs(np.linalg.norm(P, axis=1) - 0.1).max() < 0.02
+    assert len(P) == len(outer.vertices) + len(core._SAMPLE_BARY) * len(outer.faces)
