@@ -484,17 +484,14 @@ _SAMPLE_BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2
 
 
 def _target_samples(Vt, Ft, valid_t):
-    """Target vertices of the valid faces and four points per face (so a coarse target
-    still reaches every template vertex), with their normals (a vertex no valid face uses,
-    e.g. one that only hole filling or the scan's inner surfaces use, is no sample)."""
+    """Target vertices and four points per face (so a coarse target still reaches every
+    template vertex), with their normals."""
     fv = valid_t[Ft].all(1)
     Fv = Ft[fv]
-    used = np.zeros(len(Vt), bool)
-    used[Fv.ravel()] = True
     C = np.einsum("sk,fkj->fsj", _SAMPLE_BARY, Vt[Fv]).reshape(-1, 3)
     fn = np.repeat(face_normals(Vt, Fv), len(_SAMPLE_BARY), axis=0)
-    P = np.vstack([Vt[used], C])
-    N = np.vstack([vertex_normals(Vt, Ft)[used], fn])
+    P = np.vstack([Vt[valid_t], C])
+    N = np.vstack([vertex_normals(Vt, Ft)[valid_t], fn])
     return P, N
 
 
@@ -502,9 +499,11 @@ def envelope_faces(Vt: np.ndarray, Ft: np.ndarray, phi_fn, offset: float) -> np.
     """(m,) bool: the target triangles on the scan's outer envelope -- the point ``offset``
     out along the face normal is outside the shrink-wrapped level set ``phi_fn`` (> 0).
     The others face an enclosed or slit-narrow space: a scan's own mouth bag, eye sockets,
-    the back of a nostril. The outer skin must not snap onto them: on HM08 head 7008 the
-    cheek snapped onto the scan's mouth bag 20 mm inside, a fold of the skin that cut the
-    jaw (12 skin-jaw crossings)."""
+    the back of a nostril. On HM08 head 7008 the cheek snapped onto the scan's mouth bag
+    20 mm inside, a fold of the skin that cut the jaw (12 skin-jaw crossings; 0 when only
+    these faces are snapped onto). Off by default (``surface_morph.envelope_mm`` = 0): on
+    the 16 development heads it also changed the creature's morph so that its jaw and left
+    eye no longer cleared the skin, and one head lost flesh under a lower lid."""
     Vt = np.asarray(Vt, np.float64)
     Ft = np.asarray(Ft, np.int64)
     if len(Ft) == 0:

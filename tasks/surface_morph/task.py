@@ -156,7 +156,7 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
                   ear_head_radius: float = 0.7,
                   rings: int = 1, max_iter: int = 8, snap_filled: bool = False,
                   self_x_sigma_mm: float = 1.0, self_x_passes: int = 8,
-                  envelope_mm: float = 3.0) -> dict:
+                  envelope_mm: float = 0.0) -> dict:
     """Morph the template skin onto the target (canonical frame and target frame).
 
     Triangles that ``clean`` or ``headcut`` added to close holes (with ``clean_maps`` and
@@ -170,10 +170,10 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
     the morphed skin crosses itself, its displacement is smoothed in space that wide
     (:func:`core.separate_self_intersections`); the report's ``self_intersections`` gives
     the crossing triangles per pass and the largest move. ``envelope_mm`` (canonical mm;
-    0: off): only the scan's outer envelope is snapped onto -- triangles whose point that
-    far out along the normal is inside the shrink-wrapped level set (the scan's own mouth
-    bag, eye sockets) are left out (:func:`core.envelope_faces`; report
-    ``target_faces_off_envelope``)."""
+    0, the default: off; 3 was measured): only the scan's outer envelope is snapped onto
+    -- triangles whose point that far out along the normal is inside the shrink-wrapped
+    level set (the scan's own mouth bag, eye sockets) and the vertices only they use are
+    left out (:func:`core.envelope_faces`; report ``target_faces_off_envelope``)."""
     from tasks.clean.levelset import LevelSet
 
     t0 = time.perf_counter()
@@ -212,9 +212,13 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
     n_off = 0
     if envelope_mm > 0:
         env = core.envelope_faces(Vt, Fs, phi_fn, envelope_mm / 1000.0)
-        if env.any():
+        if env.any() and not env.all():
             n_off = int((~env).sum())
-            Fs = Fs[env]
+            # the kept faces and only their vertices (the snap samples every target vertex)
+            used = np.unique(Fs[env].ravel())
+            remap = np.full(len(Vt), -1, np.int64)
+            remap[used] = np.arange(len(used))
+            Vt, Fs = Vt[used], remap[Fs[env]]
     try:
         r = core.morph_surface(V, F, sysm, cons, tc, Vt, Fs, outer=outer, check=check,
                                normal_fn=normal_fn, phi_fn=phi_fn, boxes=boxes,

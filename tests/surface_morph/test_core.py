@@ -384,7 +384,7 @@ def test_envelope_faces_leave_out_an_enclosed_cavity():
 
     keep = core.envelope_faces(V, F, phi, 0.003)
     assert keep[:len(outer.faces)].all() and not keep[len(outer.faces):].any()
-    # the snap's target samples: only the vertices of the faces it may use
-    P, N = core._target_samples(V, F[keep], np.ones(len(V), bool))
-    assert np.abs(np.linalg.norm(P, axis=1) - 0.1).max() < 0.02
-    assert len(P) == len(outer.vertices) + len(core._SAMPLE_BARY) * len(outer.faces)
+    # a face turned inward on the outer ball (its normal into the solid) is not either
+    F2 = F.copy()
+    F2[0] = F2[0, ::-1]
+    assert not core.envelope_faces(V, F2, phi, 0.003)[0]

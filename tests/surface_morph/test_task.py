@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import trimesh
 
 from tasks._step import run_context
@@ -17,11 +18,20 @@ def _ellipsoid(sub, axes):
     return np.asarray(m.vertices) * axes, np.asarray(m.faces, np.int64)
 
 
-def test_steps_morph_an_ellipsoid_in_a_scaled_rotated_frame():
+@pytest.mark.parametrize("inner", [False, True])
+def test_steps_morph_an_ellipsoid_in_a_scaled_rotated_frame(inner):
+    # inner: the target also has an enclosed shell 10-15 mm inside, facing into its own
+    # space (a scan's mouth bag); with envelope_mm it is left out of the snap
     ax = np.array([0.10, 0.12, 0.08])
     V, F = _ellipsoid(3, ax)
     S = np.array([1.08, 0.95, 1.1])
     Vt_c, Ft = _ellipsoid(4, ax * S)                 # target, canonical
+    n_inner = 0
+    if inner:
+        Vi, Fi = _ellipsoid(2, ax * S * 0.85)
+        n_inner = len(Fi)
+        Ft = np.vstack([Ft, Fi[:, ::-1] + len(Vt_c)])
+        Vt_c = np.vstack([Vt_c, Vi])
     th = 0.4
     R = np.array([[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]])
     T = np.eye(4); T[:3, :3] = 1000.0 * R; T[:3, 3] = [5.0, -3.0, 2.0]   # metres -> mm
@@ -52,7 +62,7 @@ def test_steps_morph_an_ellipsoid_in_a_scaled_rotated_frame():
             levelset=store.put_arrays(origin=ls.origin, spacing=np.float64(ls.spacing), phi=ls.phi),
             landmarks=store.put_json(lms),
             curvature=store.put_arrays(abs_sum=np.full(len(Vt), 20.0)),
-            curves=store.put_json({"curves": tgt_c}))
+            curves=store.put_json({"curves": tgt_c}), envelope_mm=3.0 if inner else 0.0)
     Vs, Fs, fs = store.load_mesh(out["skin"])
     Vo, Fo, fo = store.load_mesh(out["surface"])
     rep = store.load_json(out["report"])
@@ -62,4 +72,5 @@ def test_steps_morph_an_ellipsoid_in_a_scaled_rotated_frame():
     assert rep["distance_mm_canonical"]["outer_skin"]["mean"] < 0.05
     assert rep["inverted_triangles"]["final"] == 0
     assert rep["ear_boxes"] == {}
+    assert rep["target_faces_off_envelope"] == n_inner
     assert store.get_bytes(out["preview"])[:8] == b"\x89PNG\r\n\x1a\n"
