@@ -16,6 +16,14 @@ flows do (the landmarks step gets clean's and headcut's ``maps``).
 
 Run: ``.venv/bin/python bench/landmarks.py [--n 30] [--no-ict]``.
 
+Session 11 (2026-12-13 23:20 UTC): the stomion fallback now lies at least 0.15 x the
+subnasale-to-chin height below the subnasale (``STOMION_MIN_BELOW``). Every figure below
+came out identical on both sets (no bench head takes the stomion fallback with a dip under
+its subnasale). Where it mattered: the full-resolution statue (lips 1.9 mm under the nose,
+mouth corners beside the nostrils -> lips at y -44/-48 mm canonical, as its 100k-triangle
+copy has them) and HM08 head 7008 of bench/models.py's set (upper / lower lip 17.6 / 15.5 mm off its
+ground truth -> 3.0 / 1.5 mm; mouth corners, a fallback before, 3.9 / 6.1 -> 3.1 / 0.6 mm).
+
 Last figures (2026-12-13 06:08 UTC, 2 cores at load ~4-5), median / p95 mm, before -> after
 the chin rule that follows the chin's underside (tasks/landmarks/core.py ``CHIN_TURN``:
 the support point along 2/3 of the submental tangent's angle instead of the fixed
