@@ -40,64 +40,67 @@ thresholds mean the same on every head. Columns:
   collision repair that ran away shows here (session 6: 25-208 mm on 9 of the 15 models
   before the teeth moves were capped).
 
-Last figures (2026-12-13 21:13-21:42 UTC, session 10, commit 1cac38a): the 16 heads of
+Last figures (2026-12-13 23:30-23:47 UTC, session 11, commit 409714b): the 16 heads of
 issue 6 (10 varied HM08 heads from bench/consistency.py's generator, seeds 7000-7009,
 random pose, units and scale, every second one remeshed; the 6 heads of shared/data)
-through ``nice -n 5 anatomorph batch SCANS --out OUT --jobs 2`` (a fresh-clone ``.ci/run``
-alongside all of it, so ``run s`` -- the batch's wall time for the steps it ran, here
-remesh and export -- is about twice the quiet figure)::
+through ``nice -n 5 anatomorph batch SCANS --out OUT --jobs 2`` (``run s``: the batch's
+wall time for the steps it ran: landmarks, remesh and export, and for the statue and HM08
+7008, whose landmarks changed, every step from the curves on)::
 
                model     tri  run s   tets inv min dih  <5   X in bone mus in in 1mm   mouth    lids  ears    cm3 teeth
-      creature_beast   64618    297  49034   0    6.41   0   0       3  0.981  0.992   0/248    0/42  1292  24.08   2.4
-           hm08_7000    8788    258  49994   0    5.46   0   0       2  0.976  0.985   0/122     0/4   591   7.74   2.4
-           hm08_7001   11820    234  51696   0    5.80   0   0       0  0.979  0.987    0/30     0/3   131   2.34   2.4
-           hm08_7002    8788    193  51514   0   11.37   0   0       1  0.979  0.986    0/53     0/0   433   7.65   2.3
-           hm08_7003   10592    226  55701   0   10.92   0   0       0  0.976  0.991    0/50     0/4  1193  18.91   2.4
-           hm08_7004    8788    190  40927   0   13.11   0   0       3  0.981  0.989   0/174     0/2   818  10.95   2.4
-           hm08_7005   10710    169  48546   0    7.60   0   0       2  0.979  0.988    0/26    0/15   693  10.27   2.4
-           hm08_7006    8788    176  47025   0    5.14   0   0       2  0.978  0.985    0/73    0/19   773  10.27   2.4
-           hm08_7007   11861    185  56891   0    5.68   0   0       0  0.982  0.991    0/19    0/20   339   7.72   2.4
-           hm08_7008    8788    254  50825   0    8.33   0   0       0  0.981  0.988   0/261     0/6   123   2.17   2.3
-           hm08_7009   16109    213  60414   0    8.57   0   0       3  0.976  0.986    0/35     0/5   432   7.68   2.4
-           ict_dev_0   67058    225  75194   0    6.89   0   0       0  0.998  0.999   0/103     0/1  1291  27.02   2.4
-           ict_dev_1   22288    336  59033   0   11.09   0   0       5  0.979  0.990   0/136    0/10   671  10.71   2.6
-           ict_dev_2   22288    128  61548   0    5.18   0   0       3  0.994  0.999   0/137     0/1   660  10.63   2.4
-           ict_dev_3   56719    150  68991   0   10.03   0   0       2  0.990  0.997   0/126     0/3   461   9.40   2.3
-         statue_igea  268686    102  46026   0    6.81   0 351       2  0.985  0.999   0/186    0/16   654  12.19   2.4
-          crossings {'skin-cranium': 293, 'cranium-eye_left': 58}
+      creature_beast   64618    121  48378   0    7.55   0   0       3  0.984  0.994   0/248    0/42  1182  24.08   2.4
+           hm08_7000    8788    108  49913   0   10.23   0   0       1  0.975  0.985   0/122     0/4   571   7.74   2.4
+           hm08_7001   11820    105  51342   0   11.39   0   0       0  0.979  0.989    0/30     0/3   134   2.34   2.4
+           hm08_7002    8788    117  52215   0    5.62   0   0       0  0.981  0.987    0/53     0/0   492   7.65   2.3
+           hm08_7003   10592    125  55572   0    6.48   0   0       1  0.974  0.985    0/50     0/4  1115  18.91   2.4
+           hm08_7004    8788    105  39697   0    6.38   0   0       5  0.981  0.990   0/174     0/2   721  10.95   2.4
+           hm08_7005   10710    117  50406   0   11.59   0   0       2  0.978  0.989    0/26    0/15   595  10.27   2.4
+           hm08_7006    8788     91  47625   0    6.79   0   0       0  0.982  0.988    0/73    0/19   677  10.27   2.4
+           hm08_7007   11861     97  58190   0    5.98   0   0       1  0.984  0.993    0/19    0/20   449   7.72   2.4
+           hm08_7008    8788    104  48893   0    8.29   0  12       1  0.974  0.984    0/82     0/7   189   3.12   2.3
+          crossings {'skin-jaw': 12}
+           hm08_7009   16109    126  58872   0   11.00   0   0       2  0.977  0.989    0/35     0/5   334   7.68   2.4
+           ict_dev_0   67058    191  76417   0    5.19   0   0       2  0.995  1.000   0/103     0/1  1181  27.02   2.4
+           ict_dev_1   22288    147  66015   0   11.89   0   0       1  0.981  0.992   0/136    0/10   814  10.71   2.6
+           ict_dev_2   22288     75  62825   0    5.04   0   0       4  0.993  0.999   0/137     0/1   751  10.63   2.4
+           ict_dev_3   56719     96  67508   0    6.11   0   0       2  0.994  0.999   0/126     0/3   481   9.40   2.3
+         statue_igea  268686     69  43765   0   11.71   0   0       4  0.992  0.999    0/65    0/10   691  12.65   2.4
 
-No lid or lip gap is bridged by flesh on any head (session 9: 1-8 lid gaps on 4 heads, one
-mouth gap): the remesh's lid push no longer halves itself around 0.2 mm slivers of the lid
-margin, and the tets of a gap still bridged after the closing peel are removed together
-(report ``remesh.gaps``: 0-22 gaps bridged after closing per head, 0 at the end; 0-9 tets
-removed together, 0-2 nodes split, no piece cut off). hm08_7003's right palpebral
-orbicularis oculi is under its rule (0.866 within 1 mm, rule 0.90; 0.995 in this
-session's first batch, with the gap peel but before the removal): its 58 vertices out of
-the flesh lie 0.4-0.6 mm under the skin of the lower lid, where the flesh boundary is up
-to 3.6 mm short, and 14-17 mm from any gap sample point, so not where tets were removed
-for a gap; that run peeled 33 tets after closing (35 bad after closing; the first batch
-26 and 28). Cause not established (fTetWild's output varies from run to run). Every other
-muscle is within its rule. Removing every tet that reached into a gap (not only those of
-bridged gaps, an earlier version) took the statue's upper orbicularis oris to 0.954 (rule
-0.97). hm08_7009's exported skin
-has 2 triangles that touch: 0 self-intersections on the surface morph's own skin, 2 on
-the exported one mapped back (the two differ by 6e-14 mm). In-bone centroids at most 0.19
-mm inside a bone (within fTetWild's ~1.5 mm envelope); gap middles in flesh (the old
-measure): mouth 0, lids 0-1 per head.
+Every muscle is within its rule on every head (session 10: hm08_7003's right palpebral
+orbicularis oculi at 0.866; here 0.985 overall for that head, the muscle above its rule:
+fTetWild's output varies from run to run, and the remesh of every head re-ran). No lid or
+lip gap is bridged by flesh (report ``remesh.gaps``: 0-23 gaps bridged after closing per
+head, 0 at the end; 0-6 tets removed together, 0-3 nodes split, no piece cut off, no
+removal skipped). Skin self-intersections 0 except hm08_7009's 2 touching triangles (a
+6e-14 mm round-off of the export); in-bone centroids at most 0.24 mm deep (fTetWild's
+~1.5 mm envelope); gap middles in flesh (the old measure) 0 everywhere.
 
-Not met: the statue's 351 crossings (the same as session 9: the collisions step did not
-change). Measured this session: the template's nasal passage, mouth bag and pharynx are
-one unsnapped part of the skin (3597 vertices, template y -94..-22 mm) that moves almost
-rigidly with the surface morph's Poisson field; on the statue it moves up by 26.7 mm
-(canonical), its snapped nostril rims by 11-13 mm, and the cranium's nasal walls 5-9 mm
-from it in the template by 16-19 mm, so the passage engulfs them (3.5 mm plates of bone
-with air on both sides); on the same statue decimated to 100k triangles the passage moves
-13.1 mm and there are 0 crossings. The cranium dents then fold the bone (164
-self-intersecting cranium faces after 2 passes) and diverge (largest move 11 m by pass
-20); the best pass is kept (959 -> 293 edge crossings). Tried and not adopted: dents along
-fixed inward normals (1081 crossings), spatial instead of graph smoothing of the dents
-(208 crossings, 98 cranium self-intersections), cranium vertices near a cavity following
-its displacement (154 crossings, 258 cranium self-intersections).
+The statue's crossings (351 in session 10) are gone: its landmarks had put the lips 1.9 mm
+under the nose (the stomion fallback took a 0.4 mm dip of the profile just below the
+subnasale for the lips' meeting point; tasks/landmarks/core.py ``STOMION_MIN_BELOW``), so
+the template's mouth bag and the nasal passage joined to it moved 26.7 mm up into the
+cranium's nasal walls. With the lips where its 100k-triangle copy has them (y -44 / -48
+mm canonical), its mouth bag moves with the lips and nothing crosses. Its mouth probes:
+one gap of the lower lip near a corner stayed bridged in the first run; the remesh now
+opens and probes the template's lip contact region too (tasks/remesh/task.py
+``lips_contact_region``, the region this script probes), 0/65 after it.
+
+Not met: HM08 head 7008, 12 skin-jaw edge crossings (2 jaw vertices up to 1.3 mm across
+the skin). The same stomion fix moved its lips from 17.6 / 15.5 mm off their ground truth
+to 3.0 / 1.5 mm (session 10 had 0 crossings with the mouth under the nose). The crossings
+are where a thin process of the jaw meets a fold of the skin: the template's outer cheek
+snapped onto the scan's own mouth bag (the HM08 heads have one), 20 mm inside the face,
+making a channel of skin from the cheek to the mouth bag; the collisions step dents the
+thin process from both sides and does not converge (18 -> 12, best of 20 passes; 40 passes,
+other margins, smoothing or a whole-part shift: 12-44). Snapping only onto the scan's outer
+envelope (``surface_morph.envelope_mm=3``: a face whose point 3 mm out along its normal is
+inside the shrink-wrapped level set is left out) removes the fold and its 12 crossings,
+and it improved the surface morphs (7008: 702 -> 250 triangles inverted after the first
+snap, 213 -> 22 self-intersecting, largest smoothing move 12.9 -> 1.1 mm; muscle fractions
+within 1 mm 0.990-0.999 on the 15 other heads). But on the whole batch (commit 0ed0e5b)
+the creature's jaw and left eye then no longer cleared its skin (37 and 36 crossings; the
+eye clears with 40 passes, the jaw not) and hm08_7009's right palpebral orbicularis oculi
+fell to 0.829 (rule 0.90), so it is off by default.
 """
 
 from __future__ import annotations
