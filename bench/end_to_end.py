@@ -197,6 +197,17 @@ start-up, 524 MB peak RSS. The steps before the remesh took 51.5 s in session 9 
 code is unchanged); with them and session 9's 6.4 s of CLI overhead the whole run is
 ~148 s. Its model: 46,044 tets, 0 inverted, min dihedral 5.86 deg, 0
 crossings, mouth 0/89 and lids 0/2 bridged (21 gaps bridged after closing, 0 at the end).
+
+Session 11 (commit 5f1dc91, 2026-12-14 00:49-00:52 UTC, box idle, load 1.1): the whole
+pipeline on the same 100k-triangle statue scaled x1.0013 (so nothing before the template
+was cached), ``/usr/bin/time -v anatomorph run statue_100k_s11.ply`` with the template
+built: **123.0 s** in the CLI (128.4 s wall with start-up), **812 MB** peak RSS. Steps:
+ingest 0.05, clean 1.2, headcut 0.1, levelset 2.2, orient 2.0, curvature 0.6, landmarks
+0.2, curves 1.7, surface_morph 7.7, volume_morph 7.6, ears_horns 0.1, collisions 17.1,
+remesh 76.6 (fTetWild 67.4, open 2.8, close/relax/peel 5.2, carry 0.7; one attempt),
+export 1.2 s. Its model (bench/models.py): 45,715 tets, 0 inverted, min dihedral 13.22
+deg, 0 crossings, muscles 0.993 within 1 mm (none under its rule), mouth 0/80 and lids
+0/9 gaps bridged. Goal (<= 5 min for ~100k triangles on 2 cores): met, 2.4x under.
 """
 
 from __future__ import annotations

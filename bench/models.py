@@ -40,40 +40,51 @@ thresholds mean the same on every head. Columns:
   collision repair that ran away shows here (session 6: 25-208 mm on 9 of the 15 models
   before the teeth moves were capped).
 
-Last figures (2026-12-13 23:30-23:47 UTC, session 11, commit 409714b): the 16 heads of
-issue 6 (10 varied HM08 heads from bench/consistency.py's generator, seeds 7000-7009,
-random pose, units and scale, every second one remeshed; the 6 heads of shared/data)
-through ``nice -n 5 anatomorph batch SCANS --out OUT --jobs 2`` (``run s``: the batch's
-wall time for the steps it ran: landmarks, remesh and export, and for the statue and HM08
-7008, whose landmarks changed, every step from the curves on)::
+Last figures (2026-12-14 00:25-00:48 UTC, session 11, commit 238d30a, the final code of the
+session): the 16 heads of issue 6 (10 varied HM08 heads from bench/consistency.py's
+generator, seeds 7000-7009, random pose, units and scale, every second one remeshed; the
+6 heads of shared/data) through ``nice -n 5 anatomorph batch SCANS --out OUT --jobs 2``
+(16/16 done in 1354 s with a fresh-clone ``.ci/run`` alongside; ``run s``: the batch's
+wall time for the steps it ran, here the surface morph, ears_horns, remesh and export --
+the remesh's code hash includes the surface morph module it imports)::
 
-               model     tri  run s   tets inv min dih  <5   X in bone mus in in 1mm   mouth    lids  ears    cm3 teeth
-      creature_beast   64618    121  48378   0    7.55   0   0       3  0.984  0.994   0/248    0/42  1182  24.08   2.4
-           hm08_7000    8788    108  49913   0   10.23   0   0       1  0.975  0.985   0/122     0/4   571   7.74   2.4
-           hm08_7001   11820    105  51342   0   11.39   0   0       0  0.979  0.989    0/30     0/3   134   2.34   2.4
-           hm08_7002    8788    117  52215   0    5.62   0   0       0  0.981  0.987    0/53     0/0   492   7.65   2.3
-           hm08_7003   10592    125  55572   0    6.48   0   0       1  0.974  0.985    0/50     0/4  1115  18.91   2.4
-           hm08_7004    8788    105  39697   0    6.38   0   0       5  0.981  0.990   0/174     0/2   721  10.95   2.4
-           hm08_7005   10710    117  50406   0   11.59   0   0       2  0.978  0.989    0/26    0/15   595  10.27   2.4
-           hm08_7006    8788     91  47625   0    6.79   0   0       0  0.982  0.988    0/73    0/19   677  10.27   2.4
-           hm08_7007   11861     97  58190   0    5.98   0   0       1  0.984  0.993    0/19    0/20   449   7.72   2.4
-           hm08_7008    8788    104  48893   0    8.29   0  12       1  0.974  0.984    0/82     0/7   189   3.12   2.3
+              model     tri  run s   tets inv min dih  <5   X in bone mus in in 1mm   mouth    lids  ears    cm3 teeth
+     creature_beast   64618    109  49013   0    5.14   0   0       1  0.980  0.991   0/248    0/42  1346  24.08   2.4
+          hm08_7000    8788    108  51658   0    9.56   0   0       2  0.976  0.983   0/122     0/4   663   7.74   2.4
+          hm08_7001   11820    168  51949   0    9.50   0   0       1  0.980  0.988    0/30     0/3   117   2.34   2.4
+          hm08_7002    8788    193  52750   0    5.41   0   0       2  0.981  0.985    0/53     0/0   498   7.65   2.3
+          hm08_7003   10592    174  54754   0    6.35   0   0       0  0.970  0.987    0/50     0/4  1042  18.91   2.4
+          muscles under the inside rule (fraction, needed) {'orbicularis_oculi_palpebral_right': (0.887, 0.9)}
+          hm08_7004    8788    148  40430   0    6.75   0   0       1  0.984  0.989   0/174     0/2   695  10.95   2.4
+          hm08_7005   10710    161  48856   0   11.58   0   0       2  0.980  0.989    0/26    0/15   630  10.27   2.4
+          hm08_7006    8788    176  48228   0    6.16   0   0       6  0.980  0.988    0/73    0/19   714  10.27   2.4
+          hm08_7007   11861    144  57881   0    6.78   0   0       1  0.980  0.988    0/19    0/20   403   7.72   2.4
+          hm08_7008    8788    110  49647   0    8.94   0  12       4  0.977  0.983    0/82     0/7   192   3.12   2.3
           crossings {'skin-jaw': 12}
-           hm08_7009   16109    126  58872   0   11.00   0   0       2  0.977  0.989    0/35     0/5   334   7.68   2.4
-           ict_dev_0   67058    191  76417   0    5.19   0   0       2  0.995  1.000   0/103     0/1  1181  27.02   2.4
-           ict_dev_1   22288    147  66015   0   11.89   0   0       1  0.981  0.992   0/136    0/10   814  10.71   2.6
-           ict_dev_2   22288     75  62825   0    5.04   0   0       4  0.993  0.999   0/137     0/1   751  10.63   2.4
-           ict_dev_3   56719     96  67508   0    6.11   0   0       2  0.994  0.999   0/126     0/3   481   9.40   2.3
-         statue_igea  268686     69  43765   0   11.71   0   0       4  0.992  0.999    0/65    0/10   691  12.65   2.4
+          hm08_7009   16109    166  59181   0    5.93   0   0       3  0.978  0.987    0/35     0/5   384   7.68   2.4
+          ict_dev_0   67058    221  74509   0    6.45   0   0       3  0.996  1.000   0/103     0/1  1135  27.02   2.4
+          ict_dev_1   22288    215  63612   0    6.45   0   0       1  0.979  0.990   0/136    0/10   673  10.71   2.6
+          ict_dev_2   22288    197  62463   0    5.36   0   0       2  0.995  0.999   0/137     0/1   730  10.63   2.4
+          ict_dev_3   56719    199  67574   0    7.69   0   0       2  0.992  0.999   0/126     0/3   573   9.40   2.3
+        statue_igea  268686    165  44146   0   11.34   0   0       4  0.991  0.999    0/65    0/10   616  12.65   2.4
 
-Every muscle is within its rule on every head (session 10: hm08_7003's right palpebral
-orbicularis oculi at 0.866; here 0.985 overall for that head, the muscle above its rule:
-fTetWild's output varies from run to run, and the remesh of every head re-ran). No lid or
-lip gap is bridged by flesh (report ``remesh.gaps``: 0-23 gaps bridged after closing per
-head, 0 at the end; 0-6 tets removed together, 0-3 nodes split, no piece cut off, no
-removal skipped). Skin self-intersections 0 except hm08_7009's 2 touching triangles (a
-6e-14 mm round-off of the export); in-bone centroids at most 0.24 mm deep (fTetWild's
-~1.5 mm envelope); gap middles in flesh (the old measure) 0 everywhere.
+The run before it (commit 409714b, 23:30-23:47 UTC, the same code but for the envelope
+option, off by default) gave the same picture but for the remesh's run-to-run variance:
+every muscle within its rule (hm08_7003's right palpebral orbicularis oculi above 0.90),
+min dihedral 5.04-11.89 deg, hm08_7008's 12 crossings the same, the statue 0/65.
+
+hm08_7003's right palpebral orbicularis oculi within 1 mm of the flesh over the last six
+remeshes of that head (rule 0.90): 0.995 and 0.866 in session 10; within the rule in this
+session's first three batches (the third with the envelope option on), 0.887 in this one.
+fTetWild's output varies from run to run, and this thin lid muscle lies
+0.4-0.6 mm under the lower lid's skin, where the flesh boundary can fall short (not where
+gap tets are removed, session 10; this run peeled 26 tets after closing, 22 bad). Every
+other muscle is within its rule. No lid or lip gap is bridged by flesh (report
+``remesh.gaps``: 0-16 gaps bridged after closing per head, 0 at the end; 0-4 tets removed
+together, 0-3 nodes split, no piece cut off, no removal skipped). Skin self-intersections
+0 except hm08_7009's 2 touching triangles (a 6e-14 mm round-off of the export); in-bone
+centroids at most 0.25 mm deep (fTetWild's ~1.5 mm envelope); gap middles in flesh (the
+old measure): mouth 0, lids 0-1.
 
 The statue's crossings (351 in session 10) are gone: its landmarks had put the lips 1.9 mm
 under the nose (the stomion fallback took a 0.4 mm dip of the profile just below the
@@ -96,8 +107,9 @@ other margins, smoothing or a whole-part shift: 12-44). Snapping only onto the s
 envelope (``surface_morph.envelope_mm=3``: a face whose point 3 mm out along its normal is
 inside the shrink-wrapped level set is left out) removes the fold and its 12 crossings,
 and it improved the surface morphs (7008: 702 -> 250 triangles inverted after the first
-snap, 213 -> 22 self-intersecting, largest smoothing move 12.9 -> 1.1 mm; muscle fractions
-within 1 mm 0.990-0.999 on the 15 other heads). But on the whole batch (commit 0ed0e5b)
+snap, 213 -> 22 self-intersecting, largest smoothing move 12.9 -> 1.1 mm; overall muscle
+fractions within 1 mm 0.990-1.000 on all 16, against 0.984-1.000). But on the whole batch
+(commit 0ed0e5b)
 the creature's jaw and left eye then no longer cleared its skin (37 and 36 crossings; the
 eye clears with 40 passes, the jaw not) and hm08_7009's right palpebral orbicularis oculi
 fell to 0.829 (rule 0.90), so it is off by default.
