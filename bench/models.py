@@ -111,8 +111,10 @@ snap, 213 -> 22 self-intersecting, largest smoothing move 12.9 -> 1.1 mm; overal
 fractions within 1 mm 0.990-1.000 on all 16, against 0.984-1.000). But on the whole batch
 (commit 0ed0e5b)
 the creature's jaw and left eye then no longer cleared its skin (37 and 36 crossings; the
-eye clears with 40 passes, the jaw not) and hm08_7009's right palpebral orbicularis oculi
-fell to 0.829 (rule 0.90), so it is off by default.
+eye clears with 40 passes, the jaw not), so it is off by default. In that batch hm08_7009's
+right palpebral orbicularis oculi also fell to 0.829 (rule 0.90); the remesh's
+run-to-run variance does the same to hm08_7003's without the option (above), so that one
+is not clearly its doing.
 """
 
 from __future__ import annotations

@@ -503,7 +503,8 @@ def envelope_faces(Vt: np.ndarray, Ft: np.ndarray, phi_fn, offset: float) -> np.
     20 mm inside, a fold of the skin that cut the jaw (12 skin-jaw crossings; 0 when only
     these faces are snapped onto). Off by default (``surface_morph.envelope_mm`` = 0): on
     the 16 development heads it also changed the creature's morph so that its jaw and left
-    eye no longer cleared the skin, and one head lost flesh under a lower lid."""
+    eye no longer cleared the skin (and in that batch one head's lid muscle fell under its
+    rule, which fTetWild's run-to-run variance also does without it)."""
     Vt = np.asarray(Vt, np.float64)
     Ft = np.asarray(Ft, np.int64)
     if len(Ft) == 0:
