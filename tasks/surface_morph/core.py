@@ -512,6 +512,19 @@ def envelope_faces(Vt: np.ndarray, Ft: np.ndarray, phi_fn, offset: float) -> np.
     return np.asarray(phi_fn(Vt[Ft].mean(1) + float(offset) * face_normals(Vt, Ft))) > 0.0
 
 
+def envelope_target(Vt: np.ndarray, Ft: np.ndarray, phi_fn, offset: float):
+    """The target cut to its outer envelope (:func:`envelope_faces`) and compacted to the
+    kept faces' vertices (the snap samples every target vertex): ``(Vt, Ft, n_left_out)``.
+    When no face or every face is on the envelope the target comes back unchanged."""
+    env = envelope_faces(Vt, Ft, phi_fn, offset)
+    if not env.any() or env.all():
+        return Vt, Ft, 0
+    used = np.unique(Ft[env].ravel())
+    remap = np.full(len(Vt), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return Vt[used], remap[Ft[env]], int((~env).sum())
+
+
 def _harmonic_fill(D: np.ndarray, A: sp.csr_matrix, known: np.ndarray, region: np.ndarray) -> np.ndarray:
     """Values ``D`` on ``region & ~known`` replaced by the graph-harmonic interpolation of
     the ``known`` values (uniform weights, only through region vertices)."""

@@ -173,7 +173,7 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
     0, the default: off; 3 was measured): only the scan's outer envelope is snapped onto
     -- triangles whose point that far out along the normal is inside the shrink-wrapped
     level set (the scan's own mouth bag, eye sockets) and the vertices only they use are
-    left out (:func:`core.envelope_faces`; report ``target_faces_off_envelope``)."""
+    left out (:func:`core.envelope_target`; report ``target_faces_off_envelope``)."""
     from tasks.clean.levelset import LevelSet
 
     t0 = time.perf_counter()
@@ -211,14 +211,7 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
         raise InputError("head mesh", "every triangle was added by hole filling: no scan data")
     n_off = 0
     if envelope_mm > 0:
-        env = core.envelope_faces(Vt, Fs, phi_fn, envelope_mm / 1000.0)
-        if env.any() and not env.all():
-            n_off = int((~env).sum())
-            # the kept faces and only their vertices (the snap samples every target vertex)
-            used = np.unique(Fs[env].ravel())
-            remap = np.full(len(Vt), -1, np.int64)
-            remap[used] = np.arange(len(used))
-            Vt, Fs = Vt[used], remap[Fs[env]]
+        Vt, Fs, n_off = core.envelope_target(Vt, Fs, phi_fn, envelope_mm / 1000.0)
     try:
         r = core.morph_surface(V, F, sysm, cons, tc, Vt, Fs, outer=outer, check=check,
                                normal_fn=normal_fn, phi_fn=phi_fn, boxes=boxes,
