@@ -35,7 +35,10 @@ samples, or a skin edge cutting a facet of the part between two skin vertices th
 it: bench/models.py found 3-21 such edge crossings of the skin with the eyes and the
 cranium on finished models), so each pass also tests the edges of each surface against
 the other's triangles (:func:`crossings`) and moves the vertices involved by the margin
-(``edge_check``); the report gives ``edge_crossings`` before and after.
+(``edge_check``); the report gives ``edge_crossings`` before and after. Where the passes
+end with something still across (a thin process of a bone straddling a thin fold of the
+skin, dented from both sides), ``retract_passes`` fairs the offending vertices into the
+part with the umbrella operator (:func:`retract`), kept only if fewer are left.
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ import scipy.sparse as sp
 
 from tasks.errors import MeshError
 
-__all__ = ["signed_distance", "side_of", "violations", "separate"]
+__all__ = ["signed_distance", "side_of", "violations", "separate", "retract"]
 
 
 def signed_distance(SV, SF, P):
@@ -221,12 +224,50 @@ def _adjacency(F, n):
     return sp.diags(1.0 / np.maximum(deg, 1)) @ A
 
 
+def retract(SV, SF, X, F, side: int, *, margin: float = 5e-4, passes: int = 10, W=None):
+    """Fair what is still across the skin into the part: every vertex that lies across
+    the skin or within ``margin / 2`` of it on its side, or on an edge / triangle of a
+    crossing, moves to the mean of its neighbours (the umbrella operator), repeated up to
+    ``passes`` times until nothing is across and nothing crosses. This is the fallback
+    for a thin process of a part straddling a thin skin fold, which the dents of
+    :func:`separate` push from both sides without converging (HM08 head 7008: a process
+    of the jaw in a channel of skin between the cheek and the mouth bag, 12 edge
+    crossings after 20 passes; retracted in 3 passes, 11 vertices moved at most 4.5 mm).
+    Returns ``(X_new, passes_run, (samples_across, edge_crossings))``."""
+    X = np.asarray(X, np.float64).copy()
+    F = np.asarray(F, np.int64)
+    W = _adjacency(F, len(X)) if W is None else W
+    E = _unique_edges(F)
+    SE = _unique_edges(SF)
+
+    def state(Y):
+        a, _, c, d = crossings(SV, SF, Y, F, skin_edges=SE, edges=E)
+        sd, _, _ = signed_distance(SV, SF, Y)
+        n_across = violations(SV, SF, Y, F, side)["samples_across"]
+        return sd, a, d, (n_across, int(len(a) + len(c)))
+
+    sd, a, d, score = state(X)
+    k = 0
+    while k < passes and score != (0, 0):
+        seed = side * sd < 0.5 * margin
+        seed[E[a].ravel()] = True
+        seed[F[d].ravel()] = True
+        if not seed.any():
+            break
+        X[seed] = (W @ X)[seed]
+        k += 1
+        sd, a, d, score = state(X)
+    return X, k, score
+
+
 def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
              max_iter: int = 20, smooth_passes: int = 3, prefit: int = 0,
-             max_move: float | None = None, edge_check: bool = True):
+             max_move: float | None = None, edge_check: bool = True, retract_passes: int = 0):
     """Move the inner surface ``(V, F)`` to its side of the skin ``(SV, SF)`` by at least
     ``margin`` (module docstring). ``prefit`` > 0: up to that many translation pre-passes
-    of the whole part before the local moves. Returns
+    of the whole part before the local moves. ``retract_passes`` > 0: when the passes end
+    with samples across or edge crossings, :func:`retract` (up to that many passes), kept
+    only if it leaves fewer (samples across, then edge crossings). Returns
     ``(V_new (n, 3), report)``; the report has the violations before and after, the side,
     iterations and the largest vertex move."""
     SV = np.asarray(SV, np.float64)
@@ -364,10 +405,21 @@ def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
     if cr is None:
         c = crossings(SV, SF, X, F, skin_edges=SE, edges=Ein)
         cr = len(c[0]) + len(c[2])
+    n_retract, retracted = 0, 0
+    if retract_passes > 0 and (after["samples_across"] or cr):
+        Y, n_retract, sc = retract(SV, SF, X, F, side, margin=margin, passes=retract_passes, W=Wm)
+        if sc < (after["samples_across"], cr):
+            retracted = int((np.linalg.norm(Y - X, axis=1) > 0).sum())
+            X = Y
+            after = violations(SV, SF, X, F, side, margin=0.0)
+            cr = sc[1]
+        else:
+            n_retract = 0
     before["edge_crossings"] = n_cross0
     after["edge_crossings"] = int(cr)
     mv = np.linalg.norm(X - V0, axis=1)
     return X, {"side": "inside" if side < 0 else "outside", "margin_m": margin,
                "before": before, "after": after, "iterations": it, "prefit_passes": n_pre,
                "converged": converged, "kept_pass": kept_pass,
+               "retract_passes": n_retract, "retracted_vertices": retracted,
                "max_move_m": float(mv.max()), "moved_vertices": int((mv > 0).sum())}

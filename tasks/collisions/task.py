@@ -29,12 +29,18 @@ TEETH_MAX_ITER = 40
 #: keep their shape (max edge 2.2 mm) with 80 samples <= 0.5 mm across the lip (the
 #: morphed input's own state); uncapped, the best pass had 59 across but 8 mm dents
 TEETH_MAX_MOVE_MM = 3.0
+#: fairing passes (tasks.collisions.core.retract) for the bones and the eyes when the
+#: collision passes do not converge: HM08 head 7008's jaw, a thin process in a fold of
+#: its skin, 12 edge crossings -> 0 in 3 passes (the teeth keep their capped dents: a
+#: tooth wedged between lip and gum would be faired away)
+RETRACT_PASSES = 10
 
 
 @step("collisions", 3)
 def collisions(ctx, morphed_skin: Ref, cranium: Ref, jaw: Ref, parts: Ref,
                tongue: Ref | None = None, *, margin_mm: float = 0.5,
-               teeth_max_move_mm: float = TEETH_MAX_MOVE_MM) -> dict:
+               teeth_max_move_mm: float = TEETH_MAX_MOVE_MM,
+               retract_passes: int = RETRACT_PASSES) -> dict:
     """Separate every inner surface from the skin by ``margin_mm`` (see the module docstring)."""
     SV, SF, _ = ctx.store.load_mesh(morphed_skin)
     m = margin_mm * 1e-3
@@ -43,7 +49,8 @@ def collisions(ctx, morphed_skin: Ref, cranium: Ref, jaw: Ref, parts: Ref,
     try:
         for name, ref in (("cranium", cranium), ("jaw", jaw)):
             V, F, _ = ctx.store.load_mesh(ref)
-            X, report[name] = core.separate(SV, SF, V, F, side=-1, margin=m)
+            X, report[name] = core.separate(SV, SF, V, F, side=-1, margin=m,
+                                            retract_passes=retract_passes)
             out[name] = ctx.store.put_mesh(X, F)
         P = dict(ctx.store.load_arrays(parts))
         for k in PART_KEYS:
@@ -54,7 +61,8 @@ def collisions(ctx, morphed_skin: Ref, cranium: Ref, jaw: Ref, parts: Ref,
                 teeth = k.startswith("teeth")
                 X, report[k] = core.separate(SV, SF, P[f"{k}_V"], P[f"{k}_F"], margin=m,
                                              max_iter=TEETH_MAX_ITER if teeth else 20,
-                                             max_move=teeth_max_move_mm * 1e-3 if teeth else None)
+                                             max_move=teeth_max_move_mm * 1e-3 if teeth else None,
+                                             retract_passes=0 if teeth else retract_passes)
                 P[f"{k}_V"] = X
         out["parts"] = ctx.store.put_arrays(**P)
         if tongue is not None:

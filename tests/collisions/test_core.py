@@ -149,3 +149,45 @@ def test_max_move_caps_every_vertex():
     # not converged: the pass kept is never worse than the start
     assert rep["converged"] is False
     assert rep["after"]["samples_across"] <= rep["before"]["samples_across"]
+
+
+def _spiked_bone():
+    """An ellipsoid skin and a bone sphere with its top vertex pulled 1 cm out through
+    the skin (a thin process of a part across a skin fold)."""
+    SV, SF = ellipsoid((0.1, 0.12, 0.08), 3)
+    BV, BF = sphere(0.05, 2)
+    BV = BV.copy()
+    top = int(np.argmax(BV[:, 2]))
+    BV[top, 2] = 0.09
+    return SV, SF, BV, BF, top
+
+
+def test_retract_fairs_a_spike_back_into_the_part():
+    SV, SF, BV, BF, top = _spiked_bone()
+    assert core.violations(SV, SF, BV, BF, -1)["vertices_across"] == 1
+    assert _tri_intersections(SV, SF, BV, BF) > 0
+    X, k, score = core.retract(SV, SF, BV, BF, -1, margin=5e-4, passes=10)
+    assert score == (0, 0) and 1 <= k <= 3
+    assert _tri_intersections(SV, SF, X, BF) == 0
+    d, _, _ = core.signed_distance(SV, SF, X)
+    assert d.max() < 0
+    # only the spike and its neighbourhood moved; the spike now lies within the sphere's
+    # radius (the mean of its neighbours), the rest of the sphere is untouched
+    moved = np.flatnonzero(np.linalg.norm(X - BV, axis=1) > 0)
+    assert top in moved and len(moved) <= 7
+    assert np.linalg.norm(X[top]) <= 0.05
+    far = np.linalg.norm(sphere(0.05, 2)[0] - (0.0, 0.0, 0.05), axis=1) > 0.02   # beyond its ring
+    assert far.sum() > 150 and np.array_equal(X[far], BV[far])
+
+
+def test_separate_retracts_what_its_passes_leave_across():
+    """``retract_passes``: what the collision passes leave across the skin (here no pass
+    at all, ``max_iter=0``) is faired into the part, and reported; without it the spike
+    stays across."""
+    SV, SF, BV, BF, top = _spiked_bone()
+    X0, rep0 = core.separate(SV, SF, BV, BF, side=-1, margin=5e-4, max_iter=0)
+    assert rep0["after"]["samples_across"] > 0 and rep0["retract_passes"] == 0
+    X, rep = core.separate(SV, SF, BV, BF, side=-1, margin=5e-4, max_iter=0, retract_passes=10)
+    assert rep["after"]["samples_across"] == 0 and rep["after"]["edge_crossings"] == 0
+    assert rep["retract_passes"] >= 1 and rep["retracted_vertices"] >= 1
+    assert _tri_intersections(SV, SF, X, BF) == 0
