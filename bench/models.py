@@ -240,6 +240,8 @@ def check(folder: Path) -> dict:
         tab = p.stem[:-5] if p.stem.endswith("_left") else p.stem[:-6] if p.stem.endswith("_right") else p.stem
         per[p.stem] = (round(f, 3), need.get(tab, 0.99) - 0.02)
     mus_fail = {k: v for k, v in per.items() if v[0] < v[1]}
+    # the muscle closest to its rule (the margin the model has)
+    tight = min(per.items(), key=lambda kv: kv[1][0] - kv[1][1]) if per else None
     SV, SF = mesh["skin"]
     lm = {}
     try:
@@ -271,6 +273,7 @@ def check(folder: Path) -> dict:
             "skin_self_x_faces": int(sx.sum()), "crossings_at_skin_self_x": cross_at_sx,
             "muscle_in": float(ins.mean()), "muscle_in_1mm": float(near.mean()),
             "muscles_below_rule": mus_fail,
+            "muscle_tightest": None if tight is None else [tight[0], *tight[1]],
             "mouth": lm["mouth"], "lids": lm["lids"],
             "mouth_mid_covered": lm["mouth_mid_covered"], "lids_mid_covered": lm["lids_mid_covered"],
             "ears_tets": eh.get("tets_beyond_skin"),
@@ -309,7 +312,8 @@ def main(argv=None):
               f"{r['ears_cm3']:6.2f} {r['teeth_max_edge_mm']:5.1f}", flush=True)
         print(f"      skin self-intersecting triangles {r['skin_self_x_faces']}; in-bone centroids at most "
               f"{r['in_bone_max_depth_mm']:.2f} mm deep; gap middles in flesh: mouth "
-              f"{r['mouth_mid_covered']}, lids {r['lids_mid_covered']}", flush=True)
+              f"{r['mouth_mid_covered']}, lids {r['lids_mid_covered']}; muscle closest to its rule "
+              f"{r['muscle_tightest']}", flush=True)
         if r["X"]:
             print("      crossings", {k: v for k, v in r["crossings"].items() if v},
                   "of which at skin self-intersections",
