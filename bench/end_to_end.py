@@ -208,6 +208,19 @@ remesh 76.6 (fTetWild 67.4, open 2.8, close/relax/peel 5.2, carry 0.7; one attem
 export 1.2 s. Its model (bench/models.py): 45,715 tets, 0 inverted, min dihedral 13.22
 deg, 0 crossings, muscles 0.993 within 1 mm (none under its rule), mouth 0/80 and lids
 0/9 gaps bridged. Goal (<= 5 min for ~100k triangles on 2 cores): met, 2.4x under.
+
+Session 12 (commit 2183ba7, 2026-12-14 02:33-02:36 UTC, box idle, load 1.0): the same
+statue scaled x1.0013 x 1.0001 (nothing before the template cached), with fTetWild's
+envelope at 3e-3 instead of 4e-3 (tasks/remesh/task.py) and the collisions' retract
+fallback: ``/usr/bin/time -v anatomorph run statue_100k_s12.ply``: **163.8 s** in the CLI
+(169.3 s wall with start-up), **895,508 kB** peak RSS. Steps: ingest 0.04, clean 1.1,
+headcut 0.1, levelset 2.3, orient 2.0, curvature 0.6, landmarks 0.2, curves 2.0,
+surface_morph 8.2, volume_morph 7.6, ears_horns 0.1, collisions 15.7, remesh 118.1
+(fTetWild 109.6, open 2.7, close/relax/peel 4.4, carry 0.75; one attempt), export 1.2 s.
+The tighter envelope costs fTetWild 1.6x (67.4 -> 109.6 s). Its model (bench/models.py):
+48,984 tets, 0 inverted, min dihedral 5.11 deg, 0 crossings, muscles 0.996 within 1 mm
+(none under its rule), mouth 0/83 and lids 0/4 gaps bridged. Goal (<= 5 min for ~100k
+triangles on 2 cores): met, 1.8x under.
 """
 
 from __future__ import annotations

@@ -40,81 +40,68 @@ thresholds mean the same on every head. Columns:
   collision repair that ran away shows here (session 6: 25-208 mm on 9 of the 15 models
   before the teeth moves were capped).
 
-Last figures (2026-12-14 00:25-00:48 UTC, session 11, commit 238d30a, the final code of the
-session): the 16 heads of issue 6 (10 varied HM08 heads from bench/consistency.py's
-generator, seeds 7000-7009, random pose, units and scale, every second one remeshed; the
-6 heads of shared/data) through ``nice -n 5 anatomorph batch SCANS --out OUT --jobs 2``
-(16/16 done in 1354 s with a fresh-clone ``.ci/run`` alongside; ``run s``: the batch's
-wall time for the steps it ran, here the surface morph, ears_horns, remesh and export --
-the remesh's code hash includes the surface morph module it imports)::
+Last figures (2026-12-14 02:09-02:26 UTC, session 12, commit 2183ba7): the 16 heads of
+issue 6 (10 varied HM08 heads from bench/consistency.py's generator, seeds 7000-7009,
+random pose, units and scale, every second one remeshed; the 6 heads of shared/data)
+through ``nice -n 5 anatomorph batch SCANS --out OUT --jobs 2`` (16/16 done in 1012.5 s,
+box otherwise quiet; ``run s``: the batch's wall time for the steps it ran, here the
+surface morph, ears_horns, collisions, remesh and export)::
 
-              model     tri  run s   tets inv min dih  <5   X in bone mus in in 1mm   mouth    lids  ears    cm3 teeth
-     creature_beast   64618    109  49013   0    5.14   0   0       1  0.980  0.991   0/248    0/42  1346  24.08   2.4
-          hm08_7000    8788    108  51658   0    9.56   0   0       2  0.976  0.983   0/122     0/4   663   7.74   2.4
-          hm08_7001   11820    168  51949   0    9.50   0   0       1  0.980  0.988    0/30     0/3   117   2.34   2.4
-          hm08_7002    8788    193  52750   0    5.41   0   0       2  0.981  0.985    0/53     0/0   498   7.65   2.3
-          hm08_7003   10592    174  54754   0    6.35   0   0       0  0.970  0.987    0/50     0/4  1042  18.91   2.4
-          muscles under the inside rule (fraction, needed) {'orbicularis_oculi_palpebral_right': (0.887, 0.9)}
-          hm08_7004    8788    148  40430   0    6.75   0   0       1  0.984  0.989   0/174     0/2   695  10.95   2.4
-          hm08_7005   10710    161  48856   0   11.58   0   0       2  0.980  0.989    0/26    0/15   630  10.27   2.4
-          hm08_7006    8788    176  48228   0    6.16   0   0       6  0.980  0.988    0/73    0/19   714  10.27   2.4
-          hm08_7007   11861    144  57881   0    6.78   0   0       1  0.980  0.988    0/19    0/20   403   7.72   2.4
-          hm08_7008    8788    110  49647   0    8.94   0  12       4  0.977  0.983    0/82     0/7   192   3.12   2.3
-          crossings {'skin-jaw': 12}
-          hm08_7009   16109    166  59181   0    5.93   0   0       3  0.978  0.987    0/35     0/5   384   7.68   2.4
-          ict_dev_0   67058    221  74509   0    6.45   0   0       3  0.996  1.000   0/103     0/1  1135  27.02   2.4
-          ict_dev_1   22288    215  63612   0    6.45   0   0       1  0.979  0.990   0/136    0/10   673  10.71   2.6
-          ict_dev_2   22288    197  62463   0    5.36   0   0       2  0.995  0.999   0/137     0/1   730  10.63   2.4
-          ict_dev_3   56719    199  67574   0    7.69   0   0       2  0.992  0.999   0/126     0/3   573   9.40   2.3
-        statue_igea  268686    165  44146   0   11.34   0   0       4  0.991  0.999    0/65    0/10   616  12.65   2.4
+               model     tri  run s   tets inv min dih  <5   X in bone mus in in 1mm   mouth    lids  ears    cm3 teeth
+      creature_beast   64618    141  52200   0   11.50   0   0       1  0.992  0.999   0/248    0/42  1739  24.08   2.4
+           hm08_7000    8788    117  55667   0    8.86   0   0       1  0.979  0.985   0/122     0/4   874   7.74   2.4
+           hm08_7001   11820    117  55461   0    7.53   0   0       1  0.986  0.992    0/30     0/3   212   2.34   2.4
+           hm08_7002    8788    114  55978   0   10.86   0   0       0  0.984  0.989    0/53     0/0   711   7.65   2.3
+           hm08_7003   10592    108  61193   0    8.35   0   0       0  0.983  0.994    0/50     0/4  1842  18.91   2.4
+           hm08_7004    8788    129  47112   0    5.12   0   0       0  0.985  0.992   0/174     0/2  1219  10.95   2.4
+           hm08_7005   10710    113  55463   0    9.53   0   0       0  0.984  0.993    0/26    0/15   988  10.27   2.4
+           hm08_7006    8788    114  52753   0    5.40   0   0       1  0.982  0.987    0/73    0/19  1033  10.27   2.4
+           hm08_7007   11861    131  63358   0   10.41   0   0       0  0.985  0.994    0/19    0/20   568   7.72   2.4
+           hm08_7008    8788    103  53674   0    6.99   0   0       1  0.981  0.989    0/82     0/7   259   3.12   2.3
+           hm08_7009   16109    121  64735   0    9.39   0   0       1  0.986  0.992    0/35     0/5   588   7.68   2.4
+           ict_dev_0   67058    149  80212   0    7.32   0   0       1  0.998  1.000   0/103     0/1  1729  27.02   2.4
+           ict_dev_1   22288    136  67943   0   11.45   0   0       0  0.989  0.997   0/136    0/10  1059  10.71   2.6
+           ict_dev_2   22288    115  67311   0    9.25   0   0       0  0.998  1.000   0/137     0/1  1221  10.63   2.4
+           ict_dev_3   56719    138  73416   0    5.35   0   0       1  0.996  0.998   0/126     0/3   837   9.40   2.3
+         statue_igea  268686    137  48443   0   10.06   0   0       2  0.997  0.999    0/65    0/10   915  12.65   2.4
 
-The run before it (commit 409714b, 23:30-23:47 UTC, the same code but for the envelope
-option, off by default) gave the same picture but for the remesh's run-to-run variance:
-every muscle within its rule (hm08_7003's right palpebral orbicularis oculi above 0.90),
-min dihedral 5.04-11.89 deg, hm08_7008's 12 crossings the same, the statue 0/65.
+Every point of issue 6 is met on all 16: 0 inverted tets, min dihedral 5.12-11.50 deg (0
+tets under 5), 0 crossings among skin, cranium, jaw and eyes, every muscle within its rule
+(overall 0.979-0.998 of the muscle-surface vertices in a tet, 0.985-1.000 within 1 mm), no
+lid or lip gap bridged, the creature's ears/horns in the flesh (1739 tets beyond the skin,
+24.08 cm^3 filled). Skin self-intersections 0 except hm08_7009's 2 triangles at the right
+eye, 1-3 mm apart and in one plane to 1e-14 mm (the closed lids snapped onto one flat face
+of the scan): they overlap by round-off once mapped to the canonical frame, and 0 are
+found in the exported frame; in-bone centroids 0-2 per head, at most 0.10 mm deep. What changed since session 11:
 
-hm08_7003's right palpebral orbicularis oculi within 1 mm of the flesh over the last six
-remeshes of that head (rule 0.90): 0.995 and 0.866 in session 10; within the rule in this
-session's first three batches (the third with the envelope option on), 0.887 in this one.
-fTetWild's output varies from run to run, and this thin lid muscle lies
-0.4-0.6 mm under the lower lid's skin, where the flesh boundary can fall short (not where
-gap tets are removed, session 10; this run peeled 26 tets after closing, 22 bad). Every
-other muscle is within its rule. No lid or lip gap is bridged by flesh (report
-``remesh.gaps``: 0-16 gaps bridged after closing per head, 0 at the end; 0-4 tets removed
-together, 0-3 nodes split, no piece cut off, no removal skipped). Skin self-intersections
-0 except hm08_7009's 2 touching triangles (a 6e-14 mm round-off of the export); in-bone
-centroids at most 0.25 mm deep (fTetWild's ~1.5 mm envelope); gap middles in flesh (the
-old measure): mouth 0, lids 0-1.
+- hm08_7008's 12 skin-jaw crossings (session 11: a thin process of the jaw where a fold of
+  the skin -- the template's cheek snapped onto the scan's own mouth bag -- passes through
+  it; the collision passes dent it from both sides and do not converge, 18 -> 12) are
+  gone: what the passes leave across is faired into the part (tasks/collisions/core.py
+  ``retract``, the umbrella operator on the offending vertices, kept only if fewer are
+  left): 3 passes, 11 jaw vertices, 0 crossings. In this batch it ran on that jaw only;
+  every other part converged or cleared, except the teeth (which the issue's list leaves
+  out and which keep their capped dents): 8-139 samples across the skin on 9 heads, at
+  most 2.2 mm deep (ict_dev_1's upper teeth in the lip; report ``collisions``).
+- hm08_7003's right palpebral orbicularis oculi (session 11: 0.887 within 1 mm, rule 0.90;
+  0.866-1.000 over the remeshes of sessions 10-12 at fTetWild's 4e-3 envelope, up to 3.2
+  mm out of the flesh under the thin lower lid) is at 1.000, 1.000, 0.993 and 1.000 in
+  four remeshes at the 3e-3 envelope (tasks/remesh/task.py ``DEFAULT_EPSILON_REL``; this
+  batch and three single runs, two of them with the envelope moved by 1e-10 to miss the
+  cache), every sample within 1.35 mm. The price: fTetWild ~1.6x slower (remesh 81-118 s
+  per head here, 10-20 % more tets).
 
-The statue's crossings (351 in session 10) are gone: its landmarks had put the lips 1.9 mm
-under the nose (the stomion fallback took a 0.4 mm dip of the profile just below the
-subnasale for the lips' meeting point; tasks/landmarks/core.py ``STOMION_MIN_BELOW``), so
-the template's mouth bag and the nasal passage joined to it moved 26.7 mm up into the
-cranium's nasal walls. With the lips where its 100k-triangle copy has them (y -44 / -48
-mm canonical), its mouth bag moves with the lips and nothing crosses. Its mouth probes:
-one gap of the lower lip near a corner stayed bridged in the first run; the remesh now
-opens and probes the template's lip contact region too (tasks/remesh/task.py
-``lips_contact_region``, the region this script probes), 0/65 after it.
-
-Not met: HM08 head 7008, 12 skin-jaw edge crossings (2 jaw vertices up to 1.3 mm across
-the skin). The same stomion fix moved its lips from 17.6 / 15.5 mm off their ground truth
-to 3.0 / 1.5 mm (session 10 had 0 crossings with the mouth under the nose). The crossings
-are where a thin process of the jaw meets a fold of the skin: the template's outer cheek
-snapped onto the scan's own mouth bag (the HM08 heads have one), 20 mm inside the face,
-making a channel of skin from the cheek to the mouth bag; the collisions step dents the
-thin process from both sides and does not converge (18 -> 12, best of 20 passes; 40 passes,
-other margins, smoothing or a whole-part shift: 12-44). Snapping only onto the scan's outer
-envelope (``surface_morph.envelope_mm=3``: a face whose point 3 mm out along its normal is
-inside the shrink-wrapped level set is left out) removes the fold and its 12 crossings,
-and it improved the surface morphs (7008: 702 -> 250 triangles inverted after the first
-snap, 213 -> 22 self-intersecting, largest smoothing move 12.9 -> 1.1 mm; overall muscle
-fractions within 1 mm 0.990-1.000 on all 16, against 0.984-1.000). But on the whole batch
-(commit 0ed0e5b)
-the creature's jaw and left eye then no longer cleared its skin (37 and 36 crossings; the
-eye clears with 40 passes, the jaw not), so it is off by default. In that batch hm08_7009's
-right palpebral orbicularis oculi also fell to 0.829 (rule 0.90); the remesh's
-run-to-run variance does the same to hm08_7003's without the option (above), so that one
-is not clearly its doing.
+Session 11's table (commit 238d30a, the 4e-3 envelope, no retract): the same but for
+hm08_7008's 12 skin-jaw crossings and hm08_7003's palpebral muscle at 0.887; min dihedral
+5.14-11.58 deg; muscles 0.970-0.996 in a tet, 0.983-1.000 within 1 mm. The statue's
+crossings (351 in session 10) went in session 11 with the stomion fix
+(tasks/landmarks/core.py ``STOMION_MIN_BELOW``: its lips had been put 1.9 mm under the
+nose, so the template's mouth bag and the nasal passage joined to it moved 26.7 mm up into
+the cranium's nasal walls), and its last bridged lip gap with the lip contact region
+(tasks/remesh/task.py ``lips_contact_region``, the region this script probes). Snapping
+only onto the scan's outer envelope (``surface_morph.envelope_mm=3``, off by default) also
+removed hm08_7008's fold, but then the creature's jaw and left eye no longer cleared its
+skin (37 and 36 crossings, session 11; not re-tried with ``retract``).
 """
 
 from __future__ import annotations

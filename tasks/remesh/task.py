@@ -53,9 +53,10 @@ from tasks.template_tets.task import outputs, vtu_bytes
 #: 10 optimisation passes: ~130 CPU-s, 45k tets, 0 inverted, min dihedral 13.2 deg. The
 #: template's 2e-3 envelope and 20 passes (+ 8 threads) took ~200 CPU-s (1034 s wall on
 #: the shared box). fTetWild's time is set mostly by the envelope. The envelope is 3e-3
-#: (~1.1 mm): within 4e-3 of the skin, fTetWild's flesh fell short of the thin lower lid
-#: by up to 3 mm on HM08 head 7003 (its right palpebral orbicularis oculi 0.887-1.000 of
-#: the surface within 1 mm of the flesh over six remeshes, rule 0.90); at 3e-3 1.000.
+#: (~1.1 mm): at 4e-3, fTetWild's flesh fell short of the thin lower lid by up to 3.2 mm
+#: on HM08 head 7003 (its right palpebral orbicularis oculi: 0.866-1.000 of the surface
+#: within 1 mm of the flesh over 7 remeshes, 2 under the rule of 0.90); at 3e-3
+#: 0.993-1.000 over 4 (bench/models.py), for ~1.6x fTetWild time (bench/end_to_end.py).
 DEFAULT_EDGE_MM = 7.0
 DEFAULT_EPSILON_REL = 3e-3
 DEFAULT_OPT_ITER = 10
