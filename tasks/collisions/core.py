@@ -232,7 +232,8 @@ def retract(SV, SF, X, F, side: int, *, margin: float = 5e-4, passes: int = 10, 
     for a thin process of a part straddling a thin skin fold, which the dents of
     :func:`separate` push from both sides without converging (HM08 head 7008: a process
     of the jaw in a channel of skin between the cheek and the mouth bag, 12 edge
-    crossings after 20 passes; retracted in 3 passes, 11 vertices moved at most 4.5 mm).
+    crossings after 20 passes; retracted in 3 passes, 11 vertices moved at most 4.5 mm
+    from the dented state, 2.5 mm from the morphed jaw).
     Returns ``(X_new, passes_run, (samples_across, edge_crossings))``."""
     X = np.asarray(X, np.float64).copy()
     F = np.asarray(F, np.int64)
@@ -242,9 +243,8 @@ def retract(SV, SF, X, F, side: int, *, margin: float = 5e-4, passes: int = 10, 
 
     def state(Y):
         a, _, c, d = crossings(SV, SF, Y, F, skin_edges=SE, edges=E)
-        sd, _, _ = signed_distance(SV, SF, Y)
-        n_across = violations(SV, SF, Y, F, side)["samples_across"]
-        return sd, a, d, (n_across, int(len(a) + len(c)))
+        sd, _, _ = signed_distance(SV, SF, _samples(Y, F))   # vertices first (as violations)
+        return sd[:len(Y)], a, d, (int((side * sd < 0).sum()), int(len(a) + len(c)))
 
     sd, a, d, score = state(X)
     k = 0

@@ -29,7 +29,7 @@ TEETH_MAX_ITER = 40
 #: keep their shape (max edge 2.2 mm) with 80 samples <= 0.5 mm across the lip (the
 #: morphed input's own state); uncapped, the best pass had 59 across but 8 mm dents
 TEETH_MAX_MOVE_MM = 3.0
-#: fairing passes (tasks.collisions.core.retract) for the bones and the eyes when the
+#: fairing passes (tasks.collisions.core.retract) for the bones, eyes and tongue when the
 #: collision passes do not converge: HM08 head 7008's jaw, a thin process in a fold of
 #: its skin, 12 edge crossings -> 0 in 3 passes (the teeth keep their capped dents: a
 #: tooth wedged between lip and gum would be faired away)
