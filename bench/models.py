@@ -72,7 +72,14 @@ lid or lip gap bridged, the creature's ears/horns in the flesh (1739 tets beyond
 24.08 cm^3 filled). Skin self-intersections 0 except hm08_7009's 2 triangles at the right
 eye, 1-3 mm apart and in one plane to 1e-14 mm (the closed lids snapped onto one flat face
 of the scan): they overlap by round-off once mapped to the canonical frame, and 0 are
-found in the exported frame; in-bone centroids 0-2 per head, at most 0.10 mm deep. What changed since session 11:
+found in the exported frame; in-bone centroids 0-2 per head, at most 0.10 mm deep.
+
+A second batch on commit 0b12814 (the same code plus a comment in the remesh, so every
+remesh re-ran; 1458.1 s with a fresh-clone ``.ci/run`` alongside) met every point too: min
+dihedral 5.03-11.91 deg, 0 crossings, no muscle under its rule (0.986-1.000 within 1 mm),
+no gap bridged, 0-3 in-bone centroids per head (at most 0.14 mm deep).
+
+What changed since session 11:
 
 - hm08_7008's 12 skin-jaw crossings (session 11: a thin process of the jaw where a fold of
   the skin -- the template's cheek snapped onto the scan's own mouth bag -- passes through
@@ -85,10 +92,10 @@ found in the exported frame; in-bone centroids 0-2 per head, at most 0.10 mm dee
   most 2.2 mm deep (ict_dev_1's upper teeth in the lip; report ``collisions``).
 - hm08_7003's right palpebral orbicularis oculi (session 11: 0.887 within 1 mm, rule 0.90;
   0.866-1.000 over the remeshes of sessions 10-12 at fTetWild's 4e-3 envelope, up to 3.2
-  mm out of the flesh under the thin lower lid) is at 1.000, 1.000, 0.993 and 1.000 in
-  four remeshes at the 3e-3 envelope (tasks/remesh/task.py ``DEFAULT_EPSILON_REL``; this
-  batch and three single runs, two of them with the envelope moved by 1e-10 to miss the
-  cache), every sample within 1.35 mm. The price: fTetWild ~1.6x slower (remesh 81-118 s
+  mm out of the flesh under the thin lower lid) is at 1.000, 1.000, 0.993, 1.000 and
+  1.000 in five remeshes at the 3e-3 envelope (tasks/remesh/task.py
+  ``DEFAULT_EPSILON_REL``; both batches and three single runs, two of them with the
+  envelope moved by 1e-10 to miss the cache), every sample within 1.35 mm. The price: fTetWild ~1.6x slower (remesh 81-118 s
   per head here, 10-20 % more tets).
 
 Session 11's table (commit 238d30a, the 4e-3 envelope, no retract): the same but for
