@@ -65,10 +65,12 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
     cv = curvature(mesh=hc["mesh"], orientation=ori["orientation"], **p["curvature"])
     lm = landmarks(mesh=hc["mesh"], orientation=ori["orientation"], curvature=cv["curvature"],
                    profile=ori["profile"], clean_maps=cl["maps"], head_maps=hc["maps"], **p["landmarks"])
+    edit_reports = {}
     if "landmarks" in edits:
         lm = landmarks_edit(landmarks=lm["landmarks"], edited=edits["landmarks"], mesh=hc["mesh"],
                             orientation=ori["orientation"])
-    out = {"input": raw["mesh"], "clean": cl["mesh"], "clean_maps": cl["maps"],
+        edit_reports["landmarks"] = lm["report"]
+    out = {"edit_reports": edit_reports, "input": raw["mesh"], "clean": cl["mesh"], "clean_maps": cl["maps"],
            "clean_report": cl["report"], "head": hc["mesh"], "headcut_report": hc["report"],
            "levelset": ls["levelset"], "orientation": ori["orientation"], "profile": ori["profile"],
            "curvature": cv["curvature"], "landmarks": lm["landmarks"]}
@@ -80,8 +82,10 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
                 image_system=T["curves_image_system"], **p["curves"])
     cur = cu["curves"]
     if "curves" in edits:
-        cur = curves_edit(curves=cur, edited=edits["curves"], mesh=hc["mesh"],
-                          orientation=ori["orientation"], template_curves=T["curves"])["curves"]
+        ce = curves_edit(curves=cur, edited=edits["curves"], mesh=hc["mesh"],
+                         orientation=ori["orientation"], template_curves=T["curves"])
+        cur = ce["curves"]
+        edit_reports["curves"] = ce["report"]
     out.update({"curves": cur, "curves_report": cu["report"], "curves_preview": cu.get("preview"),
                 "curves_preview_2d": cu.get("preview_2d")})
     if until == "curves":

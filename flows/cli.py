@@ -109,7 +109,15 @@ def _run_target(args, flow_obj, kwargs: dict, name: str, scan_label: str, files,
                   on_event=_echo_event, preflight=preflight)
     outs = fr.outputs
     report = _report(out_name, scan_label, fr, store, outs)
-    report["edited"] = {k: store.load_json(outs[k]).get("edited", []) for k in sorted(edits) if k in outs}
+    edit_reps = {k: store.load_json(r) for k, r in sorted((outs.get("edit_reports") or {}).items())}
+    report["edited"] = {k: r["edited"] for k, r in edit_reps.items()}
+    report["edit_notes"] = {k: r["notes"] + ([] if r["edited"] else ["edited: nothing, nothing re-run"])
+                            for k, r in edit_reps.items()}
+    for k, r in edit_reps.items():
+        for n in report["edit_notes"][k]:
+            print(f"anatomorph: {k}: {n}", file=sys.stderr)
+    # a file that changes nothing is no edit: later runs treat it as anatomorph's own
+    in_force = {k: v for k, v in edits.items() if k not in edit_reps or edit_reps[k]["edited"]}
     # an edited file stays as the person wrote it (the store has the applied version)
     keep = {f for f, key in files.items() if key in edits}
     dest = publish(store, args.out, out_name,
@@ -118,7 +126,7 @@ def _run_target(args, flow_obj, kwargs: dict, name: str, scan_label: str, files,
                     **dict(outs.get("model_files") or {})},
                    report)
     write_run_record(dest, scan=scan_label, scan_digest=scan_digest, name=out_name,
-                     params=kwargs.get("params", {}), edits=edits, kind=kind, until=kwargs.get("until"))
+                     params=kwargs.get("params", {}), edits=in_force, kind=kind, until=kwargs.get("until"))
     if fr.flow_run_id:  # a Prefect flow run: the dashboard gets its summary, preview, step table
         from flows.dashboard import publish_target_artifacts
 

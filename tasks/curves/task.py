@@ -30,7 +30,6 @@ def apply_edit(V, F, edited: dict, T_t2c, *, name: str = "curves.json") -> dict:
     except MeshError as e:
         raise InputError(name, str(e)) from None
     for k, c in cj["curves"].items():
-        P = np.asarray(c.get("points", c["canonical"]), np.float64)
         fa, B = np.asarray(c["face"], np.int64), np.asarray(c["bary"], np.float64)
         Pm = np.einsum("kj,kjd->kd", B, V[F[fa]])          # exactly on the mesh
         c["points"] = Pm.tolist()

@@ -10,6 +10,13 @@ unknown name, a malformed entry or a face id out of range. Errors name the file,
 landmark or curve, and the point.
 
 Curves are validated by the curves step's own ``apply_edit`` (tasks/curves/task.py).
+``points`` is what a person edits: where a curve's ``face`` / ``bary`` / ``canonical`` lists
+no longer match its ``points`` in length (a point added or deleted), those lists are
+dropped and recomputed from the points (:func:`reconcile_curve_lists`).
+
+An edit that changes nothing (every point within :data:`UNCHANGED_TOL` of the detected
+one) is no edit: the edit steps then hand on the detected artifact itself, so every later
+step is a cache hit.
 """
 
 from __future__ import annotations
@@ -32,6 +39,42 @@ def parse_json(text: str, what: str):
         return json.loads(text)
     except json.JSONDecodeError as e:
         raise MeshError(f"{what} is not valid JSON: {e.msg} at line {e.lineno}, column {e.colno}") from None
+
+
+def reconcile_curve_lists(edited, *, what: str = "curves.json"):
+    """``edited`` (a curves JSON) with each curve's ``face`` / ``bary`` / ``canonical``
+    removed where its length differs from that of ``points``, and one note per curve
+    saying so. ``points`` wins because it is the list a person edits; the dropped lists
+    are derived data (closest point on the mesh, the canonical frame). Anything that is
+    not a curves object with list-valued entries is left for the validator to reject."""
+    if not isinstance(edited, dict) or not isinstance(edited.get("curves"), dict):
+        return edited, []
+    out = dict(edited)
+    out["curves"] = {}
+    notes = []
+    for name, c in edited["curves"].items():
+        if isinstance(c, dict) and isinstance(c.get("points"), list):
+            n = len(c["points"])
+            off = [k for k in ("face", "bary", "canonical") if isinstance(c.get(k), list) and len(c[k]) != n]
+            if off:
+                c = {k: v for k, v in c.items() if k not in off}
+                notes.append(f"{what}: curve {name!r} has {n} points but {'/'.join(off)} of another "
+                             f"length; {', '.join(off)} recomputed from the points")
+        out["curves"][name] = c
+    return out, notes
+
+
+def changed_curves(detected: dict, applied: dict) -> list[str]:
+    """Names of the curves of ``applied`` that differ from ``detected`` (both curve dicts
+    ``{name: {"canonical": [...], ...}}``): added, deleted, another number of points, or a
+    point moved by more than :data:`UNCHANGED_TOL` (canonical metres)."""
+    changed = set(detected) ^ set(applied)
+    for k in set(detected) & set(applied):
+        a = np.asarray(detected[k]["canonical"], np.float64)
+        b = np.asarray(applied[k]["canonical"], np.float64)
+        if a.shape != b.shape or float(np.abs(a - b).max(initial=0.0)) > UNCHANGED_TOL:
+            changed.add(k)
+    return sorted(changed)
 
 
 def _apply(T: np.ndarray, P: np.ndarray) -> np.ndarray:

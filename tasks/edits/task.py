@@ -1,13 +1,15 @@
 """Cached steps that apply a person's edit of ``landmarks.json`` / ``curves.json``.
 
 Each is keyed by the edited file's content, so an unchanged edit is a cache hit and only
-the steps after it run again when it changes."""
+the steps after it run again when it changes. Each returns the applied artifact and a
+``report`` (``edited``: the names that changed, ``notes``: lists recomputed from
+``points``). When nothing changed the applied artifact *is* the detected one (the same
+reference): a file saved re-indented or with its keys reordered re-runs nothing after the
+edit step."""
 
 from __future__ import annotations
 
 from pathlib import Path
-
-import numpy as np
 
 from tasks._step import FileInput, step
 from tasks._store import Ref, sha256_bytes
@@ -39,10 +41,23 @@ def _mesh_canonical(ctx, mesh: Ref, orientation: Ref):
     return to_canonical(V, T), F, T
 
 
-@step("landmarks_edit", 1)
+def _result(ctx, key: str, detected: Ref, applied: dict, changed: list[str], notes: list[str]) -> dict:
+    for n in notes:
+        ctx.log(n)
+    if changed:
+        ctx.log(f"edited: {', '.join(changed)}")
+        ref = ctx.store.put_json(applied)
+    else:
+        ctx.log("edited: nothing, nothing re-run")
+        ref = detected
+    return {key: ref, "report": ctx.store.put_json({"edited": changed, "notes": notes})}
+
+
+@step("landmarks_edit", 2)
 def landmarks_edit(ctx, landmarks: Ref, edited: FileInput, mesh: Ref, orientation: Ref) -> dict:
-    """The landmarks JSON with a person's edited positions (target frame) snapped onto
-    the head surface; the same format as the ``landmarks`` step."""
+    """``landmarks``: the landmarks JSON with a person's edited positions (target frame)
+    snapped onto the head surface, the same format as the ``landmarks`` step (the detected
+    artifact itself when nothing moved); ``report``: what changed."""
     obj = read_edit(edited)
     Vc, F, T = _mesh_canonical(ctx, mesh, orientation)
     try:
@@ -50,28 +65,22 @@ def landmarks_edit(ctx, landmarks: Ref, edited: FileInput, mesh: Ref, orientatio
                                                  what=Path(edited.path).name)
     except MeshError as e:
         raise InputError(edited.path, str(e).split(": ", 1)[-1]) from None
-    ctx.log(f"edited: {', '.join(changed) or 'nothing'}")
-    out["edited"] = changed
-    return {"landmarks": ctx.store.put_json(out)}
+    return _result(ctx, "landmarks", landmarks, out, changed, [])
 
 
-@step("curves_edit", 1)
+@step("curves_edit", 2)
 def curves_edit(ctx, curves: Ref, edited: FileInput, mesh: Ref, orientation: Ref,
                 template_curves: Ref) -> dict:
-    """The curves JSON after a person's edit of ``curves.json`` (points moved, added or
-    deleted; curves deleted), validated against the head mesh and every point put back onto
-    it (tasks/curves/task.py ``apply_edit``); ``edited`` lists the curves that changed."""
+    """``curves``: the curves JSON after a person's edit of ``curves.json`` (points moved,
+    added or deleted; curves deleted), validated against the head mesh and every point put
+    back onto it (tasks/curves/task.py ``apply_edit``; the detected artifact itself when
+    nothing changed); ``report``: the curves that changed and the lists recomputed."""
     from tasks.curves.task import apply_edit
 
-    obj = read_edit(edited)
+    name = Path(edited.path).name
+    obj, notes = core.reconcile_curve_lists(read_edit(edited), what=name)
     V, F, _ = ctx.store.load_mesh(mesh)
     T = ctx.store.load_json(orientation)["T_target_to_canonical"]
     out = apply_edit(V, F, obj, T, name=edited.path)
-    det = ctx.store.load_json(curves)["curves"]
-    changed = sorted(k for k, c in out["curves"].items()
-                     if k not in det or len(det[k]["canonical"]) != len(c["canonical"])
-                     or float(np.abs(np.subtract(det[k]["canonical"], c["canonical"])).max()) > core.UNCHANGED_TOL)
-    changed += sorted(set(det) - set(out["curves"]))
-    ctx.log(f"edited: {', '.join(changed) or 'nothing'}")
-    out["edited"] = changed
-    return {"curves": ctx.store.put_json(out)}
+    changed = core.changed_curves(ctx.store.load_json(curves)["curves"], out["curves"])
+    return _result(ctx, "curves", curves, out, changed, notes)
