@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from flows.cli import main
-from tasks.edits import core
 
 BEFORE = ("ingest", "clean", "headcut", "levelset", "orient", "curvature", "landmarks")
 AFTER_CURVES = ("surface_morph", "volume_morph")
@@ -79,8 +78,6 @@ def test_landmark_edit_reruns_only_what_follows(tmp_path, prefect_server, capsys
     assert main(["rerun", str(folder), *common]) == 0
     assert "landmarks_edit" not in _steps(folder)
     assert json.loads((folder / "landmarks.json").read_text())["rule"]["chin"] != "user edit"
-
-
 def test_rerun_of_a_folder_without_run_record_is_a_clear_error(tmp_path, capsys):
     (tmp_path / "x").mkdir()
     assert main(["rerun", str(tmp_path / "x")]) == 2
@@ -90,11 +87,38 @@ def test_rerun_of_a_folder_without_run_record_is_a_clear_error(tmp_path, capsys)
 @pytest.mark.sources
 def test_curve_edit_reruns_only_what_follows_and_bad_edits_leave_the_folder(tmp_path, prefect_server,
                                                                              capsys, head_ply):
+    """A save that changes nothing re-runs nothing; a 2 mm move re-runs the surface morph
+    and what follows, never the analysis; bad edits fail with one line and leave the
+    folder; a point deleted from ``points`` alone is accepted."""
     scan = tmp_path / "c.ply"
     scan.write_bytes(head_ply.read_bytes())
     out = tmp_path / "out"
     assert main(["run", str(scan), "--out", str(out)]) == 0
     folder = out / "c"
+    model = _published(folder)
+    assert "surface.ply" in model and any(k.startswith("model/") for k in model)
+
+    # both files saved as a JSON editor saves them (other indentation and key order): the
+    # edit steps run (their input changed) and hand on the detected artifacts, nothing
+    # after them runs, and the published model is byte-identical
+    for fname in ("landmarks.json", "curves.json"):
+        d = json.loads((folder / fname).read_text())
+        (folder / fname).write_text(json.dumps(_reversed_keys(d), indent=4) + "\n")
+    capsys.readouterr()
+    assert main(["rerun", str(folder)]) == 0
+    err = capsys.readouterr().err
+    st = _steps(folder)
+    assert [s for s, v in st.items() if v == "ran"] == ["landmarks_edit", "curves_edit"], st
+    rep = json.loads((folder / "report.json").read_text())
+    assert rep["edited"] == {"curves": [], "landmarks": []}
+    assert "edited: nothing, nothing re-run" in rep["edit_notes"]["curves"]
+    assert "curves: edited: nothing, nothing re-run" in err
+    assert _published(folder) == model
+    # a file that changed nothing is no edit: a later run is answered from the cache alone
+    assert json.loads((folder / "run.json").read_text())["edited"] == {}
+    assert main(["run", str(scan), "--out", str(out)]) == 0
+    assert "landmarks_edit" not in _steps(folder) and set(_steps(folder).values()) == {"reused"}
+
     cj = json.loads((folder / "curves.json").read_text())
     name = "jaw_left" if "jaw_left" in cj["curves"] else sorted(cj["curves"])[0]
     c = cj["curves"][name]
@@ -108,8 +132,9 @@ def test_curve_edit_reruns_only_what_follows_and_bad_edits_leave_the_folder(tmp_
     assert main(["rerun", str(folder)]) == 0
     st = _steps(folder)
     assert all(st[s] == "reused" for s in BEFORE + ("curves",)), st
-    assert st["curves_edit"] == "ran" and all(st[s] == "ran" for s in AFTER_CURVES), st
+    assert st["curves_edit"] == "ran" and all(st[s] == "ran" for s in AFTER_CURVES + ("export_model",)), st
     assert json.loads((folder / "report.json").read_text())["edited"] == {"curves": [name]}
+    assert _published(folder)["surface.ply"] != model["surface.ply"]
 
     good = (folder / "curves.json").read_bytes()
     for mutate, expect in (
@@ -128,3 +153,33 @@ def test_curve_edit_reruns_only_what_follows_and_bad_edits_leave_the_folder(tmp_
         err = capsys.readouterr().err.strip().splitlines()[-1]
         assert "curves.json" in err and expect in err, err
         assert _snapshot(folder) == before
+
+
+    # one entry of another curve's `points` deleted, its face/bary/canonical left as they
+    # were: `points` wins, the other lists are recomputed and the report says so (a plain
+    # run picks the edit up as a rerun does; it stops after the morph to keep this short)
+    (folder / "curves.json").write_bytes(good)
+    cj = json.loads(good)
+    other = sorted(k for k in cj["curves"] if k != name and len(cj["curves"][k]["points"]) > 3)[0]
+    n = len(cj["curves"][other]["points"])
+    assert len(cj["curves"][other]["face"]) == n
+    del cj["curves"][other]["points"][1]
+    (folder / "curves.json").write_text(json.dumps(cj, indent=1))
+    capsys.readouterr()
+    assert main(["run", str(scan), "--out", str(out), "--until", "surface_morph"]) == 0, capsys.readouterr().err
+    rep = json.loads((folder / "report.json").read_text())
+    assert rep["edited"] == {"curves": sorted([name, other])}
+    note = " ".join(rep["edit_notes"]["curves"])
+    assert f"curve '{other}' has {n - 1} points" in note and "recomputed from the points" in note
+    st = _steps(folder)
+    assert all(st[s] == "reused" for s in BEFORE + ("curves",)) and st["surface_morph"] == "ran", st
+
+
+def _published(folder: Path) -> dict[str, bytes]:
+    """The model files a rerun must leave alone when nothing changed."""
+    files = [folder / "surface.ply", *sorted((folder / "model").rglob("*"))]
+    return {str(p.relative_to(folder)): p.read_bytes() for p in files if p.is_file()}
+
+
+def _reversed_keys(x):
+    return {k: _reversed_keys(x[k]) for k in reversed(list(x))} if isinstance(x, dict) else x
