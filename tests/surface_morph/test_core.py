@@ -193,10 +193,15 @@ def test_front_only_target_completes_to_whole_head():
     back = V[:, 0] < -0.3
     assert r.snapped[V[:, 0] > 0.2].all() and not r.snapped[back].any()
     assert r.distance[r.snapped].max() < 1e-9
-    # the back (no data: a smooth harmonic continuation of the snapped front) stays near
-    # the true whole ellipsoid (axes 0.7..1.1), and the seam is continuous
+    # the back (no data: a smooth harmonic continuation of the snapped front) takes the
+    # front's cross-section: its y and z (squeezed 0.9, stretched 1.05) follow the true
+    # whole ellipsoid. Its depth x cannot (nothing there says how far back it reaches: the
+    # back pole moves 0.02, not the true 0.1), so x is not held to the truth. Worst y-z
+    # error: no morph gives 0.074, the morph 0.034; bound at 0.05, about 1.5x the morph's
+    # and 2/3 of no morph's, so a morph that leaves the back where it was fails.
     true_back = V[back] * S
-    assert np.abs(r.V[back] - true_back).max() < 0.15
+    assert np.linalg.norm((r.V[back] - true_back)[:, 1:], axis=1).max() < 0.05
+    # and the seam is continuous
     assert r.inverted_final == 0
     E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), 1)
     seam = E[r.snapped[E[:, 0]] != r.snapped[E[:, 1]]]
