@@ -12,6 +12,11 @@ from tasks.errors import MeshError
 
 RADIUS = 0.005  # the paper's stencil radius (m)
 
+# Tolerances on estimated quantities are the worst error measured on each case times
+# about 3, rounded up (the measured figure is given next to each), so that a change that
+# makes the estimate a few times worse fails. Tolerances on what is exact up to rounding
+# (rigid motions, planes, unit vectors) stay at rounding level.
+
 
 # ----------------------------------------------------------------------------- meshes
 
@@ -92,8 +97,13 @@ def interior(V, margin):
 # ----------------------------------------------------------------------------- spheres
 
 
-@pytest.mark.parametrize("R", [0.02, 0.05, 0.1])
-def test_sphere_every_vertex_within_5_percent_at_two_resolutions(R):
+# worst relative errors measured on the coarse mesh at R = 2, 5, 10 cm: |k1| + |k2|
+# 4.2e-5, 2.9e-4, 1.3e-3; k1 and k2 1.6e-4, 3.4e-4, 1.6e-3 (the larger the sphere, the
+# longer its edges against the stencil and the more the arms rely on the Phong lift); on
+# the fine mesh, at any R: 4.8e-6 and 1.2e-5
+@pytest.mark.parametrize("R,rtol_sum,rtol_k", [(0.02, 1.5e-4, 5e-4), (0.05, 1e-3, 1e-3),
+                                               (0.1, 5e-3, 5e-3)])
+def test_sphere_every_vertex_at_two_resolutions(R, rtol_sum, rtol_k):
     # 2562 and 40962 vertices; icosphere subdivision keeps the coarse vertices as the
     # fine mesh's first ones, so the two estimates can be compared vertex by vertex
     Vc, Fc = make_icosphere(4, R)
@@ -101,27 +111,27 @@ def test_sphere_every_vertex_within_5_percent_at_two_resolutions(R):
     assert np.allclose(Vf[: len(Vc)], Vc)
     cc = stencil_curvature(Vc, Fc, radius=RADIUS)
     cf = stencil_curvature(Vf, Ff, radius=RADIUS)
-    for c in (cc, cf):
+    for c, tol_sum, tol_k in ((cc, rtol_sum, rtol_k), (cf, 1.5e-5, 4e-5)):
         assert isinstance(c, Curvature)
         assert np.all(np.isfinite(c.abs_sum))
-        np.testing.assert_allclose(c.abs_sum, 2 / R, rtol=0.05)
+        np.testing.assert_allclose(c.abs_sum, 2 / R, rtol=tol_sum)
         # positive with outward normals (sign convention), umbilic
         assert np.all(c.k2 > 0) and np.all(c.k1 >= c.k2)
-        np.testing.assert_allclose(c.k1, 1 / R, rtol=0.05)
-        np.testing.assert_allclose(c.k2, 1 / R, rtol=0.05)
+        np.testing.assert_allclose(c.k1, 1 / R, rtol=tol_k)
+        np.testing.assert_allclose(c.k2, 1 / R, rtol=tol_k)
         np.testing.assert_allclose(np.einsum("ij,ij->i", c.d1, c.normal), 0, atol=1e-9)
         np.testing.assert_allclose(np.linalg.norm(c.d1, axis=1), 1, atol=1e-9)
         assert np.all(c.n_arms == 8)
-    np.testing.assert_allclose(cf.abs_sum[: len(Vc)], cc.abs_sum, rtol=0.05)
+    np.testing.assert_allclose(cf.abs_sum[: len(Vc)], cc.abs_sum, rtol=rtol_sum)
 
 
 @pytest.mark.parametrize("R", [0.02, 0.05])
-def test_irregular_sphere_within_5_percent(R):
+def test_irregular_sphere(R):
     V, F = perturbed_sphere(5, R, 0.3, seed=1)
     el = np.linalg.norm(V[F] - V[np.roll(F, 1, axis=1)], axis=2)
     assert el.max() / el.min() > 3  # really irregular
     c = stencil_curvature(V, F, radius=RADIUS)
-    np.testing.assert_allclose(c.abs_sum, 2 / R, rtol=0.05)
+    np.testing.assert_allclose(c.abs_sum, 2 / R, rtol=1e-3)  # measured 3.1e-4, 2.3e-4
 
 
 def test_sphere_endpoints_at_geodesic_distance_radius():
@@ -131,17 +141,18 @@ def test_sphere_endpoints_at_geodesic_distance_radius():
     P, ok = fold_stencil(V, F, radius=RADIUS, vertices=vid)
     assert P.shape == (len(vid), 8, 3) and ok.all()
     chord = np.linalg.norm(P - V[vid, None, :], axis=2)
-    np.testing.assert_allclose(chord, 2 * R * np.sin(RADIUS / (2 * R)), rtol=2e-3)
+    np.testing.assert_allclose(chord, 2 * R * np.sin(RADIUS / (2 * R)), rtol=1e-4)  # measured 3.4e-5
     # straightest geodesics: each pair of opposite arms lies on one great circle,
     # i.e. in the plane through the centre spanned by the vertex and one end point
     n = np.cross(V[vid], P[:, 0])
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     off = np.einsum("kj,kj->k", n, P[:, 4] - V[vid])
-    assert np.abs(off).max() < 2e-3 * RADIUS
-    # end points lie on the triangles (inside the sphere), the Phong-lifted ones on it
+    assert np.abs(off).max() < 5e-4 * RADIUS  # measured 1.8e-4
+    # end points lie on the triangles (inside the sphere: the facets' sag, 3.5e-6 m), the
+    # Phong-lifted ones on it (measured 3.8e-10 m off)
     Pl, _ = fold_stencil(V, F, radius=RADIUS, vertices=vid, phong=0.5)
     assert np.abs(np.linalg.norm(P, axis=2) - R).max() < 1e-5
-    assert np.abs(np.linalg.norm(Pl, axis=2) - R).max() < 1e-6
+    assert np.abs(np.linalg.norm(Pl, axis=2) - R).max() < 1e-9
 
 
 def test_coarse_sphere_stencil_inside_one_ring():
@@ -152,9 +163,9 @@ def test_coarse_sphere_stencil_inside_one_ring():
     P, ok = fold_stencil(V, F, radius=RADIUS)
     assert ok.all()
     c = stencil_curvature(V, F, radius=RADIUS)
-    np.testing.assert_allclose(c.abs_sum, 2 / R, rtol=0.05)
+    np.testing.assert_allclose(c.abs_sum, 2 / R, rtol=4e-3)  # measured 1.3e-3
     raw = stencil_curvature(V, F, radius=RADIUS, phong=0.0)
-    assert np.abs(raw.abs_sum * R / 2 - 1).max() > 0.2
+    assert np.abs(raw.abs_sum * R / 2 - 1).max() > 0.4  # measured 0.82
 
 
 def test_flipped_orientation_flips_sign():
@@ -164,10 +175,10 @@ def test_flipped_orientation_flips_sign():
     c = stencil_curvature(V, F, radius=RADIUS)
     cflip = stencil_curvature(V, F[:, ::-1], radius=RADIUS)
     assert np.all(cflip.k1 < 0)
-    np.testing.assert_allclose(cflip.k1, -c.k2, rtol=1e-2)
-    np.testing.assert_allclose(cflip.k2, -c.k1, rtol=1e-2)
+    np.testing.assert_allclose(cflip.k1, -c.k2, rtol=4e-4)  # measured 1.3e-4
+    np.testing.assert_allclose(cflip.k2, -c.k1, rtol=4e-4)  # measured 8.3e-5
     np.testing.assert_allclose(cflip.normal, -c.normal, atol=1e-12)
-    np.testing.assert_allclose(cflip.abs_sum, c.abs_sum, rtol=1e-2)
+    np.testing.assert_allclose(cflip.abs_sum, c.abs_sum, rtol=2e-4)  # measured 6.3e-5
 
 
 # ------------------------------------------------------------------------------ planes
@@ -224,28 +235,30 @@ def test_cylinder():
     V, F = tube(R, 0.06, 96, 41)  # ~1.3 x 1.5 mm quads
     vid = np.flatnonzero(np.abs(V[:, 2]) < 0.03 - RADIUS - 1e-3)
     c = stencil_curvature(V, F, radius=RADIUS, vertices=vid)
-    np.testing.assert_allclose(c.k1, 1 / R, rtol=0.03)
-    assert np.abs(c.k2).max() < 0.03 / R
+    np.testing.assert_allclose(c.k1, 1 / R, rtol=6e-3)  # measured 2.0e-3
+    assert np.abs(c.k2).max() < 3e-4 / R  # measured 7.9e-5 / R
     # k1 direction: around the axis
-    assert np.abs(c.d1[:, 2]).max() < 0.05
+    assert np.abs(c.d1[:, 2]).max() < 1e-3  # measured 2.6e-4
     # near the open ends, arms hit the boundary
     _, ok = fold_stencil(V, F, radius=RADIUS, vertices=np.flatnonzero(V[:, 2] == V[:, 2].max()))
     assert not ok.all()
 
 
-@pytest.mark.parametrize("jitter", [0.0, 0.3])
-def test_saddle_at_origin(jitter):
+# measured worst relative error of k1, k2: 3.1e-4 (regular), 6.8e-4 (irregular)
+@pytest.mark.parametrize("jitter,rtol", [(0.0, 1e-3), (0.3, 2e-3)])
+def test_saddle_at_origin(jitter, rtol):
     a = 5.0  # z = a (x^2 - y^2): principal curvatures +-2a at the origin
     V, F = grid(41, 41, 0.0005, height=lambda x, y: a * (x**2 - y**2), jitter=jitter, seed=3)
     o = int(np.argmin(np.linalg.norm(V[:, :2], axis=1)))
     if jitter:  # put a vertex exactly at the origin
         V[o] = 0.0
     c = stencil_curvature(V, F, radius=RADIUS, vertices=[o])
-    np.testing.assert_allclose(c.k1, 2 * a, rtol=0.02)
-    np.testing.assert_allclose(c.k2, -2 * a, rtol=0.02)
-    np.testing.assert_allclose(c.normal[0], [0, 0, 1], atol=1e-9 if not jitter else 1e-3)
+    np.testing.assert_allclose(c.k1, 2 * a, rtol=rtol)
+    np.testing.assert_allclose(c.k2, -2 * a, rtol=rtol)
+    # (irregular: measured 4.9e-4)
+    np.testing.assert_allclose(c.normal[0], [0, 0, 1], atol=1e-9 if not jitter else 1.5e-3)
     # with the +z normal the surface bends away along y: k1 (>0) direction is y
-    assert abs(c.d1[0, 1]) > 0.999
+    assert abs(c.d1[0, 1]) > 1 - 5e-7  # measured 1 - 1.2e-7 (irregular)
 
 
 # --------------------------------------------------------------------------- invariance
@@ -288,7 +301,7 @@ def test_n_dirs_option():
         P, ok = fold_stencil(V, F, radius=RADIUS, n_dirs=n_dirs, vertices=[0, 1])
         assert P.shape == (2, n_dirs, 3) and ok.shape == (2, n_dirs)
         c = stencil_curvature(V, F, radius=RADIUS, n_dirs=n_dirs)
-        np.testing.assert_allclose(c.abs_sum, 2 / 0.05, rtol=0.05)
+        np.testing.assert_allclose(c.abs_sum, 2 / 0.05, rtol=1e-3)  # measured <= 3.6e-4
 
 
 # ------------------------------------------------------------------------------- errors
@@ -372,9 +385,9 @@ def test_ellipsoid_pole_principal_curvatures():
     V = rot.apply(V) * np.array([a, b, c])
     assert np.allclose(V[0], [0, 0, c])
     k = stencil_curvature(V, F, radius=RADIUS, vertices=[0])
-    np.testing.assert_allclose(k.k1, c / b**2, rtol=0.03)
-    np.testing.assert_allclose(k.k2, c / a**2, rtol=0.03)
-    assert abs(k.d1[0, 1]) > 0.99  # k1 along y
+    np.testing.assert_allclose(k.k1, c / b**2, rtol=5e-3)  # measured 1.7e-3
+    np.testing.assert_allclose(k.k2, c / a**2, rtol=5e-3)  # measured 1.6e-3
+    assert abs(k.d1[0, 1]) > 1 - 1.5e-9  # k1 along y (measured 1 - 4.5e-10)
 
 
 def test_non_manifold_edge_is_a_boundary():
@@ -393,10 +406,12 @@ def test_non_manifold_edge_is_a_boundary():
     assert ok[1].all()  # 6 mm away: unaffected
 
 
-@pytest.mark.parametrize("amount", [0.0, 0.25])
-def test_ellipsoid_every_vertex(amount):
+# measured worst relative errors of 2H and K: 1.8e-3, 3.2e-3 (regular); 4.9e-3, 1.5e-2
+# (irregular)
+@pytest.mark.parametrize("amount,rtol_h,rtol_k", [(0.0, 6e-3, 1e-2), (0.25, 1.5e-2, 4.5e-2)])
+def test_ellipsoid_every_vertex(amount, rtol_h, rtol_k):
     # curvatures 6..28 /m, varying over the stencil; (irregular) 3 mm edges
     V, F, H, K = ellipsoid(5, (0.1, 0.08, 0.06), amount, seed=7)
     c = stencil_curvature(V, F, radius=RADIUS)
-    np.testing.assert_allclose(c.abs_sum, 2 * H, rtol=0.05)  # convex: k1 + k2 = 2H
-    np.testing.assert_allclose(c.k1 * c.k2, K, rtol=0.10)
+    np.testing.assert_allclose(c.abs_sum, 2 * H, rtol=rtol_h)  # convex: k1 + k2 = 2H
+    np.testing.assert_allclose(c.k1 * c.k2, K, rtol=rtol_k)
