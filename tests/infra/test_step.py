@@ -116,16 +116,35 @@ def test_explain_first_run():
 # --------------------------------------------------------------- processes ---------
 
 SCRIPT = textwrap.dedent("""
-    import sys, time, os
+    import contextlib, sys, time, os
+    from pathlib import Path
     sys.path.insert(0, {root!r})
     import numpy as np
     from tasks._step import step, run_context
     from tasks._store import Store
     mode = sys.argv[2]
+    arrived = Path(sys.argv[1]).parent / "arrived"
+
+    if mode == "contend":  # each process marks that it missed the key and goes for its lock
+        real_lock = Store.lock
+
+        @contextlib.contextmanager
+        def lock(self, name):
+            if not name.startswith("slot-"):
+                arrived.mkdir(exist_ok=True)
+                (arrived / str(os.getpid())).touch()
+            with real_lock(self, name):
+                yield
+        Store.lock = lock
 
     @step("slow", 1)
     def slow(ctx, *, n: int):
-        time.sleep(float(os.environ.get("SLOW_S", "0.5")))
+        if mode == "contend":  # hold the key until the other process has missed it too
+            t0 = time.monotonic()
+            while len(list(arrived.iterdir())) < 2:
+                if time.monotonic() - t0 > 120:
+                    sys.exit("the other process never reached the key")
+                time.sleep(0.01)
         ref = ctx.store.put_arrays(a=np.arange(n, dtype=float))
         if mode == "hang-after-write":
             print("WROTE", flush=True)
@@ -143,6 +162,8 @@ SCRIPT = textwrap.dedent("""
     with run_context(store, slot="p", mode="direct") as rc:
         out = slow(n=100000)["out"]
     print("DONE", out.digest, rc.events[0].status, flush=True)
+    if mode == "contend":
+        print(rc.events[0].why, flush=True)
 """)
 
 
@@ -153,23 +174,28 @@ def _script(tmp_path):
 
 
 def test_two_processes_same_key_compute_once_and_agree(tmp_path):
+    """Whichever process computes holds the key until the other has missed it too (not for
+    a fixed time, which a slow start of the second interpreter could outlast): the other
+    then waits on the lock and takes the first one's result."""
     script = _script(tmp_path)
     cache = tmp_path / "shared"
-    env = dict(os.environ, SLOW_S="1.0")
-    procs = [subprocess.Popen([sys.executable, str(script), str(cache), "normal"], env=env,
+    procs = [subprocess.Popen([sys.executable, str(script), str(cache), "contend"], env=dict(os.environ),
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
-    outs = [p.communicate(timeout=120) for p in procs]
+    outs = [p.communicate(timeout=180) for p in procs]
     assert all(p.returncode == 0 for p in procs), outs
-    lines = [o[0].strip().split() for o in outs]
-    assert lines[0][1] == lines[1][1]  # same digest
-    assert sorted(l[2] for l in lines) == ["ran", "reused"]  # the lock made one wait
+    lines = [o[0].strip().splitlines() for o in outs]
+    done = [ln[0].split() for ln in lines]
+    assert done[0][1] == done[1][1]  # same digest
+    by = {d[2]: ln[1] for d, ln in zip(done, lines)}
+    assert sorted(by) == ["ran", "reused"]  # computed once
+    assert by["reused"] == "computed by a concurrent run"  # it missed the key, then the lock made it wait
 
 
 @pytest.mark.parametrize("mode,marker", [("hang-after-write", "WROTE"), ("hang-in-write", "WRITING")])
 def test_killed_run_leaves_nothing_trusted(tmp_path, mode, marker):
     script = _script(tmp_path)
     cache = tmp_path / "c"
-    p = subprocess.Popen([sys.executable, str(script), str(cache), mode], env=dict(os.environ, SLOW_S="0"),
+    p = subprocess.Popen([sys.executable, str(script), str(cache), mode], env=dict(os.environ),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = p.stdout.readline()
     assert line.strip() == marker
@@ -177,7 +203,7 @@ def test_killed_run_leaves_nothing_trusted(tmp_path, mode, marker):
     p.wait(timeout=30)
     # no step record was written, so the next run computes (and may reuse the lock at once)
     assert not list((cache / "steps").rglob("*.json")) if (cache / "steps").exists() else True
-    done = subprocess.run([sys.executable, str(script), str(cache), "normal"], env=dict(os.environ, SLOW_S="0"),
+    done = subprocess.run([sys.executable, str(script), str(cache), "normal"], env=dict(os.environ),
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     _, digest, status = done.stdout.split()
