@@ -1,12 +1,14 @@
-# anatomorph — the two commands a person needs:
+# anatomorph — the commands a person needs:
 #   make demo   set up (first time) and run the whole pipeline on the built-in demo head
 #   make test   set up (first time) and run the test suite
+#   make test-fast   the quick subset: no test marked slow (whole models, templates, long
+#                    runs) or sources (the pinned wheels, HM08 heads); a few minutes
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: demo test setup clean-cache bench
+.PHONY: demo test test-fast setup clean-cache bench
 
 setup: $(STAMP)
 
@@ -21,6 +23,9 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -m "not slow and not sources" $(PYTEST_ARGS)
 
 bench: $(STAMP)
 	$(BIN)/python bench/cache_overhead.py

@@ -112,6 +112,7 @@ def test_two_concurrent_runs_same_target_same_cache(tmp_path, prefect_server, he
 
 
 @pytest.mark.sources
+@pytest.mark.slow  # the whole demo model (and the coarse template when not built yet)
 def test_demo_cold_then_warm_reuses_every_step_without_a_server(tmp_path, sources_dir, monkeypatch, capsys):
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
     # the whole model (the session store's coarse template, shared with other tests)
