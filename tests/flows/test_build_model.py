@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from flows.cli import main
+from tests._hang import never_ending_pythonpath
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -141,13 +142,21 @@ def test_killed_run_then_rerun_matches_an_uninterrupted_run(tmp_path, prefect_se
 
     scan = _scan(tmp_path / "k.ply", head_ply)
     base = [sys.executable, "-m", "flows.cli", "run", str(scan), "--until", "landmarks"]
+    # the killed run's clean never ends, so the kill lands while clean computes (not after
+    # it, had it been quicker than the kill)
+    env = dict(os.environ, PYTHONPATH=never_ending_pythonpath(tmp_path / "site"))
     p = subprocess.Popen(base + ["--cache", str(tmp_path / "c1"), "--out", str(tmp_path / "o1")], cwd=ROOT,
-                         env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    for line in p.stderr:  # kill while clean is computing
-        if line.strip().startswith("clean") and "running" in line:
-            p.send_signal(signal.SIGKILL)
-            break
-    p.wait(timeout=120)
+                         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        for line in p.stderr:  # kill while clean is computing
+            if line.strip().startswith("clean") and "running" in line:
+                p.send_signal(signal.SIGKILL)
+                break
+        p.wait(timeout=120)
+    finally:  # (a run whose clean never ends must not outlive the test)
+        if p.poll() is None:
+            p.kill()
+            p.wait()
     assert p.returncode == -signal.SIGKILL
     assert not (tmp_path / "o1" / "k").exists()  # nothing published by the killed run
     r1 = subprocess.run(base + ["--cache", str(tmp_path / "c1"), "--out", str(tmp_path / "o1")], cwd=ROOT,

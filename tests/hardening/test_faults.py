@@ -24,6 +24,7 @@ import pytest
 from flows.cli import main
 from tasks._store import Store, encode_ply
 from tests.hardening.meshgen import run_cli
+from tests._hang import never_ending_pythonpath
 
 ROOT = Path(__file__).resolve().parents[2]
 LM = ["--until", "landmarks"]
@@ -303,22 +304,6 @@ def test_memory_guard_one_line(tmp_path, prefect_server):
     assert "step clean ran out of memory (the limit is 3.0 GB" in errs[0], errs
 
 
-_CLEAN_NEVER_ENDS = """
-# on the path of the batch workers of one test only (tests/hardening/test_faults.py):
-# clean never ends, whatever the machine's speed
-import time
-import tasks.clean.core as cc
-
-
-def _never_ends(*a, **k):
-    while True:
-        time.sleep(0.01)
-
-
-cc.clean_mesh = _never_ends
-"""
-
-
 @pytest.mark.sources
 def test_batch_target_over_its_time_limit_fails_and_the_batch_goes_on(tmp_path, head_scan, monkeypatch):
     """The cached head is done (hits are not timed); a fresh ball, whose clean never ends
@@ -331,12 +316,8 @@ def test_batch_target_over_its_time_limit_fails_and_the_batch_goes_on(tmp_path, 
     scans.mkdir()
     (scans / "head.ply").write_bytes(head_scan.read_bytes())
     _sphere_scan(scans / "ball.ply")
-    # the workers are spawned processes: they take the patch from a sitecustomize on
-    # their PYTHONPATH (after the checkout, so that it imports the checkout's tasks)
-    site = tmp_path / "site"
-    site.mkdir()
-    (site / "sitecustomize.py").write_text(_CLEAN_NEVER_ENDS)
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(ROOT), str(site)]))
+    # (the workers are spawned processes: they take it from their PYTHONPATH)
+    monkeypatch.setenv("PYTHONPATH", never_ending_pythonpath(tmp_path / "site"))
     (scans / "bad.obj").write_bytes(b"v 0 0 0\nv nan 1 0\nv 0 1 0\nf 1 2 3\n")
     out = tmp_path / "out"
     rc, so, se = run_cli(["batch", str(scans), "--out", str(out), *LM, "--jobs", "2", "--step-timeout", "0.5"])
