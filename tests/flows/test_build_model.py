@@ -134,6 +134,16 @@ def test_demo_cold_then_warm_reuses_every_step_without_a_server(tmp_path, source
     assert rep["remesh"]["quality"]["n_inverted"] == 0
     truth = json.loads((tmp_path / "out" / "demo" / "truth.json").read_text())
     assert len(truth["landmarks"]) == 18
+    # the detected landmarks against the demo head's ground truth (both in its own frame
+    # and units): measured median 1.91 mm, 90th percentile 3.30 mm, worst 4.21 mm (outer
+    # eye corners). Bounds: median 2 mm (the goal), 90th percentile 4 mm and worst 6 mm
+    # (about 1.2x and 1.4x), so one landmark gone astray fails too.
+    lm = json.loads((tmp_path / "out" / "demo" / "landmarks.json").read_text())["landmarks"]
+    assert set(lm) == set(truth["landmarks"])
+    mm = {"m": 1000.0, "cm": 10.0, "mm": 1.0}[truth["spec"]["unit"]]
+    err = {k: mm * float(np.linalg.norm(np.subtract(lm[k], p))) for k, p in truth["landmarks"].items()}
+    e = np.array(list(err.values()))
+    assert np.median(e) <= 2.0 and np.percentile(e, 90) <= 4.0 and e.max() <= 6.0, err
 
 
 @pytest.mark.sources
