@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from flows.cli import main
+from tests._hang import never_ending_pythonpath
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -112,6 +113,7 @@ def test_two_concurrent_runs_same_target_same_cache(tmp_path, prefect_server, he
 
 
 @pytest.mark.sources
+@pytest.mark.slow  # the whole demo model (and the coarse template when not built yet)
 def test_demo_cold_then_warm_reuses_every_step_without_a_server(tmp_path, sources_dir, monkeypatch, capsys):
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
     # the whole model (the session store's coarse template, shared with other tests)
@@ -132,6 +134,16 @@ def test_demo_cold_then_warm_reuses_every_step_without_a_server(tmp_path, source
     assert rep["remesh"]["quality"]["n_inverted"] == 0
     truth = json.loads((tmp_path / "out" / "demo" / "truth.json").read_text())
     assert len(truth["landmarks"]) == 18
+    # the detected landmarks against the demo head's ground truth (both in its own frame
+    # and units): measured median 1.91 mm, 90th percentile 3.30 mm, worst 4.21 mm (outer
+    # eye corners). Bounds: median 2 mm (the goal), 90th percentile 4 mm and worst 6 mm
+    # (about 1.2x and 1.4x), so one landmark gone astray fails too.
+    lm = json.loads((tmp_path / "out" / "demo" / "landmarks.json").read_text())["landmarks"]
+    assert set(lm) == set(truth["landmarks"])
+    mm = {"m": 1000.0, "cm": 10.0, "mm": 1.0}[truth["spec"]["unit"]]
+    err = {k: mm * float(np.linalg.norm(np.subtract(lm[k], p))) for k, p in truth["landmarks"].items()}
+    e = np.array(list(err.values()))
+    assert np.median(e) <= 2.0 and np.percentile(e, 90) <= 4.0 and e.max() <= 6.0, err
 
 
 @pytest.mark.sources
@@ -140,13 +152,21 @@ def test_killed_run_then_rerun_matches_an_uninterrupted_run(tmp_path, prefect_se
 
     scan = _scan(tmp_path / "k.ply", head_ply)
     base = [sys.executable, "-m", "flows.cli", "run", str(scan), "--until", "landmarks"]
+    # the killed run's clean never ends, so the kill lands while clean computes (not after
+    # it, had it been quicker than the kill)
+    env = dict(os.environ, PYTHONPATH=never_ending_pythonpath(tmp_path / "site"))
     p = subprocess.Popen(base + ["--cache", str(tmp_path / "c1"), "--out", str(tmp_path / "o1")], cwd=ROOT,
-                         env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    for line in p.stderr:  # kill while clean is computing
-        if line.strip().startswith("clean") and "running" in line:
-            p.send_signal(signal.SIGKILL)
-            break
-    p.wait(timeout=120)
+                         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        for line in p.stderr:  # kill while clean is computing
+            if line.strip().startswith("clean") and "running" in line:
+                p.send_signal(signal.SIGKILL)
+                break
+        p.wait(timeout=120)
+    finally:  # (a run whose clean never ends must not outlive the test)
+        if p.poll() is None:
+            p.kill()
+            p.wait()
     assert p.returncode == -signal.SIGKILL
     assert not (tmp_path / "o1" / "k").exists()  # nothing published by the killed run
     r1 = subprocess.run(base + ["--cache", str(tmp_path / "c1"), "--out", str(tmp_path / "o1")], cwd=ROOT,

@@ -24,6 +24,7 @@ import pytest
 from flows.cli import main
 from tasks._store import Store, encode_ply
 from tests.hardening.meshgen import run_cli
+from tests._hang import never_ending_pythonpath
 
 ROOT = Path(__file__).resolve().parents[2]
 LM = ["--until", "landmarks"]
@@ -305,15 +306,18 @@ def test_memory_guard_one_line(tmp_path, prefect_server):
 
 @pytest.mark.sources
 def test_batch_target_over_its_time_limit_fails_and_the_batch_goes_on(tmp_path, head_scan, monkeypatch):
-    """The cached head is done (hits are not timed); a fresh 20k-triangle ball needs more
-    than 0.5 s in some step and fails with the time-limit line; the bad file fails."""
+    """The cached head is done (hits are not timed); a fresh ball, whose clean never ends
+    in the workers (not a mesh big enough to take longer than the limit, which depends on
+    the machine), fails with the time-limit line; the bad file fails."""
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
     # the head into the session store first (cache hits from here on)
     assert run_cli(["run", str(head_scan), "--out", str(tmp_path / "o0"), *LM])[0] == 0
     scans = tmp_path / "scans"
     scans.mkdir()
     (scans / "head.ply").write_bytes(head_scan.read_bytes())
-    _sphere_scan(scans / "ball.ply", sub=5)
+    _sphere_scan(scans / "ball.ply")
+    # (the workers are spawned processes: they take it from their PYTHONPATH)
+    monkeypatch.setenv("PYTHONPATH", never_ending_pythonpath(tmp_path / "site"))
     (scans / "bad.obj").write_bytes(b"v 0 0 0\nv nan 1 0\nv 0 1 0\nf 1 2 3\n")
     out = tmp_path / "out"
     rc, so, se = run_cli(["batch", str(scans), "--out", str(out), *LM, "--jobs", "2", "--step-timeout", "0.5"])
