@@ -237,8 +237,8 @@ def report_html(report: Mapping[str, Any], files: Iterable[str] = ()) -> str:
 
     an = report.get("analysis")
     if isinstance(an, Mapping) and an.get("needs_review"):
-        parts.append(f"<div class='review' id='needs-review'>NEEDS REVIEW <span>the analysis confidence "
-                     f"{_E(_num(an.get('confidence')))} is below its threshold {_E(_num(an.get('threshold')))}: "
+        parts.append(f"<div class='review' id='needs-review'>NEEDS REVIEW <span>analysis confidence "
+                     f"{_E(_num(an.get('confidence')))}, threshold {_E(_num(an.get('threshold')))}: "
                      "check the pictures below before using the model</span></div>")
     warns = find_warnings(report)
     if warns:
