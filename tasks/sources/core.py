@@ -124,6 +124,21 @@ PINS: dict[str, Pin] = {
             "myo_sim-0.2.3.dist-info/licenses/LICENSE",
         ),
     ),
+    # the face prior's two TFLite models (BlazeFace short range, Face Mesh 468); this
+    # wheel is platform-specific but its model files are not, and pip picks the wheel of
+    # the running platform, so the pin names the one platform the project runs on
+    "mediapipe": Pin(
+        name="mediapipe",
+        version="0.10.14",
+        filename="mediapipe-0.10.14-cp311-cp311-manylinux_2_17_x86_64.manylinux2014_x86_64.whl",
+        sha256="a807328339e7356fda0bb14df12fedbf1d33bdf81649c5f8666b0026b1cc30b4",
+        licence="Apache-2.0",
+        members=(
+            "mediapipe/modules/face_detection/face_detection_short_range.tflite",
+            "mediapipe/modules/face_landmark/face_landmark.tflite",
+            "mediapipe-0.10.14.dist-info/LICENSE",
+        ),
+    ),
 }
 
 
