@@ -1,0 +1,1 @@
+"""Learned face prior used through renders (BlazeFace + Face Mesh on CPU renders of a mesh)."""
