@@ -1,0 +1,106 @@
+"""The face prior on rendered generated HM08 heads, and the refusal of tampered models
+(needs the pinned anny and mediapipe wheels)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from tasks.errors import SourceError
+from tasks.faceprior import core as fp
+from tasks.faceprior import models as fm
+from tasks.sources import core as sources
+
+pytestmark = pytest.mark.sources
+
+CORNERS = ("eye_outer_right", "eye_inner_right", "eye_inner_left", "eye_outer_left",
+           "mouth_corner_right", "mouth_corner_left")
+#: back-projected eye and mouth corners vs the heads' truth: 0.8-5.7 mm over 8 random
+#: heads and the neutral one (bench/faceprior.py gives the spread over more)
+CORNER_MM = 8.0
+BEHIND = np.diag([-1.0, 1.0, -1.0, 1.0])  # the frame turned 180 degrees about +Y
+
+
+@pytest.fixture(scope="module")
+def models(sources_dir):
+    return fm.load_models(sources_dir)
+
+
+@pytest.fixture(scope="module")
+def heads(sources_dir):
+    from tasks.heads.core import NEUTRAL_SPEC, load_head_data, make_head, random_spec
+
+    data = load_head_data(sources.acquire("anny", sources_dir))
+    # the neutral head in metres, and a random one in a random pose, unit and scale
+    return [make_head(data, NEUTRAL_SPEC),
+            make_head(data, random_spec(901, modifiers=data.modifiers))]
+
+
+def _mm(head) -> float:
+    from tasks.heads.core import UNITS
+
+    return 1000.0 / (head.spec.scale * UNITS[head.spec.unit])
+
+
+@pytest.mark.parametrize("which", [0, 1])
+def test_face_found_from_the_front_with_corners_on_the_truth(models, heads, which):
+    h = heads[which]
+    T = np.linalg.inv(h.T_canonical_to_target)
+    res = fp.face_prior(h.V, h.F, T, models)
+    assert res.face_score > 0.95 and res.detection_score > 0.8
+    assert (res.face_ids[list(fp.MEDIAPIPE_INDEX.values())] >= 0).all()
+    for name in CORNERS:
+        err = np.linalg.norm(res.landmark(name) - h.landmarks[name]) * _mm(h)
+        assert err < CORNER_MM, f"{name}: {err:.1f} mm"
+    # the canonical points are the same surface points mapped by the frame
+    assert np.allclose(fp.apply_transform(T, res.points[res.face_ids >= 0]),
+                       res.points_canonical[res.face_ids >= 0])
+    again = fp.face_prior(h.V, h.F, T, models)
+    assert again.image.tobytes() == res.image.tobytes()
+    assert again.points.tobytes() == res.points.tobytes() and again.face_score == res.face_score
+
+
+@pytest.mark.parametrize("which", [0, 1])
+def test_no_face_from_behind(models, heads, which):
+    h = heads[which]
+    res = fp.face_prior(h.V, h.F, BEHIND @ np.linalg.inv(h.T_canonical_to_target), models)
+    assert res.face_score < 0.5 and res.detection_score < 0.5
+
+
+@pytest.fixture
+def tree_copy(sources_dir, tmp_path):
+    tree = sources.acquire(fm.SOURCE, sources_dir)
+    dest = tmp_path / tree.name
+    shutil.copytree(tree, dest)
+    return dest
+
+
+def test_tampered_model_file_is_refused(tree_copy):
+    fm.models_from_tree(tree_copy)  # the intact copy loads
+    path = tree_copy / fm.LANDMARKER
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # same size: only the hash tells
+    path.write_bytes(bytes(data))
+    assert sources.verify_tree(tree_copy) and not sources.verify_tree(tree_copy, deep=True)
+    with pytest.raises(SourceError, match="tampered or corrupt"):
+        fm.models_from_tree(tree_copy)
+
+
+def test_truncated_model_file_is_refused_and_refetched(tree_copy):
+    path = tree_copy / fm.DETECTOR
+    path.write_bytes(path.read_bytes()[:1000])
+    assert not sources.verify_tree(tree_copy)  # acquire() unpacks such a tree again
+    with pytest.raises(SourceError):
+        fm.models_from_tree(tree_copy)
+
+
+def test_tree_from_another_wheel_is_refused(tree_copy):
+    mpath = tree_copy / sources.MANIFEST_NAME
+    manifest = json.loads(mpath.read_text())
+    manifest["source"]["wheel_sha256"] = "0" * 64
+    mpath.write_text(json.dumps(manifest))
+    with pytest.raises(SourceError, match="another wheel"):
+        fm.models_from_tree(tree_copy)
