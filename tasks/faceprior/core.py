@@ -67,15 +67,17 @@ ROI_SCALE = 1.5
 #: Face Mesh index of each project landmark (left/right = the subject's own; Face Mesh
 #: index 33 is the subject's right outer eye corner, on the image's left in a frontal
 #: view). The usual indices of the Face Mesh topology; where several are in use (nose
-#: tip 1/4, subnasale 2/94, bridge 6/168/197, alar base 64/98/129, chin 152/175/199),
-#: the one with the least median error over the bench heads (bench/faceprior.py) is kept.
+#: tip 1/4, subnasale 2/94, bridge 6/168/197, alar base 48/64/98/129, chin 152/175/199),
+#: the one with the least median error against the truth of 4 ICT and 4 generated HM08
+#: heads is kept (bench/faceprior.py --candidates): e.g. the chin is 175 (3.5 mm) rather
+#: than 152 (8.7 mm, the menton under the chin), the nose tip 4 (2.0 mm) rather than 1.
 MEDIAPIPE_INDEX = {
     "eye_outer_right": 33,
     "eye_inner_right": 133,
     "eye_inner_left": 362,
     "eye_outer_left": 263,
     "nose_bridge": 168,
-    "nose_tip": 1,
+    "nose_tip": 4,
     "subnasale": 2,
     "alar_right": 98,
     "alar_left": 327,
@@ -83,7 +85,7 @@ MEDIAPIPE_INDEX = {
     "mouth_corner_left": 291,
     "upper_lip": 13,
     "lower_lip": 14,
-    "chin": 152,
+    "chin": 175,
 }
 
 
@@ -147,6 +149,15 @@ class FacePrior:
     crop: np.ndarray
     view: rnd.View
     crop_view: rnd.View
+
+    @property
+    def score(self) -> float:
+        """Face score times detection score: the frame's face evidence.
+
+        Face Mesh's presence alone also fires on an upside-down face and on an ear (it
+        only sees a crop); BlazeFace sees the whole head and scores an upright frontal
+        face well above those, so a frame needs both (bench/faceprior.py)."""
+        return float(self.face_score * self.detection_score)
 
     def landmark(self, name: str) -> np.ndarray:
         """(3,) input-frame point of a project landmark (:data:`MEDIAPIPE_INDEX`)."""

@@ -331,13 +331,36 @@ def render(V: np.ndarray, F: np.ndarray, view: View, *, normals: np.ndarray | No
     return np.clip(np.rint(img), 0, 255).astype(np.uint8), raster
 
 
-def unproject(xy: np.ndarray, raster: Raster, V: np.ndarray, F: np.ndarray):
+def _plane_bary(V, F, face, uv, R):
+    """Unclipped barycentrics of camera points ``uv`` in the projected faces ``face``,
+    and the faces' camera coordinates (h, 3, 3)."""
+    tri = V[F[face]] @ R.T
+    a, b, c = tri[:, 0, :2], tri[:, 1, :2], tri[:, 2, :2]
+    den = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+    den = np.where(den == 0.0, 1e-300, den)
+    b1 = ((uv[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (uv[:, 1] - a[:, 1])) / den
+    b2 = ((b[:, 0] - a[:, 0]) * (uv[:, 1] - a[:, 1]) - (uv[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])) / den
+    return np.stack([1.0 - b1 - b2, b1, b2], axis=1), tri
+
+
+def unproject(xy: np.ndarray, raster: Raster, V: np.ndarray, F: np.ndarray, *,
+              window_px: int = 2, gap: float = 0.03):
     """Carry continuous image points back onto the mesh through a raster.
 
     The pixel under each point gives the visible face; the viewing ray through the exact
     point meets that face's plane (orthographic rays are parallel to the view axis), and
     the barycentrics of that meeting point (clipped into the triangle) give the surface
-    point. Points outside the image or on background get face -1 and NaN.
+    point.
+
+    Slits: a point on a slit (between the lips, an eye opening without an eyeball) sees
+    through to a surface far behind, and a point just off the outline sees background.
+    When the pixel is background, or its surface lies more than ``gap`` behind the plane
+    of the front-most surface within ``window_px`` pixels extended to the point, that
+    front-most pixel (the nearest to the point among equals) is used instead: the
+    landmark belongs on the skin at the edge of the slit, not inside the skull. The
+    plane test (not the raw depth) keeps points on a steep outline, where the depth
+    falls fast but without a jump. Points with no surface in the window get face -1 and
+    NaN.
 
     Parameters
     ----------
@@ -347,6 +370,10 @@ def unproject(xy: np.ndarray, raster: Raster, V: np.ndarray, F: np.ndarray):
     V : (n, 3) float64
         The canonical-frame vertices the raster was made from.
     F : (m, 3) int64
+    window_px : int
+        Half width of the search window, pixels (0: the pixel under the point only).
+    gap : float
+        Depth jump that counts as a slit, canonical units (metres).
 
     Returns
     -------
@@ -355,27 +382,51 @@ def unproject(xy: np.ndarray, raster: Raster, V: np.ndarray, F: np.ndarray):
     face : (k,) int64
     bary : (k, 3) float64
     """
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     view = raster.view
     n = view.size
+    k = np.arange(len(xy))
     fin = np.isfinite(xy).all(axis=1)
-    safe = np.where(fin[:, None], xy, -1.0)
-    col = np.floor(np.clip(safe[:, 0], -1.0, n)).astype(np.int64)
-    row = np.floor(np.clip(safe[:, 1], -1.0, n)).astype(np.int64)
-    ok = fin & (col >= 0) & (col < n) & (row >= 0) & (row < n)
-    face = np.full(len(xy), -1, dtype=np.int64)
-    face[ok] = raster.face[row[ok], col[ok]]
+    safe = np.where(fin[:, None], xy, -1e9)
+    col = np.floor(np.clip(safe[:, 0], -1e6, 1e6)).astype(np.int64)
+    row = np.floor(np.clip(safe[:, 1], -1e6, 1e6)).astype(np.int64)
+    r = max(int(window_px), 0)
+    di, dj = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1), indexing="ij")
+    wr = row[:, None] + di.ravel()[None, :]  # (k, w) window pixels
+    wc = col[:, None] + dj.ravel()[None, :]
+    centre = (2 * r + 1) * r + r
+    inside = fin[:, None] & (wr >= 0) & (wr < n) & (wc >= 0) & (wc < n)
+    wr_c, wc_c = np.clip(wr, 0, n - 1), np.clip(wc, 0, n - 1)
+    dep = np.where(inside, raster.depth[wr_c, wc_c], -np.inf)
+    front = dep.max(axis=1)
+    own_face = np.where(inside[:, centre], raster.face[wr_c[:, centre], wc_c[:, centre]], -1)
+    # front-most window pixel, the nearest to the point among (numerically) equal depths
+    d2 = (wr + 0.5 - safe[:, 1:2]) ** 2 + (wc + 0.5 - safe[:, 0:1]) ** 2
+    cand = np.isfinite(dep) & (dep >= front[:, None] - 1e-9 * max(1.0, view.half))
+    pick = np.argmin(np.where(cand, d2, np.inf), axis=1)
+    pick_face = np.where(np.isfinite(front), raster.face[wr_c[k, pick], wc_c[k, pick]], -1)
+    uv_all = image_to_view(safe, view)
+    face = own_face.copy()
+    test = (own_face >= 0) & (pick_face >= 0) & (pick_face != own_face)
+    if test.any():
+        Bo, To = _plane_bary(V, F, own_face[test], uv_all[test], view.R)
+        Bp, Tp = _plane_bary(V, F, pick_face[test], uv_all[test], view.R)
+        w_own = (np.clip(Bo, 0.0, None) / np.clip(Bo, 0.0, None).sum(axis=1, keepdims=True)
+                 * To[:, :, 2]).sum(axis=1)
+        w_front = (Bp * Tp[:, :, 2]).sum(axis=1)
+        slit = np.zeros(len(xy), dtype=bool)
+        slit[test] = w_own < w_front - gap
+        face[slit] = pick_face[slit]
+    off = (own_face < 0) & (pick_face >= 0)
+    face[off] = pick_face[off]
     hit = face >= 0
     points = np.full((len(xy), 3), np.nan)
     bary = np.zeros((len(xy), 3))
     if hit.any():
-        tri = V[F[face[hit]]] @ view.R.T  # (h, 3, 3) camera coordinates
-        uv = image_to_view(xy[hit], view)
-        a, b, c = tri[:, 0, :2], tri[:, 1, :2], tri[:, 2, :2]
-        den = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
-        b1 = ((uv[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (uv[:, 1] - a[:, 1])) / den
-        b2 = ((b[:, 0] - a[:, 0]) * (uv[:, 1] - a[:, 1]) - (uv[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])) / den
-        B = np.clip(np.stack([1.0 - b1 - b2, b1, b2], axis=1), 0.0, None)
+        B, _ = _plane_bary(V, F, face[hit], uv_all[hit], view.R)
+        B = np.clip(B, 0.0, None)
         B /= B.sum(axis=1, keepdims=True)
         bary[hit] = B
         points[hit] = (B[:, :, None] * V[F[face[hit]]]).sum(axis=1)

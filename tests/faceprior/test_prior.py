@@ -18,8 +18,8 @@ pytestmark = pytest.mark.sources
 
 CORNERS = ("eye_outer_right", "eye_inner_right", "eye_inner_left", "eye_outer_left",
            "mouth_corner_right", "mouth_corner_left")
-#: back-projected eye and mouth corners vs the heads' truth: 0.8-5.7 mm over 8 random
-#: heads and the neutral one (bench/faceprior.py gives the spread over more)
+#: back-projected eye and mouth corners vs the heads' truth: at most 7.4 mm over 4 ICT and
+#: 4 random HM08 heads (bench/faceprior.py)
 CORNER_MM = 8.0
 BEHIND = np.diag([-1.0, 1.0, -1.0, 1.0])  # the frame turned 180 degrees about +Y
 
@@ -50,7 +50,7 @@ def test_face_found_from_the_front_with_corners_on_the_truth(models, heads, whic
     h = heads[which]
     T = np.linalg.inv(h.T_canonical_to_target)
     res = fp.face_prior(h.V, h.F, T, models)
-    assert res.face_score > 0.95 and res.detection_score > 0.8
+    assert res.face_score > 0.95 and res.detection_score > 0.8 and res.score > 0.8
     assert (res.face_ids[list(fp.MEDIAPIPE_INDEX.values())] >= 0).all()
     for name in CORNERS:
         err = np.linalg.norm(res.landmark(name) - h.landmarks[name]) * _mm(h)
@@ -63,11 +63,19 @@ def test_face_found_from_the_front_with_corners_on_the_truth(models, heads, whic
     assert again.points.tobytes() == res.points.tobytes() and again.face_score == res.face_score
 
 
+UPSIDE_DOWN = np.diag([1.0, -1.0, -1.0, 1.0])  # turned 180 degrees about +X
+
+
 @pytest.mark.parametrize("which", [0, 1])
-def test_no_face_from_behind(models, heads, which):
+def test_much_less_face_from_behind_or_upside_down(models, heads, which):
     h = heads[which]
-    res = fp.face_prior(h.V, h.F, BEHIND @ np.linalg.inv(h.T_canonical_to_target), models)
-    assert res.face_score < 0.5 and res.detection_score < 0.5
+    T = np.linalg.inv(h.T_canonical_to_target)
+    back = fp.face_prior(h.V, h.F, BEHIND @ T, models)
+    assert back.score < 0.3 and back.detection_score < 0.5
+    # Face Mesh alone may take an upside-down face for one; the detector does not
+    # (bench/faceprior.py: score at most 0.60 upside down, at least 0.91 upright)
+    upside = fp.face_prior(h.V, h.F, UPSIDE_DOWN @ T, models)
+    assert upside.score < 0.7 and upside.detection_score < 0.75
 
 
 @pytest.fixture

@@ -104,3 +104,29 @@ def test_bad_input_raises_mesh_error():
         rnd.render(np.full_like(V, np.nan), F, view)
     with pytest.raises(MeshError):
         rnd.fit_view(np.zeros((3, 3)), rnd.camera())
+
+
+def _quad(x0, x1, y0, y1, z):
+    """Two triangles of the rectangle [x0, x1] x [y0, y1] at height z, facing +Z."""
+    V = np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]], dtype=np.float64)
+    return V, np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int64)
+
+
+def test_unproject_through_a_slit_lands_on_its_edge():
+    # two front plates 1 mm apart (a mouth slit) and a back plate 10 cm behind
+    parts = [_quad(-0.05, -0.0005, -0.05, 0.05, 0.0), _quad(0.0005, 0.05, -0.05, 0.05, 0.0),
+             _quad(-0.05, 0.05, -0.05, 0.05, -0.1)]
+    V = np.vstack([p[0] for p in parts])
+    F = np.vstack([p[1] + 4 * i for i, p in enumerate(parts)])
+    # a camera looking down -Z: rows right = +X, up = +Y, toward viewer = +Z
+    view = rnd.View(R=np.eye(3), center=np.zeros(2), half=0.05, size=200)  # 0.5 mm pixels
+    _, ras = rnd.render(V, F, view)
+    slit = np.array([[100.0, 60.0]])  # the image centre column is the slit
+    P, fid, _ = rnd.unproject(slit, ras, V, F)
+    assert fid[0] in (0, 1, 2, 3) and abs(P[0, 2]) < 1e-12 and abs(abs(P[0, 0]) - 0.0005) < 1e-9
+    P0, fid0, _ = rnd.unproject(slit, ras, V, F, window_px=0)  # no window: the back plate
+    assert fid0[0] in (4, 5) and P0[0, 2] == pytest.approx(-0.1)
+    # without the back plate the slit is background: the edge again; far off: nothing
+    _, ras2 = rnd.render(V[:8], F[:4], view)
+    P2, fid2, _ = rnd.unproject(np.array([[100.0, 60.0], [100.0, -30.0]]), ras2, V[:8], F[:4])
+    assert fid2[0] >= 0 and abs(P2[0, 2]) < 1e-12 and fid2[1] == -1 and np.isnan(P2[1]).all()
