@@ -191,7 +191,7 @@ def main(argv=None) -> int:
 
     models = fm.load_models(default_root() / "sources")
     la = os.getloadavg()
-    print(f"models: {models.label}; renders {fp.DET_SIZE}/{fp.LMK_SIZE} px, supersample 2; "
+    print(f"models: {models.label}; renders {fp.DET_SIZE}/{fp.LMK_SIZE} px; "
           f"load average {la[0]:.2f} ({os.cpu_count()} CPUs: timings scale with it)")
 
     # ---- heads with truth

@@ -349,7 +349,7 @@ def apply_transform(T: np.ndarray, V: np.ndarray) -> np.ndarray:
 
 
 def face_prior(V: np.ndarray, F: np.ndarray, T_target_to_canonical: np.ndarray, models, *,
-               yaw_deg: float = 0.0, pitch_deg: float = 0.0, supersample: int = 2,
+               yaw_deg: float = 0.0, pitch_deg: float = 0.0, supersample: int = 1,
                normals: np.ndarray | None = None) -> FacePrior:
     """Face score and back-projected Face Mesh landmarks of a mesh in a candidate frame.
 
@@ -365,7 +365,11 @@ def face_prior(V: np.ndarray, F: np.ndarray, T_target_to_canonical: np.ndarray, 
     yaw_deg, pitch_deg : float
         Camera swing from the frontal view (:func:`tasks.faceprior.render.camera`).
     supersample : int
-        Anti-aliasing of both renders (see :func:`tasks.faceprior.render.render`).
+        Anti-aliasing of both renders (see :func:`tasks.faceprior.render.render`). Off
+        by default: on 4 ICT and 3 HM08 heads the landmark errors (median 3.06 vs 3.05
+        mm) and the front / upside-down scores (within 0.02) were the same with 2x2
+        supersampling, at
+        about a fifth of the time.
     normals : (n, 3) float64, optional
         Canonical-frame vertex normals, when evaluating many views of one frame.
 
@@ -380,7 +384,7 @@ def face_prior(V: np.ndarray, F: np.ndarray, T_target_to_canonical: np.ndarray, 
         normals = rnd.vertex_normals(Vc, F)
     R = rnd.camera(yaw_deg=yaw_deg, pitch_deg=pitch_deg)
     view = rnd.fit_view(Vc, R, size=DET_SIZE)
-    image, _ = rnd.render(Vc, F, view, normals=normals, supersample=supersample)
+    image, _ = rnd.render(Vc, F, view, normals=normals, supersample=supersample, buffers=False)
     dets = detect_faces(image, models.detector)
     if dets:
         det = dets[0]

@@ -211,10 +211,15 @@ def rasterise(V: np.ndarray, F: np.ndarray, view: View, *, max_pairs: int = 4_00
     Y = xy[F, 1]
     W = P[F, 2]
     # pixel-centre index ranges of every bounding box: centre c = j + 0.5 in [min, max]
-    j0 = np.clip(np.ceil(X.min(axis=1) - 0.5), 0, n).astype(np.int64)
-    j1 = np.clip(np.floor(X.max(axis=1) - 0.5), -1, n - 1).astype(np.int64)
-    i0 = np.clip(np.ceil(Y.min(axis=1) - 0.5), 0, n).astype(np.int64)
-    i1 = np.clip(np.floor(Y.max(axis=1) - 0.5), -1, n - 1).astype(np.int64)
+    # (element-wise min/max of the three columns: much faster than reducing along axis 1)
+    xlo = np.minimum(np.minimum(X[:, 0], X[:, 1]), X[:, 2])
+    xhi = np.maximum(np.maximum(X[:, 0], X[:, 1]), X[:, 2])
+    ylo = np.minimum(np.minimum(Y[:, 0], Y[:, 1]), Y[:, 2])
+    yhi = np.maximum(np.maximum(Y[:, 0], Y[:, 1]), Y[:, 2])
+    j0 = np.clip(np.ceil(xlo - 0.5), 0, n).astype(np.int64)
+    j1 = np.clip(np.floor(xhi - 0.5), -1, n - 1).astype(np.int64)
+    i0 = np.clip(np.ceil(ylo - 0.5), 0, n).astype(np.int64)
+    i1 = np.clip(np.floor(yhi - 0.5), -1, n - 1).astype(np.int64)
     nw = np.maximum(j1 - j0 + 1, 0)
     nh = np.maximum(i1 - i0 + 1, 0)
     # edge-function denominators (twice the signed area in pixels)
@@ -295,7 +300,7 @@ def shade(raster: Raster, F: np.ndarray, normals: np.ndarray) -> np.ndarray:
 
 
 def render(V: np.ndarray, F: np.ndarray, view: View, *, normals: np.ndarray | None = None,
-           supersample: int = 1) -> tuple[np.ndarray, Raster]:
+           supersample: int = 1, buffers: bool = True) -> tuple[np.ndarray, Raster | None]:
     """Grey image and buffers of the mesh in ``view``.
 
     Parameters
@@ -310,20 +315,24 @@ def render(V: np.ndarray, F: np.ndarray, view: View, *, normals: np.ndarray | No
         Shade at ``supersample`` times the size and average ``s x s`` blocks (anti-aliased
         edges for the networks); the raster is rasterised at ``view.size`` itself, so the
         buffers and the image share pixels.
+    buffers : bool
+        Return the raster (False: None, and with supersampling the full-size
+        rasterisation is skipped).
 
     Returns
     -------
     image : (size, size) uint8
-    raster : Raster
+    raster : Raster or None
         At ``view.size``.
     """
     V, F = _check_mesh(V, F)
     if normals is None:
         normals = vertex_normals(V, F)
-    raster = rasterise(V, F, view)
     s = int(supersample)
     if s <= 1:
-        return shade(raster, F, normals), raster
+        raster = rasterise(V, F, view)
+        return shade(raster, F, normals), (raster if buffers else None)
+    raster = rasterise(V, F, view) if buffers else None
     big = dataclasses.replace(view, size=view.size * s)
     hi = shade(rasterise(V, F, big), F, normals).astype(np.float64)
     n = view.size
