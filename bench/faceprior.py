@@ -191,7 +191,8 @@ def main(argv=None) -> int:
 
     models = fm.load_models(default_root() / "sources")
     la = os.getloadavg()
-    print(f"models: {models.label}; renders {fp.DET_SIZE}/{fp.LMK_SIZE} px; "
+    print(f"models: {models.label}; renders {fp.DET_SIZE}/{fp.LMK_SIZE} px (supersampled 2x2 / "
+          f"not); "
           f"load average {la[0]:.2f} ({os.cpu_count()} CPUs: timings scale with it)")
 
     # ---- heads with truth

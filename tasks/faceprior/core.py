@@ -25,7 +25,11 @@ Method
    second render's buffers carry the landmarks straight back to the mesh.
 4. **Landmarks**: the 468-point Face Mesh (``face_landmark``); its face-presence logit's
    sigmoid is the face score. The 2-D landmarks are carried back to the mesh through the
-   crop's raster (:func:`tasks.faceprior.render.unproject`).
+   crop's raster (:func:`tasks.faceprior.render.unproject`, which steps over slits such
+   as open eyes and lips).
+5. **Frame evidence** (:attr:`FacePrior.score`): face score times detection score. The
+   crop-only Face Mesh also accepts upside-down faces and ears; the detector, which sees
+   the whole head, does not score them like an upright face.
 
 Both networks take RGB; the grey render is repeated in the three channels.
 
@@ -349,7 +353,8 @@ def apply_transform(T: np.ndarray, V: np.ndarray) -> np.ndarray:
 
 
 def face_prior(V: np.ndarray, F: np.ndarray, T_target_to_canonical: np.ndarray, models, *,
-               yaw_deg: float = 0.0, pitch_deg: float = 0.0, supersample: int = 1,
+               yaw_deg: float = 0.0, pitch_deg: float = 0.0,
+               supersample: tuple[int, int] = (2, 1),
                normals: np.ndarray | None = None) -> FacePrior:
     """Face score and back-projected Face Mesh landmarks of a mesh in a candidate frame.
 
@@ -364,12 +369,12 @@ def face_prior(V: np.ndarray, F: np.ndarray, T_target_to_canonical: np.ndarray, 
         Anything with ``detector`` and ``landmarker`` TFLite interpreters.
     yaw_deg, pitch_deg : float
         Camera swing from the frontal view (:func:`tasks.faceprior.render.camera`).
-    supersample : int
-        Anti-aliasing of both renders (see :func:`tasks.faceprior.render.render`). Off
-        by default: on 4 ICT and 3 HM08 heads the landmark errors (median 3.06 vs 3.05
-        mm) and the front / upside-down scores (within 0.02) were the same with 2x2
-        supersampling, at
-        about a fifth of the time.
+    supersample : (int, int)
+        Anti-aliasing of the detector's and the crop's render (see
+        :func:`tasks.faceprior.render.render`). Measured on 4 ICT and 6 HM08 heads and
+        the cow in 24 orientations: 2x2 on the detector's small render keeps the cow's
+        best score at 0.15 (0.44 without); on the crop it changes the landmark errors
+        by < 0.1 mm (median 3.0 mm) at 2.5 times the time, so it is off there.
     normals : (n, 3) float64, optional
         Canonical-frame vertex normals, when evaluating many views of one frame.
 
@@ -384,7 +389,8 @@ def face_prior(V: np.ndarray, F: np.ndarray, T_target_to_canonical: np.ndarray, 
         normals = rnd.vertex_normals(Vc, F)
     R = rnd.camera(yaw_deg=yaw_deg, pitch_deg=pitch_deg)
     view = rnd.fit_view(Vc, R, size=DET_SIZE)
-    image, _ = rnd.render(Vc, F, view, normals=normals, supersample=supersample, buffers=False)
+    ss_det, ss_crop = supersample
+    image, _ = rnd.render(Vc, F, view, normals=normals, supersample=ss_det, buffers=False)
     dets = detect_faces(image, models.detector)
     if dets:
         det = dets[0]
@@ -392,7 +398,7 @@ def face_prior(V: np.ndarray, F: np.ndarray, T_target_to_canonical: np.ndarray, 
     else:  # no anchor decoded at all: check the whole window
         det = None
         cview = dataclasses.replace(view, size=LMK_SIZE)
-    crop, craster = rnd.render(Vc, F, cview, normals=normals, supersample=supersample)
+    crop, craster = rnd.render(Vc, F, cview, normals=normals, supersample=ss_crop)
     pts, presence = run_landmarks(crop, models.landmarker)
     Pc, fid, bary = rnd.unproject(pts[:, :2], craster, Vc, F)
     P = np.full_like(Pc, np.nan)

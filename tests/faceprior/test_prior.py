@@ -18,8 +18,8 @@ pytestmark = pytest.mark.sources
 
 CORNERS = ("eye_outer_right", "eye_inner_right", "eye_inner_left", "eye_outer_left",
            "mouth_corner_right", "mouth_corner_left")
-#: back-projected eye and mouth corners vs the heads' truth: at most 7.4 mm over 4 ICT and
-#: 4 random HM08 heads (bench/faceprior.py)
+#: back-projected eye and mouth corners vs the heads' truth: at most 9.0 mm over 4 ICT and
+#: 6 random HM08 heads, 90 % within 5.6 mm (bench/faceprior.py); these two heads: <= 5.4 mm
 CORNER_MM = 8.0
 BEHIND = np.diag([-1.0, 1.0, -1.0, 1.0])  # the frame turned 180 degrees about +Y
 
@@ -73,7 +73,8 @@ def test_much_less_face_from_behind_or_upside_down(models, heads, which):
     back = fp.face_prior(h.V, h.F, BEHIND @ T, models)
     assert back.score < 0.3 and back.detection_score < 0.5
     # Face Mesh alone may take an upside-down face for one; the detector does not
-    # (bench/faceprior.py: score at most 0.60 upside down, at least 0.91 upright)
+    # (bench/faceprior.py, 10 heads: score at most 0.64 in a wrong frame, at least 0.91
+    # in the true one)
     upside = fp.face_prior(h.V, h.F, UPSIDE_DOWN @ T, models)
     assert upside.score < 0.7 and upside.detection_score < 0.75
 
