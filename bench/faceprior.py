@@ -28,7 +28,37 @@ against the truth, mm, median and 90th percentile over the heads with truth; wit
 ``--pics DIR`` writes the frontal crops with the Face Mesh points (green), the mapped
 landmarks (red) and the truth (blue) for a visual check.
 
-Run: ``python bench/faceprior.py [--heads 4] [--pics /tmp/fp-pics] [--orient-out out]``.
+Run: ``python bench/faceprior.py [--heads 6] [--pics /tmp/fp-pics] [--orient-out out]``.
+
+Last figures (``--heads 6 --candidates``: ict_dev_0..3 + HM08 seeds 7300-7305; load
+average 5.3 on 2 CPUs). Score = face x detection, min / median / max over the 10 heads:
+
+=========  ===================  ===================  ===================
+frame      face                 detection            score
+=========  ===================  ===================  ===================
+front      1.000 / 1.000 / 1.000  0.911 / 0.917 / 0.932  0.911 / 0.917 / 0.932
+back       0.000 / 0.007 / 0.694  0.082 / 0.190 / 0.253  0.000 / 0.001 / 0.168
+side       0.000 / 0.008 / 0.038  0.290 / 0.453 / 0.641  0.000 / 0.003 / 0.023
+upside     0.001 / 0.192 / 0.999  0.475 / 0.571 / 0.647  0.001 / 0.120 / 0.596
+side_ud    0.001 / 0.069 / 0.973  0.422 / 0.584 / 0.666  0.000 / 0.037 / 0.641
+=========  ===================  ===================  ===================
+
+Face Mesh's presence alone is no frame test (0.999 on an upside-down ICT head, 0.97 on
+an ear); the product separates the true frame (>= 0.911) from every wrong one
+(<= 0.641). det3 (yaw +-30 views averaged) does not separate better (front >= 0.869,
+wrong <= 0.684). Cow, 24 orientations: score max 0.153 (face max 0.619, det max 0.568).
+Creature (head cut, orient's frame): front 0.774 (face 0.992, det 0.780), upside 0.497,
+side 0.487, back 0.000. Statue: front 0.914, every other hypothesis <= 0.014.
+
+Landmark error after back-projection, front, mm (median / p90 / max): eye corners
+outer R 1.7/3.7/6.0, inner R 3.0/4.0/4.3, inner L 2.6/3.5/4.2, outer L 2.3/4.2/9.0;
+nose bridge 2.5/3.8/4.4, tip 2.2/4.6/4.9, subnasale 2.2/3.2/4.6; alar R 5.4/6.4/6.6,
+L 4.4/6.1/6.5; mouth corners R 2.8/5.2/7.1, L 3.3/5.6/5.8; lips upper 2.6/4.3/4.6,
+lower 2.2/3.8/4.3; chin 3.9/7.4/8.0 (index 152, the menton: 5.4/16.4/40.4).
+
+Seconds: 0.096 median (0.152 max) per hypothesis on the heads (34k-vertex ICT, 4.4k-vertex
+HM08), 0.40 on the 268k-triangle statue; one 256 x 256 view 0.045 s (67k triangles),
+0.25 s (268k).
 """
 
 from __future__ import annotations

@@ -113,3 +113,19 @@ def test_tree_from_another_wheel_is_refused(tree_copy):
     mpath.write_text(json.dumps(manifest))
     with pytest.raises(SourceError, match="another wheel"):
         fm.models_from_tree(tree_copy)
+
+
+def test_models_come_through_the_sources_step():
+    from tasks._step import run_context
+    from tasks._store import Store
+    from tasks.sources.task import pin_params, sources_root
+    from tasks.sources.task import sources as sources_step
+
+    store = Store()  # the session store, whose sources/ is the shared sources folder
+    with run_context(store, "faceprior-sources", mode="direct"):
+        ref = sources_step(**pin_params(fm.SOURCE))["manifest"]
+    info = store.load_json(ref)
+    assert info["sha256"] == sources.PINS[fm.SOURCE].sha256
+    assert {fm.DETECTOR, fm.LANDMARKER} <= set(info["manifest"]["files"])
+    m = fm.models_from_tree(sources_root(store) / info["tree"])
+    assert m.label == "mediapipe==0.10.14"
