@@ -33,15 +33,12 @@ Run: ``python bench/faceprior.py [--heads 6] [--pics /tmp/fp-pics] [--orient-out
 Last figures (``--heads 6 --candidates``: ict_dev_0..3 + HM08 seeds 7300-7305; load
 average 5.3 on 2 CPUs). Score = face x detection, min / median / max over the 10 heads:
 
-=========  ===================  ===================  ===================
-frame      face                 detection            score
-=========  ===================  ===================  ===================
-front      1.000 / 1.000 / 1.000  0.911 / 0.917 / 0.932  0.911 / 0.917 / 0.932
-back       0.000 / 0.007 / 0.694  0.082 / 0.190 / 0.253  0.000 / 0.001 / 0.168
-side       0.000 / 0.008 / 0.038  0.290 / 0.453 / 0.641  0.000 / 0.003 / 0.023
-upside     0.001 / 0.192 / 0.999  0.475 / 0.571 / 0.647  0.001 / 0.120 / 0.596
-side_ud    0.001 / 0.069 / 0.973  0.422 / 0.584 / 0.666  0.000 / 0.037 / 0.641
-=========  ===================  ===================  ===================
+  frame      face                   detection              score
+  front      1.000 / 1.000 / 1.000  0.911 / 0.917 / 0.932  0.911 / 0.917 / 0.932
+  back       0.000 / 0.007 / 0.694  0.082 / 0.190 / 0.253  0.000 / 0.001 / 0.168
+  side       0.000 / 0.008 / 0.038  0.290 / 0.453 / 0.641  0.000 / 0.003 / 0.023
+  upside     0.001 / 0.192 / 0.999  0.475 / 0.571 / 0.647  0.001 / 0.120 / 0.596
+  side_ud    0.001 / 0.069 / 0.973  0.422 / 0.584 / 0.666  0.000 / 0.037 / 0.641
 
 Face Mesh's presence alone is no frame test (0.999 on an upside-down ICT head, 0.97 on
 an ear); the product separates the true frame (>= 0.911) from every wrong one
