@@ -1,0 +1,206 @@
+"""The analysis check: does the found frame show a face, better than any other frame of
+the same symmetry plane, and do the landmark rules agree with a face detector there?
+
+Pure core: arrays in, a :class:`Check` out. The face prior (:mod:`tasks.faceprior`) is
+passed in as its two models.
+
+Why these three signals
+-----------------------
+The orientation's own confidence measures how symmetric the mesh is and how well its
+profile fits a human one; it is low on creatures with a usable frame and can be high on a
+frame that is turned by one facial feature. A learned face prior looks at the head as a
+person would:
+
+1. **Face evidence** of the found frame (:attr:`FacePrior.score`, the detector's score
+   times the landmark model's face score on a frontal render). A mesh with no face
+   (an animal, a blob, the back of a head) scores low in every frame.
+2. **Margin over the other frames**: the same head turned in the canonical frame about
+   the symmetry-plane normal in steps of :data:`STEP_DEG`, also upside down (a rotation
+   of 180 deg about the forward axis). These are the frames the orientation can mistake
+   for the right one (a chin or a brow taken for the nose, up for down) without moving
+   the symmetry plane. When one of them shows the face better, the found frame is wrong.
+3. **Agreement of the landmarks**: the distance, at template scale, between each rule
+   landmark and the detector's point of the same name (:data:`MEDIAPIPE_INDEX`); when the
+   frame is right but the rules latched onto the wrong feature, the median is large.
+
+:func:`confidence` folds them into one number in [0, 1] (the smallest of the three
+parts); the analysis step compares it with a threshold calibrated on labelled meshes
+(bench/frames.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from tasks.faceprior import render as rnd
+from tasks.faceprior.core import MEDIAPIPE_INDEX, face_prior
+
+__all__ = ["STEP_DEG", "Check", "hypotheses", "check_frame", "confidence", "AGREE_MM"]
+
+#: rotation step of the alternative frames (degrees); BlazeFace finds faces turned in the
+#: image plane by up to about half of this, so no frame is missed between two steps
+STEP_DEG = 45
+#: a landmark agrees with the detector within this distance (template-scale mm): the
+#: detector's own error at the 90th percentile (about 4-7 mm, bench/faceprior.py) plus
+#: the rules' (about 2-3 mm); the alar base and the chin are defined a little
+#: differently by the two and get more room
+AGREE_MM = {name: 8.0 for name in MEDIAPIPE_INDEX} | {"alar_left": 10.0, "alar_right": 10.0,
+                                                     "chin": 12.0}
+#: the margin part is 1 when the found frame's evidence exceeds the best other frame's by
+#: this much (right frames of human heads lead by 0.3 or more)
+MARGIN_FULL = 0.2
+#: the agreement part falls linearly from 1 at AGREE_FULL_MM to 0 at AGREE_ZERO_MM of
+#: median landmark disagreement
+AGREE_FULL_MM = 6.0
+AGREE_ZERO_MM = 16.0
+
+
+def _rot(axis: int, deg: float) -> np.ndarray:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    R = np.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
+
+
+def hypotheses(step_deg: int = STEP_DEG) -> list[tuple[str, np.ndarray]]:
+    """``(name, R)`` of the alternative frames (canonical-frame rotations, identity
+    first): about +Z (the symmetry-plane normal) by multiples of ``step_deg``, then the
+    same turned upside down (180 deg about +X). All keep the symmetry plane."""
+    out = []
+    for flip in (False, True):
+        for k in range(int(round(360 / step_deg))):
+            a = k * step_deg
+            R = _rot(2, a)
+            if flip:
+                R = _rot(0, 180.0) @ R
+            name = (f"turned {a} deg about the symmetry-plane normal" if a else "as found") \
+                if not flip else (f"upside down, turned {a} deg" if a else "upside down")
+            out.append((name, R))
+    return out
+
+
+@dataclasses.dataclass
+class Check:
+    """The analysis check of one frame.
+
+    Attributes
+    ----------
+    evidence : float
+        Face evidence of the found frame.
+    best_other : float
+        The best evidence among the other frames, ``best_other_name`` which.
+    scores : dict
+        Evidence of every frame tried, by name.
+    distance_mm : dict
+        Landmark name -> distance (template-scale mm) between the rule's point and the
+        detector's; NaN where the detector's point is off the mesh.
+    agrees : dict
+        Landmark name -> whether that distance is within :data:`AGREE_MM`.
+    median_mm : float
+        Median of the finite distances.
+    parts : dict
+        ``face``, ``margin``, ``agreement`` parts of the confidence (each in [0, 1]).
+    prior : tasks.faceprior.core.FacePrior
+        The face prior's answer in the found frame (renders, detector points).
+    """
+
+    evidence: float
+    best_other: float
+    best_other_name: str
+    scores: dict
+    distance_mm: dict
+    agrees: dict
+    median_mm: float
+    parts: dict
+    prior: object
+
+    @property
+    def confidence(self) -> float:
+        return min(self.parts.values())
+
+
+def confidence(evidence: float, best_other: float, median_mm: float) -> dict:
+    """The three parts of the analysis confidence (see the module docstring)."""
+    margin = float(np.clip((evidence - best_other) / MARGIN_FULL, 0.0, 1.0))
+    if math.isfinite(median_mm):
+        agree = float(np.clip((AGREE_ZERO_MM - median_mm) / (AGREE_ZERO_MM - AGREE_FULL_MM), 0.0, 1.0))
+    else:  # no detector point on the mesh at all
+        agree = 0.0
+    return {"face": float(np.clip(evidence, 0.0, 1.0)), "margin": margin, "agreement": agree}
+
+
+def check_frame(V: np.ndarray, F: np.ndarray, T_target_to_canonical: np.ndarray,
+                landmarks_canonical: dict, models, *, step_deg: int = STEP_DEG,
+                alternatives: bool = True) -> Check:
+    """Check a found frame with the face prior.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+        Head mesh in the target frame.
+    F : (m, 3) int64
+    T_target_to_canonical : (4, 4) float64
+        The found frame (at template scale: canonical metres x 1000 = template-scale mm).
+    landmarks_canonical : dict
+        Landmark name -> (3,) canonical position (the rules' result).
+    models : tasks.faceprior.models.Models
+    step_deg : int
+        Step of the alternative frames (:func:`hypotheses`).
+    alternatives : bool
+        False: only the found frame (a frame the user gave is not second-guessed); the
+        margin part is then 1.
+    """
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
+    T = np.asarray(T_target_to_canonical, dtype=np.float64)
+    Vc = V @ T[:3, :3].T + T[:3, 3]
+    normals = rnd.vertex_normals(Vc, F)
+    hyps = hypotheses(step_deg) if alternatives else hypotheses(step_deg)[:1]
+    scores = {}
+    found = None
+    for i, (name, R) in enumerate(hyps):
+        A = np.eye(4)
+        A[:3, :3] = R
+        pr = face_prior(V, F, A @ T, models, normals=normals @ R.T)
+        scores[name] = round(pr.score, 6)
+        if i == 0:
+            found = pr
+    others = {k: v for k, v in list(scores.items())[1:]}
+    best_name = max(others, key=lambda k: (others[k], k)) if others else ""
+    best = others.get(best_name, 0.0)
+    dist, agrees = {}, {}
+    for name, idx in MEDIAPIPE_INDEX.items():
+        if name not in landmarks_canonical:
+            continue
+        p = found.points_canonical[idx]
+        d = float(np.linalg.norm(p - np.asarray(landmarks_canonical[name], np.float64)) * 1000.0)
+        dist[name] = d if math.isfinite(d) else float("nan")
+        agrees[name] = bool(math.isfinite(d) and d <= AGREE_MM[name])
+    finite = [d for d in dist.values() if math.isfinite(d)]
+    med = float(np.median(finite)) if finite else float("nan")
+    parts = confidence(found.score, best if alternatives else 0.0, med)
+    if not alternatives:
+        parts["margin"] = 1.0
+    return Check(evidence=float(found.score), best_other=float(best), best_other_name=best_name,
+                 scores=scores, distance_mm=dist, agrees=agrees, median_mm=med, parts=parts,
+                 prior=found)
+
+
+def reasons(check: Check, threshold: float) -> list[str]:
+    """What a person should know about each part below ``threshold``, one phrase each."""
+    out = []
+    p = check.parts
+    if p["face"] < threshold:
+        out.append(f"no clear face in the oriented head (face evidence {check.evidence:.2f})")
+    if p["margin"] < threshold:
+        out.append(f"the head shows a face as well or better {check.best_other_name} "
+                   f"({check.best_other:.2f} against {check.evidence:.2f}): the orientation may be wrong")
+    if p["agreement"] < threshold:
+        bad = sorted(k for k, a in check.agrees.items() if not a)
+        out.append(f"the landmark rules and the face detector disagree (median {check.median_mm:.1f} mm; "
+                   f"{', '.join(bad) or 'no detector point on the mesh'})")
+    return out

@@ -1,0 +1,81 @@
+"""Cached ``analysis`` step: the analysis (head cut, orientation, landmarks) checked against
+a learned face prior, and the gate that stops a run the check is not sure of.
+
+Below ``threshold`` the step raises :class:`AnalysisRefused` (exit code 2, one line saying
+why and what to do) instead of handing a wrong frame to every later step; with
+``accept_low_confidence`` the run goes on and the report carries the warning ("needs
+review"). A frame the user gave (``--set orient.frame=...``) is not second-guessed: only
+its face evidence and the landmark agreement are reported, and it is never refused.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tasks._step import step
+from tasks._store import Ref
+from tasks.analysis import core
+from tasks.errors import InputError, MeshError, SourceError
+from tasks.faceprior.models import load_models
+from tasks.sources.task import sources_root
+
+#: the analysis confidence below which a run stops (bench/frames.py calibrates it on
+#: labelled meshes: right results above it, wrong ones below)
+THRESHOLD = 0.5
+
+
+class AnalysisRefused(InputError):
+    """The analysis check is not sure of the frame or the landmarks."""
+
+
+@step("analysis", 1)
+def analysis(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, models: Ref, *,
+             threshold: float = THRESHOLD, accept_low_confidence: bool = False,
+             previews: bool = True) -> dict:
+    """``report`` JSON (confidence and its parts, the frames tried, per-landmark agreement,
+    warnings, ``needs_review``) and, with ``previews``, ``preview`` PNG (the detector's
+    view with both landmark sets). ``models``: the ``sources`` manifest of the pinned
+    face models."""
+    V, F, _ = ctx.store.load_mesh(mesh)
+    o = ctx.store.load_json(orientation)
+    lm = ctx.store.load_json(landmarks)
+    given = bool(o.get("details", {}).get("given_frame"))
+    try:
+        mdl = load_models(sources_root(ctx.store))
+    except SourceError as e:
+        raise InputError("face prior models", str(e)) from None
+    L = {k: np.asarray(v, np.float64) for k, v in lm["canonical"].items()}
+    try:
+        chk = core.check_frame(V, F, o["T_target_to_canonical"], L, mdl, alternatives=not given)
+    except MeshError as e:
+        raise InputError("analysis (head mesh after clean/headcut/orient)", str(e)) from None
+    conf = chk.confidence
+    why = core.reasons(chk, threshold)
+    ok = conf >= threshold or given
+    ctx.log(f"confidence {conf:.2f} (face {chk.parts['face']:.2f}, margin {chk.parts['margin']:.2f}, "
+            f"agreement {chk.parts['agreement']:.2f}; median {chk.median_mm:.1f} mm)"
+            + ("" if ok else f", below {threshold:.2f}: " + "; ".join(why)))
+    if not ok and not accept_low_confidence:
+        raise AnalysisRefused(
+            "analysis", f"not sure of this head (confidence {conf:.2f} < {threshold:.2f}): "
+            f"{'; '.join(why)}. Look at it with `--until landmarks --set "
+            "analysis.accept_low_confidence=true` (report.html), then fix landmarks.json or give "
+            "`--set orient.frame=...`, or go on with `--set analysis.accept_low_confidence=true`")
+    warnings = [] if ok else [f"analysis confidence {conf:.2f} below {threshold:.2f}, accepted on request: "
+                              + "; ".join(why)]
+    rep = {"confidence": round(conf, 4), "threshold": threshold, "needs_review": not ok,
+           "parts": {k: round(v, 4) for k, v in chk.parts.items()},
+           "face_evidence": round(chk.evidence, 4), "best_other_frame": chk.best_other_name,
+           "best_other_evidence": round(chk.best_other, 4), "frames": chk.scores,
+           "given_frame": given,
+           "landmark_median_mm": None if not np.isfinite(chk.median_mm) else round(chk.median_mm, 2),
+           "landmarks": {k: {"distance_mm": None if not np.isfinite(d) else round(d, 2),
+                             "agrees": chk.agrees[k]} for k, d in chk.distance_mm.items()},
+           "warnings": warnings, "models": mdl.label}
+    out = {"report": ctx.store.put_json(rep)}
+    if previews:
+        from tasks.analysis import preview
+
+        out["preview"] = ctx.store.put_bytes(
+            preview.check_png(chk.prior, L, title=f"analysis confidence {conf:.2f}"), "png", "png")
+    return out
