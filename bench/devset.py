@@ -43,7 +43,7 @@ subject's right ear, metres at template size.
 * negatives (ellipsoid blob, torus, four-legged animal shapes, the shared cow): no
   frame; any accepted result is wrong.
 
-Kinds and counts (default set, 51 cases): see :data:`PLAN`.
+Kinds and counts (default set, 59 cases): see :data:`PLAN`.
 """
 
 from __future__ import annotations
@@ -91,8 +91,12 @@ PLAN = (
     ("holes", 4, "humanoid"),          # random patches removed
     ("neck", 3, "humanoid"),           # long open neck / capped neck
     ("multipart", 5, "humanoid"),      # separate eyeballs, teeth, tongue, hair shell; GLB / OBJ
+    ("hair_volume", 2, "humanoid"),    # a closed 15-35 mm hair volume over the scalp and the back, eyes
+    ("cartoon_body", 2, "humanoid"),   # full body shrunk 1.6-2.4x below the neck (head at template size)
+    ("bust_plinth", 2, "humanoid"),    # bust standing on a cylindrical plinth (a separate part)
     ("negative_blob", 2, "negative"),  # ellipsoid blob, torus
     ("negative_animal", 2, "negative"),  # procedural four-legged shapes
+    ("negative_animal_head", 2, "negative"),  # procedural animal heads (snout, ears, neck stump)
     ("shared", 7, "mixed"),            # ict_dev_0..3, statue_igea, creature_beast, animal_spot
 )
 
@@ -349,6 +353,37 @@ def remove_patches(rng, V, F, landmarks_c: dict, n: int, radius=(0.01, 0.03)):
     return F[keep], placed
 
 
+def hair_volume(V, F, mask, thick_m, inner_m=0.002):
+    """A closed hair-like volume over the skin triangles whose corners are all in
+    ``mask``: an outer sheet ``thick_m`` (per vertex) and an inner sheet ``inner_m`` out
+    along the vertex normals, stitched along their rim. Returns (V, F) of the shell."""
+    N = vertex_normals(V, F)
+    Fr = F[mask[F].all(1)]
+    Vs, Fs, u = _compact(Fr, V)
+    n = len(Vs)
+    out = Vs + N[u] * np.asarray(thick_m)[u][:, None]
+    inn = Vs + N[u] * inner_m
+    E = np.concatenate([Fs[:, [0, 1]], Fs[:, [1, 2]], Fs[:, [2, 0]]])
+    key = np.sort(E, 1)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    B = E[cnt[inv.ravel()] == 1]
+    rim = np.concatenate([np.c_[B[:, 1], B[:, 0], B[:, 0] + n], np.c_[B[:, 1], B[:, 0] + n, B[:, 1] + n]])
+    return np.concatenate([out, inn]), np.concatenate([Fs, Fs[:, ::-1] + n, rim]).astype(np.int64)
+
+
+def animal_head_shape(rng):
+    """An animal head (metres): cranium, a long snout, two ears, eye bumps, a neck stump."""
+    c = rng.uniform(0.07, 0.1)  # cranium radius
+    sn = c * rng.uniform(1.4, 2.2)  # snout length
+    prims = [("ell", [0, 0, 0], [c * 1.1, c * 0.9, c * 0.85]),
+             ("cap", [c * 0.5, -c * 0.25, 0], [c * 0.5 + sn, -c * 0.45, 0], c * rng.uniform(0.35, 0.5)),
+             ("cap", [-c * 0.3, -c * 0.4, 0], [-c * 1.2, -c * 1.8, 0], c * 0.55)]
+    for sz in (-1, 1):
+        prims.append(("cap", [-c * 0.2, c * 0.6, sz * c * 0.45], [-c * 0.5, c * 1.5, sz * c * 0.8], c * 0.15))
+        prims.append(("ell", [c * 0.75, c * 0.15, sz * c * 0.45], [c * 0.2, c * 0.15, c * 0.15]))
+    return sdf_mesh(prims, res=c / 22, k=c * 0.2)
+
+
 def ellipsoid_sdf_union(P, prims, k=0.02):
     """Smooth union (polynomial smooth-min, blend ``k``) of capsules / ellipsoids."""
     d = None
@@ -373,8 +408,15 @@ def ellipsoid_sdf_union(P, prims, k=0.02):
 def sdf_mesh(prims, res=0.012, k=0.03):
     from skimage.measure import marching_cubes
 
-    lo = np.min([np.asarray(p[1]) - 0.4 for p in prims], 0)
-    hi = np.max([np.asarray(p[1]) + 0.4 for p in prims], 0)
+    box = []
+    for kind, *a in prims:
+        if kind == "ell":
+            box += [np.asarray(a[0]) - a[1], np.asarray(a[0]) + a[1]]
+        else:
+            box += [np.asarray(a[0]) - a[2], np.asarray(a[0]) + a[2], np.asarray(a[1]) - a[2],
+                    np.asarray(a[1]) + a[2]]
+    lo = np.min(box, 0) - k - 3 * res
+    hi = np.max(box, 0) + k + 3 * res
     axes = [np.arange(lo[i], hi[i], res) for i in range(3)]
     G = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     d = ellipsoid_sdf_union(G, prims, k).reshape(len(axes[0]), len(axes[1]), len(axes[2]))
@@ -485,7 +527,7 @@ def _merge(parts):
 
 def make_kind(body: Body, kind: str, i: int, seed: int):
     """(name, parts (canonical or target), fmt, truth) of case ``i`` of ``kind``."""
-    data = body.data
+    data = body.data if body is not None else None  # the negatives need no HM08 data
     rng = np.random.default_rng(seed)
     if kind == "head_extreme":
         label, macros, loc = EXTREMES[i % len(EXTREMES)]
@@ -604,6 +646,64 @@ def make_kind(body: Body, kind: str, i: int, seed: int):
         return (f"multipart_{'_'.join(extra)}", [(n, apply(T, V), F) for n, V, F in out], fmt,
                 _truth_hm08(kind, T, lm, spec, f"separate parts {', '.join(p[0] for p in out)}; pose {pose}",
                             hair_offset_mm=hair_mm))
+    if kind == "hair_volume":
+        spec = base_spec(data, seed)
+        Vc, lm = _hm08_body(body, spec)
+        parts = _head_parts(data, Vc)
+        Vs, Fs = parts[0][1], parts[0][2]
+        nb, ch = lm["nose_bridge"], lm["chin"]
+        mask = ((Vs[:, 1] > nb[1] + 0.03) & (Vs[:, 0] < nb[0] - 0.02)) | \
+               ((Vs[:, 1] > ch[1]) & (Vs[:, 0] < nb[0] - 0.105))  # scalp + the back down to the chin
+        top = float(rng.uniform(0.015, 0.035))
+        y = Vs[:, 1]
+        thick = top * (0.5 + 0.5 * (y - y.min()) / (y.max() - y.min()))
+        Vh, Fh = hair_volume(Vs, Fs, mask, thick)
+        out = parts + [("hair", Vh, Fh)]
+        T, pose = random_pose(rng)
+        return (f"hair_volume_{i}", [(n, apply(T, V), F) for n, V, F in out], ("glb", "obj")[i % 2],
+                _truth_hm08(kind, T, lm, spec, f"closed hair volume up to {top * 1e3:.0f} mm thick over the scalp "
+                            f"and the back of the head, separate eyes; pose {pose}", hair_top_mm=top * 1e3))
+    if kind == "cartoon_body":
+        spec = base_spec(data, seed)
+        Vc, lm = _hm08_body(body, spec)
+        k = float(rng.uniform(1.6, 2.4))
+        y0 = lm["chin"][1] - 0.03  # the head's neck cut
+        w = np.clip((Vc[:, 1] - (y0 - 0.04)) / 0.04, 0, 1)
+        w = w * w * (3 - 2 * w)  # smoothstep: 1 on the head, 0 from 4 cm below its cut
+        N = np.array([lm["chin"][0] - 0.05, y0, 0.0])
+        Vk = N + (Vc - N) * (1 / k + (1 - 1 / k) * w)[:, None]
+        parts = [("body", *_compact(group_tris(data, "body"), Vk)[:2])] + _head_parts(data, Vk)[1:]
+        V, F = _merge(parts)
+        T, pose = random_pose(rng)
+        return (f"cartoon_body_{i}", [("body", apply(T, V), F)], ("ply", "glb")[i % 2],
+                _truth_hm08(kind, T, lm, spec, f"body below the neck shrunk 1/{k:.2f} (head unchanged); "
+                            f"pose {pose}", body_shrink=k))
+    if kind == "bust_plinth":
+        import trimesh
+
+        spec = base_spec(data, seed)
+        Vc, lm = _hm08_body(body, spec)
+        y = data.base.V[data.landmark_hm08["chin"], 1] - BUST_BELOW_CHIN_DM + 0.5 * i
+        Fb = select_polys(data, y_min_dm=y, half_width_dm=BUST_HALF_WIDTH_DM)
+        Vb, Fb2 = _compact(Fb, Vc)[:2]
+        r, h = float(rng.uniform(0.1, 0.14)), float(rng.uniform(0.08, 0.16))
+        cyl = trimesh.creation.cylinder(radius=r, height=h, sections=64)
+        Vp = np.asarray(cyl.vertices)[:, [0, 2, 1]] * [1, 1, -1]  # (x, z, -y): a rotation, axis -> Y
+        Vp = Vp + [Vb[:, 0].mean(), Vb[:, 1].min() - h / 2, 0.0]
+        Fp = np.asarray(cyl.faces, np.int64)
+        parts = [("bust", Vb, Fb2)] + _head_parts(data, Vc)[1:] + [("plinth", Vp, Fp)]
+        V, F = _merge(parts)
+        T, pose = random_pose(rng)
+        return (f"bust_plinth_{i}", [("bust", apply(T, V), F)], "ply",
+                _truth_hm08(kind, T, lm, spec, f"bust cut {BUST_BELOW_CHIN_DM * 10 - 5 * i:.0f} cm below the chin "
+                            f"on a plinth r {r * 100:.0f} cm h {h * 100:.0f} cm; pose {pose}"))
+    if kind == "negative_animal_head":
+        V, F = animal_head_shape(rng)
+        T, pose = random_pose(rng)
+        return (f"neg_animal_head_{i}", [("head", apply(T, V), F)], ("ply", "glb")[i % 2],
+                {"kind": kind, "group": "negative", "expect": "refuse", "judge": "refuse",
+                 "T_canonical_to_target": None, "landmarks": None, "mm_per_unit": None,
+                 "spec": {"note": f"procedural animal head (cranium, snout, ears, neck stump); pose {pose}"}})
     if kind == "negative_blob":
         import trimesh
 
