@@ -68,6 +68,10 @@ class Pin:
     members : tuple of str
         ``fnmatch`` patterns on wheel-relative POSIX paths (``*`` also spans ``/``).
         Every pattern must match at least one file.
+    platform : tuple of str
+        Extra ``pip download`` arguments that name the wheel's platform and Python, for
+        a platform-specific wheel: pip would otherwise pick the running machine's wheel,
+        whose hash differs. Empty for a pure-Python wheel.
     """
 
     name: str
@@ -76,6 +80,7 @@ class Pin:
     sha256: str
     licence: str
     members: tuple[str, ...]
+    platform: tuple[str, ...] = ()
 
     @property
     def dirname(self) -> str:
@@ -125,8 +130,8 @@ PINS: dict[str, Pin] = {
         ),
     ),
     # the face prior's two TFLite models (BlazeFace short range, Face Mesh 468); this
-    # wheel is platform-specific but its model files are not, and pip picks the wheel of
-    # the running platform, so the pin names the one platform the project runs on
+    # wheel is platform-specific but its model files are not: the pin names one wheel,
+    # downloaded as that platform's on any machine
     "mediapipe": Pin(
         name="mediapipe",
         version="0.10.14",
@@ -138,6 +143,8 @@ PINS: dict[str, Pin] = {
             "mediapipe/modules/face_landmark/face_landmark.tflite",
             "mediapipe-0.10.14.dist-info/LICENSE",
         ),
+        platform=("--platform", "manylinux2014_x86_64", "--python-version", "3.11",
+                  "--implementation", "cp", "--abi", "cp311"),
     ),
 }
 
@@ -201,7 +208,7 @@ def fetch_wheel(pin: Pin, workdir, *, wheel=None, timeout: float = 600.0) -> Pat
     dest = Path(tempfile.mkdtemp(prefix="pip-", dir=workdir))
     cmd = [
         sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:",
-        "--quiet", "--disable-pip-version-check", "--dest", str(dest),
+        "--quiet", "--disable-pip-version-check", "--dest", str(dest), *pin.platform,
         f"{pin.name}=={pin.version}",
     ]
     hint = f"pass --wheel PATH or set {WHEELS_ENV}=<dir holding {pin.filename}>"
