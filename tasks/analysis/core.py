@@ -19,11 +19,17 @@ person would:
    of 180 deg about the forward axis). These are the frames the orientation can mistake
    for the right one (a chin or a brow taken for the nose, up for down) without moving
    the symmetry plane. When one of them shows the face better, the found frame is wrong.
-3. **Agreement of the landmarks**: the distance, at template scale, between each rule
+3. **Tilt of the face**: the face evidence hardly changes when a face is pitched by 20-30
+   deg, and the alternative frames are 45 deg apart, so neither sees a frame tilted by
+   less. The detector's eye and mouth points, carried back onto the mesh, do: the angle
+   of the mouth-to-eyes line in the symmetry plane follows the frame's pitch one to one,
+   and the eye line must be along the plane normal. :data:`PITCH_DEG` is that angle in the
+   canonical frame of a human head.
+4. **Agreement of the landmarks**: the distance, at template scale, between each rule
    landmark and the detector's point of the same name (:data:`MEDIAPIPE_INDEX`); when the
    frame is right but the rules latched onto the wrong feature, the median is large.
 
-:func:`confidence` folds them into one number in [0, 1] (the smallest of the three
+:func:`confidence` folds them into one number in [0, 1] (the smallest of the four
 parts); the analysis step compares it with a threshold calibrated on labelled meshes
 (bench/frames.py).
 """
@@ -38,7 +44,7 @@ import numpy as np
 from tasks.faceprior import render as rnd
 from tasks.faceprior.core import MEDIAPIPE_INDEX, face_prior
 
-__all__ = ["STEP_DEG", "Check", "hypotheses", "check_frame", "confidence", "AGREE_MM"]
+__all__ = ["STEP_DEG", "Check", "hypotheses", "check_frame", "confidence", "face_tilt", "AGREE_MM"]
 
 #: rotation step of the alternative frames (degrees); BlazeFace finds faces turned in the
 #: image plane by up to about half of this, so no frame is missed between two steps
@@ -49,9 +55,20 @@ STEP_DEG = 45
 #: differently by the two and get more room
 AGREE_MM = {name: 8.0 for name in MEDIAPIPE_INDEX} | {"alar_left": 10.0, "alar_right": 10.0,
                                                      "chin": 12.0}
-#: the margin part is 1 when the found frame's evidence exceeds the best other frame's by
-#: this much (right frames of human heads lead by 0.3 or more)
-MARGIN_FULL = 0.2
+#: the margin part is 1 when the found frame's evidence leads the best other frame's by
+#: this much, 0 when it trails by as much, 0.5 at a tie: a face pitched 45 deg still scores
+#: 0.8 (true frames of generated heads lead their 45 deg neighbours by 0.09-0.11), so only
+#: a frame that is clearly better says the found one is wrong
+MARGIN_FULL = 0.05
+#: angle (deg) of the line from the mouth corners' midpoint to the eye corners' midpoint
+#: in the canonical frame's symmetry plane, measured from +Y towards +X (forward): the
+#: detector's points on generated HM08 heads in their true frames give -13.5 to -4.1
+PITCH_DEG = -8.5
+#: the tilt part is 1 within PITCH_FULL_DEG of PITCH_DEG and 0 beyond PITCH_ZERO_DEG (a
+#: frame pitched 20 deg moves the angle by 15-21 deg); the eye line's angle to the plane
+#: normal (at most 5 deg in true frames) has its own, wider pair
+PITCH_FULL_DEG, PITCH_ZERO_DEG = 10.0, 22.0
+EYE_LINE_FULL_DEG, EYE_LINE_ZERO_DEG = 10.0, 25.0
 #: the agreement part falls linearly from 1 at AGREE_FULL_MM to 0 at AGREE_ZERO_MM of
 #: median landmark disagreement
 AGREE_FULL_MM = 6.0
@@ -103,7 +120,10 @@ class Check:
     median_mm : float
         Median of the finite distances.
     parts : dict
-        ``face``, ``margin``, ``agreement`` parts of the confidence (each in [0, 1]).
+        ``face``, ``margin``, ``tilt``, ``agreement`` parts of the confidence (each in
+        [0, 1]).
+    tilt : tuple
+        :func:`face_tilt` of the detector's points: ``(pitch, eye_line)`` degrees.
     prior : tasks.faceprior.core.FacePrior
         The face prior's answer in the found frame (renders, detector points).
     """
@@ -116,6 +136,7 @@ class Check:
     agrees: dict
     median_mm: float
     parts: dict
+    tilt: tuple
     prior: object
 
     @property
@@ -123,14 +144,44 @@ class Check:
         return min(self.parts.values())
 
 
-def confidence(evidence: float, best_other: float, median_mm: float) -> dict:
-    """The three parts of the analysis confidence (see the module docstring)."""
-    margin = float(np.clip((evidence - best_other) / MARGIN_FULL, 0.0, 1.0))
+def face_tilt(points_canonical: np.ndarray) -> tuple[float, float]:
+    """``(pitch, eye_line)`` in degrees from the detector's points in the canonical frame:
+    the mouth-to-eyes line's angle in the symmetry plane (from +Y towards +X) and the eye
+    line's angle to the plane normal (+Z). NaN where a point is off the mesh."""
+    P = np.asarray(points_canonical, np.float64)
+    I = MEDIAPIPE_INDEX
+    eyes = P[[I["eye_outer_right"], I["eye_inner_right"], I["eye_inner_left"], I["eye_outer_left"]]].mean(0)
+    mouth = P[[I["mouth_corner_right"], I["mouth_corner_left"]]].mean(0)
+    u = eyes - mouth
+    v = P[I["eye_outer_left"]] - P[I["eye_outer_right"]]
+    if not (np.isfinite(u).all() and np.isfinite(v).all()) or np.linalg.norm(v) == 0:
+        return float("nan"), float("nan")
+    pitch = math.degrees(math.atan2(u[0], u[1]))
+    eye_line = math.degrees(math.acos(min(1.0, abs(v[2]) / float(np.linalg.norm(v)))))
+    return pitch, eye_line
+
+
+def _ramp(x: float, full: float, zero: float) -> float:
+    """1 at or below ``full``, 0 at or beyond ``zero`` (and for NaN), linear between."""
+    if not math.isfinite(x):
+        return 0.0
+    return float(np.clip((zero - x) / (zero - full), 0.0, 1.0))
+
+
+def confidence(evidence: float, best_other: float, median_mm: float,
+               tilt: tuple[float, float] = (PITCH_DEG, 0.0)) -> dict:
+    """The four parts of the analysis confidence (see the module docstring); ``tilt`` is
+    :func:`face_tilt`'s ``(pitch, eye_line)``."""
+    margin = float(np.clip(0.5 + 0.5 * (evidence - best_other) / MARGIN_FULL, 0.0, 1.0))
+    pitch, eye_line = tilt
+    frame = min(_ramp(abs(pitch - PITCH_DEG), PITCH_FULL_DEG, PITCH_ZERO_DEG),
+                _ramp(eye_line, EYE_LINE_FULL_DEG, EYE_LINE_ZERO_DEG))
     if math.isfinite(median_mm):
         agree = float(np.clip((AGREE_ZERO_MM - median_mm) / (AGREE_ZERO_MM - AGREE_FULL_MM), 0.0, 1.0))
     else:  # no detector point on the mesh at all
         agree = 0.0
-    return {"face": float(np.clip(evidence, 0.0, 1.0)), "margin": margin, "agreement": agree}
+    return {"face": float(np.clip(evidence, 0.0, 1.0)), "margin": margin, "tilt": frame,
+            "agreement": agree}
 
 
 def check_frame(V: np.ndarray, F: np.ndarray, T_target_to_canonical: np.ndarray,
@@ -182,12 +233,13 @@ def check_frame(V: np.ndarray, F: np.ndarray, T_target_to_canonical: np.ndarray,
         agrees[name] = bool(math.isfinite(d) and d <= AGREE_MM[name])
     finite = [d for d in dist.values() if math.isfinite(d)]
     med = float(np.median(finite)) if finite else float("nan")
-    parts = confidence(found.score, best if alternatives else 0.0, med)
+    tilt = face_tilt(found.points_canonical)
+    parts = confidence(found.score, best if alternatives else 0.0, med, tilt)
     if not alternatives:
         parts["margin"] = 1.0
     return Check(evidence=float(found.score), best_other=float(best), best_other_name=best_name,
                  scores=scores, distance_mm=dist, agrees=agrees, median_mm=med, parts=parts,
-                 prior=found)
+                 tilt=tilt, prior=found)
 
 
 def reasons(check: Check, threshold: float) -> list[str]:
@@ -199,6 +251,10 @@ def reasons(check: Check, threshold: float) -> list[str]:
     if p["margin"] < threshold:
         out.append(f"the head shows a face as well or better {check.best_other_name} "
                    f"({check.best_other:.2f} against {check.evidence:.2f}): the orientation may be wrong")
+    if p["tilt"] < threshold:
+        pitch, eye_line = check.tilt
+        out.append(f"the face is tilted in the found frame (mouth-to-eyes line {pitch - PITCH_DEG:+.0f} deg "
+                   f"from upright, eye line {eye_line:.0f} deg from level): the orientation may be wrong")
     if p["agreement"] < threshold:
         bad = sorted(k for k, a in check.agrees.items() if not a)
         out.append(f"the landmark rules and the face detector disagree (median {check.median_mm:.1f} mm; "

@@ -53,7 +53,7 @@ def analysis(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, models: Ref, *,
     why = core.reasons(chk, threshold)
     ok = conf >= threshold or given
     ctx.log(f"confidence {conf:.2f} (face {chk.parts['face']:.2f}, margin {chk.parts['margin']:.2f}, "
-            f"agreement {chk.parts['agreement']:.2f}; median {chk.median_mm:.1f} mm)"
+            f"tilt {chk.parts['tilt']:.2f}, agreement {chk.parts['agreement']:.2f}; median {chk.median_mm:.1f} mm)"
             + ("" if ok else f", below {threshold:.2f}: " + "; ".join(why)))
     if not ok and not accept_low_confidence:
         raise AnalysisRefused(
@@ -68,6 +68,9 @@ def analysis(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, models: Ref, *,
            "face_evidence": round(chk.evidence, 4), "best_other_frame": chk.best_other_name,
            "best_other_evidence": round(chk.best_other, 4), "frames": chk.scores,
            "given_frame": given,
+           "face_tilt_deg": {"pitch_from_upright": None if not np.isfinite(chk.tilt[0])
+                             else round(chk.tilt[0] - core.PITCH_DEG, 1),
+                             "eye_line": None if not np.isfinite(chk.tilt[1]) else round(chk.tilt[1], 1)},
            "landmark_median_mm": None if not np.isfinite(chk.median_mm) else round(chk.median_mm, 2),
            "landmarks": {k: {"distance_mm": None if not np.isfinite(d) else round(d, 2),
                              "agrees": chk.agrees[k]} for k, d in chk.distance_mm.items()},

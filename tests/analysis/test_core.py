@@ -1,0 +1,113 @@
+"""The analysis check: its frames and confidence arithmetic (no models), and on generated
+HM08 heads (the pinned anny and mediapipe wheels): the true frame and landmarks pass, a
+wrong frame or landmarks one feature off do not."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tasks.analysis import core
+from tasks.analysis.task import THRESHOLD
+from tasks.faceprior import models as fm
+from tasks.sources import core as sources
+
+
+def test_hypotheses_keep_the_symmetry_plane_and_start_with_the_found_frame():
+    hyps = core.hypotheses()
+    assert len(hyps) == 2 * 360 // core.STEP_DEG
+    assert hyps[0][0] == "as found" and np.array_equal(hyps[0][1], np.eye(3))
+    assert len({n for n, _ in hyps}) == len(hyps)
+    for _, R in hyps:
+        assert np.allclose(R @ R.T, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
+        assert np.isclose(abs(R[2, 2]), 1.0)  # +Z (the plane normal) maps to +-Z
+    # every rotation appears once
+    keys = {tuple(np.round(R, 6).ravel()) for _, R in hyps}
+    assert len(keys) == len(hyps)
+
+
+def test_confidence_parts():
+    p = core.confidence(0.9, 0.1, 3.0)
+    assert p == {"face": 0.9, "margin": 1.0, "tilt": 1.0, "agreement": 1.0}
+    # a clearly better frame elsewhere: margin 0; a tie: 0.5
+    assert core.confidence(0.6, 0.8, 3.0)["margin"] == 0.0
+    assert core.confidence(0.8, 0.8, 3.0)["margin"] == pytest.approx(0.5)
+    # tilted by more than PITCH_ZERO_DEG, or the eye line far from level: tilt 0
+    assert core.confidence(0.9, 0.1, 3.0, (core.PITCH_DEG + core.PITCH_ZERO_DEG + 1, 0.0))["tilt"] == 0.0
+    assert core.confidence(0.9, 0.1, 3.0, (core.PITCH_DEG - core.PITCH_ZERO_DEG - 1, 0.0))["tilt"] == 0.0
+    assert core.confidence(0.9, 0.1, 3.0, (core.PITCH_DEG, core.EYE_LINE_ZERO_DEG))["tilt"] == 0.0
+    assert core.confidence(0.9, 0.1, 3.0, (float("nan"), 0.0))["tilt"] == 0.0
+    # landmarks far off: agreement 0
+    assert core.confidence(0.9, 0.1, core.AGREE_ZERO_MM + 1)["agreement"] == 0.0
+    assert core.confidence(0.9, 0.1, float("nan"))["agreement"] == 0.0
+    mid = (core.AGREE_FULL_MM + core.AGREE_ZERO_MM) / 2
+    assert core.confidence(0.9, 0.1, mid)["agreement"] == pytest.approx(0.5)
+
+
+def test_face_tilt_of_made_up_points():
+    from tasks.faceprior.core import MEDIAPIPE_INDEX as I
+
+    P = np.full((468, 3), np.nan)
+    for k, (x, y, z) in {"eye_outer_right": (0, 0.04, 0.045), "eye_inner_right": (0, 0.04, 0.015),
+                         "eye_inner_left": (0, 0.04, -0.015), "eye_outer_left": (0, 0.04, -0.045),
+                         "mouth_corner_right": (0.0, -0.03, 0.025),
+                         "mouth_corner_left": (0.0, -0.03, -0.025)}.items():
+        P[I[k]] = (x, y, z)
+    assert core.face_tilt(P) == pytest.approx((0.0, 0.0))
+    R = core._rot(2, 30.0)  # pitched 30 deg about +Z: +Y turns towards -X
+    pitch, eye = core.face_tilt(P @ R.T)
+    assert pitch == pytest.approx(-30.0) and eye == pytest.approx(0.0, abs=1e-9)
+    P[I["mouth_corner_left"]] = np.nan
+    assert np.isnan(core.face_tilt(P)[0])
+
+
+@pytest.fixture(scope="module")
+def models(sources_dir):
+    return fm.load_models(sources_dir)
+
+
+@pytest.fixture(scope="module")
+def heads(sources_dir):
+    from tasks.heads.core import NEUTRAL_SPEC, load_head_data, make_head, random_spec
+
+    data = load_head_data(sources.acquire("anny", sources_dir))
+    return [make_head(data, NEUTRAL_SPEC), make_head(data, random_spec(902, modifiers=data.modifiers))]
+
+
+def _truth(h):
+    T = np.linalg.inv(h.T_canonical_to_target)
+    L = {k: np.asarray(p, np.float64) @ T[:3, :3].T + T[:3, 3] for k, p in h.landmarks.items()}
+    return T, L
+
+
+@pytest.mark.sources
+@pytest.mark.parametrize("which", [0, 1])
+def test_true_frame_passes_and_a_wrong_one_does_not(models, heads, which):
+    h = heads[which]
+    T, L = _truth(h)
+    ok = core.check_frame(h.V, h.F, T, L, models)
+    assert ok.confidence >= THRESHOLD, (ok.parts, ok.best_other_name)
+    assert ok.median_mm < core.AGREE_FULL_MM
+    assert not core.reasons(ok, THRESHOLD)
+    # the frames the orientation can mistake for the right one, with the rules' landmarks
+    # carried along (what a run in that frame would hand on)
+    for deg, flip in ((25, False), (-25, False), (90, False), (180, False), (0, True)):
+        R = core._rot(2, deg)
+        if flip:
+            R = core._rot(0, 180.0) @ R
+        A = np.eye(4)
+        A[:3, :3] = R
+        bad = core.check_frame(h.V, h.F, A @ T, {k: R @ p for k, p in L.items()}, models)
+        assert bad.confidence < THRESHOLD, (deg, flip, bad.parts)
+        assert any("orientation" in r or "no clear face" in r for r in core.reasons(bad, THRESHOLD)), deg
+
+
+@pytest.mark.sources
+def test_landmarks_one_feature_off_are_flagged(models, heads):
+    h = heads[0]
+    T, L = _truth(h)
+    # every landmark slid up the face by about one feature (25 mm at template scale)
+    up = {k: p + np.array([0.0, 0.025, 0.0]) for k, p in L.items()}
+    chk = core.check_frame(h.V, h.F, T, up, models)
+    assert chk.parts["agreement"] < THRESHOLD and chk.confidence < THRESHOLD
+    assert any("disagree" in r for r in core.reasons(chk, THRESHOLD))
