@@ -276,6 +276,8 @@ def _result(job: dict, status: str, seconds: float, *, reason: str = "", log: st
             "orchestrated_by_prefect": report.get("orchestrated_by_prefect"),
             "quality": {
                 "orientation_confidence": (report.get("orientation") or {}).get("confidence"),
+                "analysis_confidence": (report.get("analysis") or {}).get("confidence"),
+                "needs_review": bool((report.get("analysis") or {}).get("needs_review")),
                 "low_confidence_landmarks": sorted(k for k, v in conf.items() if v < LOW_LANDMARK_CONFIDENCE),
                 "clean_watertight": (report.get("clean") or {}).get("watertight"),
                 "head_cut": (report.get("headcut") or {}).get("cut"),
@@ -532,11 +534,14 @@ def _summary_rows(results: list[dict]) -> list[list[str]]:
     for r in results:
         q = r.get("quality") or {}
         oc = q.get("orientation_confidence")
+        ac = q.get("analysis_confidence")
         low = q.get("low_confidence_landmarks")
         rows.append([
             r["name"], r["status"], f"{r['seconds']:.1f}",
             f"{r['steps_ran']}/{r['steps_reused']}" if "steps_ran" in r else "-",
             f"{oc:.2f}" if isinstance(oc, (int, float)) else "-",
+            f"{ac:.2f}" if isinstance(ac, (int, float)) else "-",
+            "NEEDS REVIEW" if q.get("needs_review") else "",
             str(len(low)) if low is not None else "-",
             {True: "yes", False: "no"}.get(q.get("clean_watertight"), "-"),
             {True: "yes", False: "no"}.get(q.get("head_cut"), "-"),
@@ -545,8 +550,8 @@ def _summary_rows(results: list[dict]) -> list[list[str]]:
     return rows
 
 
-_COLUMNS = ["name", "status", "seconds", "ran/reused", "orient conf", "low-conf lm", "watertight",
-            "head cut", "reason"]
+_COLUMNS = ["name", "status", "seconds", "ran/reused", "orient conf", "analysis conf", "review",
+            "low-conf lm", "watertight", "head cut", "reason"]
 
 
 def format_table(results: list[dict]) -> str:
@@ -575,8 +580,10 @@ def index_html(summary: dict) -> str:
 <p>folder <code>{e(summary['dir'])}</code>, {e(summary['finished'])}: {c['done']} of {c['total']} done,
 {c['failed']} failed, {summary['seconds']:.1f} s with {summary['jobs']} jobs (exit code {summary['exit_code']})</p>
 <table><tr>{head}</tr>{''.join(body)}</table>
-<p>ran/reused: pipeline steps computed / taken from the cache; low-conf lm: landmarks with
-confidence below {LOW_LANDMARK_CONFIDENCE}.</p>
+<p>ran/reused: pipeline steps computed / taken from the cache; analysis conf: the face-prior
+check of the head, frame and landmarks; review: NEEDS REVIEW where it was below its threshold
+and the run went on because <code>analysis.accept_low_confidence</code> was set; low-conf lm:
+landmarks with confidence below {LOW_LANDMARK_CONFIDENCE}.</p>
 </body></html>
 """
 

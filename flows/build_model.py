@@ -2,13 +2,17 @@
 feeds what. Steps that exist so far:
 
     ingest -> clean -> headcut -> levelset ----------------------------.
-                              -> orient -> curvature -> landmarks [-> landmarks_edit]
+                              -> orient -> curvature -> landmarks [-> landmarks_edit] -> analysis
                                  -> curves [-> curves_edit] -> surface_morph -> volume_morph
                                     -> collisions -> remesh -> export_model (OUT/<name>/model/)
                                  surface_morph + levelset -> ears_horns -> remesh
 
 The template (flows/build_template.py) is part of the DAG: its steps are cache hits once
 it is built (``--template`` / ``--set template_*.X=Y`` choose its settings).
+
+``analysis`` is a gate: it checks the head cut, frame and landmarks against a learned face
+prior and stops the run (exit code 2) when it is not sure; nothing after it reads its
+output, so accepting a low confidence changes no later step's cache key.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from prefect import flow
 
 from tasks._step import FileInput
 from tasks._store import Ref
+from tasks.analysis.task import analysis
 from tasks.clean.task import clean, levelset
 from tasks.curvature.task import curvature
 from tasks.curves.task import curves
@@ -33,10 +38,11 @@ from tasks.collisions.task import collisions
 from tasks.remesh.task import remesh
 from tasks.ears_horns.task import ears_horns
 from tasks.export.model import export_model
+from tasks.sources.task import pin_params, sources
 from flows.build_template import template_params, template_steps
 
 #: Steps of the per-target DAG, in order; ``--set STEP.PARAM=VALUE`` names them.
-STEPS = (ingest, clean, headcut, levelset, orient, curvature, landmarks, landmarks_edit, curves,
+STEPS = (ingest, clean, headcut, levelset, orient, curvature, landmarks, landmarks_edit, analysis, curves,
          curves_edit, surface_morph, volume_morph, ears_horns, collisions, remesh, export_model)
 
 
@@ -70,7 +76,11 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
         lm = landmarks_edit(landmarks=lm["landmarks"], edited=edits["landmarks"], mesh=hc["mesh"],
                             orientation=ori["orientation"])
         edit_reports["landmarks"] = lm["report"]
-    out = {"edit_reports": edit_reports, "input": raw["mesh"], "clean": cl["mesh"], "clean_maps": cl["maps"],
+    face_models = sources(**pin_params("mediapipe"))["manifest"]
+    an = analysis(mesh=hc["mesh"], orientation=ori["orientation"], landmarks=lm["landmarks"],
+                  models=face_models, **p["analysis"])
+    out = {"analysis_report": an["report"], "analysis_preview": an.get("preview"),
+           "edit_reports": edit_reports, "input": raw["mesh"], "clean": cl["mesh"], "clean_maps": cl["maps"],
            "clean_report": cl["report"], "head": hc["mesh"], "headcut_report": hc["report"],
            "levelset": ls["levelset"], "orientation": ori["orientation"], "profile": ori["profile"],
            "curvature": cv["curvature"], "landmarks": lm["landmarks"]}

@@ -77,6 +77,7 @@ def _report(name: str, scan: str, fr, store, outs: dict) -> dict:
         "headcut": store.load_json(outs["headcut_report"]),
         "orientation": _orientation_summary(store.load_json(outs["orientation"])),
         "landmark_confidence": store.load_json(outs["landmarks"])["confidence"],
+        **({"analysis": store.load_json(outs["analysis_report"])} if outs.get("analysis_report") else {}),
         **{k: store.load_json(outs[r]) for k, r in (("curves", "curves_report"), ("surface_morph", "surface_report"),
                                                      ("volume_morph", "volume_report"),
                                                      ("collisions", "collisions_report"),
@@ -116,6 +117,8 @@ def _run_target(args, flow_obj, kwargs: dict, name: str, scan_label: str, files,
     for k, r in edit_reps.items():
         for n in report["edit_notes"][k]:
             print(f"anatomorph: {k}: {n}", file=sys.stderr)
+    for w in (report.get("analysis") or {}).get("warnings", []):
+        print(f"anatomorph: WARNING: {out_name} needs review: {w}", file=sys.stderr)
     # a file that changes nothing is no edit: later runs treat it as anatomorph's own
     in_force = {k: v for k, v in edits.items() if k not in edit_reps or edit_reps[k]["edited"]}
     # an edited file stays as the person wrote it (the store has the applied version)
@@ -145,7 +148,7 @@ _TARGET_FILES = {"clean.ply": "clean", "head.ply": "head", "levelset.npz": "leve
                  "landmarks.json": "landmarks", "orientation.json": "orientation",
                  "curves.json": "curves", "curves.png": "curves_preview",
                  "curves_2d.png": "curves_preview_2d", "surface.ply": "surface",
-                 "surface.png": "surface_preview"}
+                 "surface.png": "surface_preview", "analysis.png": "analysis_preview"}
 
 
 def cmd_run(args) -> int:
