@@ -18,7 +18,10 @@ person would:
    the symmetry-plane normal in steps of :data:`STEP_DEG`, also upside down (a rotation
    of 180 deg about the forward axis). These are the frames the orientation can mistake
    for the right one (a chin or a brow taken for the nose, up for down) without moving
-   the symmetry plane. When one of them shows the face better, the found frame is wrong.
+   the symmetry plane. When one of them shows the face as well or better, the found
+   frame is wrong. The nearest of them (the head nodded by 45 deg) still shows a face,
+   so a right frame leads by little (:data:`MARGIN_FULL`); the part asks that the found
+   frame be the best one, not that it be far ahead.
 3. **Agreement of the landmarks**: the distance, at template scale, between each rule
    landmark and the detector's point of the same name (:data:`MEDIAPIPE_INDEX`); when the
    frame is right but the rules latched onto the wrong feature, the median is large.
@@ -40,22 +43,33 @@ from tasks.faceprior.core import MEDIAPIPE_INDEX, face_prior
 
 __all__ = ["STEP_DEG", "Check", "hypotheses", "check_frame", "confidence", "AGREE_MM"]
 
-#: rotation step of the alternative frames (degrees); BlazeFace finds faces turned in the
-#: image plane by up to about half of this, so no frame is missed between two steps
+#: rotation step of the alternative frames (degrees). The turns about the symmetry-plane
+#: normal nod the head (the frontal camera looks along +X): a face nodded by 45 deg still
+#: scores 0.37-0.85, so a frame 45 deg off is beaten by the neighbour that is the true one
+#: (by 0.06 or more on 42 right results turned 45 deg, bench/frames.py --perturb). Frames
+#: only 20-30 deg off are not told reliably from right ones: the detector's preferred nod
+#: varies by about +-20 deg between right results (peak of the three upright scores).
 STEP_DEG = 45
-#: a landmark agrees with the detector within this distance (template-scale mm): the
-#: detector's own error at the 90th percentile (about 4-7 mm, bench/faceprior.py) plus
-#: the rules' (about 2-3 mm); the alar base and the chin are defined a little
-#: differently by the two and get more room
-AGREE_MM = {name: 8.0 for name in MEDIAPIPE_INDEX} | {"alar_left": 10.0, "alar_right": 10.0,
-                                                     "chin": 12.0}
+#: a landmark agrees with the detector within this distance (template-scale mm): the 95th
+#: percentile of the rule-detector distance of rule landmarks within 6 mm of the truth on
+#: right frames is 4.5-7 mm for most landmarks (bench/frames.py); the bridge (the
+#: detector's point sits higher on the nose: p95 9.2, max 10.1) and the alar base (p95
+#: 10.1, max 12.4) get more room, the chin (p95 10.3) too. With these, 46 of 48 rule
+#: landmarks more than 10 mm off (on another feature) disagree, and 11 of 543 within
+#: 6 mm do; the two missed and most false ones are outer eye corners, which the detector
+#: itself misses by 15-20 mm on a few heads.
+AGREE_MM = {name: 8.0 for name in MEDIAPIPE_INDEX} | {"nose_bridge": 11.0, "alar_left": 12.0,
+                                                     "alar_right": 12.0, "chin": 12.0}
 #: the margin part is 1 when the found frame's evidence exceeds the best other frame's by
-#: this much (right frames of human heads lead by 0.3 or more)
-MARGIN_FULL = 0.2
+#: this much: right frames lead every other frame tried by 0.037 or more (the closest are
+#: the 45 deg nods), frames 45 deg off trail by 0.06 or more; at the threshold (0.5) a lead
+#: of 0.025 is needed, inside that gap and nearer the right frames' side
+MARGIN_FULL = 0.05
 #: the agreement part falls linearly from 1 at AGREE_FULL_MM to 0 at AGREE_ZERO_MM of
-#: median landmark disagreement
-AGREE_FULL_MM = 6.0
-AGREE_ZERO_MM = 16.0
+#: median landmark disagreement: right results' medians are 7.4 mm at most (p95 5.5), rule
+#: landmarks on the wrong features gave 21.7 mm or more; 0.5 falls at 14 mm, midway
+AGREE_FULL_MM = 8.0
+AGREE_ZERO_MM = 20.0
 
 
 def _rot(axis: int, deg: float) -> np.ndarray:

@@ -19,8 +19,12 @@ from tasks.errors import InputError, MeshError, SourceError
 from tasks.faceprior.models import load_models
 from tasks.sources.task import sources_root
 
-#: the analysis confidence below which a run stops (bench/frames.py calibrates it on
-#: labelled meshes: right results above it, wrong ones below)
+#: the analysis confidence below which a run stops. bench/frames.py on the labelled
+#: development set: right results score 0.74 or more, a wrong frame, landmarks on the
+#: wrong features and a non-humanoid 0.00, frames turned 45 deg from right ones 0.00; 0.5
+#: lies in that gap, each part's constants put their own 0.5 mid-way too (tasks.analysis.
+#: core). Frames only 20-30 deg off can pass, and so can a right frame with a few rule
+#: landmarks on other features: those landmarks are listed in the warnings.
 THRESHOLD = 0.5
 
 
@@ -63,6 +67,11 @@ def analysis(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, models: Ref, *,
             "`--set orient.frame=...`, or go on with `--set analysis.accept_low_confidence=true`")
     warnings = [] if ok else [f"analysis confidence {conf:.2f} below {threshold:.2f}, accepted on request: "
                               + "; ".join(why)]
+    review = sorted(k for k, a in chk.agrees.items() if not a)
+    if review:  # accepted or not: a landmark the detector puts elsewhere is often on another feature
+        warnings.append("landmarks the face detector places elsewhere (check them in the preview): "
+                        + ", ".join(f"{k} {chk.distance_mm[k]:.0f} mm" if np.isfinite(chk.distance_mm[k])
+                                    else f"{k} (no detector point on the mesh)" for k in review))
     rep = {"confidence": round(conf, 4), "threshold": threshold, "needs_review": not ok,
            "parts": {k: round(v, 4) for k, v in chk.parts.items()},
            "face_evidence": round(chk.evidence, 4), "best_other_frame": chk.best_other_name,
@@ -71,7 +80,7 @@ def analysis(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, models: Ref, *,
            "landmark_median_mm": None if not np.isfinite(chk.median_mm) else round(chk.median_mm, 2),
            "landmarks": {k: {"distance_mm": None if not np.isfinite(d) else round(d, 2),
                              "agrees": chk.agrees[k]} for k, d in chk.distance_mm.items()},
-           "warnings": warnings, "models": mdl.label}
+           "landmarks_to_review": review, "warnings": warnings, "models": mdl.label}
     out = {"report": ctx.store.put_json(rep)}
     if previews:
         from tasks.analysis import preview
