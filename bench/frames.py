@@ -422,7 +422,14 @@ def check_class(r) -> str | None:
 
 
 CHECK_HEAD = (f"{'case':<40} {'kind':<16} {'status':<16} {'conf':>5} {'face':>5} {'margin':>6} "
-              f"{'agree':>5} {'evid':>5} {'other':>5} {'med_mm':>6} {'sec':>5}  best other frame")
+              f"{'agree':>5} {'evid':>5} {'other':>5} {'med_mm':>6} {'flag':>4} {'sec':>5}  best other frame")
+
+
+def flagged(c) -> list[str]:
+    """Landmarks whose rule-detector distance exceeds AGREE_MM (or has no detector point)."""
+    from tasks.analysis.core import AGREE_MM
+
+    return [k for k, d in c["distance_mm"].items() if d is None or d > AGREE_MM[k]]
 
 
 def check_line(r) -> str:
@@ -431,7 +438,7 @@ def check_line(r) -> str:
     p = c["parts"]
     return (f"{r['name']:<40} {r['kind']:<16} {st:<16} {c['confidence']:5.2f} {p['face']:5.2f} "
             f"{p['margin']:6.2f} {p['agreement']:5.2f} {c['evidence']:5.2f} {c['best_other']:5.2f} "
-            f"{_f(c['median_mm']):>6} {c['seconds']:5.1f}  {c['best_other_name']}"
+            f"{_f(c['median_mm']):>6} {len(flagged(c)):>4} {c['seconds']:5.1f}  {c['best_other_name']}"
             + (f" ({c['best_other_axis_deg']:.0f} deg off)" if c["best_other_axis_deg"] is not None else ""))
 
 
@@ -455,12 +462,18 @@ def threshold_table(rows, threshold: float) -> list[str]:
         lo, hi = min(good), max(bad)
         out.append(f"smallest right {lo:.3f}, largest wrong or negative {hi:.3f}: "
                    + (f"gap {lo - hi:.3f}" if lo > hi else f"overlap {hi - lo:.3f}"))
-    out.append(f"{'threshold':>9} {'right refused':>14} {'wrong accepted':>15} {'negative accepted':>18}")
+    turned: dict[int, list] = {}
+    for r in rows:
+        for q in r.get("perturbed", []):
+            turned.setdefault(abs(int(round(q["deg"]))), []).append(q["confidence"])
+    out.append(f"{'threshold':>9} {'right refused':>14} {'wrong accepted':>15} {'negative accepted':>18}"
+               + "".join(f" {f'turned {d} accepted':>18}" for d in sorted(turned)))
     ts = sorted({round(x, 2) for x in np.arange(0.1, 0.951, 0.05)} | {threshold})
     for t in ts:
         out.append(f"{t:>9.2f} {sum(c < t for c in good):>8} / {len(good):<3} "
                    f"{sum(c >= t for c, _ in pop['wrong']):>9} / {len(pop['wrong']):<3} "
                    f"{sum(c >= t for c, _ in pop['negative']):>12} / {len(pop['negative']):<3}"
+                   + "".join(f" {sum(c >= t for c in turned[d]):>12} / {len(turned[d]):<3}" for d in sorted(turned))
                    + ("   <- THRESHOLD (tasks/analysis/task.py)" if t == threshold else ""))
     return out
 
