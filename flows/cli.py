@@ -117,8 +117,10 @@ def _run_target(args, flow_obj, kwargs: dict, name: str, scan_label: str, files,
     for k, r in edit_reps.items():
         for n in report["edit_notes"][k]:
             print(f"anatomorph: {k}: {n}", file=sys.stderr)
-    for w in (report.get("analysis") or {}).get("warnings", []):
-        print(f"anatomorph: WARNING: {out_name} needs review: {w}", file=sys.stderr)
+    an = report.get("analysis") or {}
+    for w in an.get("warnings", []):
+        what = "needs review" if an.get("needs_review") else "warning"
+        print(f"anatomorph: WARNING: {out_name} {what}: {w}", file=sys.stderr)
     # a file that changes nothing is no edit: later runs treat it as anatomorph's own
     in_force = {k: v for k, v in edits.items() if k not in edit_reps or edit_reps[k]["edited"]}
     # an edited file stays as the person wrote it (the store has the applied version)

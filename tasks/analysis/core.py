@@ -18,7 +18,10 @@ person would:
    the symmetry-plane normal in steps of :data:`STEP_DEG`, also upside down (a rotation
    of 180 deg about the forward axis). These are the frames the orientation can mistake
    for the right one (a chin or a brow taken for the nose, up for down) without moving
-   the symmetry plane. When one of them shows the face better, the found frame is wrong.
+   the symmetry plane. When one of them shows the face clearly better, the found frame
+   is wrong. The nearest of them (the head nodded by 45 deg) still shows a face, so a
+   right frame leads by little (:data:`MARGIN_FULL`); the part asks that the found frame
+   be the best one, not that it be far ahead.
 3. **Tilt of the face**: the face evidence hardly changes when a face is pitched by 20-30
    deg, and the alternative frames are 45 deg apart, so neither sees a frame tilted by
    less. The detector's eye and mouth points, carried back onto the mesh, do: the angle
@@ -46,19 +49,28 @@ from tasks.faceprior.core import MEDIAPIPE_INDEX, face_prior
 
 __all__ = ["STEP_DEG", "Check", "hypotheses", "check_frame", "confidence", "face_tilt", "AGREE_MM"]
 
-#: rotation step of the alternative frames (degrees); BlazeFace finds faces turned in the
-#: image plane by up to about half of this, so no frame is missed between two steps
+#: rotation step of the alternative frames (degrees). The turns about the symmetry-plane
+#: normal nod the head (the frontal camera looks along +X): a face nodded by 45 deg still
+#: scores 0.37-0.85, so a frame 45 deg off is beaten by the neighbour that is the true one
+#: (by 0.06 or more on 42 right results turned 45 deg, bench/frames.py --perturb). Frames
+#: only 20-30 deg off are not told from right ones by these scores (the detector's
+#: preferred nod varies by about +-20 deg between right results): the tilt part sees them.
 STEP_DEG = 45
-#: a landmark agrees with the detector within this distance (template-scale mm): the
-#: detector's own error at the 90th percentile (about 4-7 mm, bench/faceprior.py) plus
-#: the rules' (about 2-3 mm); the alar base and the chin are defined a little
-#: differently by the two and get more room
-AGREE_MM = {name: 8.0 for name in MEDIAPIPE_INDEX} | {"alar_left": 10.0, "alar_right": 10.0,
-                                                     "chin": 12.0}
+#: a landmark agrees with the detector within this distance (template-scale mm): the 95th
+#: percentile of the rule-detector distance of rule landmarks within 6 mm of the truth on
+#: right frames is 4.5-7 mm for most landmarks (bench/frames.py); the bridge (the
+#: detector's point sits higher on the nose: p95 9.2, max 10.1) and the alar base (p95
+#: 10.1, max 12.4) get more room, the chin (p95 10.3) too. With these, 46 of 48 rule
+#: landmarks more than 10 mm off (on another feature) disagree, and 11 of 543 within
+#: 6 mm do; the two missed and most false ones are outer eye corners, which the detector
+#: itself misses by 15-20 mm on a few heads.
+AGREE_MM = {name: 8.0 for name in MEDIAPIPE_INDEX} | {"nose_bridge": 11.0, "alar_left": 12.0,
+                                                     "alar_right": 12.0, "chin": 12.0}
 #: the margin part is 1 when the found frame's evidence leads the best other frame's by
-#: this much, 0 when it trails by as much, 0.5 at a tie: a face pitched 45 deg still scores
-#: 0.8 (true frames of generated heads lead their 45 deg neighbours by 0.09-0.11), so only
-#: a frame that is clearly better says the found one is wrong
+#: this much, 0 when it trails by as much, 0.5 at a tie: right frames lead every other
+#: frame tried by 0.037 or more (the closest are the 45 deg nods, which still show a
+#: face), frames 45 deg off trail by 0.06 or more (bench/frames.py), so the tie sits in
+#: that gap and only a frame that is clearly better says the found one is wrong
 MARGIN_FULL = 0.05
 #: angle (deg) of the line from the mouth corners' midpoint to the eye corners' midpoint
 #: in the canonical frame's symmetry plane, measured from +Y towards +X (forward): the
@@ -70,9 +82,10 @@ PITCH_DEG = -8.5
 PITCH_FULL_DEG, PITCH_ZERO_DEG = 10.0, 22.0
 EYE_LINE_FULL_DEG, EYE_LINE_ZERO_DEG = 10.0, 25.0
 #: the agreement part falls linearly from 1 at AGREE_FULL_MM to 0 at AGREE_ZERO_MM of
-#: median landmark disagreement
-AGREE_FULL_MM = 6.0
-AGREE_ZERO_MM = 16.0
+#: median landmark disagreement: right results' medians are 7.4 mm at most (p95 5.5), rule
+#: landmarks on the wrong features gave 21.7 mm or more; 0.5 falls at 14 mm, midway
+AGREE_FULL_MM = 8.0
+AGREE_ZERO_MM = 20.0
 
 
 def _rot(axis: int, deg: float) -> np.ndarray:

@@ -22,7 +22,8 @@ def test_low_confidence_stops_the_run_unless_accepted(tmp_path, prefect_server, 
     assert main(base) == 0
     rep = json.loads((out / "doubt" / "report.json").read_text())
     a = rep["analysis"]
-    assert a["needs_review"] is False and a["warnings"] == [] and a["confidence"] >= a["threshold"]
+    assert a["needs_review"] is False and a["confidence"] >= a["threshold"]
+    assert not any("accepted on request" in w for w in a["warnings"])
     assert set(a["parts"]) == {"face", "margin", "tilt", "agreement"}
     assert (out / "doubt" / "analysis.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "NEEDS REVIEW" not in (out / "doubt" / "report.html").read_text()
