@@ -72,12 +72,15 @@ def _verified(tree: Path, pin: sources.Pin, rel: str) -> Path:
 
 def _interpreter(path: Path, num_threads: int):
     try:
-        from ai_edge_litert.interpreter import Interpreter
+        from ai_edge_litert.interpreter import Interpreter, OpResolverType
     except ImportError:
         raise SourceError("the face prior needs the ai-edge-litert package "
                           "(pip install ai-edge-litert)") from None
     try:
-        it = Interpreter(model_path=str(path), num_threads=num_threads)
+        # the built-in kernels without the XNNPACK delegate: a few ms more per call, and
+        # the runtime prints nothing to the run's stderr
+        it = Interpreter(model_path=str(path), num_threads=num_threads,
+                         experimental_op_resolver_type=OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES)
         it.allocate_tensors()
     except (ValueError, RuntimeError) as err:
         raise SourceError(f"model file unreadable by the TFLite runtime: {path} "
