@@ -20,11 +20,11 @@ from tasks.faceprior.models import load_models
 from tasks.sources.task import sources_root
 
 #: the analysis confidence below which a run stops. bench/frames.py on the labelled
-#: development set: right results score 0.74 or more, a wrong frame, landmarks on the
-#: wrong features and a non-humanoid 0.00, frames turned 45 deg from right ones 0.00; 0.5
-#: lies in that gap, each part's constants put their own 0.5 mid-way too (tasks.analysis.
-#: core). A frame tilted by less than about 20 deg can pass (the tilt part), and so can a
-#: right frame with a few rule landmarks on other features: those are listed in the warnings.
+#: development set: right results score 0.71 or more; a wrong frame, landmarks on the
+#: wrong features, a non-humanoid, and right frames turned by 30 or 45 deg score 0.00
+#: (turned by 20 deg: a few pass); 0.5 lies in that gap, and each part's constants put
+#: their own 0.5 mid-way too (tasks.analysis.core). A right frame with a few rule landmarks
+#: on other features can pass: those landmarks are listed in the warnings.
 THRESHOLD = 0.5
 
 

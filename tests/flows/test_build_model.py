@@ -25,6 +25,8 @@ def _scan(path: Path, head_ply: Path) -> Path:
 
 
 MODEL = ("ingest", "clean", "headcut", "levelset", "orient", "curvature", "landmarks")
+#: the steps of an ``--until landmarks`` run: the analysis stages and the gate with its models
+GATED = MODEL + ("sources", "analysis")
 
 
 def _steps(out: Path, name: str) -> dict[str, dict]:
@@ -85,12 +87,12 @@ def test_cached_steps_are_prefect_tasks_in_state_cached(tmp_path, prefect_server
             for _ in range(300):  # task-run states are recorded asynchronously
                 runs = client.read_task_runs(flow_run_filter=FlowRunFilter(
                     id=FlowRunFilterId(any_=[state.state_details.flow_run_id])))
-                if len(runs) == len(MODEL) and all(r.state is not None and r.state.is_final() for r in runs):
+                if len(runs) == len(GATED) and all(r.state is not None and r.state.is_final() for r in runs):
                     break
                 time.sleep(0.2)
     assert state.is_completed()
     names = {r.name: r.state.name for r in runs}
-    assert names == {s: "Cached" for s in MODEL}
+    assert names == {s: "Cached" for s in GATED}
 
 
 @pytest.mark.sources
