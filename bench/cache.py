@@ -1,5 +1,5 @@
 """What the cache saves: cold run, cache-hit re-run, re-run after a one-point curve edit,
-and a batch of N targets sharing one template (issue 10; the logic of bench/rerun.py).
+and a batch of N targets sharing one template (the logic of bench/rerun.py).
 
     nice -n 10 .venv/bin/python bench/cache.py [--batch 3] [--seed 4000]
 

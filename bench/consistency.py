@@ -1,4 +1,4 @@
-"""Cross-character consistency of the muscle simulation (issue 7): the same preset on 5
+"""Cross-character consistency of the muscle simulation: the same preset on 5
 different targets, the mouth-corner motion under ``smile`` normalised by face size.
 
 Usage::
@@ -35,7 +35,7 @@ model's neutral skin, ``face`` = the outer eye corners and ``nc`` = nose_bridge-
 canonical frame, Newton iterations, relative residual, inverted tets and simulate step
 seconds (from ``report.json``), and the wall seconds of ``anatomorph run`` and of the
 smile ``simulate`` command. ``spread`` = max/min - 1 of the per-target mean
-(issue 7 goal: <= 25 %), ``dev`` = max |x - median| / median. The template row (the same
+(goal: <= 25 %), ``dev`` = max |x - median| / median. The template row (the same
 preset on the template itself, canonical, through the cached flow) is a reference and
 not part of the spread.
 
@@ -50,7 +50,7 @@ flesh, fibres from the morphed muscles, frontalis origin anchored; models 51-65k
            ict_dev_1  0.0585  0.0653 +0.0396 +0.0378  0.0484   5.51   89.0    3  1.4e-07   0  0.742   45.3   509.6   68.2  arbitrary units
            ict_dev_3  0.0584  0.0532 +0.0298 +0.0382  0.0417   5.04   90.3    4  6.3e-11   0  0.737   31.5   670.7   40.0  m units, remeshed
             template  0.0649  0.0649 +0.0422 +0.0362  0.0517   5.64   86.8    3  1.9e-07   0  0.676   13.7     0.0   15.0  canonical, cached flow
-    spread over 5 targets of |d|/face (outer eye corners): max/min - 1 = 29.9 %, max |x - median| / median = 13.1 % (median 0.0640)  [issue 7 goal <= 25 %: NOT met]
+    spread over 5 targets of |d|/face (outer eye corners): max/min - 1 = 29.9 %, max |x - median| / median = 13.1 % (median 0.0640)  [goal <= 25 %: NOT met]
     spread over 5 targets of |d|/(nose_bridge-chin): max/min - 1 = 38.8 %, max |x - median| / median = 19.9 % (median 0.0521)
     spread over 5 targets of |d| mm canonical: max/min - 1 = 12.9 %, max |x - median| / median = 8.8 % (median 5.5117)
     spread over all 10 corners of |d|/face: max/min - 1 = 42.6 %, max dev from median 18.8 %
@@ -84,7 +84,7 @@ load average 3.5-6.5; default template 68,926 tets; ``--jobs 2``; models 45-51k 
            hm08_7004  0.0589  0.0598 +0.0328 +0.0461  0.0422   4.23   71.2    4  8.0e-10   0  0.661   35.2   284.8   47.9  cm x0.70, remeshed, 12436 tri
            hm08_7003  0.0571  0.0572 +0.0334 +0.0352  0.0442   4.72   82.5    3  5.0e-07   0  0.705   23.7   343.7   36.4  m x0.79, 8788 tri
             template  0.0649  0.0649 +0.0422 +0.0362  0.0517   5.64   86.8    3  1.9e-07   0  0.676   14.8     0.0   15.7  canonical, cached flow
-    spread over 5 targets of |d|/face (outer eye corners): max/min - 1 = 27.3 %, max |x - median| / median = 22.6 % (median 0.0594)  [issue 7 goal <= 25 %: NOT met]
+    spread over 5 targets of |d|/face (outer eye corners): max/min - 1 = 27.3 %, max |x - median| / median = 22.6 % (median 0.0594)  [goal <= 25 %: NOT met]
     spread over 5 targets of |d|/(nose_bridge-chin): max/min - 1 = 24.1 %, max |x - median| / median = 18.6 % (median 0.0442)
     spread over 5 targets of |d| mm canonical: max/min - 1 = 37.0 %, max |x - median| / median = 18.5 % (median 5.1864)
     spread over all 10 corners of |d|/face: max/min - 1 = 28.5 %, max dev from median 23.5 %
@@ -457,7 +457,7 @@ def main(argv=None):
             s, dev, med = spread([t[key] for t in ok])
             print(f"spread over {len(ok)} targets of {what}: max/min - 1 = {s * 100:.1f} %, "
                   f"max |x - median| / median = {dev * 100:.1f} % (median {med:.4f})"
-                  + ("  [issue 7 goal <= 25 %: " + ("met" if s <= 0.25 else "NOT met") + "]" if key == "mm" else ""))
+                  + ("  [goal <= 25 %: " + ("met" if s <= 0.25 else "NOT met") + "]" if key == "mm" else ""))
         s, dev, med = spread([v for t in ok for v in (t["nL"], t["nR"])])
         print(f"spread over all {2 * len(ok)} corners of |d|/face: max/min - 1 = {s * 100:.1f} %, "
               f"max dev from median {dev * 100:.1f} %")

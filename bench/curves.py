@@ -1,4 +1,4 @@
-"""Feature-curve accuracy (§7, issue 5): distance (mm) from ground-truth contour points to
+"""Feature-curve accuracy (§7): distance (mm) from ground-truth contour points to
 the detected curve of the same name, median / p95 per curve.
 
 (a) HM08 varied heads (random pose, not remeshed: the HM08 topology gives exact ground

@@ -45,7 +45,7 @@ skin (largest move 10 mm, before capping the margin growth at 8x), eyes 184/180 
 lower teeth 37 -> 0, upper teeth 137 -> 51 (not resolved), tongue 4 -> 0; 3.8 % of the
 muscle-surface vertices lie outside the morphed skin (not handled here).
 
-2026-12-13 02:46-03:21 UTC (issue 6 quality work: muscles confined to the skin in
+2026-12-13 02:46-03:21 UTC (quality work: muscles confined to the skin in
 volume_morph, collisions driven by all samples, remesh quality pass), HM08 heads 0 and 1,
 defaults, no embedding; the box shared (load 8-10 in run 1, 4-5 in runs 2-3):
 
@@ -83,7 +83,7 @@ template's eye pockets: 568 of the template's own 3.5 % outside); the confinemen
 33-39 s of the volume morph on this loaded box; 0.14 % of the muscle vertices are inside
 the cranium or jaw (not handled).
 
-2026-12-13 03:30-03:51 UTC (issue 6: eyelids lifted apart during the remesh; remesh step
+2026-12-13 03:30-03:51 UTC (eyelids lifted apart during the remesh; remesh step
 v3, ``parts=co["parts"]`` passed so the eyelid region is the skin within the eye radius +
 8 mm of each eye), HM08 heads 0 and 1, defaults, no embedding, load 1.2-3. Columns of the
 ``eyelids`` line: ``risk`` = skin vertices of the eyelid region at fusion risk (facing
@@ -108,7 +108,7 @@ the probes' median distance to the new boundary; off = ``--set remesh.lid_open_r
     head 0 "off" min dihedral 1.58 (1 tet < 5 deg) is fTetWild's run-to-run variance on
     the code before (earlier runs of it: 0.49 / 6.05 / 5.63 / 1.05).
 
-2026-12-13 08:49-09:50 UTC (issue 6: quality guarantee + eyelid partners; remesh v3 code
+2026-12-13 08:49-09:50 UTC (quality guarantee + eyelid partners; remesh v3 code
 changed), HM08 heads 0 and 1, defaults, no embedding; the box heavily shared (load 4-8:
 the lead's 16-head batch, another engineer's runs; wall times ~3x CPU). New lines:
 ``mouth`` = the eyelid figures for the skin at risk outside the eyelid region (the lips),

@@ -1,4 +1,4 @@
-"""Peak memory of ``anatomorph run`` on a ~2M-triangle input (issue 9).
+"""Peak memory of ``anatomorph run`` on a ~2M-triangle input.
 
 The input: a generated HM08 head (tasks/heads, 8,788 triangles, cm) subdivided 4 times
 (midpoint subdivision, every triangle into 4): 2,249,728 triangles, written as a binary

@@ -1,4 +1,4 @@
-"""Checks of finished models (issue 6 "must show"), read from the output folders that
+"""Checks of finished models (the quality a model must show), read from the output folders that
 ``anatomorph run`` / ``anatomorph batch`` wrote: one row per ``OUT/<name>/``.
 
     nice -n 10 .venv/bin/python bench/models.py OUT [OUT/<name> ...] [--json FILE]
@@ -40,8 +40,8 @@ thresholds mean the same on every head. Columns:
   collision repair that ran away shows here (session 6: 25-208 mm on 9 of the 15 models
   before the teeth moves were capped).
 
-Last figures (2026-12-14 02:09-02:26 UTC, session 12, commit 2183ba7): the 16 heads of
-issue 6 (10 varied HM08 heads from bench/consistency.py's generator, seeds 7000-7009,
+Last figures (2026-12-14 02:09-02:26 UTC, session 12, commit 2183ba7): the 16
+development heads (10 varied HM08 heads from bench/consistency.py's generator, seeds 7000-7009,
 random pose, units and scale, every second one remeshed; the 6 heads of shared/data)
 through ``nice -n 5 anatomorph batch SCANS --out OUT --jobs 2`` (16/16 done in 1012.5 s,
 box otherwise quiet; ``run s``: the batch's wall time for the steps it ran, here the
@@ -65,7 +65,7 @@ surface morph, ears_horns, collisions, remesh and export)::
            ict_dev_3   56719    138  73416   0    5.35   0   0       1  0.996  0.998   0/126     0/3   837   9.40   2.3
          statue_igea  268686    137  48443   0   10.06   0   0       2  0.997  0.999    0/65    0/10   915  12.65   2.4
 
-Every point of issue 6 is met on all 16: 0 inverted tets, min dihedral 5.12-11.50 deg (0
+Every quality point is met on all 16: 0 inverted tets, min dihedral 5.12-11.50 deg (0
 tets under 5), 0 crossings among skin, cranium, jaw and eyes, every muscle within its rule
 (overall 0.979-0.998 of the muscle-surface vertices in a tet, 0.985-1.000 within 1 mm), no
 lid or lip gap bridged, the creature's ears/horns in the flesh (1739 tets beyond the skin,
@@ -87,8 +87,8 @@ What changed since session 11:
   gone: what the passes leave across is faired into the part (tasks/collisions/core.py
   ``retract``, the umbrella operator on the offending vertices, kept only if fewer are
   left): 3 passes, 11 jaw vertices, 0 crossings. In this batch it ran on that jaw only;
-  every other part converged or cleared, except the teeth (which the issue's list leaves
-  out and which keep their capped dents): 8-139 samples across the skin on 9 heads, at
+  every other part converged or cleared, except the teeth (which the list of quality points
+  leaves out and which keep their capped dents): 8-139 samples across the skin on 9 heads, at
   most 2.2 mm deep (ict_dev_1's upper teeth in the lip; report ``collisions``).
 - hm08_7003's right palpebral orbicularis oculi (session 11: 0.887 within 1 mm, rule 0.90;
   0.866-1.000 over the remeshes of sessions 10-12 at fTetWild's 4e-3 envelope, up to 3.2

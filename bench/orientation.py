@@ -1,4 +1,4 @@
-"""Orientation accuracy (§5, issue 4): 50 HM08 heads in random poses + the shared/data heads.
+"""Orientation accuracy (§5): 50 HM08 heads in random poses + the shared/data heads.
 
 Prints per-head axis error (max over X, Y, Z of the angle between recovered and true
 canonical axes), the summary (fraction <= 2 deg, count > 10 deg, median, time per head), the
@@ -7,7 +7,7 @@ meshes (front + side) are saved to /tmp/orient_png/.
 
 Run: ``.venv/bin/python bench/orientation.py [N [WORKERS]]`` (N = 0: only shared/data)
 
-Face-only mode (issues 4 and 11): ``.venv/bin/python bench/orientation.py front [N]`` cuts
+Face-only mode: ``.venv/bin/python bench/orientation.py front [N]`` cuts
 the four ICT heads to their front 40 / 55 / 70 % of the head depth (in the true ICT frame:
 keep z_ict above the cut and y_ict above chin - 4 cm) and N HM08 heads (random pose, odd
 seeds remeshed; seed k keeps the front 40 / 55 / 70 % for k mod 3 = 0 / 1 / 2) and prints

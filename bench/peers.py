@@ -1,5 +1,5 @@
 """Ours vs trimesh's ``nricp_amberg`` vs MeshMonk: the same template skin registered onto
-the same targets, measured the same way (issue 10).
+the same targets, measured the same way.
 
     nice -n 10 .venv/bin/python bench/peers.py [--n 30] [--no-real] [--methods ours nricp meshmonk]
 

@@ -1,4 +1,4 @@
-"""Re-run time after a person edits one curve (issue 5): cold run, warm re-run (nothing
+"""Re-run time after a person edits one curve: cold run, warm re-run (nothing
 changed), and the re-run after moving one point of one curve in ``curves.json``.
 
 Usage::

@@ -1,5 +1,5 @@
-"""Robustness of clean -> orient -> landmarks on damaged / partial / expressive HM08 heads
-(issue 4): per case, the orientation axis error and the landmark errors (mm), or the error
+"""Robustness of clean -> orient -> landmarks on damaged / partial / expressive HM08 heads:
+per case, the orientation axis error and the landmark errors (mm), or the error
 message. The same cases as tests/landmarks/test_robustness.py, with the figures printed.
 
 Run: ``.venv/bin/python bench/robustness.py``

@@ -29,7 +29,7 @@ y up); brow dy = median vertical displacement of the left brow band)::
 (before the fix that frees the bone nodes of tets touching both bones; pucker and
 jaw_open from the cached flow afterwards: pucker 5 Newton iterations, rel residual
 4.4e-7, 0 inverted, max 12.9 mm, 153 s wall; jaw_open 15 deg needs load-step halving
-near 12.5 deg and is slow - see the issue 7 report.) The 1e-3 symmetry goal was not met:
+near 12.5 deg and is slow.) The 1e-3 symmetry goal was not met:
 2e-3 to 8e-3 of the head size (fTetWild's tets are 1.5e-2 asymmetric at 7 mm).
 
 With exactly mirror-symmetric tets (template_tets v2: half meshed and mirrored; the

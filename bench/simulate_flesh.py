@@ -1,4 +1,4 @@
-"""Target simulation on the exported (remeshed) flesh vs on the volume-morph tets (issue 7).
+"""Target simulation on the exported (remeshed) flesh vs on the volume-morph tets.
 
 Usage::
 

@@ -1,4 +1,4 @@
-"""Cold template build (issue 3): ``anatomorph template build`` into an empty cache.
+"""Cold template build: ``anatomorph template build`` into an empty cache.
 
 Usage::
 

@@ -1,4 +1,4 @@
-"""Simulation flow (issue 7; DESIGN.md "Simulation"): quasistatic flesh with active
+"""Simulation flow (DESIGN.md "Simulation"): quasistatic flesh with active
 muscles on a model's tets, cranium fixed, jaw rotating about its joint axis; named
 presets from ``templates/presets/``. Wiring only.
 

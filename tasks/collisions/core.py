@@ -1,5 +1,5 @@
 """Collision repair between the flesh's outer surface (the morphed skin) and the inner
-surfaces (cranium, jaw, eyes, teeth, tongue) — §8 end, issue 6 item 2.
+surfaces (cranium, jaw, eyes, teeth, tongue) — §8 end.
 
 Pure core: arrays in, arrays out.
 

@@ -1,4 +1,4 @@
-"""Cached ``collisions`` step (§8 end, issue 6 item 2): the inner surfaces (cranium, jaw,
+"""Cached ``collisions`` step (§8 end): the inner surfaces (cranium, jaw,
 eyes, teeth, tongue) moved clear of the morphed skin. See :mod:`tasks.collisions.core`.
 
 Inputs (canonical frame, metres): ``morphed_skin``, the volume morph's ``cranium``,

@@ -1,4 +1,4 @@
-"""Cached ``curves`` step (§7, issue 5): the feature curves of a target, found in the
+"""Cached ``curves`` step (§7): the feature curves of a target, found in the
 canonical frame with the same code as the template's, reported in the target's own frame
 and units, with preview PNGs (Fig. 9 front/side, Fig. 8 2D transfer)."""
 

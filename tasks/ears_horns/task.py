@@ -1,4 +1,4 @@
-"""Cached ``ears_horns`` step (§9.1, issue 6 item 4). See :mod:`tasks.ears_horns.core`.
+"""Cached ``ears_horns`` step (§9.1). See :mod:`tasks.ears_horns.core`.
 
 Inputs: the target's ``levelset`` (NPZ, target frame), ``orientation`` (JSON), the surface
 morph's canonical ``skin`` (PLY, template order) and ``report`` (JSON, ``ear_boxes``).

@@ -1,4 +1,4 @@
-"""Cached ``export_model`` step (issue 6 item 5): the ``OUT/<name>/model/`` folder.
+"""Cached ``export_model`` step: the ``OUT/<name>/model/`` folder.
 
 Everything the per-target flow computed in the canonical frame (metres, template size) is
 mapped into the **target's own frame and units** by the orientation step's similarity
@@ -229,7 +229,7 @@ def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: 
         canon.append(("skin", SV, SF))
         n_self_x = int(self_intersecting_faces(SV, SF).sum())
         if n_self_x:
-            # measured on 8 of the development heads of issue 6: 83-1372 triangles at the
+            # measured on 8 of the development heads: 83-1372 triangles at the
             # eyelids, lips and nostrils (bench/models.py); where the skin crosses itself
             # the collision repair does not converge
             warnings.append(f"the skin crosses itself at {n_self_x} triangles (eyelids, lips or "

@@ -43,7 +43,7 @@ Method (§5, with the additions marked *)
    surface (>= 60 % of its points within 4 mm) and the best start is clearly better
    (cost ratio > 1.5) than any start ending more than 30° away; else steps 4-6 stand
    (a creature, a statue far from human proportions).
-8. *Face-only scans* (issues 4, 11; :func:`_orient_face_only`). When the caller passes
+8. *Face-only scans* (:func:`_orient_face_only`). When the caller passes
    the faces that hole filling added (``filled``) and they are a large part of the
    surface (headcut rule 0: the closed open back of a face mask), steps 3-7 are replaced
    after the symmetry plane: the profile and the inertia of a face mask say little about

@@ -1,4 +1,4 @@
-"""Local sliver repair of a tet mesh (issue 6: minimum dihedral angle >= 5 deg on every
+"""Local sliver repair of a tet mesh (goal: minimum dihedral angle >= 5 deg on every
 remeshed flesh), for the tets the node-smoothing pass (:func:`tasks.remesh.core.improve_quality`)
 and the closing peel cannot fix: tets whose four nodes are all on the boundary (measured on
 HM08 head 0: a tet at the lips, four skin nodes, one boundary face, 23 deg opened and 4.6

@@ -1,4 +1,4 @@
-"""Cached ``remesh`` step (§9, issue 6 item 3): new flesh tets from the morphed skin and
+"""Cached ``remesh`` step (§9): new flesh tets from the morphed skin and
 bones, with the mouth opened during meshing. See :mod:`tasks.remesh.core`.
 
 Inputs (canonical frame, metres): ``tets_npz`` (the volume morph's: ``TV`` morphed,

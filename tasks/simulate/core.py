@@ -1,4 +1,4 @@
-"""Quasistatic muscle-driven flesh simulation on linear tets (issue 7; paper §10, Figs. 1, 14).
+"""Quasistatic muscle-driven flesh simulation on linear tets (paper §10, Figs. 1, 14).
 
 Pure core: arrays in, arrays out.
 
@@ -35,7 +35,7 @@ Fibres and muscle origins (used by ``tasks/simulate/task.py``)
   tangent to the template's forehead is tilted by 10-20 degrees out of a more sloped
   forehead (ict_dev_1: median ``n . a`` = +0.16..+0.35 against the skin normal, instead
   of +0.03..+0.07); in the 4-8 mm flesh layer bonded to the cranium such a fibre
-  shortens most cheaply by shearing the layer, which moves the skin DOWN (issue 7:
+  shortens most cheaply by shearing the layer, which moves the skin DOWN (observed:
   brow_raise pulled ict_dev_1's forehead down ~4 mm).
 * A muscle whose origin end is held by an aponeurosis rather than by a bone under it
   (the frontalis: the galea aponeurotica, tethered by the occipitalis) gets its origin

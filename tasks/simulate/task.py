@@ -1,4 +1,4 @@
-"""Cached ``simulate`` and ``preset_sheet`` steps (issue 7): quasistatic muscle-driven
+"""Cached ``simulate`` and ``preset_sheet`` steps: quasistatic muscle-driven
 flesh (see :mod:`tasks.simulate.core`), the deformed skin in template vertex order, the
 deformed tets, a report and previews; presets are data in ``templates/presets/``.
 
@@ -100,7 +100,7 @@ def _apply(T, X):
 #: muscles whose origin end is anchored to the cranium: table name -> the fibre parameter
 #: ``u`` below which their tets' nodes are fixed (u = 0 at the origin, 1 at the insertion).
 #: The frontalis arises from the galea aponeurotica, which the occipitalis holds: its
-#: upper end stays while the brow end rises (paper Fig. 14; issue 7).
+#: upper end stays while the brow end rises (paper Fig. 14).
 ANCHOR_ORIGINS = {"frontalis": 0.15}
 
 

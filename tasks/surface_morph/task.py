@@ -1,4 +1,4 @@
-"""Cached surface-morph steps (§8, §8.1, §9.1; issue 11). See :mod:`tasks.surface_morph.core`.
+"""Cached surface-morph steps (§8, §8.1, §9.1). See :mod:`tasks.surface_morph.core`.
 
 ``template_surface_system`` (template, once)
     skin (PLY, fields ``is_cap``), template curves (JSON, ``{"curves": {name: {"face",

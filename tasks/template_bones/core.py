@@ -1,4 +1,4 @@
-"""Cranium and jaw fitted inside the template skin (issue 3, item 2; paper §3).
+"""Cranium and jaw fitted inside the template skin (paper §3).
 
 Pure core: arrays in, arrays out.
 

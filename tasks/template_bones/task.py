@@ -1,5 +1,5 @@
 """Cached ``template_bones`` step: myo-sim cranium and jaw fitted inside the template skin
-under the soft-tissue depths of ``templates/tissue_depths.json`` (issue 3, item 2)."""
+under the soft-tissue depths of ``templates/tissue_depths.json``."""
 
 from __future__ import annotations
 

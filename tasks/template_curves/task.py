@@ -1,4 +1,4 @@
-"""Cached ``template_curves`` step (issue 3 item 5, issue 5; §7 Fig. 8a-b): the template's
+"""Cached ``template_curves`` step (§7 Fig. 8a-b): the template's
 feature curves on its skin, the template's 2D image data (projected correspondence curves
 and the hard eyelid curves) and the cached 2D image Poisson system (NPZ), so a target only
 changes the Dirichlet values."""

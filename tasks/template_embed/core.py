@@ -1,4 +1,4 @@
-"""Muscle embedding in the flesh tets (issue 3, item 4): per tet, the muscles occupying it
+"""Muscle embedding in the flesh tets: per tet, the muscles occupying it
 (volume fraction) and their fibre directions; and the binding of the skin vertices to the
 tets' boundary, so a tet displacement field moves the template skin.
 

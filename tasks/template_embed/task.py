@@ -1,4 +1,4 @@
-"""Cached ``template_embed`` step (issue 3, item 4): the 41 muscles embedded in the flesh
+"""Cached ``template_embed`` step: the 41 muscles embedded in the flesh
 tets, and the template skin bound to the tets' skin boundary. See
 :mod:`tasks.template_embed.core`.
 

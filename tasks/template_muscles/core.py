@@ -1,4 +1,4 @@
-"""Template facial muscles as B-spline solids (issue 3 item 3; paper §8).
+"""Template facial muscles as B-spline solids (paper §8).
 
 Pure core: the muscle table (``templates/muscles.json``, a dict), the template skin, the
 cranium and jaw meshes and landmark points in; :class:`Muscle` lattices out.

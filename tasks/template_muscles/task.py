@@ -1,4 +1,4 @@
-"""Cached ``template_muscles`` step (issue 3, item 3): the ~41 facial muscles of
+"""Cached ``template_muscles`` step: the ~41 facial muscles of
 ``templates/muscles.json`` as B-spline solids inside the template flesh."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Template skin (§3, issue 3 items 1 and 5): the HM08 head, refined, exactly symmetric.
+"""Template skin (§3): the HM08 head, refined, exactly symmetric.
 
 Pure core: parsed HM08 arrays in, a :class:`TemplateSkin` of arrays out.
 

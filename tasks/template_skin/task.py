@@ -1,4 +1,4 @@
-"""Cached ``template_skin`` step (issue 3, item 1 and the skin landmarks of item 5): the
+"""Cached ``template_skin`` step: the
 HM08 head skin, refined and exactly mirror symmetric, closed at the neck, with eyeballs,
 teeth and tongue as separate parts and the 18 template landmarks."""
 

@@ -1,4 +1,4 @@
-"""Flesh tetrahedral mesh of the template (issue 3, item 4; paper §3, §9).
+"""Flesh tetrahedral mesh of the template (paper §3, §9).
 
 Pure core: arrays in, arrays out.
 

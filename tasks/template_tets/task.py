@@ -1,5 +1,5 @@
 """Cached ``template_tets`` step: the flesh tet mesh between the template skin and the
-cranium and jaw (issue 3, item 4). See :mod:`tasks.template_tets.core`.
+cranium and jaw. See :mod:`tasks.template_tets.core`.
 
 Outputs
 -------

@@ -1,4 +1,4 @@
-"""Cached ``volume_morph`` step (issue 6 item 1, §8 end): the template anatomy carried
+"""Cached ``volume_morph`` step (§8 end): the template anatomy carried
 along by the 3D Poisson field of the morphed skin's displacements. See
 :mod:`tasks.volume_morph.core`; the grid system comes from
 :mod:`tasks.volume_morph.template_grid.task` (cached with the template).

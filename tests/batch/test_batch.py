@@ -122,7 +122,7 @@ def _reports(out: Path, names) -> dict[str, dict]:
 
 
 def _write_scans(d: Path, batch_heads) -> None:
-    """The 6 + 1 batch of issue #8: 5 small HM08 heads and 1 broken file (plus files
+    """The 6 + 1 batch: 5 small HM08 heads and 1 broken file (plus files
     the batch must skip)."""
     d.mkdir()
     files = {"head a.ply": "a", "tête b.ply": "b", "head_c.ply": "c", "head_d.ply": "d", "head_e.ply": "e"}
@@ -143,7 +143,7 @@ GOOD = ["head_a", "head_c_ply", "head_d", "head_e", "t_te_b"]
 @pytest.mark.slow
 @pytest.mark.sources
 def test_batch_6_with_1_broken_summary_and_rerun_reuses_everything(tmp_path, batch_heads, capsys, monkeypatch):
-    """Issue #8: 6 heads, 1 broken: 5 succeed, 1 fails with a clear reason, exit code 3,
+    """A batch of 6 heads, 1 broken: 5 succeed, 1 fails with a clear reason, exit code 3,
     the summary is right; the second run reuses everything. The session store is the
     cache (so tests/dashboard finds these heads computed)."""
     monkeypatch.delenv("PREFECT_API_URL", raising=False)  # the batch starts its own server

@@ -1,4 +1,4 @@
-"""Robustness of target analysis (issue 4): damaged / partial / expressive HM08 heads go
+"""Robustness of target analysis: damaged / partial / expressive HM08 heads go
 through clean -> orient -> landmarks and land near the ground truth, or fail with a clear
 MeshError that says what was not found and how to give the landmarks by hand; shapes that
 are not heads (sphere, cube, blobs) never give silent garbage.

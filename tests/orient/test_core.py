@@ -134,7 +134,7 @@ def test_hm08_heads_random_pose(head_data):
     from tasks.heads import core as heads
 
     # seed 3: wide blunt nose (the nose frame was 46° off); seed 15 (remeshed): the nose
-    # frame was upside down and backward. Both must come out within 2° (issue 4's goal).
+    # frame was upside down and backward. Both must come out within 2° (the orientation goal).
     for seed in (3, 15):
         h = heads.make_head(head_data, heads.random_spec(seed, remesh=(seed % 2 == 1),
                                                         pose="random",

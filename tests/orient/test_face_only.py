@@ -1,4 +1,4 @@
-"""Face-only (front-only) scans (issues 4 and 11): the orientation from the face alone.
+"""Face-only (front-only) scans: the orientation from the face alone.
 
 The head is made in code from the orient step's own shape model (mean + two modes, made
 a closed star-shaped surface), posed at random, cut to its front and closed as ``clean``

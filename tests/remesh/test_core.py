@@ -61,7 +61,7 @@ def test_remesh_quality_and_surface(head, open_deg):
     assert q["n_inverted"] == 0 and q["min_dihedral_deg"]["min"] >= 5.0
     # skin nodes exactly on the (closed) skin; the skin within the envelope of the new boundary
     d, _, _ = tc._closest(SVw, SF, r.TV[r.info.skin_nodes])
-    # known defect (issue 6): fTetWild's output varies between runs, and in some runs one
+    # known defect: fTetWild's output varies between runs, and in some runs one
     # or two skin nodes end up to ~0.1 mm off the skin after closing; all others are exact
     assert (d < 1e-9).mean() >= 0.995 and d.max() < 2e-4, (int((d >= 1e-9).sum()), float(d.max()))
     BF, _, _ = tc.boundary_faces(r.TT)

@@ -1,4 +1,4 @@
-"""The remesh's final quality pass (issue 6: minimum dihedral >= 5 deg): interior nodes
+"""The remesh's final quality pass (goal: minimum dihedral >= 5 deg): interior nodes
 pushed into slivers are moved back, the boundary nodes stay exactly."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The remesh's sliver repair (issue 6: minimum dihedral >= 5 deg guaranteed): slivers whose
+"""The remesh's sliver repair (minimum dihedral >= 5 deg guaranteed): slivers whose
 four nodes are all on the boundary -- which the node-smoothing pass (boundary fixed) and
 the closing peel cannot fix -- are repaired by edge removal / flips and by sliding boundary
 nodes along their surface; the boundary stays a closed manifold on the input surface and

@@ -1,4 +1,4 @@
-"""Issue 7, brow_raise on every target: the fibres of a morphed model turn with the morph
+"""brow_raise on every target: the fibres of a morphed model turn with the morph
 (:func:`tasks.simulate.core.push_fibres`), and the frontalis's origin end (galea) is
 anchored to the cranium (``tasks.simulate.task.ANCHOR_ORIGINS``), so a sheet muscle in a
 thin flesh layer lifts its insertion instead of pulling its origin end down. Tiny models
@@ -96,8 +96,8 @@ def _forehead():
 
 def test_anchored_origin_lifts_the_insertion_and_keeps_the_top():
     """Brow raise on a tiny forehead. Without the origin anchor the uniformly activated
-    sheet shortens towards its middle and pulls the upper forehead skin DOWN (ict_dev_1
-    in issue 7); with the origin end anchored the top stays and the brow rises more."""
+    sheet shortens towards its middle and pulls the upper forehead skin DOWN (as
+    measured on ict_dev_1); with the origin end anchored the top stays and the brow rises more."""
     A, E, names, mus, skin = _forehead()
     Vs = A["TV"][skin]
     top = Vs[:, 1] > 0.045

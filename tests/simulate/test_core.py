@@ -1,4 +1,4 @@
-"""Quasistatic muscle simulation core (issue 7): analytic oracles on a small tet block."""
+"""Quasistatic muscle simulation core: analytic oracles on a small tet block."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""``anatomorph simulate OUT/<name>`` runs on the exported flesh (issue 7): the remeshed,
+"""``anatomorph simulate OUT/<name>`` runs on the exported flesh: the remeshed,
 quality-checked tets of ``model/flesh.vtu``, with the morphed muscles embedded in them by
 ``template_embed`` and the neck cap fixed (taken from the template skin's ``is_cap``)."""
 

@@ -145,7 +145,7 @@ def test_jaw_open_rotates_jaw_nodes_exactly(sim):
 def test_symmetric_activation_gives_symmetric_face(sim):
     """Skin vertex i against the mirror image of its exact mirror partner (the skin is
     exactly symmetric, and so are the tets: template_tets meshes the Z >= 0 half and
-    mirrors it; the embedding and the skin binding are mirrored too). Issue 7 asks for
+    mirrors it; the embedding and the skin binding are mirrored too). The goal is
     1e-3 of the head size; what is left is the solver's round-off (measured ~1e-14 on
     the default 7 mm template, bench/simulate.py)."""
     store, refs, V, _, _, out, _ = sim

@@ -1,4 +1,4 @@
-"""Muscle embedding in tets and the skin binding (issue 3, item 4): analytic oracles on
+"""Muscle embedding in tets and the skin binding: analytic oracles on
 a tet block and box-shaped B-spline solids."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Flesh tets (issue 3, item 4): analytic oracles on a spherical shell, tiny helpers, and
+"""Flesh tets: analytic oracles on a spherical shell, tiny helpers, and
 one coarse run on the real template (slow, needs the sources)."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Muscles pulled back inside the morphed skin (issue 6: every muscle inside the flesh):
+"""Muscles pulled back inside the morphed skin (goal: every muscle inside the flesh):
 a B-spline sheet that sticks out of an ellipsoid "skin" ends up inside it by the margin,
 a solid well inside is left exactly as it was."""
 

@@ -1,4 +1,4 @@
-"""Cached ``template_grid_system`` step (issue 3 item 6, issue 6 item 1): the 3D grid
+"""Cached ``template_grid_system`` step: the 3D grid
 Poisson system over the closed template skin with its factorization, so that a target's
 volume morph only substitutes Dirichlet values (:mod:`tasks.poisson.grid3d`).
 
