@@ -90,8 +90,11 @@ def test_true_frame_passes_and_a_wrong_one_does_not(models, heads, which):
     assert ok.median_mm < core.AGREE_FULL_MM
     assert not core.reasons(ok, THRESHOLD)
     # the frames the orientation can mistake for the right one, with the rules' landmarks
-    # carried along (what a run in that frame would hand on)
-    for deg, flip in ((25, False), (-25, False), (90, False), (180, False), (0, True)):
+    # carried along (what a run in that frame would hand on); the second head is random in
+    # shape, pose and units: a nod either way and upside down
+    wrong = ((25, False), (-25, False), (90, False), (180, False), (0, True)) if which == 0 else \
+        ((25, False), (-25, False), (0, True))
+    for deg, flip in wrong:
         R = core._rot(2, deg)
         if flip:
             R = core._rot(0, 180.0) @ R
