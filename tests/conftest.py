@@ -59,3 +59,22 @@ def icosphere3():
 def make_sphere():
     """Factory fixture: ``make_sphere(subdivisions=2, radius=1.0, center=(0, 0, 0))``."""
     return make_icosphere
+
+
+@pytest.fixture(scope="session")
+def face_models(sources_dir):
+    """The face prior's two models from the pinned mediapipe wheel (tasks/faceprior)."""
+    from tasks.faceprior import models
+
+    return models.load_models(sources_dir)
+
+
+@pytest.fixture(scope="session")
+def face_heads(sources_dir):
+    """Two generated HM08 heads for the face prior: the neutral one in metres and a
+    random one in a random pose, unit and scale."""
+    from tasks.heads.core import NEUTRAL_SPEC, load_head_data, make_head, random_spec
+    from tasks.sources.core import acquire
+
+    data = load_head_data(acquire("anny", sources_dir))
+    return [make_head(data, NEUTRAL_SPEC), make_head(data, random_spec(901, modifiers=data.modifiers))]

@@ -47,7 +47,8 @@ import numpy as np
 from tasks.faceprior import render as rnd
 from tasks.faceprior.core import MEDIAPIPE_INDEX, face_prior
 
-__all__ = ["STEP_DEG", "Check", "hypotheses", "check_frame", "confidence", "face_tilt", "AGREE_MM"]
+__all__ = ["STEP_DEG", "Check", "hypotheses", "check_frame", "confidence", "face_tilt", "suggest_frame",
+           "AGREE_MM"]
 
 #: rotation step of the alternative frames (degrees). The turns about the symmetry-plane
 #: normal nod the head (the frontal camera looks along +X): a face nodded by 45 deg still
@@ -139,6 +140,9 @@ class Check:
         :func:`face_tilt` of the detector's points: ``(pitch, eye_line)`` degrees.
     prior : tasks.faceprior.core.FacePrior
         The face prior's answer in the found frame (renders, detector points).
+    suggested_frame : (4, 4) float64 or None
+        Where the margin or the tilt fails and another frame shows a clear face: that
+        frame levelled (:func:`suggest_frame`), for ``--set orient.frame=...``.
     """
 
     evidence: float
@@ -151,6 +155,7 @@ class Check:
     parts: dict
     tilt: tuple
     prior: object
+    suggested_frame: np.ndarray | None = None
 
     @property
     def confidence(self) -> float:
@@ -224,13 +229,14 @@ def check_frame(V: np.ndarray, F: np.ndarray, T_target_to_canonical: np.ndarray,
     Vc = V @ T[:3, :3].T + T[:3, 3]
     normals = rnd.vertex_normals(Vc, F)
     hyps = hypotheses(step_deg) if alternatives else hypotheses(step_deg)[:1]
-    scores = {}
+    scores, priors, frames = {}, {}, {}
     found = None
     for i, (name, R) in enumerate(hyps):
         A = np.eye(4)
         A[:3, :3] = R
         pr = face_prior(V, F, A @ T, models, normals=normals @ R.T)
         scores[name] = round(pr.score, 6)
+        priors[name], frames[name] = pr, A @ T
         if i == 0:
             found = pr
     others = {k: v for k, v in list(scores.items())[1:]}
@@ -250,9 +256,35 @@ def check_frame(V: np.ndarray, F: np.ndarray, T_target_to_canonical: np.ndarray,
     parts = confidence(found.score, best if alternatives else 0.0, med, tilt)
     if not alternatives:
         parts["margin"] = 1.0
+    # the frame a person could give instead: the best-scoring frame, levelled by the tilt of
+    # the face in it, with the detector's nose tip at the origin (as orient puts it)
+    top = "as found" if scores["as found"] >= best else best_name
+    suggested = None
+    if alternatives and (parts["margin"] < 0.5 or parts["tilt"] < 0.5) and scores[top] >= SUGGEST_MIN_FACE:
+        suggested = suggest_frame(frames[top], priors[top].points_canonical)
     return Check(evidence=float(found.score), best_other=float(best), best_other_name=best_name,
                  scores=scores, distance_mm=dist, agrees=agrees, median_mm=med, parts=parts,
-                 tilt=tilt, prior=found)
+                 tilt=tilt, prior=found, suggested_frame=suggested)
+
+
+#: a frame is suggested only from a render that shows a face this clearly (the right
+#: frames of human heads score 0.8 or more, non-faces mostly below 0.2)
+SUGGEST_MIN_FACE = 0.6
+
+
+def suggest_frame(T: np.ndarray, points_canonical: np.ndarray) -> np.ndarray | None:
+    """``T`` (target -> canonical) turned about the plane normal so that the face's
+    mouth-to-eyes line is at :data:`PITCH_DEG`, and moved so that the detector's nose tip
+    is the origin; the scale is kept. None where those points are off the mesh."""
+    pitch, _ = face_tilt(points_canonical)
+    nose = np.asarray(points_canonical[MEDIAPIPE_INDEX["nose_tip"]], np.float64)
+    if not (math.isfinite(pitch) and np.isfinite(nose).all()):
+        return None
+    C = _rot(2, pitch - PITCH_DEG)  # turns the measured line back to PITCH_DEG
+    A = np.eye(4)
+    A[:3, :3] = C
+    A[:3, 3] = -C @ nose
+    return A @ np.asarray(T, np.float64)
 
 
 def reasons(check: Check, threshold: float) -> list[str]:

@@ -10,6 +10,8 @@ its face evidence and the landmark agreement are reported, and it is never refus
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 from tasks._step import step
@@ -59,12 +61,16 @@ def analysis(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, models: Ref, *,
     ctx.log(f"confidence {conf:.2f} (face {chk.parts['face']:.2f}, margin {chk.parts['margin']:.2f}, "
             f"tilt {chk.parts['tilt']:.2f}, agreement {chk.parts['agreement']:.2f}; median {chk.median_mm:.1f} mm)"
             + ("" if ok else f", below {threshold:.2f}: " + "; ".join(why)))
+    frame = None if chk.suggested_frame is None else [[float(f"{x:.6g}") for x in row]
+                                                        for row in chk.suggested_frame.tolist()]
     if not ok and not accept_low_confidence:
+        hint = ("`--set orient.frame=...`" if frame is None else
+                f"the frame the face detector suggests, `--set 'orient.frame={json.dumps(frame)}'`")
         raise AnalysisRefused(
             "analysis", f"not sure of this head (confidence {conf:.2f} < {threshold:.2f}): "
             f"{'; '.join(why)}. Look at it with `--until landmarks --set "
             "analysis.accept_low_confidence=true` (report.html), then fix landmarks.json or give "
-            "`--set orient.frame=...`, or go on with `--set analysis.accept_low_confidence=true`")
+            f"{hint}, or go on with `--set analysis.accept_low_confidence=true`")
     warnings = [] if ok else [f"analysis confidence {conf:.2f} below {threshold:.2f}, accepted on request: "
                               + "; ".join(why)]
     review = sorted(k for k, a in chk.agrees.items() if not a)
@@ -76,7 +82,7 @@ def analysis(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, models: Ref, *,
            "parts": {k: round(v, 4) for k, v in chk.parts.items()},
            "face_evidence": round(chk.evidence, 4), "best_other_frame": chk.best_other_name,
            "best_other_evidence": round(chk.best_other, 4), "frames": chk.scores,
-           "given_frame": given,
+           "given_frame": given, "suggested_frame": frame,
            "face_tilt_deg": {"pitch_from_upright": None if not np.isfinite(chk.tilt[0])
                              else round(chk.tilt[0] - core.PITCH_DEG, 1),
                              "eye_line": None if not np.isfinite(chk.tilt[1]) else round(chk.tilt[1], 1)},

@@ -9,8 +9,6 @@ import pytest
 
 from tasks.analysis import core
 from tasks.analysis.task import THRESHOLD
-from tasks.faceprior import models as fm
-from tasks.sources import core as sources
 
 
 def test_hypotheses_keep_the_symmetry_plane_and_start_with_the_found_frame():
@@ -61,19 +59,6 @@ def test_face_tilt_of_made_up_points():
     assert np.isnan(core.face_tilt(P)[0])
 
 
-@pytest.fixture(scope="module")
-def models(sources_dir):
-    return fm.load_models(sources_dir)
-
-
-@pytest.fixture(scope="module")
-def heads(sources_dir):
-    from tasks.heads.core import NEUTRAL_SPEC, load_head_data, make_head, random_spec
-
-    data = load_head_data(sources.acquire("anny", sources_dir))
-    return [make_head(data, NEUTRAL_SPEC), make_head(data, random_spec(902, modifiers=data.modifiers))]
-
-
 def _truth(h):
     T = np.linalg.inv(h.T_canonical_to_target)
     L = {k: np.asarray(p, np.float64) @ T[:3, :3].T + T[:3, 3] for k, p in h.landmarks.items()}
@@ -82,13 +67,13 @@ def _truth(h):
 
 @pytest.mark.sources
 @pytest.mark.parametrize("which", [0, 1])
-def test_true_frame_passes_and_a_wrong_one_does_not(models, heads, which):
-    h = heads[which]
+def test_true_frame_passes_and_a_wrong_one_does_not(face_models, face_heads, which):
+    h = face_heads[which]
     T, L = _truth(h)
-    ok = core.check_frame(h.V, h.F, T, L, models)
+    ok = core.check_frame(h.V, h.F, T, L, face_models)
     assert ok.confidence >= THRESHOLD, (ok.parts, ok.best_other_name)
     assert ok.median_mm < core.AGREE_FULL_MM
-    assert not core.reasons(ok, THRESHOLD)
+    assert not core.reasons(ok, THRESHOLD) and ok.suggested_frame is None
     # the frames the orientation can mistake for the right one, with the rules' landmarks
     # carried along (what a run in that frame would hand on); the second head is random in
     # shape, pose and units: a nod either way and upside down
@@ -100,17 +85,30 @@ def test_true_frame_passes_and_a_wrong_one_does_not(models, heads, which):
             R = core._rot(0, 180.0) @ R
         A = np.eye(4)
         A[:3, :3] = R
-        bad = core.check_frame(h.V, h.F, A @ T, {k: R @ p for k, p in L.items()}, models)
+        bad = core.check_frame(h.V, h.F, A @ T, {k: R @ p for k, p in L.items()}, face_models)
         assert bad.confidence < THRESHOLD, (deg, flip, bad.parts)
         assert any("orientation" in r or "no clear face" in r for r in core.reasons(bad, THRESHOLD)), deg
+        # the suggested frame is the true one, up to the spread of faces' tilt and the
+        # detector's nose tip (Face Mesh point 4 sits up to ~10 mm below the pronasale on
+        # these heads): rotation within 10 deg, the true nose tip within 12 mm of the
+        # origin, the scale kept
+        S = bad.suggested_frame
+        assert S is not None, (deg, flip)
+        Rs, Rt = S[:3, :3], T[:3, :3]
+        s_s, s_t = np.cbrt(np.linalg.det(Rs)), np.cbrt(np.linalg.det(Rt))
+        assert s_s == pytest.approx(s_t, rel=1e-9)
+        cos = (np.trace((Rs / s_s) @ (Rt / s_t).T) - 1) / 2
+        assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 10.0, (deg, flip)
+        nose = S[:3, :3] @ np.asarray(h.landmarks["nose_tip"], np.float64) + S[:3, 3]
+        assert np.linalg.norm(nose) * 1000 < 12.0, (deg, flip, nose)
 
 
 @pytest.mark.sources
-def test_landmarks_one_feature_off_are_flagged(models, heads):
-    h = heads[0]
+def test_landmarks_one_feature_off_are_flagged(face_models, face_heads):
+    h = face_heads[0]
     T, L = _truth(h)
     # every landmark slid up the face by about one feature (25 mm at template scale)
     up = {k: p + np.array([0.0, 0.025, 0.0]) for k, p in L.items()}
-    chk = core.check_frame(h.V, h.F, T, up, models)
+    chk = core.check_frame(h.V, h.F, T, up, face_models)
     assert chk.parts["agreement"] < THRESHOLD and chk.confidence < THRESHOLD
     assert any("disagree" in r for r in core.reasons(chk, THRESHOLD))

@@ -24,21 +24,6 @@ CORNER_MM = 8.0
 BEHIND = np.diag([-1.0, 1.0, -1.0, 1.0])  # the frame turned 180 degrees about +Y
 
 
-@pytest.fixture(scope="module")
-def models(sources_dir):
-    return fm.load_models(sources_dir)
-
-
-@pytest.fixture(scope="module")
-def heads(sources_dir):
-    from tasks.heads.core import NEUTRAL_SPEC, load_head_data, make_head, random_spec
-
-    data = load_head_data(sources.acquire("anny", sources_dir))
-    # the neutral head in metres, and a random one in a random pose, unit and scale
-    return [make_head(data, NEUTRAL_SPEC),
-            make_head(data, random_spec(901, modifiers=data.modifiers))]
-
-
 def _mm(head) -> float:
     from tasks.heads.core import UNITS
 
@@ -46,10 +31,10 @@ def _mm(head) -> float:
 
 
 @pytest.mark.parametrize("which", [0, 1])
-def test_face_found_from_the_front_with_corners_on_the_truth(models, heads, which):
-    h = heads[which]
+def test_face_found_from_the_front_with_corners_on_the_truth(face_models, face_heads, which):
+    h = face_heads[which]
     T = np.linalg.inv(h.T_canonical_to_target)
-    res = fp.face_prior(h.V, h.F, T, models)
+    res = fp.face_prior(h.V, h.F, T, face_models)
     assert res.face_score > 0.95 and res.detection_score > 0.8 and res.score > 0.8
     assert (res.face_ids[list(fp.MEDIAPIPE_INDEX.values())] >= 0).all()
     for name in CORNERS:
@@ -58,7 +43,7 @@ def test_face_found_from_the_front_with_corners_on_the_truth(models, heads, whic
     # the canonical points are the same surface points mapped by the frame
     assert np.allclose(fp.apply_transform(T, res.points[res.face_ids >= 0]),
                        res.points_canonical[res.face_ids >= 0])
-    again = fp.face_prior(h.V, h.F, T, models)
+    again = fp.face_prior(h.V, h.F, T, face_models)
     assert again.image.tobytes() == res.image.tobytes()
     assert again.points.tobytes() == res.points.tobytes() and again.face_score == res.face_score
 
@@ -67,15 +52,15 @@ UPSIDE_DOWN = np.diag([1.0, -1.0, -1.0, 1.0])  # turned 180 degrees about +X
 
 
 @pytest.mark.parametrize("which", [0, 1])
-def test_much_less_face_from_behind_or_upside_down(models, heads, which):
-    h = heads[which]
+def test_much_less_face_from_behind_or_upside_down(face_models, face_heads, which):
+    h = face_heads[which]
     T = np.linalg.inv(h.T_canonical_to_target)
-    back = fp.face_prior(h.V, h.F, BEHIND @ T, models)
+    back = fp.face_prior(h.V, h.F, BEHIND @ T, face_models)
     assert back.score < 0.3 and back.detection_score < 0.5
     # Face Mesh alone may take an upside-down face for one; the detector does not
     # (bench/faceprior.py, 10 heads: score at most 0.64 in a wrong frame, at least 0.91
     # in the true one)
-    upside = fp.face_prior(h.V, h.F, UPSIDE_DOWN @ T, models)
+    upside = fp.face_prior(h.V, h.F, UPSIDE_DOWN @ T, face_models)
     assert upside.score < 0.7 and upside.detection_score < 0.75
 
 

@@ -29,7 +29,10 @@ def test_landmark_edit_reruns_only_what_follows(tmp_path, prefect_server, capsys
     scan = tmp_path / "edit me.ply"
     scan.write_bytes(head_ply.read_bytes())
     out = tmp_path / "out"
-    common = ["--cache", str(tmp_path / "cache")]
+    # the session store: the coarse template and the model of this head are shared with the
+    # curve-edit test below (the same scan bytes give the same keys); what the edit re-runs
+    # is this test's own
+    common = []
     assert main(["run", str(scan), "--out", str(out), *common]) == 0
     folder = out / "edit_me"
     rec = json.loads((folder / "run.json").read_text())
