@@ -62,13 +62,14 @@ humanoids refused by the orientation / landmark rules (2 busts on a plinth, a bu
 caricature, a cartoon body), 2 unjudged (statue, creature: right frames by picture),
 7 of 7 negatives refused (the relaxed re-run publishes one: the check gives it 0.00).
 
-Check confidence: right 0.74-0.94 (median 0.91); wrong 0.00 (a wrong frame, 68 deg off),
-0.00 (landmarks on the wrong features, median 21.7 mm from the detector's) and 0.91 (the
-frame right, 6 of 14 landmarks on other features: exactly those 6 disagree with the
-detector and are listed); statue 0.91, creature 0.77. At the threshold 0.5: 0 of 42
-right refused, 1 of 3 wrong accepted. Right frames turned by 45 deg: 0 of 42 accepted;
-by 30 deg: 6 of 42; by 20 deg: 18 of 42 (the detector's preferred nod varies by about
-+-20 deg between right results, so small nods are not caught). Landmark agreement: 46 of
+Check confidence (with the tilt part; ``--check-only --perturb 20 30 45``, 396 s): right
+0.71-0.94 (median 0.91); wrong 0.00 (a wrong frame, 68 deg off), 0.00 (landmarks on the
+wrong features, median 21.7 mm from the detector's) and 0.91 (the frame right, 6 of 14
+landmarks on other features: exactly those 6 disagree with the detector and are listed);
+statue 0.91, creature 0.77. At the threshold 0.5: 0 of 42 right refused, 1 of 3 wrong
+accepted. Right frames turned by 45 deg: 0 of 42 accepted; by 30 deg: 0 of 42; by 20 deg:
+4 of 42 (before the tilt part: 0, 6 and 18 of 42; the face evidence alone hardly changes
+with a 20-30 deg nod). Landmark agreement: 46 of
 48 rule landmarks more than 10 mm off disagree, 11 of 543 within 6 mm do. Negatives'
 best face evidence over the 24 axis-aligned frames: 0.04-0.19 for the blob, the
 four-legged shapes and the cow, but 0.47 and 0.73 for the procedural animal heads and
