@@ -23,16 +23,16 @@ PART_KEYS = ("eye_l", "eye_r", "teeth_upper", "teeth_lower", "tongue")
 #: collision passes for the teeth (tasks.collisions.core.separate ``max_iter``)
 TEETH_MAX_ITER = 40
 #: no tooth vertex moves further than this (mm, canonical): where the passes do not
-#: converge (a tooth wedged between lip and gum on a morphed head) the repeated dents ran
-#: away, 25-208 mm on 9 of 15 batch models (session 6). With the cap and the
-#: best-pass rule of :func:`tasks.collisions.core.separate`, HM08 head 7006's upper teeth
-#: keep their shape (max edge 2.2 mm) with 80 samples <= 0.5 mm across the lip (the
-#: morphed input's own state); uncapped, the best pass had 59 across but 8 mm dents
+#: converge (a tooth wedged between lip and gum on a morphed head) repeated dents run
+#: away by centimetres; with the cap and the best-pass rule of
+#: :func:`tasks.collisions.core.separate` the teeth keep their shape, leaving a few
+#: samples under 0.5 mm across the lip (the morphed input's own state) rather than deep
+#: dents (bench/models.py)
 TEETH_MAX_MOVE_MM = 3.0
 #: fairing passes (tasks.collisions.core.retract) for the bones, eyes and tongue when the
-#: collision passes do not converge: HM08 head 7008's jaw, a thin process in a fold of
-#: its skin, 12 edge crossings -> 0 in 3 passes (the teeth keep their capped dents: a
-#: tooth wedged between lip and gum would be faired away)
+#: collision passes do not converge: a jaw's thin process in a fold of the skin is faired
+#: back in a few passes (the teeth keep their capped dents: a tooth wedged between lip
+#: and gum would be faired away)
 RETRACT_PASSES = 10
 
 

@@ -489,9 +489,8 @@ def gap_hits(TV, TT, start, end):
     ``tets_of(sel)`` gives the tets that contain a sample of the segments ``sel`` (bool
     (k,); None: all), the flesh in those gaps' air. Exact point-in-tet
     (:func:`tets_containing`). A gap narrower than twice fTetWild's envelope (~1.5 mm)
-    can be covered at its middle by the flesh of one side bulging into it (session 9: on
-    the creature the 20 covered mouth probes were 0.9-1.7 mm gaps covered 0.01-0.45 mm
-    deep) without being bridged."""
+    can be covered at its middle by the flesh of one side bulging into it (on the
+    creature, mouth gaps of 0.9-1.7 mm covered under 0.5 mm deep) without being bridged."""
     k, n_s = len(start), len(GAP_SAMPLES)
     pi, ti = _containing_pairs(TV, TT, _gap_points(start, end)) if k else (
         np.zeros(0, np.int64), np.zeros(0, np.int64))
@@ -1061,8 +1060,8 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
         (tets_core.dihedral_angles(NVc, NT).min(1) < min_dihedral_deg)
     n_bad_closed = int(bad.sum())
     # ... and the tets whose centroid lies inside a bone (fTetWild's boundary is only
-    # within its envelope of the bone surface: 0-8 per head on the 16 heads of session 6,
-    # flat tets on the jaw or cranium and interior tets 0.01-0.35 mm inside it)
+    # within its envelope of the bone surface: a few per head, flat tets on the jaw or
+    # cranium and interior tets a fraction of a millimetre inside it)
     surfs_closed = [(SV, SF), (CV, CF), (JV, JF)]
     bones_closed = surfs_closed[1:]
     ext_closed = None if extra is None else (EV, EF)
@@ -1119,7 +1118,7 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
                                                min_dihedral_deg, extra is not None,
                                                envelope_m)
     # 4f. tets in a bone that the repairs left or made: peeled (boundary kept a manifold;
-    # on the 16 heads of session 7 this removed none, the count is reported)
+    # usually none, the count is reported)
     inb = in_bone(NVc, NT, bones_closed)
     late = inb.copy()
     if gaps is not None:

@@ -65,7 +65,7 @@ SKIN, CRANIUM, JAW = 1, 2, 3
 #: the lips' slit opened during the remesh reaches this far behind the front of the
 #: incisors (mm, canonical), i.e. to the mouth corners: at 2 mm (only in front of the
 #: incisors) 1-10 lip gaps per head stayed bridged by flesh 3-6 mm from the corners
-#: (bench/models.py, session 9: creature 7 / 248 -> 1, ict_dev_1 10 / 136 -> 0 at 12 mm)
+#: (bench/models.py: bridged lip gaps on the creature and a real head went to 0-1 at 12 mm)
 LIPS_BEHIND_MM = 12.0
 #: the canonical frame's up direction (HM08 canonical: mouth at y = -47 mm, eyes at
 #: y = +12..17 mm, the face towards +x): the eyelids are pushed apart along it
