@@ -356,13 +356,14 @@ def run_perturbed(res: dict, truth: dict, models, degs, sign: int) -> list[dict]
     the frame (they stay on the same surface points), so this measures the face and margin
     parts on frames wrong by a known angle, not the agreement part."""
     from tasks.analysis import core as an
+    from tasks.faceprior.render import axis_rotation
 
     V, F = res["head"]
     T = np.asarray(res["orientation"]["T_target_to_canonical"], np.float64)
     out = []
     for deg in degs:
         A = np.eye(4)
-        A[:3, :3] = an._rot(2, sign * deg)
+        A[:3, :3] = axis_rotation("z", sign * deg)
         L = {k: A[:3, :3] @ np.asarray(v, np.float64) for k, v in res["landmarks"]["canonical"].items()}
         t0 = time.perf_counter()
         chk = an.check_frame(V, F, A @ T, L, models)

@@ -45,7 +45,7 @@ import math
 import numpy as np
 
 from tasks.faceprior import render as rnd
-from tasks.faceprior.core import MEDIAPIPE_INDEX, face_prior
+from tasks.faceprior.core import MEDIAPIPE_INDEX, apply_transform, face_prior
 
 __all__ = ["STEP_DEG", "Check", "hypotheses", "check_frame", "confidence", "face_tilt", "suggest_frame",
            "AGREE_MM"]
@@ -89,14 +89,6 @@ AGREE_FULL_MM = 8.0
 AGREE_ZERO_MM = 20.0
 
 
-def _rot(axis: int, deg: float) -> np.ndarray:
-    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    R = np.eye(3)
-    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
-    return R
-
-
 def hypotheses(step_deg: int = STEP_DEG) -> list[tuple[str, np.ndarray]]:
     """``(name, R)`` of the alternative frames (canonical-frame rotations, identity
     first): about +Z (the symmetry-plane normal) by multiples of ``step_deg``, then the
@@ -105,9 +97,9 @@ def hypotheses(step_deg: int = STEP_DEG) -> list[tuple[str, np.ndarray]]:
     for flip in (False, True):
         for k in range(int(round(360 / step_deg))):
             a = k * step_deg
-            R = _rot(2, a)
+            R = rnd.axis_rotation("z", a)
             if flip:
-                R = _rot(0, 180.0) @ R
+                R = rnd.axis_rotation("x", 180.0) @ R
             name = (f"turned {a} deg about the symmetry-plane normal" if a else "as found") \
                 if not flip else (f"upside down, turned {a} deg" if a else "upside down")
             out.append((name, R))
@@ -226,7 +218,7 @@ def check_frame(V: np.ndarray, F: np.ndarray, T_target_to_canonical: np.ndarray,
     V = np.asarray(V, dtype=np.float64)
     F = np.asarray(F, dtype=np.int64)
     T = np.asarray(T_target_to_canonical, dtype=np.float64)
-    Vc = V @ T[:3, :3].T + T[:3, 3]
+    Vc = apply_transform(T, V)
     normals = rnd.vertex_normals(Vc, F)
     hyps = hypotheses(step_deg) if alternatives else hypotheses(step_deg)[:1]
     scores, priors, frames = {}, {}, {}
@@ -280,7 +272,7 @@ def suggest_frame(T: np.ndarray, points_canonical: np.ndarray) -> np.ndarray | N
     nose = np.asarray(points_canonical[MEDIAPIPE_INDEX["nose_tip"]], np.float64)
     if not (math.isfinite(pitch) and np.isfinite(nose).all()):
         return None
-    C = _rot(2, pitch - PITCH_DEG)  # turns the measured line back to PITCH_DEG
+    C = rnd.axis_rotation("z", pitch - PITCH_DEG)  # turns the measured line back to PITCH_DEG
     A = np.eye(4)
     A[:3, :3] = C
     A[:3, 3] = -C @ nose

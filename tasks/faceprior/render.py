@@ -49,6 +49,7 @@ __all__ = [
     "fit_view",
     "rasterise",
     "vertex_normals",
+    "axis_rotation",
     "shade",
     "render",
     "image_to_view",
@@ -110,7 +111,9 @@ class Raster:
     view: View
 
 
-def _rot(axis: str, deg: float) -> np.ndarray:
+def axis_rotation(axis: str, deg: float) -> np.ndarray:
+    """(3, 3) rotation by ``deg`` degrees about the ``"x"``, ``"y"`` or ``"z"`` axis
+    (right-handed)."""
     a = math.radians(deg)
     c, s = math.cos(a), math.sin(a)
     if axis == "y":
@@ -131,9 +134,9 @@ def camera(*, yaw_deg: float = 0.0, pitch_deg: float = 0.0, roll_deg: float = 0.
     front = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
     # camera axes (columns) = Ry(yaw) Rz(pitch) applied to the frontal camera's axes;
     # Ry(+) turns +X toward -Z, Rz(+) turns +X toward +Y
-    C = _rot("y", yaw_deg) @ _rot("z", pitch_deg) @ front.T
+    C = axis_rotation("y", yaw_deg) @ axis_rotation("z", pitch_deg) @ front.T
     R = C.T
-    return _rot("z", -roll_deg) @ R
+    return axis_rotation("z", -roll_deg) @ R
 
 
 def fit_view(V: np.ndarray, R: np.ndarray, *, size: int = 256, margin: float = 0.05) -> View:

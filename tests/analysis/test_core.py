@@ -9,6 +9,7 @@ import pytest
 
 from tasks.analysis import core
 from tasks.analysis.task import THRESHOLD
+from tasks.faceprior import render as rnd
 
 
 def test_hypotheses_keep_the_symmetry_plane_and_start_with_the_found_frame():
@@ -52,7 +53,7 @@ def test_face_tilt_of_made_up_points():
                          "mouth_corner_left": (0.0, -0.03, -0.025)}.items():
         P[I[k]] = (x, y, z)
     assert core.face_tilt(P) == pytest.approx((0.0, 0.0))
-    R = core._rot(2, 30.0)  # pitched 30 deg about +Z: +Y turns towards -X
+    R = rnd.axis_rotation("z", 30.0)  # pitched 30 deg about +Z: +Y turns towards -X
     pitch, eye = core.face_tilt(P @ R.T)
     assert pitch == pytest.approx(-30.0) and eye == pytest.approx(0.0, abs=1e-9)
     P[I["mouth_corner_left"]] = np.nan
@@ -80,9 +81,9 @@ def test_true_frame_passes_and_a_wrong_one_does_not(face_models, face_heads, whi
     wrong = ((25, False), (-25, False), (90, False), (180, False), (0, True)) if which == 0 else \
         ((25, False), (-25, False), (0, True))
     for deg, flip in wrong:
-        R = core._rot(2, deg)
+        R = rnd.axis_rotation("z", deg)
         if flip:
-            R = core._rot(0, 180.0) @ R
+            R = rnd.axis_rotation("x", 180.0) @ R
         A = np.eye(4)
         A[:3, :3] = R
         bad = core.check_frame(h.V, h.F, A @ T, {k: R @ p for k, p in L.items()}, face_models)
