@@ -317,7 +317,7 @@ def run_check(res: dict, truth: dict, models, png: Path | None = None) -> dict:
 
     V, F = res["head"]
     T = np.asarray(res["orientation"]["T_target_to_canonical"], np.float64)
-    L = {k: np.asarray(v, np.float64) for k, v in res["landmarks"]["canonical"].items()}
+    L = {k: np.asarray(v, np.float64) for k, v in res["landmarks"].get("rule_canonical", res["landmarks"]["canonical"]).items()}
     t0 = time.perf_counter()
     chk = an.check_frame(V, F, T, L, models)
     sec = time.perf_counter() - t0
@@ -364,7 +364,7 @@ def run_perturbed(res: dict, truth: dict, models, degs, sign: int) -> list[dict]
     for deg in degs:
         A = np.eye(4)
         A[:3, :3] = axis_rotation("z", sign * deg)
-        L = {k: A[:3, :3] @ np.asarray(v, np.float64) for k, v in res["landmarks"]["canonical"].items()}
+        L = {k: A[:3, :3] @ np.asarray(v, np.float64) for k, v in res["landmarks"].get("rule_canonical", res["landmarks"]["canonical"]).items()}
         t0 = time.perf_counter()
         chk = an.check_frame(V, F, A @ T, L, models)
         out.append({"deg": sign * deg, "confidence": chk.confidence, "parts": chk.parts,

@@ -69,14 +69,15 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
     ori = orient(mesh=hc["mesh"], clean_maps=cl["maps"], head_maps=hc["maps"],
                  headcut_report=hc["report"], **p["orient"])
     cv = curvature(mesh=hc["mesh"], orientation=ori["orientation"], **p["curvature"])
+    face_models = sources(**pin_params("mediapipe"))["manifest"]
     lm = landmarks(mesh=hc["mesh"], orientation=ori["orientation"], curvature=cv["curvature"],
-                   profile=ori["profile"], clean_maps=cl["maps"], head_maps=hc["maps"], **p["landmarks"])
+                   profile=ori["profile"], clean_maps=cl["maps"], head_maps=hc["maps"],
+                   models=face_models, **p["landmarks"])
     edit_reports = {}
     if "landmarks" in edits:
         lm = landmarks_edit(landmarks=lm["landmarks"], edited=edits["landmarks"], mesh=hc["mesh"],
                             orientation=ori["orientation"])
         edit_reports["landmarks"] = lm["report"]
-    face_models = sources(**pin_params("mediapipe"))["manifest"]
     an = analysis(mesh=hc["mesh"], orientation=ori["orientation"], landmarks=lm["landmarks"],
                   models=face_models, **p["analysis"])
     out = {"analysis_report": an["report"], "analysis_preview": an.get("preview"),

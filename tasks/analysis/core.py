@@ -45,7 +45,7 @@ import math
 import numpy as np
 
 from tasks.faceprior import render as rnd
-from tasks.faceprior.core import MEDIAPIPE_INDEX, apply_transform, face_prior
+from tasks.faceprior.core import AGREE_MM, MEDIAPIPE_INDEX, apply_transform, face_prior
 
 __all__ = ["STEP_DEG", "Check", "hypotheses", "check_frame", "confidence", "face_tilt", "suggest_frame",
            "AGREE_MM"]
@@ -57,16 +57,6 @@ __all__ = ["STEP_DEG", "Check", "hypotheses", "check_frame", "confidence", "face
 #: only 20-30 deg off are not told from right ones by these scores (the detector's
 #: preferred nod varies by about +-20 deg between right results): the tilt part sees them.
 STEP_DEG = 45
-#: a landmark agrees with the detector within this distance (template-scale mm): the 95th
-#: percentile of the rule-detector distance of rule landmarks within 6 mm of the truth on
-#: right frames is 4.5-7 mm for most landmarks (bench/frames.py); the bridge (the
-#: detector's point sits higher on the nose: p95 9.2, max 10.1) and the alar base (p95
-#: 10.1, max 12.4) get more room, the chin (p95 10.3) too. With these, 46 of 48 rule
-#: landmarks more than 10 mm off (on another feature) disagree, and 11 of 543 within
-#: 6 mm do; the two missed and most false ones are outer eye corners, which the detector
-#: itself misses by 15-20 mm on a few heads.
-AGREE_MM = {name: 8.0 for name in MEDIAPIPE_INDEX} | {"nose_bridge": 11.0, "alar_left": 12.0,
-                                                     "alar_right": 12.0, "chin": 12.0}
 #: the margin part is 1 when the found frame's evidence leads the best other frame's by
 #: this much, 0 when it trails by as much, 0.5 at a tie: right frames lead every other
 #: frame tried by 0.037 or more (the closest are the 45 deg nods, which still show a

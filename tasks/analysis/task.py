@@ -34,7 +34,7 @@ class AnalysisRefused(InputError):
     """The analysis check is not sure of the frame or the landmarks."""
 
 
-@step("analysis", 1)
+@step("analysis", 2)
 def analysis(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, models: Ref, *,
              threshold: float = THRESHOLD, accept_low_confidence: bool = False,
              previews: bool = True) -> dict:
@@ -50,7 +50,9 @@ def analysis(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, models: Ref, *,
         mdl = load_models(sources_root(ctx.store))
     except SourceError as e:
         raise InputError("face prior models", str(e)) from None
-    L = {k: np.asarray(v, np.float64) for k, v in lm["canonical"].items()}
+    # the rules' own points where the landmarks step kept them: the check asks whether the
+    # rules and the detector agree, which the detector's replacements would hide
+    L = {k: np.asarray(v, np.float64) for k, v in lm.get("rule_canonical", lm["canonical"]).items()}
     try:
         chk = core.check_frame(V, F, o["T_target_to_canonical"], L, mdl, alternatives=not given)
     except MeshError as e:
@@ -73,7 +75,15 @@ def analysis(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, models: Ref, *,
             f"{hint}, or go on with `--set analysis.accept_low_confidence=true`")
     warnings = [] if ok else [f"analysis confidence {conf:.2f} below {threshold:.2f}, accepted on request: "
                               + "; ".join(why)]
-    review = sorted(k for k, a in chk.agrees.items() if not a)
+    # the landmarks step's own verdict where it has one (it compares with the detector's
+    # mirror-averaged points); else this check's
+    agr = lm.get("agreement") or {k: {"agrees": a, "source": "rule"} for k, a in chk.agrees.items()}
+    swapped = sorted(k for k, a in agr.items() if a["source"] == "detector")
+    review = sorted(k for k, a in agr.items() if not a["agrees"] and a["source"] == "rule")
+    if swapped:
+        warnings.append("landmarks taken from the face detector, the rule's point being elsewhere "
+                        "(check them in the preview): "
+                        + ", ".join(f"{k} ({agr[k]['distance_mm']:.0f} mm)" for k in swapped))
     if review:  # accepted or not: a landmark the detector puts elsewhere is often on another feature
         warnings.append("landmarks the face detector places elsewhere (check them in the preview): "
                         + ", ".join(f"{k} {chk.distance_mm[k]:.0f} mm" if np.isfinite(chk.distance_mm[k])
@@ -89,11 +99,12 @@ def analysis(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, models: Ref, *,
            "landmark_median_mm": None if not np.isfinite(chk.median_mm) else round(chk.median_mm, 2),
            "landmarks": {k: {"distance_mm": None if not np.isfinite(d) else round(d, 2),
                              "agrees": chk.agrees[k]} for k, d in chk.distance_mm.items()},
-           "landmarks_to_review": review, "warnings": warnings, "models": mdl.label}
+           "landmarks_to_review": review, "landmarks_from_detector": swapped, "warnings": warnings, "models": mdl.label}
     out = {"report": ctx.store.put_json(rep)}
     if previews:
         from tasks.analysis import preview
 
         out["preview"] = ctx.store.put_bytes(
-            preview.check_png(chk.prior, L, title=f"analysis confidence {conf:.2f}"), "png", "png")
+            preview.check_png(chk.prior, {k: np.asarray(v, np.float64) for k, v in lm["canonical"].items()},
+                              title=f"analysis confidence {conf:.2f}"), "png", "png")
     return out

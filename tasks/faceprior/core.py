@@ -59,6 +59,7 @@ __all__ = [
     "crop_view",
     "face_prior",
     "apply_transform",
+    "AGREE_MM",
 ]
 
 DET_SIZE = 128
@@ -91,6 +92,18 @@ MEDIAPIPE_INDEX = {
     "lower_lip": 14,
     "chin": 175,
 }
+
+
+#: a landmark agrees with the detector within this distance (template-scale mm): the 95th
+#: percentile of the rule-detector distance of rule landmarks within 6 mm of the truth on
+#: right frames is 4.5-7 mm for most landmarks (bench/frames.py); the bridge (the
+#: detector's point sits higher on the nose: p95 9.2, max 10.1) and the alar base (p95
+#: 10.1, max 12.4) get more room, the chin (p95 10.3) too. With these, 46 of 48 rule
+#: landmarks more than 10 mm off (on another feature) disagree, and 11 of 543 within
+#: 6 mm do; the two missed and most false ones are outer eye corners, which the detector
+#: itself misses by 15-20 mm on a few heads.
+AGREE_MM = {name: 8.0 for name in MEDIAPIPE_INDEX} | {"nose_bridge": 11.0, "alar_left": 12.0,
+                                                     "alar_right": 12.0, "chin": 12.0}
 
 
 @dataclasses.dataclass(frozen=True)

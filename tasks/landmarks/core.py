@@ -479,6 +479,38 @@ def _nose_on_profile(prof, head_height):
 
 
 # --------------------------------------------------------------------------- helpers
+def _nose_from_seeds(prof, seeds):
+    """(tip, sellion, base, up) indices on the profile nearest to a detector's nose points
+    (canonical, projected on the plane Z = 0), or None without usable seeds. The order
+    along the profile must be a nose's: the tip between the sellion and the base."""
+    if not seeds:
+        return None
+    try:
+        S = np.array([np.asarray(seeds[k], np.float64)[:2] for k in ("nose_tip", "nose_bridge", "subnasale")])
+    except (KeyError, ValueError, TypeError):
+        return None
+    if S.shape != (3, 2) or not np.isfinite(S).all():
+        return None
+    d = np.linalg.norm(prof.P[None, :, :] - S[:, None, :], axis=2)
+    it, ib, isub = (int(i) for i in d.argmin(axis=1))
+    if d[0, it] > SEED_MAX_OFF or len({it, ib, isub}) < 3:
+        return None
+    if not prof.P[ib, 1] > prof.P[it, 1] > prof.P[isub, 1]:
+        return None  # the sellion above the tip above the base, or not a nose
+    if prof.closed:  # up: the walking direction from the tip that meets the sellion first
+        n = prof.n
+        up = 1 if (ib - it) % n < (isub - it) % n else -1
+    else:
+        up = 1 if ib > it else -1
+        if (isub - it) * up > 0:
+            return None
+    return it, ib, isub, up
+
+
+#: a detector nose seed farther than this from the profile (canonical m) is not used
+SEED_MAX_OFF = 0.01
+
+
 def _vertex_normals(V, F):
     N = np.zeros_like(V)
     fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
@@ -532,7 +564,7 @@ def _visible_2d(prof, ids, cam, direction=None):
 
 
 # --------------------------------------------------------------------------- main
-def detect_landmarks(V, F, *, curvature=None, profile=None, filled=None):
+def detect_landmarks(V, F, *, curvature=None, profile=None, filled=None, seeds=None):
     """Detect the 18 landmarks of §6 on a head in the canonical frame.
 
     Parameters
@@ -549,6 +581,10 @@ def detect_landmarks(V, F, *, curvature=None, profile=None, filled=None):
         Triangles added by hole filling (``clean``'s ``orig_fid == -1``): an eye opening
         closed by the filler gives the eye corners (its rim's ends). ``"guess"``: find such
         triangles from the geometry (:func:`_fill_faces`; less reliable). None: no rule.
+    seeds : dict, optional
+        Name -> (3,) canonical points of a face detector (``nose_tip``, ``nose_bridge``,
+        ``subnasale``): where the profile rule finds no nose, the profile points nearest
+        to them stand in for its tip, sellion and base (:func:`_nose_from_seeds`).
 
     Returns
     -------
@@ -585,11 +621,22 @@ def detect_landmarks(V, F, *, curvature=None, profile=None, filled=None):
     used = np.unique(F)
     Vu = V[used]
     head_h = np.ptp(Vu[:, 1])
-    it, ib, isub, up = _nose_on_profile(prof, head_h)
+    try:
+        it, ib, isub, up = _nose_on_profile(prof, head_h)
+        seeded = False
+    except MeshError:
+        got = _nose_from_seeds(prof, seeds)
+        if got is None:
+            raise
+        it, ib, isub, up = got
+        seeded = True
     x, y = prof.Ps[:, 0], prof.Ps[:, 1]
     out: dict[str, Landmark] = {}
     tip = prof.pt3(it)
-    out["nose_tip"] = _lm(tip, c=0.9, rule="profile: forward-most X maximum with a nose shape")
+    out["nose_tip"] = _lm(tip, c=0.5 if seeded else 0.9,
+                          rule="profile point nearest the face detector's nose tip (no nose "
+                          "shape found on the profile)" if seeded else
+                          "profile: forward-most X maximum with a nose shape")
     bridge = prof.pt3(ib)  # sellion: the eye box is placed at it
     ids_b = prof.walk(ib, -up, BRIDGE_BELOW_SELLION)
     out["nose_bridge"] = _lm(prof.pt3(ids_b[-1]) if len(ids_b) else bridge, c=0.85,

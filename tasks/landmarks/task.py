@@ -9,7 +9,7 @@ from tasks._step import step
 from tasks._store import Ref
 from tasks.curvature.core import Curvature
 from tasks.curvature.task import to_canonical
-from tasks.landmarks import core
+from tasks.landmarks import core, detector
 
 
 def filled_faces(clean_orig_fid, head_orig_fid):
@@ -22,14 +22,22 @@ def filled_faces(clean_orig_fid, head_orig_fid):
     return out
 
 
-@step("landmarks", 2)
+@step("landmarks", 3)
 def landmarks(ctx, mesh: Ref, orientation: Ref, curvature: Ref, profile: Ref,
-              clean_maps: Ref | None = None, head_maps: Ref | None = None) -> dict:
+              clean_maps: Ref | None = None, head_maps: Ref | None = None,
+              models: Ref | None = None) -> dict:
     """``landmarks`` JSON: ``landmarks`` {name: [x, y, z]} in the target frame, the same in
     ``canonical``, and per landmark ``confidence``, ``rule`` and ``vertex`` (of the cleaned
     mesh; -1 when the point is not a vertex). With ``clean_maps`` and ``head_maps`` (the
     ``maps`` of clean and headcut) the triangles added by hole filling are known exactly
-    (open eyes / mouth); without them they are guessed from the geometry."""
+    (open eyes / mouth); without them they are guessed from the geometry.
+
+    With ``models`` (the ``sources`` manifest of the pinned face models) the face detector
+    runs in the found frame: its nose points seed the profile rule where that finds no
+    nose, and each rule landmark is checked against the detector's point and replaced by
+    it where they disagree and the detector is sure (:mod:`tasks.landmarks.detector`).
+    The JSON then also holds ``rule_canonical`` (the rules' own points, what the analysis
+    check compares with the detector), ``agreement`` per landmark and ``face_evidence``."""
     from tasks.errors import InputError, MeshError
     V, F, _ = ctx.store.load_mesh(mesh)
     filled = None
@@ -42,11 +50,24 @@ def landmarks(ctx, mesh: Ref, orientation: Ref, curvature: Ref, profile: Ref,
     prof = ctx.store.load_arrays(profile)["profile_canonical"]
     Vc = to_canonical(V, o["T_target_to_canonical"])
     curv = Curvature(**{k: c[k] for k in ("k1", "k2", "d1", "normal", "abs_sum", "n_arms")})
+    det, evidence, seeds = None, None, None
+    if models is not None:
+        det, evidence = _detector(ctx, V, F, Vc, o["T_target_to_canonical"])
+        if evidence >= detector.FACE_MIN:
+            seeds = {k: det[k].position for k in detector.NOSE_SEEDS}
     try:
         lm = core.detect_landmarks(Vc, F, curvature=curv, profile=prof if len(prof) else None,
-                                   filled=filled)
+                                   filled=filled, seeds=seeds)
     except MeshError as e:
         raise InputError("landmarks (head mesh after clean/headcut/orient)", str(e)) from None
+    rule_P = np.array([lm[k].position for k in core.LANDMARK_NAMES])
+    agreement = None
+    if det is not None:
+        lm, agreement = detector.reconcile(lm, det, evidence)
+        swapped = [k for k, a in agreement.items() if a["source"] == "detector"]
+        if swapped:
+            ctx.log("the face detector's point replaces the rule's (on another feature): "
+                    + ", ".join(f"{k} ({agreement[k]['distance_mm']:.0f} mm)" for k in swapped))
     low = [k for k, v in lm.items() if v.confidence < 0.3]
     if low:
         ctx.log(f"low confidence: {', '.join(low)}")
@@ -60,4 +81,26 @@ def landmarks(ctx, mesh: Ref, orientation: Ref, curvature: Ref, profile: Ref,
         "rule": {k: lm[k].rule for k in core.LANDMARK_NAMES},
         "vertex": {k: int(lm[k].vertex) for k in core.LANDMARK_NAMES},
     }
+    if agreement is not None:
+        out["rule_canonical"] = {k: rule_P[i].tolist() for i, k in enumerate(core.LANDMARK_NAMES)}
+        out["agreement"] = agreement
+        out["face_evidence"] = round(float(evidence), 4)
     return {"landmarks": ctx.store.put_json(out)}
+
+
+def _detector(ctx, V, F, Vc, T):
+    """The face detector's landmark points in the found frame and its face evidence."""
+    from tasks.errors import InputError, MeshError, SourceError
+    from tasks.faceprior.core import face_prior
+    from tasks.faceprior.models import load_models
+    from tasks.sources.task import sources_root
+
+    try:
+        mdl = load_models(sources_root(ctx.store))
+    except SourceError as e:
+        raise InputError("face prior models", str(e)) from None
+    try:
+        pr = face_prior(V, F, T, mdl)
+    except MeshError as e:
+        raise InputError("landmarks (face detector on the oriented head)", str(e)) from None
+    return detector.detector_points(pr.points_canonical, Vc, F), pr.score

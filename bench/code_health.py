@@ -1,0 +1,169 @@
+"""Code-health figures anyone can run: what a newcomer pays for the layout.
+
+Counts, over the project's own sources (``tasks/``, ``flows/``):
+
+* **cross-step private imports**: a module in one step folder (``tasks/<a>/``) importing a
+  name or module with a leading underscore from another step folder (``tasks/<b>/``).
+  File placement decides what a step's cache key covers, and a private name is free to
+  change without notice, so each one is a hidden dependency. The shared top-level modules
+  with underscored names (``tasks/_step.py``, ``tasks/_store.py``, ``tasks/_limits.py``)
+  are counted apart: they are libraries whose public names are still to come.
+* **longest functions** (lines from ``def`` to the last line of the body);
+* **files over 800 lines** (all, and the step cores ``tasks/<step>/core.py``);
+* **repeated blocks**: windows of six consecutive non-blank lines, whitespace-normalised,
+  that occur in more than one place (copies that should be one helper).
+
+Run: ``.venv/bin/python bench/code_health.py [--json OUT]``; prints the figures and the
+worst offenders. Exits 0; it measures, it does not judge.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import collections
+import json
+import re
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_PRIVATE = {"tasks._step", "tasks._store", "tasks._limits"}
+WINDOW = 6
+BIG_FILE = 800
+
+
+def sources() -> list[Path]:
+    return sorted(p for d in ("tasks", "flows") for p in (ROOT / d).rglob("*.py")
+                  if "__pycache__" not in p.parts)
+
+
+def step_of(path: Path) -> str | None:
+    """``tasks/<step>/...`` -> ``<step>``; None for shared top-level modules and flows."""
+    rel = path.relative_to(ROOT).parts
+    return rel[1] if rel[0] == "tasks" and len(rel) > 2 else None
+
+
+def private_imports(path: Path, tree: ast.AST) -> tuple[list[str], list[str]]:
+    """(cross-step private imports, imports of the shared underscored modules)."""
+    here = step_of(path)
+    cross, shared = [], []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            mod = node.module
+            parts = mod.split(".")
+            if mod in SHARED_PRIVATE or any(mod.startswith(s + ".") for s in SHARED_PRIVATE):
+                shared.append(mod)
+                continue
+            if parts[0] != "tasks" or len(parts) < 2:
+                continue
+            other = parts[1]
+            if other == here or other.startswith("_") or len(parts) < 2:
+                continue
+            if (ROOT / "tasks" / other).is_dir():
+                names = [a.name for a in node.names if a.name.startswith("_")]
+                if any(p.startswith("_") and p != "__init__" for p in parts[2:]):
+                    names.append(mod)
+                cross += [f"{mod}.{n}" if n != mod else n for n in names]
+    # a module of another step bound to a name, then a private attribute read off it
+    alias = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            for a in node.names:
+                full = f"{node.module}.{a.name}"
+                if _other_step(full, here):
+                    alias[a.asname or a.name] = full
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                if a.asname and _other_step(a.name, here):
+                    alias[a.asname] = a.name
+    for node in ast.walk(tree):
+        if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)
+                and node.value.id in alias and node.attr.startswith("_") and not node.attr.startswith("__")):
+            cross.append(f"{alias[node.value.id]}.{node.attr}")
+    return sorted(set(cross)), shared
+
+
+def _other_step(mod: str, here: str | None) -> bool:
+    """``mod`` is a module path inside another step folder than ``here``."""
+    parts = mod.split(".")
+    return (len(parts) >= 3 and parts[0] == "tasks" and parts[1] != here
+            and not parts[1].startswith("_") and (ROOT / "tasks" / parts[1]).is_dir())
+
+
+def functions(tree: ast.AST) -> list[tuple[int, str, int]]:
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            out.append((node.end_lineno - node.lineno + 1, node.name, node.lineno))
+    return out
+
+
+def repeated_blocks(files: dict[Path, list[str]]) -> tuple[int, list]:
+    """Windows of WINDOW normalised non-blank lines seen in more than one place."""
+    seen = collections.defaultdict(list)
+    for p, lines in files.items():
+        body = [(i + 1, re.sub(r"\s+", " ", s.strip())) for i, s in enumerate(lines)]
+        body = [(i, s) for i, s in body if s and not s.startswith(("#", "import ", "from ", '"""', "@"))]
+        for j in range(len(body) - WINDOW + 1):
+            win = tuple(s for _, s in body[j:j + WINDOW])
+            if sum(len(s) for s in win) < 120:  # closing brackets, short returns: not a copy
+                continue
+            seen[win].append((p, body[j][0]))
+    dup = {w: locs for w, locs in seen.items() if len(locs) > 1}
+    # distinct copy sites: a run of overlapping windows counts once per place
+    sites = set()
+    for locs in dup.values():
+        for p, ln in locs:
+            sites.add((p, ln // WINDOW))
+    worst = sorted(dup.items(), key=lambda kv: -len(kv[1]))[:5]
+    return len(sites), worst
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
+    ap.add_argument("--json", type=Path, help="also write the figures here")
+    a = ap.parse_args(argv)
+    texts = {p: p.read_text(encoding="utf-8").splitlines() for p in sources()}
+    cross, shared, funcs = [], [], []
+    for p, lines in texts.items():
+        tree = ast.parse("\n".join(lines), filename=str(p))
+        c, s = private_imports(p, tree)
+        rel = str(p.relative_to(ROOT))
+        cross += [(rel, x) for x in c]
+        shared += [(rel, x) for x in s]
+        funcs += [(n, f"{rel}:{ln} {name}") for n, name, ln in functions(tree)]
+    big = sorted(((len(v), str(p.relative_to(ROOT))) for p, v in texts.items() if len(v) > BIG_FILE), reverse=True)
+    big_cores = [b for b in big if re.match(r"tasks/[^/]+/core\.py$", b[1])]
+    n_rep, worst = repeated_blocks(texts)
+    funcs.sort(reverse=True)
+    fig = {"files": len(texts), "lines": sum(len(v) for v in texts.values()),
+           "cross_step_private_imports": len(cross),
+           "shared_underscored_module_imports": len(shared),
+           "longest_function_lines": funcs[0][0] if funcs else 0,
+           "functions_over_120_lines": sum(1 for n, _ in funcs if n > 120),
+           "files_over_800_lines": len(big), "step_cores_over_800_lines": len(big_cores),
+           "repeated_block_sites": n_rep}
+    print("code health (tasks/, flows/)")
+    for k, v in fig.items():
+        print(f"  {k:<36} {v}")
+    print("\ncross-step private imports:")
+    for rel, x in sorted(cross):
+        print(f"  {rel:<44} {x}")
+    print("\nlongest functions:")
+    for n, where in funcs[:10]:
+        print(f"  {n:5d}  {where}")
+    print("\nfiles over 800 lines:")
+    for n, rel in big:
+        print(f"  {n:5d}  {rel}")
+    print(f"\nmost repeated {WINDOW}-line blocks:")
+    for win, locs in worst:
+        places = ", ".join(f"{p.relative_to(ROOT)}:{ln}" for p, ln in locs[:4])
+        print(f"  x{len(locs)}  {win[0][:60]!r}  ({places})")
+    if a.json:
+        a.json.write_text(json.dumps(fig | {"cross": cross, "big_files": big}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
