@@ -226,3 +226,49 @@ def test_acquire_real_wheels(tmp_path_factory):
     myo = core.acquire("myo-sim", root)
     assert (myo / "myo_sim/models/meshes/hat_skull.stl").stat().st_size > 1000
     assert (myo / "myo_sim-0.2.3.dist-info/licenses/LICENSE").is_file()
+
+
+def _no_network(monkeypatch):
+    """pip and sockets fail the test if touched."""
+    import socket
+
+    def no_pip(*a, **k):
+        raise AssertionError(f"pip called while {core.WHEELS_ENV} holds the wheel: {a}")
+
+    def no_connect(self, *a, **k):
+        raise AssertionError(f"network connection attempted: {a}")
+
+    monkeypatch.setattr(core.subprocess, "run", no_pip)
+    monkeypatch.setattr(socket.socket, "connect", no_connect)
+
+
+def test_offline_folder_is_used_never_the_network(fake, tmp_path, monkeypatch):
+    # the pinned table itself (as the pipeline's steps read it), not a pins= argument
+    pin, wheel = fake
+    monkeypatch.setattr(core, "PINS", {"fake": pin})
+    monkeypatch.setenv(core.WHEELS_ENV, str(wheel.parent))
+    _no_network(monkeypatch)
+    root = tmp_path / "root"
+    tree = core.acquire("fake", root)
+    assert tree == root / pin.dirname and core.verify_tree(tree, deep=True)
+    manifest = json.loads((tree / core.MANIFEST_NAME).read_text())
+    assert manifest["source"]["wheel_sha256"] == pin.sha256
+    # a damaged tree is unpacked again from the folder, still without the network
+    (tree / "fake/data/base.obj").unlink()
+    assert core.verify_tree(core.acquire("fake", root), deep=True)
+
+
+def test_offline_folder_with_a_tampered_wheel_is_refused_by_name(fake, tmp_path, monkeypatch):
+    pin, wheel = fake
+    monkeypatch.setattr(core, "PINS", {"fake": pin})
+    monkeypatch.setenv(core.WHEELS_ENV, str(wheel.parent))
+    _no_network(monkeypatch)
+    data = bytearray(wheel.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # same size, another sha256
+    wheel.write_bytes(bytes(data))
+    with pytest.raises(SourceError) as err:
+        core.acquire("fake", tmp_path / "root")
+    msg = str(err.value)
+    assert "fake==1.0: hash mismatch" in msg and str(wheel) in msg and "\n" not in msg, msg
+    assert not (tmp_path / "root" / pin.dirname).exists()
+    assert not [p for p in (tmp_path / "root").iterdir() if p.name.startswith(".")]
