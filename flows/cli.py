@@ -478,7 +478,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "source checkout, else ~/.cache/anatomorph); several processes or machines "
                              "may share one")
     common.add_argument("--wheels", metavar="DIR", default=None,
-                        help="folder holding the pinned template source wheels (anny, myo-sim) for "
+                        help="folder holding the pinned source wheels (anny, myo-sim, mediapipe) for "
                              "offline use; the same as ANATOMORPH_WHEELS (their sha256 is checked either way)")
     common.add_argument("-v", "--verbose", action="store_true", help="also show Prefect's own log")
     common.add_argument("--template", metavar="NAME", default=os.environ.get("ANATOMORPH_TEMPLATE", "default"),

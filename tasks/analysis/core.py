@@ -274,14 +274,19 @@ def reasons(check: Check, threshold: float) -> list[str]:
     out = []
     p = check.parts
     if p["face"] < threshold:
-        out.append(f"no clear face in the oriented head (face evidence {check.evidence:.2f})")
+        # without a face, the other frames, the tilt and the detector's points say nothing
+        return [f"no clear face in the oriented head (face evidence {check.evidence:.2f})"]
     if p["margin"] < threshold:
         out.append(f"the head shows a face as well or better {check.best_other_name} "
                    f"({check.best_other:.2f} against {check.evidence:.2f}): the orientation may be wrong")
     if p["tilt"] < threshold:
         pitch, eye_line = check.tilt
-        out.append(f"the face is tilted in the found frame (mouth-to-eyes line {pitch - PITCH_DEG:+.0f} deg "
-                   f"from upright, eye line {eye_line:.0f} deg from level): the orientation may be wrong")
+        if not (math.isfinite(pitch) and math.isfinite(eye_line)):
+            out.append("the face detector's eye and mouth points are not on the head: the "
+                       "orientation may be wrong")
+        else:
+            out.append(f"the face is tilted in the found frame (mouth-to-eyes line {pitch - PITCH_DEG:+.0f} deg "
+                       f"from upright, eye line {eye_line:.0f} deg from level): the orientation may be wrong")
     if p["agreement"] < threshold:
         bad = sorted(k for k, a in check.agrees.items() if not a)
         out.append(f"the landmark rules and the face detector disagree (median {check.median_mm:.1f} mm; "

@@ -19,14 +19,18 @@ Rules
    :data:`tasks.faceprior.core.AGREE_MM` of the detector's point (template-scale mm). The
    rules are more precise than the detector on the features they find (their medians are
    1-2.5 mm, the detector's 2-5 mm), so an agreeing rule landmark is kept.
-3. **Replacement.** A rule landmark that disagrees is on another feature far more often
-   than the detector is (the thresholds of AGREE_MM were set so), so it is replaced by the
-   detector's point when the detector is sure: the frame shows a clear face (face evidence
+3. **Replacement.** A paired rule landmark (eye, mouth and alar corners: the rules find
+   them by curvature in boxes, which another feature can fill) that disagrees is on
+   another feature far more often than the detector is (the thresholds of AGREE_MM were
+   set so), so it is replaced by the detector's point when the detector is sure: the frame shows a clear face (face evidence
    at least :data:`FACE_MIN`) and the point is mirror-consistent (``asymmetry_mm`` within
    the landmark's AGREE_MM). When more than :data:`MAX_REPLACED` of the compared
    landmarks disagree, nothing is replaced: the rules and the detector then disagree
    about the whole face (a wrong frame or a face the detector misreads), which is for the
-   analysis check to refuse, not for this step to paper over.
+   analysis check to refuse, not for this step to paper over. The midline landmarks
+   (nose, lips, chin) are read off the profile curve, where the rules are surer than the
+   detector (its lip points lie on the mouth slit, its chin point is a fixed place of its
+   face model, not the profile's chin): they are checked, never replaced.
 4. **Confidence.** An agreeing landmark keeps its rule's confidence; a replaced one gets
    :data:`DETECTOR_CONFIDENCE`; one that disagrees and is kept gets at most
    :data:`DISAGREE_CONFIDENCE` (below 0.3, the project's "check this one" level).
@@ -143,7 +147,7 @@ def reconcile(rule: dict, detector: dict, face_evidence: float, *, agree_mm: dic
         source = "rule"
         if not agrees:
             lm = rule[k]
-            if x is not None and may_replace and d.asymmetry_mm <= agree_mm[k]:
+            if x is not None and may_replace and k in PAIRS and d.asymmetry_mm <= agree_mm[k]:
                 out[k] = dataclasses.replace(
                     lm, position=d.position.copy(), vertex=-1, confidence=DETECTOR_CONFIDENCE,
                     rule=f"face detector (Face Mesh point {MEDIAPIPE_INDEX[k]}, mirror-averaged): "

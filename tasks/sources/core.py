@@ -211,7 +211,10 @@ def fetch_wheel(pin: Pin, workdir, *, wheel=None, timeout: float = 600.0) -> Pat
         "--quiet", "--disable-pip-version-check", "--dest", str(dest), *pin.platform,
         f"{pin.name}=={pin.version}",
     ]
-    hint = f"pass --wheel PATH or set {WHEELS_ENV}=<dir holding {pin.filename}>"
+    if env_dir:  # a folder was given for offline use, and this wheel is not in it
+        hint = f"{pin.filename} is not in {WHEELS_ENV}={env_dir}; put it there (anatomorph --wheels DIR)"
+    else:
+        hint = f"give a folder holding {pin.filename} with --wheels DIR (or {WHEELS_ENV}=DIR)"
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:

@@ -73,16 +73,20 @@ def test_detector_points_are_mirror_averaged_and_on_the_surface():
 def test_reconcile_keeps_agreeing_rules_and_replaces_one_on_another_feature():
     V, F = _sphere()
     det = detector.detector_points(_points(), V, F)
-    # the right mouth corner 20 mm up (on the cheek), the chin 4 mm off: within AGREE_MM
-    rules = _rules({"mouth_corner_right": [0, 0.02, 0], "chin": [0, 0.004, 0]})
+    # the right mouth corner 20 mm up (on the cheek), the chin 4 mm off: within AGREE_MM;
+    # the lower lip 15 mm down: a midline landmark, checked but never replaced
+    rules = _rules({"mouth_corner_right": [0, 0.02, 0], "chin": [0, 0.004, 0], "lower_lip": [0, -0.015, 0]})
     out, agr = detector.reconcile(rules, det, face_evidence=0.9)
+    assert agr["lower_lip"]["source"] == "rule" and not agr["lower_lip"]["agrees"]
+    assert np.array_equal(out["lower_lip"].position, rules["lower_lip"].position)
+    assert out["lower_lip"].confidence == detector.DISAGREE_CONFIDENCE
     assert list(out) == list(rules)
     assert agr["mouth_corner_right"]["source"] == "detector" and not agr["mouth_corner_right"]["agrees"]
     assert agr["mouth_corner_right"]["distance_mm"] == pytest.approx(20.0, abs=1.5)
     assert np.allclose(out["mouth_corner_right"].position, det["mouth_corner_right"].position)
     assert out["mouth_corner_right"].confidence == detector.DETECTOR_CONFIDENCE
     assert "face detector" in out["mouth_corner_right"].rule
-    for k in set(MEDIAPIPE_INDEX) - {"mouth_corner_right"}:
+    for k in set(MEDIAPIPE_INDEX) - {"mouth_corner_right", "lower_lip"}:
         assert agr[k]["agrees"] and agr[k]["source"] == "rule", k
         assert out[k] is rules[k]
     assert out["head_top"] is rules["head_top"] and "head_top" not in agr
