@@ -166,7 +166,13 @@ def test_unreachable_registry_message(fake, tmp_path, monkeypatch):
         core.fetch_wheel(pin, tmp_path)
     msg = str(err.value)
     assert "fake==1.0" in msg and "unreachable" in msg
-    assert "--wheel PATH" in msg and core.WHEELS_ENV in msg and "\n" not in msg
+    assert "--wheels DIR" in msg and core.WHEELS_ENV in msg and "\n" not in msg
+    # a folder given for offline use that lacks the wheel: the message says so
+    monkeypatch.setenv(core.WHEELS_ENV, str(tmp_path / "empty"))
+    with pytest.raises(SourceError) as err:
+        core.fetch_wheel(pin, tmp_path)
+    assert f"{pin.filename} is not in {core.WHEELS_ENV}=" in str(err.value)
+    monkeypatch.delenv(core.WHEELS_ENV)
 
     def slow(*a, **k):
         raise subprocess.TimeoutExpired(a, 1)
