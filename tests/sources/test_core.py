@@ -178,7 +178,7 @@ def test_unreachable_registry_message(fake, tmp_path, monkeypatch):
         raise subprocess.TimeoutExpired(a, 1)
 
     monkeypatch.setattr(core.subprocess, "run", slow)
-    with pytest.raises(SourceError, match="timed out.*--wheel PATH"):
+    with pytest.raises(SourceError, match="timed out.*--wheels DIR"):
         core.fetch_wheel(pin, tmp_path)
 
 
