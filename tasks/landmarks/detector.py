@@ -14,7 +14,9 @@ Rules
    partner's mirror image, a midline point is put on the plane; then each goes to the
    closest surface point. Averaging halves the detector's independent left/right error;
    the distance between a point and its partner's mirror (``asymmetry_mm``) says how
-   sure the detector is of it.
+   sure the detector is of it, and its depth behind the surface seen from the front
+   (``depth_mm``) whether the back-projection passed through an eye or mouth slit onto an
+   inner surface.
 2. **Agreement.** A rule landmark agrees when it lies within
    :data:`tasks.faceprior.core.AGREE_MM` of the detector's point (template-scale mm). The
    rules are more precise than the detector on the features they find (their medians are
@@ -24,7 +26,8 @@ Rules
    another feature far more often than the detector is (the thresholds of AGREE_MM were
    set so), so it is replaced by the detector's point when the detector is sure: the frame shows a clear face (face evidence
    at least :data:`FACE_MIN`) and the point is mirror-consistent (``asymmetry_mm`` within
-   the landmark's AGREE_MM). When more than :data:`MAX_REPLACED` of the compared
+   the landmark's AGREE_MM) and on the front surface (``depth_mm`` within
+   :data:`MAX_DEPTH_MM`). When more than :data:`MAX_REPLACED` of the compared
    landmarks disagree, nothing is replaced: the rules and the detector then disagree
    about the whole face (a wrong frame or a face the detector misreads), which is for the
    analysis check to refuse, not for this step to paper over. The midline landmarks
@@ -46,8 +49,8 @@ import numpy as np
 from tasks.faceprior.core import AGREE_MM, MEDIAPIPE_INDEX
 from tasks.geometry import closest_on_mesh
 
-__all__ = ["PAIRS", "FACE_MIN", "MAX_REPLACED", "DetectorPoint", "detector_points", "reconcile",
-           "NOSE_SEEDS"]
+__all__ = ["PAIRS", "FACE_MIN", "MAX_REPLACED", "MAX_DEPTH_MM", "DetectorPoint", "detector_points",
+           "front_depth_mm", "reconcile", "NOSE_SEEDS"]
 
 #: mirror partner of each paired landmark (the subject's left/right)
 PAIRS = {}
@@ -62,6 +65,10 @@ del _a, _b
 FACE_MIN = 0.6
 #: more than this fraction of the compared landmarks disagreeing: nothing is replaced
 MAX_REPLACED = 0.5
+#: a detector point deeper than this behind the surface around it is not used (template
+#: mm): a mouth or eye corner lies a few mm inside its fold, an inner surface seen through
+#: the opening lies well beyond
+MAX_DEPTH_MM = 8.0
 DETECTOR_CONFIDENCE = 0.5
 DISAGREE_CONFIDENCE = 0.25
 #: the detector points that seed the nose on the profile when the rule finds none
@@ -81,10 +88,14 @@ class DetectorPoint:
     asymmetry_mm : float
         Distance between the detector's point and its partner's mirror image (its own
         mirror image for a midline landmark), template-scale mm.
+    depth_mm : float
+        How far it lies behind the first surface met by a ray from in front of the face
+        (+X) through it, template-scale mm (0 on that surface).
     """
 
     position: np.ndarray
     asymmetry_mm: float
+    depth_mm: float = 0.0
 
 
 def detector_points(points_canonical: np.ndarray, V: np.ndarray, F: np.ndarray) -> dict:
@@ -106,8 +117,27 @@ def detector_points(points_canonical: np.ndarray, V: np.ndarray, F: np.ndarray) 
         names = list(want)
         _, _, C, _ = closest_on_mesh(V, F, np.array([want[k] for k in names]))
         for k, c in zip(names, C):
-            out[k] = DetectorPoint(np.asarray(c, np.float64), asym[k])
+            c = np.asarray(c, np.float64)
+            out[k] = DetectorPoint(c, asym[k], front_depth_mm(V, F, c))
     return out
+
+
+def front_depth_mm(V: np.ndarray, F: np.ndarray, p: np.ndarray) -> float:
+    """Depth (template-scale mm) of surface point ``p`` behind the surface around it seen
+    from in front of the face: the largest canonical X of the vertices and triangle
+    centroids within :data:`DEPTH_RADIUS` of it across the view (in Y, Z), less its own X.
+    A point on the skin scores a few mm at most (a fold); one carried through an open eye
+    or mouth onto the socket or the mouth's inside scores the depth of that hole."""
+    V = np.asarray(V, np.float64)
+    P = np.concatenate([V, V[np.asarray(F, np.int64)].mean(axis=1)])
+    near = np.linalg.norm(P[:, 1:] - np.asarray(p, np.float64)[1:], axis=1) <= DEPTH_RADIUS
+    if not near.any():
+        return 0.0
+    return max(0.0, (float(P[near, 0].max()) - float(p[0])) * 1000.0)
+
+
+#: the neighbourhood of :func:`front_depth_mm` (canonical m)
+DEPTH_RADIUS = 0.005
 
 
 def reconcile(rule: dict, detector: dict, face_evidence: float, *, agree_mm: dict = AGREE_MM):
@@ -147,7 +177,8 @@ def reconcile(rule: dict, detector: dict, face_evidence: float, *, agree_mm: dic
         source = "rule"
         if not agrees:
             lm = rule[k]
-            if x is not None and may_replace and k in PAIRS and d.asymmetry_mm <= agree_mm[k]:
+            if (x is not None and may_replace and k in PAIRS and d.asymmetry_mm <= agree_mm[k]
+                    and d.depth_mm <= MAX_DEPTH_MM):
                 out[k] = dataclasses.replace(
                     lm, position=d.position.copy(), vertex=-1, confidence=DETECTOR_CONFIDENCE,
                     rule=f"face detector (Face Mesh point {MEDIAPIPE_INDEX[k]}, mirror-averaged): "
@@ -157,5 +188,6 @@ def reconcile(rule: dict, detector: dict, face_evidence: float, *, agree_mm: dic
                 out[k] = dataclasses.replace(lm, confidence=min(lm.confidence, DISAGREE_CONFIDENCE))
         agreement[k] = {"distance_mm": None if x is None else round(x, 2), "agrees": bool(agrees),
                         "source": source,
-                        "asymmetry_mm": None if not math.isfinite(d.asymmetry_mm) else round(d.asymmetry_mm, 2)}
+                        "asymmetry_mm": None if not math.isfinite(d.asymmetry_mm) else round(d.asymmetry_mm, 2),
+                        "depth_mm": round(d.depth_mm, 2)}
     return {k: out[k] for k in rule}, agreement

@@ -165,3 +165,18 @@ def test_a_rule_landmark_on_another_feature_is_put_back_by_the_detector(face_mod
         for k, a in agr.items():
             if k not in moved:
                 assert a["agrees"], (k, a)
+
+
+def test_front_depth_sees_a_point_through_an_opening():
+    V, F = _sphere()
+    assert detector.front_depth_mm(V, F, np.array([0.1, 0.0, 0.0])) < 1.0
+    # the back of the sphere seen through the front (as through an open eye): 200 mm deep
+    assert detector.front_depth_mm(V, F, np.array([-0.1, 0.0, 0.0])) == pytest.approx(200.0, abs=1.0)
+    # such a point is checked but never used
+    P = _points()
+    P[MEDIAPIPE_INDEX["eye_outer_right"]] = [-0.09, 0.035, 0.045]
+    P[MEDIAPIPE_INDEX["eye_outer_left"]] = [-0.09, 0.035, -0.045]
+    det = detector.detector_points(P, V, F)
+    assert det["eye_outer_right"].depth_mm > detector.MAX_DEPTH_MM
+    _, agr = detector.reconcile(_rules(), det, face_evidence=0.95)
+    assert agr["eye_outer_right"]["source"] == "rule" and not agr["eye_outer_right"]["agrees"]
