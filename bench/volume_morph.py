@@ -53,7 +53,7 @@ factorize anew (10-40x); the whole per-target step is only ~2x faster cached bec
 rest of it (loading the inputs, interpolation, muscle refit, quality, writing outputs) is
 ~5 s on this loaded box. pyamg CG needs no factor artifact (13 MB) but its three solves
 take 8-11 s: slower than factorizing. The restored factor is solved by one SuperLU
-``gstrs`` call on a factor stored in its own layout (tasks/poisson/_linsolve.py): with
+``gstrs`` call on a factor stored in its own layout (tasks/poisson/linsolve.py): with
 ``spsolve_triangular`` the restored solve took 2.0 s at 5 mm instead of 0.17 s. A batch
 worker keeps the last restored system in memory (``volume_morph.task._SYSTEM_MEMO``).
 

@@ -8,7 +8,14 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["closest_on_mesh", "barycentric"]
+from tasks.errors import MeshError
+
+__all__ = ["TET_FACES", "closest_points", "closest_on_mesh", "barycentric", "edges", "segment_triangle_pairs",
+           "components", "plane_section_z0", "profile_front_at"]
+
+#: the four faces of a tet (v0, v1, v2, v3), each opposite its vertex of the same index and
+#: wound outward for a positively oriented tet
+TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
 
 
 def closest_on_mesh(V: np.ndarray, F: np.ndarray, P: np.ndarray):
@@ -40,3 +47,119 @@ def barycentric(Tri: np.ndarray, P: np.ndarray) -> np.ndarray:
     return np.clip(B, 0.0, 1.0) / np.clip(B, 0.0, 1.0).sum(1, keepdims=True).clip(1e-300)
 
 
+def closest_points(V, F, P):
+    """(distance, face, closest point) of points ``P`` (k, 3) on the mesh (V, F)."""
+    import igl
+
+    d2, fi, C = igl.point_mesh_squared_distance(np.ascontiguousarray(P, np.float64),
+                                                np.ascontiguousarray(V, np.float64),
+                                                np.ascontiguousarray(F, np.int64))
+    return np.sqrt(np.maximum(d2, 0.0)), np.asarray(fi, np.int64), np.asarray(C)
+
+
+def segment_triangle_pairs(V, F, A, B, *, eps: float = 1e-12):
+    """(segment index, triangle index) pairs where segment A[i]-B[i] crosses triangle F[j]
+    of (V, F) strictly inside both (Moller-Trumbore, vectorised; candidate pairs from a
+    k-d tree of triangle centres within reach of each segment's midpoint)."""
+    from scipy.spatial import cKDTree
+
+    A = np.asarray(A, np.float64)
+    B = np.asarray(B, np.float64)
+    if len(A) == 0 or len(F) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    T = V[F]
+    slo, shi = np.minimum(A, B), np.maximum(A, B)
+    tlo, thi = T.min(1), T.max(1)
+    tk = np.flatnonzero(((thi >= slo.min(0)) & (tlo <= shi.max(0))).all(1))
+    sk = np.flatnonzero(((shi >= tlo.min(0)) & (slo <= thi.max(0))).all(1)) if len(tk) else tk
+    if len(tk) == 0 or len(sk) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    c = T[tk].mean(1)
+    rt = np.linalg.norm(T[tk] - c[:, None], axis=2).max(1)
+    mid = 0.5 * (A[sk] + B[sk])
+    rs = float(0.5 * np.linalg.norm(B[sk] - A[sk], axis=1).max())
+    tree = cKDTree(mid)
+    si, ti = [], []
+    for j0 in range(0, len(tk), 4096):
+        sel = np.arange(j0, min(j0 + 4096, len(tk)))
+        lists = tree.query_ball_point(c[sel], rt[sel] + rs)
+        n = np.fromiter((len(x) for x in lists), np.int64, len(lists))
+        if n.sum():
+            ti.append(tk[np.repeat(sel, n)])
+            si.append(sk[np.fromiter((k for x in lists for k in x), np.int64, int(n.sum()))])
+    if not si:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    si, ti = np.concatenate(si), np.concatenate(ti)
+    o, dvec = A[si], B[si] - A[si]
+    v0, e1, e2 = T[ti, 0], T[ti, 1] - T[ti, 0], T[ti, 2] - T[ti, 0]
+    p = np.cross(dvec, e2)
+    det = np.einsum("ij,ij->i", e1, p)
+    ok = np.abs(det) > eps * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1) * np.linalg.norm(dvec, axis=1)
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    tv = o - v0
+    u = np.einsum("ij,ij->i", tv, p) * inv
+    q = np.cross(tv, e1)
+    w = np.einsum("ij,ij->i", dvec, q) * inv
+    t = np.einsum("ij,ij->i", e2, q) * inv
+    hit = ok & (u > 0) & (w > 0) & (u + w < 1) & (t > 0) & (t < 1)
+    return si[hit], ti[hit]
+
+
+def edges(F):
+    """Unique undirected edges (k, 2) of triangles F, each sorted, in lexicographic order."""
+    return np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+
+
+def components(F: np.ndarray, n: int) -> np.ndarray:
+    """Connected-component label (n,) of every vertex of triangles F over n vertices."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    return connected_components(A, directed=False)[1]
+
+
+def plane_section_z0(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Points of the surface on Z = 0: vertices with z == 0 and edge crossings. (k, 3)."""
+    E = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    E = np.unique(np.sort(E, axis=1), axis=0)
+    za, zb = V[E[:, 0], 2], V[E[:, 1], 2]
+    cross = (za * zb) < 0
+    a, b = V[E[cross, 0]], V[E[cross, 1]]
+    t = (a[:, 2] / (a[:, 2] - b[:, 2]))[:, None]
+    P = a + t * (b - a)
+    P[:, 2] = 0.0
+    on = np.unique(F)[V[np.unique(F), 2] == 0.0]
+    return np.concatenate([V[on], P])
+
+
+def profile_front_at(V: np.ndarray, F: np.ndarray, y: float) -> np.ndarray:
+    """Front-most (max X) point of the Z = 0 section at height ``y``. (3,)."""
+    z = V[F, 2]
+    # generic robust approach: per triangle compute up to 2 points on Z=0
+    pts = np.full((len(F), 2, 3), np.nan)
+    cnt = np.zeros(len(F), dtype=np.int64)
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        zi, zj = z[:, i], z[:, j]
+        vi, vj = V[F[:, i]], V[F[:, j]]
+        m = (zi * zj < 0) & (cnt < 2)
+        t = np.where(m, zi / np.where(m, zi - zj, 1.0), 0.0)[:, None]
+        p = vi + t * (vj - vi)
+        idx = np.flatnonzero(m)
+        pts[idx, cnt[idx]] = p[idx]
+        cnt[idx] += 1
+        m0 = (zi == 0) & (cnt < 2)
+        idx = np.flatnonzero(m0)
+        pts[idx, cnt[idx]] = vi[idx]
+        cnt[idx] += 1
+    ok = cnt == 2
+    a, b = pts[ok, 0], pts[ok, 1]
+    ya, yb = a[:, 1] - y, b[:, 1] - y
+    m = (ya * yb <= 0) & (ya != yb)
+    if not m.any():
+        raise MeshError(f"profile curve does not reach height {y:.4f}")
+    t = (ya[m] / (ya[m] - yb[m]))[:, None]
+    P = a[m] + t * (b[m] - a[m])
+    P[:, 2] = 0.0
+    return P[np.argmax(P[:, 0])]

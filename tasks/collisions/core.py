@@ -137,13 +137,13 @@ def _needed(SV, SF, fn, X, F, owners, req, side, margin):
 
 
 def _unique_edges(F):
-    from tasks.template_bones.core import _edges
+    from tasks.geometry import edges as _edges
 
     return _edges(np.asarray(F, np.int64))
 
 
 def _dist_to(V, F, P):
-    from tasks.template_tets.core import _closest
+    from tasks.geometry import closest_points as _closest
 
     return _closest(V, F, np.asarray(P, np.float64).reshape(-1, 3))[0]
 
@@ -155,7 +155,7 @@ def crossings(SV, SF, X, F, *, skin_edges=None, edges=None):
     coarse part's facet cut by the skin between two skin vertices that clear it: no
     sample of the part sees that one). Only edges with an end closer to the other
     surface than the edge is long can cross it; the others are not tested."""
-    from tasks.template_bones.core import _seg_tri_pairs
+    from tasks.geometry import segment_triangle_pairs as _seg_tri_pairs
 
     X = np.asarray(X, np.float64)
     E = _unique_edges(F) if edges is None else edges

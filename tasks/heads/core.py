@@ -37,6 +37,9 @@ from pathlib import Path
 
 import numpy as np
 
+from tasks.geometry import components as _components, plane_section_z0 as _plane_section, \
+    profile_front_at as _profile_front_at
+
 from tasks.errors import MeshError, SourceError
 from tasks.heads import hm08
 
@@ -250,15 +253,6 @@ class HeadData:
         res = (loc[keep], D[keep])
         self._cache[key] = res
         return res
-
-
-def _components(F: np.ndarray, n: int) -> np.ndarray:
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-
-    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-    A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-    return connected_components(A, directed=False)[1]
 
 
 def _scan_modifiers(mpfb: Path) -> dict:
@@ -484,51 +478,6 @@ def _deform_hm(data: HeadData, spec: Spec) -> np.ndarray:
         loc, D = t
         np.add.at(X, loc, w * D)
     return X
-
-
-def _plane_section(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Points of the surface on Z = 0: vertices with z == 0 and edge crossings. (k, 3)."""
-    E = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-    E = np.unique(np.sort(E, axis=1), axis=0)
-    za, zb = V[E[:, 0], 2], V[E[:, 1], 2]
-    cross = (za * zb) < 0
-    a, b = V[E[cross, 0]], V[E[cross, 1]]
-    t = (a[:, 2] / (a[:, 2] - b[:, 2]))[:, None]
-    P = a + t * (b - a)
-    P[:, 2] = 0.0
-    on = np.unique(F)[V[np.unique(F), 2] == 0.0]
-    return np.concatenate([V[on], P])
-
-
-def _profile_front_at(V: np.ndarray, F: np.ndarray, y: float) -> np.ndarray:
-    """Front-most (max X) point of the Z = 0 section at height ``y``. (3,)."""
-    z = V[F, 2]
-    # generic robust approach: per triangle compute up to 2 points on Z=0
-    pts = np.full((len(F), 2, 3), np.nan)
-    cnt = np.zeros(len(F), dtype=np.int64)
-    for i, j in ((0, 1), (1, 2), (2, 0)):
-        zi, zj = z[:, i], z[:, j]
-        vi, vj = V[F[:, i]], V[F[:, j]]
-        m = (zi * zj < 0) & (cnt < 2)
-        t = np.where(m, zi / np.where(m, zi - zj, 1.0), 0.0)[:, None]
-        p = vi + t * (vj - vi)
-        idx = np.flatnonzero(m)
-        pts[idx, cnt[idx]] = p[idx]
-        cnt[idx] += 1
-        m0 = (zi == 0) & (cnt < 2)
-        idx = np.flatnonzero(m0)
-        pts[idx, cnt[idx]] = vi[idx]
-        cnt[idx] += 1
-    ok = cnt == 2
-    a, b = pts[ok, 0], pts[ok, 1]
-    ya, yb = a[:, 1] - y, b[:, 1] - y
-    m = (ya * yb <= 0) & (ya != yb)
-    if not m.any():
-        raise MeshError(f"profile curve does not reach height {y:.4f}")
-    t = (ya[m] / (ya[m] - yb[m]))[:, None]
-    P = a[m] + t * (b[m] - a[m])
-    P[:, 2] = 0.0
-    return P[np.argmax(P[:, 0])]
 
 
 def _landmarks_canonical(data: HeadData, Vc: np.ndarray) -> tuple[dict, dict]:

@@ -48,7 +48,7 @@ from scipy.ndimage import binary_dilation
 
 from tasks.errors import MeshError
 from tasks.poisson import _grid
-from tasks.poisson._linsolve import SPDSolver, csr_from_arrays, csr_to_arrays
+from tasks.poisson.linsolve import SPDSolver, csr_from_arrays, csr_to_arrays
 
 ORIGIN_OFFSET = 0.2718281828  # fraction of a cell the grid is shifted by
 

@@ -19,7 +19,7 @@ import scipy.sparse as sp
 
 from tasks.errors import MeshError
 from tasks.poisson import _grid
-from tasks.poisson._linsolve import SPDSolver, csr_from_arrays, csr_to_arrays
+from tasks.poisson.linsolve import SPDSolver, csr_from_arrays, csr_to_arrays
 
 
 @dataclass

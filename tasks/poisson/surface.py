@@ -34,7 +34,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from tasks.errors import MeshError
-from tasks.poisson._linsolve import SPDSolver, csr_from_arrays, csr_to_arrays
+from tasks.poisson.linsolve import SPDSolver, csr_from_arrays, csr_to_arrays
 
 THETA_MIN = 1e-6
 
@@ -152,7 +152,7 @@ def build_surface_system(V: np.ndarray, F: np.ndarray, *, crossings: Crossings |
     V : (n, 3) float64, F : (m, 3) int64
     crossings : curve/edge crossings (see :func:`curve_crossings`), or None
     dirichlet_vertices : (nd,) int64 vertex ids with prescribed values, or None
-    method : linear solver, see :mod:`tasks.poisson._linsolve`
+    method : linear solver, see :mod:`tasks.poisson.linsolve`
     """
     V, F = _check_mesh(V, F)
     n = len(V)

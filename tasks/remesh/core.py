@@ -49,6 +49,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from tasks.errors import MeshError
+from tasks import geometry
 from tasks.template_tets import core as tets_core
 
 __all__ = ["Springs", "springs", "relax", "rotation_about", "locate_bary", "interpolate",
@@ -383,7 +384,7 @@ def facing_partners(SV, SF, idx, gap: float, *, iters: int = 14, min_facing: flo
         w = tets_core.winding(SV, SF, P0 + mid[:, None] * n) > 0.5
         hi = np.where(w, mid, hi)
         lo = np.where(w, lo, mid)
-    _, fi, _ = tets_core._closest(SV, SF, P0 + hi[:, None] * n)
+    _, fi, _ = geometry.closest_points(SV, SF, P0 + hi[:, None] * n)
     fn = np.cross(SV[SF[fi, 1]] - SV[SF[fi, 0]], SV[SF[fi, 2]] - SV[SF[fi, 0]])
     fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
     face = np.einsum("ij,ij->i", fn, n) < -min_facing
@@ -528,7 +529,7 @@ def tet_components(TT) -> np.ndarray:
     TT = np.asarray(TT, np.int64)
     if not len(TT):
         return np.zeros(0, np.int64)
-    key = np.sort(TT[:, tets_core._FACES].reshape(-1, 3), axis=1)
+    key = np.sort(TT[:, geometry.TET_FACES].reshape(-1, 3), axis=1)
     _, inv = np.unique(key, axis=0, return_inverse=True)
     inv = inv.ravel()
     owner = np.repeat(np.arange(len(TT)), 4)

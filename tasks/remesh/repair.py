@@ -32,6 +32,7 @@ from itertools import permutations
 
 import numpy as np
 
+from tasks import geometry
 from tasks.template_tets import core as tets_core
 
 __all__ = ["tet_score", "repair_slivers", "edge_removal_candidates"]
@@ -149,13 +150,13 @@ def _face_normal(X, f):
 
 def _outward(M, faces):
     """The boundary faces ``faces`` (vertex triples) as their one tet orients them outward
-    (combinatorially, :data:`tasks.template_tets.core._FACES`: valid for flat tets too)."""
+    (combinatorially, :data:`tasks.geometry.TET_FACES`: valid for flat tets too)."""
     out = []
     for f in faces:
         (t,) = M.tets_of(*f)
         tt = M.T[t]
         k = [i for i in range(4) if tt[i] not in f][0]
-        out.append(tuple(tt[i] for i in tets_core._FACES[k]))
+        out.append(tuple(tt[i] for i in geometry.TET_FACES[k]))
     return out
 
 
@@ -171,7 +172,7 @@ class _Surfaces:
 
     def project(self, label, P):
         V, F = self.S[label - 1]
-        d, fi, C = tets_core._closest(V, F, np.asarray(P, np.float64).reshape(-1, 3))
+        d, fi, C = geometry.closest_points(V, F, np.asarray(P, np.float64).reshape(-1, 3))
         return C, self.N[label - 1][fi], d
 
 

@@ -22,13 +22,13 @@ import numpy as np
 from tasks._step import step
 from tasks._store import Ref
 from tasks.errors import InputError, MeshError
-from tasks.poisson import _linsolve
+from tasks.poisson import linsolve
 from tasks.poisson import surface as poisson_surface
 from tasks.poisson.surface import SurfaceSystem
 from tasks.surface_morph import core, preview
 
 #: the Poisson solver modules are part of both steps' code hash
-_EXTRA = (poisson_surface, _linsolve)
+_EXTRA = (poisson_surface, linsolve)
 
 
 def levelset_fns(ls, T_canonical_to_target):

@@ -47,6 +47,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from tasks.geometry import edges as _edges, segment_triangle_pairs as _seg_tri_pairs
 from scipy import ndimage
 from scipy.interpolate import RBFInterpolator
 from scipy.sparse import coo_matrix
@@ -889,64 +891,12 @@ def teeth_root_gap(TV, TF, bones):
 
 
 # ------------------------------------------------------------------ teeth on the gums
-def _seg_tri_pairs(V, F, A, B, *, eps: float = 1e-12):
-    """(segment index, triangle index) pairs where segment A[i]-B[i] crosses triangle F[j]
-    of (V, F) strictly inside both (Moller-Trumbore, vectorised; candidate pairs from a
-    k-d tree of triangle centres within reach of each segment's midpoint)."""
-    from scipy.spatial import cKDTree
-
-    A = np.asarray(A, np.float64)
-    B = np.asarray(B, np.float64)
-    if len(A) == 0 or len(F) == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    T = V[F]
-    slo, shi = np.minimum(A, B), np.maximum(A, B)
-    tlo, thi = T.min(1), T.max(1)
-    tk = np.flatnonzero(((thi >= slo.min(0)) & (tlo <= shi.max(0))).all(1))
-    sk = np.flatnonzero(((shi >= tlo.min(0)) & (slo <= thi.max(0))).all(1)) if len(tk) else tk
-    if len(tk) == 0 or len(sk) == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    c = T[tk].mean(1)
-    rt = np.linalg.norm(T[tk] - c[:, None], axis=2).max(1)
-    mid = 0.5 * (A[sk] + B[sk])
-    rs = float(0.5 * np.linalg.norm(B[sk] - A[sk], axis=1).max())
-    tree = cKDTree(mid)
-    si, ti = [], []
-    for j0 in range(0, len(tk), 4096):
-        sel = np.arange(j0, min(j0 + 4096, len(tk)))
-        lists = tree.query_ball_point(c[sel], rt[sel] + rs)
-        n = np.fromiter((len(x) for x in lists), np.int64, len(lists))
-        if n.sum():
-            ti.append(tk[np.repeat(sel, n)])
-            si.append(sk[np.fromiter((k for x in lists for k in x), np.int64, int(n.sum()))])
-    if not si:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    si, ti = np.concatenate(si), np.concatenate(ti)
-    o, dvec = A[si], B[si] - A[si]
-    v0, e1, e2 = T[ti, 0], T[ti, 1] - T[ti, 0], T[ti, 2] - T[ti, 0]
-    p = np.cross(dvec, e2)
-    det = np.einsum("ij,ij->i", e1, p)
-    ok = np.abs(det) > eps * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1) * np.linalg.norm(dvec, axis=1)
-    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-    tv = o - v0
-    u = np.einsum("ij,ij->i", tv, p) * inv
-    q = np.cross(tv, e1)
-    w = np.einsum("ij,ij->i", dvec, q) * inv
-    t = np.einsum("ij,ij->i", e2, q) * inv
-    hit = ok & (u > 0) & (w > 0) & (u + w < 1) & (t > 0) & (t < 1)
-    return si[hit], ti[hit]
-
-
 def _segment_hits(V, F, A, B):
     """(len(A),) bool: segment A[i]-B[i] crosses a triangle of (V, F) strictly inside."""
     hit = np.zeros(len(A), bool)
     s, _ = _seg_tri_pairs(np.asarray(V, np.float64), np.asarray(F, np.int64), A, B)
     hit[s] = True
     return hit
-
-
-def _edges(F):
-    return np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
 
 
 def surface_crossings(V1, F1, V2, F2) -> int:

@@ -59,6 +59,7 @@ import dataclasses
 import numpy as np
 
 from tasks.errors import MeshError
+from tasks import geometry
 from tasks.heads import core as heads_core
 from tasks.heads import hm08
 
@@ -470,7 +471,7 @@ def template_landmarks(V: np.ndarray, F: np.ndarray, mirror: np.ndarray,
     out: dict[str, dict] = {}
     for name, i in fixed.items():
         out[name] = {"position": V[i].copy(), "vid": int(i), "kind": "fixed"}
-    S = heads_core._plane_section(V, F)
+    S = geometry.plane_section_z0(V, F)
     top = S[np.argmax(S[:, 1])]
     on = np.flatnonzero((V == top).all(axis=1))
     out["head_top"] = {"position": top.copy(), "vid": int(on[0]) if len(on) else -1,
@@ -481,7 +482,7 @@ def template_landmarks(V: np.ndarray, F: np.ndarray, mirror: np.ndarray,
     ir = int(mirror[il])
     out["side_extreme_left"] = {"position": V[il].copy(), "vid": il, "kind": "geometric"}
     out["side_extreme_right"] = {"position": V[ir].copy(), "vid": ir, "kind": "geometric"}
-    ns = heads_core._profile_front_at(V, F, chin_y - heads_core.NECK_DROP_M)
+    ns = geometry.profile_front_at(V, F, chin_y - heads_core.NECK_DROP_M)
     out["neck_start"] = {"position": ns, "vid": -1, "kind": "geometric"}
     missing = [k for k in heads_core.LANDMARK_NAMES if k not in out]
     if missing:
@@ -694,7 +695,7 @@ def build_skin(base: hm08.BaseMesh, mirror: np.ndarray, side: np.ndarray,
             parts[names[0]] = {"V": Vp, "F": Fp, "mirror": mp, "hm08_vid": hvp}
             continue
         # split the eye pair into two meshes with their own numbering
-        comp = heads_core._components(Fp, len(Vp))
+        comp = geometry.components(Fp, len(Vp))
         cl = comp[0]  # vertex 0 is an original left-eye vertex
         inl = comp == cl
         newid = np.where(inl, np.cumsum(inl) - 1, np.cumsum(~inl) - 1)

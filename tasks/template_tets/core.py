@@ -70,6 +70,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from tasks.geometry import TET_FACES as _FACES, closest_points as _closest
+
 from tasks.errors import MeshError
 
 __all__ = [
@@ -149,7 +151,6 @@ def dihedral_angles(TV, TT):
 
 
 #: faces of a positively oriented tet (a, b, c, d), each oriented outward
-_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
 
 
 def boundary_faces(TT):
@@ -259,15 +260,6 @@ def winding(V, F, P):
     return np.asarray(igl.fast_winding_number(np.ascontiguousarray(V, np.float64),
                                               np.ascontiguousarray(F, np.int64),
                                               np.ascontiguousarray(P, np.float64)))
-
-
-def _closest(V, F, P):
-    import igl
-
-    d2, fi, C = igl.point_mesh_squared_distance(np.ascontiguousarray(P, np.float64),
-                                                np.ascontiguousarray(V, np.float64),
-                                                np.ascontiguousarray(F, np.int64))
-    return np.sqrt(np.maximum(d2, 0.0)), np.asarray(fi, np.int64), np.asarray(C)
 
 
 def label_faces(TV, BF, surfaces, *, tol: float):

@@ -7,6 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tasks import geometry
+
 from tasks.remesh import core as rc
 from tasks.template_tets import core as tc
 from tests.remesh.shapes import ellipsoid, slit_model, sphere
@@ -60,12 +62,12 @@ def test_remesh_quality_and_surface(head, open_deg):
     q = r.report["quality"]
     assert q["n_inverted"] == 0 and q["min_dihedral_deg"]["min"] >= 5.0
     # skin nodes exactly on the (closed) skin; the skin within the envelope of the new boundary
-    d, _, _ = tc._closest(SVw, SF, r.TV[r.info.skin_nodes])
+    d, _, _ = geometry.closest_points(SVw, SF, r.TV[r.info.skin_nodes])
     # known defect: fTetWild's output varies between runs, and in some runs one
     # or two skin nodes end up to ~0.1 mm off the skin after closing; all others are exact
     assert (d < 1e-9).mean() >= 0.995 and d.max() < 2e-4, (int((d >= 1e-9).sum()), float(d.max()))
     BF, _, _ = tc.boundary_faces(r.TT)
-    d2, _, _ = tc._closest(r.TV, BF, SVw)
+    d2, _, _ = geometry.closest_points(r.TV, BF, SVw)
     diag = float(np.linalg.norm(SVw.max(0) - SVw.min(0)))
     assert d2.max() < 3 * 2e-3 * diag
     assert abs(tc.tet_volumes(r.TV, r.TT).sum() / tc.tet_volumes(TV, head["TT"]).sum() - 1) < 0.03
@@ -122,7 +124,7 @@ def test_closed_mouth_stays_open():
     # the gap itself, measured on the new closed mesh: the slit samples' distance to the
     # new flesh boundary (half the gap where the lips are apart)
     BF, _, _ = tc.boundary_faces(opened.TT)
-    d, _, _ = tc._closest(opened.TV, BF, M["slit"][~ins_o])
+    d, _, _ = geometry.closest_points(opened.TV, BF, M["slit"][~ins_o])
     # (fTetWild's mesh varies from run to run even with one thread; one CI run measured
     # 0.463 mm, so the bound is 10 %)
     assert np.median(d) == pytest.approx(M["gap"] / 2, rel=0.1)
@@ -280,7 +282,7 @@ def test_closed_eyelids_stay_open():
     assert ins_l[mid].sum() == 0 and ins_l.sum() <= n // 4             # lifted: open
     # the gap on the new closed mesh: the mid-plane samples are half the gap from it
     BF, _, _ = tc.boundary_faces(lifted.TT)
-    d, _, _ = tc._closest(lifted.TV, BF, M["slit"][mid])
+    d, _, _ = geometry.closest_points(lifted.TV, BF, M["slit"][mid])
     assert d.min() > 0.25 * M["gap"] and np.median(d) == pytest.approx(M["gap"] / 2, rel=0.05)
     q = rep["quality"]
     assert q["n_inverted"] == 0 and q["min_dihedral_deg"]["min"] >= 4.0

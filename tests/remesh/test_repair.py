@@ -9,6 +9,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tasks import geometry
+
 from tasks.errors import MeshError
 from tasks.remesh import core as rc
 from tasks.remesh import repair as rp
@@ -91,7 +93,7 @@ def test_all_boundary_node_slivers_are_repaired_on_the_surface():
     assert (tc.tet_volumes(X2, TT2) > 0).all()
     assert tc.tet_volumes(X2, TT2).sum() == pytest.approx(vol, rel=1e-9)   # same domain
     assert _closed_manifold(TT2) and len(X2) == len(X)
-    d, _, _ = tc._closest(*box, X2)
+    d, _, _ = geometry.closest_points(*box, X2)
     assert d.max() < 1e-12                                 # boundary nodes on the surface
     # the rebuilt boundary and skin binding match the new mesh
     BF2, _, _ = tc.boundary_faces(TT2)
@@ -116,7 +118,7 @@ def test_repair_of_delaunay_slivers():
                                    face_label=lambda B: np.ones(len(B), np.int64), surface_tol=1e-3)
     assert rp.tet_score(X, T2).min() >= 5.0 and rep["after"]["n_below"] == 0
     assert _closed_manifold(T2)
-    d, _, _ = tc._closest(SV, SF, X[np.unique(tc.boundary_faces(T2)[0])])
+    d, _, _ = geometry.closest_points(SV, SF, X[np.unique(tc.boundary_faces(T2)[0])])
     assert d.max() < 1e-12
 
 

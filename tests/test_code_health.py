@@ -1,0 +1,43 @@
+"""Layout rules the code must keep, measured by bench/code_health.py (their one home): no
+step folder reads another step folder's private names (file placement decides what a
+step's cache key covers, and a private name may change without notice)."""
+
+from __future__ import annotations
+
+import ast
+import importlib.util
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _health():
+    spec = importlib.util.spec_from_file_location("code_health", ROOT / "bench" / "code_health.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_checker_sees_each_kind_of_cross_step_private_import():
+    h = _health()
+    path = ROOT / "tasks" / "collisions" / "core.py"  # only its folder matters
+    src = ("from tasks.template_tets.core import _closest, boundary_faces\n"
+           "from tasks.template_tets import core as tc\n"
+           "import tasks.heads.core as hc\n"
+           "from tasks.poisson import _linsolve\n"
+           "from tasks.collisions.core import _own\n"  # its own folder: fine
+           "from tasks._store import Ref\n"            # a shared module: counted apart
+           "x = tc._FACES\ny = hc._plane_section\nz = tc.boundary_faces\n")
+    cross, shared = h.private_imports(path, ast.parse(src))
+    assert cross == sorted(["tasks.template_tets.core._closest", "tasks.template_tets.core._FACES",
+                            "tasks.heads.core._plane_section", "tasks.poisson._linsolve"])
+    assert shared == ["tasks._store"]
+
+
+def test_no_step_imports_another_steps_private_names():
+    h = _health()
+    found = []
+    for p in h.sources():
+        cross, _ = h.private_imports(p, ast.parse(p.read_text(encoding="utf-8")))
+        found += [f"{p.relative_to(ROOT)}: {x}" for x in cross]
+    assert not found, "move these to a shared module (tasks/geometry.py, ...) under a public name:\n" + "\n".join(found)
