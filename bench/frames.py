@@ -54,26 +54,10 @@ per-landmark errors; writes ``DIR/frames.json``, ``DIR/frames.md``, renders of e
 wrong / unjudged case to ``DIR/png/`` and the check's picture of every checked case
 (the detector's view, rule landmarks red, detector points green) to ``DIR/png/check/``.
 
-Last figures (the 59 default cases, direct mode, 2 CPUs shared, load about 2.5)
---------------------------------------------------------------------------------
-Seconds per case: pipeline (cold cache) median 5.4, 3.6-38 (the 268k-triangle statue),
-410 in all; the check median 1.6, 1.1-6.9. Pipeline verdicts: 42 right, 3 wrong, 5
-humanoids refused by the orientation / landmark rules (2 busts on a plinth, a bust, a
-caricature, a cartoon body), 2 unjudged (statue, creature: right frames by picture),
-7 of 7 negatives refused (the relaxed re-run publishes one: the check gives it 0.00).
-
-Check confidence (with the tilt part; ``--check-only --perturb 20 30 45``, 396 s): right
-0.71-0.94 (median 0.91); wrong 0.00 (a wrong frame, 68 deg off), 0.00 (landmarks on the
-wrong features, median 21.7 mm from the detector's) and 0.91 (the frame right, 6 of 14
-landmarks on other features: exactly those 6 disagree with the detector and are listed);
-statue 0.91, creature 0.77. At the threshold 0.5: 0 of 42 right refused, 1 of 3 wrong
-accepted. Right frames turned by 45 deg: 0 of 42 accepted; by 30 deg: 0 of 42; by 20 deg:
-4 of 42 (before the tilt part: 0, 6 and 18 of 42; the face evidence alone hardly changes
-with a 20-30 deg nod). Landmark agreement: 46 of
-48 rule landmarks more than 10 mm off disagree, 11 of 543 within 6 mm do. Negatives'
-best face evidence over the 24 axis-aligned frames: 0.04-0.19 for the blob, the
-four-legged shapes and the cow, but 0.47 and 0.73 for the procedural animal heads and
-0.56 for the torus (only the face part: these meshes were refused before the check).
+Figures and goals (wrong = 0, negatives accepted = 0, no crash, right >= 95 % of the
+judged humanoids; on the whole set only) go to bench/results/frames.json / .md
+(bench/harness.py); the exit code is 1 when a goal is missed. ``--only`` runs write their
+record under ``DIR/results/`` instead.
 """
 
 from __future__ import annotations
@@ -92,6 +76,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 AXIS_MAX_DEG = 10.0
 LANDMARK_MEDIAN_MAX_MM = 5.0
@@ -723,7 +708,29 @@ def main(argv=None):
     md = ["# frames bench", "", f"rule: right = axis error <= {AXIS_MAX_DEG:g} deg and landmark median "
           f"<= {LANDMARK_MEDIAN_MAX_MM:g} mm", "", "```", HEAD, *[line(r) for r in rows], *text, "```"]
     (out / "frames.md").write_text("\n".join(md) + "\n")
+    # the record and the goals (bench/harness.py): on the whole development set only
+    from harness import Result
+
+    hum = [r for r in rows if r["group"] == "humanoid"]
+    judged = [r for r in hum if r["status"] != "unjudged"]
+    neg = [r for r in rows if r["group"] == "negative"]
+    count = lambda rs, st: sum(r["status"] == st for r in rs)  # noqa: E731
+    res = Result("frames", text=[HEAD, *[line(r) for r in rows], *text])
+    res.figures = {"cases": len(rows), "humanoid": len(hum), "judged": len(judged),
+                   "right": count(judged, "right"), "wrong": count(hum, "wrong"),
+                   "refused_humanoid": count(hum, "refused"), "crash": count(rows, "crash"),
+                   "negatives": len(neg), "negatives_accepted": len(neg) - count(neg, "refused"),
+                   "per_case": {r["name"]: {k: r.get(k) for k in ("kind", "status", "axis_deg", "lm_median_mm",
+                                                                  "lm_p90_mm", "note")}
+                                | ({"check": r["check"]["confidence"]} if "check" in r else {})
+                                for r in rows}}
+    if not a.only:
+        res.goal("wrong results (humanoid, accepted but wrong)", res.figures["wrong"], "<=", 0)
+        res.goal("negatives accepted", res.figures["negatives_accepted"], "<=", 0)
+        res.goal("crashes", res.figures["crash"], "<=", 0)
+        res.goal("right share of the judged humanoids", res.figures["right"] / max(len(judged), 1), ">=", 0.95)
+    return res.publish(out / "results" if a.only else None)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

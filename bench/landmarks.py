@@ -14,67 +14,18 @@
 Both pass ``filled`` (the triangles clean's hole filler added, ``orig_fid < 0``) the way
 flows do (the landmarks step gets clean's and headcut's ``maps``).
 
-Run: ``.venv/bin/python bench/landmarks.py [--n 30] [--no-ict]``.
+Each head is measured twice in the same process: **rules** (``detect_landmarks`` alone, as
+before the face detector) and **rules + detector** (what the landmarks step publishes: the
+face prior on a frontal render in the canonical frame, its nose points as seeds where the
+profile rule finds no nose, then :func:`tasks.landmarks.detector.reconcile`). Needs the
+pinned ``mediapipe`` wheel (fetched once into ``cache/sources``); ``--no-detector`` skips
+the second.
 
-Session 11 (2026-12-13 23:20 UTC): the stomion fallback now lies at least 0.15 x the
-subnasale-to-chin height below the subnasale (``STOMION_MIN_BELOW``). Every figure below
-came out identical on both sets (no bench head takes the stomion fallback with a dip under
-its subnasale). Where it mattered: the full-resolution statue (lips 1.9 mm under the nose,
-mouth corners beside the nostrils -> lips at y -44/-48 mm canonical, as its 100k-triangle
-copy has them) and HM08 head 7008 of bench/models.py's set (upper / lower lip 17.6 / 15.5 mm off its
-ground truth -> 3.0 / 1.5 mm; mouth corners, a fallback before, 3.9 / 6.1 -> 3.1 / 0.6 mm).
+Goals (over all landmarks of both sets pooled, rules + detector): median <= 1.2 mm, 90th
+percentile <= 3 mm. Figures and goals go to bench/results/landmarks.json / .md
+(bench/harness.py); the exit code is 1 when a goal is missed.
 
-Last figures (2026-12-13 06:08 UTC, 2 cores at load ~4-5), median / p95 mm, before -> after
-the chin rule that follows the chin's underside (tasks/landmarks/core.py ``CHIN_TURN``:
-the support point along 2/3 of the submental tangent's angle instead of the fixed
--50 deg direction)::
-
-    landmark            (a) HM08 x30               (b) ICT x4
-    chin                1.61/8.39 -> 1.15/5.68     3.78/4.45 -> 2.01/3.08
-    neck_start          1.44/6.15 -> 0.82/3.68     (no ground truth)
-    (ICT chin per head 3.36/4.19/1.25/4.49 -> 3.26/2.03/1.98/1.32 mm; ict_dev_0's ground
-    truth is 3.2 mm off the symmetry plane. Every other landmark unchanged, same numbers
-    as below: HM08 head_top 0.35, nose_bridge 2.27, nose_tip 2.30, subnasale 0.64,
-    upper/lower_lip 0.96/1.42, side_extreme L/R 0.88/0.86, eye_inner L/R 1.98/2.14,
-    eye_outer L/R 2.43/1.80, mouth_corner L/R 1.36/1.31, alar L/R 2.22/2.15; ICT
-    nose_bridge 0.40, nose_tip 2.43, subnasale 1.85, upper/lower_lip 1.50/0.96, eye_inner
-    L/R 1.39/1.30, eye_outer L/R 1.47/1.22, mouth_corner L/R 2.20/2.48, alar L/R
-    1.92/1.58.) Every median of both sets <= 2.5 mm. On 30 other heads (tuning seeds
-    100-129, not used to choose the rule) the chin went 3.32/8.17 -> 1.17/5.45 mm; the
-    HM08 neutral head 0.28 -> 3.29 mm (tests/landmarks: < 4 mm).
-
-Earlier figures (2026-12-13, 2 cores at load ~8), median / p95 mm, before -> after adopting
-the Multi-PIE-68 definitions of the ICT ground truth for nose_bridge (point 27: 5.5 mm
-down the dorsum from the sellion; template HM08 vertex 132 -> 133), subnasale (33: the
-columella-lip junction, the profile's concave corner; 5072 -> 317) and the alar points
-(31/35: the alar base at the subnasale's height; 11753/5139 -> 7121/360), and extending
-a hole-filled eye opening's inner end to where its lid lines meet::
-
-    landmark            (a) HM08 x30               (b) ICT x4
-    nose_bridge         0.82/5.97 -> 2.27/5.08     5.55/6.49  -> 0.40/1.51
-    subnasale           1.06/3.96 -> 0.64/2.36     2.18/7.16  -> 1.85/2.51
-    eye_inner_left      1.98/10.06 (same)          3.32/4.12  -> 1.39/2.01
-    eye_inner_right     2.14/11.45 (same)          2.98/4.06  -> 1.30/1.64
-    alar_left           4.16/13.35 -> 2.22/4.02    13.39/18.82 -> 1.92/2.31
-    alar_right          4.92/10.96 -> 2.15/3.77    13.77/19.24 -> 1.58/2.30
-    (all other landmarks unchanged; every HM08 median <= 2.5 mm (nose_tip 2.30,
-    eye_outer_left 2.43); ICT: every median <= 2.5 mm except chin 3.78 / 4.45: the ICT
-    chin vertex is not at a fixed profile normal (-40 .. -60 deg) and on ict_dev_0 sits
-    3.2 mm off the symmetry plane, see tasks/landmarks/core.py)
-
-Earlier figures (2026-12-12), before -> after that session's changes (eye rule on
-hole-filled eye openings, mouth corner moved onto the visible lip surface, mouth box from
-the lip line / stomion, alar points seeded by the nose occlusion curve)::
-
-    landmark            (a) HM08 x30               (b) ICT x4
-    eye_inner_left      1.98/10.06 -> 1.98/10.06   5.26/26.31 -> 3.32/4.12
-    eye_inner_right     2.14/11.45 -> 2.14/11.45   5.65/8.16  -> 2.98/4.06
-    eye_outer_left      2.43/4.90  -> 2.43/4.90    3.51/4.42  -> 1.47/2.14
-    eye_outer_right     1.80/6.72  -> 1.80/6.72    4.79/6.32  -> 1.22/1.60
-    mouth_corner_left   1.71/14.78 -> 1.36/11.80   3.60/5.07  -> 2.20/3.84
-    mouth_corner_right  1.54/14.64 -> 1.31/12.04   5.14/5.85  -> 2.48/3.33
-    alar_left           8.40/15.98 -> 4.16/13.35   17.19/23.47 -> 13.39/18.82
-    alar_right          8.00/15.91 -> 4.92/10.96   17.68/25.00 -> 13.77/19.24
+Run: ``nice -n 10 .venv/bin/python bench/landmarks.py [--n 30] [--no-ict] [--no-detector]``.
 """
 
 from __future__ import annotations
@@ -89,6 +40,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 from tasks.clean.core import clean_mesh  # noqa: E402
 from tasks.landmarks.core import LANDMARK_NAMES, detect_landmarks, profile_loops  # noqa: E402
@@ -189,44 +141,98 @@ def ict_case(folder):
     return Vc, F, gt, s
 
 
-def table(rows, names, title):
-    print(f"\n{title}")
-    print(f"{'landmark':22s} {'n':>3s} {'median':>7s} {'p95':>7s} {'max':>7s}  goal")
+OUT: list[str] = []  #: every printed line, for the harness's record
+
+
+def say(line: str = "") -> None:
+    print(line)
+    OUT.append(line)
+
+
+def table(rows, rows_det, names, title) -> dict:
+    """Per-landmark median / p90 / p95 / max of the rules and of rules + detector."""
+    say(f"\n{title}")
+    say(f"{'landmark':22s} {'n':>3s} {'median':>7s} {'p90':>7s} {'p95':>7s} {'max':>7s}"
+        + ("   | rules + detector: median  p90  p95  max" if rows_det else ""))
+    out = {}
     for k in names:
         e = np.array([r[k] for r in rows if k in r])
         if len(e) == 0:
             continue
-        med, p95 = np.median(e), np.percentile(e, 95)
-        print(f"{k:22s} {len(e):3d} {med:7.2f} {p95:7.2f} {e.max():7.2f}  "
-              f"{'ok' if med <= 2.5 else 'MISS'}")
+        st = [float(np.median(e)), float(np.percentile(e, 90)), float(np.percentile(e, 95)), float(e.max())]
+        line = f"{k:22s} {len(e):3d} " + " ".join(f"{x:7.2f}" for x in st)
+        out[k] = {"n": len(e), "rules": st}
+        if rows_det:
+            d = np.array([r[k] for r in rows_det if k in r])
+            sd = [float(np.median(d)), float(np.percentile(d, 90)), float(np.percentile(d, 95)), float(d.max())]
+            out[k]["detector"] = sd
+            line += "   |                  " + " ".join(f"{x:5.2f}" for x in sd)
+        say(line)
+    return out
 
 
-def run(cases, label):
-    rows, times, confs = [], [], []
+def _with_detector(V, F, filled, models):
+    """What the landmarks step publishes on a head already in the canonical frame."""
+    from tasks.faceprior.core import face_prior
+    from tasks.landmarks import detector
+
+    pr = face_prior(V, F, np.eye(4), models)
+    det = detector.detector_points(pr.points_canonical, V, F)
+    seeds = {k: det[k].position for k in detector.NOSE_SEEDS} if pr.score >= detector.FACE_MIN else None
+    L = detect_landmarks(V, F, filled=filled, seeds=seeds)
+    L, agr = detector.reconcile(L, det, pr.score)
+    return L, sum(a["source"] == "detector" for a in agr.values())
+
+
+def run(cases, label, models=None):
+    rows, rows_det, times, swapped = [], [], [], 0
     for name, (V, F, gt, s) in cases:
         t0 = time.perf_counter()
+        filled = FILLED.get(id(F))
         try:
-            L = detect_landmarks(V, F, filled=FILLED.get(id(F)))
+            L = detect_landmarks(V, F, filled=filled)
         except Exception as e:  # noqa: BLE001 - a bench reports every failure
-            print(f"  {name}: FAILED {type(e).__name__}: {e}")
-            continue
+            say(f"  {name}: rules FAILED {type(e).__name__}: {e}")
+            L = None
         times.append(time.perf_counter() - t0)
-        rows.append({k: 1000.0 * np.linalg.norm(L[k].position - gt[k]) / s
-                     for k in gt if k in L})
-        confs.append({k: L[k].confidence for k in L})
-    table(rows, LANDMARK_NAMES, f"{label}: error (mm), {len(rows)} heads")
+        if L is not None:
+            rows.append({k: 1000.0 * np.linalg.norm(L[k].position - gt[k]) / s for k in gt if k in L})
+        if models is not None:
+            try:
+                Ld, n = _with_detector(V, F, filled, models)
+                swapped += n
+                rows_det.append({k: 1000.0 * np.linalg.norm(Ld[k].position - gt[k]) / s for k in gt if k in Ld})
+            except Exception as e:  # noqa: BLE001
+                say(f"  {name}: rules + detector FAILED {type(e).__name__}: {e}")
+    per = table(rows, rows_det, LANDMARK_NAMES, f"{label}: error (mm), {len(rows)} heads")
+    if models is not None:
+        say(f"landmarks taken from the detector: {swapped} of {sum(len(r) for r in rows_det)}")
     if times:
-        print(f"time per head (detect_landmarks incl. curvature): median {np.median(times):.2f} s, "
-              f"max {np.max(times):.2f} s")
-    return rows
+        say(f"time per head (detect_landmarks incl. curvature): median {np.median(times):.2f} s, "
+            f"max {np.max(times):.2f} s")
+    return rows, rows_det, per
+
+
+def pooled(rows) -> list[float]:
+    e = np.array([x for r in rows for x in r.values()])
+    return [float(np.median(e)), float(np.percentile(e, 90))] if len(e) else [float("nan")] * 2
 
 
 def main(argv=None):
+    from harness import Result
+
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=30)
     ap.add_argument("--no-ict", action="store_true")
     ap.add_argument("--no-hm08", action="store_true")
+    ap.add_argument("--no-detector", action="store_true", help="the rules alone")
     a = ap.parse_args(argv)
+    res = Result("landmarks")
+    models = None
+    if not a.no_detector:
+        from tasks.faceprior.models import load_models
+        models = load_models(ROOT / "cache" / "sources")
+    allr, alld = [], []
     if not a.no_hm08:
         from tasks.heads.core import load_head_data, random_spec
         from tasks.sources.core import acquire
@@ -237,11 +243,26 @@ def main(argv=None):
                 spec = random_spec(1000 + i, remesh=(i % 2 == 1), pose="random",
                                    modifiers=data.modifiers)
                 yield f"hm08_{i}", hm08_case(data, spec)
-        run(gen(), "(a) HM08 varied heads (half remeshed)")
+        r, d, per = run(gen(), "(a) HM08 varied heads (half remeshed)", models)
+        allr += r
+        alld += d
+        res.figures["hm08"] = {"per_landmark": per, "rules": pooled(r), "detector": pooled(d) if d else None}
     if not a.no_ict and DATA.exists():
         folders = sorted(DATA.glob("ict_dev_*"))
-        run(((f.name, ict_case(f)) for f in folders), "(b) ICT heads (shared/data)")
+        r, d, per = run(((f.name, ict_case(f)) for f in folders), "(b) ICT heads (shared/data)", models)
+        allr += r
+        alld += d
+        res.figures["ict"] = {"per_landmark": per, "rules": pooled(r), "detector": pooled(d) if d else None}
+    pr, pd = pooled(allr), (pooled(alld) if alld else None)
+    say(f"\nall landmarks pooled: rules median {pr[0]:.2f} / p90 {pr[1]:.2f} mm"
+        + (f"; rules + detector median {pd[0]:.2f} / p90 {pd[1]:.2f} mm" if pd else ""))
+    res.figures["pooled"] = {"rules": pr, "detector": pd}
+    best = pd if pd else pr
+    res.goal("median over all landmarks (mm)", best[0], "<=", 1.2)
+    res.goal("90th percentile over all landmarks (mm)", best[1], "<=", 3.0)
+    res.text = OUT
+    return res.publish()
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
