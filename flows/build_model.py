@@ -66,8 +66,9 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
     cl = clean(mesh=raw["mesh"], **p["clean"])
     hc = headcut(mesh=cl["mesh"], clean_maps=cl["maps"], **p["headcut"])
     ls = levelset(mesh=hc["mesh"], **p["levelset"])
+    face_models = sources(**pin_params("mediapipe"))["manifest"]
     ori = orient(mesh=hc["mesh"], clean_maps=cl["maps"], head_maps=hc["maps"],
-                 headcut_report=hc["report"], **p["orient"])
+                 headcut_report=hc["report"], models=face_models, **p["orient"])
     cv = curvature(mesh=hc["mesh"], orientation=ori["orientation"], **p["curvature"])
     lm = landmarks(mesh=hc["mesh"], orientation=ori["orientation"], curvature=cv["curvature"],
                    profile=ori["profile"], clean_maps=cl["maps"], head_maps=hc["maps"], **p["landmarks"])
@@ -76,7 +77,6 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
         lm = landmarks_edit(landmarks=lm["landmarks"], edited=edits["landmarks"], mesh=hc["mesh"],
                             orientation=ori["orientation"])
         edit_reports["landmarks"] = lm["report"]
-    face_models = sources(**pin_params("mediapipe"))["manifest"]
     an = analysis(mesh=hc["mesh"], orientation=ori["orientation"], landmarks=lm["landmarks"],
                   models=face_models, **p["analysis"])
     out = {"analysis_report": an["report"], "analysis_preview": an.get("preview"),

@@ -22,14 +22,23 @@ Rule
    ``converge_deg`` (at most ``iters`` times).
 3. **Symmetry plane**: refined locally (3 DOF, the point-to-plane symmetry error of
    :func:`tasks.orient.core.symmetry_error`, Nelder-Mead) on the face region of the
-   rebuilt frame; +Z becomes its normal, up is re-projected. The origin is the nose tip:
-   the front-most point of the plane's profile near the detector's nose tip.
-4. **Guards** (a non-face must never become a frame): the final frame's face evidence at
+   rebuilt frame; +Z becomes its normal, up is re-projected.
+4. **Shape-model polish**: the HM08 shape model (:mod:`tasks.orient.shape_model`, as in
+   orient's step 7) fitted from that frame about the plane normal (in-plane rotation,
+   X/Y translation, scale), its nose tip started on the detector's, at three scales; its
+   in-plane rotation and scale replace the key points' when at least 60 % of the model
+   lies on the surface and the fit turned the frame by at most 15 deg (the detector's
+   mouth-to-eyes line varies by about +-5 deg between faces; the model fit does not).
+   The origin is the nose tip: the front-most point of the plane's profile within 25 mm
+   (template scale) of the detector's nose tip, as orient puts it.
+5. **Guards** (a non-face must never become a frame): the final frame's face evidence at
    least :data:`MIN_FACE_SCORE`; the detector's left and right points mirror onto each
    other across the refined plane within :data:`MAX_MIRROR_REL` of the eye spacing, and
-   its midline points lie on it as closely; the eye spacing over the eyes-to-mouth
-   distance within :data:`EYE_MOUTH_RANGE`; the scale within :data:`SCALE_RANGE` of the
-   rough one. Any failure: :class:`~tasks.errors.MeshError` saying what the prior saw.
+   its midline points lie within :data:`MAX_MIDLINE_REL` of it; the eye spacing over
+   the eyes-to-mouth distance within :data:`EYE_MOUTH_RANGE`; the scale within
+   :data:`SCALE_RANGE` of the rough one. Any failure: no frame, and
+   :attr:`FaceFrame.reason` says what the prior saw (the caller raises the rules'
+   :class:`~tasks.errors.MeshError` extended with it).
 
 Frames: canonical = metres at template size, +X forward, +Y up, +Z the subject's right.
 """
@@ -52,17 +61,25 @@ from tasks.orient.core import (SHAPE_MODEL, Orientation, profile_loop, sample_su
 from tasks.orient.shape_model import fit_shape_model
 
 __all__ = ["FaceFrame", "frame_from_face", "axis_frames", "MIN_FACE_SCORE", "MAX_MIRROR_REL",
-           "EYE_MOUTH_RANGE", "TEMPLATE_SPREAD", "SCALE_RANGE"]
+           "MAX_MIDLINE_REL", "EYE_MOUTH_RANGE", "TEMPLATE_SPREAD", "SCALE_RANGE"]
 
-#: least face evidence (detector x Face Mesh score) of the final frame
-MIN_FACE_SCORE = 0.8
+# The guards' floors sit between what human heads (caricatures and children included) and
+# non-faces (animal heads, blobs, a torus, head cuts without a face) give on the
+# development set, with a margin each side; the figures are in bench/frames.py's output.
+#: least face evidence (detector x Face Mesh score) of the final frame, above what any
+#: non-face scored in any axis-aligned frame
+MIN_FACE_SCORE = 0.75
 #: largest mean mirror mismatch of the detector's left/right pairs across the refined
-#: symmetry plane (and mean distance of its midline points to it), over the eye spacing
-MAX_MIRROR_REL = 0.12
-#: outer-eye-corner spacing over the eyes-to-mouth distance (midpoints)
-EYE_MOUTH_RANGE = (1.2, 2.6)
-#: RMS distance (canonical m) of the seven key points (4 eye corners, 2 mouth corners,
-#: nose tip) from their centroid on the HM08 neutral head in its canonical frame
+#: symmetry plane, over the eye spacing
+MAX_MIRROR_REL = 0.15
+#: largest mean distance of its midline points to that plane, over the eye spacing
+MAX_MIDLINE_REL = 0.05
+#: outer-eye-corner spacing over the eyes-to-mouth distance (midpoints): a plausibility
+#: check of the proportions
+EYE_MOUTH_RANGE = (0.85, 1.9)
+#: RMS distance (canonical m) of the detector's seven key points (4 eye corners, 2 mouth
+#: corners, nose tip) from their centroid on the HM08 neutral head (the template) in its
+#: canonical frame
 TEMPLATE_SPREAD = 0.0418
 #: the key-point scale over the rough (RMS-radius) scale
 SCALE_RANGE = (0.5, 2.0)
@@ -210,9 +227,11 @@ def _guards(P, n, p0, score):
 
 
 def frame_from_face(V: np.ndarray, F: np.ndarray, models, *, n_samples: int = 40000,
-                    iters: int = 3, converge_deg: float = 1.0, refine_plane: bool = True, polish_model: bool = True,
+                    iters: int = 3, converge_deg: float = 1.0, refine_plane: bool = True,
+                    polish_model: bool = True,
                     min_face_score: float = MIN_FACE_SCORE,
                     max_mirror_rel: float = MAX_MIRROR_REL,
+                    max_midline_rel: float = MAX_MIDLINE_REL,
                     eye_mouth_range: tuple[float, float] = EYE_MOUTH_RANGE,
                     seed: int = 0) -> FaceFrame:
     """The canonical frame of a head from the face prior (see the module docstring).
@@ -229,8 +248,10 @@ def frame_from_face(V: np.ndarray, F: np.ndarray, models, *, n_samples: int = 40
         Stop when a round turns the frame by less than this.
     refine_plane : bool
         Refine the symmetry plane on the face region (rule 3).
-    min_face_score, max_mirror_rel, eye_mouth_range : float
-        The guards (rule 4).
+    polish_model : bool
+        The shape-model polish (rule 4).
+    min_face_score, max_mirror_rel, max_midline_rel, eye_mouth_range : float
+        The guards (rule 5).
 
     Returns
     -------
@@ -306,10 +327,12 @@ def frame_from_face(V: np.ndarray, F: np.ndarray, models, *, n_samples: int = 40
     reasons = []
     if not g["face_score"] >= min_face_score:
         reasons.append(f"face evidence {g['face_score']:.2f} < {min_face_score:g}")
-    if not (g["mirror_rel"] <= max_mirror_rel and g["midline_rel"] <= max_mirror_rel):
+    if not g["mirror_rel"] <= max_mirror_rel:
         reasons.append(f"its left and right points do not mirror across the symmetry plane "
-                       f"(mismatch {g['mirror_rel']:.2f}, midline {g['midline_rel']:.2f} of the "
-                       f"eye spacing > {max_mirror_rel:g})")
+                       f"(mismatch {g['mirror_rel']:.2f} of the eye spacing > {max_mirror_rel:g})")
+    if not g["midline_rel"] <= max_midline_rel:
+        reasons.append(f"its midline points are off the symmetry plane ({g['midline_rel']:.2f} "
+                       f"of the eye spacing > {max_midline_rel:g})")
     if not (eye_mouth_range[0] <= g["eye_mouth_ratio"] <= eye_mouth_range[1]):
         reasons.append(f"eye spacing / eyes-to-mouth {g['eye_mouth_ratio']:.2f} outside "
                        f"{eye_mouth_range[0]:g}-{eye_mouth_range[1]:g}")
@@ -328,6 +351,9 @@ def frame_from_face(V: np.ndarray, F: np.ndarray, models, *, n_samples: int = 40
     T = _similarity(R, s, tip)
     Ti = np.linalg.inv(T)
     prof = P @ T[:3, :3].T + T[:3, 3]
+    diag = float(np.linalg.norm(V.max(0) - V.min(0)))
+    q = S[np.random.default_rng(seed + 1).choice(len(S), size=min(1500, len(S)), replace=False)]
+    det["symmetry_error_rel"] = symmetry_error(q, tree, tip, R[2]) / max(diag, 1e-300)
     det["nose_tip_from_detector_mm"] = float(np.linalg.norm((tip - nose) @ R.T) * s * 1000)
     o = Orientation(T_target_to_canonical=T, T_canonical_to_target=Ti, scale=float(s),
                     plane_point=tip.copy(), plane_normal=R[2].copy(), profile=prof,

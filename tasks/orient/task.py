@@ -8,11 +8,12 @@ from tasks.errors import InputError, MeshError
 from tasks.orient import core
 
 
-@step("orient", 3)
+@step("orient", 4)
 def orient(ctx, mesh: Ref, clean_maps: Ref | None = None, head_maps: Ref | None = None,
-           headcut_report: Ref | None = None, *, n_samples: int = 40000, refine: bool = True,
-           align_to_reference: bool = True, min_confidence: float = 0.15, seed: int = 0,
-           frame: list | None = None, face_only: bool | None = None) -> dict:
+           headcut_report: Ref | None = None, models: Ref | None = None, *,
+           n_samples: int = 40000, refine: bool = True, align_to_reference: bool = True,
+           min_confidence: float = 0.15, seed: int = 0, frame: list | None = None,
+           face_only: bool | None = None, face_fallback: bool = True) -> dict:
     """Orientation of the (head-cut, cleaned) target: ``orientation`` JSON (matrices as
     lists, symmetry plane, nose tip, confidence) and the ``profile`` polyline.
 
@@ -24,7 +25,13 @@ def orient(ctx, mesh: Ref, clean_maps: Ref | None = None, head_maps: Ref | None 
     headcut) the faces that hole filling added are known; when ``headcut_report`` says
     the scan is face-only (headcut rule 0: a large filled opening facing sideways), or
     ``face_only=True`` is set, the core fits the frame from the face alone (see
-    ``tasks.orient.core._orient_face_only``). ``face_only=False`` turns that off."""
+    ``tasks.orient.core._orient_face_only``). ``face_only=False`` turns that off.
+
+    Face-prior fallback: with ``models`` (the ``sources`` manifest of the pinned face
+    models), when the rules fail (no unique symmetry plane, no nose on the profile) the
+    frame comes from the face detector on renders (:mod:`tasks.orient.face_frame`); when
+    it is not sure either, the rules' error stands, extended with what it saw.
+    ``face_fallback=False`` turns that off."""
     V, F, _ = ctx.store.load_mesh(mesh)
     if frame is not None:
         return _given_frame(ctx, V, frame)
@@ -44,10 +51,13 @@ def orient(ctx, mesh: Ref, clean_maps: Ref | None = None, head_maps: Ref | None 
                         align_to_reference=align_to_reference, min_confidence=min_confidence,
                         filled=filled, seed=seed)
     except MeshError as e:
-        raise InputError("orient (head mesh after clean/headcut)", str(e)) from None
+        if models is None or not face_fallback:
+            raise InputError("orient (head mesh after clean/headcut)", str(e)) from None
+        o = _face_fallback(ctx, V, F, e, n_samples=n_samples, seed=seed)
     ctx.log(f"scale {o.scale:.4g}, confidence {o.confidence:.2f}, symmetry error "
             f"{100 * o.details['symmetry_error_rel']:.2f} %"
-            + (", face-only fit" if o.details.get("face_only") else ""))
+            + (", face-only fit" if o.details.get("face_only") else "")
+            + (", frame from the face prior" if o.details.get("face_frame") else ""))
     out = {"T_target_to_canonical": o.T_target_to_canonical.tolist(),
            "T_canonical_to_target": o.T_canonical_to_target.tolist(),
            "scale": o.scale, "plane_point": o.plane_point.tolist(),
@@ -56,6 +66,36 @@ def orient(ctx, mesh: Ref, clean_maps: Ref | None = None, head_maps: Ref | None 
            "confidence": o.confidence, "details": o.details}
     return {"orientation": ctx.store.put_json(out),
             "profile": ctx.store.put_arrays(profile_canonical=o.profile)}
+
+
+def _face_fallback(ctx, V, F, err, *, n_samples, seed):
+    """The face prior's frame after the rules failed with ``err`` (an InputError when it is
+    not sure either)."""
+    from tasks.errors import SourceError
+    from tasks.faceprior.models import load_models
+    from tasks.orient import face_frame
+    from tasks.sources.task import sources_root
+
+    try:
+        mdl = load_models(sources_root(ctx.store))
+    except SourceError as e:
+        raise InputError("face prior models", str(e)) from None
+    try:
+        r = face_frame.frame_from_face(V, F, mdl, n_samples=n_samples, seed=seed)
+    except MeshError as e:
+        r = face_frame.FaceFrame(None, {}, str(e))
+    if r.orientation is None:
+        rule, _, hint = str(err).partition("; ")
+        raise InputError("orient (head mesh after clean/headcut)",
+                         f"{rule}; the face prior found no face frame either ({r.reason})"
+                         + (f"; {hint}" if hint else "")) from None
+    o = r.orientation
+    o.details = {"symmetry_error_rel": r.details["symmetry_error_rel"],
+                 "face_frame": {"rule_failed": str(err).partition("; ")[0],
+                                "models": mdl.label, **r.details}}
+    ctx.log(f"orientation rules failed ({str(err).partition('; ')[0]}); frame from the face "
+            f"prior (face evidence {r.details['face_score']:.2f})")
+    return o
 
 
 def _given_frame(ctx, V, frame) -> dict:
