@@ -64,9 +64,9 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
     p = {s.name: dict(params.get(s.name, {})) for s in STEPS}
     raw = ingest(scan=scan, **p["ingest"])
     cl = clean(mesh=raw["mesh"], **p["clean"])
-    hc = headcut(mesh=cl["mesh"], clean_maps=cl["maps"], **p["headcut"])
-    ls = levelset(mesh=hc["mesh"], **p["levelset"])
     face_models = sources(**pin_params("mediapipe"))["manifest"]
+    hc = headcut(mesh=cl["mesh"], clean_maps=cl["maps"], models=face_models, **p["headcut"])
+    ls = levelset(mesh=hc["mesh"], **p["levelset"])
     ori = orient(mesh=hc["mesh"], clean_maps=cl["maps"], head_maps=hc["maps"],
                  headcut_report=hc["report"], models=face_models, **p["orient"])
     cv = curvature(mesh=hc["mesh"], orientation=ori["orientation"], **p["curvature"])

@@ -11,9 +11,10 @@ import math
 
 import numpy as np
 
-from tasks.faceprior.core import MEDIAPIPE_INDEX
+from tasks.faceprior.core import MEDIAPIPE_INDEX, face_prior
 
-__all__ = ["PITCH_DEG", "EYES", "MOUTH", "face_tilt", "eyes_mouth"]
+__all__ = ["PITCH_DEG", "EYES", "MOUTH", "face_tilt", "eyes_mouth", "axis_frames", "similarity",
+           "inertia_axes", "best_axis_frame"]
 
 #: angle (deg) of the line from the mouth corners' midpoint to the eye corners' midpoint
 #: in the canonical frame's symmetry plane, measured from +Y towards +X (forward): the
@@ -54,3 +55,57 @@ def face_tilt(points_canonical: np.ndarray) -> tuple[float, float]:
     pitch = math.degrees(math.atan2(u[0], u[1]))
     eye_line = math.degrees(math.acos(min(1.0, abs(v[2]) / float(np.linalg.norm(v)))))
     return pitch, eye_line
+
+
+def axis_frames() -> list[np.ndarray]:
+    """The 24 proper rotations that permute and flip the coordinate axes (rows)."""
+    out = []
+    for perm in ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0)):
+        for sx in (1, -1):
+            for sy in (1, -1):
+                for sz in (1, -1):
+                    R = np.zeros((3, 3))
+                    R[0, perm[0]], R[1, perm[1]], R[2, perm[2]] = sx, sy, sz
+                    if np.linalg.det(R) > 0:
+                        out.append(R)
+    return out
+
+
+def similarity(R: np.ndarray, s: float, origin: np.ndarray) -> np.ndarray:
+    """(4, 4) ``x -> s R (x - origin)``."""
+    T = np.eye(4)
+    T[:3, :3] = s * np.asarray(R, np.float64)
+    T[:3, 3] = -T[:3, :3] @ np.asarray(origin, np.float64)
+    return T
+
+
+def inertia_axes(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Area centroid (3,) and the thin-shell second-moment axes as a rotation (3, 3),
+    columns the axes (a proper rotation: det +1)."""
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    ar = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    A = ar.sum()
+    cen = ((a + b + c) / 3.0 * ar[:, None]).sum(0) / max(A, 1e-300)
+    a, b, c = a - cen, b - cen, c - cen
+    s = a + b + c
+    C = sum(np.einsum("f,fi,fj->ij", ar, x, x) for x in (a, b, c, s)) / 12.0
+    _, e = np.linalg.eigh(C)
+    if np.linalg.det(e) < 0:
+        e[:, 2] = -e[:, 2]
+    return cen, e
+
+
+def best_axis_frame(V: np.ndarray, F: np.ndarray, models, axes: np.ndarray,
+                    center: np.ndarray, scale: float):
+    """The face prior in the 24 axis-aligned frames ``x -> scale R axes^T (x - center)``
+    (R from :func:`axis_frames`): ``(best FacePrior, its rotation (3, 3) target ->
+    canonical, every frame's score)``. ``scale`` maps the mesh to about metres at
+    template size (the renders' slit test is in metres)."""
+    best, scores = None, []
+    for Ra in axis_frames():
+        R = Ra @ np.asarray(axes, np.float64).T
+        pr = face_prior(V, F, similarity(R, scale, center), models)
+        scores.append(round(pr.score, 4))
+        if best is None or pr.score > best[0].score:
+            best = (pr, R)
+    return best[0], best[1], scores

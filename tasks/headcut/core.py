@@ -34,6 +34,8 @@ Rule
 5. Cut with the plane through the neck section perpendicular to the long axis; keep the
    connected part on the head side that holds the head end (raised arms are dropped);
    close each cut loop with a fan around its centroid.
+6. *Face check* (:mod:`tasks.headcut.face`, when the face models are given): a cut whose
+   head shows no face is moved below the face the face prior finds at one end.
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ from scipy.spatial import cKDTree
 
 from tasks.errors import MeshError
 
-__all__ = ["HeadCut", "extract_head", "girth_profile", "keep_all"]
+__all__ = ["HeadCut", "extract_head", "girth_profile", "keep_all", "cut_plane"]
 
 
 @dataclass
@@ -337,7 +339,28 @@ def extract_head(V: np.ndarray, F: np.ndarray, *, n_bins: int = 100, n_samples: 
     e = ends[0]
     normal = e["sign"] * ax
     p0 = cen + (e["t_neck"] - cen @ ax) * ax
-    # keep faces whose centroid is on the head side, connected to the head end
+    V3, F3, orig_vid, orig_fid, kept = cut_plane(V, F, p0, normal)
+    frac = 1.0 - float(ar[kept].sum() / ar.sum())
+    if frac > max_removed_frac and e["beyond_width_ratio"] < body_width_ratio:
+        # most of the surface would go, yet what lies beyond the "neck" is no wider than
+        # the head: a head with a wide neck cut through the face, not a head on a body
+        return keep_all(V, F, f"nothing cut: the part below the narrowest section "
+                              f"({100 * frac:.0f} % of the area) is no wider than the head "
+                              f"({e['beyond_width_ratio']:.2f}x), so it is not a body",
+                        {**details, "rejected_end": e})
+    details.update({"end": e, "ends": ends, "cut_loops_closed": int((orig_vid < 0).sum())})
+    return HeadCut(V=V3, F=F3, orig_vid=orig_vid, orig_fid=orig_fid, kept_faces=kept, cut=True,
+                   plane_point=p0, plane_normal=normal, area_removed_frac=frac,
+                   description=f"cut {100 * frac:.0f} % of the area below a plane at the neck "
+                               f"(neck girth {100 * e['neck_girth_rel']:.0f} % of the head's)",
+                   details=details)
+
+
+def cut_plane(V: np.ndarray, F: np.ndarray, p0: np.ndarray, normal: np.ndarray):
+    """Cut with the plane (p0, normal) and keep the connected part on the normal's side
+    that holds the surface farthest along it; close each cut loop with a fan.
+
+    Returns ``(V, F, orig_vid, orig_fid, kept_faces)`` (see :class:`HeadCut`)."""
     d = (V - p0) @ normal
     side = d[F].mean(1) > 0
     Fi = np.flatnonzero(side)
@@ -358,20 +381,7 @@ def extract_head(V: np.ndarray, F: np.ndarray, *, n_bins: int = 100, n_samples: 
     V3, F3 = _fan_fill(V2, F2)
     orig_vid = np.concatenate([used, np.full(len(V3) - len(V2), -1, np.int64)])
     orig_fid = np.concatenate([keep_f, np.full(len(F3) - len(F2), -1, np.int64)])
-    frac = 1.0 - float(ar[kept].sum() / ar.sum())
-    if frac > max_removed_frac and e["beyond_width_ratio"] < body_width_ratio:
-        # most of the surface would go, yet what lies beyond the "neck" is no wider than
-        # the head: a head with a wide neck cut through the face, not a head on a body
-        return keep_all(V, F, f"nothing cut: the part below the narrowest section "
-                              f"({100 * frac:.0f} % of the area) is no wider than the head "
-                              f"({e['beyond_width_ratio']:.2f}x), so it is not a body",
-                        {**details, "rejected_end": e})
-    details.update({"end": e, "ends": ends, "cut_loops_closed": int(len(V3) - len(V2))})
-    return HeadCut(V=V3, F=F3, orig_vid=orig_vid, orig_fid=orig_fid, kept_faces=kept, cut=True,
-                   plane_point=p0, plane_normal=normal, area_removed_frac=frac,
-                   description=f"cut {100 * frac:.0f} % of the area below a plane at the neck "
-                               f"(neck girth {100 * e['neck_girth_rel']:.0f} % of the head's)",
-                   details=details)
+    return V3, F3, orig_vid, orig_fid, kept
 
 
 def face_only_opening(V: np.ndarray, F: np.ndarray, filled: np.ndarray, axis: np.ndarray, *,

@@ -55,7 +55,8 @@ from scipy.spatial import cKDTree
 from tasks.errors import MeshError
 from tasks.faceprior import render as rnd
 from tasks.faceprior.core import MEDIAPIPE_INDEX, face_prior
-from tasks.faceprior.frame import EYES, MOUTH, PITCH_DEG, eyes_mouth
+from tasks.faceprior.frame import (EYES, MOUTH, PITCH_DEG, axis_frames, best_axis_frame,
+                                   eyes_mouth, similarity)
 from tasks.orient.core import (SHAPE_MODEL, Orientation, profile_loop, sample_surface,
                                symmetry_error, thin_shell_inertia)
 from tasks.orient.shape_model import fit_shape_model
@@ -99,27 +100,6 @@ class FaceFrame:
     orientation: Orientation | None
     details: dict
     reason: str | None = None
-
-
-def axis_frames() -> list[np.ndarray]:
-    """The 24 proper rotations that permute and flip the coordinate axes (rows)."""
-    out = []
-    for perm in ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0)):
-        for sx in (1, -1):
-            for sy in (1, -1):
-                for sz in (1, -1):
-                    R = np.zeros((3, 3))
-                    R[0, perm[0]], R[1, perm[1]], R[2, perm[2]] = sx, sy, sz
-                    if np.linalg.det(R) > 0:
-                        out.append(R)
-    return out
-
-
-def _similarity(R, s, origin):
-    T = np.eye(4)
-    T[:3, :3] = s * R
-    T[:3, 3] = -s * R @ origin
-    return T
 
 
 def _rot_angle(R1, R2):
@@ -272,15 +252,8 @@ def frame_from_face(V: np.ndarray, F: np.ndarray, models, *, n_samples: int = 40
     s0 = rms_m / max(rms_t, 1e-300)
 
     # 1: the 24 axis-aligned candidates
-    scores = []
-    best = None
-    for k, Ra in enumerate(axis_frames()):
-        R = Ra @ evec.T
-        pr = face_prior(V, F, _similarity(R, s0, c), models)
-        scores.append(round(pr.score, 4))
-        if best is None or pr.score > best[0].score:
-            best = (pr, R, k)
-    pr, R, k_best = best
+    pr, R, scores = best_axis_frame(V, F, models, evec, c, s0)
+    k_best = int(np.argmax(scores))
     det = {"candidate_scores": scores, "best_candidate": int(k_best),
            "best_candidate_score": float(pr.score)}
     s, origin = s0, c
@@ -300,7 +273,7 @@ def frame_from_face(V: np.ndarray, F: np.ndarray, models, *, n_samples: int = 40
         nose = pr.points[MEDIAPIPE_INDEX["nose_tip"]]
         moves.append(round(_rot_angle(R_new, R), 3))
         R, s, origin = R_new, s_new, nose
-        pr = face_prior(V, F, _similarity(R, s, origin), models)
+        pr = face_prior(V, F, similarity(R, s, origin), models)
         if moves[-1] < converge_deg:
             break
     det["rounds_deg"] = moves
@@ -313,7 +286,7 @@ def frame_from_face(V: np.ndarray, F: np.ndarray, models, *, n_samples: int = 40
         got = _frame_from_points(pr.points, n)
         if got is not None:
             R = got[0]
-        pr = face_prior(V, F, _similarity(R, s, p0 - ((p0 - origin) @ n) * n), models)
+        pr = face_prior(V, F, similarity(R, s, p0 - ((p0 - origin) @ n) * n), models)
     det["symmetry_error_face_rel"] = sym
     if polish_model and SHAPE_MODEL is not None:
         o2 = p0 - ((p0 - origin) @ n) * n
@@ -321,7 +294,7 @@ def frame_from_face(V: np.ndarray, F: np.ndarray, models, *, n_samples: int = 40
         det["model_fit"] = fig
         if fig["use"]:
             R, s = R2, s2
-            pr = face_prior(V, F, _similarity(R, s, o2), models)
+            pr = face_prior(V, F, similarity(R, s, o2), models)
     g = _guards(pr.points, n, p0, pr.score)
     det.update(g)
     reasons = []
@@ -348,7 +321,7 @@ def frame_from_face(V: np.ndarray, F: np.ndarray, models, *, n_samples: int = 40
     i_tip = int(near[np.argmax(Pc[near, 0])]) if len(near) else \
         int(np.argmin(np.linalg.norm(Pc, axis=1)))
     tip = P[i_tip]
-    T = _similarity(R, s, tip)
+    T = similarity(R, s, tip)
     Ti = np.linalg.inv(T)
     prof = P @ T[:3, :3].T + T[:3, 3]
     diag = float(np.linalg.norm(V.max(0) - V.min(0)))
