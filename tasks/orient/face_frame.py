@@ -27,7 +27,8 @@ Rule
    orient's step 7) fitted from that frame about the plane normal (in-plane rotation,
    X/Y translation, scale), its nose tip started on the detector's, at three scales; its
    in-plane rotation and scale replace the key points' when at least 60 % of the model
-   lies on the surface and the fit turned the frame by at most 15 deg (the detector's
+   lies on the surface (else the model's face half alone, 50 %, as orient does for
+   partial scans) and the fit turned the frame by at most 15 deg (the detector's
    mouth-to-eyes line varies by about +-5 deg between faces; the model fit does not).
    The origin is the nose tip: the front-most point of the plane's profile within 25 mm
    (template scale) of the detector's nose tip, as orient puts it.
@@ -57,7 +58,7 @@ from tasks.faceprior import render as rnd
 from tasks.faceprior.core import MEDIAPIPE_INDEX, face_prior
 from tasks.faceprior.frame import (EYES, MOUTH, PITCH_DEG, axis_frames, best_axis_frame,
                                    eyes_mouth, similarity)
-from tasks.orient.core import (SHAPE_MODEL, Orientation, profile_loop, sample_surface,
+from tasks.orient.core import (FACE_MODEL_X, SHAPE_MODEL, Orientation, profile_loop, sample_surface,
                                symmetry_error, thin_shell_inertia)
 from tasks.orient.shape_model import fit_shape_model
 
@@ -158,7 +159,7 @@ def _refine_plane(S, Sn, tree, R, s, origin, *, seed=0):
 
 
 def _polish_model(S, Sn, R, s, origin, *, seed=0, n_points=12000, min_frac=0.6,
-                  max_turn_deg=15.0):
+                  min_frac_face=0.5, max_turn_deg=15.0):
     """The HM08 shape model fitted from the face frame (in-plane rotation, X/Y
     translation, scale; the symmetry plane kept): (R, s, origin, figures), the frame
     unchanged when the fit is not usable (too little of the model on the surface, or it
@@ -172,13 +173,20 @@ def _polish_model(S, Sn, R, s, origin, *, seed=0, n_points=12000, min_frac=0.6,
     tip = M[np.argmax(M[:, 0])]  # the model's front-most point: its nose tip
     # started with the model's nose tip on the detector's, at three scales (the key-point
     # scale is rough); the lowest cost wins
-    fits = [fit_shape_model(Y, Yn, tree, SHAPE_MODEL, np.eye(3), s0=sc, t0=-sc * tip)
-            for sc in (0.85, 1.0, 1.2)]
-    r = min(fits, key=lambda q: q["cost"])
-    turn = _rot_angle(r["R"], np.eye(3))
-    fig = {"frac": float(r["frac"]), "turn_deg": float(turn), "scale": float(r["s"]),
-           "use": bool(r["frac"] >= min_frac and turn <= max_turn_deg
-                       and SCALE_RANGE[0] < r["s"] < SCALE_RANGE[1])}
+    fig = None
+    # the whole model, then its face half alone (hair or a hood over the skull)
+    for part in (None, np.flatnonzero(M[:, 0] > FACE_MODEL_X)):
+        fits = [fit_shape_model(Y, Yn, tree, SHAPE_MODEL, np.eye(3), s0=sc, t0=-sc * tip,
+                                points=part) for sc in (0.85, 1.0, 1.2)]
+        r = min(fits, key=lambda q: q["cost"])
+        turn = _rot_angle(r["R"], np.eye(3))
+        fig = {"frac": float(r["frac"]), "turn_deg": float(turn), "scale": float(r["s"]),
+               "face_half": part is not None,
+               "use": bool(r["frac"] >= (min_frac if part is None else min_frac_face)
+                           and turn <= max_turn_deg
+                           and SCALE_RANGE[0] < r["s"] < SCALE_RANGE[1])}
+        if fig["use"]:
+            break
     if not fig["use"]:
         return R, s, origin, fig
     # canonical x -> Rm^T (x - tm) / sm; target: y -> s R (y - origin)
