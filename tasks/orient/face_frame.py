@@ -108,8 +108,9 @@ def _rot_angle(R1, R2):
 
 
 def _frame_from_points(P, Z=None):
-    """(R rows X, Y, Z; scale; ok) from detector points in the target frame; ``Z`` (a
-    symmetry-plane normal, the subject's right) replaces the eye line when given."""
+    """``(R, scale)`` from detector points in the target frame (R: rows X, Y, Z target ->
+    canonical), or None where they are off the mesh; ``Z`` (a symmetry-plane normal, the
+    subject's right) replaces the eye line when given."""
     eyes, mouth, v = eyes_mouth(P)
     key = P[_KEY]
     if not (np.isfinite(eyes).all() and np.isfinite(mouth).all() and np.isfinite(v).all()
@@ -267,20 +268,20 @@ def frame_from_face(V: np.ndarray, F: np.ndarray, models, *, n_samples: int = 40
     s, origin = s0, c
     # 2: rebuild from the detector's points, render again, until the frame settles
     moves = []
-    Z = None
-    for it in range(max(int(iters), 1)):
-        got = _frame_from_points(pr.points, Z)
+    for _ in range(max(int(iters), 1)):
+        got = _frame_from_points(pr.points)
         if got is None:
-            return FaceFrame(None, {**det, "rounds": moves},
+            return FaceFrame(None, {**det, "rounds_deg": moves},
                              "the face detector's eye or mouth points are off the mesh")
         R_new, s_new = got
         if not (SCALE_RANGE[0] <= s_new / s0 <= SCALE_RANGE[1]):
-            return FaceFrame(None, {**det, "rounds": moves, "scale_rel": s_new / s0},
+            return FaceFrame(None, {**det, "rounds_deg": moves, "scale_rel": s_new / s0},
                              f"the face it sees is {s0 / s_new:.2f} times the head's size "
                              "relative to a human face")
         nose = pr.points[MEDIAPIPE_INDEX["nose_tip"]]
         moves.append(round(_rot_angle(R_new, R), 3))
-        R, s, origin = R_new, s_new, nose
+        R, s = R_new, s_new
+        origin = nose if np.isfinite(nose).all() else origin
         pr = face_prior(V, F, similarity(R, s, origin), models)
         if moves[-1] < converge_deg:
             break
@@ -295,7 +296,7 @@ def frame_from_face(V: np.ndarray, F: np.ndarray, models, *, n_samples: int = 40
         if got is not None:
             R = got[0]
         pr = face_prior(V, F, similarity(R, s, p0 - ((p0 - origin) @ n) * n), models)
-    det["symmetry_error_face_rel"] = sym
+    det["symmetry_error_face_rel"] = sym if math.isfinite(sym) else None
     if polish_model and SHAPE_MODEL is not None:
         o2 = p0 - ((p0 - origin) @ n) * n
         R2, s2, o2, fig = _polish_model(S, Sn, R, s, o2, seed=seed)
@@ -323,6 +324,8 @@ def frame_from_face(V: np.ndarray, F: np.ndarray, models, *, n_samples: int = 40
     # the published frame: origin at the profile's nose tip
     P, _, _ = profile_loop(V, F, p0, n, n=800)
     nose = pr.points[MEDIAPIPE_INDEX["nose_tip"]]
+    if not np.isfinite(nose).all():
+        nose = p0
     nose_on = nose - ((nose - p0) @ n) * n
     Pc = (P - nose_on) @ R.T * s
     near = np.flatnonzero(np.linalg.norm(Pc, axis=1) < 0.025)
