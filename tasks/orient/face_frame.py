@@ -27,9 +27,9 @@ Rule
    orient's step 7) fitted from that frame about the plane normal (in-plane rotation,
    X/Y translation, scale), its nose tip started on the detector's, at three scales; its
    in-plane rotation and scale replace the key points' when at least 60 % of the model
-   lies on the surface (else the model's face half alone, 50 %, as orient does for
-   partial scans) and the fit turned the frame by at most 15 deg (the detector's
-   mouth-to-eyes line varies by about +-5 deg between faces; the model fit does not).
+   (else of its face half alone, as in orient's step 7) lies on the surface and the fit
+   turned the frame by at most 15 deg (the detector's mouth-to-eyes line varies by
+   about +-5 deg between faces; the model fit does not).
    The origin is the nose tip: the front-most point of the plane's profile within 25 mm
    (template scale) of the detector's nose tip, as orient puts it.
 5. **Guards** (a non-face must never become a frame): the final frame's face evidence at
@@ -160,7 +160,7 @@ def _refine_plane(S, Sn, tree, R, s, origin, *, seed=0):
 
 
 def _polish_model(S, Sn, R, s, origin, *, seed=0, n_points=12000, min_frac=0.6,
-                  min_frac_face=0.5, max_turn_deg=15.0):
+                  max_turn_deg=15.0):
     """The HM08 shape model fitted from the face frame (in-plane rotation, X/Y
     translation, scale; the symmetry plane kept): (R, s, origin, figures), the frame
     unchanged when the fit is not usable (too little of the model on the surface, or it
@@ -183,8 +183,7 @@ def _polish_model(S, Sn, R, s, origin, *, seed=0, n_points=12000, min_frac=0.6,
         turn = _rot_angle(r["R"], np.eye(3))
         fig = {"frac": float(r["frac"]), "turn_deg": float(turn), "scale": float(r["s"]),
                "face_half": part is not None,
-               "use": bool(r["frac"] >= (min_frac if part is None else min_frac_face)
-                           and turn <= max_turn_deg
+               "use": bool(r["frac"] >= min_frac and turn <= max_turn_deg
                            and SCALE_RANGE[0] < r["s"] < SCALE_RANGE[1])}
         if fig["use"]:
             break
