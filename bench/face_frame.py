@@ -14,6 +14,21 @@ the humanoids' figures clear it with a margin.
 
 Run: ``nice -n 10 .venv/bin/python bench/face_frame.py DEVSET [--cache DIR] [--only NAME ...]``;
 writes ``--out`` (JSON) when given.
+
+Last figures (the 59 default cases of bench/devset.py, heads after the face-checked headcut)
+----------------------------------------------------------------------------------------------
+Humanoids (52): best candidate 0.73-0.95, final face evidence 0.75-0.95 (median 0.91; the
+lowest are the caricatures, 0.75-0.84, and the creature 0.83), mirror mismatch
+0.008-0.087, midline 0.003-0.028, eye spacing / eyes-to-mouth 1.08-1.54. Negatives (7):
+best candidate 0.01-0.38, final 0.004 or less (three have no eye or mouth point on the
+mesh at all), mirror 0.10-0.39, midline 0.06-0.13 where measurable. With the floors
+(0.75, 0.15, 0.05, 0.85-1.9) every negative fails at least the face floor (and the blob
+and the shared animal the midline floor too), no humanoid fails any (the face floor is
+the tight one: the most extreme caricature sits at it). Axis error against the truth (50
+with a frame): median 0.4 deg, 46 of 50 within 2 deg, the worst 9.1 deg (hair volume, the
+shape model not usable there) and 3.9 / 2.9 deg (ICT scans: the HM08 model tilts real
+faces, so the polish is not used below 60 % of its points on the surface); scale 0.86-1.23
+of the truth's. 2.5-11 s per head.
 """
 
 from __future__ import annotations

@@ -74,6 +74,15 @@ with a 20-30 deg nod). Landmark agreement: 46 of
 best face evidence over the 24 axis-aligned frames: 0.04-0.19 for the blob, the
 four-legged shapes and the cow, but 0.47 and 0.73 for the procedural animal heads and
 0.56 for the torus (only the face part: these meshes were refused before the check).
+
+With the face prior in headcut (a cut head without a face is moved below the face) and
+the orientation's face-prior fallback (same 59 cases, same wiring as the CLI): 47 right
+(42 before), 2 humanoids refused (7: the two busts on a plinth, the bust, the cartoon
+body and the big-jaw head now right; two caricatures refused by the analysis), 1 wrong
+(the same remeshed head, landmarks on other features), 2 unjudged, 7 of 7 negatives
+refused. The rules' heads that were right showed face evidence 0.84-0.95, the five cut
+through the face or at the legs 0.00-0.18; the face found at an end of the input for
+those 0.79-0.93, for the negatives the rules cut 0.18 and 0.40 (their cut stands).
 """
 
 from __future__ import annotations
