@@ -82,7 +82,7 @@ body and the big-jaw head now right; two caricatures refused by the analysis), 1
 (the same remeshed head, landmarks on other features), 2 unjudged, 7 of 7 negatives
 refused. The rules' heads that were right showed face evidence 0.84-0.95, the five cut
 through the face or at the legs 0.00-0.18; the face found at an end of the input for
-those 0.79-0.93, for the negatives the rules cut 0.18 and 0.40 (their cut stands).
+those 0.87-0.93, for the negatives the rules cut 0.18 and 0.40 (their cut stands).
 """
 
 from __future__ import annotations
