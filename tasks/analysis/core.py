@@ -46,6 +46,7 @@ import numpy as np
 
 from tasks.faceprior import render as rnd
 from tasks.faceprior.core import AGREE_MM, MEDIAPIPE_INDEX, apply_transform, face_prior
+from tasks.faceprior.frame import PITCH_DEG, face_tilt
 
 __all__ = ["STEP_DEG", "Check", "hypotheses", "check_frame", "confidence", "face_tilt", "suggest_frame",
            "AGREE_MM"]
@@ -63,10 +64,6 @@ STEP_DEG = 45
 #: face), frames 45 deg off trail by 0.06 or more (bench/frames.py), so the tie sits in
 #: that gap and only a frame that is clearly better says the found one is wrong
 MARGIN_FULL = 0.05
-#: angle (deg) of the line from the mouth corners' midpoint to the eye corners' midpoint
-#: in the canonical frame's symmetry plane, measured from +Y towards +X (forward): the
-#: detector's points on generated HM08 heads in their true frames give -13.5 to -4.1
-PITCH_DEG = -8.5
 #: the tilt part is 1 within PITCH_FULL_DEG of PITCH_DEG and 0 beyond PITCH_ZERO_DEG (a
 #: frame pitched 20 deg moves the angle by 15-21 deg); the eye line's angle to the plane
 #: normal (at most 5 deg in true frames) has its own, wider pair
@@ -142,23 +139,6 @@ class Check:
     @property
     def confidence(self) -> float:
         return min(self.parts.values())
-
-
-def face_tilt(points_canonical: np.ndarray) -> tuple[float, float]:
-    """``(pitch, eye_line)`` in degrees from the detector's points in the canonical frame:
-    the mouth-to-eyes line's angle in the symmetry plane (from +Y towards +X) and the eye
-    line's angle to the plane normal (+Z). NaN where a point is off the mesh."""
-    P = np.asarray(points_canonical, np.float64)
-    I = MEDIAPIPE_INDEX
-    eyes = P[[I["eye_outer_right"], I["eye_inner_right"], I["eye_inner_left"], I["eye_outer_left"]]].mean(0)
-    mouth = P[[I["mouth_corner_right"], I["mouth_corner_left"]]].mean(0)
-    u = eyes - mouth
-    v = P[I["eye_outer_left"]] - P[I["eye_outer_right"]]
-    if not (np.isfinite(u).all() and np.isfinite(v).all()) or np.linalg.norm(v) == 0:
-        return float("nan"), float("nan")
-    pitch = math.degrees(math.atan2(u[0], u[1]))
-    eye_line = math.degrees(math.acos(min(1.0, abs(v[2]) / float(np.linalg.norm(v)))))
-    return pitch, eye_line
 
 
 def _ramp(x: float, full: float, zero: float) -> float:
