@@ -14,7 +14,9 @@ Counts, over the project's own sources (``tasks/``, ``flows/``):
   that occur in more than one place (copies that should be one helper).
 
 Run: ``.venv/bin/python bench/code_health.py [--json OUT]``; prints the figures and the
-worst offenders. Exits 0; it measures, it does not judge.
+worst offenders and records them (bench/harness.py: bench/results/code_health.json /
+.md). Goals: no cross-step private import, no function over 120 lines, no step core over
+800 lines; the exit code is 1 while one is missed.
 """
 
 from __future__ import annotations
@@ -144,25 +146,26 @@ def main(argv=None) -> int:
            "functions_over_120_lines": sum(1 for n, _ in funcs if n > 120),
            "files_over_800_lines": len(big), "step_cores_over_800_lines": len(big_cores),
            "repeated_block_sites": n_rep}
-    print("code health (tasks/, flows/)")
-    for k, v in fig.items():
-        print(f"  {k:<36} {v}")
-    print("\ncross-step private imports:")
-    for rel, x in sorted(cross):
-        print(f"  {rel:<44} {x}")
-    print("\nlongest functions:")
-    for n, where in funcs[:10]:
-        print(f"  {n:5d}  {where}")
-    print("\nfiles over 800 lines:")
-    for n, rel in big:
-        print(f"  {n:5d}  {rel}")
-    print(f"\nmost repeated {WINDOW}-line blocks:")
+    out = ["code health (tasks/, flows/)"]
+    out += [f"  {k:<36} {v}" for k, v in fig.items()]
+    out += ["", "cross-step private imports:"] + [f"  {rel:<44} {x}" for rel, x in sorted(cross)]
+    out += ["", "longest functions:"] + [f"  {n:5d}  {where}" for n, where in funcs[:10]]
+    out += ["", "files over 800 lines:"] + [f"  {n:5d}  {rel}" for n, rel in big]
+    out += ["", f"most repeated {WINDOW}-line blocks:"]
     for win, locs in worst:
         places = ", ".join(f"{p.relative_to(ROOT)}:{ln}" for p, ln in locs[:4])
-        print(f"  x{len(locs)}  {win[0][:60]!r}  ({places})")
+        out.append(f"  x{len(locs)}  {win[0][:60]!r}  ({places})")
+    print("\n".join(out))
     if a.json:
         a.json.write_text(json.dumps(fig | {"cross": cross, "big_files": big}, indent=1))
-    return 0
+    sys.path.insert(0, str(ROOT / "bench"))
+    from harness import Result
+
+    res = Result("code_health", figures=fig | {"cross": cross, "big_files": big}, text=out)
+    res.goal("cross-step private imports", fig["cross_step_private_imports"], "<=", 0)
+    res.goal("longest function (lines)", fig["longest_function_lines"], "<=", 120)
+    res.goal("step cores over 800 lines", fig["step_cores_over_800_lines"], "<=", 0)
+    return res.publish()
 
 
 if __name__ == "__main__":
