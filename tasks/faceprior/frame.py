@@ -95,11 +95,13 @@ def inertia_axes(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def best_axis_frame(V: np.ndarray, F: np.ndarray, models, axes: np.ndarray,
-                    center: np.ndarray, scale: float):
+                    center: np.ndarray, scale: float, *, stop_at: float | None = None):
     """The face prior in the 24 axis-aligned frames ``x -> scale R axes^T (x - center)``
     (R from :func:`axis_frames`): ``(best FacePrior, its rotation (3, 3) target ->
     canonical, every frame's score)``. ``scale`` maps the mesh to about metres at
-    template size (the renders' slit test is in metres)."""
+    template size (the renders' slit test is in metres). ``stop_at``: return at the first
+    frame scoring at least this (a caller asking only "is there a face"); the scores list
+    then ends there."""
     best, scores = None, []
     for Ra in axis_frames():
         R = Ra @ np.asarray(axes, np.float64).T
@@ -107,4 +109,6 @@ def best_axis_frame(V: np.ndarray, F: np.ndarray, models, axes: np.ndarray,
         scores.append(round(pr.score, 4))
         if best is None or pr.score > best[0].score:
             best = (pr, R)
+        if stop_at is not None and pr.score >= stop_at:
+            break
     return best[0], best[1], scores

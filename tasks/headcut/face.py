@@ -56,10 +56,12 @@ def _rms(V):
     return float(np.sqrt(((V - V.mean(0)) ** 2).sum(1).mean()))
 
 
-def face_evidence(V: np.ndarray, F: np.ndarray, models):
-    """``(score, FacePrior)`` of the best of the 24 axis-aligned frames of a mesh."""
+def face_evidence(V: np.ndarray, F: np.ndarray, models, *, enough: float | None = None):
+    """``(score, FacePrior)`` of the best of the 24 axis-aligned frames of a mesh; with
+    ``enough``, of the first frame scoring at least that (the question is only whether
+    the mesh shows a face, and a head that does shows it in a few frames)."""
     c, axes = inertia_axes(V, F)
-    pr, _, _ = best_axis_frame(V, F, models, axes, c, HEAD_RMS_M / max(_rms(V), 1e-300))
+    pr, _, _ = best_axis_frame(V, F, models, axes, c, HEAD_RMS_M / max(_rms(V), 1e-300), stop_at=enough)
     return float(pr.score), pr
 
 
@@ -102,7 +104,7 @@ def face_checked(V: np.ndarray, F: np.ndarray, cut: HeadCut, models, *, n_bins: 
         return cut
     V = np.asarray(V, dtype=np.float64)
     F = np.asarray(F, dtype=np.int64)
-    s_rule, _ = face_evidence(cut.V, cut.F, models)
+    s_rule, _ = face_evidence(cut.V, cut.F, models, enough=min_face_score)
     info = {"rule_head_face_score": s_rule}
     if s_rule >= min_face_score:
         cut.details["face_check"] = info
@@ -148,7 +150,7 @@ def face_checked(V: np.ndarray, F: np.ndarray, cut: HeadCut, models, *, n_bins: 
                       description=f"cut {100 * frac:.0f} % of the area below a plane at the "
                                   "neck under the face the face prior found",
                       details={})
-    s_new, _ = face_evidence(new.V, new.F, models)
+    s_new, _ = face_evidence(new.V, new.F, models, enough=min_face_score)
     info["new_head_face_score"] = s_new
     if s_new < min_face_score:
         return stand("the head below which the face was found shows no face")
