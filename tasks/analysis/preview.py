@@ -11,9 +11,9 @@ from tasks.faceprior import render as rnd
 from tasks.faceprior.core import MEDIAPIPE_INDEX
 
 
-def check_png(prior, landmarks_canonical: dict, *, title: str = "") -> bytes:
+def check_png(prior, landmarks_canonical: dict, *, title: str = "", label: str = "landmark rules") -> bytes:
     """PNG bytes: the landmark model's render (the crop around the face) with both point
-    sets; a line joins the two points of each landmark."""
+    sets (``label`` names the red one); a line joins the two points of each landmark."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -33,7 +33,7 @@ def check_png(prior, landmarks_canonical: dict, *, title: str = "") -> bytes:
     ax.set_xlim(0, view.size)
     ax.set_ylim(view.size, 0)
     ax.set_axis_off()
-    ax.set_title(title + "\nred: landmark rules, green: face detector", fontsize=8)
+    ax.set_title(title + f"\nred: {label}, green: face detector", fontsize=8)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, metadata={"Software": None})

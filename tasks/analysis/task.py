@@ -106,5 +106,5 @@ def analysis(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, models: Ref, *,
 
         out["preview"] = ctx.store.put_bytes(
             preview.check_png(chk.prior, {k: np.asarray(v, np.float64) for k, v in lm["canonical"].items()},
-                              title=f"analysis confidence {conf:.2f}"), "png", "png")
+                              title=f"analysis confidence {conf:.2f}", label="landmarks"), "png", "png")
     return out

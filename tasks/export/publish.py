@@ -50,8 +50,10 @@ def publish(store: Store, out_dir: str | Path, name: str, files: Mapping[str, Re
 #: the pictures a person looks at, in page order: file name -> (title, what to check in it)
 PICTURES = (
     ("analysis.png", "face analysis",
-     "The face detector's view with the rules' landmarks and the detector's. Check that both "
-     "sit on the eyes, nose, mouth and chin and agree; where they part, the analysis is unsure."),
+     "The face detector's view with the published landmarks (red: the rules' points, or the "
+     "detector's where a rule's point was elsewhere; see the warnings) and the detector's "
+     "points (green). Check that both sit on the eyes, nose, mouth and chin and agree; where "
+     "they part, the analysis is unsure."),
     ("curves.png", "landmarks and curves (front, side)",
      "Check that every landmark sits on its feature and that the eye, nose, mouth, jaw and "
      "profile curves follow the face. If not, edit landmarks.json / curves.json here and "
