@@ -81,6 +81,8 @@ def test_landmark_edit_reruns_only_what_follows(tmp_path, prefect_server, capsys
     assert main(["rerun", str(folder), *common]) == 0
     assert "landmarks_edit" not in _steps(folder)
     assert json.loads((folder / "landmarks.json").read_text())["rule"]["chin"] != "user edit"
+
+
 def test_rerun_of_a_folder_without_run_record_is_a_clear_error(tmp_path, capsys):
     (tmp_path / "x").mkdir()
     assert main(["rerun", str(tmp_path / "x")]) == 2
