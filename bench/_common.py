@@ -32,8 +32,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from tasks._step import FileInput, NeedsCompute, RunEvent, resolving, run_context  # noqa: E402
-from tasks._store import Ref, Store  # noqa: E402
+from tasks.steps import FileInput, NeedsCompute, RunEvent, resolving, run_context  # noqa: E402
+from tasks.store import Ref, Store  # noqa: E402
 
 #: per-target steps of the chain, in order
 TARGET_STEPS = ("ingest", "clean", "headcut", "levelset", "orient", "curvature", "landmarks",

@@ -65,7 +65,7 @@ SPECS = [
 
 
 def make_heads(folder: Path, n: int) -> None:
-    from tasks._store import default_root, encode_ply
+    from tasks.store import default_root, encode_ply
     from tasks.heads.core import Spec, load_head_data, make_head
     from tasks.sources.core import acquire
 

@@ -54,7 +54,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from _common import TARGET_STEPS, load, target_chain, template_store  # noqa: E402
-from tasks._store import encode_ply  # noqa: E402
+from tasks.store import encode_ply  # noqa: E402
 
 
 def make_heads(folder: Path, seed: int, n: int) -> list[Path]:

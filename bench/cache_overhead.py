@@ -49,7 +49,7 @@ def main() -> None:
     from flows import _runtime
 
     _runtime.configure()
-    from tasks._store import Store, default_root
+    from tasks.store import Store, default_root
 
     cache = work / "cache"
     cache.mkdir()
@@ -70,7 +70,7 @@ def main() -> None:
     print(f"   cold / warm ratio                          {cold / statistics.median(warm):7.1f}x")
 
     from flows.demo import demo
-    from tasks._step import resolving
+    from tasks.steps import resolving
 
     store = Store(cache)
     per: dict[str, list[float]] = {}
@@ -86,7 +86,7 @@ def main() -> None:
         print(f"   {name:<10} {1e3 * statistics.median(xs):8.2f} ms   outputs {size / 1e6:7.2f} MB")
 
     from flows._runtime import prefect_api
-    from tasks._step import run_context
+    from tasks.steps import run_context
 
     with prefect_api():
         walls = []

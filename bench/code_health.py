@@ -5,9 +5,9 @@ Counts, over the project's own sources (``tasks/``, ``flows/``):
 * **cross-step private imports**: a module in one step folder (``tasks/<a>/``) importing a
   name or module with a leading underscore from another step folder (``tasks/<b>/``).
   File placement decides what a step's cache key covers, and a private name is free to
-  change without notice, so each one is a hidden dependency. The shared top-level modules
-  with underscored names (``tasks/_step.py``, ``tasks/_store.py``, ``tasks/_limits.py``)
-  are counted apart: they are libraries whose public names are still to come.
+  change without notice, so each one is a hidden dependency. Imports of shared top-level
+  modules with an underscored name (``tasks/_x.py``) are counted apart: a shared library
+  should have a public name.
 * **longest functions** (lines from ``def`` to the last line of the body);
 * **files over 800 lines** (all, and the step cores ``tasks/<step>/core.py``);
 * **repeated blocks**: windows of six consecutive non-blank lines, whitespace-normalised,
@@ -30,7 +30,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED_PRIVATE = {"tasks._step", "tasks._store", "tasks._limits"}
+
 WINDOW = 6
 BIG_FILE = 800
 
@@ -54,7 +54,7 @@ def private_imports(path: Path, tree: ast.AST) -> tuple[list[str], list[str]]:
         if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             mod = node.module
             parts = mod.split(".")
-            if mod in SHARED_PRIVATE or any(mod.startswith(s + ".") for s in SHARED_PRIVATE):
+            if len(parts) >= 2 and parts[0] == "tasks" and parts[1].startswith("_") and parts[1] != "__init__":
                 shared.append(mod)
                 continue
             if parts[0] != "tasks" or len(parts) < 2:

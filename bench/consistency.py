@@ -205,7 +205,7 @@ def cli(*args, log=None):
 
 
 def make_hm08(folder: Path, seeds) -> list[dict]:
-    from tasks._store import encode_ply
+    from tasks.store import encode_ply
     from tasks.heads.core import load_head_data, make_head, random_spec
     from tasks.sources.core import acquire
 
@@ -286,7 +286,7 @@ def brow_bands(V0, V1, vids):
 
 
 def run_target(t: dict, out: Path, vids: dict, sheet: bool) -> dict:
-    from tasks._store import decode_ply
+    from tasks.store import decode_ply
 
     log = out / "logs" / f"{t['name']}.log"
     step = "run"
@@ -402,7 +402,7 @@ def main(argv=None):
     ap.add_argument("--no-template", action="store_true", help="skip the template reference row")
     a = ap.parse_args(argv)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    from tasks._store import Store
+    from tasks.store import Store
 
     out = Path(a.out)
     (out / "scans").mkdir(parents=True, exist_ok=True)

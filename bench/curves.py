@@ -109,8 +109,8 @@ def point_polyline_dist(Q, P):
 def template():
     """The default template's curves (template_curves step on the main cache)."""
     from flows.build_template import template_steps  # noqa: F401  (ensures the same wiring)
-    from tasks._step import run_context
-    from tasks._store import Store
+    from tasks.steps import run_context
+    from tasks.store import Store
     from tasks.sources.task import pin_params, sources
     from tasks.template_bones.task import template_bones
     from tasks.template_curves.task import template_curves
@@ -176,8 +176,8 @@ def landmark_rows(curves, gt, s):
 def scan_previews(scan: Path, out: Path):
     """ingest .. landmarks (flows/build_model.py) and the curves step on one scan."""
     from flows.build_model import model_steps
-    from tasks._step import FileInput, run_context
-    from tasks._store import Store
+    from tasks.steps import FileInput, run_context
+    from tasks.store import Store
     from tasks.curves.task import curves
     from tasks.template_curves.task import template_curves
     from tasks.sources.task import pin_params, sources

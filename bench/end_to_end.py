@@ -238,8 +238,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from tasks._step import resolving, run_context  # noqa: E402
-from tasks._store import Store  # noqa: E402
+from tasks.steps import resolving, run_context  # noqa: E402
+from tasks.store import Store  # noqa: E402
 
 
 def peak_mb() -> float:
@@ -254,7 +254,7 @@ def template_refs(store):
     the steps it needs are resolved, so a template step added later and not built yet
     does not stop it."""
     from flows.build_template import template_steps
-    from tasks._step import NeedsCompute
+    from tasks.steps import NeedsCompute
 
     try:
         with resolving(store, "template"):
@@ -370,7 +370,7 @@ def main(argv=None):
 
     store = Store(a.cache)
     if a.template_refs:   # a JSON {name: {kind, digest, ext}} of an earlier build
-        from tasks._store import Ref
+        from tasks.store import Ref
         tpl = {k: Ref(**v) for k, v in json.loads(Path(a.template_refs).read_text()).items()}
     else:
         tpl = template_refs(store)

@@ -52,7 +52,7 @@ def head_mesh(store, root: Path, name: str, truth: dict):
 
     from flows.build_model import STEPS
     from flows.cli import _params
-    from tasks._step import run_context
+    from tasks.steps import run_context
     from tasks.clean.task import clean
     from tasks.headcut.task import headcut
     from tasks.ingest.task import ingest, scan_input
@@ -85,7 +85,7 @@ def main(argv=None) -> int:
     ap.add_argument("--only", nargs="*", default=None)
     ap.add_argument("--out", default=None, help="JSON of the per-case figures")
     a = ap.parse_args(argv)
-    from tasks._store import Store
+    from tasks.store import Store
     from tasks.errors import AnatomorphError, MeshError
     from tasks.faceprior.models import load_models
     from tasks.orient import face_frame as ff

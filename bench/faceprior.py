@@ -74,7 +74,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from tasks._store import default_root  # noqa: E402
+from tasks.store import default_root  # noqa: E402
 from tasks.faceprior import core as fp  # noqa: E402
 from tasks.faceprior import models as fm  # noqa: E402
 from tasks.faceprior import render as rnd  # noqa: E402

@@ -90,7 +90,7 @@ def run_direct(path: Path, name: str, store, sets=()) -> dict:
 
     from flows.build_model import STEPS, model_steps
     from flows.cli import _params
-    from tasks._step import run_context
+    from tasks.steps import run_context
     from tasks.ingest.task import check_size, read_scan, scan_input
 
     params = _params(Namespace(set=list(sets), template="default"), STEPS)
@@ -573,7 +573,7 @@ def main(argv=None):
     ap.add_argument("--no-relax", action="store_true",
                     help="do not re-run refused cases with " + " ".join(RELAX))
     a = ap.parse_args(argv)
-    from tasks._store import Store
+    from tasks.store import Store
     from tasks.analysis.task import THRESHOLD
     from tasks.errors import AnatomorphError
 

@@ -157,7 +157,7 @@ def mouth_region(n: int) -> np.ndarray:
     this region too."""
     if n not in _MOUTH:
         from flows.simulate import template_refs
-        from tasks._store import Store
+        from tasks.store import Store
         from tasks.remesh.task import lips_contact_region, template_landmark_positions
 
         store = Store(ROOT / "cache")

@@ -126,7 +126,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from _common import load, surface_template, target_chain  # noqa: E402
-from tasks._store import Store, encode_ply  # noqa: E402
+from tasks.store import Store, encode_ply  # noqa: E402
 
 DATA = Path("/work/shared/data")
 FACE_LMS = ("nose_bridge", "nose_tip", "subnasale", "upper_lip", "lower_lip", "chin",

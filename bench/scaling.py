@@ -55,7 +55,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from _common import TARGET_STEPS, load, peak_mb, step_seconds, target_chain, template_store  # noqa: E402
-from tasks._store import Store, encode_ply  # noqa: E402
+from tasks.store import Store, encode_ply  # noqa: E402
 
 
 def make_sized(seed: int, n_tri: float, path: Path) -> int:

@@ -129,7 +129,7 @@ def main(argv=None):
     import numpy as np
 
     from flows.simulate import template_refs
-    from tasks._store import Store
+    from tasks.store import Store
     from tasks.simulate import core, task as st
     from tasks.template_embed import core as ec
     from tasks.template_embed.task import embed_all

@@ -99,7 +99,7 @@ def outs_from_slot(store, folder: Path) -> dict:
     """The Refs of the run that made ``folder`` from the cache records its slot remembers
     (when ``anatomorph simulate`` refuses the folder because another engineer changed a
     step's code since it was built), checked against the folder's report.json."""
-    from tasks._step import Step, _slot_path
+    from tasks.steps import Step, _slot_path
 
     rec = json.loads((folder / "run.json").read_text())
     slot = json.loads(_slot_path(store, rec["name"]).read_bytes())
@@ -121,7 +121,7 @@ def one_model(folder: Path, presets, cache=None) -> list[dict]:
     from bench.consistency import brow_bands, measure, template_vids
     from flows.cli import _resolve_target
     from flows.simulate import simulate_model
-    from tasks._store import Store
+    from tasks.store import Store
     from tasks.errors import AnatomorphError
 
     try:

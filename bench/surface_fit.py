@@ -154,8 +154,8 @@ FACE_LMS = ("nose_bridge", "nose_tip", "subnasale", "upper_lip", "lower_lip", "c
 
 
 def load_template(store=None):
-    from tasks._step import resolving
-    from tasks._store import Store
+    from tasks.steps import resolving
+    from tasks.store import Store
     from tasks.sources.task import pin_params, sources
     from tasks.template_bones.task import template_bones
     from tasks.template_skin.task import template_skin
@@ -314,7 +314,7 @@ def real_metrics(folder, scan, gt, lvid, outer, F):
     import json
     import trimesh
     from scipy.spatial import cKDTree
-    from tasks._store import decode_ply
+    from tasks.store import decode_ply
 
     upm = float(gt["target_units_per_mm"]) if gt else None
     Vs, _, fl = decode_ply((folder / "surface.ply").read_bytes())
@@ -360,7 +360,7 @@ def region_breakdown(folder, V, lvid, outer, upm=None):
     share of the summed distance, snapped n, snapped mean, unsnapped mean)`` in mm."""
     import json
     from scipy.spatial import cKDTree
-    from tasks._store import decode_ply
+    from tasks.store import decode_ply
 
     Vs, _, fl = decode_ply((folder / "surface.ply").read_bytes())
     Vh, Fh, _ = decode_ply((folder / "head.ply").read_bytes())
@@ -394,7 +394,7 @@ def region_breakdown(folder, V, lvid, outer, upm=None):
 def _target_phi(folder):
     """Target points (target frame) -> the target's shrink-wrap signed distance (canonical m)."""
     import json
-    from tasks._store import decode_npz
+    from tasks.store import decode_npz
     from tasks.clean.levelset import LevelSet
     from tasks.surface_morph.task import levelset_fns
 

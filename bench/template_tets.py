@@ -60,8 +60,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tasks._step import resolving  # noqa: E402
-from tasks._store import Store  # noqa: E402
+from tasks.steps import resolving  # noqa: E402
+from tasks.store import Store  # noqa: E402
 from tasks.template_tets import core  # noqa: E402
 
 

@@ -80,8 +80,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tasks._step import StepContext, resolving, run_context  # noqa: E402
-from tasks._store import Ref, Store  # noqa: E402
+from tasks.steps import StepContext, resolving, run_context  # noqa: E402
+from tasks.store import Ref, Store  # noqa: E402
 
 
 def template_refs(store):

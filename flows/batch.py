@@ -140,7 +140,7 @@ def needs_compute(path: str, name: str, store, params: dict, until: str | None =
     """Whether any step of this target is missing from the cache (a cache-only replay of
     the flow, no Prefect). A bad file counts as nothing to compute: it fails at once."""
     from flows.build_model import build_model
-    from tasks._step import NeedsCompute, resolving
+    from tasks.steps import NeedsCompute, resolving
     from tasks.errors import InputError
     from tasks.ingest.task import read_scan, scan_input
 
@@ -185,7 +185,7 @@ def _worker_init(queue, log_path: str) -> None:
     except OSError:
         pass
     from flows import cli
-    from tasks import _limits
+    from tasks import limits as _limits
 
     cli._setup_logging()
     try:
@@ -218,10 +218,10 @@ def run_target(job: dict) -> dict:
     buf = io.StringIO()
     t0 = time.perf_counter()
     reason = tb = ""
-    from tasks import _limits
+    from tasks import limits as _limits
 
     def last_words(msg: str) -> None:  # the step-time watchdog is about to end this process
-        from tasks._store import atomic_write_bytes
+        from tasks.store import atomic_write_bytes
 
         try:
             atomic_write_bytes(errlog, (f"{time.ctime()}\ntarget {job['name']} ({job['path']}) failed: "
@@ -247,7 +247,7 @@ def run_target(job: dict) -> dict:
     finally:
         _limits.on_hard_exit = None
     seconds = time.perf_counter() - t0
-    from tasks._store import atomic_write_bytes
+    from tasks.store import atomic_write_bytes
 
     if reason:
         text = (f"{time.ctime()}\ntarget {job['name']} ({job['path']}) failed: {reason}\n\n"
@@ -602,7 +602,7 @@ def run_batch(folder: str | Path, out: str | Path, *, jobs: int | None = None, c
     from flows import _runtime
     from flows.build_model import STEPS
     from flows.cli import _check_params, _parse_set
-    from tasks._store import Store, atomic_write_bytes
+    from tasks.store import Store, atomic_write_bytes
     from tasks.errors import AnatomorphError
 
     emit = emit or (lambda s: print(s, file=sys.stderr, flush=True))

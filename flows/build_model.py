@@ -21,8 +21,8 @@ from typing import Any, Mapping
 
 from prefect import flow
 
-from tasks._step import FileInput
-from tasks._store import Ref
+from tasks.steps import FileInput
+from tasks.store import Ref
 from tasks.analysis.task import analysis
 from tasks.clean.task import clean, levelset
 from tasks.curvature.task import curvature

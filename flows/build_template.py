@@ -14,7 +14,7 @@ from typing import Any, Mapping
 
 from prefect import flow
 
-from tasks._store import Ref
+from tasks.store import Ref
 from tasks.sources.task import pin_params, sources
 from tasks.surface_morph.task import template_surface_system
 from tasks.template_bones.task import template_bones

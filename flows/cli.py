@@ -95,7 +95,7 @@ def _run_target(args, flow_obj, kwargs: dict, name: str, scan_label: str, files,
                 *, scan_digest: str = "", kind: str = "run") -> int:
     from flows.outdir import find_edits, write_run_record
     from flows.runner import run_flow
-    from tasks._store import Store
+    from tasks.store import Store
     from tasks.export.publish import publish, safe_name
 
     store = Store(args.cache) if args.cache else Store()
@@ -175,7 +175,7 @@ def cmd_run(args) -> int:
 
 
 def _demo_digest() -> str:
-    from tasks._store import canonical_json, sha256_bytes
+    from tasks.store import canonical_json, sha256_bytes
     from tasks.heads.task import DEMO_SPEC_DICT
 
     return "demo:" + sha256_bytes(canonical_json(DEMO_SPEC_DICT))
@@ -222,8 +222,8 @@ def cmd_rerun(args) -> int:
 def _resolve_target(args, folder: Path):
     """(store, outputs, run record) of the run that made ``folder``, from the cache only."""
     from flows.outdir import RUN_FILE, find_edits, read_run_record
-    from tasks._step import NeedsCompute, resolving
-    from tasks._store import Store
+    from tasks.steps import NeedsCompute, resolving
+    from tasks.store import Store
     from tasks.errors import AnatomorphError
 
     rec = read_run_record(folder)
@@ -326,8 +326,8 @@ def _setup_logging() -> None:
 def _template_outputs(args, *, build: bool):
     from flows.build_template import TEMPLATE_STEPS, build_template
     from flows.runner import run_flow
-    from tasks._step import NeedsCompute, resolving
-    from tasks._store import Store
+    from tasks.steps import NeedsCompute, resolving
+    from tasks.store import Store
 
     store = Store(args.cache) if args.cache else Store()
     params = _params(args, TEMPLATE_STEPS)
@@ -611,7 +611,7 @@ def main(argv: list[str] | None = None) -> int:
         os.environ["ANATOMORPH_WHEELS"] = str(Path(args.wheels).expanduser().resolve())
     _setup_logging()
 
-    from tasks import _limits
+    from tasks import limits as _limits
     from tasks.errors import AnatomorphError
 
     saved_env = {k: os.environ.get(k) for k in (_limits.ENV_TIMEOUT, _limits.ENV_MEMORY)}

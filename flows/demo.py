@@ -6,8 +6,8 @@ from __future__ import annotations
 from prefect import flow
 
 from flows.build_model import model_steps
-from tasks._step import FileInput, current_run
-from tasks._store import Ref
+from tasks.steps import FileInput, current_run
+from tasks.store import Ref
 from tasks.heads.task import DEMO_SPEC_DICT, head
 from tasks.sources.task import pin_params, sources
 

@@ -18,8 +18,8 @@ import json
 import sys
 from pathlib import Path
 
-from tasks._step import FileInput
-from tasks._store import atomic_write_bytes, sha256_file
+from tasks.steps import FileInput
+from tasks.store import atomic_write_bytes, sha256_file
 
 RUN_FILE = "run.json"
 #: editable file -> the flow's edit key

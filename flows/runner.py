@@ -14,8 +14,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from tasks._step import NeedsCompute, RunEvent, resolving, run_context
-from tasks._store import Store
+from tasks.steps import NeedsCompute, RunEvent, resolving, run_context
+from tasks.store import Store
 
 
 @dataclass

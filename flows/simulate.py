@@ -43,7 +43,7 @@ from typing import Any, Mapping
 
 from prefect import flow
 
-from tasks._store import Ref, Store
+from tasks.store import Ref, Store
 from tasks.simulate.task import list_presets, load_preset, preset_sheet, simulate
 from tasks.template_embed.task import template_embed
 
@@ -106,7 +106,7 @@ def template_refs(store: Store, params: Mapping[str, Mapping[str, Any]] | None =
     """The template Refs the simulation needs (``tets_npz``, ``muscles``, ``skin``,
     ``joint``, ``mirror``, ``landmarks``), from only the template steps that make them
     (``mode="resolve"``: from the cache, never computed)."""
-    from tasks._step import run_context
+    from tasks.steps import run_context
     from tasks.sources.task import pin_params, sources
     from tasks.template_bones.task import template_bones
     from tasks.template_muscles.task import template_muscles
@@ -133,8 +133,8 @@ def simulate_model(store: Store, refs: Mapping[str, Ref], preset: str | None = "
                    params: Mapping[str, Mapping[str, Any]] | None = None,
                    mode: str = "direct") -> dict:
     """Run one preset (or ``"all"``) on a model outside any Prefect flow (``mode`` as in
-    :func:`tasks._step.run_context`); returns the Refs described in the module docstring."""
-    from tasks._step import run_context
+    :func:`tasks.steps.run_context`); returns the Refs described in the module docstring."""
+    from tasks.steps import run_context
 
     with run_context(store, "simulate", mode=mode):
         return simulate_steps(refs, preset, activations=activations, jaw_deg=jaw_deg, params=params)
@@ -150,7 +150,7 @@ def export_simulation(store: Store, refs: Mapping, out_dir) -> list:
     ``sheet.png``). Returns the written paths."""
     from pathlib import Path
 
-    from tasks._store import atomic_write_bytes
+    from tasks.store import atomic_write_bytes
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -26,12 +26,12 @@ def test_the_checker_sees_each_kind_of_cross_step_private_import():
            "import tasks.heads.core as hc\n"
            "from tasks.poisson import _linsolve\n"
            "from tasks.collisions.core import _own\n"  # its own folder: fine
-           "from tasks._store import Ref\n"            # a shared module: counted apart
+           "from tasks._shared import Ref\n"          # a shared module with a private name: counted apart
            "x = tc._FACES\ny = hc._plane_section\nz = tc.boundary_faces\n")
     cross, shared = h.private_imports(path, ast.parse(src))
     assert cross == sorted(["tasks.template_tets.core._closest", "tasks.template_tets.core._FACES",
                             "tasks.heads.core._plane_section", "tasks.poisson._linsolve"])
-    assert shared == ["tasks._store"]
+    assert shared == ["tasks._shared"]
 
 
 def test_no_step_imports_another_steps_private_names():

@@ -14,8 +14,8 @@ import json
 
 import numpy as np
 
-from tasks._step import step
-from tasks._store import Ref
+from tasks.steps import step
+from tasks.store import Ref
 from tasks.analysis import core
 from tasks.errors import InputError, MeshError, SourceError
 from tasks.faceprior.models import load_models

@@ -3,8 +3,8 @@ shrink-wrapped level set later steps use for inversion tests and ears."""
 
 from __future__ import annotations
 
-from tasks._step import step
-from tasks._store import Ref
+from tasks.steps import step
+from tasks.store import Ref
 from tasks.clean import core
 
 

@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks._step import step
-from tasks._store import Ref
+from tasks.steps import step
+from tasks.store import Ref
 from tasks.collisions import core
 from tasks.errors import InputError, MeshError
 

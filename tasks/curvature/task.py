@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks._step import step
-from tasks._store import Ref
+from tasks.steps import step
+from tasks.store import Ref
 from tasks.curvature import core
 
 

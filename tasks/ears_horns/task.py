@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks._step import step
-from tasks._store import Ref
+from tasks.steps import step
+from tasks.store import Ref
 from tasks.ears_horns import core
 from tasks.errors import InputError
 

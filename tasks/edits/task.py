@@ -11,8 +11,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tasks._step import FileInput, step
-from tasks._store import Ref, sha256_bytes
+from tasks.steps import FileInput, step
+from tasks.store import Ref, sha256_bytes
 from tasks.curvature.task import to_canonical
 from tasks.edits import core
 from tasks.errors import InputError, MeshError

@@ -42,8 +42,8 @@ import json
 
 import numpy as np
 
-from tasks._step import _code_hash, step
-from tasks._store import Ref, canonical_json, encode_ply
+from tasks.steps import _code_hash, step
+from tasks.store import Ref, canonical_json, encode_ply
 from tasks.errors import InputError, MeshError
 from tasks.surface_morph.core import self_intersecting_faces
 

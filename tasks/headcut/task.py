@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from tasks._step import step
-from tasks._store import Ref
+from tasks.steps import step
+from tasks.store import Ref
 from tasks.headcut import core
 
 

@@ -7,8 +7,8 @@ import dataclasses
 import json
 from pathlib import Path
 
-from tasks._step import step
-from tasks._store import Ref
+from tasks.steps import step
+from tasks.store import Ref
 from tasks.heads import core
 from tasks.sources import core as sources_core
 from tasks.sources.task import sources_root

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tasks._step import FileInput, step
-from tasks._store import sha256_bytes
+from tasks.steps import FileInput, step
+from tasks.store import sha256_bytes
 from tasks.errors import InputError, MeshError
 from tasks.ingest import core
 

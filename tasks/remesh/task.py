@@ -41,8 +41,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks._step import step
-from tasks._store import Ref
+from tasks.steps import step
+from tasks.store import Ref
 from tasks.errors import InputError, MeshError
 from tasks.remesh import core
 from tasks.template_tets import core as tets_core

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from tasks._step import step
+from tasks.steps import step
 from tasks.sources import core
 
 

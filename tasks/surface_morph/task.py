@@ -19,8 +19,8 @@ import time
 
 import numpy as np
 
-from tasks._step import step
-from tasks._store import Ref
+from tasks.steps import step
+from tasks.store import Ref
 from tasks.errors import InputError, MeshError
 from tasks.poisson import linsolve
 from tasks.poisson import surface as poisson_surface

@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 
-from tasks._step import step
-from tasks._store import Ref
+from tasks.steps import step
+from tasks.store import Ref
 from tasks.heads import hm08
 from tasks.sources import core as sources_core
 from tasks.sources.task import sources_root

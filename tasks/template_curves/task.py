@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks._step import step
-from tasks._store import Ref
+from tasks.steps import step
+from tasks.store import Ref
 from tasks.curves import core
 from tasks.errors import InputError, MeshError
 

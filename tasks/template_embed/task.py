@@ -22,8 +22,8 @@ import time
 
 import numpy as np
 
-from tasks._step import step
-from tasks._store import Ref
+from tasks.steps import step
+from tasks.store import Ref
 from tasks.errors import InputError, MeshError
 from tasks.template_embed import core
 

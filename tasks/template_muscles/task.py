@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks._step import step
-from tasks._store import Ref
+from tasks.steps import step
+from tasks.store import Ref
 from tasks.template_muscles import core
 
 TABLE_PATH = Path(__file__).resolve().parents[2] / "templates" / "muscles.json"

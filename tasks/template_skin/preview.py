@@ -151,7 +151,7 @@ def render(T: core.TemplateSkin, out: Path) -> list[Path]:
 
 
 def main(argv=None):
-    from tasks import _store
+    from tasks import store as _store
     from tasks.heads import hm08
     from tasks.sources.core import acquire
 

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks._step import step
-from tasks._store import Ref
+from tasks.steps import step
+from tasks.store import Ref
 from tasks.heads import hm08
 from tasks.heads import core as heads_core
 from tasks.sources import core as sources_core

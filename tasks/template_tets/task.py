@@ -32,8 +32,8 @@ import tempfile
 
 import numpy as np
 
-from tasks._step import DEFAULT_LIBS, step
-from tasks._store import Ref
+from tasks.steps import DEFAULT_LIBS, step
+from tasks.store import Ref
 from tasks.errors import InputError, MeshError
 from tasks.template_tets import core
 

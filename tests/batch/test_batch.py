@@ -12,7 +12,7 @@ import pytest
 
 from flows.batch import discover, run_target, target_names
 from flows.cli import build_parser, main
-from tasks._store import encode_ply
+from tasks.store import encode_ply
 
 MODEL = ("ingest", "clean", "headcut", "levelset", "orient", "curvature", "landmarks")
 NAN_OBJ = b"v 0 0 0\nv nan 1 0\nv 0 1 0\nf 1 2 3\n"
@@ -243,7 +243,7 @@ def test_dask_local_cluster_of_2_workers_gives_the_local_digests(tmp_path, batch
     """``--dask local --jobs 2``, with a fresh cache: a good head computed in a Dask
     worker (the broken file fails on the other) has byte-identical outputs to the local
     run's (session store: computed by the test above, else here)."""
-    from tasks._store import sha256_file
+    from tasks.store import sha256_file
 
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
     d = tmp_path / "scans"

@@ -59,8 +59,8 @@ def test_eye_pushed_outside_and_clean_pair_untouched():
 
 
 def test_collisions_step(tmp_path):
-    from tasks._step import run_context
-    from tasks._store import Store
+    from tasks.steps import run_context
+    from tasks.store import Store
     from tasks.collisions.task import collisions
 
     store = Store(tmp_path / "cache")

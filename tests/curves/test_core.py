@@ -146,7 +146,7 @@ def test_hm08_head_curves_follow_template(coarse_template):
     from tasks.sources.core import acquire
     from tasks.template_curves.task import template_curves
 
-    from tasks._step import run_context
+    from tasks.steps import run_context
     store, tpl = coarse_template
     with run_context(store, "template-coarse", mode="direct"):
         tc = template_curves(skin=tpl["skin"], landmarks=tpl["landmarks"], parts=tpl["parts"],

@@ -14,7 +14,7 @@ pytestmark = [pytest.mark.sources, pytest.mark.slow]
 
 @pytest.fixture(scope="module")
 def run(coarse_template):
-    from tasks._step import run_context
+    from tasks.steps import run_context
     from tasks.curves.task import curves
     from tasks.template_curves.task import template_curves
     store, tpl = coarse_template
@@ -55,7 +55,7 @@ def test_step_outputs(run):
 
 
 def test_edited_curves(run):
-    from tasks._step import run_context
+    from tasks.steps import run_context
     from tasks.curves.task import curves
     store, tc, out, Vt, F, T, inputs = run
     cj = store.load_json(out["curves"])

@@ -18,7 +18,7 @@ import pytest
 
 from flows.cli import main
 from flows.dashboard import artifact_key, preview_png, steps_table, summary_markdown
-from tasks._store import encode_ply
+from tasks.store import encode_ply
 
 ROOT = Path(__file__).resolve().parents[2]
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")

@@ -9,8 +9,8 @@ import json
 import numpy as np
 import pytest
 
-from tasks._step import run_context
-from tasks._store import Store
+from tasks.steps import run_context
+from tasks.store import Store
 from tasks.export import model as em
 from tasks.template_muscles import core as mcore
 from tasks.template_tets import core as tets_core

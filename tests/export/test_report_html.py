@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from html.parser import HTMLParser
 
-from tasks._store import Store
+from tasks.store import Store
 from tasks.export.publish import publish, report_html
 
 

@@ -101,8 +101,8 @@ def test_tree_from_another_wheel_is_refused(tree_copy):
 
 
 def test_models_come_through_the_sources_step():
-    from tasks._step import run_context
-    from tasks._store import Store
+    from tasks.steps import run_context
+    from tasks.store import Store
     from tasks.sources.task import pin_params, sources_root
     from tasks.sources.task import sources as sources_step
 

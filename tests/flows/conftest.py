@@ -8,7 +8,7 @@ import pytest
 def head_ply(tmp_path_factory):
     """An HM08 test head (8.8k triangles, centimetres, turned away from the canonical
     pose) as a PLY scan file."""
-    from tasks._store import encode_ply
+    from tasks.store import encode_ply
     from tasks.heads.core import Spec, load_head_data, make_head
     from tasks.sources.core import acquire
 

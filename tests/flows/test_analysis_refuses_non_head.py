@@ -98,7 +98,7 @@ def _pose(rng):
 
 @pytest.fixture(scope="module")
 def animal_ply(tmp_path_factory):
-    from tasks._store import encode_ply
+    from tasks.store import encode_ply
 
     rng = np.random.default_rng(SEED)
     V, F = _animal(rng)

@@ -68,13 +68,13 @@ def test_cached_steps_are_prefect_tasks_in_state_cached(tmp_path, prefect_server
     from flows.build_model import build_model
     from flows.runner import run_flow
     from tasks.ingest.task import scan_input
-    from tasks._store import Store
+    from tasks.store import Store
 
     scan = scan_input(_scan(tmp_path / "b.ply", head_ply))
     store = Store(tmp_path / "cache")
     run_flow(build_model, {"scan": scan, "params": {}, "until": "landmarks"}, store=store, slot="b")
     from flows._runtime import prefect_api
-    from tasks._step import run_context
+    from tasks.steps import run_context
 
     import time
 

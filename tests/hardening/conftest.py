@@ -21,7 +21,7 @@ HEADS = {
 @pytest.fixture(scope="session")
 def hardening_heads():
     """``{key: PLY bytes}`` of :data:`HEADS`."""
-    from tasks._store import encode_ply
+    from tasks.store import encode_ply
     from tasks.heads.core import Spec, load_head_data, make_head
     from tasks.sources.core import acquire
 

@@ -100,7 +100,7 @@ def _hm08(seed: int) -> tuple[np.ndarray, np.ndarray]:
     """An HM08 head of tasks/heads (random gender/age, metres), from the pinned sources
     of the checkout's cache (bench only; tests use in-code shapes)."""
     if "data" not in _HM08:
-        from tasks._store import default_root
+        from tasks.store import default_root
         from tasks.heads.core import load_head_data
         from tasks.sources.core import acquire
 
@@ -174,7 +174,7 @@ def defect(name: str, V: np.ndarray, F: np.ndarray, rng: np.random.Generator):
 def encode(V: np.ndarray, F: np.ndarray, fmt: str) -> tuple[bytes, str]:
     """File bytes and extension (without dot)."""
     if fmt == "ply":
-        from tasks._store import encode_ply
+        from tasks.store import encode_ply
 
         return encode_ply(V, F), "ply"
     if fmt == "obj":
@@ -261,7 +261,7 @@ def check_case(scan, out, cache, *, until: str | None = "landmarks", extra: tupl
     "objects", "corrupt"}``; raises AssertionError (with the log) otherwise."""
     from pathlib import Path
 
-    from tasks._store import Store
+    from tasks.store import Store
     from tasks.export.publish import safe_name
 
     scan, out = Path(scan), Path(out)

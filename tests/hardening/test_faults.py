@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from flows.cli import main
-from tasks._store import Store, encode_ply
+from tasks.store import Store, encode_ply
 from tests.hardening.meshgen import run_cli
 from tests._hang import never_ending_pythonpath
 

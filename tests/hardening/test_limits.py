@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from tasks._store import Store, encode_ply
+from tasks.store import Store, encode_ply
 from tests.hardening.meshgen import run_cli
 
 
@@ -20,7 +20,7 @@ def _ball(path, sub=3):
 
 
 def test_oversize_target_is_decimated_with_a_warning(tmp_path, caplog):
-    from tasks._step import run_context
+    from tasks.steps import run_context
     from tasks.ingest.task import ingest, scan_input
 
     store = Store(tmp_path / "cache")
@@ -67,7 +67,7 @@ def test_bad_limit_values_are_one_line(tmp_path):
 
 
 def test_environment_errors_are_one_line_messages():
-    from tasks._limits import environment_error
+    from tasks.limits import environment_error
 
     msg = environment_error(OSError(errno.ENOSPC, "No space left on device", "/out/x/report.json"))
     assert msg.startswith("/out/x/report.json: No space left on device; free some space")

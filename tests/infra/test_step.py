@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tasks._step import NeedsCompute, explain, resolving, run_context, step
-from tasks._store import Store
+from tasks.steps import NeedsCompute, explain, resolving, run_context, step
+from tasks.store import Store
 
 CALLS = {"n": 0}
 
@@ -120,8 +120,8 @@ SCRIPT = textwrap.dedent("""
     from pathlib import Path
     sys.path.insert(0, {root!r})
     import numpy as np
-    from tasks._step import step, run_context
-    from tasks._store import Store
+    from tasks.steps import step, run_context
+    from tasks.store import Store
     mode = sys.argv[2]
     arrived = Path(sys.argv[1]).parent / "arrived"
 
@@ -152,7 +152,7 @@ SCRIPT = textwrap.dedent("""
         return {{"out": ref}}
 
     if mode == "hang-in-write":
-        import tasks._store as st
+        import tasks.store as st
         real = os.fsync
         def stall(fd):
             print("WRITING", flush=True)
@@ -225,4 +225,4 @@ def test_code_hash_follows_project_imports():
 
     files = {Path(f).relative_to(Path(__file__).resolve().parents[2]).as_posix() for f in landmarks.code}
     assert {"tasks/landmarks/core.py", "tasks/curvature/core.py", "tasks/orient/core.py"} <= files
-    assert not files & {"tasks/_store.py", "tasks/_step.py", "tasks/errors.py"}
+    assert not files & {"tasks/store.py", "tasks/steps.py", "tasks/errors.py"}

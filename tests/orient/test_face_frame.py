@@ -67,8 +67,8 @@ def test_non_faces_are_refused(face_models, shape):
 
 
 def test_step_falls_back_only_when_the_rules_fail(face_models, face_heads):
-    from tasks._step import run_context
-    from tasks._store import Store
+    from tasks.steps import run_context
+    from tasks.store import Store
     from tasks.orient.task import orient
     from tasks.sources.task import pin_params, sources
 

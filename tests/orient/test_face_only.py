@@ -96,8 +96,8 @@ def test_small_fills_keep_the_whole_head_path():
 
 
 def test_task_uses_the_headcut_face_only_flag(face_scan):
-    from tasks._step import run_context
-    from tasks._store import Store
+    from tasks.steps import run_context
+    from tasks.store import Store
     from tasks.orient.task import orient
 
     V, F, filled, R, s = face_scan

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from tasks._step import run_context
-from tasks._store import Store
+from tasks.steps import run_context
+from tasks.store import Store
 from tasks.errors import InputError
 from tasks.orient.task import orient
 

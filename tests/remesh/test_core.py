@@ -161,8 +161,8 @@ def test_remesh_step_through_store(tmp_path, head):
     deformed by the morph), VTU that meshio reads, a cache hit on the second call."""
     import meshio
 
-    from tasks._step import run_context
-    from tasks._store import Store
+    from tasks.steps import run_context
+    from tasks.store import Store
     from tasks.remesh.task import remesh
 
     store = Store(tmp_path / "cache")

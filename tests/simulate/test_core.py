@@ -207,8 +207,8 @@ def test_preset_sheet_draws_target_frame_skins_in_the_canonical_frame(tmp_path):
     import matplotlib.image as mpimg
     import trimesh
 
-    from tasks._step import run_context
-    from tasks._store import Store
+    from tasks.steps import run_context
+    from tasks.store import Store
     from tasks.simulate.task import preset_sheet
 
     m = trimesh.creation.icosphere(subdivisions=2, radius=0.1)

@@ -35,7 +35,7 @@ def build_coarse(store):
     they are cache hits there) plus joint, muscles, 16 mm tets, embedding, and four
     presets simulated."""
     from flows.simulate import embedding, simulate_steps
-    from tasks._step import run_context
+    from tasks.steps import run_context
     from tasks.sources.task import pin_params, sources
     from tasks.template_bones.task import template_bones
     from tasks.template_skin.task import template_skin

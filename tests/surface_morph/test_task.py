@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from tasks._step import run_context
-from tasks._store import Store
+from tasks.steps import run_context
+from tasks.store import Store
 from tasks.clean.levelset import shrinkwrap_levelset
 from tasks.surface_morph import core
 from tasks.surface_morph.task import surface_morph, template_surface_system

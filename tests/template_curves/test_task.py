@@ -13,7 +13,7 @@ pytestmark = [pytest.mark.sources, pytest.mark.slow]
 
 @pytest.fixture(scope="module")
 def tpl_curves(coarse_template):
-    from tasks._step import run_context
+    from tasks.steps import run_context
     from tasks.template_curves.task import template_curves
     store, tpl = coarse_template
     with run_context(store, "template-coarse", mode="direct"):

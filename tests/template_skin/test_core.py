@@ -111,7 +111,7 @@ def test_meshes_intersect_detects_crossings(make_sphere):
 # ------------------------------------------------------------------ real HM08 data
 @pytest.fixture(scope="module")
 def hm():
-    from tasks._store import default_root
+    from tasks.store import default_root
     from tasks.sources.core import acquire
     from tasks.template_skin.task import load_hm08
 
@@ -223,8 +223,8 @@ def test_landmarks(T):
 @pytest.mark.sources
 @pytest.mark.slow
 def test_cached_step_outputs_and_cache_hit(tmp_path):
-    from tasks._step import run_context
-    from tasks._store import Store, default_root
+    from tasks.steps import run_context
+    from tasks.store import Store, default_root
     from tasks.sources.task import pin_params, sources
     from tasks.template_skin.task import template_skin
 

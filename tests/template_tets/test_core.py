@@ -157,7 +157,7 @@ def test_task_outputs_roundtrip(shell, tmp_path):
 def test_template_tets_coarse(coarse_template):
     """The step on the real template (the session's coarse skin and bones) at a coarse
     setting."""
-    from tasks._step import run_context
+    from tasks.steps import run_context
     from tasks.template_tets.task import template_tets
 
     store, outs = coarse_template

@@ -136,7 +136,7 @@ def test_smooth_bump_is_continuous_and_bounded(setup):
 def test_cached_solve_matches_direct(setup):
     s = setup
     U = np.random.default_rng(1).normal(size=(len(s["V"]), 3)) * 1e-3
-    from tasks._store import decode_npz, encode_npz
+    from tasks.store import decode_npz, encode_npz
     # restored through the store's NPZ encoding: no refactorization
     S2 = grid3d.GridSystem.from_arrays(decode_npz(encode_npz(s["S"].to_arrays())))
     assert S2.solver._lu is None

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks._step import run_context
-from tasks._store import Store
+from tasks.steps import run_context
+from tasks.store import Store
 from tasks.template_muscles import core as mcore
 from tasks.volume_morph.task import volume_morph
 from tasks.volume_morph.template_grid.task import template_grid_system

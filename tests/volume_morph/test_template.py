@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tasks._step import run_context
+from tasks.steps import run_context
 from tasks.poisson import grid3d
 from tasks.volume_morph import core
 from tasks.volume_morph.task import load_system

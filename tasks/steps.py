@@ -1,7 +1,7 @@
 """The one cached-step recipe.
 
 A *step* is a function ``fn(ctx, **inputs) -> dict[str, Ref]`` wrapped by :func:`step`.
-Its inputs are :class:`~tasks._store.Ref` artifacts, :class:`FileInput` files, and plain
+Its inputs are :class:`~tasks.store.Ref` artifacts, :class:`FileInput` files, and plain
 JSON parameters. Its cache key is::
 
     sha256(step name, step version, sha256 of the step's own source files (every .py
@@ -39,7 +39,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any, Callable, Iterator, Mapping
 
-from tasks._store import Ref, Store, canonical_json, sha256_file
+from tasks.store import Ref, Store, canonical_json, sha256_file
 from tasks.errors import StepError
 
 log = logging.getLogger("anatomorph")
@@ -264,7 +264,7 @@ class Step:
                 else:
                     why = explain(self._previous(store, rc.slot), comps)
                     log.info("  %-10s running  (%s)", self.name, why)
-                    from tasks._limits import step_guard
+                    from tasks.limits import step_guard
 
                     with step_guard(self.name):  # time limit, MemoryError -> one line
                         outs = self.fn(StepContext(self, store), **inputs)
@@ -299,7 +299,7 @@ class Step:
                 d = {"slot": slot}
             if d.get(self.name) != comps:
                 d[self.name] = comps
-                from tasks._store import atomic_write_bytes
+                from tasks.store import atomic_write_bytes
                 atomic_write_bytes(p, canonical_json(d))
 
     # -- Prefect
@@ -342,8 +342,9 @@ def _in_prefect_flow() -> bool:
 
 
 _TASKS_ROOT = Path(__file__).resolve().parent
-#: infrastructure modules whose edits must not invalidate every cached result
-_NOT_HASHED = {"_store.py", "_step.py", "errors.py", "__init__.py"}
+#: infrastructure modules whose edits must not invalidate every cached result (the
+#: package's own top-level ones, by path: a step folder may hold a file of the same name)
+_NOT_HASHED = {_TASKS_ROOT / n for n in ("store.py", "steps.py", "errors.py", "__init__.py")}
 
 
 def _imported_files(path: Path) -> list[Path]:
@@ -363,7 +364,7 @@ def _imported_files(path: Path) -> list[Path]:
                 continue
             rel = Path(*parts)
             for cand in (_TASKS_ROOT / rel.with_suffix(".py"), _TASKS_ROOT / rel / "__init__.py"):
-                if cand.is_file() and cand.name not in _NOT_HASHED:
+                if cand.is_file() and cand not in _NOT_HASHED and cand.name != "__init__.py":
                     out.append(cand.resolve())
     return out
 

@@ -7,7 +7,7 @@ Time limit
 :data:`DEFAULT_STEP_TIMEOUT`, ``0`` = none) bounds every step that computes (a cache hit
 is never timed). :func:`step_guard` enforces it in three stages, so a step can neither
 run on nor leave anything half-written (objects and records are written atomically by
-:mod:`tasks._store`; a step's record is only written after it returned):
+:mod:`tasks.store`; a step's record is only written after it returned):
 
 1. at the limit, :class:`StepTimeout` is raised inside the step's own thread (delivered
    at the next Python bytecode; the normal error path then prints one line);
