@@ -10,7 +10,7 @@ import numpy as np
 
 from tasks.errors import MeshError
 
-__all__ = ["TET_FACES", "closest_points", "closest_on_mesh", "barycentric", "edges", "segment_triangle_pairs",
+__all__ = ["TET_FACES", "triangle_areas", "surface_moments", "closest_points", "closest_on_mesh", "barycentric", "edges", "segment_triangle_pairs",
            "components", "plane_section_z0", "profile_front_at"]
 
 #: the four faces of a tet (v0, v1, v2, v3), each opposite its vertex of the same index and
@@ -20,14 +20,9 @@ TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
 
 def closest_on_mesh(V: np.ndarray, F: np.ndarray, P: np.ndarray):
     """(distance, face, closest point, barycentric) of points ``P`` on (V, F)."""
-    import igl
-
-    P = np.ascontiguousarray(np.asarray(P, np.float64).reshape(-1, 3))
-    d2, fi, C = igl.point_mesh_squared_distance(P, np.ascontiguousarray(V, np.float64),
-                                                np.ascontiguousarray(F, np.int64))
-    fi = np.asarray(fi, np.int64)
+    d, fi, C = closest_points(V, F, np.asarray(P, np.float64).reshape(-1, 3))
     C = np.asarray(C, np.float64)
-    return np.sqrt(np.maximum(d2, 0.0)), fi, C, barycentric(V[F[fi]], C)
+    return d, fi, C, barycentric(np.asarray(V)[np.asarray(F)[fi]], C)
 
 
 def barycentric(Tri: np.ndarray, P: np.ndarray) -> np.ndarray:
@@ -45,6 +40,30 @@ def barycentric(Tri: np.ndarray, P: np.ndarray) -> np.ndarray:
     w = (d00 * d21 - d01 * d20) / den
     B = np.stack([1.0 - v - w, v, w], axis=1)
     return np.clip(B, 0.0, 1.0) / np.clip(B, 0.0, 1.0).sum(1, keepdims=True).clip(1e-300)
+
+
+def triangle_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """(m,) areas of the triangles F of (V, F)."""
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+
+
+def surface_moments(V: np.ndarray, F: np.ndarray, *, what: str = "the mesh"):
+    """``(c, C, area)`` of the surface (V, F) taken as a thin shell: the area centroid, the
+    second moments ``C = ∫ r rᵀ dA`` about it (exact per triangle: A/12 (Σ v vᵀ + s sᵀ)
+    with s the sum of the corners) and the area. Its eigenvectors are the shell's principal
+    axes; the inertia tensor is ``tr(C) 1 - C``. :class:`MeshError` (naming ``what``) for a
+    surface of zero area."""
+    ar = triangle_areas(V, F)
+    A = float(ar.sum())
+    if not A > 0:
+        raise MeshError(f"{what} has zero surface area")
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    cen = ((a + b + c) / 3.0 * ar[:, None]).sum(0) / A
+    a, b, c = a - cen, b - cen, c - cen
+    s = a + b + c
+    C = sum(np.einsum("f,fi,fj->ij", ar, x, x) for x in (a, b, c, s)) / 12.0
+    return cen, C, A
 
 
 def closest_points(V, F, P):

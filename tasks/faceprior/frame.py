@@ -12,6 +12,7 @@ import math
 import numpy as np
 
 from tasks.faceprior.core import MEDIAPIPE_INDEX, face_prior
+from tasks.geometry import surface_moments
 
 __all__ = ["PITCH_DEG", "EYES", "MOUTH", "face_tilt", "eyes_mouth", "axis_frames", "similarity",
            "inertia_axes", "best_axis_frame"]
@@ -81,13 +82,7 @@ def similarity(R: np.ndarray, s: float, origin: np.ndarray) -> np.ndarray:
 def inertia_axes(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Area centroid (3,) and the thin-shell second-moment axes as a rotation (3, 3),
     columns the axes (a proper rotation: det +1)."""
-    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    ar = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    A = ar.sum()
-    cen = ((a + b + c) / 3.0 * ar[:, None]).sum(0) / max(A, 1e-300)
-    a, b, c = a - cen, b - cen, c - cen
-    s = a + b + c
-    C = sum(np.einsum("f,fi,fj->ij", ar, x, x) for x in (a, b, c, s)) / 12.0
+    cen, C, _ = surface_moments(V, F)
     _, e = np.linalg.eigh(C)
     if np.linalg.det(e) < 0:
         e[:, 2] = -e[:, 2]

@@ -49,6 +49,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from tasks.errors import MeshError
+from tasks.geometry import surface_moments, triangle_areas as _areas
 
 __all__ = ["HeadCut", "extract_head", "girth_profile", "keep_all", "cut_plane"]
 
@@ -92,10 +93,6 @@ class HeadCut:
     details: dict = field(default_factory=dict)
 
 
-def _areas(V, F):
-    return 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
-
-
 def _samples(V, F, n, seed):
     ar = _areas(V, F)
     rng = np.random.default_rng(seed)
@@ -108,15 +105,7 @@ def _samples(V, F, n, seed):
 
 
 def _long_axis(V, F):
-    ar = _areas(V, F)
-    A = ar.sum()
-    if not A > 0:
-        raise MeshError("headcut: the mesh has zero surface area")
-    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    cen = ((a + b + c) / 3 * ar[:, None]).sum(0) / A
-    a, b, c = a - cen, b - cen, c - cen
-    s = a + b + c
-    C = sum(np.einsum("f,fi,fj->ij", ar, x, x) for x in (a, b, c, s)) / 12.0
+    cen, C, _ = surface_moments(V, F, what="headcut: the mesh")
     w, e = np.linalg.eigh(C)
     return cen, e[:, -1]  # largest second moment = smallest moment of inertia
 

@@ -69,6 +69,7 @@ from scipy.signal import find_peaks
 from scipy.spatial import cKDTree
 
 from tasks.errors import MeshError
+from tasks.geometry import surface_moments
 from tasks.orient.shape_model import fit_shape_model, load_shape_model, rodrigues
 
 __all__ = ["Orientation", "orient", "thin_shell_inertia", "symmetry_error", "plane_section",
@@ -168,17 +169,7 @@ def thin_shell_inertia(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.nda
         ``∫ (|r|² 1 - r rᵀ) dA`` with ``r`` relative to ``c`` (exact per triangle).
     area : float
     """
-    ar, _ = _areas_normals(V, F)
-    A = float(ar.sum())
-    if not (A > 0):
-        raise MeshError("the mesh has zero surface area")
-    a, b, cc = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    c = ((a + b + cc) / 3.0 * ar[:, None]).sum(0) / A
-    a, b, cc = a - c, b - c, cc - c
-    s = a + b + cc
-    # ∫ r rᵀ dA over a triangle = A/12 (Σ v vᵀ + s sᵀ)
-    C = (np.einsum("f,fi,fj->ij", ar, a, a) + np.einsum("f,fi,fj->ij", ar, b, b)
-         + np.einsum("f,fi,fj->ij", ar, cc, cc) + np.einsum("f,fi,fj->ij", ar, s, s)) / 12.0
+    c, C, A = surface_moments(V, F)
     return c, np.trace(C) * np.eye(3) - C, A
 
 
