@@ -174,13 +174,10 @@ def table(rows, rows_det, names, title) -> dict:
 def _with_detector(V, F, filled, models):
     """What the landmarks step publishes on a head already in the canonical frame."""
     from tasks.faceprior.core import face_prior
-    from tasks.landmarks import detector
+    from tasks.landmarks.detector import detect_with_detector
 
     pr = face_prior(V, F, np.eye(4), models)
-    det = detector.detector_points(pr.points_canonical, V, F)
-    seeds = {k: det[k].position for k in detector.NOSE_SEEDS} if pr.score >= detector.FACE_MIN else None
-    L = detect_landmarks(V, F, filled=filled, seeds=seeds)
-    L, agr = detector.reconcile(L, det, pr.score)
+    L, _, agr = detect_with_detector(V, F, pr.points_canonical, pr.score, filled=filled)
     return L, sum(a["source"] == "detector" for a in agr.values())
 
 

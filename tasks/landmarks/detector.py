@@ -50,7 +50,7 @@ from tasks.faceprior.core import AGREE_MM, MEDIAPIPE_INDEX
 from tasks.geometry import closest_on_mesh
 
 __all__ = ["PAIRS", "FACE_MIN", "MAX_REPLACED", "MAX_DEPTH_MM", "DetectorPoint", "detector_points",
-           "front_depth_mm", "reconcile", "NOSE_SEEDS"]
+           "front_depth_mm", "reconcile", "NOSE_SEEDS", "detect_with_detector"]
 
 #: mirror partner of each paired landmark (the subject's left/right)
 PAIRS = {}
@@ -116,20 +116,27 @@ def detector_points(points_canonical: np.ndarray, V: np.ndarray, F: np.ndarray) 
     if want:
         names = list(want)
         _, _, C, _ = closest_on_mesh(V, F, np.array([want[k] for k in names]))
+        samples = _depth_samples(V, F)
         for k, c in zip(names, C):
             c = np.asarray(c, np.float64)
-            out[k] = DetectorPoint(c, asym[k], front_depth_mm(V, F, c))
+            out[k] = DetectorPoint(c, asym[k], front_depth_mm(V, F, c, samples=samples))
     return out
 
 
-def front_depth_mm(V: np.ndarray, F: np.ndarray, p: np.ndarray) -> float:
+def _depth_samples(V, F) -> np.ndarray:
+    """The vertices and triangle centroids :func:`front_depth_mm` looks at."""
+    V = np.asarray(V, np.float64)
+    return np.concatenate([V, V[np.asarray(F, np.int64)].mean(axis=1)])
+
+
+def front_depth_mm(V: np.ndarray, F: np.ndarray, p: np.ndarray, *, samples=None) -> float:
     """Depth (template-scale mm) of surface point ``p`` behind the surface around it seen
     from in front of the face: the largest canonical X of the vertices and triangle
     centroids within :data:`DEPTH_RADIUS` of it across the view (in Y, Z), less its own X.
     A point on the skin scores a few mm at most (a fold); one carried through an open eye
-    or mouth onto the socket or the mouth's inside scores the depth of that hole."""
-    V = np.asarray(V, np.float64)
-    P = np.concatenate([V, V[np.asarray(F, np.int64)].mean(axis=1)])
+    or mouth onto the socket or the mouth's inside scores the depth of that hole.
+    ``samples``: :func:`_depth_samples` of the mesh, when asking for many points."""
+    P = _depth_samples(V, F) if samples is None else samples
     near = np.linalg.norm(P[:, 1:] - np.asarray(p, np.float64)[1:], axis=1) <= DEPTH_RADIUS
     if not near.any():
         return 0.0
@@ -191,3 +198,25 @@ def reconcile(rule: dict, detector: dict, face_evidence: float, *, agree_mm: dic
                         "asymmetry_mm": None if not math.isfinite(d.asymmetry_mm) else round(d.asymmetry_mm, 2),
                         "depth_mm": round(d.depth_mm, 2)}
     return {k: out[k] for k in rule}, agreement
+
+
+def detect_with_detector(V: np.ndarray, F: np.ndarray, points_canonical: np.ndarray | None,
+                         face_evidence: float, **rules):
+    """The rules' landmarks with the detector's check and replacements, as the landmarks
+    step publishes them: the detector's nose points seed the profile rule when the frame
+    shows a clear face, then :func:`reconcile`.
+
+    ``V``, ``F``: the head in the canonical frame; ``points_canonical``: the face prior's
+    (468, 3) points there, or None for the rules alone; ``rules``: the other arguments of
+    :func:`tasks.landmarks.core.detect_landmarks`. Returns ``(landmarks, rule_landmarks,
+    agreement)`` (``agreement`` None without the detector)."""
+    from tasks.landmarks.core import detect_landmarks
+
+    if points_canonical is None:
+        lm = detect_landmarks(V, F, **rules)
+        return lm, lm, None
+    det = detector_points(points_canonical, V, F)
+    seeds = {k: det[k].position for k in NOSE_SEEDS} if face_evidence >= FACE_MIN else None
+    rule = detect_landmarks(V, F, seeds=seeds, **rules)
+    lm, agreement = reconcile(rule, det, face_evidence)
+    return lm, rule, agreement

@@ -50,20 +50,15 @@ def landmarks(ctx, mesh: Ref, orientation: Ref, curvature: Ref, profile: Ref,
     prof = ctx.store.load_arrays(profile)["profile_canonical"]
     Vc = to_canonical(V, o["T_target_to_canonical"])
     curv = Curvature(**{k: c[k] for k in ("k1", "k2", "d1", "normal", "abs_sum", "n_arms")})
-    det, evidence, seeds = None, None, None
+    points, evidence = None, None
     if models is not None:
-        det, evidence = _detector(ctx, V, F, Vc, o["T_target_to_canonical"])
-        if evidence >= detector.FACE_MIN:
-            seeds = {k: det[k].position for k in detector.NOSE_SEEDS}
+        points, evidence = _detector(ctx, V, F, o["T_target_to_canonical"])
     try:
-        lm = core.detect_landmarks(Vc, F, curvature=curv, profile=prof if len(prof) else None,
-                                   filled=filled, seeds=seeds)
+        lm, rule, agreement = detector.detect_with_detector(
+            Vc, F, points, evidence, curvature=curv, profile=prof if len(prof) else None, filled=filled)
     except MeshError as e:
         raise InputError("landmarks (head mesh after clean/headcut/orient)", str(e)) from None
-    rule_P = np.array([lm[k].position for k in core.LANDMARK_NAMES])
-    agreement = None
-    if det is not None:
-        lm, agreement = detector.reconcile(lm, det, evidence)
+    if agreement is not None:
         swapped = [k for k, a in agreement.items() if a["source"] == "detector"]
         if swapped:
             ctx.log("the face detector's point replaces the rule's (on another feature): "
@@ -82,14 +77,15 @@ def landmarks(ctx, mesh: Ref, orientation: Ref, curvature: Ref, profile: Ref,
         "vertex": {k: int(lm[k].vertex) for k in core.LANDMARK_NAMES},
     }
     if agreement is not None:
-        out["rule_canonical"] = {k: rule_P[i].tolist() for i, k in enumerate(core.LANDMARK_NAMES)}
+        out["rule_canonical"] = {k: rule[k].position.tolist() for k in core.LANDMARK_NAMES}
         out["agreement"] = agreement
         out["face_evidence"] = round(float(evidence), 4)
     return {"landmarks": ctx.store.put_json(out)}
 
 
-def _detector(ctx, V, F, Vc, T):
-    """The face detector's landmark points in the found frame and its face evidence."""
+def _detector(ctx, V, F, T):
+    """The face detector's 468 points (canonical frame) in the found frame and its face
+    evidence."""
     from tasks.errors import InputError, MeshError, SourceError
     from tasks.faceprior.core import face_prior
     from tasks.faceprior.models import load_models
@@ -103,4 +99,4 @@ def _detector(ctx, V, F, Vc, T):
         pr = face_prior(V, F, T, mdl)
     except MeshError as e:
         raise InputError("landmarks (face detector on the oriented head)", str(e)) from None
-    return detector.detector_points(pr.points_canonical, Vc, F), pr.score
+    return pr.points_canonical, pr.score
