@@ -32,8 +32,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from tasks.steps import FileInput, NeedsCompute, RunEvent, resolving, run_context  # noqa: E402
-from tasks.store import Ref, Store  # noqa: E402
+from anatomorph.tasks.steps import FileInput, NeedsCompute, RunEvent, resolving, run_context  # noqa: E402
+from anatomorph.tasks.store import Ref, Store  # noqa: E402
 
 #: per-target steps of the chain, in order
 TARGET_STEPS = ("ingest", "clean", "headcut", "levelset", "orient", "curvature", "landmarks",
@@ -61,7 +61,7 @@ def load() -> str:
 
 
 def _template_calls(params: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Ref]:
-    from flows.build_template import template_params, template_steps
+    from anatomorph.flows.build_template import template_params, template_steps
 
     return template_steps(template_params(params or {}), surface_only=True)
 
@@ -84,7 +84,7 @@ def target_chain(store: Store, scan: str | Path, *, slot: str, params=None, edit
     ``model_steps(..., until="surface_morph")`` in direct mode. ``edits``:
     {"landmarks"|"curves": path of an edited JSON}. Returns (refs, events); the events
     include the template steps (reused hits)."""
-    from flows.build_model import model_steps
+    from anatomorph.flows.build_model import model_steps
 
     edits = {k: FileInput.of(v) for k, v in (edits or {}).items()}
     with run_context(store, slot, mode="direct") as rc:

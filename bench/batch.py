@@ -65,9 +65,9 @@ SPECS = [
 
 
 def make_heads(folder: Path, n: int) -> None:
-    from tasks.store import default_root, encode_ply
-    from tasks.heads.core import Spec, load_head_data, make_head
-    from tasks.sources.core import acquire
+    from anatomorph.tasks.store import default_root, encode_ply
+    from anatomorph.tasks.heads.core import Spec, load_head_data, make_head
+    from anatomorph.tasks.sources.core import acquire
 
     data = load_head_data(acquire("anny", default_root() / "sources"))
     folder.mkdir(parents=True, exist_ok=True)
@@ -79,7 +79,7 @@ def make_heads(folder: Path, n: int) -> None:
 def run_batch(scans: Path, work: Path, jobs: int, dask: str | None = None) -> tuple[float, dict]:
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
     env["ANATOMORPH_STATE"] = str(work / "state")
-    cmd = [sys.executable, "-m", "flows.cli", "batch", str(scans), "--out", str(work / "out"),
+    cmd = [sys.executable, "-m", "anatomorph.flows.cli", "batch", str(scans), "--out", str(work / "out"),
            "--cache", str(work / "cache"), "--jobs", str(jobs)] + (["--dask", dask] if dask else [])
     t0 = time.perf_counter()
     r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)

@@ -54,12 +54,12 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from _common import TARGET_STEPS, load, target_chain, template_store  # noqa: E402
-from tasks.store import encode_ply  # noqa: E402
+from anatomorph.tasks.store import encode_ply  # noqa: E402
 
 
 def make_heads(folder: Path, seed: int, n: int) -> list[Path]:
-    from tasks.heads.core import load_head_data, make_head, random_spec
-    from tasks.sources.core import acquire
+    from anatomorph.tasks.heads.core import load_head_data, make_head, random_spec
+    from anatomorph.tasks.sources.core import acquire
 
     data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
     out = []

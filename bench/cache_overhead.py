@@ -46,10 +46,10 @@ def main() -> None:
     state = work / "state"
     os.environ["ANATOMORPH_STATE"] = str(state)
     os.environ.pop("PREFECT_API_URL", None)
-    from flows import _runtime
+    from anatomorph.flows import _runtime
 
     _runtime.configure()
-    from tasks.store import Store, default_root
+    from anatomorph.tasks.store import Store, default_root
 
     cache = work / "cache"
     cache.mkdir()
@@ -69,8 +69,8 @@ def main() -> None:
     print(f"   warm, --orchestrate always (Prefect)       {always:7.2f} s")
     print(f"   cold / warm ratio                          {cold / statistics.median(warm):7.1f}x")
 
-    from flows.demo import demo
-    from tasks.steps import resolving
+    from anatomorph.flows.demo import demo
+    from anatomorph.tasks.steps import resolving
 
     store = Store(cache)
     per: dict[str, list[float]] = {}
@@ -85,8 +85,8 @@ def main() -> None:
                    store.read_record(next(e.key for e in rc.events if e.step == name))["outputs"].values())
         print(f"   {name:<10} {1e3 * statistics.median(xs):8.2f} ms   outputs {size / 1e6:7.2f} MB")
 
-    from flows._runtime import prefect_api
-    from tasks.steps import run_context
+    from anatomorph.flows._runtime import prefect_api
+    from anatomorph.tasks.steps import run_context
 
     with prefect_api():
         walls = []

@@ -16,8 +16,8 @@ import trimesh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tasks.clean.core import clean_mesh, shrinkwrap_levelset  # noqa: E402
-from tasks.ingest.core import parse_mesh  # noqa: E402
+from anatomorph.tasks.clean.core import clean_mesh, shrinkwrap_levelset  # noqa: E402
+from anatomorph.tasks.ingest.core import parse_mesh  # noqa: E402
 
 
 def _time(fn, *a, **k):

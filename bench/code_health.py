@@ -46,6 +46,12 @@ def step_of(path: Path) -> str | None:
     return rel[1] if rel[0] == "tasks" and len(rel) > 2 else None
 
 
+def _parts(mod: str) -> list[str]:
+    """``anatomorph.tasks.x.y`` -> ``["tasks", "x", "y"]`` (the folder path under ROOT)."""
+    parts = mod.split(".")
+    return parts[1:] if parts[0] == "anatomorph" else parts
+
+
 def private_imports(path: Path, tree: ast.AST) -> tuple[list[str], list[str]]:
     """(cross-step private imports, imports of the shared underscored modules)."""
     here = step_of(path)
@@ -53,7 +59,7 @@ def private_imports(path: Path, tree: ast.AST) -> tuple[list[str], list[str]]:
     for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             mod = node.module
-            parts = mod.split(".")
+            parts = _parts(mod)
             if len(parts) >= 2 and parts[0] == "tasks" and parts[1].startswith("_") and parts[1] != "__init__":
                 shared.append(mod)
                 continue
@@ -88,7 +94,7 @@ def private_imports(path: Path, tree: ast.AST) -> tuple[list[str], list[str]]:
 
 def _other_step(mod: str, here: str | None) -> bool:
     """``mod`` is a module path inside another step folder than ``here``."""
-    parts = mod.split(".")
+    parts = _parts(mod)
     return (len(parts) >= 3 and parts[0] == "tasks" and parts[1] != here
             and not parts[1].startswith("_") and (ROOT / "tasks" / parts[1]).is_dir())
 

@@ -189,7 +189,7 @@ def cli(*args, log=None):
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
     env.setdefault("OPENBLAS_NUM_THREADS", "1")
     env.setdefault("OMP_NUM_THREADS", "1")
-    cmd = [sys.executable, "-m", "flows.cli", *map(str, args)]
+    cmd = [sys.executable, "-m", "anatomorph.flows.cli", *map(str, args)]
     t0 = time.perf_counter()
     r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
     dt = time.perf_counter() - t0
@@ -205,9 +205,9 @@ def cli(*args, log=None):
 
 
 def make_hm08(folder: Path, seeds) -> list[dict]:
-    from tasks.store import encode_ply
-    from tasks.heads.core import load_head_data, make_head, random_spec
-    from tasks.sources.core import acquire
+    from anatomorph.tasks.store import encode_ply
+    from anatomorph.tasks.heads.core import load_head_data, make_head, random_spec
+    from anatomorph.tasks.sources.core import acquire
 
     data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
     out = []
@@ -239,7 +239,7 @@ def real_targets(folder: Path, names) -> list[dict]:
 
 
 def template_vids(store):
-    from flows.simulate import template_refs
+    from anatomorph.flows.simulate import template_refs
 
     outs = template_refs(store)
     lms = store.load_json(outs["landmarks"])["landmarks"]
@@ -286,7 +286,7 @@ def brow_bands(V0, V1, vids):
 
 
 def run_target(t: dict, out: Path, vids: dict, sheet: bool) -> dict:
-    from tasks.store import decode_ply
+    from anatomorph.tasks.store import decode_ply
 
     log = out / "logs" / f"{t['name']}.log"
     step = "run"
@@ -325,8 +325,8 @@ def run_target(t: dict, out: Path, vids: dict, sheet: bool) -> dict:
             shutil.copyfile(src, t["sheet"])
             # the same sheet drawn from the skins mapped back to the canonical frame (the
             # sheet's views assume canonical +X forward, +Y up, metres)
-            from tasks.simulate import preview
-            from tasks.simulate.task import list_presets
+            from anatomorph.tasks.simulate import preview
+            from anatomorph.tasks.simulate.task import list_presets
 
             T = np.asarray(model["T_target_to_canonical"], np.float64)
             canon = lambda V: V @ T[:3, :3].T + T[:3, 3]  # noqa: E731
@@ -354,7 +354,7 @@ def run_target(t: dict, out: Path, vids: dict, sheet: bool) -> dict:
 
 
 def template_row(store, outs, vids):
-    from flows.simulate import simulate_model
+    from anatomorph.flows.simulate import simulate_model
 
     t0 = time.perf_counter()
     res = simulate_model(store, outs, "smile")
@@ -402,7 +402,7 @@ def main(argv=None):
     ap.add_argument("--no-template", action="store_true", help="skip the template reference row")
     a = ap.parse_args(argv)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    from tasks.store import Store
+    from anatomorph.tasks.store import Store
 
     out = Path(a.out)
     (out / "scans").mkdir(parents=True, exist_ok=True)

@@ -30,7 +30,7 @@ import scipy.sparse as sp
 import trimesh
 from scipy.spatial import cKDTree
 
-from tasks.curvature.core import stencil_curvature
+from anatomorph.tasks.curvature.core import stencil_curvature
 
 R = 0.1
 NOISES = (2e-5, 1e-4)  # radial noise (m): 0.02 mm (fine scan) and 0.1 mm (coarse scan)

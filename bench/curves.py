@@ -75,7 +75,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from tasks.curves import core  # noqa: E402
+from anatomorph.tasks.curves import core  # noqa: E402
 
 #: ground-truth landmarks that lie on curves, and the curves they lie on
 ON_CURVE = {
@@ -108,13 +108,13 @@ def point_polyline_dist(Q, P):
 
 def template():
     """The default template's curves (template_curves step on the main cache)."""
-    from flows.build_template import template_steps  # noqa: F401  (ensures the same wiring)
-    from tasks.steps import run_context
-    from tasks.store import Store
-    from tasks.sources.task import pin_params, sources
-    from tasks.template_bones.task import template_bones
-    from tasks.template_curves.task import template_curves
-    from tasks.template_skin.task import template_skin
+    from anatomorph.flows.build_template import template_steps  # noqa: F401  (ensures the same wiring)
+    from anatomorph.tasks.steps import run_context
+    from anatomorph.tasks.store import Store
+    from anatomorph.tasks.sources.task import pin_params, sources
+    from anatomorph.tasks.template_bones.task import template_bones
+    from anatomorph.tasks.template_curves.task import template_curves
+    from anatomorph.tasks.template_skin.task import template_skin
     st = Store()
     with run_context(st, "template", mode="direct"):
         anny = sources(**pin_params("anny"))["manifest"]
@@ -175,14 +175,14 @@ def landmark_rows(curves, gt, s):
 
 def scan_previews(scan: Path, out: Path):
     """ingest .. landmarks (flows/build_model.py) and the curves step on one scan."""
-    from flows.build_model import model_steps
-    from tasks.steps import FileInput, run_context
-    from tasks.store import Store
-    from tasks.curves.task import curves
-    from tasks.template_curves.task import template_curves
-    from tasks.sources.task import pin_params, sources
-    from tasks.template_bones.task import template_bones
-    from tasks.template_skin.task import template_skin
+    from anatomorph.flows.build_model import model_steps
+    from anatomorph.tasks.steps import FileInput, run_context
+    from anatomorph.tasks.store import Store
+    from anatomorph.tasks.curves.task import curves
+    from anatomorph.tasks.template_curves.task import template_curves
+    from anatomorph.tasks.sources.task import pin_params, sources
+    from anatomorph.tasks.template_bones.task import template_bones
+    from anatomorph.tasks.template_skin.task import template_skin
     st = Store()
     out.mkdir(parents=True, exist_ok=True)
     name = scan.parent.name if scan.stem == "target" else scan.stem
@@ -223,8 +223,8 @@ def main(argv=None):
         for sc in a.scan:
             scan_previews(Path(sc), Path(a.png or "/tmp"))
         return
-    from tasks.clean.core import clean_mesh
-    from tasks.landmarks.core import detect_landmarks
+    from anatomorph.tasks.clean.core import clean_mesh
+    from anatomorph.tasks.landmarks.core import detect_landmarks
     T = template()
     pngdir = Path(a.png) if a.png else None
     if pngdir:
@@ -239,14 +239,14 @@ def main(argv=None):
         for k in warn:
             omitted[k] = omitted.get(k, 0) + 1
         if pngdir:
-            from tasks.curves import preview
+            from anatomorph.tasks.curves import preview
             preview.render_curves(V, F, C, L, pngdir / f"{name}.png")
             (pngdir / f"{name}_2d.png").write_bytes(preview.render_transfer_png(T["image"], tr))
         return C
 
     if not a.no_hm08:
-        from tasks.heads.core import load_head_data, make_head, random_spec
-        from tasks.sources.core import acquire
+        from anatomorph.tasks.heads.core import load_head_data, make_head, random_spec
+        from anatomorph.tasks.sources.core import acquire
         data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
         rows, lrows = [], []
         for i in range(a.n):

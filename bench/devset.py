@@ -61,10 +61,10 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from tasks.errors import MeshError  # noqa: E402
-from tasks.heads import core as heads  # noqa: E402
-from tasks.heads import hm08  # noqa: E402
-from tasks.heads.shapes import animal_head_shape, animal_shape, random_pose  # noqa: E402
+from anatomorph.tasks.errors import MeshError  # noqa: E402
+from anatomorph.tasks.heads import core as heads  # noqa: E402
+from anatomorph.tasks.heads import hm08  # noqa: E402
+from anatomorph.tasks.heads.shapes import animal_head_shape, animal_shape, random_pose  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 if not DATA.exists():
@@ -681,7 +681,7 @@ def _copy_shared(root, src, name, truth):
 
 
 def load_body(anny_tree=None) -> Body:
-    from tasks.sources.core import acquire
+    from anatomorph.tasks.sources.core import acquire
 
     if anny_tree is None:
         cache = os.environ.get("ANATOMORPH_CACHE") or str(ROOT / "cache")
@@ -715,8 +715,8 @@ def build(root: Path, only=None, body: Body | None = None, log=print) -> list[di
 def render_truth(root: Path, name: str, png: Path) -> None:
     """Front / side render of a written case in its true canonical frame (its target frame
     when it has none), truth landmarks marked: a look at what the truth claims."""
-    from tasks.ingest.core import parse_mesh
-    from tasks.landmarks.preview import render_landmarks
+    from anatomorph.tasks.ingest.core import parse_mesh
+    from anatomorph.tasks.landmarks.preview import render_landmarks
 
     t = json.loads((root / name / "truth.json").read_text())
     path = root / name / t["file"]

@@ -238,8 +238,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from tasks.steps import resolving, run_context  # noqa: E402
-from tasks.store import Store  # noqa: E402
+from anatomorph.tasks.steps import resolving, run_context  # noqa: E402
+from anatomorph.tasks.store import Store  # noqa: E402
 
 
 def peak_mb() -> float:
@@ -253,20 +253,20 @@ def template_refs(store):
     """The template artifacts this bench needs (resolve mode: nothing is computed). Only
     the steps it needs are resolved, so a template step added later and not built yet
     does not stop it."""
-    from flows.build_template import template_steps
-    from tasks.steps import NeedsCompute
+    from anatomorph.flows.build_template import template_steps
+    from anatomorph.tasks.steps import NeedsCompute
 
     try:
         with resolving(store, "template"):
             return template_steps({})
     except NeedsCompute:
         pass
-    from tasks.sources.task import pin_params, sources
-    from tasks.template_bones.task import template_bones
-    from tasks.template_muscles.task import template_muscles
-    from tasks.template_skin.task import template_skin
-    from tasks.template_tets.task import template_tets
-    from tasks.volume_morph.template_grid.task import template_grid_system
+    from anatomorph.tasks.sources.task import pin_params, sources
+    from anatomorph.tasks.template_bones.task import template_bones
+    from anatomorph.tasks.template_muscles.task import template_muscles
+    from anatomorph.tasks.template_skin.task import template_skin
+    from anatomorph.tasks.template_tets.task import template_tets
+    from anatomorph.tasks.volume_morph.template_grid.task import template_grid_system
 
     with resolving(store, "template"):
         anny = sources(**pin_params("anny"))["manifest"]
@@ -295,9 +295,9 @@ def eyelid_gap(store, rm, co, Vn, F, rr, mouth=False):
     their closed gaps are mostly < 0.5 mm, under the chordal error of 7 mm tets, so a
     "fused" probe there may only be the new surface's sag)."""
     from models import facing_gaps
-    from tasks.remesh import core as rc
-    from tasks.remesh.task import eyelid_region
-    from tasks.template_tets import core as tc
+    from anatomorph.tasks.remesh import core as rc
+    from anatomorph.tasks.remesh.task import eyelid_region
+    from anatomorph.tasks.template_tets import core as tc
 
     P = store.load_arrays(co["parts"])
     R = store.load_arrays(rm["tets_npz"])
@@ -358,25 +358,25 @@ def main(argv=None):
                     help="JSON of template Refs (when the template in the store is being rebuilt)")
     a = ap.parse_args(argv)
     sets = parse_set(a.set)
-    from tasks.collisions.task import collisions
-    from tasks.export.model import export_model
-    from tasks.heads.core import load_head_data, random_spec
-    from tasks.remesh.task import remesh
-    from tasks.sources.core import acquire
-    from tasks.template_tets import core as tc
-    from tasks.volume_morph.task import volume_morph
+    from anatomorph.tasks.collisions.task import collisions
+    from anatomorph.tasks.export.model import export_model
+    from anatomorph.tasks.heads.core import load_head_data, random_spec
+    from anatomorph.tasks.remesh.task import remesh
+    from anatomorph.tasks.sources.core import acquire
+    from anatomorph.tasks.template_tets import core as tc
+    from anatomorph.tasks.volume_morph.task import volume_morph
     from volume_morph import oracle_skin
     from tests.remesh.shapes import similarity
 
     store = Store(a.cache)
     if a.template_refs:   # a JSON {name: {kind, digest, ext}} of an earlier build
-        from tasks.store import Ref
+        from anatomorph.tasks.store import Ref
         tpl = {k: Ref(**v) for k, v in json.loads(Path(a.template_refs).read_text()).items()}
     else:
         tpl = template_refs(store)
     emb = None
     if a.embed:
-        from tasks.template_embed.task import template_embed
+        from anatomorph.tasks.template_embed.task import template_embed
         t0 = time.perf_counter()
         with run_context(store, "template", mode="direct"):
             emb = template_embed(tets_npz=tpl["tets_npz"], muscles=tpl["muscles"], skin=tpl["skin"])

@@ -48,17 +48,15 @@ if str(ROOT) not in sys.path:
 
 def head_mesh(store, root: Path, name: str, truth: dict):
     """The head mesh after headcut (the cached steps, the CLI's default parameters)."""
-    from argparse import Namespace
+    from anatomorph.flows.build_model import STEPS
+    from anatomorph.flows.api import resolve_params
+    from anatomorph.tasks.steps import run_context
+    from anatomorph.tasks.clean.task import clean
+    from anatomorph.tasks.headcut.task import headcut
+    from anatomorph.tasks.ingest.task import ingest, scan_input
+    from anatomorph.tasks.sources.task import pin_params, sources
 
-    from flows.build_model import STEPS
-    from flows.cli import _params
-    from tasks.steps import run_context
-    from tasks.clean.task import clean
-    from tasks.headcut.task import headcut
-    from tasks.ingest.task import ingest, scan_input
-    from tasks.sources.task import pin_params, sources
-
-    params = _params(Namespace(set=[], template="default"), STEPS)
+    params = resolve_params("default", {}, STEPS)
     scan = scan_input(str(root / name / truth["file"]))
     with run_context(store, name, mode="direct"):
         raw = ingest(scan=scan, **params.get("ingest", {}))
@@ -85,11 +83,11 @@ def main(argv=None) -> int:
     ap.add_argument("--only", nargs="*", default=None)
     ap.add_argument("--out", default=None, help="JSON of the per-case figures")
     a = ap.parse_args(argv)
-    from tasks.store import Store
-    from tasks.errors import AnatomorphError, MeshError
-    from tasks.faceprior.models import load_models
-    from tasks.orient import face_frame as ff
-    from tasks.sources.task import sources_root
+    from anatomorph.tasks.store import Store
+    from anatomorph.tasks.errors import AnatomorphError, MeshError
+    from anatomorph.tasks.faceprior.models import load_models
+    from anatomorph.tasks.orient import face_frame as ff
+    from anatomorph.tasks.sources.task import sources_root
 
     root = Path(a.devset)
     store = Store(a.cache) if a.cache else Store()

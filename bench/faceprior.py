@@ -74,10 +74,10 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from tasks.store import default_root  # noqa: E402
-from tasks.faceprior import core as fp  # noqa: E402
-from tasks.faceprior import models as fm  # noqa: E402
-from tasks.faceprior import render as rnd  # noqa: E402
+from anatomorph.tasks.store import default_root  # noqa: E402
+from anatomorph.tasks.faceprior import core as fp  # noqa: E402
+from anatomorph.tasks.faceprior import models as fm  # noqa: E402
+from anatomorph.tasks.faceprior import render as rnd  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "data"
 if not SHARED.is_dir():
@@ -148,8 +148,8 @@ def ict_targets(names):
 
 
 def generated_targets(n, seed0):
-    from tasks.heads.core import UNITS, load_head_data, make_head, random_spec
-    from tasks.sources.core import acquire
+    from anatomorph.tasks.heads.core import UNITS, load_head_data, make_head, random_spec
+    from anatomorph.tasks.sources.core import acquire
 
     data = load_head_data(acquire("anny", default_root() / "sources"))
     for seed in range(seed0, seed0 + n):

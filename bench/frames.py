@@ -86,14 +86,12 @@ LANDMARK_MEDIAN_MAX_MM = 5.0
 def run_direct(path: Path, name: str, store, sets=()) -> dict:
     """The CLI's ``run --until landmarks`` chain in-process (``sets``: ``--set`` items);
     returns the published JSONs and the head mesh."""
-    from argparse import Namespace
+    from anatomorph.flows.build_model import STEPS, model_steps
+    from anatomorph.flows.api import parse_set, resolve_params
+    from anatomorph.tasks.steps import run_context
+    from anatomorph.tasks.ingest.task import check_size, read_scan, scan_input
 
-    from flows.build_model import STEPS, model_steps
-    from flows.cli import _params
-    from tasks.steps import run_context
-    from tasks.ingest.task import check_size, read_scan, scan_input
-
-    params = _params(Namespace(set=list(sets), template="default"), STEPS)
+    params = resolve_params("default", parse_set(list(sets)), STEPS)
     scan = scan_input(str(path))
     check_size(scan.path, len(read_scan(scan)[1]), **params.get("ingest", {}))
     with run_context(store, name, mode="direct"):
@@ -106,11 +104,11 @@ def run_direct(path: Path, name: str, store, sets=()) -> dict:
 
 def run_cli(path: Path, name: str, out_dir: Path, cache: str) -> dict:
     """``anatomorph run PATH --until landmarks`` in a subprocess; exit 2 -> refused."""
-    cmd = [sys.executable, "-m", "flows.cli", "run", str(path), "--until", "landmarks",
+    cmd = [sys.executable, "-m", "anatomorph.flows.cli", "run", str(path), "--until", "landmarks",
            "--out", str(out_dir), "--name", name, "--cache", cache]
     p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     if p.returncode == 2:
-        from tasks.errors import AnatomorphError
+        from anatomorph.tasks.errors import AnatomorphError
 
         line = [l for l in p.stderr.splitlines() if "error:" in l]
         raise AnatomorphError(line[-1] if line else p.stderr.strip()[-200:])
@@ -183,7 +181,7 @@ def best_threshold(rows) -> tuple[float | None, int, int]:
 
 # ------------------------------------------------------------------ pictures
 def render(res, truth, path: Path, title: str) -> None:
-    from tasks.landmarks.preview import render_landmarks
+    from anatomorph.tasks.landmarks.preview import render_landmarks
 
     T = np.asarray(res["orientation"]["T_target_to_canonical"], np.float64)
     V, F = res["head"]
@@ -298,7 +296,7 @@ def run_check(res: dict, truth: dict, models, png: Path | None = None) -> dict:
     other frame, when the truth has a frame: would taking it have fixed the frame?) and
     ``detector_truth_mm`` (the detector's points against the truth landmarks, both in the
     found frame, template-scale mm)."""
-    from tasks.analysis import core as an
+    from anatomorph.tasks.analysis import core as an
 
     V, F = res["head"]
     T = np.asarray(res["orientation"]["T_target_to_canonical"], np.float64)
@@ -320,14 +318,14 @@ def run_check(res: dict, truth: dict, models, png: Path | None = None) -> dict:
         A[:3, :3] = R
         out["best_other_axis_deg"] = axis_error_deg(A @ T, truth["T_canonical_to_target"])
     if truth.get("landmarks"):
-        from tasks.faceprior.core import MEDIAPIPE_INDEX
+        from anatomorph.tasks.faceprior.core import MEDIAPIPE_INDEX
 
         for k, idx in MEDIAPIPE_INDEX.items():
             if k in truth["landmarks"]:
                 t = np.asarray(truth["landmarks"][k], np.float64) @ T[:3, :3].T + T[:3, 3]
                 out["detector_truth_mm"][k] = fin(np.linalg.norm(chk.prior.points_canonical[idx] - t) * 1000)
     if png is not None:
-        from tasks.analysis import preview
+        from anatomorph.tasks.analysis import preview
 
         png.parent.mkdir(parents=True, exist_ok=True)
         png.write_bytes(preview.check_png(chk.prior, L, title=f"{png.stem}: confidence {chk.confidence:.2f}"))
@@ -340,8 +338,8 @@ def run_perturbed(res: dict, truth: dict, models, degs, sign: int) -> list[dict]
     (the symmetry-plane normal: the head nods), for each ``deg``; the landmarks turn with
     the frame (they stay on the same surface points), so this measures the face and margin
     parts on frames wrong by a known angle, not the agreement part."""
-    from tasks.analysis import core as an
-    from tasks.faceprior.render import axis_rotation
+    from anatomorph.tasks.analysis import core as an
+    from anatomorph.tasks.faceprior.render import axis_rotation
 
     V, F = res["head"]
     T = np.asarray(res["orientation"]["T_target_to_canonical"], np.float64)
@@ -397,8 +395,8 @@ def axis_frames() -> list[np.ndarray]:
 def negative_evidence(path: Path, models) -> dict:
     """Best face evidence of a mesh in the 24 axis-aligned frames of its own file (centred):
     what the face part would say of a negative whatever frame an orientation gave it."""
-    from tasks.faceprior.core import face_prior
-    from tasks.ingest.task import read_scan, scan_input
+    from anatomorph.tasks.faceprior.core import face_prior
+    from anatomorph.tasks.ingest.task import read_scan, scan_input
 
     V, F = read_scan(scan_input(str(path)))[:2]
     V = np.asarray(V, np.float64)
@@ -434,7 +432,7 @@ CHECK_HEAD = (f"{'case':<40} {'kind':<16} {'status':<16} {'conf':>5} {'face':>5}
 
 def flagged(c) -> list[str]:
     """Landmarks whose rule-detector distance exceeds AGREE_MM (or has no detector point)."""
-    from tasks.analysis.core import AGREE_MM
+    from anatomorph.tasks.analysis.core import AGREE_MM
 
     return [k for k, d in c["distance_mm"].items() if d is None or d > AGREE_MM[k]]
 
@@ -510,7 +508,7 @@ def agreement_table(rows) -> list[str]:
     """Per landmark: the check's rule-vs-detector distance on the good and the bad rule
     landmarks (against the truth) of every result whose frame is right, how many of each
     :data:`tasks.analysis.core.AGREE_MM` flags, and the detector's own error."""
-    from tasks.analysis.core import AGREE_MM
+    from anatomorph.tasks.analysis.core import AGREE_MM
 
     sel = [r for r in rows if r.get("check") and r["per_landmark_mm"]
            and r["check"]["found_axis_deg"] is not None and r["check"]["found_axis_deg"] <= AXIS_MAX_DEG]
@@ -573,9 +571,9 @@ def main(argv=None):
     ap.add_argument("--no-relax", action="store_true",
                     help="do not re-run refused cases with " + " ".join(RELAX))
     a = ap.parse_args(argv)
-    from tasks.store import Store
-    from tasks.analysis.task import THRESHOLD
-    from tasks.errors import AnatomorphError
+    from anatomorph.tasks.store import Store
+    from anatomorph.tasks.analysis.task import THRESHOLD
+    from anatomorph.tasks.errors import AnatomorphError
 
     root, out = Path(a.devset), Path(a.out)
     (out / "png").mkdir(parents=True, exist_ok=True)
@@ -583,8 +581,8 @@ def main(argv=None):
     store = Store(a.cache) if a.cache else Store()
     models = None
     if not a.no_check:
-        from tasks.faceprior.models import load_models
-        from tasks.sources.task import sources_root
+        from anatomorph.tasks.faceprior.models import load_models
+        from anatomorph.tasks.sources.task import sources_root
 
         models = load_models(sources_root(store))
     print(f"cache {store.root}; {'CLI' if a.cli else 'direct'} mode; "
@@ -674,7 +672,7 @@ def main(argv=None):
     text = ["", *summary(rows), "", *landmark_table(rows), ""]
     chk = [r for r in rows if "check" in r]
     if chk:
-        from tasks.analysis import core as an
+        from anatomorph.tasks.analysis import core as an
 
         ps = np.array([r["seconds"] for r in rows])
         cs = np.array([r["check"]["seconds"] for r in chk])

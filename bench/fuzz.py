@@ -112,7 +112,7 @@ def main() -> int:
         print(f"{i:4d} {'full' if until is None else 'lm':4s} rc={r['rc']} {dt:6.1f} s {case['shape']:<13} "
               f"{','.join(case['defects']) or '-':<30} {case['fmt']:<9} scale {case['scale']:g} "
               f"{'trunc' if case['truncate'] is not None else ''} {r['error'][-90:]}", flush=True)
-    n, bad = __import__("tasks.store", fromlist=["Store"]).Store(cache).verify_objects()
+    n, bad = __import__("anatomorph.tasks.store", fromlist=["Store"]).Store(cache).verify_objects()
     total = time.perf_counter() - t_all
     print(f"\n{tally['cases'] + tally['violations']} fuzz cases ({tally['landmarks']} --until landmarks, "
           f"{tally['full']} whole pipeline): {tally['ok']} ran, {tally['error']} one-line errors, "

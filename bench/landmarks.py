@@ -42,8 +42,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from tasks.clean.core import clean_mesh  # noqa: E402
-from tasks.landmarks.core import LANDMARK_NAMES, detect_landmarks, profile_loops  # noqa: E402
+from anatomorph.tasks.clean.core import clean_mesh  # noqa: E402
+from anatomorph.tasks.landmarks.core import LANDMARK_NAMES, detect_landmarks, profile_loops  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 if not DATA.exists():
@@ -51,7 +51,7 @@ if not DATA.exists():
 
 
 def hm08_case(data, spec):
-    from tasks.heads.core import make_head
+    from anatomorph.tasks.heads.core import make_head
     h = make_head(data, spec)
     T = h.T_canonical_to_target
     A, t = T[:3, :3], T[:3, 3]
@@ -90,7 +90,7 @@ def reference_profile():
     if _REF is not None:
         return _REF
     try:
-        from tasks.orient.core import REFERENCE_PROFILE as R
+        from anatomorph.tasks.orient.core import REFERENCE_PROFILE as R
         R = {"P": np.asarray(R["P"], dtype=np.float64)[:, :2],
              "nose_tip": np.asarray(R["nose_tip"], dtype=np.float64)[:2]}
         if len(R["P"]) < 10 or not np.isfinite(R["P"]).all():
@@ -98,8 +98,8 @@ def reference_profile():
     except Exception as e:  # noqa: BLE001 - fall back to our own scale reference
         print(f"  (orient's REFERENCE_PROFILE unusable: {type(e).__name__}: {e}; "
               "using the HM08 neutral head's profile)")
-        from tasks.heads.core import NEUTRAL_SPEC, load_head_data
-        from tasks.sources.core import acquire
+        from anatomorph.tasks.heads.core import NEUTRAL_SPEC, load_head_data
+        from anatomorph.tasks.sources.core import acquire
         data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
         V, F, _, _ = hm08_case(data, NEUTRAL_SPEC)
         P = profile_loops(V, F)[0][0][:, :2]
@@ -173,8 +173,8 @@ def table(rows, rows_det, names, title) -> dict:
 
 def _with_detector(V, F, filled, models):
     """What the landmarks step publishes on a head already in the canonical frame."""
-    from tasks.faceprior.core import face_prior
-    from tasks.landmarks.detector import detect_with_detector
+    from anatomorph.tasks.faceprior.core import face_prior
+    from anatomorph.tasks.landmarks.detector import detect_with_detector
 
     pr = face_prior(V, F, np.eye(4), models)
     L, _, agr = detect_with_detector(V, F, pr.points_canonical, pr.score, filled=filled)
@@ -227,12 +227,12 @@ def main(argv=None):
     res = Result("landmarks")
     models = None
     if not a.no_detector:
-        from tasks.faceprior.models import load_models
+        from anatomorph.tasks.faceprior.models import load_models
         models = load_models(ROOT / "cache" / "sources")
     allr, alld = [], []
     if not a.no_hm08:
-        from tasks.heads.core import load_head_data, random_spec
-        from tasks.sources.core import acquire
+        from anatomorph.tasks.heads.core import load_head_data, random_spec
+        from anatomorph.tasks.sources.core import acquire
         data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
 
         def gen():

@@ -63,10 +63,10 @@ def make_input(path: Path, levels: int = 4) -> int:
     import numpy as np
     import trimesh
 
-    from tasks.store import encode_ply
-    from tasks.heads.core import Spec, load_head_data, make_head
-    from tasks.sources.core import acquire
-    from tasks.store import default_root
+    from anatomorph.tasks.store import encode_ply
+    from anatomorph.tasks.heads.core import Spec, load_head_data, make_head
+    from anatomorph.tasks.sources.core import acquire
+    from anatomorph.tasks.store import default_root
 
     data = load_head_data(acquire("anny", default_root() / "sources"))
     h = make_head(data, Spec(gender=0.5, age=0.5, unit="cm"))
@@ -94,7 +94,7 @@ def run(cfg: str, scan: Path, tmp: Path, until: str | None, max_memory: float | 
     import threading
 
     out, cache = tmp / f"out-{cfg}", tmp / f"cache-{cfg}"
-    cmd = [sys.executable, "-m", "flows.cli", "run", str(scan), "--out", str(out), "--cache", str(cache),
+    cmd = [sys.executable, "-m", "anatomorph.flows.cli", "run", str(scan), "--out", str(out), "--cache", str(cache),
            "--name", "big", *CONFIGS[cfg]]
     if until:
         cmd += ["--until", until]
@@ -148,7 +148,7 @@ def run(cfg: str, scan: Path, tmp: Path, until: str | None, max_memory: float | 
     if rep.exists():
         r = json.loads(rep.read_text())
         try:
-            from tasks.store import decode_ply
+            from anatomorph.tasks.store import decode_ply
 
             ing = next(s for s in r["steps"] if s["step"] == "ingest")["outputs"]["mesh"].split(":")[1]
             obj = next((cache / "objects" / ing[:2]).glob(ing + "*"))

@@ -123,10 +123,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tasks.remesh import core as rc  # noqa: E402
+from anatomorph.tasks.remesh import core as rc  # noqa: E402
 # the gap probes are the remesh's (it removes the flesh it finds bridging them; GAP_M is
 # their default width); end_to_end.py uses facing_gaps from here
-from tasks.remesh.core import GAP_M, facing_gaps, gap_probes, gap_state  # noqa: E402,F401
+from anatomorph.tasks.remesh.core import GAP_M, facing_gaps, gap_probes, gap_state  # noqa: E402,F401
 PAIRS = [("skin", "cranium"), ("skin", "jaw"), ("skin", "eye_left"), ("skin", "eye_right"),
          ("cranium", "jaw"), ("cranium", "eye_left"), ("cranium", "eye_right"),
          ("jaw", "eye_left"), ("jaw", "eye_right")]
@@ -156,9 +156,9 @@ def mouth_region(n: int) -> np.ndarray:
     the deeper mouth bag or the nostrils). Since session 11 the remesh opens and probes
     this region too."""
     if n not in _MOUTH:
-        from flows.simulate import template_refs
-        from tasks.store import Store
-        from tasks.remesh.task import lips_contact_region, template_landmark_positions
+        from anatomorph.flows.simulate import template_refs
+        from anatomorph.tasks.store import Store
+        from anatomorph.tasks.remesh.task import lips_contact_region, template_landmark_positions
 
         store = Store(ROOT / "cache")
         outs = template_refs(store)
@@ -173,8 +173,8 @@ def mouth_region(n: int) -> np.ndarray:
 def check(folder: Path) -> dict:
     import meshio
 
-    from tasks.collisions.core import crossings
-    from tasks.template_tets import core as tc
+    from anatomorph.tasks.collisions.core import crossings
+    from anatomorph.tasks.template_tets import core as tc
 
     folder = Path(folder)
     md = folder / "model"
@@ -190,8 +190,8 @@ def check(folder: Path) -> dict:
     dih = tc.dihedral_angles(TV, TT)
     dmin = dih.min(axis=1)
     mesh = {k: load_mesh(md / f"{k}.ply", T) for k in ("skin", "cranium", "jaw", "eye_left", "eye_right")}
-    from tasks.export.model import self_intersecting_faces
-    from tasks.template_bones.core import _edges
+    from anatomorph.tasks.export.model import self_intersecting_faces
+    from anatomorph.tasks.template_bones.core import _edges
 
     SV0, SF0 = mesh["skin"]
     sx = self_intersecting_faces(SV0, SF0)
@@ -239,7 +239,7 @@ def check(folder: Path) -> dict:
     SV, SF = mesh["skin"]
     lm = {}
     try:
-        from tasks.remesh.task import eyelid_region
+        from anatomorph.tasks.remesh.task import eyelid_region
 
         E = [mesh["eye_left"][0], mesh["eye_right"][0]]
         lids = np.zeros(len(SV), bool)

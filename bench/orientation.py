@@ -25,13 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks.clean.core import clean_mesh
-from tasks.errors import MeshError
-from tasks.headcut.core import extract_head
-from tasks.heads import core as heads
-from tasks.ingest.core import parse_mesh
-from tasks.orient.core import orient
-from tasks.sources.core import acquire
+from anatomorph.tasks.clean.core import clean_mesh
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.headcut.core import extract_head
+from anatomorph.tasks.heads import core as heads
+from anatomorph.tasks.ingest.core import parse_mesh
+from anatomorph.tasks.orient.core import orient
+from anatomorph.tasks.sources.core import acquire
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 PNG = Path("/tmp/orient_png")
@@ -140,7 +140,7 @@ def render(V, F, o, path, title):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from tasks.heads.preview import _panel
+    from anatomorph.tasks.heads.preview import _panel
 
     T = o.T_target_to_canonical
     Vc = V @ T[:3, :3].T + T[:3, 3]

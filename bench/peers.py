@@ -126,7 +126,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from _common import load, surface_template, target_chain  # noqa: E402
-from tasks.store import Store, encode_ply  # noqa: E402
+from anatomorph.tasks.store import Store, encode_ply  # noqa: E402
 
 DATA = Path("/work/shared/data")
 FACE_LMS = ("nose_bridge", "nose_tip", "subnasale", "upper_lip", "lower_lip", "chin",
@@ -181,8 +181,8 @@ class Template:
 
 # ----------------------------------------------------------------------------- targets
 def hm08_targets(n, folder):
-    from tasks.heads.core import load_head_data, make_head, random_spec
-    from tasks.sources.core import acquire
+    from anatomorph.tasks.heads.core import load_head_data, make_head, random_spec
+    from anatomorph.tasks.sources.core import acquire
 
     data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
     out = []
@@ -281,7 +281,7 @@ def run_meshmonk(tpl, X0, Vt, Ft):
 def metrics(tpl, case, Vreg_sub, Vt, Ft, normal_fn, phi_fn, box_v):
     """Vreg_sub: (n_sub, 3) registered outer skin in the gt canonical frame."""
     from scipy.spatial import cKDTree
-    from tasks.surface_morph import core
+    from anatomorph.tasks.surface_morph import core
 
     mm = case["mm"] or 1000.0
     V = tpl.V.copy()
@@ -313,8 +313,8 @@ def metrics(tpl, case, Vreg_sub, Vt, Ft, normal_fn, phi_fn, box_v):
 
 # ----------------------------------------------------------------------------- main
 def run_target(store, tpl, case, methods):
-    from tasks.clean.levelset import LevelSet
-    from tasks.surface_morph.task import levelset_fns
+    from anatomorph.tasks.clean.levelset import LevelSet
+    from anatomorph.tasks.surface_morph.task import levelset_fns
 
     res = {}
     t0 = time.perf_counter()

@@ -27,7 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tasks.poisson import grid3d, image2d, surface  # noqa: E402
+from anatomorph.tasks.poisson import grid3d, image2d, surface  # noqa: E402
 
 
 def _methods():

@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def _run(argv: list[str]) -> tuple[float, dict]:
-    from flows.cli import main
+    from anatomorph.flows.cli import main
 
     t0 = time.perf_counter()
     rc = main(argv)

@@ -25,7 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tasks.errors import MeshError  # noqa: E402
+from anatomorph.tasks.errors import MeshError  # noqa: E402
 from tests.landmarks import test_robustness as R  # noqa: E402
 
 
@@ -45,8 +45,8 @@ def cases(data):
 
 
 def main():
-    from tasks.heads.core import load_head_data
-    from tasks.sources.core import acquire
+    from anatomorph.tasks.heads.core import load_head_data
+    from anatomorph.tasks.sources.core import acquire
     data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
     for name, V, F, truth, T in cases(data):
         t0 = time.perf_counter()

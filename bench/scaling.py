@@ -55,14 +55,14 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from _common import TARGET_STEPS, load, peak_mb, step_seconds, target_chain, template_store  # noqa: E402
-from tasks.store import Store, encode_ply  # noqa: E402
+from anatomorph.tasks.store import Store, encode_ply  # noqa: E402
 
 
 def make_sized(seed: int, n_tri: float, path: Path) -> int:
     import pymeshlab
     import trimesh
-    from tasks.heads.core import load_head_data, make_head, random_spec
-    from tasks.sources.core import acquire
+    from anatomorph.tasks.heads.core import load_head_data, make_head, random_spec
+    from anatomorph.tasks.sources.core import acquire
 
     data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
     h = make_head(data, random_spec(seed, pose="random", modifiers=data.modifiers))

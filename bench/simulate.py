@@ -128,11 +128,11 @@ def main(argv=None):
     os.environ.setdefault("OMP_NUM_THREADS", a.blas_threads)
     import numpy as np
 
-    from flows.simulate import template_refs
-    from tasks.store import Store
-    from tasks.simulate import core, task as st
-    from tasks.template_embed import core as ec
-    from tasks.template_embed.task import embed_all
+    from anatomorph.flows.simulate import template_refs
+    from anatomorph.tasks.store import Store
+    from anatomorph.tasks.simulate import core, task as st
+    from anatomorph.tasks.template_embed import core as ec
+    from anatomorph.tasks.template_embed.task import embed_all
 
     store = Store(a.cache)
     if a.tet_edge_mm:
@@ -181,7 +181,7 @@ def main(argv=None):
               f"{f'({cl[0]:+.2f}, {cl[1]:+.2f})':>18} {f'({cr[0]:+.2f}, {cr[1]:+.2f})':>18} {bdy:10.2f}",
               flush=True)
     if a.sheet:
-        from flows.simulate import simulate_model
+        from anatomorph.flows.simulate import simulate_model
 
         out = simulate_model(store, outs, "all")
         Path(a.sheet).write_bytes(store.get_bytes(out["sheet"]))

@@ -6,7 +6,7 @@ Usage::
         [--presets smile,brow_raise] [--cache DIR]
 
 For each model folder (made by ``anatomorph run``; resolved from the cache as
-``anatomorph simulate`` does, :func:`flows.cli._resolve_target`) the presets run twice
+``anatomorph simulate`` does, :func:`anatomorph.flows.api.resolve_target`) the presets run twice
 through the cached flow (:func:`flows.simulate.simulate_model`, canonical frame):
 
 ``flesh``   what ``anatomorph simulate`` now does: the remeshed tets (``model_tets``, the
@@ -71,7 +71,6 @@ import json
 import sys
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 
@@ -99,7 +98,7 @@ def outs_from_slot(store, folder: Path) -> dict:
     """The Refs of the run that made ``folder`` from the cache records its slot remembers
     (when ``anatomorph simulate`` refuses the folder because another engineer changed a
     step's code since it was built), checked against the folder's report.json."""
-    from tasks.steps import Step, _slot_path
+    from anatomorph.tasks.steps import Step, _slot_path
 
     rec = json.loads((folder / "run.json").read_text())
     slot = json.loads(_slot_path(store, rec["name"]).read_bytes())
@@ -119,13 +118,13 @@ def one_model(folder: Path, presets, cache=None) -> list[dict]:
     import meshio
 
     from bench.consistency import brow_bands, measure, template_vids
-    from flows.cli import _resolve_target
-    from flows.simulate import simulate_model
-    from tasks.store import Store
-    from tasks.errors import AnatomorphError
+    from anatomorph.flows.api import resolve_target
+    from anatomorph.flows.simulate import simulate_model
+    from anatomorph.tasks.store import Store
+    from anatomorph.tasks.errors import AnatomorphError
 
     try:
-        store, outs, rec = _resolve_target(SimpleNamespace(cache=cache), folder)
+        store, outs, rec = resolve_target(folder, cache)
     except AnatomorphError as e:
         if "not complete in the cache" not in str(e):
             raise

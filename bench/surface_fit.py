@@ -146,7 +146,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tasks.surface_morph import core, synthetic  # noqa: E402
+from anatomorph.tasks.surface_morph import core, synthetic  # noqa: E402
 
 FACE_LMS = ("nose_bridge", "nose_tip", "subnasale", "upper_lip", "lower_lip", "chin",
             "eye_inner_left", "eye_inner_right", "eye_outer_left", "eye_outer_right",
@@ -154,11 +154,11 @@ FACE_LMS = ("nose_bridge", "nose_tip", "subnasale", "upper_lip", "lower_lip", "c
 
 
 def load_template(store=None):
-    from tasks.steps import resolving
-    from tasks.store import Store
-    from tasks.sources.task import pin_params, sources
-    from tasks.template_bones.task import template_bones
-    from tasks.template_skin.task import template_skin
+    from anatomorph.tasks.steps import resolving
+    from anatomorph.tasks.store import Store
+    from anatomorph.tasks.sources.task import pin_params, sources
+    from anatomorph.tasks.template_bones.task import template_bones
+    from anatomorph.tasks.template_skin.task import template_skin
 
     store = store or Store()
     with resolving(store, "template"):
@@ -188,9 +188,9 @@ def prepare_template(V, F, fields, lvid, interior=False):
 
 def head_case(data, spec):
     import dataclasses
-    from tasks.clean.core import clean_mesh
-    from tasks.clean.levelset import shrinkwrap_levelset
-    from tasks.heads.core import make_head
+    from anatomorph.tasks.clean.core import clean_mesh
+    from anatomorph.tasks.clean.levelset import shrinkwrap_levelset
+    from anatomorph.tasks.heads.core import make_head
 
     h = make_head(data, spec)
     h0 = make_head(data, dataclasses.replace(spec, remesh_edge=None)) if spec.remesh_edge else h
@@ -205,19 +205,19 @@ def head_case(data, spec):
 
 
 def normal_fn_of(ls, T):
-    from tasks.surface_morph.task import levelset_fns
+    from anatomorph.tasks.surface_morph.task import levelset_fns
 
     return levelset_fns(ls, T)[0]
 
 
 def phi_fn_of(ls, T):
-    from tasks.surface_morph.task import levelset_fns
+    from anatomorph.tasks.surface_morph.task import levelset_fns
 
     return levelset_fns(ls, T)[1]
 
 
 def run_case(tpl, case, *, with_boxes=True, curv=None):
-    from tasks.curvature.core import stencil_curvature
+    from anatomorph.tasks.curvature.core import stencil_curvature
 
     V, F, fields, lvid, outer, curves, cons, system = tpl
     tc = synthetic.target_curves(curves, fields["hm08_vid"], case["hm0"], case["Vc0"])
@@ -301,7 +301,7 @@ def _run_pipeline(scan, out, extra=()):
     cache hit); returns the published folder."""
     import subprocess
 
-    cmd = [sys.executable, "-m", "flows.cli", "run", str(scan), "--out", str(out),
+    cmd = [sys.executable, "-m", "anatomorph.flows.cli", "run", str(scan), "--out", str(out),
            "--until", "surface_morph", *extra]
     r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     if r.returncode != 0:
@@ -314,7 +314,7 @@ def real_metrics(folder, scan, gt, lvid, outer, F):
     import json
     import trimesh
     from scipy.spatial import cKDTree
-    from tasks.store import decode_ply
+    from anatomorph.tasks.store import decode_ply
 
     upm = float(gt["target_units_per_mm"]) if gt else None
     Vs, _, fl = decode_ply((folder / "surface.ply").read_bytes())
@@ -360,7 +360,7 @@ def region_breakdown(folder, V, lvid, outer, upm=None):
     share of the summed distance, snapped n, snapped mean, unsnapped mean)`` in mm."""
     import json
     from scipy.spatial import cKDTree
-    from tasks.store import decode_ply
+    from anatomorph.tasks.store import decode_ply
 
     Vs, _, fl = decode_ply((folder / "surface.ply").read_bytes())
     Vh, Fh, _ = decode_ply((folder / "head.ply").read_bytes())
@@ -394,9 +394,9 @@ def region_breakdown(folder, V, lvid, outer, upm=None):
 def _target_phi(folder):
     """Target points (target frame) -> the target's shrink-wrap signed distance (canonical m)."""
     import json
-    from tasks.store import decode_npz
-    from tasks.clean.levelset import LevelSet
-    from tasks.surface_morph.task import levelset_fns
+    from anatomorph.tasks.store import decode_npz
+    from anatomorph.tasks.clean.levelset import LevelSet
+    from anatomorph.tasks.surface_morph.task import levelset_fns
 
     la = decode_npz((folder / "levelset.npz").read_bytes())
     ls = LevelSet(origin=np.asarray(la["origin"], np.float64),
@@ -429,7 +429,7 @@ def front_cut(scan, gt, dst, behind_cm=9.0):
 
 def gt_frame(gt, V, lvid):
     """Target -> canonical similarity fitted to the ground-truth landmarks (Umeyama)."""
-    from tasks.template_bones.core import similarity_fit
+    from anatomorph.tasks.template_bones.core import similarity_fit
 
     names = [k for k in FACE_LMS if k in gt["landmarks"] and lvid.get(k, -1) >= 0]
     s, R, t = similarity_fit(np.array([gt["landmarks"][k] for k in names], np.float64),
@@ -512,8 +512,8 @@ def main(argv=None):
     ap.add_argument("--interior", action="store_true",
                     help="curves through face interiors (Gibou crossings) instead of along edges")
     a = ap.parse_args(argv)
-    from tasks.heads.core import load_head_data, random_spec
-    from tasks.sources.core import acquire
+    from anatomorph.tasks.heads.core import load_head_data, random_spec
+    from anatomorph.tasks.sources.core import acquire
 
     V, F, fields, lvid = load_template()
     if a.real_only is not None:
@@ -564,9 +564,9 @@ def main(argv=None):
 
 def front_case(tpl, data):
     """Front-only cut (X > cut) of one HM08 head: completes to a whole head."""
-    from tasks.clean.core import clean_mesh
-    from tasks.clean.levelset import shrinkwrap_levelset
-    from tasks.heads.core import random_spec, make_head
+    from anatomorph.tasks.clean.core import clean_mesh
+    from anatomorph.tasks.clean.levelset import shrinkwrap_levelset
+    from anatomorph.tasks.heads.core import random_spec, make_head
 
     V, F, fields, lvid, outer, curves, cons, system = tpl
     spec = random_spec(1000, pose="identity", modifiers=data.modifiers)

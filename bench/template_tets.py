@@ -60,9 +60,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tasks.steps import resolving  # noqa: E402
-from tasks.store import Store  # noqa: E402
-from tasks.template_tets import core  # noqa: E402
+from anatomorph.tasks.steps import resolving  # noqa: E402
+from anatomorph.tasks.store import Store  # noqa: E402
+from anatomorph.tasks.template_tets import core  # noqa: E402
 
 
 def main(argv=None):
@@ -76,7 +76,7 @@ def main(argv=None):
                          "true, false (one fTetWild run on the whole domain, as before), or "
                          "both (each run twice: symmetric, then whole)")
     a = ap.parse_args(argv)
-    from flows.build_template import build_template
+    from anatomorph.flows.build_template import build_template
 
     store = Store(a.cache)
     with resolving(store, "template"):

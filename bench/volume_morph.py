@@ -80,12 +80,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tasks.steps import StepContext, resolving, run_context  # noqa: E402
-from tasks.store import Ref, Store  # noqa: E402
+from anatomorph.tasks.steps import StepContext, resolving, run_context  # noqa: E402
+from anatomorph.tasks.store import Ref, Store  # noqa: E402
 
 
 def template_refs(store):
-    from flows.build_template import template_steps
+    from anatomorph.flows.build_template import template_steps
     with resolving(store, "template"):
         return template_steps({})
 
@@ -94,7 +94,7 @@ def oracle_skin(V, F, hv, data, spec):
     """Morphed template skin for an HM08 head (module docstring)."""
     import scipy.sparse as sp
     import scipy.sparse.linalg as sla
-    from tasks.heads.core import NEUTRAL_SPEC, make_head
+    from anatomorph.tasks.heads.core import NEUTRAL_SPEC, make_head
 
     h0 = make_head(data, NEUTRAL_SPEC).V
     h1 = make_head(data, spec).V
@@ -124,7 +124,7 @@ def part1(store, skin_ref, systems):
 
 
 def _part1(store, V, F, systems):
-    from tasks.poisson import grid3d
+    from anatomorph.tasks.poisson import grid3d
     U = np.random.default_rng(0).normal(size=(len(V), 3)) * 1e-3
     print(f"\n1. grid systems over the template skin ({len(V)} vertices), 24 mm exterior band, "
           "3 right-hand sides")
@@ -135,7 +135,7 @@ def _part1(store, V, F, systems):
         mm, meth = spec.split(":")
         mm = float(mm)
         t0 = time.perf_counter()
-        from tasks.volume_morph.template_grid.task import DEFAULT_EXTERIOR_MM
+        from anatomorph.tasks.volume_morph.template_grid.task import DEFAULT_EXTERIOR_MM
         S = grid3d.build_grid_system(V, F, spacing=mm * 1e-3, method=meth,
                                      exterior_cells=int(np.ceil(DEFAULT_EXTERIOR_MM / mm)))
         t_build = time.perf_counter() - t0
@@ -171,13 +171,13 @@ def peak_rss_mb() -> float:
 
 def child(args):
     """One head's morph in this (fresh) process: the volume_morph step function."""
-    from tasks.volume_morph import task as vm
+    from anatomorph.tasks.volume_morph import task as vm
     store = Store(args.cache)
     refs = {k: Ref(**v) for k, v in json.loads(args.child).items()}
     t0 = time.perf_counter()
     if args.anew:   # factorising anew: build the default system here instead of loading it
-        from tasks.poisson import grid3d
-        from tasks.volume_morph.template_grid import task as tg
+        from anatomorph.tasks.poisson import grid3d
+        from anatomorph.tasks.volume_morph.template_grid import task as tg
         V, F, _ = store.load_mesh(refs["skin"])
         h = tg.DEFAULT_SPACING_MM
         vm._SYSTEM_MEMO[refs["system"].digest] = grid3d.build_grid_system(
@@ -192,9 +192,9 @@ def child(args):
 
 
 def part2(store, outs, n_heads, cache):
-    from tasks.heads.core import load_head_data, random_spec
-    from tasks.sources.core import acquire
-    from tasks.volume_morph.template_grid.task import template_grid_system
+    from anatomorph.tasks.heads.core import load_head_data, random_spec
+    from anatomorph.tasks.sources.core import acquire
+    from anatomorph.tasks.volume_morph.template_grid.task import template_grid_system
     t0 = time.perf_counter()
     with run_context(store, "template", mode="direct"):
         sysref = template_grid_system(skin=outs["skin"])

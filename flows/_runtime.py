@@ -168,3 +168,22 @@ def prefect_api() -> Iterator[str]:
         url = _SERVER.url
     with temporary_settings(updates={PREFECT_API_URL: url}):
         yield url
+
+
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever ``sys.stderr`` is at the time (tests swap it)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.stream = sys.stderr
+        super().emit(record)
+
+
+def setup_logging() -> None:
+    """The ``anatomorph`` logger's messages to stderr, bare (one line each)."""
+    log = logging.getLogger("anatomorph")
+    log.setLevel(logging.INFO)
+    log.propagate = False
+    if not any(isinstance(h, _StderrHandler) for h in log.handlers):
+        h = _StderrHandler()
+        h.setFormatter(logging.Formatter("%(message)s"))
+        log.addHandler(h)

@@ -29,7 +29,6 @@ to the terminal, and nothing is written to ``OUT/<name>/``. The others go on.
 
 from __future__ import annotations
 
-import argparse
 import html
 import io
 import json
@@ -72,7 +71,7 @@ def discover(folder: str | Path, *, recursive: bool = False,
     name (by relative path with ``recursive``). Hidden files and folders (``.*``), partial
     downloads (``*.part``, ``*.tmp``, ...), symlinked folders and anything under ``exclude``
     (e.g. the output folder and the cache when they lie inside ``folder``) are skipped."""
-    from tasks.ingest.core import SUPPORTED
+    from anatomorph.tasks.ingest.core import SUPPORTED
 
     root = Path(folder)
     excl = {Path(e).expanduser().resolve() for e in exclude}
@@ -106,7 +105,7 @@ def target_names(paths: Sequence[Path]) -> list[str]:
     OUT."""
     from collections import Counter
 
-    from tasks.export.publish import safe_name
+    from anatomorph.tasks.export.publish import safe_name
 
     base = [safe_name(p.stem) for p in paths]
     count = Counter(b.lower() for b in base)
@@ -139,16 +138,16 @@ def needs_compute(path: str, name: str, store, params: dict, until: str | None =
                   out: str | Path | None = None) -> bool:
     """Whether any step of this target is missing from the cache (a cache-only replay of
     the flow, no Prefect). A bad file counts as nothing to compute: it fails at once."""
-    from flows.build_model import build_model
-    from tasks.steps import NeedsCompute, resolving
-    from tasks.errors import InputError
-    from tasks.ingest.task import read_scan, scan_input
+    from anatomorph.flows.build_model import build_model
+    from anatomorph.tasks.steps import NeedsCompute, resolving
+    from anatomorph.tasks.errors import InputError
+    from anatomorph.tasks.ingest.task import read_scan, scan_input
 
     try:
         scan = scan_input(path)
     except InputError:
         return False
-    from flows.outdir import find_edits
+    from anatomorph.flows.outdir import find_edits
 
     edits = find_edits(Path(out) / name, scan.digest) if out is not None else {}
     try:
@@ -184,10 +183,10 @@ def _worker_init(queue, log_path: str) -> None:
         os.close(fd)
     except OSError:
         pass
-    from flows import cli
-    from tasks import limits as _limits
+    from anatomorph.flows import _runtime
+    from anatomorph.tasks import limits as _limits
 
-    cli._setup_logging()
+    _runtime.setup_logging()
     try:
         _limits.apply_memory_limit()  # --max-memory: per worker
     except Exception:  # a bad value was refused by the parent already
@@ -201,8 +200,8 @@ def _one_line(s: str) -> str:
 def run_target(job: dict) -> dict:
     """Run one target the way ``anatomorph run SCAN --name NAME`` does and describe the
     outcome (see :func:`_result`). Never raises for a failed target."""
-    from flows.cli import cmd_run
-    from tasks.errors import AnatomorphError
+    from anatomorph.flows import api
+    from anatomorph.tasks.errors import AnatomorphError
 
     if _QUEUE is not None:
         _QUEUE.put(("start", job["index"], time.time()))
@@ -212,16 +211,13 @@ def run_target(job: dict) -> dict:
         os.environ.pop("PREFECT_API_URL", None)
     out = Path(job["out"])
     errlog = out / f"{job['name']}.error.log"
-    ns = argparse.Namespace(scan=job["path"], name=job["name"], out=str(out), cache=job.get("cache"),
-                            set=list(job.get("set") or []), orchestrate=job.get("orchestrate", "auto"),
-                            until=job.get("until"), template=os.environ.get("ANATOMORPH_TEMPLATE", "default"))
     buf = io.StringIO()
     t0 = time.perf_counter()
     reason = tb = ""
-    from tasks import limits as _limits
+    from anatomorph.tasks import limits as _limits
 
     def last_words(msg: str) -> None:  # the step-time watchdog is about to end this process
-        from tasks.store import atomic_write_bytes
+        from anatomorph.tasks.store import atomic_write_bytes
 
         try:
             atomic_write_bytes(errlog, (f"{time.ctime()}\ntarget {job['name']} ({job['path']}) failed: "
@@ -235,7 +231,10 @@ def run_target(job: dict) -> dict:
     _limits.on_hard_exit = last_words
     try:
         with redirect_stdout(buf), redirect_stderr(buf):
-            cmd_run(ns)
+            api.build_model(job["path"], out, template=os.environ.get("ANATOMORPH_TEMPLATE", "default"),
+                            params=api.parse_set(list(job.get("set") or [])), until=job.get("until"),
+                            name=job["name"], cache=job.get("cache"),
+                            orchestrate=job.get("orchestrate", "auto"))
     except AnatomorphError as e:
         reason = _one_line(e)
     except MemoryError:
@@ -247,7 +246,7 @@ def run_target(job: dict) -> dict:
     finally:
         _limits.on_hard_exit = None
     seconds = time.perf_counter() - t0
-    from tasks.store import atomic_write_bytes
+    from anatomorph.tasks.store import atomic_write_bytes
 
     if reason:
         text = (f"{time.ctime()}\ntarget {job['name']} ({job['path']}) failed: {reason}\n\n"
@@ -339,7 +338,7 @@ def _execute(targets: list[Target], job_of: Callable[[Target], dict], jobs: int,
     first target that needs Prefect is submitted, and returns the API URL for them."""
     import multiprocessing as mp
 
-    from flows._runtime import state_dir
+    from anatomorph.flows._runtime import state_dir
 
     results: dict[int, dict] = {}
     by_index = {t.index: t for t in targets}
@@ -446,10 +445,10 @@ def run_target_dask(job: dict) -> dict:
     global _QUEUE, _DASK_READY
     with _DASK_LOCK:
         if not _DASK_READY:
-            from flows import _runtime, cli
+            from anatomorph.flows import _runtime
 
             _runtime.configure()
-            cli._setup_logging()
+            _runtime.setup_logging()
             _DASK_READY = True
         _QUEUE = _DaskNotices()
         try:
@@ -464,8 +463,8 @@ def _dask_client(address: str, jobs: int):
 
     from distributed import Client, LocalCluster
 
-    from flows._runtime import state_dir
-    from tasks.errors import AnatomorphError
+    from anatomorph.flows._runtime import state_dir
+    from anatomorph.tasks.errors import AnatomorphError
 
     if address == "local":
         scratch = state_dir() / "dask"
@@ -599,20 +598,20 @@ def run_batch(folder: str | Path, out: str | Path, *, jobs: int | None = None, c
               until: str | None = None) -> dict:
     """Run every scan in ``folder``; returns the summary (also written to OUT).
     ``dask``: a Dask scheduler address, or ``"local"`` (see :func:`_execute_dask`)."""
-    from flows import _runtime
-    from flows.build_model import STEPS
-    from flows.cli import _check_params, _parse_set
-    from tasks.store import Store, atomic_write_bytes
-    from tasks.errors import AnatomorphError
+    from anatomorph.flows import _runtime
+    from anatomorph.flows.build_model import STEPS
+    from anatomorph.flows.api import check_params, parse_set
+    from anatomorph.tasks.store import Store, atomic_write_bytes
+    from anatomorph.tasks.errors import AnatomorphError
 
     emit = emit or (lambda s: print(s, file=sys.stderr, flush=True))
-    from flows.build_template import TEMPLATE_STEPS
+    from anatomorph.flows.build_template import TEMPLATE_STEPS
 
-    from flows.build_template import profile_params
+    from anatomorph.flows.build_template import profile_params
 
-    params = _parse_set(list(sets))
-    _check_params(params, tuple(STEPS) + tuple(TEMPLATE_STEPS))
-    # what each worker's `anatomorph run` will use (flows/cli.py _params)
+    params = parse_set(list(sets))
+    check_params(params, tuple(STEPS) + tuple(TEMPLATE_STEPS))
+    # what each worker's build_model will use (flows/api.py resolve_params)
     run_params = profile_params(os.environ.get("ANATOMORPH_TEMPLATE", "default"), params)
     names_ok = {s.name for s in tuple(STEPS) + tuple(TEMPLATE_STEPS)}
     run_params = {k: v for k, v in run_params.items() if k in names_ok}
@@ -622,7 +621,7 @@ def run_batch(folder: str | Path, out: str | Path, *, jobs: int | None = None, c
     store = Store(cache) if cache else Store()
     paths = discover(folder, recursive=recursive, exclude=[out, store.root])
     if not paths:
-        from tasks.ingest.core import SUPPORTED
+        from anatomorph.tasks.ingest.core import SUPPORTED
 
         raise AnatomorphError(f"{folder}: no mesh files ({', '.join(SUPPORTED)}) in this folder"
                               + ("" if recursive else " (use --recursive for sub-folders)"))

@@ -21,25 +21,25 @@ from typing import Any, Mapping
 
 from prefect import flow
 
-from tasks.steps import FileInput
-from tasks.store import Ref
-from tasks.analysis.task import analysis
-from tasks.clean.task import clean, levelset
-from tasks.curvature.task import curvature
-from tasks.curves.task import curves
-from tasks.edits.task import curves_edit, landmarks_edit
-from tasks.headcut.task import headcut
-from tasks.ingest.task import ingest
-from tasks.landmarks.task import landmarks
-from tasks.orient.task import orient
-from tasks.surface_morph.task import surface_morph
-from tasks.volume_morph.task import volume_morph
-from tasks.collisions.task import collisions
-from tasks.remesh.task import remesh
-from tasks.ears_horns.task import ears_horns
-from tasks.export.model import export_model
-from tasks.sources.task import pin_params, sources
-from flows.build_template import template_params, template_steps
+from anatomorph.tasks.steps import FileInput
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.analysis.task import analysis
+from anatomorph.tasks.clean.task import clean, levelset
+from anatomorph.tasks.curvature.task import curvature
+from anatomorph.tasks.curves.task import curves
+from anatomorph.tasks.edits.task import curves_edit, landmarks_edit
+from anatomorph.tasks.headcut.task import headcut
+from anatomorph.tasks.ingest.task import ingest
+from anatomorph.tasks.landmarks.task import landmarks
+from anatomorph.tasks.orient.task import orient
+from anatomorph.tasks.surface_morph.task import surface_morph
+from anatomorph.tasks.volume_morph.task import volume_morph
+from anatomorph.tasks.collisions.task import collisions
+from anatomorph.tasks.remesh.task import remesh
+from anatomorph.tasks.ears_horns.task import ears_horns
+from anatomorph.tasks.export.model import export_model
+from anatomorph.tasks.sources.task import pin_params, sources
+from anatomorph.flows.build_template import template_params, template_steps
 
 #: Steps of the per-target DAG, in order; ``--set STEP.PARAM=VALUE`` names them.
 STEPS = (ingest, clean, headcut, levelset, orient, curvature, landmarks, landmarks_edit, analysis, curves,
@@ -56,7 +56,7 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
     "landmarks" / "curves" to a person's edited file (flows/outdir.py), which replaces
     that result for every step after it; ``until`` (one of :data:`UNTIL`) stops after that
     stage (the template is only needed from "curves" on)."""
-    from tasks.errors import AnatomorphError
+    from anatomorph.tasks.errors import AnatomorphError
 
     if until is not None and until not in UNTIL:
         raise AnatomorphError(f"--until: unknown stage {until!r} (stages: {', '.join(UNTIL)})")

@@ -14,16 +14,16 @@ from typing import Any, Mapping
 
 from prefect import flow
 
-from tasks.store import Ref
-from tasks.sources.task import pin_params, sources
-from tasks.surface_morph.task import template_surface_system
-from tasks.template_bones.task import template_bones
-from tasks.template_curves.task import template_curves
-from tasks.template_embed.task import template_embed
-from tasks.template_muscles.task import template_muscles
-from tasks.template_tets.task import template_tets
-from tasks.template_skin.task import template_skin
-from tasks.volume_morph.template_grid.task import template_grid_system
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.sources.task import pin_params, sources
+from anatomorph.tasks.surface_morph.task import template_surface_system
+from anatomorph.tasks.template_bones.task import template_bones
+from anatomorph.tasks.template_curves.task import template_curves
+from anatomorph.tasks.template_embed.task import template_embed
+from anatomorph.tasks.template_muscles.task import template_muscles
+from anatomorph.tasks.template_tets.task import template_tets
+from anatomorph.tasks.template_skin.task import template_skin
+from anatomorph.tasks.volume_morph.template_grid.task import template_grid_system
 
 #: Steps of the template DAG, in order (``--set STEP.PARAM=VALUE`` names them).
 TEMPLATE_STEPS = (sources, template_skin, template_bones, template_muscles, template_tets,
@@ -49,7 +49,7 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
 
 def profile_params(name: str, params: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
     """The profile's settings with ``params`` (from ``--set``) on top."""
-    from tasks.errors import AnatomorphError
+    from anatomorph.tasks.errors import AnatomorphError
 
     if name not in PROFILES:
         raise AnatomorphError(f"--template: unknown template {name!r} (known: {', '.join(PROFILES)})")

@@ -4,300 +4,68 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import os
 import sys
 import time
 import traceback
 from pathlib import Path
 
-from flows import _runtime
+from anatomorph.flows import _runtime, api
+from anatomorph.tasks.errors import AnatomorphError
 
 EXIT_OK, EXIT_FAIL, EXIT_INPUT = 0, 1, 2
 
 
-def _parse_set(items: list[str]) -> dict[str, dict]:
-    """``["clean.min_area_rel=1e-7", ...]`` -> ``{"clean": {"min_area_rel": 1e-7}}``."""
-    out: dict[str, dict] = {}
-    for item in items or []:
-        key, sep, raw = item.partition("=")
-        stepname, dot, param = key.partition(".")
-        if not sep or not dot or not stepname or not param:
-            raise SystemExit(f"anatomorph: error: --set takes STEP.PARAM=VALUE, got {item!r}")
-        try:
-            val = json.loads(raw)
-        except ValueError:
-            val = raw
-        out.setdefault(stepname, {})[param] = val
-    return out
+def _api_params(args) -> dict:
+    try:
+        return api.parse_set(getattr(args, "set", []))
+    except AnatomorphError as e:
+        raise SystemExit(f"anatomorph: error: {e}") from None
 
 
-def _check_params(params: dict, steps) -> None:
-    from tasks.errors import AnatomorphError
-
-    by_name = {s.name: s for s in steps}
-    for sname, kv in params.items():
-        if sname not in by_name:
-            raise AnatomorphError(f"--set: unknown step {sname!r} (steps: {', '.join(by_name)})")
-        sig = by_name[sname].signature.parameters
-        for k in kv:
-            if k not in sig or sig[k].kind is not sig[k].KEYWORD_ONLY:
-                opts = [n for n, p in sig.items() if p.kind is p.KEYWORD_ONLY]
-                raise AnatomorphError(f"--set: step {sname!r} has no parameter {k!r} "
-                                      f"(parameters: {', '.join(opts) or 'none'})")
-
-
-def _params(args, steps) -> dict:
-    """``--template`` settings with ``--set`` on top, checked against ``steps`` and the
-    template's steps."""
-    from flows.build_template import TEMPLATE_STEPS, profile_params
-
-    allowed = tuple(steps) + tuple(s for s in TEMPLATE_STEPS if s not in steps)
-    names = {s.name for s in allowed}
-    user = _parse_set(getattr(args, "set", []))
-    _check_params(user, allowed)
-    params = profile_params(getattr(args, "template", "default"), user)
-    return {k: v for k, v in params.items() if k in names}
-
-
-def _echo_event(ev) -> None:
-    why = f"  ({ev.why})" if ev.why and ev.status == "reused" else ""
-    print(f"  {ev.step:<10} {ev.status:<8} {ev.seconds:8.3f} s{why}", file=sys.stderr, flush=True)
-
-
-def _report(name: str, scan: str, fr, store, outs: dict) -> dict:
-    return {
-        "name": name,
-        "input": scan,
-        "orchestrated_by_prefect": fr.orchestrated,
-        "seconds": round(fr.seconds, 3),
-        "steps": [{"step": e.step, "status": e.status, "seconds": round(e.seconds, 4),
-                   "why": e.why, "outputs": e.outputs} for e in fr.events],
-        "clean": store.load_json(outs["clean_report"]),
-        "headcut": store.load_json(outs["headcut_report"]),
-        "orientation": _orientation_summary(store.load_json(outs["orientation"])),
-        "landmark_confidence": store.load_json(outs["landmarks"])["confidence"],
-        **({"analysis": store.load_json(outs["analysis_report"])} if outs.get("analysis_report") else {}),
-        **{k: store.load_json(outs[r]) for k, r in (("curves", "curves_report"), ("surface_morph", "surface_report"),
-                                                     ("volume_morph", "volume_report"),
-                                                     ("collisions", "collisions_report"),
-                                                     ("ears_horns", "ears_horns_report"),
-                                                     ("remesh", "remesh_report")) if outs.get(r) is not None},
-    }
-
-
-def _orientation_summary(o: dict) -> dict:
-    return {"confidence": o["confidence"], "scale_to_template": o["scale"],
-            "nose_tip": o["nose_tip"], "symmetry_plane_normal": o["plane_normal"]}
-
-
-def _run_target(args, flow_obj, kwargs: dict, name: str, scan_label: str, files, preflight=None,
-                *, scan_digest: str = "", kind: str = "run") -> int:
-    from flows.outdir import find_edits, write_run_record
-    from flows.runner import run_flow
-    from tasks.store import Store
-    from tasks.export.publish import publish, safe_name
-
-    store = Store(args.cache) if args.cache else Store()
-    out_name = safe_name(name)
-    folder = Path(args.out) / out_name
-    edits = find_edits(folder, scan_digest)
-    kwargs = {**kwargs, "edits": edits}
-    print(f"anatomorph: {out_name} ({scan_label}); cache {store.root}", file=sys.stderr, flush=True)
-    if edits:
-        print(f"anatomorph: using the edited {', '.join(sorted(edits))} in {folder}", file=sys.stderr)
-    fr = run_flow(flow_obj, kwargs, store=store, slot=f"{out_name}", orchestrate=args.orchestrate,
-                  on_event=_echo_event, preflight=preflight)
-    outs = fr.outputs
-    report = _report(out_name, scan_label, fr, store, outs)
-    edit_reps = {k: store.load_json(r) for k, r in sorted((outs.get("edit_reports") or {}).items())}
-    report["edited"] = {k: r["edited"] for k, r in edit_reps.items()}
-    report["edit_notes"] = {k: r["notes"] + ([] if r["edited"] else ["edited: nothing, nothing re-run"])
-                            for k, r in edit_reps.items()}
-    for k, r in edit_reps.items():
-        for n in report["edit_notes"][k]:
-            print(f"anatomorph: {k}: {n}", file=sys.stderr)
-    an = report.get("analysis") or {}
-    for w in an.get("warnings", []):
-        what = "needs review" if an.get("needs_review") else "warning"
-        print(f"anatomorph: WARNING: {out_name} {what}: {w}", file=sys.stderr)
-    # a file that changes nothing is no edit: later runs treat it as anatomorph's own
-    in_force = {k: v for k, v in edits.items() if k not in edit_reps or edit_reps[k]["edited"]}
-    # an edited file stays as the person wrote it (the store has the applied version)
-    keep = {f for f, key in files.items() if key in edits}
-    dest = publish(store, args.out, out_name,
-                   {**{fname: outs[key] for fname, key in files.items()
-                       if fname not in keep and outs.get(key) is not None},
-                    **dict(outs.get("model_files") or {})},
-                   report)
-    write_run_record(dest, scan=scan_label, scan_digest=scan_digest, name=out_name,
-                     params=kwargs.get("params", {}), edits=in_force, kind=kind, until=kwargs.get("until"))
-    if fr.flow_run_id:  # a Prefect flow run: the dashboard gets its summary, preview, step table
-        from flows.dashboard import publish_target_artifacts
-
-        publish_target_artifacts(fr.flow_run_id, report, store, outs)
-    n_reused = sum(e.status == "reused" for e in fr.events)
-    how = "Prefect" if fr.orchestrated else "cache only, no orchestration needed"
-    print(f"anatomorph: done in {fr.seconds:.2f} s: {len(fr.events) - n_reused} steps ran, "
-          f"{n_reused} reused ({how})", file=sys.stderr)
-    print(f"outputs: {dest}")
-    print(f"report:  {dest / 'report.html'}")
+def _print_outputs(res) -> int:
+    print(f"outputs: {res.folder}")
+    print(f"report:  {res.folder / 'report.html'}")
     return EXIT_OK
 
 
-#: user-facing files of a target run: file name -> output of the flow
-_TARGET_FILES = {"clean.ply": "clean", "head.ply": "head", "levelset.npz": "levelset",
-                 "landmarks.json": "landmarks", "orientation.json": "orientation",
-                 "curves.json": "curves", "curves.png": "curves_preview",
-                 "curves_2d.png": "curves_preview_2d", "surface.ply": "surface",
-                 "surface.png": "surface_preview", "analysis.png": "analysis_preview"}
-
-
 def cmd_run(args) -> int:
-    from flows.build_model import STEPS, build_model
-    from tasks.ingest.task import check_size, read_scan, scan_input
-
-    from tasks.errors import AnatomorphError, InputError
-
-    params = _params(args, STEPS)
-    scan = scan_input(args.scan)
-    name = args.name or Path(args.scan).stem
-    try:
-        return _run_target(args, build_model, {"scan": scan, "params": params,
-                                               "until": getattr(args, "until", None)}, name,
-                           str(Path(args.scan).resolve()), _TARGET_FILES, preflight=lambda: check_size(
-                               scan.path, len(read_scan(scan)[1]), **params.get("ingest", {})),
-                           scan_digest=scan.digest, kind="run")
-    except AnatomorphError as e:  # every one-line error names the file it is about
-        if args.scan in str(e) or scan.path in str(e) or (isinstance(e, InputError) and Path(e.path).is_file()):
-            raise
-        raise AnatomorphError(f"{args.scan}: {e}") from None
-
-
-def _demo_digest() -> str:
-    from tasks.store import canonical_json, sha256_bytes
-    from tasks.heads.task import DEMO_SPEC_DICT
-
-    return "demo:" + sha256_bytes(canonical_json(DEMO_SPEC_DICT))
+    return _print_outputs(api.build_model(args.scan, args.out, template=args.template, params=_api_params(args),
+                                          until=args.until, name=args.name, cache=args.cache,
+                                          orchestrate=args.orchestrate))
 
 
 def cmd_demo(args) -> int:
-    from flows.build_model import STEPS
-    from flows.demo import DEMO_STEPS, demo
-
-    params = _params(args, STEPS + DEMO_STEPS)
-    return _run_target(args, demo, {"params": params, "until": getattr(args, "until", None)},
-                       "demo", "built-in demo head",
-                       {"demo_head.ply": "demo_head", "truth.json": "truth", **_TARGET_FILES},
-                       scan_digest=_demo_digest(), kind="demo")
+    return _print_outputs(api.demo(args.out, template=args.template, params=_api_params(args),
+                                   until=args.until, cache=args.cache, orchestrate=args.orchestrate))
 
 
 def cmd_rerun(args) -> int:
-    """``anatomorph rerun OUT/<name>``: the run that made the folder, again, with the
-    person's edits of landmarks.json / curves.json (only what depends on them runs)."""
-    from flows.outdir import RUN_FILE, read_run_record
-    from tasks.errors import AnatomorphError
-
-    folder = Path(args.folder)
-    rec = read_run_record(folder)
-    if rec is None:
-        raise AnatomorphError(f"{folder}: no readable {RUN_FILE}; this is not an output folder made by "
-                              "`anatomorph run` (run that first)")
-    args.out = str(folder.parent)
-    args.name = rec.get("name") or folder.name
-    if folder.name != args.name:
-        raise AnatomorphError(f"{folder}: {RUN_FILE} belongs to target {args.name!r}; rerun its own folder")
-    args.set = [f"{s}.{k}={json.dumps(v)}" for s, kv in rec.get("params", {}).items() for k, v in kv.items()]
-    args.until = rec.get("until")
-    if rec.get("kind") == "demo":
-        return cmd_demo(args)
-    scan = rec.get("scan", "")
-    if not Path(scan).is_file():
-        raise AnatomorphError(f"{folder / RUN_FILE}: the scan it was made from, {scan}, is gone; run "
-                              f"`anatomorph run SCAN --out {args.out} --name {args.name}` with the scan")
-    args.scan = scan
-    return cmd_run(args)
-
-
-def _resolve_target(args, folder: Path):
-    """(store, outputs, run record) of the run that made ``folder``, from the cache only."""
-    from flows.outdir import RUN_FILE, find_edits, read_run_record
-    from tasks.steps import NeedsCompute, resolving
-    from tasks.store import Store
-    from tasks.errors import AnatomorphError
-
-    rec = read_run_record(folder)
-    if rec is None:
-        raise AnatomorphError(f"{folder}: no readable {RUN_FILE}; run `anatomorph run SCAN` first")
-    store = Store(args.cache) if args.cache else Store()
-    params = rec.get("params", {})
-    edits = find_edits(folder, rec.get("scan_digest", ""))
-    if rec.get("kind") == "demo":
-        from flows.demo import demo as flow_obj
-
-        kwargs = {"params": params, "edits": edits, "until": rec.get("until")}
-    else:
-        from flows.build_model import build_model as flow_obj
-        from tasks.ingest.task import scan_input
-
-        kwargs = {"scan": scan_input(rec["scan"]), "params": params, "edits": edits,
-                  "until": rec.get("until")}
-    with resolving(store, rec.get("name", folder.name)):
-        try:
-            outs = flow_obj.fn(**kwargs)
-        except NeedsCompute as e:
-            raise AnatomorphError(f"{folder}: the model is not complete in the cache (step {e.step}: "
-                                  f"{e.why}); run `anatomorph rerun {folder}` first") from None
-    return store, outs, rec
+    """``anatomorph rerun OUT/<name>``: see :func:`anatomorph.flows.api.rerun`."""
+    return _print_outputs(api.rerun(args.folder, template=args.template, cache=args.cache,
+                                    orchestrate=args.orchestrate))
 
 
 def cmd_simulate(args) -> int:
     """``anatomorph simulate OUT/<name> --preset P | --activations FILE [--jaw DEG]``."""
-    from flows.simulate import export_simulation, simulate_model
-    from tasks.simulate.task import load_activations_file
-
-    folder = Path(args.folder)
-    store, outs, rec = _resolve_target(args, folder)
-    if "model_tets" not in outs:
-        from tasks.errors import AnatomorphError
-
-        if rec.get("until"):
-            raise AnatomorphError(f"{folder}: the model was built only until {rec.get('until')}; run "
-                                  "`anatomorph run SCAN` without --until first")
-        raise AnatomorphError(f"{folder}: the run record has no remeshed flesh (model_tets); run "
-                              f"`anatomorph rerun {folder}` first")
-    # the exported flesh (model/flesh.vtu: the remeshed, quality-checked tets) with the
-    # morphed muscles, skin and joint; no embedding given: template_embed computes the
-    # muscle embedding and skin binding of these tets (cached)
-    refs = {"tets_npz": outs["model_tets"], "muscles": outs["model_muscles"],
-            "skin": outs["surface_canonical"], "joint": outs["model_joint"]}
-    if "template_skin" in outs:
-        refs["cap_skin"] = outs["template_skin"]  # its is_cap field: the neck cap nodes
-    T = store.load_json(outs["orientation"])["T_canonical_to_target"]
-    acts = load_activations_file(args.activations) if args.activations else None
-    preset = args.preset or ("smile" if acts is None else None)
-    label = preset or Path(args.activations).stem
-    print(f"anatomorph: simulate {label} on {folder}", file=sys.stderr, flush=True)
-    t0 = time.perf_counter()
-    res = simulate_model(store, refs, preset or None, activations=acts, jaw_deg=args.jaw,
-                         params={"simulate": {"to_target": T}}, mode="direct")
-    dest = folder / "simulate" / label
-    export_simulation(store, res, dest)
-    print(f"anatomorph: simulated in {time.perf_counter() - t0:.1f} s")
-    print(f"outputs: {dest}")
+    res = api.simulate(args.folder, args.preset or None, activations=args.activations, jaw_deg=args.jaw,
+                       cache=args.cache)
+    print(f"anatomorph: simulated in {res.seconds:.1f} s")
+    print(f"outputs: {res.folder}")
     return EXIT_OK
 
 
 def cmd_batch(args) -> int:
-    """``anatomorph batch DIR``: see :mod:`flows.batch`."""
-    from flows.batch import format_table, run_batch
+    """``anatomorph batch DIR``: see :mod:`anatomorph.flows.batch`."""
+    from anatomorph.flows.batch import format_table
 
     if args.jobs is not None and args.jobs < 1:
         raise SystemExit("anatomorph: error: --jobs must be at least 1")
     if getattr(args, "template", "default") != "default":
         os.environ["ANATOMORPH_TEMPLATE"] = args.template  # the workers read it
-    summary = run_batch(args.dir, args.out, jobs=args.jobs, cache=args.cache, sets=args.set, until=args.until,
-                        recursive=args.recursive, orchestrate=args.orchestrate, dask=args.dask)
+    summary = api.batch(args.dir, args.out, jobs=args.jobs, cache=args.cache, params=_api_params(args),
+                        until=args.until, recursive=args.recursive, orchestrate=args.orchestrate,
+                        dask=args.dask)
     out = Path(args.out)
     print(format_table(summary["targets"]), end="")
     print(f"index:   {out / 'index.html'}")
@@ -305,49 +73,9 @@ def cmd_batch(args) -> int:
     return summary["exit_code"]
 
 
-class _StderrHandler(logging.StreamHandler):
-    """Writes to whatever ``sys.stderr`` is at the time (tests swap it)."""
-
-    def emit(self, record: logging.LogRecord) -> None:
-        self.stream = sys.stderr
-        super().emit(record)
-
-
-def _setup_logging() -> None:
-    log = logging.getLogger("anatomorph")
-    log.setLevel(logging.INFO)
-    log.propagate = False
-    if not any(isinstance(h, _StderrHandler) for h in log.handlers):
-        h = _StderrHandler()
-        h.setFormatter(logging.Formatter("%(message)s"))
-        log.addHandler(h)
-
-
 def _template_outputs(args, *, build: bool):
-    from flows.build_template import TEMPLATE_STEPS, build_template
-    from flows.runner import run_flow
-    from tasks.steps import NeedsCompute, resolving
-    from tasks.store import Store
-
-    store = Store(args.cache) if args.cache else Store()
-    params = _params(args, TEMPLATE_STEPS)
-    if build:
-        print(f"anatomorph: template; cache {store.root}", file=sys.stderr, flush=True)
-        fr = run_flow(build_template, {"params": params}, store=store, slot="template",
-                      orchestrate=args.orchestrate, on_event=_echo_event)
-        n_reused = sum(e.status == "reused" for e in fr.events)
-        print(f"anatomorph: template ready in {fr.seconds:.1f} s: {len(fr.events) - n_reused} steps ran, "
-              f"{n_reused} reused", file=sys.stderr)
-        return store, fr.outputs, fr.events
-    with resolving(store, "template") as rc:
-        try:
-            outs = build_template.fn(params=params)
-        except NeedsCompute as e:
-            from tasks.errors import AnatomorphError
-
-            raise AnatomorphError(f"the template is not built (step {e.step}: {e.why}); "
-                                  "run `anatomorph template build`") from None
-    return store, outs, rc.events
+    return api.template_outputs(template=args.template, params=_api_params(args), cache=args.cache,
+                                build=build, orchestrate=getattr(args, "orchestrate", "auto"))
 
 
 def template_summary(store, outs: dict, events) -> dict:
@@ -426,11 +154,11 @@ def cmd_template_preview(args) -> int:
     teeth, tongue and muscles inside a cut-away skin), muscles.png (muscles on the skull)."""
     import numpy as np
 
-    from tasks.curves.preview import render_curves_png
-    from tasks.export.model import PART_FILES
-    from tasks.export.model_preview import anatomy_png
-    from tasks.template_embed.core import muscles_from_json
-    from tasks.template_muscles.preview import render_png
+    from anatomorph.tasks.curves.preview import render_curves_png
+    from anatomorph.tasks.export.model import PART_FILES
+    from anatomorph.tasks.export.model_preview import anatomy_png
+    from anatomorph.tasks.template_embed.core import muscles_from_json
+    from anatomorph.tasks.template_muscles.preview import render_png
 
     store, outs, _ = _template_outputs(args, build=False)
     out = Path(args.out).expanduser()
@@ -553,7 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "'local' for a local cluster of --jobs worker processes; the cache and OUT must "
                         "be on a file system every worker shares")
     b.set_defaults(func=cmd_batch)
-    from flows import dashboard, serve  # `anatomorph dashboard`, `anatomorph serve`
+    from anatomorph.flows import dashboard, serve  # `anatomorph dashboard`, `anatomorph serve`
 
     dashboard.add_parser(sub, [common])
     serve.add_parser(sub, [common, target])
@@ -609,10 +337,10 @@ def main(argv: list[str] | None = None) -> int:
     _runtime.configure(verbose=args.verbose)
     if args.wheels:
         os.environ["ANATOMORPH_WHEELS"] = str(Path(args.wheels).expanduser().resolve())
-    _setup_logging()
+    _runtime.setup_logging()
 
-    from tasks import limits as _limits
-    from tasks.errors import AnatomorphError
+    from anatomorph.tasks import limits as _limits
+    from anatomorph.tasks.errors import AnatomorphError
 
     saved_env = {k: os.environ.get(k) for k in (_limits.ENV_TIMEOUT, _limits.ENV_MEMORY)}
     saved_rlimit = None

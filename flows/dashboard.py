@@ -208,7 +208,7 @@ def _publish(flow_run_id: str, report: Mapping[str, Any], store, outs: Mapping[s
         items.append(ArtifactCreate(key=artifact_key(name, "preview"), type="image",
                                     description=f"preview of {name}", data=_data_uri(png),
                                     flow_run_id=UUID(str(flow_run_id))))
-    from flows._runtime import prefect_api
+    from anatomorph.flows._runtime import prefect_api
 
     with prefect_api(), get_client(sync_client=True) as client:  # the API the run reported to
         for a in items:
@@ -219,7 +219,7 @@ def _publish(flow_run_id: str, report: Mapping[str, Any], store, outs: Mapping[s
 # -- the dashboard command -------------------------------------------------------------
 
 def dashboard_database() -> Path:
-    from flows._runtime import state_dir
+    from anatomorph.flows._runtime import state_dir
 
     return state_dir() / "dashboard" / "prefect.db"
 
@@ -227,7 +227,7 @@ def dashboard_database() -> Path:
 def start_dashboard(port: int | None = DEFAULT_PORT):
     """Start the dashboard server (UI + API + services); returns the running
     :class:`~flows._runtime.LocalServer` (``.url`` the API, ``.ui_url`` the UI)."""
-    from flows._runtime import LocalServer
+    from anatomorph.flows._runtime import LocalServer
 
     srv = LocalServer(ui=True, port=port, database=dashboard_database(), log_name="dashboard.log")
     srv.start()
@@ -238,7 +238,7 @@ def cmd_dashboard(args) -> int:
     """``anatomorph dashboard``: run the dashboard in the foreground until Ctrl-C."""
     import socket
 
-    from tasks.errors import AnatomorphError
+    from anatomorph.tasks.errors import AnatomorphError
 
     port = args.port
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

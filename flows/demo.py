@@ -5,11 +5,11 @@ from __future__ import annotations
 
 from prefect import flow
 
-from flows.build_model import model_steps
-from tasks.steps import FileInput, current_run
-from tasks.store import Ref
-from tasks.heads.task import DEMO_SPEC_DICT, head
-from tasks.sources.task import pin_params, sources
+from anatomorph.flows.build_model import model_steps
+from anatomorph.tasks.steps import FileInput, current_run
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.heads.task import DEMO_SPEC_DICT, head
+from anatomorph.tasks.sources.task import pin_params, sources
 
 DEMO_STEPS = (sources, head)
 

@@ -18,8 +18,8 @@ import json
 import sys
 from pathlib import Path
 
-from tasks.steps import FileInput
-from tasks.store import atomic_write_bytes, sha256_file
+from anatomorph.tasks.steps import FileInput
+from anatomorph.tasks.store import atomic_write_bytes, sha256_file
 
 RUN_FILE = "run.json"
 #: editable file -> the flow's edit key

@@ -14,8 +14,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from tasks.steps import NeedsCompute, RunEvent, resolving, run_context
-from tasks.store import Store
+from anatomorph.tasks.steps import NeedsCompute, RunEvent, resolving, run_context
+from anatomorph.tasks.store import Store
 
 
 @dataclass
@@ -51,7 +51,7 @@ def run_flow(flow_obj: Any, kwargs: dict, *, store: Store, slot: str, orchestrat
                 return FlowRun(outs, rc.events, False, time.perf_counter() - t0)
     elif preflight:
         preflight()
-    from flows._runtime import prefect_api
+    from anatomorph.flows._runtime import prefect_api
 
     with prefect_api():
         with run_context(store, slot, on_event=on_event) as rc:

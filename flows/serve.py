@@ -45,7 +45,7 @@ def _batch_flow(dir: str, out: str, jobs: int | None = None, cache: str | None =
     from prefect.settings import PREFECT_API_URL
     from prefect.states import Completed, Failed
 
-    from flows.batch import format_table, run_batch
+    from anatomorph.flows.batch import format_table, run_batch
 
     url = PREFECT_API_URL.value()
     if url:  # the targets' flow runs go to the same server as this one
@@ -83,8 +83,8 @@ def publish_batch_artifacts(summary: dict) -> None:
     """A table artifact (one row per target) and a markdown summary on the current flow run."""
     from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
-    from flows.batch import _COLUMNS, _summary_rows
-    from flows.dashboard import artifact_key
+    from anatomorph.flows.batch import _COLUMNS, _summary_rows
+    from anatomorph.flows.dashboard import artifact_key
 
     rows = [dict(zip(_COLUMNS, r)) for r in _summary_rows(summary["targets"])]
     key = artifact_key(Path(summary["dir"]).name or "batch", "batch")
@@ -107,7 +107,7 @@ def deployment_name(folder: str | Path) -> str:
 def _check_cron(cron: str, timezone: str) -> None:
     from prefect.client.schemas.schedules import CronSchedule
 
-    from tasks.errors import AnatomorphError
+    from anatomorph.tasks.errors import AnatomorphError
 
     try:
         CronSchedule(cron=cron, timezone=timezone)
@@ -125,8 +125,8 @@ def serve(folder: str, out: str, *, cron: str, timezone: str = "UTC", name: str 
     from prefect.settings import PREFECT_API_URL, temporary_settings
     from prefect.types.entrypoint import EntrypointType
 
-    from flows._runtime import LocalServer, state_dir
-    from tasks.errors import AnatomorphError
+    from anatomorph.flows._runtime import LocalServer, state_dir
+    from anatomorph.tasks.errors import AnatomorphError
 
     _check_cron(cron, timezone)
     import signal

@@ -5,7 +5,7 @@ presets from ``templates/presets/``. Wiring only.
 For the CLI (``anatomorph simulate OUT/<name> --preset smile``) call
 :func:`simulate_model`::
 
-    from flows.simulate import simulate_model
+    from anatomorph.flows.simulate import simulate_model
     refs = simulate_model(store, model_refs, "smile")               # a preset
     refs = simulate_model(store, model_refs, None, activations={"zygomaticus_major": 1.0},
                           jaw_deg=5.0)                              # own activations
@@ -43,9 +43,9 @@ from typing import Any, Mapping
 
 from prefect import flow
 
-from tasks.store import Ref, Store
-from tasks.simulate.task import list_presets, load_preset, preset_sheet, simulate
-from tasks.template_embed.task import template_embed
+from anatomorph.tasks.store import Ref, Store
+from anatomorph.tasks.simulate.task import list_presets, load_preset, preset_sheet, simulate
+from anatomorph.tasks.template_embed.task import template_embed
 
 SIMULATE_STEPS = (template_embed, simulate, preset_sheet)
 
@@ -106,12 +106,12 @@ def template_refs(store: Store, params: Mapping[str, Mapping[str, Any]] | None =
     """The template Refs the simulation needs (``tets_npz``, ``muscles``, ``skin``,
     ``joint``, ``mirror``, ``landmarks``), from only the template steps that make them
     (``mode="resolve"``: from the cache, never computed)."""
-    from tasks.steps import run_context
-    from tasks.sources.task import pin_params, sources
-    from tasks.template_bones.task import template_bones
-    from tasks.template_muscles.task import template_muscles
-    from tasks.template_skin.task import template_skin
-    from tasks.template_tets.task import template_tets
+    from anatomorph.tasks.steps import run_context
+    from anatomorph.tasks.sources.task import pin_params, sources
+    from anatomorph.tasks.template_bones.task import template_bones
+    from anatomorph.tasks.template_muscles.task import template_muscles
+    from anatomorph.tasks.template_skin.task import template_skin
+    from anatomorph.tasks.template_tets.task import template_tets
 
     p = {k: dict(v) for k, v in (params or {}).items()}
     with run_context(store, "template", mode=mode):
@@ -134,7 +134,7 @@ def simulate_model(store: Store, refs: Mapping[str, Ref], preset: str | None = "
                    mode: str = "direct") -> dict:
     """Run one preset (or ``"all"``) on a model outside any Prefect flow (``mode`` as in
     :func:`tasks.steps.run_context`); returns the Refs described in the module docstring."""
-    from tasks.steps import run_context
+    from anatomorph.tasks.steps import run_context
 
     with run_context(store, "simulate", mode=mode):
         return simulate_steps(refs, preset, activations=activations, jaw_deg=jaw_deg, params=params)
@@ -150,7 +150,7 @@ def export_simulation(store: Store, refs: Mapping, out_dir) -> list:
     ``sheet.png``). Returns the written paths."""
     from pathlib import Path
 
-    from tasks.store import atomic_write_bytes
+    from anatomorph.tasks.store import atomic_write_bytes
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks.errors import MeshError
+from anatomorph.tasks.errors import MeshError
 
 __all__ = ["TET_FACES", "triangle_areas", "surface_moments", "closest_points", "closest_on_mesh", "barycentric", "edges", "segment_triangle_pairs",
            "components", "plane_section_z0", "profile_front_at"]

@@ -38,7 +38,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Iterator
 
-from tasks.errors import StepError
+from anatomorph.tasks.errors import StepError
 
 ENV_TIMEOUT = "ANATOMORPH_STEP_TIMEOUT"
 ENV_MEMORY = "ANATOMORPH_MAX_MEMORY"
@@ -65,7 +65,7 @@ def _env_number(name: str, what: str) -> tuple[str, float | None]:
     try:
         return raw, float(raw)
     except ValueError:
-        from tasks.errors import AnatomorphError
+        from anatomorph.tasks.errors import AnatomorphError
 
         raise AnatomorphError(f"{what}={raw!r}: not a number") from None
 
@@ -179,7 +179,7 @@ def memory_limit_gb() -> float | None:
     if v is None:
         return None
     if v <= 0:
-        from tasks.errors import AnatomorphError
+        from anatomorph.tasks.errors import AnatomorphError
 
         raise AnatomorphError(f"--max-memory must be above 0 GB, got {raw}")
     return v

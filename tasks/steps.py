@@ -39,8 +39,8 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any, Callable, Iterator, Mapping
 
-from tasks.store import Ref, Store, canonical_json, sha256_file
-from tasks.errors import StepError
+from anatomorph.tasks.store import Ref, Store, canonical_json, sha256_file
+from anatomorph.tasks.errors import StepError
 
 log = logging.getLogger("anatomorph")
 
@@ -264,7 +264,7 @@ class Step:
                 else:
                     why = explain(self._previous(store, rc.slot), comps)
                     log.info("  %-10s running  (%s)", self.name, why)
-                    from tasks.limits import step_guard
+                    from anatomorph.tasks.limits import step_guard
 
                     with step_guard(self.name):  # time limit, MemoryError -> one line
                         outs = self.fn(StepContext(self, store), **inputs)
@@ -299,7 +299,7 @@ class Step:
                 d = {"slot": slot}
             if d.get(self.name) != comps:
                 d[self.name] = comps
-                from tasks.store import atomic_write_bytes
+                from anatomorph.tasks.store import atomic_write_bytes
                 atomic_write_bytes(p, canonical_json(d))
 
     # -- Prefect
@@ -342,6 +342,7 @@ def _in_prefect_flow() -> bool:
 
 
 _TASKS_ROOT = Path(__file__).resolve().parent
+_PACKAGE = ["anatomorph", "tasks"]  # the import name of _TASKS_ROOT
 #: infrastructure modules whose edits must not invalidate every cached result (the
 #: package's own top-level ones, by path: a step folder may hold a file of the same name)
 _NOT_HASHED = {_TASKS_ROOT / n for n in ("store.py", "steps.py", "errors.py", "__init__.py")}
@@ -354,13 +355,13 @@ def _imported_files(path: Path) -> list[Path]:
     out = []
     for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
         names = []
-        if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "tasks":
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[:2] == _PACKAGE:
             names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
         elif isinstance(node, ast.Import):
-            names = [a.name for a in node.names if a.name.split(".")[0] == "tasks"]
+            names = [a.name for a in node.names if a.name.split(".")[:2] == _PACKAGE]
         for mod in names:
-            parts = mod.split(".")[1:]
-            if not parts:  # ``from tasks import x``: only x names a module
+            parts = mod.split(".")[2:]
+            if not parts:  # ``from anatomorph.tasks import x``: only x names a module
                 continue
             rel = Path(*parts)
             for cand in (_TASKS_ROOT / rel.with_suffix(".py"), _TASKS_ROOT / rel / "__init__.py"):

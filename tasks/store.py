@@ -37,7 +37,7 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
-from tasks.errors import AnatomorphError
+from anatomorph.tasks.errors import AnatomorphError
 
 ENV_CACHE = "ANATOMORPH_CACHE"
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)

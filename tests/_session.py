@@ -22,7 +22,7 @@ os.environ["ANATOMORPH_TEMPLATE"] = "coarse"
 # Tests never write into a real cache: the session gets its own store, whose sources/
 # links to the checkout's cache/sources so the pinned wheels are downloaded only once
 # per machine (CI: once per run).
-from tasks.store import default_root  # noqa: E402
+from anatomorph.tasks.store import default_root  # noqa: E402
 
 _SOURCES = Path(os.environ.get("ANATOMORPH_TEST_SOURCES") or default_root() / "sources")
 _SOURCES.mkdir(parents=True, exist_ok=True)
@@ -30,7 +30,7 @@ os.environ["ANATOMORPH_CACHE"] = str(_TMP / "cache")
 (_TMP / "cache").mkdir()
 (_TMP / "cache" / "sources").symlink_to(_SOURCES, target_is_directory=True)
 
-from flows import _runtime  # noqa: E402
+from anatomorph.flows import _runtime  # noqa: E402
 
 _runtime.configure()
 
@@ -62,11 +62,11 @@ def coarse_template():
     """Skin and bones of the default template, built once per session at a coarse bone
     grid (4 mm) into the session store: ``(store, outputs)`` (the muscle step's own tests
     build muscles from these)."""
-    from tasks.steps import run_context
-    from tasks.store import Store
-    from tasks.sources.task import pin_params, sources
-    from tasks.template_bones.task import template_bones
-    from tasks.template_skin.task import template_skin
+    from anatomorph.tasks.steps import run_context
+    from anatomorph.tasks.store import Store
+    from anatomorph.tasks.sources.task import pin_params, sources
+    from anatomorph.tasks.template_bones.task import template_bones
+    from anatomorph.tasks.template_skin.task import template_skin
 
     store = Store()
     with run_context(store, "template-coarse", mode="direct"):

@@ -64,7 +64,7 @@ def make_sphere():
 @pytest.fixture(scope="session")
 def face_models(sources_dir):
     """The face prior's two models from the pinned mediapipe wheel (tasks/faceprior)."""
-    from tasks.faceprior import models
+    from anatomorph.tasks.faceprior import models
 
     return models.load_models(sources_dir)
 
@@ -73,8 +73,8 @@ def face_models(sources_dir):
 def face_heads(sources_dir):
     """Two generated HM08 heads for the face prior: the neutral one in metres and a
     random one in a random pose, unit and scale."""
-    from tasks.heads.core import NEUTRAL_SPEC, load_head_data, make_head, random_spec
-    from tasks.sources.core import acquire
+    from anatomorph.tasks.heads.core import NEUTRAL_SPEC, load_head_data, make_head, random_spec
+    from anatomorph.tasks.sources.core import acquire
 
     data = load_head_data(acquire("anny", sources_dir))
     return [make_head(data, NEUTRAL_SPEC), make_head(data, random_spec(901, modifiers=data.modifiers))]

@@ -44,9 +44,9 @@ import math
 
 import numpy as np
 
-from tasks.faceprior import render as rnd
-from tasks.faceprior.core import AGREE_MM, MEDIAPIPE_INDEX, apply_transform, face_prior
-from tasks.faceprior.frame import PITCH_DEG, face_tilt
+from anatomorph.tasks.faceprior import render as rnd
+from anatomorph.tasks.faceprior.core import AGREE_MM, MEDIAPIPE_INDEX, apply_transform, face_prior
+from anatomorph.tasks.faceprior.frame import PITCH_DEG, face_tilt
 
 __all__ = ["STEP_DEG", "Check", "hypotheses", "check_frame", "confidence", "face_tilt", "suggest_frame",
            "AGREE_MM"]

@@ -7,8 +7,8 @@ import io
 
 import numpy as np
 
-from tasks.faceprior import render as rnd
-from tasks.faceprior.core import MEDIAPIPE_INDEX
+from anatomorph.tasks.faceprior import render as rnd
+from anatomorph.tasks.faceprior.core import MEDIAPIPE_INDEX
 
 
 def check_png(prior, landmarks_canonical: dict, *, title: str = "", label: str = "landmark rules") -> bytes:

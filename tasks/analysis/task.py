@@ -14,12 +14,12 @@ import json
 
 import numpy as np
 
-from tasks.steps import step
-from tasks.store import Ref
-from tasks.analysis import core
-from tasks.errors import InputError, MeshError, SourceError
-from tasks.faceprior.models import load_models
-from tasks.sources.task import sources_root
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.analysis import core
+from anatomorph.tasks.errors import InputError, MeshError, SourceError
+from anatomorph.tasks.faceprior.models import load_models
+from anatomorph.tasks.sources.task import sources_root
 
 #: the analysis confidence below which a run stops. bench/frames.py on the labelled
 #: development set: right results score 0.71 or more; a wrong frame, landmarks on the
@@ -102,7 +102,7 @@ def analysis(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, models: Ref, *,
            "landmarks_to_review": review, "landmarks_from_detector": swapped, "warnings": warnings, "models": mdl.label}
     out = {"report": ctx.store.put_json(rep)}
     if previews:
-        from tasks.analysis import preview
+        from anatomorph.tasks.analysis import preview
 
         out["preview"] = ctx.store.put_bytes(
             preview.check_png(chk.prior, {k: np.asarray(v, np.float64) for k, v in lm["canonical"].items()},

@@ -41,9 +41,9 @@ from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from tasks.clean.levelset import (LevelSet, _orient_outward, outer_face_mask,
+from anatomorph.tasks.clean.levelset import (LevelSet, _orient_outward, outer_face_mask,
                                   sample_normals, sample_phi, shrinkwrap_levelset)
-from tasks.errors import MeshError
+from anatomorph.tasks.errors import MeshError
 
 __all__ = ["CleanResult", "clean_mesh", "LevelSet", "shrinkwrap_levelset", "sample_phi",
            "sample_normals", "outer_face_mask", "boundary_edges", "is_watertight"]

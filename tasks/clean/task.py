@@ -3,9 +3,9 @@ shrink-wrapped level set later steps use for inversion tests and ears."""
 
 from __future__ import annotations
 
-from tasks.steps import step
-from tasks.store import Ref
-from tasks.clean import core
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.clean import core
 
 
 @step("clean", 1)

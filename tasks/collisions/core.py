@@ -46,7 +46,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from tasks.errors import MeshError
+from anatomorph.tasks.errors import MeshError
 
 __all__ = ["signed_distance", "side_of", "violations", "separate", "retract"]
 
@@ -137,13 +137,13 @@ def _needed(SV, SF, fn, X, F, owners, req, side, margin):
 
 
 def _unique_edges(F):
-    from tasks.geometry import edges as _edges
+    from anatomorph.tasks.geometry import edges as _edges
 
     return _edges(np.asarray(F, np.int64))
 
 
 def _dist_to(V, F, P):
-    from tasks.geometry import closest_points as _closest
+    from anatomorph.tasks.geometry import closest_points as _closest
 
     return _closest(V, F, np.asarray(P, np.float64).reshape(-1, 3))[0]
 
@@ -155,7 +155,7 @@ def crossings(SV, SF, X, F, *, skin_edges=None, edges=None):
     coarse part's facet cut by the skin between two skin vertices that clear it: no
     sample of the part sees that one). Only edges with an end closer to the other
     surface than the edge is long can cross it; the others are not tested."""
-    from tasks.geometry import segment_triangle_pairs as _seg_tri_pairs
+    from anatomorph.tasks.geometry import segment_triangle_pairs as _seg_tri_pairs
 
     X = np.asarray(X, np.float64)
     E = _unique_edges(F) if edges is None else edges
@@ -192,7 +192,7 @@ def _crossing_asks(SV, SF, fn, SVN, SE, X, F, E, side, margin):
     by the margin plus the depth of the crossing: the largest distance to the surface
     crossed of 9 points along the edge that lie on its wrong side (a skin fold or a
     long chord of a coarse cap pushed into a bone); ``(moves (n, 3), n_crossings)``."""
-    from tasks.template_tets.core import winding
+    from anatomorph.tasks.template_tets.core import winding
 
     a, b, c, d = crossings(SV, SF, X, F, skin_edges=SE, edges=E)
     ask = np.zeros_like(X)

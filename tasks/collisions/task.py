@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks.steps import step
-from tasks.store import Ref
-from tasks.collisions import core
-from tasks.errors import InputError, MeshError
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.collisions import core
+from anatomorph.tasks.errors import InputError, MeshError
 
 PART_KEYS = ("eye_l", "eye_r", "teeth_upper", "teeth_lower", "tongue")
 #: collision passes for the teeth (tasks.collisions.core.separate ``max_iter``)

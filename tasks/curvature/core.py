@@ -60,7 +60,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tasks.errors import MeshError
+from anatomorph.tasks.errors import MeshError
 
 __all__ = ["Curvature", "fold_stencil", "stencil_curvature"]
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks.steps import step
-from tasks.store import Ref
-from tasks.curvature import core
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.curvature import core
 
 
 def to_canonical(V: np.ndarray, T_target_to_canonical) -> np.ndarray:

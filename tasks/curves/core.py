@@ -18,7 +18,7 @@ import dataclasses
 
 import numpy as np
 
-from tasks.errors import MeshError
+from anatomorph.tasks.errors import MeshError
 
 #: the template's hard curves (moved by the 2D image method)
 EYE_CURVES = ("eye_upper_left", "eye_lower_left", "eye_upper_right", "eye_lower_right")
@@ -713,7 +713,7 @@ def transfer_hard_curves(system, tpl_corr: dict, tgt_corr: dict, tpl_hard: dict,
     tpl_hard : {name: (q, 2)} template hard curves in the image
     Returns ``({name: (P (k,3), face (k,), hit_frac, uv_target (q,2))}, warnings)``.
     """
-    from tasks.poisson import image2d
+    from anatomorph.tasks.poisson import image2d
     names = [k for k in tpl_corr if k in tgt_corr]
     if system is None:
         origin, h, shape = grid
@@ -865,7 +865,7 @@ def build_template_curves(V, F, L, eyeV, eyeF, face_mirror, defs):
     defs : parsed templates/curves.json
     Returns ``(curves {name: record}, image dict (JSON-able), ImageSystem, warnings)``.
     """
-    from tasks.poisson import image2d
+    from anatomorph.tasks.poisson import image2d
     V = np.asarray(V, np.float64)
     F = np.asarray(F, np.int64)
     sp = float(defs.get("spacing_mm", 2.0)) * 1e-3
@@ -969,7 +969,7 @@ def detect_curves(V, F, L, tpl_curves, image, system=None, *, confidence=None, m
 
 def image_system_from_arrays(d: dict):
     """The template's ImageSystem from its stored NPZ arrays (scalars come back as (1,))."""
-    from tasks.poisson.image2d import ImageSystem
+    from anatomorph.tasks.poisson.image2d import ImageSystem
     d = dict(d)
     for k in ("h", "n_crossings", "K_method"):
         a = np.asarray(d[k])

@@ -22,7 +22,7 @@ _VIEWS = {
 
 def _colours(names):
     """A fixed colour per curve name (the same curve has the same colour in every image)."""
-    from tasks.curves.core import CURVE_NAMES
+    from anatomorph.tasks.curves.core import CURVE_NAMES
     cm = plt.get_cmap("tab20")
     order = list(CURVE_NAMES) + sorted(set(names) - set(CURVE_NAMES))
     return {k: cm(order.index(k) % 20) for k in names}

@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks.steps import step
-from tasks.store import Ref
-from tasks.curvature.task import to_canonical
-from tasks.curves import core
-from tasks.errors import InputError, MeshError
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.curvature.task import to_canonical
+from anatomorph.tasks.curves import core
+from anatomorph.tasks.errors import InputError, MeshError
 
 
 def _with_points(curves: dict, T_c2t) -> dict:
@@ -86,7 +86,7 @@ def curves(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, template_curves: Re
                                                  "canonical: canonical frame)", "curves": C})
     out["report"] = ctx.store.put_json({"curves": report, "warnings": warn})
     if previews:
-        from tasks.curves import preview
+        from anatomorph.tasks.curves import preview
         out["preview"] = ctx.store.put_bytes(preview.render_curves_png(Vc, F, {k: c["canonical"] for k, c in C.items()}, L),
                                              "png", "png")
         if transfer is not None:

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks.errors import MeshError
+from anatomorph.tasks.errors import MeshError
 
 __all__ = ["grid_points", "box_mask", "flood_fill", "region_surface", "ear_region", "EarRegion"]
 
@@ -95,7 +95,7 @@ def ear_region(phi, origin, spacing, T_target_to_canonical, skin_V, skin_F, boxe
     """
     from scipy import ndimage
 
-    from tasks.template_tets.core import winding
+    from anatomorph.tasks.template_tets.core import winding
 
     phi = np.asarray(phi)
     T = np.asarray(T_target_to_canonical, np.float64)

@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks.steps import step
-from tasks.store import Ref
-from tasks.ears_horns import core
-from tasks.errors import InputError
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.ears_horns import core
+from anatomorph.tasks.errors import InputError
 
 
 @step("ears_horns", 1)

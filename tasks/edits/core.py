@@ -25,8 +25,8 @@ import json
 
 import numpy as np
 
-from tasks.errors import MeshError  # noqa: F401  (re-exported for callers)
-from tasks.geometry import barycentric, closest_on_mesh  # noqa: F401  (used below; re-exported)
+from anatomorph.tasks.errors import MeshError  # noqa: F401  (re-exported for callers)
+from anatomorph.tasks.geometry import barycentric, closest_on_mesh  # noqa: F401  (used below; re-exported)
 
 #: largest distance (canonical metres) of an edited point from the target surface
 MAX_OFF_SURFACE = 0.01

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tasks.steps import FileInput, step
-from tasks.store import Ref, sha256_bytes
-from tasks.curvature.task import to_canonical
-from tasks.edits import core
-from tasks.errors import InputError, MeshError
+from anatomorph.tasks.steps import FileInput, step
+from anatomorph.tasks.store import Ref, sha256_bytes
+from anatomorph.tasks.curvature.task import to_canonical
+from anatomorph.tasks.edits import core
+from anatomorph.tasks.errors import InputError, MeshError
 
 
 def read_edit(edited: FileInput):
@@ -75,7 +75,7 @@ def curves_edit(ctx, curves: Ref, edited: FileInput, mesh: Ref, orientation: Ref
     added or deleted; curves deleted), validated against the head mesh and every point put
     back onto it (tasks/curves/task.py ``apply_edit``; the detected artifact itself when
     nothing changed); ``report``: the curves that changed and the lists recomputed."""
-    from tasks.curves.task import apply_edit
+    from anatomorph.tasks.curves.task import apply_edit
 
     name = Path(edited.path).name
     obj, notes = core.reconcile_curve_lists(read_edit(edited), what=name)

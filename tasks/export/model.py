@@ -42,10 +42,10 @@ import json
 
 import numpy as np
 
-from tasks.steps import _code_hash, step
-from tasks.store import Ref, canonical_json, encode_ply
-from tasks.errors import InputError, MeshError
-from tasks.surface_morph.core import self_intersecting_faces
+from anatomorph.tasks.steps import _code_hash, step
+from anatomorph.tasks.store import Ref, canonical_json, encode_ply
+from anatomorph.tasks.errors import InputError, MeshError
+from anatomorph.tasks.surface_morph.core import self_intersecting_faces
 
 #: template parts NPZ prefix -> exported file stem
 PART_FILES = {"eye_l": "eye_left", "eye_r": "eye_right", "teeth_upper": "teeth_upper",
@@ -157,9 +157,9 @@ def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: 
     volume morph's, whose template connectivity takes ``embed``); ``template``: the
     template's Refs (their digests go into ``model.json``); ``ears``: optional mesh of
     the ears/horns (already part of the flesh when remeshed together)."""
-    from tasks.template_tets import core as tets_core
-    from tasks.template_tets.task import vtu_bytes
-    from tasks.export.model_preview import anatomy_png
+    from anatomorph.tasks.template_tets import core as tets_core
+    from anatomorph.tasks.template_tets.task import vtu_bytes
+    from anatomorph.tasks.export.model_preview import anatomy_png
 
     st = ctx.store
     ori = st.load_json(orientation)

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping
 from urllib.parse import quote
 
-from tasks.store import Ref, Store, atomic_write_bytes, canonical_json
+from anatomorph.tasks.store import Ref, Store, atomic_write_bytes, canonical_json
 
 _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
 

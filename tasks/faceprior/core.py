@@ -44,8 +44,8 @@ import math
 
 import numpy as np
 
-from tasks.errors import MeshError
-from tasks.faceprior import render as rnd
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.faceprior import render as rnd
 
 __all__ = [
     "MEDIAPIPE_INDEX",

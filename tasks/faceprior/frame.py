@@ -11,8 +11,8 @@ import math
 
 import numpy as np
 
-from tasks.faceprior.core import MEDIAPIPE_INDEX, face_prior
-from tasks.geometry import surface_moments
+from anatomorph.tasks.faceprior.core import MEDIAPIPE_INDEX, face_prior
+from anatomorph.tasks.geometry import surface_moments
 
 __all__ = ["PITCH_DEG", "EYES", "MOUTH", "face_tilt", "eyes_mouth", "axis_frames", "similarity",
            "inertia_axes", "best_axis_frame"]

@@ -20,8 +20,8 @@ import dataclasses
 import json
 from pathlib import Path, PurePosixPath
 
-from tasks.errors import SourceError
-from tasks.sources import core as sources
+from anatomorph.tasks.errors import SourceError
+from anatomorph.tasks.sources import core as sources
 
 __all__ = ["Models", "DETECTOR", "LANDMARKER", "SOURCE", "load_models", "models_from_tree"]
 

@@ -40,7 +40,7 @@ import math
 
 import numpy as np
 
-from tasks.errors import MeshError
+from anatomorph.tasks.errors import MeshError
 
 __all__ = [
     "View",

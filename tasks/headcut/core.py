@@ -48,8 +48,8 @@ from scipy.ndimage import gaussian_filter1d
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from tasks.errors import MeshError
-from tasks.geometry import surface_moments, triangle_areas as _areas
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.geometry import surface_moments, triangle_areas as _areas
 
 __all__ = ["HeadCut", "extract_head", "girth_profile", "keep_all", "cut_plane"]
 

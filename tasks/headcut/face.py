@@ -30,9 +30,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks.faceprior.core import MEDIAPIPE_INDEX
-from tasks.faceprior.frame import best_axis_frame, inertia_axes
-from tasks.headcut.core import HeadCut, _areas, _long_axis, _samples, cut_plane, girth_profile, keep_all
+from anatomorph.tasks.faceprior.core import MEDIAPIPE_INDEX
+from anatomorph.tasks.faceprior.frame import best_axis_frame, inertia_axes
+from anatomorph.tasks.headcut.core import HeadCut, _areas, _long_axis, _samples, cut_plane, girth_profile, keep_all
 
 __all__ = ["face_checked", "face_evidence", "find_face", "MIN_FACE_SCORE", "WINDOWS",
            "NECK_WINDOW", "KEEP_ALL_FRAC", "HEAD_RMS_M"]

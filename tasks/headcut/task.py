@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from tasks.steps import step
-from tasks.store import Ref
-from tasks.headcut import core
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.headcut import core
 
 
 @step("headcut", 2)
@@ -30,10 +30,10 @@ def headcut(ctx, mesh: Ref, clean_maps: Ref | None = None, models: Ref | None = 
                               neck_ratio=neck_ratio, min_head_frac=min_head_frac,
                               max_head_frac=max_head_frac, filled=filled)
         if r.cut and models is not None and face_check:
-            from tasks.errors import InputError, SourceError
-            from tasks.faceprior.models import load_models
-            from tasks.headcut import face
-            from tasks.sources.task import sources_root
+            from anatomorph.tasks.errors import InputError, SourceError
+            from anatomorph.tasks.faceprior.models import load_models
+            from anatomorph.tasks.headcut import face
+            from anatomorph.tasks.sources.task import sources_root
 
             try:
                 mdl = load_models(sources_root(ctx.store))

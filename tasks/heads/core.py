@@ -37,11 +37,12 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks.geometry import components as _components, plane_section_z0 as _plane_section, \
+from anatomorph.templates import template_file
+from anatomorph.tasks.geometry import components as _components, plane_section_z0 as _plane_section, \
     profile_front_at as _profile_front_at
 
-from tasks.errors import MeshError, SourceError
-from tasks.heads import hm08
+from anatomorph.tasks.errors import MeshError, SourceError
+from anatomorph.tasks.heads import hm08
 
 __all__ = [
     "LANDMARK_NAMES",
@@ -71,7 +72,7 @@ NECK_CUT_BELOW_CHIN_DM = 0.30  # neck-cut plane: 3 cm below the chin vertex on t
 HEAD_TARGET_FOLDERS = (
     "head", "nose", "chin", "mouth", "ears", "eyes", "eyebrows", "forehead", "cheek", "neck",
 )
-_LANDMARK_JSON = Path(__file__).resolve().parents[2] / "templates" / "hm08_landmarks.json"
+_LANDMARK_JSON = template_file("hm08_landmarks.json")
 
 # suffix pairs of MakeHuman "min|max" modifiers (negative weight -> min target)
 _OPPOSITES = (

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks.errors import MeshError, SourceError
+from anatomorph.tasks.errors import MeshError, SourceError
 
 __all__ = [
     "R_HM_TO_CANON",

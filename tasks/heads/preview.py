@@ -17,8 +17,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.collections import PolyCollection  # noqa: E402
 
-from tasks.heads import core  # noqa: E402
-from tasks.sources.core import acquire  # noqa: E402
+from anatomorph.tasks.heads import core  # noqa: E402
+from anatomorph.tasks.sources.core import acquire  # noqa: E402
 
 
 def _panel(ax, V, F, L, view, title):

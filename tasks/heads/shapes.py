@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from tasks.heads.core import _random_rotation
+from anatomorph.tasks.heads.core import _random_rotation
 
 __all__ = ["POSE_UNITS", "random_pose", "ellipsoid_sdf_union", "sdf_mesh", "animal_shape",
            "animal_head_shape"]

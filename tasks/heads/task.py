@@ -7,13 +7,14 @@ import dataclasses
 import json
 from pathlib import Path
 
-from tasks.steps import step
-from tasks.store import Ref
-from tasks.heads import core
-from tasks.sources import core as sources_core
-from tasks.sources.task import sources_root
+from anatomorph.templates import template_file
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.heads import core
+from anatomorph.tasks.sources import core as sources_core
+from anatomorph.tasks.sources.task import sources_root
 
-_LANDMARKS = str(Path(__file__).resolve().parents[2] / "templates" / "hm08_landmarks.json")
+_LANDMARKS = str(template_file("hm08_landmarks.json"))
 
 #: the demo head's spec, as the JSON parameter the step takes
 DEMO_SPEC_DICT = json.loads(core.DEMO_SPEC.to_json())

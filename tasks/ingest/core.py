@@ -13,7 +13,7 @@ import os
 
 import numpy as np
 
-from tasks.errors import MeshError
+from anatomorph.tasks.errors import MeshError
 
 SUPPORTED = (".obj", ".ply", ".stl", ".off", ".glb")
 

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tasks.steps import FileInput, step
-from tasks.store import sha256_bytes
-from tasks.errors import InputError, MeshError
-from tasks.ingest import core
+from anatomorph.tasks.steps import FileInput, step
+from anatomorph.tasks.store import sha256_bytes
+from anatomorph.tasks.errors import InputError, MeshError
+from anatomorph.tasks.ingest import core
 
 
 def scan_input(path: str | Path) -> FileInput:

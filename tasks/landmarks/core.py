@@ -147,7 +147,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
-from tasks.errors import MeshError
+from anatomorph.tasks.errors import MeshError
 
 __all__ = ["Landmark", "LANDMARK_NAMES", "detect_landmarks", "profile_loops", "HAND_HINT"]
 
@@ -401,7 +401,7 @@ def _concave_corner(prof, ids, y_max):
 def _reference_tip_y():
     """Height of the nose tip of orient's reference profile (canonical m), or None."""
     try:
-        from tasks.orient.core import REFERENCE_PROFILE
+        from anatomorph.tasks.orient.core import REFERENCE_PROFILE
         return float(REFERENCE_PROFILE["nose_tip"][1])
     except Exception:  # noqa: BLE001 - orient's reference missing or broken: no prior
         return None
@@ -696,7 +696,7 @@ def detect_landmarks(V, F, *, curvature=None, profile=None, filled=None, seeds=N
 
     # ---- curvature
     if curvature is None:
-        from tasks.curvature.core import stencil_curvature
+        from anatomorph.tasks.curvature.core import stencil_curvature
         curvature = stencil_curvature(V, F)
     ks = np.nan_to_num(np.asarray(curvature.abs_sum, dtype=np.float64), nan=0.0)
     # *symmetrise the feature measure across Z = 0 (mirror nearest vertex): the stencil walk

@@ -46,8 +46,8 @@ import math
 
 import numpy as np
 
-from tasks.faceprior.core import AGREE_MM, MEDIAPIPE_INDEX
-from tasks.geometry import closest_on_mesh
+from anatomorph.tasks.faceprior.core import AGREE_MM, MEDIAPIPE_INDEX
+from anatomorph.tasks.geometry import closest_on_mesh
 
 __all__ = ["PAIRS", "FACE_MIN", "MAX_REPLACED", "MAX_DEPTH_MM", "DetectorPoint", "detector_points",
            "front_depth_mm", "reconcile", "NOSE_SEEDS", "detect_with_detector"]
@@ -210,7 +210,7 @@ def detect_with_detector(V: np.ndarray, F: np.ndarray, points_canonical: np.ndar
     (468, 3) points there, or None for the rules alone; ``rules``: the other arguments of
     :func:`tasks.landmarks.core.detect_landmarks`. Returns ``(landmarks, rule_landmarks,
     agreement)`` (``agreement`` None without the detector)."""
-    from tasks.landmarks.core import detect_landmarks
+    from anatomorph.tasks.landmarks.core import detect_landmarks
 
     if points_canonical is None:
         lm = detect_landmarks(V, F, **rules)

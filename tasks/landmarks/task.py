@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks.steps import step
-from tasks.store import Ref
-from tasks.curvature.core import Curvature
-from tasks.curvature.task import to_canonical
-from tasks.landmarks import core, detector
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.curvature.core import Curvature
+from anatomorph.tasks.curvature.task import to_canonical
+from anatomorph.tasks.landmarks import core, detector
 
 
 def filled_faces(clean_orig_fid, head_orig_fid):
@@ -38,7 +38,7 @@ def landmarks(ctx, mesh: Ref, orientation: Ref, curvature: Ref, profile: Ref,
     it where they disagree and the detector is sure (:mod:`tasks.landmarks.detector`).
     The JSON then also holds ``rule_canonical`` (the rules' own points, what the analysis
     check compares with the detector), ``agreement`` per landmark and ``face_evidence``."""
-    from tasks.errors import InputError, MeshError
+    from anatomorph.tasks.errors import InputError, MeshError
     V, F, _ = ctx.store.load_mesh(mesh)
     filled = None
     if clean_maps is not None and head_maps is not None:
@@ -86,10 +86,10 @@ def landmarks(ctx, mesh: Ref, orientation: Ref, curvature: Ref, profile: Ref,
 def _detector(ctx, V, F, T):
     """The face detector's 468 points (canonical frame) in the found frame and its face
     evidence."""
-    from tasks.errors import InputError, MeshError, SourceError
-    from tasks.faceprior.core import face_prior
-    from tasks.faceprior.models import load_models
-    from tasks.sources.task import sources_root
+    from anatomorph.tasks.errors import InputError, MeshError, SourceError
+    from anatomorph.tasks.faceprior.core import face_prior
+    from anatomorph.tasks.faceprior.models import load_models
+    from anatomorph.tasks.sources.task import sources_root
 
     try:
         mdl = load_models(sources_root(ctx.store))

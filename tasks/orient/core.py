@@ -68,9 +68,9 @@ from scipy.optimize import minimize
 from scipy.signal import find_peaks
 from scipy.spatial import cKDTree
 
-from tasks.errors import MeshError
-from tasks.geometry import surface_moments
-from tasks.orient.shape_model import fit_shape_model, load_shape_model, rodrigues
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.geometry import surface_moments
+from anatomorph.tasks.orient.shape_model import fit_shape_model, load_shape_model, rodrigues
 
 __all__ = ["Orientation", "orient", "thin_shell_inertia", "symmetry_error", "plane_section",
            "profile_loop", "sample_surface", "REFERENCE_PROFILE", "reference_profile_from_head",
@@ -82,7 +82,7 @@ HAND_HINT = ("supply the landmarks by hand: write OUT/<name>/landmarks.json ({\"
 
 
 def _load_reference():
-    from tasks.orient.reference_profile import REFERENCE as d
+    from anatomorph.tasks.orient.reference_profile import REFERENCE as d
 
     return {"P": np.asarray(d["profile"], dtype=np.float64),
             "nose_tip": np.asarray(d["nose_tip"], dtype=np.float64),

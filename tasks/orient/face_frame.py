@@ -53,14 +53,14 @@ import numpy as np
 from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
-from tasks.errors import MeshError
-from tasks.faceprior import render as rnd
-from tasks.faceprior.core import MEDIAPIPE_INDEX, face_prior
-from tasks.faceprior.frame import (EYES, MOUTH, PITCH_DEG, axis_frames, best_axis_frame,
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.faceprior import render as rnd
+from anatomorph.tasks.faceprior.core import MEDIAPIPE_INDEX, face_prior
+from anatomorph.tasks.faceprior.frame import (EYES, MOUTH, PITCH_DEG, axis_frames, best_axis_frame,
                                    eyes_mouth, similarity)
-from tasks.orient.core import (FACE_MODEL_X, SHAPE_MODEL, Orientation, profile_loop, sample_surface,
+from anatomorph.tasks.orient.core import (FACE_MODEL_X, SHAPE_MODEL, Orientation, profile_loop, sample_surface,
                                symmetry_error, thin_shell_inertia)
-from tasks.orient.shape_model import fit_shape_model
+from anatomorph.tasks.orient.shape_model import fit_shape_model
 
 __all__ = ["FaceFrame", "frame_from_face", "axis_frames", "MIN_FACE_SCORE", "MAX_MIRROR_REL",
            "MAX_MIDLINE_REL", "EYE_MOUTH_RANGE", "TEMPLATE_SPREAD", "SCALE_RANGE"]

@@ -138,5 +138,5 @@ REFERENCE = {'centroid': [0.001475, -0.001363],
              [-0.08046, -0.113068], [-0.081694, -0.115217], [-0.082928, -0.117365],
              [-0.084163, -0.119514], [-0.085397, -0.121663], [-0.086631, -0.123811],
              [-0.087865, -0.12596]],
- 'source': 'tasks.heads NEUTRAL_SPEC skin, Z = 0 section (canonical metres); regenerate with '
-           'tasks.orient.core.reference_profile_from_head'}
+ 'source': 'anatomorph.tasks.heads NEUTRAL_SPEC skin, Z = 0 section (canonical metres); regenerate with '
+           'anatomorph.tasks.orient.core.reference_profile_from_head'}

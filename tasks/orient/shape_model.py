@@ -39,7 +39,7 @@ def build_shape_model(data, *, n_heads: int = 400, n_points: int = 800, n_modes:
     "Mn": (k, 3), "vid": (k,)}`` (canonical metres; ``vid`` HM08 head-skin vertex ids)."""
     from scipy.spatial import cKDTree
 
-    from tasks.heads import core as heads
+    from anatomorph.tasks.heads import core as heads
 
     neu = heads.make_head(data, heads.NEUTRAL_SPEC)
     ns = neu.n_skin
@@ -92,7 +92,7 @@ def encode_model(m: dict) -> str:
 def load_shape_model() -> dict | None:
     """The stored model as float64 arrays, or None if the data module is missing."""
     try:
-        from tasks.orient import shape_model_data as d
+        from anatomorph.tasks.orient import shape_model_data as d
     except ImportError:  # pragma: no cover
         return None
 

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from tasks.steps import step
-from tasks.store import Ref
-from tasks.errors import InputError, MeshError
-from tasks.orient import core
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.errors import InputError, MeshError
+from anatomorph.tasks.orient import core
 
 
 @step("orient", 4)
@@ -71,10 +71,10 @@ def orient(ctx, mesh: Ref, clean_maps: Ref | None = None, head_maps: Ref | None 
 def _face_fallback(ctx, V, F, err, *, n_samples, seed):
     """The face prior's frame after the rules failed with ``err`` (an InputError when it is
     not sure either)."""
-    from tasks.errors import SourceError
-    from tasks.faceprior.models import load_models
-    from tasks.orient import face_frame
-    from tasks.sources.task import sources_root
+    from anatomorph.tasks.errors import SourceError
+    from anatomorph.tasks.faceprior.models import load_models
+    from anatomorph.tasks.orient import face_frame
+    from anatomorph.tasks.sources.task import sources_root
 
     try:
         mdl = load_models(sources_root(ctx.store))

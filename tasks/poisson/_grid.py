@@ -21,7 +21,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from tasks.errors import MeshError
+from anatomorph.tasks.errors import MeshError
 
 THETA_MIN = 1e-6
 

@@ -46,9 +46,9 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.ndimage import binary_dilation
 
-from tasks.errors import MeshError
-from tasks.poisson import _grid
-from tasks.poisson.linsolve import SPDSolver, csr_from_arrays, csr_to_arrays
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.poisson import _grid
+from anatomorph.tasks.poisson.linsolve import SPDSolver, csr_from_arrays, csr_to_arrays
 
 ORIGIN_OFFSET = 0.2718281828  # fraction of a cell the grid is shifted by
 

@@ -17,9 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from tasks.errors import MeshError
-from tasks.poisson import _grid
-from tasks.poisson.linsolve import SPDSolver, csr_from_arrays, csr_to_arrays
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.poisson import _grid
+from anatomorph.tasks.poisson.linsolve import SPDSolver, csr_from_arrays, csr_to_arrays
 
 
 @dataclass

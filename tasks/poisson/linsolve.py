@@ -33,7 +33,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
-from tasks.errors import MeshError
+from anatomorph.tasks.errors import MeshError
 
 METHODS = ("splu", "cg-amg", "cg-ilu")
 

@@ -33,8 +33,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from tasks.errors import MeshError
-from tasks.poisson.linsolve import SPDSolver, csr_from_arrays, csr_to_arrays
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.poisson.linsolve import SPDSolver, csr_from_arrays, csr_to_arrays
 
 THETA_MIN = 1e-6
 

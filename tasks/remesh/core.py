@@ -48,9 +48,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from tasks.errors import MeshError
-from tasks import geometry
-from tasks.template_tets import core as tets_core
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks import geometry
+from anatomorph.tasks.template_tets import core as tets_core
 
 __all__ = ["Springs", "springs", "relax", "rotation_about", "locate_bary", "interpolate",
            "open_flesh", "lid_push", "vertex_normals", "improve_quality", "facing_partners", "fusion_risk", "RemeshResult", "remesh", "LABEL_EARS"]
@@ -689,7 +689,7 @@ def _repair(NVc, NT, info, NVo, surfs, tol, min_deg, has_extra, flip_tol):
     boundary relabelled and rebound when anything changed (a flipped boundary edge's new
     chord within ``flip_tol``, the fTetWild envelope, of the surface); ``NVo`` (opened positions)
     takes the same node displacements. Returns ``(NVc, NT, info, NVo, report)``."""
-    from tasks.remesh import repair as rp
+    from anatomorph.tasks.remesh import repair as rp
 
     key = {tuple(sorted(f)): int(l) for f, l in zip(info.bface.tolist(), info.bface_label.tolist())}
 

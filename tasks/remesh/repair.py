@@ -32,8 +32,8 @@ from itertools import permutations
 
 import numpy as np
 
-from tasks import geometry
-from tasks.template_tets import core as tets_core
+from anatomorph.tasks import geometry
+from anatomorph.tasks.template_tets import core as tets_core
 
 __all__ = ["tet_score", "repair_slivers", "edge_removal_candidates"]
 

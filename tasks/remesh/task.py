@@ -41,12 +41,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks.steps import step
-from tasks.store import Ref
-from tasks.errors import InputError, MeshError
-from tasks.remesh import core
-from tasks.template_tets import core as tets_core
-from tasks.template_tets.task import outputs, vtu_bytes
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.errors import InputError, MeshError
+from anatomorph.tasks.remesh import core
+from anatomorph.tasks.template_tets import core as tets_core
+from anatomorph.tasks.template_tets.task import outputs, vtu_bytes
 
 #: fTetWild settings for the per-target remesh (bench/end_to_end.py, HM08 head 0, one
 #: fTetWild thread): 7 mm edge, envelope 4e-3 of the bounding-box diagonal (~1.5 mm),
@@ -73,7 +73,7 @@ CANONICAL_UP = (0.0, 1.0, 0.0)
 
 
 def deformed_fibres(TV0, TV1, TT, fibre):
-    from tasks.export.model import deformed_fibres as f
+    from anatomorph.tasks.export.model import deformed_fibres as f
     return f(TV0, TV1, TT, fibre)
 
 

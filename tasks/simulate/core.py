@@ -69,7 +69,7 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
-from tasks.errors import MeshError
+from anatomorph.tasks.errors import MeshError
 
 __all__ = ["Material", "SimResult", "rest_geometry", "lame", "energy_grad_hess", "solve",
            "rotation_about_axis", "jaw_positions", "tet_volumes", "displacement_at",
@@ -615,8 +615,8 @@ def tet_fibre_parameter(TV, TT, lattice, knots, *, spacing: float = 1e-3,
     -------
     (t,) float64
     """
-    from tasks.template_embed.core import locate_points
-    from tasks.template_muscles import bspline
+    from anatomorph.tasks.template_embed.core import locate_points
+    from anatomorph.tasks.template_muscles import bspline
 
     L = np.asarray(lattice, np.float64)
     lens = [float(np.linalg.norm(np.diff(L, axis=a), axis=-1).sum(axis=a).max()) for a in range(3)]

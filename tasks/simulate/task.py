@@ -27,12 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks.steps import step
-from tasks.store import Ref
-from tasks.errors import InputError, MeshError
-from tasks.simulate import core, preview
+from anatomorph.templates import template_file
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.errors import InputError, MeshError
+from anatomorph.tasks.simulate import core, preview
 
-PRESETS_DIR = Path(__file__).resolve().parents[2] / "templates" / "presets"
+PRESETS_DIR = template_file("presets")
 PRESET_FILES = tuple(sorted(str(p) for p in PRESETS_DIR.glob("*.json")))
 #: the order of the preset sheet (Fig. 1 style)
 PRESET_ORDER = ("neutral", "eyes_open", "eyes_closed", "smile", "brow_raise", "frown",
@@ -131,7 +132,7 @@ def anchor_nodes(A, muscles_obj, anchor_origins):
         return np.zeros(0, np.int64), {"skipped": "no muscles artifact given"}
     from scipy.spatial import cKDTree
 
-    from tasks.template_embed.core import muscles_from_json
+    from anatomorph.tasks.template_embed.core import muscles_from_json
 
     TV, TT = A["TV"], A["TT"]
     ms = {m.name: m for m in muscles_from_json(muscles_obj)}
@@ -277,7 +278,7 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
     Vd = V + Us
     disp_mm = np.linalg.norm(Us, axis=1) * 1000
     Xo, Vo = _apply(to_target, res.X), _apply(to_target, Vd)
-    from tasks.template_tets.task import vtu_bytes
+    from anatomorph.tasks.template_tets.task import vtu_bytes
 
     Jt = core.tet_volumes(res.X, TT) / core.tet_volumes(TV, TT)
     pd = {"displacement": _apply(to_target, res.X) - _apply(to_target, TV), "dirichlet": dmask}

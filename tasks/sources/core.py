@@ -30,7 +30,7 @@ import tempfile
 import zipfile
 from pathlib import Path, PurePosixPath
 
-from tasks.errors import SourceError
+from anatomorph.tasks.errors import SourceError
 
 __all__ = [
     "Pin",

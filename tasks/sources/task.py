@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 
-from tasks.steps import step
-from tasks.sources import core
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.sources import core
 
 
 def sources_root(store):

@@ -55,8 +55,8 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from tasks.errors import MeshError
-from tasks.poisson.surface import (Crossings, SurfaceSystem, build_surface_system,
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.poisson.surface import (Crossings, SurfaceSystem, build_surface_system,
                                    curve_crossings, solve)
 
 VERTEX_BARY = 1.0 - 1e-7
@@ -143,7 +143,7 @@ def outer_skin_mask(V: np.ndarray, F: np.ndarray, *, is_cap: np.ndarray | None =
         level set (the inner sides of eyelids and lips face away from it on the template
         itself).
     """
-    from tasks.clean.levelset import sample_normals, sample_phi, shrinkwrap_levelset
+    from anatomorph.tasks.clean.levelset import sample_normals, sample_phi, shrinkwrap_levelset
 
     V = np.asarray(V, np.float64)
     F = np.asarray(F, np.int64)
@@ -877,7 +877,7 @@ def _template_patch(V: np.ndarray, X: np.ndarray, A: sp.csr_matrix, region: np.n
     similarity turning less than 90 degrees keeps every face of the patch along its
     template normal."""
     from scipy.sparse.csgraph import connected_components
-    from tasks.template_bones.core import similarity_fit
+    from anatomorph.tasks.template_bones.core import similarity_fit
 
     Y = X.copy()
     idx = np.flatnonzero(region)

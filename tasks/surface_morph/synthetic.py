@@ -12,7 +12,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 
-from tasks.errors import MeshError
+from anatomorph.tasks.errors import MeshError
 
 #: (name, landmark chain) — shortest outer-skin paths through these template landmarks
 CHAINS = (

@@ -19,13 +19,13 @@ import time
 
 import numpy as np
 
-from tasks.steps import step
-from tasks.store import Ref
-from tasks.errors import InputError, MeshError
-from tasks.poisson import linsolve
-from tasks.poisson import surface as poisson_surface
-from tasks.poisson.surface import SurfaceSystem
-from tasks.surface_morph import core, preview
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.errors import InputError, MeshError
+from anatomorph.tasks.poisson import linsolve
+from anatomorph.tasks.poisson import surface as poisson_surface
+from anatomorph.tasks.poisson.surface import SurfaceSystem
+from anatomorph.tasks.surface_morph import core, preview
 
 #: the Poisson solver modules are part of both steps' code hash
 _EXTRA = (poisson_surface, linsolve)
@@ -34,7 +34,7 @@ _EXTRA = (poisson_surface, linsolve)
 def levelset_fns(ls, T_canonical_to_target):
     """``(normal_fn, phi_fn)`` of a target-frame level set, for canonical points: unit
     outward normals (canonical) and signed distances (canonical units)."""
-    from tasks.clean.levelset import sample_normals, sample_phi
+    from anatomorph.tasks.clean.levelset import sample_normals, sample_phi
 
     T = np.asarray(T_canonical_to_target, np.float64)
     A, t = T[:3, :3], T[:3, 3]
@@ -174,7 +174,7 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
     -- triangles whose point that far out along the normal is inside the shrink-wrapped
     level set (the scan's own mouth bag, eye sockets) and the vertices only they use are
     left out (:func:`core.envelope_target`; report ``target_faces_off_envelope``)."""
-    from tasks.clean.levelset import LevelSet
+    from anatomorph.tasks.clean.levelset import LevelSet
 
     t0 = time.perf_counter()
     V, F, _ = ctx.store.load_mesh(template_skin)

@@ -48,13 +48,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tasks.geometry import edges as _edges, segment_triangle_pairs as _seg_tri_pairs
+from anatomorph.tasks.geometry import edges as _edges, segment_triangle_pairs as _seg_tri_pairs
 from scipy import ndimage
 from scipy.interpolate import RBFInterpolator
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from tasks.errors import MeshError
+from anatomorph.tasks.errors import MeshError
 
 __all__ = [
     "prepare_bone", "similarity_fit", "tps_warp", "vertex_normals", "cap_boundaries",
@@ -156,7 +156,7 @@ def cap_boundaries(V, F):
     F2 : (m + ..., 3) int64
         The input faces first, then the caps (oriented to match).
     """
-    from tasks.heads.core import boundary_loops  # loops follow the boundary edges' direction
+    from anatomorph.tasks.heads.core import boundary_loops  # loops follow the boundary edges' direction
 
     V2, F2 = [np.asarray(V, np.float64)], [np.asarray(F, np.int64)]
     n = len(V)
@@ -883,7 +883,7 @@ def teeth_root_gap(TV, TF, bones):
     """(r,) float64: distance (m) from every root (open-rim) vertex of a teeth shell to the
     nearest bone surface of ``bones`` (list of ``(V, F)``). HM08's teeth are open
     horseshoe shells whose boundary loop is the gum line / root end."""
-    from tasks.heads.core import boundary_loops
+    from anatomorph.tasks.heads.core import boundary_loops
 
     TF = np.asarray(TF, np.int64)
     rim = np.unique(np.concatenate([np.asarray(l, np.int64) for l in boundary_loops(TF)]))

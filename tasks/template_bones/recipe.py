@@ -9,11 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks.errors import MeshError
-from tasks.heads import hm08
-from tasks.template_bones.core import prepare_bone, vertex_normals
+from anatomorph.templates import template_file
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.heads import hm08
+from anatomorph.tasks.template_bones.core import prepare_bone, vertex_normals
 
-TABLE_PATH = Path(__file__).resolve().parents[2] / "templates" / "tissue_depths.json"
+TABLE_PATH = template_file("tissue_depths.json")
 PART = {"cranium": 0, "jaw": 1}
 
 

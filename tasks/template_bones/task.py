@@ -7,12 +7,12 @@ import math
 
 import numpy as np
 
-from tasks.steps import step
-from tasks.store import Ref
-from tasks.heads import hm08
-from tasks.sources import core as sources_core
-from tasks.sources.task import sources_root
-from tasks.template_bones import core, recipe
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.heads import hm08
+from anatomorph.tasks.sources import core as sources_core
+from anatomorph.tasks.sources.task import sources_root
+from anatomorph.tasks.template_bones import core, recipe
 
 #: opening range of the hinge (degrees). Adult maximal interincisal opening is about
 #: 40-50 mm; with ~100 mm from the condyle to the incisal edge that is ~25-30 degrees of

@@ -11,12 +11,13 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks.steps import step
-from tasks.store import Ref
-from tasks.curves import core
-from tasks.errors import InputError, MeshError
+from anatomorph.templates import template_file
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.curves import core
+from anatomorph.tasks.errors import InputError, MeshError
 
-DEFS = str(Path(__file__).resolve().parents[2] / "templates" / "curves.json")
+DEFS = str(template_file("curves.json"))
 
 
 def load_defs() -> dict:

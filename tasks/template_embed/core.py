@@ -35,9 +35,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks.errors import MeshError
-from tasks.template_muscles import bspline
-from tasks.template_muscles.core import Muscle
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.template_muscles import bspline
+from anatomorph.tasks.template_muscles.core import Muscle
 
 __all__ = ["muscles_from_json", "sample_muscle", "locate_points", "embed_muscles",
            "bind_surface", "muscle_mirror", "mirror_binding"]
@@ -266,7 +266,7 @@ def bind_surface(TV, bface, V, *, VN=None, k: int = 24):
     """
     from scipy.spatial import cKDTree
 
-    from tasks.template_tets.core import bind_points
+    from anatomorph.tasks.template_tets.core import bind_points
 
     TV = np.asarray(TV, np.float64)
     bface = np.asarray(bface, np.int64)
@@ -313,7 +313,7 @@ def mirror_binding(tri, bary, dist, V, TV, tmirror, bface=None, *, VN=None, k: i
     """
     from scipy.spatial import cKDTree
 
-    from tasks.template_tets.core import exact_mirror_map
+    from anatomorph.tasks.template_tets.core import exact_mirror_map
 
     vmap = exact_mirror_map(V)
     if vmap is None:

@@ -22,10 +22,10 @@ import time
 
 import numpy as np
 
-from tasks.steps import step
-from tasks.store import Ref
-from tasks.errors import InputError, MeshError
-from tasks.template_embed import core
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.errors import InputError, MeshError
+from anatomorph.tasks.template_embed import core
 
 DEFAULT_SPACING_MM = 1.0
 DEFAULT_MAX_PER_TET = 2

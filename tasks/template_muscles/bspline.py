@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks.errors import MeshError
+from anatomorph.tasks.errors import MeshError
 
 __all__ = ["clamped_knots", "periodic_knots", "wrap", "basis", "basis_deriv", "evaluate",
            "derivative", "degree_of"]

@@ -42,8 +42,8 @@ import dataclasses
 
 import numpy as np
 
-from tasks.errors import MeshError
-from tasks.template_muscles import bspline
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.template_muscles import bspline
 
 __all__ = ["Muscle", "SkinLayer", "skin_layer", "landmark_points", "locate_bone_landmarks",
            "build_muscles", "evaluate", "fibre_direction", "surface_mesh", "sample_points",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks.template_muscles import core
+from anatomorph.tasks.template_muscles import core
 
 LABELS = ("frontalis_left", "temporalis_left", "masseter_left", "zygomaticus_major_left",
           "orbicularis_oculi_orbital_left", "orbicularis_oris_upper", "platysma_left",

@@ -9,11 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks.steps import step
-from tasks.store import Ref
-from tasks.template_muscles import core
+from anatomorph.templates import template_file
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.template_muscles import core
 
-TABLE_PATH = Path(__file__).resolve().parents[2] / "templates" / "muscles.json"
+TABLE_PATH = template_file("muscles.json")
 
 
 def load_table(path=TABLE_PATH) -> dict:

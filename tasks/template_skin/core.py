@@ -58,10 +58,10 @@ import dataclasses
 
 import numpy as np
 
-from tasks.errors import MeshError
-from tasks import geometry
-from tasks.heads import core as heads_core
-from tasks.heads import hm08
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks import geometry
+from anatomorph.tasks.heads import core as heads_core
+from anatomorph.tasks.heads import hm08
 
 __all__ = [
     "TemplateSkin",

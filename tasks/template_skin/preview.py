@@ -18,7 +18,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
 
-from tasks.template_skin import core  # noqa: E402
+from anatomorph.templates import template_file
+from anatomorph.tasks.template_skin import core  # noqa: E402
 
 PART_CMAPS = {"skin": plt.cm.copper, "eye_l": plt.cm.Blues, "eye_r": plt.cm.Blues,
               "teeth_upper": plt.cm.Greys, "teeth_lower": plt.cm.Greys,
@@ -151,9 +152,9 @@ def render(T: core.TemplateSkin, out: Path) -> list[Path]:
 
 
 def main(argv=None):
-    from tasks import store as _store
-    from tasks.heads import hm08
-    from tasks.sources.core import acquire
+    from anatomorph.tasks import store as _store
+    from anatomorph.tasks.heads import hm08
+    from anatomorph.tasks.sources.core import acquire
 
     ap = argparse.ArgumentParser()
     ap.add_argument("out", nargs="?", default="/tmp/template_png")
@@ -162,8 +163,7 @@ def main(argv=None):
     d = hm08.anny_data_dir(acquire("anny", _store.default_root() / "sources"))
     base = hm08.parse_obj(d / "mpfb2" / "3dobjs" / "base.obj")
     mirror, side = hm08.parse_mirror(d / "mpfb2" / "mesh_metadata" / "hm08.mirror", len(base.V))
-    info = json.loads((Path(__file__).resolve().parents[2] / "templates"
-                       / "hm08_landmarks.json").read_text())
+    info = json.loads(template_file("hm08_landmarks.json").read_text())
     T = core.build_skin(base, mirror, side, info, refine=a.refine)
     for p in render(T, Path(a.out)):
         print(p)

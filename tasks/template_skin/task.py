@@ -10,15 +10,16 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks.steps import step
-from tasks.store import Ref
-from tasks.heads import hm08
-from tasks.heads import core as heads_core
-from tasks.sources import core as sources_core
-from tasks.sources.task import sources_root
-from tasks.template_skin import core
+from anatomorph.templates import template_file
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.heads import hm08
+from anatomorph.tasks.heads import core as heads_core
+from anatomorph.tasks.sources import core as sources_core
+from anatomorph.tasks.sources.task import sources_root
+from anatomorph.tasks.template_skin import core
 
-_LANDMARKS = str(Path(__file__).resolve().parents[2] / "templates" / "hm08_landmarks.json")
+_LANDMARKS = str(template_file("hm08_landmarks.json"))
 
 
 def load_hm08(tree):

@@ -70,9 +70,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tasks.geometry import TET_FACES as _FACES, closest_points as _closest
+from anatomorph.tasks.geometry import TET_FACES as _FACES, closest_points as _closest
 
-from tasks.errors import MeshError
+from anatomorph.tasks.errors import MeshError
 
 __all__ = [
     "LABEL_NONE", "LABEL_SKIN", "tet_volumes", "orient_tets", "dihedral_angles",

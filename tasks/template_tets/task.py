@@ -32,10 +32,10 @@ import tempfile
 
 import numpy as np
 
-from tasks.steps import DEFAULT_LIBS, step
-from tasks.store import Ref
-from tasks.errors import InputError, MeshError
-from tasks.template_tets import core
+from anatomorph.tasks.steps import DEFAULT_LIBS, step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.errors import InputError, MeshError
+from anatomorph.tasks.template_tets import core
 
 #: default ideal edge length (mm), fTetWild envelope (fraction of the bounding-box
 #: diagonal, ~0.37 m for the template: 2e-3 is 0.75 mm) and optimisation passes. Chosen

@@ -46,10 +46,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tasks.errors import MeshError
-from tasks.poisson import grid3d
-from tasks.template_muscles import bspline
-from tasks.template_tets import core as tets_core
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.poisson import grid3d
+from anatomorph.tasks.template_muscles import bspline
+from anatomorph.tasks.template_tets import core as tets_core
 
 __all__ = ["build_system", "side_of", "affine_fit", "displacement", "morph_points", "sample_grid",
            "evaluate_grid", "refit_lattice", "morph_lattice", "triangle_flips", "signed_volume",

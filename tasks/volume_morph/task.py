@@ -25,14 +25,14 @@ import time
 
 import numpy as np
 
-from tasks.steps import step
-from tasks.store import Ref
-from tasks.errors import InputError, MeshError
-from tasks.poisson import grid3d
-from tasks.template_muscles import core as mcore
-from tasks.template_tets import core as tets_core
-from tasks.template_tets.task import vtu_bytes
-from tasks.volume_morph import core
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.errors import InputError, MeshError
+from anatomorph.tasks.poisson import grid3d
+from anatomorph.tasks.template_muscles import core as mcore
+from anatomorph.tasks.template_tets import core as tets_core
+from anatomorph.tasks.template_tets.task import vtu_bytes
+from anatomorph.tasks.volume_morph import core
 
 
 #: the last restored grid system, by digest: a batch worker morphing many targets loads

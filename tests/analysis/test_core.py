@@ -7,9 +7,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tasks.analysis import core
-from tasks.analysis.task import THRESHOLD
-from tasks.faceprior import render as rnd
+from anatomorph.tasks.analysis import core
+from anatomorph.tasks.analysis.task import THRESHOLD
+from anatomorph.tasks.faceprior import render as rnd
 
 
 def test_hypotheses_keep_the_symmetry_plane_and_start_with_the_found_frame():
@@ -44,7 +44,7 @@ def test_confidence_parts():
 
 
 def test_face_tilt_of_made_up_points():
-    from tasks.faceprior.core import MEDIAPIPE_INDEX as I
+    from anatomorph.tasks.faceprior.core import MEDIAPIPE_INDEX as I
 
     P = np.full((468, 3), np.nan)
     for k, (x, y, z) in {"eye_outer_right": (0, 0.04, 0.045), "eye_inner_right": (0, 0.04, 0.015),

@@ -26,8 +26,8 @@ HEAD_SPECS = {
 @pytest.fixture(scope="session")
 def batch_heads():
     """``{key: (V, F)}`` for :data:`HEAD_SPECS`."""
-    from tasks.heads.core import Spec, load_head_data, make_head
-    from tasks.sources.core import acquire
+    from anatomorph.tasks.heads.core import Spec, load_head_data, make_head
+    from anatomorph.tasks.sources.core import acquire
 
     data = load_head_data(acquire("anny", Path(os.environ["ANATOMORPH_CACHE"]) / "sources"))
     out = {}

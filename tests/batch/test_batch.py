@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from flows.batch import discover, run_target, target_names
-from flows.cli import build_parser, main
-from tasks.store import encode_ply
+from anatomorph.flows.batch import discover, run_target, target_names
+from anatomorph.flows.cli import build_parser, main
+from anatomorph.tasks.store import encode_ply
 
 MODEL = ("ingest", "clean", "headcut", "levelset", "orient", "curvature", "landmarks")
 NAN_OBJ = b"v 0 0 0\nv nan 1 0\nv 0 1 0\nf 1 2 3\n"
@@ -43,7 +43,7 @@ def test_discover_skips_hidden_partial_unsupported_and_subfolders(tmp_path):
 
 
 def test_names_are_safe_unique_and_deterministic():
-    from tasks.export.publish import safe_name
+    from anatomorph.tasks.export.publish import safe_name
 
     paths = [Path(p) for p in ("head.obj", "head.ply", "a b.ply", "a_b.ply", "tête.ply", "index.html.ply",
                                "x.error.log.stl", "summary.json.off", "....ply", "Case.ply", "case.stl",
@@ -61,13 +61,13 @@ def test_names_are_safe_unique_and_deterministic():
 
 
 def test_unexpected_exception_is_one_line_and_its_traceback_goes_to_a_log(tmp_path, monkeypatch):
-    import flows.cli
+    import anatomorph.flows.api
 
-    def boom(args):
+    def boom(*args, **kwargs):
         print("some step output")
         raise ZeroDivisionError("division by zero\nsecond line")
 
-    monkeypatch.setattr(flows.cli, "cmd_run", boom)
+    monkeypatch.setattr(anatomorph.flows.api, "build_model", boom)
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
     r = run_target({"index": 1, "name": "x", "path": str(tmp_path / "x.ply"), "out": str(tmp_path / "out")})
     assert r["status"] == "failed"
@@ -243,7 +243,7 @@ def test_dask_local_cluster_of_2_workers_gives_the_local_digests(tmp_path, batch
     """``--dask local --jobs 2``, with a fresh cache: a good head computed in a Dask
     worker (the broken file fails on the other) has byte-identical outputs to the local
     run's (session store: computed by the test above, else here)."""
-    from tasks.store import sha256_file
+    from anatomorph.tasks.store import sha256_file
 
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
     d = tmp_path / "scans"

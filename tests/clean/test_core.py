@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tasks.clean.core import (_fan_fill, boundary_edges, clean_mesh, is_watertight,
+from anatomorph.tasks.clean.core import (_fan_fill, boundary_edges, clean_mesh, is_watertight,
                               outer_face_mask)
-from tasks.errors import MeshError
+from anatomorph.tasks.errors import MeshError
 
 
 def _volume(V, F):

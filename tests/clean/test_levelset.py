@@ -8,7 +8,7 @@ import pytest
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from tasks.clean.core import LevelSet, sample_normals, sample_phi, shrinkwrap_levelset
+from anatomorph.tasks.clean.core import LevelSet, sample_normals, sample_phi, shrinkwrap_levelset
 
 
 def _nodes(ls: LevelSet) -> np.ndarray:

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flows.cli import main
+from anatomorph.flows.cli import main
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -78,7 +78,7 @@ def test_bad_input_in_a_real_process(tmp_path):
     scan = tmp_path / "nan.obj"
     scan.write_bytes(CASES["nan.obj"][0])
     env = dict(os.environ, ANATOMORPH_CACHE=str(tmp_path / "cache"))
-    r = subprocess.run([sys.executable, "-m", "flows.cli", "run", str(scan), "--out", str(tmp_path / "out")],
+    r = subprocess.run([sys.executable, "-m", "anatomorph.flows.cli", "run", str(scan), "--out", str(tmp_path / "out")],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
     assert r.stderr.strip().splitlines()[-1].startswith(f"anatomorph: error: {scan}:")

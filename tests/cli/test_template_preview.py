@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flows.cli import main
+from anatomorph.flows.cli import main
 
 NAMES = ("skin.png", "anatomy.png", "muscles.png")
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from tests.conftest import make_icosphere
-from tasks.curves import core
-from tasks.errors import MeshError
+from anatomorph.tasks.curves import core
+from anatomorph.tasks.errors import MeshError
 
 
 def _sphere(r=0.1, sub=4):
@@ -95,7 +95,7 @@ def test_rays_hit_sphere():
 def test_image_transfer_translation():
     """A rigid image translation of every correspondence curve moves the hard curve by
     the same translation (the harmonic field of constant data is that constant)."""
-    from tasks.poisson import image2d
+    from anatomorph.tasks.poisson import image2d
     t = np.linspace(0, 2 * np.pi, 41)
     ring = np.stack([0.05 * np.cos(t), 0.05 * np.sin(t)], 1)
     line = np.stack([np.linspace(-0.02, 0.02, 9), np.zeros(9)], 1)
@@ -141,17 +141,17 @@ def test_validate_curves_errors_and_reprojection():
 def test_hm08_head_curves_follow_template(coarse_template):
     """A generated HM08 head (exact topology): its curves are found, and its eye and nose
     curves lie near the template curve points mapped through the shared HM08 vertices."""
-    from tasks.clean.core import clean_mesh
-    from tasks.heads.core import load_head_data, make_head, random_spec
-    from tasks.sources.core import acquire
-    from tasks.template_curves.task import template_curves
+    from anatomorph.tasks.clean.core import clean_mesh
+    from anatomorph.tasks.heads.core import load_head_data, make_head, random_spec
+    from anatomorph.tasks.sources.core import acquire
+    from anatomorph.tasks.template_curves.task import template_curves
 
-    from tasks.steps import run_context
+    from anatomorph.tasks.steps import run_context
     store, tpl = coarse_template
     with run_context(store, "template-coarse", mode="direct"):
         tc = template_curves(skin=tpl["skin"], landmarks=tpl["landmarks"], parts=tpl["parts"],
                              mirror=tpl["mirror"])
-    from tasks.poisson.image2d import ImageSystem
+    from anatomorph.tasks.poisson.image2d import ImageSystem
     tcur = store.load_json(tc["curves"])["curves"]
     image = store.load_json(tc["image"])
     system = core.image_system_from_arrays(store.load_arrays(tc["image_system"]))
@@ -185,7 +185,7 @@ def test_top_head_plane_follows_the_head_length():
     face-only scan's filled back lies close behind the face)."""
     import numpy as np
 
-    from tasks.curves import core as cc
+    from anatomorph.tasks.curves import core as cc
 
     L = {"eye_outer_left": np.array([0.07, 0.03, -0.045]), "eye_outer_right": np.array([0.07, 0.03, 0.045]),
          "eye_inner_left": np.array([0.08, 0.03, -0.015]), "eye_inner_right": np.array([0.08, 0.03, 0.015])}

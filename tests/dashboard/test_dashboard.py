@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flows.cli import main
-from flows.dashboard import artifact_key, preview_png, steps_table, summary_markdown
-from tasks.store import encode_ply
+from anatomorph.flows.cli import main
+from anatomorph.flows.dashboard import artifact_key, preview_png, steps_table, summary_markdown
+from anatomorph.tasks.store import encode_ply
 
 ROOT = Path(__file__).resolve().parents[2]
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -101,7 +101,7 @@ def test_serve_creates_a_cron_deployment_and_stops_cleanly(tmp_path, prefect_ser
     scans.mkdir()
     env = {**os.environ, "PREFECT_API_URL": prefect_server}
     log = open(tmp_path / "serve.log", "wb")
-    p = subprocess.Popen([sys.executable, "-m", "flows.cli", "serve", str(scans), "--out", str(tmp_path / "out"),
+    p = subprocess.Popen([sys.executable, "-m", "anatomorph.flows.cli", "serve", str(scans), "--out", str(tmp_path / "out"),
                           "--cron", "0 2 * * *", "--timezone", "Europe/Paris", "--jobs", "1"],
                          cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                          start_new_session=True)
@@ -116,7 +116,7 @@ def test_serve_creates_a_cron_deployment_and_stops_cleanly(tmp_path, prefect_ser
                 except Exception:  # not registered yet
                     time.sleep(0.5)
             assert dep is not None, (tmp_path / "serve.log").read_text()
-            assert dep.entrypoint == "flows.serve.batch_flow"
+            assert dep.entrypoint == "anatomorph.flows.serve.batch_flow"
             assert dep.parameters["dir"] == str(scans.resolve()) and dep.parameters["jobs"] == 1
             assert not dep.paused
             [sch] = dep.schedules
@@ -155,11 +155,11 @@ def test_dashboard_shows_the_flow_run_and_its_artifacts_in_chromium(tmp_path, ba
     """Start `anatomorph dashboard`, run one target against it, and look at the flow run's
     Artifacts tab in headless Chromium: the page must name the flow run and list the
     artifacts; a screenshot is kept (ANATOMORPH_SCREENSHOT=path copies it there)."""
-    from flows._runtime import state_dir
+    from anatomorph.flows._runtime import state_dir
 
     dash_log = open(tmp_path / "dashboard.log", "w+")
     port = _free_port()
-    p = subprocess.Popen([sys.executable, "-m", "flows.cli", "dashboard", "--port", str(port)], cwd=ROOT,
+    p = subprocess.Popen([sys.executable, "-m", "anatomorph.flows.cli", "dashboard", "--port", str(port)], cwd=ROOT,
                          env={k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"},
                          stdout=dash_log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     try:
@@ -178,7 +178,7 @@ def test_dashboard_shows_the_flow_run_and_its_artifacts_in_chromium(tmp_path, ba
         # in a process of its own: Prefect's process-wide event and log workers would stay
         # bound to this dashboard (gone after the test) and lose later tests' task runs
         env = {**os.environ, "PREFECT_API_URL": f"{ui}/api"}
-        r = subprocess.run([sys.executable, "-m", "flows.cli", "run", str(scan), "--out", str(tmp_path / "out"),
+        r = subprocess.run([sys.executable, "-m", "anatomorph.flows.cli", "run", str(scan), "--out", str(tmp_path / "out"),
                             "--until", "landmarks"], cwd=ROOT, env=env, capture_output=True, text=True,
                            timeout=900)
         assert r.returncode == 0, r.stderr[-3000:]

@@ -7,7 +7,7 @@ import copy
 
 import numpy as np
 
-from tasks.edits import core
+from anatomorph.tasks.edits import core
 
 
 def _curves():

@@ -9,11 +9,11 @@ import json
 import numpy as np
 import pytest
 
-from tasks.steps import run_context
-from tasks.store import Store
-from tasks.export import model as em
-from tasks.template_muscles import core as mcore
-from tasks.template_tets import core as tets_core
+from anatomorph.tasks.steps import run_context
+from anatomorph.tasks.store import Store
+from anatomorph.tasks.export import model as em
+from anatomorph.tasks.template_muscles import core as mcore
+from anatomorph.tasks.template_tets import core as tets_core
 
 from tests.remesh.shapes import similarity, sphere, tet_block
 from tests.volume_morph import test_core as vm_test
@@ -148,7 +148,7 @@ def test_deformed_fibres_linear():
 
 
 def test_bad_orientation(tmp_path):
-    from tasks.errors import InputError
+    from anatomorph.tasks.errors import InputError
     store = Store(tmp_path / "cache")
     T = similarity()
     refs, _ = _inputs(store, T)

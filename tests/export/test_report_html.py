@@ -6,8 +6,8 @@ from __future__ import annotations
 
 from html.parser import HTMLParser
 
-from tasks.store import Store
-from tasks.export.publish import publish, report_html
+from anatomorph.tasks.store import Store
+from anatomorph.tasks.export.publish import publish, report_html
 
 
 class _Page(HTMLParser):

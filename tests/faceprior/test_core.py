@@ -1,13 +1,13 @@
-"""tasks.faceprior.core without the models: anchors, decoding, NMS, the crop's frame."""
+"""anatomorph.tasks.faceprior.core without the models: anchors, decoding, NMS, the crop's frame."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from tasks.errors import MeshError
-from tasks.faceprior import core as fp
-from tasks.faceprior import render as rnd
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.faceprior import core as fp
+from anatomorph.tasks.faceprior import render as rnd
 
 
 def test_anchors_follow_mediapipe_face_detection_options():

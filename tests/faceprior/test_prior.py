@@ -9,10 +9,10 @@ import shutil
 import numpy as np
 import pytest
 
-from tasks.errors import SourceError
-from tasks.faceprior import core as fp
-from tasks.faceprior import models as fm
-from tasks.sources import core as sources
+from anatomorph.tasks.errors import SourceError
+from anatomorph.tasks.faceprior import core as fp
+from anatomorph.tasks.faceprior import models as fm
+from anatomorph.tasks.sources import core as sources
 
 pytestmark = pytest.mark.sources
 
@@ -25,7 +25,7 @@ BEHIND = np.diag([-1.0, 1.0, -1.0, 1.0])  # the frame turned 180 degrees about +
 
 
 def _mm(head) -> float:
-    from tasks.heads.core import UNITS
+    from anatomorph.tasks.heads.core import UNITS
 
     return 1000.0 / (head.spec.scale * UNITS[head.spec.unit])
 
@@ -101,10 +101,10 @@ def test_tree_from_another_wheel_is_refused(tree_copy):
 
 
 def test_models_come_through_the_sources_step():
-    from tasks.steps import run_context
-    from tasks.store import Store
-    from tasks.sources.task import pin_params, sources_root
-    from tasks.sources.task import sources as sources_step
+    from anatomorph.tasks.steps import run_context
+    from anatomorph.tasks.store import Store
+    from anatomorph.tasks.sources.task import pin_params, sources_root
+    from anatomorph.tasks.sources.task import sources as sources_step
 
     store = Store()  # the session store, whose sources/ is the shared sources folder
     with run_context(store, "faceprior-sources", mode="direct"):

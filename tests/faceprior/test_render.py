@@ -1,12 +1,12 @@
-"""tasks.faceprior.render: silhouettes, surface points and occlusion on analytic shapes."""
+"""anatomorph.tasks.faceprior.render: silhouettes, surface points and occlusion on analytic shapes."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from tasks.errors import MeshError
-from tasks.faceprior import render as rnd
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.faceprior import render as rnd
 from tests.conftest import make_icosphere
 
 

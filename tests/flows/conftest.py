@@ -8,9 +8,9 @@ import pytest
 def head_ply(tmp_path_factory):
     """An HM08 test head (8.8k triangles, centimetres, turned away from the canonical
     pose) as a PLY scan file."""
-    from tasks.store import encode_ply
-    from tasks.heads.core import Spec, load_head_data, make_head
-    from tasks.sources.core import acquire
+    from anatomorph.tasks.store import encode_ply
+    from anatomorph.tasks.heads.core import Spec, load_head_data, make_head
+    from anatomorph.tasks.sources.core import acquire
 
     tree = acquire("anny", Path(os.environ["ANATOMORPH_CACHE"]) / "sources")
     c, s = 0.8660254037844387, 0.5  # 30 degrees about Y

@@ -13,15 +13,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flows.cli import main
+from anatomorph.flows.cli import main
 
 SEED = 14000
 
 
 @pytest.fixture(scope="module")
 def animal_ply(tmp_path_factory):
-    from tasks.heads.shapes import animal_shape, random_pose
-    from tasks.store import encode_ply
+    from anatomorph.tasks.heads.shapes import animal_shape, random_pose
+    from anatomorph.tasks.store import encode_ply
 
     rng = np.random.default_rng(SEED)
     V, F = animal_shape(rng)

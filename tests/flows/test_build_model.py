@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flows.cli import main
+from anatomorph.flows.cli import main
 from tests._hang import never_ending_pythonpath
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -65,22 +65,22 @@ def test_cached_steps_are_prefect_tasks_in_state_cached(tmp_path, prefect_server
     from prefect.client.orchestration import get_client
     from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
 
-    from flows.build_model import build_model
-    from flows.runner import run_flow
-    from tasks.ingest.task import scan_input
-    from tasks.store import Store
+    from anatomorph.flows.build_model import build_model
+    from anatomorph.flows.runner import run_flow
+    from anatomorph.tasks.ingest.task import scan_input
+    from anatomorph.tasks.store import Store
 
     scan = scan_input(_scan(tmp_path / "b.ply", head_ply))
     store = Store(tmp_path / "cache")
     run_flow(build_model, {"scan": scan, "params": {}, "until": "landmarks"}, store=store, slot="b")
-    from flows._runtime import prefect_api
-    from tasks.steps import run_context
+    from anatomorph.flows._runtime import prefect_api
+    from anatomorph.tasks.steps import run_context
 
     import time
 
     with prefect_api(), run_context(store, "b"):
         state = build_model(scan=scan, params={}, until="landmarks", return_state=True)
-        from flows._runtime import flush_prefect
+        from anatomorph.flows._runtime import flush_prefect
 
         flush_prefect()  # task runs reach the server as events, asynchronously
         with get_client(sync_client=True) as client:
@@ -99,7 +99,7 @@ def test_cached_steps_are_prefect_tasks_in_state_cached(tmp_path, prefect_server
 def test_two_concurrent_runs_same_target_same_cache(tmp_path, prefect_server, head_ply):
     scan = _scan(tmp_path / "c.ply", head_ply)
     cache = tmp_path / "cache"
-    cmd = [sys.executable, "-m", "flows.cli", "run", str(scan), "--cache", str(cache), "--until", "landmarks"]
+    cmd = [sys.executable, "-m", "anatomorph.flows.cli", "run", str(scan), "--cache", str(cache), "--until", "landmarks"]
     env = dict(os.environ)
     procs = [subprocess.Popen(cmd + ["--out", str(tmp_path / "out")], cwd=ROOT, env=env,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
@@ -153,7 +153,7 @@ def test_killed_run_then_rerun_matches_an_uninterrupted_run(tmp_path, prefect_se
     import signal
 
     scan = _scan(tmp_path / "k.ply", head_ply)
-    base = [sys.executable, "-m", "flows.cli", "run", str(scan), "--until", "landmarks"]
+    base = [sys.executable, "-m", "anatomorph.flows.cli", "run", str(scan), "--until", "landmarks"]
     # the killed run's clean never ends, so the kill lands while clean computes (not after
     # it, had it been quicker than the kill)
     env = dict(os.environ, PYTHONPATH=never_ending_pythonpath(tmp_path / "site"))

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flows.cli import main
+from anatomorph.flows.cli import main
 
 BEFORE = ("ingest", "clean", "headcut", "levelset", "orient", "curvature", "landmarks")
 AFTER_CURVES = ("surface_morph", "volume_morph")

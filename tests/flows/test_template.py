@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from flows.cli import main
+from anatomorph.flows.cli import main
 
 
 @pytest.mark.sources

@@ -21,9 +21,9 @@ HEADS = {
 @pytest.fixture(scope="session")
 def hardening_heads():
     """``{key: PLY bytes}`` of :data:`HEADS`."""
-    from tasks.store import encode_ply
-    from tasks.heads.core import Spec, load_head_data, make_head
-    from tasks.sources.core import acquire
+    from anatomorph.tasks.store import encode_ply
+    from anatomorph.tasks.heads.core import Spec, load_head_data, make_head
+    from anatomorph.tasks.sources.core import acquire
 
     data = load_head_data(acquire("anny", Path(os.environ["ANATOMORPH_CACHE"]) / "sources"))
     return {k: encode_ply(*(lambda h: (h.V, h.F))(make_head(data, Spec(**kw)))) for k, kw in HEADS.items()}

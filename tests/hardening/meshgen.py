@@ -100,12 +100,12 @@ def _hm08(seed: int) -> tuple[np.ndarray, np.ndarray]:
     """An HM08 head of tasks/heads (random gender/age, metres), from the pinned sources
     of the checkout's cache (bench only; tests use in-code shapes)."""
     if "data" not in _HM08:
-        from tasks.store import default_root
-        from tasks.heads.core import load_head_data
-        from tasks.sources.core import acquire
+        from anatomorph.tasks.store import default_root
+        from anatomorph.tasks.heads.core import load_head_data
+        from anatomorph.tasks.sources.core import acquire
 
         _HM08["data"] = load_head_data(acquire("anny", default_root() / "sources"))
-    from tasks.heads.core import Spec, make_head
+    from anatomorph.tasks.heads.core import Spec, make_head
 
     r = np.random.default_rng(seed)
     h = make_head(_HM08["data"], Spec(gender=float(r.uniform(0.1, 0.9)), age=float(r.uniform(0.3, 0.7)), unit="m"))
@@ -174,7 +174,7 @@ def defect(name: str, V: np.ndarray, F: np.ndarray, rng: np.random.Generator):
 def encode(V: np.ndarray, F: np.ndarray, fmt: str) -> tuple[bytes, str]:
     """File bytes and extension (without dot)."""
     if fmt == "ply":
-        from tasks.store import encode_ply
+        from anatomorph.tasks.store import encode_ply
 
         return encode_ply(V, F), "ply"
     if fmt == "obj":
@@ -241,7 +241,7 @@ def run_cli(argv: list[str]) -> tuple[int, str, str]:
     """``flows.cli.main(argv)`` with stdout/stderr captured: ``(exit code, out, err)``."""
     import contextlib
 
-    from flows.cli import main
+    from anatomorph.flows.cli import main
 
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
@@ -261,8 +261,8 @@ def check_case(scan, out, cache, *, until: str | None = "landmarks", extra: tupl
     "objects", "corrupt"}``; raises AssertionError (with the log) otherwise."""
     from pathlib import Path
 
-    from tasks.store import Store
-    from tasks.export.publish import safe_name
+    from anatomorph.tasks.store import Store
+    from anatomorph.tasks.export.publish import safe_name
 
     scan, out = Path(scan), Path(out)
     argv = ["run", str(scan), "--out", str(out), "--cache", str(cache), "--step-timeout", str(timeout)]

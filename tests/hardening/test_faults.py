@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flows.cli import main
-from tasks.store import Store, encode_ply
+from anatomorph.flows.cli import main
+from anatomorph.tasks.store import Store, encode_ply
 from tests.hardening.meshgen import run_cli
 from tests._hang import never_ending_pythonpath
 
@@ -51,7 +51,7 @@ def _digests(out: Path) -> dict[str, dict]:
 
 
 def _batch_cmd(scans: Path, out: Path, cache: Path) -> list[str]:
-    return [sys.executable, "-m", "flows.cli", "batch", str(scans), "--out", str(out), "--cache", str(cache),
+    return [sys.executable, "-m", "anatomorph.flows.cli", "batch", str(scans), "--out", str(out), "--cache", str(cache),
             "--jobs", "2", *LM, "--set", "levelset.resolution=32", "--set", "orient.n_samples=10000"]
 
 
@@ -233,7 +233,7 @@ def _sphere_scan(path: Path, sub: int = 3) -> Path:
 
 
 def test_step_time_limit_one_line_nothing_kept(tmp_path, monkeypatch):
-    import tasks.clean.core as cc
+    import anatomorph.tasks.clean.core as cc
 
     def hang(*a, **k):
         while True:
@@ -256,9 +256,9 @@ def test_step_time_limit_one_line_nothing_kept(tmp_path, monkeypatch):
 
 _NATIVE_HANG = """
 import sys, time
-import tasks.clean.core as cc
+import anatomorph.tasks.clean.core as cc
 cc.clean_mesh = lambda *a, **k: time.sleep(600)  # stuck outside Python bytecode
-from flows.cli import main
+from anatomorph.flows.cli import main
 sys.exit(main(sys.argv[1:]))
 """
 
@@ -281,14 +281,14 @@ def test_step_stuck_in_native_code_is_ended_by_the_watchdog(tmp_path, prefect_se
 _MEMORY = """
 import resource, sys
 import numpy as np
-import tasks.clean.core as cc
+import anatomorph.tasks.clean.core as cc
 def greedy(*a, **k):
     soft = resource.getrlimit(resource.RLIMIT_AS)[0]
     if soft == resource.RLIM_INFINITY or soft > 3 * 2**30:
         raise RuntimeError(f"no address-space limit set ({soft})")
     return np.ones(2 * soft // 8)  # twice the limit: refused at once
 cc.clean_mesh = greedy
-from flows.cli import main
+from anatomorph.flows.cli import main
 sys.exit(main(sys.argv[1:]))
 """
 

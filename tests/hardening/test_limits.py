@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from tasks.store import Store, encode_ply
+from anatomorph.tasks.store import Store, encode_ply
 from tests.hardening.meshgen import run_cli
 
 
@@ -20,8 +20,8 @@ def _ball(path, sub=3):
 
 
 def test_oversize_target_is_decimated_with_a_warning(tmp_path, caplog):
-    from tasks.steps import run_context
-    from tasks.ingest.task import ingest, scan_input
+    from anatomorph.tasks.steps import run_context
+    from anatomorph.tasks.ingest.task import ingest, scan_input
 
     store = Store(tmp_path / "cache")
     scan = scan_input(_ball(tmp_path / "ball.ply"))
@@ -67,7 +67,7 @@ def test_bad_limit_values_are_one_line(tmp_path):
 
 
 def test_environment_errors_are_one_line_messages():
-    from tasks.limits import environment_error
+    from anatomorph.tasks.limits import environment_error
 
     msg = environment_error(OSError(errno.ENOSPC, "No space left on device", "/out/x/report.json"))
     assert msg.startswith("/out/x/report.json: No space left on device; free some space")

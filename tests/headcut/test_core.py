@@ -1,4 +1,4 @@
-"""tasks.headcut: find the head on a body/bust and cut at the neck."""
+"""anatomorph.tasks.headcut: find the head on a body/bust and cut at the neck."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from tasks.errors import MeshError
-from tasks.headcut import core
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.headcut import core
 
 
 def _revolve(profile, sections=48):
@@ -124,7 +124,7 @@ def test_sphere_and_errors(make_sphere):
 
 @pytest.fixture(scope="module")
 def anny_tree(tmp_path_factory):
-    from tasks.sources.core import acquire
+    from anatomorph.tasks.sources.core import acquire
 
     cache = os.environ.get("ANATOMORPH_CACHE")
     root = Path(cache) / "sources" if cache else tmp_path_factory.mktemp("sources")
@@ -133,8 +133,8 @@ def anny_tree(tmp_path_factory):
 
 @pytest.mark.sources
 def test_hm08_head_nothing_big_cut(anny_tree):
-    from tasks.clean.core import clean_mesh
-    from tasks.heads import core as heads
+    from anatomorph.tasks.clean.core import clean_mesh
+    from anatomorph.tasks.heads import core as heads
 
     data = heads.load_head_data(anny_tree)
     # 8: a near-neck slab of two pieces must stay rejected; 2008: a wide neck, where the
@@ -150,7 +150,7 @@ def test_face_only_scan_is_not_cut():
     """The front half of a head on shoulders, its open back closed by hole filling: the
     filled opening faces sideways of the long axis, so nothing is cut (rule 0); a whole
     bust with its open bottom filled is still cut at the neck."""
-    from tasks.clean.core import clean_mesh
+    from anatomorph.tasks.clean.core import clean_mesh
 
     (V, F), _ = _head_neck_torso()
     front = F[V[F].mean(1)[:, 0] > 0.0]

@@ -1,4 +1,4 @@
-"""tasks.heads: HM08 parsing and the varied-head generator (ground-truth landmarks)."""
+"""anatomorph.tasks.heads: HM08 parsing and the varied-head generator (ground-truth landmarks)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tasks.errors import MeshError
-from tasks.heads import core, hm08
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.heads import core, hm08
 
 
 # ------------------------------------------------------------------ no sources needed
@@ -73,7 +73,7 @@ def test_boundary_loops_of_an_open_box():
 # ------------------------------------------------------------------ real HM08 data
 @pytest.fixture(scope="session")
 def anny_tree(tmp_path_factory):
-    from tasks.sources.core import acquire
+    from anatomorph.tasks.sources.core import acquire
 
     cache = os.environ.get("ANATOMORPH_CACHE")
     root = Path(cache) / "sources" if cache else tmp_path_factory.mktemp("sources")

@@ -9,14 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tasks.heads import core as heads
-from tasks.ingest.core import parse_mesh
+from anatomorph.tasks.heads import core as heads
+from anatomorph.tasks.ingest.core import parse_mesh
 
 
 @pytest.fixture(scope="module")
 def body():
     from bench import devset
-    from tasks.sources.core import acquire
+    from anatomorph.tasks.sources.core import acquire
 
     cache = os.environ.get("ANATOMORPH_CACHE")
     root = Path(cache) / "sources" if cache else Path(__file__).resolve().parents[2] / "cache" / "sources"

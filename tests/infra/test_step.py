@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tasks.steps import NeedsCompute, explain, resolving, run_context, step
-from tasks.store import Store
+from anatomorph.tasks.steps import NeedsCompute, explain, resolving, run_context, step
+from anatomorph.tasks.store import Store
 
 CALLS = {"n": 0}
 
@@ -120,8 +120,8 @@ SCRIPT = textwrap.dedent("""
     from pathlib import Path
     sys.path.insert(0, {root!r})
     import numpy as np
-    from tasks.steps import step, run_context
-    from tasks.store import Store
+    from anatomorph.tasks.steps import step, run_context
+    from anatomorph.tasks.store import Store
     mode = sys.argv[2]
     arrived = Path(sys.argv[1]).parent / "arrived"
 
@@ -152,7 +152,7 @@ SCRIPT = textwrap.dedent("""
         return {{"out": ref}}
 
     if mode == "hang-in-write":
-        import tasks.store as st
+        import anatomorph.tasks.store as st
         real = os.fsync
         def stall(fd):
             print("WRITING", flush=True)
@@ -221,7 +221,7 @@ def test_killed_run_leaves_nothing_trusted(tmp_path, mode, marker):
 def test_code_hash_follows_project_imports():
     """A step's key covers the project modules its folder imports (here landmarks ->
     curvature, orient), not only its own folder; infrastructure modules stay out."""
-    from tasks.landmarks.task import landmarks
+    from anatomorph.tasks.landmarks.task import landmarks
 
     files = {Path(f).relative_to(Path(__file__).resolve().parents[2]).as_posix() for f in landmarks.code}
     assert {"tasks/landmarks/core.py", "tasks/curvature/core.py", "tasks/orient/core.py"} <= files

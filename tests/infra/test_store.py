@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from tasks.store import (CorruptObject, MissingObject, Ref, Store, decode_npz, decode_ply,
+from anatomorph.tasks.store import (CorruptObject, MissingObject, Ref, Store, decode_npz, decode_ply,
                           encode_npz, encode_ply)
 
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from tasks.errors import MeshError
-from tasks.ingest.core import MIN_FACES, SUPPORTED, check_extension, parse_mesh, validate
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.ingest.core import MIN_FACES, SUPPORTED, check_extension, parse_mesh, validate
 
 
 def _load(data: bytes, ft: str):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tasks.landmarks import core
+from anatomorph.tasks.landmarks import core
 
 
 def _profile(theta_deg, r=0.012, x_front=0.08, y_arc=-0.08):

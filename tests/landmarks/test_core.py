@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from tasks.errors import MeshError
-from tasks.landmarks.core import LANDMARK_NAMES, Landmark, detect_landmarks
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.landmarks.core import LANDMARK_NAMES, Landmark, detect_landmarks
 
 #: landmarks the rules place reliably within a few mm on HM08 heads (bench/landmarks.py)
 RELIABLE = ("nose_tip", "nose_bridge", "subnasale", "upper_lip", "lower_lip", "chin",
@@ -21,14 +21,14 @@ TUNE_SEEDS = (100, 101, 102, 103)
 
 @pytest.fixture(scope="module")
 def head_data():
-    from tasks.heads.core import load_head_data
-    from tasks.sources.core import acquire
+    from anatomorph.tasks.heads.core import load_head_data
+    from anatomorph.tasks.sources.core import acquire
     return load_head_data(acquire("anny", "cache/sources"))
 
 
 def _canonical_case(data, spec):
-    from tasks.clean.core import clean_mesh
-    from tasks.heads.core import make_head
+    from anatomorph.tasks.clean.core import clean_mesh
+    from anatomorph.tasks.heads.core import make_head
     h = make_head(data, spec)
     T = h.T_canonical_to_target
     A, t = T[:3, :3], T[:3, 3]
@@ -44,7 +44,7 @@ def _err_mm(L, gt, names):
 
 @pytest.mark.sources
 def test_neutral_head_fixed_landmarks(head_data):
-    from tasks.heads.core import NEUTRAL_SPEC
+    from anatomorph.tasks.heads.core import NEUTRAL_SPEC
     V, F, gt = _canonical_case(head_data, NEUTRAL_SPEC)
     L = detect_landmarks(V, F)
     assert tuple(L) == LANDMARK_NAMES
@@ -59,7 +59,7 @@ def test_neutral_head_fixed_landmarks(head_data):
 
 @pytest.mark.sources
 def test_neutral_head_mirror_symmetric(head_data):
-    from tasks.heads.core import NEUTRAL_SPEC
+    from anatomorph.tasks.heads.core import NEUTRAL_SPEC
     V, F, _ = _canonical_case(head_data, NEUTRAL_SPEC)
     L = detect_landmarks(V, F)
     M = np.array([1.0, 1.0, -1.0])
@@ -74,7 +74,7 @@ def test_neutral_head_mirror_symmetric(head_data):
 
 @pytest.fixture(scope="module")
 def tune_errors(head_data):
-    from tasks.heads.core import random_spec
+    from anatomorph.tasks.heads.core import random_spec
     rows = []
     for seed in TUNE_SEEDS:
         spec = random_spec(seed, remesh=(seed % 2 == 1), pose="random",
@@ -119,14 +119,14 @@ def test_bad_arrays_raise():
 
 
 def test_filled_faces_from_maps():
-    from tasks.landmarks.task import filled_faces
+    from anatomorph.tasks.landmarks.task import filled_faces
     clean_fid = np.array([0, 1, -1, 3, -1])   # clean: faces 2 and 4 filled holes
     head_fid = np.array([0, 2, 3, -1, 4])     # headcut: kept faces + one cap face
     assert filled_faces(clean_fid, head_fid).tolist() == [False, True, False, True, True]
 
 
 def test_render_landmarks_png(tmp_path):
-    from tasks.landmarks.preview import render_landmarks
+    from anatomorph.tasks.landmarks.preview import render_landmarks
     m = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
     p = render_landmarks(np.asarray(m.vertices), np.asarray(m.faces), {"nose_tip": [0.1, 0, 0]},
                          tmp_path / "l.png", truth={"nose_tip": [0.1, 0.01, 0]}, zoom=True)
@@ -136,7 +136,7 @@ def test_render_landmarks_png(tmp_path):
 def test_binned_ray_hits_match_testing_every_triangle():
     """The gridded visibility test gives exactly the all-pairs answer (random triangles,
     rays from one origin; some triangles reach behind the origin)."""
-    from tasks.landmarks.core import _ray_hits, _ray_hits_all
+    from anatomorph.tasks.landmarks.core import _ray_hits, _ray_hits_all
 
     rng = np.random.default_rng(5)
     C0 = rng.normal(size=(3000, 3)) * 0.05 + [0.0, 0.2, 0.0]

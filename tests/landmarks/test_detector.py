@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from tasks.faceprior.core import AGREE_MM, MEDIAPIPE_INDEX
-from tasks.landmarks import core, detector
-from tasks.landmarks.core import Landmark
+from anatomorph.tasks.faceprior.core import AGREE_MM, MEDIAPIPE_INDEX
+from anatomorph.tasks.landmarks import core, detector
+from anatomorph.tasks.landmarks.core import Landmark
 
 
 def _sphere():
@@ -143,8 +143,8 @@ def test_nose_from_seeds_takes_the_nearest_profile_points_in_a_nose_order():
 
 @pytest.mark.sources
 def test_a_rule_landmark_on_another_feature_is_put_back_by_the_detector(face_models, face_heads):
-    from tasks.curvature.task import to_canonical
-    from tasks.faceprior.core import face_prior
+    from anatomorph.tasks.curvature.task import to_canonical
+    from anatomorph.tasks.faceprior.core import face_prior
 
     for h in face_heads:
         T = np.linalg.inv(h.T_canonical_to_target)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from tasks.errors import MeshError
+from anatomorph.tasks.errors import MeshError
 
 #: per-landmark tolerance (mm, subject size ~ template size)
 TOL = {"nose_tip": 4.0, "nose_bridge": 5.0, "subnasale": 4.0, "upper_lip": 4.0,
@@ -28,15 +28,15 @@ POSE = dict(rotation=trimesh.transformations.rotation_matrix(
 
 @pytest.fixture(scope="module")
 def head_data():
-    from tasks.heads.core import load_head_data
-    from tasks.sources.core import acquire
+    from anatomorph.tasks.heads.core import load_head_data
+    from anatomorph.tasks.sources.core import acquire
     return load_head_data(acquire("anny", "cache/sources"))
 
 
 def _skin(data, **spec_kw):
     """The posed HM08 skin (open at the neck, no eyeballs): V (target frame), F, truth
     (target frame), canonical->target transform."""
-    from tasks.heads.core import Spec, make_head
+    from anatomorph.tasks.heads.core import Spec, make_head
     h = make_head(data, Spec(gender=0.7, age=0.5, **{**POSE, **spec_kw}))
     Fs = h.F[: data.skin_faces]
     return h.V[: h.n_skin], Fs, h.landmarks, h.T_canonical_to_target
@@ -54,9 +54,9 @@ def _keep(V, F, m):
 
 def _analyse(V, F):
     """clean -> orient -> landmarks, as flows/build_model.py runs them (target frame)."""
-    from tasks.clean.core import clean_mesh
-    from tasks.landmarks.core import detect_landmarks
-    from tasks.orient.core import orient
+    from anatomorph.tasks.clean.core import clean_mesh
+    from anatomorph.tasks.landmarks.core import detect_landmarks
+    from anatomorph.tasks.orient.core import orient
     c = clean_mesh(V, F)
     o = orient(c.V, c.F, n_samples=20000)
     T = o.T_target_to_canonical
@@ -136,7 +136,7 @@ def _blob(seed, symmetric=True):
 
 @pytest.mark.parametrize("shape", ["sphere", "cube", "blob"])
 def test_no_symmetry_plane_raises(shape):
-    from tasks.orient.core import orient
+    from anatomorph.tasks.orient.core import orient
     if shape == "sphere":
         m = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
     elif shape == "cube":
@@ -153,8 +153,8 @@ def test_no_symmetry_plane_raises(shape):
 def test_symmetric_blob_no_nose_raises(seed):
     # one clear symmetry plane but no nose: orient (confidence threshold) or landmarks
     # (no nose shape on the profile) must refuse, naming the nose
-    from tasks.landmarks.core import detect_landmarks
-    from tasks.orient.core import orient
+    from anatomorph.tasks.landmarks.core import detect_landmarks
+    from anatomorph.tasks.orient.core import orient
     V, F = _blob(seed)
     with pytest.raises(MeshError, match="nose.*landmarks.json.*anatomorph rerun"):
         o = orient(V, F, n_samples=10000)
@@ -164,7 +164,7 @@ def test_symmetric_blob_no_nose_raises(seed):
 
 def test_min_confidence_parameter():
     # the threshold is a parameter: a blob's nose is never trusted at 0.9, and 0 disables it
-    from tasks.orient.core import orient
+    from anatomorph.tasks.orient.core import orient
     V, F = _blob(5)
     with pytest.raises(MeshError, match=r"not found reliably \(confidence .* < "
                                         r"orient.min_confidence 0.9\)"):

@@ -1,4 +1,4 @@
-"""tasks.orient (§5): symmetry plane, nose, canonical frame."""
+"""anatomorph.tasks.orient (§5): symmetry plane, nose, canonical frame."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from tasks.errors import MeshError
-from tasks.orient import core
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.orient import core
 
 
 def _rotation(seed):
@@ -120,8 +120,8 @@ def test_plane_section_of_a_sphere(make_sphere):
 # ------------------------------------------------------------------ HM08 heads
 @pytest.fixture(scope="module")
 def head_data(tmp_path_factory):
-    from tasks.heads import core as heads
-    from tasks.sources.core import acquire
+    from anatomorph.tasks.heads import core as heads
+    from anatomorph.tasks.sources.core import acquire
 
     cache = os.environ.get("ANATOMORPH_CACHE")
     root = Path(cache) / "sources" if cache else tmp_path_factory.mktemp("sources")
@@ -130,8 +130,8 @@ def head_data(tmp_path_factory):
 
 @pytest.mark.sources
 def test_hm08_heads_random_pose(head_data):
-    from tasks.clean.core import clean_mesh
-    from tasks.heads import core as heads
+    from anatomorph.tasks.clean.core import clean_mesh
+    from anatomorph.tasks.heads import core as heads
 
     # seed 3: wide blunt nose (the nose frame was 46° off); seed 15 (remeshed): the nose
     # frame was upside down and backward. Both must come out within 2° (the orientation goal).
@@ -152,7 +152,7 @@ def test_hm08_heads_random_pose(head_data):
 
 @pytest.mark.sources
 def test_reference_profile_matches_the_neutral_head(head_data):
-    from tasks.heads import core as heads
+    from anatomorph.tasks.heads import core as heads
 
     h = heads.make_head(head_data, heads.NEUTRAL_SPEC)
     Vc = h.canonical()
@@ -166,7 +166,7 @@ def test_reference_profile_matches_the_neutral_head(head_data):
 def test_shape_model_is_symmetric_and_fit_recovers_a_similarity():
     from scipy.spatial import cKDTree
 
-    from tasks.orient.shape_model import fit_shape_model, rodrigues
+    from anatomorph.tasks.orient.shape_model import fit_shape_model, rodrigues
 
     m = core.SHAPE_MODEL
     assert m is not None and m["M"].shape[1] == 3 and m["B"].shape[1:] == m["M"].shape

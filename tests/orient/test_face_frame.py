@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from tasks.errors import InputError
-from tasks.orient import face_frame
+from anatomorph.tasks.errors import InputError
+from anatomorph.tasks.orient import face_frame
 
 pytestmark = pytest.mark.sources
 
@@ -67,10 +67,10 @@ def test_non_faces_are_refused(face_models, shape):
 
 
 def test_step_falls_back_only_when_the_rules_fail(face_models, face_heads):
-    from tasks.steps import run_context
-    from tasks.store import Store
-    from tasks.orient.task import orient
-    from tasks.sources.task import pin_params, sources
+    from anatomorph.tasks.steps import run_context
+    from anatomorph.tasks.store import Store
+    from anatomorph.tasks.orient.task import orient
+    from anatomorph.tasks.sources.task import pin_params, sources
 
     h = face_heads[1]
     store = Store()

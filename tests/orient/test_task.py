@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from tasks.steps import run_context
-from tasks.store import Store
-from tasks.errors import InputError
-from tasks.orient.task import orient
+from anatomorph.tasks.steps import run_context
+from anatomorph.tasks.store import Store
+from anatomorph.tasks.errors import InputError
+from anatomorph.tasks.orient.task import orient
 
 
 def test_given_frame_is_used_as_is_and_checked():

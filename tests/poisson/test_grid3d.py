@@ -7,8 +7,8 @@ import pytest
 import scipy.sparse.linalg as sla
 import trimesh
 
-from tasks.errors import MeshError
-from tasks.poisson import grid3d
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.poisson import grid3d
 
 
 def sphere(sub=4, radius=1.0):

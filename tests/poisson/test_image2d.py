@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import scipy.sparse.linalg as sla
 
-from tasks.errors import MeshError
-from tasks.poisson import image2d
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.poisson import image2d
 
 C = np.array([0.031, -0.017])
 

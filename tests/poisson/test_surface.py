@@ -7,8 +7,8 @@ import pytest
 import scipy.sparse.linalg as sla
 from scipy.spatial import Delaunay, cKDTree
 
-from tasks.errors import MeshError
-from tasks.poisson import surface
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.poisson import surface
 
 
 def plane_mesh(n, *, jitter=0.2, seed=0, half=1.0):

@@ -9,12 +9,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tasks import geometry
+from anatomorph.tasks import geometry
 
-from tasks.errors import MeshError
-from tasks.remesh import core as rc
-from tasks.remesh import repair as rp
-from tasks.template_tets import core as tc
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.remesh import core as rc
+from anatomorph.tasks.remesh import repair as rp
+from anatomorph.tasks.template_tets import core as tc
 from tests.remesh.shapes import sphere, tet_block
 
 

@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tasks.simulate import core
-from tasks.simulate import task as st
+from anatomorph.tasks.simulate import core
+from anatomorph.tasks.simulate import task as st
 from tests.simulate._block import block
 
 JOINT = {"condyle_left": [0.0, 0.0, -1.0], "condyle_right": [0.0, 0.0, 1.0], "axis": [0.0, 0.0, 1.0]}
@@ -116,7 +116,7 @@ def test_anchored_origin_lifts_the_insertion_and_keeps_the_top():
 
 
 def test_anchor_of_an_unknown_muscle_is_an_input_error():
-    from tasks.errors import InputError
+    from anatomorph.tasks.errors import InputError
 
     A, E, names, mus, _ = _forehead()
     with pytest.raises(InputError, match="no such muscle"):

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tasks.errors import MeshError
-from tasks.simulate import core
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.simulate import core
 from tests.simulate._block import block
 
 L = 0.04
@@ -207,9 +207,9 @@ def test_preset_sheet_draws_target_frame_skins_in_the_canonical_frame(tmp_path):
     import matplotlib.image as mpimg
     import trimesh
 
-    from tasks.steps import run_context
-    from tasks.store import Store
-    from tasks.simulate.task import preset_sheet
+    from anatomorph.tasks.steps import run_context
+    from anatomorph.tasks.store import Store
+    from anatomorph.tasks.simulate.task import preset_sheet
 
     m = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
     V0, F = np.asarray(m.vertices), np.asarray(m.faces, np.int64)

@@ -9,8 +9,8 @@ import json
 import numpy as np
 import pytest
 
-from flows.cli import main
-from tasks.simulate import task as st
+from anatomorph.flows.cli import main
+from anatomorph.tasks.simulate import task as st
 
 
 def test_neck_cap_nodes_follow_the_bound_triangles():
@@ -22,7 +22,7 @@ def test_neck_cap_nodes_follow_the_bound_triangles():
 
 
 def test_neck_cap_nodes_of_another_topology_is_an_error():
-    from tasks.errors import MeshError
+    from anatomorph.tasks.errors import MeshError
 
     F = np.array([[0, 1, 2]])
     with pytest.raises(MeshError, match="neck cap"):

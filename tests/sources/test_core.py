@@ -1,4 +1,4 @@
-"""tasks.sources.core: pinned wheels -> verified, unpacked, manifest-checked trees."""
+"""anatomorph.tasks.sources.core: pinned wheels -> verified, unpacked, manifest-checked trees."""
 
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from tasks.errors import SourceError
-from tasks.sources import core
+from anatomorph.tasks.errors import SourceError
+from anatomorph.tasks.sources import core
 
 
 def _make_wheel(path: Path, files: dict[str, bytes]) -> str:
@@ -203,7 +203,7 @@ def test_concurrent_acquire_threads(fake, tmp_path):
 def test_concurrent_acquire_processes(fake, tmp_path):
     pin, wheel = fake
     code = (
-        "import sys, json; from tasks.sources import core; "
+        "import sys, json; from anatomorph.tasks.sources import core; "
         "pin = core.Pin(**json.loads(sys.argv[1])); "
         "print(core.acquire('fake', sys.argv[2], wheel=sys.argv[3], pins={'fake': pin}))"
     )

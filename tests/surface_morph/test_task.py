@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from tasks.steps import run_context
-from tasks.store import Store
-from tasks.clean.levelset import shrinkwrap_levelset
-from tasks.surface_morph import core
-from tasks.surface_morph.task import surface_morph, template_surface_system
+from anatomorph.tasks.steps import run_context
+from anatomorph.tasks.store import Store
+from anatomorph.tasks.clean.levelset import shrinkwrap_levelset
+from anatomorph.tasks.surface_morph import core
+from anatomorph.tasks.surface_morph.task import surface_morph, template_surface_system
 
 
 def _ellipsoid(sub, axes):

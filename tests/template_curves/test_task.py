@@ -6,15 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tasks.curves import core
+from anatomorph.tasks.curves import core
 
 pytestmark = [pytest.mark.sources, pytest.mark.slow]
 
 
 @pytest.fixture(scope="module")
 def tpl_curves(coarse_template):
-    from tasks.steps import run_context
-    from tasks.template_curves.task import template_curves
+    from anatomorph.tasks.steps import run_context
+    from anatomorph.tasks.template_curves.task import template_curves
     store, tpl = coarse_template
     with run_context(store, "template-coarse", mode="direct"):
         out = template_curves(skin=tpl["skin"], landmarks=tpl["landmarks"], parts=tpl["parts"],
@@ -79,7 +79,7 @@ def test_left_right_mirror(tpl_curves):
 
 def test_image_system_and_identity_transfer(tpl_curves):
     """The template transferred onto itself gives back its own curves."""
-    from tasks.poisson.image2d import ImageSystem
+    from anatomorph.tasks.poisson.image2d import ImageSystem
     store, out, V, F, L = tpl_curves
     C = store.load_json(out["curves"])["curves"]
     image = store.load_json(out["image"])

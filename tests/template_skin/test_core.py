@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tasks.errors import MeshError
-from tasks.heads import core as heads_core
-from tasks.template_skin import core
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.heads import core as heads_core
+from anatomorph.tasks.template_skin import core
 
 REFLECT = np.array([1.0, 1.0, -1.0])
 
@@ -111,9 +111,9 @@ def test_meshes_intersect_detects_crossings(make_sphere):
 # ------------------------------------------------------------------ real HM08 data
 @pytest.fixture(scope="module")
 def hm():
-    from tasks.store import default_root
-    from tasks.sources.core import acquire
-    from tasks.template_skin.task import load_hm08
+    from anatomorph.tasks.store import default_root
+    from anatomorph.tasks.sources.core import acquire
+    from anatomorph.tasks.template_skin.task import load_hm08
 
     tree = acquire("anny", default_root() / "sources")
     base, mirror, side = load_hm08(tree)
@@ -223,10 +223,10 @@ def test_landmarks(T):
 @pytest.mark.sources
 @pytest.mark.slow
 def test_cached_step_outputs_and_cache_hit(tmp_path):
-    from tasks.steps import run_context
-    from tasks.store import Store, default_root
-    from tasks.sources.task import pin_params, sources
-    from tasks.template_skin.task import template_skin
+    from anatomorph.tasks.steps import run_context
+    from anatomorph.tasks.store import Store, default_root
+    from anatomorph.tasks.sources.task import pin_params, sources
+    from anatomorph.tasks.template_skin.task import template_skin
 
     (tmp_path / "sources").symlink_to(default_root() / "sources", target_is_directory=True)
     st = Store(tmp_path)

@@ -9,10 +9,10 @@ import scipy.sparse.linalg as sla
 import trimesh
 from scipy.spatial import Delaunay
 
-from tasks.errors import MeshError
-from tasks.poisson import grid3d
-from tasks.template_muscles import bspline
-from tasks.volume_morph import core
+from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.poisson import grid3d
+from anatomorph.tasks.template_muscles import bspline
+from anatomorph.tasks.volume_morph import core
 
 AX = np.array([0.10, 0.12, 0.09])
 A3 = np.array([[0.03, -0.02, 0.05], [0.10, 0.01, -0.03], [0.02, 0.04, 0.07]])
@@ -136,7 +136,7 @@ def test_smooth_bump_is_continuous_and_bounded(setup):
 def test_cached_solve_matches_direct(setup):
     s = setup
     U = np.random.default_rng(1).normal(size=(len(s["V"]), 3)) * 1e-3
-    from tasks.store import decode_npz, encode_npz
+    from anatomorph.tasks.store import decode_npz, encode_npz
     # restored through the store's NPZ encoding: no refactorization
     S2 = grid3d.GridSystem.from_arrays(decode_npz(encode_npz(s["S"].to_arrays())))
     assert S2.solver._lu is None

@@ -8,11 +8,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tasks.steps import run_context
-from tasks.poisson import grid3d
-from tasks.volume_morph import core
-from tasks.volume_morph.task import load_system
-from tasks.volume_morph.template_grid.task import template_grid_system
+from anatomorph.tasks.steps import run_context
+from anatomorph.tasks.poisson import grid3d
+from anatomorph.tasks.volume_morph import core
+from anatomorph.tasks.volume_morph.task import load_system
+from anatomorph.tasks.volume_morph.template_grid.task import template_grid_system
 
 
 @pytest.mark.sources

@@ -21,10 +21,10 @@ import time
 
 import numpy as np
 
-from tasks.steps import step
-from tasks.store import Ref
-from tasks.errors import InputError, MeshError
-from tasks.poisson import grid3d
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.errors import InputError, MeshError
+from anatomorph.tasks.poisson import grid3d
 
 #: default grid spacing (mm), exterior band (mm) and solver; chosen in bench/volume_morph.py
 DEFAULT_SPACING_MM = 6.0
