@@ -13,7 +13,7 @@
 
 Why not ``model_steps`` itself: ``flows/build_model.py`` resolves the *whole* template at
 the curves stage (also with ``--until surface_morph``), so a template step whose code just
-changed (another engineer editing tasks/template_tets) would make every bench rebuild the
+changed (another engineer editing tasks/template/tets) would make every bench rebuild the
 flesh tets first. The chain below calls only the template steps the surface morph
 depends on; every per-target step is the real one.
 """

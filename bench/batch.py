@@ -8,8 +8,8 @@ server and the worker processes' start-up). Then a warm re-run of the last one.
     .venv/bin/python bench/batch.py [--heads N] [--jobs 1 2] [--dask]
 
 Last figures (2026-12-12, 2 cores shared with ~6 engineers' test runs: load average 5.6
-at the start, 12-14 during the runs; another engineer's edits of tasks/landmarks and
-tasks/orient landed mid-run, so the "warm" row recomputed landmarks):
+at the start, 12-14 during the runs; another engineer's edits of tasks/target/landmarks and
+tasks/target/orient landed mid-run, so the "warm" row recomputed landmarks):
 
     bench/batch.py --heads 4 --jobs 1 2 --dask
     jobs   wall s  targets/h   mean s/target (in worker)

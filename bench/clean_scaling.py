@@ -16,8 +16,8 @@ import trimesh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from anatomorph.tasks.clean.core import clean_mesh, shrinkwrap_levelset  # noqa: E402
-from anatomorph.tasks.ingest.core import parse_mesh  # noqa: E402
+from anatomorph.tasks.target.clean.core import clean_mesh, shrinkwrap_levelset  # noqa: E402
+from anatomorph.tasks.target.ingest.core import parse_mesh  # noqa: E402
 
 
 def _time(fn, *a, **k):

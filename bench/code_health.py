@@ -9,7 +9,7 @@ Counts, over the project's own sources (``tasks/``, ``flows/``):
   modules with an underscored name (``tasks/_x.py``) are counted apart: a shared library
   should have a public name.
 * **longest functions** (lines from ``def`` to the last line of the body);
-* **files over 800 lines** (all, and the step cores ``tasks/<step>/core.py``);
+* **files over 800 lines** (all, and the step cores ``tasks/[<group>/]<step>/core.py``);
 * **repeated blocks**: windows of six consecutive non-blank lines, whitespace-normalised,
   that occur in more than one place (copies that should be one helper).
 
@@ -40,10 +40,28 @@ def sources() -> list[Path]:
                   if "__pycache__" not in p.parts)
 
 
+#: folders under tasks/ that group step folders (the two DAGs and the simulation)
+GROUPS = ("template", "target", "simulation")
+
+
+def _unit(parts: list[str]) -> tuple[str | None, list[str]]:
+    """(the step folder or library package a ``tasks/...`` path lies in, the parts
+    inside it): ``tasks/target/clean/core`` -> ``("target/clean", ["core"])``; a shared
+    top-level module (``tasks/geometry``) -> ``(None, ...)``."""
+    if len(parts) < 2 or parts[0] != "tasks":
+        return None, []
+    if parts[1] in GROUPS and len(parts) >= 3:
+        unit, rest = f"{parts[1]}/{parts[2]}", parts[3:]
+    else:
+        unit, rest = parts[1], parts[2:]
+    return (unit, rest) if (ROOT / "tasks" / unit).is_dir() else (None, [])
+
+
 def step_of(path: Path) -> str | None:
-    """``tasks/<step>/...`` -> ``<step>``; None for shared top-level modules and flows."""
-    rel = path.relative_to(ROOT).parts
-    return rel[1] if rel[0] == "tasks" and len(rel) > 2 else None
+    """``tasks/[<group>/]<step>/...`` -> its folder (``target/clean``, ``heads``); None
+    for shared top-level modules and flows."""
+    rel = list(path.relative_to(ROOT).with_suffix("").parts)
+    return _unit(rel)[0]
 
 
 def _parts(mod: str) -> list[str]:
@@ -63,16 +81,13 @@ def private_imports(path: Path, tree: ast.AST) -> tuple[list[str], list[str]]:
             if len(parts) >= 2 and parts[0] == "tasks" and parts[1].startswith("_") and parts[1] != "__init__":
                 shared.append(mod)
                 continue
-            if parts[0] != "tasks" or len(parts) < 2:
+            other, rest = _unit(parts)
+            if other is None or other == here:
                 continue
-            other = parts[1]
-            if other == here or other.startswith("_") or len(parts) < 2:
-                continue
-            if (ROOT / "tasks" / other).is_dir():
-                names = [a.name for a in node.names if a.name.startswith("_")]
-                if any(p.startswith("_") and p != "__init__" for p in parts[2:]):
-                    names.append(mod)
-                cross += [f"{mod}.{n}" if n != mod else n for n in names]
+            names = [a.name for a in node.names if a.name.startswith("_")]
+            if any(p.startswith("_") and p != "__init__" for p in rest):
+                names.append(mod)
+            cross += [f"{mod}.{n}" if n != mod else n for n in names]
     # a module of another step bound to a name, then a private attribute read off it
     alias = {}
     for node in ast.walk(tree):
@@ -94,9 +109,8 @@ def private_imports(path: Path, tree: ast.AST) -> tuple[list[str], list[str]]:
 
 def _other_step(mod: str, here: str | None) -> bool:
     """``mod`` is a module path inside another step folder than ``here``."""
-    parts = _parts(mod)
-    return (len(parts) >= 3 and parts[0] == "tasks" and parts[1] != here
-            and not parts[1].startswith("_") and (ROOT / "tasks" / parts[1]).is_dir())
+    unit, rest = _unit(_parts(mod))
+    return unit is not None and unit != here and bool(rest)
 
 
 def functions(tree: ast.AST) -> list[tuple[int, str, int]]:
@@ -142,7 +156,7 @@ def main(argv=None) -> int:
         shared += [(rel, x) for x in s]
         funcs += [(n, f"{rel}:{ln} {name}") for n, name, ln in functions(tree)]
     big = sorted(((len(v), str(p.relative_to(ROOT))) for p, v in texts.items() if len(v) > BIG_FILE), reverse=True)
-    big_cores = [b for b in big if re.match(r"tasks/[^/]+/core\.py$", b[1])]
+    big_cores = [b for b in big if b[1].endswith("/core.py") and step_of(ROOT / b[1])]
     n_rep, worst = repeated_blocks(texts)
     funcs.sort(reverse=True)
     fig = {"files": len(texts), "lines": sum(len(v) for v in texts.values()),

@@ -92,7 +92,7 @@ load average 3.5-6.5; default template 68,926 tets; ``--jobs 2``; models 45-51k 
     back: min +0.0352 max +0.0461 (all > 0)
 
 hm08_7000 and hm08_7001 were first replaced by the spares 7003 / 7004: another engineer
-edited ``tasks/template_muscles/preview.py`` (06:44) while they ran, so ``simulate``
+edited ``tasks/template/muscles/preview.py`` (06:44) while they ran, so ``simulate``
 found the models "not complete in the cache (step template_muscles: step code
 changed)"; the bench now runs ``anatomorph run`` again in that case (cache hits, ~20 s).
 Measured afterwards (``--out /tmp/consistency_b --hm08 2 --spare 0 --real ""``):
@@ -120,12 +120,12 @@ lid -1.1..-1.3, lower +1.4..+1.8 mm): narrowed, not closed; eyes_open moves the 
 
 brow_raise after the fix (2026-12-13 08:45-09:15 UTC, load 4-6; ``simulate`` step v2:
 the template fibres carried by each tet's morph gradient, the frontalis's origin end
-(fibre parameter u < 0.15) anchored to the cranium; tasks/simulate/core.py docstring).
+(fibre parameter u < 0.15) anchored to the cranium; tasks/simulation/simulate/core.py docstring).
 ``anatomorph simulate`` refused these folders by then ("not complete in the cache (step
 surface_morph: step code changed)"), so the models' own arrays (volume_morph tets,
 template embedding, morphed muscles: the cache records of the target's slot; rest skin
 checked identical to the folder's ``simulate/neutral/skin.ply``) went through
-``tasks.simulate.task.run`` directly; ``brow_bands`` as above, left eye (right)::
+``tasks.simulation.simulate.task.run`` directly; ``brow_bands`` as above, left eye (right)::
 
                   before (v1)                      after (v2)
     template      +3.53 +3.52 +2.30 -0.03          +3.93 +4.42 +3.18 +0.92  (R same)
@@ -325,8 +325,8 @@ def run_target(t: dict, out: Path, vids: dict, sheet: bool) -> dict:
             shutil.copyfile(src, t["sheet"])
             # the same sheet drawn from the skins mapped back to the canonical frame (the
             # sheet's views assume canonical +X forward, +Y up, metres)
-            from anatomorph.tasks.simulate import preview
-            from anatomorph.tasks.simulate.task import list_presets
+            from anatomorph.tasks.simulation.simulate import preview
+            from anatomorph.tasks.simulation.simulate.task import list_presets
 
             T = np.asarray(model["T_target_to_canonical"], np.float64)
             canon = lambda V: V @ T[:3, :3].T + T[:3, 3]  # noqa: E731

@@ -6,7 +6,7 @@ Prints, for a sphere of radius R = 0.1 m with radial scan-like noise, the spread
 * ``one-ring``   discrete one-ring curvature (cotangent mean curvature, angle-defect
                  Gaussian curvature; Meyer et al. 2003, via libigl),
 * ``igl-quadric`` libigl's principal_curvature (quadric fit on the 2-ring),
-* ``stencil``    tasks.curvature.core.stencil_curvature (8 arms of 0.005 m, §6),
+* ``stencil``    tasks.target.curvature.core.stencil_curvature (8 arms of 0.005 m, §6),
 
 at two mesh resolutions (the stencil is resolution independent, the one-ring is not),
 then the stencil's run time on ~100k vertices (a development head from
@@ -30,7 +30,7 @@ import scipy.sparse as sp
 import trimesh
 from scipy.spatial import cKDTree
 
-from anatomorph.tasks.curvature.core import stencil_curvature
+from anatomorph.tasks.target.curvature.core import stencil_curvature
 
 R = 0.1
 NOISES = (2e-5, 1e-4)  # radial noise (m): 0.02 mm (fine scan) and 0.1 mm (coarse scan)

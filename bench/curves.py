@@ -3,8 +3,8 @@ the detected curve of the same name, median / p95 per curve.
 
 (a) HM08 varied heads (random pose, not remeshed: the HM08 topology gives exact ground
     truth): put into the canonical frame with their ground-truth transform (as
-    bench/landmarks.py), landmarks DETECTED (tasks.landmarks.core.detect_landmarks), curves
-    detected (tasks.curves.core.detect_curves) against the default template's curves.
+    bench/landmarks.py), landmarks DETECTED (tasks.target.landmarks.core.detect_landmarks), curves
+    detected (tasks.target.curves.core.detect_curves) against the default template's curves.
     Ground truth per curve: every template curve point, written as a barycentric point of
     the unrefined HM08 triangle mesh of the template (closest point), mapped to the same
     HM08 triangle of the head. Distance = GT point to the detected polyline.
@@ -19,8 +19,8 @@ Run: ``nice -n 10 .venv/bin/python bench/curves.py [--n 30] [--no-ict] [--png DI
 and writes its preview PNGs.
 
 Last figures (2026-12-13 06:05 UTC, load ~4-5 on 2 cores), median / p95 mm, before -> after
-the chin rule of tasks/landmarks (``CHIN_TURN``) and the jaw origin lowered by the
-lower-face width (tasks/curves/core.py ``JAW_WIDTH_DROP``, 0 on the template, so the
+the chin rule of tasks/target/landmarks (``CHIN_TURN``) and the jaw origin lowered by the
+lower-face width (tasks/target/curves/core.py ``JAW_WIDTH_DROP``, 0 on the template, so the
 template's jaw curve = the ground truth is unchanged):
 
 (a) 30 HM08 heads: jaw L/R 6.50/12.84, 6.49/12.89 (MISS) -> with the new chin only
@@ -75,7 +75,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from anatomorph.tasks.curves import core  # noqa: E402
+from anatomorph.tasks.target.curves import core  # noqa: E402
 
 #: ground-truth landmarks that lie on curves, and the curves they lie on
 ON_CURVE = {
@@ -92,7 +92,7 @@ ON_CURVE = {
     "chin": ("profile_lower_lip", "profile_neck", "jaw_left", "jaw_right"),
 }
 # (the alar points are not on a curve since they follow Multi-PIE-68's alar base, 31/35,
-# under the nose wings: the nose curves' plane passes above them, tasks/curves
+# under the nose wings: the nose curves' plane passes above them, tasks/target/curves
 # NOSE_ALAR_LIFT; measured with them, 2026-12-13: HM08 13.1 / 13.1, ICT 16.4 / 17.3 mm)
 
 
@@ -112,9 +112,9 @@ def template():
     from anatomorph.tasks.steps import run_context
     from anatomorph.tasks.store import Store
     from anatomorph.tasks.sources.task import pin_params, sources
-    from anatomorph.tasks.template_bones.task import template_bones
-    from anatomorph.tasks.template_curves.task import template_curves
-    from anatomorph.tasks.template_skin.task import template_skin
+    from anatomorph.tasks.template.bones.task import template_bones
+    from anatomorph.tasks.template.curves.task import template_curves
+    from anatomorph.tasks.template.skin.task import template_skin
     st = Store()
     with run_context(st, "template", mode="direct"):
         anny = sources(**pin_params("anny"))["manifest"]
@@ -178,11 +178,11 @@ def scan_previews(scan: Path, out: Path):
     from anatomorph.flows.build_model import model_steps
     from anatomorph.tasks.steps import FileInput, run_context
     from anatomorph.tasks.store import Store
-    from anatomorph.tasks.curves.task import curves
-    from anatomorph.tasks.template_curves.task import template_curves
+    from anatomorph.tasks.target.curves.task import curves
+    from anatomorph.tasks.template.curves.task import template_curves
     from anatomorph.tasks.sources.task import pin_params, sources
-    from anatomorph.tasks.template_bones.task import template_bones
-    from anatomorph.tasks.template_skin.task import template_skin
+    from anatomorph.tasks.template.bones.task import template_bones
+    from anatomorph.tasks.template.skin.task import template_skin
     st = Store()
     out.mkdir(parents=True, exist_ok=True)
     name = scan.parent.name if scan.stem == "target" else scan.stem
@@ -223,8 +223,8 @@ def main(argv=None):
         for sc in a.scan:
             scan_previews(Path(sc), Path(a.png or "/tmp"))
         return
-    from anatomorph.tasks.clean.core import clean_mesh
-    from anatomorph.tasks.landmarks.core import detect_landmarks
+    from anatomorph.tasks.target.clean.core import clean_mesh
+    from anatomorph.tasks.target.landmarks.core import detect_landmarks
     T = template()
     pngdir = Path(a.png) if a.png else None
     if pngdir:
@@ -239,7 +239,7 @@ def main(argv=None):
         for k in warn:
             omitted[k] = omitted.get(k, 0) + 1
         if pngdir:
-            from anatomorph.tasks.curves import preview
+            from anatomorph.tasks.target.curves import preview
             preview.render_curves(V, F, C, L, pngdir / f"{name}.png")
             (pngdir / f"{name}_2d.png").write_bytes(preview.render_transfer_png(T["image"], tr))
         return C

@@ -211,7 +211,7 @@ deg, 0 crossings, muscles 0.993 within 1 mm (none under its rule), mouth 0/80 an
 
 Session 12 (commit 2183ba7, 2026-12-14 02:33-02:36 UTC, box idle, load 1.0): the same
 statue scaled x1.0013 x 1.0001 (nothing before the template cached), with fTetWild's
-envelope at 3e-3 instead of 4e-3 (tasks/remesh/task.py) and the collisions' retract
+envelope at 3e-3 instead of 4e-3 (tasks/target/remesh/task.py) and the collisions' retract
 fallback: ``/usr/bin/time -v anatomorph run statue_100k_s12.ply``: **163.8 s** in the CLI
 (169.3 s wall with start-up), **895,508 kB** peak RSS. Steps: ingest 0.04, clean 1.1,
 headcut 0.1, levelset 2.3, orient 2.0, curvature 0.6, landmarks 0.2, curves 2.0,
@@ -262,11 +262,11 @@ def template_refs(store):
     except NeedsCompute:
         pass
     from anatomorph.tasks.sources.task import pin_params, sources
-    from anatomorph.tasks.template_bones.task import template_bones
-    from anatomorph.tasks.template_muscles.task import template_muscles
-    from anatomorph.tasks.template_skin.task import template_skin
-    from anatomorph.tasks.template_tets.task import template_tets
-    from anatomorph.tasks.volume_morph.template_grid.task import template_grid_system
+    from anatomorph.tasks.template.bones.task import template_bones
+    from anatomorph.tasks.template.muscles.task import template_muscles
+    from anatomorph.tasks.template.skin.task import template_skin
+    from anatomorph.tasks.template.tets.task import template_tets
+    from anatomorph.tasks.template.grid_system.task import template_grid_system
 
     with resolving(store, "template"):
         anny = sources(**pin_params("anny"))["manifest"]
@@ -295,9 +295,9 @@ def eyelid_gap(store, rm, co, Vn, F, rr, mouth=False):
     their closed gaps are mostly < 0.5 mm, under the chordal error of 7 mm tets, so a
     "fused" probe there may only be the new surface's sag)."""
     from models import facing_gaps
-    from anatomorph.tasks.remesh import core as rc
-    from anatomorph.tasks.remesh.task import eyelid_region
-    from anatomorph.tasks.template_tets import core as tc
+    from anatomorph.tasks.target.remesh import core as rc
+    from anatomorph.tasks.target.remesh.task import eyelid_region
+    from anatomorph.tasks.template.tets import core as tc
 
     P = store.load_arrays(co["parts"])
     R = store.load_arrays(rm["tets_npz"])
@@ -358,13 +358,13 @@ def main(argv=None):
                     help="JSON of template Refs (when the template in the store is being rebuilt)")
     a = ap.parse_args(argv)
     sets = parse_set(a.set)
-    from anatomorph.tasks.collisions.task import collisions
-    from anatomorph.tasks.export.model import export_model
+    from anatomorph.tasks.target.collisions.task import collisions
+    from anatomorph.tasks.target.export.model import export_model
     from anatomorph.tasks.heads.core import load_head_data, random_spec
-    from anatomorph.tasks.remesh.task import remesh
+    from anatomorph.tasks.target.remesh.task import remesh
     from anatomorph.tasks.sources.core import acquire
-    from anatomorph.tasks.template_tets import core as tc
-    from anatomorph.tasks.volume_morph.task import volume_morph
+    from anatomorph.tasks.template.tets import core as tc
+    from anatomorph.tasks.target.volume_morph.task import volume_morph
     from volume_morph import oracle_skin
     from tests.remesh.shapes import similarity
 
@@ -376,7 +376,7 @@ def main(argv=None):
         tpl = template_refs(store)
     emb = None
     if a.embed:
-        from anatomorph.tasks.template_embed.task import template_embed
+        from anatomorph.tasks.template.embed.task import template_embed
         t0 = time.perf_counter()
         with run_context(store, "template", mode="direct"):
             emb = template_embed(tets_npz=tpl["tets_npz"], muscles=tpl["muscles"], skin=tpl["skin"])

@@ -1,9 +1,9 @@
-"""Face-frame bench: what the orientation's face-prior fallback (tasks/orient/face_frame.py)
+"""Face-frame bench: what the orientation's face-prior fallback (tasks/target/orient/face_frame.py)
 finds on each head of a development set, with its guards off, and where its floors sit.
 
 For every case of a ``bench/devset.py`` folder: the head mesh the pipeline hands to
 ``orient`` (ingest -> clean -> headcut, the cached steps with the CLI's defaults), then
-:func:`tasks.orient.face_frame.frame_from_face` with every guard disabled. Prints per case
+:func:`tasks.target.orient.face_frame.frame_from_face` with every guard disabled. Prints per case
 the best axis-aligned candidate's face evidence, the final frame's, the guard figures
 (left/right mirror mismatch and midline distance over the eye spacing, eye spacing over
 eyes-to-mouth), whether the shape-model polish was used, and, where the truth has a
@@ -51,9 +51,9 @@ def head_mesh(store, root: Path, name: str, truth: dict):
     from anatomorph.flows.build_model import STEPS
     from anatomorph.flows.api import resolve_params
     from anatomorph.tasks.steps import run_context
-    from anatomorph.tasks.clean.task import clean
-    from anatomorph.tasks.headcut.task import headcut
-    from anatomorph.tasks.ingest.task import ingest, scan_input
+    from anatomorph.tasks.target.clean.task import clean
+    from anatomorph.tasks.target.headcut.task import headcut
+    from anatomorph.tasks.target.ingest.task import ingest, scan_input
     from anatomorph.tasks.sources.task import pin_params, sources
 
     params = resolve_params("default", {}, STEPS)
@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     from anatomorph.tasks.store import Store
     from anatomorph.tasks.errors import AnatomorphError, MeshError
     from anatomorph.tasks.faceprior.models import load_models
-    from anatomorph.tasks.orient import face_frame as ff
+    from anatomorph.tasks.target.orient import face_frame as ff
     from anatomorph.tasks.sources.task import sources_root
 
     root = Path(a.devset)

@@ -30,7 +30,7 @@ direct mode, after the CLI's size preflight; the cache keys are the CLI's, so
 publishes the same files). ``--cli`` runs the real CLI in a subprocess per case instead
 (it starts a temporary Prefect server for each: ~25 s more per case here).
 
-The analysis check (``tasks.analysis.core.check_frame``: face evidence, margin over the
+The analysis check (``tasks.target.analysis.core.check_frame``: face evidence, margin over the
 other frames, landmark agreement with the face detector) runs on every published result
 (the ``head`` mesh, ``orientation["T_target_to_canonical"]``, ``landmarks["canonical"]``);
 a run refused by the orientation's or the landmarks' own rules is run again with
@@ -39,7 +39,7 @@ refused, and the relaxed result would have been wrong). The report gives the che
 confidence and parts per case, their distribution for right results, wrong results and
 negatives, the threshold's count of right results refused and wrong ones let through,
 whether the best other frame of a wrong result would have been right, and per landmark
-the rule-vs-detector distances (what :data:`tasks.analysis.core.AGREE_MM` is set from).
+the rule-vs-detector distances (what :data:`tasks.target.analysis.core.AGREE_MM` is set from).
 Negatives also get their best face evidence over the 24 axis-aligned frames of the file
 (what the face part says of them whatever frame an orientation gives). ``--perturb 20 30
 45`` checks each right result's frame turned by those angles about the symmetry-plane
@@ -89,7 +89,7 @@ def run_direct(path: Path, name: str, store, sets=()) -> dict:
     from anatomorph.flows.build_model import STEPS, model_steps
     from anatomorph.flows.api import parse_set, resolve_params
     from anatomorph.tasks.steps import run_context
-    from anatomorph.tasks.ingest.task import check_size, read_scan, scan_input
+    from anatomorph.tasks.target.ingest.task import check_size, read_scan, scan_input
 
     params = resolve_params("default", parse_set(list(sets)), STEPS)
     scan = scan_input(str(path))
@@ -181,7 +181,7 @@ def best_threshold(rows) -> tuple[float | None, int, int]:
 
 # ------------------------------------------------------------------ pictures
 def render(res, truth, path: Path, title: str) -> None:
-    from anatomorph.tasks.landmarks.preview import render_landmarks
+    from anatomorph.tasks.target.landmarks.preview import render_landmarks
 
     T = np.asarray(res["orientation"]["T_target_to_canonical"], np.float64)
     V, F = res["head"]
@@ -290,13 +290,13 @@ RELAX = ("orient.min_confidence=0",)
 
 
 def run_check(res: dict, truth: dict, models, png: Path | None = None) -> dict:
-    """``tasks.analysis.core.check_frame`` on the published head, frame and landmarks.
+    """``tasks.target.analysis.core.check_frame`` on the published head, frame and landmarks.
 
     Besides the check's own figures: ``best_other_axis_deg`` (the axis error of the best
     other frame, when the truth has a frame: would taking it have fixed the frame?) and
     ``detector_truth_mm`` (the detector's points against the truth landmarks, both in the
     found frame, template-scale mm)."""
-    from anatomorph.tasks.analysis import core as an
+    from anatomorph.tasks.target.analysis import core as an
 
     V, F = res["head"]
     T = np.asarray(res["orientation"]["T_target_to_canonical"], np.float64)
@@ -325,7 +325,7 @@ def run_check(res: dict, truth: dict, models, png: Path | None = None) -> dict:
                 t = np.asarray(truth["landmarks"][k], np.float64) @ T[:3, :3].T + T[:3, 3]
                 out["detector_truth_mm"][k] = fin(np.linalg.norm(chk.prior.points_canonical[idx] - t) * 1000)
     if png is not None:
-        from anatomorph.tasks.analysis import preview
+        from anatomorph.tasks.target.analysis import preview
 
         png.parent.mkdir(parents=True, exist_ok=True)
         png.write_bytes(preview.check_png(chk.prior, L, title=f"{png.stem}: confidence {chk.confidence:.2f}"))
@@ -338,7 +338,7 @@ def run_perturbed(res: dict, truth: dict, models, degs, sign: int) -> list[dict]
     (the symmetry-plane normal: the head nods), for each ``deg``; the landmarks turn with
     the frame (they stay on the same surface points), so this measures the face and margin
     parts on frames wrong by a known angle, not the agreement part."""
-    from anatomorph.tasks.analysis import core as an
+    from anatomorph.tasks.target.analysis import core as an
     from anatomorph.tasks.faceprior.render import axis_rotation
 
     V, F = res["head"]
@@ -396,7 +396,7 @@ def negative_evidence(path: Path, models) -> dict:
     """Best face evidence of a mesh in the 24 axis-aligned frames of its own file (centred):
     what the face part would say of a negative whatever frame an orientation gave it."""
     from anatomorph.tasks.faceprior.core import face_prior
-    from anatomorph.tasks.ingest.task import read_scan, scan_input
+    from anatomorph.tasks.target.ingest.task import read_scan, scan_input
 
     V, F = read_scan(scan_input(str(path)))[:2]
     V = np.asarray(V, np.float64)
@@ -432,7 +432,7 @@ CHECK_HEAD = (f"{'case':<40} {'kind':<16} {'status':<16} {'conf':>5} {'face':>5}
 
 def flagged(c) -> list[str]:
     """Landmarks whose rule-detector distance exceeds AGREE_MM (or has no detector point)."""
-    from anatomorph.tasks.analysis.core import AGREE_MM
+    from anatomorph.tasks.target.analysis.core import AGREE_MM
 
     return [k for k, d in c["distance_mm"].items() if d is None or d > AGREE_MM[k]]
 
@@ -479,7 +479,7 @@ def threshold_table(rows, threshold: float) -> list[str]:
                    f"{sum(c >= t for c, _ in pop['wrong']):>9} / {len(pop['wrong']):<3} "
                    f"{sum(c >= t for c, _ in pop['negative']):>12} / {len(pop['negative']):<3}"
                    + "".join(f" {sum(c >= t for c in turned[d]):>12} / {len(turned[d]):<3}" for d in sorted(turned))
-                   + ("   <- THRESHOLD (tasks/analysis/task.py)" if t == threshold else ""))
+                   + ("   <- THRESHOLD (tasks/target/analysis/task.py)" if t == threshold else ""))
     return out
 
 
@@ -507,8 +507,8 @@ LANDMARK_BAD_MM = 10.0
 def agreement_table(rows) -> list[str]:
     """Per landmark: the check's rule-vs-detector distance on the good and the bad rule
     landmarks (against the truth) of every result whose frame is right, how many of each
-    :data:`tasks.analysis.core.AGREE_MM` flags, and the detector's own error."""
-    from anatomorph.tasks.analysis.core import AGREE_MM
+    :data:`tasks.target.analysis.core.AGREE_MM` flags, and the detector's own error."""
+    from anatomorph.tasks.target.analysis.core import AGREE_MM
 
     sel = [r for r in rows if r.get("check") and r["per_landmark_mm"]
            and r["check"]["found_axis_deg"] is not None and r["check"]["found_axis_deg"] <= AXIS_MAX_DEG]
@@ -572,7 +572,7 @@ def main(argv=None):
                     help="do not re-run refused cases with " + " ".join(RELAX))
     a = ap.parse_args(argv)
     from anatomorph.tasks.store import Store
-    from anatomorph.tasks.analysis.task import THRESHOLD
+    from anatomorph.tasks.target.analysis.task import THRESHOLD
     from anatomorph.tasks.errors import AnatomorphError
 
     root, out = Path(a.devset), Path(a.out)
@@ -672,11 +672,11 @@ def main(argv=None):
     text = ["", *summary(rows), "", *landmark_table(rows), ""]
     chk = [r for r in rows if "check" in r]
     if chk:
-        from anatomorph.tasks.analysis import core as an
+        from anatomorph.tasks.target.analysis import core as an
 
         ps = np.array([r["seconds"] for r in rows])
         cs = np.array([r["check"]["seconds"] for r in chk])
-        text += ["## analysis check (tasks.analysis.core.check_frame)", "",
+        text += ["## analysis check (tasks.target.analysis.core.check_frame)", "",
                  f"constants: STEP_DEG {an.STEP_DEG}, MARGIN_FULL {an.MARGIN_FULL}, AGREE_FULL_MM "
                  f"{an.AGREE_FULL_MM}, AGREE_ZERO_MM {an.AGREE_ZERO_MM}, THRESHOLD {THRESHOLD}; "
                  f"confidence = min(parts)",

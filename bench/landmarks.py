@@ -7,7 +7,7 @@
     with the inverse of ``T_ict_cm_to_target`` and the ICT->canonical axis change, then
     scaled and shifted the way orient does it: a trimmed 2-D similarity ICP (scale +
     translation, no rotation) of the head's Z = 0 profile onto the HM08 neutral reference
-    profile (``tasks/orient/reference_profile.json``). Size measure = the scale of that
+    profile (``tasks/target/orient/reference_profile.json``). Size measure = the scale of that
     profile fit. Errors for (b) are reported in the subject's own millimetres (canonical
     error / fitted scale).
 
@@ -17,7 +17,7 @@ flows do (the landmarks step gets clean's and headcut's ``maps``).
 Each head is measured twice in the same process: **rules** (``detect_landmarks`` alone, as
 before the face detector) and **rules + detector** (what the landmarks step publishes: the
 face prior on a frontal render in the canonical frame, its nose points as seeds where the
-profile rule finds no nose, then :func:`tasks.landmarks.detector.reconcile`). Needs the
+profile rule finds no nose, then :func:`tasks.target.landmarks.detector.reconcile`). Needs the
 pinned ``mediapipe`` wheel (fetched once into ``cache/sources``); ``--no-detector`` skips
 the second.
 
@@ -42,8 +42,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from anatomorph.tasks.clean.core import clean_mesh  # noqa: E402
-from anatomorph.tasks.landmarks.core import LANDMARK_NAMES, detect_landmarks, profile_loops  # noqa: E402
+from anatomorph.tasks.target.clean.core import clean_mesh  # noqa: E402
+from anatomorph.tasks.target.landmarks.core import LANDMARK_NAMES, detect_landmarks, profile_loops  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 if not DATA.exists():
@@ -90,7 +90,7 @@ def reference_profile():
     if _REF is not None:
         return _REF
     try:
-        from anatomorph.tasks.orient.core import REFERENCE_PROFILE as R
+        from anatomorph.tasks.target.orient.core import REFERENCE_PROFILE as R
         R = {"P": np.asarray(R["P"], dtype=np.float64)[:, :2],
              "nose_tip": np.asarray(R["nose_tip"], dtype=np.float64)[:2]}
         if len(R["P"]) < 10 or not np.isfinite(R["P"]).all():
@@ -174,7 +174,7 @@ def table(rows, rows_det, names, title) -> dict:
 def _with_detector(V, F, filled, models):
     """What the landmarks step publishes on a head already in the canonical frame."""
     from anatomorph.tasks.faceprior.core import face_prior
-    from anatomorph.tasks.landmarks.detector import detect_with_detector
+    from anatomorph.tasks.target.landmarks.detector import detect_with_detector
 
     pr = face_prior(V, F, np.eye(4), models)
     L, _, agr = detect_with_detector(V, F, pr.points_canonical, pr.score, filled=filled)

@@ -10,7 +10,7 @@ thresholds mean the same on every head. Columns:
 
 - ``tets`` / ``inv`` / ``min dih`` / ``<5``: flesh tets, tets with volume <= 0, the smallest
   dihedral angle (deg) and how many tets have one under 5 deg;
-- ``X``: edge/triangle crossings (tasks.collisions.core.crossings, both ways) summed over
+- ``X``: edge/triangle crossings (tasks.target.collisions.core.crossings, both ways) summed over
   the pairs skin-cranium, skin-jaw, skin-eyes, cranium-jaw, cranium-eyes, jaw-eyes (0: no
   intersection among skin, cranium, jaw and eyes); the flesh's own inner surfaces are
   checked by ``in bone``: flesh tets whose centroid lies inside the cranium, jaw or an eye
@@ -28,7 +28,7 @@ thresholds mean the same on every head. Columns:
   skin within 3 mm (closed lips and lids) are gap probes: the segment from the vertex to
   that facing skin. ``fused/probes`` counts the gaps flesh spans from end to end (19
   points along the segment, 5 % short of either end, all in flesh tets -- exact
-  point-in-tet since session 10, :func:`tasks.remesh.core.tets_containing`: the two lips or
+  point-in-tet since session 10, :func:`tasks.target.remesh.core.tets_containing`: the two lips or
   lids are joined there; 0: the opening stayed open everywhere), and "gap middles in
   flesh" the gaps whose middle point alone is in a flesh tet (the measure until session
   8: a gap narrower than twice fTetWild's ~1.5 mm envelope can be covered at its middle by
@@ -84,7 +84,7 @@ What changed since session 11:
 - hm08_7008's 12 skin-jaw crossings (session 11: a thin process of the jaw where a fold of
   the skin -- the template's cheek snapped onto the scan's own mouth bag -- passes through
   it; the collision passes dent it from both sides and do not converge, 18 -> 12) are
-  gone: what the passes leave across is faired into the part (tasks/collisions/core.py
+  gone: what the passes leave across is faired into the part (tasks/target/collisions/core.py
   ``retract``, the umbrella operator on the offending vertices, kept only if fewer are
   left): 3 passes, 11 jaw vertices, 0 crossings. In this batch it ran on that jaw only;
   every other part converged or cleared, except the teeth (which the list of quality points
@@ -93,7 +93,7 @@ What changed since session 11:
 - hm08_7003's right palpebral orbicularis oculi (session 11: 0.887 within 1 mm, rule 0.90;
   0.866-1.000 over the remeshes of sessions 10-12 at fTetWild's 4e-3 envelope, up to 3.2
   mm out of the flesh under the thin lower lid) is at 1.000, 1.000, 0.993, 1.000 and
-  1.000 in five remeshes at the 3e-3 envelope (tasks/remesh/task.py
+  1.000 in five remeshes at the 3e-3 envelope (tasks/target/remesh/task.py
   ``DEFAULT_EPSILON_REL``; both batches and three single runs, two of them with the
   envelope moved by 1e-10 to miss the cache), every sample within 1.35 mm. The price: fTetWild ~1.6x slower (remesh 81-118 s
   per head here, 10-20 % more tets).
@@ -102,10 +102,10 @@ Session 11's table (commit 238d30a, the 4e-3 envelope, no retract): the same but
 hm08_7008's 12 skin-jaw crossings and hm08_7003's palpebral muscle at 0.887; min dihedral
 5.14-11.58 deg; muscles 0.970-0.996 in a tet, 0.983-1.000 within 1 mm. The statue's
 crossings (351 in session 10) went in session 11 with the stomion fix
-(tasks/landmarks/core.py ``STOMION_MIN_BELOW``: its lips had been put 1.9 mm under the
+(tasks/target/landmarks/core.py ``STOMION_MIN_BELOW``: its lips had been put 1.9 mm under the
 nose, so the template's mouth bag and the nasal passage joined to it moved 26.7 mm up into
 the cranium's nasal walls), and its last bridged lip gap with the lip contact region
-(tasks/remesh/task.py ``lips_contact_region``, the region this script probes). Snapping
+(tasks/target/remesh/task.py ``lips_contact_region``, the region this script probes). Snapping
 only onto the scan's outer envelope (``surface_morph.envelope_mm=3``, off by default) also
 removed hm08_7008's fold, but then the creature's jaw and left eye no longer cleared its
 skin (37 and 36 crossings, session 11; not re-tried with ``retract``).
@@ -123,10 +123,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from anatomorph.tasks.remesh import core as rc  # noqa: E402
+from anatomorph.tasks.target.remesh import core as rc  # noqa: E402
 # the gap probes are the remesh's (it removes the flesh it finds bridging them; GAP_M is
 # their default width); end_to_end.py uses facing_gaps from here
-from anatomorph.tasks.remesh.core import GAP_M, facing_gaps, gap_probes, gap_state  # noqa: E402,F401
+from anatomorph.tasks.target.remesh.core import GAP_M, facing_gaps, gap_probes, gap_state  # noqa: E402,F401
 PAIRS = [("skin", "cranium"), ("skin", "jaw"), ("skin", "eye_left"), ("skin", "eye_right"),
          ("cranium", "jaw"), ("cranium", "eye_left"), ("cranium", "eye_right"),
          ("jaw", "eye_left"), ("jaw", "eye_right")]
@@ -149,7 +149,7 @@ _MOUTH = {}
 
 def mouth_region(n: int) -> np.ndarray:
     """The lips' contact region, on the template (model/skin.ply is in template vertex
-    order): :func:`tasks.remesh.task.lips_contact_region` -- skin vertices between the
+    order): :func:`tasks.target.remesh.task.lips_contact_region` -- skin vertices between the
     mouth corners (excluding the last 3 mm at each corner, where the lips join: the
     commissure), from 4 mm below the lower lip's landmark to 4 mm above the upper lip's,
     and at most 12 mm behind the corners (the lips and the front of the mouth slit; not
@@ -158,7 +158,7 @@ def mouth_region(n: int) -> np.ndarray:
     if n not in _MOUTH:
         from anatomorph.flows.simulate import template_refs
         from anatomorph.tasks.store import Store
-        from anatomorph.tasks.remesh.task import lips_contact_region, template_landmark_positions
+        from anatomorph.tasks.target.remesh.task import lips_contact_region, template_landmark_positions
 
         store = Store(ROOT / "cache")
         outs = template_refs(store)
@@ -173,8 +173,8 @@ def mouth_region(n: int) -> np.ndarray:
 def check(folder: Path) -> dict:
     import meshio
 
-    from anatomorph.tasks.collisions.core import crossings
-    from anatomorph.tasks.template_tets import core as tc
+    from anatomorph.tasks.target.collisions.core import crossings
+    from anatomorph.tasks.template.tets import core as tc
 
     folder = Path(folder)
     md = folder / "model"
@@ -190,8 +190,8 @@ def check(folder: Path) -> dict:
     dih = tc.dihedral_angles(TV, TT)
     dmin = dih.min(axis=1)
     mesh = {k: load_mesh(md / f"{k}.ply", T) for k in ("skin", "cranium", "jaw", "eye_left", "eye_right")}
-    from anatomorph.tasks.export.model import self_intersecting_faces
-    from anatomorph.tasks.template_bones.core import _edges
+    from anatomorph.tasks.target.export.model import self_intersecting_faces
+    from anatomorph.tasks.template.bones.core import _edges
 
     SV0, SF0 = mesh["skin"]
     sx = self_intersecting_faces(SV0, SF0)
@@ -239,7 +239,7 @@ def check(folder: Path) -> dict:
     SV, SF = mesh["skin"]
     lm = {}
     try:
-        from anatomorph.tasks.remesh.task import eyelid_region
+        from anatomorph.tasks.target.remesh.task import eyelid_region
 
         E = [mesh["eye_left"][0], mesh["eye_right"][0]]
         lids = np.zeros(len(SV), bool)

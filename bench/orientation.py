@@ -25,12 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
-from anatomorph.tasks.clean.core import clean_mesh
+from anatomorph.tasks.target.clean.core import clean_mesh
 from anatomorph.tasks.errors import MeshError
-from anatomorph.tasks.headcut.core import extract_head
+from anatomorph.tasks.target.headcut.core import extract_head
 from anatomorph.tasks.heads import core as heads
-from anatomorph.tasks.ingest.core import parse_mesh
-from anatomorph.tasks.orient.core import orient
+from anatomorph.tasks.target.ingest.core import parse_mesh
+from anatomorph.tasks.target.orient.core import orient
 from anatomorph.tasks.sources.core import acquire
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"

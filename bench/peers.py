@@ -36,7 +36,7 @@ vertices (14 face landmarks) on the registered skin vs ground truth, median / p9
 ``s2t`` registered outer skin -> target (closest point), mean / p95, outside our ear boxes
 (the same vertex set for every method); ``t2s`` target -> registered skin over the face
 (target points within 30 mm of a ground-truth landmark, at most 2 mm inside the target's
-shrink-wrap); ``inv`` inverted triangles: ``tasks/surface_morph/core.py inverted_faces``
+shrink-wrap); ``inv`` inverted triangles: ``tasks/target/surface_morph/core.py inverted_faces``
 with the surface morph's own reference normals (target level-set normal, the target's
 face normal where they disagree), over the template's checkable outer faces outside our
 ear boxes (what our report calls ``final``), counting a triangle only if it also points
@@ -281,7 +281,7 @@ def run_meshmonk(tpl, X0, Vt, Ft):
 def metrics(tpl, case, Vreg_sub, Vt, Ft, normal_fn, phi_fn, box_v):
     """Vreg_sub: (n_sub, 3) registered outer skin in the gt canonical frame."""
     from scipy.spatial import cKDTree
-    from anatomorph.tasks.surface_morph import core
+    from anatomorph.tasks.target.surface_morph import core
 
     mm = case["mm"] or 1000.0
     V = tpl.V.copy()
@@ -313,8 +313,8 @@ def metrics(tpl, case, Vreg_sub, Vt, Ft, normal_fn, phi_fn, box_v):
 
 # ----------------------------------------------------------------------------- main
 def run_target(store, tpl, case, methods):
-    from anatomorph.tasks.clean.levelset import LevelSet
-    from anatomorph.tasks.surface_morph.task import levelset_fns
+    from anatomorph.tasks.target.clean.levelset import LevelSet
+    from anatomorph.tasks.target.surface_morph.task import levelset_fns
 
     res = {}
     t0 = time.perf_counter()

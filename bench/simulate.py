@@ -130,9 +130,9 @@ def main(argv=None):
 
     from anatomorph.flows.simulate import template_refs
     from anatomorph.tasks.store import Store
-    from anatomorph.tasks.simulate import core, task as st
-    from anatomorph.tasks.template_embed import core as ec
-    from anatomorph.tasks.template_embed.task import embed_all
+    from anatomorph.tasks.simulation.simulate import core, task as st
+    from anatomorph.tasks.template.embed import core as ec
+    from anatomorph.tasks.template.embed.task import embed_all
 
     store = Store(a.cache)
     if a.tet_edge_mm:

@@ -3,7 +3,7 @@
 For each head: random spec (half remeshed, random pose), target mesh = ``clean_mesh`` of
 the head in its own frame, level set = ``shrinkwrap_levelset`` (resolution 96), the
 ground-truth similarity as the orientation, curvature = the stencil curvature (for the ear
-boxes), ground-truth landmarks. Curves: tasks/surface_morph/synthetic.py on the template;
+boxes), ground-truth landmarks. Curves: tasks/target/surface_morph/synthetic.py on the template;
 target curves through the same HM08 ids of the *unremeshed* head (exact).
 
 Figures (millimetres, the head's canonical frame ≈ template size):
@@ -104,7 +104,7 @@ on the creature its pointed ears' tips (-11, 60, +-83) (the ball's extremes stay
 tips up to a radius of 0.75; shoulders from 0.8). Boxes now (canonical mm): left
 (-29, -5, -87)..(10, 73, -52), right (-29, -4, 52)..(11, 73, 87), around each ear (checked
 on a render); ICT 0-3, statue and HM08 boxes unchanged to the bit (their extremes are inside
-the ball). ``tasks/ears_horns`` core on them: 145 / 168 grid nodes, 8954 / 10702 mm^3, one
+the ball). ``tasks/target/ears_horns`` core on them: 145 / 168 grid nodes, 8954 / 10702 mm^3, one
 component each. Breakdown after (``ears+box``: the ear region with its boxed vertices, the
 figure comparable with the 2562 above):
 
@@ -146,7 +146,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from anatomorph.tasks.surface_morph import core, synthetic  # noqa: E402
+from anatomorph.tasks.target.surface_morph import core, synthetic  # noqa: E402
 
 FACE_LMS = ("nose_bridge", "nose_tip", "subnasale", "upper_lip", "lower_lip", "chin",
             "eye_inner_left", "eye_inner_right", "eye_outer_left", "eye_outer_right",
@@ -157,8 +157,8 @@ def load_template(store=None):
     from anatomorph.tasks.steps import resolving
     from anatomorph.tasks.store import Store
     from anatomorph.tasks.sources.task import pin_params, sources
-    from anatomorph.tasks.template_bones.task import template_bones
-    from anatomorph.tasks.template_skin.task import template_skin
+    from anatomorph.tasks.template.bones.task import template_bones
+    from anatomorph.tasks.template.skin.task import template_skin
 
     store = store or Store()
     with resolving(store, "template"):
@@ -188,8 +188,8 @@ def prepare_template(V, F, fields, lvid, interior=False):
 
 def head_case(data, spec):
     import dataclasses
-    from anatomorph.tasks.clean.core import clean_mesh
-    from anatomorph.tasks.clean.levelset import shrinkwrap_levelset
+    from anatomorph.tasks.target.clean.core import clean_mesh
+    from anatomorph.tasks.target.clean.levelset import shrinkwrap_levelset
     from anatomorph.tasks.heads.core import make_head
 
     h = make_head(data, spec)
@@ -205,19 +205,19 @@ def head_case(data, spec):
 
 
 def normal_fn_of(ls, T):
-    from anatomorph.tasks.surface_morph.task import levelset_fns
+    from anatomorph.tasks.target.surface_morph.task import levelset_fns
 
     return levelset_fns(ls, T)[0]
 
 
 def phi_fn_of(ls, T):
-    from anatomorph.tasks.surface_morph.task import levelset_fns
+    from anatomorph.tasks.target.surface_morph.task import levelset_fns
 
     return levelset_fns(ls, T)[1]
 
 
 def run_case(tpl, case, *, with_boxes=True, curv=None):
-    from anatomorph.tasks.curvature.core import stencil_curvature
+    from anatomorph.tasks.target.curvature.core import stencil_curvature
 
     V, F, fields, lvid, outer, curves, cons, system = tpl
     tc = synthetic.target_curves(curves, fields["hm08_vid"], case["hm0"], case["Vc0"])
@@ -395,8 +395,8 @@ def _target_phi(folder):
     """Target points (target frame) -> the target's shrink-wrap signed distance (canonical m)."""
     import json
     from anatomorph.tasks.store import decode_npz
-    from anatomorph.tasks.clean.levelset import LevelSet
-    from anatomorph.tasks.surface_morph.task import levelset_fns
+    from anatomorph.tasks.target.clean.levelset import LevelSet
+    from anatomorph.tasks.target.surface_morph.task import levelset_fns
 
     la = decode_npz((folder / "levelset.npz").read_bytes())
     ls = LevelSet(origin=np.asarray(la["origin"], np.float64),
@@ -429,7 +429,7 @@ def front_cut(scan, gt, dst, behind_cm=9.0):
 
 def gt_frame(gt, V, lvid):
     """Target -> canonical similarity fitted to the ground-truth landmarks (Umeyama)."""
-    from anatomorph.tasks.template_bones.core import similarity_fit
+    from anatomorph.tasks.template.bones.core import similarity_fit
 
     names = [k for k in FACE_LMS if k in gt["landmarks"] and lvid.get(k, -1) >= 0]
     s, R, t = similarity_fit(np.array([gt["landmarks"][k] for k in names], np.float64),
@@ -564,8 +564,8 @@ def main(argv=None):
 
 def front_case(tpl, data):
     """Front-only cut (X > cut) of one HM08 head: completes to a whole head."""
-    from anatomorph.tasks.clean.core import clean_mesh
-    from anatomorph.tasks.clean.levelset import shrinkwrap_levelset
+    from anatomorph.tasks.target.clean.core import clean_mesh
+    from anatomorph.tasks.target.clean.levelset import shrinkwrap_levelset
     from anatomorph.tasks.heads.core import random_spec, make_head
 
     V, F, fields, lvid, outer, curves, cons, system = tpl

@@ -26,7 +26,7 @@ from each node's mirror image to the nearest node, as a fraction of the head dia
 the last row is a raw pytetwild run with its default envelope, before this module.)
 Findings: the envelope ``epsilon`` sets the time far more than the edge length (12 mm at
 1e-3 costs twice the CPU of 5 mm at 2e-3); no slivers below 10 deg at any setting, so
-peeling never triggered. Default (tasks/template_tets/task.py): 7 mm, 2e-3, 40 passes;
+peeling never triggered. Default (tasks/template/tets/task.py): 7 mm, 2e-3, 40 passes;
 the real-template test uses 16 mm, 4e-3, 10 passes.
 
 Mirror-symmetric tets (the default since template_tets v2: the Z >= 0 half clipped with
@@ -62,7 +62,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from anatomorph.tasks.steps import resolving  # noqa: E402
 from anatomorph.tasks.store import Store  # noqa: E402
-from anatomorph.tasks.template_tets import core  # noqa: E402
+from anatomorph.tasks.template.tets import core  # noqa: E402
 
 
 def main(argv=None):

@@ -46,7 +46,7 @@ every input of the step (the 112 MB system included); ``skin off`` = distance of
 skin-bound flesh nodes from the morphed skin (median ~0.2 mm); ``fallback`` = points
 beyond the exterior band (0: eyes, teeth, tongue all in solved cells).
 
-Choice: **6 mm, splu, 24 mm exterior band** (tasks/volume_morph/template_grid/task.py).
+Choice: **6 mm, splu, 24 mm exterior band** (tasks/template/grid_system/task.py).
 The 3D factor fills ~n^(4/3): 5 mm doubles the artifact (269 MB) and its load, 4 mm is
 out of reach; the solve itself is 0.03-0.3 s cached against 2.6-4.5 s (6 mm) to build and
 factorize anew (10-40x); the whole per-target step is only ~2x faster cached because the
@@ -135,7 +135,7 @@ def _part1(store, V, F, systems):
         mm, meth = spec.split(":")
         mm = float(mm)
         t0 = time.perf_counter()
-        from anatomorph.tasks.volume_morph.template_grid.task import DEFAULT_EXTERIOR_MM
+        from anatomorph.tasks.template.grid_system.task import DEFAULT_EXTERIOR_MM
         S = grid3d.build_grid_system(V, F, spacing=mm * 1e-3, method=meth,
                                      exterior_cells=int(np.ceil(DEFAULT_EXTERIOR_MM / mm)))
         t_build = time.perf_counter() - t0
@@ -171,13 +171,13 @@ def peak_rss_mb() -> float:
 
 def child(args):
     """One head's morph in this (fresh) process: the volume_morph step function."""
-    from anatomorph.tasks.volume_morph import task as vm
+    from anatomorph.tasks.target.volume_morph import task as vm
     store = Store(args.cache)
     refs = {k: Ref(**v) for k, v in json.loads(args.child).items()}
     t0 = time.perf_counter()
     if args.anew:   # factorising anew: build the default system here instead of loading it
         from anatomorph.tasks.poisson import grid3d
-        from anatomorph.tasks.volume_morph.template_grid import task as tg
+        from anatomorph.tasks.template.grid_system import task as tg
         V, F, _ = store.load_mesh(refs["skin"])
         h = tg.DEFAULT_SPACING_MM
         vm._SYSTEM_MEMO[refs["system"].digest] = grid3d.build_grid_system(
@@ -194,7 +194,7 @@ def child(args):
 def part2(store, outs, n_heads, cache):
     from anatomorph.tasks.heads.core import load_head_data, random_spec
     from anatomorph.tasks.sources.core import acquire
-    from anatomorph.tasks.volume_morph.template_grid.task import template_grid_system
+    from anatomorph.tasks.template.grid_system.task import template_grid_system
     t0 = time.perf_counter()
     with run_context(store, "template", mode="direct"):
         sysref = template_grid_system(skin=outs["skin"])

@@ -155,7 +155,7 @@ def _run(flow_obj, kwargs: dict, name: str, scan_label: str, files: Mapping[str,
     """Run one target's flow, publish its files and report into ``out/<name>``."""
     from anatomorph.flows.outdir import find_edits, write_run_record
     from anatomorph.flows.runner import run_flow
-    from anatomorph.tasks.export.publish import publish, safe_name
+    from anatomorph.tasks.target.export.publish import publish, safe_name
 
     store = _store(cache)
     out_name = safe_name(name)
@@ -223,7 +223,7 @@ def build_model(scan: str | Path, out: str | Path = "out", *, template: str = "d
     """
     from anatomorph.flows.build_model import STEPS, build_model as flow_obj
     from anatomorph.tasks.errors import AnatomorphError, InputError
-    from anatomorph.tasks.ingest.task import check_size, read_scan, scan_input
+    from anatomorph.tasks.target.ingest.task import check_size, read_scan, scan_input
 
     _check_until(until)
     scan = str(scan)
@@ -312,7 +312,7 @@ def resolve_target(folder: str | Path, cache: str | Path | None = None):
         kwargs = {"params": params, "edits": edits, "until": rec.get("until")}
     else:
         from anatomorph.flows.build_model import build_model as flow_obj
-        from anatomorph.tasks.ingest.task import scan_input
+        from anatomorph.tasks.target.ingest.task import scan_input
 
         kwargs = {"scan": scan_input(rec["scan"]), "params": params, "edits": edits,
                   "until": rec.get("until")}
@@ -334,7 +334,7 @@ def simulate(folder: str | Path, preset: str | None = None, *,
     (``anatomorph simulate``)."""
     from anatomorph.flows.simulate import export_simulation, simulate_model
     from anatomorph.tasks.errors import AnatomorphError
-    from anatomorph.tasks.simulate.task import load_activations_file
+    from anatomorph.tasks.simulation.simulate.task import load_activations_file
 
     folder = Path(folder)
     store, outs, rec = resolve_target(folder, cache)

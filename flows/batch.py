@@ -49,7 +49,7 @@ from urllib.parse import quote
 #: exit codes of ``anatomorph batch``
 EXIT_ALL_OK, EXIT_SOME_FAILED, EXIT_ALL_FAILED = 0, 3, 4
 
-#: a landmark below this confidence counts as "low confidence" (as tasks/landmarks logs it)
+#: a landmark below this confidence counts as "low confidence" (as tasks/target/landmarks logs it)
 LOW_LANDMARK_CONFIDENCE = 0.3
 
 #: file names in OUT that belong to the batch itself (a target may not take them)
@@ -67,11 +67,11 @@ def _skipped(name: str) -> bool:
 
 def discover(folder: str | Path, *, recursive: bool = False,
              exclude: Iterable[str | Path] = ()) -> list[Path]:
-    """The supported mesh files in ``folder`` (``tasks.ingest.core.SUPPORTED``), sorted by
+    """The supported mesh files in ``folder`` (``tasks.target.ingest.core.SUPPORTED``), sorted by
     name (by relative path with ``recursive``). Hidden files and folders (``.*``), partial
     downloads (``*.part``, ``*.tmp``, ...), symlinked folders and anything under ``exclude``
     (e.g. the output folder and the cache when they lie inside ``folder``) are skipped."""
-    from anatomorph.tasks.ingest.core import SUPPORTED
+    from anatomorph.tasks.target.ingest.core import SUPPORTED
 
     root = Path(folder)
     excl = {Path(e).expanduser().resolve() for e in exclude}
@@ -101,11 +101,11 @@ def target_names(paths: Sequence[Path]) -> list[str]:
     extension is appended (``head_ply``, ``head_obj``), and if that still collides (or
     names a batch file such as ``index.html``) a counter (``_2``, ``_3``, ...) in input
     order. Deterministic; case-insensitive (so it is also safe on macOS file systems);
-    every name passes :func:`tasks.export.publish.safe_name` unchanged, so none can leave
+    every name passes :func:`tasks.target.export.publish.safe_name` unchanged, so none can leave
     OUT."""
     from collections import Counter
 
-    from anatomorph.tasks.export.publish import safe_name
+    from anatomorph.tasks.target.export.publish import safe_name
 
     base = [safe_name(p.stem) for p in paths]
     count = Counter(b.lower() for b in base)
@@ -141,7 +141,7 @@ def needs_compute(path: str, name: str, store, params: dict, until: str | None =
     from anatomorph.flows.build_model import build_model
     from anatomorph.tasks.steps import NeedsCompute, resolving
     from anatomorph.tasks.errors import InputError
-    from anatomorph.tasks.ingest.task import read_scan, scan_input
+    from anatomorph.tasks.target.ingest.task import read_scan, scan_input
 
     try:
         scan = scan_input(path)
@@ -621,7 +621,7 @@ def run_batch(folder: str | Path, out: str | Path, *, jobs: int | None = None, c
     store = Store(cache) if cache else Store()
     paths = discover(folder, recursive=recursive, exclude=[out, store.root])
     if not paths:
-        from anatomorph.tasks.ingest.core import SUPPORTED
+        from anatomorph.tasks.target.ingest.core import SUPPORTED
 
         raise AnatomorphError(f"{folder}: no mesh files ({', '.join(SUPPORTED)}) in this folder"
                               + ("" if recursive else " (use --recursive for sub-folders)"))

@@ -23,21 +23,21 @@ from prefect import flow
 
 from anatomorph.tasks.steps import FileInput
 from anatomorph.tasks.store import Ref
-from anatomorph.tasks.analysis.task import analysis
-from anatomorph.tasks.clean.task import clean, levelset
-from anatomorph.tasks.curvature.task import curvature
-from anatomorph.tasks.curves.task import curves
-from anatomorph.tasks.edits.task import curves_edit, landmarks_edit
-from anatomorph.tasks.headcut.task import headcut
-from anatomorph.tasks.ingest.task import ingest
-from anatomorph.tasks.landmarks.task import landmarks
-from anatomorph.tasks.orient.task import orient
-from anatomorph.tasks.surface_morph.task import surface_morph
-from anatomorph.tasks.volume_morph.task import volume_morph
-from anatomorph.tasks.collisions.task import collisions
-from anatomorph.tasks.remesh.task import remesh
-from anatomorph.tasks.ears_horns.task import ears_horns
-from anatomorph.tasks.export.model import export_model
+from anatomorph.tasks.target.analysis.task import analysis
+from anatomorph.tasks.target.clean.task import clean, levelset
+from anatomorph.tasks.target.curvature.task import curvature
+from anatomorph.tasks.target.curves.task import curves
+from anatomorph.tasks.target.edits.task import curves_edit, landmarks_edit
+from anatomorph.tasks.target.headcut.task import headcut
+from anatomorph.tasks.target.ingest.task import ingest
+from anatomorph.tasks.target.landmarks.task import landmarks
+from anatomorph.tasks.target.orient.task import orient
+from anatomorph.tasks.target.surface_morph.task import surface_morph
+from anatomorph.tasks.target.volume_morph.task import volume_morph
+from anatomorph.tasks.target.collisions.task import collisions
+from anatomorph.tasks.target.remesh.task import remesh
+from anatomorph.tasks.target.ears_horns.task import ears_horns
+from anatomorph.tasks.target.export.model import export_model
 from anatomorph.tasks.sources.task import pin_params, sources
 from anatomorph.flows.build_template import template_params, template_steps
 

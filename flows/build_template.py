@@ -16,14 +16,14 @@ from prefect import flow
 
 from anatomorph.tasks.store import Ref
 from anatomorph.tasks.sources.task import pin_params, sources
-from anatomorph.tasks.surface_morph.task import template_surface_system
-from anatomorph.tasks.template_bones.task import template_bones
-from anatomorph.tasks.template_curves.task import template_curves
-from anatomorph.tasks.template_embed.task import template_embed
-from anatomorph.tasks.template_muscles.task import template_muscles
-from anatomorph.tasks.template_tets.task import template_tets
-from anatomorph.tasks.template_skin.task import template_skin
-from anatomorph.tasks.volume_morph.template_grid.task import template_grid_system
+from anatomorph.tasks.target.surface_morph.task import template_surface_system
+from anatomorph.tasks.template.bones.task import template_bones
+from anatomorph.tasks.template.curves.task import template_curves
+from anatomorph.tasks.template.embed.task import template_embed
+from anatomorph.tasks.template.muscles.task import template_muscles
+from anatomorph.tasks.template.tets.task import template_tets
+from anatomorph.tasks.template.skin.task import template_skin
+from anatomorph.tasks.template.grid_system.task import template_grid_system
 
 #: Steps of the template DAG, in order (``--set STEP.PARAM=VALUE`` names them).
 TEMPLATE_STEPS = (sources, template_skin, template_bones, template_muscles, template_tets,

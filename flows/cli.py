@@ -154,11 +154,11 @@ def cmd_template_preview(args) -> int:
     teeth, tongue and muscles inside a cut-away skin), muscles.png (muscles on the skull)."""
     import numpy as np
 
-    from anatomorph.tasks.curves.preview import render_curves_png
-    from anatomorph.tasks.export.model import PART_FILES
-    from anatomorph.tasks.export.model_preview import anatomy_png
-    from anatomorph.tasks.template_embed.core import muscles_from_json
-    from anatomorph.tasks.template_muscles.preview import render_png
+    from anatomorph.tasks.target.curves.preview import render_curves_png
+    from anatomorph.tasks.target.export.model import PART_FILES
+    from anatomorph.tasks.target.export.model_preview import anatomy_png
+    from anatomorph.tasks.template.embed.core import muscles_from_json
+    from anatomorph.tasks.template.muscles.preview import render_png
 
     store, outs, _ = _template_outputs(args, build=False)
     out = Path(args.out).expanduser()

@@ -71,7 +71,7 @@ def preview_png(V, F, landmarks: Mapping[str, Any] | None = None, *, orientation
     tri = V[F]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-30
-    # canonical frame (tasks/orient): +X forward through the nose, +Y up, +Z right ear.
+    # canonical frame (tasks/target/orient): +X forward through the nose, +Y up, +Z right ear.
     # (title, horizontal axis, its sign on screen, depth axis towards the viewer)
     views = [("front", 2, -1.0, 0), ("right side", 0, 1.0, 2)]
     fig, axes = plt.subplots(1, 2, figsize=(2 * size / 100, size / 100), dpi=100)

@@ -33,7 +33,7 @@ them into an output folder (``skin.ply``, ``tets.vtu``, ``report.json``,
 ``preview.png``; ``"all"``: a sub-folder per preset and ``sheet.png``).
 
 Errors the user can fix (unknown preset or muscle, activation outside [0, 1], bad
-activation file via :func:`tasks.simulate.task.load_activations_file`) raise
+activation file via :func:`tasks.simulation.simulate.task.load_activations_file`) raise
 ``InputError`` with a one-line message.
 """
 
@@ -44,8 +44,8 @@ from typing import Any, Mapping
 from prefect import flow
 
 from anatomorph.tasks.store import Ref, Store
-from anatomorph.tasks.simulate.task import list_presets, load_preset, preset_sheet, simulate
-from anatomorph.tasks.template_embed.task import template_embed
+from anatomorph.tasks.simulation.simulate.task import list_presets, load_preset, preset_sheet, simulate
+from anatomorph.tasks.template.embed.task import template_embed
 
 SIMULATE_STEPS = (template_embed, simulate, preset_sheet)
 
@@ -108,10 +108,10 @@ def template_refs(store: Store, params: Mapping[str, Mapping[str, Any]] | None =
     (``mode="resolve"``: from the cache, never computed)."""
     from anatomorph.tasks.steps import run_context
     from anatomorph.tasks.sources.task import pin_params, sources
-    from anatomorph.tasks.template_bones.task import template_bones
-    from anatomorph.tasks.template_muscles.task import template_muscles
-    from anatomorph.tasks.template_skin.task import template_skin
-    from anatomorph.tasks.template_tets.task import template_tets
+    from anatomorph.tasks.template.bones.task import template_bones
+    from anatomorph.tasks.template.muscles.task import template_muscles
+    from anatomorph.tasks.template.skin.task import template_skin
+    from anatomorph.tasks.template.tets.task import template_tets
 
     p = {k: dict(v) for k, v in (params or {}).items()}
     with run_context(store, "template", mode=mode):

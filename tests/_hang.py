@@ -25,7 +25,7 @@ _m.{func} = _never_ends
 """
 
 
-def never_ending_pythonpath(folder: Path, module: str = "anatomorph.tasks.clean.core", func: str = "clean_mesh") -> str:
+def never_ending_pythonpath(folder: Path, module: str = "anatomorph.tasks.target.clean.core", func: str = "clean_mesh") -> str:
     """Write the ``sitecustomize`` into ``folder`` and return the ``PYTHONPATH`` that
     makes new Python processes load it."""
     folder.mkdir(parents=True, exist_ok=True)

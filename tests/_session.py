@@ -65,8 +65,8 @@ def coarse_template():
     from anatomorph.tasks.steps import run_context
     from anatomorph.tasks.store import Store
     from anatomorph.tasks.sources.task import pin_params, sources
-    from anatomorph.tasks.template_bones.task import template_bones
-    from anatomorph.tasks.template_skin.task import template_skin
+    from anatomorph.tasks.template.bones.task import template_bones
+    from anatomorph.tasks.template.skin.task import template_skin
 
     store = Store()
     with run_context(store, "template-coarse", mode="direct"):

@@ -20,16 +20,16 @@ def _health():
 
 def test_the_checker_sees_each_kind_of_cross_step_private_import():
     h = _health()
-    path = ROOT / "tasks" / "collisions" / "core.py"  # only its folder matters
-    src = ("from anatomorph.tasks.template_tets.core import _closest, boundary_faces\n"
-           "from anatomorph.tasks.template_tets import core as tc\n"
+    path = ROOT / "tasks" / "target" / "collisions" / "core.py"  # only its folder matters
+    src = ("from anatomorph.tasks.template.tets.core import _closest, boundary_faces\n"
+           "from anatomorph.tasks.template.tets import core as tc\n"
            "import anatomorph.tasks.heads.core as hc\n"
            "from anatomorph.tasks.poisson import _linsolve\n"
-           "from anatomorph.tasks.collisions.core import _own\n"  # its own folder: fine
+           "from anatomorph.tasks.target.collisions.core import _own\n"  # its own folder: fine
            "from anatomorph.tasks._shared import Ref\n"          # a shared module with a private name: counted apart
            "x = tc._FACES\ny = hc._plane_section\nz = tc.boundary_faces\n")
     cross, shared = h.private_imports(path, ast.parse(src))
-    assert cross == sorted(["anatomorph.tasks.template_tets.core._closest", "anatomorph.tasks.template_tets.core._FACES",
+    assert cross == sorted(["anatomorph.tasks.template.tets.core._closest", "anatomorph.tasks.template.tets.core._FACES",
                             "anatomorph.tasks.heads.core._plane_section", "anatomorph.tasks.poisson._linsolve"])
     assert shared == ["anatomorph.tasks._shared"]
 

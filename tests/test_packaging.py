@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import ast
 import os
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -58,8 +59,13 @@ def test_import_anatomorph_is_cheap_and_names_the_api():
 def installed_wheel(tmp_path_factory):
     """The wheel built from this checkout, unpacked by pip into a folder of its own."""
     tmp = tmp_path_factory.mktemp("wheel")
+    src = tmp / "src"  # a copy: the build writes build/ and *.egg-info beside its sources
+    for folder in ("anatomorph", *TOPS.values()):
+        shutil.copytree(ROOT / folder, src / folder, ignore=shutil.ignore_patterns("__pycache__"))
+    for f in ("pyproject.toml", "README.md"):
+        shutil.copy2(ROOT / f, src / f)
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps",
-                        "--disable-pip-version-check", "-q", "-w", str(tmp / "dist"), str(ROOT)],
+                        "--disable-pip-version-check", "-q", "-w", str(tmp / "dist"), str(src)],
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     (whl,) = (tmp / "dist").glob("anatomorph-*.whl")

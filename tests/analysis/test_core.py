@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from anatomorph.tasks.analysis import core
-from anatomorph.tasks.analysis.task import THRESHOLD
+from anatomorph.tasks.target.analysis import core
+from anatomorph.tasks.target.analysis.task import THRESHOLD
 from anatomorph.tasks.faceprior import render as rnd
 
 

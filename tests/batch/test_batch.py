@@ -43,7 +43,7 @@ def test_discover_skips_hidden_partial_unsupported_and_subfolders(tmp_path):
 
 
 def test_names_are_safe_unique_and_deterministic():
-    from anatomorph.tasks.export.publish import safe_name
+    from anatomorph.tasks.target.export.publish import safe_name
 
     paths = [Path(p) for p in ("head.obj", "head.ply", "a b.ply", "a_b.ply", "tête.ply", "index.html.ply",
                                "x.error.log.stl", "summary.json.off", "....ply", "Case.ply", "case.stl",

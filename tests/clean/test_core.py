@@ -1,4 +1,4 @@
-"""Tests for tasks.clean.core: cleaning steps, outer shell, hole closing, orientation."""
+"""Tests for tasks.target.clean.core: cleaning steps, outer shell, hole closing, orientation."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from anatomorph.tasks.clean.core import (_fan_fill, boundary_edges, clean_mesh, is_watertight,
+from anatomorph.tasks.target.clean.core import (_fan_fill, boundary_edges, clean_mesh, is_watertight,
                               outer_face_mask)
 from anatomorph.tasks.errors import MeshError
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from anatomorph.tasks.collisions import core
+from anatomorph.tasks.target.collisions import core
 from tests.remesh.shapes import ellipsoid, sphere
 
 
@@ -61,7 +61,7 @@ def test_eye_pushed_outside_and_clean_pair_untouched():
 def test_collisions_step(tmp_path):
     from anatomorph.tasks.steps import run_context
     from anatomorph.tasks.store import Store
-    from anatomorph.tasks.collisions.task import collisions
+    from anatomorph.tasks.target.collisions.task import collisions
 
     store = Store(tmp_path / "cache")
     SV, SF = ellipsoid((0.1, 0.12, 0.08), 3)

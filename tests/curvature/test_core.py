@@ -7,7 +7,7 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from anatomorph.tasks.curvature.core import Curvature, fold_stencil, stencil_curvature
+from anatomorph.tasks.target.curvature.core import Curvature, fold_stencil, stencil_curvature
 from anatomorph.tasks.errors import MeshError
 
 RADIUS = 0.005  # the paper's stencil radius (m)

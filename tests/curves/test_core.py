@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import make_icosphere
-from anatomorph.tasks.curves import core
+from anatomorph.tasks.target.curves import core
 from anatomorph.tasks.errors import MeshError
 
 
@@ -141,10 +141,10 @@ def test_validate_curves_errors_and_reprojection():
 def test_hm08_head_curves_follow_template(coarse_template):
     """A generated HM08 head (exact topology): its curves are found, and its eye and nose
     curves lie near the template curve points mapped through the shared HM08 vertices."""
-    from anatomorph.tasks.clean.core import clean_mesh
+    from anatomorph.tasks.target.clean.core import clean_mesh
     from anatomorph.tasks.heads.core import load_head_data, make_head, random_spec
     from anatomorph.tasks.sources.core import acquire
-    from anatomorph.tasks.template_curves.task import template_curves
+    from anatomorph.tasks.template.curves.task import template_curves
 
     from anatomorph.tasks.steps import run_context
     store, tpl = coarse_template
@@ -185,7 +185,7 @@ def test_top_head_plane_follows_the_head_length():
     face-only scan's filled back lies close behind the face)."""
     import numpy as np
 
-    from anatomorph.tasks.curves import core as cc
+    from anatomorph.tasks.target.curves import core as cc
 
     L = {"eye_outer_left": np.array([0.07, 0.03, -0.045]), "eye_outer_right": np.array([0.07, 0.03, 0.045]),
          "eye_inner_left": np.array([0.08, 0.03, -0.015]), "eye_inner_right": np.array([0.08, 0.03, 0.015])}

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from anatomorph.tasks.curves import core
+from anatomorph.tasks.target.curves import core
 from anatomorph.tasks.errors import InputError
 
 pytestmark = [pytest.mark.sources, pytest.mark.slow]
@@ -15,8 +15,8 @@ pytestmark = [pytest.mark.sources, pytest.mark.slow]
 @pytest.fixture(scope="module")
 def run(coarse_template):
     from anatomorph.tasks.steps import run_context
-    from anatomorph.tasks.curves.task import curves
-    from anatomorph.tasks.template_curves.task import template_curves
+    from anatomorph.tasks.target.curves.task import curves
+    from anatomorph.tasks.template.curves.task import template_curves
     store, tpl = coarse_template
     V, F, _ = store.load_mesh(tpl["skin"])
     Lt = {k: np.asarray(v["position"]) for k, v in store.load_json(tpl["landmarks"])["landmarks"].items()}
@@ -56,7 +56,7 @@ def test_step_outputs(run):
 
 def test_edited_curves(run):
     from anatomorph.tasks.steps import run_context
-    from anatomorph.tasks.curves.task import curves
+    from anatomorph.tasks.target.curves.task import curves
     store, tc, out, Vt, F, T, inputs = run
     cj = store.load_json(out["curves"])
     # a user moves a point a little (off its face) and deletes a curve: accepted, re-snapped

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from anatomorph.tasks.ears_horns import core
-from anatomorph.tasks.template_tets import core as tc
+from anatomorph.tasks.target.ears_horns import core
+from anatomorph.tasks.template.tets import core as tc
 from tests.remesh.shapes import ellipsoid
 
 

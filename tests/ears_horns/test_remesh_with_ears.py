@@ -6,15 +6,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from anatomorph.tasks.remesh import core as rc
-from anatomorph.tasks.template_tets import core as tc
+from anatomorph.tasks.target.remesh import core as rc
+from anatomorph.tasks.template.tets import core as tc
 from tests.remesh.shapes import ellipsoid, sphere
 
 
 def test_remesh_with_an_ear_is_one_flesh_mesh():
     from scipy.sparse.csgraph import connected_components
 
-    from anatomorph.tasks.ears_horns import core as ec
+    from anatomorph.tasks.target.ears_horns import core as ec
 
     SV, SF = ellipsoid((0.1, 0.12, 0.08), 3)
     CV, CF = sphere(0.04, 2, (0.0, 0.04, 0.0))

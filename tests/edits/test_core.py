@@ -7,7 +7,7 @@ import copy
 
 import numpy as np
 
-from anatomorph.tasks.edits import core
+from anatomorph.tasks.target.edits import core
 
 
 def _curves():

@@ -11,9 +11,9 @@ import pytest
 
 from anatomorph.tasks.steps import run_context
 from anatomorph.tasks.store import Store
-from anatomorph.tasks.export import model as em
-from anatomorph.tasks.template_muscles import core as mcore
-from anatomorph.tasks.template_tets import core as tets_core
+from anatomorph.tasks.target.export import model as em
+from anatomorph.tasks.template.muscles import core as mcore
+from anatomorph.tasks.template.tets import core as tets_core
 
 from tests.remesh.shapes import similarity, sphere, tet_block
 from tests.volume_morph import test_core as vm_test

@@ -7,7 +7,7 @@ from __future__ import annotations
 from html.parser import HTMLParser
 
 from anatomorph.tasks.store import Store
-from anatomorph.tasks.export.publish import publish, report_html
+from anatomorph.tasks.target.export.publish import publish, report_html
 
 
 class _Page(HTMLParser):

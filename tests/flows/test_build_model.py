@@ -67,7 +67,7 @@ def test_cached_steps_are_prefect_tasks_in_state_cached(tmp_path, prefect_server
 
     from anatomorph.flows.build_model import build_model
     from anatomorph.flows.runner import run_flow
-    from anatomorph.tasks.ingest.task import scan_input
+    from anatomorph.tasks.target.ingest.task import scan_input
     from anatomorph.tasks.store import Store
 
     scan = scan_input(_scan(tmp_path / "b.ply", head_ply))

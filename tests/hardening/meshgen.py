@@ -262,7 +262,7 @@ def check_case(scan, out, cache, *, until: str | None = "landmarks", extra: tupl
     from pathlib import Path
 
     from anatomorph.tasks.store import Store
-    from anatomorph.tasks.export.publish import safe_name
+    from anatomorph.tasks.target.export.publish import safe_name
 
     scan, out = Path(scan), Path(out)
     argv = ["run", str(scan), "--out", str(out), "--cache", str(cache), "--step-timeout", str(timeout)]

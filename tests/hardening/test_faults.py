@@ -233,7 +233,7 @@ def _sphere_scan(path: Path, sub: int = 3) -> Path:
 
 
 def test_step_time_limit_one_line_nothing_kept(tmp_path, monkeypatch):
-    import anatomorph.tasks.clean.core as cc
+    import anatomorph.tasks.target.clean.core as cc
 
     def hang(*a, **k):
         while True:
@@ -256,7 +256,7 @@ def test_step_time_limit_one_line_nothing_kept(tmp_path, monkeypatch):
 
 _NATIVE_HANG = """
 import sys, time
-import anatomorph.tasks.clean.core as cc
+import anatomorph.tasks.target.clean.core as cc
 cc.clean_mesh = lambda *a, **k: time.sleep(600)  # stuck outside Python bytecode
 from anatomorph.flows.cli import main
 sys.exit(main(sys.argv[1:]))
@@ -281,7 +281,7 @@ def test_step_stuck_in_native_code_is_ended_by_the_watchdog(tmp_path, prefect_se
 _MEMORY = """
 import resource, sys
 import numpy as np
-import anatomorph.tasks.clean.core as cc
+import anatomorph.tasks.target.clean.core as cc
 def greedy(*a, **k):
     soft = resource.getrlimit(resource.RLIMIT_AS)[0]
     if soft == resource.RLIM_INFINITY or soft > 3 * 2**30:

@@ -21,7 +21,7 @@ def _ball(path, sub=3):
 
 def test_oversize_target_is_decimated_with_a_warning(tmp_path, caplog):
     from anatomorph.tasks.steps import run_context
-    from anatomorph.tasks.ingest.task import ingest, scan_input
+    from anatomorph.tasks.target.ingest.task import ingest, scan_input
 
     store = Store(tmp_path / "cache")
     scan = scan_input(_ball(tmp_path / "ball.ply"))

@@ -1,4 +1,4 @@
-"""anatomorph.tasks.headcut: find the head on a body/bust and cut at the neck."""
+"""anatomorph.tasks.target.headcut: find the head on a body/bust and cut at the neck."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 from anatomorph.tasks.errors import MeshError
-from anatomorph.tasks.headcut import core
+from anatomorph.tasks.target.headcut import core
 
 
 def _revolve(profile, sections=48):
@@ -133,7 +133,7 @@ def anny_tree(tmp_path_factory):
 
 @pytest.mark.sources
 def test_hm08_head_nothing_big_cut(anny_tree):
-    from anatomorph.tasks.clean.core import clean_mesh
+    from anatomorph.tasks.target.clean.core import clean_mesh
     from anatomorph.tasks.heads import core as heads
 
     data = heads.load_head_data(anny_tree)
@@ -150,7 +150,7 @@ def test_face_only_scan_is_not_cut():
     """The front half of a head on shoulders, its open back closed by hole filling: the
     filled opening faces sideways of the long axis, so nothing is cut (rule 0); a whole
     bust with its open bottom filled is still cut at the neck."""
-    from anatomorph.tasks.clean.core import clean_mesh
+    from anatomorph.tasks.target.clean.core import clean_mesh
 
     (V, F), _ = _head_neck_torso()
     front = F[V[F].mean(1)[:, 0] > 0.0]

@@ -1,4 +1,4 @@
-"""anatomorph.tasks.headcut.face: a head cut whose head shows no face is moved below the face (the
+"""anatomorph.tasks.target.headcut.face: a head cut whose head shows no face is moved below the face (the
 pinned anny and mediapipe wheels)."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from anatomorph.tasks.headcut import core, face
+from anatomorph.tasks.target.headcut import core, face
 
 pytestmark = pytest.mark.sources
 

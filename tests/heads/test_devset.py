@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from anatomorph.tasks.heads import core as heads
-from anatomorph.tasks.ingest.core import parse_mesh
+from anatomorph.tasks.target.ingest.core import parse_mesh
 
 
 @pytest.fixture(scope="module")

@@ -221,8 +221,8 @@ def test_killed_run_leaves_nothing_trusted(tmp_path, mode, marker):
 def test_code_hash_follows_project_imports():
     """A step's key covers the project modules its folder imports (here landmarks ->
     curvature, orient), not only its own folder; infrastructure modules stay out."""
-    from anatomorph.tasks.landmarks.task import landmarks
+    from anatomorph.tasks.target.landmarks.task import landmarks
 
     files = {Path(f).relative_to(Path(__file__).resolve().parents[2]).as_posix() for f in landmarks.code}
-    assert {"tasks/landmarks/core.py", "tasks/curvature/core.py", "tasks/orient/core.py"} <= files
+    assert {"tasks/target/landmarks/core.py", "tasks/target/curvature/core.py", "tasks/target/orient/core.py"} <= files
     assert not files & {"tasks/store.py", "tasks/steps.py", "tasks/errors.py"}

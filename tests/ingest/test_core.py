@@ -1,4 +1,4 @@
-"""Tests for tasks.ingest.core: parsing every supported format and every rejection."""
+"""Tests for tasks.target.ingest.core: parsing every supported format and every rejection."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from anatomorph.tasks.errors import MeshError
-from anatomorph.tasks.ingest.core import MIN_FACES, SUPPORTED, check_extension, parse_mesh, validate
+from anatomorph.tasks.target.ingest.core import MIN_FACES, SUPPORTED, check_extension, parse_mesh, validate
 
 
 def _load(data: bytes, ft: str):

@@ -1,4 +1,4 @@
-"""The chin rule (tasks/landmarks/core.py ``_chin_refine``) on an analytic profile: a
+"""The chin rule (tasks/target/landmarks/core.py ``_chin_refine``) on an analytic profile: a
 vertical face front, a circular chin arc and a straight underside at a known angle."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from anatomorph.tasks.landmarks import core
+from anatomorph.tasks.target.landmarks import core
 
 
 def _profile(theta_deg, r=0.012, x_front=0.08, y_arc=-0.08):

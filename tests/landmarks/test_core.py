@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from anatomorph.tasks.errors import MeshError
-from anatomorph.tasks.landmarks.core import LANDMARK_NAMES, Landmark, detect_landmarks
+from anatomorph.tasks.target.landmarks.core import LANDMARK_NAMES, Landmark, detect_landmarks
 
 #: landmarks the rules place reliably within a few mm on HM08 heads (bench/landmarks.py)
 RELIABLE = ("nose_tip", "nose_bridge", "subnasale", "upper_lip", "lower_lip", "chin",
@@ -27,7 +27,7 @@ def head_data():
 
 
 def _canonical_case(data, spec):
-    from anatomorph.tasks.clean.core import clean_mesh
+    from anatomorph.tasks.target.clean.core import clean_mesh
     from anatomorph.tasks.heads.core import make_head
     h = make_head(data, spec)
     T = h.T_canonical_to_target
@@ -119,14 +119,14 @@ def test_bad_arrays_raise():
 
 
 def test_filled_faces_from_maps():
-    from anatomorph.tasks.landmarks.task import filled_faces
+    from anatomorph.tasks.target.landmarks.task import filled_faces
     clean_fid = np.array([0, 1, -1, 3, -1])   # clean: faces 2 and 4 filled holes
     head_fid = np.array([0, 2, 3, -1, 4])     # headcut: kept faces + one cap face
     assert filled_faces(clean_fid, head_fid).tolist() == [False, True, False, True, True]
 
 
 def test_render_landmarks_png(tmp_path):
-    from anatomorph.tasks.landmarks.preview import render_landmarks
+    from anatomorph.tasks.target.landmarks.preview import render_landmarks
     m = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
     p = render_landmarks(np.asarray(m.vertices), np.asarray(m.faces), {"nose_tip": [0.1, 0, 0]},
                          tmp_path / "l.png", truth={"nose_tip": [0.1, 0.01, 0]}, zoom=True)
@@ -136,7 +136,7 @@ def test_render_landmarks_png(tmp_path):
 def test_binned_ray_hits_match_testing_every_triangle():
     """The gridded visibility test gives exactly the all-pairs answer (random triangles,
     rays from one origin; some triangles reach behind the origin)."""
-    from anatomorph.tasks.landmarks.core import _ray_hits, _ray_hits_all
+    from anatomorph.tasks.target.landmarks.core import _ray_hits, _ray_hits_all
 
     rng = np.random.default_rng(5)
     C0 = rng.normal(size=(3000, 3)) * 0.05 + [0.0, 0.2, 0.0]

@@ -1,4 +1,4 @@
-"""The face detector beside the landmark rules (tasks/landmarks/detector.py): mirror
+"""The face detector beside the landmark rules (tasks/target/landmarks/detector.py): mirror
 averaging, agreement, replacement and its guards on made-up points; the nose seeds on a
 profile; and on generated HM08 heads (the pinned anny and mediapipe wheels) a rule
 landmark moved onto another feature is put back by the detector."""
@@ -10,8 +10,8 @@ import pytest
 import trimesh
 
 from anatomorph.tasks.faceprior.core import AGREE_MM, MEDIAPIPE_INDEX
-from anatomorph.tasks.landmarks import core, detector
-from anatomorph.tasks.landmarks.core import Landmark
+from anatomorph.tasks.target.landmarks import core, detector
+from anatomorph.tasks.target.landmarks.core import Landmark
 
 
 def _sphere():
@@ -143,7 +143,7 @@ def test_nose_from_seeds_takes_the_nearest_profile_points_in_a_nose_order():
 
 @pytest.mark.sources
 def test_a_rule_landmark_on_another_feature_is_put_back_by_the_detector(face_models, face_heads):
-    from anatomorph.tasks.curvature.task import to_canonical
+    from anatomorph.tasks.target.curvature.task import to_canonical
     from anatomorph.tasks.faceprior.core import face_prior
 
     for h in face_heads:

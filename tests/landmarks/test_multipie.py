@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from anatomorph.tasks.landmarks import core
+from anatomorph.tasks.target.landmarks import core
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -129,7 +129,7 @@ def test_template_table_uses_multipie_points():
 def test_template_vertices_follow_the_rules_on_hm08_heads():
     # the fixed HM08 vertices of the Multi-PIE landmarks and the detection rules mean the
     # same points: a few varied unremeshed heads (not the bench's seeds)
-    from anatomorph.tasks.clean.core import clean_mesh
+    from anatomorph.tasks.target.clean.core import clean_mesh
     from anatomorph.tasks.heads.core import load_head_data, make_head, random_spec
     from anatomorph.tasks.sources.core import acquire
     data = load_head_data(acquire("anny", "cache/sources"))

@@ -54,9 +54,9 @@ def _keep(V, F, m):
 
 def _analyse(V, F):
     """clean -> orient -> landmarks, as flows/build_model.py runs them (target frame)."""
-    from anatomorph.tasks.clean.core import clean_mesh
-    from anatomorph.tasks.landmarks.core import detect_landmarks
-    from anatomorph.tasks.orient.core import orient
+    from anatomorph.tasks.target.clean.core import clean_mesh
+    from anatomorph.tasks.target.landmarks.core import detect_landmarks
+    from anatomorph.tasks.target.orient.core import orient
     c = clean_mesh(V, F)
     o = orient(c.V, c.F, n_samples=20000)
     T = o.T_target_to_canonical
@@ -136,7 +136,7 @@ def _blob(seed, symmetric=True):
 
 @pytest.mark.parametrize("shape", ["sphere", "cube", "blob"])
 def test_no_symmetry_plane_raises(shape):
-    from anatomorph.tasks.orient.core import orient
+    from anatomorph.tasks.target.orient.core import orient
     if shape == "sphere":
         m = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
     elif shape == "cube":
@@ -153,8 +153,8 @@ def test_no_symmetry_plane_raises(shape):
 def test_symmetric_blob_no_nose_raises(seed):
     # one clear symmetry plane but no nose: orient (confidence threshold) or landmarks
     # (no nose shape on the profile) must refuse, naming the nose
-    from anatomorph.tasks.landmarks.core import detect_landmarks
-    from anatomorph.tasks.orient.core import orient
+    from anatomorph.tasks.target.landmarks.core import detect_landmarks
+    from anatomorph.tasks.target.orient.core import orient
     V, F = _blob(seed)
     with pytest.raises(MeshError, match="nose.*landmarks.json.*anatomorph rerun"):
         o = orient(V, F, n_samples=10000)
@@ -164,7 +164,7 @@ def test_symmetric_blob_no_nose_raises(seed):
 
 def test_min_confidence_parameter():
     # the threshold is a parameter: a blob's nose is never trusted at 0.9, and 0 disables it
-    from anatomorph.tasks.orient.core import orient
+    from anatomorph.tasks.target.orient.core import orient
     V, F = _blob(5)
     with pytest.raises(MeshError, match=r"not found reliably \(confidence .* < "
                                         r"orient.min_confidence 0.9\)"):

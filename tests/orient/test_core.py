@@ -1,4 +1,4 @@
-"""anatomorph.tasks.orient (§5): symmetry plane, nose, canonical frame."""
+"""anatomorph.tasks.target.orient (§5): symmetry plane, nose, canonical frame."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 from anatomorph.tasks.errors import MeshError
-from anatomorph.tasks.orient import core
+from anatomorph.tasks.target.orient import core
 
 
 def _rotation(seed):
@@ -130,7 +130,7 @@ def head_data(tmp_path_factory):
 
 @pytest.mark.sources
 def test_hm08_heads_random_pose(head_data):
-    from anatomorph.tasks.clean.core import clean_mesh
+    from anatomorph.tasks.target.clean.core import clean_mesh
     from anatomorph.tasks.heads import core as heads
 
     # seed 3: wide blunt nose (the nose frame was 46° off); seed 15 (remeshed): the nose
@@ -166,7 +166,7 @@ def test_reference_profile_matches_the_neutral_head(head_data):
 def test_shape_model_is_symmetric_and_fit_recovers_a_similarity():
     from scipy.spatial import cKDTree
 
-    from anatomorph.tasks.orient.shape_model import fit_shape_model, rodrigues
+    from anatomorph.tasks.target.orient.shape_model import fit_shape_model, rodrigues
 
     m = core.SHAPE_MODEL
     assert m is not None and m["M"].shape[1] == 3 and m["B"].shape[1:] == m["M"].shape

@@ -1,4 +1,4 @@
-"""The orientation's face-prior fallback (tasks.orient.face_frame) on generated HM08 heads
+"""The orientation's face-prior fallback (tasks.target.orient.face_frame) on generated HM08 heads
 (the pinned anny and mediapipe wheels): a posed head gets its frame back, non-faces are
 refused, the result is deterministic, and the step falls back only when the rules fail."""
 
@@ -9,7 +9,7 @@ import pytest
 import trimesh
 
 from anatomorph.tasks.errors import InputError
-from anatomorph.tasks.orient import face_frame
+from anatomorph.tasks.target.orient import face_frame
 
 pytestmark = pytest.mark.sources
 
@@ -69,7 +69,7 @@ def test_non_faces_are_refused(face_models, shape):
 def test_step_falls_back_only_when_the_rules_fail(face_models, face_heads):
     from anatomorph.tasks.steps import run_context
     from anatomorph.tasks.store import Store
-    from anatomorph.tasks.orient.task import orient
+    from anatomorph.tasks.target.orient.task import orient
     from anatomorph.tasks.sources.task import pin_params, sources
 
     h = face_heads[1]

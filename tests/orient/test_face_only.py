@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from anatomorph.tasks.orient import core
-from anatomorph.tasks.orient.shape_model import rodrigues
+from anatomorph.tasks.target.orient import core
+from anatomorph.tasks.target.orient.shape_model import rodrigues
 
 
 def model_head(a=(0.8, -0.6), subdivisions=4):
@@ -62,7 +62,7 @@ def _axis_err(A, R):
 
 @pytest.fixture(scope="module")
 def face_scan():
-    from anatomorph.tasks.clean.core import clean_mesh
+    from anatomorph.tasks.target.clean.core import clean_mesh
 
     Vc, F = model_head()
     u, Fk = _front_cut(Vc, F, 0.55)
@@ -98,7 +98,7 @@ def test_small_fills_keep_the_whole_head_path():
 def test_task_uses_the_headcut_face_only_flag(face_scan):
     from anatomorph.tasks.steps import run_context
     from anatomorph.tasks.store import Store
-    from anatomorph.tasks.orient.task import orient
+    from anatomorph.tasks.target.orient.task import orient
 
     V, F, filled, R, s = face_scan
     store = Store()

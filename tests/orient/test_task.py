@@ -9,7 +9,7 @@ import trimesh
 from anatomorph.tasks.steps import run_context
 from anatomorph.tasks.store import Store
 from anatomorph.tasks.errors import InputError
-from anatomorph.tasks.orient.task import orient
+from anatomorph.tasks.target.orient.task import orient
 
 
 def test_given_frame_is_used_as_is_and_checked():

@@ -9,8 +9,8 @@ import pytest
 
 from anatomorph.tasks import geometry
 
-from anatomorph.tasks.remesh import core as rc
-from anatomorph.tasks.template_tets import core as tc
+from anatomorph.tasks.target.remesh import core as rc
+from anatomorph.tasks.template.tets import core as tc
 from tests.remesh.shapes import ellipsoid, slit_model, sphere
 
 
@@ -163,7 +163,7 @@ def test_remesh_step_through_store(tmp_path, head):
 
     from anatomorph.tasks.steps import run_context
     from anatomorph.tasks.store import Store
-    from anatomorph.tasks.remesh.task import remesh
+    from anatomorph.tasks.target.remesh.task import remesh
 
     store = Store(tmp_path / "cache")
     TV0, TT = head["TV"], head["TT"]
@@ -367,7 +367,7 @@ def test_split_pinched_nodes():
 
 
 def test_eyelid_region_around_the_eyes():
-    from anatomorph.tasks.remesh.task import eyelid_region
+    from anatomorph.tasks.target.remesh.task import eyelid_region
 
     SV, _ = ellipsoid((0.1, 0.12, 0.08), 3)
     eye, _ = sphere(0.012, 2, (0.09, 0.03, 0.03))
@@ -378,7 +378,7 @@ def test_eyelid_region_around_the_eyes():
 
 
 def test_mouth_region_is_the_slit_in_front_of_the_incisors():
-    from anatomorph.tasks.remesh.task import mouth_region
+    from anatomorph.tasks.target.remesh.task import mouth_region
 
     U = np.array([[0.08, -0.040, 0.0], [0.06, -0.038, 0.02]])     # upper incisors' front at x 80 mm
     L = np.array([[0.078, -0.050, 0.0], [0.06, -0.052, -0.02]])   # lower: y0 = -45 mm
@@ -391,14 +391,14 @@ def test_mouth_region_is_the_slit_in_front_of_the_incisors():
     assert not mouth_region(SV, (U[:0], L)).any()
     # the remesh step's default reaches 12 mm behind the incisors' front (the mouth
     # corners): the vertex 10 mm behind is in, the others as before
-    from anatomorph.tasks.remesh.task import LIPS_BEHIND_MM
+    from anatomorph.tasks.target.remesh.task import LIPS_BEHIND_MM
 
     assert mouth_region(SV, (U, L), behind_m=LIPS_BEHIND_MM * 1e-3).tolist() == [True, True, False, False, True]
     assert not mouth_region(SV[4:], (U, L), behind_m=9e-3).any()
 
 
 def test_lips_contact_region_is_the_template_lips_between_the_corners():
-    from anatomorph.tasks.remesh.task import lips_contact_region, template_landmark_positions
+    from anatomorph.tasks.target.remesh.task import lips_contact_region, template_landmark_positions
 
     # template landmarks: corners at (80, -46, +-25) mm, upper lip y -42, lower lip y -50
     V0 = np.array([[0.090, -0.046, 0.0],     # between the lips: in

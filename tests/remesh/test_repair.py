@@ -12,9 +12,9 @@ import pytest
 from anatomorph.tasks import geometry
 
 from anatomorph.tasks.errors import MeshError
-from anatomorph.tasks.remesh import core as rc
-from anatomorph.tasks.remesh import repair as rp
-from anatomorph.tasks.template_tets import core as tc
+from anatomorph.tasks.target.remesh import core as rc
+from anatomorph.tasks.target.remesh import repair as rp
+from anatomorph.tasks.template.tets import core as tc
 from tests.remesh.shapes import sphere, tet_block
 
 

@@ -1,6 +1,6 @@
 """brow_raise on every target: the fibres of a morphed model turn with the morph
-(:func:`tasks.simulate.core.push_fibres`), and the frontalis's origin end (galea) is
-anchored to the cranium (``tasks.simulate.task.ANCHOR_ORIGINS``), so a sheet muscle in a
+(:func:`tasks.simulation.simulate.core.push_fibres`), and the frontalis's origin end (galea) is
+anchored to the cranium (``tasks.simulation.simulate.task.ANCHOR_ORIGINS``), so a sheet muscle in a
 thin flesh layer lifts its insertion instead of pulling its origin end down. Tiny models
 made in code."""
 
@@ -9,15 +9,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from anatomorph.tasks.simulate import core
-from anatomorph.tasks.simulate import task as st
+from anatomorph.tasks.simulation.simulate import core
+from anatomorph.tasks.simulation.simulate import task as st
 from tests.simulate._block import block
 
 JOINT = {"condyle_left": [0.0, 0.0, -1.0], "condyle_right": [0.0, 0.0, 1.0], "axis": [0.0, 0.0, 1.0]}
 
 
 def _model(TV, TT, fixed, fibre, on, *, skin_nodes, TV_template=None, names=("m_left",)):
-    """Arrays as ``tasks.simulate.task.run`` takes them (one muscle, weight 1 where ``on``)."""
+    """Arrays as ``tasks.simulation.simulate.task.run`` takes them (one muscle, weight 1 where ``on``)."""
     t = len(TT)
     A = {"TV": TV, "TT": TT, "bone_nodes": np.asarray(fixed, np.int64),
          "bone_id": np.zeros(len(fixed), np.int64)}

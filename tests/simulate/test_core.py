@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from anatomorph.tasks.errors import MeshError
-from anatomorph.tasks.simulate import core
+from anatomorph.tasks.simulation.simulate import core
 from tests.simulate._block import block
 
 L = 0.04
@@ -209,7 +209,7 @@ def test_preset_sheet_draws_target_frame_skins_in_the_canonical_frame(tmp_path):
 
     from anatomorph.tasks.steps import run_context
     from anatomorph.tasks.store import Store
-    from anatomorph.tasks.simulate.task import preset_sheet
+    from anatomorph.tasks.simulation.simulate.task import preset_sheet
 
     m = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
     V0, F = np.asarray(m.vertices), np.asarray(m.faces, np.int64)

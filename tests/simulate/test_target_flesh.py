@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from anatomorph.flows.cli import main
-from anatomorph.tasks.simulate import task as st
+from anatomorph.tasks.simulation.simulate import task as st
 
 
 def test_neck_cap_nodes_follow_the_bound_triangles():

@@ -16,8 +16,8 @@ TEST_MUSCLES = ("zygomaticus_major", "orbicularis_oculi_orbital", "risorius", "f
 
 def _muscles(store, outs):
     """The template_muscles artifact format for the TEST_MUSCLES entries of the table."""
-    from anatomorph.tasks.template_muscles import core as mc
-    from anatomorph.tasks.template_muscles.task import _landmarks, anatomical_points, load_table
+    from anatomorph.tasks.template.muscles import core as mc
+    from anatomorph.tasks.template.muscles.task import _landmarks, anatomical_points, load_table
 
     V, F, fields = store.load_mesh(outs["skin"])
     cr, jw = store.load_mesh(outs["cranium"])[:2], store.load_mesh(outs["jaw"])[:2]
@@ -37,9 +37,9 @@ def build_coarse(store):
     from anatomorph.flows.simulate import embedding, simulate_steps
     from anatomorph.tasks.steps import run_context
     from anatomorph.tasks.sources.task import pin_params, sources
-    from anatomorph.tasks.template_bones.task import template_bones
-    from anatomorph.tasks.template_skin.task import template_skin
-    from anatomorph.tasks.template_tets.task import template_tets
+    from anatomorph.tasks.template.bones.task import template_bones
+    from anatomorph.tasks.template.skin.task import template_skin
+    from anatomorph.tasks.template.tets.task import template_tets
 
     with run_context(store, "template-coarse", mode="direct"):
         anny = sources(**pin_params("anny"))["manifest"]
@@ -112,7 +112,7 @@ def test_brow_raise_moves_brows_up(sim):
 
 
 def test_jaw_open_rotates_jaw_nodes_exactly(sim):
-    from anatomorph.tasks.simulate.core import jaw_positions
+    from anatomorph.tasks.simulation.simulate.core import jaw_positions
     import meshio
 
     store, refs, *_ , res = sim

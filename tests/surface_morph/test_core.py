@@ -9,7 +9,7 @@ import trimesh
 
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.poisson.surface import SurfaceSystem, build_surface_system, solve
-from anatomorph.tasks.surface_morph import core
+from anatomorph.tasks.target.surface_morph import core
 
 
 def grid(n, jitter=0.0, seed=0):

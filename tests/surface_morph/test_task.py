@@ -8,9 +8,9 @@ import trimesh
 
 from anatomorph.tasks.steps import run_context
 from anatomorph.tasks.store import Store
-from anatomorph.tasks.clean.levelset import shrinkwrap_levelset
-from anatomorph.tasks.surface_morph import core
-from anatomorph.tasks.surface_morph.task import surface_morph, template_surface_system
+from anatomorph.tasks.target.clean.levelset import shrinkwrap_levelset
+from anatomorph.tasks.target.surface_morph import core
+from anatomorph.tasks.target.surface_morph.task import surface_morph, template_surface_system
 
 
 def _ellipsoid(sub, axes):

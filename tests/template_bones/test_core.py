@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from anatomorph.tasks.errors import MeshError
-from anatomorph.tasks.template_bones import core
+from anatomorph.tasks.template.bones import core
 from tests.conftest import make_icosphere
 
 
@@ -137,9 +137,9 @@ def fit():
     import json
 
     from anatomorph.tasks.sources.core import acquire
-    from anatomorph.tasks.template_bones import recipe
-    from anatomorph.tasks.template_skin import core as skin_core
-    from anatomorph.tasks.template_skin.task import _LANDMARKS, load_hm08
+    from anatomorph.tasks.template.bones import recipe
+    from anatomorph.tasks.template.skin import core as skin_core
+    from anatomorph.tasks.template.skin.task import _LANDMARKS, load_hm08
 
     cache = os.environ.get("ANATOMORPH_CACHE")
     root = Path(cache) / "sources" if cache else Path(__file__).resolve().parents[2] / "cache" / "sources"
@@ -177,7 +177,7 @@ def test_teeth_clipped_to_the_mouth(fit):
     mirror symmetric, and the crowns are kept (most of the subdivided faces)."""
     from scipy.spatial import cKDTree
 
-    from anatomorph.tasks.template_skin.core import meshes_intersect
+    from anatomorph.tasks.template.skin.core import meshes_intersect
 
     V, F, P, raw = fit["V"], fit["F"], fit["parts"], fit["raw_teeth"]
     assert meshes_intersect(V, F, raw["teeth_upper"]["V"], raw["teeth_upper"]["F"]) > 0
@@ -197,7 +197,7 @@ def test_teeth_clipped_to_the_mouth(fit):
 def test_mouth_bag_adapted(fit):
     """Exactly symmetric, only bag vertices move, the tongue stays clear of the bag, and
     the lateral gums come up to the teeth (they were ~1 cm below them)."""
-    from anatomorph.tasks.template_skin.core import meshes_intersect
+    from anatomorph.tasks.template.skin.core import meshes_intersect
 
     B, F, P = fit["bag"], fit["F"], fit["parts"]
     assert np.array_equal(B.V[fit["mirror"]], B.V * [1, 1, -1])
@@ -267,7 +267,7 @@ def test_depths_upper_and_lateral(fit):
 def test_depths_all(fit):
     """Every tissue-depth landmark is within 2 mm of its table value (the lip margins
     measured to the teeth or bone, as the table says; the rest to bone)."""
-    from anatomorph.tasks.template_bones import recipe
+    from anatomorph.tasks.template.bones import recipe
 
     table = recipe.load_table()
     assert not any("attainable" in row for row in table["landmarks"])

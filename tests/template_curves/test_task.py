@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from anatomorph.tasks.curves import core
+from anatomorph.tasks.target.curves import core
 
 pytestmark = [pytest.mark.sources, pytest.mark.slow]
 
@@ -14,7 +14,7 @@ pytestmark = [pytest.mark.sources, pytest.mark.slow]
 @pytest.fixture(scope="module")
 def tpl_curves(coarse_template):
     from anatomorph.tasks.steps import run_context
-    from anatomorph.tasks.template_curves.task import template_curves
+    from anatomorph.tasks.template.curves.task import template_curves
     store, tpl = coarse_template
     with run_context(store, "template-coarse", mode="direct"):
         out = template_curves(skin=tpl["skin"], landmarks=tpl["landmarks"], parts=tpl["parts"],

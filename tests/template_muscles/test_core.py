@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from anatomorph.tasks.errors import MeshError
-from anatomorph.tasks.template_muscles import bspline, core
+from anatomorph.tasks.template.muscles import bspline, core
 
 TABLE = json.loads((Path(__file__).resolve().parents[2] / "templates" / "muscles.json").read_text())
 
@@ -156,7 +156,7 @@ def test_table_names_and_count():
 def _inputs(coarse_template):
     """Skin, landmarks and bones of the session's coarse template build."""
     st, outs = coarse_template
-    from anatomorph.tasks.template_muscles.task import anatomical_points
+    from anatomorph.tasks.template.muscles.task import anatomical_points
 
     V, F, fields = st.load_mesh(outs["skin"])
     lms = st.load_json(outs["landmarks"])["landmarks"]
@@ -169,7 +169,7 @@ def _inputs(coarse_template):
 
 @pytest.fixture(scope="module")
 def built(coarse_template):
-    from anatomorph.tasks.template_muscles.task import build
+    from anatomorph.tasks.template.muscles.task import build
 
     V, F, lms, cr, jw = _inputs(coarse_template)
     ms, bl, report = build(TABLE, V, F, cr, jw, lms, n_samples=1000, res=(16, 5, 3))
@@ -213,7 +213,7 @@ def test_real_inside_head_volume(built):
     what the table's inside exception allows for an origin attached there (nasalis: 3.8 %
     on the coarse template's 4 mm bone grid). The eye pockets are inside the head but not
     flesh, which is why levator palpebrae has an in-flesh exception and not this one."""
-    from anatomorph.tasks.template_bones.core import outer_faces
+    from anatomorph.tasks.template.bones.core import outer_faces
 
     V, F = built["V"], built["F"]
     o = outer_faces(V, F)

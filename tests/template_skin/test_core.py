@@ -11,7 +11,7 @@ import pytest
 
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.heads import core as heads_core
-from anatomorph.tasks.template_skin import core
+from anatomorph.tasks.template.skin import core
 
 REFLECT = np.array([1.0, 1.0, -1.0])
 
@@ -113,7 +113,7 @@ def test_meshes_intersect_detects_crossings(make_sphere):
 def hm():
     from anatomorph.tasks.store import default_root
     from anatomorph.tasks.sources.core import acquire
-    from anatomorph.tasks.template_skin.task import load_hm08
+    from anatomorph.tasks.template.skin.task import load_hm08
 
     tree = acquire("anny", default_root() / "sources")
     base, mirror, side = load_hm08(tree)
@@ -226,7 +226,7 @@ def test_cached_step_outputs_and_cache_hit(tmp_path):
     from anatomorph.tasks.steps import run_context
     from anatomorph.tasks.store import Store, default_root
     from anatomorph.tasks.sources.task import pin_params, sources
-    from anatomorph.tasks.template_skin.task import template_skin
+    from anatomorph.tasks.template.skin.task import template_skin
 
     (tmp_path / "sources").symlink_to(default_root() / "sources", target_is_directory=True)
     st = Store(tmp_path)

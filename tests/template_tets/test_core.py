@@ -8,7 +8,7 @@ import pytest
 import trimesh
 
 from anatomorph.tasks.errors import MeshError
-from anatomorph.tasks.template_tets import core
+from anatomorph.tasks.template.tets import core
 
 R_OUT, R_IN = 0.1, 0.05
 
@@ -137,7 +137,7 @@ def test_task_outputs_roundtrip(shell, tmp_path):
     """The VTU the step writes reads back with meshio, with its point and cell data."""
     import meshio
 
-    from anatomorph.tasks.template_tets import task
+    from anatomorph.tasks.template.tets import task
 
     _, _, TV, TT, info = shell
     pd, cd, arrays = task.outputs(TV, TT, info)
@@ -158,7 +158,7 @@ def test_template_tets_coarse(coarse_template):
     """The step on the real template (the session's coarse skin and bones) at a coarse
     setting."""
     from anatomorph.tasks.steps import run_context
-    from anatomorph.tasks.template_tets.task import template_tets
+    from anatomorph.tasks.template.tets.task import template_tets
 
     store, outs = coarse_template
     with run_context(store, "template-coarse", mode="direct"):
@@ -276,7 +276,7 @@ def test_symmetric_shell_exact_mirror(sym_shell):
     assert pair.sum() > 0.8 * len(pair)
     np.testing.assert_allclose(P[j][pair], (P * [1, 1, -1])[pair], atol=1e-15)
     # the task's outputs carry the mirror maps
-    from anatomorph.tasks.template_tets import task
+    from anatomorph.tasks.template.tets import task
 
     _, _, arrays = task.outputs(TV, TT, info)
     assert np.array_equal(arrays["tmirror"], info.tmirror)

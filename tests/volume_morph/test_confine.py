@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from anatomorph.tasks.template_muscles import bspline
-from anatomorph.tasks.template_muscles import core as mcore
-from anatomorph.tasks.template_tets import core as tc
-from anatomorph.tasks.volume_morph import core
+from anatomorph.tasks.template.muscles import bspline
+from anatomorph.tasks.template.muscles import core as mcore
+from anatomorph.tasks.template.tets import core as tc
+from anatomorph.tasks.target.volume_morph import core
 from tests.remesh.shapes import ellipsoid
 
 RES = (12, 4, 3)

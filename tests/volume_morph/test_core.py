@@ -11,8 +11,8 @@ from scipy.spatial import Delaunay
 
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.poisson import grid3d
-from anatomorph.tasks.template_muscles import bspline
-from anatomorph.tasks.volume_morph import core
+from anatomorph.tasks.template.muscles import bspline
+from anatomorph.tasks.target.volume_morph import core
 
 AX = np.array([0.10, 0.12, 0.09])
 A3 = np.array([[0.03, -0.02, 0.05], [0.10, 0.01, -0.03], [0.02, 0.04, 0.07]])

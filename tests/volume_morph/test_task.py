@@ -7,9 +7,9 @@ import numpy as np
 
 from anatomorph.tasks.steps import run_context
 from anatomorph.tasks.store import Store
-from anatomorph.tasks.template_muscles import core as mcore
-from anatomorph.tasks.volume_morph.task import volume_morph
-from anatomorph.tasks.volume_morph.template_grid.task import template_grid_system
+from anatomorph.tasks.template.muscles import core as mcore
+from anatomorph.tasks.target.volume_morph.task import volume_morph
+from anatomorph.tasks.template.grid_system.task import template_grid_system
 
 from tests.volume_morph.test_core import A3, B3, muscles, setup  # noqa: F401 (fixture)
 

@@ -10,9 +10,9 @@ import pytest
 
 from anatomorph.tasks.steps import run_context
 from anatomorph.tasks.poisson import grid3d
-from anatomorph.tasks.volume_morph import core
-from anatomorph.tasks.volume_morph.task import load_system
-from anatomorph.tasks.volume_morph.template_grid.task import template_grid_system
+from anatomorph.tasks.target.volume_morph import core
+from anatomorph.tasks.target.volume_morph.task import load_system
+from anatomorph.tasks.template.grid_system.task import template_grid_system
 
 
 @pytest.mark.sources

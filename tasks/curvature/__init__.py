@@ -1,1 +1,0 @@
-"""Fixed-size stencil curvature (§6, Figs. 4-5); see :mod:`tasks.curvature.core`."""

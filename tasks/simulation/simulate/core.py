@@ -1,0 +1,671 @@
+"""Quasistatic muscle-driven flesh simulation on linear tets (paper §10, Figs. 1, 14).
+
+Pure core: arrays in, arrays out.
+
+Energy (per tet, rest volume ``vol``, deformation gradient ``F = Ds Dm^-1``)
+-------------------------------------------------------------------------
+* Flesh: stable neo-Hookean (Smith, de Goes, Kim 2018, in the simplified form of Kim and
+  Eberle's *Dynamic Deformables* notes)::
+
+      Psi_nh = mu/2 (tr(F^T F) - 3) - mu (J - 1) + lam/2 (J - 1)^2
+
+  with ``lam = lam_lin + mu`` so that it linearises to linear elasticity with the Lamé
+  parameters of ``E, nu``. Rest-stable (zero stress at F = I).
+* Muscle (transversely isotropic, in the manner of Teran et al. 2005 / Sifakis et al.
+  2005: an active term along the fibre only): for every muscle slot ``s`` of the tet,
+  with unit rest fibre ``a_s``, volume fraction ``w_s`` and activation ``act_s``::
+
+      Psi_m = w_s k_s / 2 (|F a_s| - (1 - act_s c_max))^2,  k_s = k_passive + act_s k_active
+
+  i.e. a fibre spring whose rest length is shortened, and whose stiffness grows, with
+  the activation (``c_max`` the maximal contraction); at zero activation only the
+  (default zero) passive fibre stiffness remains, with zero stress at rest, so zero
+  activation gives exactly zero displacement.
+* Inversion barrier (``Material.barrier_j``, default 0.1): ``lam * -(J - J_b)^2 log(J /
+  J_b)`` for ``J < J_b``, zero above (C2; as the IPC barrier of Li et al. 2020, on the
+  volume ratio). The stable neo-Hookean energy is finite at ``J = 0``, so without it a tet
+  squeezed by the Dirichlet data (the jaw opening) can have its minimum past inversion,
+  where the line search (which rejects ``J <= 0``) stalls.
+
+Fibres and muscle origins (used by ``tasks/simulation/simulate/task.py``)
+-------------------------------------------------------------
+* A morphed model carries the template's muscle embedding (same tet topology); its fibre
+  directions are the template's and must turn with the flesh: :func:`push_fibres` maps
+  them by each tet's morph gradient. Left in the template frame, a fibre that was
+  tangent to the template's forehead is tilted by 10-20 degrees out of a more sloped
+  forehead (ict_dev_1: median ``n . a`` = +0.16..+0.35 against the skin normal, instead
+  of +0.03..+0.07); in the 4-8 mm flesh layer bonded to the cranium such a fibre
+  shortens most cheaply by shearing the layer, which moves the skin DOWN (observed:
+  brow_raise pulled ict_dev_1's forehead down ~4 mm).
+* A muscle whose origin end is held by an aponeurosis rather than by a bone under it
+  (the frontalis: the galea aponeurotica, tethered by the occipitalis) gets its origin
+  end anchored to the cranium: the nodes of the tets whose mean fibre parameter ``u``
+  (0 = origin, :func:`tet_fibre_parameter`) is below a threshold are fixed
+  (:func:`origin_anchor_nodes`). Without it a uniformly activated sheet shortens
+  towards its middle, pulling its upper end (the upper forehead) down as much as it
+  lifts the brow.
+
+Solver (:func:`solve`)
+----------------------
+Dirichlet nodes (cranium fixed, jaw moved rigidly) are imposed exactly; the free nodes
+minimise the total energy by Newton's method with a backtracking (Armijo) line search on
+the energy; states with any ``J <= 0`` have infinite energy, so no accepted state has
+an inverted tet. Element Hessians are made definite per element: the 9x9 neo-Hookean
+Hessian in ``F`` by eigenvalue clamping (batched ``eigh``), the fibre term analytically
+(its eigen-system is known: ``k`` along ``Fa``, ``k (1 - s_t/|Fa|)`` across, clamped at 0).
+The sparse system is solved with SciPy's SuperLU (``splu``) or, for large models,
+conjugate gradients preconditioned by pyamg smoothed aggregation. The jaw rotation and
+the activations are applied in load steps (jaw at most ``max_step_deg`` per step), each
+started from a linear predictor. Convergence: relative residual ``|r_free| / r_ref <=
+tol`` where ``r_ref`` is the largest free residual at the start of any load step (the
+load the step had to equilibrate); an iteration cap per load step. Both are reported.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import scipy.sparse as sp
+
+from anatomorph.tasks.errors import MeshError
+
+__all__ = ["Material", "SimResult", "rest_geometry", "lame", "energy_grad_hess", "solve",
+           "rotation_about_axis", "jaw_positions", "tet_volumes", "displacement_at",
+           "push_fibres", "tet_fibre_parameter", "origin_anchor_nodes"]
+
+_EPS = np.zeros((3, 3, 3))
+_EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
+_EPS[0, 2, 1] = _EPS[2, 1, 0] = _EPS[1, 0, 2] = -1.0
+#: d2J/dF_ij dF_kl = eps_ikm eps_jln F_mn as a (9, 81) map from vec(F) (row-major)
+_HJ_MAP = np.einsum("ikm,jln->mnijkl", _EPS, _EPS).reshape(9, 81)
+
+
+@dataclasses.dataclass(frozen=True)
+class Material:
+    """Flesh and muscle constants (SI). Only ratios matter for a Dirichlet-driven solve.
+
+    youngs_pa : flesh Young's modulus (soft facial tissue: a few kPa to tens of kPa)
+    poisson : flesh Poisson ratio (near-incompressible; 0.45 avoids locking of linear tets)
+    fibre_pa : active fibre stiffness (per unit muscle volume fraction and activation)
+    passive_fibre_pa : passive fibre stiffness (0: a resting muscle is as soft as flesh)
+    max_contraction : ``c_max``, fibre rest length at full activation is ``1 - c_max``
+    barrier_j : inversion barrier threshold: tets compressed below this volume ratio get
+        the extra energy ``lam * -(J - J_b)^2 log(J / J_b)`` (``lam`` the neo-Hookean
+        one; zero above ``J_b``, so it changes nothing in a state whose tets all keep
+        ``J >= J_b``; 0 disables). The stable neo-Hookean energy alone stays finite at
+        ``J = 0``, so where the Dirichlet data squeeze a tet (jaw opening) the unconstrained
+        minimum may be inverted and the line search stalls at ``J -> 0``; the barrier
+        keeps the minimum inside ``J > 0``.
+
+    The fibre spring constant of a muscle slot is ``k_f = passive_fibre_pa + act *
+    fibre_pa``, times its volume fraction.
+    """
+
+    youngs_pa: float = 10e3
+    poisson: float = 0.45
+    fibre_pa: float = 1e6
+    passive_fibre_pa: float = 0.0
+    max_contraction: float = 0.3
+    barrier_j: float = 0.1
+
+
+def lame(mat: Material) -> tuple[float, float]:
+    """``(mu, lam)`` for the stable neo-Hookean energy (``lam = lam_lin + mu``)."""
+    E, nu = mat.youngs_pa, mat.poisson
+    mu = E / (2 * (1 + nu))
+    lam_lin = E * nu / ((1 + nu) * (1 - 2 * nu))
+    return mu, lam_lin + mu
+
+
+def tet_volumes(X, TT) -> np.ndarray:
+    """Signed volumes ``(t,)``."""
+    a, b, c, d = (X[TT[:, i]] for i in range(4))
+    return np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6.0
+
+
+def rest_geometry(TV, TT):
+    """Shape-function gradients and rest volumes.
+
+    Returns
+    -------
+    G : (t, 4, 3) float64, ``grad N_a`` of the four nodes (``F = sum_a x_a grad N_a^T``)
+    vol : (t,) float64, rest volumes (positive)
+    """
+    TV = np.asarray(TV, np.float64)
+    TT = np.asarray(TT, np.int64)
+    Dm = np.stack([TV[TT[:, i]] - TV[TT[:, 0]] for i in (1, 2, 3)], axis=2)  # columns
+    vol = np.linalg.det(Dm) / 6.0
+    if len(TT) == 0:
+        raise MeshError("no tets")
+    if not (vol > 0).all():
+        raise MeshError(f"{int((vol <= 0).sum())} rest tets are degenerate or inverted")
+    Dinv = np.linalg.inv(Dm)  # rows = grad N_1..3
+    G = np.empty((len(TT), 4, 3))
+    G[:, 1:] = Dinv
+    G[:, 0] = -Dinv.sum(1)
+    return G, vol
+
+
+def _dFdx(G):
+    """``d vec(F) / d x`` (t, 9, 12): entry (3 i + j, 3 a + k) = delta_ik G[a, j]."""
+    t = len(G)
+    B = np.zeros((t, 3, 3, 4, 3))
+    for i in range(3):
+        B[:, i, :, :, i] = G.transpose(0, 2, 1)
+    return B.reshape(t, 9, 12)
+
+
+def _defgrad(X, TT, G):
+    return np.einsum("tai,taj->tij", X[TT], G)
+
+
+def _psd_project(H):
+    """Clamp the eigenvalues of symmetric (t, n, n) matrices at 0."""
+    w, Q = np.linalg.eigh(H)
+    if (w >= 0).all():
+        return H
+    w = np.maximum(w, 0.0)
+    return np.einsum("tij,tj,tkj->tik", Q, w, Q)
+
+
+def energy_grad_hess(X, TT, G, vol, mu, lam, fib=None, fib_w=None, fib_target=None,
+                     k_f=0.0, *, need_hess=True, need_grad=True, project=True, barrier=None):
+    """Total energy, nodal gradient and (projected) element Hessians.
+
+    Parameters
+    ----------
+    X : (n, 3) current positions; TT : (t, 4); G, vol : from :func:`rest_geometry`
+    mu, lam : stable neo-Hookean constants (:func:`lame`)
+    fib : (t, K, 3) unit rest fibre directions; fib_w : (t, K) volume fractions (0: none)
+    fib_target : (t, K) fibre target stretch ``1 - act c_max``; k_f : fibre stiffness
+    barrier : (J_b, k_b), optional: the inversion barrier ``k_b b(J)`` with
+        ``b(J) = -(J - J_b)^2 log(J / J_b)`` for ``J < J_b`` (0 above; C2 at ``J_b``,
+        infinite at ``J = 0``), see :class:`Material`
+
+    Returns
+    -------
+    E : float (``inf`` when any tet has ``J <= 0``)
+    g : (n, 3) gradient
+    Ke : (t, 12, 12) projected element Hessians (node-major, xyz-minor) or None
+    J : (t,) volume ratios
+    """
+    F = _defgrad(X, TT, G)
+    J = np.linalg.det(F)
+    if (J <= 0).any():
+        return np.inf, None, None, J
+    cof = np.stack([np.cross(F[:, :, 1], F[:, :, 2]), np.cross(F[:, :, 2], F[:, :, 0]),
+                    np.cross(F[:, :, 0], F[:, :, 1])], axis=2)  # dJ/dF
+    Ic = np.einsum("tij,tij->t", F, F)
+    psi = 0.5 * mu * (Ic - 3) - mu * (J - 1) + 0.5 * lam * (J - 1) ** 2
+    P = mu * F + ((lam * (J - 1) - mu))[:, None, None] * cof
+    if need_hess:
+        HJ = (F.reshape(-1, 9) @ _HJ_MAP).reshape(-1, 9, 9)
+        c9 = cof.reshape(-1, 9)
+        H = lam * c9[:, :, None] * c9[:, None, :] + (lam * (J - 1) - mu)[:, None, None] * HJ
+        H[:, np.arange(9), np.arange(9)] += mu
+    if barrier is not None and barrier[0] > 0 and barrier[1] > 0:
+        jb, kb = float(barrier[0]), float(barrier[1])
+        on = J < jb
+        if on.any():
+            Jo = J[on]
+            d = Jo - jb
+            lg = np.log(Jo / jb)
+            psi[on] += -kb * d * d * lg
+            b1 = kb * (-2.0 * d * lg - d * d / Jo)
+            P[on] += b1[:, None, None] * cof[on]
+            if need_hess:
+                b2 = kb * (-2.0 * lg - 4.0 * d / Jo + d * d / (Jo * Jo))
+                co = c9[on]
+                H[on] += b2[:, None, None] * co[:, :, None] * co[:, None, :] + b1[:, None, None] * HJ[on]
+    if need_hess:
+        H = H.reshape(-1, 3, 3, 3, 3)
+    if fib is not None and k_f > 0:
+        for s in range(fib.shape[1]):
+            w = fib_w[:, s]
+            on = w > 0
+            if not on.any():
+                continue
+            a = fib[on, s]
+            q = np.einsum("tij,tj->ti", F[on], a)
+            sl = np.linalg.norm(q, axis=1)
+            st = fib_target[on, s]
+            kw = k_f * w[on]
+            psi[on] += 0.5 * kw * (sl - st) ** 2
+            coef = kw * (sl - st) / sl
+            P[on] += coef[:, None, None] * np.einsum("ti,tj->tij", q, a)
+            if need_hess:
+                qh = q / sl[:, None]
+                across = kw * (1 - st / sl)  # may be < 0 (fibre shorter than its target)
+                Hq = (across[:, None, None] * np.eye(3)[None]
+                      + (kw - across)[:, None, None] * np.einsum("ti,tk->tik", qh, qh))
+                H[on] += np.einsum("tik,tj,tl->tijkl", Hq, a, a)
+    if need_hess and project:  # definite per element: clamp the eigenvalues of the 9x9 sum
+        H = _psd_project(H.reshape(-1, 9, 9)).reshape(-1, 3, 3, 3, 3)
+    E = float((vol * psi).sum())
+    if not need_grad:
+        return E, None, None, J
+    # forces: dE/dx_a = vol P grad N_a
+    ge = vol[:, None, None] * np.einsum("tij,taj->tai", P, G)
+    g = np.zeros_like(X)
+    np.add.at(g, TT.ravel(), ge.reshape(-1, 3))
+    Ke = None
+    if need_hess:
+        B = _dFdx(G)  # (t, 9, 12)
+        Ke = np.matmul(np.matmul(B.transpose(0, 2, 1), H.reshape(-1, 9, 9)), B)
+        Ke *= vol[:, None, None]
+    return E, g, Ke, J
+
+
+class _Assembler:
+    """CSR pattern of the free-dof stiffness; element entries summed by bincount."""
+
+    def __init__(self, TT, n_nodes, free_mask):
+        dof = (3 * TT[:, :, None] + np.arange(3)[None, None]).reshape(-1, 12)
+        fmap = -np.ones(3 * n_nodes, np.int64)
+        fd = np.flatnonzero(np.repeat(free_mask, 3))
+        fmap[fd] = np.arange(len(fd))
+        self.n = len(fd)
+        self.free_dofs = fd
+        ld = fmap[dof]
+        rows = np.repeat(ld, 12, axis=1).ravel()
+        cols = np.tile(ld, (1, 12)).ravel()
+        keep = (rows >= 0) & (cols >= 0)
+        self.keep = keep
+        key = rows[keep] * self.n + cols[keep]
+        ukey, self.inv = np.unique(key, return_inverse=True)
+        r, c = ukey // self.n, ukey % self.n
+        M = sp.csr_matrix((np.arange(1, len(ukey) + 1, dtype=np.float64), (r, c)), shape=(self.n, self.n))
+        M.sort_indices()
+        self.pos = (M.data.astype(np.int64) - 1)  # csr slot -> ukey index
+        self.slot_of = np.empty(len(ukey), np.int64)
+        self.slot_of[self.pos] = np.arange(len(ukey))
+        self.indptr, self.indices = M.indptr, M.indices
+        self.nnz = len(ukey)
+
+    def matrix(self, Ke):
+        vals = np.bincount(self.inv, weights=Ke.reshape(-1)[self.keep], minlength=self.nnz)
+        return sp.csr_matrix((vals[self.pos], self.indices, self.indptr), shape=(self.n, self.n))
+
+
+class _LinearSolver:
+    """``K d = b`` for the free dofs: SuperLU (factorised every call) or conjugate gradients
+    preconditioned by a pyamg smoothed-aggregation hierarchy with the six rigid-body modes
+    of the free nodes as near-null space; the hierarchy is rebuilt only when CG needed
+    more than ``rebuild_its`` iterations with the old one (it is a preconditioner: the
+    system solved is always the current K)."""
+
+    def __init__(self, method, P_free, rebuild_its=40):
+        self.method = method
+        self.ml = None
+        self.rebuild_its = rebuild_its
+        self.cg_iterations = []
+        if method == "amg":
+            c = P_free - P_free.mean(0)
+            n = len(c)
+            B = np.zeros((3 * n, 6))
+            for i in range(3):
+                B[i::3, i] = 1.0
+            B[0::3, 3], B[1::3, 3] = -c[:, 1], c[:, 0]
+            B[1::3, 4], B[2::3, 4] = -c[:, 2], c[:, 1]
+            B[0::3, 5], B[2::3, 5] = c[:, 2], -c[:, 0]
+            self.B = B
+
+    def __call__(self, K, b, rtol):
+        import scipy.sparse.linalg as sla
+
+        self.ok = True
+        if self.method == "splu":
+            return sla.splu(K.tocsc(), permc_spec="COLAMD").solve(b)
+        import pyamg
+
+        if self.ml is None:
+            self.ml = pyamg.smoothed_aggregation_solver(
+                K, B=self.B, symmetry="symmetric", strength=("symmetric", {"theta": 0.0}),
+                max_coarse=300, coarse_solver="splu")
+        its = [0]
+
+        def cb(_):
+            its[0] += 1
+
+        x, info = sla.cg(K, b, rtol=rtol, maxiter=400, M=self.ml.aspreconditioner(), callback=cb)
+        self.cg_iterations.append(its[0])
+        if its[0] > self.rebuild_its:
+            self.ml = None
+        self.ok = info == 0
+        return x
+
+
+def rotation_about_axis(axis, angle_rad) -> np.ndarray:
+    """Right-handed rotation matrix (3, 3) by ``angle_rad`` about unit ``axis``."""
+    k = np.asarray(axis, np.float64)
+    k = k / np.linalg.norm(k)
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle_rad) * Kx + (1 - np.cos(angle_rad)) * Kx @ Kx
+
+
+def jaw_positions(P, point, axis, opening_deg) -> np.ndarray:
+    """Points ``P`` rotated by the jaw opening: by ``-opening_deg`` about ``axis`` through
+    ``point`` (the template convention: axis left -> right condyle, +Z, so a positive
+    opening moves the chin down and back)."""
+    R = rotation_about_axis(axis, -np.radians(opening_deg))
+    p0 = np.asarray(point, np.float64)
+    return (np.asarray(P, np.float64) - p0) @ R.T + p0
+
+
+@dataclasses.dataclass
+class SimResult:
+    """X : (n, 3) deformed positions; report : dict (iterations, residuals, timing)."""
+
+    X: np.ndarray
+    report: dict
+
+
+def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref, tol,
+            max_iter, lin, log, exact_below: float = 1e-2, barrier=None):
+    """Newton iterations of one load step. Element Hessians are eigenvalue-clamped while
+    the relative residual is above ``exact_below``; below it the exact Hessian is tried
+    first (clamping the zero-energy rotation modes of stressed elements costs quadratic
+    convergence) and the clamped one is used whenever the exact one does not give a
+    descent direction."""
+    its, hist, ls_total, n_exact = 0, [], 0, 0
+    log = log or (lambda m: None)
+    args = (TT, G, vol, mu, lam, fib, fib_w, target, k_f)
+    E, g, _, J = energy_grad_hess(X, *args, need_hess=False, barrier=barrier)
+    if not np.isfinite(E):
+        raise MeshError("inverted tets in the starting state of a load step")
+    while True:
+        r = g[free].ravel()
+        rel = float(np.linalg.norm(r) / r_ref) if r_ref > 0 else 0.0
+        hist.append(rel)
+        if rel <= tol or its >= max_iter:
+            break
+        rtol = 1e-2 * min(1.0, rel)
+        d, slope = None, 0.0
+        if rel < exact_below:
+            _, _, Ke, _ = energy_grad_hess(X, *args, project=False, barrier=barrier)
+            d = -lin(asm.matrix(Ke), r, rtol)
+            slope = float(r @ d)
+            if lin.ok and slope < 0:
+                n_exact += 1
+            else:
+                d = None
+        if d is None:
+            _, _, Ke, _ = energy_grad_hess(X, *args, barrier=barrier)
+            K = asm.matrix(Ke)
+            d = -lin(K, r, rtol)
+            slope = float(r @ d)
+            if slope >= 0:  # inexact solve, not a descent direction: gradient step
+                d = -r * (1.0 / max(np.abs(K.diagonal()).max(), 1e-30))
+                slope = float(r @ d)
+        D = np.zeros_like(X)
+        D[free] = d.reshape(-1, 3)
+        alpha, ok = 1.0, False
+        for _ in range(40):
+            En, _g, _k, _j = energy_grad_hess(X + alpha * D, *args, need_hess=False, need_grad=False,
+                                                barrier=barrier)
+            ls_total += 1
+            if np.isfinite(En) and En <= E + 1e-4 * alpha * slope + 1e-14 * abs(E):
+                ok = True
+                break
+            alpha *= 0.5
+        its += 1
+        if not ok:
+            log(f"line search failed at iteration {its} (rel residual {rel:.2e})")
+            break
+        X = X + alpha * D
+        E, g, _, J = energy_grad_hess(X, *args, need_hess=False, barrier=barrier)
+    return X, {"iterations": its, "rel_residual": hist[-1], "history": hist,
+               "line_search_evals": ls_total, "exact_hessian_iterations": n_exact,
+               "energy": E, "min_J": float(J.min())}
+
+
+def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
+          jaw_deg: float = 0.0, fib=None, fib_w=None, fib_act=None,
+          material: Material = Material(), tol: float = 1e-6, max_iter: int = 30,
+          max_step_deg: float = 5.0, method: str = "auto", log=None) -> SimResult:
+    """Quasistatic equilibrium of the flesh under muscle activation and jaw rotation.
+
+    Parameters
+    ----------
+    TV : (n, 3) rest nodes; TT : (t, 4) positively oriented tets
+    fixed_nodes : (p,) int, nodes held at rest (cranium)
+    jaw_nodes : (q,) int, nodes moved rigidly by the jaw rotation (:func:`jaw_positions`)
+    jaw_point, jaw_axis : (3,) a point on the joint axis and its direction
+    jaw_deg : opening angle (degrees)
+    fib : (t, K, 3) unit fibre directions; fib_w : (t, K) volume fractions in [0, 1];
+    fib_act : (t, K) activations in [0, 1]
+    material : :class:`Material`; tol : relative residual tolerance; max_iter : Newton
+    iteration cap per load step; max_step_deg : largest jaw increment per load step;
+    method : "splu", "amg" or "auto" (splu up to 6000 free dofs)
+
+    Returns
+    -------
+    SimResult
+    """
+    t0 = time.perf_counter()
+    log = log or (lambda m: None)
+    TV = np.asarray(TV, np.float64)
+    TT = np.asarray(TT, np.int64)
+    n = len(TV)
+    G, vol = rest_geometry(TV, TT)
+    mu, lam = lame(material)
+    barrier = (material.barrier_j, lam) if material.barrier_j > 0 else None
+    dmask = np.zeros(n, bool)
+    fixed_nodes = np.asarray(fixed_nodes, np.int64)
+    jaw_nodes = np.asarray(jaw_nodes, np.int64)
+    dmask[fixed_nodes] = True
+    dmask[jaw_nodes] = True
+    free = ~dmask
+    if not free.any():
+        raise MeshError("every node is a Dirichlet node")
+    if not dmask.any():
+        raise MeshError("no Dirichlet nodes: the problem is not anchored")
+    if jaw_deg and len(jaw_nodes) and (jaw_point is None or jaw_axis is None):
+        raise MeshError("jaw rotation needs the joint point and axis")
+    K = 0 if fib is None else fib.shape[1]
+    if K:
+        fib = np.asarray(fib, np.float64)
+        fib_w = np.clip(np.asarray(fib_w, np.float64), 0.0, 1.0)
+        fib_act = np.clip(np.asarray(fib_act, np.float64), 0.0, 1.0)
+        nrm = np.linalg.norm(fib, axis=2)
+        fib_w = np.where(nrm > 0.5, fib_w, 0.0)
+        fib = fib / np.maximum(nrm, 1e-300)[..., None]
+    asm = _Assembler(TT, n, free)
+    if method == "auto":
+        method = "splu" if asm.n <= 6000 else "amg"
+    lin = _LinearSolver(method, TV[free])
+    n_steps = max(1, int(np.ceil(abs(jaw_deg) / max_step_deg - 1e-9)))
+    any_act = K and bool((fib_act * fib_w > 0).any())
+    if K:  # per-slot spring constants (energy_grad_hess takes them as weights, k_f = 1)
+        fib_k = fib_w * (material.passive_fibre_pa + fib_act * material.fibre_pa)
+    else:
+        fib_k = None
+    X = TV.copy()
+    steps = []
+    r_ref = 0.0
+    diag = float(np.linalg.norm(TV.max(0) - TV.min(0)))
+    r_floor = 1e-12 * mu * diag ** 2  # round-off level of the rest residual
+    t_setup = time.perf_counter() - t0
+    s_done, ds, k, n_split = 0.0, 1.0 / n_steps, 0, 0
+    while s_done < 1.0 - 1e-12:
+        s = min(1.0, s_done + ds)
+        target = 1.0 - s * fib_act * material.max_contraction if K else None
+        Xn = X.copy()
+        if len(jaw_nodes) and jaw_deg:
+            Xn[jaw_nodes] = jaw_positions(TV[jaw_nodes], jaw_point, jaw_axis, s * jaw_deg)
+        Xn[fixed_nodes] = TV[fixed_nodes]
+        dD = Xn - X
+        E, g, Ke, J = energy_grad_hess(X, TT, G, vol, mu, lam, fib, fib_k, target, 1.0,
+                                       barrier=barrier)
+        # load of this step: free residual with the Dirichlet nodes moved (linearised)
+        r0 = g[free].ravel() + _free_rows_times(Ke, TT, dD, free, asm)
+        r_ref = max(r_ref, float(np.linalg.norm(r0)))
+        if r_ref <= r_floor:  # no load (zero activation, no jaw motion): rest is exact
+            k += 1
+            steps.append({"step": k, "load": s, "iterations": 0, "rel_residual": 0.0, "history": [0.0]})
+            X, s_done = Xn, s
+            continue
+        d = -lin(asm.matrix(Ke), r0, 1e-6)
+        Dp = np.zeros_like(X)
+        Dp[free] = d.reshape(-1, 3)
+        Xs = None
+        for beta in (1.0, 0.5, 0.25, 0.0):
+            cand = Xn + beta * Dp
+            if (tet_volumes(cand, TT) > 0).all():
+                Xs = cand
+                break
+        if Xs is None:  # the Dirichlet increment inverts tets: halve the load step
+            n_split += 1
+            if n_split > 8:
+                raise MeshError(f"the jaw rotation inverts tets even in steps of "
+                                f"{ds * abs(jaw_deg):.3g} degrees")
+            ds *= 0.5
+            continue
+        X, info = _newton(Xs, TT, G, vol, mu, lam, fib, fib_k, target, 1.0,
+                          free, asm, r_ref=r_ref, tol=tol, max_iter=max_iter, lin=lin,
+                          log=log, barrier=barrier)
+        k += 1
+        info["step"], info["load"] = k, s
+        steps.append(info)
+        s_done = s
+        ds = min(2.0 * ds, 1.0 / n_steps)  # grow back after a halving
+        log(f"load step {k} (load {s:.3f}): {info['iterations']} Newton iterations, rel "
+            f"residual {info['rel_residual']:.2e}")
+    vols = tet_volumes(X, TT)
+    final_rel = steps[-1]["rel_residual"]
+    # the final residual against the overall load (what the tolerance applies to)
+    report = {
+        "converged": bool(final_rel <= tol),
+        "tolerance_rel_residual": tol,
+        "max_iter_per_step": max_iter,
+        "rel_residual": final_rel,
+        "residual_ref_N": r_ref,
+        "newton_iterations": int(sum(s["iterations"] for s in steps)),
+        "load_steps": steps,
+        "load_step_halvings": n_split,
+        "n_inverted": int((vols <= 0).sum()),
+        "min_J": float((vols / vol).min()),
+        "max_displacement_m": float(np.linalg.norm(X - TV, axis=1).max()),
+        "linear_solver": method,
+        "cg_iterations": lin.cg_iterations,
+        "n_free_dofs": int(asm.n),
+        "n_tets": int(len(TT)),
+        "n_nodes": int(n),
+        "material": dataclasses.asdict(material),
+        "any_activation": bool(any_act),
+        "seconds": {"setup": round(t_setup, 3), "total": round(time.perf_counter() - t0, 3)},
+    }
+    return SimResult(X=X, report=report)
+
+
+def _free_rows_times(Ke, TT, dD, free, asm):
+    """``K[free, :] @ vec(dD)`` from element matrices (dD nonzero only on Dirichlet nodes)."""
+    if not np.any(dD):
+        return np.zeros(asm.n)
+    de = dD[TT].reshape(-1, 12)
+    fe = np.einsum("tij,tj->ti", Ke, de).reshape(-1, 3)
+    f = np.zeros_like(dD)
+    np.add.at(f, TT.ravel(), fe)
+    return f[free].ravel()
+
+
+def push_fibres(TV_ref, TV, TT, fib) -> np.ndarray:
+    """Fibre directions given on the tets in a reference configuration (the template),
+    carried to the tets' rest configuration ``TV`` (a morphed model with the same
+    topology) by each tet's affine map ``F = Ds Dm^-1``: ``a' = F a / |F a|``.
+
+    A fibre is a material direction: the volume morph moves the muscles with the flesh,
+    so their fibres turn with it. Zero rows (no muscle) stay zero.
+
+    Parameters
+    ----------
+    TV_ref, TV : (n, 3) the nodes in the reference and in the rest configuration
+    TT : (t, 4); fib : (t, K, 3) unit fibres in the reference configuration
+
+    Returns
+    -------
+    (t, K, 3) unit fibres in the rest configuration
+    """
+    TT = np.asarray(TT, np.int64)
+    D0 = np.stack([TV_ref[TT[:, i]] - TV_ref[TT[:, 0]] for i in (1, 2, 3)], axis=2)
+    D1 = np.stack([TV[TT[:, i]] - TV[TT[:, 0]] for i in (1, 2, 3)], axis=2)
+    if not (np.abs(np.linalg.det(D0)) > 0).all():
+        raise MeshError("degenerate reference tets: cannot carry the fibres")
+    Fm = D1 @ np.linalg.inv(D0)
+    f = np.einsum("tij,tkj->tki", Fm, np.asarray(fib, np.float64))
+    n = np.linalg.norm(f, axis=2, keepdims=True)
+    return np.where(n > 0, f / np.maximum(n, 1e-300), 0.0)
+
+
+def tet_fibre_parameter(TV, TT, lattice, knots, *, spacing: float = 1e-3,
+                        max_per_axis=(200, 60, 8), tree=None) -> np.ndarray:
+    """Mean fibre parameter ``u`` (0 at the origin end, 1 at the insertion) of a B-spline
+    muscle solid in each tet it occupies (``nan`` elsewhere): the solid sampled on a
+    cell-centred ``(u, v, w)`` grid about ``spacing`` apart, the samples located in the
+    tets, ``u`` averaged per tet.
+
+    Parameters
+    ----------
+    TV : (n, 3); TT : (t, 4); lattice : (nu, nv, nw, 3) open control lattice; knots : its
+    three knot vectors (``tasks.template.muscles.core.Muscle.open_lattice`` / ``knots``)
+
+    Returns
+    -------
+    (t,) float64
+    """
+    from anatomorph.tasks.template.embed.core import locate_points
+    from anatomorph.tasks.template.muscles import bspline
+
+    L = np.asarray(lattice, np.float64)
+    lens = [float(np.linalg.norm(np.diff(L, axis=a), axis=-1).sum(axis=a).max()) for a in range(3)]
+    n = [int(np.clip(np.ceil(ln / spacing), 2, mx)) for ln, mx in zip(lens, max_per_axis)]
+    u, v, w = ((np.arange(k) + 0.5) / k for k in n)
+    Bu, Bv, Bw = (bspline.basis(knots[a], L.shape[a], t) for a, t in enumerate((u, v, w)))
+    P = np.einsum("ai,bj,ck,ijkd->abcd", Bu, Bv, Bw, L, optimize=True).reshape(-1, 3)
+    U = np.broadcast_to(u[:, None, None], n).ravel()
+    tet = locate_points(TV, TT, P, tree=tree)
+    ok = tet >= 0
+    s = np.bincount(tet[ok], weights=U[ok], minlength=len(TT))
+    c = np.bincount(tet[ok], minlength=len(TT))
+    return np.where(c > 0, s / np.maximum(c, 1), np.nan)
+
+
+def origin_anchor_nodes(TT, tet_u, u_max: float, *, tet_mirror=None) -> np.ndarray:
+    """Nodes of the tets whose mean fibre parameter is below ``u_max`` (the muscle's
+    origin end), plus those of their mirror tets when ``tet_mirror`` is given (so a
+    mirrored pair of muscles anchors a mirrored node set). Returns sorted node ids."""
+    TT = np.asarray(TT, np.int64)
+    sel = np.flatnonzero(np.nan_to_num(tet_u, nan=np.inf) < u_max)
+    if tet_mirror is not None and len(sel):
+        sel = np.union1d(sel, np.asarray(tet_mirror, np.int64)[sel])
+    return np.unique(TT[sel])
+
+
+def displacement_at(TV, TT, U, P, *, k: int = 12):
+    """Displacement ``U`` (n, 3) interpolated linearly at points ``P`` (p, 3) (the tet
+    containing each point among the ``k`` nearest centroids, else the nearest one with
+    clamped barycentrics). Returns (p, 3)."""
+    from scipy.spatial import cKDTree
+
+    C = TV[TT].mean(1)
+    _, cand = cKDTree(C).query(P, k=min(k, len(TT)))
+    cand = np.atleast_2d(cand)
+    B = _bary_tets(TV, TT[cand], P)  # (p, k, 4)
+    score = B.min(2)
+    best = np.argmax(score, axis=1)
+    b = np.clip(B[np.arange(len(P)), best], 0, None)
+    b /= b.sum(1, keepdims=True)
+    tt = TT[cand[np.arange(len(P)), best]]
+    return np.einsum("pa,pai->pi", b, U[tt])
+
+
+def _bary_tets(TV, T, P):
+    """Barycentric coordinates (..., 4) of P (p, 3) in tets T (p, k, 4)."""
+    A = TV[T]  # p k 4 3
+    D = np.stack([A[..., 1, :] - A[..., 0, :], A[..., 2, :] - A[..., 0, :],
+                  A[..., 3, :] - A[..., 0, :]], axis=-1)
+    rhs = P[:, None, :] - A[..., 0, :]
+    l = np.linalg.solve(D, rhs[..., None])[..., 0]
+    return np.concatenate([1 - l.sum(-1, keepdims=True), l], axis=-1)

@@ -1,0 +1,327 @@
+"""Cached ``simulate`` and ``preset_sheet`` steps: quasistatic muscle-driven
+flesh (see :mod:`tasks.simulation.simulate.core`), the deformed skin in template vertex order, the
+deformed tets, a report and previews; presets are data in ``templates/presets/``.
+
+``simulate`` outputs
+--------------------
+``skin``      PLY: the deformed skin (template skin vertex order and faces), vertex field
+              ``disp_mm`` (displacement magnitude).
+``tets``      VTU (meshio): deformed nodes, point data ``displacement`` (n, 3),
+              ``dirichlet`` (0 free, 1 cranium/neck fixed, 2 jaw), cell data ``muscle_id``
+              (slot 0, -1 none), ``muscle_weight``, ``activation``, ``fibre`` (rest,
+              in the model's rest frame: carried by the morph on a morphed model),
+              ``J`` (volume ratio); ``dirichlet`` 1 includes the origin anchors.
+``report``    JSON: activations per muscle, jaw angle, Newton iterations per load step,
+              relative residual and tolerance, iteration cap, inverted tets, timings.
+``preview``   PNG: front and side views coloured by displacement.
+
+Output frame: canonical metres, unless ``to_target`` (a 4x4 similarity, canonical ->
+target frame and units) is given.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from anatomorph.templates import template_file
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+from anatomorph.tasks.errors import InputError, MeshError
+from anatomorph.tasks.simulation.simulate import core, preview
+
+PRESETS_DIR = template_file("presets")
+PRESET_FILES = tuple(sorted(str(p) for p in PRESETS_DIR.glob("*.json")))
+#: the order of the preset sheet (Fig. 1 style)
+PRESET_ORDER = ("neutral", "eyes_open", "eyes_closed", "smile", "brow_raise", "frown",
+                "pucker", "jaw_open")
+BONE_CRANIUM, BONE_JAW = 0, 1
+
+
+def list_presets() -> list[str]:
+    names = [p.stem for p in sorted(PRESETS_DIR.glob("*.json"))]
+    return [n for n in PRESET_ORDER if n in names] + [n for n in names if n not in PRESET_ORDER]
+
+
+def load_preset(name: str) -> dict:
+    """``{"activations": {muscle: a}, "jaw_deg": float, ...}`` of a preset (InputError
+    naming the known presets when there is none)."""
+    p = PRESETS_DIR / f"{name}.json"
+    if not p.is_file():
+        raise InputError(f"preset {name!r}", f"no such preset; known: {', '.join(list_presets())}")
+    d = json.loads(p.read_text(encoding="utf-8"))
+    return {"name": name, "activations": dict(d.get("activations", {})),
+            "jaw_deg": float(d.get("jaw_deg", 0.0)), "description": d.get("description", "")}
+
+
+def load_activations_file(path) -> dict:
+    """An activation file: JSON ``{muscle: activation}`` (or ``{"activations": {...},
+    "jaw_deg": x}``)."""
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise InputError(p, f"cannot read activations JSON: {e}") from None
+    if not isinstance(d, dict):
+        raise InputError(p, "activations must be a JSON object {muscle name: activation}")
+    return d
+
+
+def muscle_activations(activations: dict, names: list[str], *, source="activations") -> np.ndarray:
+    """Per-muscle activation ``(len(names),)`` from ``{name: a}``; a table name (without
+    ``_left`` / ``_right``) sets both sides. Unknown names or values outside [0, 1]
+    raise InputError."""
+    a = np.zeros(len(names))
+    idx = {n: i for i, n in enumerate(names)}
+    for k in sorted(activations):
+        v = activations[k]
+        try:
+            v = float(v)
+        except (TypeError, ValueError):
+            raise InputError(source, f"activation of {k!r} is not a number: {v!r}") from None
+        if not (0.0 <= v <= 1.0):
+            raise InputError(source, f"activation of {k!r} is {v}, must be in [0, 1]")
+        hit = [idx[k]] if k in idx else [idx[n] for n in (k + "_left", k + "_right") if n in idx]
+        if not hit:
+            raise InputError(source, f"unknown muscle {k!r}; muscles: {', '.join(sorted(idx))}")
+        a[hit] = v
+    return a
+
+
+def _apply(T, X):
+    if T is None:
+        return X
+    T = np.asarray(T, np.float64)
+    return X @ T[:3, :3].T + T[:3, 3]
+
+
+#: muscles whose origin end is anchored to the cranium: table name -> the fibre parameter
+#: ``u`` below which their tets' nodes are fixed (u = 0 at the origin, 1 at the insertion).
+#: The frontalis arises from the galea aponeurotica, which the occipitalis holds: its
+#: upper end stays while the brow end rises (paper Fig. 14).
+ANCHOR_ORIGINS = {"frontalis": 0.15}
+
+
+def model_fibres(A, E, *, morph_fibres=True):
+    """The embedding's fibres in the model's rest configuration ``(fibre, report)``: on a
+    morphed model (``TV_template`` in the tets) carried by each tet's morph gradient
+    (:func:`core.push_fibres`); on the template itself, and on a target's remeshed flesh
+    (embedded from the morphed muscles, no ``TV_template``), unchanged."""
+    fib = np.asarray(E["fibre"], np.float64)
+    if not morph_fibres or "TV_template" not in A:
+        return fib, {"fibres": "as embedded" + ("" if "TV_template" in A
+                                                 else " (the embedding of these tets' own muscles)")}
+    new = core.push_fibres(A["TV_template"], A["TV"], A["TT"], fib)
+    on = np.linalg.norm(fib, axis=2) > 0.5
+    ang = np.degrees(np.arccos(np.clip(np.abs(np.einsum("tki,tki->tk", fib, new)[on]), 0, 1)))
+    return new, {"fibres": "template fibres carried by the morph gradient",
+                 "fibre_turn_deg": {"median": float(np.median(ang)) if ang.size else 0.0,
+                                    "p95": float(np.percentile(ang, 95)) if ang.size else 0.0}}
+
+
+def anchor_nodes(A, muscles_obj, anchor_origins):
+    """Nodes fixed at the origin ends of the ``anchor_origins`` muscles ``(nodes, report)``
+    (see :data:`ANCHOR_ORIGINS`); ``muscles_obj`` is the model's ``muscles`` artifact
+    (B-spline lattices in the tets' frame)."""
+    if not anchor_origins:
+        return np.zeros(0, np.int64), {}
+    if muscles_obj is None:
+        return np.zeros(0, np.int64), {"skipped": "no muscles artifact given"}
+    from scipy.spatial import cKDTree
+
+    from anatomorph.tasks.template.embed.core import muscles_from_json
+
+    TV, TT = A["TV"], A["TT"]
+    ms = {m.name: m for m in muscles_from_json(muscles_obj)}
+    tree = cKDTree(TV[TT].mean(1))
+    tmir = A["tet_mirror"] if "tet_mirror" in A else None
+    out, rep = [], {}
+    for tab in sorted(anchor_origins):
+        u_max = float(anchor_origins[tab])
+        hit = [n for n in sorted(ms) if n == tab or n in (tab + "_left", tab + "_right")]
+        if not hit:
+            raise InputError(f"anchor_origins {tab!r}", f"no such muscle; muscles: {', '.join(sorted(ms))}")
+        for n in hit:
+            m = ms[n]
+            tu = core.tet_fibre_parameter(TV, TT, m.open_lattice(), m.knots, tree=tree)
+            nodes = core.origin_anchor_nodes(TT, tu, u_max, tet_mirror=tmir)
+            out.append(nodes)
+            rep[n] = {"u_max": u_max, "tets": int((np.nan_to_num(tu, nan=np.inf) < u_max).sum()),
+                      "nodes_incl_mirror_tets": int(len(nodes))}
+    return (np.unique(np.concatenate(out)) if out else np.zeros(0, np.int64)), rep
+
+
+def neck_cap_nodes(A, is_cap, F) -> np.ndarray:
+    """``skin_on_cap`` (p,) int8 of the tets' skin nodes from a vertex field ``is_cap``
+    of a skin with the faces ``F`` that the tets' ``skin_face`` indexes (the template
+    skin's topology): a node is on the neck cap when its bound triangle touches a cap
+    vertex (the rule of :func:`tasks.template.tets.task.template_tets`)."""
+    is_cap = np.asarray(is_cap).astype(bool)
+    F = np.asarray(F, np.int64)
+    sf = np.asarray(A["skin_face"], np.int64)
+    if len(is_cap) != int(F.max()) + 1 or (len(sf) and sf.max() >= len(F)):
+        raise MeshError(f"the neck cap field has {len(is_cap)} vertices / {len(F)} faces, the tets' skin "
+                        f"binding needs faces up to {int(sf.max()) if len(sf) else -1}")
+    return is_cap[F].any(1)[sf].astype(np.int8)
+
+
+def run(A, E, names, joint, skin_V, *, activations, jaw_deg, tol, max_iter, fix_neck,
+        material, log=None, muscles=None, anchor_origins=None, morph_fibres=True):
+    """The simulation on loaded arrays: ``(result, U_skin, dirichlet, act_tet, act_muscle)``.
+
+    ``muscles``: the model's muscles artifact (for ``anchor_origins``, default
+    :data:`ANCHOR_ORIGINS`; ``{}`` anchors nothing); ``morph_fibres``: carry the
+    template fibres by the morph gradient on a morphed model (:func:`model_fibres`)."""
+    TV, TT = A["TV"], A["TT"]
+    bn, bid = A["bone_nodes"], A["bone_id"]
+    fixed = bn[bid == BONE_CRANIUM]
+    jaw = bn[bid == BONE_JAW]
+    fib, fib_rep = model_fibres(A, E, morph_fibres=morph_fibres)
+    E = dict(E, fibre=fib)
+    anc, anc_rep = anchor_nodes(A, muscles, ANCHOR_ORIGINS if anchor_origins is None
+                                else anchor_origins)
+    anc = np.setdiff1d(anc, jaw)
+    fixed = np.union1d(fixed, anc)
+    # tets touching both bones (the joint, teeth in contact) would be sheared by the
+    # Dirichlet data alone: their bone nodes are left free (soft joint capsule)
+    isc = np.zeros(len(TV), bool); isc[fixed] = True
+    isj = np.zeros(len(TV), bool); isj[jaw] = True
+    bridge = isc[TT].any(1) & isj[TT].any(1)
+    if bridge.any():
+        loose = np.unique(TT[bridge])
+        fixed = np.setdiff1d(fixed, loose)
+        jaw = np.setdiff1d(jaw, loose)
+    if fix_neck and "skin_on_cap" in A:
+        cap = A["skin_nodes"][A["skin_on_cap"].astype(bool)]
+        fixed = np.union1d(fixed, np.setdiff1d(cap, jaw))
+    a_m = muscle_activations(activations, names)
+    mid = E["muscle_id"]
+    act = np.where(mid >= 0, a_m[np.maximum(mid, 0)], 0.0)
+    p0 = 0.5 * (np.asarray(joint["condyle_left"]) + np.asarray(joint["condyle_right"]))
+    from threadpoolctl import threadpool_limits
+
+    # one BLAS thread: the solve is memory-bound vector work; several BLAS threads on
+    # shared cores spin against each other (a 33k-entry norm took 20 ms under load)
+    with threadpool_limits(limits=1, user_api="blas"):
+        res = _solve(TV, TT, fixed, jaw, p0, joint, jaw_deg, E, act, material, tol, max_iter, log)
+    U = res.X - TV
+    Us = np.einsum("pk,pkj->pj", E["skin_tri_bary"], U[E["skin_tri"]])
+    dmask = np.zeros(len(TV), np.int64)
+    dmask[fixed] = 1
+    dmask[jaw] = 2
+    res.report["n_bridge_tets_released"] = int(bridge.sum())
+    res.report["origin_anchors"] = dict(anc_rep, n_nodes=int(len(anc)))
+    res.report.update(fib_rep)
+    return res, Us, dmask, act, a_m
+
+
+def _solve(TV, TT, fixed, jaw, p0, joint, jaw_deg, E, act, material, tol, max_iter, log):
+    return core.solve(TV, TT, fixed_nodes=fixed, jaw_nodes=jaw, jaw_point=p0,
+                      jaw_axis=joint["axis"], jaw_deg=jaw_deg, fib=E["fibre"], fib_w=E["weight"],
+                      fib_act=act, material=material, tol=tol, max_iter=max_iter, log=log)
+
+
+@step("simulate", 3, extra_modules=PRESET_FILES)
+def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin: Ref,
+             muscles: Ref | None = None, cap_skin: Ref | None = None, *,
+             activations: dict | None = None, jaw_deg: float = 0.0, label: str = "",
+             tol: float = 1e-6, max_iter: int = 30, fix_neck: bool = True,
+             youngs_pa: float = core.Material.youngs_pa, poisson: float = core.Material.poisson,
+             fibre_pa: float = core.Material.fibre_pa,
+             passive_fibre_pa: float = core.Material.passive_fibre_pa,
+             max_contraction: float = core.Material.max_contraction,
+             barrier_j: float = core.Material.barrier_j,
+             anchor_origins: dict | None = None, morph_fibres: bool = True,
+             to_target: list | None = None) -> dict:
+    """Quasistatic equilibrium under ``activations`` ({muscle: a in [0, 1]}) and a jaw
+    opening of ``jaw_deg`` degrees; canonical frame unless ``to_target`` is given.
+
+    ``muscles`` (the model's muscles artifact, same frame as the tets) enables the origin
+    anchors ``anchor_origins`` ({table muscle name: u_max}; None = :data:`ANCHOR_ORIGINS`,
+    ``{}`` = none); ``morph_fibres``: see :func:`model_fibres`. ``cap_skin``: a skin of the
+    same topology as ``skin`` with the vertex field ``is_cap`` (the template skin): the
+    neck-cap nodes (``fix_neck``) are then recomputed from it and the tets' ``skin_face``
+    (:func:`neck_cap_nodes`), replacing the tets' own ``skin_on_cap`` (a target's remeshed
+    flesh has none set; on the template tets both agree)."""
+    t0 = time.perf_counter()
+    A = ctx.store.load_arrays(tets_npz)
+    if cap_skin is not None:
+        _, CF, cfields = ctx.store.load_mesh(cap_skin)
+        if "is_cap" not in cfields:
+            raise InputError(f"cap skin {cap_skin}", "has no vertex field 'is_cap' (the neck cap)")
+        try:
+            A = dict(A, skin_on_cap=neck_cap_nodes(A, cfields["is_cap"], CF))
+        except MeshError as e:
+            raise InputError(f"cap skin {cap_skin}", str(e)) from e
+    E = ctx.store.load_arrays(embed)
+    names = ctx.store.load_json(embed_report)["names"]
+    J = ctx.store.load_json(joint)
+    V, F, _ = ctx.store.load_mesh(skin)
+    if len(E["skin_tri"]) != len(V):
+        raise InputError(f"embedding {embed}", f"binds {len(E['skin_tri'])} skin vertices, the skin has {len(V)}")
+    mat = core.Material(youngs_pa=youngs_pa, poisson=poisson, fibre_pa=fibre_pa,
+                        passive_fibre_pa=passive_fibre_pa,
+                        max_contraction=max_contraction, barrier_j=barrier_j)
+    try:
+        res, Us, dmask, act, a_m = run(A, E, names, J, V, activations=activations or {},
+                                       jaw_deg=float(jaw_deg), tol=tol, max_iter=max_iter,
+                                       fix_neck=fix_neck, material=mat, log=ctx.log,
+                                       muscles=None if muscles is None else ctx.store.load_json(muscles),
+                                       anchor_origins=anchor_origins, morph_fibres=morph_fibres)
+    except MeshError as e:
+        raise InputError(f"template tets {tets_npz}", str(e)) from e
+    t_solve = time.perf_counter() - t0
+    TV, TT = A["TV"], A["TT"]
+    Vd = V + Us
+    disp_mm = np.linalg.norm(Us, axis=1) * 1000
+    Xo, Vo = _apply(to_target, res.X), _apply(to_target, Vd)
+    from anatomorph.tasks.template.tets.task import vtu_bytes
+
+    Jt = core.tet_volumes(res.X, TT) / core.tet_volumes(TV, TT)
+    pd = {"displacement": _apply(to_target, res.X) - _apply(to_target, TV), "dirichlet": dmask}
+    fib0 = model_fibres(A, E, morph_fibres=morph_fibres)[0][:, 0]
+    cd = {"muscle_id": E["muscle_id"][:, 0], "muscle_weight": E["weight"][:, 0],
+          "activation": act[:, 0], "fibre": fib0, "J": Jt}
+    rep = dict(res.report)
+    rep.update({
+        "label": label,
+        "activations": {n: float(a) for n, a in zip(names, a_m) if a > 0},
+        "jaw_deg": float(jaw_deg),
+        "fix_neck": bool(fix_neck),
+        "neck_cap_nodes": int(np.asarray(A["skin_on_cap"]).astype(bool).sum()) if "skin_on_cap" in A else 0,
+        "neck_cap_from": "cap_skin" if cap_skin is not None else "tets",
+        "n_dirichlet": {"fixed": int((dmask == 1).sum()), "jaw": int((dmask == 2).sum())},
+        "skin_max_displacement_mm": float(disp_mm.max()),
+        "frame": "target" if to_target is not None else "canonical, metres",
+    })
+    png = preview.preview_png(Vd, F, V, title=f"{label or 'simulation'}: max skin displacement "
+                              f"{disp_mm.max():.1f} mm, {rep['newton_iterations']} Newton its, "
+                              f"rel residual {rep['rel_residual']:.1e}")
+    rep["seconds"]["step_total"] = round(time.perf_counter() - t0, 3)
+    rep["seconds"]["solve_and_load"] = round(t_solve, 3)
+    ctx.log(f"{label}: {rep['newton_iterations']} Newton iterations, rel residual "
+            f"{rep['rel_residual']:.2e}, {rep['n_inverted']} inverted, max skin displacement "
+            f"{disp_mm.max():.1f} mm, {rep['seconds']['total']:.1f} s")
+    return {"skin": ctx.store.put_mesh(Vo, F, disp_mm=disp_mm),
+            "tets": ctx.store.put_bytes(vtu_bytes(Xo, TT, pd, cd), "file", ".vtu"),
+            "report": ctx.store.put_json(rep),
+            "preview": ctx.store.put_bytes(png, "image", ".png")}
+
+
+@step("preset_sheet", 1)
+def preset_sheet(ctx, skins: dict, rest: Ref, *, order: list | None = None, title: str = "",
+                 to_target: list | None = None) -> dict:
+    """One PNG with every preset's skin (front and side), ``skins`` = {preset: skin Ref}
+    (same frame as ``rest``). ``to_target``: the canonical -> target similarity the skins
+    were written with; they are drawn back in the canonical frame (front view along -X,
+    millimetres of the template-size head), as the single-preset previews are."""
+    back = None if to_target is None else np.linalg.inv(np.asarray(to_target, np.float64))
+    V0, F, _ = ctx.store.load_mesh(rest)
+    V0 = _apply(back, V0)
+    names = list(order or sorted(skins))
+    results = [(n, _apply(back, ctx.store.load_mesh(skins[n])[0])) for n in names if n in skins]
+    png = preview.sheet_png(results, F, V0, title=title)
+    return {"sheet": ctx.store.put_bytes(png, "image", ".png")}

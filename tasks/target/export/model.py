@@ -1,0 +1,331 @@
+"""Cached ``export_model`` step: the ``OUT/<name>/model/`` folder.
+
+Everything the per-target flow computed in the canonical frame (metres, template size) is
+mapped into the **target's own frame and units** by the orientation step's similarity
+``T_canonical_to_target`` (4x4, ``x' = s R x + t``) and written in formats that open in
+ParaView / Blender / MeshLab (VTU via meshio, binary PLY, JSON, PNG).
+
+Pure part (top of this module): :func:`similarity`, :func:`apply`, :func:`transform_tets`,
+:func:`transform_mesh`, :func:`deformed_fibres`, :func:`node_skin_map`. A similarity with
+a negative determinant (a mirror) would turn every tet and triangle inside out: tets get
+two nodes swapped and triangles reversed, so signed volumes stay positive and normals
+outward (the orientation step never returns one, but it is checked and reported).
+
+Files (keys of the returned dict, relative to ``OUT/<name>/``)
+--------------------------------------------------------------
+``model/flesh.vtu``
+    tets; point data ``surface_label`` (0 interior, 1 skin, 2 cranium, 3 jaw, 4 ears/horns),
+    ``skin_face`` (index of the ``model/skin.ply`` triangle a skin node is bound to,
+    -1 for other nodes) and ``skin_bary`` (3 barycentric coordinates in it);
+    cell data ``muscle_id`` (index into ``model.json`` ``muscles``, -1 none; the
+    heaviest muscle of the tet), ``muscle_weight`` (volume fraction), ``fibre`` (unit
+    fibre direction in the target frame), ``muscle_id_2`` / ``muscle_weight_2`` /
+    ``fibre_2`` (the second muscle, when the embedding keeps two), ``volume``
+    (target units^3), ``min_dihedral_deg``.
+``model/skin.ply`` (when the morphed skin is given), ``model/cranium.ply``,
+``model/jaw.ply``, ``model/eye_left.ply``, ``model/eye_right.ply``,
+``model/teeth_upper.ply``, ``model/teeth_lower.ply``, ``model/tongue.ply``
+``model/joint.json``: condyles, unit axis and range (angles do not scale).
+``model/muscles.json``: the B-spline lattices (template_muscles format; control points in
+the target frame: a B-spline solid maps exactly under an affine map of its control points).
+``model/muscles/<name>.ply``: each muscle's surface mesh.
+``model/model.json``: units, frames, transforms, counts, muscle names, template and input
+digests, the step version and code hash.
+``model/preview.png``: the anatomy inside a cut-away skin (canonical orientation).
+``model/report.json``: quality of the exported tets and the checks made here (with the
+skin: ``skin_self_intersecting_triangles``, and a warning when it is not 0).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from anatomorph.tasks.steps import _code_hash, step
+from anatomorph.tasks.store import Ref, canonical_json, encode_ply
+from anatomorph.tasks.errors import InputError, MeshError
+from anatomorph.tasks.target.surface_morph.core import self_intersecting_faces
+
+#: template parts NPZ prefix -> exported file stem
+PART_FILES = {"eye_l": "eye_left", "eye_r": "eye_right", "teeth_upper": "teeth_upper",
+              "teeth_lower": "teeth_lower", "tongue": "tongue"}
+LABEL_NAMES = {0: "interior", 1: "skin", 2: "cranium", 3: "jaw", 4: "ears_horns"}
+
+
+# ------------------------------------------------------------------ pure part
+def similarity(T) -> dict:
+    """Decompose a 4x4 similarity ``T``: ``A (3, 3) = s R``, ``t (3,)``, ``scale``,
+    ``det`` (of A), ``error`` (max |A^T A / s^2 - I|: 0 for a similarity)."""
+    T = np.asarray(T, np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise MeshError(f"transform must be a finite 4x4 matrix, got shape {T.shape}")
+    A, t = T[:3, :3], T[:3, 3]
+    det = float(np.linalg.det(A))
+    if abs(det) < 1e-300:
+        raise MeshError("transform is singular")
+    s = abs(det) ** (1.0 / 3.0)
+    err = float(np.abs(A.T @ A / s ** 2 - np.eye(3)).max())
+    return {"A": A, "t": t, "scale": s, "det": det, "error": err}
+
+
+def apply(T, P) -> np.ndarray:
+    """``P (n, 3)`` mapped by the 4x4 affine ``T``."""
+    T = np.asarray(T, np.float64)
+    P = np.asarray(P, np.float64).reshape(-1, 3)
+    return P @ T[:3, :3].T + T[:3, 3]
+
+
+def transform_tets(T, TV, TT):
+    """Tets mapped by ``T``; with a negative determinant two nodes of every tet are
+    swapped so the signed volumes stay positive. Returns ``(TV', TT', flipped)``."""
+    TT = np.asarray(TT, np.int64)
+    flipped = np.linalg.det(np.asarray(T, np.float64)[:3, :3]) < 0
+    if flipped:
+        TT = TT[:, [0, 2, 1, 3]]
+    return apply(T, TV), TT, bool(flipped)
+
+
+def transform_mesh(T, V, F):
+    """Triangle mesh mapped by ``T`` (faces reversed for a negative determinant)."""
+    F = np.asarray(F, np.int64)
+    if np.linalg.det(np.asarray(T, np.float64)[:3, :3]) < 0:
+        F = F[:, ::-1]
+    return apply(T, V), F
+
+
+def deformed_fibres(TV0, TV1, TT, fibre) -> np.ndarray:
+    """Rest fibre directions ``fibre (t, K, 3)`` (or ``(t, 3)``) of the tets ``TT`` at
+    the nodes ``TV0``, carried to the deformed nodes ``TV1`` by each tet's deformation
+    gradient and normalised (zero rows stay zero)."""
+    TT = np.asarray(TT, np.int64)
+    fib = np.asarray(fibre, np.float64)
+    squeeze = fib.ndim == 2
+    if squeeze:
+        fib = fib[:, None]
+    D0 = (TV0[TT[:, 1:]] - TV0[TT[:, :1]]).transpose(0, 2, 1)  # t 3 3 (columns = edges)
+    D1 = (TV1[TT[:, 1:]] - TV1[TT[:, :1]]).transpose(0, 2, 1)
+    Fg = D1 @ np.linalg.inv(D0)
+    out = np.einsum("tij,tkj->tki", Fg, fib)
+    n = np.linalg.norm(out, axis=-1, keepdims=True)
+    out = np.where(n > 1e-300, out / np.maximum(n, 1e-300), 0.0)
+    return out[:, 0] if squeeze else out
+
+
+def rotate_directions(T, D) -> np.ndarray:
+    """Unit directions ``D (..., 3)`` under the linear part of ``T`` (normalised)."""
+    D = np.asarray(D, np.float64)
+    out = D @ np.asarray(T, np.float64)[:3, :3].T
+    n = np.linalg.norm(out, axis=-1, keepdims=True)
+    return np.where(n > 1e-300, out / np.maximum(n, 1e-300), 0.0)
+
+
+def node_skin_map(n_nodes: int, skin_nodes, skin_face, skin_bary):
+    """Per-node ``skin_face (n,)`` (-1 unbound) and ``skin_bary (n, 3)``."""
+    face = -np.ones(n_nodes, np.int64)
+    bary = np.zeros((n_nodes, 3))
+    sn = np.asarray(skin_nodes, np.int64)
+    face[sn] = np.asarray(skin_face, np.int64)
+    bary[sn] = np.asarray(skin_bary, np.float64)
+    return face, bary
+
+
+def node_labels(n_nodes: int, bface, bface_label) -> np.ndarray:
+    """Largest boundary label of the faces around each node (0 interior)."""
+    lab = np.zeros(n_nodes, np.int64)
+    bface = np.asarray(bface, np.int64)
+    bl = np.asarray(bface_label, np.int64)
+    for k in sorted(set(bl.tolist())):
+        nodes = bface[bl == k].ravel()
+        lab[nodes] = np.maximum(lab[nodes], k)
+    return lab
+
+
+# ------------------------------------------------------------------ step
+def _fmt(x):
+    return json.loads(canonical_json(x))
+
+
+@step("export_model", 1)
+def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: Ref,
+                 muscles: Ref, muscle_surfaces: Ref, orientation: Ref, skin: Ref | None = None,
+                 tongue: Ref | None = None, embed: Ref | None = None, ears: Ref | None = None,
+                 template: dict | None = None, *, preview: bool = True,
+                 name: str = "") -> dict:
+    """Write the model folder's artifacts (see the module docstring). ``tets_npz``: the
+    flesh tets (remesh's NPZ, which carries ``muscle_id`` / ``weight`` / ``fibre``, or the
+    volume morph's, whose template connectivity takes ``embed``); ``template``: the
+    template's Refs (their digests go into ``model.json``); ``ears``: optional mesh of
+    the ears/horns (already part of the flesh when remeshed together)."""
+    from anatomorph.tasks.template.tets import core as tets_core
+    from anatomorph.tasks.template.tets.task import vtu_bytes
+    from anatomorph.tasks.target.export.model_preview import anatomy_png
+
+    st = ctx.store
+    ori = st.load_json(orientation)
+    if "T_canonical_to_target" not in ori:
+        raise InputError(f"orientation {orientation}", "has no T_canonical_to_target")
+    T = np.asarray(ori["T_canonical_to_target"], np.float64)
+    try:
+        sim = similarity(T)
+    except MeshError as e:
+        raise InputError(f"orientation {orientation}", str(e)) from e
+    warnings = []
+    if sim["det"] < 0:
+        warnings.append("T_canonical_to_target has a negative determinant (a mirror): tets "
+                        "and triangles were re-oriented")
+    if sim["error"] > 1e-6:
+        warnings.append(f"T_canonical_to_target is not a similarity (error {sim['error']:.2e})")
+    s = sim["scale"]
+
+    A = st.load_arrays(tets_npz)
+    TVc, TTc = np.asarray(A["TV"], np.float64), np.asarray(A["TT"], np.int64)
+    nT, nV = len(TTc), len(TVc)
+    if "bface" in A and "bface_label" in A:
+        lab = node_labels(nV, A["bface"], A["bface_label"])
+    else:
+        BF, _, _ = tets_core.boundary_faces(TTc)
+        lab = np.zeros(nV, np.int64)
+        lab[BF.ravel()] = 1
+    sface, sbary = (node_skin_map(nV, A["skin_nodes"], A["skin_face"], A["skin_bary"])
+                    if "skin_nodes" in A else (-np.ones(nV, np.int64), np.zeros((nV, 3))))
+    # muscles per tet (canonical, morphed)
+    mid = wt = fib = None
+    if "muscle_id" in A:
+        mid, wt, fib = A["muscle_id"], A["weight"], A["fibre"]
+    elif embed is not None:
+        E = st.load_arrays(embed)
+        if len(E["muscle_id"]) != nT:
+            raise InputError(f"muscle embedding {embed}", f"has {len(E['muscle_id'])} tets, "
+                             f"the flesh {nT} (the embedding needs the template connectivity)")
+        mid, wt = E["muscle_id"], E["weight"]
+        fib = E["fibre"]
+        if "TV_template" in A:
+            fib = deformed_fibres(np.asarray(A["TV_template"], np.float64), TVc, TTc, fib)
+    TV, TT, flipped = transform_tets(T, TVc, TTc)
+    if flipped:  # the skin triangles are reversed too (transform_mesh): so their barycentrics
+        sbary = sbary[:, ::-1]
+    vol = tets_core.tet_volumes(TV, TT)
+    mind = tets_core.dihedral_angles(TV, TT).min(1)
+    cd = {"volume": vol, "min_dihedral_deg": mind}
+    if mid is not None:
+        mid = np.asarray(mid, np.int64).reshape(nT, -1)
+        wt = np.asarray(wt, np.float64).reshape(nT, -1)
+        fib = rotate_directions(T, np.asarray(fib, np.float64).reshape(nT, -1, 3))
+        fib[mid < 0] = 0.0
+        cd.update(muscle_id=mid[:, 0], muscle_weight=wt[:, 0], fibre=fib[:, 0])
+        for k in range(1, mid.shape[1]):
+            cd.update({f"muscle_id_{k + 1}": mid[:, k], f"muscle_weight_{k + 1}": wt[:, k],
+                       f"fibre_{k + 1}": fib[:, k]})
+    pd = {"surface_label": lab, "skin_face": sface, "skin_bary": sbary}
+    files = {"model/flesh.vtu": st.put_bytes(vtu_bytes(TV, TT, pd, cd), "file", ".vtu")}
+
+    meshes = {}  # stem -> (V, F) target frame; and canonical copies for the preview
+    canon = []
+    n_self_x = None
+    if skin is not None:
+        SV, SF, _ = st.load_mesh(skin)
+        meshes["skin"] = transform_mesh(T, SV, SF)
+        canon.append(("skin", SV, SF))
+        n_self_x = int(self_intersecting_faces(SV, SF).sum())
+        if n_self_x:
+            # measured on 8 of the development heads: 83-1372 triangles at the
+            # eyelids, lips and nostrils (bench/models.py); where the skin crosses itself
+            # the collision repair does not converge
+            warnings.append(f"the skin crosses itself at {n_self_x} triangles (eyelids, lips or "
+                            "nostrils): the eyes and bones may cross it there")
+    for stem, ref in (("cranium", cranium), ("jaw", jaw)):
+        V, F, _ = st.load_mesh(ref)
+        meshes[stem] = transform_mesh(T, V, F)
+        canon.append((stem, V, F))
+    P = st.load_arrays(parts)
+    for key, stem in PART_FILES.items():
+        if stem == "tongue" and tongue is not None:
+            V, F, _ = st.load_mesh(tongue)
+        elif f"{key}_V" in P:
+            V, F = P[f"{key}_V"], P[f"{key}_F"]
+        else:
+            continue
+        meshes[stem] = transform_mesh(T, V, F)
+        canon.append(("eye" if stem.startswith("eye") else stem.split("_")[0], V, F))
+    if ears is not None:
+        V, F, _ = st.load_mesh(ears)
+        meshes["ears"] = transform_mesh(T, V, F)
+        canon.append(("ear", V, F))
+    for stem, (V, F) in meshes.items():
+        files[f"model/{stem}.ply"] = st.put_bytes(encode_ply(V, F), "mesh", ".ply")
+
+    J = dict(st.load_json(joint))
+    for k in ("condyle_left", "condyle_right"):
+        if k in J:
+            J[k] = apply(T, J[k])[0].tolist()
+    if "axis" in J:
+        J["axis"] = rotate_directions(T, np.asarray(J["axis"], np.float64))[:].reshape(-1).tolist()
+        if sim["det"] < 0:
+            J["axis"] = (-np.asarray(J["axis"])).tolist()  # keep the right-hand opening rule
+    J["frame"] = "target (the scan's own frame and units)"
+    files["model/joint.json"] = st.put_json(J)
+
+    M = st.load_json(muscles)
+    names = [m["name"] for m in M["muscles"]]
+    M2 = dict(M)
+    M2["muscles"] = []
+    for m in M["muscles"]:
+        m2 = dict(m)
+        L = np.asarray(m["control_points"], np.float64)
+        m2["control_points"] = apply(T, L.reshape(-1, 3)).reshape(L.shape).tolist()
+        M2["muscles"].append(m2)
+    M2["frame"] = "target (the scan's own frame and units)"
+    files["model/muscles.json"] = st.put_json(M2)
+    MS = st.load_arrays(muscle_surfaces)
+    for nm in names:
+        if f"{nm}_V" in MS:
+            V, F = transform_mesh(T, MS[f"{nm}_V"], MS[f"{nm}_F"])
+            files[f"model/muscles/{nm}.ply"] = st.put_bytes(encode_ply(V, F), "mesh", ".ply")
+            canon.append(("muscle", MS[f"{nm}_V"], MS[f"{nm}_F"]))
+
+    q = tets_core.quality(TV, TT)
+    report = {"tets": q, "flipped_orientation": flipped, "similarity_error": sim["error"],
+              "scale": s, "warnings": warnings,
+              "muscle_tets": int((mid[:, 0] >= 0).sum()) if mid is not None else 0,
+              "skin_bound_nodes": int((sface >= 0).sum()),
+              "skin_self_intersecting_triangles": n_self_x}
+    files["model/report.json"] = st.put_json(report)
+    model = {
+        "format": "anatomorph model 1",
+        "name": name,
+        "units": "the scan's own units (1 canonical metre = scale units)",
+        "scale": s,
+        "frame": "target: the scan's own frame; canonical frame = +X forward, +Y up, +Z the "
+                 "subject's right ear, metres at template size",
+        "T_canonical_to_target": T.tolist(),
+        "T_target_to_canonical": np.linalg.inv(T).tolist(),
+        "files": sorted(files) + ["model/model.json"] + (["model/preview.png"] if preview else []),
+        "flesh": {"file": "model/flesh.vtu", "tets": nT, "nodes": nV,
+                  "surface_labels": LABEL_NAMES,
+                  "skin_mapping": "point data skin_face / skin_bary: the model/skin.ply triangle "
+                                  "and barycentric coordinates of each skin node (-1: not a skin node)",
+                  "muscle_data": mid is not None},
+        "muscles": names,
+        "jaw_joint": {k: J[k] for k in ("condyle_left", "condyle_right", "axis", "range_deg")
+                      if k in J},
+        "template": {k: v.digest for k, v in sorted((template or {}).items())},
+        "inputs": {k: r.digest for k, r in (("tets_npz", tets_npz), ("cranium", cranium),
+                                             ("jaw", jaw), ("joint", joint), ("parts", parts),
+                                             ("muscles", muscles),
+                                             ("muscle_surfaces", muscle_surfaces),
+                                             ("orientation", orientation), ("skin", skin),
+                                             ("tongue", tongue), ("embed", embed), ("ears", ears))
+                   if r is not None},
+        "provenance": {"step": ctx.step.name, "version": ctx.step.version,
+                       "code": _code_hash(ctx.step.code)},
+        "warnings": warnings,
+    }
+    if preview:
+        files["model/preview.png"] = st.put_bytes(
+            anatomy_png(canon, title=name or "anatomorph model"), "file", ".png")
+    files["model/model.json"] = st.put_bytes(
+        (json.dumps(_fmt(model), indent=2, sort_keys=True) + "\n").encode(), "json", ".json")
+    ctx.log(f"{nT} tets ({q['n_inverted']} inverted, min dihedral "
+            f"{q['min_dihedral_deg']['min']:.1f} deg), {len(files)} files, scale {s:.4g}")
+    return files
