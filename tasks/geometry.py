@@ -10,7 +10,8 @@ import numpy as np
 
 from anatomorph.tasks.errors import MeshError
 
-__all__ = ["TET_FACES", "triangle_areas", "surface_moments", "closest_points", "closest_on_mesh", "barycentric", "edges", "segment_triangle_pairs",
+__all__ = ["TET_FACES", "triangle_areas", "surface_moments", "face_normals", "vertex_normals", "signed_volume",
+           "winding_number", "closest_points", "closest_on_mesh", "barycentric", "edges", "segment_triangle_pairs",
            "components", "plane_section_z0", "profile_front_at"]
 
 #: the four faces of a tet (v0, v1, v2, v3), each opposite its vertex of the same index and
@@ -182,3 +183,40 @@ def profile_front_at(V: np.ndarray, F: np.ndarray, y: float) -> np.ndarray:
     P = a[m] + t * (b[m] - a[m])
     P[:, 2] = 0.0
     return P[np.argmax(P[:, 0])]
+
+
+def face_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """(m, 3) unit face normals, right-handed in the face's vertex order (zero for a
+    degenerate face)."""
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+
+
+def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """(n, 3) unit area-weighted vertex normals (outward for outward faces; zero for a
+    vertex with no area). The face normals are summed in the order of F's columns, so
+    the result is the same bytes on every call."""
+    V = np.asarray(V, np.float64)
+    F = np.asarray(F, np.int64)
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])  # length: twice the area
+    N = np.zeros_like(V)
+    for k in range(3):
+        np.add.at(N, F[:, k], n)
+    return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300)
+
+
+def signed_volume(V: np.ndarray, F: np.ndarray) -> float:
+    """Signed volume of a closed triangle mesh (positive when its faces point outward):
+    the divergence theorem over the tetrahedra from the origin to each face."""
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def winding_number(V: np.ndarray, F: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """(k,) generalized winding number of the mesh at the points P (1 inside a closed
+    outward mesh, 0 outside, fractional near holes; libigl's fast approximation)."""
+    import igl
+
+    return np.asarray(igl.fast_winding_number(np.ascontiguousarray(V, np.float64),
+                                              np.ascontiguousarray(F, np.int64),
+                                              np.ascontiguousarray(P, np.float64)))

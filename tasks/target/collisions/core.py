@@ -192,7 +192,7 @@ def _crossing_asks(SV, SF, fn, SVN, SE, X, F, E, side, margin):
     by the margin plus the depth of the crossing: the largest distance to the surface
     crossed of 9 points along the edge that lie on its wrong side (a skin fold or a
     long chord of a coarse cap pushed into a bone); ``(moves (n, 3), n_crossings)``."""
-    from anatomorph.tasks.template.tets.core import winding
+    from anatomorph.tasks.geometry import winding_number as winding
 
     a, b, c, d = crossings(SV, SF, X, F, skin_edges=SE, edges=E)
     ask = np.zeros_like(X)

@@ -95,7 +95,7 @@ def ear_region(phi, origin, spacing, T_target_to_canonical, skin_V, skin_F, boxe
     """
     from scipy import ndimage
 
-    from anatomorph.tasks.template.tets.core import winding
+    from anatomorph.tasks.geometry import winding_number as winding
 
     phi = np.asarray(phi)
     T = np.asarray(T_target_to_canonical, np.float64)

@@ -15,16 +15,12 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.collections import PolyCollection  # noqa: E402
+from anatomorph.tasks.geometry import face_normals as _normals
 
 #: RGB per layer kind
 COLOURS = {"skin": (0.93, 0.78, 0.66), "cranium": (0.95, 0.93, 0.85), "jaw": (0.90, 0.88, 0.78),
            "eye": (0.75, 0.85, 1.0), "teeth": (1.0, 1.0, 0.95), "tongue": (0.85, 0.45, 0.45),
            "muscle": (0.75, 0.15, 0.15), "ear": (0.55, 0.75, 0.55)}
-
-
-def _normals(V, F):
-    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
 
 def anatomy_png(layers, *, cut_axis: int = 2, title: str = "", dpi: int = 100) -> bytes:

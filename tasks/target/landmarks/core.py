@@ -148,6 +148,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.geometry import vertex_normals as _vertex_normals
 
 __all__ = ["Landmark", "LANDMARK_NAMES", "detect_landmarks", "profile_loops", "HAND_HINT"]
 
@@ -509,14 +510,6 @@ def _nose_from_seeds(prof, seeds):
 
 #: a detector nose seed farther than this from the profile (canonical m) is not used
 SEED_MAX_OFF = 0.01
-
-
-def _vertex_normals(V, F):
-    N = np.zeros_like(V)
-    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    for k in range(3):
-        np.add.at(N, F[:, k], fn)
-    return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300)
 
 
 def _front_at_height(V, F, y):

@@ -51,6 +51,7 @@ import scipy.sparse as sp
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks import geometry
 from anatomorph.tasks.template.tets import core as tets_core
+from anatomorph.tasks.geometry import vertex_normals
 
 __all__ = ["Springs", "springs", "relax", "rotation_about", "locate_bary", "interpolate",
            "open_flesh", "lid_push", "vertex_normals", "improve_quality", "facing_partners", "fusion_risk", "RemeshResult", "remesh", "LABEL_EARS"]
@@ -225,17 +226,6 @@ def open_flesh(TV, TT, *, fixed_nodes, moved_nodes, moved_to, shrink=None,
         L[:len(S.edges)] *= np.asarray(shrink, np.float64)
     X, _ = relax(S, X, fixed, L=L, iters=iters)
     return X, S
-
-
-def vertex_normals(SV, SF) -> np.ndarray:
-    """Area-weighted unit vertex normals ``(n, 3)`` of the closed outward mesh."""
-    SV = np.asarray(SV, np.float64)
-    SF = np.asarray(SF, np.int64)
-    n = np.cross(SV[SF[:, 1]] - SV[SF[:, 0]], SV[SF[:, 2]] - SV[SF[:, 0]])
-    VN = np.zeros_like(SV)
-    for i in range(3):
-        np.add.at(VN, SF[:, i], n)
-    return VN / np.maximum(np.linalg.norm(VN, axis=1, keepdims=True), 1e-300)
 
 
 def lid_push(TV, TT, SV, SF, lift, delta: float, *, region=None, exclude_nodes=(),

@@ -58,26 +58,12 @@ from scipy.spatial import cKDTree
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.poisson.surface import (Crossings, SurfaceSystem, build_surface_system,
                                    curve_crossings, solve)
+from anatomorph.tasks.geometry import face_normals, vertex_normals
 
 VERTEX_BARY = 1.0 - 1e-7
 
 
 # ------------------------------------------------------------------ small helpers
-def face_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Unit face normals ``(m, 3)`` (zero for degenerate faces)."""
-    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-
-
-def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals ``(n, 3)``."""
-    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    N = np.zeros_like(V)
-    for k in range(3):
-        np.add.at(N, F[:, k], n)
-    return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300)
-
-
 def adjacency(F: np.ndarray, n: int) -> sp.csr_matrix:
     """Symmetric vertex adjacency ``(n, n)`` (ones)."""
     e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])

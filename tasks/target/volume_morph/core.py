@@ -50,6 +50,7 @@ from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.poisson import grid3d
 from anatomorph.tasks.template.muscles import bspline
 from anatomorph.tasks.template.tets import core as tets_core
+from anatomorph.tasks.geometry import signed_volume
 
 __all__ = ["build_system", "side_of", "affine_fit", "displacement", "morph_points", "sample_grid",
            "evaluate_grid", "refit_lattice", "morph_lattice", "triangle_flips", "signed_volume",
@@ -318,10 +319,6 @@ def triangle_flips(V0, V1, F) -> int:
     def nrm(V):
         return np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
     return int((np.einsum("ij,ij->i", nrm(V0), nrm(V1)) <= 0).sum())
-
-
-def signed_volume(V, F) -> float:
-    return float(np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum() / 6.0)
 
 
 # ------------------------------------------------------------------ the morph

@@ -55,6 +55,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.geometry import signed_volume, vertex_normals, winding_number as _winding
 
 __all__ = [
     "prepare_bone", "similarity_fit", "tps_warp", "vertex_normals", "cap_boundaries",
@@ -130,21 +131,6 @@ def is_watertight(F) -> bool:
         return False
     D = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
     return len(np.unique(D, axis=0)) == len(D)
-
-
-def signed_volume(V, F) -> float:
-    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
-
-
-def vertex_normals(V, F):
-    """(n, 3) float64 unit area-weighted vertex normals (outward for outward faces)."""
-    N = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    out = np.zeros_like(V)
-    for k in range(3):
-        np.add.at(out, F[:, k], N)
-    L = np.linalg.norm(out, axis=1, keepdims=True)
-    return out / np.where(L > 0, L, 1.0)
 
 
 def cap_boundaries(V, F):
@@ -306,14 +292,6 @@ def symmetric_grid(lo, hi, h, *, pad: float = 0.0) -> SymGrid:
     kz = int(np.ceil(zm / h))
     return SymGrid(origin=np.array([lo[0], lo[1], -kz * h]), h=h,
                    shape=(int(nxy[0]), int(nxy[1]), 2 * kz + 1))
-
-
-def _winding(V, F, P):
-    import igl
-
-    return np.asarray(igl.fast_winding_number(np.ascontiguousarray(V, np.float64),
-                                              np.ascontiguousarray(F, np.int64),
-                                              np.ascontiguousarray(P, np.float64)))
 
 
 def _dist(V, F, P):

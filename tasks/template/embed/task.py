@@ -26,18 +26,11 @@ from anatomorph.tasks.steps import step
 from anatomorph.tasks.store import Ref
 from anatomorph.tasks.errors import InputError, MeshError
 from anatomorph.tasks.template.embed import core
+from anatomorph.tasks.geometry import vertex_normals
 
 DEFAULT_SPACING_MM = 1.0
 DEFAULT_MAX_PER_TET = 2
 SKIN_LABEL = 1
-
-
-def vertex_normals(V, F):
-    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    VN = np.zeros_like(V)
-    for i in range(3):
-        np.add.at(VN, F[:, i], n)
-    return VN / np.maximum(np.linalg.norm(VN, axis=1, keepdims=True), 1e-300)
 
 
 def embed_all(TV, TT, bface, bface_label, muscles, skin_V, skin_F, *, spacing_mm, max_per_tet,

@@ -44,6 +44,7 @@ import numpy as np
 
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.template.muscles import bspline
+from anatomorph.tasks.geometry import vertex_normals as _vertex_normals, winding_number as _wn
 
 __all__ = ["Muscle", "SkinLayer", "skin_layer", "landmark_points", "locate_bone_landmarks",
            "build_muscles", "evaluate", "fibre_direction", "surface_mesh", "sample_points",
@@ -286,22 +287,6 @@ def _bary(P, Tri):
     v = (d11 * d20 - d01 * d21) / den
     w = (d00 * d21 - d01 * d20) / den
     return np.stack([1 - v - w, v, w], 1)
-
-
-def _vertex_normals(V, F):
-    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    N = np.zeros_like(V)
-    for k in range(3):
-        np.add.at(N, F[:, k], fn)
-    return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300)
-
-
-def _wn(V, F, P):
-    import igl
-
-    return np.asarray(igl.fast_winding_number(np.ascontiguousarray(V, np.float64),
-                                              np.ascontiguousarray(F, np.int64),
-                                              np.ascontiguousarray(P, np.float64)))
 
 
 def flesh_mask(P, skin, bones, *, bone_clearance: float = 0.0) -> np.ndarray:

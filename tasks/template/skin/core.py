@@ -62,6 +62,7 @@ from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks import geometry
 from anatomorph.tasks.heads import core as heads_core
 from anatomorph.tasks.heads import hm08
+from anatomorph.tasks.geometry import signed_volume
 
 __all__ = [
     "TemplateSkin",
@@ -242,12 +243,6 @@ def edge_use_counts(F: np.ndarray) -> np.ndarray:
     """Number of faces using each undirected edge of a triangle mesh. (e,) int64."""
     E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
     return np.unique(E, axis=0, return_counts=True)[1]
-
-
-def signed_volume(V: np.ndarray, F: np.ndarray) -> float:
-    """Signed volume of a closed triangle mesh (positive: outward faces)."""
-    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
 
 
 # ------------------------------------------------------------------ Catmull-Clark

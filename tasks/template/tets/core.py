@@ -73,6 +73,7 @@ import numpy as np
 from anatomorph.tasks.geometry import TET_FACES as _FACES, closest_points as _closest
 
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.geometry import winding_number as winding
 
 __all__ = [
     "LABEL_NONE", "LABEL_SKIN", "tet_volumes", "orient_tets", "dihedral_angles",
@@ -251,15 +252,6 @@ def peel_flagged(TV, TT, bad, *, max_passes: int = 5, score=None) -> np.ndarray:
         if removed == 0:
             break
     return keep
-
-
-def winding(V, F, P):
-    """Generalized winding number of (V, F) at the points P (fast, libigl)."""
-    import igl
-
-    return np.asarray(igl.fast_winding_number(np.ascontiguousarray(V, np.float64),
-                                              np.ascontiguousarray(F, np.int64),
-                                              np.ascontiguousarray(P, np.float64)))
 
 
 def label_faces(TV, BF, surfaces, *, tol: float):

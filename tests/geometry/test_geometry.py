@@ -1,0 +1,115 @@
+"""tasks.geometry: one analytic oracle per primitive (boxes, spheres, planes with known
+answers), so every step that calls them inherits a checked primitive."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from anatomorph.tasks import geometry as g
+from anatomorph.tasks.errors import MeshError
+
+
+def _box(ext=(2.0, 4.0, 6.0)):
+    m = trimesh.creation.box(extents=ext)
+    return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+
+
+def _sphere(r=1.0, sub=4):
+    m = trimesh.creation.icosphere(subdivisions=sub, radius=r)
+    return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+
+
+def test_triangle_areas_and_box_area():
+    V, F = _box()
+    assert g.triangle_areas(V, F).sum() == pytest.approx(2 * (2 * 4 + 4 * 6 + 2 * 6), rel=1e-12)
+
+
+def test_surface_moments_of_a_box_shell():
+    """Thin-shell second moments of a box: each face contributes its own in-plane moment
+    plus area times the squared offset; the centroid is the box centre."""
+    a, b, c = 2.0, 4.0, 6.0
+    V, F = _box((a, b, c))
+    V = V + [1.0, -2.0, 3.0]
+    cen, C, A = g.surface_moments(V, F)
+    assert cen == pytest.approx([1.0, -2.0, 3.0], abs=1e-12)
+    # ∫x² over the shell: two faces at x = ±a/2 (area b c) + four faces spanning x (a³/12 · width)
+    xx = 2 * b * c * (a / 2) ** 2 + 2 * (a ** 3 / 12) * (b + c)
+    assert C[0, 0] == pytest.approx(xx, rel=1e-12)
+    assert abs(C[0, 1]) < 1e-12 and A == pytest.approx(2 * (a * b + b * c + a * c))
+    with pytest.raises(MeshError, match="the head has zero surface area"):
+        g.surface_moments(np.zeros((3, 3)), np.array([[0, 1, 2]]), what="the head")
+
+
+def test_face_and_vertex_normals_of_a_sphere_point_outward():
+    V, F = _sphere()
+    fn = g.face_normals(V, F)
+    cen = V[F].mean(1)
+    assert np.allclose(np.linalg.norm(fn, axis=1), 1.0)
+    assert np.min(np.einsum("ij,ij->i", fn, cen / np.linalg.norm(cen, axis=1, keepdims=True))) > 0.99
+    vn = g.vertex_normals(V, F)
+    assert np.max(np.abs(vn - V)) < 1e-2  # unit sphere: the normal is the position (area weighting on the icosphere: 5e-3)
+    assert np.array_equal(g.vertex_normals(V, F), vn)  # same bytes every call
+    # a vertex with no face gets a zero normal, not NaN; a degenerate face a zero one
+    V2 = np.vstack([V, [[5.0, 5.0, 5.0]]])
+    assert np.array_equal(g.vertex_normals(V2, F)[-1], [0.0, 0.0, 0.0])
+    assert np.array_equal(g.face_normals(np.zeros((3, 3)), np.array([[0, 1, 2]])), [[0.0, 0.0, 0.0]])
+
+
+def test_signed_volume_sign_and_value():
+    V, F = _box()
+    assert g.signed_volume(V, F) == pytest.approx(48.0, rel=1e-12)
+    assert g.signed_volume(V, F[:, ::-1]) == pytest.approx(-48.0, rel=1e-12)
+    Vs, Fs = _sphere(2.0, 5)
+    assert g.signed_volume(Vs, Fs) == pytest.approx(4 / 3 * np.pi * 8, rel=2e-3)
+
+
+def test_winding_number_inside_outside():
+    V, F = _sphere()
+    w = g.winding_number(V, F, np.array([[0.0, 0.0, 0.0], [0.5, 0.2, -0.1], [2.0, 0.0, 0.0], [0.0, -3.0, 1.0]]))
+    # the fast approximation is within ~1e-3 of the exact value here
+    assert w[:2] == pytest.approx([1.0, 1.0], abs=5e-3) and w[2:] == pytest.approx([0.0, 0.0], abs=5e-3)
+    assert g.winding_number(V, F[:, ::-1], np.zeros((1, 3)))[0] == pytest.approx(-1.0, abs=5e-3)
+
+
+def test_closest_points_on_a_box_and_barycentric():
+    V, F = _box((2.0, 2.0, 2.0))
+    P = np.array([[3.0, 0.2, -0.3], [0.1, 0.0, 0.5]])
+    d, fi, C = g.closest_points(V, F, P)
+    assert d == pytest.approx([2.0, 0.5], abs=1e-12)
+    assert C[0] == pytest.approx([1.0, 0.2, -0.3], abs=1e-12)
+    d2, fi2, C2, B = g.closest_on_mesh(V, F, P)
+    assert np.array_equal(fi, fi2) and np.allclose(C, C2)
+    assert np.allclose(np.einsum("ij,ijk->ik", B, V[F[fi2]]), C2, atol=1e-12)
+    Tri = np.array([[[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]])
+    assert g.barycentric(Tri, np.array([[0.25, 0.5, 0.0]]))[0] == pytest.approx([0.25, 0.25, 0.5])
+
+
+def test_edges_and_components():
+    V, F = _box()
+    E = g.edges(F)
+    assert len(E) == 18 and np.all(E[:, 0] < E[:, 1])  # 12 box edges + 6 face diagonals
+    F2 = np.vstack([F, F + len(V)])
+    lab = g.components(F2, 2 * len(V))
+    assert len(np.unique(lab)) == 2 and len(np.unique(lab[:len(V)])) == 1
+
+
+def test_segment_triangle_pairs_hits_exactly_the_crossing_segments():
+    Vt = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    Ft = np.array([[0, 1, 2]])
+    A = np.array([[0.2, 0.2, -1.0], [0.8, 0.8, -1.0], [0.2, 0.2, 0.5], [0.1, 0.1, -1.0]])
+    B = np.array([[0.2, 0.2, 1.0], [0.8, 0.8, 1.0], [0.2, 0.2, 2.0], [0.1, 0.1, -0.5]])
+    si, ti = g.segment_triangle_pairs(Vt, Ft, A, B)
+    assert si.tolist() == [0] and ti.tolist() == [0]  # 1: outside the triangle; 2, 3: do not reach it
+
+
+def test_plane_section_and_profile_of_a_sphere():
+    V, F = _sphere(1.0, 5)
+    P = g.plane_section_z0(V, F)
+    assert np.all(P[:, 2] == 0.0)
+    assert np.linalg.norm(P[:, :2], axis=1) == pytest.approx(np.ones(len(P)), abs=2e-3)
+    front = g.profile_front_at(V, F, 0.6)
+    assert front == pytest.approx([0.8, 0.6, 0.0], abs=3e-3)
+    with pytest.raises(MeshError, match="does not reach height"):
+        g.profile_front_at(V, F, 1.5)
