@@ -1,4 +1,4 @@
-"""The chin rule (tasks/target/landmarks/core.py ``_chin_refine``) on an analytic profile: a
+"""The chin rule (tasks/target/landmarks/profile.py ``_chin_refine``) on an analytic profile: a
 vertical face front, a circular chin arc and a straight underside at a known angle."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from anatomorph.tasks.target.landmarks import core
+from anatomorph.tasks.target.landmarks import profile
 
 
 def _profile(theta_deg, r=0.012, x_front=0.08, y_arc=-0.08):
@@ -30,31 +30,31 @@ def _profile(theta_deg, r=0.012, x_front=0.08, y_arc=-0.08):
 @pytest.mark.parametrize("theta", [-60.0, -75.0, -88.0])
 def test_chin_at_two_thirds_of_the_turn(theta):
     Q, c, r = _profile(theta)
-    prof = core._Profile(Q, True)
+    prof = profile._Profile(Q, True)
     a0 = np.radians(-50.0)
     # first estimate: the -50 deg support point; the loop runs down (toward the neck)
     # with growing index
     ic = int(np.argmax(prof.P @ np.array([np.cos(a0), np.sin(a0)])))
-    j, th = core._chin_refine(prof, np.arange(prof.n), ic, 1)
+    j, th = profile._chin_refine(prof, np.arange(prof.n), ic, 1)
     assert th is not None
     assert abs(np.degrees(th) - theta) < 2.0
-    a = core.CHIN_TURN * np.radians(theta)
+    a = profile.CHIN_TURN * np.radians(theta)
     expect = c + r * np.array([np.cos(a), np.sin(a)])
     assert np.linalg.norm(prof.P[j] - expect) < 0.001
 
 
 def test_underside_steeper_than_down_is_clipped():
     Q, c, r = _profile(-100.0)
-    prof = core._Profile(Q, True)
+    prof = profile._Profile(Q, True)
     a0 = np.radians(-50.0)
     ic = int(np.argmax(prof.P @ np.array([np.cos(a0), np.sin(a0)])))
-    th = core._submental_angle(prof, ic, 1)
-    assert th == pytest.approx(-np.radians(core.CHIN_SUB_MAX))
+    th = profile._submental_angle(prof, ic, 1)
+    assert th == pytest.approx(-np.radians(profile.CHIN_SUB_MAX))
 
 
 def test_no_underside_keeps_the_estimate():
     Q, _, _ = _profile(-75.0)
-    prof = core._Profile(Q, False)  # an open profile ending at the chin estimate
+    prof = profile._Profile(Q, False)  # an open profile ending at the chin estimate
     ic = prof.n - 3
-    j, th = core._chin_refine(prof, np.arange(prof.n), ic, 1)
+    j, th = profile._chin_refine(prof, np.arange(prof.n), ic, 1)
     assert th is None and j == ic

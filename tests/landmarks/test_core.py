@@ -136,7 +136,7 @@ def test_render_landmarks_png(tmp_path):
 def test_binned_ray_hits_match_testing_every_triangle():
     """The gridded visibility test gives exactly the all-pairs answer (random triangles,
     rays from one origin; some triangles reach behind the origin)."""
-    from anatomorph.tasks.target.landmarks.core import _ray_hits, _ray_hits_all
+    from anatomorph.tasks.target.landmarks.features import _ray_hits, _ray_hits_all
 
     rng = np.random.default_rng(5)
     C0 = rng.normal(size=(3000, 3)) * 0.05 + [0.0, 0.2, 0.0]

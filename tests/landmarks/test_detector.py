@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 from anatomorph.tasks.faceprior.core import AGREE_MM, MEDIAPIPE_INDEX
-from anatomorph.tasks.target.landmarks import core, detector
+from anatomorph.tasks.target.landmarks import detector, profile
 from anatomorph.tasks.target.landmarks.core import Landmark
 
 
@@ -121,7 +121,7 @@ def _profile_mesh():
     x, y = 0.08 * np.cos(t), 0.11 * np.sin(t)
     bump = 0.02 * np.exp(-((t - 0.0) / 0.08) ** 2)  # the nose at t = 0 (front, mid height)
     Q = np.stack([x + bump, y, np.zeros_like(t)], 1)
-    return core._Profile(Q, True)
+    return profile._Profile(Q, True)
 
 
 def test_nose_from_seeds_takes_the_nearest_profile_points_in_a_nose_order():
@@ -129,16 +129,16 @@ def test_nose_from_seeds_takes_the_nearest_profile_points_in_a_nose_order():
     tip = prof.P[np.argmax(prof.P[:, 0])]
     seeds = {"nose_tip": [tip[0], tip[1], 0.003], "nose_bridge": [0.08, 0.03, 0.0],
              "subnasale": [0.085, -0.012, 0.0]}
-    it, ib, isub, up = core._nose_from_seeds(prof, seeds)
+    it, ib, isub, up = profile._nose_from_seeds(prof, seeds)
     assert np.linalg.norm(prof.P[it] - tip[:2]) < 0.002
     assert prof.P[ib, 1] > prof.P[it, 1] > prof.P[isub, 1]
     # walking "up" from the tip goes up the profile
     assert prof.P[prof.idx(it + 5 * up), 1] > prof.P[it, 1]
     # upside down (sellion below the tip), far from the profile, or missing: no seeds
-    assert core._nose_from_seeds(prof, dict(seeds, nose_bridge=[0.08, -0.05, 0.0])) is None
-    assert core._nose_from_seeds(prof, dict(seeds, nose_tip=[0.2, 0.0, 0.0])) is None
-    assert core._nose_from_seeds(prof, dict(seeds, subnasale=[np.nan] * 3)) is None
-    assert core._nose_from_seeds(prof, None) is None
+    assert profile._nose_from_seeds(prof, dict(seeds, nose_bridge=[0.08, -0.05, 0.0])) is None
+    assert profile._nose_from_seeds(prof, dict(seeds, nose_tip=[0.2, 0.0, 0.0])) is None
+    assert profile._nose_from_seeds(prof, dict(seeds, subnasale=[np.nan] * 3)) is None
+    assert profile._nose_from_seeds(prof, None) is None
 
 
 @pytest.mark.sources

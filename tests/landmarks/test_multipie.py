@@ -10,14 +10,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from anatomorph.tasks.target.landmarks import core
+from anatomorph.tasks.target.landmarks import core, features, profile
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def _profile(points, closed=True):
     P = np.asarray(points, dtype=np.float64)
-    return core._Profile(np.c_[P, np.zeros(len(P))], closed)
+    return profile._Profile(np.c_[P, np.zeros(len(P))], closed)
 
 
 def _nose_polygon(lip_slope):
@@ -44,7 +44,7 @@ def test_subnasale_is_the_columella_lip_junction(lip_slope):
     # a lip sloping back has its X minimum at its lower end, 2 cm below the junction;
     # the subnasale (Multi-PIE 33) is the junction itself
     prof = _profile(_nose_polygon(lip_slope))
-    it, ib, isub, up = core._nose_on_profile(prof, 0.2)
+    it, ib, isub, up = profile._nose_on_profile(prof, 0.2)
     assert np.linalg.norm(prof.P[it] - [0.10, -0.01]) < 0.002
     assert np.linalg.norm(prof.P[isub] - [0.085, -0.025]) < 0.0015, prof.P[isub]
 
@@ -53,13 +53,13 @@ def test_nose_bridge_below_the_sellion():
     V, F = _extrude(_nose_polygon(0.3))
     L = core.detect_landmarks(V, F)
     prof = _profile(_nose_polygon(0.3))
-    _, ib, _, _ = core._nose_on_profile(prof, 0.2)
+    _, ib, _, _ = profile._nose_on_profile(prof, 0.2)
     sel = prof.P[ib]
     assert np.linalg.norm(sel - [0.082, 0.02]) < 0.0015
     p = L["nose_bridge"].position
     # on the dorsum below the sellion, BRIDGE_BELOW_SELLION along the profile
     d = np.linalg.norm(p[:2] - sel)
-    assert abs(d - core.BRIDGE_BELOW_SELLION) < 0.0008
+    assert abs(d - profile.BRIDGE_BELOW_SELLION) < 0.0008
     assert p[1] < sel[1] and abs(p[2]) < 1e-9
 
 
@@ -93,13 +93,13 @@ def test_lid_lines_meet_beyond_a_short_opening():
     m = Q.mean(0)
     Qc = Q - m
     a = np.array([1.0, 0.0])  # the rim's principal direction, inner end at small t
-    q = core._lid_lines_meet(Qc, a, Qc @ a, "inner")
+    q = features._lid_lines_meet(Qc, a, Qc @ a, "inner")
     assert q is not None
     np.testing.assert_allclose(q + m, [0.0, 0.0], atol=2e-4)
     # an opening that reaches its corner (lines meet at the end): no extension
     Q2 = np.concatenate([np.c_[t, 0.25 * (t - 0.003)], np.c_[t, -0.15 * (t - 0.003)]])
     Qc2 = Q2 - Q2.mean(0)
-    assert core._lid_lines_meet(Qc2, a, Qc2 @ a, "inner") is None
+    assert features._lid_lines_meet(Qc2, a, Qc2 @ a, "inner") is None
 
 
 def test_alar_points_at_the_subnasale_height():
@@ -111,8 +111,8 @@ def test_alar_points_at_the_subnasale_height():
     sub = L["subnasale"].position
     for side, sg in (("left", -1.0), ("right", 1.0)):
         p = L[f"alar_{side}"].position
-        assert abs(p[1] - (sub[1] + core.ALAR_ABOVE_SUBNASALE)) < 1e-9
-        assert abs(p[2] - sg * core.ALAR_Z_EYE_OUTER * zo) < 1e-9
+        assert abs(p[1] - (sub[1] + features.ALAR_ABOVE_SUBNASALE)) < 1e-9
+        assert abs(p[2] - sg * features.ALAR_Z_EYE_OUTER * zo) < 1e-9
         assert abs(p[0] - sub[0]) < 0.002  # the prism's surface at that height
     np.testing.assert_allclose(L["alar_left"].position * [1, 1, -1], L["alar_right"].position,
                                atol=1e-9)
@@ -178,9 +178,9 @@ def test_stomion_is_between_the_lips_not_below_the_nose(dip):
     prof = _lip_profile(dip)
     isub = int(np.argmin(np.linalg.norm(prof.P - [0.0899, -0.0318], axis=1)))
     chin = np.array([0.08, -0.076, 0.0])
-    ist = core._stomion(prof, isub, -1, chin)
+    ist = profile._stomion(prof, isub, -1, chin)
     assert ist >= 0
     assert np.linalg.norm(prof.P[ist] - [0.0858, -0.046]) < 0.0015, prof.P[ist]
     if dip:  # without the height rule the dip is taken for the stomion
-        bad = core._stomion(prof, isub, -1, chin, min_below=0.0)
+        bad = profile._stomion(prof, isub, -1, chin, min_below=0.0)
         assert prof.P[bad, 1] > -0.036, prof.P[bad]
