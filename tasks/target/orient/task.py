@@ -25,7 +25,7 @@ def orient(ctx, mesh: Ref, clean_maps: Ref | None = None, head_maps: Ref | None 
     headcut) the faces that hole filling added are known; when ``headcut_report`` says
     the scan is face-only (headcut rule 0: a large filled opening facing sideways), or
     ``face_only=True`` is set, the core fits the frame from the face alone (see
-    ``tasks.target.orient.core._orient_face_only``). ``face_only=False`` turns that off.
+    ``tasks.target.orient.model_fit._orient_face_only``). ``face_only=False`` turns that off.
 
     Face-prior fallback: with ``models`` (the ``sources`` manifest of the pinned face
     models), when the rules fail (no unique symmetry plane, no nose on the profile) the
