@@ -16,7 +16,7 @@ from prefect import flow
 
 from anatomorph.tasks.store import Ref
 from anatomorph.tasks.sources.task import pin_params, sources
-from anatomorph.tasks.target.surface_morph.task import template_surface_system
+from anatomorph.tasks.template.surface_system.task import template_surface_system
 from anatomorph.tasks.template.bones.task import template_bones
 from anatomorph.tasks.template.curves.task import template_curves
 from anatomorph.tasks.template.embed.task import template_embed

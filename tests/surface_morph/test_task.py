@@ -10,7 +10,8 @@ from anatomorph.tasks.steps import run_context
 from anatomorph.tasks.store import Store
 from anatomorph.tasks.target.clean.levelset import shrinkwrap_levelset
 from anatomorph.tasks.target.surface_morph import core
-from anatomorph.tasks.target.surface_morph.task import surface_morph, template_surface_system
+from anatomorph.tasks.target.surface_morph.task import surface_morph
+from anatomorph.tasks.template.surface_system.task import template_surface_system
 
 
 def _ellipsoid(sub, axes):

@@ -1,16 +1,11 @@
-"""Cached surface-morph steps (§8, §8.1, §9.1). See :mod:`tasks.target.surface_morph.core`.
+"""Cached ``surface_morph`` step (§8, §8.1, §9.1; per target). See
+:mod:`tasks.target.surface_morph.core`.
 
-``template_surface_system`` (template, once)
-    skin (PLY, fields ``is_cap``), template curves (JSON, ``{"curves": {name: {"face",
-    "bary", "closed"?...}}}``), parts (NPZ with ``eye_l_V`` ... for the outer-skin mask)
-    -> ``system`` NPZ: the factorised curve-Poisson system (``K_*`` matrix and LU
-    factors, ``Bc``/``Bd``), the curve constraints (``cc_*``), masks ``outer`` (vertices)
-    and ``check`` (faces testable for inversion).
-``surface_morph`` (per target)
-    -> ``skin`` PLY canonical frame (template vertex order; fields ``distance`` m,
-    ``snapped``, ``in_ear_box``), ``surface`` PLY in the target's frame and units (field
-    ``distance`` in target units: publish as OUT/<name>/surface.ply), ``report`` JSON,
-    ``preview`` PNG (distance heat map).
+Reads the template's ``template_surface_system`` output (:mod:`tasks.template.surface_system`)
+-> ``skin`` PLY canonical frame (template vertex order; fields ``distance`` m,
+``snapped``, ``in_ear_box``), ``surface`` PLY in the target's frame and units (field
+``distance`` in target units: publish as OUT/<name>/surface.ply), ``report`` JSON,
+``preview`` PNG (distance heat map).
 """
 
 from __future__ import annotations
@@ -27,7 +22,7 @@ from anatomorph.tasks.poisson import surface as poisson_surface
 from anatomorph.tasks.poisson.surface import SurfaceSystem
 from anatomorph.tasks.target.surface_morph import core, preview
 
-#: the Poisson solver modules are part of both steps' code hash
+#: the Poisson solver modules are part of the step's code hash
 _EXTRA = (poisson_surface, linsolve)
 
 
@@ -55,20 +50,6 @@ def _apply(T, P):
     return np.asarray(P, np.float64) @ T[:3, :3].T + T[:3, 3]
 
 
-def template_curve_dict(obj: dict, where: str = "template curves") -> dict:
-    """``{name: {"face", "bary", "closed"}}`` from a curves JSON."""
-    cs = obj.get("curves", obj) if isinstance(obj, dict) else None
-    if not isinstance(cs, dict) or not cs:
-        raise InputError(where, "no curves")
-    out = {}
-    for k in sorted(cs):
-        c = cs[k]
-        if not isinstance(c, dict) or "face" not in c or "bary" not in c:
-            raise InputError(where, f"curve {k!r} has no face/bary points on the template skin")
-        out[k] = {"face": c["face"], "bary": c["bary"], "closed": bool(c.get("closed", False))}
-    return out
-
-
 def target_curve_dict(obj: dict, where: str = "curves.json") -> dict:
     """``{name: (q, 3) canonical points}`` from a target curves JSON (empty curves skipped)."""
     cs = obj.get("curves", obj) if isinstance(obj, dict) else None
@@ -86,38 +67,6 @@ def target_curve_dict(obj: dict, where: str = "curves.json") -> dict:
                 raise InputError(where, f"curve {k!r}: non-finite point")
             out[k] = P
     return out
-
-
-@step("template_surface_system", 1, extra_modules=_EXTRA)
-def template_surface_system(ctx, skin: Ref, curves: Ref, parts: Ref | None = None, *,
-                            method: str = "splu", outer_tol_mm: float = 2.0,
-                            outer_resolution: int = 128) -> dict:
-    """The template's factorised surface-Poisson system with its curve constraints."""
-    t0 = time.perf_counter()
-    V, F, fields = ctx.store.load_mesh(skin)
-    cdict = template_curve_dict(ctx.store.load_json(curves))
-    eyes = []
-    if parts is not None:
-        pa = ctx.store.load_arrays(parts)
-        eyes = [(pa[f"{e}_V"], pa[f"{e}_F"]) for e in ("eye_l", "eye_r") if f"{e}_V" in pa]
-    try:
-        outer, check = core.outer_skin_mask(V, F, is_cap=fields.get("is_cap"), eyes=eyes,
-                                            tol=outer_tol_mm / 1000.0, resolution=outer_resolution)
-        cons = core.curve_constraints(V, F, cdict)
-        t1 = time.perf_counter()
-        system = core.template_system(V, F, cons, method=method)
-    except MeshError as exc:
-        raise InputError("template curves", str(exc)) from None
-    dt = time.perf_counter() - t1
-    ctx.log(f"{len(cons.names)} curves, {len(cons.crossings.edges)} crossings, "
-            f"{len(cons.dvert)} curve vertices; factorised in {dt:.2f} s")
-    arrays = dict(system.to_arrays())
-    arrays.update(cons.to_arrays())
-    arrays["outer"] = outer.astype(np.int64)
-    arrays["check"] = check.astype(np.int64)
-    arrays["factorize_s"] = np.float64(dt)
-    arrays["prepare_s"] = np.float64(t1 - t0)
-    return {"system": ctx.store.put_arrays(**arrays)}
 
 
 _SCALARS = ("n", "K_method", "factorize_s", "prepare_s")
@@ -170,33 +119,14 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
     the morphed skin crosses itself, its displacement is smoothed in space that wide
     (:func:`core.separate_self_intersections`); the report's ``self_intersections`` gives
     the crossing triangles per pass and the largest move. ``envelope_mm`` (canonical mm;
-    0, the default: off; 3 was measured): only the scan's outer envelope is snapped onto
-    -- triangles whose point that far out along the normal is inside the shrink-wrapped
-    level set (the scan's own mouth bag, eye sockets) and the vertices only they use are
-    left out (:func:`core.envelope_target`; report ``target_faces_off_envelope``)."""
-    from anatomorph.tasks.target.clean.levelset import LevelSet
-
+    0, the default: off): only the scan's outer envelope is snapped onto -- triangles
+    whose point that far out along the normal is inside the shrink-wrapped level set (the
+    scan's own mouth bag, eye sockets) and the vertices only they use are left out
+    (:func:`core.envelope_target`; report ``target_faces_off_envelope``)."""
     t0 = time.perf_counter()
-    V, F, _ = ctx.store.load_mesh(template_skin)
-    sa = ctx.store.load_arrays(system)
-    # the store writes 0-d arrays as shape (1,) (np.ascontiguousarray): undo for scalars
-    sa = {k: (v.reshape(()) if k in _SCALARS and v.shape == (1,) else v) for k, v in sa.items()}
-    sysm = SurfaceSystem.from_arrays(sa)
-    cons = core.CurveConstraints.from_arrays(sa)
-    outer = np.asarray(sa["outer"]).astype(bool)
-    check = np.asarray(sa["check"]).astype(bool)
-    if sysm.n != len(V) or len(outer) != len(V):
-        raise InputError("surface system", "was built for another template skin")
-    Vt_tgt, Ft, _ = ctx.store.load_mesh(mesh)
-    filled = filled_faces(ctx.store, Ft, clean_maps, head_maps)
-    o = ctx.store.load_json(orientation)
-    T_t2c = np.asarray(o["T_target_to_canonical"], np.float64)
-    T_c2t = np.asarray(o["T_canonical_to_target"], np.float64)
-    Vt = _apply(T_t2c, Vt_tgt)
-    la = ctx.store.load_arrays(levelset)
-    ls = LevelSet(origin=np.asarray(la["origin"], np.float64), spacing=float(np.asarray(la["spacing"]).reshape(-1)[0]),
-                  phi=np.asarray(la["phi"]))
-    normal_fn, phi_fn = levelset_fns(ls, T_c2t)
+    V, F, sa, sysm, cons, outer, check = _load_template(ctx, template_skin, system)
+    Vt, Ft, filled, T_c2t, normal_fn, phi_fn = _load_target(ctx, mesh, orientation, levelset,
+                                                            clean_maps, head_maps)
     lms = _landmarks_canonical(ctx.store.load_json(landmarks))
     tc = target_curve_dict(ctx.store.load_json(curves))
     boxes = {}
@@ -221,17 +151,73 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
         raise InputError("curves.json", str(exc)) from None
     s = float(np.cbrt(abs(np.linalg.det(T_c2t[:3, :3]))))
     d_mm = r.distance * 1000.0
+    report = _report(r, d_mm, cons, tc, outer, sa, t_load, s,
+                     0 if snap_filled else int(filled.sum()), n_off)
+    ctx.log(f"skin->target mean {report['distance_mm_canonical']['outer_skin']['mean']:.3f} mm, "
+            f"inverted {r.inverted_per_iter} -> {r.inverted_final}, self-intersecting triangles "
+            f"{r.info.get('self_intersecting_per_pass')}, {r.timings['total']:.1f} s")
+    png = preview.distance_png(r.V, F, d_mm, face_mask=outer[F].all(1),
+                               title="morphed skin: distance to target (canonical mm)")
+    fields = dict(distance=r.distance, snapped=r.snapped.astype(np.int32),
+                  in_ear_box=r.in_ear_box.astype(np.int32))
+    return {
+        "skin": ctx.store.put_mesh(r.V, F, **fields),
+        "surface": ctx.store.put_mesh(_apply(T_c2t, r.V), F, distance=r.distance * s,
+                                      snapped=fields["snapped"], in_ear_box=fields["in_ear_box"]),
+        "report": ctx.store.put_json(report),
+        "preview": ctx.store.put_bytes(png, "png", ".png"),
+    }
+
+
+def _load_template(ctx, template_skin, system):
+    """The template skin, its surface system (as stored: scalars back to 0-d), the system,
+    its curve constraints and the outer / checkable masks; InputError when the system was
+    built for another skin."""
+    V, F, _ = ctx.store.load_mesh(template_skin)
+    sa = ctx.store.load_arrays(system)
+    # the store writes 0-d arrays as shape (1,) (np.ascontiguousarray): undo for scalars
+    sa = {k: (v.reshape(()) if k in _SCALARS and v.shape == (1,) else v) for k, v in sa.items()}
+    sysm = SurfaceSystem.from_arrays(sa)
+    cons = core.CurveConstraints.from_arrays(sa)
+    outer = np.asarray(sa["outer"]).astype(bool)
+    check = np.asarray(sa["check"]).astype(bool)
+    if sysm.n != len(V) or len(outer) != len(V):
+        raise InputError("surface system", "was built for another template skin")
+    return V, F, sa, sysm, cons, outer, check
+
+
+def _load_target(ctx, mesh, orientation, levelset, clean_maps, head_maps):
+    """The target head in the canonical frame, its filled faces, the canonical -> target
+    similarity and the level set's normal / signed-distance functions (canonical)."""
+    from anatomorph.tasks.target.clean.levelset import LevelSet
+
+    Vt_tgt, Ft, _ = ctx.store.load_mesh(mesh)
+    filled = filled_faces(ctx.store, Ft, clean_maps, head_maps)
+    o = ctx.store.load_json(orientation)
+    T_t2c = np.asarray(o["T_target_to_canonical"], np.float64)
+    T_c2t = np.asarray(o["T_canonical_to_target"], np.float64)
+    Vt = _apply(T_t2c, Vt_tgt)
+    la = ctx.store.load_arrays(levelset)
+    ls = LevelSet(origin=np.asarray(la["origin"], np.float64), spacing=float(np.asarray(la["spacing"]).reshape(-1)[0]),
+                  phi=np.asarray(la["phi"]))
+    normal_fn, phi_fn = levelset_fns(ls, T_c2t)
+    return Vt, Ft, filled, T_c2t, normal_fn, phi_fn
+
+
+def _stats(x):
+    return ({"mean": float(np.mean(x)), "p95": float(np.percentile(x, 95)),
+             "max": float(np.max(x)), "n": int(len(x))} if len(x) else None)
+
+
+def _report(r, d_mm, cons, tc, outer, sa, t_load, s, n_filled_not_snapped, n_off) -> dict:
+    """The step's report: distances (canonical mm), inverted and self-intersecting
+    triangles per stage, ear boxes, curves used, timings."""
     m_out = outer & ~r.in_ear_box
-
-    def stats(x):
-        return ({"mean": float(np.mean(x)), "p95": float(np.percentile(x, 95)),
-                 "max": float(np.max(x)), "n": int(len(x))} if len(x) else None)
-
-    report = {
-        "distance_mm_canonical": {"outer_skin": stats(d_mm[m_out]),
-                                  "snapped": stats(d_mm[r.snapped]),
-                                  "ear_boxes": stats(d_mm[outer & r.in_ear_box]),
-                                  "all": stats(d_mm)},
+    return {
+        "distance_mm_canonical": {"outer_skin": _stats(d_mm[m_out]),
+                                  "snapped": _stats(d_mm[r.snapped]),
+                                  "ear_boxes": _stats(d_mm[outer & r.in_ear_box]),
+                                  "all": _stats(d_mm)},
         "inverted_triangles": {
             "after_poisson": r.info.get("inverted_after_poisson"),
             "per_iteration": r.inverted_per_iter,
@@ -259,20 +245,6 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
         "timings_s": {"load": t_load, **{k: float(v) for k, v in r.timings.items()},
                       "template_factorize": float(sa.get("factorize_s", np.nan))},
         "target_scale": s,
-        "filled_triangles_not_snapped": 0 if snap_filled else int(filled.sum()),
+        "filled_triangles_not_snapped": n_filled_not_snapped,
         "target_faces_off_envelope": n_off,
-    }
-    ctx.log(f"skin->target mean {report['distance_mm_canonical']['outer_skin']['mean']:.3f} mm, "
-            f"inverted {r.inverted_per_iter} -> {r.inverted_final}, self-intersecting triangles "
-            f"{r.info.get('self_intersecting_per_pass')}, {r.timings['total']:.1f} s")
-    png = preview.distance_png(r.V, F, d_mm, face_mask=outer[F].all(1),
-                               title="morphed skin: distance to target (canonical mm)")
-    fields = dict(distance=r.distance, snapped=r.snapped.astype(np.int32),
-                  in_ear_box=r.in_ear_box.astype(np.int32))
-    return {
-        "skin": ctx.store.put_mesh(r.V, F, **fields),
-        "surface": ctx.store.put_mesh(_apply(T_c2t, r.V), F, distance=r.distance * s,
-                                      snapped=fields["snapped"], in_ear_box=fields["in_ear_box"]),
-        "report": ctx.store.put_json(report),
-        "preview": ctx.store.put_bytes(png, "png", ".png"),
     }
