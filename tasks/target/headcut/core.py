@@ -206,6 +206,85 @@ def _end_candidate(tc, g, *, shoulder_ratio, neck_ratio, min_head_frac, max_head
     return ineck, int(np.argmax(g[: ineck + 1]))
 
 
+@dataclass(frozen=True)
+class HeadcutOptions:
+    """The keyword parameters of :func:`extract_head` (documented there)."""
+
+    n_bins: int = 100
+    n_samples: int = 60000
+    shoulder_ratio: float = 1.25
+    neck_ratio: float = 0.9
+    min_head_frac: float = 0.06
+    max_head_frac: float = 0.8
+    stub_neck_ratio: float = 0.75
+    stub_width_ratio: float = 1.05
+    stub_min_head_frac: float = 0.35
+    max_removed_frac: float = 0.7
+    body_width_ratio: float = 1.3
+    face_only_fill_frac: float = 0.12
+    seed: int = 0
+
+
+def _head_end(sign, S, t, tc, g, wd, ax, ar, opt: HeadcutOptions):
+    """The neck of the head at the ``sign`` end of the long axis (+1: the +axis end), or
+    None: the shoulder rule, else the shoulder-stub rule, on the girth profile; the neck
+    slab must be one piece (a neck is one piece, two ankles are two), trying the nearest
+    one-piece slab when a clear neck is tilted. Returns the end's figures (position of
+    the neck, rule, width beyond it, roundness of the head, neck girth)."""
+    n_bins, n_samples = opt.n_bins, opt.n_samples
+    L = tc[-1] - tc[0]
+    gg = g[::-1] if sign > 0 else g  # +1: the head at the +axis end
+    tt = tc[::-1] if sign > 0 else tc
+    r = _end_candidate(tt, gg, shoulder_ratio=opt.shoulder_ratio, neck_ratio=opt.neck_ratio,
+                       min_head_frac=opt.min_head_frac, max_head_frac=opt.max_head_frac)
+    rule = "shoulders"
+    if r is None:
+        i = _stub_candidate(gg, wd[::-1] if sign > 0 else wd,
+                            stub_neck_ratio=opt.stub_neck_ratio,
+                            stub_width_ratio=opt.stub_width_ratio,
+                            min_head_frac=opt.stub_min_head_frac, max_head_frac=opt.max_head_frac)
+        r = None if i is None else (i, int(np.argmax(gg[: i + 1])))
+        rule = "shoulder stub"
+    if r is None:
+        return None
+    ineck, imax = r
+    # pieces of the neck slab: a neck is one piece (two ankles are two)
+    half = 0.5 * L / n_bins
+    u = np.cross(ax, [1.0, 0, 0] if abs(ax[0]) < 0.9 else [0, 1.0, 0])
+    u /= np.linalg.norm(u)
+    w = np.cross(ax, u)
+    spacing = np.sqrt(ar.sum() / n_samples)
+
+    def n_pieces(i):
+        sl = np.abs(t - tt[i]) <= half
+        return _pieces(np.stack([S[sl] @ u, S[sl] @ w], 1), 3.0 * spacing)
+
+    pieces = n_pieces(ineck)
+    neck_lim = opt.stub_neck_ratio if rule == "shoulder stub" else opt.neck_ratio
+    if pieces != 1 and (rule == "shoulder stub" or gg[ineck] <= 0.6 * gg[: ineck + 1].max()):
+        # a clear neck, tilted: the slab may graze the chin, and thin slabs sample a ring
+        # sparsely; take the nearest one-piece slab, toward the shoulders first
+        for off in (1, 2, 3, -1, -2):
+            i = ineck + off
+            if 0 < i < n_bins - 2 and gg[i] <= neck_lim * gg[: ineck + 1].max() \
+                    and n_pieces(i) == 1:
+                ineck, pieces = i, 1
+                break
+    sl = np.abs(t - tt[ineck]) <= half
+    P2 = np.stack([S[sl] @ u, S[sl] @ w], 1)
+    width = np.ptp(P2, axis=0).max() if len(P2) else 0.0
+    length = abs(tt[ineck] - tt[0])
+    if pieces != 1:
+        return None
+    wdd = wd[::-1] if sign > 0 else wd
+    beyond = float(wdd[ineck + 1:].max() / max(float(wdd[: ineck + 1].max()), 1e-300)) \
+        if ineck + 1 < len(wdd) else 0.0
+    return {"sign": sign, "t_neck": float(tt[ineck]), "pieces": pieces, "rule": rule,
+            "beyond_width_ratio": beyond,
+            "roundness": float(min(width, length) / max(width, length, 1e-300)),
+            "neck_girth_rel": float(gg[ineck] / gg[: ineck + 1].max())}
+
+
 def extract_head(V: np.ndarray, F: np.ndarray, *, n_bins: int = 100, n_samples: int = 60000,
                  shoulder_ratio: float = 1.25, neck_ratio: float = 0.9,
                  min_head_frac: float = 0.06, max_head_frac: float = 0.8,
@@ -250,76 +329,33 @@ def extract_head(V: np.ndarray, F: np.ndarray, *, n_bins: int = 100, n_samples: 
     -------
     HeadCut
     """
+    opt = HeadcutOptions(n_bins=n_bins, n_samples=n_samples, shoulder_ratio=shoulder_ratio,
+                         neck_ratio=neck_ratio, min_head_frac=min_head_frac,
+                         max_head_frac=max_head_frac, stub_neck_ratio=stub_neck_ratio,
+                         stub_width_ratio=stub_width_ratio,
+                         stub_min_head_frac=stub_min_head_frac,
+                         max_removed_frac=max_removed_frac, body_width_ratio=body_width_ratio,
+                         face_only_fill_frac=face_only_fill_frac, seed=seed)
     V = np.asarray(V, dtype=np.float64)
     F = np.asarray(F, dtype=np.int64)
     if len(F) < 4:
         raise MeshError("headcut: the mesh has fewer than 4 triangles")
     ar = _areas(V, F)
     cen, ax = _long_axis(V, F)
+    # rule 0: a face-only scan is not cut
     if filled is not None:
-        fo = face_only_opening(V, F, np.asarray(filled, bool), ax, min_frac=face_only_fill_frac)
+        fo = face_only_opening(V, F, np.asarray(filled, bool), ax, min_frac=opt.face_only_fill_frac)
         if fo is not None:
             return keep_all(V, F, f"nothing cut: a face-only scan (its open back, "
                                   f"{100 * fo['area_frac']:.0f} % of the area, was filled)",
                             {"long_axis": ax.tolist(), "face_only": fo})
-    S = _samples(V, F, n_samples, seed)
-    tc, g, t = girth_profile(S, ax, n_bins)
-    L = tc[-1] - tc[0]
-    opts = dict(shoulder_ratio=shoulder_ratio, neck_ratio=neck_ratio,
-                min_head_frac=min_head_frac, max_head_frac=max_head_frac)
-    wd = _slab_widths(S, t, ax, n_bins)
-    ends = []
-    for sign in (+1, -1):
-        gg = g[::-1] if sign > 0 else g  # +1: the head at the +axis end
-        tt = tc[::-1] if sign > 0 else tc
-        r = _end_candidate(tt, gg, **opts)
-        rule = "shoulders"
-        if r is None:
-            i = _stub_candidate(gg, wd[::-1] if sign > 0 else wd,
-                                stub_neck_ratio=stub_neck_ratio,
-                                stub_width_ratio=stub_width_ratio,
-                                min_head_frac=stub_min_head_frac, max_head_frac=max_head_frac)
-            r = None if i is None else (i, int(np.argmax(gg[: i + 1])))
-            rule = "shoulder stub"
-        if r is None:
-            continue
-        ineck, imax = r
-        # pieces of the neck slab: a neck is one piece (two ankles are two)
-        half = 0.5 * L / n_bins
-        u = np.cross(ax, [1.0, 0, 0] if abs(ax[0]) < 0.9 else [0, 1.0, 0])
-        u /= np.linalg.norm(u)
-        w = np.cross(ax, u)
-        spacing = np.sqrt(ar.sum() / n_samples)
-
-        def n_pieces(i):
-            sl = np.abs(t - tt[i]) <= half
-            return _pieces(np.stack([S[sl] @ u, S[sl] @ w], 1), 3.0 * spacing)
-
-        pieces = n_pieces(ineck)
-        neck_lim = stub_neck_ratio if rule == "shoulder stub" else neck_ratio
-        if pieces != 1 and (rule == "shoulder stub" or gg[ineck] <= 0.6 * gg[: ineck + 1].max()):
-            # a clear neck, tilted: the slab may graze the chin, and thin slabs sample a ring
-            # sparsely; take the nearest one-piece slab, toward the shoulders first
-            for off in (1, 2, 3, -1, -2):
-                i = ineck + off
-                if 0 < i < n_bins - 2 and gg[i] <= neck_lim * gg[: ineck + 1].max() \
-                        and n_pieces(i) == 1:
-                    ineck, pieces = i, 1
-                    break
-        sl = np.abs(t - tt[ineck]) <= half
-        P2 = np.stack([S[sl] @ u, S[sl] @ w], 1)
-        width = np.ptp(P2, axis=0).max() if len(P2) else 0.0
-        length = abs(tt[ineck] - tt[0])
-        if pieces != 1:
-            continue
-        wdd = wd[::-1] if sign > 0 else wd
-        beyond = float(wdd[ineck + 1:].max() / max(float(wdd[: ineck + 1].max()), 1e-300)) \
-            if ineck + 1 < len(wdd) else 0.0
-        ends.append({"sign": sign, "t_neck": float(tt[ineck]), "pieces": pieces, "rule": rule,
-                     "beyond_width_ratio": beyond,
-
-                     "roundness": float(min(width, length) / max(width, length, 1e-300)),
-                     "neck_girth_rel": float(gg[ineck] / gg[: ineck + 1].max())})
+    # the girth and width profiles along the long axis
+    S = _samples(V, F, opt.n_samples, opt.seed)
+    tc, g, t = girth_profile(S, ax, opt.n_bins)
+    wd = _slab_widths(S, t, ax, opt.n_bins)
+    # each end that qualifies as a head above a neck
+    ends = [e for e in (_head_end(sign, S, t, tc, g, wd, ax, ar, opt) for sign in (+1, -1))
+            if e is not None]
     details = {"long_axis": ax.tolist(), "ends_qualifying": len(ends)}
     if not ends:
         return keep_all(V, F, "nothing cut: already a head (no shoulders or torso beyond a "
@@ -330,7 +366,7 @@ def extract_head(V: np.ndarray, F: np.ndarray, *, n_bins: int = 100, n_samples: 
     p0 = cen + (e["t_neck"] - cen @ ax) * ax
     V3, F3, orig_vid, orig_fid, kept = cut_plane(V, F, p0, normal)
     frac = 1.0 - float(ar[kept].sum() / ar.sum())
-    if frac > max_removed_frac and e["beyond_width_ratio"] < body_width_ratio:
+    if frac > opt.max_removed_frac and e["beyond_width_ratio"] < opt.body_width_ratio:
         # most of the surface would go, yet what lies beyond the "neck" is no wider than
         # the head: a head with a wide neck cut through the face, not a head on a body
         return keep_all(V, F, f"nothing cut: the part below the narrowest section "
