@@ -92,7 +92,7 @@ load average 3.5-6.5; default template 68,926 tets; ``--jobs 2``; models 45-51k 
     back: min +0.0352 max +0.0461 (all > 0)
 
 hm08_7000 and hm08_7001 were first replaced by the spares 7003 / 7004: another engineer
-edited ``tasks/template/muscles/preview.py`` (06:44) while they ran, so ``simulate``
+edited ``tasks/previews/template_muscles.py`` (06:44) while they ran, so ``simulate``
 found the models "not complete in the cache (step template_muscles: step code
 changed)"; the bench now runs ``anatomorph run`` again in that case (cache hits, ~20 s).
 Measured afterwards (``--out /tmp/consistency_b --hm08 2 --spare 0 --real ""``):

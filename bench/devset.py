@@ -716,7 +716,7 @@ def render_truth(root: Path, name: str, png: Path) -> None:
     """Front / side render of a written case in its true canonical frame (its target frame
     when it has none), truth landmarks marked: a look at what the truth claims."""
     from anatomorph.tasks.target.ingest.core import parse_mesh
-    from anatomorph.tasks.target.landmarks.preview import render_landmarks
+    from anatomorph.tasks.previews.landmarks import render_landmarks
 
     t = json.loads((root / name / "truth.json").read_text())
     path = root / name / t["file"]

@@ -181,7 +181,7 @@ def best_threshold(rows) -> tuple[float | None, int, int]:
 
 # ------------------------------------------------------------------ pictures
 def render(res, truth, path: Path, title: str) -> None:
-    from anatomorph.tasks.target.landmarks.preview import render_landmarks
+    from anatomorph.tasks.previews.landmarks import render_landmarks
 
     T = np.asarray(res["orientation"]["T_target_to_canonical"], np.float64)
     V, F = res["head"]

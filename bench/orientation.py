@@ -140,7 +140,7 @@ def render(V, F, o, path, title):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from anatomorph.tasks.heads.preview import _panel
+    from anatomorph.tasks.previews.heads import _panel
 
     T = o.T_target_to_canonical
     Vc = V @ T[:3, :3].T + T[:3, 3]

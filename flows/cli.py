@@ -158,7 +158,7 @@ def cmd_template_preview(args) -> int:
     from anatomorph.tasks.target.export.model import PART_FILES
     from anatomorph.tasks.target.export.model_preview import anatomy_png
     from anatomorph.tasks.template.embed.core import muscles_from_json
-    from anatomorph.tasks.template.muscles.preview import render_png
+    from anatomorph.tasks.previews.template_muscles import render_png
 
     store, outs, _ = _template_outputs(args, build=False)
     out = Path(args.out).expanduser()

@@ -126,7 +126,7 @@ def test_filled_faces_from_maps():
 
 
 def test_render_landmarks_png(tmp_path):
-    from anatomorph.tasks.target.landmarks.preview import render_landmarks
+    from anatomorph.tasks.previews.landmarks import render_landmarks
     m = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
     p = render_landmarks(np.asarray(m.vertices), np.asarray(m.faces), {"nose_tip": [0.1, 0, 0]},
                          tmp_path / "l.png", truth={"nose_tip": [0.1, 0.01, 0]}, zoom=True)

@@ -1,6 +1,6 @@
 """Render generated heads (front + side, landmarks labelled) to PNGs for visual checks.
 
-Usage: python -m tasks.heads.preview [OUTDIR] [--seeds 1 2 3]
+Usage: python -m tasks.previews.heads [OUTDIR] [--seeds 1 2 3]
 Needs the anny tree (acquired into $ANATOMORPH_CACHE/sources or ./cache/sources).
 """
 

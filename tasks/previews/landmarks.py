@@ -7,7 +7,7 @@ a PNG. ``flows`` publishes it as ``OUT/<name>/landmarks.png``.
 
 Usage (any mesh already in the canonical frame)::
 
-    from anatomorph.tasks.target.landmarks.preview import render_landmarks
+    from anatomorph.tasks.previews.landmarks import render_landmarks
     render_landmarks(V, F, {name: xyz}, "/tmp/x.png", truth={name: xyz})
 """
 

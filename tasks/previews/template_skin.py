@@ -2,7 +2,7 @@
 left eye, and axial at eye height) with eyes, teeth and tongue in their own colours and the
 landmarks labelled.
 
-Usage: python -m tasks.template.skin.preview [OUTDIR] [--refine 1]
+Usage: python -m tasks.previews.template_skin [OUTDIR] [--refine 1]
 """
 
 from __future__ import annotations
