@@ -12,7 +12,7 @@ from anatomorph.tasks.errors import MeshError
 
 __all__ = ["TET_FACES", "triangle_areas", "surface_moments", "face_normals", "vertex_normals", "signed_volume",
            "winding_number", "closest_points", "closest_on_mesh", "barycentric", "edges", "segment_triangle_pairs",
-           "components", "plane_section_z0", "profile_front_at"]
+           "components", "boundary_loops", "plane_section_z0", "profile_front_at"]
 
 #: the four faces of a tet (v0, v1, v2, v3), each opposite its vertex of the same index and
 #: wound outward for a positively oriented tet
@@ -220,3 +220,41 @@ def winding_number(V: np.ndarray, F: np.ndarray, P: np.ndarray) -> np.ndarray:
     return np.asarray(igl.fast_winding_number(np.ascontiguousarray(V, np.float64),
                                               np.ascontiguousarray(F, np.int64),
                                               np.ascontiguousarray(P, np.float64)))
+
+
+def boundary_loops(F: np.ndarray) -> list[np.ndarray]:
+    """Boundary loops of a triangle mesh as vertex index arrays (edges used once).
+
+    Parameters
+    ----------
+    F : (m, 3) int64
+
+    Returns
+    -------
+    list of (k,) int64, longest first.
+    """
+    E = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    key = np.sort(E, axis=1)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    B = E[cnt[inv.ravel()] == 1]
+    nxt: dict[int, list[int]] = {}
+    for a, b in B.tolist():
+        nxt.setdefault(a, []).append(b)
+    loops = []
+    seen: set[int] = set()
+    for start in sorted(nxt):
+        if start in seen:
+            continue
+        loop = [start]
+        seen.add(start)
+        cur = start
+        while True:
+            cand = [c for c in nxt.get(cur, []) if c not in seen]
+            if not cand:
+                break
+            cur = cand[0]
+            seen.add(cur)
+            loop.append(cur)
+        loops.append(np.asarray(loop, dtype=np.int64))
+    loops.sort(key=len, reverse=True)
+    return loops

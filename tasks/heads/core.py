@@ -43,6 +43,9 @@ from anatomorph.tasks.geometry import components as _components, plane_section_z
 
 from anatomorph.tasks.errors import MeshError, SourceError
 from anatomorph.tasks.heads import hm08
+from anatomorph.tasks.geometry import boundary_loops  # noqa: F401  (re-exported: the head tests use it)
+from anatomorph.tasks.heads.hm08 import NECK_CUT_BELOW_CHIN_DM, head_skin_polygons
+from anatomorph.tasks.landmark_defs import LANDMARK_NAMES, NECK_DROP_M
 
 __all__ = [
     "LANDMARK_NAMES",
@@ -59,16 +62,8 @@ __all__ = [
     "boundary_loops",
 ]
 
-LANDMARK_NAMES = (
-    "head_top", "nose_bridge", "nose_tip", "subnasale", "upper_lip", "lower_lip", "chin",
-    "neck_start", "side_extreme_left", "side_extreme_right", "eye_inner_left",
-    "eye_inner_right", "eye_outer_left", "eye_outer_right", "mouth_corner_left",
-    "mouth_corner_right", "alar_left", "alar_right",
-)
 GEOMETRIC_LANDMARKS = ("head_top", "neck_start", "side_extreme_left", "side_extreme_right")
 UNITS = {"m": 1.0, "cm": 100.0, "mm": 1000.0}
-NECK_DROP_M = 0.02  # neck_start: this far below the chin on the profile (canonical metres)
-NECK_CUT_BELOW_CHIN_DM = 0.30  # neck-cut plane: 3 cm below the chin vertex on the base mesh
 HEAD_TARGET_FOLDERS = (
     "head", "nose", "chin", "mouth", "ears", "eyes", "eyebrows", "forehead", "cheek", "neck",
 )
@@ -274,29 +269,6 @@ def _scan_modifiers(mpfb: Path) -> dict:
             if stem not in used:
                 mods[f"{folder}/{stem}"] = (None, f"{folder}/{stem}")
     return dict(sorted(mods.items()))
-
-
-def head_skin_polygons(base: hm08.BaseMesh, chin_vid: int, nose_tip_vid: int) -> np.ndarray:
-    """HM08 ``body`` polygons of the head, cut at the neck: the fixed selection shared by
-    the generated heads and the template skin.
-
-    Polygons whose corners all lie at ``y_hm >= y_hm(chin) - NECK_CUT_BELOW_CHIN_DM``,
-    the connected part holding the nose tip.
-
-    Returns
-    -------
-    (k,) int64 polygon indices into ``base.faces`` (ascending).
-    """
-    V = base.V
-    y_cut = float(V[chin_vid, 1] - NECK_CUT_BELOW_CHIN_DM)
-    body = base.group_faces("body")
-    P = base.faces[body]
-    cornery = np.where(P >= 0, V[np.maximum(P, 0), 1], np.inf)
-    above = body[(cornery >= y_cut).all(axis=1)]
-    Fs, src = base.triangulate(above)
-    comp = _components(Fs, len(V))
-    keep = comp[Fs[:, 0]] == comp[nose_tip_vid]
-    return np.unique(src[keep])
 
 
 def load_head_data(anny_tree, *, landmarks_json=None) -> HeadData:
@@ -683,39 +655,3 @@ def random_spec(seed: int, *, remesh: bool = False, pose: str = "random",
 
 
 # --------------------------------------------------------------------------- checks
-def boundary_loops(F: np.ndarray) -> list[np.ndarray]:
-    """Boundary loops of a triangle mesh as vertex index arrays (edges used once).
-
-    Parameters
-    ----------
-    F : (m, 3) int64
-
-    Returns
-    -------
-    list of (k,) int64, longest first.
-    """
-    E = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-    key = np.sort(E, axis=1)
-    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    B = E[cnt[inv.ravel()] == 1]
-    nxt: dict[int, list[int]] = {}
-    for a, b in B.tolist():
-        nxt.setdefault(a, []).append(b)
-    loops = []
-    seen: set[int] = set()
-    for start in sorted(nxt):
-        if start in seen:
-            continue
-        loop = [start]
-        seen.add(start)
-        cur = start
-        while True:
-            cand = [c for c in nxt.get(cur, []) if c not in seen]
-            if not cand:
-                break
-            cur = cand[0]
-            seen.add(cur)
-            loop.append(cur)
-        loops.append(np.asarray(loop, dtype=np.int64))
-    loops.sort(key=len, reverse=True)
-    return loops

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from anatomorph.tasks.errors import MeshError, SourceError
+from anatomorph.tasks.geometry import components
 
 __all__ = [
     "R_HM_TO_CANON",
@@ -228,3 +229,31 @@ def anny_data_dir(tree) -> Path:
 
 def read_json(path) -> dict:
     return json.loads(_read_text(path))
+
+
+#: the neck cut of the head: this far below the chin vertex on the base mesh (HM08
+#: decimetres); shared by the generated heads and the template skin, so both cut alike
+NECK_CUT_BELOW_CHIN_DM = 0.30
+
+
+def head_skin_polygons(base: BaseMesh, chin_vid: int, nose_tip_vid: int) -> np.ndarray:
+    """HM08 ``body`` polygons of the head, cut at the neck: the fixed selection shared by
+    the generated heads and the template skin.
+
+    Polygons whose corners all lie at ``y_hm >= y_hm(chin) - NECK_CUT_BELOW_CHIN_DM``,
+    the connected part holding the nose tip.
+
+    Returns
+    -------
+    (k,) int64 polygon indices into ``base.faces`` (ascending).
+    """
+    V = base.V
+    y_cut = float(V[chin_vid, 1] - NECK_CUT_BELOW_CHIN_DM)
+    body = base.group_faces("body")
+    P = base.faces[body]
+    cornery = np.where(P >= 0, V[np.maximum(P, 0), 1], np.inf)
+    above = body[(cornery >= y_cut).all(axis=1)]
+    Fs, src = base.triangulate(above)
+    comp = components(Fs, len(V))
+    keep = comp[Fs[:, 0]] == comp[nose_tip_vid]
+    return np.unique(src[keep])

@@ -113,3 +113,11 @@ def test_plane_section_and_profile_of_a_sphere():
     assert front == pytest.approx([0.8, 0.6, 0.0], abs=3e-3)
     with pytest.raises(MeshError, match="does not reach height"):
         g.profile_front_at(V, F, 1.5)
+
+
+def test_boundary_loops_of_an_open_box():
+    V, F = _box()
+    top = np.flatnonzero(np.all(V[F][:, :, 2] > 0, axis=1))  # the two triangles of the +Z face
+    loops = g.boundary_loops(np.delete(F, top, axis=0))
+    assert len(loops) == 1 and sorted(loops[0].tolist()) == sorted(np.flatnonzero(V[:, 2] > 0).tolist())
+    assert g.boundary_loops(F) == []

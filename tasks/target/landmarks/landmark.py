@@ -7,13 +7,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from anatomorph.tasks.landmark_defs import LANDMARK_NAMES  # noqa: F401  (the interface, re-exported)
 
-LANDMARK_NAMES = (
-    "head_top", "nose_bridge", "nose_tip", "subnasale", "upper_lip", "lower_lip", "chin",
-    "neck_start", "side_extreme_left", "side_extreme_right", "eye_inner_left",
-    "eye_inner_right", "eye_outer_left", "eye_outer_right", "mouth_corner_left",
-    "mouth_corner_right", "alar_left", "alar_right",
-)
+
 
 
 HAND_HINT = ("give the landmarks by hand: edit OUT/<name>/landmarks.json (\"landmarks\": "

@@ -9,6 +9,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.landmark_defs import NECK_DROP_M
 from anatomorph.tasks.target.landmarks.landmark import HAND_HINT
 
 
@@ -43,7 +44,7 @@ CONCAVE_MIN = 2e-6
 SUBNASALE_CORNER = 0.0
 
 
-NECK_DROP = 0.02       #: neck_start below the chin (m, paper)
+NECK_DROP = NECK_DROP_M  #: neck_start below the chin (m, paper)
 CHIN_FRONT = 0.30      #: chin: forward fraction of the head box (paper)
 
 

@@ -88,7 +88,7 @@ def cap_boundaries(V, F):
     F2 : (m + ..., 3) int64
         The input faces first, then the caps (oriented to match).
     """
-    from anatomorph.tasks.heads.core import boundary_loops  # loops follow the boundary edges' direction
+    from anatomorph.tasks.geometry import boundary_loops  # loops follow the boundary edges' direction
 
     V2, F2 = [np.asarray(V, np.float64)], [np.asarray(F, np.int64)]
     n = len(V)

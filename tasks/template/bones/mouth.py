@@ -201,7 +201,7 @@ def teeth_root_gap(TV, TF, bones):
     """(r,) float64: distance (m) from every root (open-rim) vertex of a teeth shell to the
     nearest bone surface of ``bones`` (list of ``(V, F)``). HM08's teeth are open
     horseshoe shells whose boundary loop is the gum line / root end."""
-    from anatomorph.tasks.heads.core import boundary_loops
+    from anatomorph.tasks.geometry import boundary_loops
 
     TF = np.asarray(TF, np.int64)
     rim = np.unique(np.concatenate([np.asarray(l, np.int64) for l in boundary_loops(TF)]))

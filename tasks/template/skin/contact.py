@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from anatomorph.tasks.heads import core as heads_core
+from anatomorph.tasks.geometry import boundary_loops
 from anatomorph.tasks.template.skin.mirror import symmetrize
 
 
@@ -124,7 +124,7 @@ def separate_parts(V: np.ndarray, F: np.ndarray, mirror: np.ndarray, parts: dict
 
     V = np.array(V, dtype=np.float64)
     P = {k: dict(p, V=np.array(p["V"], dtype=np.float64)) for k, p in parts.items()}
-    closed = {k: len(heads_core.boundary_loops(p["F"])) == 0 for k, p in P.items()}
+    closed = {k: len(boundary_loops(p["F"])) == 0 for k, p in P.items()}
     info = {k: {"part_vertices_moved": 0, "skin_vertices_moved": 0} for k in P}
     rounds = 0
     for rounds in range(1, iters + 1):

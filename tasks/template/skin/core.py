@@ -64,7 +64,8 @@ import numpy as np
 
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks import geometry
-from anatomorph.tasks.heads import core as heads_core
+from anatomorph.tasks.geometry import boundary_loops
+from anatomorph.tasks.landmark_defs import LANDMARK_NAMES, NECK_DROP_M
 from anatomorph.tasks.heads import hm08
 from anatomorph.tasks.geometry import signed_volume
 from anatomorph.tasks.template.skin.contact import (  # noqa: F401  (re-exported)
@@ -187,7 +188,7 @@ def cap_boundary(V: np.ndarray, F: np.ndarray, mirror: np.ndarray):
     loops : list of (k,) int64
         The boundary loops that were closed (in the direction of the faces' half-edges).
     """
-    loops = heads_core.boundary_loops(F)
+    loops = boundary_loops(F)
     newV, newF = [], []
     for L in loops:
         if not np.isin(mirror[L], L).all():
@@ -208,7 +209,7 @@ def cap_boundary(V: np.ndarray, F: np.ndarray, mirror: np.ndarray):
 
 
 # ------------------------------------------------------------------ head selection
-head_skin_polygons = heads_core.head_skin_polygons
+head_skin_polygons = hm08.head_skin_polygons
 
 
 # ------------------------------------------------------------------ landmarks
@@ -248,12 +249,12 @@ def template_landmarks(V: np.ndarray, F: np.ndarray, mirror: np.ndarray,
     ir = int(mirror[il])
     out["side_extreme_left"] = {"position": V[il].copy(), "vid": il, "kind": "geometric"}
     out["side_extreme_right"] = {"position": V[ir].copy(), "vid": ir, "kind": "geometric"}
-    ns = geometry.profile_front_at(V, F, chin_y - heads_core.NECK_DROP_M)
+    ns = geometry.profile_front_at(V, F, chin_y - NECK_DROP_M)
     out["neck_start"] = {"position": ns, "vid": -1, "kind": "geometric"}
-    missing = [k for k in heads_core.LANDMARK_NAMES if k not in out]
+    missing = [k for k in LANDMARK_NAMES if k not in out]
     if missing:
         raise MeshError(f"landmark table lacks {', '.join(missing)}")
-    return {k: out[k] for k in heads_core.LANDMARK_NAMES}
+    return {k: out[k] for k in LANDMARK_NAMES}
 
 
 
@@ -317,7 +318,7 @@ def build_skin(base: hm08.BaseMesh, mirror: np.ndarray, side: np.ndarray,
     V, Q, mir, level, cc_edges, cc_faces = _refine(V0, P, mir0, refine)
     Fo = _triangulate(base, Q, refine > 0)
     n_open, m_open = len(V), len(Fo)
-    loops_open = heads_core.boundary_loops(Fo)
+    loops_open = boundary_loops(Fo)
     # --- close the neck
     Vcap, Fcap, mcap, fmir, loops_closed = _closed_skin(V, Fo, mir)
     hv = np.full(len(Vcap), -1, dtype=np.int64)
@@ -404,7 +405,7 @@ def _closed_skin(V, Fo, mir):
     Vcap = symmetrize(Vcap, mcap)
     if signed_volume(Vcap, Fcap) < 0:
         raise MeshError("capped skin has negative volume (HM08 faces not outward)")
-    loops_closed = heads_core.boundary_loops(Fcap)
+    loops_closed = boundary_loops(Fcap)
     try:
         fmir = mirror_faces(Fcap, mcap)
     except MeshError:

@@ -14,7 +14,7 @@ from anatomorph.templates import template_file
 from anatomorph.tasks.steps import step
 from anatomorph.tasks.store import Ref
 from anatomorph.tasks.heads import hm08
-from anatomorph.tasks.heads import core as heads_core
+from anatomorph.tasks.geometry import boundary_loops
 from anatomorph.tasks.sources import core as sources_core
 from anatomorph.tasks.sources.task import sources_root
 from anatomorph.tasks.template.skin import core
@@ -40,7 +40,7 @@ def report_of(T: core.TemplateSkin, seconds: float | None = None) -> dict:
         else:
             err = core.symmetry_error(p["V"], p["mirror"])
         parts[k] = {"vertices": len(p["V"]), "triangles": len(p["F"]), "symmetry_error": err,
-                    "boundary_loops": [len(x) for x in heads_core.boundary_loops(p["F"])],
+                    "boundary_loops": [len(x) for x in boundary_loops(p["F"])],
                     **T.contact.get(k, {})}
     shift = np.linalg.norm(T.V[: len(T.base_V)] - T.base_V, axis=1)
     return {
@@ -62,7 +62,7 @@ def report_of(T: core.TemplateSkin, seconds: float | None = None) -> dict:
     }
 
 
-@step("template_skin", 1, extra_modules=(_LANDMARKS, heads_core, hm08))
+@step("template_skin", 1, extra_modules=(_LANDMARKS, hm08))
 def template_skin(ctx, sources: Ref, *, refine: int = 1) -> dict:
     """Template skin (closed, PLY), parts (NPZ), mirror table (NPZ), landmarks and report
     (JSON), canonical frame, metres."""
