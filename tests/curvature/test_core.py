@@ -13,9 +13,11 @@ from anatomorph.tasks.errors import MeshError
 RADIUS = 0.005  # the paper's stencil radius (m)
 
 # Tolerances on estimated quantities are the worst error measured on each case times
-# about 3, rounded up (the measured figure is given next to each), so that a change that
+# 2.5-3.5, rounded (the measured figure is given next to each), so that a change that
 # makes the estimate a few times worse fails. Tolerances on what is exact up to rounding
-# (rigid motions, planes, unit vectors) stay at rounding level.
+# (rigid motions, planes, unit vectors) stay at rounding level: 1e-12 where the measured
+# rounding error is 1e-16..1e-13, or about 50x a larger measured rounding error (rounding
+# differs between machines and BLAS builds, unlike the estimates' error).
 
 
 # ----------------------------------------------------------------------------- meshes
@@ -100,10 +102,10 @@ def interior(V, margin):
 # worst relative errors measured on the coarse mesh at R = 2, 5, 10 cm: |k1| + |k2|
 # 4.2e-5, 2.9e-4, 1.3e-3; k1 and k2 1.6e-4, 3.4e-4, 1.6e-3 (the larger the sphere, the
 # longer its edges against the stencil and the more the arms rely on the Phong lift); on
-# the fine mesh, at any R: 4.8e-6 and 1.2e-5
-@pytest.mark.parametrize("R,rtol_sum,rtol_k", [(0.02, 1.5e-4, 5e-4), (0.05, 1e-3, 1e-3),
-                                               (0.1, 5e-3, 5e-3)])
-def test_sphere_every_vertex_at_two_resolutions(R, rtol_sum, rtol_k):
+# the fine mesh: |k1| + |k2| 2.1e-6, 1.5e-6, 4.8e-6, k1 and k2 1.2e-5, 1.1e-5, 1.0e-5
+@pytest.mark.parametrize("R,rtol_sum,rtol_k,fine_sum", [(0.02, 1.5e-4, 5e-4, 6e-6), (0.05, 1e-3, 1e-3, 5e-6),
+                                                        (0.1, 5e-3, 5e-3, 1.5e-5)])
+def test_sphere_every_vertex_at_two_resolutions(R, rtol_sum, rtol_k, fine_sum):
     # 2562 and 40962 vertices; icosphere subdivision keeps the coarse vertices as the
     # fine mesh's first ones, so the two estimates can be compared vertex by vertex
     Vc, Fc = make_icosphere(4, R)
@@ -111,7 +113,7 @@ def test_sphere_every_vertex_at_two_resolutions(R, rtol_sum, rtol_k):
     assert np.allclose(Vf[: len(Vc)], Vc)
     cc = stencil_curvature(Vc, Fc, radius=RADIUS)
     cf = stencil_curvature(Vf, Ff, radius=RADIUS)
-    for c, tol_sum, tol_k in ((cc, rtol_sum, rtol_k), (cf, 1.5e-5, 4e-5)):
+    for c, tol_sum, tol_k in ((cc, rtol_sum, rtol_k), (cf, fine_sum, 3.5e-5)):
         assert isinstance(c, Curvature)
         assert np.all(np.isfinite(c.abs_sum))
         np.testing.assert_allclose(c.abs_sum, 2 / R, rtol=tol_sum)
@@ -119,19 +121,19 @@ def test_sphere_every_vertex_at_two_resolutions(R, rtol_sum, rtol_k):
         assert np.all(c.k2 > 0) and np.all(c.k1 >= c.k2)
         np.testing.assert_allclose(c.k1, 1 / R, rtol=tol_k)
         np.testing.assert_allclose(c.k2, 1 / R, rtol=tol_k)
-        np.testing.assert_allclose(np.einsum("ij,ij->i", c.d1, c.normal), 0, atol=1e-9)
-        np.testing.assert_allclose(np.linalg.norm(c.d1, axis=1), 1, atol=1e-9)
+        np.testing.assert_allclose(np.einsum("ij,ij->i", c.d1, c.normal), 0, atol=1e-12)  # measured 2.8e-16
+        np.testing.assert_allclose(np.linalg.norm(c.d1, axis=1), 1, atol=1e-12)
         assert np.all(c.n_arms == 8)
     np.testing.assert_allclose(cf.abs_sum[: len(Vc)], cc.abs_sum, rtol=rtol_sum)
 
 
-@pytest.mark.parametrize("R", [0.02, 0.05])
-def test_irregular_sphere(R):
+@pytest.mark.parametrize("R,rtol", [(0.02, 1e-3), (0.05, 7e-4)])  # measured 3.1e-4, 2.3e-4
+def test_irregular_sphere(R, rtol):
     V, F = perturbed_sphere(5, R, 0.3, seed=1)
     el = np.linalg.norm(V[F] - V[np.roll(F, 1, axis=1)], axis=2)
     assert el.max() / el.min() > 3  # really irregular
     c = stencil_curvature(V, F, radius=RADIUS)
-    np.testing.assert_allclose(c.abs_sum, 2 / R, rtol=1e-3)  # measured 3.1e-4, 2.3e-4
+    np.testing.assert_allclose(c.abs_sum, 2 / R, rtol=rtol)
 
 
 def test_sphere_endpoints_at_geodesic_distance_radius():
@@ -176,7 +178,7 @@ def test_flipped_orientation_flips_sign():
     cflip = stencil_curvature(V, F[:, ::-1], radius=RADIUS)
     assert np.all(cflip.k1 < 0)
     np.testing.assert_allclose(cflip.k1, -c.k2, rtol=4e-4)  # measured 1.3e-4
-    np.testing.assert_allclose(cflip.k2, -c.k1, rtol=4e-4)  # measured 8.3e-5
+    np.testing.assert_allclose(cflip.k2, -c.k1, rtol=2.5e-4)  # measured 8.3e-5
     np.testing.assert_allclose(cflip.normal, -c.normal, atol=1e-12)
     np.testing.assert_allclose(cflip.abs_sum, c.abs_sum, rtol=2e-4)  # measured 6.3e-5
 
@@ -194,13 +196,13 @@ def test_plane_zero_curvature_and_endpoints_at_radius(spacing, jitter):
     P, ok = fold_stencil(V, F, radius=RADIUS, vertices=vid)
     assert ok.all()
     np.testing.assert_allclose(np.linalg.norm(P - V[vid, None, :], axis=2), RADIUS,
-                               rtol=1e-12)
+                               rtol=4e-11)  # measured 7.7e-13 (irregular)
     np.testing.assert_allclose(P[..., 2], 0.0, atol=1e-15)
     # equally spaced directions
     D = P[..., :2] - V[vid, None, :2]
     ang = np.arctan2(D[..., 1], D[..., 0])
     step = np.mod(np.diff(ang, axis=1), 2 * np.pi)
-    np.testing.assert_allclose(step, 2 * np.pi / 8, atol=1e-9)
+    np.testing.assert_allclose(step, 2 * np.pi / 8, atol=2e-11)  # measured 5.1e-13 (irregular)
     c = stencil_curvature(V, F, radius=RADIUS, vertices=vid)
     assert np.abs(c.k1).max() < 1e-9 and np.abs(c.k2).max() < 1e-9
     np.testing.assert_allclose(c.normal, [[0, 0, 1]] * len(vid), atol=1e-12)
@@ -236,9 +238,9 @@ def test_cylinder():
     vid = np.flatnonzero(np.abs(V[:, 2]) < 0.03 - RADIUS - 1e-3)
     c = stencil_curvature(V, F, radius=RADIUS, vertices=vid)
     np.testing.assert_allclose(c.k1, 1 / R, rtol=6e-3)  # measured 2.0e-3
-    assert np.abs(c.k2).max() < 3e-4 / R  # measured 7.9e-5 / R
+    assert np.abs(c.k2).max() < 2.5e-4 / R  # measured 7.9e-5 / R
     # k1 direction: around the axis
-    assert np.abs(c.d1[:, 2]).max() < 1e-3  # measured 2.6e-4
+    assert np.abs(c.d1[:, 2]).max() < 8e-4  # measured 2.6e-4
     # near the open ends, arms hit the boundary
     _, ok = fold_stencil(V, F, radius=RADIUS, vertices=np.flatnonzero(V[:, 2] == V[:, 2].max()))
     assert not ok.all()
@@ -256,9 +258,9 @@ def test_saddle_at_origin(jitter, rtol):
     np.testing.assert_allclose(c.k1, 2 * a, rtol=rtol)
     np.testing.assert_allclose(c.k2, -2 * a, rtol=rtol)
     # (irregular: measured 4.9e-4)
-    np.testing.assert_allclose(c.normal[0], [0, 0, 1], atol=1e-9 if not jitter else 1.5e-3)
+    np.testing.assert_allclose(c.normal[0], [0, 0, 1], atol=1e-12 if not jitter else 1.5e-3)
     # with the +z normal the surface bends away along y: k1 (>0) direction is y
-    assert abs(c.d1[0, 1]) > 1 - 5e-7  # measured 1 - 1.2e-7 (irregular)
+    assert abs(c.d1[0, 1]) > 1 - 4e-7  # measured 1 - 1.2e-7 (irregular), exactly 1 (regular)
 
 
 # --------------------------------------------------------------------------- invariance
@@ -271,13 +273,16 @@ def test_rigid_motion_invariance():
     Rm = Rotation.random(random_state=5).as_matrix()
     t = np.array([0.3, -0.1, 0.2])
     cr = stencil_curvature(V @ Rm.T + t, F, radius=RADIUS)
+    # the same mesh moved: the arms sample the same directions, so the estimate is the
+    # same up to rounding (measured 2.0e-12 of the largest curvature, normals 1.4e-14,
+    # directions 1 - 5.6e-16)
     scale = np.abs(c.k1).max()
-    np.testing.assert_allclose(cr.k1, c.k1, atol=1e-7 * scale)
-    np.testing.assert_allclose(cr.k2, c.k2, atol=1e-7 * scale)
-    np.testing.assert_allclose(cr.normal, c.normal @ Rm.T, atol=1e-9)
+    np.testing.assert_allclose(cr.k1, c.k1, atol=1e-10 * scale)
+    np.testing.assert_allclose(cr.k2, c.k2, atol=1e-10 * scale)
+    np.testing.assert_allclose(cr.normal, c.normal @ Rm.T, atol=1e-12)
     aniso = c.k1 - c.k2 > 0.05 * scale
     dots = np.abs(np.einsum("ij,ij->i", cr.d1[aniso], c.d1[aniso] @ Rm.T))
-    assert dots.min() > 1 - 1e-6
+    assert dots.min() > 1 - 1e-12
 
 
 def test_subset_matches_full_and_deterministic():
@@ -297,11 +302,12 @@ def test_subset_matches_full_and_deterministic():
 
 def test_n_dirs_option():
     V, F = make_icosphere(4, 0.05)
-    for n_dirs in (3, 6, 12):
+    # measured 2.5e-4, 3.6e-4, 2.4e-4
+    for n_dirs, rtol in ((3, 7.5e-4), (6, 1e-3), (12, 7.5e-4)):
         P, ok = fold_stencil(V, F, radius=RADIUS, n_dirs=n_dirs, vertices=[0, 1])
         assert P.shape == (2, n_dirs, 3) and ok.shape == (2, n_dirs)
         c = stencil_curvature(V, F, radius=RADIUS, n_dirs=n_dirs)
-        np.testing.assert_allclose(c.abs_sum, 2 / 0.05, rtol=1e-3)  # measured <= 3.6e-4
+        np.testing.assert_allclose(c.abs_sum, 2 / 0.05, rtol=rtol)
 
 
 # ------------------------------------------------------------------------------- errors
