@@ -134,18 +134,52 @@ def test_demo_cold_then_warm_reuses_every_step_without_a_server(tmp_path, source
     for f in ("flesh.vtu", "skin.ply", "cranium.ply", "jaw.ply", "joint.json", "muscles.json", "model.json"):
         assert (model / f).stat().st_size > 0, f
     assert rep["remesh"]["quality"]["n_inverted"] == 0
-    truth = json.loads((tmp_path / "out" / "demo" / "truth.json").read_text())
-    assert len(truth["landmarks"]) == 18
-    # the detected landmarks against the demo head's ground truth (both in its own frame
-    # and units): measured median 1.91 mm, 90th percentile 3.30 mm, worst 4.21 mm (outer
-    # eye corners). Bounds: median 2 mm (the goal), 90th percentile 4 mm and worst 6 mm
-    # (about 1.2x and 1.4x), so one landmark gone astray fails too.
-    lm = json.loads((tmp_path / "out" / "demo" / "landmarks.json").read_text())["landmarks"]
-    assert set(lm) == set(truth["landmarks"])
+    # (its landmarks are those of the --until landmarks demo below: the same steps and keys)
+    assert len(json.loads((tmp_path / "out" / "demo" / "truth.json").read_text())["landmarks"]) == 18
+
+
+def _landmark_errors_mm(folder: Path) -> dict[str, float]:
+    """Published landmarks against the demo head's truth.json, in mm (both in the head's
+    own frame and units)."""
+    truth = json.loads((folder / "truth.json").read_text())
+    lm = json.loads((folder / "landmarks.json").read_text())["landmarks"]
+    assert set(lm) == set(truth["landmarks"]) and len(lm) == 18
     mm = {"m": 1000.0, "cm": 10.0, "mm": 1.0}[truth["spec"]["unit"]]
-    err = {k: mm * float(np.linalg.norm(np.subtract(lm[k], p))) for k, p in truth["landmarks"].items()}
+    return {k: mm * float(np.linalg.norm(np.subtract(lm[k], p))) for k, p in truth["landmarks"].items()}
+
+
+def _landmarks_within_bounds(err: dict[str, float]) -> bool:
+    """The demo's landmark quality. Measured (coarse template; the analysis does not read
+    the template): median 1.91 mm, 90th percentile 3.30 mm, worst 4.21 mm (the outer eye
+    corners). Bounds: median 2 mm -- the goal, tighter than any margin on the measured
+    figure would be; the run is deterministic (fixed seeds), so the figure moves only when
+    the code does -- 90th percentile 4 mm and worst 6 mm (about 1.2x and 1.4x), so one
+    landmark gone astray fails too."""
     e = np.array(list(err.values()))
-    assert np.median(e) <= 2.0 and np.percentile(e, 90) <= 4.0 and e.max() <= 6.0, err
+    return bool(np.median(e) <= 2.0 and np.percentile(e, 90) <= 4.0 and e.max() <= 6.0)
+
+
+@pytest.mark.sources
+def test_demo_landmarks_against_its_truth(tmp_path, monkeypatch, capsys):
+    """``anatomorph demo --until landmarks``: the analysis only (no template, no model)."""
+    monkeypatch.delenv("PREFECT_API_URL", raising=False)
+    assert main(["demo", "--out", str(tmp_path / "out"), "--until", "landmarks", "--template", "coarse"]) == 0
+    folder = tmp_path / "out" / "demo"
+    st = {s["step"] for s in json.loads((folder / "report.json").read_text())["steps"]}
+    assert st == {"sources", "head", *GATED}  # nothing past the analysis ran
+    err = _landmark_errors_mm(folder)
+    assert _landmarks_within_bounds(err), err
+    # the check can fail: the chin 10 mm off, or every landmark 2.5 mm from the truth
+    truth = json.loads((folder / "truth.json").read_text())
+    lm = json.loads((folder / "landmarks.json").read_text())["landmarks"]
+    mm = {"m": 1000.0, "cm": 10.0, "mm": 1.0}[truth["spec"]["unit"]]
+    bad_dir = tmp_path / "bad"
+    bad_dir.mkdir()
+    (bad_dir / "truth.json").write_text(json.dumps(truth))
+    for bad in ({**lm, "chin": np.add(lm["chin"], [0.0, -10.0 / mm, 0.0]).tolist()},
+                {k: np.add(p, [2.5 / mm, 0.0, 0.0]).tolist() for k, p in truth["landmarks"].items()}):
+        (bad_dir / "landmarks.json").write_text(json.dumps({"landmarks": bad}))
+        assert not _landmarks_within_bounds(_landmark_errors_mm(bad_dir))
 
 
 @pytest.mark.sources
