@@ -5,12 +5,14 @@ skin nodes are still bound to the morphed skin's own triangles."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from anatomorph.tasks.target.remesh import core as rc
 from anatomorph.tasks.template.tets import core as tc
 from tests.remesh.shapes import ellipsoid, sphere
 
 
+@pytest.mark.slow  # two fTetWild runs (the flesh, then its remesh), as the other remesh tests
 def test_remesh_with_an_ear_is_one_flesh_mesh():
     from scipy.sparse.csgraph import connected_components
 

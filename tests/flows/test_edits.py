@@ -25,6 +25,7 @@ def _snapshot(folder: Path) -> dict[str, bytes]:
 
 
 @pytest.mark.sources
+@pytest.mark.slow  # the whole model of the test head (and the coarse template when not built yet)
 def test_landmark_edit_reruns_only_what_follows(tmp_path, prefect_server, capsys, head_ply):
     scan = tmp_path / "edit me.ply"
     scan.write_bytes(head_ply.read_bytes())
@@ -90,6 +91,7 @@ def test_rerun_of_a_folder_without_run_record_is_a_clear_error(tmp_path, capsys)
 
 
 @pytest.mark.sources
+@pytest.mark.slow  # the whole model of the test head
 def test_curve_edit_reruns_only_what_follows_and_bad_edits_leave_the_folder(tmp_path, prefect_server,
                                                                              capsys, head_ply):
     """A save that changes nothing re-runs nothing; a 2 mm move re-runs the surface morph
