@@ -1,11 +1,11 @@
 """Local sliver repair of a tet mesh (goal: minimum dihedral angle >= 5 deg on every
 remeshed flesh), for the tets the node-smoothing pass (:func:`tasks.target.remesh.core.improve_quality`)
-and the closing peel cannot fix: tets whose four nodes are all on the boundary (measured on
-HM08 head 0: a tet at the lips, four skin nodes, one boundary face, 23 deg opened and 4.6
-deg after closing the mouth).
+and the closing peel cannot fix: tets whose four nodes are all on the boundary (a tet at the
+lips with four skin nodes, well shaped opened, a sliver after closing the mouth): no node is
+free for the smoothing, and the peel cannot take a tet the boundary would pinch at.
 
 Pure core. :func:`repair_slivers` hill-climbs over the tets under the threshold with three
-kinds of local operation, each accepted only when it raises the minimum score (minimum
+kinds of local operation (and a last-resort peel), each accepted only when it raises the minimum score (minimum
 dihedral angle; inverted counts as -1) of the tets it replaces or moves:
 
 * **edge removal** (:func:`_edge_removal`): the tets around one edge of the sliver are
@@ -196,30 +196,67 @@ def repair_slivers(TV, TT, *, surfaces=(), face_label=None, movable=None,
     Returns ``(TV_new, TT_new, report)``; ``report["after"]["n_below"] == 0`` when it
     succeeded.
     """
-    rng = np.random.default_rng(seed)
-    M = _Mesh(TV, TT)
-    n = len(M.X)
-    movable = np.ones(n, bool) if movable is None else np.asarray(movable, bool)
-    S = _Surfaces(surfaces)
-    score = {}
+    R = _Repair(TV, TT, surfaces=surfaces, face_label=face_label, movable=movable,
+                min_dihedral_deg=min_dihedral_deg, surface_tol=surface_tol, seed=seed)
+    n_round = R.run(rounds)
+    TTn = R.M.array()
+    s1 = tet_score(R.M.X, TTn)
+    report = {"before": R.before,
+              "after": {"min_deg": float(s1.min()) if len(s1) else 0.0,
+                        "n_below": int((s1 < min_dihedral_deg).sum())},
+              "rounds": int(n_round), **R.counts}
+    return R.M.X, TTn, report
 
-    def sc(i):
-        if i not in score:
-            score[i] = float(tet_score(M.X, np.array([M.T[i]]))[0])
-        return score[i]
 
-    s0 = tet_score(M.X, np.asarray(TT, np.int64))
-    before = {"min_deg": float(s0.min()) if len(s0) else 0.0,
-              "n_below": int((s0 < min_dihedral_deg).sum())}
-    for i, s in enumerate(s0):
-        score[i] = float(s)
-    counts = {"edge_removals": 0, "boundary_edge_flips": 0, "face_flips": 0, "node_moves": 0,
-              "boundary_node_moves": 0, "peeled": 0}
+def _face_edges(f):
+    """The three edges of triangle ``f`` as sorted pairs."""
+    return [(min(u, v), max(u, v)) for u, v in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))]
 
-    def node_surface():
-        """(n,) label a boundary node may slide on (0: fixed boundary node, -1 interior)."""
-        TTa = M.array()
-        BF, _, _ = tets_core.boundary_faces(TTa)
+
+def _opposite_face(tt, loc):
+    """The face of tet ``tt`` opposite its vertex ``loc``."""
+    return [tt[k] for k in range(4) if k != loc]
+
+
+class _Repair:
+    """The state of one :func:`repair_slivers` run: the mesh being edited, the tet scores,
+    the boundary labels (per node ``ns``: -1 interior, 0 fixed, k >= 1 slides on surface
+    k; per boundary edge ``bedge`` and face ``flab``) and the operation counts. Each
+    ``try_*`` applies one local operation when it raises the minimum score of the tets it
+    touches and keeps the boundary a closed manifold on its surfaces."""
+
+    def __init__(self, TV, TT, *, surfaces, face_label, movable, min_dihedral_deg,
+                 surface_tol, seed):
+        self.rng = np.random.default_rng(seed)
+        self.M = _Mesh(TV, TT)
+        n = len(self.M.X)
+        self.movable = np.ones(n, bool) if movable is None else np.asarray(movable, bool)
+        self.S = _Surfaces(surfaces)
+        self.min_deg = min_dihedral_deg
+        self.surface_tol = surface_tol
+        self.score = {}
+        s0 = tet_score(self.M.X, np.asarray(TT, np.int64))
+        self.before = {"min_deg": float(s0.min()) if len(s0) else 0.0,
+                       "n_below": int((s0 < min_dihedral_deg).sum())}
+        for i, s in enumerate(s0):
+            self.score[i] = float(s)
+        self.counts = {"edge_removals": 0, "boundary_edge_flips": 0, "face_flips": 0,
+                       "node_moves": 0, "boundary_node_moves": 0, "peeled": 0}
+        self.flab = {}
+        self.ns, self.bedge = self._node_surface(face_label)
+
+    def sc(self, i):
+        """The score of tet ``i`` (cached)."""
+        if i not in self.score:
+            self.score[i] = float(tet_score(self.M.X, np.array([self.M.T[i]]))[0])
+        return self.score[i]
+
+    def _node_surface(self, face_label):
+        """``(ns, bedge_label)``: per node the label it may slide on (0: fixed boundary node
+        (faces of several labels), -1 interior), per boundary edge its faces' labels; fills
+        ``flab`` (boundary face -> label)."""
+        n = len(self.M.X)
+        BF, _, _ = tets_core.boundary_faces(self.M.array())
         lab = (np.asarray(face_label(BF), np.int64) if face_label is not None
                else np.zeros(len(BF), np.int64))
         ns = np.full(n, -1, np.int64)
@@ -233,44 +270,52 @@ def repair_slivers(TV, TT, *, surfaces=(), face_label=None, movable=None,
         onb = first != -2
         ns[onb] = first[onb]
         bedge_label = {}
-        flab.update({tuple(sorted(int(v) for v in f)): int(l) for f, l in zip(BF, lab)})
+        self.flab.update({tuple(sorted(int(v) for v in f)): int(l) for f, l in zip(BF, lab)})
         for f, l in zip(BF, lab):
             for u, v in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0])):
                 k = (min(u, v), max(u, v))
                 bedge_label.setdefault(k, []).append(int(l))
         return ns, bedge_label
 
-    flab = {}
-    ns, bedge = node_surface()
+    def _chord_label(self, a, b, ring):
+        """For a boundary edge ``ab`` (open ring): the label of its two faces when the flip
+        into the ring's chord is allowed -- both faces on one surface, the chord not an edge
+        yet, its midpoint within ``surface_tol`` of the surface, and the surface smooth
+        there (the two old faces and the two new ones within ~45 deg of their mean normal:
+        no flip across a lip's or lid's margin); else None."""
+        M = self.M
+        labs = self.bedge.get((min(a, b), max(a, b)), [])
+        if len(labs) != 2 or labs[0] != labs[1] or labs[0] <= 0:
+            return None
+        u, v = ring[0], ring[-1]
+        if M.has_edge(u, v):
+            return None
+        mid = 0.5 * (M.X[u] + M.X[v])
+        _, _, d = self.S.project(labs[0], mid)
+        if d[0] > self.surface_tol:
+            return None
+        fo = [_face_normal(M.X, f) for f in _outward(M, [(a, b, u), (a, b, v)])]
+        fnew = [_face_normal(M.X, f) for f in ((a, u, v), (b, u, v))]
+        nm = fo[0] + fo[1]
+        nm /= max(np.linalg.norm(nm), 1e-300)
+        if fo[0] @ fo[1] < 0.7 or min(abs(nm @ x) for x in fnew) < 0.7:
+            return None
+        return labs[0]
 
-    def try_edge(a, b):
+    def try_edge(self, a, b):
+        """Edge removal around ``ab`` (a boundary edge: flipped into the ring's chord)."""
+        M = self.M
         r = _ring(M, a, b)
         if r is None:
             return False
         tets, ring, closed = r
         if len(ring) < 3:
             return False
-        old = min(sc(i) for i in tets)
+        old = min(self.sc(i) for i in tets)
         chord_label = 0
         if not closed:
-            labs = bedge.get((min(a, b), max(a, b)), [])
-            if len(labs) != 2 or labs[0] != labs[1] or labs[0] <= 0:
-                return False
-            chord_label = labs[0]
-            u, v = ring[0], ring[-1]
-            if M.has_edge(u, v):
-                return False
-            mid = 0.5 * (M.X[u] + M.X[v])
-            _, _, d = S.project(chord_label, mid)
-            if d[0] > surface_tol:
-                return False
-            # only where the surface is smooth: the two old faces and the two new ones
-            # within ~45 deg of their mean normal (no flip across a lip's or lid's margin)
-            fo = [_face_normal(M.X, f) for f in _outward(M, [(a, b, u), (a, b, v)])]
-            fnew = [_face_normal(M.X, f) for f in ((a, u, v), (b, u, v))]
-            nm = fo[0] + fo[1]
-            nm /= max(np.linalg.norm(nm), 1e-300)
-            if fo[0] @ fo[1] < 0.7 or min(abs(nm @ x) for x in fnew) < 0.7:
+            chord_label = self._chord_label(a, b, ring)
+            if chord_label is None:
                 return False
         best, bnew = old, None
         for new, diags in edge_removal_candidates(a, b, ring):
@@ -283,24 +328,26 @@ def repair_slivers(TV, TT, *, surfaces=(), face_label=None, movable=None,
             return False
         ids = M.replace(tets, bnew[0])
         for i, s in zip(ids, bnew[1]):
-            score[i] = float(s)
+            self.score[i] = float(s)
         if closed:
-            counts["edge_removals"] += 1
+            self.counts["edge_removals"] += 1
         else:
-            counts["boundary_edge_flips"] += 1
+            self.counts["boundary_edge_flips"] += 1
             # the surface edge ab became the chord (same label)
-            bedge.pop((min(a, b), max(a, b)), None)
+            self.bedge.pop((min(a, b), max(a, b)), None)
             u, v = ring[0], ring[-1]
-            bedge[(min(u, v), max(u, v))] = [chord_label, chord_label]
+            self.bedge[(min(u, v), max(u, v))] = [chord_label, chord_label]
             for f in ((a, b, u), (a, b, v)):
-                flab.pop(tuple(sorted(f)), None)
+                self.flab.pop(tuple(sorted(f)), None)
             for f in ((a, u, v), (b, u, v)):
-                flab[tuple(sorted(f))] = chord_label
+                self.flab[tuple(sorted(f))] = chord_label
         return True
 
-    def try_face(t, loc):
+    def try_face(self, t, loc):
+        """2-3 flip of the interior face of tet ``t`` opposite its vertex ``loc``."""
+        M = self.M
         tt = M.T[t]
-        f = [tt[k] for k in range(4) if k != loc]
+        f = _opposite_face(tt, loc)
         d = tt[loc]
         others = M.tets_of(*f) - {t}
         if len(others) != 1:
@@ -309,7 +356,7 @@ def repair_slivers(TV, TT, *, surfaces=(), face_label=None, movable=None,
         e = [v for v in M.T[o] if v not in f][0]
         if M.has_edge(d, e):
             return False
-        old = min(sc(t), sc(o))
+        old = min(self.sc(t), self.sc(o))
         for ring in (f, [f[0], f[2], f[1]]):
             new = np.array([(d, e, ring[i], ring[(i + 1) % 3]) for i in range(3)], np.int64)
             s = tet_score(M.X, new)
@@ -317,37 +364,47 @@ def repair_slivers(TV, TT, *, surfaces=(), face_label=None, movable=None,
                 if s.min() > old + 1e-9:
                     ids = M.replace([t, o], new)
                     for i, si in zip(ids, s):
-                        score[i] = float(si)
-                    counts["face_flips"] += 1
+                        self.score[i] = float(si)
+                    self.counts["face_flips"] += 1
                     return True
                 return False
         return False
 
-    def try_node(v):
-        if not movable[v]:
+    def _node_candidates(self, v, lab, x0, nb):
+        """Candidate positions of node ``v``: towards its neighbours' centroid and
+        fixed-seed random probes at shrinking steps of the local edge length; on a surface
+        (``lab > 0``) tangential ones projected back onto it (closest point), kept when
+        the surface there faces the same way and they stay within half an edge."""
+        M = self.M
+        h = float(np.linalg.norm(M.X[nb] - x0, axis=1).mean())
+        steps = np.repeat([0.3, 0.1, 0.03, 0.01], 8)[:, None]
+        C = [x0 + a * (M.X[nb].mean(0) - x0) for a in (1.0, 0.5, 0.25)]
+        C += list(x0 + self.rng.normal(size=(len(steps), 3)) * steps * h)
+        C = np.array(C)
+        if lab > 0:
+            _, n0, _ = self.S.project(lab, x0)
+            n0 = n0[0]
+            C = C - np.outer((C - x0) @ n0, n0)
+            P, Nf, _ = self.S.project(lab, C)
+            ok = (Nf @ n0 > 0.5) & (np.linalg.norm(P - x0, axis=1) < 0.5 * h)
+            C = P[ok]
+        return C
+
+    def try_node(self, v):
+        """Move node ``v`` (interior anywhere, boundary along its surface)."""
+        M = self.M
+        if not self.movable[v]:
             return False
-        lab = int(ns[v])
+        lab = int(self.ns[v])
         if lab == 0:
             return False
         tets = sorted(M.inc[v])
         T4 = np.array([M.T[i] for i in tets], np.int64)
-        cur = min(sc(i) for i in tets)
+        cur = min(self.sc(i) for i in tets)
         x0 = M.X[v].copy()
         nb = np.unique(T4.ravel())
         nb = nb[nb != v]
-        h = float(np.linalg.norm(M.X[nb] - x0, axis=1).mean())
-        steps = np.repeat([0.3, 0.1, 0.03, 0.01], 8)[:, None]
-        C = [x0 + a * (M.X[nb].mean(0) - x0) for a in (1.0, 0.5, 0.25)]
-        C += list(x0 + rng.normal(size=(len(steps), 3)) * steps * h)
-        C = np.array(C)
-        if lab > 0:
-            # tangential candidates projected back onto the node's surface
-            _, n0, _ = S.project(lab, x0)
-            n0 = n0[0]
-            C = C - np.outer((C - x0) @ n0, n0)
-            P, Nf, _ = S.project(lab, C)
-            ok = (Nf @ n0 > 0.5) & (np.linalg.norm(P - x0, axis=1) < 0.5 * h)
-            C = P[ok]
+        C = self._node_candidates(v, lab, x0, nb)
         best, bx = cur, None
         for x in C:
             M.X[v] = x
@@ -358,108 +415,110 @@ def repair_slivers(TV, TT, *, surfaces=(), face_label=None, movable=None,
         if bx is None:
             return False
         for i, s in zip(tets, tet_score(M.X, T4)):
-            score[i] = float(s)
-        counts["boundary_node_moves" if lab > 0 else "node_moves"] += 1
+            self.score[i] = float(s)
+        self.counts["boundary_node_moves" if lab > 0 else "node_moves"] += 1
         return True
 
-    def try_peel(t):
-        """Remove the sliver when it has a boundary face, the boundary stays a manifold
-        (the rule of :func:`tasks.template.tets.core.peel_flagged`) and the faces it
-        exposes lie within ``surface_tol`` of the surface of its boundary faces."""
+    def _peelable(self, t):
+        """Whether the sliver ``t`` may be peeled: it has boundary faces, all of one surface
+        label; no vertex or edge off those faces is on the boundary already (the rule of
+        :func:`tasks.template.tets.core.peel_flagged`: the boundary stays a manifold); the
+        faces it exposes lie within ``surface_tol`` of that surface. Returns
+        ``(label, boundary_locs, boundary_edges, new_faces)`` or None."""
+        M = self.M
         tt = M.T[t]
-        bl = []
-        for loc in range(4):
-            f = [tt[k] for k in range(4) if k != loc]
-            if M.is_boundary_face(*f):
-                bl.append(loc)
+        bl = [loc for loc in range(4) if M.is_boundary_face(*_opposite_face(tt, loc))]
         if not bl:
-            return False
-        labs = {flab.get(tuple(sorted(tt[k] for k in range(4) if k != loc)), 0) for loc in bl}
+            return None
+        labs = {self.flab.get(tuple(sorted(_opposite_face(tt, loc))), 0) for loc in bl}
         if len(labs) != 1 or min(labs) <= 0:
-            return False
+            return None
         lab = labs.pop()
         onf = set()
         bedges = set()
         for loc in bl:
-            f = [tt[k] for k in range(4) if k != loc]
+            f = _opposite_face(tt, loc)
             onf.update(f)
-            bedges.update({(min(u, v), max(u, v)) for u, v in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))})
+            bedges.update(_face_edges(f))
         for v in tt:
-            if v not in onf and ns[v] != -1:
-                return False      # a vertex off its boundary faces already on the boundary
+            if v not in onf and self.ns[v] != -1:
+                return None      # a vertex off its boundary faces already on the boundary
         for i in range(4):
             for j in range(i + 1, 4):
                 k = (min(tt[i], tt[j]), max(tt[i], tt[j]))
-                if k not in bedges and k in bedge:
-                    return False  # an edge off its boundary faces already on the boundary
-        new_faces = [[tt[k] for k in range(4) if k != loc] for loc in range(4) if loc not in bl]
+                if k not in bedges and k in self.bedge:
+                    return None  # an edge off its boundary faces already on the boundary
+        new_faces = [_opposite_face(tt, loc) for loc in range(4) if loc not in bl]
         P = np.vstack([M.X[f] for f in new_faces] + [M.X[f].mean(0, keepdims=True) for f in new_faces])
-        _, _, d = S.project(lab, P)
-        if d.max() > surface_tol:
+        _, _, d = self.S.project(lab, P)
+        if d.max() > self.surface_tol:
+            return None
+        return lab, bl, bedges, new_faces
+
+    def try_peel(self, t):
+        """Remove the sliver ``t`` when :meth:`_peelable`; the faces it exposes take its
+        boundary faces' label."""
+        p = self._peelable(t)
+        if p is None:
             return False
-        M.replace([t], [])
+        lab, bl, bedges, new_faces = p
+        tt = self.M.T[t]
+        self.M.replace([t], [])
         for f in new_faces:
-            for u, v in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0])):
-                k = (min(u, v), max(u, v))
-                bedge[k] = [lab, lab]
+            for k in _face_edges(f):
+                self.bedge[k] = [lab, lab]
             for v in f:
-                ns[v] = lab if ns[v] in (-1, lab) else 0
+                self.ns[v] = lab if self.ns[v] in (-1, lab) else 0
         for k in list(bedges):
             # a boundary edge of the removed faces stays on the boundary unless both of
             # its faces were the tet's (then it is interior now)
-            c = sum(1 for loc in bl if set(k) <= {tt[x] for x in range(4) if x != loc})
+            c = sum(1 for loc in bl if set(k) <= set(_opposite_face(tt, loc)))
             if c == 2:
-                bedge.pop(k, None)
+                self.bedge.pop(k, None)
         for loc in bl:
-            flab.pop(tuple(sorted(tt[k] for k in range(4) if k != loc)), None)
+            self.flab.pop(tuple(sorted(_opposite_face(tt, loc))), None)
         for f in new_faces:
-            flab[tuple(sorted(f))] = lab
-        counts["peeled"] += 1
+            self.flab[tuple(sorted(f))] = lab
+        self.counts["peeled"] += 1
         return True
 
-    n_round = 0
-    for n_round in range(1, rounds + 1):
-        bad = sorted((s, i) for i, s in score.items() if M.alive[i] and s < min_dihedral_deg)
-        if not bad:
-            n_round -= 1
-            break
-        progress = False
-        for _, t in bad:
-            if not M.alive[t] or sc(t) >= min_dihedral_deg:
-                continue
-            for _ in range(4):   # a few improvements on the same tet
-                if not M.alive[t] or sc(t) >= min_dihedral_deg:
-                    break
-                tt = M.T[t]
-                done = False
-                # topological first (they keep every node where it is) ...
-                for i, j in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)):
-                    if try_edge(tt[i], tt[j]):
-                        done = True
+    def improve(self, t):
+        """One local improvement of tet ``t``: topological first (they keep every node
+        where it is), then node moves, then the peel. Returns whether one was applied."""
+        tt = self.M.T[t]
+        for i, j in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)):
+            if self.try_edge(tt[i], tt[j]):
+                return True
+        for loc in range(4):
+            if self.try_face(t, loc):
+                return True
+        for v in sorted(tt, key=lambda v: self.ns[v] != -1):
+            if self.try_node(v):
+                return True
+        return self.try_peel(t)
+
+    def run(self, rounds):
+        """Up to ``rounds`` sweeps over the tets under the threshold, worst first, a few
+        improvements each, until a sweep changes nothing. Returns the rounds run."""
+        M = self.M
+        n_round = 0
+        for n_round in range(1, rounds + 1):
+            bad = sorted((s, i) for i, s in self.score.items()
+                         if M.alive[i] and s < self.min_deg)
+            if not bad:
+                n_round -= 1
+                break
+            progress = False
+            for _, t in bad:
+                if not M.alive[t] or self.sc(t) >= self.min_deg:
+                    continue
+                for _ in range(4):   # a few improvements on the same tet
+                    if not M.alive[t] or self.sc(t) >= self.min_deg:
                         break
-                if not done:
-                    for loc in range(4):
-                        if try_face(t, loc):
-                            done = True
-                            break
-                # ... then node moves (interior anywhere, boundary along its surface)
-                if not done:
-                    order = sorted(tt, key=lambda v: ns[v] != -1)
-                    for v in order:
-                        if try_node(v):
-                            done = True
-                            break
-                if not done and try_peel(t):
-                    done = True
-                progress |= done
-                if not done:
-                    break
-        if not progress:
-            break
-    TTn = M.array()
-    s1 = tet_score(M.X, TTn)
-    report = {"before": before,
-              "after": {"min_deg": float(s1.min()) if len(s1) else 0.0,
-                        "n_below": int((s1 < min_dihedral_deg).sum())},
-              "rounds": int(n_round), **counts}
-    return M.X, TTn, report
+                    done = self.improve(t)
+                    progress |= done
+                    if not done:
+                        break
+            if not progress:
+                break
+        return n_round
