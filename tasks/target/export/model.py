@@ -146,22 +146,9 @@ def _fmt(x):
     return json.loads(canonical_json(x))
 
 
-@step("export_model", 1)
-def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: Ref,
-                 muscles: Ref, muscle_surfaces: Ref, orientation: Ref, skin: Ref | None = None,
-                 tongue: Ref | None = None, embed: Ref | None = None, ears: Ref | None = None,
-                 template: dict | None = None, *, preview: bool = True,
-                 name: str = "") -> dict:
-    """Write the model folder's artifacts (see the module docstring). ``tets_npz``: the
-    flesh tets (remesh's NPZ, which carries ``muscle_id`` / ``weight`` / ``fibre``, or the
-    volume morph's, whose template connectivity takes ``embed``); ``template``: the
-    template's Refs (their digests go into ``model.json``); ``ears``: optional mesh of
-    the ears/horns (already part of the flesh when remeshed together)."""
-    from anatomorph.tasks.template.tets import core as tets_core
-    from anatomorph.tasks.template.tets.task import vtu_bytes
-    from anatomorph.tasks.target.export.model_preview import anatomy_png
-
-    st = ctx.store
+def _target_similarity(st, orientation: Ref):
+    """The orientation's ``T_canonical_to_target`` and its decomposition; warnings when it
+    is a mirror (tets and triangles are re-oriented then) or not a similarity."""
     ori = st.load_json(orientation)
     if "T_canonical_to_target" not in ori:
         raise InputError(f"orientation {orientation}", "has no T_canonical_to_target")
@@ -176,7 +163,34 @@ def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: 
                         "and triangles were re-oriented")
     if sim["error"] > 1e-6:
         warnings.append(f"T_canonical_to_target is not a similarity (error {sim['error']:.2e})")
-    s = sim["scale"]
+    return T, sim, warnings
+
+
+def _tet_muscles(st, A, embed, nT, TVc, TTc):
+    """Per-tet muscle ids, weights and fibres (canonical): from the remeshed tets' own
+    arrays, else from the template's embedding (template connectivity only; fibres
+    deformed by the morph when the template positions are given); None without either."""
+    if "muscle_id" in A:
+        return A["muscle_id"], A["weight"], A["fibre"]
+    if embed is None:
+        return None, None, None
+    E = st.load_arrays(embed)
+    if len(E["muscle_id"]) != nT:
+        raise InputError(f"muscle embedding {embed}", f"has {len(E['muscle_id'])} tets, "
+                         f"the flesh {nT} (the embedding needs the template connectivity)")
+    mid, wt = E["muscle_id"], E["weight"]
+    fib = E["fibre"]
+    if "TV_template" in A:
+        fib = deformed_fibres(np.asarray(A["TV_template"], np.float64), TVc, TTc, fib)
+    return mid, wt, fib
+
+
+def _flesh(st, T, tets_npz: Ref, embed):
+    """``model/flesh.vtu``: the tets in the target frame with their point data (surface
+    labels, skin binding) and cell data (volume, quality, muscles). Returns
+    ``(ref, TV, TT, mid, sface, flipped)``."""
+    from anatomorph.tasks.template.tets import core as tets_core
+    from anatomorph.tasks.template.tets.task import vtu_bytes
 
     A = st.load_arrays(tets_npz)
     TVc, TTc = np.asarray(A["TV"], np.float64), np.asarray(A["TT"], np.int64)
@@ -189,19 +203,7 @@ def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: 
         lab[BF.ravel()] = 1
     sface, sbary = (node_skin_map(nV, A["skin_nodes"], A["skin_face"], A["skin_bary"])
                     if "skin_nodes" in A else (-np.ones(nV, np.int64), np.zeros((nV, 3))))
-    # muscles per tet (canonical, morphed)
-    mid = wt = fib = None
-    if "muscle_id" in A:
-        mid, wt, fib = A["muscle_id"], A["weight"], A["fibre"]
-    elif embed is not None:
-        E = st.load_arrays(embed)
-        if len(E["muscle_id"]) != nT:
-            raise InputError(f"muscle embedding {embed}", f"has {len(E['muscle_id'])} tets, "
-                             f"the flesh {nT} (the embedding needs the template connectivity)")
-        mid, wt = E["muscle_id"], E["weight"]
-        fib = E["fibre"]
-        if "TV_template" in A:
-            fib = deformed_fibres(np.asarray(A["TV_template"], np.float64), TVc, TTc, fib)
+    mid, wt, fib = _tet_muscles(st, A, embed, nT, TVc, TTc)
     TV, TT, flipped = transform_tets(T, TVc, TTc)
     if flipped:  # the skin triangles are reversed too (transform_mesh): so their barycentrics
         sbary = sbary[:, ::-1]
@@ -218,9 +220,16 @@ def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: 
             cd.update({f"muscle_id_{k + 1}": mid[:, k], f"muscle_weight_{k + 1}": wt[:, k],
                        f"fibre_{k + 1}": fib[:, k]})
     pd = {"surface_label": lab, "skin_face": sface, "skin_bary": sbary}
-    files = {"model/flesh.vtu": st.put_bytes(vtu_bytes(TV, TT, pd, cd), "file", ".vtu")}
+    ref = st.put_bytes(vtu_bytes(TV, TT, pd, cd), "file", ".vtu")
+    return ref, TV, TT, mid, sface, flipped
 
-    meshes = {}  # stem -> (V, F) target frame; and canonical copies for the preview
+
+def _surface_meshes(st, T, *, skin, cranium, jaw, parts, tongue, ears, warnings):
+    """The surfaces in the target frame (stem -> (V, F)) and their canonical copies for the
+    preview; with the skin, the count of its self-intersecting triangles (a warning when
+    not 0: where the skin crosses itself the collision repair does not converge). Returns
+    ``(meshes, canon, n_self_x)``."""
+    meshes = {}
     canon = []
     n_self_x = None
     if skin is not None:
@@ -229,9 +238,6 @@ def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: 
         canon.append(("skin", SV, SF))
         n_self_x = int(self_intersecting_faces(SV, SF).sum())
         if n_self_x:
-            # measured on 8 of the development heads: 83-1372 triangles at the
-            # eyelids, lips and nostrils (bench/models.py); where the skin crosses itself
-            # the collision repair does not converge
             warnings.append(f"the skin crosses itself at {n_self_x} triangles (eyelids, lips or "
                             "nostrils): the eyes and bones may cross it there")
     for stem, ref in (("cranium", cranium), ("jaw", jaw)):
@@ -252,9 +258,12 @@ def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: 
         V, F, _ = st.load_mesh(ears)
         meshes["ears"] = transform_mesh(T, V, F)
         canon.append(("ear", V, F))
-    for stem, (V, F) in meshes.items():
-        files[f"model/{stem}.ply"] = st.put_bytes(encode_ply(V, F), "mesh", ".ply")
+    return meshes, canon, n_self_x
 
+
+def _joint_target(st, T, joint: Ref, sim) -> dict:
+    """The jaw joint in the target frame: condyles mapped, the axis rotated (and reversed
+    under a mirror, to keep the right-hand opening rule); angles do not scale."""
     J = dict(st.load_json(joint))
     for k in ("condyle_left", "condyle_right"):
         if k in J:
@@ -264,8 +273,13 @@ def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: 
         if sim["det"] < 0:
             J["axis"] = (-np.asarray(J["axis"])).tolist()  # keep the right-hand opening rule
     J["frame"] = "target (the scan's own frame and units)"
-    files["model/joint.json"] = st.put_json(J)
+    return J
 
+
+def _muscle_files(st, T, muscles: Ref, muscle_surfaces: Ref, files: dict, canon: list):
+    """``model/muscles.json`` (a B-spline solid maps exactly under an affine map of its
+    control points) and ``model/muscles/<name>.ply``, added to ``files``; the surfaces'
+    canonical copies to ``canon``. Returns the muscle names."""
     M = st.load_json(muscles)
     names = [m["name"] for m in M["muscles"]]
     M2 = dict(M)
@@ -283,15 +297,14 @@ def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: 
             V, F = transform_mesh(T, MS[f"{nm}_V"], MS[f"{nm}_F"])
             files[f"model/muscles/{nm}.ply"] = st.put_bytes(encode_ply(V, F), "mesh", ".ply")
             canon.append(("muscle", MS[f"{nm}_V"], MS[f"{nm}_F"]))
+    return names
 
-    q = tets_core.quality(TV, TT)
-    report = {"tets": q, "flipped_orientation": flipped, "similarity_error": sim["error"],
-              "scale": s, "warnings": warnings,
-              "muscle_tets": int((mid[:, 0] >= 0).sum()) if mid is not None else 0,
-              "skin_bound_nodes": int((sface >= 0).sum()),
-              "skin_self_intersecting_triangles": n_self_x}
-    files["model/report.json"] = st.put_json(report)
-    model = {
+
+def _model_json(ctx, *, T, s, files, preview, nT, nV, mid, names, J, template, inputs, name,
+                warnings) -> dict:
+    """``model/model.json``: units, frames, transforms, files, counts, muscle names, the
+    template's and the inputs' digests, the step version and code hash."""
+    return {
         "format": "anatomorph model 1",
         "name": name,
         "units": "the scan's own units (1 canonical metre = scale units)",
@@ -310,17 +323,56 @@ def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: 
         "jaw_joint": {k: J[k] for k in ("condyle_left", "condyle_right", "axis", "range_deg")
                       if k in J},
         "template": {k: v.digest for k, v in sorted((template or {}).items())},
-        "inputs": {k: r.digest for k, r in (("tets_npz", tets_npz), ("cranium", cranium),
-                                             ("jaw", jaw), ("joint", joint), ("parts", parts),
-                                             ("muscles", muscles),
-                                             ("muscle_surfaces", muscle_surfaces),
-                                             ("orientation", orientation), ("skin", skin),
-                                             ("tongue", tongue), ("embed", embed), ("ears", ears))
-                   if r is not None},
+        "inputs": {k: r.digest for k, r in inputs if r is not None},
         "provenance": {"step": ctx.step.name, "version": ctx.step.version,
                        "code": _code_hash(ctx.step.code)},
         "warnings": warnings,
     }
+
+
+@step("export_model", 1)
+def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: Ref,
+                 muscles: Ref, muscle_surfaces: Ref, orientation: Ref, skin: Ref | None = None,
+                 tongue: Ref | None = None, embed: Ref | None = None, ears: Ref | None = None,
+                 template: dict | None = None, *, preview: bool = True,
+                 name: str = "") -> dict:
+    """Write the model folder's artifacts (see the module docstring). ``tets_npz``: the
+    flesh tets (remesh's NPZ, which carries ``muscle_id`` / ``weight`` / ``fibre``, or the
+    volume morph's, whose template connectivity takes ``embed``); ``template``: the
+    template's Refs (their digests go into ``model.json``); ``ears``: optional mesh of
+    the ears/horns (already part of the flesh when remeshed together)."""
+    from anatomorph.tasks.template.tets import core as tets_core
+    from anatomorph.tasks.target.export.model_preview import anatomy_png
+
+    st = ctx.store
+    T, sim, warnings = _target_similarity(st, orientation)
+    s = sim["scale"]
+    flesh_ref, TV, TT, mid, sface, flipped = _flesh(st, T, tets_npz, embed)
+    nT, nV = len(TT), len(TV)
+    files = {"model/flesh.vtu": flesh_ref}
+    meshes, canon, n_self_x = _surface_meshes(st, T, skin=skin, cranium=cranium, jaw=jaw,
+                                              parts=parts, tongue=tongue, ears=ears,
+                                              warnings=warnings)
+    for stem, (V, F) in meshes.items():
+        files[f"model/{stem}.ply"] = st.put_bytes(encode_ply(V, F), "mesh", ".ply")
+    J = _joint_target(st, T, joint, sim)
+    files["model/joint.json"] = st.put_json(J)
+    names = _muscle_files(st, T, muscles, muscle_surfaces, files, canon)
+
+    q = tets_core.quality(TV, TT)
+    report = {"tets": q, "flipped_orientation": flipped, "similarity_error": sim["error"],
+              "scale": s, "warnings": warnings,
+              "muscle_tets": int((mid[:, 0] >= 0).sum()) if mid is not None else 0,
+              "skin_bound_nodes": int((sface >= 0).sum()),
+              "skin_self_intersecting_triangles": n_self_x}
+    files["model/report.json"] = st.put_json(report)
+    inputs = (("tets_npz", tets_npz), ("cranium", cranium), ("jaw", jaw), ("joint", joint),
+              ("parts", parts), ("muscles", muscles), ("muscle_surfaces", muscle_surfaces),
+              ("orientation", orientation), ("skin", skin), ("tongue", tongue),
+              ("embed", embed), ("ears", ears))
+    model = _model_json(ctx, T=T, s=s, files=files, preview=preview, nT=nT, nV=nV, mid=mid,
+                        names=names, J=J, template=template, inputs=inputs, name=name,
+                        warnings=warnings)
     if preview:
         files["model/preview.png"] = st.put_bytes(
             anatomy_png(canon, title=name or "anatomorph model"), "file", ".png")
