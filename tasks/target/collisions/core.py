@@ -26,14 +26,14 @@ passes. A vertex asked to move in opposite directions by its samples (a part wed
 a slot narrower than itself: the upper incisors' edge between lip and gum) takes the mean
 of the asks instead of the largest. Options: ``prefit`` translation passes of the whole
 part first (kept while the total correction shrinks), ``max_move`` a cap on any vertex's
-move (both measured on the HM08 upper teeth: no gain, the step uses neither; see
-bench/end_to_end.py). The check
+move (neither helps the teeth, so the step uses neither; bench/end_to_end.py compares
+them). The check
 (:func:`violations`) samples the same points, so a triangle whose vertices clear the skin
 but whose interior crosses it is counted. Samples cannot see every crossing of two
 triangle meshes (a long edge of a coarse eye passing through the skin between its
 samples, or a skin edge cutting a facet of the part between two skin vertices that clear
-it: bench/models.py found 3-21 such edge crossings of the skin with the eyes and the
-cranium on finished models), so each pass also tests the edges of each surface against
+it: finished models have such edge crossings with the eyes and the cranium,
+bench/models.py counts them), so each pass also tests the edges of each surface against
 the other's triangles (:func:`crossings`) and moves the vertices involved by the margin
 (``edge_check``); the report gives ``edge_crossings`` before and after. Where the passes
 end with something still across (a thin process of a bone straddling a thin fold of the
@@ -124,8 +124,8 @@ def _needed(SV, SF, fn, X, F, owners, req, side, margin):
     target = C + (float(margin) * 1.05) * u
     # a sample across a flesh wall thinner than its own depth is closest to the wall's
     # far side: the move towards it would push the part through the wall (the upper
-    # incisors through the lip; tests/collisions: a thin-wall case left 12 samples
-    # across after 20 passes). There, dent the part instead:
+    # incisors through the lip: the passes would never clear such a sample). There, dent
+    # the part instead:
     # along its own inward normal, by the distance to the skin plus the margin (the
     # distance is a lower bound along any direction; the loop repeats).
     across = side * d < 0
@@ -260,6 +260,177 @@ def retract(SV, SF, X, F, side: int, *, margin: float = 5e-4, passes: int = 10, 
     return X, k, score
 
 
+class _Problem:
+    """One inner surface against the skin: the samples (vertex, centroid, edge midpoint),
+    the vertices that carry each (``owners``), their required clearance (``req``), the
+    skin's face normals, edges and vertex normals (for the crossing check)."""
+
+    def __init__(self, SV, SF, V0, F, side, margin):
+        self.SV, self.SF, self.V0, self.F = SV, SF, V0, F
+        self.side, self.margin = side, margin
+        self.Wm = _adjacency(F, len(V0))
+        fn = np.cross(SV[SF[:, 1]] - SV[SF[:, 0]], SV[SF[:, 2]] - SV[SF[:, 0]])
+        fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+        self.fn = fn
+        nv = len(V0)
+        E = np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+        self.owners = [np.arange(nv)[:, None], F, E]
+        self.req = np.concatenate([np.full(nv, float(margin)),
+                                   np.full(len(F) + len(E), 0.5 * margin)])
+        self.SE = _unique_edges(SF)
+        SVN = np.zeros_like(SV)
+        for i in range(3):
+            np.add.at(SVN, SF[:, i], fn)
+        SVN /= np.maximum(np.linalg.norm(SVN, axis=1, keepdims=True), 1e-300)
+        self.SVN = SVN
+        self.Ein = _unique_edges(F)
+
+    def needed(self, X):
+        """:func:`_needed` at positions ``X``."""
+        return _needed(self.SV, self.SF, self.fn, X, self.F, self.owners, self.req, self.side,
+                       self.margin)
+
+    def crossing_asks(self, X):
+        """:func:`_crossing_asks` at positions ``X``."""
+        return _crossing_asks(self.SV, self.SF, self.fn, self.SVN, self.SE, X, self.F,
+                              self.Ein, self.side, self.margin)
+
+    def n_crossings(self, X) -> int:
+        """Edge/triangle crossings of the surface at ``X`` with the skin, both ways."""
+        c = crossings(self.SV, self.SF, X, self.F, skin_edges=self.SE, edges=self.Ein)
+        return len(c[0]) + len(c[2])
+
+
+def _prefit(P: _Problem, X, prefit: int):
+    """Translation pre-passes (an option): the whole part moved by the mean of the
+    violating samples' corrections, kept only while the total correction needed shrinks,
+    so a part set slightly off moves as a whole before any local dent (a scale term would
+    shrink the part). Returns ``(X, n_passes)``."""
+    n_pre = 0
+    bad, Ds, _, _ = P.needed(X)
+    cost = float(np.linalg.norm(Ds[bad], axis=1).sum())
+    for _ in range(prefit):
+        if not bad.any():
+            break
+        Xt = X + Ds[bad].mean(0)
+        bad_t, Ds_t, _, _ = P.needed(Xt)
+        cost_t = float(np.linalg.norm(Ds_t[bad_t], axis=1).sum())
+        if cost_t >= cost:
+            break
+        X, bad, Ds, cost = Xt, bad_t, Ds_t, cost_t
+        n_pre += 1
+    return X, n_pre
+
+
+def _vertex_moves(P: _Problem, X, bad, Ds):
+    """Per vertex the move its samples ask: a sample moves exactly by its correction when
+    all its vertices do, so each vertex takes the largest one; a vertex asked to move in
+    opposite directions (the ridge of a part wedged in a slot narrower than itself: the
+    incisors' edge between lip and gum) takes the mean of the asks instead, which keeps
+    only their common part (out of the slot): the largest would drive the ridge through
+    the gum."""
+    nv = len(X)
+    need = np.zeros_like(X)
+    nn = np.zeros(nv)
+    acc = np.zeros_like(X)
+    cnt = np.zeros(nv)
+    o = 0
+    for own in P.owners:
+        k = len(own)
+        Dk, bk = Ds[o:o + k], bad[o:o + k]
+        o += k
+        idx = np.flatnonzero(bk)
+        if not len(idx):
+            continue
+        nk = np.linalg.norm(Dk[idx], axis=1)
+        order = np.argsort(nk, kind="stable")     # ascending: the largest write wins
+        for j in range(own.shape[1]):
+            vv, n_o, D_o = own[idx, j][order], nk[order], Dk[idx][order]
+            upd = n_o > nn[vv]
+            need[vv[upd]] = D_o[upd]
+            np.maximum.at(nn, vv[upd], n_o[upd])
+            np.add.at(acc, vv, D_o)
+            np.add.at(cnt, vv, 1.0)
+    mean = acc / np.maximum(cnt, 1.0)[:, None]
+    conflict = np.linalg.norm(mean, axis=1) < 0.5 * nn
+    need[conflict] = mean[conflict]
+    return need
+
+
+def _smoothed(Wm, need, smooth_passes: int):
+    """Jacobi smoothing of the moves; per vertex the larger of its own needed move and
+    the smoothed one is kept (a smoothed move never undoes a needed one)."""
+    D = need.copy()
+    for _ in range(smooth_passes):
+        S = Wm @ D
+        keep = np.linalg.norm(S, axis=1) > np.linalg.norm(need, axis=1)
+        D = np.where(keep[:, None], S, need)
+    return D
+
+
+def _passes(P: _Problem, X, *, max_iter, smooth_passes, max_move, edge_check):
+    """The correction passes until no sample violates and no edge crosses, up to
+    ``max_iter``. Returns ``(X, iterations, converged, best)``; ``best``: ``((samples
+    across, edge crossings), pass, X)`` of the best state seen (crossings counted once the
+    samples are clear, else inf)."""
+    it = 0
+    best = None
+    converged = False
+    for it in range(1, max_iter + 1):
+        bad, Ds, Ps, n_across = P.needed(X)
+        # the edge/triangle crossings no sample sees, once the samples are all clear
+        ask, n_cross = (P.crossing_asks(X) if edge_check and not bad.any() else (None, None))
+        score = (n_across, np.inf if n_cross is None else n_cross)
+        if best is None or score < best[0]:
+            best = (score, it - 1, X.copy())
+        if not bad.any() and not n_cross:
+            it -= 1
+            converged = True
+            break
+        need = _vertex_moves(P, X, bad, Ds)
+        if n_cross:
+            # edges through the skin that no sample sees: the vertices involved move
+            # by at least the margin to the part's side (the loop repeats until none)
+            na = np.linalg.norm(ask, axis=1)
+            more = na > np.linalg.norm(need, axis=1)
+            need[more] = ask[more]
+        X = X + _smoothed(P.Wm, need, smooth_passes)
+        if max_move is not None:
+            # no vertex further than ``max_move`` from where it started
+            R_ = X - P.V0
+            nR = np.linalg.norm(R_, axis=1, keepdims=True)
+            X = P.V0 + R_ * np.minimum(1.0, float(max_move) / np.maximum(nR, 1e-300))
+    return X, it, converged, best
+
+
+def _keep_best(P: _Problem, X, best, *, edge_check):
+    """Not converged (a part wedged in a slot narrower than itself): the pass with the
+    fewest samples across, then the fewest edge crossings, never one worse than where it
+    started (repeated dents can run a part far off; a samples-only rule would keep a pass
+    with many more edge crossings). Returns ``(X, kept_pass, crossings or None)``."""
+    n_across = P.needed(X)[3]
+    cr = None
+    if edge_check and n_across == 0:
+        cr = P.n_crossings(X)
+        final = (0, cr)
+    else:
+        final = (n_across, np.inf)
+    if best[0] < final:
+        return best[2], best[1], None
+    return X, None, cr
+
+
+def _try_retract(P: _Problem, X, after, cr, retract_passes):
+    """:func:`retract` of what is still across, kept only if it leaves fewer (samples
+    across, then edge crossings). Returns ``(X, after, cr, n_passes, n_vertices)``."""
+    Y, n_retract, sc = retract(P.SV, P.SF, X, P.F, P.side, margin=P.margin,
+                               passes=retract_passes, W=P.Wm)
+    if sc < (after["samples_across"], cr):
+        retracted = int((np.linalg.norm(Y - X, axis=1) > 0).sum())
+        return Y, violations(P.SV, P.SF, Y, P.F, P.side, margin=0.0), sc[1], n_retract, retracted
+    return X, after, cr, 0, 0
+
+
 def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
              max_iter: int = 20, smooth_passes: int = 3, prefit: int = 0,
              max_move: float | None = None, edge_check: bool = True, retract_passes: int = 0):
@@ -279,142 +450,23 @@ def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
     if side is None:
         side = side_of(SV, SF, V0)
     before = violations(SV, SF, V0, F, side, margin=margin)
-    Wm = _adjacency(F, len(V0))
-    fn = np.cross(SV[SF[:, 1]] - SV[SF[:, 0]], SV[SF[:, 2]] - SV[SF[:, 0]])
-    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
-    X = V0.copy()
-    nv = len(X)
-    E = np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-    # every sample (vertex, centroid, edge midpoint) and the vertices that carry it
-    owners = [np.arange(nv)[:, None], F, E]
-    req = np.concatenate([np.full(nv, float(margin)), np.full(len(F) + len(E), 0.5 * margin)])
-    # the skin's edges and vertex normals, for the edge/triangle crossing check
-    SE = _unique_edges(SF)
-    SVN = np.zeros_like(SV)
-    for i in range(3):
-        np.add.at(SVN, SF[:, i], fn)
-    SVN /= np.maximum(np.linalg.norm(SVN, axis=1, keepdims=True), 1e-300)
-    Ein = _unique_edges(F)
-    n_cross0 = crossings(SV, SF, V0, F, skin_edges=SE, edges=Ein)
-    n_cross0 = int(len(n_cross0[0]) + len(n_cross0[2]))
-    n_pre = 0
-    if prefit:
-        # translation pre-pass (an option): the whole part moved by the mean of the
-        # violating samples' corrections, kept only while the total correction needed
-        # shrinks, so a part set slightly off moves as a whole before any local dent (a
-        # scale term was tried on the HM08 upper teeth: it shrank them by 2-4 % a pass)
-        bad, Ds, _, _ = _needed(SV, SF, fn, X, F, owners, req, side, margin)
-        cost = float(np.linalg.norm(Ds[bad], axis=1).sum())
-        for _ in range(prefit):
-            if not bad.any():
-                break
-            Xt = X + Ds[bad].mean(0)
-            bad_t, Ds_t, _, _ = _needed(SV, SF, fn, Xt, F, owners, req, side, margin)
-            cost_t = float(np.linalg.norm(Ds_t[bad_t], axis=1).sum())
-            if cost_t >= cost:
-                break
-            X, bad, Ds, cost = Xt, bad_t, Ds_t, cost_t
-            n_pre += 1
-    it = 0
-    # ((samples across, edge crossings), pass, X): the best state, kept when the passes do
-    # not converge (crossings are counted once the samples are clear, else unknown = inf)
-    best = None
-    converged = False
-    for it in range(1, max_iter + 1):
-        bad, Ds, Ps, n_across = _needed(SV, SF, fn, X, F, owners, req, side, margin)
-        # the edge/triangle crossings no sample sees, once the samples are all clear
-        ask, n_cross = (_crossing_asks(SV, SF, fn, SVN, SE, X, F, Ein, side, margin)
-                        if edge_check and not bad.any() else (None, None))
-        score = (n_across, np.inf if n_cross is None else n_cross)
-        if best is None or score < best[0]:
-            best = (score, it - 1, X.copy())
-        if not bad.any() and not n_cross:
-            it -= 1
-            converged = True
-            break
-        # a sample moves exactly by Ds when all its vertices do: per vertex, the largest
-        # move asked by any of its samples
-        need = np.zeros_like(X)
-        nn = np.zeros(nv)
-        acc = np.zeros_like(X)
-        cnt = np.zeros(nv)
-        o = 0
-        for own in owners:
-            k = len(own)
-            Dk, bk = Ds[o:o + k], bad[o:o + k]
-            o += k
-            idx = np.flatnonzero(bk)
-            if not len(idx):
-                continue
-            nk = np.linalg.norm(Dk[idx], axis=1)
-            order = np.argsort(nk, kind="stable")     # ascending: the largest write wins
-            for j in range(own.shape[1]):
-                vv, n_o, D_o = own[idx, j][order], nk[order], Dk[idx][order]
-                upd = n_o > nn[vv]
-                need[vv[upd]] = D_o[upd]
-                np.maximum.at(nn, vv[upd], n_o[upd])
-                np.add.at(acc, vv, D_o)
-                np.add.at(cnt, vv, 1.0)
-        # a vertex asked to move in opposite directions (the ridge of a part wedged in a
-        # slot narrower than itself: the incisors' edge between lip and gum) takes the
-        # mean of the asks, which keeps only their common part (out of the slot), instead
-        # of the largest (measured: ridge vertices driven 19 mm through the gum)
-        mean = acc / np.maximum(cnt, 1.0)[:, None]
-        conflict = np.linalg.norm(mean, axis=1) < 0.5 * nn
-        need[conflict] = mean[conflict]
-        if n_cross:
-            # edges through the skin that no sample sees: the vertices involved move
-            # by at least the margin to the part's side (the loop repeats until none)
-            na = np.linalg.norm(ask, axis=1)
-            more = na > np.linalg.norm(need, axis=1)
-            need[more] = ask[more]
-        D = need.copy()
-        for _ in range(smooth_passes):
-            S = Wm @ D
-            # keep, per vertex, the larger of its own needed move and the smoothed one
-            keep = np.linalg.norm(S, axis=1) > np.linalg.norm(need, axis=1)
-            D = np.where(keep[:, None], S, need)
-        X = X + D
-        if max_move is not None:
-            # no vertex further than ``max_move`` from where it started
-            R_ = X - V0
-            nR = np.linalg.norm(R_, axis=1, keepdims=True)
-            X = V0 + R_ * np.minimum(1.0, float(max_move) / np.maximum(nR, 1e-300))
+    P = _Problem(SV, SF, V0, F, side, margin)
+    n_cross0 = P.n_crossings(V0)
+    X, n_pre = _prefit(P, V0.copy(), prefit) if prefit else (V0.copy(), 0)
+    X, it, converged, best = _passes(P, X, max_iter=max_iter, smooth_passes=smooth_passes,
+                                     max_move=max_move, edge_check=edge_check)
     kept_pass = None
     cr = None          # the crossings of the returned state, when already counted
     if converged and edge_check:
         cr = 0         # the loop stopped because there were none
     if not converged and max_iter > 0:
-        # not converged (a part wedged in a slot narrower than itself): keep the pass
-        # with the fewest samples across, then the fewest edge crossings, never one worse
-        # than where it started (the repeated dents of the HM08 upper incisors ran 25-182
-        # mm away; on HM08 7003 the cranium's edge crossings went 402 -> 74 by the first
-        # pass with all samples clear, which a samples-only rule kept)
-        n_across = _needed(SV, SF, fn, X, F, owners, req, side, margin)[3]
-        if edge_check and n_across == 0:
-            c = crossings(SV, SF, X, F, skin_edges=SE, edges=Ein)
-            cr = len(c[0]) + len(c[2])
-            final = (0, cr)
-        else:
-            final = (n_across, np.inf)
-        if best[0] < final:
-            kept_pass = best[1]
-            X = best[2]
-            cr = None
+        X, kept_pass, cr = _keep_best(P, X, best, edge_check=edge_check)
     after = violations(SV, SF, X, F, side, margin=0.0)
     if cr is None:
-        c = crossings(SV, SF, X, F, skin_edges=SE, edges=Ein)
-        cr = len(c[0]) + len(c[2])
+        cr = P.n_crossings(X)
     n_retract, retracted = 0, 0
     if retract_passes > 0 and (after["samples_across"] or cr):
-        Y, n_retract, sc = retract(SV, SF, X, F, side, margin=margin, passes=retract_passes, W=Wm)
-        if sc < (after["samples_across"], cr):
-            retracted = int((np.linalg.norm(Y - X, axis=1) > 0).sum())
-            X = Y
-            after = violations(SV, SF, X, F, side, margin=0.0)
-            cr = sc[1]
-        else:
-            n_retract = 0
+        X, after, cr, n_retract, retracted = _try_retract(P, X, after, cr, retract_passes)
     before["edge_crossings"] = n_cross0
     after["edge_crossings"] = int(cr)
     mv = np.linalg.norm(X - V0, axis=1)
