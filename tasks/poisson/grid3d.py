@@ -201,23 +201,7 @@ def axis_crossings(V: np.ndarray, F: np.ndarray, origin, h: float, shape, ax: in
     return jj, kk, x, tri, bary
 
 
-def build_grid_system(V: np.ndarray, F: np.ndarray, *, spacing: float, margin: int = 2,
-                      band: int = 1, method: str = "auto", rtol: float = 1e-10,
-                      origin_offset: float = ORIGIN_OFFSET, exterior_cells: int = 0) -> GridSystem:
-    """Precompute the 3D grid Poisson system over a closed skin mesh.
-
-    Parameters
-    ----------
-    V : (n, 3) float64, F : (m, 3) int64 — closed (watertight) skin mesh
-    spacing : grid spacing ``h`` (same units as ``V``; 2-3 mm for the template)
-    margin : empty cells between the mesh bounding box and the grid border
-    band : width in cells of the extension band outside the skin
-    method : ``"splu"``, ``"cg-amg"``, ``"cg-ilu"`` or ``"auto"`` (splu below 40k inside
-        nodes, else cg-amg when pyamg is installed, else cg-ilu)
-    rtol : CG relative residual
-    exterior_cells : also solve outside the skin up to this many cells from the inside
-        nodes (cavities: eyes, teeth, tongue); 0 = inside only (module docstring)
-    """
+def _check_grid_inputs(V, F, spacing, exterior_cells):
     V = np.asarray(V, np.float64)
     F = np.asarray(F, np.int64)
     if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
@@ -226,17 +210,17 @@ def build_grid_system(V: np.ndarray, F: np.ndarray, *, spacing: float, margin: i
         raise MeshError("skin vertices are not all finite")
     if not spacing > 0:
         raise MeshError("grid spacing must be positive")
-    h = float(spacing)
     exterior_cells = int(exterior_cells)
     if exterior_cells < 0:
         raise MeshError("exterior_cells must be >= 0")
-    margin = max(int(margin), exterior_cells + 2)
-    lo, hi = V.min(0), V.max(0)
-    origin = lo - (margin + origin_offset) * h
-    shape = np.ceil((hi - origin) / h).astype(np.int64) + margin + 1
-    N = int(np.prod(shape))
-    st = _grid.strides(shape)
+    return V, F, float(spacing), exterior_cells
 
+
+def _crossing_arms(V, F, origin, h, shape, st):
+    """The skin's crossings with the grid lines of each axis: per crossing the grid arm
+    it cuts (lower node ``arm_a``, ``axis``, fraction ``s`` along it) and its triangle
+    and barycentric coordinates; and the inside nodes, by a majority of the three axes'
+    crossing parities. Returns ``(arm_a, axis, s, tri, bary, inside)``."""
     arm_a, axis, s, tri, bary = [], [], [], [], []
     parity = np.zeros(3, dtype=object)
     for ax in range(3):
@@ -255,6 +239,98 @@ def build_grid_system(V: np.ndarray, F: np.ndarray, *, spacing: float, margin: i
     inside = (parity[0].astype(int) + parity[1] + parity[2]) >= 2
     arm_a = np.concatenate(arm_a); axis = np.concatenate(axis); s = np.concatenate(s)
     tri = np.concatenate(tri); bary = np.concatenate(bary)
+    return arm_a, axis, s, tri, bary, inside
+
+
+def _exterior_ring(inside, shape, st, exterior_cells, nc):
+    """The exterior band (module docstring): the unknowns are the nodes within
+    ``exterior_cells`` of the inside ones; the 6-neighbour ring around them is Dirichlet,
+    each ring node a "crossing" at itself (theta = 1) on the arms to its unknown
+    neighbours. Returns ``(unknown, ring, (arm_a, axis, s, src) of the ring arms)``."""
+    from scipy.ndimage import distance_transform_edt
+
+    N = int(np.prod(shape))
+    ins3 = inside.reshape(tuple(shape))
+    dist = distance_transform_edt(~ins3)
+    unknown = ((dist <= exterior_cells) | ins3).ravel()
+    six = np.zeros((3, 3, 3), bool)
+    six[1, 1, :] = six[1, :, 1] = six[:, 1, 1] = True
+    ring = np.flatnonzero(binary_dilation(unknown.reshape(tuple(shape)), structure=six).ravel()
+                          & ~unknown)
+    ring_src = np.full(N, -1, np.int64)
+    ring_src[ring] = nc + np.arange(len(ring))
+    ra, rax, rs, rsrc = [], [], [], []
+    for ax in range(3):
+        coord = np.unravel_index(ring, tuple(shape))[ax]
+        up = ring[coord < shape[ax] - 1]           # ring node is the lower end a
+        m = unknown[up + st[ax]]
+        ra.append(up[m]); rax.append(np.full(m.sum(), ax)); rs.append(np.zeros(m.sum()))
+        rsrc.append(ring_src[up[m]])
+        dn = ring[coord > 0]                       # ring node is the upper end b
+        m = unknown[dn - st[ax]]
+        ra.append(dn[m] - st[ax]); rax.append(np.full(m.sum(), ax)); rs.append(np.ones(m.sum()))
+        rsrc.append(ring_src[dn[m]])
+    return unknown, ring, (ra, rax, rs, rsrc)
+
+
+def _side_band(own, other, *, shape, origin, h, band, vc, cross_pts, uid, n_in, W):
+    """Extension band of one side: the ``other``-side nodes within ``band`` cells of the
+    ``own`` nodes (and every corner of the cells holding a skin vertex) get values by
+    least squares from the own-side nodes and the skin crossings. Returns ``(nodes, Eu,
+    Eg)``: band values ``Eu u + Eg U``."""
+    pos = lambda nodes: np.stack(np.unravel_index(nodes, tuple(shape)), 1) * h + origin  # noqa: E731
+    m = binary_dilation(own.reshape(tuple(shape)), structure=np.ones((3, 3, 3), bool),
+                        iterations=band)
+    for corner in range(8):
+        bits = np.array([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1])
+        m[tuple((vc + bits).T)] = True
+    nodes = np.flatnonzero(m.ravel() & other)
+    data = np.flatnonzero(own)
+    E = _grid.ls_extension(pos(nodes), np.vstack([pos(data), cross_pts]), h).tocsr()
+    Ed = E[:, :len(data)].tocsr()
+    Eu = sp.csr_matrix((Ed.data, uid[data][Ed.indices], Ed.indptr), shape=(len(nodes), n_in))
+    return nodes, Eu, (E[:, len(data):] @ W).tocsr()
+
+
+def _solver_method(method, n_in):
+    """``"auto"``: splu below 40k unknowns, else cg-amg when pyamg is installed, else
+    cg-ilu."""
+    if method != "auto":
+        return method
+    if n_in < 40000:
+        return "splu"
+    try:
+        import pyamg  # noqa: F401
+        return "cg-amg"
+    except ImportError:
+        return "cg-ilu"
+
+
+def build_grid_system(V: np.ndarray, F: np.ndarray, *, spacing: float, margin: int = 2,
+                      band: int = 1, method: str = "auto", rtol: float = 1e-10,
+                      origin_offset: float = ORIGIN_OFFSET, exterior_cells: int = 0) -> GridSystem:
+    """Precompute the 3D grid Poisson system over a closed skin mesh.
+
+    Parameters
+    ----------
+    V : (n, 3) float64, F : (m, 3) int64 — closed (watertight) skin mesh
+    spacing : grid spacing ``h`` (same units as ``V``; 2-3 mm for the template)
+    margin : empty cells between the mesh bounding box and the grid border
+    band : width in cells of the extension band outside the skin
+    method : ``"splu"``, ``"cg-amg"``, ``"cg-ilu"`` or ``"auto"`` (splu below 40k inside
+        nodes, else cg-amg when pyamg is installed, else cg-ilu)
+    rtol : CG relative residual
+    exterior_cells : also solve outside the skin up to this many cells from the inside
+        nodes (cavities: eyes, teeth, tongue); 0 = inside only (module docstring)
+    """
+    V, F, h, exterior_cells = _check_grid_inputs(V, F, spacing, exterior_cells)
+    margin = max(int(margin), exterior_cells + 2)
+    lo, hi = V.min(0), V.max(0)
+    origin = lo - (margin + origin_offset) * h
+    shape = np.ceil((hi - origin) / h).astype(np.int64) + margin + 1
+    N = int(np.prod(shape))
+    st = _grid.strides(shape)
+    arm_a, axis, s, tri, bary, inside = _crossing_arms(V, F, origin, h, shape, st)
     nc = len(tri)
     if not inside.any():
         raise MeshError("no grid node lies inside the skin; use a finer grid spacing")
@@ -264,28 +340,7 @@ def build_grid_system(V: np.ndarray, F: np.ndarray, *, spacing: float, margin: i
     unknown = inside
     ring = np.zeros(0, np.int64)
     if exterior_cells > 0:
-        from scipy.ndimage import distance_transform_edt
-        ins3 = inside.reshape(tuple(shape))
-        dist = distance_transform_edt(~ins3)
-        unknown = ((dist <= exterior_cells) | ins3).ravel()
-        six = np.zeros((3, 3, 3), bool)
-        six[1, 1, :] = six[1, :, 1] = six[:, 1, 1] = True
-        ring = np.flatnonzero(binary_dilation(unknown.reshape(tuple(shape)), structure=six).ravel()
-                              & ~unknown)
-        # ring nodes as Dirichlet "crossings" at the ring node itself (theta = 1)
-        ring_src = np.full(N, -1, np.int64)
-        ring_src[ring] = nc + np.arange(len(ring))
-        ra, rax, rs, rsrc = [], [], [], []
-        for ax in range(3):
-            coord = np.unravel_index(ring, tuple(shape))[ax]
-            up = ring[coord < shape[ax] - 1]           # ring node is the lower end a
-            m = unknown[up + st[ax]]
-            ra.append(up[m]); rax.append(np.full(m.sum(), ax)); rs.append(np.zeros(m.sum()))
-            rsrc.append(ring_src[up[m]])
-            dn = ring[coord > 0]                       # ring node is the upper end b
-            m = unknown[dn - st[ax]]
-            ra.append(dn[m] - st[ax]); rax.append(np.full(m.sum(), ax)); rs.append(np.ones(m.sum()))
-            rsrc.append(ring_src[dn[m]])
+        unknown, ring, (ra, rax, rs, rsrc) = _exterior_ring(inside, shape, st, exterior_cells, nc)
         arm_a = np.concatenate([arm_a] + ra); axis = np.concatenate([axis] + rax)
         s = np.concatenate([s] + rs); src = np.concatenate([src] + rsrc)
     K, B, uid, n_dropped = _grid.assemble(shape, unknown, arm_a, axis, s, src, nc + len(ring))
@@ -295,33 +350,20 @@ def build_grid_system(V: np.ndarray, F: np.ndarray, *, spacing: float, margin: i
     # extension bands: outside nodes get inside-data values (and, with the exterior
     # band, inside nodes get exterior-data values), so each side interpolates its own
     # smooth field across the skin
-    pos = lambda nodes: np.stack(np.unravel_index(nodes, tuple(shape)), 1) * h + origin
-    cross_pts = np.einsum("ci,cij->cj", bary, V[F[tri]])
-    vc = np.clip(np.floor((V - origin) / h).astype(np.int64), 0, shape - 2)
-
-    def side_band(own: np.ndarray, other: np.ndarray):
-        m = binary_dilation(own.reshape(tuple(shape)), structure=np.ones((3, 3, 3), bool),
-                            iterations=band)
-        for corner in range(8):
-            bits = np.array([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1])
-            m[tuple((vc + bits).T)] = True
-        nodes = np.flatnonzero(m.ravel() & other)
-        data = np.flatnonzero(own)
-        E = _grid.ls_extension(pos(nodes), np.vstack([pos(data), cross_pts]), h).tocsr()
-        Ed = E[:, :len(data)].tocsr()
-        Eu = sp.csr_matrix((Ed.data, uid[data][Ed.indices], Ed.indptr), shape=(len(nodes), n_in))
-        return nodes, Eu, (E[:, len(data):] @ W).tocsr()
-
+    pos = lambda nodes: np.stack(np.unravel_index(nodes, tuple(shape)), 1) * h + origin  # noqa: E731
+    band_kw = dict(shape=shape, origin=origin, h=h, band=band,
+                   vc=np.clip(np.floor((V - origin) / h).astype(np.int64), 0, shape - 2),
+                   cross_pts=np.einsum("ci,cij->cj", bary, V[F[tri]]), uid=uid, n_in=n_in, W=W)
     ring_m = np.zeros(N, bool)
     ring_m[ring] = True
-    band_nodes, Eu, Eg = side_band(inside, ~inside & ~ring_m)
+    band_nodes, Eu, Eg = _side_band(inside, ~inside & ~ring_m, **band_kw)
     vid = np.full(N, -1, np.int64)
     vid[inside] = uid[inside]
     vid[band_nodes] = n_in + np.arange(len(band_nodes))
     ext = {}
     if exterior_cells > 0:
         outside_unk = unknown & ~inside
-        band2, Eu2, Eg2 = side_band(outside_unk, inside)
+        band2, Eu2, Eg2 = _side_band(outside_unk, inside, **band_kw)
         n_b = len(band_nodes) + len(band2)
         Eu, Eg = sp.vstack([Eu, Eu2]).tocsr(), sp.vstack([Eg, Eg2]).tocsr()
         vid_out = np.full(N, -1, np.int64)
@@ -333,17 +375,7 @@ def build_grid_system(V: np.ndarray, F: np.ndarray, *, spacing: float, margin: i
         ring_X = np.hstack([np.ones((len(ring), 1)), pos(ring) - V.mean(0)])
         ext = dict(Br=B[:, nc:].tocsr(), ring_X=ring_X, fit=fit, vid_out=vid_out,
                    n_exterior=int(n_in - inside.sum()))
-
-    if method == "auto":
-        if n_in < 40000:
-            method = "splu"
-        else:
-            try:
-                import pyamg  # noqa: F401
-                method = "cg-amg"
-            except ImportError:
-                method = "cg-ilu"
-    solver = SPDSolver(K, method=method, rtol=rtol)
+    solver = SPDSolver(K, method=_solver_method(method, n_in), rtol=rtol)
     return GridSystem(origin=origin, h=h, shape=shape, vid=vid, n_inside=n_in, solver=solver,
                       R=R, Eu=Eu, Eg=Eg, n_crossings=nc, n_dropped=n_dropped, **ext)
 
