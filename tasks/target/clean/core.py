@@ -255,6 +255,88 @@ def _max_loop(B):
 
 # ------------------------------------------------------------------ main entry
 
+def _drop_bad_faces(V, F, fid, D, min_area_rel, rep):
+    """Step 2: degenerate triangles (a repeated vertex), tiny ones (area under
+    ``min_area_rel * D**2``) and duplicates (the same vertex set, either winding; the
+    first kept). Returns ``(F, fid)``."""
+    degen = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 2] == F[:, 0])
+    tiny = ~degen & (_face_areas(V, F) < min_area_rel * D * D)
+    rep["degenerate_faces"] = int(degen.sum())
+    rep["tiny_faces"] = int(tiny.sum())
+    keep = ~(degen | tiny)
+    F, fid = F[keep], fid[keep]
+    if len(F):
+        _, first = np.unique(_row_keys(np.sort(F, axis=1)), return_index=True)
+        dup_keep = np.zeros(len(F), dtype=bool)
+        dup_keep[first] = True
+        rep["duplicate_faces"] = int((~dup_keep).sum())
+        F, fid = F[dup_keep], fid[dup_keep]
+    else:
+        rep["duplicate_faces"] = 0
+    if len(F) == 0:
+        raise MeshError("every triangle is degenerate or smaller than the area threshold")
+    return F, fid
+
+
+def _drop_small_components(V, F, fid, min_component_area_frac, rep):
+    """Step 4: the components (connected through shared vertices) with less than
+    ``min_component_area_frac`` of the total area. Returns ``(F, fid)``."""
+    ncomp, lab = _vertex_components(F, len(V))
+    area = _face_areas(V, F)
+    comp_area = np.bincount(lab[F[:, 0]], weights=area, minlength=ncomp)
+    small = comp_area < min_component_area_frac * comp_area.sum()
+    drop = small[lab[F[:, 0]]]
+    rep["small_components"] = int(small.sum())
+    rep["small_component_faces"] = int(drop.sum())
+    return F[~drop], fid[~drop]
+
+
+def _drop_inner(V, F, fid, remove_inner, shell_resolution, shell_band_cells, rep):
+    """Step 5: the occluded inner triangles (module docstring). Returns ``(F, fid)``."""
+    if remove_inner and len(F):
+        shell = outer_face_mask(V, F, resolution=shell_resolution,
+                                band_cells=shell_band_cells)
+        rep["inner_faces"] = int((~shell).sum())
+        F, fid = F[shell], fid[shell]
+    else:
+        rep["inner_faces"] = 0
+    if len(F) == 0:
+        raise MeshError("no triangles left after removing small parts and inner faces")
+    return F, fid
+
+
+def _close_and_orient(V, F, vid, fid, close_holes, max_hole_edges, rep):
+    """Step 6: holes closed on consistently oriented faces, then every component
+    oriented outward; new vertices and faces map to -1. Returns ``(V, F, vid, fid)``."""
+    F = _orient_outward(V, F)
+    if close_holes:
+        m0 = len(F)
+        V, F, nv, holes, nf = _close_holes(V, F, max_hole_edges)
+        vid = np.r_[vid, np.full(nv, -1, np.int64)]
+        fid = np.r_[fid, np.full(len(F) - m0, -1, np.int64)]
+        rep["holes_closed"], rep["hole_faces_added"], rep["hole_vertices_added"] = (
+            int(holes), int(nf), int(nv))
+        if nf:
+            F = _orient_outward(V, F)
+    else:
+        rep["holes_closed"] = rep["hole_faces_added"] = rep["hole_vertices_added"] = 0
+    return V, F, vid, fid
+
+
+def _final_report(V, F, rep):
+    """The cleaned mesh's figures: open edges, counts, components, watertightness, area,
+    volume (positive when outward)."""
+    rep["open_boundary_edges"] = int(len(boundary_edges(F)))
+    rep["vertices"], rep["faces"] = int(len(V)), int(len(F))
+    rep["components"] = int(_vertex_components(F, len(V))[0])
+    rep["watertight"] = bool(is_watertight(F))
+    rep["area"] = float(_face_areas(V, F).sum())
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    ctr = V.mean(axis=0)
+    rep["volume"] = float(np.einsum("ij,ij->i", a - ctr, np.cross(b - ctr, c - ctr)).sum()
+                          / 6.0)
+
+
 def clean_mesh(V: np.ndarray, F: np.ndarray, *, min_area_rel: float = 1e-8,
                merge_tol_rel: float = 1e-7, min_component_area_frac: float = 0.01,
                remove_inner: bool = True, close_holes: bool = True,
@@ -319,79 +401,22 @@ def clean_mesh(V: np.ndarray, F: np.ndarray, *, min_area_rel: float = 1e-8,
         raise MeshError("mesh has zero extent (all vertices coincide)")
     vid = np.arange(len(V), dtype=np.int64)
     fid = np.arange(len(F), dtype=np.int64)
-
     # 1. merge duplicate vertices (first occurrence wins, exact position kept)
     rmap, rep["merged_vertices"] = _merge_vertices(V, merge_tol_rel * D)
     F = rmap[F]
-
     # 2. degenerate / tiny / duplicate faces
-    degen = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 2] == F[:, 0])
-    tiny = ~degen & (_face_areas(V, F) < min_area_rel * D * D)
-    rep["degenerate_faces"] = int(degen.sum())
-    rep["tiny_faces"] = int(tiny.sum())
-    keep = ~(degen | tiny)
-    F, fid = F[keep], fid[keep]
-    if len(F):
-        _, first = np.unique(_row_keys(np.sort(F, axis=1)), return_index=True)
-        dup_keep = np.zeros(len(F), dtype=bool)
-        dup_keep[first] = True
-        rep["duplicate_faces"] = int((~dup_keep).sum())
-        F, fid = F[dup_keep], fid[dup_keep]
-    else:
-        rep["duplicate_faces"] = 0
-    if len(F) == 0:
-        raise MeshError("every triangle is degenerate or smaller than the area threshold")
-
+    F, fid = _drop_bad_faces(V, F, fid, D, min_area_rel, rep)
     # 3. unreferenced vertices
     V, F, vid, n_unref = _compact(V, F, vid)
     unref_input = n_unref - rep["merged_vertices"]  # merged ones are counted above
-
-    # 4. small floating components
-    ncomp, lab = _vertex_components(F, len(V))
-    area = _face_areas(V, F)
-    comp_area = np.bincount(lab[F[:, 0]], weights=area, minlength=ncomp)
-    small = comp_area < min_component_area_frac * comp_area.sum()
-    drop = small[lab[F[:, 0]]]
-    rep["small_components"] = int(small.sum())
-    rep["small_component_faces"] = int(drop.sum())
-    F, fid = F[~drop], fid[~drop]
-
-    # 5. occluded inner triangles
-    if remove_inner and len(F):
-        shell = outer_face_mask(V, F, resolution=shell_resolution,
-                                band_cells=shell_band_cells)
-        rep["inner_faces"] = int((~shell).sum())
-        F, fid = F[shell], fid[shell]
-    else:
-        rep["inner_faces"] = 0
-    if len(F) == 0:
-        raise MeshError("no triangles left after removing small parts and inner faces")
+    # 4. small floating components, 5. occluded inner triangles
+    F, fid = _drop_small_components(V, F, fid, min_component_area_frac, rep)
+    F, fid = _drop_inner(V, F, fid, remove_inner, shell_resolution, shell_band_cells, rep)
     V, F, vid, n_unref2 = _compact(V, F, vid)
     rep["unreferenced_vertices"] = int(unref_input + n_unref2)
-
     # 6. close holes (on consistently oriented faces), then orient outward
-    F = _orient_outward(V, F)
-    if close_holes:
-        m0 = len(F)
-        V, F, nv, holes, nf = _close_holes(V, F, max_hole_edges)
-        vid = np.r_[vid, np.full(nv, -1, np.int64)]
-        fid = np.r_[fid, np.full(len(F) - m0, -1, np.int64)]
-        rep["holes_closed"], rep["hole_faces_added"], rep["hole_vertices_added"] = (
-            int(holes), int(nf), int(nv))
-        if nf:
-            F = _orient_outward(V, F)
-    else:
-        rep["holes_closed"] = rep["hole_faces_added"] = rep["hole_vertices_added"] = 0
-
-    rep["open_boundary_edges"] = int(len(boundary_edges(F)))
-    rep["vertices"], rep["faces"] = int(len(V)), int(len(F))
-    rep["components"] = int(_vertex_components(F, len(V))[0])
-    rep["watertight"] = bool(is_watertight(F))
-    rep["area"] = float(_face_areas(V, F).sum())
-    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    ctr = V.mean(axis=0)
-    rep["volume"] = float(np.einsum("ij,ij->i", a - ctr, np.cross(b - ctr, c - ctr)).sum()
-                          / 6.0)
+    V, F, vid, fid = _close_and_orient(V, F, vid, fid, close_holes, max_hole_edges, rep)
+    _final_report(V, F, rep)
     return CleanResult(V=np.ascontiguousarray(V), F=np.ascontiguousarray(F, dtype=np.int64),
                        orig_vid=np.ascontiguousarray(vid, dtype=np.int64),
                        orig_fid=np.ascontiguousarray(fid, dtype=np.int64), report=rep)
