@@ -337,6 +337,112 @@ class MorphResult:
     report: dict = field(default_factory=dict)
 
 
+class _Mover:
+    """Points carried by the volume field (:func:`morph_points`; the side of the template
+    skin by winding number unless given); how many fell back to the affine part, by
+    name, in ``fallback``."""
+
+    def __init__(self, system, fld, aff, skin_V, skin_F):
+        self.system, self.fld, self.aff = system, fld, aff
+        self.skin_V, self.skin_F = skin_V, skin_F
+        self.fallback = {}
+
+    def __call__(self, P, name, inside=None):
+        if inside is None:
+            inside = side_of(self.skin_V, self.skin_F, P)
+        Pn, nb = morph_points(self.system, self.fld, P, inside, affine=self.aff)
+        self.fallback[name] = nb
+        return Pn
+
+
+def _skin_nodes_off_skin(TV, TVn, skin_binding, U, skin_V, skin_F, mover: _Mover, snap_skin):
+    """How far the field leaves the skin-bound flesh nodes from the morphed skin (the skin
+    displacement at the node's projection p vs the field at the node); with ``snap_skin``
+    they take the skin displacement at p plus the field's change from p to the node (exact
+    for affine displacements; off by default: the coarse field misses thin lips and
+    eyelids, so snapped skin nodes would leave their inner neighbours behind and invert
+    tets). Returns ``(TVn, figures or None)``."""
+    sn, sf, sb = (np.asarray(x) for x in skin_binding)
+    Us = np.einsum("ki,kij->kj", sb, U[skin_F[sf]])
+    e = np.linalg.norm((TVn[sn] - TV[sn]) - Us, axis=1)
+    skin_err = {"median": float(np.median(e)), "p95": float(np.percentile(e, 95)),
+                "max": float(e.max())} if len(e) else None
+    if snap_skin:
+        Pp = np.einsum("ki,kij->kj", sb, skin_V[skin_F[sf]])
+        Dp = displacement(mover.system, mover.fld, Pp, np.ones(len(Pp), bool),
+                          affine=mover.aff)[0]
+        TVn[sn] = TVn[sn] + (Us - Dp)
+    return TVn, skin_err
+
+
+def _morph_muscles(muscles, mover: _Mover, muscle_factor):
+    """Every muscle's B-spline solid sampled, the samples carried by the field (all
+    muscles in one batch: one winding-number pass, one interpolation) and the lattice
+    refitted to them. Returns ``(lattices, refit rms per muscle)``."""
+    grids, Xs = [], []
+    for L, deg, per, kn in muscles:
+        L = np.asarray(L, np.float64)
+        prm = sample_grid(L.shape, deg, per, factor=muscle_factor)
+        grids.append(prm)
+        Xs.append(evaluate_grid(L, deg, per, kn, prm))
+    lats, rms = [], []
+    if Xs:
+        allX = np.concatenate([X.reshape(-1, 3) for X in Xs])
+        allY = mover(allX, "muscles")
+        o = 0
+        for (L, deg, per, kn), prm, X in zip(muscles, grids, Xs):
+            Y = allY[o:o + X[..., 0].size].reshape(X.shape)
+            o += X[..., 0].size
+            Ln = refit_lattice(Y, np.shape(L), deg, per, kn, prm)
+            Z = evaluate_grid(Ln, deg, per, kn, prm)
+            lats.append(Ln)
+            rms.append(float(np.sqrt(np.mean(np.sum((Z - Y) ** 2, axis=-1)))))
+    return lats, rms
+
+
+def _confine_muscles(lats, muscles, skin_V_new, skin_F, *, muscle_margin, muscle_check_res,
+                     muscle_factor):
+    """The field carries muscles that hug the skin (eyelids, lips) partly outside the
+    morphed skin: they are pulled back inside by ``muscle_margin``
+    (:func:`confine_lattices`). Returns ``(lattices, report)``."""
+    confine = {"margin_m": float(muscle_margin), "per_muscle": []}
+    prms = [confine_params(np.shape(L), per, muscle_check_res, factor=muscle_factor)
+            for L, deg, per, kn in muscles]
+    lats, pm = confine_lattices([(Ln,) + tuple(m[1:]) for Ln, m in zip(lats, muscles)], prms,
+                                skin_V_new, skin_F, margin=float(muscle_margin))
+    confine["per_muscle"] = pm
+    pm = confine["per_muscle"]
+    confine.update({k: sum(r[w][k2] for r in pm) for k, w, k2 in (
+        ("samples_outside_before", "before", "outside"), ("samples_outside_after", "after", "outside"),
+        ("samples_within_margin_after", "after", "within_margin"))})
+    confine["samples"] = sum(r["samples"] for r in pm)
+    confine["max_move_m"] = max(r["max_move_m"] for r in pm)
+    return lats, confine
+
+
+def _morph_report(U, q0, q1, skin_err, bones, rms, confine, fallback, t):
+    """The morph report: skin displacement, tet quality before / after, skin-node error,
+    bone flips and volume ratios, muscle refit and confinement, field fallbacks, timings."""
+    (CV, CVn, CF), (JV, JVn, JF) = bones
+    disp = np.linalg.norm(U, axis=1)
+    return {
+        "skin_displacement_m": {"max": float(disp.max()), "mean": float(disp.mean())},
+        "tets_before": q0, "tets_after": q1,
+        "skin_nodes_off_morphed_skin_m": skin_err,
+        "bones": {
+            "cranium_triangle_flips": triangle_flips(CV, CVn, CF),
+            "jaw_triangle_flips": triangle_flips(JV, JVn, JF),
+            "cranium_volume_ratio": signed_volume(CVn, CF) / signed_volume(CV, CF),
+            "jaw_volume_ratio": signed_volume(JVn, JF) / signed_volume(JV, JF),
+        },
+        "muscle_refit_rms_m": {"max": float(max(rms)) if rms else 0.0,
+                               "mean": float(np.mean(rms)) if rms else 0.0},
+        "muscles_confined": confine,
+        "points_outside_band": fallback,
+        "seconds": {k: round(v, 4) for k, v in t.items()},
+    }
+
+
 def morph(system: grid3d.GridSystem, skin_V, skin_F, skin_V_new, *, TV, TT, cranium, jaw,
           parts: dict | None = None, points: dict | None = None, muscles=(),
           skin_binding=None, snap_skin: bool = False, muscle_factor: int = 2,
@@ -378,35 +484,14 @@ def morph(system: grid3d.GridSystem, skin_V, skin_F, skin_V_new, *, TV, TT, cran
     t["solve"] = time.perf_counter() - t0
     parts = dict(parts or {})
     points = dict(points or {})
-    fallback = {}
-
-    def move(P, name, inside=None):
-        if inside is None:
-            inside = side_of(skin_V, skin_F, P)
-        Pn, nb = morph_points(system, fld, P, inside, affine=aff)
-        fallback[name] = nb
-        return Pn
-
+    move = _Mover(system, fld, aff, skin_V, skin_F)
     t1 = time.perf_counter()
     TV = np.asarray(TV, np.float64)
     TVn = move(TV, "tets", np.ones(len(TV), bool))
     skin_err = None
     if skin_binding is not None:
-        # skin-bound flesh nodes: how far the field leaves them from the morphed skin
-        # (the skin displacement at the node's projection p vs the field at the node)
-        sn, sf, sb = (np.asarray(x) for x in skin_binding)
-        Us = np.einsum("ki,kij->kj", sb, U[skin_F[sf]])
-        e = np.linalg.norm((TVn[sn] - TV[sn]) - Us, axis=1)
-        skin_err = {"median": float(np.median(e)), "p95": float(np.percentile(e, 95)),
-                    "max": float(e.max())} if len(e) else None
-        if snap_skin:
-            # the skin displacement at p plus the field's change from p to the node (exact
-            # for affine displacements). Measured on HM08 heads: many more inverted tets
-            # (the coarse field misses the thin lips and eyelids by up to ~1 cm, so snapped
-            # skin nodes leave their inner neighbours behind); off by default.
-            Pp = np.einsum("ki,kij->kj", sb, skin_V[skin_F[sf]])
-            Dp = displacement(system, fld, Pp, np.ones(len(Pp), bool), affine=aff)[0]
-            TVn[sn] = TVn[sn] + (Us - Dp)
+        TVn, skin_err = _skin_nodes_off_skin(TV, TVn, skin_binding, U, skin_V, skin_F, move,
+                                             snap_skin)
     CV, CF = cranium
     JV, JF = jaw
     CVn = move(CV, "cranium", np.ones(len(CV), bool))
@@ -415,64 +500,20 @@ def morph(system: grid3d.GridSystem, skin_V, skin_F, skin_V_new, *, TV, TT, cran
     prt = {k: move(np.asarray(v, np.float64), k, None) for k, v in parts.items()}
     t["interpolate"] = time.perf_counter() - t1
     t2 = time.perf_counter()
-    # all muscles' samples in one batch (one winding-number pass, one interpolation)
-    grids, Xs = [], []
-    for L, deg, per, kn in muscles:
-        L = np.asarray(L, np.float64)
-        prm = sample_grid(L.shape, deg, per, factor=muscle_factor)
-        grids.append(prm)
-        Xs.append(evaluate_grid(L, deg, per, kn, prm))
-    lats, rms = [], []
-    if Xs:
-        allX = np.concatenate([X.reshape(-1, 3) for X in Xs])
-        allY = move(allX, "muscles")
-        o = 0
-        for (L, deg, per, kn), prm, X in zip(muscles, grids, Xs):
-            Y = allY[o:o + X[..., 0].size].reshape(X.shape)
-            o += X[..., 0].size
-            Ln = refit_lattice(Y, np.shape(L), deg, per, kn, prm)
-            Z = evaluate_grid(Ln, deg, per, kn, prm)
-            lats.append(Ln)
-            rms.append(float(np.sqrt(np.mean(np.sum((Z - Y) ** 2, axis=-1)))))
+    lats, rms = _morph_muscles(muscles, move, muscle_factor)
     confine = None
     if muscle_margin is not None and lats:
-        # the field carries muscles that hug the skin (eyelids, lips) partly outside the
-        # morphed skin (3.8 % of the surface vertices on HM08 head 0; the template's own
-        # levator palpebrae lie mostly in the eye pockets): pull them back in
-        confine = {"margin_m": float(muscle_margin), "per_muscle": []}
-        prms = [confine_params(np.shape(L), per, muscle_check_res, factor=muscle_factor)
-                for L, deg, per, kn in muscles]
-        lats, pm = confine_lattices([(Ln,) + tuple(m[1:]) for Ln, m in zip(lats, muscles)], prms,
-                                    skin_V_new, skin_F, margin=float(muscle_margin))
-        confine["per_muscle"] = pm
-        pm = confine["per_muscle"]
-        confine.update({k: sum(r[w][k2] for r in pm) for k, w, k2 in (
-            ("samples_outside_before", "before", "outside"), ("samples_outside_after", "after", "outside"),
-            ("samples_within_margin_after", "after", "within_margin"))})
-        confine["samples"] = sum(r["samples"] for r in pm)
-        confine["max_move_m"] = max(r["max_move_m"] for r in pm)
+        lats, confine = _confine_muscles(lats, muscles, skin_V_new, skin_F,
+                                         muscle_margin=muscle_margin,
+                                         muscle_check_res=muscle_check_res,
+                                         muscle_factor=muscle_factor)
     t["muscles"] = time.perf_counter() - t2
     t3 = time.perf_counter()
     q0 = tets_core.quality(np.asarray(TV, np.float64), np.asarray(TT, np.int64))
     q1 = tets_core.quality(TVn, np.asarray(TT, np.int64))
     t["quality"] = time.perf_counter() - t3
     t["total"] = time.perf_counter() - t0
-    disp = np.linalg.norm(U, axis=1)
-    report = {
-        "skin_displacement_m": {"max": float(disp.max()), "mean": float(disp.mean())},
-        "tets_before": q0, "tets_after": q1,
-        "skin_nodes_off_morphed_skin_m": skin_err,
-        "bones": {
-            "cranium_triangle_flips": triangle_flips(CV, CVn, CF),
-            "jaw_triangle_flips": triangle_flips(JV, JVn, JF),
-            "cranium_volume_ratio": signed_volume(CVn, CF) / signed_volume(CV, CF),
-            "jaw_volume_ratio": signed_volume(JVn, JF) / signed_volume(JV, JF),
-        },
-        "muscle_refit_rms_m": {"max": float(max(rms)) if rms else 0.0,
-                               "mean": float(np.mean(rms)) if rms else 0.0},
-        "muscles_confined": confine,
-        "points_outside_band": fallback,
-        "seconds": {k: round(v, 4) for k, v in t.items()},
-    }
+    report = _morph_report(U, q0, q1, skin_err, ((CV, CVn, CF), (JV, JVn, JF)), rms, confine,
+                           move.fallback, t)
     return MorphResult(TV=TVn, cranium=CVn, jaw=JVn, parts=prt, points=pts, muscles=lats,
                        field=fld, report=report)
