@@ -129,12 +129,7 @@ def flesh_tets(skin, bones, *, edge_length_rel: float = 0.02, epsilon_rel: float
     TT : (T, 4) int64, positively oriented
     info : :class:`TetInfo` (``tmirror`` / ``tet_mirror`` set when symmetric)
     """
-    opt = FleshTetsOptions(edge_length_rel=edge_length_rel, epsilon_rel=epsilon_rel,
-                           stop_energy=stop_energy, num_opt_iter=num_opt_iter, simplify=simplify,
-                           coarsen=coarsen, num_threads=num_threads,
-                           min_dihedral_deg=min_dihedral_deg, peel_passes=peel_passes,
-                           label_tol_rel=label_tol_rel, mirror_size=mirror_size,
-                           loglevel=loglevel)
+    opt = FleshTetsOptions.pick(locals())   # the keyword arguments above
     t0 = time.perf_counter()
     SV, SF = _check_surface("skin", *skin)
     B = [_check_surface(f"bone {i}", *b) for i, b in enumerate(bones)]

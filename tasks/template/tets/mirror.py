@@ -151,12 +151,7 @@ def symmetric_flesh_tets(skin, bones, *, edge_length_rel: float = 0.02,
     :func:`flesh_tets`; the edge length and envelope are relative to the *whole* input's
     bounding-box diagonal, as there. ``info.tmirror`` and ``info.tet_mirror`` are set."""
     t0 = time.perf_counter()
-    opt = FleshTetsOptions(edge_length_rel=edge_length_rel, epsilon_rel=epsilon_rel,
-                           stop_energy=stop_energy, num_opt_iter=num_opt_iter, simplify=simplify,
-                           coarsen=coarsen, num_threads=num_threads,
-                           min_dihedral_deg=min_dihedral_deg, peel_passes=peel_passes,
-                           label_tol_rel=label_tol_rel, mirror_size=mirror_size,
-                           loglevel=loglevel)
+    opt = FleshTetsOptions.pick(locals())   # the keyword arguments above
     SV, SF = _check_surface("skin", *skin)
     B = [_check_surface(f"bone {i}", *b) for i, b in enumerate(bones)]
     mirrors = [surface_mirror(SV, SF)] + [surface_mirror(*b) for b in B]

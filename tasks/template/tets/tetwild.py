@@ -6,7 +6,7 @@ the input checks, the run itself, node compaction, the settings and the final re
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -174,6 +174,12 @@ class FleshTetsOptions:
     label_tol_rel: float | None = None
     mirror_size: float | None = None
     loglevel: int = 6
+
+    @classmethod
+    def pick(cls, values: dict) -> "FleshTetsOptions":
+        """The options out of a mapping that holds every field by name (a pipeline's
+        keyword arguments: its ``locals()``)."""
+        return cls(**{f.name: values[f.name] for f in fields(cls)})
 
     def label_tol(self, diag: float) -> float:
         """The boundary-labelling tolerance (metres) for an input of diagonal ``diag``."""
