@@ -8,7 +8,7 @@ Methods
     the permutations are serialisable; a restored solver solves by two sparse triangular
     solves and never refactorizes ``A``: one call of SuperLU's own ``gstrs`` when scipy has it
     (as fast as the live solve; ``to_arrays(factor_format="gstrs")`` stores the factor in its
-    layout so nothing is converted on restore), else ``spsolve_triangular`` (measured 2-10x
+    layout so nothing is converted on restore), else ``spsolve_triangular`` (several times
     slower than the live SuperLU solve, but far cheaper than refactorizing; wrapping the
     restored ``L``, ``U`` in SuperLU objects again costs more than one such solve). Best for surface meshes and 2D grids (fill ~ n log n).
 ``"cg-amg"``
@@ -18,8 +18,8 @@ Methods
 ``"cg-ilu"``
     Conjugate gradients preconditioned by an incomplete LU (``scipy.sparse.linalg.spilu``,
     SuperLU's ILUTP) — the scipy-only analogue of the paper's incomplete-Cholesky PCG.
-    Its factors serialise like ``"splu"``'s. ILUTP is not symmetric and, measured on 3D
-    Gibou grids, stalls CG for some drop tolerances (1e-3, 1e-4) while 1e-2 works; if CG
+    Its factors serialise like ``"splu"``'s. ILUTP is not symmetric and, on 3D Gibou
+    grids, stalls CG for some drop tolerances while others work; if CG
     stalls the solve falls back to Jacobi-preconditioned CG (always SPD, slow).
 
 The CG methods work on the Jacobi-scaled matrix ``D^-1/2 A D^-1/2`` (Gibou conditions put
@@ -178,8 +178,7 @@ class SPDSolver:
     def _gstrs_solve(self, pb):
         """Both triangular solves of a restored factor in one call of SuperLU's ``gstrs``
         (what ``spsolve_triangular`` calls, without its per-call copies, diagonal edits and
-        index casts: measured 0.17 s instead of 2.0 s for a 17M-non-zero 3D grid factor, 3
-        right-hand sides). ``gstrs`` takes the factor as SuperLU stores it: the diagonal of
+        index casts, which dominate for a large 3D grid factor). ``gstrs`` takes the factor as SuperLU stores it: the diagonal of
         ``U`` on ``L``'s diagonal (``L`` unit lower), ``U`` strictly upper. Returns ``None``
         when this scipy has no such entry point (then the caller uses spsolve_triangular)."""
         if getattr(self, "_gs", None) is None:

@@ -230,10 +230,9 @@ def retract(SV, SF, X, F, side: int, *, margin: float = 5e-4, passes: int = 10, 
     crossing, moves to the mean of its neighbours (the umbrella operator), repeated up to
     ``passes`` times until nothing is across and nothing crosses. This is the fallback
     for a thin process of a part straddling a thin skin fold, which the dents of
-    :func:`separate` push from both sides without converging (HM08 head 7008: a process
-    of the jaw in a channel of skin between the cheek and the mouth bag, 12 edge
-    crossings after 20 passes; retracted in 3 passes, 11 vertices moved at most 4.5 mm
-    from the dented state, 2.5 mm from the morphed jaw).
+    :func:`separate` push from both sides without converging (a process of the jaw in a
+    channel of skin between the cheek and the mouth bag); a few passes move a few vertices
+    a little.
     Returns ``(X_new, passes_run, (samples_across, edge_crossings))``."""
     X = np.asarray(X, np.float64).copy()
     F = np.asarray(F, np.int64)

@@ -55,9 +55,8 @@ def collisions(ctx, morphed_skin: Ref, cranium: Ref, jaw: Ref, parts: Ref,
         P = dict(ctx.store.load_arrays(parts))
         for k in PART_KEYS:
             if f"{k}_V" in P:
-                # teeth: more passes (measured on HM08 heads 0/1: the upper incisors'
-                # edge sits in a slot of the mouth bag narrower than itself; 40 passes
-                # reach 0 samples across where 20 left 1)
+                # teeth: more passes (the upper incisors' edge sits in a slot of the
+                # mouth bag narrower than itself and clears it slowly)
                 teeth = k.startswith("teeth")
                 X, report[k] = core.separate(SV, SF, P[f"{k}_V"], P[f"{k}_F"], margin=m,
                                              max_iter=TEETH_MAX_ITER if teeth else 20,

@@ -33,14 +33,13 @@ def lid_push(TV, TT, SV, SF, lift, delta: float, *, region=None, exclude_nodes=(
     side its normal faces away from: the upper lid up, the lower lid down) instead of
     along its own normal, and lifted vertices whose normal is within 17 degrees of
     perpendicular to ``axis`` are left to the harmonic extension (normals vary fast
-    over a lid margin; pushing each vertex along its own normal was measured to fold
-    the skin on HM08 head 1). With ``max_fold_deg``: where a skin triangle of the opened
+    over a lid margin; pushing each vertex along its own normal folds the skin there).
+    With ``max_fold_deg``: where a skin triangle of the opened
     skin turns by more than that against the closed one (a fold), the push of the lifted
     vertices within two rings of it is halved, up to ``fold_iters`` times; only triangles
     whose smallest altitude is at least ``fold_min_altitude`` times ``delta`` count (a
-    sliver of the lid margin, 0.2 mm across, turns by 60-170 degrees under any push that
-    varies over it: on HM08 head 7006 all 40 folds were such slivers, and halving the
-    push around them left the lids 0.35 mm apart instead of 1.4 mm). Returns
+    sliver of the lid margin turns far under any push that varies over it, and halving
+    the push around such slivers would leave the lids hardly apart). Returns
     ``(nodes (k,), node_disp (k, 3), skin_disp (n_s, 3))`` (zero off ``region``)."""
     from scipy.spatial import cKDTree
 
@@ -61,9 +60,9 @@ def lid_push(TV, TT, SV, SF, lift, delta: float, *, region=None, exclude_nodes=(
     else:
         D[lift] = -float(delta) * N[lift]
     if taper > 0 and (~lift).any():
-        # optional fade-out towards the ends of the lifted region (off by default: on the
-        # HM08 lids the margin's own non-lifted vertices are < 1 mm away, so this taper
-        # all but cancels the push)
+        # optional fade-out towards the ends of the lifted region (off by default: a lid
+        # margin's own non-lifted vertices are very close, so this taper all but cancels
+        # the push)
         d, _ = cKDTree(SV[~lift]).query(SV[lift])
         D[lift] *= np.clip(d / (taper * float(delta)), 0.0, 1.0)[:, None]
     moved = lift.copy()
@@ -103,8 +102,8 @@ def lid_push(TV, TT, SV, SF, lift, delta: float, *, region=None, exclude_nodes=(
         if max_fold_deg is None:
             break
         # the opened skin must not fold: where a triangle turns by more than
-        # ``max_fold_deg`` (a lid crease pushed 1.5 mm next to skin that hardly moves,
-        # measured on HM08 head 1), the push of the lifted vertices around it is halved
+        # ``max_fold_deg`` (a lid crease pushed next to skin that hardly moves), the push
+        # of the lifted vertices around it is halved
         bad = counts & (np.einsum("ij,ij->i", N0, face_normals(SV + D))
                         < np.cos(np.deg2rad(max_fold_deg)))
         if not bad.any():
@@ -138,8 +137,8 @@ def facing_partners(SV, SF, idx, gap: float, *, iters: int = 14, min_facing: flo
     the ray), the three vertices of the skin triangle it re-enters through, when that
     triangle faces back (its normal against the ray's by more than ``min_facing``).
     :func:`fusion_risk` is one-sided: across an eyelid slit the facing lid's own normals
-    often miss the other lid (measured on HM08 head 1: none of the 22 lid vertices at risk
-    had a facing vertex at risk), so lifting only the vertices at risk moved one lid.
+    often miss the other lid (the lid facing the vertices at risk may have none at risk
+    itself), so lifting only the vertices at risk would move one lid.
     Returns ``(n_s,) bool``."""
     SV = np.asarray(SV, np.float64)
     SF = np.asarray(SF, np.int64)

@@ -5,8 +5,9 @@ lips with four skin nodes, well shaped opened, a sliver after closing the mouth)
 free for the smoothing, and the peel cannot take a tet the boundary would pinch at.
 
 Pure core. :func:`repair_slivers` hill-climbs over the tets under the threshold with three
-kinds of local operation (and a last-resort peel), each accepted only when it raises the minimum score (minimum
-dihedral angle; inverted counts as -1) of the tets it replaces or moves:
+kinds of local operation (and a last-resort peel), each accepted only when it raises the
+minimum score (minimum dihedral angle; inverted counts as -1) of the tets it replaces or
+moves:
 
 * **edge removal** (:func:`_edge_removal`): the tets around one edge of the sliver are
   replaced by the two fans ``a + T`` / ``b + T`` over a triangulation ``T`` of the edge's

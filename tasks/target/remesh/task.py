@@ -48,27 +48,23 @@ from anatomorph.tasks.target.remesh import core
 from anatomorph.tasks.template.tets import core as tets_core
 from anatomorph.tasks.template.tets.task import outputs, vtu_bytes
 
-#: fTetWild settings for the per-target remesh (bench/end_to_end.py, HM08 head 0, one
-#: fTetWild thread): 7 mm edge, envelope 4e-3 of the bounding-box diagonal (~1.5 mm),
-#: 10 optimisation passes: ~130 CPU-s, 45k tets, 0 inverted, min dihedral 13.2 deg. The
-#: template's 2e-3 envelope and 20 passes (+ 8 threads) took ~200 CPU-s (1034 s wall on
-#: the shared box). fTetWild's time is set mostly by the envelope. The envelope is 3e-3
-#: (~1.1 mm): at 4e-3, fTetWild's flesh fell short of the thin lower lid by up to 3.2 mm
-#: on HM08 head 7003 (its right palpebral orbicularis oculi: 0.866-1.000 of the surface
-#: within 1 mm of the flesh over 7 remeshes, 2 under the rule of 0.90); at 3e-3
-#: 0.993-1.000 over 4 (bench/models.py), for ~1.6x fTetWild time (bench/end_to_end.py).
+#: fTetWild settings for the per-target remesh: a 7 mm edge and 10 optimisation passes;
+#: fTetWild's time is set mostly by the envelope. The envelope (relative to the bounding-
+#: box diagonal) is the widest whose flesh still reaches the thin lower lid, so the
+#: palpebral orbicularis oculi stays inside the flesh (bench/models.py checks it;
+#: bench/end_to_end.py times it).
 DEFAULT_EDGE_MM = 7.0
 DEFAULT_EPSILON_REL = 3e-3
 DEFAULT_OPT_ITER = 10
 DEFAULT_OPEN_DEG = 3.0
 SKIN, CRANIUM, JAW = 1, 2, 3
 #: the lips' slit opened during the remesh reaches this far behind the front of the
-#: incisors (mm, canonical), i.e. to the mouth corners: at 2 mm (only in front of the
-#: incisors) 1-10 lip gaps per head stayed bridged by flesh 3-6 mm from the corners
-#: (bench/models.py: bridged lip gaps on the creature and a real head went to 0-1 at 12 mm)
+#: incisors (mm, canonical), i.e. to the mouth corners: opened only in front of the
+#: incisors, lip gaps near the corners stay bridged by flesh (bench/models.py counts the
+#: bridged lip gaps)
 LIPS_BEHIND_MM = 12.0
-#: the canonical frame's up direction (HM08 canonical: mouth at y = -47 mm, eyes at
-#: y = +12..17 mm, the face towards +x): the eyelids are pushed apart along it
+#: the canonical frame's up direction (mouth below the eyes along +y, the face towards
+#: +x): the eyelids are pushed apart along it
 CANONICAL_UP = (0.0, 1.0, 0.0)
 
 
@@ -196,8 +192,8 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
             lid_region = eyelid_region(SV, eyes, eyelid_margin_mm * 1e-3)
         if lips and "teeth_upper_V" in P and "teeth_lower_V" in P:
             # the lips' slit is opened like the lids (the old tets span both lips, so the
-            # jaw opening alone moves both alike): bench/models.py mouth probes fused on
-            # HM08 7004 / 7000, 72 / 151 -> 7 / 151 and 16 / 115 -> 3 / 115
+            # jaw opening alone moves both alike; bench/models.py counts the mouth probes
+            # that stay fused)
             mr = mouth_region(SV, (P["teeth_upper_V"], P["teeth_lower_V"]),
                               behind_m=lips_behind_mm * 1e-3)
             if template_skin is not None and template_landmarks is not None:

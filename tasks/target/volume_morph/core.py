@@ -30,12 +30,11 @@ template position).
   tets: the samples are points of the solid, not control points (which can lie outside
   the flesh, where the field has its kink).
 - Muscles inside the flesh (``muscle_margin``, :func:`confine_lattices`): the refitted
-  solids that come out outside the morphed skin or closer than the margin (HM08 heads
-  0/1: 3.8 / 4.0 % of the surface-mesh vertices, most of them the levator palpebrae,
-  which lie in the template's own eye pockets) are pulled back in by refitting to
-  samples moved inside along the skin normal, then by moving control points directly
-  where the least-squares fit cannot (0 surface vertices outside after, largest sample
-  move 4.1 mm). A target's skin is not mirror symmetric, so no left/right pairing is
+  solids that come out outside the morphed skin or closer than the margin (a few
+  percent of the surface-mesh vertices, most of them the levator palpebrae, which lie in
+  the template's own eye pockets) are pulled back in by refitting to samples moved
+  inside along the skin normal, then by moving control points directly where the
+  least-squares fit cannot (none left outside after). A target's skin is not mirror symmetric, so no left/right pairing is
   imposed.
 """
 

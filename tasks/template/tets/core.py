@@ -34,8 +34,7 @@ Pipeline (:func:`flesh_tets`)
 
 Exactly mirror-symmetric tets (``symmetric=True``, :func:`symmetric_flesh_tets`)
 ------------------------------------------------------------------------------
-fTetWild is not symmetric (nodes ~1.5e-2 of the head size off their mirror images at
-7 mm), so a symmetric activation would give an asymmetric simulation. When the skin and
+fTetWild is not symmetric (its nodes lie well off their mirror images), so a symmetric activation would give an asymmetric simulation. When the skin and
 every bone are exactly mirror symmetric about Z = 0 (the template is: mirror tables),
 only the Z >= 0 half is meshed and mirrored:
 
