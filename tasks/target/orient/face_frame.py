@@ -305,6 +305,17 @@ def frame_from_face(V: np.ndarray, F: np.ndarray, models, *, n_samples: int = 40
             pr = face_prior(V, F, similarity(R, s, o2), models)
     g = _guards(pr.points, n, p0, pr.score)
     det.update(g)
+    reasons = _guard_reasons(g, min_face_score, max_mirror_rel, max_midline_rel, eye_mouth_range)
+    if reasons:
+        return FaceFrame(None, det, "; ".join(reasons))
+
+    o = _published_frame(V, F, S, tree, pr, R, s, p0, n, g, det, seed)
+    return FaceFrame(o, det)
+
+
+def _guard_reasons(g: dict, min_face_score, max_mirror_rel, max_midline_rel, eye_mouth_range) -> list[str]:
+    """Why the face seen is not a clear, mirror-symmetric face of human proportions (rule
+    5); empty when every guard holds."""
     reasons = []
     if not g["face_score"] >= min_face_score:
         reasons.append(f"face evidence {g['face_score']:.2f} < {min_face_score:g}")
@@ -317,10 +328,13 @@ def frame_from_face(V: np.ndarray, F: np.ndarray, models, *, n_samples: int = 40
     if not (eye_mouth_range[0] <= g["eye_mouth_ratio"] <= eye_mouth_range[1]):
         reasons.append(f"eye spacing / eyes-to-mouth {g['eye_mouth_ratio']:.2f} outside "
                        f"{eye_mouth_range[0]:g}-{eye_mouth_range[1]:g}")
-    if reasons:
-        return FaceFrame(None, det, "; ".join(reasons))
+    return reasons
 
-    # the published frame: origin at the profile's nose tip
+
+def _published_frame(V, F, S, tree, pr, R, s, p0, n, g, det, seed) -> Orientation:
+    """The published frame: origin at the nose tip of the profile in the found symmetry
+    plane (the detector's nose tip only picks the profile point), with its figures added
+    to ``det``."""
     P, _, _ = profile_loop(V, F, p0, n, n=800)
     nose = pr.points[MEDIAPIPE_INDEX["nose_tip"]]
     if not np.isfinite(nose).all():
@@ -342,4 +356,4 @@ def frame_from_face(V: np.ndarray, F: np.ndarray, models, *, n_samples: int = 40
                     plane_point=tip.copy(), plane_normal=R[2].copy(), profile=prof,
                     nose_tip=tip.copy(), nose_tip_canonical=T[:3, :3] @ tip + T[:3, 3],
                     confidence=float(np.clip(g["face_score"], 0, 1)), details={})
-    return FaceFrame(o, det)
+    return o
