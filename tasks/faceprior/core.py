@@ -73,9 +73,9 @@ ROI_SCALE = 1.5
 #: index 33 is the subject's right outer eye corner, on the image's left in a frontal
 #: view). The usual indices of the Face Mesh topology; where several are in use (nose
 #: tip 1/4, subnasale 2/94, bridge 6/168/197, alar base 48/64/98/129, chin 152/175/199),
-#: the one with the least median error against the truth of 4 ICT and 4 generated HM08
-#: heads is kept (bench/faceprior.py --candidates): e.g. the chin is 175 (3.5 mm) rather
-#: than 152 (8.7 mm, the menton under the chin), the nose tip 4 (2.0 mm) rather than 1.
+#: the one nearest the ground truth of real and generated heads is kept
+#: (bench/faceprior.py --candidates): e.g. the chin is 175 rather than 152 (the menton,
+#: under the chin), the nose tip 4 rather than 1.
 MEDIAPIPE_INDEX = {
     "eye_outer_right": 33,
     "eye_inner_right": 133,
@@ -384,10 +384,10 @@ def face_prior(V: np.ndarray, F: np.ndarray, T_target_to_canonical: np.ndarray, 
         Camera swing from the frontal view (:func:`tasks.faceprior.render.camera`).
     supersample : (int, int)
         Anti-aliasing of the detector's and the crop's render (see
-        :func:`tasks.faceprior.render.render`). Measured on 4 ICT and 6 HM08 heads and
-        the cow in 24 orientations: 2x2 on the detector's small render keeps the cow's
-        best score at 0.15 (0.44 without); on the crop it changes the landmark errors
-        by < 0.1 mm (median 3.0 mm) at 2.5 times the time, so it is off there.
+        :func:`tasks.faceprior.render.render`). 2x2 on the detector's small render keeps
+        aliasing from making a face of a non-face (an animal's head scores higher
+        without it); on the crop it changes the landmarks by far less than their error
+        at several times the cost, so it is off there (bench/faceprior.py).
     normals : (n, 3) float64, optional
         Canonical-frame vertex normals, when evaluating many views of one frame.
 

@@ -30,39 +30,28 @@ from anatomorph.tasks.target.curves.rays import (  # noqa: F401
 
 #: the template's hard curves (moved by the 2D image method)
 EYE_CURVES = ("eye_upper_left", "eye_lower_left", "eye_upper_right", "eye_lower_right")
-#: top-of-head plane: this far (canonical m) behind the mean X of the outer eye corners.
-#: 0.0851 = head_top.x - eye_outer.x of the default template (anny 0.6.2 HM08, refined), so
-#: on the template the plane is the paper's X = head_top.x; on 12 HM08 heads the vertices of
-#: the template's curve lie 84.8 +- 3.0 mm behind the eye corners but 11.7 mm (mean) behind
-#: the detected head_top (bench/curves.py; the highest point slides on a flat crown).
+#: top-of-head plane: this far (canonical m) behind the mean X of the outer eye corners:
+#: head_top.x - eye_outer.x of the default template, so on the template the plane is the
+#: paper's X = head_top.x; on a target the eye corners place it better than the detected
+#: head_top, whose highest point slides on a flat crown (bench/curves.py measures it)
 TOP_HEAD_BEHIND_EYES = 0.0851
-#: *the plane's place between the back of the head and the eye corners: 0.5127 on the
-#: default template (where it gives the same plane as TOP_HEAD_BEHIND_EYES); on 16 HM08
-#: heads the template curve's mean X is predicted with a residual of 2.7 mm this way
-#: against 3.2 mm by the eye corners alone
+#: *the plane's place between the back of the head and the eye corners (on the default
+#: template it gives the same plane as TOP_HEAD_BEHIND_EYES; on other heads it follows
+#: the head's depth as well as the eye corners)
 TOP_HEAD_FRACTION = 0.5127
 TOP_HEAD_MAX_SHIFT = 0.015
 #: lower-jaw plane: how far (canonical m) below the mouth corners' height the jaw origin
-#: sits besides the width rule below; 0 = the paper's rule. (A fixed drop, or tying its X
-#: to the chin, changed the median distance to the HM08 ground truth by less than the
-#: spread between heads: 6.5 -> 5.1 mm on seeds 2000-2011.)
+#: sits besides the width rule below; 0 = the paper's rule (a fixed drop changed the
+#: result by less than the spread between heads)
 JAW_ORIGIN_DROP = 0.0
 #: *lower-jaw plane: the jaw origin also drops by this times the excess of the target's
 #: lower-face width (:func:`lower_face_width`) over the template's (measured on the
 #: template skin by :func:`build_template_curves`, stored in the template image as
-#: ``lower_face_width``, so the drop is exactly 0 on the template itself). Reason (bench/curves.py, 30 HM08 heads, seeds 1000-1029):
-#: the template's jaw curve carried to a head by vertex correspondence is planar to ~1 mm
-#: in a plane containing Z through the chin (best such plane: 1.05 mm median residual), but
-#: that plane rises more gently than the paper's (slope 0.27 +- 0.13 against 0.48 from the
-#: mouth corners; the template's own 0.52); the error sits in the back two thirds of the
-#: curve (our curve 5-10 mm above), not at the chin. The slope follows the jaw's shape, not
-#: the landmark heights: correlation with gender -0.70, head fat -0.49, the lower-face
-#: width -0.47, every landmark height or depth |r| <= 0.6 and no pair of them predicting it
-#: (leave-one-out sd 0.10-0.12 against 0.126); a wide, square lower face has a flatter,
-#: lower jaw border. Same rule on the template (drop 0 there, so the template's curve and
-#: the ground truth are unchanged) and on a target: jaw median 5.3 -> 2.7 mm on seeds
-#: 1000-1029 and 5.7 -> 2.5 mm on the independent seeds 2000-2029 (0.6 / 0.9: 3.1 / 2.5
-#: and 2.4 / 2.7 mm).
+#: ``lower_face_width``, so the drop is exactly 0 on the template itself). Reason: the
+#: template's jaw curve carried to a head lies in a plane through the chin that rises
+#: more gently than the paper's plane from the mouth corners; the slope follows the
+#: jaw's shape, not the landmark heights, and a wide, square lower face has a flatter,
+#: lower jaw border (bench/curves.py measures the jaw curve against HM08 ground truth)
 JAW_WIDTH_DROP = 0.75
 #: *the width drop is clipped to [-0.25, 0.5] x the mouth corners' height above the chin
 JAW_DROP_CLIP = (-0.25, 0.5)
