@@ -26,7 +26,7 @@ if not (_here / "tasks").is_dir() and (_here.parent / "tasks" / "steps.py").is_f
     # (an install copies them into this folder; see pyproject.toml's package-dir)
     __path__.append(str(_here.parent))
 
-_API = ("Result", "build_model", "rerun", "batch", "simulate", "build_template")
+_API = ("Result", "build_model", "rerun", "batch", "simulate", "rig", "build_template")
 __all__ = [*_API, "__version__"]
 
 

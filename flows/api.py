@@ -9,6 +9,7 @@ content-addressed cache, and publishes into the same output folders::
     res.folder, res.report["analysis"], res.warnings
     anatomorph.rerun(res.folder)                 # after editing landmarks.json / curves.json
     anatomorph.simulate(res.folder, "smile")     # -> Result of the simulation folder
+    anatomorph.rig(res.folder)                   # -> the blendshape rig, res.folder/rig/
     anatomorph.batch("scans/", "out", jobs=2)    # -> the batch summary (summary.json)
     anatomorph.build_template()                  # -> the template's artifact references
 
@@ -333,25 +334,10 @@ def simulate(folder: str | Path, preset: str | None = None, *,
     (``{muscle: 0..1}``, or a JSON file of them); writes ``folder/simulate/<label>/``
     (``anatomorph simulate``)."""
     from anatomorph.flows.simulate import export_simulation, simulate_model
-    from anatomorph.tasks.errors import AnatomorphError
     from anatomorph.tasks.simulation.simulate.task import load_activations_file
 
     folder = Path(folder)
-    store, outs, rec = resolve_target(folder, cache)
-    if "model_tets" not in outs:
-        if rec.get("until"):
-            raise AnatomorphError(f"{folder}: the model was built only until {rec.get('until')}; run "
-                                  "`anatomorph run SCAN` without --until first")
-        raise AnatomorphError(f"{folder}: the run record has no remeshed flesh (model_tets); run "
-                              f"`anatomorph rerun {folder}` first")
-    # the exported flesh (model/flesh.vtu: the remeshed, quality-checked tets) with the
-    # morphed muscles, skin and joint; no embedding given: template_embed computes the
-    # muscle embedding and skin binding of these tets (cached)
-    refs = {"tets_npz": outs["model_tets"], "muscles": outs["model_muscles"],
-            "skin": outs["surface_canonical"], "joint": outs["model_joint"]}
-    if "template_skin" in outs:
-        refs["cap_skin"] = outs["template_skin"]  # its is_cap field: the neck cap nodes
-    T = store.load_json(outs["orientation"])["T_canonical_to_target"]
+    store, refs, T = _model_refs(folder, cache)
     own = "activations"
     if isinstance(activations, (str, Path)):
         own = Path(activations).stem
@@ -371,6 +357,54 @@ def simulate(folder: str | Path, preset: str | None = None, *,
     report = json.loads(rep_path.read_text()) if rep_path.is_file() else {}
     return Result(name=label, folder=dest, report=report, warnings=list(report.get("warnings", [])),
                   needs_review=False, paths=_published(dest), seconds=round(seconds, 3))
+
+
+def rig(folder: str | Path, *, jaw_degs: Sequence[float] | None = None,
+        targets: Sequence[str] | None = None, cache: str | Path | None = None) -> Result:
+    """The blendshape rig of the model in ``folder`` (``anatomorph simulate OUT/<name>
+    --rig``): one quasistatic solve per preset, per muscle at full activation (paired
+    muscles: both sides, and each side) and per jaw angle (``jaw_degs``, default
+    :data:`flows.rig.JAW_DEGS`, inside the joint's range), each a cached ``simulate``
+    step; writes ``folder/rig/`` (``rig.glb`` with one morph target each, ``obj/``,
+    ``rig.json``, ``preview.png``), in the target's frame and units; ``targets``: only
+    these target names (a smaller rig). ``report``: rig.json
+    plus ``solves`` (per target: ran or reused, seconds of this call)."""
+    from anatomorph.flows.rig import JAW_DEGS, export_rig, rig_model
+
+    folder = Path(folder)
+    store, refs, T = _model_refs(folder, cache)
+    _say(f"anatomorph: rig of {folder}")
+    t0 = time.perf_counter()
+    res = rig_model(store, refs, jaw_degs=JAW_DEGS if jaw_degs is None else tuple(jaw_degs),
+                    targets=None if targets is None else list(targets),
+                    params={"simulate": {"to_target": T}}, mode="direct", say=_say)
+    dest = folder / "rig"
+    export_rig(store, res, dest)
+    seconds = time.perf_counter() - t0
+    report = dict(store.load_json(res["rig_json"]), solves=res["solves"])
+    return Result(name="rig", folder=dest, report=report, warnings=[], needs_review=False,
+                  paths=_published(dest), seconds=round(seconds, 3))
+
+
+def _model_refs(folder: Path, cache):
+    """(store, simulation refs, canonical -> target similarity) of a complete run's
+    model: the exported flesh (model/flesh.vtu: the remeshed, quality-checked tets) with
+    the morphed muscles, skin and joint; no embedding given, so ``template_embed``
+    computes the muscle embedding and skin binding of these tets (cached)."""
+    from anatomorph.tasks.errors import AnatomorphError
+
+    store, outs, rec = resolve_target(folder, cache)
+    if "model_tets" not in outs:
+        if rec.get("until"):
+            raise AnatomorphError(f"{folder}: the model was built only until {rec.get('until')}; run "
+                                  "`anatomorph run SCAN` without --until first")
+        raise AnatomorphError(f"{folder}: the run record has no remeshed flesh (model_tets); run "
+                              f"`anatomorph rerun {folder}` first")
+    refs = {"tets_npz": outs["model_tets"], "muscles": outs["model_muscles"],
+            "skin": outs["surface_canonical"], "joint": outs["model_joint"]}
+    if "template_skin" in outs:
+        refs["cap_skin"] = outs["template_skin"]  # its is_cap field: the neck cap nodes
+    return store, refs, store.load_json(outs["orientation"])["T_canonical_to_target"]
 
 
 def batch(folder: str | Path, out: str | Path, *, jobs: int | None = None, cache: str | Path | None = None,

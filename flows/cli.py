@@ -47,7 +47,17 @@ def cmd_rerun(args) -> int:
 
 
 def cmd_simulate(args) -> int:
-    """``anatomorph simulate OUT/<name> --preset P | --activations FILE [--jaw DEG]``."""
+    """``anatomorph simulate OUT/<name> --preset P | --activations FILE [--jaw DEG] | --rig``."""
+    if args.rig:
+        if args.preset or args.activations or args.jaw is not None:
+            raise AnatomorphError("--rig makes every preset, muscle and jaw target; it takes no "
+                                  "--preset, --activations or --jaw")
+        res = api.rig(args.folder, cache=args.cache)
+        r = res.report
+        print(f"anatomorph: rig of {r['n_targets']} morph targets ({r['n_solves']} solves) in "
+              f"{res.seconds:.1f} s; rig.glb {r['glb_bytes'] / 1e6:.1f} MB")
+        print(f"outputs: {res.folder}")
+        return EXIT_OK
     res = api.simulate(args.folder, args.preset or None, activations=args.activations, jaw_deg=args.jaw,
                        cache=args.cache)
     print(f"anatomorph: simulated in {res.seconds:.1f} s")
@@ -308,6 +318,11 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--activations", metavar="FILE", default=None,
                     help="JSON {muscle name: activation in [0, 1]} (or {\"activations\": {...}, \"jaw_deg\": x})")
     sm.add_argument("--jaw", metavar="DEG", type=float, default=None, help="jaw rotation in degrees (opening > 0)")
+    sm.add_argument("--rig", action="store_true",
+                    help="a blendshape rig instead: every preset, every muscle at full activation (paired "
+                         "muscles: both sides, _left, _right) and the jaw at 5, 10, 20 degrees, one solve "
+                         "each (cached), as OUT/<name>/rig/rig.glb (glTF morph targets), rig/obj/*.obj, "
+                         "rig/rig.json, rig/preview.png")
     sm.set_defaults(func=cmd_simulate)
     t = sub.add_parser("template", help="build or describe the default anatomical template",
                        description="The default anatomical template, built once from the pinned sources "

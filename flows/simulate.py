@@ -59,6 +59,19 @@ def embedding(refs: Mapping[str, Ref], params: Mapping[str, Mapping[str, Any]] |
     return {"embed": e["embed"], "embed_report": e["report"]}
 
 
+def simulate_one(refs: Mapping[str, Ref], emb: Mapping[str, Ref], label: str, activations: dict,
+                 jaw_deg: float, params: Mapping[str, Mapping[str, Any]] | None = None) -> dict:
+    """One ``simulate`` step: the model ``refs`` with its embedding ``emb``
+    (:func:`embedding`) under ``activations`` and ``jaw_deg``. Every caller (a preset,
+    ``all``, the rig) goes through here, so the same label and load are the same
+    cached step."""
+    sp = dict((params or {}).get("simulate", {}))
+    return simulate(tets_npz=refs["tets_npz"], embed=emb["embed"], embed_report=emb["embed_report"],
+                    joint=refs["joint"], skin=refs["skin"], muscles=refs.get("muscles"),
+                    cap_skin=refs.get("cap_skin"), activations=activations,
+                    jaw_deg=float(jaw_deg), label=label, **sp)
+
+
 def simulate_steps(refs: Mapping[str, Ref], preset: str | None, *, activations: dict | None = None,
                    jaw_deg: float | None = None,
                    params: Mapping[str, Mapping[str, Any]] | None = None) -> dict:
@@ -67,10 +80,7 @@ def simulate_steps(refs: Mapping[str, Ref], preset: str | None, *, activations: 
     sp = dict(params.get("simulate", {}))
 
     def one(name, acts, jaw):
-        return simulate(tets_npz=refs["tets_npz"], embed=emb["embed"], embed_report=emb["embed_report"],
-                        joint=refs["joint"], skin=refs["skin"], muscles=refs.get("muscles"),
-                        cap_skin=refs.get("cap_skin"), activations=acts,
-                        jaw_deg=float(jaw), label=name, **sp)
+        return simulate_one(refs, emb, name, acts, jaw, params)
 
     if preset == "all":
         out = {}

@@ -30,11 +30,11 @@ def _muscles(store, outs):
     return store.put_json({"frame": "canonical, metres", "muscles": [m.to_json() for m in ms]})
 
 
-def build_coarse(store):
+def coarse_model(store):
     """The coarse template of tests/_session.py (``coarse_template``: the same calls, so
-    they are cache hits there) plus joint, muscles, 16 mm tets, embedding, and four
-    presets simulated."""
-    from anatomorph.flows.simulate import embedding, simulate_steps
+    they are cache hits there) plus joint, the TEST_MUSCLES, 16 mm tets and embedding:
+    the simulation refs (tests/rig builds its rig on them)."""
+    from anatomorph.flows.simulate import embedding
     from anatomorph.tasks.steps import run_context
     from anatomorph.tasks.sources.task import pin_params, sources
     from anatomorph.tasks.template.bones.task import template_bones
@@ -53,6 +53,16 @@ def build_coarse(store):
                              edge_length_mm=16.0, epsilon_rel=4e-3, num_opt_iter=10)
         refs = dict(outs, tets_npz=tets["tets_npz"], muscles=_muscles(store, outs))
         refs.update(embedding(refs))
+    return refs
+
+
+def build_coarse(store):
+    """:func:`coarse_model` and four presets simulated on it."""
+    from anatomorph.flows.simulate import simulate_steps
+    from anatomorph.tasks.steps import run_context
+
+    refs = coarse_model(store)
+    with run_context(store, "template-coarse", mode="direct"):
         res = {p: simulate_steps(refs, p) for p in ("neutral", "smile", "brow_raise", "jaw_open")}
     return refs, res
 

@@ -1,0 +1,137 @@
+"""Blendshape rig flow: every preset, every muscle at full activation (paired muscles
+both sides and each side) and the jaw at a few angles, each one quasistatic solve from
+rest, gathered into ``rig/rig.glb`` (one glTF morph target each), ``rig/obj/*.obj``,
+``rig/rig.json`` and ``rig/preview.png``. Wiring only.
+
+Each target is a ``simulate`` step (:func:`flows.simulate.simulate_one`) with exactly the
+arguments ``anatomorph simulate --preset P`` gives it for a preset, so a preset's solve
+and its rig target are one cached step, and a second rig reuses every solve. Targets with
+the same load (a muscle target equal to a preset, e.g. ``frontalis`` and ``brow_raise``)
+share one solve (:func:`tasks.simulation.rig.core.rig_targets`, ``same_as``). The rest
+pose is the ``neutral`` preset's skin (the rig's neutral mesh, in the same frame as every
+target).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Callable, Mapping, Sequence
+
+from anatomorph.tasks.store import Ref, Store
+
+#: jaw angles (degrees) of the rig's jaw targets; those outside the joint's range are left out
+JAW_DEGS = (5.0, 10.0, 20.0)
+
+
+def rig_plan(store: Store, refs: Mapping[str, Ref], *, jaw_degs=JAW_DEGS) -> list[dict]:
+    """The rig's targets (:func:`tasks.simulation.rig.core.rig_targets`) for a model:
+    the presets of ``templates/presets/``, the muscles of ``templates/muscles.json``, the
+    jaw angles inside the range of the model's joint."""
+    from anatomorph.tasks.simulation.rig.core import rig_targets
+    from anatomorph.tasks.simulation.simulate.task import list_presets, load_preset
+    from anatomorph.tasks.template.muscles.task import load_table
+
+    presets = {n: load_preset(n) for n in list_presets()}
+    muscles = [(m["name"], bool(m.get("paired", False))) for m in load_table()["muscles"]]
+    joint = store.load_json(refs["joint"])
+    return rig_targets(presets, muscles, jaw_degs, joint.get("range_deg", (0.0, 30.0)))
+
+
+def rig_steps(store: Store, refs: Mapping[str, Ref], *, jaw_degs=JAW_DEGS,
+              targets: Sequence[str] | None = None,
+              params: Mapping[str, Mapping[str, Any]] | None = None,
+              say: Callable[[str], None] | None = None) -> dict:
+    """Solve every target (one line per target through ``say``) and assemble the rig;
+    ``targets``: only these (names of :func:`rig_plan`, in its order; a target sharing
+    a solve with one left out still gets that solve). Returns the ``rig`` step's Refs
+    plus ``"plan"`` (the targets) and ``"solves"`` ({target: {"status", "seconds"}})."""
+    from anatomorph.flows.simulate import embedding, simulate_one
+    from anatomorph.tasks.errors import InputError
+    from anatomorph.tasks.simulation.rig.task import rig
+    from anatomorph.tasks.simulation.simulate.task import load_preset
+    from anatomorph.tasks.steps import current_run
+
+    say = say or (lambda m: None)
+    params = params or {}
+    full = rig_plan(store, refs, jaw_degs=jaw_degs)
+    by_name = {t["name"]: t for t in full}
+    if targets is not None:
+        unknown = [n for n in targets if n not in by_name]
+        if unknown:
+            raise InputError("rig targets", f"unknown target(s) {', '.join(unknown)}; known: "
+                                            f"{', '.join(by_name)}")
+        keep = set(targets)
+        plan = [t for t in full if t["name"] in keep]
+    else:
+        plan = full
+    if not plan:
+        raise InputError("rig targets", "no targets to make")
+    emb = embedding(refs, params)
+    rc = current_run()
+    n0 = load_preset("neutral")
+    neutral = simulate_one(refs, emb, "neutral", n0["activations"], n0["jaw_deg"], params)
+    solved: dict[str, dict] = {}  # solve name -> simulate Refs
+    out: dict[str, dict] = {}
+    solves: dict[str, dict] = {}
+    width = max(len(t["name"]) for t in plan)
+    for i, t in enumerate(plan, 1):
+        tag = f"  rig [{i:>{len(str(len(plan)))}}/{len(plan)}] {t['name']:<{width}}"
+        src = by_name[t["same_as"] or t["name"]]
+        if src["name"] in solved:
+            out[t["name"]] = solved[src["name"]]
+            solves[t["name"]] = {"status": f"same solve as {src['name']}", "seconds": 0.0}
+            say(f"{tag}  same solve as {src['name']}")
+            continue
+        t0 = time.perf_counter()
+        n_ev = len(rc.events)
+        res = simulate_one(refs, emb, src["name"], src["activations"], src["jaw_deg"], params)
+        solved[src["name"]] = out[t["name"]] = res
+        ev = [e for e in rc.events[n_ev:] if e.step == "simulate"]
+        status = ev[-1].status if ev else "ran"
+        sec = time.perf_counter() - t0
+        solves[t["name"]] = {"status": status, "seconds": round(sec, 3)}
+        rep = store.load_json(res["report"])
+        via = "" if src is t else f"  (the solve of {src['name']})"
+        say(f"{tag}  {status:<6} {sec:7.1f} s  {rep.get('newton_iterations', 0):>3} Newton its  "
+            f"max {rep.get('skin_max_displacement_mm', 0.0):5.1f} mm{via}")
+    order = [t["name"] for t in plan]
+    sp = dict(params.get("simulate", {}))
+    res = rig(neutral=neutral["skin"], skins={n: out[n]["skin"] for n in order},
+              reports={n: out[n]["report"] for n in order}, order=order, targets=plan,
+              to_target=sp.get("to_target"), **dict(params.get("rig", {})))
+    return dict(res, plan=plan, solves=solves)
+
+
+def rig_model(store: Store, refs: Mapping[str, Ref], *, jaw_degs=JAW_DEGS,
+              targets: Sequence[str] | None = None, params: Mapping[str, Mapping[str, Any]] | None = None, mode: str = "direct",
+              say: Callable[[str], None] | None = None) -> dict:
+    """:func:`rig_steps` outside any Prefect flow (``mode`` as in
+    :func:`tasks.steps.run_context`)."""
+    from anatomorph.tasks.steps import run_context
+
+    with run_context(store, "simulate", mode=mode):
+        return rig_steps(store, refs, jaw_degs=jaw_degs, targets=targets, params=params, say=say)
+
+
+def export_rig(store: Store, res: Mapping, out_dir) -> list:
+    """Write a :func:`rig_model` result into ``out_dir``: ``rig.glb``, ``rig.json``,
+    ``preview.png``, ``obj/<target>.obj`` and ``obj/neutral.obj``. Returns the paths."""
+    from pathlib import Path
+
+    from anatomorph.tasks.store import atomic_write_bytes
+
+    out = Path(out_dir)
+    names = {"glb": "rig.glb", "rig_json": "rig.json", "preview": "preview.png"}
+    written = []
+    old = out / "obj"
+    if old.is_dir():  # a rig of other targets before: no stale shapes left beside these
+        for p in old.glob("*.obj"):
+            p.unlink()
+    for k, v in res.items():
+        if not isinstance(v, Ref):
+            continue
+        p = out / (names[k] if k in names else f"{k}.obj")
+        p.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(p, store.get_bytes(v))
+        written.append(p)
+    return written
