@@ -360,14 +360,15 @@ def simulate(folder: str | Path, preset: str | None = None, *,
 
 
 def rig(folder: str | Path, *, jaw_degs: Sequence[float] | None = None,
-        targets: Sequence[str] | None = None, cache: str | Path | None = None) -> Result:
+        targets: Sequence[str] | None = None, jobs: int = 1, cache: str | Path | None = None) -> Result:
     """The blendshape rig of the model in ``folder`` (``anatomorph simulate OUT/<name>
     --rig``): one quasistatic solve per preset, per muscle at full activation (paired
     muscles: both sides, and each side) and per jaw angle (``jaw_degs``, default
     :data:`flows.rig.JAW_DEGS`, inside the joint's range), each a cached ``simulate``
     step; writes ``folder/rig/`` (``rig.glb`` with one morph target each, ``obj/``,
     ``rig.json``, ``preview.png``), in the target's frame and units; ``targets``: only
-    these target names (a smaller rig). ``report``: rig.json
+    these target names (a smaller rig); ``jobs``: solves at once (worker processes).
+    ``report``: rig.json
     plus ``solves`` (per target: ran or reused, seconds of this call)."""
     from anatomorph.flows.rig import JAW_DEGS, export_rig, rig_model
 
@@ -376,7 +377,7 @@ def rig(folder: str | Path, *, jaw_degs: Sequence[float] | None = None,
     _say(f"anatomorph: rig of {folder}")
     t0 = time.perf_counter()
     res = rig_model(store, refs, jaw_degs=JAW_DEGS if jaw_degs is None else tuple(jaw_degs),
-                    targets=None if targets is None else list(targets),
+                    targets=None if targets is None else list(targets), jobs=int(jobs or 1),
                     params={"simulate": {"to_target": T}}, mode="direct", say=_say)
     dest = folder / "rig"
     export_rig(store, res, dest)

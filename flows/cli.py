@@ -52,7 +52,7 @@ def cmd_simulate(args) -> int:
         if args.preset or args.activations or args.jaw is not None:
             raise AnatomorphError("--rig makes every preset, muscle and jaw target; it takes no "
                                   "--preset, --activations or --jaw")
-        res = api.rig(args.folder, cache=args.cache)
+        res = api.rig(args.folder, jobs=args.jobs, cache=args.cache)
         r = res.report
         print(f"anatomorph: rig of {r['n_targets']} morph targets ({r['n_solves']} solves) in "
               f"{res.seconds:.1f} s; rig.glb {r['glb_bytes'] / 1e6:.1f} MB")
@@ -323,6 +323,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "muscles: both sides, _left, _right) and the jaw at 5, 10, 20 degrees, one solve "
                          "each (cached), as OUT/<name>/rig/rig.glb (glTF morph targets), rig/obj/*.obj, "
                          "rig/rig.json, rig/preview.png")
+    sm.add_argument("--jobs", "-j", type=int, default=1, metavar="N",
+                    help="with --rig: solves run at once in worker processes (default 1; at most the cores)")
     sm.set_defaults(func=cmd_simulate)
     t = sub.add_parser("template", help="build or describe the default anatomical template",
                        description="The default anatomical template, built once from the pinned sources "

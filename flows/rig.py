@@ -37,14 +37,30 @@ def rig_plan(store: Store, refs: Mapping[str, Ref], *, jaw_degs=JAW_DEGS) -> lis
     return rig_targets(presets, muscles, jaw_degs, joint.get("range_deg", (0.0, 30.0)))
 
 
+def _solve(root: str, refs, emb, src: dict, params) -> tuple[dict, str, float]:
+    """One target's ``simulate`` step in a worker process (its own direct run on the
+    store at ``root``; the store's lock serialises two workers on the same key):
+    ``(refs, "ran" | "reused", seconds)``."""
+    from anatomorph.flows.simulate import simulate_one
+    from anatomorph.tasks.steps import run_context
+
+    t0 = time.perf_counter()
+    with run_context(Store(root), "simulate", mode="direct") as rc:
+        res = simulate_one(refs, emb, src["name"], src["activations"], src["jaw_deg"], params)
+        ev = [e for e in rc.events if e.step == "simulate"]
+    return res, (ev[-1].status if ev else "ran"), time.perf_counter() - t0
+
+
 def rig_steps(store: Store, refs: Mapping[str, Ref], *, jaw_degs=JAW_DEGS,
-              targets: Sequence[str] | None = None,
+              targets: Sequence[str] | None = None, jobs: int = 1,
               params: Mapping[str, Mapping[str, Any]] | None = None,
               say: Callable[[str], None] | None = None) -> dict:
-    """Solve every target (one line per target through ``say``) and assemble the rig;
-    ``targets``: only these (names of :func:`rig_plan`, in its order; a target sharing
-    a solve with one left out still gets that solve). Returns the ``rig`` step's Refs
-    plus ``"plan"`` (the targets) and ``"solves"`` ({target: {"status", "seconds"}})."""
+    """Solve every target (one line per target through ``say``, as each finishes) and
+    assemble the rig; ``targets``: only these (names of :func:`rig_plan`, in its order; a
+    target sharing a solve with one left out still gets that solve); ``jobs``: solves
+    run at once (worker processes; each solve uses one BLAS thread, so more jobs than
+    cores only compete). Returns the ``rig`` step's Refs plus ``"plan"`` (the targets)
+    and ``"solves"`` ({target: {"status", "seconds"}})."""
     from anatomorph.flows.simulate import embedding, simulate_one
     from anatomorph.tasks.errors import InputError
     from anatomorph.tasks.simulation.rig.task import rig
@@ -70,30 +86,53 @@ def rig_steps(store: Store, refs: Mapping[str, Ref], *, jaw_degs=JAW_DEGS,
     rc = current_run()
     n0 = load_preset("neutral")
     neutral = simulate_one(refs, emb, "neutral", n0["activations"], n0["jaw_deg"], params)
-    solved: dict[str, dict] = {}  # solve name -> simulate Refs
-    out: dict[str, dict] = {}
+    # each distinct load once, under the name of the first target that has it
+    users: dict[str, list[dict]] = {}
+    for t in plan:
+        users.setdefault(t["same_as"] or t["name"], []).append(t)
+    solved: dict[str, dict] = {}
     solves: dict[str, dict] = {}
     width = max(len(t["name"]) for t in plan)
-    for i, t in enumerate(plan, 1):
-        tag = f"  rig [{i:>{len(str(len(plan)))}}/{len(plan)}] {t['name']:<{width}}"
-        src = by_name[t["same_as"] or t["name"]]
-        if src["name"] in solved:
-            out[t["name"]] = solved[src["name"]]
-            solves[t["name"]] = {"status": f"same solve as {src['name']}", "seconds": 0.0}
-            say(f"{tag}  same solve as {src['name']}")
-            continue
-        t0 = time.perf_counter()
-        n_ev = len(rc.events)
-        res = simulate_one(refs, emb, src["name"], src["activations"], src["jaw_deg"], params)
-        solved[src["name"]] = out[t["name"]] = res
-        ev = [e for e in rc.events[n_ev:] if e.step == "simulate"]
-        status = ev[-1].status if ev else "ran"
-        sec = time.perf_counter() - t0
-        solves[t["name"]] = {"status": status, "seconds": round(sec, 3)}
+    done = [0]
+
+    def report(src_name: str, res: dict, status: str, sec: float) -> None:
+        solved[src_name] = res
         rep = store.load_json(res["report"])
-        via = "" if src is t else f"  (the solve of {src['name']})"
-        say(f"{tag}  {status:<6} {sec:7.1f} s  {rep.get('newton_iterations', 0):>3} Newton its  "
-            f"max {rep.get('skin_max_displacement_mm', 0.0):5.1f} mm{via}")
+        for j, t in enumerate(users[src_name]):
+            done[0] += 1
+            tag = f"  rig [{done[0]:>{len(str(len(plan)))}}/{len(plan)}] {t['name']:<{width}}"
+            if j:
+                solves[t["name"]] = {"status": f"same solve as {users[src_name][0]['name']}", "seconds": 0.0}
+                say(f"{tag}  same solve as {users[src_name][0]['name']}")
+                continue
+            solves[t["name"]] = {"status": status, "seconds": round(sec, 3)}
+            via = "" if t["name"] == src_name else f"  (the solve of {src_name})"
+            say(f"{tag}  {status:<6} {sec:7.1f} s  {rep.get('newton_iterations', 0):>3} Newton its  "
+                f"max {rep.get('skin_max_displacement_mm', 0.0):5.1f} mm{via}")
+
+    pending = list(users)
+    if jobs > 1 and len(pending) > 1 and rc.mode != "resolve":
+        import multiprocessing as mp
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+        ctx = mp.get_context("spawn")  # the parent may hold threads and Prefect state: no fork
+        with ProcessPoolExecutor(max_workers=min(int(jobs), len(pending)), mp_context=ctx) as pool:
+            futs = {pool.submit(_solve, str(store.root), dict(refs), emb, by_name[name], params): name
+                    for name in pending}
+            while futs:
+                fin, _ = wait(list(futs), return_when=FIRST_COMPLETED)
+                for f in sorted(fin, key=lambda f: pending.index(futs[f])):
+                    name = futs.pop(f)
+                    report(name, *f.result())
+    else:
+        for name in pending:
+            t0 = time.perf_counter()
+            n_ev = len(rc.events)
+            src = by_name[name]
+            res = simulate_one(refs, emb, name, src["activations"], src["jaw_deg"], params)
+            ev = [e for e in rc.events[n_ev:] if e.step == "simulate"]
+            report(name, res, ev[-1].status if ev else "ran", time.perf_counter() - t0)
+    out = {t["name"]: solved[t["same_as"] or t["name"]] for t in plan}
     order = [t["name"] for t in plan]
     sp = dict(params.get("simulate", {}))
     res = rig(neutral=neutral["skin"], skins={n: out[n]["skin"] for n in order},
@@ -103,14 +142,16 @@ def rig_steps(store: Store, refs: Mapping[str, Ref], *, jaw_degs=JAW_DEGS,
 
 
 def rig_model(store: Store, refs: Mapping[str, Ref], *, jaw_degs=JAW_DEGS,
-              targets: Sequence[str] | None = None, params: Mapping[str, Mapping[str, Any]] | None = None, mode: str = "direct",
+              targets: Sequence[str] | None = None, jobs: int = 1,
+              params: Mapping[str, Mapping[str, Any]] | None = None, mode: str = "direct",
               say: Callable[[str], None] | None = None) -> dict:
     """:func:`rig_steps` outside any Prefect flow (``mode`` as in
     :func:`tasks.steps.run_context`)."""
     from anatomorph.tasks.steps import run_context
 
     with run_context(store, "simulate", mode=mode):
-        return rig_steps(store, refs, jaw_degs=jaw_degs, targets=targets, params=params, say=say)
+        return rig_steps(store, refs, jaw_degs=jaw_degs, targets=targets, jobs=jobs, params=params,
+                         say=say)
 
 
 def export_rig(store: Store, res: Mapping, out_dir) -> list:

@@ -123,7 +123,9 @@ def test_second_rig_and_the_preset_reuse_every_solve(built):
 
     store, refs, outs, res, *_ = built
     lines = []
-    again = rig_model(store, refs, targets=TARGETS, say=lines.append)
+    # through the worker pool: the workers find every solve in the store
+    again = rig_model(store, refs, targets=TARGETS, jobs=2, say=lines.append)
+    assert len(lines) == len(TARGETS)
     assert all(s["status"] in ("reused", "same solve as brow_raise") for s in again["solves"].values())
     assert again["glb"] == res["glb"]
     # the preset command's solve is the rig's (same cached step): resolve mode computes nothing

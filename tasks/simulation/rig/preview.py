@@ -62,6 +62,6 @@ def preview_png(V0: np.ndarray, F: np.ndarray, shapes: Sequence[tuple[str, np.nd
     fig.colorbar(sm, ax=axes[0].tolist(), shrink=0.7, label="displacement (mm)")
     fig.suptitle(title, fontsize=10)
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi, metadata={"Software": None})
+    fig.savefig(buf, format="png", dpi=dpi, metadata={"Software": None}, bbox_inches="tight")
     plt.close(fig)
     return buf.getvalue()
