@@ -32,6 +32,9 @@ or for ``"all"``: ``{preset: {...}, "sheet": Ref}``. :func:`export_simulation` w
 them into an output folder (``skin.ply``, ``tets.vtu``, ``report.json``,
 ``preview.png``; ``"all"``: a sub-folder per preset and ``sheet.png``).
 
+The blendshape rig (``anatomorph simulate OUT/<name> --rig``, :mod:`flows.rig`) makes one
+:func:`simulate_one` call per target, the same call a preset makes here.
+
 Errors the user can fix (unknown preset or muscle, activation outside [0, 1], bad
 activation file via :func:`tasks.simulation.simulate.task.load_activations_file`) raise
 ``InputError`` with a one-line message.

@@ -30,10 +30,12 @@ def _panel(V, F, view, disp_mm, vmax):
 
 
 def preview_png(V0: np.ndarray, F: np.ndarray, shapes: Sequence[tuple[str, np.ndarray]], *,
-                scale_mm: float = 1000.0, size: int = 320, title: str = "", dpi: int = 90) -> bytes:
+                scale_mm: float = 1000.0, size: int = 420, title: str = "", dpi: int = 90) -> bytes:
     """Front views of the neutral ``V0`` and of each ``(name, V)`` in ``shapes``, in the
-    canonical frame (+X toward the viewer, +Y up); ``scale_mm`` converts the vertices'
-    unit to millimetres for the colour scale (one scale for all panels)."""
+    canonical frame (+X toward the viewer, +Y up), all in one window; ``scale_mm``
+    converts the vertices' unit to millimetres. Each panel's tint runs from 0 to its own
+    largest displacement (a jaw opening moves the skin several times more than a
+    muscle, and one shared scale would leave the small shapes untinted)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -47,20 +49,19 @@ def preview_png(V0: np.ndarray, F: np.ndarray, shapes: Sequence[tuple[str, np.nd
     allv = np.concatenate([V0] + [np.asarray(v, np.float64) for _, v in shapes])
     front = allv[:, 0] > np.percentile(V0[:, 0], 35)  # the face half: a tighter window
     view = render.fit_view(allv[front], R, size=size, margin=0.04)
-    disps = [np.linalg.norm(np.asarray(v) - V0, axis=1) * scale_mm for _, v in shapes]
-    vmax = max([float(np.percentile(d, 99.5)) for d in disps] + [1e-3])
-    panels = [("neutral", _panel(V0, F, view, np.zeros(len(V0)), vmax))]
-    for (name, v), d in zip(shapes, disps):
+    panels = [("neutral", _panel(V0, F, view, np.zeros(len(V0)), 1.0))]
+    for name, v in shapes:
+        d = np.linalg.norm(np.asarray(v) - V0, axis=1) * scale_mm
+        vmax = max(float(np.percentile(d, 99.5)), 1e-3)
         panels.append((f"{name} (weight 1)\nmax {d.max():.1f} mm", _panel(np.asarray(v, np.float64), F,
                                                                            view, d, vmax)))
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.1 * len(panels), 3.9), squeeze=False)
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 4.0), squeeze=False)
     for ax, (name, img) in zip(axes[0], panels):
         ax.imshow(img, interpolation="nearest")
-        ax.set_title(name, fontsize=9)
+        ax.set_title(name, fontsize=10)
         ax.set_xticks([]); ax.set_yticks([])
-    sm = plt.cm.ScalarMappable(cmap=matplotlib.colormaps["inferno"], norm=plt.Normalize(0, vmax))
-    fig.colorbar(sm, ax=axes[0].tolist(), shrink=0.7, label="displacement (mm)")
-    fig.suptitle(title, fontsize=10)
+    fig.suptitle(title + "  (tint: displacement, 0 to each panel's max)", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.9))
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, metadata={"Software": None}, bbox_inches="tight")
     plt.close(fig)
