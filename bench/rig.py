@@ -63,7 +63,8 @@ def main(argv=None) -> int:
            "per_target": {n: {"status": s["status"], "wall_s": s["seconds"],
                               "solve_s": rows[n]["solve_seconds"]} for n, s in r["solves"].items()}}
     out = Result("rig", figures=fig, text=text)
-    out.goal("whole rig, wall seconds", wall, "<=", 300)
+    if targets is None:  # the goal is for the whole rig, not a subset
+        out.goal("whole rig, wall seconds", wall, "<=", 300)
     return out.publish(a.out)
 
 
