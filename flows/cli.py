@@ -209,7 +209,8 @@ def cmd_template_preview(args) -> int:
     return EXIT_OK
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _parent_parsers():
+    """(common, target, target_orch): the options shared by the sub-commands."""
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--cache", metavar="DIR", default=None,
                         help="artifact cache folder (default: $ANATOMORPH_CACHE, else cache/ of the "
@@ -245,6 +246,11 @@ def build_parser() -> argparse.ArgumentParser:
                              help="auto: skip Prefect when every step is already cached and no Prefect "
                                   "server is configured; always: run every step as a Prefect task")
 
+    return common, target, target_orch
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common, target, target_orch = _parent_parsers()
     p = argparse.ArgumentParser(
         prog="anatomorph",
         description="Build a simulatable anatomical face model from one head surface mesh.")
@@ -259,6 +265,28 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Build the built-in demo head (a MakeHuman HM08 variant made from the "
                                    "pinned CC0 sources) and run the whole pipeline on it.")
     d.set_defaults(func=cmd_demo)
+    _add_batch(sub, common, target, target_orch)
+    from anatomorph.flows import dashboard, serve  # `anatomorph dashboard`, `anatomorph serve`
+
+    dashboard.add_parser(sub, [common])
+    serve.add_parser(sub, [common, target])
+    rr = sub.add_parser(
+        "rerun", parents=[common, target_orch], help="run a target again after editing its landmarks/curves",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Run the target that made OUT/<name>/ again (the same scan and --set values,\n"
+                    "from OUT/<name>/run.json), using the person's edits of landmarks.json and\n"
+                    "curves.json in that folder: the steps before the edited result are reused,\n"
+                    "the ones after it run again. An edit stays in force on later runs; delete\n"
+                    "the file to get the detected result back. A bad edit fails with one line\n"
+                    "naming the landmark or curve and point, and the folder is left as it was.")
+    rr.add_argument("folder", metavar="OUT/NAME", help="a target's output folder")
+    rr.set_defaults(func=cmd_rerun)
+    _add_simulate(sub, common)
+    _add_template(sub, common, target_orch)
+    return p
+
+
+def _add_batch(sub, common, target, target_orch) -> None:
     b = sub.add_parser(
         "batch", parents=[common, target, target_orch], help="build the model of every scan in a folder",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -291,21 +319,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "'local' for a local cluster of --jobs worker processes; the cache and OUT must "
                         "be on a file system every worker shares")
     b.set_defaults(func=cmd_batch)
-    from anatomorph.flows import dashboard, serve  # `anatomorph dashboard`, `anatomorph serve`
 
-    dashboard.add_parser(sub, [common])
-    serve.add_parser(sub, [common, target])
-    rr = sub.add_parser(
-        "rerun", parents=[common, target_orch], help="run a target again after editing its landmarks/curves",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Run the target that made OUT/<name>/ again (the same scan and --set values,\n"
-                    "from OUT/<name>/run.json), using the person's edits of landmarks.json and\n"
-                    "curves.json in that folder: the steps before the edited result are reused,\n"
-                    "the ones after it run again. An edit stays in force on later runs; delete\n"
-                    "the file to get the detected result back. A bad edit fails with one line\n"
-                    "naming the landmark or curve and point, and the folder is left as it was.")
-    rr.add_argument("folder", metavar="OUT/NAME", help="a target's output folder")
-    rr.set_defaults(func=cmd_rerun)
+
+def _add_simulate(sub, common) -> None:
     sm = sub.add_parser(
         "simulate", parents=[common], help="make an expression on a built model",
         description="Drive a built model (OUT/<name>/, from `anatomorph run`) with muscle activations: "
@@ -326,6 +342,9 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--jobs", "-j", type=int, default=1, metavar="N",
                     help="with --rig: solves run at once in worker processes (default 1; at most the cores)")
     sm.set_defaults(func=cmd_simulate)
+
+
+def _add_template(sub, common, target_orch) -> None:
     t = sub.add_parser("template", help="build or describe the default anatomical template",
                        description="The default anatomical template, built once from the pinned sources "
                                    "and cached; every target run refers to it by digest.")
@@ -343,7 +362,6 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--out", metavar="DIR", default="template_preview",
                     help="folder for skin.png, anatomy.png and muscles.png (default: ./template_preview)")
     tp.set_defaults(func=cmd_template_preview)
-    return p
 
 
 def main(argv: list[str] | None = None) -> int:
