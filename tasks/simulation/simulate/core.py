@@ -452,26 +452,8 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
     G, vol = rest_geometry(TV, TT)
     mu, lam = lame(material)
     barrier = (material.barrier_j, lam) if material.barrier_j > 0 else None
-    dmask = np.zeros(n, bool)
-    fixed_nodes = np.asarray(fixed_nodes, np.int64)
-    jaw_nodes = np.asarray(jaw_nodes, np.int64)
-    dmask[fixed_nodes] = True
-    dmask[jaw_nodes] = True
-    free = ~dmask
-    if not free.any():
-        raise MeshError("every node is a Dirichlet node")
-    if not dmask.any():
-        raise MeshError("no Dirichlet nodes: the problem is not anchored")
-    if jaw_deg and len(jaw_nodes) and (jaw_point is None or jaw_axis is None):
-        raise MeshError("jaw rotation needs the joint point and axis")
-    K = 0 if fib is None else fib.shape[1]
-    if K:
-        fib = np.asarray(fib, np.float64)
-        fib_w = np.clip(np.asarray(fib_w, np.float64), 0.0, 1.0)
-        fib_act = np.clip(np.asarray(fib_act, np.float64), 0.0, 1.0)
-        nrm = np.linalg.norm(fib, axis=2)
-        fib_w = np.where(nrm > 0.5, fib_w, 0.0)
-        fib = fib / np.maximum(nrm, 1e-300)[..., None]
+    fixed_nodes, jaw_nodes, free = _dirichlet(n, fixed_nodes, jaw_nodes, jaw_deg, jaw_point, jaw_axis)
+    K, fib, fib_w, fib_act = _fibres(fib, fib_w, fib_act)
     asm = _Assembler(TT, n, free)
     if method == "auto":
         method = "splu" if asm.n <= 6000 else "amg"
@@ -533,9 +515,51 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
         ds = min(2.0 * ds, 1.0 / n_steps)  # grow back after a halving
         log(f"load step {k} (load {s:.3f}): {info['iterations']} Newton iterations, rel "
             f"residual {info['rel_residual']:.2e}")
+    report = _solve_report(X, TV, TT, vol, steps, tol=tol, max_iter=max_iter, r_ref=r_ref, n_split=n_split,
+                           method=method, lin=lin, asm=asm, material=material, any_act=any_act,
+                           t_setup=t_setup, t0=t0)
+    return SimResult(X=X, report=report)
+
+
+def _dirichlet(n, fixed_nodes, jaw_nodes, jaw_deg, jaw_point, jaw_axis):
+    """(fixed nodes, jaw nodes, free mask): the cranium's nodes stay at rest, the jaw's
+    move with it; the problem must be anchored and keep some free nodes."""
+    dmask = np.zeros(n, bool)
+    fixed_nodes = np.asarray(fixed_nodes, np.int64)
+    jaw_nodes = np.asarray(jaw_nodes, np.int64)
+    dmask[fixed_nodes] = True
+    dmask[jaw_nodes] = True
+    free = ~dmask
+    if not free.any():
+        raise MeshError("every node is a Dirichlet node")
+    if not dmask.any():
+        raise MeshError("no Dirichlet nodes: the problem is not anchored")
+    if jaw_deg and len(jaw_nodes) and (jaw_point is None or jaw_axis is None):
+        raise MeshError("jaw rotation needs the joint point and axis")
+    return fixed_nodes, jaw_nodes, free
+
+
+def _fibres(fib, fib_w, fib_act):
+    """(slots per tet, unit fibres, weights, activations): weights and activations
+    clipped to [0, 1], a slot without a direction gets weight 0."""
+    K = 0 if fib is None else fib.shape[1]
+    if K:
+        fib = np.asarray(fib, np.float64)
+        fib_w = np.clip(np.asarray(fib_w, np.float64), 0.0, 1.0)
+        fib_act = np.clip(np.asarray(fib_act, np.float64), 0.0, 1.0)
+        nrm = np.linalg.norm(fib, axis=2)
+        fib_w = np.where(nrm > 0.5, fib_w, 0.0)
+        fib = fib / np.maximum(nrm, 1e-300)[..., None]
+    return K, fib, fib_w, fib_act
+
+
+def _solve_report(X, TV, TT, vol, steps, *, tol, max_iter, r_ref, n_split, method, lin, asm, material,
+                  any_act, t_setup, t0) -> dict:
+    """The solve's figures: convergence (the final residual against the overall load,
+    what the tolerance applies to), inversions, displacement, solver and sizes."""
+    n = len(TV)
     vols = tet_volumes(X, TT)
     final_rel = steps[-1]["rel_residual"]
-    # the final residual against the overall load (what the tolerance applies to)
     report = {
         "converged": bool(final_rel <= tol),
         "tolerance_rel_residual": tol,
@@ -557,7 +581,7 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
         "any_activation": bool(any_act),
         "seconds": {"setup": round(t_setup, 3), "total": round(time.perf_counter() - t0, 3)},
     }
-    return SimResult(X=X, report=report)
+    return report
 
 
 def _free_rows_times(Ke, TT, dD, free, asm):
