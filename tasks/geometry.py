@@ -12,7 +12,7 @@ from anatomorph.tasks.errors import MeshError
 
 __all__ = ["TET_FACES", "triangle_areas", "surface_moments", "face_normals", "vertex_normals", "signed_volume",
            "winding_number", "closest_points", "closest_on_mesh", "barycentric", "edges", "segment_triangle_pairs",
-           "components", "boundary_loops", "plane_section_z0", "profile_front_at"]
+           "components", "boundary_loops", "plane_section_z0", "profile_front_at", "apply_transform"]
 
 #: the four faces of a tet (v0, v1, v2, v3), each opposite its vertex of the same index and
 #: wound outward for a positively oriented tet
@@ -258,3 +258,11 @@ def boundary_loops(F: np.ndarray) -> list[np.ndarray]:
         loops.append(np.asarray(loop, dtype=np.int64))
     loops.sort(key=len, reverse=True)
     return loops
+
+
+def apply_transform(T: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Points ``P`` ((3,) or (n, 3)) mapped by the 4x4 affine ``T`` (rows are points, so
+    ``P @ A.T + t``); one home, so every frame change rounds alike."""
+    T = np.asarray(T, np.float64)
+    return np.asarray(P, np.float64) @ T[:3, :3].T + T[:3, 3]
+

@@ -46,6 +46,7 @@ import numpy as np
 
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.faceprior import render as rnd
+from anatomorph.tasks.geometry import apply_transform as _apply_transform
 
 __all__ = [
     "MEDIAPIPE_INDEX",
@@ -362,7 +363,7 @@ def apply_transform(T: np.ndarray, V: np.ndarray) -> np.ndarray:
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4) or not np.isfinite(T).all():
         raise MeshError("face prior: the frame must be a finite 4x4 transform")
-    return np.asarray(V, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+    return _apply_transform(T, V)
 
 
 def face_prior(V: np.ndarray, F: np.ndarray, T_target_to_canonical: np.ndarray, models, *,

@@ -121,3 +121,13 @@ def test_boundary_loops_of_an_open_box():
     loops = g.boundary_loops(np.delete(F, top, axis=0))
     assert len(loops) == 1 and sorted(loops[0].tolist()) == sorted(np.flatnonzero(V[:, 2] > 0).tolist())
     assert g.boundary_loops(F) == []
+
+
+def test_apply_transform_maps_points_and_keeps_their_shape():
+    c, s = np.cos(0.3), np.sin(0.3)
+    T = np.array([[2 * c, -2 * s, 0, 1.0], [2 * s, 2 * c, 0, -2.0], [0, 0, 2, 0.5], [0, 0, 0, 1]])
+    P = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]])
+    Q = g.apply_transform(T, P)
+    assert Q == pytest.approx(np.array([[2 * c + 1, 2 * s - 2, 0.5], [-2 * s + 1, 2 * c - 2, 0.5], [1, -2, 2.5]]))
+    assert g.apply_transform(T, P[0]).shape == (3,)
+    assert np.array_equal(g.apply_transform(np.linalg.inv(T), Q).round(12), P)

@@ -36,6 +36,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.geometry import apply_transform
 
 __all__ = ["glb_bytes", "read_glb", "obj_bytes", "rig_targets", "activation_key", "to_frame"]
 
@@ -51,8 +52,7 @@ def to_frame(P: np.ndarray, T: np.ndarray | None) -> np.ndarray:
     P = np.asarray(P, np.float64)
     if T is None:
         return P
-    T = np.asarray(T, np.float64)
-    return P @ T[:3, :3].T + T[:3, 3]
+    return apply_transform(T, P)
 
 
 def _unit_normals(V, F) -> np.ndarray:

@@ -32,6 +32,7 @@ from anatomorph.tasks.steps import step
 from anatomorph.tasks.store import Ref
 from anatomorph.tasks.errors import InputError, MeshError
 from anatomorph.tasks.simulation.simulate import core, preview
+from anatomorph.tasks.geometry import apply_transform
 
 PRESETS_DIR = template_file("presets")
 PRESET_FILES = tuple(sorted(str(p) for p in PRESETS_DIR.glob("*.json")))
@@ -94,8 +95,7 @@ def muscle_activations(activations: dict, names: list[str], *, source="activatio
 def _apply(T, X):
     if T is None:
         return X
-    T = np.asarray(T, np.float64)
-    return X @ T[:3, :3].T + T[:3, 3]
+    return apply_transform(T, X)
 
 
 #: muscles whose origin end is anchored to the cranium: table name -> the fibre parameter

@@ -8,12 +8,12 @@ import numpy as np
 from anatomorph.tasks.steps import step
 from anatomorph.tasks.store import Ref
 from anatomorph.tasks.target.curvature import core
+from anatomorph.tasks.geometry import apply_transform
 
 
 def to_canonical(V: np.ndarray, T_target_to_canonical) -> np.ndarray:
     """Apply a 4x4 similarity to points."""
-    T = np.asarray(T_target_to_canonical, dtype=np.float64)
-    return V @ T[:3, :3].T + T[:3, 3]
+    return apply_transform(T_target_to_canonical, V)
 
 
 @step("curvature", 1)

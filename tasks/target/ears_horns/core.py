@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.geometry import apply_transform
 
 __all__ = ["grid_points", "box_mask", "flood_fill", "region_surface", "ear_region", "EarRegion"]
 
@@ -65,7 +66,7 @@ def region_surface(mask, origin, spacing, *, T=None):
     F = F[:, ::-1].astype(np.int64)   # skimage's faces point to increasing values (inward)
     if T is not None:
         T = np.asarray(T, float)
-        V = V @ T[:3, :3].T + T[:3, 3]
+        V = apply_transform(T, V)
         if np.linalg.det(T[:3, :3]) < 0:
             F = F[:, ::-1]
     return V.astype(np.float64), F
@@ -109,12 +110,12 @@ def ear_region(phi, origin, spacing, T_target_to_canonical, skin_V, skin_F, boxe
         lo, hi = np.asarray(lo, float), np.asarray(hi, float)
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
                             for z in (lo[2], hi[2])])
-        ct = corners @ Ti[:3, :3].T + Ti[:3, 3]
+        ct = apply_transform(Ti, corners)
         i0 = np.clip(np.floor((ct.min(0) - origin) / h).astype(int) - 1, 0, shape - 1)
         i1 = np.clip(np.ceil((ct.max(0) - origin) / h).astype(int) + 2, 1, shape)
         sub = phi[i0[0]:i1[0], i0[1]:i1[1], i0[2]:i1[2]]
         P = grid_points(origin + i0 * h, h, sub.shape)
-        Pc = P.reshape(-1, 3) @ T[:3, :3].T + T[:3, 3]
+        Pc = apply_transform(T, P.reshape(-1, 3))
         in_box = box_mask(Pc, {side: (lo, hi)}).reshape(sub.shape)
         inside_skin = np.zeros(sub.shape, bool)
         # the winding number only where it matters (inside the box, inside the target)

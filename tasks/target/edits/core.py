@@ -27,6 +27,7 @@ import numpy as np
 
 from anatomorph.tasks.errors import MeshError  # noqa: F401  (re-exported for callers)
 from anatomorph.tasks.geometry import barycentric, closest_on_mesh  # noqa: F401  (used below; re-exported)
+from anatomorph.tasks.geometry import apply_transform
 
 #: largest distance (canonical metres) of an edited point from the target surface
 MAX_OFF_SURFACE = 0.01
@@ -79,8 +80,7 @@ def changed_curves(detected: dict, applied: dict) -> list[str]:
 
 
 def _apply(T: np.ndarray, P: np.ndarray) -> np.ndarray:
-    P = np.asarray(P, np.float64).reshape(-1, 3)
-    return P @ T[:3, :3].T + T[:3, 3]
+    return apply_transform(T, np.asarray(P, np.float64).reshape(-1, 3))
 
 
 def _finite_point(x, what: str) -> np.ndarray:

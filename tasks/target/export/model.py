@@ -46,6 +46,7 @@ from anatomorph.tasks.steps import _code_hash, step
 from anatomorph.tasks.store import Ref, canonical_json, encode_ply
 from anatomorph.tasks.errors import InputError, MeshError
 from anatomorph.tasks.target.surface_morph.core import self_intersecting_faces
+from anatomorph.tasks.geometry import apply_transform
 
 #: template parts NPZ prefix -> exported file stem
 PART_FILES = {"eye_l": "eye_left", "eye_r": "eye_right", "teeth_upper": "teeth_upper",
@@ -71,9 +72,7 @@ def similarity(T) -> dict:
 
 def apply(T, P) -> np.ndarray:
     """``P (n, 3)`` mapped by the 4x4 affine ``T``."""
-    T = np.asarray(T, np.float64)
-    P = np.asarray(P, np.float64).reshape(-1, 3)
-    return P @ T[:3, :3].T + T[:3, 3]
+    return apply_transform(T, np.asarray(P, np.float64).reshape(-1, 3))
 
 
 def transform_tets(T, TV, TT):

@@ -14,6 +14,7 @@ import os
 import numpy as np
 
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.geometry import apply_transform
 
 SUPPORTED = (".obj", ".ply", ".stl", ".off", ".glb")
 
@@ -76,7 +77,7 @@ def _scene_to_vf(scene) -> tuple[np.ndarray, np.ndarray]:
         else:  # paths and other non-surface geometry carry no triangles
             continue
         T = np.asarray(transform, dtype=np.float64)
-        V = V @ T[:3, :3].T + T[:3, 3]
+        V = apply_transform(T, V)
         Vs.append(V)
         Fs.append(F + offset)
         offset += len(V)

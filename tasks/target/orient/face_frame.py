@@ -61,6 +61,7 @@ from anatomorph.tasks.faceprior.frame import (EYES, MOUTH, PITCH_DEG, axis_frame
 from anatomorph.tasks.target.orient.core import (FACE_MODEL_X, SHAPE_MODEL, Orientation, profile_loop, sample_surface,
                                symmetry_error, thin_shell_inertia)
 from anatomorph.tasks.target.orient.shape_model import fit_shape_model
+from anatomorph.tasks.geometry import apply_transform
 
 __all__ = ["FaceFrame", "frame_from_face", "axis_frames", "MIN_FACE_SCORE", "MAX_MIRROR_REL",
            "MAX_MIDLINE_REL", "EYE_MOUTH_RANGE", "TEMPLATE_SPREAD", "SCALE_RANGE"]
@@ -347,7 +348,7 @@ def _published_frame(V, F, S, tree, pr, R, s, p0, n, g, det, seed) -> Orientatio
     tip = P[i_tip]
     T = similarity(R, s, tip)
     Ti = np.linalg.inv(T)
-    prof = P @ T[:3, :3].T + T[:3, 3]
+    prof = apply_transform(T, P)
     diag = float(np.linalg.norm(V.max(0) - V.min(0)))
     q = S[np.random.default_rng(seed + 1).choice(len(S), size=min(1500, len(S)), replace=False)]
     det["symmetry_error_rel"] = symmetry_error(q, tree, tip, R[2]) / max(diag, 1e-300)

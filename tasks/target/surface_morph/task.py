@@ -21,6 +21,7 @@ from anatomorph.tasks.poisson import linsolve
 from anatomorph.tasks.poisson import surface as poisson_surface
 from anatomorph.tasks.poisson.surface import SurfaceSystem
 from anatomorph.tasks.target.surface_morph import core, preview
+from anatomorph.tasks.geometry import apply_transform
 
 #: the Poisson solver modules are part of the step's code hash
 _EXTRA = (poisson_surface, linsolve)
@@ -46,8 +47,7 @@ def levelset_fns(ls, T_canonical_to_target):
 
 
 def _apply(T, P):
-    T = np.asarray(T, np.float64)
-    return np.asarray(P, np.float64) @ T[:3, :3].T + T[:3, 3]
+    return apply_transform(T, P)
 
 
 def target_curve_dict(obj: dict, where: str = "curves.json") -> dict:
