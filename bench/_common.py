@@ -1,4 +1,8 @@
-"""Shared helpers of bench/peers.py, bench/scaling.py and bench/cache.py.
+"""Shared helpers of the bench scripts.
+
+* :func:`sources_dir` -- the pinned source wheels (anny, myo-sim, mediapipe): ``sources/``
+  of the cache root (``$ANATOMORPH_CACHE``, else the checkout's ``cache/``), so a bench
+  run from a worktree finds them with ``ANATOMORPH_CACHE=<a cache>``.
 
 * :func:`surface_template` -- the template artifacts the per-target chain up to the
   surface morph needs (skin, landmarks, parts, curves + 2D image system, surface system),
@@ -38,6 +42,13 @@ from anatomorph.tasks.store import Ref, Store  # noqa: E402
 #: per-target steps of the chain, in order
 TARGET_STEPS = ("ingest", "clean", "headcut", "levelset", "orient", "curvature", "landmarks",
                 "landmarks_edit", "curves", "curves_edit", "surface_morph")
+
+
+def sources_dir() -> Path:
+    """``sources/`` of the cache root (tasks/store.py ``default_root``)."""
+    from anatomorph.tasks.store import default_root
+
+    return default_root() / "sources"
 
 
 def peak_mb() -> float:

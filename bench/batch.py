@@ -7,28 +7,10 @@ server and the worker processes' start-up). Then a warm re-run of the last one.
 
     .venv/bin/python bench/batch.py [--heads N] [--jobs 1 2] [--dask]
 
-Last figures (2026-12-12, 2 cores shared with ~6 engineers' test runs: load average 5.6
-at the start, 12-14 during the runs; another engineer's edits of tasks/target/landmarks and
-tasks/target/orient landed mid-run, so the "warm" row recomputed landmarks):
-
-    bench/batch.py --heads 4 --jobs 1 2 --dask
-    jobs   wall s  targets/h   mean s/target (in worker)
-       1    136.2        106                        26.0
-       2    394.3         37                       143.0   (load ~12: my own tests ran alongside)
-    dask    598.6         24                       230.1   (--dask local, 2 workers; load ~13)
-    warm re-run (--jobs 2): 115.3 s (landmarks re-ran: its code had changed meanwhile)
-
-A second pass (``--jobs 2 1``, load 10.5 at the start): --jobs 2 211.0 s, 68 targets/h,
-71.1 s per target in its worker; the --jobs 1 pass was not comparable (the per-target DAG
-had just grown to include the template and the morphs, so a fresh cache builds the whole
-template first; it then failed in the template curves step) and was stopped.
-
-These are dominated by the machine's load, not by the batch: on an idle 2-core machine a
-head takes ~20-25 s in a worker (orient ~10 s, levelset ~5 s), so --jobs 2 should approach
-2x until the two workers' Prefect/numpy start-up (~5-10 s each) and the one temporary
-server (~5-10 s) are amortised. Re-measure when the machine is quiet. Now that build-model contains the template steps,
-each job count's fresh cache also builds the template once (minutes): to measure target
-throughput alone, pre-build the template into each cache (or share one template cache).
+The wall seconds are dominated by the machine's load; ratios measured in the same run are
+comparable. Each job count's fresh cache also builds the template once (build-model
+contains the template steps): to measure target throughput alone, pre-build the template
+into each cache. Records bench/results/batch.json / .md (bench/harness.py).
 """
 
 from __future__ import annotations
@@ -45,6 +27,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 
 def _rot(axis: str, deg: float):
@@ -89,12 +72,16 @@ def run_batch(scans: Path, work: Path, jobs: int, dask: str | None = None) -> tu
     return dt, json.loads((work / "out" / "summary.json").read_text())
 
 
-def main() -> None:
+def main(argv=None) -> int:
+    from harness import Result
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--heads", type=int, default=4)
     ap.add_argument("--jobs", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--dask", action="store_true", help="also --dask local with the last --jobs workers")
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
+    res = Result("batch").tee()
+    res.figures = {"heads": a.heads, "runs": []}
     with tempfile.TemporaryDirectory(prefix="anatomorph-bench-batch-") as tmp:
         tmp = Path(tmp)
         make_heads(tmp / "scans", a.heads)
@@ -109,11 +96,15 @@ def main() -> None:
             dt, s = run_batch(tmp / "scans", tmp / f"j{j}", j)
             per = sum(t["seconds"] for t in s["targets"]) / len(s["targets"])
             rows[j] = dt
+            res.figures["runs"].append({"jobs": j, "wall_s": round(dt, 1), "targets_per_h": a.heads / dt * 3600,
+                                        "mean_s_per_target_in_worker": per})
             print(f"{j:>4}  {dt:7.1f}  {a.heads / dt * 3600:9.0f}  {per:26.1f}", flush=True)
         if a.dask:
             j = a.jobs[-1]
             dt, s = run_batch(tmp / "scans", tmp / f"dask{j}", j, dask="local")
             per = sum(t["seconds"] for t in s["targets"]) / len(s["targets"])
+            res.figures["runs"].append({"jobs": j, "dask": "local", "wall_s": round(dt, 1),
+                                        "targets_per_h": a.heads / dt * 3600, "mean_s_per_target_in_worker": per})
             print(f"{'dask':>4}  {dt:7.1f}  {a.heads / dt * 3600:9.0f}  {per:26.1f}   (--dask local, {j} workers)",
                   flush=True)
         try:
@@ -127,12 +118,15 @@ def main() -> None:
             (tmp / f"j{j}" / "out" / t["name"] / "report.json").read_text())["steps"] if st["status"] == "ran"]
             for t in s["targets"]}
         ran = {k: v for k, v in ran.items() if v}
+        res.figures["warm_rerun"] = {"jobs": j, "wall_s": round(dt, 1), "ran_again": ran}
         print(f"warm re-run (--jobs {j}): {dt:.1f} s, "
               + (f"steps that ran again: {ran}" if ran else "every step reused"))
         if len(rows) > 1:
             j0, j1 = a.jobs[0], a.jobs[-1]
             print(f"speed-up --jobs {j1} vs --jobs {j0}: {rows[j0] / rows[j1]:.2f}x")
+            res.figures["speed_up"] = rows[j0] / rows[j1]
+    return res.publish()
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

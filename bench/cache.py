@@ -20,22 +20,8 @@ Columns: wall seconds of the run in this process; steps that ran / were reused
 (per-target and template separately); the template's recorded build seconds (from the
 step records of the shared store: what building it cost once) vs the per-target cost.
 
-Last figures (2026-12-13 00:21-00:25 UTC, 2-core VM shared by three engineers, load
-average 6.2 -> 4.9, scaling.py's 1M-triangle run alongside; in-process runs, a fresh
-``anatomorph`` process adds ~3-5 s of imports):
-
-    run                                                   wall s  ran reused tpl reused tpl ran  per-target steps that ran
-    cold: head 0 (37818 tri), empty per-target cache        56.5    9      0          6       0  ingest, clean, headcut, levelset, orient, curvature, landmarks, curves, surface_morph
-    cache-hit re-run of head 0 (nothing changed)             0.2    0      9          6       0  -
-    re-run after moving 1 point of jaw_left by 2 mm         12.6    2      8          6       0  curves_edit, surface_morph
-    cache-hit re-run of the edited head 0                    0.1    0     10          6       0  -
-    batch target 1/3: head 1 (8690 tri), cold               17.0    9      0          6       0  ingest, clean, headcut, levelset, orient, curvature, landmarks, curves, surface_morph
-    batch target 2/3: head 2 (21403 tri), cold              29.9    9      0          6       0  ingest, clean, headcut, levelset, orient, curvature, landmarks, curves, surface_morph
-    batch target 3/3: head 3 (31251 tri), cold              37.2    9      0          6       0  ingest, clean, headcut, levelset, orient, curvature, landmarks, curves, surface_morph
-
-    template (built once, recorded seconds): sources 0 s, template_skin 5 s, template_bones 9 s, template_curves 3 s, template_surface_system 30 s; total 46 s (the whole template incl. tets: ~8-10 min, README)
-    surface-Poisson factorization (template_surface_system): 1.10 s + constraint setup 28.14 s; in every target's run the template steps are reused hits (78 ms together per target)
-    batch of 3: 84.1 s, 28.0 s per target (vs 46 s to build those template steps once)
+In-process runs (a fresh ``anatomorph`` process adds its imports). Records
+bench/results/cache.json / .md (bench/harness.py).
 """
 
 from __future__ import annotations
@@ -61,7 +47,8 @@ def make_heads(folder: Path, seed: int, n: int) -> list[Path]:
     from anatomorph.tasks.heads.core import load_head_data, make_head, random_spec
     from anatomorph.tasks.sources.core import acquire
 
-    data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
+    from _common import sources_dir
+    data = load_head_data(acquire("anny", sources_dir()))
     out = []
     for i in range(n):
         h = make_head(data, random_spec(seed + i, remesh=True, pose="random", modifiers=data.modifiers))
@@ -79,11 +66,14 @@ def split(events):
             sum(e.seconds for e in tpl))
 
 
-def main(argv=None):
+def main(argv=None) -> int:
+    from harness import Result
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=3)
     ap.add_argument("--seed", type=int, default=4000)
     a = ap.parse_args(argv)
+    res = Result("cache").tee()
     print(f"start {time.strftime('%H:%M:%S UTC', time.gmtime())}, {load()}", flush=True)
     tmp = Path(tempfile.mkdtemp(prefix="anatomorph-cache-"))
     store, build_s = template_store(tmp / "cache")
@@ -129,14 +119,20 @@ def main(argv=None):
     batch = rows[-a.batch:]
     per = np.mean([r[1] for r in batch])
     print(f"\ntemplate (built once, recorded seconds): " + ", ".join(f"{k} {v:.0f} s" for k, v in build_s.items())
-          + f"; total {sum(build_s.values()):.0f} s (the whole template incl. tets: ~8-10 min, README)")
+          + f"; total {sum(build_s.values()):.0f} s (the template steps the surface morph needs)")
     print(f"surface-Poisson factorization (template_surface_system): {fact:.2f} s + constraint setup {prep:.2f} s;"
           f" in every target's run the template steps are reused hits ({np.mean([r[6] for r in batch]) * 1e3:.0f} ms "
           f"together per target)")
     print(f"batch of {a.batch}: {sum(r[1] for r in batch):.1f} s, {per:.1f} s per target "
           f"(vs {sum(build_s.values()):.0f} s to build those template steps once)")
     print(f"end {time.strftime('%H:%M:%S UTC', time.gmtime())}, {load()}")
+    res.figures = {"runs": [{"run": label, "wall_s": round(dt, 2), "ran": ran, "reused": reused,
+                             "template_ran": tran, "template_reused": treused, "template_s": tsec}
+                            for label, dt, ran, reused, tran, treused, tsec in rows],
+                   "template_build_s": build_s, "surface_factorize_s": fact, "surface_prepare_s": prep,
+                   "batch_s_per_target": float(per)}
+    return res.publish()
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

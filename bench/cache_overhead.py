@@ -10,6 +10,10 @@ Prints:
 3. wall time of `anatomorph demo` as a fresh process: cold (empty cache, sources already
    downloaded), warm (every step reused, no orchestration needed), and warm with
    `--orchestrate always` (every step a Prefect task, temporary server started).
+
+Goal: a verified cache hit costs <= 50 ms per step (the slowest step's median). Records
+bench/results/cache_overhead.json / .md (bench/harness.py); the exit code is 1 when the
+goal is missed.
 """
 
 from __future__ import annotations
@@ -25,11 +29,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 
 def _cli(args, env):
     t0 = time.perf_counter()
-    r = subprocess.run([str(ROOT / ".venv" / "bin" / "anatomorph"), *args], env=env,
+    r = subprocess.run([str(Path(sys.executable).with_name("anatomorph")), *args], env=env,
                        capture_output=True, text=True)
     dt = time.perf_counter() - t0
     if r.returncode != 0:
@@ -37,10 +42,13 @@ def _cli(args, env):
     return dt, r.stderr
 
 
-def main() -> None:
+def main(argv=None) -> int:
+    from harness import Result
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=20)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
+    res = Result("cache_overhead").tee()
 
     work = Path(tempfile.mkdtemp(prefix="anatomorph-bench-"))
     state = work / "state"
@@ -68,6 +76,8 @@ def main() -> None:
     print(f"   warm (all reused, no orchestration)        {statistics.median(warm):7.2f} s  (median of 3)")
     print(f"   warm, --orchestrate always (Prefect)       {always:7.2f} s")
     print(f"   cold / warm ratio                          {cold / statistics.median(warm):7.1f}x")
+    res.figures["demo_wall_s"] = {"cold": round(cold, 2), "warm_median": round(statistics.median(warm), 2),
+                                  "warm_orchestrate_always": round(always, 2)}
 
     from anatomorph.flows.demo import demo
     from anatomorph.tasks.steps import resolving
@@ -84,6 +94,9 @@ def main() -> None:
         size = sum(store.path(r).stat().st_size for r in
                    store.read_record(next(e.key for e in rc.events if e.step == name))["outputs"].values())
         print(f"   {name:<10} {1e3 * statistics.median(xs):8.2f} ms   outputs {size / 1e6:7.2f} MB")
+        res.figures.setdefault("hit_ms", {})[name] = round(1e3 * statistics.median(xs), 3)
+    res.goal("slowest verified cache hit per step (ms, median)", max(res.figures.get("hit_ms", {None: None}).values()),
+             "<=", 50)
 
     from anatomorph.flows._runtime import prefect_api
     from anatomorph.tasks.steps import run_context
@@ -100,8 +113,11 @@ def main() -> None:
         print(f"\n2. all-hit flow run under Prefect ({n} tasks; median of {len(walls)} runs)")
         print(f"   flow wall {statistics.median(walls):.3f} s  ->  {1e3 * statistics.median(walls) / n:.1f} ms per step "
               "(Prefect flow + task bookkeeping included)")
+        res.figures["prefect_all_hit"] = {"tasks": n, "flow_wall_s": round(statistics.median(walls), 3),
+                                          "ms_per_step": round(1e3 * statistics.median(walls) / n, 2)}
         _runtime.flush_prefect()
+    return res.publish()
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -2,6 +2,8 @@
 ~20k..330k faces) and, when present, on the development heads in ../shared/data.
 
     .venv/bin/python bench/clean_scaling.py
+
+Records bench/results/clean_scaling.json / .md (bench/harness.py).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import trimesh
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 from anatomorph.tasks.target.clean.core import clean_mesh, shrinkwrap_levelset  # noqa: E402
 from anatomorph.tasks.target.ingest.core import parse_mesh  # noqa: E402
@@ -26,7 +29,14 @@ def _time(fn, *a, **k):
     return r, time.perf_counter() - t
 
 
-def main() -> None:
+def main(argv=None) -> int:
+    import argparse
+
+    from harness import Result
+
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args(argv)
+    res = Result("clean_scaling").tee()
+    res.figures["meshes"] = {}
     print(f"{'mesh':<28}{'faces':>10}{'clean s':>10}{'levelset s':>12}")
     rows = []
     for sub in (5, 6, 7):
@@ -40,7 +50,9 @@ def main() -> None:
         r, tc = _time(clean_mesh, V, F)
         _, tl = _time(shrinkwrap_levelset, r.V, r.F, resolution=96)
         print(f"{name:<28}{len(F):>10}{tc:>10.2f}{tl:>12.2f}")
+        res.figures["meshes"][name] = {"faces": len(F), "clean_s": round(tc, 3), "levelset_s": round(tl, 3)}
+    return res.publish()
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

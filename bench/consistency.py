@@ -179,6 +179,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 DATA = ROOT.parent / "shared" / "data"
 CORNERS = ("mouth_corner_left", "mouth_corner_right")
 
@@ -209,7 +210,8 @@ def make_hm08(folder: Path, seeds) -> list[dict]:
     from anatomorph.tasks.heads.core import load_head_data, make_head, random_spec
     from anatomorph.tasks.sources.core import acquire
 
-    data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
+    from _common import sources_dir
+    data = load_head_data(acquire("anny", sources_dir()))
     out = []
     for i, seed in enumerate(seeds):
         spec = random_spec(seed, remesh=(i % 2 == 1), pose="random", modifiers=data.modifiers)
@@ -406,7 +408,7 @@ def main(argv=None):
 
     out = Path(a.out)
     (out / "scans").mkdir(parents=True, exist_ok=True)
-    store = Store(ROOT / "cache")
+    store = Store()
     outs, vids = template_vids(store)
     print(f"template landmark vertex ids: {vids}", flush=True)
     t_start = time.time()

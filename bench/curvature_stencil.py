@@ -14,13 +14,15 @@ then the stencil's run time on ~100k vertices (a development head from
 heads, the percentile rank of |k1|+|k2| at the ground-truth feature landmarks (the
 landmark step keeps the top 10 %; NaN = a vertex on an open boundary, e.g. the eyes).
 
-Run: ``.venv/bin/python bench/curvature_stencil.py``
+Run: ``.venv/bin/python bench/curvature_stencil.py``. Records
+bench/results/curvature_stencil.json / .md (bench/harness.py).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -29,6 +31,9 @@ import numpy as np
 import scipy.sparse as sp
 import trimesh
 from scipy.spatial import cKDTree
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from anatomorph.tasks.target.curvature.core import stencil_curvature
 
@@ -62,6 +67,12 @@ def quadric_abs_sum(V, F):
     return np.abs(k1) + np.abs(k2)
 
 
+def spread_figures(x) -> dict:
+    r = x * R / 2.0 - 1.0  # relative error against 2/R
+    p5, p50, p95 = np.nanpercentile(r, [5, 50, 95])
+    return {"median": float(p50), "std": float(np.nanstd(r)), "p5": float(p5), "p95": float(p95)}
+
+
 def spread(x):
     r = x * R / 2.0 - 1.0  # relative error against 2/R
     p5, p50, p95 = np.nanpercentile(r, [5, 50, 95])
@@ -81,7 +92,15 @@ def hundred_k_mesh():
     return "torus", np.asarray(m.vertices), np.asarray(m.faces, dtype=np.int64)
 
 
-def main():
+def main(argv=None) -> int:
+    import argparse
+
+    from harness import Result
+
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args(argv)
+    res = Result("curvature_stencil").tee()
+    fig = res.figures
+    fig["sphere"] = []
     print(f"sphere R = {R} m; |k1|+|k2| relative to 2/R = {2 / R:g} per vertex")
     for noise in NOISES:
         print(f"\nradial noise {noise * 1e3:.2f} mm")
@@ -89,12 +108,16 @@ def main():
             V, F = noisy_sphere(sub, noise)
             edge = np.linalg.norm(V[F[:, 0]] - V[F[:, 1]], axis=1).mean()
             print(f"  {len(V)} vertices, mean edge {edge * 1e3:.2f} mm")
-            print(f"    one-ring     {spread(one_ring_abs_sum(V, F))}")
-            print(f"    igl-quadric  {spread(quadric_abs_sum(V, F))}")
+            one, quad = one_ring_abs_sum(V, F), quadric_abs_sum(V, F)
+            print(f"    one-ring     {spread(one)}")
+            print(f"    igl-quadric  {spread(quad)}")
             t = time.perf_counter()
             c = stencil_curvature(V, F)
             dt = time.perf_counter() - t
             print(f"    stencil      {spread(c.abs_sum)}   ({dt:.2f} s)")
+            fig["sphere"].append({"noise_m": noise, "vertices": len(V), "one_ring": spread_figures(one),
+                                  "igl_quadric": spread_figures(quad), "stencil": spread_figures(c.abs_sum),
+                                  "stencil_s": round(dt, 3)})
 
     name, V, F = hundred_k_mesh()
     edge = np.linalg.norm(V[F[:, 0]] - V[F[:, 1]], axis=1)
@@ -109,6 +132,9 @@ def main():
           + ", ".join(f"{x:.2f}" for x in times)
           + f"  ({len(V) / min(times) / 1e3:.0f}k vertices/s); "
           f"NaN (boundary) {np.isnan(c.k1).sum()}")
+    fig["run_time"] = {"mesh": name, "vertices": len(V), "best_s": round(min(times), 3),
+                       "runs_s": [round(x, 3) for x in times]}
+    fig["landmark_rank"] = {}
 
     heads = sorted(DATA.glob("ict_dev_*/gt.json")) if DATA.exists() else []
     names = ["eye_outer_right", "eye_inner_right", "eye_inner_left", "eye_outer_left",
@@ -128,7 +154,9 @@ def main():
                  for v in vid]
         print(f"  {gt_path.parent.name + f' ({len(V)})':>18} "
               + " ".join(f"{r:14.2f}" for r in ranks))
+        fig["landmark_rank"][gt_path.parent.name] = dict(zip(names, map(float, ranks)))
+    return res.publish()
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

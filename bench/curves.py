@@ -247,7 +247,8 @@ def main(argv=None):
     if not a.no_hm08:
         from anatomorph.tasks.heads.core import load_head_data, make_head, random_spec
         from anatomorph.tasks.sources.core import acquire
-        data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
+        from _common import sources_dir
+        data = load_head_data(acquire("anny", sources_dir()))
         rows, lrows = [], []
         for i in range(a.n):
             spec = random_spec(1000 + i, remesh=False, pose="random", modifiers=data.modifiers)

@@ -684,7 +684,8 @@ def load_body(anny_tree=None) -> Body:
     from anatomorph.tasks.sources.core import acquire
 
     if anny_tree is None:
-        cache = os.environ.get("ANATOMORPH_CACHE") or str(ROOT / "cache")
+        from anatomorph.tasks.store import default_root
+        cache = str(default_root())
         anny_tree = acquire("anny", Path(cache) / "sources")
     return Body(heads.load_head_data(anny_tree))
 

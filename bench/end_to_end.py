@@ -347,7 +347,7 @@ def parse_set(items):
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
-    ap.add_argument("--cache", default=str(ROOT / "cache"))
+    ap.add_argument("--cache", default=None, help="cache root (default: $ANATOMORPH_CACHE or cache/)")
     ap.add_argument("--heads", type=int, default=2)
     ap.add_argument("--first", type=int, default=0)
     ap.add_argument("--embed", action="store_true")
@@ -383,7 +383,8 @@ def main(argv=None):
         print(f"template_embed: {time.perf_counter() - t0:.1f} s (cached after the first run)")
     V, F, fields = store.load_mesh(tpl["skin"])
     hv = np.asarray(fields["hm08_vid"]).astype(np.int64)
-    data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
+    from _common import sources_dir
+    data = load_head_data(acquire("anny", sources_dir()))
     T = similarity(angle=0.4, axis=(0.2, 1.0, 0.1), scale=10.0, t=(0.1, 1.5, -0.2))
     ori = store.put_json({"T_canonical_to_target": T.tolist(),
                           "T_target_to_canonical": np.linalg.inv(T).tolist()})

@@ -9,19 +9,8 @@ case and the counts; failures are listed, not raised, so one run shows them all.
 
     nice -n 10 .venv/bin/python bench/fuzz.py [--cases 200] [--full 3] [--seed 0]
 
-Last figures (2026-12-13 00:03-00:24 UTC, 2 shared cores at load ~4.5, niced, coarse
-template; ``--cases 100 --full 3``, seed 0, 20 % of the cases from HM08 heads): 103 cases
-in 1247 s. ``--until landmarks``: 100 cases, 12 ran to the landmarks, 88 one-line errors
-(the most common: 44 "orient: no unique left/right symmetry plane" and 6 other orient
-failures on non-heads, 22 unreadable truncated OFF/OBJ/PLY/STL files, 8 NaN coordinates),
-0 tracebacks, 0 internal errors, 0 hangs. Whole pipeline: 2 HM08 variants (duplicated + degenerate
-triangles at 1e3 scale and offset; a partial head with holes) built models (188 s and
-~190 s); the third (inside-out + 40 extra components at 1e-2 scale) ran every step up to
-remesh, which exceeded the 120 s fuzz step limit then in force for whole-pipeline cases
-too (remesh takes ~114 s on this load; they now get the default 1800 s). The store
-(676 objects) re-hashed clean after every case: 0 corrupted objects (the run first
-reported 4: a bug of the verifier, which took ``<digest>png`` objects - stored with an
-extension without a dot - for corrupt; fixed in ``Store.verify_objects``).
+Goals: 0 contract violations, 0 tracebacks, 0 hangs, 0 corrupted cache objects. Records
+bench/results/fuzz.json / .md (bench/harness.py); the exit code is 1 when a goal is missed.
 """
 
 from __future__ import annotations
@@ -36,10 +25,13 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser()
+def main(argv=None) -> int:
+    from harness import Result
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", type=int, default=200)
     ap.add_argument("--full", type=int, default=3, help="cases through the whole pipeline")
     ap.add_argument("--seed", type=int, default=0)
@@ -48,7 +40,8 @@ def main() -> int:
     ap.add_argument("--template", default="coarse")
     ap.add_argument("--hm08", type=float, default=0.2,
                     help="fraction of the cases made from a generated HM08 head (needs the pinned sources)")
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
+    res = Result("fuzz").tee()
     tmp = Path(tempfile.mkdtemp(prefix="anatomorph-fuzzbench-"))
     os.environ.setdefault("ANATOMORPH_STATE", str(tmp / "state"))
     os.environ["ANATOMORPH_TEMPLATE"] = a.template
@@ -84,7 +77,8 @@ def main() -> int:
         rc, so, se = meshgen.run_cli(["template", "build", "--cache", str(cache), "--template", a.template])
         if rc != 0:
             print(se[-2000:])
-            return 1
+            res.goal("template build for the whole-pipeline cases (exit code)", rc, "<=", 0)
+            return res.publish()
     for i, (case, until) in enumerate(plan):
         data, ext = meshgen.make_case(case)
         d = tmp / f"c{i:04d}"
@@ -123,7 +117,13 @@ def main() -> int:
         print(f"  {v:4d}  {k}")
     for case, msg in failures:
         print(f"\nVIOLATION {case}\n{msg}")
-    return 0 if not failures and not bad else 1
+    res.figures = {"seed": a.seed, "seconds": round(total, 1), "objects": n, "corrupted": len(bad),
+                   "tally": dict(tally), "errors": dict(reasons.most_common(12))}
+    res.goal("contract violations", tally["violations"], "<=", 0)
+    res.goal("tracebacks", tally["tracebacks"], "<=", 0)
+    res.goal("hangs", tally["hangs"], "<=", 0)
+    res.goal("corrupted cache objects", len(bad), "<=", 0)
+    return res.publish()
 
 
 if __name__ == "__main__":

@@ -3,7 +3,8 @@ it was measured, to ``bench/results/<script>.json`` and ``.md``; a script's goal
 its exit code.
 
 A bench script builds a :class:`Result` (figures, goals, the printed text) and ends with
-``sys.exit(result.publish())``. The record holds the commit (and whether the tree had
+``sys.exit(main())``, ``main`` returning ``result.publish()``; ``Result(...).tee()`` keeps
+everything the script prints from then on as the record's text (so a script only prints). The record holds the commit (and whether the tree had
 uncommitted changes), the UTC time, the machine (CPUs, memory, platform), the load
 averages before and after, the Python and package versions, and the command line; the
 figures are the script's own, never copied by hand. A goal is a figure with a bound; a
@@ -100,6 +101,18 @@ class Result:
     started: str = dataclasses.field(
         default_factory=lambda: _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"))
 
+    def tee(self) -> "Result":
+        """From now until :meth:`publish`, every line printed to ``sys.stdout`` is also
+        kept in :attr:`text`. Returns ``self``."""
+        if not isinstance(sys.stdout, _Tee):
+            sys.stdout = _Tee(sys.stdout, self.text)
+        return self
+
+    def untee(self) -> None:
+        if isinstance(sys.stdout, _Tee):
+            sys.stdout.flush_partial()
+            sys.stdout = sys.stdout.stream
+
     def goal(self, name: str, value, op: str, bound: float) -> Goal:
         g = Goal(name, None if value is None else float(value), op, float(bound))
         self.goals.append(g)
@@ -108,6 +121,7 @@ class Result:
     def publish(self, out: Path | None = None) -> int:
         """Write ``<script>.json`` / ``.md`` under ``out`` (default bench/results/), print
         the goals, and return the exit code (1 when a goal is missed)."""
+        self.untee()
         out = RESULTS if out is None else Path(out)
         out.mkdir(parents=True, exist_ok=True)
         meta = machine() | {"started": self.started, "load_before": self.load_before,
@@ -133,6 +147,32 @@ class Result:
             print(g.line())
         print(f"results: {out / self.script}.json, .md")
         return 0 if all(g.met for g in self.goals) else 1
+
+
+class _Tee:
+    """A text stream writing through to ``stream`` and appending each complete line to
+    ``lines`` (a trailing partial line is kept until its newline or the end)."""
+
+    def __init__(self, stream, lines: list):
+        self.stream, self.lines, self._part = stream, lines, ""
+
+    def write(self, s: str) -> int:
+        self.stream.write(s)
+        *done, self._part = (self._part + s).split("\n")
+        self.lines.extend(x.rstrip("\r") for x in done)
+        return len(s)
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+    def flush_partial(self) -> None:
+        if self._part:
+            self.lines.append(self._part)
+            self._part = ""
+        self.stream.flush()
+
+    def __getattr__(self, name):
+        return getattr(self.stream, name)
 
 
 def _jsonable(x):

@@ -100,7 +100,8 @@ def reference_profile():
               "using the HM08 neutral head's profile)")
         from anatomorph.tasks.heads.core import NEUTRAL_SPEC, load_head_data
         from anatomorph.tasks.sources.core import acquire
-        data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
+        from _common import sources_dir
+        data = load_head_data(acquire("anny", sources_dir()))
         V, F, _, _ = hm08_case(data, NEUTRAL_SPEC)
         P = profile_loops(V, F)[0][0][:, :2]
         R = {"P": P, "nose_tip": P[np.argmax(P[:, 0])]}
@@ -228,12 +229,14 @@ def main(argv=None):
     models = None
     if not a.no_detector:
         from anatomorph.tasks.faceprior.models import load_models
-        models = load_models(ROOT / "cache" / "sources")
+        from _common import sources_dir
+        models = load_models(sources_dir())
     allr, alld = [], []
     if not a.no_hm08:
         from anatomorph.tasks.heads.core import load_head_data, random_spec
         from anatomorph.tasks.sources.core import acquire
-        data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
+        from _common import sources_dir
+        data = load_head_data(acquire("anny", sources_dir()))
 
         def gen():
             for i in range(a.n):

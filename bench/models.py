@@ -160,7 +160,7 @@ def mouth_region(n: int) -> np.ndarray:
         from anatomorph.tasks.store import Store
         from anatomorph.tasks.target.remesh.task import lips_contact_region, template_landmark_positions
 
-        store = Store(ROOT / "cache")
+        store = Store()
         outs = template_refs(store)
         V = store.load_mesh(outs["skin"])[0]
         if len(V) != n:

@@ -184,7 +184,8 @@ def hm08_targets(n, folder):
     from anatomorph.tasks.heads.core import load_head_data, make_head, random_spec
     from anatomorph.tasks.sources.core import acquire
 
-    data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
+    from _common import sources_dir
+    data = load_head_data(acquire("anny", sources_dir()))
     out = []
     for i in range(n):
         spec = random_spec(2000 + i, remesh=(i % 2 == 1), pose="random", modifiers=data.modifiers)

@@ -8,14 +8,7 @@ Usage::
 Runs the built-in demo head through ``anatomorph demo`` (the template is built first if
 the cache lacks it; that time is printed separately) and prints one row per run: wall
 seconds, steps that ran, steps reused, and which ran. Figures depend on the machine's load.
-
-Last figures (2026-12-13 07:47-07:52 UTC, 2 cores, load ~2, coarse template, main cache)::
-
-    run                                            wall s  ran reused  steps that ran
-    template build (or reuse)                        78.9
-    demo, first run                                  53.7   12     14  head, ingest, headcut, orient, landmarks, curves, surface_morph, volume_morph, ears_horns, collisions, remesh, export_model
-    rerun, nothing edited                             0.1    0     26
-    rerun after moving 1 point of jaw_left by 2 mm   48.6    7     20  curves_edit, surface_morph, volume_morph, ears_horns, collisions, remesh, export_model
+Records bench/results/rerun.json / .md (bench/harness.py).
 """
 
 from __future__ import annotations
@@ -30,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def _run(argv: list[str]) -> tuple[float, dict]:
@@ -43,12 +37,15 @@ def _run(argv: list[str]) -> tuple[float, dict]:
     return dt, {}
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser()
+def main(argv=None) -> int:
+    from harness import Result
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--template", default="coarse")
     ap.add_argument("--cache", default=None)
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
+    res = Result("rerun").tee()
     out = Path(a.out or tempfile.mkdtemp(prefix="anatomorph-rerun-"))
     common = ["--template", a.template] + (["--cache", a.cache] if a.cache else [])
     folder = out / "demo"
@@ -83,7 +80,11 @@ def main(argv=None):
         else:
             print(f"{label:<44} {dt:8.1f} {len(ran):4d} {reused:6d}  {', '.join(ran)}")
     print(f"outputs: {folder}")
+    res.figures = {"template": a.template,
+                   "runs": [{"run": label, "wall_s": round(dt, 2), "ran": ran, "reused": reused}
+                            for label, dt, ran, reused in rows]}
+    return res.publish()
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

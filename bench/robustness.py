@@ -2,16 +2,8 @@
 per case, the orientation axis error and the landmark errors (mm), or the error
 message. The same cases as tests/landmarks/test_robustness.py, with the figures printed.
 
-Run: ``.venv/bin/python bench/robustness.py``
-
-Last figures (2026-12-12, load ~12 on 2 cores; axis = max axis error, errors in mm)::
-
-    open neck (no cap)      0.22 deg, median 0.8, worst alar 2.0, upper_lip 2.0
-    holes (cheek, scalp)    0.19 deg, median 0.9, worst alar 2.0, nose_tip 2.0
-    front-only scan         0.49 deg, median 1.3, worst side_extreme 24.5 (not in the
-                            scan), alar 8.4
-    open mouth (jawOpen 1)  0.31 deg, median 1.8, worst chin 9.1, alar 7.4, neck 3.0
-    closed eyes (blink 1)   0.20 deg, median 1.2, worst eye_inner 4.4, eye_outer 2.1
+Run: ``.venv/bin/python bench/robustness.py``. Records bench/results/robustness.json /
+.md (bench/harness.py).
 """
 
 from __future__ import annotations
@@ -24,6 +16,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 from anatomorph.tasks.errors import MeshError  # noqa: E402
 from tests.landmarks import test_robustness as R  # noqa: E402
@@ -44,16 +37,25 @@ def cases(data):
                                                                  "eyeBlinkRight": 1.0})
 
 
-def main():
+def main(argv=None) -> int:
+    import argparse
+
+    from harness import Result
+
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args(argv)
+    res = Result("robustness").tee()
+    res.figures["cases"] = {}
     from anatomorph.tasks.heads.core import load_head_data
     from anatomorph.tasks.sources.core import acquire
-    data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
+    from _common import sources_dir
+    data = load_head_data(acquire("anny", sources_dir()))
     for name, V, F, truth, T in cases(data):
         t0 = time.perf_counter()
         try:
             P, o = R._analyse(V, F)
         except MeshError as e:
             print(f"{name:24s} ERROR {e}")
+            res.figures["cases"][name] = {"error": str(e)}
             continue
         s = np.cbrt(np.linalg.det(T[:3, :3]))
         Rt = (T[:3, :3] / s).T
@@ -65,7 +67,12 @@ def main():
               f"{np.median(list(err.values())):.1f} mm, worst "
               + ", ".join(f"{k} {v:.1f}" for k, v in worst)
               + f"  ({time.perf_counter() - t0:.1f} s)")
+        res.figures["cases"][name] = {"axis_deg": float(ax), "confidence": float(o.confidence),
+                                      "median_mm": float(np.median(list(err.values()))),
+                                      "errors_mm": {k: float(v) for k, v in err.items()},
+                                      "seconds": round(time.perf_counter() - t0, 2)}
+    return res.publish()
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -64,7 +64,8 @@ def make_sized(seed: int, n_tri: float, path: Path) -> int:
     from anatomorph.tasks.heads.core import load_head_data, make_head, random_spec
     from anatomorph.tasks.sources.core import acquire
 
-    data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
+    from _common import sources_dir
+    data = load_head_data(acquire("anny", sources_dir()))
     h = make_head(data, random_spec(seed, pose="random", modifiers=data.modifiers))
     V, F = h.V, h.F
     while len(F) < n_tri:

@@ -145,6 +145,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 from anatomorph.tasks.target.surface_morph import core, synthetic  # noqa: E402
 
@@ -524,7 +525,8 @@ def main(argv=None):
           f"crossings, {len(cons.dvert)} curve vertices; constraints {tt['constraints_s']:.1f} s, "
           f"factorize {tt['factorize_s']:.2f} s")
     tpl = (V, F, fields, lvid, outer, curves, cons, system)
-    data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
+    from _common import sources_dir
+    data = load_head_data(acquire("anny", sources_dir()))
     if a.front_only:
         return front_case(tpl, data)
     rows = []

@@ -8,44 +8,18 @@ Usage::
 Each run is ``edge_mm:epsilon_rel:num_opt_iter``. The template is taken from the store
 (resolve mode: never rebuilt here; build it first with ``anatomorph template build``).
 Timings are wall-clock on whatever the machine is doing; the CPU column is process time
-(user + sys of this process, fTetWild's threads included).
+(user + sys of this process, fTetWild's threads included). ``sym``: the mirror-symmetric
+mesher (the Z >= 0 half clipped, meshed by fTetWild, cap nodes snapped to Z = 0,
+mirrored) or one fTetWild run on the whole domain.
 
-Measured 2026-12-12 on the 2-core dev box (shared, load 6-9, so wall > CPU / 2); template
-skin 34k faces, cranium 40k, jaw 8.3k, head diagonal 0.373 m; ``num_threads=2``:
-
-    edge mm  eps rel  iter  wall s  cpu s    tets  nodes  inv  min dih  p1 dih  med dih  vol err  unlab  asym max  asym med
-       16.0    4e-03    10      91     53   14904   4181    0    11.22   18.44    44.05  -0.0011      6   2.7e-02   7.7e-03
-       10.0    2e-03    40     339    115   37466   9994    0    11.11   20.71    46.19  -0.0002      0   1.9e-02   5.4e-03
-        7.0    2e-03    40     249    119   68548  16685    0    11.55   25.00    48.69   0.0009      4   1.5e-02   5.5e-03
-        5.0    2e-03    40     276    230  146566  32865    0    11.57   31.16    50.46   0.0010      0   1.1e-02   4.7e-03
-       12.0    1e-03    80     632    251   66544  17309    0    10.61   21.64    46.13        -      -         -         -
-
-(dihedral angles in degrees; ``vol err`` = tet volume / (skin - cranium - jaw volume) - 1;
-``unlab`` = boundary faces on no input surface within the tolerance; asymmetry = distance
-from each node's mirror image to the nearest node, as a fraction of the head diagonal;
-the last row is a raw pytetwild run with its default envelope, before this module.)
-Findings: the envelope ``epsilon`` sets the time far more than the edge length (12 mm at
-1e-3 costs twice the CPU of 5 mm at 2e-3); no slivers below 10 deg at any setting, so
-peeling never triggered. Default (tasks/template/tets/task.py): 7 mm, 2e-3, 40 passes;
-the real-template test uses 16 mm, 4e-3, 10 passes.
-
-Mirror-symmetric tets (the default since template_tets v2: the Z >= 0 half clipped with
-manifold3d, meshed by fTetWild, cap nodes snapped to Z = 0, mirrored), measured
-2026-12-13 ~06:10 UTC on the 2-core box (load ~3, two of these runs sharing it with a
-simulation bench), ``--runs 16:4e-3:10,7:2e-3:40 --symmetric both``::
-
-     sym edge mm eps rel iter  wall s   cpu s     tets   nodes  inv min dih p1 dih med dih peeled vol err unlab asym max asym med exact closed nm edg snap mm
-     yes    16.0   4e-03   10    26.2    16.6    15960    4436    0   10.56  19.26   44.17      0 -0.0010     6 0.00e+00 0.00e+00   yes    yes     20    1.22
-      no    16.0   4e-03   10   102.9    43.9    13859    3950    0   11.16  17.79   43.16      0 -0.0001     4 3.21e-02 7.89e-03    no    yes      7     nan
-     yes     7.0   2e-03   40   149.3    55.4    67462   16458    0   12.10  25.42   48.72      0  0.0006     6 0.00e+00 0.00e+00   yes    yes      6    0.58
-      no     7.0   2e-03   40   151.7    98.0    65533   16037    0   12.02  23.80   48.19      0  0.0008     4 1.61e-02 5.52e-03    no    yes      0     nan
-
-(``exact``: ``TV[tmirror] == TV * (1, 1, -1)`` in floating point; ``closed``: no face in
-more than two tets and the boundary a closed, consistently oriented surface
-(core.mesh_checks); ``nm edg``: boundary edges in 4+ boundary faces, which fTetWild
-leaves in thin gaps either way; ``snap``: the largest move of a cap node onto Z = 0.)
-Half the domain costs about half the CPU; the quality is the same (the snap costs at
-most a degree or two of minimum dihedral angle near the cap, none fell below 10 deg).
+Columns: dihedral angles in degrees; ``vol err`` = tet volume / (skin - cranium - jaw
+volume) - 1; ``unlab`` = boundary faces on no input surface within the tolerance;
+asymmetry = distance from each node's mirror image to the nearest node, as a fraction of
+the head diagonal; ``exact``: ``TV[tmirror] == TV * (1, 1, -1)`` in floating point;
+``closed``: no face in more than two tets and the boundary a closed, consistently oriented
+surface (core.mesh_checks); ``nm edg``: boundary edges in 4+ boundary faces; ``snap``: the
+largest move of a cap node onto Z = 0. Records bench/results/template_tets.json / .md
+(bench/harness.py).
 """
 
 from __future__ import annotations
@@ -59,14 +33,17 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from anatomorph.tasks.steps import resolving  # noqa: E402
 from anatomorph.tasks.store import Store  # noqa: E402
 from anatomorph.tasks.template.tets import core  # noqa: E402
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser()
+def main(argv=None) -> int:
+    from harness import Result
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cache", default="/tmp/tpl/cache")
     ap.add_argument("--runs", default="16:4e-3:10,10:2e-3:40,7:2e-3:40")
     ap.add_argument("--threads", type=int, default=2)
@@ -76,6 +53,7 @@ def main(argv=None):
                          "true, false (one fTetWild run on the whole domain, as before), or "
                          "both (each run twice: symmetric, then whole)")
     a = ap.parse_args(argv)
+    res = Result("template_tets").tee()
     from anatomorph.flows.build_template import build_template
 
     store = Store(a.cache)
@@ -127,7 +105,10 @@ def main(argv=None):
               flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
+    res.figures = {"skin_faces": len(F), "cranium_faces": len(CF), "jaw_faces": len(JF), "head_diag_m": diag,
+                   "runs": rows}
+    return res.publish()
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -79,6 +79,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 from anatomorph.tasks.steps import StepContext, resolving, run_context  # noqa: E402
 from anatomorph.tasks.store import Ref, Store  # noqa: E402
@@ -202,7 +203,8 @@ def part2(store, outs, n_heads, cache):
           f"(a cache hit after the first run); report {store.load_json(sysref['report'])}")
     V, F, fields = store.load_mesh(outs["skin"])
     hv = np.asarray(fields["hm08_vid"]).astype(np.int64)
-    data = load_head_data(acquire("anny", str(ROOT / "cache" / "sources")))
+    from _common import sources_dir
+    data = load_head_data(acquire("anny", sources_dir()))
     print(f"{'head':>5} {'skin max mm':>11} {'wall s':>7} {'anew s':>6} {'load':>5} {'solve':>5} {'interp':>6} "
           f"{'musc':>5} {'maxrss MB':>9} {'inv tets':>8} {'min dih':>7} {'p1 dih':>6} {'<5deg':>5} "
           f"{'cr flip':>7} {'jaw flip':>8} {'mus rms mm':>10} {'fallback':>8} {'skin off mm p95/max':>19}")
@@ -244,7 +246,7 @@ def part2(store, outs, n_heads, cache):
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
-    ap.add_argument("--cache", default=str(ROOT / "cache"))
+    ap.add_argument("--cache", default=None, help="cache root (default: $ANATOMORPH_CACHE or cache/)")
     ap.add_argument("--heads", type=int, default=4)
     ap.add_argument("--systems", default="6:splu,5:splu,6:cg-amg")
     ap.add_argument("--skip-systems", action="store_true")
