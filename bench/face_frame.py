@@ -12,23 +12,11 @@ truth's. Then the range of each figure for humanoids and negatives, and what the
 module's floors accept: a floor is right when every negative fails at least one guard and
 the humanoids' figures clear it with a margin.
 
-Run: ``nice -n 10 .venv/bin/python bench/face_frame.py DEVSET [--cache DIR] [--only NAME ...]``;
-writes ``--out`` (JSON) when given.
+Goals: the guards accept no negative and refuse no humanoid.
 
-Last figures (the 59 default cases of bench/devset.py, heads after the face-checked headcut)
-----------------------------------------------------------------------------------------------
-Humanoids (52): best candidate 0.73-0.95, final face evidence 0.75-0.95 (median 0.91; the
-lowest are the caricatures, 0.75-0.84, and the creature 0.83), mirror mismatch
-0.008-0.087, midline 0.003-0.028, eye spacing / eyes-to-mouth 1.08-1.54. Negatives (7):
-best candidate 0.01-0.38, final 0.004 or less (three have no eye or mouth point on the
-mesh at all), mirror 0.10-0.39, midline 0.06-0.13 where measurable. With the floors
-(0.75, 0.15, 0.05, 0.85-1.9) every negative fails at least the face floor (and the blob
-and the shared animal the midline floor too), no humanoid fails any (the face floor is
-the tight one: the most extreme caricature sits at it). Axis error against the truth (50
-with a frame): median 0.4 deg, 46 of 50 within 2 deg, the worst 9.1 deg (hair volume, the
-shape model not usable there) and 3.9 / 2.9 deg (ICT scans: the HM08 model tilts real
-faces, so the polish is not used below 60 % of its points on the surface); scale 0.86-1.23
-of the truth's. 2.5-11 s per head.
+Run: ``nice -n 10 .venv/bin/python bench/face_frame.py DEVSET [--cache DIR] [--only NAME ...]``;
+writes ``--out`` (JSON) when given. Records bench/results/face_frame.json / .md
+(bench/harness.py); the exit code is 1 when a goal is missed.
 """
 
 from __future__ import annotations
@@ -44,6 +32,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 
 def head_mesh(store, root: Path, name: str, truth: dict):
@@ -77,12 +66,15 @@ def axis_error_deg(T_t2c, T_c2t_true) -> float:
 
 
 def main(argv=None) -> int:
+    from harness import Result
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("devset")
     ap.add_argument("--cache", default=None, help="artifact cache")
     ap.add_argument("--only", nargs="*", default=None)
     ap.add_argument("--out", default=None, help="JSON of the per-case figures")
     a = ap.parse_args(argv)
+    res = Result("face_frame").tee()
     from anatomorph.tasks.store import Store
     from anatomorph.tasks.errors import AnatomorphError, MeshError
     from anatomorph.tasks.faceprior.models import load_models
@@ -108,6 +100,7 @@ def main(argv=None) -> int:
                                    max_midline_rel=np.inf, eye_mouth_range=(0.0, np.inf))
         except (AnatomorphError, MeshError) as e:
             print(f"{name:<40} {truth['group']:<9} error: {str(e)[:80]}")
+            res.figures.setdefault("errors", {})[name] = str(e)
             continue
         d = r.details
         row = {"name": name, "group": truth["group"], "kind": truth["kind"],
@@ -147,14 +140,19 @@ def main(argv=None) -> int:
             v = [r[key] for r in rows if r["group"] == g and r[key] is not None and np.isfinite(r[key])]
             if v:
                 print(f"{key:<10} {g:<9} n {len(v):>2}  min {min(v):.3f}  median {np.median(v):.3f}  max {max(v):.3f}")
+                res.figures.setdefault("ranges", {}).setdefault(key, {})[g] = {
+                    "n": len(v), "min": min(v), "median": float(np.median(v)), "max": max(v)}
     acc_neg = [r["name"] for r in rows if r["group"] == "negative" and not r["fails"]]
     ref_hum = [r["name"] for r in rows if r["group"] == "humanoid" and r["fails"]]
     print(f"negatives the guards accept: {len(acc_neg)} {acc_neg}")
     print(f"humanoids the guards refuse: {len(ref_hum)} {ref_hum}")
     if a.out:
         Path(a.out).write_text(json.dumps(rows, indent=1))
-    return 0
+    res.figures["cases"] = rows
+    res.goal("negatives the guards accept", len(acc_neg), "<=", 0)
+    res.goal("humanoids the guards refuse", len(ref_hum), "<=", 0)
+    return res.publish()
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())

@@ -13,6 +13,10 @@ keep z_ict above the cut and y_ict above chin - 4 cm) and N HM08 heads (random p
 seeds remeshed; seed k keeps the front 40 / 55 / 70 % for k mod 3 = 0 / 1 / 2) and prints
 the axis error of clean -> headcut -> orient (the face-only path: headcut rule 0 finds the
 filled open back, orient fits the shape model to the face alone).
+
+Goals (HM08 heads, whole-head mode): >= 95 % within 2 deg, none worse than 10 deg.
+Records bench/results/orientation.json / .md (bench/harness.py; ``figures.mode`` says
+which mode); the exit code is 1 when a goal is missed.
 """
 
 from __future__ import annotations
@@ -25,6 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import sources_dir  # noqa: E402
 from anatomorph.tasks.target.clean.core import clean_mesh
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.target.headcut.core import extract_head
@@ -111,7 +119,7 @@ def _front_row(name, frac, V, F, Rt):
                      f"{e[2]:6.2f} {o.confidence:5.2f} {time.time() - t0:5.1f}")
 
 
-def main_front(n=12):
+def main_front(n=12, result=None):
     print(f"{'head':>10} {'front':>5} {'faces':>6} {'face_only':>9} {'err_X':>6} {'err_Y':>6} "
           f"{'err_Z':>6} {'conf':>5} {'sec':>5}")
     res = {"ICT": [], "HM08": []}
@@ -121,8 +129,7 @@ def main_front(n=12):
                 e, line = _front_row(f"ict_dev_{k}", frac, *ict_front(k, frac))
                 print(line, flush=True)
                 res["ICT"].append(e)
-    data = heads.load_head_data(acquire("anny", os.environ.get(
-        "ANATOMORPH_SOURCES", str(Path(__file__).resolve().parents[1] / "cache" / "sources"))))
+    data = heads.load_head_data(acquire("anny", os.environ.get("ANATOMORPH_SOURCES", sources_dir())))
     for seed in range(n):
         frac = FRONT_FRACS[seed % 3]
         e, line = _front_row(f"hm08_{seed}", frac, *hm08_front(data, seed, frac))
@@ -133,6 +140,10 @@ def main_front(n=12):
             err = np.asarray(err)
             print(f"{name} front cuts x{len(err)}: <=5 deg {int((err <= 5).sum())}, <=2 deg "
                   f"{int((err <= 2).sum())}, median {np.median(err):.2f}, worst {err.max():.2f}")
+            if result is not None:
+                result.figures[name] = {"cuts": len(err), "within_5_deg": int((err <= 5).sum()),
+                                        "within_2_deg": int((err <= 2).sum()), "median_deg": float(np.median(err)),
+                                        "worst_deg": float(err.max()), "errors_deg": err.tolist()}
 
 
 def render(V, F, o, path, title):
@@ -177,10 +188,10 @@ def _one(seed):
                                           else ""))
 
 
-def main(n=50, workers=1):
+def main_heads(n=50, workers=1, result=None):
     global _DATA
-    data = _DATA = heads.load_head_data(acquire("anny", os.environ.get(
-        "ANATOMORPH_SOURCES", str(Path(__file__).resolve().parents[1] / "cache" / "sources"))))
+    data = _DATA = heads.load_head_data(acquire("anny", os.environ.get("ANATOMORPH_SOURCES", sources_dir())))
+    fig = result.figures if result is not None else {}
     rows = []
     print(f"{'seed':>4} {'remesh':>6} {'faces':>6} {'err_deg':>8} {'conf':>5} {'s_ratio':>7} {'sec':>5}")
     jobs = list(range(n))
@@ -203,6 +214,13 @@ def main(n=50, workers=1):
               f">10 deg {int((err > 10).sum())} (goal 0), median {np.median(err):.2f}, "
               f"worst {err.max():.2f}, time/head {np.mean([r[3] for r in rows]):.2f} s "
               f"(clean + headcut + orient; {workers} worker(s))")
+        fig["hm08"] = {"heads": len(rows), "within_2_deg_share": float(np.mean(err <= 2)),
+                       "over_10_deg": int((err > 10).sum()), "median_deg": float(np.median(err)),
+                       "worst_deg": float(err.max()), "s_per_head": float(np.mean([r[3] for r in rows])),
+                       "errors_deg": {int(r[0]): float(r[1]) for r in rows}}
+        if result is not None:
+            result.goal("HM08 share within 2 deg", fig["hm08"]["within_2_deg_share"], ">=", 0.95)
+            result.goal("HM08 heads worse than 10 deg", fig["hm08"]["over_10_deg"], "<=", 0)
     if not DATA.exists():
         return
     PNG.mkdir(parents=True, exist_ok=True)
@@ -222,6 +240,7 @@ def main(n=50, workers=1):
             continue
         # canonical -> target rotation = Ri @ ICT_TO_CANON.T; target -> canonical = its T
         e = axis_errors(o.T_target_to_canonical[:3, :3], (Ri @ ICT_TO_CANON.T).T)
+        fig.setdefault("ict", {})[f"ict_dev_{k}"] = {"axis_errors_deg": e.tolist(), "confidence": o.confidence}
         print(f"ict_dev_{k}: axis errors X/Y/Z {np.round(e, 2)} deg, conf {o.confidence:.2f}, "
               f"{hc.description}, {time.time() - t0:.1f} s")
         render(hc.V, hc.F, o, PNG / f"ict_dev_{k}.png", f"ict_dev_{k}")
@@ -236,14 +255,30 @@ def main(n=50, workers=1):
         except MeshError as e:
             print(f"{name}: ERROR {e}")
             continue
+        fig.setdefault("no_truth", {})[name] = {"confidence": o.confidence}
         print(f"{name}: conf {o.confidence:.2f} {o.details['confidence_parts']}, "
               f"{hc.description}, {time.time() - t0:.1f} s -> {PNG / (name + '.png')}")
         render(hc.V, hc.F, o, PNG / f"{name}.png", name)
 
 
+def main(argv=None) -> int:
+    import argparse
+
+    from harness import Result
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                 usage="orientation.py [N [WORKERS]] | orientation.py front [N]")
+    ap.add_argument("args", nargs="*", help="N [WORKERS], or front [N]")
+    a = ap.parse_args(argv).args
+    res = Result("orientation").tee()
+    if a and a[0] == "front":
+        res.figures["mode"] = "front"
+        main_front(int(a[1]) if len(a) > 1 else 12, result=res)
+    else:
+        res.figures["mode"] = "heads"
+        main_heads(int(a[0]) if a else 50, int(a[1]) if len(a) > 1 else 1, result=res)
+    return res.publish()
+
+
 if __name__ == "__main__":
-    if len(sys.argv) > 1 and sys.argv[1] == "front":
-        main_front(int(sys.argv[2]) if len(sys.argv) > 2 else 12)
-        sys.exit()
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 50,
-         int(sys.argv[2]) if len(sys.argv) > 2 else 1)
+    sys.exit(main())

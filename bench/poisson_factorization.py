@@ -12,7 +12,8 @@
 For each solver: build+factorize, cached per-target solve (3 RHS), restored-from-arrays
 solve, "anew" (= build + factorize + solve, what every target would pay without the
 cache), the ratio anew / cached, and the factor size. pyamg ("cg-amg") is used when
-importable (it is not a project dependency yet).
+importable (it is not a project dependency yet). Records
+bench/results/poisson_factorization.json / .md (bench/harness.py).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 from anatomorph.tasks.poisson import grid3d, image2d, surface  # noqa: E402
 
@@ -40,13 +42,20 @@ def _methods():
     return out
 
 
+#: the figures of each table printed: [{"section": title, "rows": [...]}]
+SECTIONS: list = []
+
+
 def _row(name, build, solve, restored, nnz, extra=""):
     anew = build + solve
+    SECTIONS[-1]["rows"].append({"solver": name, "build_s": build, "solve3_s": solve, "restored_s": restored,
+                                 "anew_s": anew, "factor_mb": 12 * nnz / 1e6, "notes": extra})
     print(f"{name:<34} {build:9.3f} {solve:9.3f} {restored:9.3f} {anew:9.3f} {anew / solve:7.1f}x "
           f"{12 * nnz / 1e6:9.1f} {extra}")
 
 
 def _header(title):
+    SECTIONS.append({"section": title, "rows": []})
     print(f"\n{title}")
     print(f"{'solver':<34} {'build+fac':>9} {'solve3':>9} {'restored':>9} {'anew':>9} {'ratio':>8} "
           f"{'factor MB':>9}")
@@ -140,13 +149,16 @@ def bench_image(methods):
         _row(meth, tb, ts, tr, S.solver.factor_nnz, f"its={S.solver.iterations}")
 
 
-def main(argv=None):
+def main(argv=None) -> int:
+    from harness import Result
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--spacing", type=float, default=0.0025)
     ap.add_argument("--splu-spacing", type=float, default=0.005)
     ap.add_argument("--ilu-fine", action="store_true", help="also cg-ilu at --spacing (slow)")
     ap.add_argument("--skip", nargs="*", default=[], choices=["surface", "grid", "image"])
     a = ap.parse_args(argv)
+    res = Result("poisson_factorization").tee()
     methods = _methods()
     print("times in seconds; solve3 = cached per-target solve; restored = solve after "
           "from_arrays(to_arrays()); anew = build + factorize + solve; ratio = anew / solve3")
@@ -156,7 +168,9 @@ def main(argv=None):
         bench_image(methods)
     if "grid" not in a.skip:
         bench_grid(methods, a.spacing, a.splu_spacing, a.ilu_fine)
+    res.figures = {"methods": methods, "sections": SECTIONS}
+    return res.publish()
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

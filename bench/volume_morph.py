@@ -17,52 +17,13 @@ harmonic (uniform graph Laplacian) extension of those displacements over the ski
 head's morph runs in a fresh child process (the step function itself, not its cache), so
 its wall time includes loading and verifying the factor, and its peak RSS is its own.
 
-Measured 2026-12-12 ~20:35 UTC on the 2-core dev box, heavily shared (load average 8-9,
-so every wall time is noisy: the same 6 mm load took 0.36 s in one run, 1.67 s in the
-next); template skin 17064 vertices / 34124 faces, 64702 flesh tets (15858 nodes), 41
-muscles; ``--heads 6``:
-
-    1. grid systems over the template skin, 24 mm exterior band, 3 right-hand sides
-      mm  method        shape unknowns outside build+fac  npz MB   load  solve  cached   anew  ratio   live maxrss MB
-     6.0    splu     48x56x43    37086   19271      4.51     112   1.67   0.22    1.89   4.62   2.4x   0.11       566
-     5.0    splu     57x67x51    67301   36572     13.70     269   2.02   0.34    2.35  13.93   5.9x   0.23      1157
-     6.0  cg-amg     48x56x43    37086   19271      6.44      13   0.17  10.81   10.98  11.07   1.0x   4.63      1157
-    (previous run, load ~6: 6 mm splu 2.56 / 112 / 0.36 / 0.03 / 0.39 / 2.62 / 6.6x; 5 mm with a
-     20 mm band: 8.57 build, 224 MB, load 4.33, cached 4.72, anew 8.90; 4 mm splu: 116k
-     unknowns, 57 s build, 885 MB artifact, 3.6 GB peak RSS -- ruled out)
-
-    2. per target (child process: volume_morph step function, cold: loads and verifies
-       every input; "anew" builds + factorizes the default system in the same process)
-     head skin max mm  wall s anew s  load solve interp  musc maxrss MB inv tets min dih p1 dih <5deg cr flip jaw flip mus rms mm fallback skin off mm p95/max
-        0        38.0    6.40   9.50  1.34  0.33   1.36  1.02       295        3    0.05  19.96     5       1        0     0.3045        0      1.48/4.91
-        1        27.4    5.05  11.14  1.23  0.11   0.87  1.01       295        2    0.84  20.82     6       0        0     0.2490        0      1.34/4.78
-        2        28.6    7.26  11.16  2.83  0.16   1.09  0.85       295        5    0.02  20.55     8       1        0     0.2497        0      1.35/4.74
-        3        29.3    5.81  10.14  1.03  0.12   1.22  0.84       295        3    0.41  21.51     6       0        0     0.2612        0      1.24/4.59
-        4        27.0    6.53  14.59  1.37  0.13   1.07  1.03       295        2    0.77  20.13     6       1        0     0.2619        0      1.46/4.75
-        5        37.9    8.07   7.94  3.15  0.25   1.67  0.90       295        1    0.25  20.31     8       1        0     0.3017        0      1.37/3.99
-
-(template tets before the morph: 0 inverted, min dihedral 9.9 deg, p1 24.8.) ``load`` is
-every input of the step (the 112 MB system included); ``skin off`` = distance of the
-skin-bound flesh nodes from the morphed skin (median ~0.2 mm); ``fallback`` = points
-beyond the exterior band (0: eyes, teeth, tongue all in solved cells).
-
-Choice: **6 mm, splu, 24 mm exterior band** (tasks/template/grid_system/task.py).
-The 3D factor fills ~n^(4/3): 5 mm doubles the artifact (269 MB) and its load, 4 mm is
-out of reach; the solve itself is 0.03-0.3 s cached against 2.6-4.5 s (6 mm) to build and
-factorize anew (10-40x); the whole per-target step is only ~2x faster cached because the
-rest of it (loading the inputs, interpolation, muscle refit, quality, writing outputs) is
-~5 s on this loaded box. pyamg CG needs no factor artifact (13 MB) but its three solves
-take 8-11 s: slower than factorizing. The restored factor is solved by one SuperLU
-``gstrs`` call on a factor stored in its own layout (tasks/poisson/linsolve.py): with
-``spsolve_triangular`` the restored solve took 2.0 s at 5 mm instead of 0.17 s. A batch
-worker keeps the last restored system in memory (``volume_morph.task._SYSTEM_MEMO``).
-
-Quality: every inverted or < 5 deg tet after the morph lies in the ears (|z| > 60 mm: thin
-flaps that a 6 mm grid does not resolve; §9.1 replaces them) except one near the neck cap
-on head 5; the collision and remesh steps must handle them. A 5 mm grid (20 mm band) gave
-0/8/1/1 inverted tets on heads 0-3 -- not better. Snapping the skin-bound nodes onto the
-morphed skin (``snap_skin=True``) gave 117-167 inverted tets (the grid field misses the
-thin lips/eyelids by up to ~5 mm there), so it is off.
+Columns: ``load`` is every input of the step (the grid system included); ``skin off`` =
+distance of the skin-bound flesh nodes from the morphed skin; ``fallback`` = points beyond
+the exterior band; ``inv tets`` / ``<5deg`` count the morphed flesh tets inverted / with a
+dihedral angle below 5 deg; ``cr flip`` / ``jaw flip`` the bone triangles turned over.
+The grid system the template step uses (spacing, method, exterior band) is set in
+tasks/template/grid_system/task.py; part 1 is how to compare the alternatives. Records
+bench/results/volume_morph.json / .md (bench/harness.py).
 """
 
 from __future__ import annotations
@@ -119,7 +80,7 @@ def part1(store, skin_ref, systems):
     V, F, _ = store.load_mesh(skin_ref)
     tmp = Path(tempfile.mkdtemp(prefix="vm-bench-"))
     try:
-        _part1(Store(tmp), V, F, systems)
+        return _part1(Store(tmp), V, F, systems)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -132,6 +93,7 @@ def _part1(store, V, F, systems):
     print(f"{'mm':>4} {'method':>7} {'shape':>12} {'unknowns':>8} {'outside':>7} {'build+fac':>9} "
           f"{'npz MB':>7} {'load':>6} {'solve':>6} {'cached':>7} {'anew':>6} {'ratio':>6} "
           f"{'live':>6} {'maxrss MB':>9}")
+    rows = []
     for spec in systems:
         mm, meth = spec.split(":")
         mm = float(mm)
@@ -159,7 +121,12 @@ def _part1(store, V, F, systems):
         print(f"{mm:4.1f} {meth:>7} {'x'.join(str(int(x)) for x in S2.shape):>12} {S2.n_inside:8d} "
               f"{S2.n_exterior:7d} {t_build:9.2f} {nbytes / 1e6:7.0f} {t_load:6.2f} {t_solve:6.2f} "
               f"{cached:7.2f} {anew:6.2f} {anew / cached:5.1f}x {t_live:6.2f} {rss:9.0f}", flush=True)
+        rows.append({"spacing_mm": mm, "method": meth, "shape": [int(x) for x in S2.shape],
+                     "unknowns": int(S2.n_inside), "outside": int(S2.n_exterior), "build_s": t_build,
+                     "npz_mb": nbytes / 1e6, "load_s": t_load, "solve_s": t_solve, "cached_s": cached,
+                     "anew_s": anew, "live_solve_s": t_live, "maxrss_mb": rss})
         del S2
+    return rows
 
 
 def peak_rss_mb() -> float:
@@ -192,7 +159,7 @@ def child(args):
     print("RESULT " + json.dumps(rep))
 
 
-def part2(store, outs, n_heads, cache):
+def part2(store, outs, n_heads, cache, rows=None):
     from anatomorph.tasks.heads.core import load_head_data, random_spec
     from anatomorph.tasks.sources.core import acquire
     from anatomorph.tasks.template.grid_system.task import template_grid_system
@@ -219,7 +186,7 @@ def part2(store, outs, n_heads, cache):
         arg = json.dumps({k: {"kind": r.kind, "digest": r.digest, "ext": r.ext} for k, r in refs.items()})
         res = []
         for extra in ([], ["--anew"]):
-            p = subprocess.run([sys.executable, __file__, "--cache", cache, "--child", arg] + extra,
+            p = subprocess.run([sys.executable, __file__, "--cache", str(store.root), "--child", arg] + extra,
                                capture_output=True, text=True)
             line = [x for x in p.stdout.splitlines() if x.startswith("RESULT ")]
             if not line:
@@ -231,6 +198,8 @@ def part2(store, outs, n_heads, cache):
         r, r_anew = res
         s, qa = r["seconds"], r["tets_after"]
         fb = sum(r["points_outside_band"].values())
+        if rows is not None:
+            rows.append({"head": seed, "report": r, "anew_wall_s": r_anew["wall_s"]})
         print(f"{seed:5d} {1e3 * r['skin_displacement_m']['max']:11.1f} {r['wall_s']:7.2f} "
               f"{r_anew['wall_s']:6.2f} "
               f"{s['load']:5.2f} {s['solve']:5.2f} {s['interpolate']:6.2f} {s['muscles']:5.2f} "
@@ -244,8 +213,10 @@ def part2(store, outs, n_heads, cache):
     return qb
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser()
+def main(argv=None) -> int:
+    from harness import Result
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cache", default=None, help="cache root (default: $ANATOMORPH_CACHE or cache/)")
     ap.add_argument("--heads", type=int, default=4)
     ap.add_argument("--systems", default="6:splu,5:splu,6:cg-amg")
@@ -254,14 +225,18 @@ def main(argv=None):
     ap.add_argument("--anew", action="store_true")
     a = ap.parse_args(argv)
     if a.child:
-        return child(a)
+        child(a)
+        return 0
+    res = Result("volume_morph").tee()
     store = Store(a.cache)
     outs = template_refs(store)
     if not a.skip_systems:
-        part1(store, outs["skin"], [s for s in a.systems.split(",") if s])
-    part2(store, outs, a.heads, a.cache)
+        res.figures["systems"] = part1(store, outs["skin"], [s for s in a.systems.split(",") if s])
+    res.figures["heads"] = []
+    res.figures["grid_system_report"] = part2(store, outs, a.heads, a.cache, rows=res.figures["heads"])
     print(f"\nparent peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3:.0f} MB")
+    return res.publish()
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
