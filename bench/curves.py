@@ -18,47 +18,9 @@ Run: ``nice -n 10 .venv/bin/python bench/curves.py [--n 30] [--no-ict] [--png DI
 ``--scan MESH --png DIR`` runs ingest..landmarks and the curves step on a scan (main cache)
 and writes its preview PNGs.
 
-Last figures (2026-12-13 06:05 UTC, load ~4-5 on 2 cores), median / p95 mm, before -> after
-the chin rule of tasks/target/landmarks (``CHIN_TURN``) and the jaw origin lowered by the
-lower-face width (tasks/target/curves/core.py ``JAW_WIDTH_DROP``, 0 on the template, so the
-template's jaw curve = the ground truth is unchanged):
-
-(a) 30 HM08 heads: jaw L/R 6.50/12.84, 6.49/12.89 (MISS) -> with the new chin only
-    5.28/12.13, 5.29/12.05 (MISS) -> with the width rule 2.63/9.05, 2.73/9.15 (ok).
-    Diagnosis: the ground-truth curve lies within 1.2-4.9 mm (max) of its own best
-    plane; the best plane through the chin containing Z leaves 1.05 mm median residual,
-    but its slope is 0.27 +- 0.13 against the paper plane's 0.48 (template 0.52): the
-    ground truth ran 0.7-10.6 mm (mean per head) below our plane, the error (median per
-    fifth of the curve) 0.3-6.5 mm at the chin (the chin detection), 3-15 mm in the middle
-    fifth, 0.2-13 mm at the back end; the best free plane tilts 6-37 deg from ours; the slope
-    correlates with gender -0.70 and the lower-face width -0.47, not with the landmark
-    heights. Independent seeds 2000-2029 (same code): 5.70 -> 2.53 mm.
-    Other curves: eye curves 1.04/0.99/1.88/1.79 -> 1.07/1.04/1.90/1.75 (the jaw curves
-    are correspondence curves of the 2-D transfer), every other curve unchanged.
-(b) 4 ICT heads, GT landmark -> curve: chin 0.88 -> 0.32, lower_lip 0.72 -> 0.71,
-    eye_inner 1.79/1.85 -> 1.74/1.79, eye_outer 0.63/0.61 -> 0.81/0.67, the rest unchanged
-    (upper_lip 1.50, nose_tip 0.59, nose_bridge 0.29, subnasale 0.65, mouth corners
-    2.20 / 2.48).
-
-Earlier figures (2026-12-13 03:25 UTC, load ~5 on 2 cores; landmarks now follow Multi-PIE-68:
-nose bridge 27, subnasale 33, alar base 31/35). Median / p95 mm:
-
-(a) 30 HM08 heads (seeds 1000-1029, random pose, no remesh), GT contour points -> curve:
-    eye_lower L/R 1.05/2.97, 0.99/3.12   eye_upper L/R 1.87/4.14, 1.78/4.44
-    jaw L/R 6.50/12.84, 6.49/12.89 (MISS) mouth_lower L/R 0.72/1.90, 0.65/1.93
-    mouth_upper L/R 2.79/6.53, 2.73/6.21  nose L/R 2.12/3.42, 2.00/3.44
-    profile_* 0.00-0.13 median (p95 0.3-18.6: the segment ends follow the landmarks)
-    top_head L/R 2.86/8.16, 2.96/8.15 (plane at TOP_HEAD_FRACTION between the back of
-    the head and the eye corners; 3.27/11.61, 3.21/11.61 MISS with a fixed 85.1 mm behind the
-    eye corners, 12.8 mm with the paper's plane at head_top.x)
-    omitted: none.
-    GT landmarks -> their curve: all <= 1.0 mm median.
-(b) 4 ICT heads, GT landmarks -> their curve (subject mm): chin 0.88, lower_lip 0.72,
-    upper_lip 1.50, nose_tip 0.59, nose_bridge 0.29, subnasale 0.65, mouth corners
-    2.20 / 2.48, eye_outer 0.63 / 0.61, eye_inner 1.79 / 1.85 (this bench now passes the
-    hole-filled triangles to the landmarks as the flow does; without them the inner eye
-    corners of the open ICT eyes were 4-30 mm off and the table gave 4.27 / 5.15 MISS).
-detect_curves: median 0.16 s per head (after landmarks; template data cached).
+Goal: every curve's median <= 3 mm in each table (the tables mark a curve ``ok`` or
+``MISS``). Records bench/results/curves.json / .md (bench/harness.py); the exit code is 1
+when a goal is missed.
 """
 
 from __future__ import annotations
@@ -93,7 +55,7 @@ ON_CURVE = {
 }
 # (the alar points are not on a curve since they follow Multi-PIE-68's alar base, 31/35,
 # under the nose wings: the nose curves' plane passes above them, tasks/target/curves
-# NOSE_ALAR_LIFT; measured with them, 2026-12-13: HM08 13.1 / 13.1, ICT 16.4 / 17.3 mm)
+# NOSE_ALAR_LIFT)
 
 
 def point_polyline_dist(Q, P):
@@ -149,7 +111,9 @@ def hm08_gt(T, h, Vc):
     return out
 
 
-def table(rows, title, goal=3.0):
+def table(rows, title, goal=3.0) -> dict:
+    """Print the per-curve table; returns {curve: {n, median, p95, max}}."""
+    out = {}
     print(f"\n{title}")
     print(f"{'curve':22s} {'n':>4s} {'median':>7s} {'p95':>7s} {'max':>7s}  goal")
     for k in sorted({k for r in rows for k in r}):
@@ -157,8 +121,10 @@ def table(rows, title, goal=3.0):
         if len(e) == 0:
             continue
         med = np.median(e)
+        out[k] = {"n": len(e), "median": float(med), "p95": float(np.percentile(e, 95)), "max": float(e.max())}
         print(f"{k:22s} {len(e):4d} {med:7.2f} {np.percentile(e, 95):7.2f} {e.max():7.2f}  "
               f"{'ok' if med <= goal else 'MISS'}")
+    return out
 
 
 def landmark_rows(curves, gt, s):
@@ -209,8 +175,10 @@ def scan_previews(scan: Path, out: Path):
         print(f"   {k:20s} {r['points']:4d} pts  length {r['length']:8.2f}  conf {r['confidence']:.2f}")
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser()
+def main(argv=None) -> int:
+    from harness import Result
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=30)
     ap.add_argument("--no-ict", action="store_true")
     ap.add_argument("--no-hm08", action="store_true")
@@ -219,10 +187,17 @@ def main(argv=None):
                     help="run the per-target steps and the curves step on this mesh (main cache) "
                          "and write its previews to --png (default /tmp)")
     a = ap.parse_args(argv)
+    res = Result("curves").tee()
+    fig = res.figures
+
+    def tab(key, rows, title):
+        fig[key] = table(rows, title)
+        res.goal(f"{key}: curves with median over 3 mm", sum(v["median"] > 3.0 for v in fig[key].values()), "<=", 0)
+
     if a.scan:
         for sc in a.scan:
             scan_previews(Path(sc), Path(a.png or "/tmp"))
-        return
+        return res.publish()
     from anatomorph.tasks.target.clean.core import clean_mesh
     from anatomorph.tasks.target.landmarks.core import detect_landmarks
     T = template()
@@ -268,8 +243,8 @@ def main(argv=None):
             rows.append({k: 1000.0 * point_polyline_dist(gt[k], np.asarray(C[k]["canonical"]))
                          for k in C if k in gt})
             lrows.append(landmark_rows(C, gtl, 1.0))
-        table(rows, f"(a) HM08 heads ({len(rows)}): GT contour points -> detected curve (mm)")
-        table(lrows, f"(a) HM08 heads ({len(lrows)}): GT landmarks -> their curve (mm)")
+        tab("hm08_curves", rows, f"(a) HM08 heads ({len(rows)}): GT contour points -> detected curve (mm)")
+        tab("hm08_landmarks", lrows, f"(a) HM08 heads ({len(lrows)}): GT landmarks -> their curve (mm)")
     if not a.no_ict:
         from landmarks import DATA, FILLED, ict_case
         rows = []
@@ -284,11 +259,14 @@ def main(argv=None):
                 print(f"  {f.name}: FAILED {type(e).__name__}: {e}")
                 continue
             rows.append(landmark_rows(C, gt, s))
-        table(rows, f"(b) ICT heads ({len(rows)}): GT landmarks -> their curve (subject mm)")
+        tab("ict_landmarks", rows, f"(b) ICT heads ({len(rows)}): GT landmarks -> their curve (subject mm)")
     if times:
         print(f"\ndetect_curves per head: median {np.median(times):.2f} s, max {np.max(times):.2f} s")
     print("omitted curves (count over all heads):", json.dumps(omitted, sort_keys=True) or "none")
+    fig["omitted"] = omitted
+    fig["detect_curves_s"] = {"median": float(np.median(times)), "max": float(np.max(times))} if times else None
+    return res.publish()
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

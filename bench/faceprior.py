@@ -30,32 +30,9 @@ landmarks (red) and the truth (blue) for a visual check.
 
 Run: ``python bench/faceprior.py [--heads 6] [--pics /tmp/fp-pics] [--orient-out out]``.
 
-Last figures (``--heads 6 --candidates``: ict_dev_0..3 + HM08 seeds 7300-7305; load
-average 5.3 on 2 CPUs). Score = face x detection, min / median / max over the 10 heads:
-
-  frame      face                   detection              score
-  front      1.000 / 1.000 / 1.000  0.911 / 0.917 / 0.932  0.911 / 0.917 / 0.932
-  back       0.000 / 0.007 / 0.694  0.082 / 0.190 / 0.253  0.000 / 0.001 / 0.168
-  side       0.000 / 0.008 / 0.038  0.290 / 0.453 / 0.641  0.000 / 0.003 / 0.023
-  upside     0.001 / 0.192 / 0.999  0.475 / 0.571 / 0.647  0.001 / 0.120 / 0.596
-  side_ud    0.001 / 0.069 / 0.973  0.422 / 0.584 / 0.666  0.000 / 0.037 / 0.641
-
-Face Mesh's presence alone is no frame test (0.999 on an upside-down ICT head, 0.97 on
-an ear); the product separates the true frame (>= 0.911) from every wrong one
-(<= 0.641). det3 (yaw +-30 views averaged) does not separate better (front >= 0.869,
-wrong <= 0.684). Cow, 24 orientations: score max 0.153 (face max 0.619, det max 0.568).
-Creature (head cut, orient's frame): front 0.774 (face 0.992, det 0.780), upside 0.497,
-side 0.487, back 0.000. Statue: front 0.914, every other hypothesis <= 0.014.
-
-Landmark error after back-projection, front, mm (median / p90 / max): eye corners
-outer R 1.7/3.7/6.0, inner R 3.0/4.0/4.3, inner L 2.6/3.5/4.2, outer L 2.3/4.2/9.0;
-nose bridge 2.5/3.8/4.4, tip 2.2/4.6/4.9, subnasale 2.2/3.2/4.6; alar R 5.4/6.4/6.6,
-L 4.4/6.1/6.5; mouth corners R 2.8/5.2/7.1, L 3.3/5.6/5.8; lips upper 2.6/4.3/4.6,
-lower 2.2/3.8/4.3; chin 3.9/7.4/8.0 (index 152, the menton: 5.4/16.4/40.4).
-
-Seconds: 0.096 median (0.152 max) per hypothesis on the heads (34k-vertex ICT, 4.4k-vertex
-HM08), 0.40 on the 268k-triangle statue; one 256 x 256 view 0.045 s (67k triangles),
-0.25 s (268k).
+Records bench/results/faceprior.json / .md (bench/harness.py): per hypothesis the
+min / median / max of the scores, ``separation`` (the lowest ``front`` score minus the
+highest score of a wrong hypothesis), the landmark errors and the seconds.
 """
 
 from __future__ import annotations
@@ -73,6 +50,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 from anatomorph.tasks.store import default_root  # noqa: E402
 from anatomorph.tasks.faceprior import core as fp  # noqa: E402
@@ -204,6 +182,8 @@ def evaluate(V, F, T, models, *, det3=True):
 
 
 def main(argv=None) -> int:
+    from harness import Result
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--heads", type=int, default=4, help="generated HM08 heads (default 4)")
     ap.add_argument("--seed", type=int, default=7300, help="first generated head's seed")
@@ -213,6 +193,8 @@ def main(argv=None) -> int:
     ap.add_argument("--candidates", action="store_true",
                     help="also the errors of the other Face Mesh indices per landmark")
     args = ap.parse_args(argv)
+    result = Result("faceprior").tee()
+    fig = result.figures
     if args.pics:
         args.pics.mkdir(parents=True, exist_ok=True)
 
@@ -260,6 +242,13 @@ def main(argv=None) -> int:
               f"det {d.min():.3f} / {np.median(d):.3f} / {d.max():.3f}   "
               f"det3 {d3.min():.3f} / {np.median(d3):.3f} / {d3.max():.3f}   "
               f"score {p.min():.3f} / {np.median(p):.3f} / {p.max():.3f}")
+        fig.setdefault("scores", {})[hyp] = {
+            k: [float(x.min()), float(np.median(x)), float(x.max())]
+            for k, x in (("face", f), ("detection", d), ("det3", d3), ("score", p))}
+    sc = fig.get("scores", {})
+    if sc:
+        fig["separation"] = sc["front"]["score"][0] - max(v["score"][2] for h, v in sc.items() if h != "front")
+        print(f"separation (lowest front score - highest wrong-frame score): {fig['separation']:.3f}")
 
     print(f"\nlandmark error after back-projection, front, {len(targets)} heads (mm):")
     print(f"  {'landmark':<20} {'index':>5} {'median':>7} {'p90':>7} {'max':>7}")
@@ -269,10 +258,13 @@ def main(argv=None) -> int:
                 break
             e = np.asarray(e)
             tag = "" if k == 0 else "  (alternative)"
+            fig.setdefault("landmark_mm", {}).setdefault(lname, {})[str(idx)] = {
+                "median": float(np.median(e)), "p90": float(np.percentile(e, 90)), "max": float(e.max())}
             print(f"  {lname:<20} {idx:>5} {np.median(e):7.1f} {np.percentile(e, 90):7.1f} "
                   f"{e.max():7.1f}{tag}")
     print(f"\nseconds per hypothesis (one view: 2 renders + 2 models): median "
           f"{np.median(secs):.3f}, max {np.max(secs):.3f}")
+    fig["s_per_hypothesis"] = {"median": float(np.median(secs)), "max": float(np.max(secs))}
 
     # ---- render speed alone
     for name, V, F, T, *_ in targets[:1]:
@@ -304,6 +296,8 @@ def main(argv=None) -> int:
         print(f"  animal_spot, 24 orientations: face max {fs.max():.3f} (median "
               f"{np.median(fs):.3f}, {int((fs > 0.5).sum())} above 0.5); det max {ds.max():.3f} "
               f"(median {np.median(ds):.3f}); score max {(fs * ds).max():.3f}")
+        fig["animal_spot"] = {"face_max": float(fs.max()), "det_max": float(ds.max()),
+                              "score_max": float((fs * ds).max())}
         if args.pics:
             k = int(np.argmax(fs * ds))
             picture(best[k][2], args.pics / "animal_spot_best.png")
@@ -328,10 +322,12 @@ def main(argv=None) -> int:
               + " ".join(f"{h} {r.face_score:.3f}/{r.detection_score:.3f}/{d3:.3f}"
                          for h, (r, _, d3) in ev.items())
               + "; score " + " ".join(f"{h} {r.score:.3f}" for h, (r, _, _) in ev.items()))
+        fig.setdefault("no_truth", {})[name] = {h: {"face": r.face_score, "det": r.detection_score, "det3": d3,
+                                                    "score": r.score} for h, (r, _, d3) in ev.items()}
         if args.pics:
             picture(ev["front"][0], args.pics / f"{name}_front.png")
-    return 0
+    return result.publish()
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())

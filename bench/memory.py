@@ -1,7 +1,7 @@
 """Peak memory of ``anatomorph run`` on a ~2M-triangle input.
 
-The input: a generated HM08 head (tasks/heads, 8,788 triangles, cm) subdivided 4 times
-(midpoint subdivision, every triangle into 4): 2,249,728 triangles, written as a binary
+The input: a generated HM08 head (tasks/heads, cm) subdivided ``--levels`` times
+(midpoint subdivision, every triangle into 4), written as a binary
 PLY into a temporary folder (never committed). Each configuration runs in its own
 process with its own fresh cache (everything computed), ``--until landmarks`` (the whole
 pipeline on a 2M-triangle scan takes far more than the ~10 minutes this bench may use on
@@ -14,27 +14,12 @@ Configurations:
 
 - ``default``: ``ingest.max_faces`` = 2,000,000 (the default): the scan is decimated to
   2M triangles first (quadric edge collapse), with a warning;
-- ``raised``: ``--set ingest.max_faces=3000000``: the 2.25M triangles go through as they are;
+- ``raised``: ``--set ingest.max_faces=3000000``: the subdivided scan goes through as it is;
 - ``refuse``: ``--set ingest.oversize=refuse``: refused with one line (exit 2).
 
     nice -n 10 .venv/bin/python bench/memory.py [--configs default,raised,refuse]
 
-Last figures (2026-12-13 00:54-01:04 UTC, 2 shared cores at load 2.7-3.4, niced; input
-2,249,728 triangles, 1,125,237 vertices, 54 MB PLY; ``--until landmarks``), after the
-landmarks visibility test became a gridded one. Seconds / peak RSS (GB) per step, peak RSS
-of the run process (sampled every 0.2 s):
-
-    config   exit   faces in  peak RSS  wall s   ingest      clean      headcut   levelset  orient    curvature   landmarks
-    default     0  2,000,000      1.94   261.6   14.7/1.11  47.8/1.34  3.1/0.79  17.2/1.27  5.4/0.90  134.5/1.94  15.9/1.01
-    raised      0  2,249,728      2.07   282.0    3.2/0.60  46.8/1.47  3.6/0.62  21.5/1.32  5.0/0.90  163.1/2.05  20.2/1.12
-    refuse      2          -      0.66      15   (refused in the preflight, one line, nothing computed; earlier run)
-
-``default`` decimates to 2,000,000 triangles first (quadric edge collapse) with the
-warning; ``raised`` is ``--set ingest.max_faces=3000000``. From ``curves`` on, the cost
-does not depend on the scan's size (bench/scaling.py: 1M triangles through surface_morph
-in 291 s). Before the gridded visibility test (an earlier run of this script), the
-landmarks step reached 18.1 GB after ~4 minutes on the 2M input and 1766 s at 500k
-triangles: every ray against every triangle in (256, t, 3) temporaries.
+Records bench/results/memory.json / .md (bench/harness.py).
 """
 
 from __future__ import annotations
@@ -50,6 +35,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 CONFIGS = {
     "default": [],
@@ -158,14 +144,17 @@ def run(cfg: str, scan: Path, tmp: Path, until: str | None, max_memory: float | 
     return res
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser()
+def main(argv=None) -> int:
+    from harness import Result
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--configs", default="refuse,500k,default,raised")
     ap.add_argument("--until", default="landmarks")
     ap.add_argument("--levels", type=int, default=4)
     ap.add_argument("--max-memory", type=float, default=8.0,
                     help="--max-memory GB of every run (guards the shared machine; 0: none)")
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
+    res = Result("memory").tee()
     tmp = Path(tempfile.mkdtemp(prefix="anatomorph-membench-"))
     scan = tmp / "big.ply"
     t0 = time.perf_counter()
@@ -188,7 +177,8 @@ def main() -> int:
     for r in rows:
         if r["warning"] or r["error"]:
             print(f"{r['config']}: {(r['error'] or r['warning'])[:400]}")
-    return 0
+    res.figures = {"input_triangles": n, "until": a.until, "runs": rows}
+    return res.publish()
 
 
 if __name__ == "__main__":

@@ -28,87 +28,22 @@ thresholds mean the same on every head. Columns:
   skin within 3 mm (closed lips and lids) are gap probes: the segment from the vertex to
   that facing skin. ``fused/probes`` counts the gaps flesh spans from end to end (19
   points along the segment, 5 % short of either end, all in flesh tets -- exact
-  point-in-tet since session 10, :func:`tasks.target.remesh.core.tets_containing`: the two lips or
+  point-in-tet, :func:`tasks.target.remesh.core.tets_containing`: the two lips or
   lids are joined there; 0: the opening stayed open everywhere), and "gap middles in
-  flesh" the gaps whose middle point alone is in a flesh tet (the measure until session
-  8: a gap narrower than twice fTetWild's ~1.5 mm envelope can be covered at its middle by
-  one side's flesh bulging into it without being bridged, :func:`gap_state`);
+  flesh" the gaps whose middle point alone is in a flesh tet (a gap narrower than twice
+  fTetWild's envelope can be covered at its middle by one side's flesh bulging into it
+  without being bridged, :func:`gap_state`);
 - ``ears``: tets of the flesh beyond the morphed skin in the ear / horn boxes
   (``report.json`` remesh.ears_horns.tets_beyond_skin) and the ear/horn volume (cm^3,
   canonical) that the ears_horns step filled;
-- ``teeth``: the longest teeth edge (mm, canonical; the template's are 2.2 / 2.4 mm): a
-  collision repair that ran away shows here (session 6: 25-208 mm on 9 of the 15 models
-  before the teeth moves were capped).
+- ``teeth``: the longest teeth edge (mm, canonical): a collision repair that ran away
+  shows here.
 
-Last figures (2026-12-14 02:09-02:26 UTC, session 12, commit 2183ba7): the 16
-development heads (10 varied HM08 heads from bench/consistency.py's generator, seeds 7000-7009,
-random pose, units and scale, every second one remeshed; the 6 heads of shared/data)
-through ``nice -n 5 anatomorph batch SCANS --out OUT --jobs 2`` (16/16 done in 1012.5 s,
-box otherwise quiet; ``run s``: the batch's wall time for the steps it ran, here the
-surface morph, ears_horns, collisions, remesh and export)::
-
-               model     tri  run s   tets inv min dih  <5   X in bone mus in in 1mm   mouth    lids  ears    cm3 teeth
-      creature_beast   64618    141  52200   0   11.50   0   0       1  0.992  0.999   0/248    0/42  1739  24.08   2.4
-           hm08_7000    8788    117  55667   0    8.86   0   0       1  0.979  0.985   0/122     0/4   874   7.74   2.4
-           hm08_7001   11820    117  55461   0    7.53   0   0       1  0.986  0.992    0/30     0/3   212   2.34   2.4
-           hm08_7002    8788    114  55978   0   10.86   0   0       0  0.984  0.989    0/53     0/0   711   7.65   2.3
-           hm08_7003   10592    108  61193   0    8.35   0   0       0  0.983  0.994    0/50     0/4  1842  18.91   2.4
-           hm08_7004    8788    129  47112   0    5.12   0   0       0  0.985  0.992   0/174     0/2  1219  10.95   2.4
-           hm08_7005   10710    113  55463   0    9.53   0   0       0  0.984  0.993    0/26    0/15   988  10.27   2.4
-           hm08_7006    8788    114  52753   0    5.40   0   0       1  0.982  0.987    0/73    0/19  1033  10.27   2.4
-           hm08_7007   11861    131  63358   0   10.41   0   0       0  0.985  0.994    0/19    0/20   568   7.72   2.4
-           hm08_7008    8788    103  53674   0    6.99   0   0       1  0.981  0.989    0/82     0/7   259   3.12   2.3
-           hm08_7009   16109    121  64735   0    9.39   0   0       1  0.986  0.992    0/35     0/5   588   7.68   2.4
-           ict_dev_0   67058    149  80212   0    7.32   0   0       1  0.998  1.000   0/103     0/1  1729  27.02   2.4
-           ict_dev_1   22288    136  67943   0   11.45   0   0       0  0.989  0.997   0/136    0/10  1059  10.71   2.6
-           ict_dev_2   22288    115  67311   0    9.25   0   0       0  0.998  1.000   0/137     0/1  1221  10.63   2.4
-           ict_dev_3   56719    138  73416   0    5.35   0   0       1  0.996  0.998   0/126     0/3   837   9.40   2.3
-         statue_igea  268686    137  48443   0   10.06   0   0       2  0.997  0.999    0/65    0/10   915  12.65   2.4
-
-Every quality point is met on all 16: 0 inverted tets, min dihedral 5.12-11.50 deg (0
-tets under 5), 0 crossings among skin, cranium, jaw and eyes, every muscle within its rule
-(overall 0.979-0.998 of the muscle-surface vertices in a tet, 0.985-1.000 within 1 mm), no
-lid or lip gap bridged, the creature's ears/horns in the flesh (1739 tets beyond the skin,
-24.08 cm^3 filled). Skin self-intersections 0 except hm08_7009's 2 triangles at the right
-eye, 1-3 mm apart and in one plane to 1e-14 mm (the closed lids snapped onto one flat face
-of the scan): they overlap by round-off once mapped to the canonical frame, and 0 are
-found in the exported frame; in-bone centroids 0-2 per head, at most 0.10 mm deep.
-
-A second batch on commit 0b12814 (the same code plus a comment in the remesh, so every
-remesh re-ran; 1458.1 s with a fresh-clone ``.ci/run`` alongside) met every point too: min
-dihedral 5.03-11.91 deg, 0 crossings, no muscle under its rule (0.986-1.000 within 1 mm),
-no gap bridged, 0-3 in-bone centroids per head (at most 0.14 mm deep).
-
-What changed since session 11:
-
-- hm08_7008's 12 skin-jaw crossings (session 11: a thin process of the jaw where a fold of
-  the skin -- the template's cheek snapped onto the scan's own mouth bag -- passes through
-  it; the collision passes dent it from both sides and do not converge, 18 -> 12) are
-  gone: what the passes leave across is faired into the part (tasks/target/collisions/core.py
-  ``retract``, the umbrella operator on the offending vertices, kept only if fewer are
-  left): 3 passes, 11 jaw vertices, 0 crossings. In this batch it ran on that jaw only;
-  every other part converged or cleared, except the teeth (which the list of quality points
-  leaves out and which keep their capped dents): 8-139 samples across the skin on 9 heads, at
-  most 2.2 mm deep (ict_dev_1's upper teeth in the lip; report ``collisions``).
-- hm08_7003's right palpebral orbicularis oculi (session 11: 0.887 within 1 mm, rule 0.90;
-  0.866-1.000 over the remeshes of sessions 10-12 at fTetWild's 4e-3 envelope, up to 3.2
-  mm out of the flesh under the thin lower lid) is at 1.000, 1.000, 0.993, 1.000 and
-  1.000 in five remeshes at the 3e-3 envelope (tasks/target/remesh/task.py
-  ``DEFAULT_EPSILON_REL``; both batches and three single runs, two of them with the
-  envelope moved by 1e-10 to miss the cache), every sample within 1.35 mm. The price: fTetWild ~1.6x slower (remesh 81-118 s
-  per head here, 10-20 % more tets).
-
-Session 11's table (commit 238d30a, the 4e-3 envelope, no retract): the same but for
-hm08_7008's 12 skin-jaw crossings and hm08_7003's palpebral muscle at 0.887; min dihedral
-5.14-11.58 deg; muscles 0.970-0.996 in a tet, 0.983-1.000 within 1 mm. The statue's
-crossings (351 in session 10) went in session 11 with the stomion fix
-(tasks/target/landmarks/core.py ``STOMION_MIN_BELOW``: its lips had been put 1.9 mm under the
-nose, so the template's mouth bag and the nasal passage joined to it moved 26.7 mm up into
-the cranium's nasal walls), and its last bridged lip gap with the lip contact region
-(tasks/target/remesh/task.py ``lips_contact_region``, the region this script probes). Snapping
-only onto the scan's outer envelope (``surface_morph.envelope_mm=3``, off by default) also
-removed hm08_7008's fold, but then the creature's jaw and left eye no longer cleared its
-skin (37 and 36 crossings, session 11; not re-tried with ``retract``).
+Goals (the quality points a model must show, over every folder): 0 inverted tets, 0 tets
+with a dihedral angle under 5 deg, 0 crossings among skin, cranium, jaw and eyes, no
+muscle under its inside rule, no lip or lid gap bridged, no folder that fails to check.
+Records bench/results/models.json / .md (bench/harness.py); the exit code is 1 when a
+goal is missed.
 """
 
 from __future__ import annotations
@@ -122,6 +57,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 from anatomorph.tasks.target.remesh import core as rc  # noqa: E402
 # the gap probes are the remesh's (it removes the flesh it finds bridging them; GAP_M is
@@ -277,11 +213,15 @@ def check(folder: Path) -> dict:
             "triangles": (rep.get("clean") or {}).get("input_faces")}
 
 
-def main(argv=None):
+def main(argv=None) -> int:
+    from harness import Result
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("paths", nargs="+", help="OUT folders or OUT/<name> folders")
     ap.add_argument("--json", default="")
     a = ap.parse_args(argv)
+    res = Result("models").tee()
+    failed = {}
     folders = []
     for p in map(Path, a.paths):
         if (p / "model" / "model.json").is_file():
@@ -297,6 +237,7 @@ def main(argv=None):
             r = check(f)
         except Exception as e:   # noqa: BLE001 - one bad folder must not stop the table
             print(f"{f.name:>16}  failed: {type(e).__name__}: {e}", flush=True)
+            failed[f.name] = f"{type(e).__name__}: {e}"
             continue
         rows.append(r)
         print(f"{r['name']:>16} {r['triangles'] or 0:7d} {r['seconds'] or 0:6.0f} {r['tets']:6d} {r['inv']:3d} "
@@ -316,7 +257,15 @@ def main(argv=None):
             print("      muscles under the inside rule (fraction, needed)", r["muscles_below_rule"], flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
+    res.figures = {"models": rows, "failed": failed}
+    res.goal("models that failed to check", len(failed), "<=", 0)
+    res.goal("inverted tets", sum(r["inv"] for r in rows), "<=", 0)
+    res.goal("tets with a dihedral angle under 5 deg", sum(r["below5"] for r in rows), "<=", 0)
+    res.goal("crossings among skin, cranium, jaw, eyes", sum(r["X"] for r in rows), "<=", 0)
+    res.goal("muscles under their inside rule", sum(len(r["muscles_below_rule"]) for r in rows), "<=", 0)
+    res.goal("lip and lid gaps bridged", sum(r["mouth"][0] + r["lids"][0] for r in rows), "<=", 0)
+    return res.publish()
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -16,26 +16,10 @@ functions of flows/build_model.py, direct mode; seconds as ``report.json`` shows
 The steps after surface_morph (volume_morph, collisions, remesh, export_model) take the
 morphed *template* skin (17k vertices, template order) and the template's tets: their
 input does not grow with the scan's resolution, so they are constant in this table (see
-bench/end_to_end.py for their seconds: ~3 min, most of it fTetWild in remesh). They are
+bench/end_to_end.py for their seconds). They are
 not re-run here (``--until surface_morph``).
 
-Last figures (2026-12-13 00:42-00:50 UTC, 2-core VM shared with two other jobs, load
-average 3.3-4.7), after the landmarks visibility test became a gridded one (before it,
-landmarks took 118.6 s at 100k triangles and did not finish in 9.4 min at 1M: an
-all-pairs ray test):
-
-     triangles    ingest     clean   headcut  levelset    orient curvature landmarks    curves surface_m    total  peak MB
-         10000      0.70      1.87      0.09      5.20      5.13      0.23      0.22      1.25      5.55     20.2      417
-         99999      0.78      3.98      0.27      5.62      6.42      4.32      1.31      5.91     17.68     46.3      608
-       1000000      2.32     35.66      2.40     18.26      8.85     69.87      7.95      8.20    137.39    290.9     1953
-      exponent      0.26      0.64      0.71      0.27      0.12      1.24      0.78      0.41      0.70     0.58     0.34
-
-(exponent: slope of log seconds over log triangles, 10k to 1M.) Where the time goes at 1M
-triangles: surface_morph 47 % (snapping: closest points of 1M target samples onto the
-template and back), curvature 24 % (the folded stencil per vertex, ~n^1.2), clean 12 %,
-levelset 6 %. At 100k: 46 s through surface_morph.
-
-The steps after surface_morph do not depend on the scan's size (see above).
+Records bench/results/scaling.json / .md (bench/harness.py).
 """
 
 from __future__ import annotations
@@ -191,7 +175,9 @@ def print_table(rows: list[dict]) -> None:
               + ", ".join(f"{k} {100 * v / tot:.0f} %" for k, v in share))
 
 
-def main(argv=None):
+def main(argv=None) -> int:
+    from harness import Result
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=float, nargs="+", default=[1e4, 1e5, 1e6])
     ap.add_argument("--seed", type=int, default=3000)
@@ -201,7 +187,8 @@ def main(argv=None):
     a = ap.parse_args(argv)
     if a.one:
         print("RESULT " + json.dumps(one(*a.one)), flush=True)
-        return
+        return 0
+    result = Result("scaling").tee()
     print(f"start {time.strftime('%H:%M:%S UTC', time.gmtime())}, {load()}", flush=True)
     tmp = Path(tempfile.mkdtemp(prefix="anatomorph-scaling-"))
     rows = []
@@ -225,7 +212,9 @@ def main(argv=None):
     if rows:
         print_table(rows)
     print(f"end {time.strftime('%H:%M:%S UTC', time.gmtime())}, {load()}")
+    result.figures = {"seed": a.seed, "sizes": rows}
+    return result.publish()
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
