@@ -28,7 +28,7 @@ the generator's canonical frame; ICT -- the similarity (Umeyama, with scale) tha
 the 14 template landmarks onto the 14 gt.json landmarks. The peers' start ("ground-truth
 pose", row ``start``): that Umeyama similarity of the template landmarks onto the
 ground-truth landmarks, for HM08 too (the generator's exact similarity leaves the head's
-size out: 13.7 mm landmark error at the start on head 0, vs 3.4 mm). statue/creature --
+size out). statue/creature --
 no ground truth, so the peers start from *our* estimated orientation there.
 
 Metrics (all methods, same code): ``lm`` landmark transfer -- the template landmark
@@ -48,66 +48,17 @@ boxes, ``inv_ls`` the level-set test alone (no template normal);
 registration call only). Units: millimetres -- HM08 in the generator's canonical frame
 (metres at the head's own size), ICT in real millimetres (``target_units_per_mm`` of gt.json).
 
-Peer parameters (tuned on HM08 heads 2000-2001, bench/README.md):
+Peer parameters (tuned on HM08 heads 2000-2001):
 nricp: units decimetres (head ~2.5 units), steps (ws, wl, wn, iters) =
-``NRICP_STEPS`` below (softer than trimesh's default schedule, which fitted worse: s2t
-0.50 vs 0.05 mm; stiffer schedules were worse still), distance_threshold 0.5 dm, gamma 1, closest points on the target faces, vertex normals.
+``NRICP_STEPS`` below (softer than trimesh's default schedule, which fitted worse, as did
+stiffer ones), distance_threshold 0.5 dm, gamma 1, closest points on the target faces,
+vertex normals.
 meshmonk: units mm, rigid 40 iterations (no scaling), pyramid 90 iterations over 3
 layers, downsampling float 50 % / target 70 % -> 0 %, sigma 3, viscous/elastic 200 -> 1
 (its defaults), symmetric correspondences with 3 neighbours, inlier kappa 12.
 
-Last run 2026-12-13 00:41-01:06 UTC, ``--n 10`` (one target ~2 min here, so 10 HM08 +
-6 real heads fit ~30 min; ``--n 30`` ~1 h), 2-core VM shared with other jobs (load
-average 1.2-4.7). Template outer skin 13425 v / 26550 f, full resolution for every method
-(no decimation). ``ours`` failed on 1 of the 10 HM08 heads (hm08_08: headcut cut 83 % of
-that head, then orient and landmarks failed: "no nose found on the profile curve"); the
-peers were not run there. ICT lm_p95 / lm_max: the two alar points (a definition mismatch
-with ICT's Multi-PIE points: ~9-10 mm already at the landmark-fitted start). ``inv`` here
-is measured on the pipeline's head mesh *with* its hole-filling faces (the surface morph
-itself does not snap onto those), so ours shows up to 8 on ICT where its own report says 0.
-Discussion: bench/README.md.
-
-    == HM08: 10 targets (mm; per-target values aggregated: median over targets; 'max' rows: worst target) ==
-    method                          lm_med   lm_p95   lm_max s2t_mean  s2t_p95 t2s_mean  t2s_p95      inv  inv_all   inv_ls        s
-    ours median (1 failed)            2.05     4.49     5.66     0.12     0.72     0.47     2.74        0        0      508    13.60
-    ours max                          2.60     8.03    14.73     0.26     1.06     0.56     3.07        1        1      584    28.91
-    ours: surface_morph step                                                                                                    3.73
-    start median (1 not run)          2.27     4.17     4.46     2.45     9.96     1.45     4.38        0        0      676     0.00
-    start max                         3.65     6.73     7.61     3.59    13.64     2.00     5.51        0        0      915     0.00
-    nricp median (1 not run)          1.32     3.35     3.35     0.05     0.19     0.49     3.20        0        2      386    68.24
-    nricp max                         2.04     5.35     5.54     0.06     0.26     0.68     3.62        1       18      494   126.68
-    meshmonk median (1 not run)       1.28     3.10     3.75     0.12     0.40     0.49     2.98      375      438      796     7.91
-    meshmonk max                      2.17     4.81     5.33     0.17     0.55     0.62     3.70      813     1065     1407    12.77
-    ours/nricp (medians)              1.55     1.34     1.69     2.62     3.82     0.95     0.85        -     0.00     1.32     0.20
-    ours/meshmonk (medians)           1.60     1.45     1.51     0.97     1.81     0.96     0.92     0.00     0.00     0.64     1.72
-
-    == ICT: 4 targets (mm; per-target values aggregated: median over targets; 'max' rows: worst target) ==
-    method                          lm_med   lm_p95   lm_max s2t_mean  s2t_p95 t2s_mean  t2s_p95      inv  inv_all   inv_ls        s
-    ours median                       2.69    12.95    13.35     0.25     1.51     0.20     0.90        5        5      390    16.59
-    ours max                          3.26    16.35    16.77     0.43     1.74     0.26     1.13        8        8      451    18.15
-    ours: surface_morph step                                                                                                    6.05
-    start median                      4.41     9.52     9.77     2.71     8.86     1.97     5.42        0        0      824     0.00
-    start max                         5.14    11.07    12.40     3.21    11.64     2.82     7.13        0        0     1038     0.00
-    nricp median                      2.18    10.72    10.85     0.07     0.27     0.33     1.89        6       10      390    53.02
-    nricp max                         3.70    11.96    14.16     0.08     0.32     0.38     2.17       14       21      490    93.06
-    meshmonk median                   3.01    10.01    10.52     0.16     0.48     0.25     0.67       72       73      248     9.22
-    meshmonk max                      3.81    12.45    12.61     0.19     0.64     0.30     0.91      187      187      495    11.73
-    ours/nricp (medians)              1.23     1.21     1.23     3.79     5.59     0.61     0.48     0.83     0.50     1.00     0.31
-    ours/meshmonk (medians)           0.89     1.29     1.27     1.56     3.13     0.80     1.34     0.07     0.07     1.57     1.80
-
-    == no-gt: 2 targets (mm; per-target values aggregated: median over targets; 'max' rows: worst target) ==
-    method                          lm_med   lm_p95   lm_max s2t_mean  s2t_p95 t2s_mean  t2s_p95      inv  inv_all   inv_ls        s
-    ours median                          -        -        -     2.79    13.08        -        -        4        4     2268    40.94
-    ours max                             -        -        -     4.75    22.57        -        -        8        8     2890    68.86
-    ours: surface_morph step                                                                                                   20.28
-    start median                         -        -        -     8.53    22.33        -        -        0        0     1544     0.00
-    start max                            -        -        -    10.71    27.19        -        -        0        0     1813     0.00
-    nricp median                         -        -        -     0.07     0.25        -        -       83       83     1281    92.27
-    nricp max                            -        -        -     0.09     0.36        -        -       84       84     1514   109.56
-    meshmonk median                      -        -        -     0.32     1.33        -        -      557      557     1382    18.89
-    meshmonk max                         -        -        -     0.34     1.45        -        -      998      998     1962    31.29
-    ours/nricp (medians)                 -        -        -    42.49    51.55        -        -     0.05     0.05     1.77     0.44
-    ours/meshmonk (medians)              -        -        -     8.61     9.87        -        -     0.01     0.01     1.64     2.17
+Records bench/results/peers.json / .md (bench/harness.py): every per-target figure and
+the summaries.
 """
 
 from __future__ import annotations
@@ -407,7 +358,9 @@ def summary(rows, methods, dataset):
             print(f"{'ours/' + meth + ' (medians)':<29}" + "".join(cells))
 
 
-def main(argv=None):
+def main(argv=None) -> int:
+    from harness import Result
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=10, help="number of HM08 heads (30 takes ~1 h here)")
     ap.add_argument("--no-real", action="store_true", help="skip /work/shared/data")
@@ -418,11 +371,13 @@ def main(argv=None):
     ap.add_argument("--json", default="", help="write every per-target figure here")
     ap.add_argument("--from-json", default="", help="only print the summaries of a saved --json")
     a = ap.parse_args(argv)
+    result = Result("peers").tee()
     if a.from_json:
         rows = json.loads(Path(a.from_json).read_text())
         for ds in ("HM08", "ICT", "no-gt"):
             summary(rows, a.methods, ds)
-        return
+        result.figures = {"from_json": a.from_json, "targets": rows}
+        return result.publish()
     from _common import template_store
 
     print(f"start {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}, {load()}", flush=True)
@@ -460,7 +415,9 @@ def main(argv=None):
     for ds in ("HM08", "ICT", "no-gt"):
         summary(rows, a.methods, ds)
     print(f"\nend {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}, {load()}")
+    result.figures = {"methods": a.methods, "targets": rows}
+    return result.publish()
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

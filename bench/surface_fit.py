@@ -31,107 +31,10 @@ Inverted triangles (``inv``) use the surface morph's own test: against the targe
 level-set normal *and* against the triangle's template normal (``inverted_faces(...,
 prior=)``). ``--truth`` shows why the level-set test alone cannot be the criterion: on the
 exact correspondence of each HM08 head (template vertices at their HM08 counterparts,
-refinement vertices interpolated) it flags 24-318 triangles at the lip line and the mouth
-and eye corners, which the combined test flags on 0-4.
+refinement vertices interpolated) it flags triangles at the lip line and the mouth and
+eye corners, which the combined test does not.
 
-Last run 2026-12-13 00:15-00:40 UTC, 2-core box shared with 2 other engineers (load 4-6),
-template skin 17064 v / 34124 f, 15 synthetic curves along template edges (854 curve
-vertices), factorization 0.18-0.55 s (factorising anew per target would add < 1 s):
-
-    30 heads      s2t_mean  s2t_p95  ear_mean  t2s_mean  t2s_p95  inv0  inv_rep   inv  lm_med  lm_max  vert_med  vert_p95  step_s
-    mean             0.099    0.449     1.274     0.280    1.490   414       26     0   0.762   3.874     2.593    13.701     8.4
-    max              0.210    0.964     1.477     0.379    2.153   604       99     0   1.873   7.794     3.975    17.452    14.6
-
-(every one of the 30 heads: 0 inverted; the level-set test alone: 232-568 per head; on the
-truth: level-set test alone 24-318, combined 0-4. Landmark transfer is flattered: the
-synthetic curves run through most face landmarks.) Front-only HM08 cut (x > 0, exact
-curves): fit on the part that exists 0.030 mm, t2s face 0.383 / p95 1.904 mm, 96
-inverted (at the nose and lips, where the unsnapped Poisson fill folds), 7.2 s; since
-``untangle_region`` (2026-12-13 02:56, load ~8): 0.030 mm, 0.382 / 1.902 mm, **0
-inverted** (the 96 go in the first untangle pass), 25.6 s.
-
-``--real`` (the whole pipeline from the scan file in its own pose and units: orient,
-curvature, landmarks, curves, surface_morph; mm; ICT in real mm from gt.json, statue and
-creature in template-size mm; ``snap_mean`` the snapped vertices, i.e. the fit on the
-part of the scan that exists; ``step_s`` the surface_morph step):
-
-    head                        s2t_mean   s2t_p95  t2s_mean   t2s_p95    lm_med    lm_max       inv    inv_ls  ear_mean snap_mean   snapped    step_s
-    ict_dev_0                      0.221     1.481     0.185     0.735     2.584    14.907         0       184     2.856     0.019      9006     5.0
-    ict_dev_1                      0.281     1.574     0.263     1.168     2.011    11.790         0       366     1.909     0.019      8760     5.2
-    ict_dev_2                      0.436     1.752     0.225     1.071     2.786    16.770         0       278     2.721     0.021      8540     8.5
-    ict_dev_3                      0.178     0.959     0.157     0.603     3.264    10.776         0       390     2.799     0.016      9122    11.4
-    statue_igea                    0.825     3.602         -         -         -         -         0      1647     3.184     0.175      9672    47.9
-    creature_beast                 4.700    26.401         -         -         -         -         0      2537     4.110     0.131      5686    25.3
-    (creature before the head-ball side extremes, no ear box:
-                                   4.744    22.555         -         -         -         -         0      3109       nan     0.615      6628     7.0)
-    ict_dev_0 front (auto)         6.919    56.963     0.302     1.930     3.372    13.864         0      1197     2.275     0.058      6949     9.9
-    ict_dev_0 front (gt frame)     5.318    49.183     0.183     0.993     6.465    14.963         0      1042     2.911     0.025      7809     3.7
-
-ICT landmark medians include the two alar points (10.7-16.8 mm: ICT's alar points are the
-nostril-base points of Multi-PIE-68, not the template's alar crest; see bench/peers.py) and
-the nose bridge (3.3-6.6 mm: a definition difference too). The creature (re-run
-2026-12-13 02:40-02:50 UTC, load 7-10; HM08 30 and ICT/statue rows unchanged by it, to the
-digit): 0 inverted (was 6). The 6 were triangles of the
-second Poisson solve (unsnapped by all 6 unsnap passes) at both mouth corners and the left
-outer eye corner, squeezed to 5-42 % of their template area and nearly edge-on (cos -0.06 to
--0.24 with their template normal); 1 mm from the target inside the beast's mouth crease the
-reference normal flips between the two lips (the closest target face is the opposite lip),
-so the template patch and the springs, moving them by millimetres, flagged 10-16 instead of
-6 and were never kept. ``core.untangle_region`` (an untangling by optimisation: every
-triangle of the region gets a projected area >= 1/4 of its template area along its
-reference or its template normal, with a smooth displacement) removes them in the first
-untangle pass, moving no vertex more than 0.16 mm; they then face along their template
-normal (cos 0.43-0.72, 35-59 % of their template area). ``--breakdown`` shows where the
-creature's s2t comes from (mm, template size; share of the summed distance):
-
-    region       n   mean    p95  share | snapped n  mean | unsnapped mean
-    face      6981   0.75   3.23   0.08 |      3687  0.11 |   1.47
-    ears      2562   6.57  15.88   0.26 |       961  3.62 |   8.34
-    neck       193  63.49  94.88   0.19 |         0     - |  63.49
-    cranium   3695   7.95  38.92   0.46 |      1980  0.10 |  17.01
-
-i.e. 92 % of it is outside the face, mostly on vertices not snapped: the template's throat and
-lower back of the head hang below the creature's neck cut (its head mesh ends 10 mm above
-the template's chin height in the canonical frame; 525 of the 1802 unsnapped vertices
-farther than 10 mm lie below the cut), and the human ears, not boxed on the creature (no
-ear box found), snap and fold and are unsnapped by the repair (1191 of their 2562 vertices).
-No box was found because the creature's head cut keeps its shoulders: the side-extreme
-landmarks (least/greatest Z above the chin) sit on the shoulder tips, (-169, 23, -157) and
-(-170, 22, 156) canonical mm, 1.18 chin-to-top distances from the chin/top midpoint (ICT,
-statue and 30 HM08 heads: 0.38-0.56). ``core.head_side_extremes`` (2026-12-13 03:10) keeps
-a side extreme within 0.7 of that distance and otherwise takes the head ball's own extreme:
-on the creature its pointed ears' tips (-11, 60, +-83) (the ball's extremes stay the ear
-tips up to a radius of 0.75; shoulders from 0.8). Boxes now (canonical mm): left
-(-29, -5, -87)..(10, 73, -52), right (-29, -4, 52)..(11, 73, 87), around each ear (checked
-on a render); ICT 0-3, statue and HM08 boxes unchanged to the bit (their extremes are inside
-the ball). ``tasks/target/ears_horns`` core on them: 145 / 168 grid nodes, 8954 / 10702 mm^3, one
-component each. Breakdown after (``ears+box``: the ear region with its boxed vertices, the
-figure comparable with the 2562 above):
-
-    region       n   mean    p95  share | snapped n  mean | unsnapped mean
-    face      6981   0.74   3.32   0.09 |      3755  0.09 |   1.50
-    ears      1366   7.36  14.88   0.18 |       139  1.36 |   8.04
-    neck       193  63.46  94.87   0.22 |         0     - |  63.46
-    cranium   3555   8.26  39.29   0.52 |      1792  0.13 |  16.52
-    ears+box  2562   6.00  14.39   0.27 |       139  1.36 |   6.27
-
-The 1336 boxed outer vertices (1196 of them in the ear region) follow the second Poisson
-solve, 4.11 mm from the target; the 1366 ear-region vertices outside the boxes are mostly
-unsnapped (7.36 mm): the template's human ear lands lower (Y -45..20 mm) than the
-creature's (Y -5..73), so its lobe is outside the box and folds on the cheek. Since the
-ears are boxed, s2t over the rest is 4.700 / p95 26.4 (the neck's share grows), 0 inverted.
-Re-run with this rule 2026-12-13 03:06-03:19 UTC (load 4-6): ``--n 30`` mean/max rows and the
-ICT 0-3 and statue rows above identical to the digit (every HM08 head 0 inverted, 2 boxes),
-except step_s (12-57 s per real head under the load).
-The face alone: 0.75 mean / 3.23 p95. The face-only cut of ict_dev_0
-(everything 9 cm in front of the outer eye corners, to 4 cm below the chin): `headcut`
-keeps it whole (rule 0) and nothing snaps onto its filled back; the automatic
-orientation used to miss its frame (72 mm landmark error, row 4.722 ... 2 inverted), on
-the 02:58 re-run (upstream steps changed by others) it finds it (landmark median 3.4 mm,
-t2s 0.302 / 1.930, 0 inverted; the untangle passes did not run); with the ground-truth frame given (``--set orient.frame=...``) it completes to a
-whole head: fit on the part that exists 0.025 mm (snapped vertices), t2s over the face
-0.183 / p95 0.993 mm, 0 inverted; the automatic eye-corner landmarks on the face-only scan
-are 9-14 mm off.
+Records bench/results/surface_fit.json / .md (bench/harness.py).
 """
 
 from __future__ import annotations
@@ -494,8 +397,10 @@ def real_heads(V, F, fields, lvid, folders=None, breakdown=False):
     return rows
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser()
+def main(argv=None) -> int:
+    from harness import Result
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=30)
     ap.add_argument("--front", action="store_true", help="also a front-only cut of head 0")
     ap.add_argument("--front-only", action="store_true", help="only the front-only case")
@@ -513,12 +418,19 @@ def main(argv=None):
     ap.add_argument("--interior", action="store_true",
                     help="curves through face interiors (Gibou crossings) instead of along edges")
     a = ap.parse_args(argv)
+    res = Result("surface_fit").tee()
+    run(a, res.figures)
+    return res.publish()
+
+
+def run(a, fig: dict) -> None:
+    """The cases ``a`` asks for; the per-head figures go into ``fig``."""
     from anatomorph.tasks.heads.core import load_head_data, random_spec
     from anatomorph.tasks.sources.core import acquire
 
     V, F, fields, lvid = load_template()
     if a.real_only is not None:
-        real_heads(V, F, fields, lvid, folders=a.real_only or None, breakdown=a.breakdown)
+        fig["real"] = real_heads(V, F, fields, lvid, folders=a.real_only or None, breakdown=a.breakdown)
         return
     outer, curves, cons, system, tt = prepare_template(V, F, fields, lvid, interior=a.interior)
     print(f"template {len(V)} v / {len(F)} f, {len(curves)} curves, {len(cons.crossings.edges)} "
@@ -529,7 +441,7 @@ def main(argv=None):
     data = load_head_data(acquire("anny", sources_dir()))
     if a.front_only:
         return front_case(tpl, data)
-    rows = []
+    rows = fig["heads"] = []
     cols = ("s2t_mean", "s2t_p95", "ear_mean", "t2s_mean", "t2s_p95", "inv0", "inv_rep", "inv", "lm_med",
             "lm_max", "vert_med", "vert_p95", "boxes")
     print("   i  remesh " + " ".join(f"{c:>9}" for c in cols) + "   step_s  poisson_s")
@@ -558,10 +470,11 @@ def main(argv=None):
     t0 = time.perf_counter()
     core.template_system(V, F, cons)
     print(f"factorising anew: {time.perf_counter() - t0:.2f} s (cached solve above: poisson_s)")
+    fig["factorize_anew_s"] = time.perf_counter() - t0
     if a.front:
         front_case(tpl, data)
     if a.real:
-        real_heads(V, F, fields, lvid, breakdown=a.breakdown)
+        fig["real"] = real_heads(V, F, fields, lvid, breakdown=a.breakdown)
 
 
 def front_case(tpl, data):
@@ -603,4 +516,4 @@ def front_case(tpl, data):
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
