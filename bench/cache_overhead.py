@@ -1,6 +1,6 @@
 """What a cache hit costs, per step, and the demo cold vs warm.
 
-    .venv/bin/python bench/cache_overhead.py [--repeats 20]
+    .venv/bin/python bench/cache_overhead.py [--repeats 20] [--template default|coarse]
 
 Prints:
 1. per-step cost of a verified cache hit (key + record read + re-hash of the outputs),
@@ -47,7 +47,11 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--template", default=None, help="the template the demo uses (default: $ANATOMORPH_TEMPLATE "
+                    "or the default template; the cold run builds it)")
     a = ap.parse_args(argv)
+    if a.template:
+        os.environ["ANATOMORPH_TEMPLATE"] = a.template
     res = Result("cache_overhead").tee()
 
     work = Path(tempfile.mkdtemp(prefix="anatomorph-bench-"))

@@ -7,6 +7,8 @@ landmarks) got it right, refused it, or published something wrong.
 Run: ``.venv/bin/python bench/devset.py OUTDIR [--only KIND ...]``. Writes
 ``OUTDIR/<case>/<case>.{ply,obj,glb}`` and ``OUTDIR/<case>/truth.json``, and
 ``OUTDIR/index.json`` (every case's name, kind, group, file). Same seeds -> same files.
+Records bench/results/devset.json / .md (bench/harness.py): the cases per kind and group
+and the seconds it took.
 
 Truth
 -----
@@ -730,7 +732,12 @@ def render_truth(root: Path, name: str, png: Path) -> None:
     render_landmarks(V, F, L, png, title=f"{name} (truth frame)", dpi=70)
 
 
-def main(argv=None):
+def main(argv=None) -> int:
+    import time
+    from collections import Counter
+
+    from harness import Result
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out", help="folder to write the cases into")
     ap.add_argument("--only", nargs="*", default=None, help="kinds to write (default: all)")
@@ -741,10 +748,16 @@ def main(argv=None):
         (Path(a.out) / "png").mkdir(parents=True, exist_ok=True)
         for name in a.png:
             render_truth(Path(a.out), name, Path(a.out) / "png" / f"{name}.png")
-        return
+        return 0
+    res = Result("devset").tee()
+    t0 = time.perf_counter()
     idx = build(Path(a.out), a.only)
     print(f"{len(idx)} cases in {a.out}")
+    res.figures = {"cases": len(idx), "only": a.only, "seconds": round(time.perf_counter() - t0, 1),
+                   "kinds": dict(Counter(t.get("kind") for t in idx)),
+                   "groups": dict(Counter(t.get("group") for t in idx))}
+    return res.publish()
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -7,11 +7,10 @@ every case of a development set written by ``bench/devset.py`` and classifies it
 * **right**: accepted, the orientation's largest axis error (the angle between each
   recovered canonical axis and the true one, the worst of X, Y, Z) <= 10 deg, AND the
   median landmark error <= 5 mm at template scale where the truth has landmarks.
-  Why these numbers: on the heads the rules were tuned on, bench/orientation.py's goal is
-  <= 2 deg and it counts > 10 deg as a failure, and bench/landmarks.py's per-landmark
-  medians are <= 2.5 mm (p95 mostly 2-8 mm). 10 deg / a 5 mm median are 2-5x those, so a
-  result beyond them is not noise around a good fit but a wrong frame or landmarks on
-  the wrong features (the failures this bench is for were 33 deg off, or 56 mm off).
+  Why these numbers: they are several times the goals of bench/orientation.py (2 deg;
+  it counts > 10 deg as a failure) and bench/landmarks.py (the median landmark error), so
+  a result beyond them is not noise around a good fit but a wrong frame or landmarks on
+  the wrong features (the failures this bench is for are off by far more).
   The median over the 14-18 landmarks, not the worst, so one hard landmark (an ear-hidden
   side extreme) does not decide alone.
 * **refused**: the run stopped with a clear one-line error (an ``AnatomorphError``: the
@@ -28,7 +27,7 @@ parameters as the CLI (``flows.build_model.model_steps(..., until="landmarks")``
 direct mode, after the CLI's size preflight; the cache keys are the CLI's, so
 ``anatomorph run CASE --until landmarks --cache SAME`` afterwards reuses every step and
 publishes the same files). ``--cli`` runs the real CLI in a subprocess per case instead
-(it starts a temporary Prefect server for each: ~25 s more per case here).
+(it starts a temporary Prefect server for each).
 
 The analysis check (``tasks.target.analysis.core.check_frame``: face evidence, margin over the
 other frames, landmark agreement with the face detector) runs on every published result

@@ -4,9 +4,9 @@
 
 1. Surface (§8): a ~17k-vertex closed head-sized surface (UV ellipsoid, 0.1 m) with
    correspondence-curve crossings (six planar cuts), 3 right-hand sides (x, y, z).
-2. 3D grid (§8 end): a head-sized ellipsoid skin (semi-axes 0.10 x 0.125 x 0.08 m, box
-   ~0.25 m) at ``--spacing`` (2.5 mm: ~2.7e5 inside nodes); splu only at the coarser
-   ``--splu-spacing`` (a 3D direct factor fills O(n^4/3): infeasible at 2.5 mm here).
+2. 3D grid (§8 end): a head-sized ellipsoid skin (semi-axes 10 x 12.5 x 8 cm) at
+   ``--spacing``; splu only at the coarser ``--splu-spacing`` (a 3D direct factor fills
+   O(n^4/3): out of reach at the fine spacing).
 3. 2D image (§7): a 512 x 512 grid with a closed contour and two open curves.
 
 For each solver: build+factorize, cached per-target solve (3 RHS), restored-from-arrays
