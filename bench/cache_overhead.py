@@ -83,14 +83,18 @@ def main(argv=None) -> int:
     res.figures["demo_wall_s"] = {"cold": round(cold, 2), "warm_median": round(statistics.median(warm), 2),
                                   "warm_orchestrate_always": round(always, 2)}
 
-    from anatomorph.flows.demo import demo
+    from anatomorph.flows.api import resolve_params
+    from anatomorph.flows.build_model import STEPS
+    from anatomorph.flows.demo import DEMO_STEPS, demo
     from anatomorph.tasks.steps import resolving
+
+    params = resolve_params(os.environ.get("ANATOMORPH_TEMPLATE", "default"), {}, STEPS + DEMO_STEPS)
 
     store = Store(cache)
     per: dict[str, list[float]] = {}
     for _ in range(a.repeats):
         with resolving(store, "demo") as rc:
-            demo.fn(params={})
+            demo.fn(params=params)
         for ev in rc.events:
             per.setdefault(ev.step, []).append(ev.seconds)
     print(f"\n1. verified cache hit per step, in-process (median of {a.repeats}; goal <= 50 ms)")
@@ -110,7 +114,7 @@ def main(argv=None) -> int:
         for _ in range(max(3, a.repeats // 4)):
             with run_context(store, "demo") as rc:
                 t0 = time.perf_counter()
-                demo(params={})
+                demo(params=params)
                 walls.append(time.perf_counter() - t0)
             assert all(e.status == "reused" for e in rc.events)
         n = len(rc.events)
