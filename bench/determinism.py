@@ -31,7 +31,9 @@ def one_run(work: Path, tag: str, a) -> tuple[dict, float]:
     """(step -> {output: digest}, seconds) of one run into an empty cache."""
     cache = work / f"cache_{tag}"
     cache.mkdir()
-    sources = ROOT / "cache" / "sources"
+    from _common import sources_dir
+
+    sources = sources_dir()
     if sources.is_dir():
         (cache / "sources").symlink_to(sources, target_is_directory=True)
     out = work / f"out_{tag}"
