@@ -1,5 +1,7 @@
 """Shared helpers of the bench scripts.
 
+* :data:`SHARED_DATA` -- the development heads (``shared/data`` beside the checkout, else
+  /work/shared/data; a bench skips them when neither exists).
 * :func:`sources_dir` -- the pinned source wheels (anny, myo-sim, mediapipe): ``sources/``
   of the cache root (``$ANATOMORPH_CACHE``, else the checkout's ``cache/``), so a bench
   run from a worktree finds them with ``ANATOMORPH_CACHE=<a cache>``.
@@ -38,6 +40,11 @@ if str(ROOT) not in sys.path:
 
 from anatomorph.tasks.steps import FileInput, NeedsCompute, RunEvent, resolving, run_context  # noqa: E402
 from anatomorph.tasks.store import Ref, Store  # noqa: E402
+
+#: the development heads: ``shared/data`` beside the checkout, else /work/shared/data
+SHARED_DATA = ROOT.parent / "shared" / "data"
+if not SHARED_DATA.exists():
+    SHARED_DATA = Path("/work/shared/data")
 
 #: per-target steps of the chain, in order
 TARGET_STEPS = ("ingest", "clean", "headcut", "levelset", "orient", "curvature", "landmarks",

@@ -42,7 +42,8 @@ def main(argv=None) -> int:
     for sub in (5, 6, 7):
         m = trimesh.creation.icosphere(subdivisions=sub)
         rows.append((f"icosphere({sub})", np.asarray(m.vertices), np.asarray(m.faces)))
-    data = ROOT.parent / "shared" / "data"
+    from _common import SHARED_DATA as data
+
     for p in sorted(data.glob("*/target.ply")) if data.exists() else []:
         V, F = parse_mesh(p.read_bytes(), "ply")
         rows.append((p.parent.name, V, F))

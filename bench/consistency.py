@@ -62,7 +62,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
-DATA = ROOT.parent / "shared" / "data"
+from _common import SHARED_DATA  # noqa: E402
+DATA = SHARED_DATA
 CORNERS = ("mouth_corner_left", "mouth_corner_right")
 
 

@@ -39,7 +39,8 @@ from anatomorph.tasks.target.curvature.core import stencil_curvature
 
 R = 0.1
 NOISES = (2e-5, 1e-4)  # radial noise (m): 0.02 mm (fine scan) and 0.1 mm (coarse scan)
-DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+from _common import SHARED_DATA  # noqa: E402
+DATA = SHARED_DATA
 
 
 def noisy_sphere(subdivisions, noise, seed=0):

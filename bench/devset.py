@@ -68,9 +68,8 @@ from anatomorph.tasks.heads import core as heads  # noqa: E402
 from anatomorph.tasks.heads import hm08  # noqa: E402
 from anatomorph.tasks.heads.shapes import animal_head_shape, animal_shape, random_pose  # noqa: E402
 
-DATA = ROOT.parent / "shared" / "data"
-if not DATA.exists():
-    DATA = Path("/work/shared/data")
+from _common import SHARED_DATA  # noqa: E402
+DATA = SHARED_DATA
 # ICT frame (cm, Y up, face +Z, subject's left +X) -> canonical axes (same as bench/orientation.py)
 ICT_TO_CANON = np.array([[0, 0, 1.0], [0, 1.0, 0], [-1.0, 0, 0]])
 

@@ -57,9 +57,8 @@ from anatomorph.tasks.faceprior import core as fp  # noqa: E402
 from anatomorph.tasks.faceprior import models as fm  # noqa: E402
 from anatomorph.tasks.faceprior import render as rnd  # noqa: E402
 
-SHARED = ROOT.parent / "shared" / "data"
-if not SHARED.is_dir():
-    SHARED = Path("/work/shared/data")
+from _common import SHARED_DATA  # noqa: E402
+SHARED = SHARED_DATA
 
 #: other Face Mesh indices in common use for each landmark (``--candidates``)
 ALTERNATIVES = {

@@ -45,9 +45,8 @@ sys.path.insert(0, str(ROOT / "bench"))
 from anatomorph.tasks.target.clean.core import clean_mesh  # noqa: E402
 from anatomorph.tasks.target.landmarks.core import LANDMARK_NAMES, detect_landmarks, profile_loops  # noqa: E402
 
-DATA = ROOT.parent / "shared" / "data"
-if not DATA.exists():
-    DATA = Path("/work/shared/data")
+from _common import SHARED_DATA  # noqa: E402
+DATA = SHARED_DATA
 
 
 def hm08_case(data, spec):

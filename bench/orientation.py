@@ -32,7 +32,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import sources_dir  # noqa: E402
+from _common import SHARED_DATA, sources_dir  # noqa: E402
 from anatomorph.tasks.target.clean.core import clean_mesh
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.target.headcut.core import extract_head
@@ -41,7 +41,7 @@ from anatomorph.tasks.target.ingest.core import parse_mesh
 from anatomorph.tasks.target.orient.core import orient
 from anatomorph.tasks.sources.core import acquire
 
-DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+DATA = SHARED_DATA
 PNG = Path("/tmp/orient_png")
 # ICT frame (Y up, face +Z, subject's left +X) -> canonical (+X face, +Y up, +Z right)
 ICT_TO_CANON = np.array([[0, 0, 1.0], [0, 1.0, 0], [-1.0, 0, 0]])

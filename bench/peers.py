@@ -76,10 +76,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from _common import load, surface_template, target_chain  # noqa: E402
+from _common import SHARED_DATA, load, surface_template, target_chain  # noqa: E402
 from anatomorph.tasks.store import Store, encode_ply  # noqa: E402
 
-DATA = Path("/work/shared/data")
+DATA = SHARED_DATA
 FACE_LMS = ("nose_bridge", "nose_tip", "subnasale", "upper_lip", "lower_lip", "chin",
             "eye_inner_left", "eye_inner_right", "eye_outer_left", "eye_outer_right",
             "mouth_corner_left", "mouth_corner_right", "alar_left", "alar_right")

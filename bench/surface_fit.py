@@ -197,7 +197,8 @@ def truth_inversions(tpl, case, r):
     return a, b
 
 
-DATA = ROOT.parent / "shared" / "data"
+from _common import SHARED_DATA  # noqa: E402
+DATA = SHARED_DATA
 
 
 def _run_pipeline(scan, out, extra=()):
