@@ -61,6 +61,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+if str(ROOT / "bench") not in sys.path:  # also when imported as bench.devset (tests/heads)
+    sys.path.insert(0, str(ROOT / "bench"))
 
 from anatomorph.tasks.errors import MeshError  # noqa: E402
 from anatomorph.tasks.heads import core as heads  # noqa: E402
