@@ -258,6 +258,7 @@ def main(argv=None) -> int:
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
     res.figures = {"models": rows, "failed": failed}
+    res.goal("models checked", len(rows), ">=", 1)
     res.goal("models that failed to check", len(failed), "<=", 0)
     res.goal("inverted tets", sum(r["inv"] for r in rows), "<=", 0)
     res.goal("tets with a dihedral angle under 5 deg", sum(r["below5"] for r in rows), "<=", 0)
