@@ -410,16 +410,18 @@ def _model_refs(folder: Path, cache):
 
 def batch(folder: str | Path, out: str | Path, *, jobs: int | None = None, cache: str | Path | None = None,
           params: Mapping[str, Mapping[str, Any]] | None = None, until: str | None = None,
-          recursive: bool = False, orchestrate: str = "auto", dask: str | None = None) -> dict:
+          recursive: bool = False, orchestrate: str = "auto", dask: str | None = None,
+          emit: Callable[[str], None] | None = None) -> dict:
     """Every mesh in ``folder`` through :func:`build_model` into ``out`` (``anatomorph
     batch``); one failed target never stops the others. Returns the summary written to
-    ``out/summary.json`` (``exit_code``: 0 all done, else that of the worst target)."""
+    ``out/summary.json`` (``exit_code``: 0 all done, else that of the worst target).
+    ``emit``: where the progress lines go (default: stderr)."""
     from anatomorph.flows.batch import run_batch
 
     _check_until(until)
     sets = [f"{s}.{k}={json.dumps(v)}" for s, kv in (params or {}).items() for k, v in kv.items()]
     return run_batch(folder, out, jobs=jobs, cache=None if cache is None else str(cache), sets=sets,
-                     until=until, recursive=recursive, orchestrate=orchestrate, dask=dask)
+                     until=until, recursive=recursive, orchestrate=orchestrate, dask=dask, emit=emit)
 
 
 def template_outputs(*, template: str = "default", params: Mapping[str, Mapping[str, Any]] | None = None,

@@ -1,7 +1,7 @@
 """``anatomorph serve DIR --out OUT --cron "0 2 * * *"``: the batch as a scheduled Prefect
 deployment on this machine.
 
-The ``batch`` flow (:func:`batch_flow`) runs :func:`flows.batch.run_batch` — the same
+The ``batch`` flow (:func:`batch_flow`) runs :func:`anatomorph.flows.api.batch` — the same
 batch as ``anatomorph batch`` (worker processes or Dask, one ``build-model`` flow run per
 target that has something to compute, each with its artifacts) — and attaches the batch
 summary table as artifacts of its own flow run. :func:`serve` registers it as deployment
@@ -45,13 +45,14 @@ def _batch_flow(dir: str, out: str, jobs: int | None = None, cache: str | None =
     from prefect.settings import PREFECT_API_URL
     from prefect.states import Completed, Failed
 
-    from anatomorph.flows.batch import format_table, run_batch
+    from anatomorph.flows import api
+    from anatomorph.flows.batch import format_table
 
     url = PREFECT_API_URL.value()
     if url:  # the targets' flow runs go to the same server as this one
         os.environ["PREFECT_API_URL"] = url
-    summary = run_batch(dir, out, jobs=jobs, cache=cache, sets=sets or [], recursive=recursive,
-                        emit=_emitter(), dask=dask)
+    summary = api.batch(dir, out, jobs=jobs, cache=cache, params=api.parse_set(sets or []),
+                        recursive=recursive, emit=_emitter(), dask=dask)
     print(format_table(summary["targets"]), end="", file=sys.stderr)
     publish_batch_artifacts(summary)
     c = summary["counts"]
