@@ -419,8 +419,7 @@ def batch(folder: str | Path, out: str | Path, *, jobs: int | None = None, cache
     from anatomorph.flows.batch import run_batch
 
     _check_until(until)
-    sets = [f"{s}.{k}={json.dumps(v)}" for s, kv in (params or {}).items() for k, v in kv.items()]
-    return run_batch(folder, out, jobs=jobs, cache=None if cache is None else str(cache), sets=sets,
+    return run_batch(folder, out, jobs=jobs, cache=None if cache is None else str(cache), params=params,
                      until=until, recursive=recursive, orchestrate=orchestrate, dask=dask, emit=emit)
 
 

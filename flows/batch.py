@@ -43,7 +43,7 @@ from concurrent.futures.process import BrokenProcessPool
 from contextlib import redirect_stderr, redirect_stdout
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 from urllib.parse import quote
 
 #: exit codes of ``anatomorph batch``
@@ -232,7 +232,7 @@ def run_target(job: dict) -> dict:
     try:
         with redirect_stdout(buf), redirect_stderr(buf):
             api.build_model(job["path"], out, template=os.environ.get("ANATOMORPH_TEMPLATE", "default"),
-                            params=api.parse_set(list(job.get("set") or [])), until=job.get("until"),
+                            params=job.get("params") or {}, until=job.get("until"),
                             name=job["name"], cache=job.get("cache"),
                             orchestrate=job.get("orchestrate", "auto"))
     except AnatomorphError as e:
@@ -593,28 +593,22 @@ def exit_code(results: Sequence[dict]) -> int:
 
 
 def run_batch(folder: str | Path, out: str | Path, *, jobs: int | None = None, cache: str | None = None,
-              sets: Sequence[str] = (), recursive: bool = False, orchestrate: str = "auto",
-              emit: Callable[[str], None] | None = None, dask: str | None = None,
+              params: Mapping[str, Mapping[str, Any]] | None = None, recursive: bool = False,
+              orchestrate: str = "auto", emit: Callable[[str], None] | None = None, dask: str | None = None,
               until: str | None = None) -> dict:
     """Run every scan in ``folder``; returns the summary (also written to OUT).
+    ``params``: ``{step: {parameter: value}}`` as for :func:`anatomorph.flows.api.build_model`;
     ``dask``: a Dask scheduler address, or ``"local"`` (see :func:`_execute_dask`)."""
     from anatomorph.flows import _runtime
+    from anatomorph.flows.api import resolve_params
     from anatomorph.flows.build_model import STEPS
-    from anatomorph.flows.api import check_params, parse_set
     from anatomorph.tasks.store import Store, atomic_write_bytes
     from anatomorph.tasks.errors import AnatomorphError
 
     emit = emit or (lambda s: print(s, file=sys.stderr, flush=True))
-    from anatomorph.flows.build_template import TEMPLATE_STEPS
-
-    from anatomorph.flows.build_template import profile_params
-
-    params = parse_set(list(sets))
-    check_params(params, tuple(STEPS) + tuple(TEMPLATE_STEPS))
-    # what each worker's build_model will use (flows/api.py resolve_params)
-    run_params = profile_params(os.environ.get("ANATOMORPH_TEMPLATE", "default"), params)
-    names_ok = {s.name for s in tuple(STEPS) + tuple(TEMPLATE_STEPS)}
-    run_params = {k: v for k, v in run_params.items() if k in names_ok}
+    params = {k: dict(v) for k, v in (params or {}).items()}
+    # what each worker's build_model will use (checked here, once, for the whole batch)
+    run_params = resolve_params(os.environ.get("ANATOMORPH_TEMPLATE", "default"), params, STEPS)
     folder, out = Path(folder), Path(out)
     if not folder.is_dir():
         raise AnatomorphError(f"{folder}: {'not a folder' if folder.exists() else 'no such folder'}")
@@ -653,10 +647,10 @@ def run_batch(folder: str | Path, out: str | Path, *, jobs: int | None = None, c
     def job_of(t: Target) -> dict:
         if dask:  # other processes, maybe other machines: absolute paths, the cache named
             return {"index": t.index, "name": t.name, "path": str(Path(t.path).resolve()),
-                    "out": str(out.resolve()), "cache": str(store.root.resolve()), "set": list(sets),
+                    "out": str(out.resolve()), "cache": str(store.root.resolve()), "params": params,
                     "orchestrate": orchestrate, "api_url": t.api_url, "until": until}
         return {"index": t.index, "name": t.name, "path": t.path, "out": str(out), "cache": cache,
-                "set": list(sets), "orchestrate": orchestrate, "api_url": t.api_url, "until": until}
+                "params": params, "orchestrate": orchestrate, "api_url": t.api_url, "until": until}
 
     out.mkdir(parents=True, exist_ok=True)
     progress = _Progress(len(targets), emit)
