@@ -39,8 +39,8 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any, Callable, Iterator, Mapping
 
-from anatomorph.tasks.store import Ref, Store, canonical_json, sha256_file
-from anatomorph.tasks.errors import StepError
+from anatomorph.tasks.store import Ref, Store, canonical_json, sha256_bytes, sha256_file
+from anatomorph.tasks.errors import InputError, StepError
 
 log = logging.getLogger("anatomorph")
 
@@ -59,6 +59,19 @@ class FileInput:
     def of(cls, path: str | Path) -> "FileInput":
         p = Path(path)
         return cls(str(p.resolve()), sha256_file(p))
+
+    def read_bytes(self) -> bytes:
+        """The file's bytes, checked against the digest the step was keyed by (a file
+        changed since then would give a result under the wrong key); one-line
+        :class:`InputError` naming the file otherwise."""
+        p = Path(self.path)
+        try:
+            data = p.read_bytes()
+        except OSError as e:
+            raise InputError(p, f"cannot read the file ({e.strerror})") from None
+        if sha256_bytes(data) != self.digest:
+            raise InputError(p, "the file changed while it was being read; run again")
+        return data
 
 
 class NeedsCompute(Exception):

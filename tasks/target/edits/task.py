@@ -12,7 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from anatomorph.tasks.steps import FileInput, step
-from anatomorph.tasks.store import Ref, sha256_bytes
+from anatomorph.tasks.store import Ref
 from anatomorph.tasks.target.curvature.task import to_canonical
 from anatomorph.tasks.target.edits import core
 from anatomorph.tasks.errors import InputError, MeshError
@@ -21,12 +21,7 @@ from anatomorph.tasks.errors import InputError, MeshError
 def read_edit(edited: FileInput):
     """The parsed JSON of an edited file, or :class:`InputError` naming it."""
     p = Path(edited.path)
-    try:
-        data = p.read_bytes()
-    except OSError as e:
-        raise InputError(p, f"cannot read the file ({e.strerror})") from None
-    if sha256_bytes(data) != edited.digest:
-        raise InputError(p, "the file changed while it was being read; run again")
+    data = edited.read_bytes()
     try:
         return core.parse_json(data.decode("utf-8"), p.name)
     except UnicodeDecodeError:

@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 from anatomorph.tasks.steps import FileInput, step
-from anatomorph.tasks.store import sha256_bytes
 from anatomorph.tasks.errors import InputError, MeshError
 from anatomorph.tasks.target.ingest import core
 
@@ -33,12 +32,7 @@ def scan_input(path: str | Path) -> FileInput:
 def read_scan(scan: FileInput):
     """Read, parse and validate a scan file: ``(V, F)`` or :class:`InputError`."""
     p = Path(scan.path)
-    try:
-        data = p.read_bytes()
-    except OSError as e:
-        raise InputError(p, f"cannot read the file ({e.strerror})") from None
-    if sha256_bytes(data) != scan.digest:
-        raise InputError(p, "the file changed while it was being read; run again")
+    data = scan.read_bytes()
     try:
         ftype = core.check_extension(p.name)
         V, F = core.parse_mesh(data, ftype)
