@@ -12,7 +12,7 @@ from anatomorph.tasks.errors import MeshError
 
 __all__ = ["TET_FACES", "triangle_areas", "surface_moments", "face_normals", "vertex_normals", "signed_volume",
            "winding_number", "closest_points", "closest_on_mesh", "barycentric", "edges", "segment_triangle_pairs",
-           "components", "boundary_loops", "plane_section_z0", "profile_front_at", "apply_transform"]
+           "components", "boundary_loops", "plane_section_z0", "profile_front_at", "apply_transform", "sample_surface"]
 
 #: the four faces of a tet (v0, v1, v2, v3), each opposite its vertex of the same index and
 #: wound outward for a positively oriented tet
@@ -265,4 +265,17 @@ def apply_transform(T: np.ndarray, P: np.ndarray) -> np.ndarray:
     ``P @ A.T + t``); one home, so every frame change rounds alike."""
     T = np.asarray(T, np.float64)
     return np.asarray(P, np.float64) @ T[:3, :3].T + T[:3, 3]
+
+
+def sample_surface(V: np.ndarray, F: np.ndarray, n: int, seed: int = 0):
+    """``(P, fi)``: ``n`` area-weighted random points on the surface (``(n, 3)``) and the
+    face of each; uniform in each triangle (a reflected unit-square sample), fixed seed."""
+    ar = triangle_areas(V, F)
+    rng = np.random.default_rng(seed)
+    fi = rng.choice(len(F), size=n, p=ar / ar.sum())
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    a, b, c = V[F[fi, 0]], V[F[fi, 1]], V[F[fi, 2]]
+    return a + u[:, None] * (b - a) + v[:, None] * (c - a), fi
 

@@ -44,6 +44,7 @@ from scipy.spatial import cKDTree
 from anatomorph.tasks.target.clean.levelset import (LevelSet, _orient_outward, outer_face_mask,
                                   sample_normals, sample_phi, shrinkwrap_levelset)
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.geometry import triangle_areas as _face_areas
 
 __all__ = ["CleanResult", "clean_mesh", "LevelSet", "shrinkwrap_levelset", "sample_phi",
            "sample_normals", "outer_face_mask", "boundary_edges", "is_watertight"]
@@ -75,11 +76,6 @@ class CleanResult:
 
 
 # ------------------------------------------------------------------ helpers
-
-def _face_areas(V, F):
-    return 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]),
-                                axis=1)
-
 
 def _row_keys(A: np.ndarray) -> np.ndarray:
     """Injective int64 key per row of a non-negative int array with 2 or 3 columns."""

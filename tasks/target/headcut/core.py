@@ -49,7 +49,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from anatomorph.tasks.errors import MeshError
-from anatomorph.tasks.geometry import surface_moments, triangle_areas as _areas
+from anatomorph.tasks.geometry import sample_surface, surface_moments, triangle_areas as _areas
 
 __all__ = ["HeadCut", "extract_head", "girth_profile", "keep_all", "cut_plane"]
 
@@ -94,14 +94,7 @@ class HeadCut:
 
 
 def _samples(V, F, n, seed):
-    ar = _areas(V, F)
-    rng = np.random.default_rng(seed)
-    fi = rng.choice(len(F), size=n, p=ar / ar.sum())
-    u, v = rng.random(n), rng.random(n)
-    fl = u + v > 1
-    u[fl], v[fl] = 1 - u[fl], 1 - v[fl]
-    a, b, c = V[F[fi, 0]], V[F[fi, 1]], V[F[fi, 2]]
-    return a + u[:, None] * (b - a) + v[:, None] * (c - a)
+    return sample_surface(V, F, n, seed)[0]
 
 
 def _long_axis(V, F):

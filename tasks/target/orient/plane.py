@@ -12,7 +12,7 @@ from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
 from anatomorph.tasks.errors import MeshError
-from anatomorph.tasks.geometry import surface_moments
+from anatomorph.tasks.geometry import sample_surface as _sample_surface, surface_moments
 
 HAND_HINT = ("supply the landmarks by hand: write OUT/<name>/landmarks.json ({\"landmarks\": "
              "{name: [x, y, z]}} in the scan's own frame and units, the 18 names of "
@@ -176,14 +176,8 @@ def profile_loop(V, F, point, normal, *, n=1200):
 
 def _sample_faces(V, F, n, seed=0):
     """``n`` area-weighted random points on the surface, their face normals and faces."""
-    ar, nf = _areas_normals(V, F)
-    rng = np.random.default_rng(seed)
-    fi = rng.choice(len(F), size=n, p=ar / ar.sum())
-    u, v = rng.random(n), rng.random(n)
-    flip = u + v > 1
-    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
-    a, b, c = V[F[fi, 0]], V[F[fi, 1]], V[F[fi, 2]]
-    return a + u[:, None] * (b - a) + v[:, None] * (c - a), nf[fi], fi
+    P, fi = _sample_surface(V, F, n, seed)
+    return P, _areas_normals(V, F)[1][fi], fi
 
 
 
