@@ -15,10 +15,10 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from matplotlib.collections import PolyCollection  # noqa: E402
 
 from anatomorph.tasks.heads import core  # noqa: E402
 from anatomorph.tasks.sources.core import acquire  # noqa: E402
+from anatomorph.tasks.previews.landmarks import draw_shaded  # noqa: E402
 
 
 def _panel(ax, V, F, L, view, title):
@@ -29,12 +29,7 @@ def _panel(ax, V, F, L, view, title):
     else:
         P, depth, ld = np.stack([V[:, 0], V[:, 1]], 1), V[:, 2], np.array([0.2, 0.3, 1.0])
         lp = {k: (p[0], p[1]) for k, p in L.items()}
-    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-30
-    shade = np.clip(n @ (ld / np.linalg.norm(ld)), 0.05, 1.0)
-    order = np.argsort(depth[F].mean(1), kind="stable")
-    cols = plt.cm.copper(0.35 + 0.6 * shade[order])
-    ax.add_collection(PolyCollection(P[F[order]], facecolors=cols, edgecolors="none"))
+    draw_shaded(ax, V, F, P, depth, ld)
     for k, (x, y) in lp.items():
         ax.plot(x, y, "o", ms=4, color="cyan", mec="k", mew=0.5)
         ax.annotate(k, (x, y), fontsize=6, color="yellow", xytext=(3, 2), textcoords="offset points",

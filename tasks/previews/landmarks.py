@@ -17,13 +17,24 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["render_landmarks", "render_landmarks_png"]
+__all__ = ["render_landmarks", "render_landmarks_png", "draw_shaded"]
 
 
-def _panel(ax, V, F, L, view, title, truth=None, box=None, labels=True):
+def draw_shaded(ax, V, F, P, depth, ld) -> None:
+    """The triangles F flat-shaded by the light direction ``ld`` (copper), drawn back to
+    front by ``depth`` at their 2-D positions ``P`` (painter's algorithm)."""
     from matplotlib.collections import PolyCollection
     import matplotlib.pyplot as plt
 
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-30
+    shade = np.clip(n @ (ld / np.linalg.norm(ld)), 0.05, 1.0)
+    order = np.argsort(depth[F].mean(1), kind="stable")
+    cols = plt.cm.copper(0.35 + 0.6 * shade[order])
+    ax.add_collection(PolyCollection(P[F[order]], facecolors=cols, edgecolors="none"))
+
+
+def _panel(ax, V, F, L, view, title, truth=None, box=None, labels=True):
     if view == "front":
         P, depth, ld = np.stack([-V[:, 2], V[:, 1]], 1), V[:, 0], np.array([1.0, 0.3, 0.2])
         proj = lambda p: (-p[2], p[1])  # noqa: E731
@@ -36,12 +47,7 @@ def _panel(ax, V, F, L, view, title, truth=None, box=None, labels=True):
         c = P[F]
         m = ((c[..., 0] > x0) & (c[..., 0] < x1) & (c[..., 1] > y0) & (c[..., 1] < y1)).any(1)
         Fd = F[m]
-    n = np.cross(V[Fd[:, 1]] - V[Fd[:, 0]], V[Fd[:, 2]] - V[Fd[:, 0]])
-    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-30
-    shade = np.clip(n @ (ld / np.linalg.norm(ld)), 0.05, 1.0)
-    order = np.argsort(depth[Fd].mean(1), kind="stable")
-    cols = plt.cm.copper(0.35 + 0.6 * shade[order])
-    ax.add_collection(PolyCollection(P[Fd[order]], facecolors=cols, edgecolors="none"))
+    draw_shaded(ax, V, Fd, P, depth, ld)
     if truth:
         for k, p in truth.items():
             x, y = proj(np.asarray(p))
