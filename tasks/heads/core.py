@@ -43,7 +43,6 @@ from anatomorph.tasks.geometry import components as _components, plane_section_z
 
 from anatomorph.tasks.errors import MeshError, SourceError
 from anatomorph.tasks.heads import hm08
-from anatomorph.tasks.geometry import boundary_loops  # noqa: F401  (re-exported: the head tests use it)
 from anatomorph.tasks.heads.hm08 import NECK_CUT_BELOW_CHIN_DM, head_skin_polygons
 from anatomorph.tasks.landmark_defs import LANDMARK_NAMES, NECK_DROP_M
 
@@ -59,7 +58,6 @@ __all__ = [
     "random_spec",
     "NEUTRAL_SPEC",
     "DEMO_SPEC",
-    "boundary_loops",
 ]
 
 GEOMETRIC_LANDMARKS = ("head_top", "neck_start", "side_extreme_left", "side_extreme_right")

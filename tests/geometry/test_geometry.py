@@ -116,12 +116,11 @@ def test_plane_section_and_profile_of_a_sphere():
 
 
 def test_boundary_loops_of_an_open_box():
-    V, F = _box()
-    top = np.flatnonzero(np.all(V[F][:, :, 2] > 0, axis=1))  # the two triangles of the +Z face
-    loops = g.boundary_loops(np.delete(F, top, axis=0))
-    assert len(loops) == 1 and sorted(loops[0].tolist()) == sorted(np.flatnonzero(V[:, 2] > 0).tolist())
-    assert g.boundary_loops(F) == []
-
+    # unit cube without its top: one boundary loop of 4 vertices
+    F = np.array([[0, 2, 1], [0, 3, 2], [0, 1, 5], [0, 5, 4], [1, 2, 6], [1, 6, 5],
+                  [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
+    loops = g.boundary_loops(F)
+    assert len(loops) == 1 and sorted(loops[0].tolist()) == [4, 5, 6, 7]
 
 def test_apply_transform_maps_points_and_keeps_their_shape():
     c, s = np.cos(0.3), np.sin(0.3)

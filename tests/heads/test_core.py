@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.geometry import boundary_loops
 from anatomorph.tasks.heads import core, hm08
 
 
@@ -60,14 +61,6 @@ def test_parse_target_and_obj_tiny(tmp_path):
     assert F.tolist() == [[0, 1, 2], [0, 2, 3], [1, 4, 2]] and src.tolist() == [0, 0, 1]
     assert np.allclose(hm08.hm_to_canonical(np.array([[1.0, 2.0, 3.0]])), [[0.3, 0.2, -0.1]])
     assert np.linalg.det(hm08.R_HM_TO_CANON) == pytest.approx(1.0)
-
-
-def test_boundary_loops_of_an_open_box():
-    # unit cube without its top: one boundary loop of 4 vertices
-    F = np.array([[0, 2, 1], [0, 3, 2], [0, 1, 5], [0, 5, 4], [1, 2, 6], [1, 6, 5],
-                  [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
-    loops = core.boundary_loops(F)
-    assert len(loops) == 1 and sorted(loops[0].tolist()) == [4, 5, 6, 7]
 
 
 # ------------------------------------------------------------------ real HM08 data
@@ -181,12 +174,12 @@ def test_pose_and_units_round_trip(data, seed):
 def test_random_head_is_one_closed_skin_but_the_neck(data, seed):
     h = core.make_head(data, core.random_spec(seed, modifiers=data.modifiers))
     Fs = h.F[: data.skin_faces]
-    loops = core.boundary_loops(Fs)
+    loops = boundary_loops(Fs)
     assert len(loops) == 1, [len(lp) for lp in loops]
     # the one loop is the neck cut: its base-mesh vertices lie just above the cut plane
     y = data.base.V[h.hm08_vid[loops[0]], 1]
     assert y.max() < data.base.V[data.landmark_hm08["chin"], 1]  # all below the chin
-    assert core.boundary_loops(h.F[data.skin_faces:]) == []  # eyeballs are closed
+    assert boundary_loops(h.F[data.skin_faces:]) == []  # eyeballs are closed
     assert len(np.unique(core._components(Fs, len(h.V))[np.unique(Fs)])) == 1
     assert np.isfinite(h.V).all()
 

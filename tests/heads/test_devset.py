@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from anatomorph.tasks.geometry import boundary_loops
 from anatomorph.tasks.heads import core as heads
 from anatomorph.tasks.target.ingest.core import parse_mesh
 
@@ -95,4 +96,4 @@ def test_negatives_have_no_frame(tmp_path):
     t = devset.write_case(tmp_path, name, parts, fmt, truth)
     assert t["expect"] == "refuse" and t["T_canonical_to_target"] is None
     V, F = parse_mesh((tmp_path / name / t["file"]).read_bytes(), fmt)
-    assert len(F) > 1000 and len(heads.boundary_loops(F)) == 0  # one closed surface
+    assert len(F) > 1000 and len(boundary_loops(F)) == 0  # one closed surface

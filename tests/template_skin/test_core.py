@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.geometry import boundary_loops
 from anatomorph.tasks.heads import core as heads_core
 from anatomorph.tasks.template.skin import core
 
@@ -187,7 +188,7 @@ def test_closed_oriented_skin_after_cap(T):
         assert (core.edge_use_counts(p["F"]) == 2).all(), k
         assert core.signed_volume(p["V"], p["F"]) > 0, k
     for k in ("teeth_upper", "teeth_lower"):  # open horseshoe shells, as in HM08
-        assert [len(x) for x in heads_core.boundary_loops(T.parts[k]["F"])] == [76]
+        assert [len(x) for x in boundary_loops(T.parts[k]["F"])] == [76]
 
 
 @pytest.mark.sources
