@@ -12,7 +12,8 @@ from anatomorph.tasks.errors import MeshError
 
 __all__ = ["TET_FACES", "triangle_areas", "surface_moments", "face_normals", "vertex_normals", "signed_volume",
            "winding_number", "closest_points", "closest_on_mesh", "barycentric", "edges", "segment_triangle_pairs",
-           "components", "boundary_loops", "plane_section_z0", "profile_front_at", "apply_transform", "sample_surface"]
+           "components", "boundary_loops", "plane_section_z0", "profile_front_at", "apply_transform", "sample_surface", "self_intersecting_faces", "validate_mesh",
+           "validate_tets"]
 
 #: the four faces of a tet (v0, v1, v2, v3), each opposite its vertex of the same index and
 #: wound outward for a positively oriented tet
@@ -279,3 +280,116 @@ def sample_surface(V: np.ndarray, F: np.ndarray, n: int, seed: int = 0):
     a, b, c = V[F[fi, 0]], V[F[fi, 1]], V[F[fi, 2]]
     return a + u[:, None] * (b - a) + v[:, None] * (c - a), fi
 
+
+def self_intersecting_faces(V, F) -> np.ndarray:
+    """``(m,) bool``: the triangles that cross another triangle of the same mesh
+    (pymeshlab's per-face self-intersection test; triangles sharing a vertex or an edge
+    count only when they overlap beyond it)."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(np.ascontiguousarray(V, np.float64), np.ascontiguousarray(F, np.int32)))
+    ms.compute_selection_by_self_intersections_per_face()
+    return np.asarray(ms.current_mesh().face_selection_array(), bool)
+
+
+def _named(name: str) -> str:
+    return f"{name}: " if name else ""
+
+
+def validate_mesh(V, F, *, name: str = "", min_vertices: int = 1, min_faces: int = 1,
+                  needs: str = "", nondegenerate: bool = False):
+    """``(V, F)`` as contiguous float64 ``(n, 3)`` / int64 ``(m, 3)`` arrays, or
+    :class:`MeshError` with one line ``"<name>: <what is wrong>"`` (``name`` says which
+    mesh: "skin", "render", ...; empty for a core whose wrapper names the file).
+
+    The rules, in this order (the first one broken is reported):
+
+    1. ``V`` is an (n, 3) array and ``F`` an (m, 3) array (an empty ``F`` of any width
+       is reported as rule 6, a point cloud);
+    2. ``V`` holds real numbers and ``F`` integers (by dtype: a float face array is a
+       wrong file, not indices);
+    3. at least ``min_vertices`` vertices (none: "has no vertices");
+    4. every vertex finite (the count and the first bad vertex are named);
+    5. every face index in ``[0, n)`` (a negative one and one past the end are named);
+    6. at least ``min_faces`` triangles (none: "a point cloud"; ``needs`` says what the
+       mesh is for: "a head surface");
+    7. with ``nondegenerate``: not every triangle of zero area (some may be: clean
+       removes them).
+    """
+    pre = _named(name)
+    V = np.asarray(V)
+    F = np.asarray(F)
+    if V.ndim != 2 or V.shape[1] != 3:
+        raise MeshError(f"{pre}vertices must be an (n, 3) array, got shape {V.shape}")
+    if F.ndim != 2 or (F.shape[1] != 3 and F.size):
+        raise MeshError(f"{pre}faces must be an (m, 3) array of triangles, got shape {F.shape}")
+    if not np.issubdtype(V.dtype, np.number) or np.issubdtype(V.dtype, np.complexfloating):
+        raise MeshError(f"{pre}vertex coordinates must be real numbers, got dtype {V.dtype}")
+    if F.size and not np.issubdtype(F.dtype, np.integer):
+        raise MeshError(f"{pre}face indices must be integers, got dtype {F.dtype}")
+    if len(V) == 0:
+        raise MeshError(f"{pre}mesh has no vertices")
+    if len(V) < min_vertices:
+        raise MeshError(f"{pre}mesh has only {len(V)} vertices; at least {min_vertices} needed")
+    finite = np.isfinite(V).all(axis=1)
+    if not finite.all():
+        raise MeshError(f"{pre}{int((~finite).sum())} vertices have NaN or infinite coordinates "
+                        f"(first is vertex {int(np.flatnonzero(~finite)[0])})")
+    if F.size == 0:
+        raise MeshError(f"{pre}mesh has {len(V)} points but no faces (a point cloud, not a "
+                        "surface mesh)")
+    lo, hi = int(F.min()), int(F.max())
+    if lo < 0:
+        raise MeshError(f"{pre}a face has a negative vertex index ({lo}; face index out of range)")
+    if hi >= len(V):
+        raise MeshError(f"{pre}a face refers to vertex {hi} but the mesh has only {len(V)} "
+                        "vertices (face index out of range)")
+    if len(F) < min_faces:
+        raise MeshError(f"{pre}mesh has only {len(F)} triangles; "
+                        f"{needs or 'it'} needs at least {min_faces}")
+    V = np.ascontiguousarray(V, np.float64)
+    F = np.ascontiguousarray(F, np.int64)
+    if nondegenerate:
+        area2 = np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+        diag = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
+        if diag == 0.0 or not (area2 > (1e-12 * diag) ** 2).any():
+            raise MeshError(f"{pre}all {len(F)} triangles are degenerate (zero area)")
+    return V, F
+
+
+def validate_tets(TV, TT, *, name: str = "", positive: bool = False):
+    """``(TV, TT)`` as contiguous float64 ``(n, 3)`` / int64 ``(t, 4)`` arrays, or
+    :class:`MeshError` ``"<name>: <what is wrong>"``. Rules, in order: ``TV`` an (n, 3)
+    array of finite real numbers, ``TT`` a non-empty (t, 4) integer array ("no tets"),
+    every node index in ``[0, n)``; with ``positive``, every tet of positive signed volume
+    (the count of degenerate or inverted ones is named: a simulation divides by them)."""
+    pre = _named(name)
+    TV = np.asarray(TV)
+    TT = np.asarray(TT)
+    if TV.ndim != 2 or TV.shape[1] != 3:
+        raise MeshError(f"{pre}tet nodes must be an (n, 3) array, got shape {TV.shape}")
+    if not np.issubdtype(TV.dtype, np.number) or np.issubdtype(TV.dtype, np.complexfloating):
+        raise MeshError(f"{pre}tet node coordinates must be real numbers, got dtype {TV.dtype}")
+    finite = np.isfinite(TV).all(axis=1)
+    if not finite.all():
+        raise MeshError(f"{pre}{int((~finite).sum())} tet nodes have NaN or infinite coordinates "
+                        f"(first is node {int(np.flatnonzero(~finite)[0])})")
+    if TT.size == 0:
+        raise MeshError(f"{pre}no tets")
+    if TT.ndim != 2 or TT.shape[1] != 4:
+        raise MeshError(f"{pre}tets must be a (t, 4) array, got shape {TT.shape}")
+    if not np.issubdtype(TT.dtype, np.integer):
+        raise MeshError(f"{pre}tet node indices must be integers, got dtype {TT.dtype}")
+    if int(TT.min()) < 0 or int(TT.max()) >= len(TV):
+        raise MeshError(f"{pre}a tet refers to node {int(TT.max()) if TT.max() >= len(TV) else int(TT.min())} "
+                        f"but there are {len(TV)} nodes (tet index out of range)")
+    TV = np.ascontiguousarray(TV, np.float64)
+    TT = np.ascontiguousarray(TT, np.int64)
+    if positive:
+        a, b, c, d = (TV[TT[:, i]] for i in range(4))
+        vol = np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a))
+        if not (vol > 0).all():
+            raise MeshError(f"{pre}{int((vol <= 0).sum())} tets are degenerate or inverted "
+                            "(signed volume not positive)")
+    return TV, TT

@@ -41,6 +41,7 @@ import math
 import numpy as np
 
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.geometry import validate_mesh
 
 __all__ = [
     "View",
@@ -176,20 +177,6 @@ def image_to_view(xy: np.ndarray, view: View) -> np.ndarray:
     return np.stack([u, v], axis=-1)
 
 
-def _check_mesh(V, F):
-    V = np.asarray(V, dtype=np.float64)
-    F = np.asarray(F, dtype=np.int64)
-    if V.ndim != 2 or V.shape[1] != 3 or len(V) == 0:
-        raise MeshError("render: vertices must be a non-empty (n, 3) array")
-    if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
-        raise MeshError("render: faces must be a non-empty (m, 3) array")
-    if F.min() < 0 or F.max() >= len(V):
-        raise MeshError("render: face indices out of range")
-    if not np.isfinite(V).all():
-        raise MeshError("render: vertices contain NaN or inf")
-    return V, F
-
-
 def rasterise(V: np.ndarray, F: np.ndarray, view: View, *, max_pairs: int = 4_000_000) -> Raster:
     """Z-buffer the mesh into ``view``: visible face and barycentrics per pixel centre.
 
@@ -206,7 +193,7 @@ def rasterise(V: np.ndarray, F: np.ndarray, view: View, *, max_pairs: int = 4_00
     -------
     Raster
     """
-    V, F = _check_mesh(V, F)
+    V, F = validate_mesh(V, F, name="render")
     n = int(view.size)
     P = V @ view.R.T
     xy = view_to_image(P[:, :2], view)
@@ -280,7 +267,7 @@ def rasterise(V: np.ndarray, F: np.ndarray, view: View, *, max_pairs: int = 4_00
 
 def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """(n, 3) area-weighted unit vertex normals (zero where a vertex has no area)."""
-    V, F = _check_mesh(V, F)
+    V, F = validate_mesh(V, F, name="render")
     fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])  # length = 2 area
     N = np.stack([np.bincount(F.ravel(), weights=np.repeat(fn[:, k], 3), minlength=len(V))
                   for k in range(3)], axis=1)
@@ -328,7 +315,7 @@ def render(V: np.ndarray, F: np.ndarray, view: View, *, normals: np.ndarray | No
     raster : Raster or None
         At ``view.size``.
     """
-    V, F = _check_mesh(V, F)
+    V, F = validate_mesh(V, F, name="render")
     if normals is None:
         normals = vertex_normals(V, F)
     s = int(supersample)

@@ -47,6 +47,7 @@ import scipy.sparse as sp
 from scipy.ndimage import binary_dilation
 
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.geometry import validate_mesh
 from anatomorph.tasks.poisson import _grid
 from anatomorph.tasks.poisson.linsolve import SPDSolver, csr_from_arrays, csr_to_arrays
 
@@ -202,12 +203,7 @@ def axis_crossings(V: np.ndarray, F: np.ndarray, origin, h: float, shape, ax: in
 
 
 def _check_grid_inputs(V, F, spacing, exterior_cells):
-    V = np.asarray(V, np.float64)
-    F = np.asarray(F, np.int64)
-    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
-        raise MeshError("grid Poisson needs V (n, 3) and F (m, 3) with at least one face")
-    if not np.isfinite(V).all():
-        raise MeshError("skin vertices are not all finite")
+    V, F = validate_mesh(V, F, name="grid Poisson skin")
     if not spacing > 0:
         raise MeshError("grid spacing must be positive")
     exterior_cells = int(exterior_cells)

@@ -34,6 +34,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.geometry import validate_mesh
 from anatomorph.tasks.poisson.linsolve import SPDSolver, csr_from_arrays, csr_to_arrays
 
 THETA_MIN = 1e-6
@@ -106,21 +107,9 @@ class SurfaceSystem:
                    cross_theta=np.asarray(d["cross_theta"]))
 
 
-def _check_mesh(V, F):
-    V = np.asarray(V, np.float64)
-    F = np.asarray(F, np.int64)
-    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
-        raise MeshError("surface Poisson needs V (n, 3) and F (m, 3) with at least one face")
-    if not np.isfinite(V).all():
-        raise MeshError("mesh vertices are not all finite")
-    if F.min() < 0 or F.max() >= len(V):
-        raise MeshError("face indices out of range")
-    return V, F
-
-
 def dual_lengths(V: np.ndarray, F: np.ndarray):
     """Unique edges ``(E, 2)`` (i < j), circumcentric dual lengths ``L (E,)``, control areas ``(n,)``."""
-    V, F = _check_mesh(V, F)
+    V, F = validate_mesh(V, F, name="surface Poisson")
     T = V[F]
     L_all, E_all = [], []
     for k in range(3):
@@ -154,7 +143,7 @@ def build_surface_system(V: np.ndarray, F: np.ndarray, *, crossings: Crossings |
     dirichlet_vertices : (nd,) int64 vertex ids with prescribed values, or None
     method : linear solver, see :mod:`tasks.poisson.linsolve`
     """
-    V, F = _check_mesh(V, F)
+    V, F = validate_mesh(V, F, name="surface Poisson")
     n = len(V)
     edges, L, A = dual_lengths(V, F)
     h = np.linalg.norm(V[edges[:, 1]] - V[edges[:, 0]], axis=1)
@@ -325,7 +314,7 @@ def curve_crossings(V: np.ndarray, F: np.ndarray, faces: np.ndarray, bary: np.nd
     skipped : if a list, a segment that cannot be walked (it crosses a fold of the mesh) is
         left out and its ``(a, b)`` appended, instead of raising :class:`MeshError`
     """
-    V, F = _check_mesh(V, F)
+    V, F = validate_mesh(V, F, name="surface Poisson")
     faces = np.asarray(faces, np.int64)
     bary = np.asarray(bary, np.float64)
     p = len(faces)

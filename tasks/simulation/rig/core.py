@@ -36,7 +36,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from anatomorph.tasks.errors import MeshError
-from anatomorph.tasks.geometry import apply_transform
+from anatomorph.tasks.geometry import apply_transform, validate_mesh
 
 __all__ = ["glb_bytes", "read_glb", "obj_bytes", "rig_targets", "activation_key", "to_frame"]
 
@@ -80,13 +80,8 @@ def glb_bytes(V: np.ndarray, F: np.ndarray, targets: Sequence[tuple[str, np.ndar
     normals : write ``NORMAL`` for the neutral mesh and a normal displacement per target
     uv : (n, 2) texture coordinates (``TEXCOORD_0``), optional
     """
-    V = np.asarray(V, np.float64)
-    F = np.asarray(F, np.int64)
+    V, F = validate_mesh(V, F, name="rig: the neutral mesh")
     n = len(V)
-    if V.ndim != 2 or V.shape[1] != 3 or n == 0 or not np.isfinite(V).all():
-        raise MeshError("rig: the neutral vertices must be a finite non-empty (n, 3) array")
-    if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0 or F.min() < 0 or F.max() >= n:
-        raise MeshError("rig: the faces must be a non-empty (m, 3) array indexing the vertices")
     names = [str(t[0]) for t in targets]
     if len(set(names)) != len(names) or not all(names):
         raise MeshError("rig: target names must be unique and non-empty")

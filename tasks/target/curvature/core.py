@@ -61,6 +61,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.geometry import validate_mesh
 
 __all__ = ["Curvature", "fold_stencil", "stencil_curvature"]
 
@@ -103,26 +104,6 @@ class Curvature:
 
 
 # ----------------------------------------------------------------------------- checks
-
-
-def _check_mesh(V, F):
-    V = np.asarray(V)
-    F = np.asarray(F)
-    if V.ndim != 2 or V.shape[1] != 3 or len(V) == 0:
-        raise MeshError(f"vertices must be a non-empty (n, 3) array, got shape {V.shape}")
-    if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
-        raise MeshError(f"faces must be a non-empty (m, 3) array, got shape {F.shape}")
-    if not np.issubdtype(V.dtype, np.number) or np.issubdtype(V.dtype, np.complexfloating):
-        raise MeshError(f"vertices must be real numbers, got dtype {V.dtype}")
-    if not np.issubdtype(F.dtype, np.integer):
-        raise MeshError(f"faces must be integer vertex indices, got dtype {F.dtype}")
-    V = np.ascontiguousarray(V, dtype=np.float64)
-    F = np.ascontiguousarray(F, dtype=np.int64)
-    if not np.isfinite(V).all():
-        raise MeshError("vertices contain NaN or infinite coordinates")
-    if F.min() < 0 or F.max() >= len(V):
-        raise MeshError(f"face indices out of range [0, {len(V)})")
-    return V, F
 
 
 def _check_options(radius, n_dirs, vertices, n):
@@ -439,7 +420,7 @@ def _walk(mesh, f, b, d, started, radius):
 def _prepare(V, F, radius, n_dirs, vertices):
     """Validate; build the walking structures. Returns ``mesh, radius, n_dirs, uniq,
     inv`` with ``uniq`` the distinct requested vertices, ``vertices == uniq[inv]``."""
-    V, F = _check_mesh(V, F)
+    V, F = validate_mesh(V, F, name="curvature")
     radius, n_dirs, verts = _check_options(radius, n_dirs, vertices, len(V))
     uniq, inv = np.unique(verts, return_inverse=True)
     return _Mesh(V, F), radius, n_dirs, uniq, inv

@@ -14,7 +14,7 @@ import os
 import numpy as np
 
 from anatomorph.tasks.errors import MeshError
-from anatomorph.tasks.geometry import apply_transform
+from anatomorph.tasks.geometry import apply_transform, validate_mesh
 
 SUPPORTED = (".obj", ".ply", ".stl", ".off", ".glb")
 
@@ -170,10 +170,10 @@ def parse_mesh(data: bytes, file_type: str) -> tuple[np.ndarray, np.ndarray]:
 def validate(V: np.ndarray, F: np.ndarray, *, min_faces: int = MIN_FACES) -> None:
     """Check that ``(V, F)`` is a usable head surface; raise with a one-line reason.
 
-    Checks, in order: shapes, no vertices, finite coordinates, faces present (not a
-    point cloud), face indices in range, at least ``min_faces`` triangles, and not
-    every triangle degenerate (zero area).  Degenerate *some* triangles are fine:
-    ``clean`` removes them.
+    The rules of :func:`anatomorph.tasks.geometry.validate_mesh`, in its order: shapes,
+    dtypes, vertices present, finite coordinates, faces present (not a point cloud), face
+    indices in range, at least ``min_faces`` triangles, and not every triangle degenerate
+    (zero area).  Degenerate *some* triangles are fine: ``clean`` removes them.
 
     Parameters
     ----------
@@ -186,42 +186,7 @@ def validate(V: np.ndarray, F: np.ndarray, *, min_faces: int = MIN_FACES) -> Non
     ------
     MeshError
     """
-    V = np.asarray(V)
-    F = np.asarray(F)
-    if V.ndim != 2 or V.shape[1] != 3:
-        raise MeshError(f"vertices must be an (n, 3) array, got shape {V.shape}")
-    if F.ndim != 2 or (F.shape[1] != 3 and F.size):
-        raise MeshError(f"faces must be an (m, 3) array of triangles, got shape {F.shape}")
-    if len(V) == 0:
-        raise MeshError("mesh has no vertices")
-    if not np.issubdtype(V.dtype, np.number):
-        raise MeshError("vertex coordinates are not numbers")
-    finite = np.isfinite(V).all(axis=1)
-    if not finite.all():
-        bad = int((~finite).sum())
-        raise MeshError(f"{bad} vertices have NaN or infinite coordinates "
-                        f"(first is vertex {int(np.flatnonzero(~finite)[0])})")
-    if len(F) == 0:
-        raise MeshError(f"mesh has {len(V)} points but no faces (a point cloud, not a "
-                        "surface mesh)")
-    if not np.issubdtype(F.dtype, np.integer):
-        raise MeshError("face indices are not integers")
-    lo, hi = int(F.min()), int(F.max())
-    if lo < 0:
-        raise MeshError(f"a face has a negative vertex index ({lo})")
-    if hi >= len(V):
-        raise MeshError(f"a face refers to vertex {hi} but the mesh has only {len(V)} "
-                        "vertices (face index out of range)")
-    if len(F) < min_faces:
-        raise MeshError(f"mesh has only {len(F)} triangles; a head surface needs at least "
-                        f"{min_faces}")
-    Vf = V.astype(np.float64, copy=False)
-    a = Vf[F[:, 1]] - Vf[F[:, 0]]
-    b = Vf[F[:, 2]] - Vf[F[:, 0]]
-    area2 = np.linalg.norm(np.cross(a, b), axis=1)
-    diag = float(np.linalg.norm(Vf.max(axis=0) - Vf.min(axis=0)))
-    if diag == 0.0 or not (area2 > (1e-12 * diag) ** 2).any():
-        raise MeshError(f"all {len(F)} triangles are degenerate (zero area)")
+    validate_mesh(V, F, min_faces=min_faces, needs="a head surface", nondegenerate=True)
 
 
 #: Default size limit (triangles): larger targets are decimated first (or refused).

@@ -21,6 +21,7 @@ from typing import NamedTuple
 import numpy as np
 
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.geometry import validate_mesh
 from anatomorph.tasks.target.landmarks.features import (
     ALAR_RULE, _alar, _alar_multipie, _eye_corners, _eye_corners_from_fill, _fill_faces, _mouth_corners)
 from anatomorph.tasks.target.landmarks.landmark import HAND_HINT, LANDMARK_NAMES, Landmark, _lm
@@ -87,7 +88,7 @@ def detect_landmarks(V, F, *, curvature=None, profile=None, filled=None, seeds=N
     MeshError
         Malformed arrays, no profile curve, or no nose on it.
     """
-    V, F = _checked(V, F)
+    V, F = validate_mesh(V, F, name="landmarks")
     prof = _profile(V, F, profile)
     used = np.unique(F)
     Vu = V[used]
@@ -106,16 +107,6 @@ def detect_landmarks(V, F, *, curvature=None, profile=None, filled=None, seeds=N
     else:
         _alar(V, F, out, nose.tip, prof, chin)
     return {k: out[k] for k in LANDMARK_NAMES}
-
-
-def _checked(V, F):
-    V = np.asarray(V, dtype=np.float64)
-    F = np.asarray(F, dtype=np.int64)
-    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
-        raise MeshError("landmarks: V must be (n, 3) and F (m, 3) with m > 0")
-    if not np.isfinite(V).all() or F.min() < 0 or F.max() >= len(V):
-        raise MeshError("landmarks: non-finite vertices or face indices out of range")
-    return V, F
 
 
 def _profile(V, F, profile) -> _Profile:

@@ -68,6 +68,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.geometry import validate_mesh
 from anatomorph.tasks.target.orient.model_fit import (FACE_MODEL_X, SHAPE_MODEL,
                                                       _fit_model_multistart, _orient_face_only)
 from anatomorph.tasks.target.orient.nose import _fit_reference, _score_candidates
@@ -280,12 +281,10 @@ def orient(V: np.ndarray, F: np.ndarray, *, n_samples: int = 40000, n_query: int
 
 # ------------------------------------------------------------------ stages of orient
 def _checked_mesh(V, F):
-    """``V``, ``F`` as float64 / int64 and the bounding-box diagonal; MeshError for an
-    empty, non-finite or flat-to-a-point mesh (every later measure is relative to it)."""
-    V = np.asarray(V, dtype=np.float64)
-    F = np.asarray(F, dtype=np.int64)
-    if len(F) < 4 or not np.isfinite(V).all():
-        raise MeshError("orient needs a non-empty mesh with finite coordinates")
+    """``V``, ``F`` as float64 / int64 and the bounding-box diagonal; MeshError for a mesh
+    :func:`validate_mesh` rejects (fewer than 4 faces) or one flat to a point (every later
+    measure is relative to it)."""
+    V, F = validate_mesh(V, F, name="orient", min_faces=4, needs="orient")
     diag = float(np.linalg.norm(V.max(0) - V.min(0)))
     if not diag > 0:
         raise MeshError("orient: the mesh has no extent")

@@ -12,6 +12,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.geometry import validate_mesh
 
 
 def prepare_bone(V, F, *, decimals: int = 7):
@@ -31,12 +32,7 @@ def prepare_bone(V, F, *, decimals: int = 7):
     vmap : (n,) int64
         Output vertex of every input vertex (-1: dropped with a small part).
     """
-    V = np.asarray(V, dtype=np.float64)
-    F = np.asarray(F, dtype=np.int64)
-    if V.ndim != 2 or V.shape[1] != 3 or len(V) == 0 or not np.isfinite(V).all():
-        raise MeshError("bone mesh: vertices must be a non-empty finite (n, 3) array")
-    if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0 or F.min() < 0 or F.max() >= len(V):
-        raise MeshError("bone mesh: faces must be a non-empty (m, 3) array of valid indices")
+    V, F = validate_mesh(V, F, name="bone mesh")
     U, first, inv = np.unique(np.round(V, decimals), axis=0, return_index=True,
                               return_inverse=True)
     inv = inv.reshape(-1)
