@@ -99,7 +99,7 @@ def eyelid_gap(store, rm, co, Vn, F, rr, mouth=False):
     from models import facing_gaps
     from anatomorph.tasks.target.remesh import core as rc
     from anatomorph.tasks.target.remesh.task import eyelid_region
-    from anatomorph.tasks.template.tets import core as tc
+    from anatomorph.tasks import geometry, tetmesh
 
     P = store.load_arrays(co["parts"])
     R = store.load_arrays(rm["tets_npz"])
@@ -124,8 +124,8 @@ def eyelid_gap(store, rm, co, Vn, F, rr, mouth=False):
         return out
     q = Vn[at[sel]] + 0.5 * g[sel, None] * N[at[sel]]
     _, _, ins = rc.locate_bary(TV, TT, q)
-    BF, _, _ = tc.boundary_faces(TT)
-    d, _, _ = tc._closest(TV, BF, q)
+    BF, _, _ = tetmesh.boundary_faces(TT)
+    d, _, _ = geometry.closest_points(TV, BF, q)
     out.update(fused=int(ins.sum()), gap_med_mm=round(1e3 * float(np.median(g[sel])), 3),
                d_med_mm=round(1e3 * float(np.median(d)), 3),
                d_min_mm=round(1e3 * float(d[~ins].min()), 3) if (~ins).any() else None)
@@ -169,7 +169,7 @@ def main(argv=None) -> int:
     from anatomorph.tasks.heads.core import load_head_data, random_spec
     from anatomorph.tasks.target.remesh.task import remesh
     from anatomorph.tasks.sources.core import acquire
-    from anatomorph.tasks.template.tets import core as tc
+    from anatomorph.tasks import geometry
     from anatomorph.tasks.target.volume_morph.task import volume_morph
     from volume_morph import oracle_skin
     from tests.remesh.shapes import similarity
@@ -233,10 +233,10 @@ def main(argv=None) -> int:
             cr = store.load_json(co["report"])
             rr = store.load_json(rm["report"])
             R = store.load_arrays(rm["tets_npz"])
-            d, _, _ = tc._closest(Vn, F, R["TV"][R["skin_nodes"]])
+            d, _, _ = geometry.closest_points(Vn, F, R["TV"][R["skin_nodes"]])
             MS = store.load_arrays(vm["muscle_surfaces"])
             P = np.vstack([MS[k] for k in sorted(MS) if k.endswith("_V")])
-            mout = float((tc.winding(Vn, F, P) < 0.5).mean())
+            mout = float((geometry.winding_number(Vn, F, P) < 0.5).mean())
             q = rr["quality"]
             across = sum(r["after"]["samples_across"] for r in cr.values())
             print(f"{seed:4d} {sec['volume_morph']:6.1f} {sec['collisions']:6.1f} {sec['remesh']:6.1f} "

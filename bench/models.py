@@ -110,7 +110,7 @@ def check(folder: Path) -> dict:
     import meshio
 
     from anatomorph.tasks.target.collisions.core import crossings
-    from anatomorph.tasks.template.tets import core as tc
+    from anatomorph.tasks import geometry, tetmesh
 
     folder = Path(folder)
     md = folder / "model"
@@ -122,11 +122,11 @@ def check(folder: Path) -> dict:
     TT = np.asarray(vt.cells_dict["tetra"], np.int64)
     if np.linalg.det(T[:3, :3]) < 0:   # a mirroring frame map flips every tet
         TT = TT[:, [0, 2, 1, 3]]
-    vol = tc.tet_volumes(TV, TT)
-    dih = tc.dihedral_angles(TV, TT)
+    vol = tetmesh.tet_volumes(TV, TT)
+    dih = tetmesh.dihedral_angles(TV, TT)
     dmin = dih.min(axis=1)
     mesh = {k: load_mesh(md / f"{k}.ply", T) for k in ("skin", "cranium", "jaw", "eye_left", "eye_right")}
-    from anatomorph.tasks.target.export.model import self_intersecting_faces
+    from anatomorph.tasks.geometry import self_intersecting_faces
     from anatomorph.tasks.template.bones.core import _edges
 
     SV0, SF0 = mesh["skin"]
@@ -145,18 +145,18 @@ def check(folder: Path) -> dict:
     C = TV[TT].mean(1)
     inbone, depth = {}, 0.0
     for k in ("cranium", "jaw", "eye_left", "eye_right"):
-        m = tc.winding(*mesh[k], C) > 0.5
+        m = geometry.winding_number(*mesh[k], C) > 0.5
         inbone[k] = int(m.sum())
         if m.any():   # how deep inside the bone those centroids lie
-            depth = max(depth, float(tc._closest(*mesh[k], C[m])[0].max()))
+            depth = max(depth, float(geometry.closest_points(*mesh[k], C[m])[0].max()))
     mfiles = sorted((md / "muscles").glob("*.ply"))
     Ms = [load_mesh(p, T)[0] for p in mfiles]
     MP = np.vstack(Ms)
     _, _, ins = rc.locate_bary(TV, TT, MP, clip=False)
-    BF, _, _ = tc.boundary_faces(TT)
+    BF, _, _ = tetmesh.boundary_faces(TT)
     near = ins.copy()
     if (~ins).any():
-        d, _, _ = tc._closest(TV, BF, MP[~ins])
+        d, _, _ = geometry.closest_points(TV, BF, MP[~ins])
         near[~ins] = d < 1e-3
     # per muscle, against the template's own rule (tests/template_muscles
     # test_real_inside_flesh: surface vertices >= the table's min_inside (default 0.99)

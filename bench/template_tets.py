@@ -17,7 +17,7 @@ volume) - 1; ``unlab`` = boundary faces on no input surface within the tolerance
 asymmetry = distance from each node's mirror image to the nearest node, as a fraction of
 the head diagonal; ``exact``: ``TV[tmirror] == TV * (1, 1, -1)`` in floating point;
 ``closed``: no face in more than two tets and the boundary a closed, consistently oriented
-surface (core.mesh_checks); ``nm edg``: boundary edges in 4+ boundary faces; ``snap``: the
+surface (tetmesh.mesh_checks); ``nm edg``: boundary edges in 4+ boundary faces; ``snap``: the
 largest move of a cap node onto Z = 0. Records bench/results/template_tets.json / .md
 (bench/harness.py).
 """
@@ -37,6 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from anatomorph.tasks.steps import resolving  # noqa: E402
 from anatomorph.tasks.store import Store  # noqa: E402
+from anatomorph.tasks import tetmesh  # noqa: E402
 from anatomorph.tasks.template.tets import core  # noqa: E402
 
 
@@ -92,7 +93,7 @@ def main(argv=None) -> int:
                "symmetric": info.tmirror is not None, "symmetry": r.get("symmetry")}
         rows.append(row)
         am = r["asymmetry"]["all_nodes"]
-        chk = core.mesh_checks(TT)
+        chk = tetmesh.mesh_checks(TT)
         exact = info.tmirror is not None and bool((TV[info.tmirror] == TV * [1, 1, -1]).all())
         snap = r.get("symmetry", {}).get("cap_snap_max_m", float("nan")) * 1000
         print(f"{'yes' if info.tmirror is not None else 'no':>4} "

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from anatomorph.tasks.target.ears_horns import core
-from anatomorph.tasks.template.tets import core as tc
+from anatomorph.tasks import geometry
 from tests.remesh.shapes import ellipsoid
 
 
@@ -18,7 +18,7 @@ def test_flood_fill_finds_the_ear():
     c = np.array([0.0, 0.0, 0.085])
     ear = np.linalg.norm(P - c, axis=-1) < 0.02
     SV, SF = ellipsoid((0.1, 0.12, 0.08), 3)
-    inside_skin = tc.winding(SV, SF, P.reshape(-1, 3)).reshape(shape) > 0.5
+    inside_skin = geometry.winding_number(SV, SF, P.reshape(-1, 3)).reshape(shape) > 0.5
     boxes = {"right": [[-0.03, -0.03, 0.05], [0.03, 0.03, 0.12]],
              "left": [[-0.03, -0.03, -0.12], [0.03, 0.03, -0.05]]}
     head = inside_skin   # the target: the same head, plus the ear
@@ -55,7 +55,7 @@ def test_ear_region_in_a_target_frame():
     shape = tuple(int(v) for v in np.ceil((2 * np.abs(lo_t - T_c2t[:3, 3])) / h) + 1)
     P = core.grid_points(lo_t, h, shape)
     Pc = P.reshape(-1, 3) @ T_t2c[:3, :3].T + T_t2c[:3, 3]
-    head = tc.winding(SV, SF, Pc) > 0.5
+    head = geometry.winding_number(SV, SF, Pc) > 0.5
     d_ear = np.linalg.norm(Pc - c, axis=1) - 0.02
     phi = np.where(head | (d_ear < 0), -1.0, 1.0).reshape(shape)   # sign is all it uses
     boxes = {"right": (np.array([-0.03, -0.03, 0.05]), np.array([0.03, 0.03, 0.12])),
@@ -70,10 +70,10 @@ def test_ear_region_in_a_target_frame():
     rng = np.random.default_rng(0)
     Q = c + rng.uniform(-0.02, 0.02, (20000, 3))
     Q = Q[np.linalg.norm(Q - c, axis=1) < 0.02]
-    out = tc.winding(SV, SF, Q) < 0.5
+    out = geometry.winding_number(SV, SF, Q) < 0.5
     want = (4 / 3) * np.pi * 0.02 ** 3 * out.mean()
     assert 0.5 * want < s.volume < 1.6 * want
     # grown into the skin: overlaps it, still one closed surface per box
     g = core.ear_region(phi, lo_t, h, T_t2c, SV, SF, boxes, grow=1)
     assert trimesh.Trimesh(g.V, g.F, process=False).is_watertight
-    assert (tc.winding(SV, SF, g.V) > 0.5).any() and g.per_box["right"]["volume_m3"] > s.volume
+    assert (geometry.winding_number(SV, SF, g.V) > 0.5).any() and g.per_box["right"]["volume_m3"] > s.volume

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from anatomorph.tasks.target.remesh import core as rc
+from anatomorph.tasks import geometry, tetmesh
 from anatomorph.tasks.template.tets import core as tc
 from tests.remesh.shapes import ellipsoid, sphere
 
@@ -28,14 +29,14 @@ def test_remesh_with_an_ear_is_one_flesh_mesh():
     origin = np.array([-0.04, -0.04, 0.04])
     P = ec.grid_points(origin, h, (21, 21, 21))
     ear = np.linalg.norm(P - np.array([0.0, 0.0, 0.095]), axis=-1) < 0.022
-    inside = (tc.winding(SV, SF, P.reshape(-1, 3)) > 0.5).reshape(ear.shape)
+    inside = (geometry.winding_number(SV, SF, P.reshape(-1, 3)) > 0.5).reshape(ear.shape)
     m = ec.flood_fill(ear | inside, inside, np.ones_like(ear))
     from scipy import ndimage
     m = m | (ndimage.binary_dilation(m) & inside)
     EV, EF = ec.region_surface(m, origin, h)
     r = rc.remesh(TV, TT, skin=(SV, SF), cranium=(CV, CF), jaw=(JV, JF), extra=(EV, EF),
                   edge_length_m=0.012, epsilon_rel=2e-3, num_opt_iter=10, open_mode="never")
-    q = tc.quality(r.TV, r.TT)
+    q = tetmesh.quality(r.TV, r.TT)
     assert q["n_inverted"] == 0 and q["min_dihedral_deg"]["min"] >= 5.0
     assert r.TV[:, 2].max() > 0.1                       # the flesh reaches into the ear
     lab = r.info.bface_label

@@ -13,7 +13,7 @@ from anatomorph.tasks.steps import run_context
 from anatomorph.tasks.store import Store
 from anatomorph.tasks.target.export import model as em
 from anatomorph.tasks.template.muscles import core as mcore
-from anatomorph.tasks.template.tets import core as tets_core
+from anatomorph.tasks import geometry, tetmesh
 
 from tests.remesh.shapes import similarity, sphere, tet_block
 from tests.volume_morph import test_core as vm_test
@@ -21,7 +21,7 @@ from tests.volume_morph import test_core as vm_test
 
 def _inputs(store, T):
     TV, TT = tet_block(3, 0.1)
-    BF, _, _ = tets_core.boundary_faces(TT)
+    BF, _, _ = tetmesh.boundary_faces(TT)
     skin_nodes = np.unique(BF.ravel())
     # skin mesh = the block's boundary (node ids compacted)
     remap = -np.ones(len(TV), np.int64)
@@ -93,10 +93,10 @@ def test_export_roundtrip(tmp_path, mirror):
     TVt = g["TV"] @ T[:3, :3].T + T[:3, 3]
     assert np.abs(m.points - TVt).max() < 1e-12
     TTt = m.cells_dict["tetra"]
-    assert (tets_core.tet_volumes(m.points, TTt) > 0).all()   # orientation kept / repaired
+    assert (tetmesh.tet_volumes(m.points, TTt) > 0).all()   # orientation kept / repaired
     vol = m.cell_data["volume"][0]
     s = 10.0
-    assert np.allclose(vol, tets_core.tet_volumes(g["TV"], g["TT"]) * s ** 3)
+    assert np.allclose(vol, tetmesh.tet_volumes(g["TV"], g["TT"]) * s ** 3)
     # fibres: rotated (no deformation: TV_template == TV), unit, zero where no muscle
     R = T[:3, :3] / s
     f1 = m.cell_data["fibre"][0]
@@ -142,7 +142,7 @@ def test_deformed_fibres_linear():
     TV, TT = tet_block(2, 0.1)
     A = np.array([[1.2, 0.3, 0.0], [0.0, 0.9, 0.1], [0.2, 0.0, 1.1]])
     d = np.tile(np.array([[1.0, 0.0, 0.0]]), (len(TT), 1))
-    out = em.deformed_fibres(TV, TV @ A.T, TT, d)
+    out = tetmesh.deformed_fibres(TV, TV @ A.T, TT, d)
     want = A[:, 0] / np.linalg.norm(A[:, 0])
     assert np.abs(out - want).max() < 1e-12
 
@@ -164,11 +164,11 @@ def test_self_intersecting_faces():
 
     m = trimesh.creation.icosphere(subdivisions=2)
     V, F = np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
-    assert not em.self_intersecting_faces(V, F).any()
+    assert not geometry.self_intersecting_faces(V, F).any()
     i = int(np.argmax(V[:, 0]))
     W = V.copy()
     W[i] = (-1.3, 0.0, 0.0)                    # through the sphere and out of the far side
-    bad = em.self_intersecting_faces(W, F)
+    bad = geometry.self_intersecting_faces(W, F)
     fan = (F == i).any(1)
     far = V[F].mean(1)[:, 0] < -0.5
     assert bad[fan].any() and bad[far].any()

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from anatomorph.tasks import geometry
+from anatomorph.tasks import geometry, tetmesh
 
 from anatomorph.tasks.target.remesh import core as rc
 from anatomorph.tasks.template.tets import core as tc
@@ -48,7 +48,7 @@ def test_springs_rest_is_equilibrium():
 def test_remesh_quality_and_surface(head, open_deg):
     TV = _warp(head["TV"])
     TV[head["TT"][0, 0]] = TV[head["TT"][0, 1:]].mean(0) * 1.0   # degenerate one tet
-    assert tc.quality(TV, head["TT"])["n_below_5deg"] > 0
+    assert tetmesh.quality(TV, head["TT"])["n_below_5deg"] > 0
     SV, SF = head["skin"]
     SVw = _warp(SV)
     lab = head["info"].bface_label
@@ -66,11 +66,11 @@ def test_remesh_quality_and_surface(head, open_deg):
     # known defect: fTetWild's output varies between runs, and in some runs one
     # or two skin nodes end up to ~0.1 mm off the skin after closing; all others are exact
     assert (d < 1e-9).mean() >= 0.995 and d.max() < 2e-4, (int((d >= 1e-9).sum()), float(d.max()))
-    BF, _, _ = tc.boundary_faces(r.TT)
+    BF, _, _ = tetmesh.boundary_faces(r.TT)
     d2, _, _ = geometry.closest_points(r.TV, BF, SVw)
     diag = float(np.linalg.norm(SVw.max(0) - SVw.min(0)))
     assert d2.max() < 3 * 2e-3 * diag
-    assert abs(tc.tet_volumes(r.TV, r.TT).sum() / tc.tet_volumes(TV, head["TT"]).sum() - 1) < 0.03
+    assert abs(tetmesh.tet_volumes(r.TV, r.TT).sum() / tetmesh.tet_volumes(TV, head["TT"]).sum() - 1) < 0.03
     # carried cell data: the old tet (in the opened old mesh) containing each new centroid
     t = r.cell_data["tet"]
     assert t.shape == (len(r.TT),) and t.min() >= 0
@@ -123,7 +123,7 @@ def test_closed_mouth_stays_open():
     assert ins_f.sum() > 2 * ins_o.sum()   # hinge, at the slit's end, where it opens least)
     # the gap itself, measured on the new closed mesh: the slit samples' distance to the
     # new flesh boundary (half the gap where the lips are apart)
-    BF, _, _ = tc.boundary_faces(opened.TT)
+    BF, _, _ = tetmesh.boundary_faces(opened.TT)
     d, _, _ = geometry.closest_points(opened.TV, BF, M["slit"][~ins_o])
     # (fTetWild's mesh varies from run to run even with one thread; one CI run measured
     # 0.463 mm, so the bound is 10 %)
@@ -149,7 +149,7 @@ def test_peel_bad_keeps_manifold():
     bad[:40] = True
     keep = rc.peel_bad(TV, TT, bad)
     assert (~keep).sum() > 0 and keep[40:].all()
-    BF, _, _ = tc.boundary_faces(TT[keep])
+    BF, _, _ = tetmesh.boundary_faces(TT[keep])
     E = np.sort(np.vstack([BF[:, [0, 1]], BF[:, [1, 2]], BF[:, [2, 0]]]), axis=1)
     _, cnt = np.unique(E, axis=0, return_counts=True)
     assert (cnt == 2).all()                    # every boundary edge in exactly two faces
@@ -281,7 +281,7 @@ def test_closed_eyelids_stay_open():
     assert ins_f.sum() > n // 2 and ins_f[mid].sum() > mid.sum() // 2   # fuses as it is
     assert ins_l[mid].sum() == 0 and ins_l.sum() <= n // 4             # lifted: open
     # the gap on the new closed mesh: the mid-plane samples are half the gap from it
-    BF, _, _ = tc.boundary_faces(lifted.TT)
+    BF, _, _ = tetmesh.boundary_faces(lifted.TT)
     d, _, _ = geometry.closest_points(lifted.TV, BF, M["slit"][mid])
     assert d.min() > 0.25 * M["gap"] and np.median(d) == pytest.approx(M["gap"] / 2, rel=0.05)
     q = rep["quality"]
@@ -316,7 +316,7 @@ def test_gap_tets_find_the_tet_that_bridges_a_slit():
     TV = np.vstack([M["TV"], base, b + (0.0, 0.5e-3, 0.0)])
     n = len(M["TV"])
     tet = np.array([n, n + 1, n + 2, n + 3])
-    if tc.tet_volumes(TV, tet[None])[0] < 0:
+    if tetmesh.tet_volumes(TV, tet[None])[0] < 0:
         tet = tet[[0, 2, 1, 3]]
     TT = np.vstack([M["TT"], tet])
     cov, bri = rc.gap_state(TV, TT, A, B)

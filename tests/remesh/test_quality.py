@@ -6,13 +6,13 @@ from __future__ import annotations
 import numpy as np
 
 from anatomorph.tasks.target.remesh import core as rc
-from anatomorph.tasks.template.tets import core as tc
+from anatomorph.tasks import tetmesh
 from tests.remesh.shapes import tet_block
 
 
 def test_improve_quality_fixes_slivers_with_the_boundary_fixed():
     TV, TT = tet_block(4)
-    BF, _, _ = tc.boundary_faces(TT)
+    BF, _, _ = tetmesh.boundary_faces(TT)
     fixed = np.zeros(len(TV), bool)
     fixed[np.unique(BF.ravel())] = True
     interior = np.flatnonzero(~fixed)
@@ -29,7 +29,7 @@ def test_improve_quality_fixes_slivers_with_the_boundary_fixed():
     assert np.array_equal(Y[fixed], X[fixed])
     assert rep["before"]["n_below"] == int((s0 < 5.0).sum())
     assert s1.min() >= 5.0 and rep["after"]["n_below"] == 0 and rep["after"]["min_deg"] == s1.min()
-    assert (tc.tet_volumes(Y, TT) > 0).all()
+    assert (tetmesh.tet_volumes(Y, TT) > 0).all()
 
 
 def test_improve_quality_leaves_a_good_mesh_alone():

@@ -9,17 +9,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from anatomorph.tasks import geometry
+from anatomorph.tasks import geometry, tetmesh
 
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.target.remesh import core as rc
 from anatomorph.tasks.target.remesh import repair as rp
-from anatomorph.tasks.template.tets import core as tc
 from tests.remesh.shapes import sphere, tet_block
 
 
 def _closed_manifold(TT):
-    BF, _, _ = tc.boundary_faces(TT)
+    BF, _, _ = tetmesh.boundary_faces(TT)
     E = np.sort(BF[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
     _, c = np.unique(E, axis=0, return_counts=True)
     return bool((c == 2).all())
@@ -50,7 +49,7 @@ def test_edge_removal_fans_keep_orientation_and_volume():
 
     rng = np.random.default_rng(0)
     P = rng.uniform(size=(50, 3))
-    T, _ = tc.orient_tets(P, Delaunay(P).simplices.astype(np.int64))
+    T, _ = tetmesh.orient_tets(P, Delaunay(P).simplices.astype(np.int64))
     M = rp._Mesh(P, T)
     E = np.unique(np.sort(T[:, [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]].reshape(-1, 2), 1), axis=0)
     n_valid = 0
@@ -59,9 +58,9 @@ def test_edge_removal_fans_keep_orientation_and_volume():
         assert len(ring) == len(tets) + (0 if closed else 1)
         if not closed:
             continue
-        v0 = tc.tet_volumes(P, T[tets]).sum()
+        v0 = tetmesh.tet_volumes(P, T[tets]).sum()
         for new, _ in rp.edge_removal_candidates(int(a), int(b), ring):
-            v = tc.tet_volumes(P, new)
+            v = tetmesh.tet_volumes(P, new)
             assert not (v < 0).all()          # the orientation rule is consistent
             if (v > 0).all():                 # a valid fan fills the edge's star exactly
                 n_valid += 1
@@ -71,7 +70,7 @@ def test_edge_removal_fans_keep_orientation_and_volume():
 
 def test_all_boundary_node_slivers_are_repaired_on_the_surface():
     X, TT, box, vol = _slab()
-    BF, _, _ = tc.boundary_faces(TT)
+    BF, _, _ = tetmesh.boundary_faces(TT)
     bnd = np.zeros(len(X), bool)
     bnd[BF.ravel()] = True
     assert bnd.all()                                  # no free node anywhere
@@ -85,18 +84,18 @@ def test_all_boundary_node_slivers_are_repaired_on_the_surface():
     far = [sphere(0.01, 1, (1.0, 0.0, 0.0)), sphere(0.01, 1, (-1.0, 0.0, 0.0))]
     surfs = [box] + far
     X1, TT1, info, _ = rc._rebuild(X, TT, surfs, 1e-6)
-    assert (info.bface_label == tc.LABEL_SKIN).all()
+    assert (info.bface_label == tetmesh.LABEL_SKIN).all()
     Xo = X1 + 0.5                                       # some "opened" positions
     X2, TT2, info2, Xo2, rep = rc._repair(X1, TT1, info, Xo, surfs, 1e-6, 5.0, False, 1e-6)
     s2 = rp.tet_score(X2, TT2)
     assert s2.min() >= 5.0 and rep["after"]["n_below"] == 0 and rep["before"]["n_below"] >= 4
-    assert (tc.tet_volumes(X2, TT2) > 0).all()
-    assert tc.tet_volumes(X2, TT2).sum() == pytest.approx(vol, rel=1e-9)   # same domain
+    assert (tetmesh.tet_volumes(X2, TT2) > 0).all()
+    assert tetmesh.tet_volumes(X2, TT2).sum() == pytest.approx(vol, rel=1e-9)   # same domain
     assert _closed_manifold(TT2) and len(X2) == len(X)
     d, _, _ = geometry.closest_points(*box, X2)
     assert d.max() < 1e-12                                 # boundary nodes on the surface
     # the rebuilt boundary and skin binding match the new mesh
-    BF2, _, _ = tc.boundary_faces(TT2)
+    BF2, _, _ = tetmesh.boundary_faces(TT2)
     assert {tuple(sorted(f)) for f in BF2.tolist()} == {tuple(sorted(f)) for f in info2.bface.tolist()}
     bound = np.einsum("ki,kij->kj", info2.skin_bary, box[0][box[1][info2.skin_face]])
     assert np.abs(bound - X2[info2.skin_nodes]).max() < 1e-12
@@ -112,18 +111,18 @@ def test_repair_of_delaunay_slivers():
     rng = np.random.default_rng(1)
     g = np.stack(np.meshgrid(*[np.linspace(-0.02, 0.02, 4)] * 3, indexing="ij"), -1).reshape(-1, 3)
     P = np.vstack([SV, g + rng.uniform(-0.003, 0.003, g.shape)])
-    T, _ = tc.orient_tets(P, Delaunay(P).simplices.astype(np.int64))
+    T, _ = tetmesh.orient_tets(P, Delaunay(P).simplices.astype(np.int64))
     assert (rp.tet_score(P, T) < 5).sum() >= 8
     X, T2, rep = rp.repair_slivers(P, T, surfaces=[(SV, SF)],
                                    face_label=lambda B: np.ones(len(B), np.int64), surface_tol=1e-3)
     assert rp.tet_score(X, T2).min() >= 5.0 and rep["after"]["n_below"] == 0
     assert _closed_manifold(T2)
-    d, _, _ = geometry.closest_points(SV, SF, X[np.unique(tc.boundary_faces(T2)[0])])
+    d, _, _ = geometry.closest_points(SV, SF, X[np.unique(tetmesh.boundary_faces(T2)[0])])
     assert d.max() < 1e-12
 
 
 def _fake_result(X, TT):
-    q = tc.quality(X, TT)
+    q = tetmesh.quality(X, TT)
     return rc.RemeshResult(TV=X, TT=TT, info=None, cell_data={}, TV_open=X, skin_open=X,
                            jaw_open=X, report={"quality": q, "seconds": {"total": 0.0}})
 

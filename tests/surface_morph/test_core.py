@@ -7,6 +7,7 @@ import pytest
 import scipy.sparse.linalg as sla
 import trimesh
 
+from anatomorph.tasks import geometry
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.poisson.surface import SurfaceSystem, build_surface_system, solve
 from anatomorph.tasks.target.surface_morph import core
@@ -350,18 +351,18 @@ def _thin_slab(gap=2e-4, size=0.02, n=24):
 
 def test_self_intersections_are_separated_by_smoothing_in_space():
     V, F = _thin_slab()
-    assert not core.self_intersecting_faces(V, F).any()
+    assert not geometry.self_intersecting_faces(V, F).any()
     # the top sheet dips through the bottom one in the middle (both "snapped" onto one
     # target surface with a displacement that differs across the 0.2 mm gap)
     r = np.linalg.norm(V[:, :2], axis=1)
     X = V.copy()
     top = V[:, 2] > 0
     X[top, 2] -= 5e-4 * np.exp(-(r[top] / 3e-3) ** 2)
-    before = core.self_intersecting_faces(X, F)
+    before = geometry.self_intersecting_faces(X, F)
     assert before.sum() > 20
     Y, counts = core.separate_self_intersections(V, X, F)
     assert counts[0] == before.sum() and counts[-1] == 0
-    assert not core.self_intersecting_faces(Y, F).any()
+    assert not geometry.self_intersecting_faces(Y, F).any()
     # away from the crossing (beyond the smoothed rings and the kernel) nothing moved
     far = r > 9e-3
     np.testing.assert_array_equal(Y[far], X[far])

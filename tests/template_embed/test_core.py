@@ -92,7 +92,7 @@ def test_no_muscle_in_the_mesh(cube):
 
 
 def test_bind_surface_reproduces_surface_points(cube):
-    from anatomorph.tasks.template.tets.core import boundary_faces
+    from anatomorph.tasks.tetmesh import boundary_faces
 
     TV, TT = cube
     BF, _, _ = boundary_faces(TT)
@@ -116,7 +116,7 @@ def test_bind_surface_prefers_faces_facing_the_point():
     with a downward normal binds to the upper sheet's lower face, not the lower sheet."""
     TV, TT = block(2, 2, 1, size=(0.02, 0.02, 0.004))
     TV2 = TV + [0, 0, 0.005]
-    from anatomorph.tasks.template.tets.core import boundary_faces
+    from anatomorph.tasks.tetmesh import boundary_faces
 
     TVa = np.r_[TV, TV2]
     TTa = np.r_[TT, TT + len(TV)]
@@ -188,7 +188,7 @@ def test_embedding_is_exactly_mirrored_on_mirrored_tets():
 
 
 def test_mirror_binding_of_a_symmetric_surface():
-    from anatomorph.tasks.template.tets.core import boundary_faces, exact_mirror_map
+    from anatomorph.tasks.tetmesh import boundary_faces, exact_mirror_map
 
     TV, TT, tmirror, _ = _mirrored_block()
     BF, _, _ = boundary_faces(TT)

@@ -8,6 +8,7 @@ import pytest
 import trimesh
 
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks import tetmesh
 from anatomorph.tasks.template.tets import core
 
 R_OUT, R_IN = 0.1, 0.05
@@ -32,24 +33,24 @@ def shell():
 def test_regular_tet_dihedral_and_orientation():
     TV = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], np.float64)
     TT = np.array([[0, 1, 2, 3]])
-    TT2, nflip = core.orient_tets(TV, TT)
-    assert core.tet_volumes(TV, TT2)[0] > 0
-    assert nflip + (core.tet_volumes(TV, TT)[0] > 0) == 1
-    A = core.dihedral_angles(TV, TT2)
+    TT2, nflip = tetmesh.orient_tets(TV, TT)
+    assert tetmesh.tet_volumes(TV, TT2)[0] > 0
+    assert nflip + (tetmesh.tet_volumes(TV, TT)[0] > 0) == 1
+    A = tetmesh.dihedral_angles(TV, TT2)
     np.testing.assert_allclose(A, np.degrees(np.arccos(1 / 3)), atol=1e-9)
 
 
 def test_right_corner_dihedral():
     TV = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float64)
-    A = core.dihedral_angles(TV, np.array([[0, 1, 2, 3]]))[0]
+    A = tetmesh.dihedral_angles(TV, np.array([[0, 1, 2, 3]]))[0]
     # edges at the corner: 90 deg; edges of the slanted face: arccos(1/sqrt(3))
     np.testing.assert_allclose(np.sort(A), np.sort([90, 90, 90] + [np.degrees(np.arccos(1 / np.sqrt(3)))] * 3))
 
 
 def test_boundary_faces_outward_on_two_tets():
     TV = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], np.float64)
-    TT, _ = core.orient_tets(TV, np.array([[0, 1, 2, 3], [1, 2, 3, 4]]))
-    BF, bt, _ = core.boundary_faces(TT)
+    TT, _ = tetmesh.orient_tets(TV, np.array([[0, 1, 2, 3], [1, 2, 3, 4]]))
+    BF, bt, _ = tetmesh.boundary_faces(TT)
     assert len(BF) == 6
     c = TV.mean(0)
     n = np.cross(TV[BF[:, 1]] - TV[BF[:, 0]], TV[BF[:, 2]] - TV[BF[:, 0]])
@@ -59,8 +60,8 @@ def test_boundary_faces_outward_on_two_tets():
 def test_peel_removes_boundary_sliver_only():
     # a flat sliver glued on one face of a good tet: it is all boundary, peeled
     TV = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [0.4, 0.4, -0.01]], np.float64)
-    TT, _ = core.orient_tets(TV, np.array([[0, 1, 2, 3], [0, 1, 2, 4]]))
-    keep, n = core.peel_slivers(TV, TT, min_dihedral=5.0)
+    TT, _ = tetmesh.orient_tets(TV, np.array([[0, 1, 2, 3], [0, 1, 2, 4]]))
+    keep, n = tetmesh.peel_slivers(TV, TT, min_dihedral=5.0)
     assert n == 1 and keep.tolist() == [True, False]
 
 
@@ -74,9 +75,9 @@ def test_bad_input_raises():
 
 def test_mirror_asymmetry_zero_for_symmetric_points():
     P = np.array([[0, 0, 1], [0, 0, -1], [1, 2, 0.5], [1, 2, -0.5]], np.float64)
-    a = core.mirror_asymmetry(P, size=2.0)
+    a = tetmesh.mirror_asymmetry(P, size=2.0)
     assert a["max"] == 0.0
-    b = core.mirror_asymmetry(P + [0, 0, 0.1], size=2.0)
+    b = tetmesh.mirror_asymmetry(P + [0, 0, 0.1], size=2.0)
     assert b["max"] == pytest.approx(0.2) and b["max_rel"] == pytest.approx(0.1)
 
 
@@ -84,13 +85,13 @@ def test_mirror_asymmetry_zero_for_symmetric_points():
 @pytest.mark.slow
 def test_shell_volume_and_quality(shell):
     so, si, TV, TT, info = shell
-    vol = core.tet_volumes(TV, TT)
+    vol = tetmesh.tet_volumes(TV, TT)
     assert (vol > 0).all()
     exact = 4 / 3 * np.pi * (R_OUT ** 3 - R_IN ** 3)
     assert vol.sum() == pytest.approx(exact, rel=0.03)
     # and much closer to the polyhedral shell it was given
     assert vol.sum() == pytest.approx(_poly_volume(*so) - _poly_volume(*si), rel=0.01)
-    assert core.dihedral_angles(TV, TT).min() >= 5.0
+    assert tetmesh.dihedral_angles(TV, TT).min() >= 5.0
     assert info.report["quality"]["n_inverted"] == 0
     r = np.linalg.norm(TV[TT].mean(1), axis=1)
     assert r.min() > R_IN * 0.9 and r.max() < R_OUT  # centroids in the shell
@@ -102,8 +103,8 @@ def test_shell_labels_and_binding(shell):
     r = np.linalg.norm(TV[info.bface].mean(1), axis=1)
     lab = info.bface_label
     assert set(lab.tolist()) <= {1, 2}
-    assert (lab[r > 0.5 * (R_IN + R_OUT)] == core.LABEL_SKIN).all()
-    assert (lab[r < 0.5 * (R_IN + R_OUT)] == core.LABEL_SKIN + 1).all()
+    assert (lab[r > 0.5 * (R_IN + R_OUT)] == tetmesh.LABEL_SKIN).all()
+    assert (lab[r < 0.5 * (R_IN + R_OUT)] == tetmesh.LABEL_SKIN + 1).all()
     # boundary is closed: outer and inner spheres each fully covered
     a = 0.5 * np.linalg.norm(np.cross(TV[info.bface[:, 1]] - TV[info.bface[:, 0]],
                                       TV[info.bface[:, 2]] - TV[info.bface[:, 0]]), axis=1)
@@ -137,18 +138,16 @@ def test_task_outputs_roundtrip(shell, tmp_path):
     """The VTU the step writes reads back with meshio, with its point and cell data."""
     import meshio
 
-    from anatomorph.tasks.template.tets import task
-
     _, _, TV, TT, info = shell
-    pd, cd, arrays = task.outputs(TV, TT, info)
-    data = task.vtu_bytes(TV, TT, pd, cd)
+    pd, cd, arrays = tetmesh.output_fields(TV, TT, info)
+    data = tetmesh.vtu_bytes(TV, TT, pd, cd)
     p = tmp_path / "t.vtu"
     p.write_bytes(data)
     m = meshio.read(p)
     assert m.cells_dict["tetra"].shape == TT.shape
     assert set(m.point_data) >= {"surface_label", "skin_bound"}
     assert set(m.cell_data) >= {"volume_m3", "min_dihedral_deg"}
-    assert task.vtu_bytes(TV, TT, pd, cd) == data  # deterministic bytes
+    assert tetmesh.vtu_bytes(TV, TT, pd, cd) == data  # deterministic bytes
 
 
 # ------------------------------------------------------------------ real template
@@ -167,13 +166,13 @@ def test_template_tets_coarse(coarse_template):
     rep = store.load_json(tets["report"])
     A = store.load_arrays(tets["tets_npz"])
     TV, TT = A["TV"], A["TT"]
-    assert rep["quality"]["n_inverted"] == 0 and (core.tet_volumes(TV, TT) > 0).all()
+    assert rep["quality"]["n_inverted"] == 0 and (tetmesh.tet_volumes(TV, TT) > 0).all()
     assert rep["quality"]["min_dihedral_deg"]["min"] >= 5.0
     V, F, _ = store.load_mesh(outs["skin"])
     CV, CF, _ = store.load_mesh(outs["cranium"])
     JV, JF, _ = store.load_mesh(outs["jaw"])
     flesh = _poly_volume(V, F) - _poly_volume(CV, CF) - _poly_volume(JV, JF)
-    assert core.tet_volumes(TV, TT).sum() == pytest.approx(flesh, rel=0.03)
+    assert tetmesh.tet_volumes(TV, TT).sum() == pytest.approx(flesh, rel=0.03)
     by = rep["counts"]["boundary_faces_by_label"]
     assert by["1"] > 0 and by["2"] > 0 and by["3"] > 0
     assert by["0"] <= 0.01 * sum(by.values())
@@ -182,7 +181,7 @@ def test_template_tets_coarse(coarse_template):
     assert np.array_equal(TV[tm], TV * [1, 1, -1]) and np.array_equal(tm[tm], np.arange(len(TV)))
     assert np.array_equal(np.sort(tm[TT[te]], axis=1), np.sort(TT, axis=1))
     assert rep["asymmetry"]["exact_node_mirror_map"] and rep["asymmetry"]["all_nodes"]["max_rel"] == 0.0
-    c = core.mesh_checks(TT)
+    c = tetmesh.mesh_checks(TT)
     assert c["manifold"] and c["closed"]
     # the Dirichlet node sets of the simulation (bone nodes by bone, skin nodes) are symmetric
     for ids in (A["bone_nodes"][A["bone_id"] == 0], A["bone_nodes"][A["bone_id"] == 1], A["skin_nodes"],
@@ -203,31 +202,31 @@ def _symmetric_sphere(sub, r):
     assert (j[j] == np.arange(len(V))).all()
     V[j[V[:, 2] < 0]] = V[V[:, 2] < 0] * [1, 1, -1]  # the z > 0 side from the z < 0 side
     V[j == np.arange(len(V)), 2] = 0.0
-    assert core.exact_mirror_map(V) is not None
+    assert tetmesh.exact_mirror_map(V) is not None
     return V, F
 
 
 def test_exact_mirror_map_and_surface_mirror():
     V, F = _symmetric_sphere(1, 1.0)
-    m = core.exact_mirror_map(V)
+    m = tetmesh.exact_mirror_map(V)
     assert np.array_equal(V[m], V * [1, 1, -1]) and (m[m] == np.arange(len(V))).all()
     vmap, fmap, perm = core.surface_mirror(V, F)
     for f in range(len(F)):
         assert list(F[fmap[f]]) == [vmap[F[f, p]] for p in perm[f]]
     W = V.copy()
     W[0, 2] += 1e-12
-    assert core.exact_mirror_map(W) is None and core.surface_mirror(W, F) is None
+    assert tetmesh.exact_mirror_map(W) is None and core.surface_mirror(W, F) is None
 
 
 def test_mesh_checks_on_two_tets():
     TV = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], np.float64)
-    TT, _ = core.orient_tets(TV, np.array([[0, 1, 2, 3], [1, 2, 3, 4]]))
-    c = core.mesh_checks(TT)
+    TT, _ = tetmesh.orient_tets(TV, np.array([[0, 1, 2, 3], [1, 2, 3, 4]]))
+    c = tetmesh.mesh_checks(TT)
     assert c["manifold"] and c["closed"] and c["nonmanifold_boundary_edges"] == 0
     # two tets glued along an edge only: closed, but that edge is in 4 boundary faces
     TV2 = np.r_[TV, [[2, 2, 2], [2, 1, 1]]]
-    T2, _ = core.orient_tets(TV2, np.array([[0, 1, 2, 3], [1, 2, 5, 6]]))
-    c2 = core.mesh_checks(T2)
+    T2, _ = tetmesh.orient_tets(TV2, np.array([[0, 1, 2, 3], [1, 2, 5, 6]]))
+    c2 = tetmesh.mesh_checks(T2)
     assert c2["closed"] and c2["nonmanifold_boundary_edges"] == 1
 
 
@@ -246,8 +245,8 @@ def _assert_exact_mirror(TV, TT, info):
     assert np.array_equal(tm[tm], np.arange(len(TV)))        # an involution
     assert np.array_equal(np.sort(tm[TT[te]], axis=1), np.sort(TT, axis=1))  # tets -> tets
     assert (te != np.arange(len(TT))).all() and np.array_equal(te[te], np.arange(len(TT)))
-    assert (core.tet_volumes(TV, TT) > 0).all()
-    c = core.mesh_checks(TT)
+    assert (tetmesh.tet_volumes(TV, TT) > 0).all()
+    c = tetmesh.mesh_checks(TT)
     assert c["manifold"] and c["closed"]
     # node labels (which surfaces a node's boundary faces lie on) are mirror symmetric
     lab = np.zeros(len(TV), np.int64)
@@ -263,9 +262,9 @@ def _assert_exact_mirror(TV, TT, info):
 def test_symmetric_shell_exact_mirror(sym_shell):
     so, si, TV, TT, info = sym_shell
     _assert_exact_mirror(TV, TT, info)
-    vol = core.tet_volumes(TV, TT)
+    vol = tetmesh.tet_volumes(TV, TT)
     assert vol.sum() == pytest.approx(_poly_volume(*so) - _poly_volume(*si), rel=0.01)
-    assert core.dihedral_angles(TV, TT).min() >= 5.0
+    assert tetmesh.dihedral_angles(TV, TT).min() >= 5.0
     assert set(info.bface_label.tolist()) <= {1, 2}
     # the skin binding of mirror nodes is the mirror binding (face, barycentrics)
     V, F = so
@@ -276,9 +275,7 @@ def test_symmetric_shell_exact_mirror(sym_shell):
     assert pair.sum() > 0.8 * len(pair)
     np.testing.assert_allclose(P[j][pair], (P * [1, 1, -1])[pair], atol=1e-15)
     # the task's outputs carry the mirror maps
-    from anatomorph.tasks.template.tets import task
-
-    _, _, arrays = task.outputs(TV, TT, info)
+    _, _, arrays = tetmesh.output_fields(TV, TT, info)
     assert np.array_equal(arrays["tmirror"], info.tmirror)
     assert np.array_equal(arrays["tet_mirror"], info.tet_mirror)
 

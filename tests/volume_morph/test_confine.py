@@ -8,7 +8,7 @@ import numpy as np
 
 from anatomorph.tasks.template.muscles import bspline
 from anatomorph.tasks.template.muscles import core as mcore
-from anatomorph.tasks.template.tets import core as tc
+from anatomorph.tasks import geometry
 from anatomorph.tasks.target.volume_morph import core
 from tests.remesh.shapes import ellipsoid
 
@@ -37,13 +37,13 @@ def test_sheet_sticking_out_is_pulled_inside_and_inner_one_kept():
     out = sheet(0.077, bend=-0.02)           # crosses the top of the skin (z = 0.08)
     inner = sheet(0.0)
     P0 = surface(out)
-    assert (tc.winding(SV, SF, P0) < 0.5).sum() > 10
+    assert (geometry.winding_number(SV, SF, P0) < 0.5).sum() > 10
     solids = [out, inner]
     prm = [core.confine_params(s[0].shape, s[2], RES) for s in solids]
     margin = 1e-3
     Ls, reps = core.confine_lattices(solids, prm, SV, SF, margin=margin)
     P1 = surface((Ls[0],) + out[1:])
-    assert (tc.winding(SV, SF, P1) < 0.5).sum() == 0
+    assert (geometry.winding_number(SV, SF, P1) < 0.5).sum() == 0
     d, _, _ = core._skin_sd(np.asarray(SV), np.asarray(SF), P1)
     assert d.max() < -0.5 * margin * 0.99
     assert reps[0]["before"]["outside"] > 0 and reps[0]["after"]["outside"] == 0

@@ -70,9 +70,11 @@ import numpy as np
 import scipy.sparse as sp
 
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.geometry import validate_tets
+from anatomorph.tasks.tetmesh import tet_volumes
 
 __all__ = ["Material", "SimResult", "rest_geometry", "lame", "energy_grad_hess", "solve",
-           "rotation_about_axis", "jaw_positions", "tet_volumes", "displacement_at",
+           "rotation_about_axis", "jaw_positions", "displacement_at",
            "push_fibres", "tet_fibre_parameter", "origin_anchor_nodes"]
 
 _EPS = np.zeros((3, 3, 3))
@@ -119,12 +121,6 @@ def lame(mat: Material) -> tuple[float, float]:
     return mu, lam_lin + mu
 
 
-def tet_volumes(X, TT) -> np.ndarray:
-    """Signed volumes ``(t,)``."""
-    a, b, c, d = (X[TT[:, i]] for i in range(4))
-    return np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6.0
-
-
 def rest_geometry(TV, TT):
     """Shape-function gradients and rest volumes.
 
@@ -133,14 +129,9 @@ def rest_geometry(TV, TT):
     G : (t, 4, 3) float64, ``grad N_a`` of the four nodes (``F = sum_a x_a grad N_a^T``)
     vol : (t,) float64, rest volumes (positive)
     """
-    TV = np.asarray(TV, np.float64)
-    TT = np.asarray(TT, np.int64)
+    TV, TT = validate_tets(TV, TT, name="rest tets", positive=True)
     Dm = np.stack([TV[TT[:, i]] - TV[TT[:, 0]] for i in (1, 2, 3)], axis=2)  # columns
     vol = np.linalg.det(Dm) / 6.0
-    if len(TT) == 0:
-        raise MeshError("no tets")
-    if not (vol > 0).all():
-        raise MeshError(f"{int((vol <= 0).sum())} rest tets are degenerate or inverted")
     Dinv = np.linalg.inv(Dm)  # rows = grad N_1..3
     G = np.empty((len(TT), 4, 3))
     G[:, 1:] = Dinv

@@ -278,9 +278,9 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
     Vd = V + Us
     disp_mm = np.linalg.norm(Us, axis=1) * 1000
     Xo, Vo = _apply(to_target, res.X), _apply(to_target, Vd)
-    from anatomorph.tasks.template.tets.task import vtu_bytes
+    from anatomorph.tasks.tetmesh import tet_volumes, vtu_bytes
 
-    Jt = core.tet_volumes(res.X, TT) / core.tet_volumes(TV, TT)
+    Jt = tet_volumes(res.X, TT) / tet_volumes(TV, TT)
     pd = {"displacement": _apply(to_target, res.X) - _apply(to_target, TV), "dirichlet": dmask}
     fib0 = model_fibres(A, E, morph_fibres=morph_fibres)[0][:, 0]
     cd = {"muscle_id": E["muscle_id"][:, 0], "muscle_weight": E["weight"][:, 0],

@@ -6,7 +6,7 @@ mapped into the **target's own frame and units** by the orientation step's simil
 ParaView / Blender / MeshLab (VTU via meshio, binary PLY, JSON, PNG).
 
 Pure part (top of this module): :func:`similarity`, :func:`apply`, :func:`transform_tets`,
-:func:`transform_mesh`, :func:`deformed_fibres`, :func:`node_skin_map`. A similarity with
+:func:`transform_mesh`, :func:`node_skin_map` (the fibres: :func:`anatomorph.tasks.tetmesh.deformed_fibres`). A similarity with
 a negative determinant (a mirror) would turn every tet and triangle inside out: tets get
 two nodes swapped and triangles reversed, so signed volumes stay positive and normals
 outward (the orientation step never returns one, but it is checked and reported).
@@ -45,8 +45,8 @@ import numpy as np
 from anatomorph.tasks.steps import _code_hash, step
 from anatomorph.tasks.store import Ref, canonical_json, encode_ply
 from anatomorph.tasks.errors import InputError, MeshError
-from anatomorph.tasks.target.surface_morph.core import self_intersecting_faces
-from anatomorph.tasks.geometry import apply_transform
+from anatomorph.tasks.geometry import apply_transform, self_intersecting_faces
+from anatomorph.tasks import tetmesh
 
 #: template parts NPZ prefix -> exported file stem
 PART_FILES = {"eye_l": "eye_left", "eye_r": "eye_right", "teeth_upper": "teeth_upper",
@@ -91,24 +91,6 @@ def transform_mesh(T, V, F):
     if np.linalg.det(np.asarray(T, np.float64)[:3, :3]) < 0:
         F = F[:, ::-1]
     return apply(T, V), F
-
-
-def deformed_fibres(TV0, TV1, TT, fibre) -> np.ndarray:
-    """Rest fibre directions ``fibre (t, K, 3)`` (or ``(t, 3)``) of the tets ``TT`` at
-    the nodes ``TV0``, carried to the deformed nodes ``TV1`` by each tet's deformation
-    gradient and normalised (zero rows stay zero)."""
-    TT = np.asarray(TT, np.int64)
-    fib = np.asarray(fibre, np.float64)
-    squeeze = fib.ndim == 2
-    if squeeze:
-        fib = fib[:, None]
-    D0 = (TV0[TT[:, 1:]] - TV0[TT[:, :1]]).transpose(0, 2, 1)  # t 3 3 (columns = edges)
-    D1 = (TV1[TT[:, 1:]] - TV1[TT[:, :1]]).transpose(0, 2, 1)
-    Fg = D1 @ np.linalg.inv(D0)
-    out = np.einsum("tij,tkj->tki", Fg, fib)
-    n = np.linalg.norm(out, axis=-1, keepdims=True)
-    out = np.where(n > 1e-300, out / np.maximum(n, 1e-300), 0.0)
-    return out[:, 0] if squeeze else out
 
 
 def rotate_directions(T, D) -> np.ndarray:
@@ -180,7 +162,7 @@ def _tet_muscles(st, A, embed, nT, TVc, TTc):
     mid, wt = E["muscle_id"], E["weight"]
     fib = E["fibre"]
     if "TV_template" in A:
-        fib = deformed_fibres(np.asarray(A["TV_template"], np.float64), TVc, TTc, fib)
+        fib = tetmesh.deformed_fibres(np.asarray(A["TV_template"], np.float64), TVc, TTc, fib)
     return mid, wt, fib
 
 
@@ -188,8 +170,6 @@ def _flesh(st, T, tets_npz: Ref, embed):
     """``model/flesh.vtu``: the tets in the target frame with their point data (surface
     labels, skin binding) and cell data (volume, quality, muscles). Returns
     ``(ref, TV, TT, mid, sface, flipped)``."""
-    from anatomorph.tasks.template.tets import core as tets_core
-    from anatomorph.tasks.template.tets.task import vtu_bytes
 
     A = st.load_arrays(tets_npz)
     TVc, TTc = np.asarray(A["TV"], np.float64), np.asarray(A["TT"], np.int64)
@@ -197,7 +177,7 @@ def _flesh(st, T, tets_npz: Ref, embed):
     if "bface" in A and "bface_label" in A:
         lab = node_labels(nV, A["bface"], A["bface_label"])
     else:
-        BF, _, _ = tets_core.boundary_faces(TTc)
+        BF, _, _ = tetmesh.boundary_faces(TTc)
         lab = np.zeros(nV, np.int64)
         lab[BF.ravel()] = 1
     sface, sbary = (node_skin_map(nV, A["skin_nodes"], A["skin_face"], A["skin_bary"])
@@ -206,8 +186,8 @@ def _flesh(st, T, tets_npz: Ref, embed):
     TV, TT, flipped = transform_tets(T, TVc, TTc)
     if flipped:  # the skin triangles are reversed too (transform_mesh): so their barycentrics
         sbary = sbary[:, ::-1]
-    vol = tets_core.tet_volumes(TV, TT)
-    mind = tets_core.dihedral_angles(TV, TT).min(1)
+    vol = tetmesh.tet_volumes(TV, TT)
+    mind = tetmesh.dihedral_angles(TV, TT).min(1)
     cd = {"volume": vol, "min_dihedral_deg": mind}
     if mid is not None:
         mid = np.asarray(mid, np.int64).reshape(nT, -1)
@@ -219,7 +199,7 @@ def _flesh(st, T, tets_npz: Ref, embed):
             cd.update({f"muscle_id_{k + 1}": mid[:, k], f"muscle_weight_{k + 1}": wt[:, k],
                        f"fibre_{k + 1}": fib[:, k]})
     pd = {"surface_label": lab, "skin_face": sface, "skin_bary": sbary}
-    ref = st.put_bytes(vtu_bytes(TV, TT, pd, cd), "file", ".vtu")
+    ref = st.put_bytes(tetmesh.vtu_bytes(TV, TT, pd, cd), "file", ".vtu")
     return ref, TV, TT, mid, sface, flipped
 
 
@@ -340,7 +320,6 @@ def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: 
     volume morph's, whose template connectivity takes ``embed``); ``template``: the
     template's Refs (their digests go into ``model.json``); ``ears``: optional mesh of
     the ears/horns (already part of the flesh when remeshed together)."""
-    from anatomorph.tasks.template.tets import core as tets_core
     from anatomorph.tasks.target.export.model_preview import anatomy_png
 
     st = ctx.store
@@ -358,7 +337,7 @@ def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: 
     files["model/joint.json"] = st.put_json(J)
     names = _muscle_files(st, T, muscles, muscle_surfaces, files, canon)
 
-    q = tets_core.quality(TV, TT)
+    q = tetmesh.quality(TV, TT)
     report = {"tets": q, "flipped_orientation": flipped, "similarity_error": sim["error"],
               "scale": s, "warnings": warnings,
               "muscle_tets": int((mid[:, 0] >= 0).sum()) if mid is not None else 0,

@@ -20,7 +20,7 @@ eyelids) come out with inverted tets and slivers. The flesh is rebuilt from its 
    exactly in the region (closed again exactly by the skin binding, step 3).
 2. **Re-tetrahedralize** (:func:`remesh`): the skin (the morphed skin, moved by the
    opening displacement carried from the tets) and the bones (cranium; jaw rotated) are
-   meshed anew by :func:`tasks.template.tets.core.flesh_tets` (fTetWild, sliver peeling,
+   meshed anew by :func:`anatomorph.tasks.tetwild.whole_domain_tets` (fTetWild, sliver peeling,
    boundary labels, skin and bone bindings). Labels and bindings come from that call:
    the skin keeps the template's topology, so ``skin_face`` / ``skin_bary`` are valid for
    the closed skin too.
@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from anatomorph.tasks.errors import MeshError
-from anatomorph.tasks.template.tets import core as tets_core
+from anatomorph.tasks import geometry, tetmesh, tetwild
 from anatomorph.tasks.geometry import vertex_normals
 from anatomorph.tasks.target.remesh.springs import (Springs, springs, relax, rotation_about,
                                                     locate_bary, interpolate, open_flesh)
@@ -73,7 +73,7 @@ class RemeshResult:
 
     TV: np.ndarray
     TT: np.ndarray
-    info: tets_core.TetInfo
+    info: tetmesh.TetInfo
     cell_data: dict
     TV_open: np.ndarray
     skin_open: np.ndarray
@@ -284,12 +284,13 @@ def _retetrahedralize(op: _Opening, S: _Closed, opt: RemeshOptions):
         try:
             outer = (op.SVo, S.SF) if not S.has_extra else (
                 np.vstack([op.SVo, op.EVo]), np.vstack([S.SF, S.EF + len(op.SVo)]))
-            NV, NT, info = tets_core.flesh_tets(outer, [(S.CV, S.CF), (op.JVo, S.JF)],
-                                                edge_length_rel=opt.edge_length_m / diag,
-                                                epsilon_rel=eps, stop_energy=opt.stop_energy,
-                                                num_opt_iter=opt.num_opt_iter,
-                                                min_dihedral_deg=opt.min_dihedral_deg,
-                                                num_threads=opt.num_threads)
+            t0 = time.perf_counter()
+            SV, SF, B = tetwild.checked_surfaces(outer, [(S.CV, S.CF), (op.JVo, S.JF)])
+            tw = tetwild.FleshTetsOptions(edge_length_rel=opt.edge_length_m / diag, epsilon_rel=eps,
+                                          stop_energy=opt.stop_energy, num_opt_iter=opt.num_opt_iter,
+                                          min_dihedral_deg=opt.min_dihedral_deg,
+                                          num_threads=opt.num_threads)
+            NV, NT, info = tetwild.whole_domain_tets(SV, SF, B, tw, t0)
             break
         except MeshError:
             if attempt == 2:
@@ -364,8 +365,8 @@ def _peel_after_closing(NVc, NT, NVo, info, S: _Closed, lid_region, label_tol,
     in the air of a closed lid or lip slit (fTetWild joined the two sides across the opened
     gap, or a coarse tet of one side reaches over it) are peeled, the boundary relabelled
     and rebound. Returns ``(NVc, NT, info, NVo, counts, gaps, probes)``."""
-    bad = (tets_core.tet_volumes(NVc, NT) <= 0) | \
-        (tets_core.dihedral_angles(NVc, NT).min(1) < opt.min_dihedral_deg)
+    bad = (tetmesh.tet_volumes(NVc, NT) <= 0) | \
+        (tetmesh.dihedral_angles(NVc, NT).min(1) < opt.min_dihedral_deg)
     counts = {"bad_closed": int(bad.sum())}
     inb = in_bone(NVc, NT, S.surfaces[1:])
     counts["in_bone"] = int(inb.sum())
@@ -386,7 +387,7 @@ def _peel_after_closing(NVc, NT, NVo, info, S: _Closed, lid_region, label_tol,
 def _quality_after_peel(NVc, NT, info, opt: RemeshOptions):
     """Stage 4c: the quality pass again on what the peel left under the threshold, with
     the final boundary fixed. Returns ``(NVc, report or None)``."""
-    if opt.quality_pass and (tets_core.dihedral_angles(NVc, NT).min(1)
+    if opt.quality_pass and (tetmesh.dihedral_angles(NVc, NT).min(1)
                              < opt.min_dihedral_deg).any():
         fixed2 = np.zeros(len(NVc), bool)
         fixed2[np.unique(info.bface.ravel())] = True
@@ -404,7 +405,7 @@ def _unproject_inverted(NVc, NT, NVo, info, TT, op: _Opening):
         return NVc, 0
 
     def _bad(X):
-        return tets_core.tet_volumes(X, NT) <= 0
+        return tetmesh.tet_volumes(X, NT) <= 0
 
     bad = _bad(NVc)
     if bad.any() and len(info.skin_nodes):
@@ -533,7 +534,7 @@ def _report(op: _Opening, S: _Closed, lid_region, opt: RemeshOptions, *, NVc, NT
         "seconds": {k: round(v, 3) for k, v in t.items()},
         "ears_horns": ({"boundary_faces": int((info.bface_label == LABEL_EARS).sum()),
                         "input_triangles": int(len(S.EF)),
-                        "tets_beyond_skin": int((tets_core.winding(S.SV, S.SF, NVc[NT].mean(1))
+                        "tets_beyond_skin": int((geometry.winding_number(S.SV, S.SF, NVc[NT].mean(1))
                                                  < 0.5).sum())}
                        if S.has_extra else None),
     }
@@ -559,7 +560,7 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
     shrink : optional edge-spring rest-length factors (eyelids), see :func:`open_flesh`
     cell_data : {name: (t, ...) array} per old tet, carried to the new tets
     edge_length_m, epsilon_rel, num_opt_iter, stop_energy, min_dihedral_deg : fTetWild and
-        sliver peeling (see :func:`tasks.template.tets.core.flesh_tets`)
+        sliver peeling (see :func:`anatomorph.tasks.tetwild.whole_domain_tets`)
     open_mode : ``"auto"`` opens only when some skin vertex faces skin across less than
         twice the fTetWild envelope (:func:`fusion_risk`: closed lips or eyelids that the
         remesh could fuse); ``"always"``; ``"never"``
@@ -596,11 +597,8 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
                         lid_partners=lid_partners, gap_peel=gap_peel)
     t = {}
     t0 = time.perf_counter()
-    TV = np.asarray(TV, np.float64)
-    TT = np.asarray(TT, np.int64)
+    TV, TT = geometry.validate_tets(TV, TT, name="the flesh")
     S = _closed_surfaces(skin, cranium, jaw, extra)
-    if len(TT) == 0:
-        raise MeshError("the flesh has no tets")
     # 1. open
     op = _open(TV, TT, S, cranium_nodes=cranium_nodes, jaw_nodes=jaw_nodes, joint=joint,
                shrink=shrink, lid_region=lid_region, opt=opt)
@@ -641,8 +639,8 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
     t3 = time.perf_counter()
     cd, st["n_cd_out"] = _carry_cell_data(op.TVo, TT, NVo, NT, cell_data)
     t["carry"] = time.perf_counter() - t3
-    q = tets_core.quality(NVc, NT)
-    q_open = tets_core.quality(NVo, NT)
+    q = tetmesh.quality(NVc, NT)
+    q_open = tetmesh.quality(NVo, NT)
     t["total"] = time.perf_counter() - t0
     report = _report(op, S, lid_region, opt, NVc=NVc, NT=NT, info=info, eps=eps, st=st,
                      q=q, q_open=q_open, t=t)

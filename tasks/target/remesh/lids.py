@@ -10,8 +10,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from anatomorph.tasks import geometry
-from anatomorph.tasks.template.tets import core as tets_core
+from anatomorph.tasks import geometry, tetmesh
 from anatomorph.tasks.geometry import vertex_normals
 
 
@@ -114,7 +113,7 @@ def lid_push(TV, TT, SV, SF, lift, delta: float, *, region=None, exclude_nodes=(
             bv = bv | (A @ bv.astype(np.float64) > 0)
         scale[bv & lift] *= 0.5
     TT = np.asarray(TT, np.int64)
-    BF, _, _ = tets_core.boundary_faces(TT)
+    BF, _, _ = tetmesh.boundary_faces(TT)
     bn = np.setdiff1d(np.unique(BF.ravel()), np.asarray(exclude_nodes, np.int64))
     mi = np.flatnonzero(moved)
     d, j = cKDTree(SV[mi]).query(np.asarray(TV, np.float64)[bn])
@@ -128,7 +127,7 @@ def fusion_risk(SV, SF, gap: float) -> np.ndarray:
     inside the closed skin again. Returns ``(n,) bool``."""
     SV = np.asarray(SV, np.float64)
     VN = vertex_normals(SV, SF)
-    return tets_core.winding(SV, SF, SV + gap * VN) > 0.5
+    return geometry.winding_number(SV, SF, SV + gap * VN) > 0.5
 
 
 def facing_partners(SV, SF, idx, gap: float, *, iters: int = 14, min_facing: float = 0.2):
@@ -150,14 +149,14 @@ def facing_partners(SV, SF, idx, gap: float, *, iters: int = 14, min_facing: flo
     P0, n = SV[idx], N[idx]
     lo = np.full(len(idx), 1e-3 * gap)
     hi = np.full(len(idx), float(gap))
-    ok = tets_core.winding(SV, SF, P0 + hi[:, None] * n) > 0.5
-    ok &= tets_core.winding(SV, SF, P0 + lo[:, None] * n) < 0.5
+    ok = geometry.winding_number(SV, SF, P0 + hi[:, None] * n) > 0.5
+    ok &= geometry.winding_number(SV, SF, P0 + lo[:, None] * n) < 0.5
     if not ok.any():
         return out
     P0, n, lo, hi = P0[ok], n[ok], lo[ok], hi[ok]
     for _ in range(iters):
         mid = 0.5 * (lo + hi)
-        w = tets_core.winding(SV, SF, P0 + mid[:, None] * n) > 0.5
+        w = geometry.winding_number(SV, SF, P0 + mid[:, None] * n) > 0.5
         hi = np.where(w, mid, hi)
         lo = np.where(w, lo, mid)
     _, fi, _ = geometry.closest_points(SV, SF, P0 + hi[:, None] * n)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from anatomorph.tasks.template.tets import core as tets_core
+from anatomorph.tasks import geometry, tetmesh
 
 
 def in_bone(TV, TT, bones) -> np.ndarray:
@@ -19,15 +19,15 @@ def in_bone(TV, TT, bones) -> np.ndarray:
     out = np.zeros(len(C), bool)
     for BV, BF in bones:
         if len(BF):
-            out |= tets_core.winding(BV, BF, C) > 0.5
+            out |= geometry.winding_number(BV, BF, C) > 0.5
     return out
 
 
 def peel_bad(TV, TT, bad, *, max_passes: int = 6):
     """Remove the tets flagged ``bad`` (inverted or slivers) that touch the boundary with
-    a face, keeping the boundary a manifold (:func:`tasks.template.tets.core.peel_flagged`,
+    a face, keeping the boundary a manifold (:func:`anatomorph.tasks.tetmesh.peel_flagged`,
     the rule of ``peel_slivers`` for any flag). Returns ``keep (t,) bool``."""
-    return tets_core.peel_flagged(TV, TT, bad, max_passes=max_passes)
+    return tetmesh.peel_flagged(TV, TT, bad, max_passes=max_passes)
 
 
 #: boundary label of the ear / horn surface (after the skin 1 and the bones 2, 3)
@@ -37,11 +37,11 @@ LABEL_EARS = 4
 def _label_extra(TV, info, extra, tol):
     """Unlabelled boundary faces of ``info`` that lie on the ``extra`` surface (every
     vertex and the centroid within ``tol``) get :data:`LABEL_EARS` (in place)."""
-    free = np.flatnonzero(info.bface_label == tets_core.LABEL_NONE)
+    free = np.flatnonzero(info.bface_label == tetmesh.LABEL_NONE)
     if not len(free):
         return
-    lab, _ = tets_core.label_faces(TV, info.bface[free], [extra], tol=tol)
-    info.bface_label[free[lab == tets_core.LABEL_SKIN]] = LABEL_EARS
+    lab, _ = tetmesh.label_faces(TV, info.bface[free], [extra], tol=tol)
+    info.bface_label[free[lab == tetmesh.LABEL_SKIN]] = LABEL_EARS
 
 
 def _rebuild(TV, TT, surfaces, tol):
@@ -50,25 +50,25 @@ def _rebuild(TV, TT, surfaces, tol):
     used[TT.ravel()] = True
     remap = np.cumsum(used) - 1
     TV, TT = TV[used], remap[TT]
-    BF, btet, _ = tets_core.boundary_faces(TT)
-    label, D = tets_core.label_faces(TV, BF, surfaces, tol=tol)
-    sn = np.unique(BF[label == tets_core.LABEL_SKIN].ravel())
-    sf, sb, sd = tets_core.bind_points(*surfaces[0], TV[sn])
+    BF, btet, _ = tetmesh.boundary_faces(TT)
+    label, D = tetmesh.label_faces(TV, BF, surfaces, tol=tol)
+    sn = np.unique(BF[label == tetmesh.LABEL_SKIN].ravel())
+    sf, sb, sd = tetmesh.bind_points(*surfaces[0], TV[sn])
     bn, bid, bfc, bbar = [], [], [], []
     for i, (BV, BFb) in enumerate(surfaces[1:]):
-        nodes = np.unique(BF[label == tets_core.LABEL_SKIN + 1 + i].ravel())
-        f_, b_, _ = tets_core.bind_points(BV, BFb, TV[nodes])
+        nodes = np.unique(BF[label == tetmesh.LABEL_SKIN + 1 + i].ravel())
+        f_, b_, _ = tetmesh.bind_points(BV, BFb, TV[nodes])
         bn.append(nodes)
         bid.append(np.full(len(nodes), i, np.int64))
         bfc.append(f_)
         bbar.append(b_)
-    info = tets_core.TetInfo(bface=BF, bface_tet=btet, bface_label=label, bface_dist=D,
+    info = tetmesh.TetInfo(bface=BF, bface_tet=btet, bface_label=label, bface_dist=D,
                              skin_nodes=sn, skin_face=sf, skin_bary=sb, skin_dist=sd,
                              bone_nodes=np.concatenate(bn).astype(np.int64),
                              bone_id=np.concatenate(bid).astype(np.int64),
                              bone_face=np.concatenate(bfc).astype(np.int64),
                              bone_bary=np.concatenate(bbar),
-                             tet_min_dihedral=tets_core.dihedral_angles(TV, TT).min(1))
+                             tet_min_dihedral=tetmesh.dihedral_angles(TV, TT).min(1))
     return TV, TT, info, used
 
 
@@ -118,8 +118,8 @@ def _repair(NVc, NT, info, NVo, surfs, tol, min_deg, has_extra, flip_tol):
 
 def _tet_score(TV, TT):
     """Per tet: the minimum dihedral angle (degrees), -1 when inverted or flat."""
-    s = tets_core.dihedral_angles(TV, TT).min(1)
-    return np.where(tets_core.tet_volumes(TV, TT) > 0, s, -1.0)
+    s = tetmesh.dihedral_angles(TV, TT).min(1)
+    return np.where(tetmesh.tet_volumes(TV, TT) > 0, s, -1.0)
 
 
 def improve_quality(TV, TT, fixed, *, min_dihedral_deg: float = 5.0, passes: int = 8,

@@ -33,8 +33,7 @@ from itertools import permutations
 
 import numpy as np
 
-from anatomorph.tasks import geometry
-from anatomorph.tasks.template.tets import core as tets_core
+from anatomorph.tasks import geometry, tetmesh
 
 __all__ = ["tet_score", "repair_slivers", "edge_removal_candidates"]
 
@@ -47,8 +46,8 @@ def tet_score(X, T):
     T = np.asarray(T, np.int64).reshape(-1, 4)
     if not len(T):
         return np.zeros(0)
-    s = tets_core.dihedral_angles(X, T).min(1)
-    return np.where(tets_core.tet_volumes(X, T) > 0, s, -1.0)
+    s = tetmesh.dihedral_angles(X, T).min(1)
+    return np.where(tetmesh.tet_volumes(X, T) > 0, s, -1.0)
 
 
 class _Mesh:
@@ -257,7 +256,7 @@ class _Repair:
         (faces of several labels), -1 interior), per boundary edge its faces' labels; fills
         ``flab`` (boundary face -> label)."""
         n = len(self.M.X)
-        BF, _, _ = tets_core.boundary_faces(self.M.array())
+        BF, _, _ = tetmesh.boundary_faces(self.M.array())
         lab = (np.asarray(face_label(BF), np.int64) if face_label is not None
                else np.zeros(len(BF), np.int64))
         ns = np.full(n, -1, np.int64)
@@ -423,7 +422,7 @@ class _Repair:
     def _peelable(self, t):
         """Whether the sliver ``t`` may be peeled: it has boundary faces, all of one surface
         label; no vertex or edge off those faces is on the boundary already (the rule of
-        :func:`tasks.template.tets.core.peel_flagged`: the boundary stays a manifold); the
+        :func:`anatomorph.tasks.tetmesh.peel_flagged`: the boundary stays a manifold); the
         faces it exposes lie within ``surface_tol`` of that surface. Returns
         ``(label, boundary_locs, boundary_edges, new_faces)`` or None."""
         M = self.M

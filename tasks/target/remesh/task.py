@@ -45,8 +45,7 @@ from anatomorph.tasks.steps import step
 from anatomorph.tasks.store import Ref
 from anatomorph.tasks.errors import InputError, MeshError
 from anatomorph.tasks.target.remesh import core
-from anatomorph.tasks.template.tets import core as tets_core
-from anatomorph.tasks.template.tets.task import outputs, vtu_bytes
+from anatomorph.tasks import tetmesh
 
 #: fTetWild settings for the per-target remesh: a 7 mm edge and 10 optimisation passes;
 #: fTetWild's time is set mostly by the envelope. The envelope (relative to the bounding-
@@ -66,11 +65,6 @@ LIPS_BEHIND_MM = 12.0
 #: the canonical frame's up direction (mouth below the eyes along +y, the face towards
 #: +x): the eyelids are pushed apart along it
 CANONICAL_UP = (0.0, 1.0, 0.0)
-
-
-def deformed_fibres(TV0, TV1, TT, fibre):
-    from anatomorph.tasks.target.export.model import deformed_fibres as f
-    return f(TV0, TV1, TT, fibre)
 
 
 def eyelid_region(SV, eyes, margin_m: float) -> np.ndarray:
@@ -150,7 +144,7 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
     if "bface" in A:
         bf, bl = A["bface"], A["bface_label"]
     else:
-        bf, _, _ = tets_core.boundary_faces(TT)
+        bf, _, _ = tetmesh.boundary_faces(TT)
         bl = np.zeros(len(bf), np.int64)
     cn = np.unique(bf[bl == CRANIUM].ravel())
     jn = np.unique(bf[bl == JAW].ravel())
@@ -167,7 +161,7 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
                              f"the morphed flesh {len(TT)}")
         fib = E["fibre"]
         if "TV_template" in A:
-            fib = deformed_fibres(np.asarray(A["TV_template"], np.float64), TV, TT, fib)
+            fib = tetmesh.deformed_fibres(np.asarray(A["TV_template"], np.float64), TV, TT, fib)
         cell = {"muscle_id": E["muscle_id"], "weight": E["weight"], "fibre": fib}
     shrink = None
     if eyelid_shrink != 1.0 and embed is not None and muscles is not None:
@@ -217,10 +211,10 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
                         gap_peel=bool(gap_peel))
     except MeshError as e:
         raise InputError(f"morphed flesh {tets_npz}", str(e)) from e
-    pd, cd, arrays = outputs(r.TV, r.TT, r.info)
-    arrays["tet_min_dihedral"] = tets_core.dihedral_angles(r.TV, r.TT).min(1)
+    pd, cd, arrays = tetmesh.output_fields(r.TV, r.TT, r.info)
+    arrays["tet_min_dihedral"] = tetmesh.dihedral_angles(r.TV, r.TT).min(1)
     cd["min_dihedral_deg"] = arrays["tet_min_dihedral"]
-    cd["volume_m3"] = tets_core.tet_volumes(r.TV, r.TT)
+    cd["volume_m3"] = tetmesh.tet_volumes(r.TV, r.TT)
     for k, v in r.cell_data.items():
         arrays[k] = v
     if "muscle_id" in r.cell_data:
@@ -236,6 +230,6 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
                 f"({g['bridged_closed']} after closing, before the gap peel)")
     ctx.log(f"{q['n_tets']} tets, {q['n_inverted']} inverted, min dihedral "
             f"{q['min_dihedral_deg']['min']:.1f} deg, {rep['seconds']['total']:.0f} s")
-    return {"tets": ctx.store.put_bytes(vtu_bytes(r.TV, r.TT, pd, cd), "file", ".vtu"),
+    return {"tets": ctx.store.put_bytes(tetmesh.vtu_bytes(r.TV, r.TT, pd, cd), "file", ".vtu"),
             "tets_npz": ctx.store.put_arrays(**arrays),
             "report": ctx.store.put_json(rep)}

@@ -59,6 +59,7 @@ import numpy as np
 
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.geometry import face_normals, vertex_normals  # noqa: F401  (re-exported)
+from anatomorph.tasks.geometry import self_intersecting_faces
 from anatomorph.tasks.poisson.surface import SurfaceSystem, build_surface_system, solve
 from anatomorph.tasks.surface_constraints import (  # noqa: F401  (re-exported)
     VERTEX_BARY, CurveConstraints, arclength, constraint_values, curve_constraints,
@@ -67,7 +68,7 @@ from anatomorph.tasks.target.surface_morph.ears import (  # noqa: F401  (re-expo
     ear_boxes, head_side_extremes, in_boxes)
 from anatomorph.tasks.target.surface_morph.inversions import (  # noqa: F401  (re-exported)
     _template_patch, inverted_faces, reference_normals, relax_springs, repair_inversions,
-    self_intersecting_faces, separate_self_intersections, untangle_region)
+    separate_self_intersections, untangle_region)
 from anatomorph.tasks.target.surface_morph.meshops import (  # noqa: F401  (re-exported)
     adjacency, boundary_vertex_mask, closest_points, grow, project_along_normals)
 from anatomorph.tasks.target.surface_morph.snap import (  # noqa: F401  (re-exported)

@@ -13,7 +13,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from anatomorph.tasks.geometry import face_normals
+from anatomorph.tasks.geometry import face_normals, self_intersecting_faces
 
 from anatomorph.tasks.target.surface_morph.meshops import adjacency, closest_points, grow
 from anatomorph.tasks.target.surface_morph.snap import _harmonic_fill
@@ -263,18 +263,6 @@ def untangle_region(V: np.ndarray, X: np.ndarray, F: np.ndarray, region: np.ndar
                        options={"maxiter": maxiter})
         Y[free] = res.x.reshape(-1, 3)
     return Y
-
-
-def self_intersecting_faces(V, F) -> np.ndarray:
-    """``(m,) bool``: the triangles that cross another triangle of the same mesh
-    (pymeshlab's per-face self-intersection test; triangles sharing a vertex or an edge
-    count only when they overlap beyond it)."""
-    import pymeshlab
-
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(np.ascontiguousarray(V, np.float64), np.ascontiguousarray(F, np.int32)))
-    ms.compute_selection_by_self_intersections_per_face()
-    return np.asarray(ms.current_mesh().face_selection_array(), bool)
 
 
 def _smoothed_displacement(V: np.ndarray, D: np.ndarray, idx: np.ndarray, sigma: float,

@@ -48,7 +48,7 @@ import numpy as np
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.poisson import grid3d
 from anatomorph.tasks.template.muscles import bspline
-from anatomorph.tasks.template.tets import core as tets_core
+from anatomorph.tasks import tetmesh
 from anatomorph.tasks.geometry import signed_volume
 
 __all__ = ["build_system", "side_of", "affine_fit", "displacement", "morph_points", "sample_grid",
@@ -508,8 +508,8 @@ def morph(system: grid3d.GridSystem, skin_V, skin_F, skin_V_new, *, TV, TT, cran
                                          muscle_factor=muscle_factor)
     t["muscles"] = time.perf_counter() - t2
     t3 = time.perf_counter()
-    q0 = tets_core.quality(np.asarray(TV, np.float64), np.asarray(TT, np.int64))
-    q1 = tets_core.quality(TVn, np.asarray(TT, np.int64))
+    q0 = tetmesh.quality(np.asarray(TV, np.float64), np.asarray(TT, np.int64))
+    q1 = tetmesh.quality(TVn, np.asarray(TT, np.int64))
     t["quality"] = time.perf_counter() - t3
     t["total"] = time.perf_counter() - t0
     report = _morph_report(U, q0, q1, skin_err, ((CV, CVn, CF), (JV, JVn, JF)), rms, confine,

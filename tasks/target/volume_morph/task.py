@@ -30,8 +30,7 @@ from anatomorph.tasks.store import Ref
 from anatomorph.tasks.errors import InputError, MeshError
 from anatomorph.tasks.poisson import grid3d
 from anatomorph.tasks.template.muscles import core as mcore
-from anatomorph.tasks.template.tets import core as tets_core
-from anatomorph.tasks.template.tets.task import vtu_bytes
+from anatomorph.tasks import tetmesh
 from anatomorph.tasks.target.volume_morph import core
 
 
@@ -98,9 +97,9 @@ def volume_morph(ctx, skin: Ref, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: R
     tets_arr = dict(T)
     tets_arr["TV_template"] = T["TV"]
     tets_arr["TV"] = res.TV
-    vol = tets_core.tet_volumes(res.TV, TT)
-    mind = tets_core.dihedral_angles(res.TV, TT).min(1)
-    vtu = vtu_bytes(res.TV, TT, {"displacement": res.TV - T["TV"]},
+    vol = tetmesh.tet_volumes(res.TV, TT)
+    mind = tetmesh.dihedral_angles(res.TV, TT).min(1)
+    vtu = tetmesh.vtu_bytes(res.TV, TT, {"displacement": res.TV - T["TV"]},
                     {"volume_m3": vol, "min_dihedral_deg": mind})
     J2 = dict(J)
     for k, p in res.points.items():

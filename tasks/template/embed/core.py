@@ -36,6 +36,8 @@ from __future__ import annotations
 import numpy as np
 
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks.geometry import validate_tets
+from anatomorph.tasks.tetmesh import tet_volumes
 from anatomorph.tasks.template.muscles import bspline
 from anatomorph.tasks.template.muscles.core import Muscle
 
@@ -176,14 +178,10 @@ def embed_muscles(TV, TT, muscles: list[Muscle], *, spacing: float = 1e-3,
     stats : dict name -> {"tets", "samples", "inside_frac", "volume_m3",
         "embedded_volume_m3"}
     """
-    TV = np.asarray(TV, np.float64)
-    TT = np.asarray(TT, np.int64)
+    TV, TT = validate_tets(TV, TT, name="template tets", positive=True)
     from scipy.spatial import cKDTree
 
-    a, b, c, d = (TV[TT[:, i]] for i in range(4))
-    tvol = np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6.0
-    if (tvol <= 0).any():
-        raise MeshError(f"{int((tvol <= 0).sum())} tets are not positively oriented")
+    tvol = tet_volumes(TV, TT)
     tree = cKDTree(TV[TT].mean(1))
     t = len(TT)
     rows_t, rows_m, rows_v, rows_f = [], [], [], []
@@ -266,7 +264,7 @@ def bind_surface(TV, bface, V, *, VN=None, k: int = 24):
     """
     from scipy.spatial import cKDTree
 
-    from anatomorph.tasks.template.tets.core import bind_points
+    from anatomorph.tasks.tetmesh import bind_points
 
     TV = np.asarray(TV, np.float64)
     bface = np.asarray(bface, np.int64)
@@ -301,7 +299,7 @@ def bind_surface(TV, bface, V, *, VN=None, k: int = 24):
 def mirror_binding(tri, bary, dist, V, TV, tmirror, bface=None, *, VN=None, k: int = 8):
     """Make a surface-to-tets binding exactly mirror symmetric.
 
-    ``V`` must be exactly symmetric (:func:`tasks.template.tets.core.exact_mirror_map`)
+    ``V`` must be exactly symmetric (:func:`anatomorph.tasks.tetmesh.exact_mirror_map`)
     and ``tmirror`` the tets' node mirror map. Each vertex at Z < 0 gets the mirrored
     binding of its mirror vertex (same barycentrics on the mirror nodes). Each vertex on
     Z = 0 is bound to the closest point of the edges of ``bface`` (the faces it may bind
@@ -313,7 +311,7 @@ def mirror_binding(tri, bary, dist, V, TV, tmirror, bface=None, *, VN=None, k: i
     """
     from scipy.spatial import cKDTree
 
-    from anatomorph.tasks.template.tets.core import exact_mirror_map
+    from anatomorph.tasks.tetmesh import exact_mirror_map
 
     vmap = exact_mirror_map(V)
     if vmap is None:

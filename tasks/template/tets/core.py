@@ -10,6 +10,9 @@ eye cavities are already *outside* the skin's enclosed volume and stay open.
 
 Pipeline (:func:`flesh_tets`)
 -----------------------------
+The whole-domain run is :func:`anatomorph.tasks.tetwild.whole_domain_tets` (remesh meshes
+the morphed flesh with it too); the tet measures are in :mod:`anatomorph.tasks.tetmesh`.
+
 1. One combined input surface: the skin as given (outward) plus every bone with its
    faces reversed, so that all normals point into the flesh; the generalized winding
    number of that surface is 1 in the flesh and 0 elsewhere (inside the bones, in the
@@ -21,7 +24,7 @@ Pipeline (:func:`flesh_tets`)
    is robust to any disagreement on thin features.
 3. Orientation: every tet ordered so that its signed volume is positive; tets whose
    volume is not positive (degenerate) are dropped.
-4. Sliver repair (:func:`peel_slivers`): tets below the minimum dihedral angle that touch
+4. Sliver repair (:func:`~anatomorph.tasks.tetmesh.peel_slivers`): tets below the minimum dihedral angle that touch
    the boundary with a face are peeled off (a few passes, never creating non-manifold
    edges); interior slivers are left and reported (fTetWild's optimisation normally
    leaves none).
@@ -50,7 +53,7 @@ only the Z >= 0 half is meshed and mirrored:
    ``[T; mirror(T)]`` re-oriented (two vertices swapped), cap nodes shared. The node map
    ``tmirror`` satisfies ``TV[tmirror] == TV * (1, 1, -1)`` exactly; the tet map
    ``tet_mirror`` pairs tet ``i`` and ``i + T``.
-5. Checks (:func:`mesh_checks`, else MeshError): every face in one or two tets, the
+5. Checks (:func:`~anatomorph.tasks.tetmesh.mesh_checks`, else MeshError): every face in one or two tets, the
    boundary closed and consistently oriented (no boundary edge in an odd number of
    boundary faces; fTetWild's own edges in four faces, where thin gaps touch, are
    counted); tets with all four nodes on the cap are dropped.
@@ -66,28 +69,13 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
-
-from anatomorph.tasks.geometry import TET_FACES as _FACES, closest_points as _closest  # noqa: F401
-
 from anatomorph.tasks.errors import MeshError
-from anatomorph.tasks.geometry import winding_number as winding
-from anatomorph.tasks.template.tets.tetmesh import (
-    LABEL_NONE, LABEL_SKIN, bind_points, boundary_faces, dihedral_angles,
-    label_faces, mesh_checks, mirror_asymmetry, orient_tets, peel_flagged, peel_slivers, quality,
-    tet_volumes)
-from anatomorph.tasks.template.tets.tetwild import (FleshTetsOptions, TetInfo, _check_surface,
-                                                    _compact, _finish)
-from anatomorph.tasks.template.tets.mirror import (exact_mirror_map, half_domain,
-                                                   mirrored_flesh_tets, surface_mirror,
-                                                   symmetric_flesh_tets)
+from anatomorph.tasks.tetwild import FleshTetsOptions, checked_surfaces, whole_domain_tets
+from anatomorph.tasks.template.tets.mirror import (half_domain, mirrored_flesh_tets,
+                                                   surface_mirror, symmetric_flesh_tets)
 
-__all__ = [
-    "LABEL_NONE", "LABEL_SKIN", "tet_volumes", "orient_tets", "dihedral_angles",
-    "boundary_faces", "peel_slivers", "peel_flagged", "winding", "label_faces", "bind_points",
-    "quality", "mirror_asymmetry", "TetInfo", "FleshTetsOptions", "flesh_tets", "exact_mirror_map",
-    "surface_mirror", "half_domain", "symmetric_flesh_tets", "mesh_checks",
-]
+__all__ = ["flesh_tets", "surface_mirror", "half_domain", "symmetric_flesh_tets"]
+
 
 def flesh_tets(skin, bones, *, edge_length_rel: float = 0.02, epsilon_rel: float = 1e-3,
                stop_energy: float = 10.0, num_opt_iter: int = 80, simplify: bool = True,
@@ -109,7 +97,7 @@ def flesh_tets(skin, bones, *, edge_length_rel: float = 0.02, epsilon_rel: float
     stop_energy, num_opt_iter, simplify, coarsen, num_threads, loglevel
         passed to ``pytetwild.tetrahedralize``.
     min_dihedral_deg : float
-        slivers below this angle touching the boundary are peeled (:func:`peel_slivers`).
+        slivers below this angle touching the boundary are peeled (:func:`~anatomorph.tasks.tetmesh.peel_slivers`).
     label_tol_rel : float, optional
         boundary-face labelling tolerance as a fraction of the diagonal; default
         ``2 * epsilon_rel + 0.05 * edge_length_rel``.
@@ -126,15 +114,14 @@ def flesh_tets(skin, bones, *, edge_length_rel: float = 0.02, epsilon_rel: float
     -------
     TV : (N, 3) float64
     TT : (T, 4) int64, positively oriented
-    info : :class:`TetInfo` (``tmirror`` / ``tet_mirror`` set when symmetric)
+    info : :class:`~anatomorph.tasks.tetmesh.TetInfo` (``tmirror`` / ``tet_mirror`` set when symmetric)
     """
     opt = FleshTetsOptions.pick(locals())   # the keyword arguments above
     t0 = time.perf_counter()
-    SV, SF = _check_surface("skin", *skin)
-    B = [_check_surface(f"bone {i}", *b) for i, b in enumerate(bones)]
+    SV, SF, B = checked_surfaces(skin, bones)
     if symmetric:
         return _flesh_tets_symmetric(SV, SF, B, opt, symmetric, t0)
-    return _flesh_tets_whole(SV, SF, B, opt, t0)
+    return whole_domain_tets(SV, SF, B, opt, t0)
 
 
 def _flesh_tets_symmetric(SV, SF, B, opt: FleshTetsOptions, symmetric, t0):
@@ -152,7 +139,7 @@ def _flesh_tets_symmetric(SV, SF, B, opt: FleshTetsOptions, symmetric, t0):
                 raise
             fallback = f"half + mirror failed, whole domain meshed instead: {e}"
     if symmetric == "auto":
-        TV, TT, info = _flesh_tets_whole(SV, SF, B, opt, time.perf_counter())
+        TV, TT, info = whole_domain_tets(SV, SF, B, opt, time.perf_counter())
         info.report["symmetry"] = {"method": "whole domain (not mirror symmetric)",
                                    "reason": fallback or "skin or bones not exactly "
                                                          "mirror symmetric"}
@@ -161,80 +148,3 @@ def _flesh_tets_symmetric(SV, SF, B, opt: FleshTetsOptions, symmetric, t0):
     bad = [n for n, m in zip(names, mirrors) if m is None]
     raise MeshError(f"symmetric tets need exactly mirror-symmetric (Z -> -Z) surfaces; "
                     f"not symmetric: {', '.join(bad)}")
-
-
-def _combined_surface(SV, SF, B):
-    """Stage 1: the skin as given plus every bone with its faces reversed, so that all
-    normals point into the flesh (winding number 1 there, 0 elsewhere)."""
-    AV = np.vstack([SV] + [b[0] for b in B])
-    parts, off = [SF], len(SV)
-    for BV, BF in B:
-        parts.append(BF[:, ::-1] + off)
-        off += len(BV)
-    return AV, np.vstack(parts)
-
-
-def _filter_orient_peel(TV, TT, SV, SF, B, *, edge_abs, opt: FleshTetsOptions):
-    """Stages 2-4 after fTetWild: the tets whose centroid is inside the skin and outside
-    every bone, oriented, degenerate ones dropped, boundary slivers peeled, unreferenced
-    nodes dropped (no index map: fTetWild's nodes are new). Returns
-    ``(TV, TT, counts, quality_before_peel)``."""
-    n_raw = len(TT)
-    cen = TV[TT].mean(1)
-    keep = winding(SV, SF, cen) > 0.5
-    for BV, BF in B:
-        keep &= winding(BV, BF, cen) < 0.5
-    n_filtered = int((~keep).sum())
-    TT = TT[keep]
-    TT, n_flipped = orient_tets(TV, TT)
-    vol = tet_volumes(TV, TT)
-    vtol = 1e-12 * edge_abs ** 3
-    n_degenerate = int((vol <= vtol).sum())
-    TT = TT[vol > vtol]
-    q_before = quality(TV, TT)
-    kp, n_peeled = peel_slivers(TV, TT, min_dihedral=opt.min_dihedral_deg,
-                                max_passes=opt.peel_passes)
-    TT = TT[kp]
-    TV, TT, _ = _compact(TV, TT)
-    counts = {"tetwild_tets": n_raw, "filtered_out": n_filtered, "flipped": n_flipped,
-              "degenerate_removed": n_degenerate, "slivers_peeled": n_peeled}
-    return TV, TT, counts, q_before
-
-
-def _label_and_bind(TV, TT, SV, SF, B, tol):
-    """Stage 5: boundary faces labelled by the nearest surface within ``tol``; the nodes of
-    the skin faces bound to the skin, those of each bone's faces to that bone. Returns
-    ``(BFc, btet, label, D, skin_nodes, s_face, s_bary, s_dist, bn, bid, bfc, bbar)``."""
-    BFc, btet, _ = boundary_faces(TT)
-    label, D = label_faces(TV, BFc, [(SV, SF)] + B, tol=tol)
-    skin_nodes = np.unique(BFc[label == LABEL_SKIN].ravel())
-    s_face, s_bary, s_dist = bind_points(SV, SF, TV[skin_nodes])
-    bn, bid, bfc, bbar = [], [], [], []
-    for i, (BV, BF) in enumerate(B):
-        nodes = np.unique(BFc[label == LABEL_SKIN + 1 + i].ravel())
-        f_, b_, _ = bind_points(BV, BF, TV[nodes])
-        bn.append(nodes)
-        bid.append(np.full(len(nodes), i, np.int64))
-        bfc.append(f_)
-        bbar.append(b_)
-    return BFc, btet, label, D, skin_nodes, s_face, s_bary, s_dist, bn, bid, bfc, bbar
-
-
-def _flesh_tets_whole(SV, SF, B, opt: FleshTetsOptions, t0):
-    """One fTetWild run on the whole flesh domain (module docstring, "Pipeline")."""
-    AV, AF = _combined_surface(SV, SF, B)
-    diag = float(np.linalg.norm(AV.max(0) - AV.min(0)))
-    edge_abs = opt.edge_length_rel * diag
-    TV, TT = opt.tetwild(AV, AF, edge_abs=edge_abs, epsilon=opt.epsilon_rel)
-    t_tetwild = time.perf_counter() - t0
-    TV, TT, counts, q_before = _filter_orient_peel(TV, TT, SV, SF, B, edge_abs=edge_abs, opt=opt)
-    t_clean = time.perf_counter() - t0 - t_tetwild
-    if len(TT) == 0:
-        raise MeshError("no tets inside the skin and outside the bones")
-    tol = opt.label_tol(diag)
-    bound = _label_and_bind(TV, TT, SV, SF, B, tol)
-    t_label = time.perf_counter() - t0 - t_tetwild - t_clean
-    seconds = {"tetwild": t_tetwild, "filter_orient_peel": t_clean, "label_bind": t_label}
-    return _finish(TV, TT, SV, SF, B, *bound, q_before=q_before, counts=counts, seconds=seconds,
-                   settings=opt.settings(edge_abs, diag, tol), mirror_size=opt.mirror_size,
-                   t0=t0)

@@ -13,36 +13,10 @@ import numpy as np
 
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.geometry import winding_number as winding
-from anatomorph.tasks.template.tets.tetmesh import (
-    LABEL_SKIN, _MZ, bind_points, boundary_faces, dihedral_angles, label_faces, mesh_checks,
+from anatomorph.tasks.tetmesh import (
+    LABEL_SKIN, MIRROR_Z, bind_points, exact_mirror_map, boundary_faces, dihedral_angles, label_faces, mesh_checks,
     orient_tets, peel_flagged, quality, tet_volumes)
-from anatomorph.tasks.template.tets.tetwild import (FleshTetsOptions, _check_surface, _compact,
-                                                    _finish)
-
-def exact_mirror_map(V):
-    """The vertex map ``m`` with ``V[m] == V * (1, 1, -1)`` exactly, or None.
-
-    Parameters
-    ----------
-    V : (n, 3) float64
-
-    Returns
-    -------
-    m : (n,) int64 or None (some vertex has no exact mirror image)
-    """
-    V = np.asarray(V, np.float64)
-    n = len(V)
-    if n == 0:
-        return np.zeros(0, np.int64)
-    A = V + 0.0  # -0.0 -> +0.0, so equal coordinates are equal bytes
-    Bm = V * _MZ + 0.0
-    u, inv = np.unique(np.vstack([A, Bm]), axis=0, return_inverse=True)
-    inv = np.asarray(inv).ravel()
-    pos = -np.ones(len(u), np.int64)
-    pos[inv[:n]] = np.arange(n)
-    m = pos[inv[n:]]
-    return None if (m < 0).any() else m
-
+from anatomorph.tasks.tetwild import FleshTetsOptions, checked_surfaces, compact_nodes, finish_tets
 
 def _row_lookup(A, B):
     """For each row of B (k, c) int, the index of an equal row of A (m, c), or -1."""
@@ -152,8 +126,7 @@ def symmetric_flesh_tets(skin, bones, *, edge_length_rel: float = 0.02,
     bounding-box diagonal, as there. ``info.tmirror`` and ``info.tet_mirror`` are set."""
     t0 = time.perf_counter()
     opt = FleshTetsOptions.pick(locals())   # the keyword arguments above
-    SV, SF = _check_surface("skin", *skin)
-    B = [_check_surface(f"bone {i}", *b) for i, b in enumerate(bones)]
+    SV, SF, B = checked_surfaces(skin, bones)
     mirrors = [surface_mirror(SV, SF)] + [surface_mirror(*b) for b in B]
     return mirrored_flesh_tets(SV, SF, B, opt, mirrors, t0)
 
@@ -169,7 +142,7 @@ def _filter_half(TV, TT, HV, HF, vtol):
     vol = tet_volumes(TV, TT)
     n_degenerate = int((vol <= vtol).sum())
     TT = TT[vol > vtol]
-    TV, TT, _ = _compact(TV, TT)
+    TV, TT, _ = compact_nodes(TV, TT)
     if len(TT) == 0:
         raise MeshError("no tets inside the skin and outside the bones")
     return TV, TT, {"tetwild_tets": n_raw, "filtered_out": n_filtered, "flipped": n_flipped,
@@ -219,7 +192,7 @@ def _peel_off_cap(TV, TT, isS, opt: FleshTetsOptions):
                       max_passes=opt.peel_passes, score=mind)
     n_peeled = int((~kp).sum())
     TT = TT[kp]
-    TV, TT, used = _compact(TV, TT)
+    TV, TT, used = compact_nodes(TV, TT)
     return TV, TT, isS[used], q_before, n_peeled
 
 
@@ -232,7 +205,7 @@ def _mirror_halves(TV, TT, isS):
     nonS = np.flatnonzero(~isS)
     mid = np.arange(nh)
     mid[nonS] = nh + np.arange(len(nonS))
-    TVf = np.vstack([TV, TV[nonS] * _MZ])
+    TVf = np.vstack([TV, TV[nonS] * MIRROR_Z])
     tmirror = np.concatenate([mid, nonS]).astype(np.int64)
     TTf = np.vstack([TT, mid[TT][:, [0, 1, 3, 2]]]).astype(np.int64)
     tet_mirror = np.concatenate([np.arange(th) + th, np.arange(th)]).astype(np.int64)
@@ -309,7 +282,7 @@ def mirrored_flesh_tets(SV, SF, B, opt: FleshTetsOptions, mirrors, t0):
                 "flat_cap_tets_removed": n_flat, "checks": checks}
     seconds = {"half_domain": t_half, "tetwild": t_tetwild, "filter_orient_peel": t_clean,
                "label_bind": t_label}
-    return _finish(TVf, TTf, SV, SF, B, *bound, q_before=q_before, counts=counts,
+    return finish_tets(TVf, TTf, SV, SF, B, *bound, q_before=q_before, counts=counts,
                    seconds=seconds, settings=opt.settings(edge_abs, diag, tol),
                    mirror_size=opt.mirror_size, t0=t0, symmetry=symmetry, tmirror=tmirror,
                    tet_mirror=tet_mirror)

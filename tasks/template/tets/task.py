@@ -27,15 +27,13 @@ Outputs
 
 from __future__ import annotations
 
-import os
-import tempfile
-
 import numpy as np
 
 from anatomorph.tasks.steps import DEFAULT_LIBS, step
 from anatomorph.tasks.store import Ref
 from anatomorph.tasks.errors import InputError, MeshError
 from anatomorph.tasks.template.tets import core
+from anatomorph.tasks.tetmesh import output_fields, vtu_bytes
 
 #: default ideal edge length (mm), fTetWild envelope (fraction of the bounding-box
 #: diagonal, ~0.37 m for the template: 2e-3 is 0.75 mm) and optimisation passes. Chosen
@@ -62,49 +60,6 @@ def _symmetric_flag(v):
     if s in ("false", "0", "no", "off"):
         return False
     raise InputError("template_tets.symmetric", f"must be auto, true or false, got {v!r}")
-
-
-def vtu_bytes(TV, TT, point_data: dict, cell_data: dict) -> bytes:
-    """The tets as VTU bytes (meshio, binary, no compression for determinism)."""
-    import meshio
-
-    m = meshio.Mesh(np.asarray(TV, np.float64), [("tetra", np.asarray(TT, np.int64))],
-                    point_data=point_data, cell_data={k: [v] for k, v in cell_data.items()})
-    fd, path = tempfile.mkstemp(suffix=".vtu")
-    os.close(fd)
-    try:
-        meshio.write(path, m, file_format="vtu", binary=True, compression=None)
-        with open(path, "rb") as f:
-            return f.read()
-    finally:
-        os.unlink(path)
-
-
-def outputs(TV, TT, info: core.TetInfo, skin_cap_face=None) -> tuple[dict, dict, dict]:
-    """(point_data, cell_data, npz arrays) for the VTU and NPZ outputs."""
-    lab = np.zeros(len(TV), np.int64)
-    for k in sorted(set(info.bface_label.tolist())):
-        nodes = info.bface[info.bface_label == k].ravel()
-        lab[nodes] = np.maximum(lab[nodes], k)
-    skin_bound = np.zeros(len(TV), np.int64)
-    skin_bound[info.skin_nodes] = 1
-    nbf = np.bincount(info.bface_tet, minlength=len(TT)).astype(np.int64)
-    point_data = {"surface_label": lab, "skin_bound": skin_bound}
-    cell_data = {"volume_m3": core.tet_volumes(TV, TT), "min_dihedral_deg": info.tet_min_dihedral,
-                 "n_boundary_faces": nbf}
-    on_cap = (np.asarray(skin_cap_face, bool)[info.skin_face] if skin_cap_face is not None
-              else np.zeros(len(info.skin_nodes), bool))
-    arrays = {"TV": TV, "TT": TT, "bface": info.bface, "bface_tet": info.bface_tet,
-              "bface_label": info.bface_label, "skin_nodes": info.skin_nodes,
-              "skin_face": info.skin_face, "skin_bary": info.skin_bary,
-              "skin_on_cap": on_cap.astype(np.int8), "bone_nodes": info.bone_nodes,
-              "bone_id": info.bone_id, "bone_face": info.bone_face, "bone_bary": info.bone_bary,
-              "tet_min_dihedral": info.tet_min_dihedral}
-    if info.tmirror is not None:
-        arrays["tmirror"] = np.asarray(info.tmirror, np.int64)
-        arrays["tet_mirror"] = np.asarray(info.tet_mirror, np.int64)
-        point_data["tmirror"] = arrays["tmirror"]
-    return point_data, cell_data, arrays
 
 
 @step("template_tets", 2, libs=DEFAULT_LIBS + ("manifold3d",))
@@ -137,7 +92,7 @@ def template_tets(ctx, skin: Ref, cranium: Ref, jaw: Ref, *,
     cap_face = None
     if "is_cap" in fields and len(np.asarray(fields["is_cap"])) == len(V):
         cap_face = np.asarray(fields["is_cap"]).astype(bool)[F].any(1)  # fan around the cap vertex
-    pd, cd, arrays = outputs(TV, TT, info, cap_face)
+    pd, cd, arrays = output_fields(TV, TT, info, cap_face)
     report = dict(info.report)
     report["labels"] = LABEL_NAMES
     report["edge_length_mm"] = edge_length_mm

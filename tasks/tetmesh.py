@@ -1,12 +1,18 @@
-"""Tet mesh measures and repairs shared by the flesh pipelines: volumes, orientation,
+"""Tet mesh measures, repairs and layout shared by every step that handles the flesh tets
+(template_tets, volume_morph, remesh, export_model, simulate): volumes, orientation,
 dihedral angles, boundary faces, sliver peeling with the boundary kept a manifold,
-boundary labels and bindings, quality figures, mirror asymmetry and conformity checks.
+boundary labels and bindings, quality figures, mirror asymmetry, conformity checks,
+:class:`TetInfo`, fibres carried by the tets' deformation, and the VTU / NPZ layout of a
+tet mesh. One home, so each step's cache key covers this code and no other step's folder.
 
-Pure core: arrays in, arrays out.
+Pure functions: arrays in, arrays (or bytes) out.
 """
 
 from __future__ import annotations
 
+import os
+import tempfile
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -282,9 +288,34 @@ def mirror_asymmetry(TV, *, size: float, nodes=None):
     return out
 
 
-# ------------------------------------------------------------------ main
 # ------------------------------------------------------------------ mirror symmetry
-_MZ = np.array([1.0, 1.0, -1.0])
+#: the mirror about Z = 0, as a per-coordinate factor
+MIRROR_Z = np.array([1.0, 1.0, -1.0])
+
+
+def exact_mirror_map(V):
+    """The vertex map ``m`` with ``V[m] == V * (1, 1, -1)`` exactly, or None.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+
+    Returns
+    -------
+    m : (n,) int64 or None (some vertex has no exact mirror image)
+    """
+    V = np.asarray(V, np.float64)
+    n = len(V)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    A = V + 0.0  # -0.0 -> +0.0, so equal coordinates are equal bytes
+    Bm = V * MIRROR_Z + 0.0
+    u, inv = np.unique(np.vstack([A, Bm]), axis=0, return_inverse=True)
+    inv = np.asarray(inv).ravel()
+    pos = -np.ones(len(u), np.int64)
+    pos[inv[:n]] = np.arange(n)
+    m = pos[inv[n:]]
+    return None if (m < 0).any() else m
 
 
 def mesh_checks(TT):
@@ -318,3 +349,108 @@ def mesh_checks(TT):
     out["manifold"] = out["faces_in_more_than_2_tets"] == 0
     out["closed"] = out["boundary_edges_odd"] == 0 and out["boundary_orientation_errors"] == 0
     return out
+
+
+@dataclass
+class TetInfo:
+    """What a flesh tet pipeline (:func:`anatomorph.tasks.tetwild.whole_domain_tets`, the
+    template's mirrored one) returns besides ``(TV, TT)``.
+
+    Attributes
+    ----------
+    bface : (k, 3) int64, boundary faces (outward)
+    bface_tet : (k,) int64, the tet of each boundary face
+    bface_label : (k,) int64, 0 none, 1 skin, 2.. bones in the order given
+    bface_dist : (k, s) float64, face-to-surface distance for each surface
+    skin_nodes : (p,) int64, nodes of the skin-labelled faces
+    skin_face : (p,) int64, nearest skin triangle
+    skin_bary : (p, 3) float64, barycentric coordinates in it
+    skin_dist : (p,) float64
+    bone_nodes, bone_id, bone_face, bone_bary : the same for bone-labelled faces
+        (``bone_id`` is the index into ``bones``)
+    tet_min_dihedral : (t,) float64, degrees
+    report : dict, counts, quality, asymmetry, timings, settings
+    tmirror : (n,) int64 or None, node mirror map (``TV[tmirror] == TV * (1, 1, -1)``),
+        symmetric meshes only
+    tet_mirror : (t,) int64 or None, the mirror image of each tet (symmetric meshes only)
+    """
+
+    bface: np.ndarray
+    bface_tet: np.ndarray
+    bface_label: np.ndarray
+    bface_dist: np.ndarray
+    skin_nodes: np.ndarray
+    skin_face: np.ndarray
+    skin_bary: np.ndarray
+    skin_dist: np.ndarray
+    bone_nodes: np.ndarray
+    bone_id: np.ndarray
+    bone_face: np.ndarray
+    bone_bary: np.ndarray
+    tet_min_dihedral: np.ndarray
+    report: dict = field(default_factory=dict)
+    tmirror: np.ndarray | None = None
+    tet_mirror: np.ndarray | None = None
+
+
+def deformed_fibres(TV0, TV1, TT, fibre) -> np.ndarray:
+    """Rest fibre directions ``fibre (t, K, 3)`` (or ``(t, 3)``) of the tets ``TT`` at
+    the nodes ``TV0``, carried to the deformed nodes ``TV1`` by each tet's deformation
+    gradient and normalised (zero rows stay zero)."""
+    TT = np.asarray(TT, np.int64)
+    fib = np.asarray(fibre, np.float64)
+    squeeze = fib.ndim == 2
+    if squeeze:
+        fib = fib[:, None]
+    D0 = (TV0[TT[:, 1:]] - TV0[TT[:, :1]]).transpose(0, 2, 1)  # t 3 3 (columns = edges)
+    D1 = (TV1[TT[:, 1:]] - TV1[TT[:, :1]]).transpose(0, 2, 1)
+    Fg = D1 @ np.linalg.inv(D0)
+    out = np.einsum("tij,tkj->tki", Fg, fib)
+    n = np.linalg.norm(out, axis=-1, keepdims=True)
+    out = np.where(n > 1e-300, out / np.maximum(n, 1e-300), 0.0)
+    return out[:, 0] if squeeze else out
+
+
+# ------------------------------------------------------------------ files
+def vtu_bytes(TV, TT, point_data: dict, cell_data: dict) -> bytes:
+    """The tets as VTU bytes (meshio, binary, no compression for determinism)."""
+    import meshio  # imported here: only the steps that write a VTU need it
+
+    m = meshio.Mesh(np.asarray(TV, np.float64), [("tetra", np.asarray(TT, np.int64))],
+                    point_data=point_data, cell_data={k: [v] for k, v in cell_data.items()})
+    fd, path = tempfile.mkstemp(suffix=".vtu")
+    os.close(fd)
+    try:
+        meshio.write(path, m, file_format="vtu", binary=True, compression=None)
+        with open(path, "rb") as f:
+            return f.read()
+    finally:
+        os.unlink(path)
+
+
+def output_fields(TV, TT, info: TetInfo, skin_cap_face=None) -> tuple[dict, dict, dict]:
+    """(point_data, cell_data, npz arrays) of the tets for the VTU (:func:`vtu_bytes`) and
+    NPZ outputs: the layout template_tets writes and the steps that remake tets keep."""
+    lab = np.zeros(len(TV), np.int64)
+    for k in sorted(set(info.bface_label.tolist())):
+        nodes = info.bface[info.bface_label == k].ravel()
+        lab[nodes] = np.maximum(lab[nodes], k)
+    skin_bound = np.zeros(len(TV), np.int64)
+    skin_bound[info.skin_nodes] = 1
+    nbf = np.bincount(info.bface_tet, minlength=len(TT)).astype(np.int64)
+    point_data = {"surface_label": lab, "skin_bound": skin_bound}
+    cell_data = {"volume_m3": tet_volumes(TV, TT), "min_dihedral_deg": info.tet_min_dihedral,
+                 "n_boundary_faces": nbf}
+    on_cap = (np.asarray(skin_cap_face, bool)[info.skin_face] if skin_cap_face is not None
+              else np.zeros(len(info.skin_nodes), bool))
+    arrays = {"TV": TV, "TT": TT, "bface": info.bface, "bface_tet": info.bface_tet,
+              "bface_label": info.bface_label, "skin_nodes": info.skin_nodes,
+              "skin_face": info.skin_face, "skin_bary": info.skin_bary,
+              "skin_on_cap": on_cap.astype(np.int8), "bone_nodes": info.bone_nodes,
+              "bone_id": info.bone_id, "bone_face": info.bone_face, "bone_bary": info.bone_bary,
+              "tet_min_dihedral": info.tet_min_dihedral}
+    if info.tmirror is not None:
+        arrays["tmirror"] = np.asarray(info.tmirror, np.int64)
+        arrays["tet_mirror"] = np.asarray(info.tet_mirror, np.int64)
+        point_data["tmirror"] = arrays["tmirror"]
+    return point_data, cell_data, arrays
