@@ -5,7 +5,7 @@ import (tasks/steps.py); so where a file lives decides how much an edit of it th
 away. For each file given (default: one of each kind — a preview, the demo-head
 generator, a geometry primitive, the model export, a template step, the remesh), this
 lists the steps whose code hash covers it, over every step of the template, per-target,
-demo and simulation DAGs.
+demo and simulation DAGs; and per step the files, lines and folders its key hashes.
 
 Run: ``.venv/bin/python bench/cache_footprint.py [FILE ...]`` (paths relative to the
 checkout). Records bench/results/cache_footprint.json / .md (bench/harness.py). Works
@@ -24,7 +24,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 DEFAULT_FILES = ("tasks/target/surface_morph/preview.py", "tasks/heads/core.py", "tasks/geometry.py",
-                 "tasks/target/export/model.py", "tasks/template/skin/core.py", "tasks/target/remesh/core.py")
+                 "tasks/target/export/model.py", "tasks/template/skin/core.py", "tasks/target/remesh/core.py",
+                 "tasks/tetmesh.py", "tasks/tetwild.py", "tasks/template/tets/core.py")
 
 
 def all_steps(old: bool = False) -> list:
@@ -61,16 +62,19 @@ def main(argv=None) -> int:
     lines = [f"{len(steps)} steps; file -> steps an edit of it re-runs", ""]
     lines += ["| file | steps invalidated | which |", "|---|---|---|"]
     for f, names in fp.items():
-        lines.append(f"| `{f}` | {len(names)} | {', '.join(names) or '—'} |")
+        lines.append(f"| `{f}` | {len(names) if (ROOT / f).is_file() else 'absent'} | {', '.join(names) or '—'} |")
     lines.append("")
     lines.append("lines hashed per step (its folder and the project modules it imports):")
+    hashed = {}
     for s in steps:
         n = sum(len(Path(f).read_text(encoding='utf-8').splitlines()) for f in s.code if f.endswith(".py"))
-        lines.append(f"  {s.name:<24} {n:6d} lines in {len({str(Path(f).parent) for f in s.code})} folders")
+        folders = sorted({str(Path(f).resolve().parent.relative_to(ROOT)) for f in s.code})
+        hashed[s.name] = {"files": len(s.code), "lines": n, "folders": folders}
+        lines.append(f"  {s.name:<24} {n:6d} lines in {len(s.code):3d} files, {len(folders)} folders")
     text = "\n".join(lines)
     print(text)
     res = Result("cache_footprint")
-    res.figures = {"steps": len(steps), "files": fp}
+    res.figures = {"steps": len(steps), "files": fp, "hashed": hashed}
     res.text = lines
     return res.publish()
 
