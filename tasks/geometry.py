@@ -341,9 +341,9 @@ def validate_mesh(V, F, *, name: str = "", min_vertices: int = 1, min_faces: int
                         "surface mesh)")
     lo, hi = int(F.min()), int(F.max())
     if lo < 0:
-        raise MeshError(f"{pre}a face has a negative vertex index ({lo}; face index out of range)")
+        raise MeshError(f"{pre}faces hold a negative vertex index ({lo}; face index out of range)")
     if hi >= len(V):
-        raise MeshError(f"{pre}a face refers to vertex {hi} but the mesh has only {len(V)} "
+        raise MeshError(f"{pre}faces refer to vertex {hi} but the mesh has only {len(V)} "
                         "vertices (face index out of range)")
     if len(F) < min_faces:
         raise MeshError(f"{pre}mesh has only {len(F)} triangles; "

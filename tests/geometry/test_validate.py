@@ -80,7 +80,7 @@ def test_negative_index():
 def test_index_past_the_end():
     F = F4.copy()
     F[0, 0] = 4
-    assert "refers to vertex 4 but the mesh has only 4 vertices (face index out of range)" in _reason(
+    assert "faces refer to vertex 4 but the mesh has only 4 vertices (face index out of range)" in _reason(
         validate_mesh, V4, F)
 
 
