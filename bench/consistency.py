@@ -210,7 +210,7 @@ def run_target(t: dict, out: Path, vids: dict, sheet: bool) -> dict:
             shutil.copyfile(src, t["sheet"])
             # the same sheet drawn from the skins mapped back to the canonical frame (the
             # sheet's views assume canonical +X forward, +Y up, metres)
-            from anatomorph.tasks.simulation.simulate import preview
+            from anatomorph.tasks.previews import simulate as preview
             from anatomorph.tasks.simulation.simulate.task import list_presets
 
             T = np.asarray(model["T_target_to_canonical"], np.float64)

@@ -59,10 +59,12 @@ def rig_steps(store: Store, refs: Mapping[str, Ref], *, jaw_degs=JAW_DEGS,
     assemble the rig; ``targets``: only these (names of :func:`rig_plan`, in its order; a
     target sharing a solve with one left out still gets that solve); ``jobs``: solves
     run at once (worker processes; each solve uses one BLAS thread, so more jobs than
-    cores only compete). Returns the ``rig`` step's Refs plus ``"plan"`` (the targets)
-    and ``"solves"`` ({target: {"status", "seconds"}})."""
+    cores only compete). Returns the ``rig`` step's Refs plus ``"preview"`` (the
+    ``rig_preview`` step's PNG, drawn from the .glb), ``"plan"`` (the targets) and
+    ``"solves"`` ({target: {"status", "seconds"}})."""
     from anatomorph.flows.simulate import embedding, simulate_one
     from anatomorph.tasks.errors import InputError
+    from anatomorph.tasks.previews.rig import rig_preview
     from anatomorph.tasks.simulation.rig.task import rig
     from anatomorph.tasks.simulation.simulate.task import load_preset
     from anatomorph.tasks.steps import current_run
@@ -138,7 +140,8 @@ def rig_steps(store: Store, refs: Mapping[str, Ref], *, jaw_degs=JAW_DEGS,
     res = rig(neutral=neutral["skin"], skins={n: out[n]["skin"] for n in order},
               reports={n: out[n]["report"] for n in order}, order=order, targets=plan,
               to_target=sp.get("to_target"), **dict(params.get("rig", {})))
-    return dict(res, plan=plan, solves=solves)
+    pv = rig_preview(glb=res["glb"], to_target=sp.get("to_target"), **dict(params.get("rig_preview", {})))
+    return dict(res, preview=pv["preview"], plan=plan, solves=solves)
 
 
 def rig_model(store: Store, refs: Mapping[str, Ref], *, jaw_degs=JAW_DEGS,

@@ -27,13 +27,16 @@ morphed muscles (``model_muscles``), morphed skin (``surface_canonical``) and jo
 ``template_embed`` (cached per model, a few seconds).
 
 :func:`simulate_model` returns ``{"skin", "tets", "report", "preview"}`` Refs for one
-preset (``skin`` PLY in template vertex order, ``tets`` VTU, ``report`` JSON, ``preview`` PNG),
-or for ``"all"``: ``{preset: {...}, "sheet": Ref}``. :func:`export_simulation` writes
+preset (``skin`` PLY in template vertex order, ``tets`` VTU, ``report`` JSON: the
+``simulate`` step's; ``preview`` PNG: the ``simulate_preview`` step's, drawn from them),
+or for ``"all"``: ``{preset: {...}, "sheet": Ref}`` (``sheet``: the ``preset_sheet``
+step's). :func:`export_simulation` writes
 them into an output folder (``skin.ply``, ``tets.vtu``, ``report.json``,
 ``preview.png``; ``"all"``: a sub-folder per preset and ``sheet.png``).
 
 The blendshape rig (``anatomorph simulate OUT/<name> --rig``, :mod:`flows.rig`) makes one
-:func:`simulate_one` call per target, the same call a preset makes here.
+:func:`simulate_one` call per target, the same call a preset makes here (the rig draws
+no per-target preview: it publishes none).
 
 Errors the user can fix (unknown preset or muscle, activation outside [0, 1], bad
 activation file via :func:`tasks.simulation.simulate.task.load_activations_file`) raise
@@ -47,10 +50,11 @@ from typing import Any, Mapping
 from prefect import flow
 
 from anatomorph.tasks.store import Ref, Store
-from anatomorph.tasks.simulation.simulate.task import list_presets, load_preset, preset_sheet, simulate
+from anatomorph.tasks.previews.simulate import preset_sheet, simulate_preview
+from anatomorph.tasks.simulation.simulate.task import list_presets, load_preset, simulate
 from anatomorph.tasks.template.embed.task import template_embed
 
-SIMULATE_STEPS = (template_embed, simulate, preset_sheet)
+SIMULATE_STEPS = (template_embed, simulate, simulate_preview, preset_sheet)
 
 
 def embedding(refs: Mapping[str, Ref], params: Mapping[str, Mapping[str, Any]] | None = None) -> dict:
@@ -83,7 +87,10 @@ def simulate_steps(refs: Mapping[str, Ref], preset: str | None, *, activations: 
     sp = dict(params.get("simulate", {}))
 
     def one(name, acts, jaw):
-        return simulate_one(refs, emb, name, acts, jaw, params)
+        out = simulate_one(refs, emb, name, acts, jaw, params)
+        pv = simulate_preview(skin=out["skin"], rest=refs["skin"], report=out["report"],
+                              to_target=sp.get("to_target"))
+        return dict(out, preview=pv["preview"])
 
     if preset == "all":
         out = {}

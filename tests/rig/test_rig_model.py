@@ -119,7 +119,8 @@ def test_left_target_moves_the_left_brow_jaw_moves_the_chin(built):
 
 def test_second_rig_and_the_preset_reuse_every_solve(built):
     from anatomorph.flows.rig import rig_model
-    from anatomorph.flows.simulate import simulate_model
+    from anatomorph.flows.simulate import simulate_steps
+    from anatomorph.tasks.steps import run_context
 
     store, refs, outs, res, *_ = built
     lines = []
@@ -127,7 +128,12 @@ def test_second_rig_and_the_preset_reuse_every_solve(built):
     again = rig_model(store, refs, targets=TARGETS, jobs=2, say=lines.append)
     assert len(lines) == len(TARGETS)
     assert all(s["status"] in ("reused", "same solve as brow_raise") for s in again["solves"].values())
-    assert again["glb"] == res["glb"]
-    # the preset command's solve is the rig's (same cached step): resolve mode computes nothing
-    smile = simulate_model(store, refs, "smile", mode="resolve")
+    assert again["glb"] == res["glb"] and again["preview"] == res["preview"]
+    # the preset command's solve is the rig's (same cached step): of the preset's steps
+    # only its preview (which the rig does not draw; tests/simulate may have) can run
+    with run_context(store, "preset-after-rig", mode="direct") as rc:
+        smile = simulate_steps(refs, "smile")
+    assert [e.step for e in rc.events] == ["simulate", "simulate_preview"]
+    assert rc.events[0].status == "reused"
     assert smile["skin"] == _skin_of(store, refs, "smile")
+    assert store.get_bytes(smile["preview"])[:8] == b"\x89PNG\r\n\x1a\n"

@@ -197,38 +197,3 @@ def test_bad_inputs_raise():
     with pytest.raises(MeshError):
         core.solve(TV, TT, fixed_nodes=[0], jaw_nodes=[1], jaw_deg=5.0)
 
-
-def test_preset_sheet_draws_target_frame_skins_in_the_canonical_frame(tmp_path):
-    """Skins written in a target frame (rotated, x 1000, shifted) and given with their
-    ``to_target`` give the same sheet as the canonical skins (a --preset all sheet of a
-    target was drawn in the scan's pose with target units read as metres)."""
-    import io
-
-    import matplotlib.image as mpimg
-    import trimesh
-
-    from anatomorph.tasks.steps import run_context
-    from anatomorph.tasks.store import Store
-    from anatomorph.tasks.simulation.simulate.task import preset_sheet
-
-    m = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
-    V0, F = np.asarray(m.vertices), np.asarray(m.faces, np.int64)
-    V1 = V0 + np.where(V0[:, :1] > 0.05, [[0.0, 0.01, 0.0]], [[0.0, 0.0, 0.0]])
-    c, s_ = np.cos(0.7), np.sin(0.7)
-    T = np.eye(4)
-    T[:3, :3] = 1000.0 * np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-    T[:3, 3] = [5.0, -3.0, 2.0]
-    tgt = lambda X: X @ T[:3, :3].T + T[:3, 3]  # noqa: E731
-    store = Store(tmp_path / "cache")
-    with run_context(store, "sheet", mode="direct"):
-        a = preset_sheet(skins={"neutral": store.put_mesh(V0, F), "x": store.put_mesh(V1, F)},
-                         rest=store.put_mesh(V0, F), order=["neutral", "x"])["sheet"]
-        b = preset_sheet(skins={"neutral": store.put_mesh(tgt(V0), F), "x": store.put_mesh(tgt(V1), F)},
-                         rest=store.put_mesh(tgt(V0), F), order=["neutral", "x"],
-                         to_target=T.tolist())["sheet"]
-        raw = preset_sheet(skins={"neutral": store.put_mesh(tgt(V0), F), "x": store.put_mesh(tgt(V1), F)},
-                           rest=store.put_mesh(tgt(V0), F), order=["neutral", "x"])["sheet"]
-    A, B, R = (mpimg.imread(io.BytesIO(store.get_bytes(r))) for r in (a, b, raw))
-    assert A.shape == B.shape
-    assert np.abs(A - B).mean() < 1e-3
-    assert np.abs(A - R).mean() > 1e-2  # without to_target the picture differs

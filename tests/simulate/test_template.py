@@ -94,6 +94,18 @@ def test_all_converge_without_inversion(sim):
         assert rep["n_inverted"] == 0 and rep["min_J"] > 0, p
 
 
+def test_preview_is_drawn_from_the_stored_skin_and_report(sim):
+    """Each preset's ``preview`` is the ``simulate_preview`` step's picture of the stored
+    skin over the rest skin (the ``simulate`` step itself draws nothing)."""
+    from anatomorph.tasks.previews.simulate import preview_png, preview_title
+
+    store, refs, V, F, _, out, res = sim
+    assert set(res["smile"]) == {"skin", "tets", "report", "preview"}
+    Vs, Fs, _ = store.load_mesh(res["smile"]["skin"])
+    want = preview_png(Vs, Fs, V, title=preview_title(out["smile"][1]))
+    assert store.get_bytes(res["smile"]["preview"]) == want
+
+
 def test_neutral_is_rest(sim):
     _, _, V, _, _, out, _ = sim
     np.testing.assert_array_equal(out["neutral"][0], V)

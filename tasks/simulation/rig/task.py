@@ -15,10 +15,10 @@ Outputs
 ``rig_json``  JSON: per target its kind, activations, jaw angle, the target whose solve
               it shares (``same_as``), Newton iterations, residual, convergence, solve
               seconds, largest skin displacement; the file's counts.
-``preview``   PNG: front views of the neutral and of the preview targets at weight 1,
-              drawn from the glb bytes read back (``preview_targets``, default
-              :data:`PREVIEW_TARGETS`).
 ``obj/<t>``   OBJ of every target, ``obj/neutral`` the neutral (same vertex order).
+
+The rig's picture is a step of its own (``rig_preview`` in :mod:`tasks.previews.rig`),
+drawn from the ``glb`` bytes, so editing the plot re-assembles nothing.
 """
 
 from __future__ import annotations
@@ -28,16 +28,12 @@ import numpy as np
 from anatomorph.tasks.steps import step
 from anatomorph.tasks.store import Ref
 from anatomorph.tasks.errors import InputError, MeshError
-from anatomorph.tasks.simulation.rig import core, preview
-
-#: targets the preview shows when the rig has them (else the first three)
-PREVIEW_TARGETS = ("smile", "brow_raise", "jaw_open")
+from anatomorph.tasks.simulation.rig import core
 
 
 @step("rig", 1)
 def rig(ctx, neutral: Ref, skins: dict, reports: dict, *, order: list, targets: list,
-        to_target: list | None = None, normals: bool = True, preview_targets: list | None = None,
-        name: str = "skin") -> dict:
+        to_target: list | None = None, normals: bool = True, name: str = "skin") -> dict:
     """Assemble the rig (outputs in the module docstring). ``targets``: the entries of
     :func:`core.rig_targets` (name, kind, activations, jaw_deg, same_as) for the names in
     ``order``."""
@@ -67,27 +63,17 @@ def rig(ctx, neutral: Ref, skins: dict, reports: dict, *, order: list, targets: 
         uv = np.stack([fields["u"], fields["v"]], 1)
     try:
         glb = core.glb_bytes(V0, F, shapes, normals=normals, uv=uv, name=name)
-        back = core.read_glb(glb)
     except MeshError as e:
         raise InputError("rig", str(e)) from e
-    # the preview from the file's own bytes, drawn in the canonical frame
-    inv = None if to_target is None else np.linalg.inv(np.asarray(to_target, np.float64))
-    pick = [n for n in (preview_targets or PREVIEW_TARGETS) if n in back["targets"]]
-    pick = pick or back["names"][:3]
-    base = back["V"]
-    png = preview.preview_png(core.to_frame(base, inv), back["F"],
-                              [(n, core.to_frame(base + back["targets"][n], inv)) for n in pick],
-                              title=f"rig.glb: {len(back['names'])} morph targets")
     solve_s = [r["solve_seconds"] for r in rows if r["same_as"] is None and r["solve_seconds"]]
     info = {"file": "rig.glb", "n_vertices": int(len(V0)), "n_faces": int(len(F)),
             "n_targets": len(order), "n_solves": sum(r["same_as"] is None for r in rows),
             "normals": bool(normals), "uv": uv is not None,
             "frame": "target" if to_target is not None else "canonical, metres",
             "glb_bytes": len(glb), "solve_seconds_total": round(float(sum(solve_s)), 3),
-            "preview_targets": pick, "targets": rows}
+            "targets": rows}
     ctx.log(f"{len(order)} targets, {len(glb) / 1e6:.1f} MB")
     out = {"glb": ctx.store.put_bytes(glb, "file", ".glb"), "rig_json": ctx.store.put_json(info),
-           "preview": ctx.store.put_bytes(png, "image", ".png"),
            "obj/neutral": ctx.store.put_bytes(core.obj_bytes(V0, F, comment="neutral"), "file", ".obj")}
     for n, V in shapes:
         out[f"obj/{n}"] = ctx.store.put_bytes(core.obj_bytes(V, F, comment=n), "file", ".obj")

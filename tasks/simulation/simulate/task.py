@@ -1,6 +1,8 @@
-"""Cached ``simulate`` and ``preset_sheet`` steps: quasistatic muscle-driven
-flesh (see :mod:`tasks.simulation.simulate.core`), the deformed skin in template vertex order, the
-deformed tets, a report and previews; presets are data in ``templates/presets/``.
+"""Cached ``simulate`` step: quasistatic muscle-driven flesh (see
+:mod:`tasks.simulation.simulate.core`), the deformed skin in template vertex order, the
+deformed tets and a report; presets are data in ``templates/presets/``. Its pictures are
+steps of their own (:mod:`tasks.previews.simulate`: ``simulate_preview``,
+``preset_sheet``), drawn from these outputs, so editing a plot re-runs no solve.
 
 ``simulate`` outputs
 --------------------
@@ -13,7 +15,6 @@ deformed tets, a report and previews; presets are data in ``templates/presets/``
               ``J`` (volume ratio); ``dirichlet`` 1 includes the origin anchors.
 ``report``    JSON: activations per muscle, jaw angle, Newton iterations per load step,
               relative residual and tolerance, iteration cap, inverted tets, timings.
-``preview``   PNG: front and side views coloured by displacement.
 
 Output frame: canonical metres, unless ``to_target`` (a 4x4 similarity, canonical ->
 target frame and units) is given.
@@ -31,7 +32,7 @@ from anatomorph.templates import template_file
 from anatomorph.tasks.steps import step
 from anatomorph.tasks.store import Ref
 from anatomorph.tasks.errors import InputError, MeshError
-from anatomorph.tasks.simulation.simulate import core, preview
+from anatomorph.tasks.simulation.simulate import core
 from anatomorph.tasks.geometry import apply_transform
 
 PRESETS_DIR = template_file("presets")
@@ -297,9 +298,6 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
         "skin_max_displacement_mm": float(disp_mm.max()),
         "frame": "target" if to_target is not None else "canonical, metres",
     })
-    png = preview.preview_png(Vd, F, V, title=f"{label or 'simulation'}: max skin displacement "
-                              f"{disp_mm.max():.1f} mm, {rep['newton_iterations']} Newton its, "
-                              f"rel residual {rep['rel_residual']:.1e}")
     rep["seconds"]["step_total"] = round(time.perf_counter() - t0, 3)
     rep["seconds"]["solve_and_load"] = round(t_solve, 3)
     ctx.log(f"{label}: {rep['newton_iterations']} Newton iterations, rel residual "
@@ -307,21 +305,4 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
             f"{disp_mm.max():.1f} mm, {rep['seconds']['total']:.1f} s")
     return {"skin": ctx.store.put_mesh(Vo, F, disp_mm=disp_mm),
             "tets": ctx.store.put_bytes(vtu_bytes(Xo, TT, pd, cd), "file", ".vtu"),
-            "report": ctx.store.put_json(rep),
-            "preview": ctx.store.put_bytes(png, "image", ".png")}
-
-
-@step("preset_sheet", 1)
-def preset_sheet(ctx, skins: dict, rest: Ref, *, order: list | None = None, title: str = "",
-                 to_target: list | None = None) -> dict:
-    """One PNG with every preset's skin (front and side), ``skins`` = {preset: skin Ref}
-    (same frame as ``rest``). ``to_target``: the canonical -> target similarity the skins
-    were written with; they are drawn back in the canonical frame (front view along -X,
-    millimetres of the template-size head), as the single-preset previews are."""
-    back = None if to_target is None else np.linalg.inv(np.asarray(to_target, np.float64))
-    V0, F, _ = ctx.store.load_mesh(rest)
-    V0 = _apply(back, V0)
-    names = list(order or sorted(skins))
-    results = [(n, _apply(back, ctx.store.load_mesh(skins[n])[0])) for n in names if n in skins]
-    png = preview.sheet_png(results, F, V0, title=title)
-    return {"sheet": ctx.store.put_bytes(png, "image", ".png")}
+            "report": ctx.store.put_json(rep)}

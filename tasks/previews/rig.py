@@ -1,7 +1,8 @@
-"""The rig's preview PNG: front views of the neutral mesh and of a few targets at weight
-1, rendered by the shared numpy renderer (:mod:`tasks.faceprior.render`), the skin
-tinted by the displacement magnitude. The task draws what it reads back from the
-written .glb, so the picture shows the file's shapes, not the solver's arrays."""
+"""The rig's preview PNG (``rig_preview``): front views of the neutral mesh and of a few
+targets at weight 1, rendered by the shared numpy renderer (:mod:`tasks.faceprior.render`),
+the skin tinted by the displacement magnitude. The step draws what it reads back from the
+``rig`` step's .glb bytes, so the picture shows the file's shapes, not the solver's
+arrays; it is a step of its own, so editing the plot re-assembles no rig."""
 
 from __future__ import annotations
 
@@ -9,6 +10,14 @@ import io
 from typing import Sequence
 
 import numpy as np
+
+from anatomorph.tasks.errors import InputError, MeshError
+from anatomorph.tasks.simulation.rig import core
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
+
+#: targets the preview shows when the rig has them (else the first three)
+PREVIEW_TARGETS = ("smile", "brow_raise", "jaw_open")
 
 
 def _panel(V, F, view, disp_mm, vmax):
@@ -66,3 +75,24 @@ def preview_png(V0: np.ndarray, F: np.ndarray, shapes: Sequence[tuple[str, np.nd
     fig.savefig(buf, format="png", dpi=dpi, metadata={"Software": None}, bbox_inches="tight")
     plt.close(fig)
     return buf.getvalue()
+
+
+@step("rig_preview", 1)
+def rig_preview(ctx, glb: Ref, *, to_target: list | None = None,
+                preview_targets: list | None = None) -> dict:
+    """Front views of the neutral and of ``preview_targets`` (default
+    :data:`PREVIEW_TARGETS`; those the rig has, else its first three) at weight 1, from
+    the ``rig`` step's ``glb`` read back, drawn in the canonical frame (``to_target``: the
+    canonical -> target similarity the rig was written with)."""
+    try:
+        back = core.read_glb(ctx.store.get_bytes(glb))
+    except MeshError as e:
+        raise InputError(f"rig {glb}", str(e)) from e
+    inv = None if to_target is None else np.linalg.inv(np.asarray(to_target, np.float64))
+    pick = [n for n in (preview_targets or PREVIEW_TARGETS) if n in back["targets"]]
+    pick = pick or back["names"][:3]
+    base = back["V"]
+    png = preview_png(core.to_frame(base, inv), back["F"],
+                      [(n, core.to_frame(base + back["targets"][n], inv)) for n in pick],
+                      title=f"rig.glb: {len(back['names'])} morph targets")
+    return {"preview": ctx.store.put_bytes(png, "image", ".png")}

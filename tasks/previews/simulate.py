@@ -1,12 +1,22 @@
 """Preview PNGs of simulated skins (matplotlib Agg, painter's algorithm): front and side
-of one result, and the sheet of all presets (like the paper's Fig. 1). Colour: the skin
-displacement magnitude (mm) over grey shading."""
+of one result (``simulate_preview``), and the sheet of all presets (``preset_sheet``,
+like the paper's Fig. 1). Colour: the skin displacement magnitude (mm) over grey shading.
+
+Both are cached steps of their own, drawn from the ``simulate`` step's stored outputs:
+``simulate`` imports no drawing code, so editing a plot here re-runs only preview steps,
+never a solve. Skins written in a target's frame (``to_target``) are drawn back in the
+canonical frame (front view along -X, millimetres of the template-size head).
+"""
 
 from __future__ import annotations
 
 import io
 
 import numpy as np
+
+from anatomorph.tasks.geometry import apply_transform
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
 
 
 def _draw(ax, V, F, disp_mm, view, vmax, cmap):
@@ -86,3 +96,48 @@ def sheet_png(results, F, V0, *, title="", dpi=80) -> bytes:
     fig.colorbar(sm, ax=axes, shrink=0.5, label="skin displacement (mm)")
     fig.suptitle(title)
     return _png(fig, dpi)
+
+
+def _back(to_target):
+    """The target -> canonical map of ``to_target`` (None: the identity, as None)."""
+    return None if to_target is None else np.linalg.inv(np.asarray(to_target, np.float64))
+
+
+def _to(T, X):
+    return X if T is None else apply_transform(T, X)
+
+
+def preview_title(rep: dict) -> str:
+    """The title of one result's preview from its ``simulate`` report."""
+    return (f"{rep.get('label') or 'simulation'}: max skin displacement "
+            f"{rep['skin_max_displacement_mm']:.1f} mm, {rep['newton_iterations']} Newton its, "
+            f"rel residual {rep['rel_residual']:.1e}")
+
+
+@step("simulate_preview", 1)
+def simulate_preview(ctx, skin: Ref, rest: Ref, report: Ref, *,
+                     to_target: list | None = None) -> dict:
+    """Front and side views of one ``simulate`` result: ``skin`` its deformed skin (written
+    with ``to_target``, the canonical -> target similarity, or canonical), ``rest`` the
+    rest skin the step was given (its ``skin`` input, canonical frame), ``report`` its
+    report (label, largest displacement, Newton iterations, residual: the title)."""
+    V, F, _ = ctx.store.load_mesh(skin)
+    V0, _, _ = ctx.store.load_mesh(rest)
+    png = preview_png(_to(_back(to_target), V), F, V0, title=preview_title(ctx.store.load_json(report)))
+    return {"preview": ctx.store.put_bytes(png, "image", ".png")}
+
+
+@step("preset_sheet", 1)
+def preset_sheet(ctx, skins: dict, rest: Ref, *, order: list | None = None, title: str = "",
+                 to_target: list | None = None) -> dict:
+    """One PNG with every preset's skin (front and side), ``skins`` = {preset: skin Ref}
+    (same frame as ``rest``). ``to_target``: the canonical -> target similarity the skins
+    were written with; they are drawn back in the canonical frame (front view along -X,
+    millimetres of the template-size head), as the single-preset previews are."""
+    back = _back(to_target)
+    V0, F, _ = ctx.store.load_mesh(rest)
+    V0 = _to(back, V0)
+    names = list(order or sorted(skins))
+    results = [(n, _to(back, ctx.store.load_mesh(skins[n])[0])) for n in names if n in skins]
+    png = sheet_png(results, F, V0, title=title)
+    return {"sheet": ctx.store.put_bytes(png, "image", ".png")}
