@@ -80,10 +80,9 @@ def main(argv=None) -> int:
     heads = make_heads(tmp, a.seed, 1 + a.batch)
     from _common import surface_template
 
-    T, _ = surface_template(store)
-    sa = store.load_arrays(T["surface_system"])
-    fact = float(np.asarray(sa["factorize_s"]).reshape(-1)[0])
-    prep = float(np.asarray(sa["prepare_s"]).reshape(-1)[0])
+    surface_template(store)  # resolved (computed if missing) before the timed runs
+    # the system's build time: its step record (the stored system holds no timings)
+    fact = float(build_s.get("template_surface_system", float("nan")))
     rows = []
 
     def run(label, scan, slot, edits=None):
@@ -120,7 +119,7 @@ def main(argv=None) -> int:
     per = np.mean([r[1] for r in batch])
     print(f"\ntemplate (built once, recorded seconds): " + ", ".join(f"{k} {v:.0f} s" for k, v in build_s.items())
           + f"; total {sum(build_s.values()):.0f} s (the template steps the surface morph needs)")
-    print(f"surface-Poisson factorization (template_surface_system): {fact:.2f} s + constraint setup {prep:.2f} s;"
+    print(f"surface-Poisson system (template_surface_system, constraints + factorization): {fact:.2f} s;"
           f" in every target's run the template steps are reused hits ({np.mean([r[6] for r in batch]) * 1e3:.0f} ms "
           f"together per target)")
     print(f"batch of {a.batch}: {sum(r[1] for r in batch):.1f} s, {per:.1f} s per target "
@@ -129,7 +128,7 @@ def main(argv=None) -> int:
     res.figures = {"runs": [{"run": label, "wall_s": round(dt, 2), "ran": ran, "reused": reused,
                              "template_ran": tran, "template_reused": treused, "template_s": tsec}
                             for label, dt, ran, reused, tran, treused, tsec in rows],
-                   "template_build_s": build_s, "surface_factorize_s": fact, "surface_prepare_s": prep,
+                   "template_build_s": build_s, "surface_system_s": fact,
                    "batch_s_per_target": float(per)}
     return res.publish()
 

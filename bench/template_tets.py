@@ -47,7 +47,6 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cache", default="/tmp/tpl/cache")
     ap.add_argument("--runs", default="16:4e-3:10,10:2e-3:40,7:2e-3:40")
-    ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default="")
     ap.add_argument("--symmetric", default="auto",
                     help="auto (default: half + mirror, the template is exactly symmetric), "
@@ -79,7 +78,7 @@ def main(argv=None) -> int:
         e, eps, it = float(e), float(eps), int(it)
         t0, c0 = time.perf_counter(), time.process_time()
         TV, TT, info = core.flesh_tets((V, F), [(CV, CF), (JV, JF)], edge_length_rel=e * 1e-3 / diag,
-                                       epsilon_rel=eps, num_opt_iter=it, num_threads=a.threads,
+                                       epsilon_rel=eps, num_opt_iter=it,
                                        symmetric=sym)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         r = info.report
@@ -89,7 +88,7 @@ def main(argv=None) -> int:
                "tets": q["n_tets"], "nodes": q["n_nodes"], "inverted": q["n_inverted"],
                "min_dihedral": q["min_dihedral_deg"], "peeled": r["counts"]["slivers_peeled"],
                "volume_rel_err": q["volume"] / flesh - 1, "unlabelled_faces": by["0"],
-               "faces_by_label": by, "asymmetry": r["asymmetry"], "seconds": r["seconds"],
+               "faces_by_label": by, "asymmetry": r["asymmetry"], "seconds": info.seconds,
                "symmetric": info.tmirror is not None, "symmetry": r.get("symmetry")}
         rows.append(row)
         am = r["asymmetry"]["all_nodes"]

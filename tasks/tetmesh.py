@@ -369,10 +369,12 @@ class TetInfo:
     bone_nodes, bone_id, bone_face, bone_bary : the same for bone-labelled faces
         (``bone_id`` is the index into ``bones``)
     tet_min_dihedral : (t,) float64, degrees
-    report : dict, counts, quality, asymmetry, timings, settings
+    report : dict, counts, quality, asymmetry, settings (no timings: the same inputs
+        give the same report)
     tmirror : (n,) int64 or None, node mirror map (``TV[tmirror] == TV * (1, 1, -1)``),
         symmetric meshes only
     tet_mirror : (t,) int64 or None, the mirror image of each tet (symmetric meshes only)
+    seconds : dict, wall-clock seconds per stage and ``total`` (for logs, not the report)
     """
 
     bface: np.ndarray
@@ -391,6 +393,7 @@ class TetInfo:
     report: dict = field(default_factory=dict)
     tmirror: np.ndarray | None = None
     tet_mirror: np.ndarray | None = None
+    seconds: dict = field(default_factory=dict)
 
 
 def deformed_fibres(TV0, TV1, TT, fibre) -> np.ndarray:

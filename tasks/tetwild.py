@@ -9,7 +9,9 @@ Whole domain (:func:`whole_domain_tets`)
 1. One combined input surface: the skin as given (outward) plus every bone with its
    faces reversed, so that all normals point into the flesh (winding number 1 in the
    flesh, 0 elsewhere).
-2. fTetWild with an absolute ideal edge length and an envelope; the tets are filtered
+2. fTetWild (:func:`anatomorph.tasks.ftetwild.tetrahedralize`: seeded, one thread, so the
+   same input gives the same tets) with an absolute ideal edge length and an envelope;
+   the tets are filtered
    again by the per-surface fast winding numbers at their centroids (inside the skin and
    outside each bone).
 3. Every tet oriented positively; degenerate tets dropped; boundary slivers peeled.
@@ -27,6 +29,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from anatomorph.tasks import ftetwild
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.geometry import validate_mesh, winding_number as winding
 from anatomorph.tasks.tetmesh import (LABEL_SKIN, MIRROR_Z, TetInfo, bind_points, boundary_faces,
@@ -44,33 +47,6 @@ def checked_surfaces(skin, bones):
                     for i, b in enumerate(bones)]
 
 
-def _tetwild(AV, AF, *, edge_abs, epsilon, stop_energy, num_opt_iter, simplify, coarsen,
-             num_threads, loglevel):
-    import pytetwild
-
-    # fTetWild writes __tracked_surface.stl into the working directory: run it in a
-    # temporary one (process-wide chdir, restored at once)
-    import os
-    import tempfile
-
-    cwd = os.getcwd()
-    with tempfile.TemporaryDirectory(prefix="anatomorph-tetwild-") as tmp:
-        os.chdir(tmp)
-        try:
-            TV, TT = pytetwild.tetrahedralize(
-                np.ascontiguousarray(AV, np.float64), np.ascontiguousarray(AF, np.int32),
-                edge_length_abs=edge_abs, epsilon=epsilon, stop_energy=stop_energy,
-                num_opt_iter=num_opt_iter, simplify=simplify, coarsen=coarsen,
-                num_threads=num_threads, loglevel=loglevel, quiet=loglevel >= 6)
-        finally:
-            os.chdir(cwd)
-    TV = np.asarray(TV, np.float64)
-    TT = np.asarray(TT, np.int64)
-    if len(TT) == 0:
-        raise MeshError("fTetWild produced no tets (is the skin closed and the bones inside it?)")
-    return TV, TT
-
-
 def compact_nodes(TV, TT):
     """``(TV, TT, used)``: the nodes no tet uses dropped (``used`` (n,) bool), the tets
     renumbered; node order kept."""
@@ -81,19 +57,26 @@ def compact_nodes(TV, TT):
 
 
 def _settings(edge_length_rel, edge_abs, epsilon_rel, diag, stop_energy, num_opt_iter,
-              simplify, coarsen, min_dihedral_deg, tol):
-    return {"edge_length_rel": edge_length_rel, "edge_length_m": edge_abs,
-            "epsilon_rel": epsilon_rel, "epsilon_m": epsilon_rel * diag,
-            "stop_energy": stop_energy, "num_opt_iter": num_opt_iter,
-            "simplify": simplify, "coarsen": coarsen,
-            "min_dihedral_deg": min_dihedral_deg, "label_tol_m": tol,
-            "bbox_diag_m": diag}
+              simplify, coarsen, min_dihedral_deg, tol, run=None):
+    out = {"edge_length_rel": edge_length_rel, "edge_length_m": edge_abs,
+           "epsilon_rel": epsilon_rel, "epsilon_m": epsilon_rel * diag,
+           "stop_energy": stop_energy, "num_opt_iter": num_opt_iter,
+           "simplify": simplify, "coarsen": coarsen,
+           "min_dihedral_deg": min_dihedral_deg, "label_tol_m": tol,
+           "bbox_diag_m": diag}
+    if run is not None:
+        # whether fTetWild's insertion order was seeded (else its tets vary run to run)
+        out["tetwild"] = {"seeded": run.seeded, "num_threads": run.num_threads,
+                          "reason": run.reason}
+    return out
 
 
 def finish_tets(TV, TT, SV, SF, B, BFc, btet, label, D, skin_nodes, s_face, s_bary, s_dist,
             bn, bid, bfc, bbar, *, q_before, counts, seconds, settings, mirror_size, t0,
             symmetry=None, tmirror=None, tet_mirror=None):
-    """Quality, asymmetry, report and :class:`TetInfo` (shared by both pipelines)."""
+    """Quality, asymmetry, report and :class:`TetInfo` (shared by both pipelines). The
+    timings go to ``TetInfo.seconds``, not into the report: the same input gives the same
+    report."""
     cat = lambda xs, shape: np.concatenate(xs) if xs else np.zeros(shape)  # noqa: E731
     q = quality(TV, TT)
     mind = dihedral_angles(TV, TT).min(1)
@@ -123,7 +106,6 @@ def finish_tets(TV, TT, SV, SF, B, BFc, btet, label, D, skin_nodes, s_face, s_ba
         "skin_binding_dist_m": {"max": float(s_dist.max()) if len(s_dist) else 0.0,
                                 "median": float(np.median(s_dist)) if len(s_dist) else 0.0},
         "asymmetry": asym,
-        "seconds": seconds,
     }
     if symmetry is not None:
         report["symmetry"] = symmetry
@@ -131,7 +113,8 @@ def finish_tets(TV, TT, SV, SF, B, BFc, btet, label, D, skin_nodes, s_face, s_ba
                    skin_nodes=skin_nodes, skin_face=s_face, skin_bary=s_bary, skin_dist=s_dist,
                    bone_nodes=cat(bn, (0,)).astype(np.int64), bone_id=cat(bid, (0,)).astype(np.int64),
                    bone_face=cat(bfc, (0,)).astype(np.int64), bone_bary=cat(bbar, (0, 3)),
-                   tet_min_dihedral=mind, report=report, tmirror=tmirror, tet_mirror=tet_mirror)
+                   tet_min_dihedral=mind, report=report, tmirror=tmirror, tet_mirror=tet_mirror,
+                   seconds=seconds)
     return TV, TT, info
 
 
@@ -146,7 +129,6 @@ class FleshTetsOptions:
     num_opt_iter: int = 80
     simplify: bool = True
     coarsen: bool = False
-    num_threads: int = 0
     min_dihedral_deg: float = 5.0
     peel_passes: int = 5
     label_tol_rel: float | None = None
@@ -165,17 +147,19 @@ class FleshTetsOptions:
                 else 2.0 * self.epsilon_rel + 0.05 * self.edge_length_rel) * diag
 
     def tetwild(self, AV, AF, *, edge_abs, epsilon):
-        """:func:`_tetwild` with these settings."""
-        return _tetwild(AV, AF, edge_abs=edge_abs, epsilon=epsilon,
-                        stop_energy=self.stop_energy, num_opt_iter=self.num_opt_iter,
-                        simplify=self.simplify, coarsen=self.coarsen,
-                        num_threads=self.num_threads, loglevel=self.loglevel)
+        """:func:`anatomorph.tasks.ftetwild.tetrahedralize` with these settings:
+        ``(TV, TT, run)``."""
+        return ftetwild.tetrahedralize(AV, AF, edge_abs=edge_abs, epsilon=epsilon,
+                                       stop_energy=self.stop_energy,
+                                       num_opt_iter=self.num_opt_iter, simplify=self.simplify,
+                                       coarsen=self.coarsen, loglevel=self.loglevel)
 
-    def settings(self, edge_abs, diag, tol) -> dict:
-        """The report's settings (:func:`_settings`)."""
+    def settings(self, edge_abs, diag, tol, run=None) -> dict:
+        """The report's settings (:func:`_settings`); ``run`` the fTetWild run's
+        :class:`anatomorph.tasks.ftetwild.TetwildRun`."""
         return _settings(self.edge_length_rel, edge_abs, self.epsilon_rel, diag,
                          self.stop_energy, self.num_opt_iter, self.simplify, self.coarsen,
-                         self.min_dihedral_deg, tol)
+                         self.min_dihedral_deg, tol, run)
 
 
 def _combined_surface(SV, SF, B):
@@ -243,7 +227,7 @@ def whole_domain_tets(SV, SF, B, opt: FleshTetsOptions, t0: float):
     AV, AF = _combined_surface(SV, SF, B)
     diag = float(np.linalg.norm(AV.max(0) - AV.min(0)))
     edge_abs = opt.edge_length_rel * diag
-    TV, TT = opt.tetwild(AV, AF, edge_abs=edge_abs, epsilon=opt.epsilon_rel)
+    TV, TT, run = opt.tetwild(AV, AF, edge_abs=edge_abs, epsilon=opt.epsilon_rel)
     t_tetwild = time.perf_counter() - t0
     TV, TT, counts, q_before = _filter_orient_peel(TV, TT, SV, SF, B, edge_abs=edge_abs, opt=opt)
     t_clean = time.perf_counter() - t0 - t_tetwild
@@ -254,5 +238,5 @@ def whole_domain_tets(SV, SF, B, opt: FleshTetsOptions, t0: float):
     t_label = time.perf_counter() - t0 - t_tetwild - t_clean
     seconds = {"tetwild": t_tetwild, "filter_orient_peel": t_clean, "label_bind": t_label}
     return finish_tets(TV, TT, SV, SF, B, *bound, q_before=q_before, counts=counts, seconds=seconds,
-                   settings=opt.settings(edge_abs, diag, tol), mirror_size=opt.mirror_size,
+                   settings=opt.settings(edge_abs, diag, tol, run), mirror_size=opt.mirror_size,
                    t0=t0)

@@ -25,7 +25,7 @@ def shell():
     so = (np.asarray(o.vertices, np.float64), np.asarray(o.faces, np.int64))
     si = (np.asarray(i.vertices, np.float64), np.asarray(i.faces, np.int64))
     TV, TT, info = core.flesh_tets(so, [si], edge_length_rel=0.15, epsilon_rel=3e-3,
-                                   num_opt_iter=20, num_threads=2)
+                                   num_opt_iter=20)
     return so, si, TV, TT, info
 
 
@@ -235,7 +235,7 @@ def sym_shell():
     so = _symmetric_sphere(3, R_OUT)
     si = _symmetric_sphere(2, R_IN)
     TV, TT, info = core.flesh_tets(so, [si], edge_length_rel=0.15, epsilon_rel=3e-3,
-                                   num_opt_iter=20, num_threads=2, symmetric=True)
+                                   num_opt_iter=20, symmetric=True)
     return so, si, TV, TT, info
 
 
@@ -289,6 +289,6 @@ def test_symmetric_needs_symmetric_input():
         core.flesh_tets((W, F), [], symmetric=True)
     # "auto" meshes the whole domain instead, and says why
     TV, TT, info = core.flesh_tets((W, F), [], edge_length_rel=0.3, epsilon_rel=3e-3,
-                                   num_opt_iter=5, num_threads=2, symmetric="auto")
+                                   num_opt_iter=5, symmetric="auto")
     assert info.tmirror is None and len(TT) > 0
     assert "not exactly" in info.report["symmetry"]["reason"]

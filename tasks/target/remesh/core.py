@@ -288,8 +288,7 @@ def _retetrahedralize(op: _Opening, S: _Closed, opt: RemeshOptions):
             SV, SF, B = tetwild.checked_surfaces(outer, [(S.CV, S.CF), (op.JVo, S.JF)])
             tw = tetwild.FleshTetsOptions(edge_length_rel=opt.edge_length_m / diag, epsilon_rel=eps,
                                           stop_energy=opt.stop_energy, num_opt_iter=opt.num_opt_iter,
-                                          min_dihedral_deg=opt.min_dihedral_deg,
-                                          num_threads=opt.num_threads)
+                                          min_dihedral_deg=opt.min_dihedral_deg)
             NV, NT, info = tetwild.whole_domain_tets(SV, SF, B, tw, t0)
             break
         except MeshError:

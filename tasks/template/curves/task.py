@@ -49,5 +49,5 @@ def template_curves(ctx, skin: Ref, landmarks: Ref, parts: Ref, mirror: Ref) -> 
         "curves": ctx.store.put_json({"frame": "canonical (template), metres", "curves": C}),
         "image": ctx.store.put_json(image),
         "image_system": ctx.store.put_arrays(**system.to_arrays()),
-        "report": ctx.store.put_json({"curves": rep, "seconds": round(dt, 3)}),
+        "report": ctx.store.put_json({"curves": rep}),
     }

@@ -35,7 +35,8 @@ SKIN_LABEL = 1
 
 def embed_all(TV, TT, bface, bface_label, muscles, skin_V, skin_F, *, spacing_mm, max_per_tet,
               tmirror=None, tet_mirror=None):
-    """(arrays, report) of the step (shared with tests and benches). ``tmirror`` /
+    """(arrays, report) of the step (shared with tests and benches; ``report["seconds"]``
+    the wall-clock timings, which the step logs and does not store). ``tmirror`` /
     ``tet_mirror`` (template_tets, symmetric tets): make the embedding and the skin
     binding exactly mirror symmetric."""
     t0 = time.perf_counter()
@@ -91,6 +92,8 @@ def template_embed(ctx, tets_npz: Ref, muscles: Ref, skin: Ref, *,
                                    tet_mirror=A["tet_mirror"] if "tet_mirror" in A else None)
     except MeshError as e:
         raise InputError(f"template tets {tets_npz}", str(e)) from e
+    seconds = report.pop("seconds")   # timings are logged, never stored: same inputs, same bytes
     ctx.log(f"{report['tets_with_muscle']}/{report['n_tets']} tets hold muscle; "
-            f"{len(report['muscles_without_tets'])} muscles without tets")
+            f"{len(report['muscles_without_tets'])} muscles without tets; embed "
+            f"{seconds['embed']:.1f} s, bind {seconds['bind']:.1f} s")
     return {"embed": ctx.store.put_arrays(**arrays), "report": ctx.store.put_json(report)}

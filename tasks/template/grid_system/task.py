@@ -12,7 +12,8 @@ Outputs
     the right-hand-side matrices, exterior ring, the matrix and its LU factors for
     ``splu``), restored by ``GridSystem.from_arrays`` without refactorizing.
 ``report``
-    JSON: grid shape, unknowns, crossings, factor size, seconds.
+    JSON: grid shape, unknowns, crossings, factor size (the build time is logged, not
+    stored: the same inputs give the same bytes).
 """
 
 from __future__ import annotations
@@ -54,8 +55,7 @@ def template_grid_system(ctx, skin: Ref, *, spacing_mm: float = DEFAULT_SPACING_
               "shape": [int(x) for x in S.shape], "unknowns": int(S.n_inside),
               "unknowns_outside_skin": int(S.n_exterior), "ring_nodes": int(S.n_ring),
               "values": int(S.n_values), "crossings": int(S.n_crossings),
-              "factor_nnz": int(S.solver.factor_nnz), "factor_mb": S.solver.factor_bytes / 1e6,
-              "build_seconds": round(t_build, 2)}
+              "factor_nnz": int(S.solver.factor_nnz), "factor_mb": S.solver.factor_bytes / 1e6}
     ctx.log(f"grid {tuple(report['shape'])}, {S.n_inside} unknowns ({S.n_exterior} outside the "
             f"skin), factor {report['factor_mb']:.0f} MB, {t_build:.1f} s")
     return {"system": ctx.store.put_arrays(**S.to_arrays()), "report": ctx.store.put_json(report)}

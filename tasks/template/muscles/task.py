@@ -28,7 +28,8 @@ def _landmarks(obj) -> dict:
 
 def build(table, skin_V, skin_F, cranium, jaw, landmarks, *, hm08_vid=None, n_samples=2000,
           res=(24, 6, 3)):
-    """Muscles, surfaces, bone landmarks and report (shared by the step and the preview);
+    """Muscles, surfaces, bone landmarks and report (shared by the step and the preview;
+    the report's ``build_seconds`` / ``total_seconds`` are logged by the step, not stored);
     ``hm08_vid`` (the skin's field) adds the :data:`ANATOMICAL_HM08` points."""
     t0 = time.perf_counter()
     landmarks = {**core.landmark_points(landmarks), **anatomical_points(skin_V, hm08_vid)}
@@ -92,7 +93,9 @@ def template_muscles(ctx, skin: Ref, landmarks: Ref, cranium: Ref, jaw: Ref, *,
     for m in ms:
         SV, SF = core.surface_mesh(m, res)
         arrays[f"{m.name}_V"], arrays[f"{m.name}_F"] = SV, SF
-    ctx.log(f"{len(ms)} muscles in {report['build_seconds']} s, symmetry error "
+    seconds = {k: report.pop(k) for k in ("build_seconds", "total_seconds")}  # logged only
+    ctx.log(f"{len(ms)} muscles in {seconds['build_seconds']} s ({seconds['total_seconds']} s "
+            f"with the inside check), symmetry error "
             f"{report['symmetry_error_m']:.3g} m, min inside {report['min_inside_samples']:.3f}")
     return {
         "muscles": ctx.store.put_json({"frame": "canonical, metres", "table": table.get("about", ""),

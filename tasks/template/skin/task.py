@@ -30,8 +30,9 @@ def load_hm08(tree):
     return base, mirror, side
 
 
-def report_of(T: core.TemplateSkin, seconds: float | None = None) -> dict:
-    """Counts, symmetry errors, boundary loops and contact figures of a TemplateSkin."""
+def report_of(T: core.TemplateSkin) -> dict:
+    """Counts, symmetry errors, boundary loops and contact figures of a TemplateSkin (no
+    timings: the step logs them)."""
     parts = {}
     for k, p in T.parts.items():
         if k in ("eye_l", "eye_r"):
@@ -58,7 +59,6 @@ def report_of(T: core.TemplateSkin, seconds: float | None = None) -> dict:
                                     "max": float(shift.max())},
         },
         "parts": parts,
-        "seconds": seconds,
     }
 
 
@@ -88,5 +88,5 @@ def template_skin(ctx, sources: Ref, *, refine: int = 1) -> dict:
         "mirror": ctx.store.put_arrays(mirror=T.mirror, face_mirror=T.face_mirror,
                                        n_open=np.int64(T.n_open), m_open=np.int64(T.m_open)),
         "landmarks": ctx.store.put_json({"frame": "canonical, metres", "landmarks": lms}),
-        "report": ctx.store.put_json(report_of(T, round(dt, 3))),
+        "report": ctx.store.put_json(report_of(T)),
     }

@@ -48,11 +48,10 @@ def template_surface_system(ctx, skin: Ref, curves: Ref, parts: Ref | None = Non
         raise InputError("template curves", str(exc)) from None
     dt = time.perf_counter() - t1
     ctx.log(f"{len(cons.names)} curves, {len(cons.crossings.edges)} crossings, "
-            f"{len(cons.dvert)} curve vertices; factorised in {dt:.2f} s")
+            f"{len(cons.dvert)} curve vertices; prepared in {t1 - t0:.2f} s, "
+            f"factorised in {dt:.2f} s")
     arrays = dict(system.to_arrays())
     arrays.update(cons.to_arrays())
     arrays["outer"] = outer.astype(np.int64)
     arrays["check"] = check.astype(np.int64)
-    arrays["factorize_s"] = np.float64(dt)
-    arrays["prepare_s"] = np.float64(t1 - t0)
     return {"system": ctx.store.put_arrays(**arrays)}

@@ -17,7 +17,8 @@ the morphed flesh with it too); the tet measures are in :mod:`anatomorph.tasks.t
    faces reversed, so that all normals point into the flesh; the generalized winding
    number of that surface is 1 in the flesh and 0 elsewhere (inside the bones, in the
    cavities, outside the head).
-2. fTetWild (``pytetwild.tetrahedralize``) with an absolute ideal edge length and an
+2. fTetWild (:func:`anatomorph.tasks.ftetwild.tetrahedralize`: seeded, one thread, so
+   the same input gives the same tets) with an absolute ideal edge length and an
    envelope ``epsilon`` (relative to the input's bounding-box diagonal). Its own
    winding-number filter keeps the flesh; we filter again with the per-surface fast
    winding numbers at the tet centroids (inside the skin *and* outside each bone), which
@@ -79,7 +80,7 @@ __all__ = ["flesh_tets", "surface_mirror", "half_domain", "symmetric_flesh_tets"
 
 def flesh_tets(skin, bones, *, edge_length_rel: float = 0.02, epsilon_rel: float = 1e-3,
                stop_energy: float = 10.0, num_opt_iter: int = 80, simplify: bool = True,
-               coarsen: bool = False, num_threads: int = 0, min_dihedral_deg: float = 5.0,
+               coarsen: bool = False, min_dihedral_deg: float = 5.0,
                peel_passes: int = 5, label_tol_rel: float | None = None,
                mirror_size: float | None = None, loglevel: int = 6,
                symmetric: bool | str = False):
@@ -94,8 +95,9 @@ def flesh_tets(skin, bones, *, edge_length_rel: float = 0.02, epsilon_rel: float
     epsilon_rel : float
         fTetWild envelope (max distance of the output boundary from the input), as a
         fraction of the bounding-box diagonal.
-    stop_energy, num_opt_iter, simplify, coarsen, num_threads, loglevel
-        passed to ``pytetwild.tetrahedralize``.
+    stop_energy, num_opt_iter, simplify, coarsen, loglevel
+        passed to fTetWild (:func:`anatomorph.tasks.ftetwild.tetrahedralize`, which fixes
+        its seed and thread count).
     min_dihedral_deg : float
         slivers below this angle touching the boundary are peeled (:func:`~anatomorph.tasks.tetmesh.peel_slivers`).
     label_tol_rel : float, optional

@@ -117,7 +117,7 @@ def _bind_mirrored(V, F, smir, TV, nodes, nh, tmirror):
 def symmetric_flesh_tets(skin, bones, *, edge_length_rel: float = 0.02,
                          epsilon_rel: float = 1e-3, stop_energy: float = 10.0,
                          num_opt_iter: int = 80, simplify: bool = True, coarsen: bool = False,
-                         num_threads: int = 0, min_dihedral_deg: float = 5.0,
+                         min_dihedral_deg: float = 5.0,
                          peel_passes: int = 5, label_tol_rel: float | None = None,
                          mirror_size: float | None = None, loglevel: int = 6):
     """Exactly mirror-symmetric (about Z = 0) flesh tets: the Z >= 0 half meshed by fTetWild
@@ -257,7 +257,7 @@ def mirrored_flesh_tets(SV, SF, B, opt: FleshTetsOptions, mirrors, t0):
         raise MeshError("the flesh does not cross the mirror plane Z = 0")
     t_half = time.perf_counter() - t0
     diag_h = float(np.linalg.norm(HV.max(0) - HV.min(0)))
-    TV, TT = opt.tetwild(HV, HF, edge_abs=edge_abs, epsilon=eps_abs / diag_h)
+    TV, TT, run = opt.tetwild(HV, HF, edge_abs=edge_abs, epsilon=eps_abs / diag_h)
     t_tetwild = time.perf_counter() - t0 - t_half
     t1 = time.perf_counter()
     vtol = 1e-12 * edge_abs ** 3
@@ -283,6 +283,6 @@ def mirrored_flesh_tets(SV, SF, B, opt: FleshTetsOptions, mirrors, t0):
     seconds = {"half_domain": t_half, "tetwild": t_tetwild, "filter_orient_peel": t_clean,
                "label_bind": t_label}
     return finish_tets(TVf, TTf, SV, SF, B, *bound, q_before=q_before, counts=counts,
-                   seconds=seconds, settings=opt.settings(edge_abs, diag, tol),
+                   seconds=seconds, settings=opt.settings(edge_abs, diag, tol, run),
                    mirror_size=opt.mirror_size, t0=t0, symmetry=symmetry, tmirror=tmirror,
                    tet_mirror=tet_mirror)

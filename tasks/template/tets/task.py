@@ -22,7 +22,8 @@ Outputs
 ``report``
     JSON: counts, quality (before and after sliver peeling), asymmetry (0 when
     symmetric; ``asymmetry.exact_node_mirror_map``), ``symmetry`` (half/cap figures and
-    the conformity checks of the mirrored mesh), timings.
+    the conformity checks of the mirrored mesh), ``settings.tetwild.seeded`` (fTetWild ran
+    with its fixed seed). No timings (logged instead): the same inputs give the same bytes.
 """
 
 from __future__ import annotations
@@ -100,7 +101,8 @@ def template_tets(ctx, skin: Ref, cranium: Ref, jaw: Ref, *,
     ctx.log(f"{q['n_tets']} tets, {q['n_nodes']} nodes, min dihedral "
             f"{q['min_dihedral_deg']['min']:.1f} deg, {q['n_inverted']} inverted, "
             f"{'mirror symmetric' if info.tmirror is not None else 'asymmetry max ' + format(report['asymmetry']['all_nodes']['max_rel'], '.1e')}, "
-            f"{report['seconds']['total']:.0f} s")
+            f"{info.seconds['total']:.0f} s")
+    ctx.log("seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in info.seconds.items()))
     return {"tets": ctx.store.put_bytes(vtu_bytes(TV, TT, pd, cd), "file", ".vtu"),
             "tets_npz": ctx.store.put_arrays(**arrays),
             "report": ctx.store.put_json(report)}
