@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-DEFAULT_FILES = ("tasks/target/surface_morph/preview.py", "tasks/heads/core.py", "tasks/geometry.py",
+DEFAULT_FILES = ("tasks/previews/surface.py", "tasks/heads/core.py", "tasks/geometry.py",
                  "tasks/target/export/model.py", "tasks/template/skin/core.py", "tasks/target/remesh/core.py",
                  "tasks/tetmesh.py", "tasks/tetwild.py", "tasks/template/tets/core.py")
 

@@ -214,7 +214,7 @@ def main(argv=None) -> int:
         for k in warn:
             omitted[k] = omitted.get(k, 0) + 1
         if pngdir:
-            from anatomorph.tasks.target.curves import preview
+            from anatomorph.tasks.previews import curves as preview
             preview.render_curves(V, F, C, L, pngdir / f"{name}.png")
             (pngdir / f"{name}_2d.png").write_bytes(preview.render_transfer_png(T["image"], tr))
         return C

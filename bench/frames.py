@@ -324,7 +324,7 @@ def run_check(res: dict, truth: dict, models, png: Path | None = None) -> dict:
                 t = np.asarray(truth["landmarks"][k], np.float64) @ T[:3, :3].T + T[:3, 3]
                 out["detector_truth_mm"][k] = fin(np.linalg.norm(chk.prior.points_canonical[idx] - t) * 1000)
     if png is not None:
-        from anatomorph.tasks.target.analysis import preview
+        from anatomorph.tasks.previews import analysis as preview
 
         png.parent.mkdir(parents=True, exist_ok=True)
         png.write_bytes(preview.check_png(chk.prior, L, title=f"{png.stem}: confidence {chk.confidence:.2f}"))

@@ -39,11 +39,16 @@ from anatomorph.tasks.target.remesh.task import remesh
 from anatomorph.tasks.target.ears_horns.task import ears_horns
 from anatomorph.tasks.target.export.model import export_model
 from anatomorph.tasks.sources.task import pin_params, sources
+from anatomorph.tasks.previews.analysis import analysis_preview
+from anatomorph.tasks.previews.curves import curves_preview
+from anatomorph.tasks.previews.model import model_preview
+from anatomorph.tasks.previews.surface import surface_preview
 from anatomorph.flows.build_template import template_params, template_steps
 
 #: Steps of the per-target DAG, in order; ``--set STEP.PARAM=VALUE`` names them.
 STEPS = (ingest, clean, headcut, levelset, orient, curvature, landmarks, landmarks_edit, analysis, curves,
-         curves_edit, surface_morph, volume_morph, ears_horns, collisions, remesh, export_model)
+         curves_edit, surface_morph, volume_morph, ears_horns, collisions, remesh, export_model,
+         analysis_preview, curves_preview, surface_preview, model_preview)
 
 
 #: where a run may stop (``--until``): the last step of each stage
@@ -80,7 +85,8 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
         edit_reports["landmarks"] = lm["report"]
     an = analysis(mesh=hc["mesh"], orientation=ori["orientation"], landmarks=lm["landmarks"],
                   models=face_models, **p["analysis"])
-    out = {"analysis_report": an["report"], "analysis_preview": an.get("preview"),
+    anp = analysis_preview(face=an["face"], landmarks=lm["landmarks"], report=an["report"])
+    out = {"analysis_report": an["report"], "analysis_preview": anp["preview"],
            "edit_reports": edit_reports, "input": raw["mesh"], "clean": cl["mesh"], "clean_maps": cl["maps"],
            "clean_report": cl["report"], "head": hc["mesh"], "headcut_report": hc["report"],
            "levelset": ls["levelset"], "orientation": ori["orientation"], "profile": ori["profile"],
@@ -97,8 +103,11 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
                          orientation=ori["orientation"], template_curves=T["curves"])
         cur = ce["curves"]
         edit_reports["curves"] = ce["report"]
-    out.update({"curves": cur, "curves_report": cu["report"], "curves_preview": cu.get("preview"),
-                "curves_preview_2d": cu.get("preview_2d")})
+    cup = curves_preview(mesh=hc["mesh"], orientation=ori["orientation"], landmarks=lm["landmarks"],
+                         curves=cur, template_curves=T["curves"], template_image=T["curves_image"],
+                         transfer=None if "curves" in edits else cu.get("transfer"))
+    out.update({"curves": cur, "curves_report": cu["report"], "curves_preview": cup["preview"],
+                "curves_preview_2d": cup.get("preview_2d")})
     if until == "curves":
         return out
     sm = surface_morph(template_skin=T["skin"], template_curves=T["curves"], system=T["surface_system"],
@@ -106,7 +115,7 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
                        landmarks=lm["landmarks"], curvature=cv["curvature"], curves=cur,
                        clean_maps=cl["maps"], head_maps=hc["maps"], **p["surface_morph"])
     out.update({"surface": sm["surface"], "surface_canonical": sm["skin"], "surface_report": sm["report"],
-                "surface_preview": sm.get("preview")})
+                "surface_preview": surface_preview(skin=sm["skin"], outer=sm["outer"])["preview"]})
     if until == "surface_morph":
         return out
     vm = volume_morph(skin=T["skin"], tets_npz=T["tets_npz"], cranium=T["cranium"], jaw=T["jaw"],
@@ -133,6 +142,11 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
                       template={k: T[k] for k in ("skin", "tets_npz", "muscles", "cranium", "jaw",
                                                   "grid_system", "surface_system", "curves")},
                       **p["export_model"])
+    ex = dict(ex)
+    ex["model/preview.png"] = model_preview(cranium=co["cranium"], jaw=co["jaw"], parts=co["parts"],
+                                            muscles=vm["muscles"], muscle_surfaces=vm["muscle_surfaces"],
+                                            skin=sm["skin"], tongue=co["tongue"],
+                                            name=p["export_model"].get("name", ""))["preview"]
     out.update({"model_files": ex, "collisions_report": co["report"], "remesh_report": rm["report"],
                 "ears_horns_report": eh["report"],
                 # the exported flesh (model/flesh.vtu): what `anatomorph simulate` runs on;

@@ -164,9 +164,8 @@ def cmd_template_preview(args) -> int:
     teeth, tongue and muscles inside a cut-away skin), muscles.png (muscles on the skull)."""
     import numpy as np
 
-    from anatomorph.tasks.target.curves.preview import render_curves_png
-    from anatomorph.tasks.target.export.model import PART_FILES
-    from anatomorph.tasks.target.export.model_preview import anatomy_png
+    from anatomorph.tasks.previews.curves import render_curves_png
+    from anatomorph.tasks.previews.model import anatomy_layers, anatomy_png
     from anatomorph.tasks.template.embed.core import muscles_from_json
     from anatomorph.tasks.previews.template_muscles import render_png
 
@@ -187,25 +186,15 @@ def cmd_template_preview(args) -> int:
            for k, v in store.load_json(outs["landmarks"])["landmarks"].items()}
     curves = {k: np.asarray(v["canonical"] if isinstance(v, dict) else v, np.float64)
               for k, v in store.load_json(outs["curves"])["curves"].items()}
-    write("skin.png", render_curves_png(SV, SF, curves, lms))
+    write("skin.png", render_curves_png(SV, SF, curves, lms, order=list(curves)))
 
-    cranium, jaw = store.load_mesh(outs["cranium"])[:2], store.load_mesh(outs["jaw"])[:2]
-    layers = [("skin", SV, SF), ("cranium", *cranium), ("jaw", *jaw)]
-    P = store.load_arrays(outs["parts"])
-    for key, stem in PART_FILES.items():
-        if stem == "tongue" and "tongue" in outs:
-            layers.append(("tongue", *store.load_mesh(outs["tongue"])[:2]))
-        elif f"{key}_V" in P:
-            layers.append(("eye" if stem.startswith("eye") else stem.split("_")[0],
-                           P[f"{key}_V"], P[f"{key}_F"]))
-    mjson = store.load_json(outs["muscles"])
-    MS = store.load_arrays(outs["muscle_surfaces"])
-    for m in mjson["muscles"]:
-        if f"{m['name']}_V" in MS:
-            layers.append(("muscle", MS[f"{m['name']}_V"], MS[f"{m['name']}_F"]))
+    layers = anatomy_layers(store, skin=outs["skin"], cranium=outs["cranium"], jaw=outs["jaw"],
+                            parts=outs["parts"], muscles=outs["muscles"],
+                            muscle_surfaces=outs["muscle_surfaces"], tongue=outs.get("tongue"))
     write("anatomy.png", anatomy_png(layers, title=f"anatomorph template ({args.template})"))
 
-    write("muscles.png", render_png(muscles_from_json(mjson), cranium, jaw))
+    cranium, jaw = store.load_mesh(outs["cranium"])[:2], store.load_mesh(outs["jaw"])[:2]
+    write("muscles.png", render_png(muscles_from_json(store.load_json(outs["muscles"])), cranium, jaw))
     return EXIT_OK
 
 

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -50,6 +51,8 @@ from anatomorph.tasks.geometry import apply_transform as _apply_transform
 
 __all__ = [
     "MEDIAPIPE_INDEX",
+    "crop_arrays",
+    "crop_from_arrays",
     "Detection",
     "FacePrior",
     "ssd_anchors",
@@ -125,6 +128,24 @@ class Detection:
     score: float
     box: np.ndarray
     keypoints: np.ndarray
+
+
+def crop_arrays(prior: "FacePrior") -> dict[str, np.ndarray]:
+    """The landmark model's crop of a face prior's answer, its view and the detector's 2D
+    points, as arrays for an NPZ artifact (read back by :func:`crop_from_arrays`): what a
+    picture of the check needs, without re-running the models."""
+    v = prior.crop_view
+    return {"crop": np.asarray(prior.crop, np.uint8), "landmarks_2d": np.asarray(prior.landmarks_2d, np.float64),
+            "view_R": np.asarray(v.R, np.float64), "view_center": np.asarray(v.center, np.float64),
+            "view_half": np.array([v.half], np.float64), "view_size": np.array([v.size], np.int64)}
+
+
+def crop_from_arrays(A: dict) -> SimpleNamespace:
+    """``crop``, ``crop_view`` and ``landmarks_2d`` back from :func:`crop_arrays`."""
+    view = rnd.View(R=np.asarray(A["view_R"]), center=np.asarray(A["view_center"]),
+                    half=float(np.asarray(A["view_half"]).reshape(-1)[0]),
+                    size=int(np.asarray(A["view_size"]).reshape(-1)[0]))
+    return SimpleNamespace(crop=np.asarray(A["crop"]), crop_view=view, landmarks_2d=np.asarray(A["landmarks_2d"]))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -113,3 +113,21 @@ def test_landmarks_one_feature_off_are_flagged(face_models, face_heads):
     chk = core.check_frame(h.V, h.F, T, up, face_models)
     assert chk.parts["agreement"] < THRESHOLD and chk.confidence < THRESHOLD
     assert any("disagree" in r for r in core.reasons(chk, THRESHOLD))
+
+
+@pytest.mark.sources
+def test_the_face_artifact_carries_what_the_picture_needs(face_models, face_heads):
+    """The analysis step stores the detector's crop (crop_arrays); the analysis_preview
+    step draws from it the same picture as from the live answer, byte for byte."""
+    from anatomorph.tasks.faceprior.core import crop_arrays, crop_from_arrays
+    from anatomorph.tasks.previews.analysis import check_png
+    from anatomorph.tasks.store import decode_npz, encode_npz
+
+    h = face_heads[0]
+    T, L = _truth(h)
+    chk = core.check_frame(h.V, h.F, T, L, face_models)
+    back = crop_from_arrays(decode_npz(encode_npz(crop_arrays(chk.prior))))
+    v0, v1 = chk.prior.crop_view, back.crop_view
+    assert np.array_equal(v0.R, v1.R) and np.array_equal(v0.center, v1.center)
+    assert (v0.half, v0.size) == (v1.half, v1.size)
+    assert check_png(back, L, title="t") == check_png(chk.prior, L, title="t")

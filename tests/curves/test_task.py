@@ -50,8 +50,28 @@ def test_step_outputs(run):
         P = np.asarray(c["points"])
         assert np.abs(P - (np.asarray(ref[k]["canonical"]) * 1000.0 + T[:3, 3])).max() < 1e-6, k
         assert rep["curves"][k]["length"] > 1.0 and rep["curves"][k]["source"] == c["source"]
-    assert store.get_bytes(out["preview"])[:4] == b"\x89PNG"
-    assert store.get_bytes(out["preview_2d"])[:4] == b"\x89PNG"
+    tr = store.load_json(out["transfer"])
+    assert set(tr) == {"moved_uv", "target_corr"} and tr["moved_uv"]
+
+
+def test_preview_step_draws_from_the_artifacts(run):
+    """curves_preview: both pictures from the curves step's artifacts (no curve computation
+    in it); a picture of a head, not an empty canvas."""
+    import io
+
+    from PIL import Image
+
+    from anatomorph.tasks.previews.curves import curves_preview
+    from anatomorph.tasks.steps import run_context
+    store, tc, out, Vt, F, T, inputs = run
+    with run_context(store, "curves-test", mode="direct"):
+        pv = curves_preview(mesh=inputs["mesh"], orientation=inputs["orientation"], landmarks=inputs["landmarks"],
+                            curves=out["curves"], template_curves=tc["curves"], template_image=tc["image"],
+                            transfer=out["transfer"])
+    for key in ("preview", "preview_2d"):
+        im = np.asarray(Image.open(io.BytesIO(store.get_bytes(pv[key]))).convert("L"), np.float64)
+        assert im.shape[0] > 400 and im.shape[1] > 600, key
+        assert im.std() > 10, key  # drawn, not blank
 
 
 def test_edited_curves(run):
@@ -65,7 +85,7 @@ def test_edited_curves(run):
     P[3] += [0.0, 0.3, 0.0]
     edit["curves"]["nose_left"]["points"] = P.tolist()
     with run_context(store, "curves-test", mode="direct"):
-        o2 = curves(edited=store.put_json(edit), previews=False, **inputs)
+        o2 = curves(edited=store.put_json(edit), **inputs)
     C2 = store.load_json(o2["curves"])["curves"]
     assert "nose_right" not in C2
     _, Cp = core.closest_points(Vt, F, np.asarray(C2["nose_left"]["points"]))
@@ -79,8 +99,8 @@ def test_edited_curves(run):
         e["curves"][name][key] = lst
         with run_context(store, "curves-test", mode="direct"):
             with pytest.raises(InputError, match=msg):
-                curves(edited=store.put_json(e), previews=False, **inputs)
+                curves(edited=store.put_json(e), **inputs)
     e = {"curves": {"my_curve": cj["curves"]["jaw_left"]}}
     with run_context(store, "curves-test", mode="direct"):
         with pytest.raises(InputError, match="curve 'my_curve': unknown"):
-            curves(edited=store.put_json(e), previews=False, **inputs)
+            curves(edited=store.put_json(e), **inputs)

@@ -82,8 +82,9 @@ def test_export_roundtrip(tmp_path, mirror):
     for k in ("model/flesh.vtu", "model/cranium.ply", "model/jaw.ply", "model/skin.ply",
               "model/eye_left.ply", "model/eye_right.ply", "model/joint.json", "model/muscles.json",
               "model/muscles/m0.ply", "model/muscles/m1.ply", "model/model.json",
-              "model/preview.png", "model/report.json"):
+              "model/report.json"):
         assert k in files, k
+    assert "model/preview.png" not in files   # drawn by the model_preview step
     out = tmp_path / "out"
     for k, r in files.items():
         p = out / k
@@ -134,8 +135,13 @@ def test_export_roundtrip(tmp_path, mirror):
     rep = json.loads((out / "model/report.json").read_text())
     assert rep["skin_self_intersecting_triangles"] == 0      # the block's boundary
     from PIL import Image
-    im = Image.open(io.BytesIO(store.get_bytes(files["model/preview.png"])))
-    assert im.size[0] > 500
+
+    from anatomorph.tasks.previews.model import model_preview
+    with run_context(store, "t", mode="direct"):
+        pv = model_preview(**{k: refs[k] for k in ("cranium", "jaw", "parts", "muscles", "muscle_surfaces",
+                                                   "skin")}, name="block")
+    im = np.asarray(Image.open(io.BytesIO(store.get_bytes(pv["preview"]))).convert("L"), np.float64)
+    assert im.shape[1] > 500 and im.std() > 10   # a picture of the layers, not a blank canvas
 
 
 def test_deformed_fibres_linear():

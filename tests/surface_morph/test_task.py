@@ -74,4 +74,9 @@ def test_steps_morph_an_ellipsoid_in_a_scaled_rotated_frame(inner):
     assert rep["inverted_triangles"]["final"] == 0
     assert rep["ear_boxes"] == {}
     assert rep["target_faces_off_envelope"] == n_inner
-    assert store.get_bytes(out["preview"])[:8] == b"\x89PNG\r\n\x1a\n"
+    outer = store.load_arrays(out["outer"])["outer"]
+    assert outer.shape == (len(V),) and outer.any()
+    from anatomorph.tasks.previews.surface import surface_preview
+    with run_context(store, "sm-test", mode="direct"):
+        png = store.get_bytes(surface_preview(skin=out["skin"], outer=out["outer"])["preview"])
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"

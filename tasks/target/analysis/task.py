@@ -18,6 +18,7 @@ from anatomorph.tasks.steps import step
 from anatomorph.tasks.store import Ref
 from anatomorph.tasks.target.analysis import core
 from anatomorph.tasks.errors import InputError, MeshError, SourceError
+from anatomorph.tasks.faceprior.core import crop_arrays
 from anatomorph.tasks.faceprior.models import load_models
 from anatomorph.tasks.sources.task import sources_root
 
@@ -36,12 +37,11 @@ class AnalysisRefused(InputError):
 
 @step("analysis", 2)
 def analysis(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, models: Ref, *,
-             threshold: float = THRESHOLD, accept_low_confidence: bool = False,
-             previews: bool = True) -> dict:
+             threshold: float = THRESHOLD, accept_low_confidence: bool = False) -> dict:
     """``report`` JSON (confidence and its parts, the frames tried, per-landmark agreement,
-    warnings, ``needs_review``) and, with ``previews``, ``preview`` PNG (the detector's
-    view with both landmark sets). ``models``: the ``sources`` manifest of the pinned
-    face models."""
+    warnings, ``needs_review``) and ``face`` NPZ (the detector's crop, view and points:
+    the ``analysis_preview`` step draws them with the landmarks). ``models``: the
+    ``sources`` manifest of the pinned face models."""
     V, F, _ = ctx.store.load_mesh(mesh)
     o = ctx.store.load_json(orientation)
     lm = ctx.store.load_json(landmarks)
@@ -100,11 +100,4 @@ def analysis(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, models: Ref, *,
            "landmarks": {k: {"distance_mm": None if not np.isfinite(d) else round(d, 2),
                              "agrees": chk.agrees[k]} for k, d in chk.distance_mm.items()},
            "landmarks_to_review": review, "landmarks_from_detector": swapped, "warnings": warnings, "models": mdl.label}
-    out = {"report": ctx.store.put_json(rep)}
-    if previews:
-        from anatomorph.tasks.target.analysis import preview
-
-        out["preview"] = ctx.store.put_bytes(
-            preview.check_png(chk.prior, {k: np.asarray(v, np.float64) for k, v in lm["canonical"].items()},
-                              title=f"analysis confidence {conf:.2f}", label="landmarks"), "png", "png")
-    return out
+    return {"report": ctx.store.put_json(rep), "face": ctx.store.put_arrays(**crop_arrays(chk.prior))}

@@ -1,6 +1,7 @@
 """Cached ``curves`` step (§7): the feature curves of a target, found in the
 canonical frame with the same code as the template's, reported in the target's own frame
-and units, with preview PNGs (Fig. 9 front/side, Fig. 8 2D transfer)."""
+and units. Its pictures (Fig. 9 front/side, Fig. 8 2D transfer) are drawn by the
+``curves_preview`` step (tasks/previews/curves.py) from these artifacts."""
 
 from __future__ import annotations
 
@@ -41,11 +42,12 @@ def apply_edit(V, F, edited: dict, T_t2c, *, name: str = "curves.json") -> dict:
 @step("curves", 1)
 def curves(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, template_curves: Ref,
            template_image: Ref, image_system: Ref, edited: Ref | None = None, *,
-           previews: bool = True, min_hit: float = 0.6, max_length_ratio: float = 2.5) -> dict:
+           min_hit: float = 0.6, max_length_ratio: float = 2.5) -> dict:
     """``curves`` artifact (target: ``points`` in the target frame, ``canonical``, ``face``,
     ``bary``, ``source``), ``report`` JSON (per curve points, length, source, confidence;
-    warnings for curves not found) and, with ``previews``, ``preview`` / ``preview_2d``
-    PNGs. With ``edited`` (a user-edited curves artifact) that one is validated and used.
+    warnings for curves not found) and, when the curves were found (not ``edited``),
+    ``transfer`` JSON (the 2D image transfer, for the Fig. 8 preview). With ``edited`` (a
+    user-edited curves artifact) that one is validated and used.
     ``min_hit``: least fraction of a transferred hard curve's rays that must hit the head;
     ``max_length_ratio``: a curve longer than this times the template's (or shorter than
     its inverse) is omitted with a warning (a sign of misplaced landmarks)."""
@@ -63,7 +65,6 @@ def curves(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, template_curves: Re
                       "length": float(np.linalg.norm(np.diff(np.asarray(c["points"]), axis=0), axis=1).sum()),
                       "confidence": 1.0} for k, c in C.items()}
         warn = {}
-        image = None
     else:
         tc = ctx.store.load_json(template_curves)["curves"]
         image = ctx.store.load_json(template_image)
@@ -85,10 +86,6 @@ def curves(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, template_curves: Re
     out["curves"] = ctx.store.put_json({"frame": "target (points: the scan's own frame and units; "
                                                  "canonical: canonical frame)", "curves": C})
     out["report"] = ctx.store.put_json({"curves": report, "warnings": warn})
-    if previews:
-        from anatomorph.tasks.target.curves import preview
-        out["preview"] = ctx.store.put_bytes(preview.render_curves_png(Vc, F, {k: c["canonical"] for k, c in C.items()}, L),
-                                             "png", "png")
-        if transfer is not None:
-            out["preview_2d"] = ctx.store.put_bytes(preview.render_transfer_png(image, transfer), "png", "png")
+    if transfer is not None:
+        out["transfer"] = ctx.store.put_json(transfer)
     return out

@@ -31,7 +31,8 @@ the target frame: a B-spline solid maps exactly under an affine map of its contr
 ``model/muscles/<name>.ply``: each muscle's surface mesh.
 ``model/model.json``: units, frames, transforms, counts, muscle names, template and input
 digests, the step version and code hash.
-``model/preview.png``: the anatomy inside a cut-away skin (canonical orientation).
+``model/preview.png`` (drawn by the ``model_preview`` step, tasks/previews/model.py): the
+anatomy inside a cut-away skin (canonical orientation).
 ``model/report.json``: quality of the exported tets and the checks made here (with the
 skin: ``skin_self_intersecting_triangles``, and a warning when it is not 0).
 """
@@ -204,17 +205,14 @@ def _flesh(st, T, tets_npz: Ref, embed):
 
 
 def _surface_meshes(st, T, *, skin, cranium, jaw, parts, tongue, ears, warnings):
-    """The surfaces in the target frame (stem -> (V, F)) and their canonical copies for the
-    preview; with the skin, the count of its self-intersecting triangles (a warning when
-    not 0: where the skin crosses itself the collision repair does not converge). Returns
-    ``(meshes, canon, n_self_x)``."""
+    """The surfaces in the target frame (stem -> (V, F)); with the skin, the count of its
+    self-intersecting triangles (a warning when not 0: where the skin crosses itself the
+    collision repair does not converge). Returns ``(meshes, n_self_x)``."""
     meshes = {}
-    canon = []
     n_self_x = None
     if skin is not None:
         SV, SF, _ = st.load_mesh(skin)
         meshes["skin"] = transform_mesh(T, SV, SF)
-        canon.append(("skin", SV, SF))
         n_self_x = int(self_intersecting_faces(SV, SF).sum())
         if n_self_x:
             warnings.append(f"the skin crosses itself at {n_self_x} triangles (eyelids, lips or "
@@ -222,7 +220,6 @@ def _surface_meshes(st, T, *, skin, cranium, jaw, parts, tongue, ears, warnings)
     for stem, ref in (("cranium", cranium), ("jaw", jaw)):
         V, F, _ = st.load_mesh(ref)
         meshes[stem] = transform_mesh(T, V, F)
-        canon.append((stem, V, F))
     P = st.load_arrays(parts)
     for key, stem in PART_FILES.items():
         if stem == "tongue" and tongue is not None:
@@ -232,12 +229,10 @@ def _surface_meshes(st, T, *, skin, cranium, jaw, parts, tongue, ears, warnings)
         else:
             continue
         meshes[stem] = transform_mesh(T, V, F)
-        canon.append(("eye" if stem.startswith("eye") else stem.split("_")[0], V, F))
     if ears is not None:
         V, F, _ = st.load_mesh(ears)
         meshes["ears"] = transform_mesh(T, V, F)
-        canon.append(("ear", V, F))
-    return meshes, canon, n_self_x
+    return meshes, n_self_x
 
 
 def _joint_target(st, T, joint: Ref, sim) -> dict:
@@ -255,10 +250,10 @@ def _joint_target(st, T, joint: Ref, sim) -> dict:
     return J
 
 
-def _muscle_files(st, T, muscles: Ref, muscle_surfaces: Ref, files: dict, canon: list):
+def _muscle_files(st, T, muscles: Ref, muscle_surfaces: Ref, files: dict):
     """``model/muscles.json`` (a B-spline solid maps exactly under an affine map of its
-    control points) and ``model/muscles/<name>.ply``, added to ``files``; the surfaces'
-    canonical copies to ``canon``. Returns the muscle names."""
+    control points) and ``model/muscles/<name>.ply``, added to ``files``. Returns the
+    muscle names."""
     M = st.load_json(muscles)
     names = [m["name"] for m in M["muscles"]]
     M2 = dict(M)
@@ -275,11 +270,10 @@ def _muscle_files(st, T, muscles: Ref, muscle_surfaces: Ref, files: dict, canon:
         if f"{nm}_V" in MS:
             V, F = transform_mesh(T, MS[f"{nm}_V"], MS[f"{nm}_F"])
             files[f"model/muscles/{nm}.ply"] = st.put_bytes(encode_ply(V, F), "mesh", ".ply")
-            canon.append(("muscle", MS[f"{nm}_V"], MS[f"{nm}_F"]))
     return names
 
 
-def _model_json(ctx, *, T, s, files, preview, nT, nV, mid, names, J, template, inputs, name,
+def _model_json(ctx, *, T, s, files, nT, nV, mid, names, J, template, inputs, name,
                 warnings) -> dict:
     """``model/model.json``: units, frames, transforms, files, counts, muscle names, the
     template's and the inputs' digests, the step version and code hash."""
@@ -292,7 +286,7 @@ def _model_json(ctx, *, T, s, files, preview, nT, nV, mid, names, J, template, i
                  "subject's right ear, metres at template size",
         "T_canonical_to_target": T.tolist(),
         "T_target_to_canonical": np.linalg.inv(T).tolist(),
-        "files": sorted(files) + ["model/model.json"] + (["model/preview.png"] if preview else []),
+        "files": sorted(files) + ["model/model.json"],
         "flesh": {"file": "model/flesh.vtu", "tets": nT, "nodes": nV,
                   "surface_labels": LABEL_NAMES,
                   "skin_mapping": "point data skin_face / skin_bary: the model/skin.ply triangle "
@@ -313,14 +307,12 @@ def _model_json(ctx, *, T, s, files, preview, nT, nV, mid, names, J, template, i
 def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: Ref,
                  muscles: Ref, muscle_surfaces: Ref, orientation: Ref, skin: Ref | None = None,
                  tongue: Ref | None = None, embed: Ref | None = None, ears: Ref | None = None,
-                 template: dict | None = None, *, preview: bool = True,
-                 name: str = "") -> dict:
+                 template: dict | None = None, *, name: str = "") -> dict:
     """Write the model folder's artifacts (see the module docstring). ``tets_npz``: the
     flesh tets (remesh's NPZ, which carries ``muscle_id`` / ``weight`` / ``fibre``, or the
     volume morph's, whose template connectivity takes ``embed``); ``template``: the
     template's Refs (their digests go into ``model.json``); ``ears``: optional mesh of
     the ears/horns (already part of the flesh when remeshed together)."""
-    from anatomorph.tasks.target.export.model_preview import anatomy_png
 
     st = ctx.store
     T, sim, warnings = _target_similarity(st, orientation)
@@ -328,14 +320,13 @@ def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: 
     flesh_ref, TV, TT, mid, sface, flipped = _flesh(st, T, tets_npz, embed)
     nT, nV = len(TT), len(TV)
     files = {"model/flesh.vtu": flesh_ref}
-    meshes, canon, n_self_x = _surface_meshes(st, T, skin=skin, cranium=cranium, jaw=jaw,
-                                              parts=parts, tongue=tongue, ears=ears,
-                                              warnings=warnings)
+    meshes, n_self_x = _surface_meshes(st, T, skin=skin, cranium=cranium, jaw=jaw, parts=parts,
+                                       tongue=tongue, ears=ears, warnings=warnings)
     for stem, (V, F) in meshes.items():
         files[f"model/{stem}.ply"] = st.put_bytes(encode_ply(V, F), "mesh", ".ply")
     J = _joint_target(st, T, joint, sim)
     files["model/joint.json"] = st.put_json(J)
-    names = _muscle_files(st, T, muscles, muscle_surfaces, files, canon)
+    names = _muscle_files(st, T, muscles, muscle_surfaces, files)
 
     q = tetmesh.quality(TV, TT)
     report = {"tets": q, "flipped_orientation": flipped, "similarity_error": sim["error"],
@@ -348,12 +339,9 @@ def export_model(ctx, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: Ref, parts: 
               ("parts", parts), ("muscles", muscles), ("muscle_surfaces", muscle_surfaces),
               ("orientation", orientation), ("skin", skin), ("tongue", tongue),
               ("embed", embed), ("ears", ears))
-    model = _model_json(ctx, T=T, s=s, files=files, preview=preview, nT=nT, nV=nV, mid=mid,
+    model = _model_json(ctx, T=T, s=s, files=files, nT=nT, nV=nV, mid=mid,
                         names=names, J=J, template=template, inputs=inputs, name=name,
                         warnings=warnings)
-    if preview:
-        files["model/preview.png"] = st.put_bytes(
-            anatomy_png(canon, title=name or "anatomorph model"), "file", ".png")
     files["model/model.json"] = st.put_bytes(
         (json.dumps(_fmt(model), indent=2, sort_keys=True) + "\n").encode(), "json", ".json")
     ctx.log(f"{nT} tets ({q['n_inverted']} inverted, min dihedral "

@@ -5,7 +5,8 @@ Reads the template's ``template_surface_system`` output (:mod:`tasks.template.su
 -> ``skin`` PLY canonical frame (template vertex order; fields ``distance`` m,
 ``snapped``, ``in_ear_box``), ``surface`` PLY in the target's frame and units (field
 ``distance`` in target units: publish as OUT/<name>/surface.ply), ``report`` JSON,
-``preview`` PNG (distance heat map).
+``outer`` NPZ (the template's outer-skin vertex mask, for the ``surface_preview`` step's
+distance heat map: tasks/previews/surface.py).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from anatomorph.tasks.errors import InputError, MeshError
 from anatomorph.tasks.poisson import linsolve
 from anatomorph.tasks.poisson import surface as poisson_surface
 from anatomorph.tasks.poisson.surface import SurfaceSystem
-from anatomorph.tasks.target.surface_morph import core, preview
+from anatomorph.tasks.target.surface_morph import core
 from anatomorph.tasks.geometry import apply_transform
 
 #: the Poisson solver modules are part of the step's code hash
@@ -156,8 +157,6 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
     ctx.log(f"skin->target mean {report['distance_mm_canonical']['outer_skin']['mean']:.3f} mm, "
             f"inverted {r.inverted_per_iter} -> {r.inverted_final}, self-intersecting triangles "
             f"{r.info.get('self_intersecting_per_pass')}, {r.timings['total']:.1f} s")
-    png = preview.distance_png(r.V, F, d_mm, face_mask=outer[F].all(1),
-                               title="morphed skin: distance to target (canonical mm)")
     fields = dict(distance=r.distance, snapped=r.snapped.astype(np.int32),
                   in_ear_box=r.in_ear_box.astype(np.int32))
     return {
@@ -165,7 +164,7 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
         "surface": ctx.store.put_mesh(_apply(T_c2t, r.V), F, distance=r.distance * s,
                                       snapped=fields["snapped"], in_ear_box=fields["in_ear_box"]),
         "report": ctx.store.put_json(report),
-        "preview": ctx.store.put_bytes(png, "png", ".png"),
+        "outer": ctx.store.put_arrays(outer=outer.astype(np.int8)),
     }
 
 

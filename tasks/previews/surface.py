@@ -1,4 +1,7 @@
-"""Heat-map preview of the morphed skin's distance to the target (front and side views)."""
+"""Heat-map preview of the morphed skin's distance to the target (front and side views).
+
+The ``surface_preview`` step draws it from the ``surface_morph`` step's artifacts, so the
+drawing is outside the morph's cache key: editing the plot re-runs no morph."""
 
 from __future__ import annotations
 
@@ -10,6 +13,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.collections import PolyCollection  # noqa: E402
+
+from anatomorph.tasks.steps import step  # noqa: E402
+from anatomorph.tasks.store import Ref  # noqa: E402
 
 
 def distance_png(V: np.ndarray, F: np.ndarray, dist_mm: np.ndarray, *, vmax: float = 2.0,
@@ -45,3 +51,14 @@ def distance_png(V: np.ndarray, F: np.ndarray, dist_mm: np.ndarray, *, vmax: flo
     fig.savefig(buf, format="png")
     plt.close(fig)
     return buf.getvalue()
+
+
+@step("surface_preview", 1)
+def surface_preview(ctx, skin: Ref, outer: Ref) -> dict:
+    """``preview`` PNG: the morphed skin (canonical frame) coloured by its ``distance``
+    field, outer-skin faces only (the ``outer`` vertex mask)."""
+    V, F, fields = ctx.store.load_mesh(skin)
+    keep = ctx.store.load_arrays(outer)["outer"].astype(bool)
+    png = distance_png(V, F, np.asarray(fields["distance"], np.float64) * 1000.0, face_mask=keep[F].all(1),
+                       title="morphed skin: distance to target (canonical mm)")
+    return {"preview": ctx.store.put_bytes(png, "png", ".png")}

@@ -1,5 +1,8 @@
 """Picture of the analysis check: the face prior's frontal render of the oriented head with
-the rule landmarks (red) and the face detector's points of the same names (green)."""
+the rule landmarks (red) and the face detector's points of the same names (green).
+
+The ``analysis_preview`` step draws it from the ``analysis`` step's ``face`` artifact (the
+detector's crop, its view and points), so the drawing is outside the check's cache key."""
 
 from __future__ import annotations
 
@@ -8,12 +11,15 @@ import io
 import numpy as np
 
 from anatomorph.tasks.faceprior import render as rnd
-from anatomorph.tasks.faceprior.core import MEDIAPIPE_INDEX
+from anatomorph.tasks.faceprior.core import MEDIAPIPE_INDEX, crop_from_arrays
+from anatomorph.tasks.steps import step
+from anatomorph.tasks.store import Ref
 
 
 def check_png(prior, landmarks_canonical: dict, *, title: str = "", label: str = "landmark rules") -> bytes:
     """PNG bytes: the landmark model's render (the crop around the face) with both point
-    sets (``label`` names the red one); a line joins the two points of each landmark."""
+    sets (``label`` names the red one); a line joins the two points of each landmark.
+    ``prior``: a face prior's answer (``crop``, ``crop_view``, ``landmarks_2d``)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -39,3 +45,14 @@ def check_png(prior, landmarks_canonical: dict, *, title: str = "", label: str =
     fig.savefig(buf, format="png", dpi=110, metadata={"Software": None})
     plt.close(fig)
     return buf.getvalue()
+
+
+@step("analysis_preview", 1)
+def analysis_preview(ctx, face: Ref, landmarks: Ref, report: Ref) -> dict:
+    """``preview`` PNG: the analysis check's view with the landmarks and the detector's points."""
+    prior = crop_from_arrays(ctx.store.load_arrays(face))
+    lm = ctx.store.load_json(landmarks)
+    conf = ctx.store.load_json(report)["confidence"]
+    png = check_png(prior, {k: np.asarray(v, np.float64) for k, v in lm["canonical"].items()},
+                    title=f"analysis confidence {conf:.2f}", label="landmarks")
+    return {"preview": ctx.store.put_bytes(png, "png", "png")}

@@ -1,6 +1,9 @@
 """Preview images of the feature curves: the head from the front and the side with the
 landmarks and every curve in its own colour (Fig. 9), and the 2D image transfer (Fig. 8).
-Canonical frame (front: viewer at +X, screen (-Z, Y); side: viewer at +Z, screen (X, Y))."""
+Canonical frame (front: viewer at +X, screen (-Z, Y); side: viewer at +Z, screen (X, Y)).
+
+The ``curves_preview`` step draws them from the ``curves`` step's artifacts, so the drawing
+is outside the curves computation's cache key: editing a plot re-runs no computation."""
 
 from __future__ import annotations
 
@@ -14,17 +17,21 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.collections import PolyCollection  # noqa: E402
 
+from anatomorph.tasks.geometry import apply_transform  # noqa: E402
+from anatomorph.tasks.steps import step  # noqa: E402
+from anatomorph.tasks.store import Ref  # noqa: E402
+
 _VIEWS = {
     "front": (lambda P: np.stack([-P[:, 2], P[:, 1]], 1), lambda P: P[:, 0], np.array([1.0, 0, 0])),
     "side": (lambda P: np.stack([P[:, 0], P[:, 1]], 1), lambda P: P[:, 2], np.array([0, 0, 1.0])),
 }
 
 
-def _colours(names):
-    """A fixed colour per curve name (the same curve has the same colour in every image)."""
-    from anatomorph.tasks.target.curves.core import CURVE_NAMES
+def _colours(names, order=()):
+    """A fixed colour per curve name: its place in ``order`` (the template's curve names),
+    then the rest sorted, so the same curve has the same colour in every image."""
     cm = plt.get_cmap("tab20")
-    order = list(CURVE_NAMES) + sorted(set(names) - set(CURVE_NAMES))
+    order = list(order) + sorted(set(names) - set(order))
     return {k: cm(order.index(k) % 20) for k in names}
 
 
@@ -66,11 +73,12 @@ def _png(fig) -> bytes:
     return buf.getvalue()
 
 
-def render_curves_png(V, F, curves, landmarks=None) -> bytes:
-    """PNG bytes: front and side view with landmarks and curves ``{name: (k, 3) points}``."""
+def render_curves_png(V, F, curves, landmarks=None, order=()) -> bytes:
+    """PNG bytes: front and side view with landmarks and curves ``{name: (k, 3) points}``
+    (``order``: the curve names in colour order, see :func:`_colours`)."""
     V = np.asarray(V, np.float64)
     F = np.asarray(F, np.int64)
-    cols = _colours(curves)
+    cols = _colours(curves, order)
     fig, axs = plt.subplots(1, 2, figsize=(11, 6.5))
     for ax, view in zip(axs, ("front", "side")):
         _draw(ax, V, F, curves, landmarks, view, cols)
@@ -80,7 +88,7 @@ def render_curves_png(V, F, curves, landmarks=None) -> bytes:
     return _png(fig)
 
 
-def render_curves(V, F, curves, landmarks, path) -> Path:
+def render_curves(V, F, curves, landmarks, path, order=()) -> Path:
     """Write the front/side curve preview of mesh ``(V, F)`` (canonical frame) to ``path``.
     ``curves``: ``{name: (k, 3)}`` or a curves artifact (its ``canonical`` points);
     ``landmarks``: ``{name: (3,)}``."""
@@ -88,16 +96,16 @@ def render_curves(V, F, curves, landmarks, path) -> Path:
         curves = curves["curves"]
     curves = {k: (v["canonical"] if isinstance(v, dict) else v) for k, v in curves.items()}
     p = Path(path)
-    p.write_bytes(render_curves_png(V, F, curves, landmarks))
+    p.write_bytes(render_curves_png(V, F, curves, landmarks, order))
     return p
 
 
-def render_transfer_png(image: dict, transfer: dict) -> bytes:
+def render_transfer_png(image: dict, transfer: dict, order=()) -> bytes:
     """PNG bytes of the 2D transfer (Fig. 8): (b) template correspondence curves and (a)
     hard curves; (c) target correspondence curves and (d) the moved hard curves."""
     fig, axs = plt.subplots(1, 2, figsize=(9, 6.5))
     names = sorted(set(image["correspondence"]) | set(image["hard"]))
-    cols = _colours(names)
+    cols = _colours(names, order)
     for ax, (corr, hard, title) in zip(axs, (
             (image["correspondence"], image["hard"], "template image: correspondence (b) + hard curves (a)"),
             (transfer["target_corr"], transfer["moved_uv"], "target image: correspondence (c) + moved hard curves (d)"))):
@@ -110,3 +118,24 @@ def render_transfer_png(image: dict, transfer: dict) -> bytes:
         ax.set_aspect("equal")
         ax.set_title(title, fontsize=8)
     return _png(fig)
+
+
+@step("curves_preview", 1)
+def curves_preview(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, curves: Ref, template_curves: Ref,
+                   template_image: Ref | None = None, transfer: Ref | None = None) -> dict:
+    """``preview`` PNG (Fig. 9: the head in the canonical frame with the landmarks and the
+    curves) and, given the curves step's ``transfer`` and the ``template_image``,
+    ``preview_2d`` (Fig. 8)."""
+    V, F, _ = ctx.store.load_mesh(mesh)
+    o = ctx.store.load_json(orientation)
+    Vc = apply_transform(o["T_target_to_canonical"], V)
+    L = {k: np.asarray(v, np.float64) for k, v in ctx.store.load_json(landmarks)["canonical"].items()}
+    C = ctx.store.load_json(curves)["curves"]
+    order = list(ctx.store.load_json(template_curves)["curves"])
+    out = {"preview": ctx.store.put_bytes(
+        render_curves_png(Vc, F, {k: c["canonical"] for k, c in C.items()}, L, order), "png", "png")}
+    if transfer is not None and template_image is not None:
+        out["preview_2d"] = ctx.store.put_bytes(
+            render_transfer_png(ctx.store.load_json(template_image), ctx.store.load_json(transfer), order),
+            "png", "png")
+    return out
