@@ -135,7 +135,8 @@ def _report(name: str, scan: str, fr, store, outs: dict) -> dict:
         "orchestrated_by_prefect": fr.orchestrated,
         "seconds": round(fr.seconds, 3),
         "steps": [{"step": e.step, "status": e.status, "seconds": round(e.seconds, 4),
-                   "why": e.why, "outputs": e.outputs} for e in fr.events],
+                   "why": e.why, "outputs": e.outputs, **({"timings": e.timings} if e.timings else {})}
+                  for e in fr.events],
         "clean": store.load_json(outs["clean_report"]),
         "headcut": store.load_json(outs["headcut_report"]),
         "orientation": {"confidence": o["confidence"], "scale_to_template": o["scale"],

@@ -90,6 +90,8 @@ class RunEvent:
     key: str
     why: str = ""
     outputs: dict[str, str] = field(default_factory=dict)
+    #: the step's own wall-clock parts (``StepContext.time``) from the run that computed it
+    timings: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -137,6 +139,13 @@ class StepContext:
     def __init__(self, step: "Step", store: Store):
         self.step = step
         self.store = store
+        self.timings: dict[str, float] = {}
+
+    def time(self, part: str, seconds: float) -> None:
+        """Record how long a part of the step took. Timings go into the step's record and
+        the run's events (run.json), never into an artifact: an artifact's bytes must
+        depend only on the inputs, or every step after it re-runs for nothing."""
+        self.timings[part] = round(float(seconds), 4)
 
     def log(self, msg: str) -> None:
         log.info("  %s: %s", self.step.name, msg)
@@ -249,13 +258,16 @@ class Step:
 
     # -- execution
     def lookup(self, store: Store, key: str) -> dict[str, Ref] | None:
+        rec = self._record(store, key)
+        return None if rec is None else rec["outputs"]
+
+    @staticmethod
+    def _record(store: Store, key: str) -> dict | None:
+        """The step record of ``key`` if every output it names is intact, else None."""
         rec = store.read_record(key)
-        if rec is None:
+        if rec is None or not all(store.verify(r) for r in rec["outputs"].values()):
             return None
-        outs = rec["outputs"]
-        if all(store.verify(r) for r in outs.values()):
-            return outs
-        return None
+        return rec
 
     def execute(self, inputs: Mapping[str, Any], rc: RunContext | None = None) -> tuple[dict[str, Ref], RunEvent]:
         rc = rc or current_run()
@@ -263,30 +275,36 @@ class Step:
         t0 = time.perf_counter()
         comps = self.components(inputs)
         key = self.key_of(comps)
-        outs = self.lookup(store, key)
-        if outs is None and rc.mode == "resolve":
+        rec = self._record(store, key)
+        if rec is None and rc.mode == "resolve":
             raise NeedsCompute(self.name, explain(self._previous(store, rc.slot), comps))
-        if outs is not None:
-            ev = RunEvent(self.name, "reused", time.perf_counter() - t0, key)
+        if rec is not None:
+            outs = rec["outputs"]
+            ev = RunEvent(self.name, "reused", time.perf_counter() - t0, key,
+                          timings=dict(rec.get("timings") or {}))
         else:
             with store.lock(key):
-                outs = self.lookup(store, key)  # another process may have finished it
-                if outs is not None:
+                rec = self._record(store, key)  # another process may have finished it
+                if rec is not None:
+                    outs = rec["outputs"]
                     ev = RunEvent(self.name, "reused", time.perf_counter() - t0, key,
-                                  why="computed by a concurrent run")
+                                  why="computed by a concurrent run", timings=dict(rec.get("timings") or {}))
                 else:
                     why = explain(self._previous(store, rc.slot), comps)
                     log.info("  %-10s running  (%s)", self.name, why)
                     from anatomorph.tasks.limits import step_guard
 
+                    ctx = StepContext(self, store)
                     with step_guard(self.name):  # time limit, MemoryError -> one line
-                        outs = self.fn(StepContext(self, store), **inputs)
+                        outs = self.fn(ctx, **inputs)
                     if not isinstance(outs, dict) or not all(isinstance(v, Ref) for v in outs.values()):
                         raise StepError(f"step {self.name} must return a dict of Refs")
                     store.write_record(key, {"step": self.name, "components": comps,
                                              "outputs": outs,
-                                             "seconds": round(time.perf_counter() - t0, 4)})
-                    ev = RunEvent(self.name, "ran", time.perf_counter() - t0, key, why=why)
+                                             "seconds": round(time.perf_counter() - t0, 4),
+                                             "timings": ctx.timings})
+                    ev = RunEvent(self.name, "ran", time.perf_counter() - t0, key, why=why,
+                                  timings=dict(ctx.timings))
         ev.outputs = {k: str(v) for k, v in outs.items()}
         if rc.slot:
             self._remember(store, rc.slot, comps)

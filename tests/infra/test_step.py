@@ -54,6 +54,34 @@ def test_second_run_reuses_everything(store):
     assert np.array_equal(store.load_arrays(z1)["a"], np.arange(4.0) * 2 + 1)
 
 
+@step("timed", 1)
+def timed(ctx, x):
+    t0 = time.perf_counter()
+    a = ctx.store.load_arrays(x)["a"]
+    ctx.time("load", time.perf_counter() - t0 + CALLS["n"])  # differs from call to call
+    CALLS["n"] += 1
+    return {"y": ctx.store.put_arrays(a=a + 1)}
+
+
+def test_timings_go_to_the_record_and_events_never_the_artifacts(tmp_path):
+    """Two cold runs into two empty stores: the timings differ, the artifact does not; a
+    cache hit reports the timings of the run that computed it."""
+    outs, evs = [], []
+    for i in range(2):
+        st = Store(tmp_path / f"c{i}")
+        with run_context(st, slot="t", mode="direct") as rc:
+            outs.append(timed(x=st.put_arrays(a=np.arange(3.0)))["y"])
+            again = timed(x=st.put_arrays(a=np.arange(3.0)))["y"]
+        assert again == outs[-1]
+        ran, hit = rc.events
+        assert (ran.status, hit.status) == ("ran", "reused")
+        assert set(ran.timings) == {"load"} and hit.timings == ran.timings
+        assert st.read_record(ran.key)["timings"] == ran.timings
+        evs.append(ran)
+    assert outs[0].digest == outs[1].digest
+    assert evs[0].timings != evs[1].timings
+
+
 def test_param_change_reruns_that_step_and_downstream_only(store):
     chain(store)
     _, ev = chain(store, d=5.0)
