@@ -237,7 +237,7 @@ def real_metrics(folder, scan, gt, lvid, outer, F):
                if (outer & box).any() else np.nan,
                inv=int(rep["inverted_triangles"]["final"]),
                inv_ls=rep["inverted_triangles"].get("final_levelset_test"),
-               step_s=float(rep["timings_s"]["total"]),
+               step_s=float((rep.get("timings_s") or {}).get("total", np.nan)),
                boxes={k: (np.round(np.asarray(v["lo"]) * 1000).astype(int).tolist(),
                           np.round(np.asarray(v["hi"]) * 1000).astype(int).tolist())
                       for k, v in (rep.get("ear_boxes") or {}).items()})

@@ -151,9 +151,11 @@ def child(args):
         vm._SYSTEM_MEMO[refs["system"].digest] = grid3d.build_grid_system(
             V, F, spacing=h * 1e-3, exterior_cells=int(np.ceil(tg.DEFAULT_EXTERIOR_MM / h)),
             method=tg.DEFAULT_METHOD)
-    out = vm.volume_morph.fn(StepContext(vm.volume_morph, store), **refs)
+    ctx = StepContext(vm.volume_morph, store)
+    out = vm.volume_morph.fn(ctx, **refs)
     wall = time.perf_counter() - t0
     rep = store.load_json(out["report"])
+    rep["seconds"] = ctx.timings   # the step's timings (not in its artifact)
     rep["wall_s"] = wall
     rep["maxrss_mb"] = peak_rss_mb()
     print("RESULT " + json.dumps(rep))

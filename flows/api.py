@@ -129,7 +129,7 @@ def _check_until(until: str | None) -> None:
 
 def _report(name: str, scan: str, fr, store, outs: dict) -> dict:
     o = store.load_json(outs["orientation"])
-    return {
+    rep = {
         "name": name,
         "input": scan,
         "orchestrated_by_prefect": fr.orchestrated,
@@ -149,6 +149,11 @@ def _report(name: str, scan: str, fr, store, outs: dict) -> dict:
                                                      ("ears_horns", "ears_horns_report"),
                                                      ("remesh", "remesh_report")) if outs.get(r) is not None},
     }
+    # each step's own timings (kept out of its artifacts, so its bytes are the same every run)
+    for e in fr.events:
+        if e.timings and isinstance(rep.get(e.step), dict):
+            rep[e.step] = {**rep[e.step], "timings_s": e.timings}
+    return rep
 
 
 def _run(flow_obj, kwargs: dict, name: str, scan_label: str, files: Mapping[str, str], *,

@@ -152,8 +152,9 @@ def surface_morph(ctx, template_skin: Ref, template_curves: Ref, system: Ref, me
         raise InputError("curves.json", str(exc)) from None
     s = float(np.cbrt(abs(np.linalg.det(T_c2t[:3, :3]))))
     d_mm = r.distance * 1000.0
-    report = _report(r, d_mm, cons, tc, outer, sa, t_load, s,
-                     0 if snap_filled else int(filled.sum()), n_off)
+    report = _report(r, d_mm, cons, tc, outer, s, 0 if snap_filled else int(filled.sum()), n_off)
+    for part, sec in {"load": t_load, **r.timings}.items():
+        ctx.time(part, sec)
     ctx.log(f"skin->target mean {report['distance_mm_canonical']['outer_skin']['mean']:.3f} mm, "
             f"inverted {r.inverted_per_iter} -> {r.inverted_final}, self-intersecting triangles "
             f"{r.info.get('self_intersecting_per_pass')}, {r.timings['total']:.1f} s")
@@ -208,9 +209,9 @@ def _stats(x):
              "max": float(np.max(x)), "n": int(len(x))} if len(x) else None)
 
 
-def _report(r, d_mm, cons, tc, outer, sa, t_load, s, n_filled_not_snapped, n_off) -> dict:
+def _report(r, d_mm, cons, tc, outer, s, n_filled_not_snapped, n_off) -> dict:
     """The step's report: distances (canonical mm), inverted and self-intersecting
-    triangles per stage, ear boxes, curves used, timings."""
+    triangles per stage, ear boxes, curves used (the timings go to ``ctx.time``)."""
     m_out = outer & ~r.in_ear_box
     return {
         "distance_mm_canonical": {"outer_skin": _stats(d_mm[m_out]),
@@ -241,8 +242,6 @@ def _report(r, d_mm, cons, tc, outer, sa, t_load, s, n_filled_not_snapped, n_off
         "snapped_vertices": int(r.snapped.sum()), "outer_vertices": int(outer.sum()),
         "curves_used": [k for k in cons.names if k in tc],
         "curves_missing": r.info.get("curves_missing", []),
-        "timings_s": {"load": t_load, **{k: float(v) for k, v in r.timings.items()},
-                      "template_factorize": float(sa.get("factorize_s", np.nan))},
         "target_scale": s,
         "filled_triangles_not_snapped": n_filled_not_snapped,
         "target_faces_off_envelope": n_off,

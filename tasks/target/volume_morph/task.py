@@ -125,13 +125,14 @@ def volume_morph(ctx, skin: Ref, tets_npz: Ref, cranium: Ref, jaw: Ref, joint: R
         surf[f"{m['name']}_V"], surf[f"{m['name']}_F"] = mcore.surface_mesh(mm, tuple(muscle_res))
     M2["frame"] = M.get("frame", "canonical, metres")
     report = dict(res.report)
-    report["seconds"]["load"] = round(t_load, 3)
-    report["seconds"]["outputs"] = round(time.perf_counter() - t1, 3)
+    seconds = {**report.pop("seconds"), "load": t_load, "outputs": time.perf_counter() - t1}
+    for part, sec in seconds.items():
+        ctx.time(part, sec)
     report["grid"] = {"spacing_m": S.h, "shape": [int(x) for x in S.shape],
                       "unknowns": int(S.n_inside), "method": S.solver.method}
     qa = report["tets_after"]
     ctx.log(f"{qa['n_inverted']} inverted tets of {qa['n_tets']}, min dihedral "
-            f"{qa['min_dihedral_deg']['min']:.1f} deg, solve {report['seconds']['solve']:.2f} s")
+            f"{qa['min_dihedral_deg']['min']:.1f} deg, solve {seconds['solve']:.2f} s")
     out = {"tets": ctx.store.put_bytes(vtu, "file", ".vtu"),
            "tets_npz": ctx.store.put_arrays(**tets_arr),
            "cranium": ctx.store.put_mesh(res.cranium, CF),
