@@ -26,7 +26,7 @@ def _scan(path: Path, head_ply: Path) -> Path:
 
 MODEL = ("ingest", "clean", "headcut", "levelset", "orient", "curvature", "landmarks")
 #: the steps of an ``--until landmarks`` run: the analysis stages and the gate with its models
-GATED = MODEL + ("sources", "analysis")
+GATED = MODEL + ("sources", "analysis", "analysis_preview")
 
 
 def _steps(out: Path, name: str) -> dict[str, dict]:
