@@ -105,7 +105,8 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
         edit_reports["curves"] = ce["report"]
     cup = curves_preview(mesh=hc["mesh"], orientation=ori["orientation"], landmarks=lm["landmarks"],
                          curves=cur, template_curves=T["curves"], template_image=T["curves_image"],
-                         transfer=None if "curves" in edits else cu.get("transfer"))
+                         # the 2D transfer pictures the found curves, not a person's edit
+                         transfer=cu.get("transfer") if cur == cu["curves"] else None)
     out.update({"curves": cur, "curves_report": cu["report"], "curves_preview": cup["preview"],
                 "curves_preview_2d": cup.get("preview_2d")})
     if until == "curves":

@@ -144,13 +144,14 @@ GOOD = ["head_a", "head_c_ply", "head_d", "head_e", "t_te_b"]
 @pytest.mark.sources
 def test_batch_6_with_1_broken_summary_and_rerun_reuses_everything(tmp_path, batch_heads, capsys, monkeypatch):
     """A batch of 6 heads, 1 broken: 5 succeed, 1 fails with a clear reason, exit code 3,
-    the summary is right; the second run reuses everything. The session store is the
-    cache (so tests/dashboard finds these heads computed)."""
+    the summary is right; the second run reuses everything. Its own cache: every head
+    must compute here whatever ran before it in the session."""
     monkeypatch.delenv("PREFECT_API_URL", raising=False)  # the batch starts its own server
     d = tmp_path / "scans dir"
     _write_scans(d, batch_heads)
     out = tmp_path / "out"
-    args = ["batch", str(d), "--out", str(out), "--jobs", "2", "--until", "landmarks"]  # orchestration, not geometry
+    args = ["batch", str(d), "--out", str(out), "--jobs", "2", "--until", "landmarks",  # orchestration, not geometry
+            "--cache", str(tmp_path / "cache")]
 
     t0 = time.perf_counter()
     rc = main(args)
