@@ -1,4 +1,9 @@
-"""Pictures for people: previews of the template parts, generated heads and landmarks
-(the CLI's ``template preview``, bench scripts, visual checks). No step imports these
-modules, so editing a plot here re-runs no cached computation; a step whose output *is*
-a picture keeps its renderer in its own folder."""
+"""Pictures for people, outside every computation's cache key.
+
+Each picture a run publishes is drawn by a step of its own defined here
+(``curves_preview``, ``surface_preview``, ``analysis_preview``, ``model_preview``,
+``simulate_preview``, ``preset_sheet``, ``rig_preview``) from the artifacts of the step it
+shows. No computing step imports these modules, so editing a plot re-runs only the picture
+steps (their keys cover this folder); ``tests/test_code_health.py`` checks it. The other
+modules draw the template's parts, generated heads and landmarks for the CLI's
+``template preview``, bench scripts and visual checks."""
