@@ -204,7 +204,7 @@ def main(argv=None) -> int:
         mref = store.put_mesh(Vn, F)
         for rep in range(2 if a.again else 1):
             sec = {}
-            with run_context(store, f"e2e-{seed}", mode="direct"):
+            with run_context(store, f"e2e-{seed}", mode="direct") as rc:
                 t0 = time.perf_counter()
                 vm = volume_morph(skin=tpl["skin"], tets_npz=tpl["tets_npz"], cranium=tpl["cranium"],
                                   jaw=tpl["jaw"], joint=tpl["joint"], parts=tpl["parts"],
@@ -232,6 +232,8 @@ def main(argv=None) -> int:
             vr = store.load_json(vm["report"])
             cr = store.load_json(co["report"])
             rr = store.load_json(rm["report"])
+            rr["seconds"] = {k.removeprefix("seconds."): v for e in rc.events if e.step == "remesh"
+                             for k, v in e.timings.items() if k.startswith("seconds.")}  # not in the artifact
             R = store.load_arrays(rm["tets_npz"])
             d, _, _ = geometry.closest_points(Vn, F, R["TV"][R["skin_nodes"]])
             MS = store.load_arrays(vm["muscle_surfaces"])

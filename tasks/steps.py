@@ -147,6 +147,30 @@ class StepContext:
         depend only on the inputs, or every step after it re-runs for nothing."""
         self.timings[part] = round(float(seconds), 4)
 
+    def untimed(self, report: Any, keys: tuple[str, ...] = ("seconds",), path: str = "") -> Any:
+        """``report`` (nested dicts and lists) without its timing entries (``keys`` at any
+        depth): each number under them goes to :meth:`time`, named by its path
+        (``attempts.0.seconds.total``), so a core's report can be stored as it is."""
+        if isinstance(report, dict):
+            out = {}
+            for k, v in report.items():
+                name = f"{path}{k}"
+                if k in keys:
+                    self._time_all(v, name)
+                else:
+                    out[k] = self.untimed(v, keys, name + ".")
+            return out
+        if isinstance(report, list):
+            return [self.untimed(v, keys, f"{path}{i}.") for i, v in enumerate(report)]
+        return report
+
+    def _time_all(self, v: Any, name: str) -> None:
+        if isinstance(v, dict):
+            for k, x in v.items():
+                self._time_all(x, f"{name}.{k}")
+        elif isinstance(v, (int, float)) and not isinstance(v, bool):
+            self.time(name, v)
+
     def log(self, msg: str) -> None:
         log.info("  %s: %s", self.step.name, msg)
 

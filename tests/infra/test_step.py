@@ -254,3 +254,15 @@ def test_code_hash_follows_project_imports():
     files = {Path(f).relative_to(Path(__file__).resolve().parents[2]).as_posix() for f in landmarks.code}
     assert {"tasks/target/landmarks/core.py", "tasks/target/curvature/core.py", "tasks/target/orient/core.py"} <= files
     assert not files & {"tasks/store.py", "tasks/steps.py", "tasks/errors.py"}
+
+
+def test_untimed_moves_every_seconds_entry_to_the_timings(store):
+    from anatomorph.tasks.steps import StepContext
+
+    ctx = StepContext(scale, store)
+    rep = {"quality": {"n": 3}, "seconds": {"total": 2.5, "open": 1.0},
+           "attempts": [{"n_tets": 5, "seconds": 1.25}, {"n_tets": 6, "seconds": 0.5}], "flag": True}
+    assert ctx.untimed(rep) == {"quality": {"n": 3}, "attempts": [{"n_tets": 5}, {"n_tets": 6}], "flag": True}
+    assert ctx.timings == {"seconds.total": 2.5, "seconds.open": 1.0, "attempts.0.seconds": 1.25,
+                           "attempts.1.seconds": 0.5}
+    assert rep["seconds"]["total"] == 2.5   # the core's report is left as it was

@@ -219,7 +219,7 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
         arrays[k] = v
     if "muscle_id" in r.cell_data:
         cd["muscle_id"] = np.asarray(r.cell_data["muscle_id"])[:, 0]
-    rep = dict(r.report)
+    rep = ctx.untimed(r.report)   # the timings go to the run's events, not the artifact
     q = rep["quality"]
     if lid_region is not None:
         ctx.log(f"eyelids: {rep['lid_risk_vertices']} skin vertices at fusion risk, "
@@ -229,7 +229,7 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
         ctx.log(f"lid / lip gaps: {g['bridged']} of {g['probes']} bridged by flesh "
                 f"({g['bridged_closed']} after closing, before the gap peel)")
     ctx.log(f"{q['n_tets']} tets, {q['n_inverted']} inverted, min dihedral "
-            f"{q['min_dihedral_deg']['min']:.1f} deg, {rep['seconds']['total']:.0f} s")
+            f"{q['min_dihedral_deg']['min']:.1f} deg, {r.report['seconds']['total']:.0f} s")
     return {"tets": ctx.store.put_bytes(tetmesh.vtu_bytes(r.TV, r.TT, pd, cd), "file", ".vtu"),
             "tets_npz": ctx.store.put_arrays(**arrays),
             "report": ctx.store.put_json(rep)}
