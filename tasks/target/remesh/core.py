@@ -140,7 +140,6 @@ class RemeshOptions:
     stop_energy: float = 10.0
     min_dihedral_deg: float = 5.0
     relax_iters: int = 30
-    num_threads: int = 1
     open_mode: str = "auto"
     quality_pass: bool = True
     lid_open_rel: float = 1.0
@@ -527,7 +526,7 @@ def _report(op: _Opening, S: _Closed, lid_region, opt: RemeshOptions, *, NVc, NT
         "new_tets_centroid_outside_old": st["n_cd_out"],
         "tetwild": info.report,
         "settings": {"edge_length_m": opt.edge_length_m, "epsilon_rel": opt.epsilon_rel,
-                     "epsilon_rel_used": eps, "num_threads": opt.num_threads,
+                     "epsilon_rel_used": eps,
                      "num_opt_iter": opt.num_opt_iter, "stop_energy": opt.stop_energy,
                      "min_dihedral_deg": opt.min_dihedral_deg},
         "seconds": {k: round(v, 3) for k, v in t.items()},
@@ -543,7 +542,7 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
            open_deg: float = 0.0, shrink=None, cell_data=None, edge_length_m: float = 0.007,
            epsilon_rel: float = 2e-3, num_opt_iter: int = 20, stop_energy: float = 10.0,
            min_dihedral_deg: float = 5.0, relax_iters: int = 30,
-           num_threads: int = 1, open_mode: str = "auto", extra=None,
+           open_mode: str = "auto", extra=None,
            quality_pass: bool = True, lid_region=None, lid_open_rel: float = 1.0,
            lid_taper: float = 0.0, lid_axis=None, lid_partners: bool = True,
            gap_peel: bool = True) -> RemeshResult:
@@ -581,8 +580,6 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
         the gaps bridged after closing and at the end, and what was removed
     quality_pass : the final node-smoothing pass on the tets under ``min_dihedral_deg``
         (:func:`improve_quality`, boundary fixed) before the closing peel
-    num_threads : fTetWild threads (1: deterministic output; with several threads
-        fTetWild's result varies run to run, and was seen to come back empty once)
     extra : optional ``(V, F)`` closed surface of flesh beyond the skin (the ears / horns
         of :mod:`tasks.ears_horns`, overlapping the skin a little): meshed together with
         the flesh (the union of both volumes), its outer faces labelled
@@ -591,7 +588,7 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
     opt = RemeshOptions(open_deg=open_deg, edge_length_m=edge_length_m, epsilon_rel=epsilon_rel,
                         num_opt_iter=num_opt_iter, stop_energy=stop_energy,
                         min_dihedral_deg=min_dihedral_deg, relax_iters=relax_iters,
-                        num_threads=num_threads, open_mode=open_mode, quality_pass=quality_pass,
+                        open_mode=open_mode, quality_pass=quality_pass,
                         lid_open_rel=lid_open_rel, lid_taper=lid_taper, lid_axis=lid_axis,
                         lid_partners=lid_partners, gap_peel=gap_peel)
     t = {}
