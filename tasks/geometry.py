@@ -213,6 +213,66 @@ def signed_volume(V: np.ndarray, F: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
 
 
+def signed_distance(V: np.ndarray, F: np.ndarray, P: np.ndarray, *, sign: str = "winding",
+                    normals: bool = False):
+    """(distance, face, closest point[, normal]) of points ``P`` (k, 3) to the closed mesh
+    (V, F), negative inside. ``sign="winding"``: the sign from the generalized winding
+    number (robust to small holes and self-crossings; libigl computes this variant in single
+    precision, so its distances are good to about 1e-4 of the mesh size); ``"pseudonormal"``: from the angle-
+    weighted normal at the closest feature, which also gives that normal (``normals``:
+    the outward direction there, for pushing a point off the surface)."""
+    import igl
+
+    kind = {"winding": igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER,
+            "pseudonormal": igl.SignedDistanceType.SIGNED_DISTANCE_TYPE_PSEUDONORMAL}[sign]
+    d, fi, C, N = igl.signed_distance(np.ascontiguousarray(P, np.float64), np.ascontiguousarray(V, np.float64),
+                                      np.ascontiguousarray(F, np.int64), kind)
+    out = (np.asarray(d), np.asarray(fi, np.int64), np.asarray(C))
+    return out + (np.asarray(N),) if normals else out
+
+
+def barycentric_coordinates(P: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """(k, 3) barycentric coordinates of points ``P`` in the triangles ``(A, B, C)`` (each
+    (k, 3); libigl's, unclamped)."""
+    import igl
+
+    return np.asarray(igl.barycentric_coordinates(*(np.ascontiguousarray(x, np.float64) for x in (P, A, B, C))))
+
+
+def line_hits(X: np.ndarray, N: np.ndarray, V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """(k, 3) ``[face, u, v]`` of the nearest hit of each line ``X + t N`` (either way) on
+    (V, F), face -1 for none (libigl/Embree: float32 BVH)."""
+    import igl.embree
+
+    return np.asarray(igl.embree.line_mesh_intersection(np.ascontiguousarray(X, np.float64),
+                                                        np.ascontiguousarray(N, np.float64),
+                                                        np.ascontiguousarray(V, np.float64),
+                                                        np.ascontiguousarray(F, np.int64)))
+
+
+def first_ray_hits(origins: np.ndarray, dirs: np.ndarray, V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """(k,) face of the first hit of each ray ``origin + t dir`` (t >= 0) on (V, F), -1 for
+    none (libigl/Embree, float32 throughout)."""
+    import igl.embree
+
+    o = np.asarray(origins, np.float32)
+    n = np.asarray(dirs, np.float32)
+    ei = igl.embree.EmbreeIntersector()
+    ei.init(np.asfortranarray(V, np.float32), np.asfortranarray(F, np.int32))
+    return np.fromiter((ei.intersectRay_first(o[i], n[i], 0.0)[0] for i in range(len(o))),
+                       dtype=np.int64, count=len(o))
+
+
+def orient_components(F: np.ndarray):
+    """``(F', component)``: the faces with a consistent winding within each edge-connected
+    component (breadth-first, libigl) and each face's component id; which of the two
+    windings a component gets is arbitrary (fix it with :func:`signed_volume`)."""
+    import igl
+
+    FF, C = igl.bfs_orient(np.ascontiguousarray(F, dtype=np.int64))
+    return np.array(FF, dtype=np.int64), np.asarray(C, dtype=np.int64).ravel()
+
+
 def winding_number(V: np.ndarray, F: np.ndarray, P: np.ndarray) -> np.ndarray:
     """(k,) generalized winding number of the mesh at the points P (1 inside a closed
     outward mesh, 0 outside, fractional near holes; libigl's fast approximation)."""

@@ -23,6 +23,7 @@ from anatomorph.tasks.errors import InputError, MeshError
 from anatomorph.tasks.geometry import face_normals
 from anatomorph.tasks.poisson.surface import (Crossings, SurfaceSystem, build_surface_system,
                                               curve_crossings)
+from anatomorph.tasks import geometry
 
 #: a barycentric coordinate at least this large puts a curve point on that vertex
 VERTEX_BARY = 1.0 - 1e-7
@@ -164,7 +165,6 @@ def densify_on_surface(V: np.ndarray, F: np.ndarray, FN: np.ndarray, fa: np.ndar
     ``max_len``; each inserted point is the closest point of the chord on the faces that face
     the same way as the two end faces (so a lip curve stays on the outer lip, not the mouth
     bag behind it) near the segment."""
-    import igl
 
     X = np.einsum("pi,pij->pj", ba, V[F[fa]])
     C = V[F].mean(1)
@@ -181,9 +181,8 @@ def densify_on_surface(V: np.ndarray, F: np.ndarray, FN: np.ndarray, fa: np.ndar
             mid = 0.5 * (X[i] + X[j])
             cand = np.flatnonzero((FN @ nref > 0) & (np.linalg.norm(C - mid, axis=1) < 0.5 * L + 4 * max_len))
             if len(cand):
-                _, fi, Q = igl.point_mesh_squared_distance(np.ascontiguousarray(P), V,
-                                                           np.ascontiguousarray(F[cand]))
-                fq = cand[np.asarray(fi, np.int64)]
+                _, fi, Q = geometry.closest_points(V, F[cand], P)
+                fq = cand[fi]
                 Tq = V[F[fq]]
                 for m in range(len(P)):
                     a, b, c = Tq[m]

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from anatomorph.tasks.geometry import TET_FACES as _FACES, closest_points as _closest
+from anatomorph.tasks import geometry
 
 
 LABEL_NONE = 0
@@ -230,13 +231,11 @@ def bind_points(V, F, P):
     bary : (p, 3) float64, rows sum to 1; ``bary @ V[F[face]]`` is the closest point
     dist : (p,) float64
     """
-    import igl
-
     dist, fi, C = _closest(V, F, P)
     if len(P) == 0:
         return fi, np.zeros((0, 3)), dist
     A, B, Cc = (np.ascontiguousarray(V[F[fi, i]], np.float64) for i in range(3))
-    bary = np.asarray(igl.barycentric_coordinates(np.ascontiguousarray(C, np.float64), A, B, Cc))
+    bary = geometry.barycentric_coordinates(C, A, B, Cc)
     bary = np.clip(bary, 0.0, 1.0)
     bary = bary / np.maximum(bary.sum(1, keepdims=True), 1e-300)
     return fi, bary, dist

@@ -130,3 +130,71 @@ def test_apply_transform_maps_points_and_keeps_their_shape():
     assert Q == pytest.approx(np.array([[2 * c + 1, 2 * s - 2, 0.5], [-2 * s + 1, 2 * c - 2, 0.5], [1, -2, 2.5]]))
     assert g.apply_transform(T, P[0]).shape == (3,)
     assert np.array_equal(g.apply_transform(np.linalg.inv(T), Q).round(12), P)
+
+
+@pytest.mark.parametrize("sign", ["winding", "pseudonormal"])
+def test_signed_distance_of_a_box_inside_negative(sign):
+    V, F = _box((2.0, 2.0, 2.0))
+    P = np.array([[3.0, 0.2, -0.3], [0.1, 0.0, 0.5], [0.0, -0.8, 0.0]])
+    d, fi, C, N = g.signed_distance(V, F, P, sign=sign, normals=True)
+    tol = 1e-3 if sign == "winding" else 1e-9   # libigl's winding-number path is single precision
+    assert d == pytest.approx([2.0, -0.5, -0.2], abs=tol)
+    assert C[0] == pytest.approx([1.0, 0.2, -0.3], abs=tol) and C[2] == pytest.approx([0.0, -1.0, 0.0], abs=tol)
+    if sign == "pseudonormal":  # the outward normal of the face the point is closest to
+        Nn = N / np.linalg.norm(N, axis=1, keepdims=True)
+        assert Nn[0] == pytest.approx([1.0, 0, 0], abs=1e-9) and Nn[2] == pytest.approx([0, -1.0, 0], abs=1e-9)
+    d2, fi2, C2 = g.signed_distance(V, F, P, sign=sign)
+    assert np.array_equal(d, d2) and np.array_equal(fi, fi2)
+
+
+def test_barycentric_coordinates_reproduce_the_point():
+    A, B, C = (np.array([[0.0, 0, 0]]), np.array([[2.0, 0, 0]]), np.array([[0.0, 4, 0]]))
+    assert g.barycentric_coordinates(np.array([[0.5, 1.0, 0.0]]), A, B, C)[0] == pytest.approx([0.5, 0.25, 0.25])
+
+
+def test_line_and_ray_hits_on_a_box():
+    V, F = _box((2.0, 2.0, 2.0))
+    X = np.array([[0.0, 0.0, 0.0], [5.0, 5.0, 5.0]])
+    N = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    R = g.line_hits(X, N, V, F)
+    assert R[0, 0] >= 0 and R[1, 0] == -1   # from inside a face is hit; a line past the box is not
+    tri = V[F[int(R[0, 0])]]
+    assert np.allclose(np.abs(tri[:, 0]), 1.0)  # one of the two faces x = +-1
+    hits = g.first_ray_hits(np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [3.0, 0.0, 0.0]]),
+                            np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]]), V, F)
+    assert hits[0] >= 0 and hits[1] == -1 and hits[2] >= 0
+    assert np.allclose(V[F[hits[0]]][:, 1], 1.0) and np.allclose(V[F[hits[2]]][:, 0], 1.0)
+
+
+def test_orient_components_makes_each_part_consistent():
+    V, F = _box()
+    V2, F2 = _sphere(0.5, 1)
+    F_all = np.vstack([F, F2 + len(V)])
+    V_all = np.vstack([V, V2 + 10.0])
+    bad = F_all.copy()
+    bad[::3] = bad[::3, ::-1]          # every third face reversed
+    FF, comp = g.orient_components(bad)
+    assert sorted(np.unique(comp).tolist()) == [0, 1] and (comp[:len(F)] == comp[0]).all()
+    for c in (0, 1):  # each component: all faces as given, or all reversed
+        m = comp == c
+        same = (np.sort(FF[m], 1) == np.sort(F_all[m], 1)).all()
+        vol = g.signed_volume(V_all, FF[m])
+        assert same and abs(abs(vol) - abs(g.signed_volume(V_all, F_all[m]))) < 1e-9
+
+
+def test_libigl_is_called_only_from_geometry():
+    """One home for the mesh queries: every other module calls tasks/geometry.py."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    bad = []
+    for p in sorted((root / "tasks").rglob("*.py")) + sorted((root / "flows").rglob("*.py")):
+        if p == root / "tasks" / "geometry.py":
+            continue
+        for node in ast.walk(ast.parse(p.read_text(encoding="utf-8"))):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                     [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            if any(n == "igl" or n.startswith("igl.") for n in names):
+                bad.append(str(p.relative_to(root)))
+    assert not bad, bad

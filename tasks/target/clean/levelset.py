@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from anatomorph.tasks import geometry
 from scipy import ndimage
 
 __all__ = ["LevelSet", "shrinkwrap_levelset", "sample_phi", "sample_normals",
@@ -239,12 +240,8 @@ def _far_distance(hit, band, Cb, far, origin, h, shape):
 
 
 def _orient_outward(V, F):
-    """Consistent winding per component (igl BFS), flipped to positive volume."""
-    import igl
-
-    FF, C = igl.bfs_orient(np.ascontiguousarray(F, dtype=np.int64))
-    FF = np.array(FF, dtype=np.int64)
-    C = np.asarray(C, dtype=np.int64).ravel()
+    """Consistent winding per component (breadth-first), flipped to positive volume."""
+    FF, C = geometry.orient_components(F)
     a, b, c = V[FF[:, 0]], V[FF[:, 1]], V[FF[:, 2]]
     ctr = V.mean(axis=0)
     vol6 = np.einsum("ij,ij->i", a - ctr, np.cross(b - ctr, c - ctr))
@@ -290,8 +287,6 @@ def shrinkwrap_levelset(V: np.ndarray, F: np.ndarray, *, resolution: int = 96,
     -------
     LevelSet
     """
-    import igl
-
     V = np.ascontiguousarray(V, dtype=np.float64)
     F = np.ascontiguousarray(F, dtype=np.int64)
     origin, h, shape = _make_grid(V, resolution, _pad_cells(band_cells))
@@ -311,9 +306,9 @@ def shrinkwrap_levelset(V: np.ndarray, F: np.ndarray, *, resolution: int = 96,
     E = ndimage.distance_transform_edt(~hit_s).ravel()
     band = np.flatnonzero(E <= band_cells + 2.0)
     Pb = _grid_points(origin, h, shape, band)
-    d2, _, Cb = igl.point_mesh_squared_distance(Pb, V, Fs)
+    d_b, _, Cb = geometry.closest_points(V, Fs, Pb)
     dist = np.empty(int(np.prod(shape)), dtype=np.float64)
-    dist[band] = np.sqrt(np.maximum(d2, 0.0))
+    dist[band] = d_b
     far = np.flatnonzero(E > band_cells + 2.0)
     if len(far):
         dist[far] = _far_distance(hit_s, band, Cb, far, origin, h, shape)
@@ -321,7 +316,7 @@ def shrinkwrap_levelset(V: np.ndarray, F: np.ndarray, *, resolution: int = 96,
     sign = np.where(outside.ravel(), 1.0, -1.0)
     nb = band[~outside.ravel()[band]]
     if len(nb):
-        w = igl.fast_winding_number(V, Fs, _grid_points(origin, h, shape, nb))
+        w = geometry.winding_number(V, Fs, _grid_points(origin, h, shape, nb))
         sign[nb] = np.where(w > 0.5, -1.0, 1.0)
     phi = (sign * dist).reshape(shape)
     if mirror_axis is not None:

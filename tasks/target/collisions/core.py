@@ -47,6 +47,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from anatomorph.tasks.errors import MeshError
+from anatomorph.tasks import geometry
 
 __all__ = ["signed_distance", "side_of", "violations", "separate", "retract"]
 
@@ -54,25 +55,16 @@ __all__ = ["signed_distance", "side_of", "violations", "separate", "retract"]
 def signed_distance(SV, SF, P):
     """``(d (k,), C (k, 3), face (k,))``: signed distance (negative inside the closed
     skin), closest points and triangles."""
-    import igl
-
-    P = np.ascontiguousarray(np.asarray(P, np.float64).reshape(-1, 3))
+    P = np.asarray(P, np.float64).reshape(-1, 3)
     if len(P) == 0:
         return np.zeros(0), np.zeros((0, 3)), np.zeros(0, np.int64)
-    d, fi, C, _ = igl.signed_distance(P, np.ascontiguousarray(SV, np.float64),
-                                      np.ascontiguousarray(SF, np.int64),
-                                      sign_type=igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
-    return np.asarray(d), np.asarray(C), np.asarray(fi, np.int64)
+    d, fi, C = geometry.signed_distance(SV, SF, P)
+    return d, C, fi
 
 
 def side_of(SV, SF, V) -> int:
     """-1 when most of ``V`` is inside the closed skin, +1 when outside."""
-    import igl
-
-    w = np.asarray(igl.fast_winding_number(np.ascontiguousarray(SV, np.float64),
-                                           np.ascontiguousarray(SF, np.int64),
-                                           np.ascontiguousarray(V, np.float64)))
-    return -1 if np.median(w) > 0.5 else 1
+    return -1 if np.median(geometry.winding_number(SV, SF, V)) > 0.5 else 1
 
 
 def _samples(V, F):

@@ -27,6 +27,7 @@ from anatomorph.tasks.target.curves.chains import (  # noqa: F401
 from anatomorph.tasks.target.curves.rays import (  # noqa: F401
     CAMERA_X, project, ray_dirs, RayCaster, cast_uv, arc_resample_points, eye_line,
     correspondence_2d, transfer_hard_curves, image_grid)
+from anatomorph.tasks import geometry
 
 #: the template's hard curves (moved by the 2D image method)
 EYE_CURVES = ("eye_upper_left", "eye_lower_left", "eye_upper_right", "eye_lower_right")
@@ -316,11 +317,9 @@ def _nearest_face_ids(V, F, P):
 
 
 def closest_points(V, F, P):
-    """``face (k,)`` and closest points ``(k, 3)`` on the mesh (libigl AABB)."""
-    import igl
-    P = np.atleast_2d(np.asarray(P, np.float64))
-    _, fi, C = igl.point_mesh_squared_distance(P, np.asarray(V, np.float64), np.asarray(F, np.int64))
-    return np.asarray(fi, np.int64), np.asarray(C, np.float64)
+    """``face (k,)`` and closest points ``(k, 3)`` on the mesh."""
+    _, fi, C = geometry.closest_points(V, F, np.atleast_2d(np.asarray(P, np.float64)))
+    return fi, np.asarray(C, np.float64)
 
 
 # ----------------------------------------------------------------------------- validation

@@ -4,6 +4,7 @@ boundary vertices, closest points with barycentric coordinates, projection along
 from __future__ import annotations
 
 import numpy as np
+from anatomorph.tasks import geometry
 import scipy.sparse as sp
 
 
@@ -34,15 +35,12 @@ def boundary_vertex_mask(F: np.ndarray, n: int) -> np.ndarray:
 
 def closest_points(P: np.ndarray, V: np.ndarray, F: np.ndarray):
     """Closest points of ``P (k, 3)`` on mesh ``(V, F)``: ``dist (k,)``, ``face (k,)``,
-    ``bary (k, 3)``, ``C (k, 3)`` (libigl AABB tree)."""
-    import igl
-
+    ``bary (k, 3)``, ``C (k, 3)``."""
     P = np.ascontiguousarray(P, np.float64)
     if len(P) == 0:
         return np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
-    d2, fi, C = igl.point_mesh_squared_distance(P, np.ascontiguousarray(V, np.float64),
-                                                np.ascontiguousarray(F, np.int64))
-    fi = np.asarray(fi, np.int64).ravel()
+    d, fi, C = geometry.closest_points(V, F, P)
+    fi = fi.ravel()
     C = np.asarray(C, np.float64)
     T = V[F[fi]]
     e1, e2, r = T[:, 1] - T[:, 0], T[:, 2] - T[:, 0], C - T[:, 0]
@@ -54,7 +52,7 @@ def closest_points(P: np.ndarray, V: np.ndarray, F: np.ndarray):
     w = (d00 * d21 - d01 * d20) / den
     B = np.clip(np.stack([1 - v - w, v, w], 1), 0.0, 1.0)
     B /= np.maximum(B.sum(1, keepdims=True), 1e-300)
-    return np.sqrt(np.maximum(np.asarray(d2).ravel(), 0.0)), fi, B, C
+    return d.ravel(), fi, B, C
 
 
 
@@ -65,15 +63,11 @@ def project_along_normals(X: np.ndarray, N: np.ndarray, Vt: np.ndarray, Ft: np.n
     ``slack * closest distance + tol`` away takes its closest point instead. Moving along
     the normals keeps the tangential spacing (closest points bunch up at creases and
     fold triangles)."""
-    import igl.embree
-
     X = np.ascontiguousarray(X, np.float64)
     if len(X) == 0:
         return X.copy()
     d, _, _, C = closest_points(X, Vt, Ft)
-    R = igl.embree.line_mesh_intersection(X, np.ascontiguousarray(N, np.float64),
-                                          np.ascontiguousarray(Vt, np.float64),
-                                          np.ascontiguousarray(Ft, np.int64))
+    R = geometry.line_hits(X, N, Vt, Ft)
     f = R[:, 0].astype(np.int64)
     ok = f >= 0
     fs = np.where(ok, f, 0)

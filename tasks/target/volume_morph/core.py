@@ -50,6 +50,7 @@ from anatomorph.tasks.poisson import grid3d
 from anatomorph.tasks.template.muscles import bspline
 from anatomorph.tasks import tetmesh
 from anatomorph.tasks.geometry import signed_volume
+from anatomorph.tasks import geometry
 
 __all__ = ["build_system", "side_of", "affine_fit", "displacement", "morph_points", "sample_grid",
            "evaluate_grid", "refit_lattice", "morph_lattice", "triangle_flips", "signed_volume",
@@ -78,14 +79,10 @@ def build_system(V, F, *, spacing: float, exterior_cells: int = 4, method: str =
 
 def side_of(V, F, P) -> np.ndarray:
     """``(k,)`` bool: points inside the closed mesh (generalized winding number > 0.5)."""
-    import igl
-
-    P = np.ascontiguousarray(np.asarray(P, np.float64).reshape(-1, 3))
+    P = np.asarray(P, np.float64).reshape(-1, 3)
     if len(P) == 0:
         return np.zeros(0, bool)
-    w = igl.fast_winding_number(np.ascontiguousarray(V, np.float64),
-                                np.ascontiguousarray(F, np.int64), P)
-    return np.asarray(w) > 0.5
+    return geometry.winding_number(V, F, P) > 0.5
 
 
 def affine_fit(V, U) -> np.ndarray:
@@ -205,11 +202,7 @@ def confine_params(lattice_shape, periodic_u, check_res, *, factor: int = 2):
 
 
 def _skin_sd(SV, SF, P):
-    import igl
-
-    d, fi, C, _ = igl.signed_distance(np.ascontiguousarray(P, np.float64), SV, SF,
-                                      sign_type=igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
-    return np.asarray(d), np.asarray(fi, np.int64), np.asarray(C)
+    return geometry.signed_distance(SV, SF, P)
 
 
 def confine_lattices(solids, params, SV, SF, *, margin: float, max_iter: int = 20):

@@ -13,6 +13,7 @@ from scipy.sparse.csgraph import connected_components
 
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.geometry import validate_mesh
+from anatomorph.tasks import geometry
 
 
 def prepare_bone(V, F, *, decimals: int = 7):
@@ -119,20 +120,13 @@ def outer_faces(V, F, *, eps: float = 1e-5):
 
     Rays are cast with libigl's Embree intersector (float32 BVH, ~0.5 s for 34k faces;
     trimesh's pure-Python ray casting took ~145 s for the same mesh)."""
-    import igl.embree
-
     V = np.asarray(V, np.float64)
     F = np.asarray(F, np.int64)
     T = V[F]
     n = np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
     o = (T.mean(1) + eps * n).astype(np.float32)
-    n = n.astype(np.float32)
-    ei = igl.embree.EmbreeIntersector()
-    ei.init(np.asfortranarray(V, np.float32), np.asfortranarray(F, np.int32))
-    hit = np.fromiter((ei.intersectRay_first(o[i], n[i], 0.0)[0] >= 0 for i in range(len(F))),
-                      dtype=bool, count=len(F))
-    return ~hit
+    return geometry.first_ray_hits(o, n.astype(np.float32), V, F) < 0
 
 
 def mirror_error(V, F) -> float:

@@ -17,6 +17,7 @@ from scipy.sparse.csgraph import connected_components
 
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.geometry import signed_volume, winding_number as _winding
+from anatomorph.tasks import geometry
 
 
 @dataclass
@@ -59,14 +60,9 @@ def symmetric_grid(lo, hi, h, *, pad: float = 0.0) -> SymGrid:
 
 
 def _dist(V, F, P):
-    import igl
-
     if len(P) == 0:
         return np.zeros(0)
-    d2, _, _ = igl.point_mesh_squared_distance(np.ascontiguousarray(P, np.float64),
-                                               np.ascontiguousarray(V, np.float64),
-                                               np.ascontiguousarray(F, np.int64))
-    return np.sqrt(np.asarray(d2))
+    return geometry.closest_points(V, F, P)[0]
 
 
 def mesh_sdf(V, F, grid: SymGrid, *, band_cells: float = 3.0, exact_mask=None):

@@ -45,6 +45,7 @@ import numpy as np
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.template.muscles import bspline
 from anatomorph.tasks.geometry import vertex_normals as _vertex_normals, winding_number as _wn
+from anatomorph.tasks import geometry
 
 __all__ = ["Muscle", "SkinLayer", "skin_layer", "landmark_points", "locate_bone_landmarks",
            "build_muscles", "evaluate", "fibre_direction", "surface_mesh", "sample_points",
@@ -169,12 +170,8 @@ def sample_points(m: Muscle, n: int, *, seed: int = 0) -> np.ndarray:
 
 def inside(m: Muscle, P, *, res=(32, 8, 4)) -> np.ndarray:
     """``(k,)`` bool: points inside the solid (winding number of :func:`surface_mesh`)."""
-    import igl
-
     V, F = surface_mesh(m, res)
-    w = igl.fast_winding_number(np.ascontiguousarray(V), np.ascontiguousarray(F),
-                                np.ascontiguousarray(np.asarray(P, np.float64).reshape(-1, 3)))
-    return np.asarray(w) > 0.5
+    return _wn(V, F, np.asarray(P, np.float64).reshape(-1, 3)) > 0.5
 
 
 def mirror_muscle(m: Muscle, name: str, side: str) -> Muscle:
@@ -243,11 +240,9 @@ class SkinLayer:
 
     def project(self, P, *, outer_only: bool = True):
         """Nearest skin points ``S``, interpolated normals and thicknesses of ``P (k, 3)``."""
-        import igl
-
         F = self.F[self.outer] if outer_only else self.F
         P = np.ascontiguousarray(np.asarray(P, np.float64).reshape(-1, 3))
-        _, fi, S = igl.point_mesh_squared_distance(P, self.V, F)
+        _, fi, S = geometry.closest_points(self.V, F, P)
         tri = F[np.asarray(fi)]
         S = np.asarray(S)
         B = np.clip(_bary(S, self.V[tri]), 0, 1)
@@ -293,16 +288,13 @@ def flesh_mask(P, skin, bones, *, bone_clearance: float = 0.0) -> np.ndarray:
     """``(k,)`` bool: inside the skin (winding > 0.5), outside every bone, and (if
     ``bone_clearance > 0``) at least that far from every bone surface (so a march cannot
     step over a thin bone wall into a sinus)."""
-    import igl
-
     P = np.ascontiguousarray(P, np.float64)
     ok = _wn(skin[0], skin[1], P) > 0.5
     for BV, BF in bones:
         ok &= _wn(BV, BF, P) < 0.5
         if bone_clearance > 0 and ok.any():
-            d2, _, _ = igl.point_mesh_squared_distance(P[ok], np.ascontiguousarray(BV, np.float64),
-                                                       np.ascontiguousarray(BF, np.int64))
-            ok[np.flatnonzero(ok)[np.asarray(d2) < bone_clearance ** 2]] = False
+            d = geometry.closest_points(BV, BF, P[ok])[0]
+            ok[np.flatnonzero(ok)[d < bone_clearance]] = False
     return ok
 
 
@@ -375,8 +367,6 @@ def locate_bone_landmarks(table: dict, landmarks: dict, cranium, jaw) -> dict:
     landmarks : skin landmark name -> (3,) (or ``{"position": ...}``)
     cranium, jaw : (V, F) meshes
     """
-    import igl
-
     lms = landmark_points(landmarks)
     bones = {"cranium": cranium, "jaw": jaw}
     out = {}
@@ -384,8 +374,7 @@ def locate_bone_landmarks(table: dict, landmarks: dict, cranium, jaw) -> dict:
         d = table["bone_landmarks"][name]
         BV, BF = bones[d["bone"]]
         g = _anchor(d["guess"], lms)
-        _, _, S = igl.point_mesh_squared_distance(g[None], np.ascontiguousarray(BV, np.float64),
-                                                  np.ascontiguousarray(BF, np.int64))
+        _, _, S = geometry.closest_points(BV, BF, g[None])
         p = np.asarray(S)[0].copy()
         if d.get("midline"):
             p[2] = 0.0

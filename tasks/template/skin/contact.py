@@ -12,6 +12,7 @@ import numpy as np
 
 from anatomorph.tasks.geometry import boundary_loops
 from anatomorph.tasks.template.skin.mirror import symmetrize
+from anatomorph.tasks import geometry
 
 
 def _seg_tri_hits(P0, P1, A, B, C, eps=1e-12):
@@ -80,12 +81,6 @@ def meshes_intersect(V1: np.ndarray, F1: np.ndarray, V2: np.ndarray, F2: np.ndar
     return hits
 
 
-def _PSEUDO():
-    import igl
-
-    return igl.SignedDistanceType.SIGNED_DISTANCE_TYPE_PSEUDONORMAL
-
-
 def separate_parts(V: np.ndarray, F: np.ndarray, mirror: np.ndarray, parts: dict, *,
                    margin: float = 3e-4, iters: int = 6) -> tuple[np.ndarray, dict, dict]:
     """Remove the skin/part penetrations HM08 has, keeping everything exactly symmetric.
@@ -120,8 +115,6 @@ def separate_parts(V: np.ndarray, F: np.ndarray, mirror: np.ndarray, parts: dict
     info : dict
         Per part: vertices moved, skin vertices moved, rounds.
     """
-    import igl
-
     V = np.array(V, dtype=np.float64)
     P = {k: dict(p, V=np.array(p["V"], dtype=np.float64)) for k, p in parts.items()}
     closed = {k: len(boundary_loops(p["F"])) == 0 for k, p in P.items()}
@@ -135,16 +128,16 @@ def separate_parts(V: np.ndarray, F: np.ndarray, mirror: np.ndarray, parts: dict
                 lo, hi = Vp.min(0) - 4 * margin, Vp.max(0) + 4 * margin
                 near = np.flatnonzero(((V >= lo) & (V <= hi)).all(axis=1))
                 if len(near):
-                    w = igl.fast_winding_number(Vp, Fp, V[near])
-                    sd, _, Cp, Np = igl.signed_distance(V[near], Vp, Fp, _PSEUDO())
+                    w = geometry.winding_number(Vp, Fp, V[near])
+                    sd, _, Cp, Np = geometry.signed_distance(Vp, Fp, V[near], sign="pseudonormal", normals=True)
                     bad = (w > 0.5) | (np.abs(sd) < margin * (1 - 1e-6))
                     if bad.any():
                         Np = Np / np.linalg.norm(Np, axis=1, keepdims=True)
                         V[near[bad]] = Cp[bad] + margin * Np[bad]
                         info[k]["skin_vertices_moved"] += int(bad.sum())
                         moved = True
-            w = igl.fast_winding_number(V, F, Vp)
-            sd, _, Cs, Ns = igl.signed_distance(Vp, V, F, _PSEUDO())
+            w = geometry.winding_number(V, F, Vp)
+            sd, _, Cs, Ns = geometry.signed_distance(V, F, Vp, sign="pseudonormal", normals=True)
             bad = (w > 0.5) | (np.abs(sd) < margin * (1 - 1e-6))
             if bad.any():
                 Ns = Ns / np.linalg.norm(Ns, axis=1, keepdims=True)
