@@ -69,7 +69,7 @@ from anatomorph.tasks.landmark_defs import LANDMARK_NAMES, NECK_DROP_M
 from anatomorph.tasks.heads import hm08
 from anatomorph.tasks.geometry import signed_volume
 from anatomorph.tasks.template.skin.contact import (  # noqa: F401  (re-exported)
-    _PSEUDO, _seg_tri_hits, meshes_intersect, separate_parts)
+    _seg_tri_hits, meshes_intersect, separate_parts)
 from anatomorph.tasks.template.skin.mirror import (  # noqa: F401  (re-exported)
     _REFLECT, _polys_to_halfedges, edge_use_counts, mirror_faces, symmetrize, symmetry_error)
 from anatomorph.tasks.template.skin.subdivision import (  # noqa: F401  (re-exported)
