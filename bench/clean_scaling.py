@@ -19,7 +19,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from anatomorph.tasks.target.clean.core import clean_mesh, shrinkwrap_levelset  # noqa: E402
+from anatomorph.tasks.levelset import shrinkwrap_levelset  # noqa: E402
+from anatomorph.tasks.target.clean.core import clean_mesh  # noqa: E402
 from anatomorph.tasks.target.ingest.core import parse_mesh  # noqa: E402
 
 

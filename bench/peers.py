@@ -265,7 +265,7 @@ def metrics(tpl, case, Vreg_sub, Vt, Ft, normal_fn, phi_fn, box_v):
 
 # ----------------------------------------------------------------------------- main
 def run_target(store, tpl, case, methods):
-    from anatomorph.tasks.target.clean.levelset import LevelSet
+    from anatomorph.tasks.levelset import LevelSet
     from anatomorph.tasks.target.surface_morph.task import levelset_fns
 
     res = {}

@@ -93,7 +93,7 @@ def prepare_template(V, F, fields, lvid, interior=False):
 def head_case(data, spec):
     import dataclasses
     from anatomorph.tasks.target.clean.core import clean_mesh
-    from anatomorph.tasks.target.clean.levelset import shrinkwrap_levelset
+    from anatomorph.tasks.levelset import shrinkwrap_levelset
     from anatomorph.tasks.heads.core import make_head
 
     h = make_head(data, spec)
@@ -300,7 +300,7 @@ def _target_phi(folder):
     """Target points (target frame) -> the target's shrink-wrap signed distance (canonical m)."""
     import json
     from anatomorph.tasks.store import decode_npz
-    from anatomorph.tasks.target.clean.levelset import LevelSet
+    from anatomorph.tasks.levelset import LevelSet
     from anatomorph.tasks.target.surface_morph.task import levelset_fns
 
     la = decode_npz((folder / "levelset.npz").read_bytes())
@@ -481,7 +481,7 @@ def run(a, fig: dict) -> None:
 def front_case(tpl, data):
     """Front-only cut (X > cut) of one HM08 head: completes to a whole head."""
     from anatomorph.tasks.target.clean.core import clean_mesh
-    from anatomorph.tasks.target.clean.levelset import shrinkwrap_levelset
+    from anatomorph.tasks.levelset import shrinkwrap_levelset
     from anatomorph.tasks.heads.core import random_spec, make_head
 
     V, F, fields, lvid, outer, curves, cons, system = tpl

@@ -24,7 +24,8 @@ from prefect import flow
 from anatomorph.tasks.steps import FileInput
 from anatomorph.tasks.store import Ref
 from anatomorph.tasks.target.analysis.task import analysis
-from anatomorph.tasks.target.clean.task import clean, levelset
+from anatomorph.tasks.target.clean.task import clean
+from anatomorph.tasks.target.levelset.task import levelset
 from anatomorph.tasks.target.curvature.task import curvature
 from anatomorph.tasks.target.curves.task import curves
 from anatomorph.tasks.target.edits.task import curves_edit, landmarks_edit

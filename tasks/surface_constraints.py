@@ -58,7 +58,7 @@ def outer_skin_mask(V: np.ndarray, F: np.ndarray, *, is_cap: np.ndarray | None =
         level set (the inner sides of eyelids and lips face away from it on the template
         itself).
     """
-    from anatomorph.tasks.target.clean.levelset import sample_normals, sample_phi, shrinkwrap_levelset
+    from anatomorph.tasks.levelset import sample_normals, sample_phi, shrinkwrap_levelset
 
     V = np.asarray(V, np.float64)
     F = np.asarray(F, np.int64)

@@ -84,7 +84,7 @@ def test_morphed_skin_covers_the_face(fit, hm08_head):
     3.98 / 8.70 mm. Bounds 1.0 / 4.0 mm (about 3x and 2.5x)."""
     from anatomorph.tasks.geometry import closest_points
     from anatomorph.tasks.store import decode_npz
-    from anatomorph.tasks.target.clean.levelset import LevelSet, sample_phi
+    from anatomorph.tasks.levelset import LevelSet, sample_phi
 
     h, F, outer = hm08_head, fit["F"], fit["outer"]
     P = h.V[: h.n_skin]

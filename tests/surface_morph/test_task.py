@@ -8,7 +8,7 @@ import trimesh
 
 from anatomorph.tasks.steps import run_context
 from anatomorph.tasks.store import Store
-from anatomorph.tasks.target.clean.levelset import shrinkwrap_levelset
+from anatomorph.tasks.levelset import shrinkwrap_levelset
 from anatomorph.tasks.target.surface_morph import core
 from anatomorph.tasks.target.surface_morph.task import surface_morph
 from anatomorph.tasks.template.surface_system.task import template_surface_system

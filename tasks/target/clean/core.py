@@ -11,7 +11,7 @@ diagonal ~0.4 m, ``min_area_rel = 1e-8`` is 1.6e-9 m².
 
 Outer shell
     A triangle is kept when it is reachable from outside: it lies within a band
-    of the shrink-wrap outside region of :mod:`tasks.target.clean.levelset` (flood fill
+    of the shrink-wrap outside region of :mod:`tasks.levelset` (flood fill
     from the grid boundary through grid nodes farther than ``shell_band_cells``
     from every triangle).  We chose this over ray visibility because (a) it is the
     same shrink-wrap that defines the level set, so the shell and the level set
@@ -41,13 +41,11 @@ from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from anatomorph.tasks.target.clean.levelset import (LevelSet, _orient_outward, outer_face_mask,
-                                  sample_normals, sample_phi, shrinkwrap_levelset)
+from anatomorph.tasks.levelset import orient_outward, outer_face_mask
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.geometry import triangle_areas as _face_areas
 
-__all__ = ["CleanResult", "clean_mesh", "LevelSet", "shrinkwrap_levelset", "sample_phi",
-           "sample_normals", "outer_face_mask", "boundary_edges", "is_watertight"]
+__all__ = ["CleanResult", "clean_mesh", "boundary_edges", "is_watertight"]
 
 
 @dataclass
@@ -304,7 +302,7 @@ def _drop_inner(V, F, fid, remove_inner, shell_resolution, shell_band_cells, rep
 def _close_and_orient(V, F, vid, fid, close_holes, max_hole_edges, rep):
     """Step 6: holes closed on consistently oriented faces, then every component
     oriented outward; new vertices and faces map to -1. Returns ``(V, F, vid, fid)``."""
-    F = _orient_outward(V, F)
+    F = orient_outward(V, F)
     if close_holes:
         m0 = len(F)
         V, F, nv, holes, nf = _close_holes(V, F, max_hole_edges)
@@ -313,7 +311,7 @@ def _close_and_orient(V, F, vid, fid, close_holes, max_hole_edges, rep):
         rep["holes_closed"], rep["hole_faces_added"], rep["hole_vertices_added"] = (
             int(holes), int(nf), int(nv))
         if nf:
-            F = _orient_outward(V, F)
+            F = orient_outward(V, F)
     else:
         rep["holes_closed"] = rep["hole_faces_added"] = rep["hole_vertices_added"] = 0
     return V, F, vid, fid

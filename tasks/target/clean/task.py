@@ -1,5 +1,5 @@
-"""Cached ``clean`` and ``levelset`` steps (§4): outer shell, closed, plus the
-shrink-wrapped level set later steps use for inversion tests and ears."""
+"""Cached ``clean`` step (§4): the outer shell of the scan, closed (the level set of the
+cleaned head is the ``levelset`` step, tasks/target/levelset/)."""
 
 from __future__ import annotations
 
@@ -24,12 +24,3 @@ def clean(ctx, mesh: Ref, *, min_area_rel: float = 1e-8, merge_tol_rel: float = 
         "maps": ctx.store.put_arrays(orig_vid=r.orig_vid, orig_fid=r.orig_fid),
         "report": ctx.store.put_json(r.report),
     }
-
-
-@step("levelset", 1)
-def levelset(ctx, mesh: Ref, *, resolution: int = 96, band_cells: float = 1.5) -> dict:
-    """Shrink-wrapped signed distance grid (negative inside) of the cleaned surface."""
-    V, F, _ = ctx.store.load_mesh(mesh)
-    ls = core.shrinkwrap_levelset(V, F, resolution=resolution, band_cells=band_cells)
-    ctx.log(f"grid {'x'.join(map(str, ls.phi.shape))}, spacing {ls.spacing:.4g}")
-    return {"levelset": ctx.store.put_arrays(origin=ls.origin, spacing=ls.spacing, phi=ls.phi)}

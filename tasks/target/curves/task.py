@@ -9,7 +9,7 @@ import numpy as np
 
 from anatomorph.tasks.steps import step
 from anatomorph.tasks.store import Ref
-from anatomorph.tasks.target.curvature.task import to_canonical
+from anatomorph.tasks.geometry import apply_transform
 from anatomorph.tasks.target.curves import core
 from anatomorph.tasks.errors import InputError, MeshError
 
@@ -18,7 +18,7 @@ def _with_points(curves: dict, T_c2t) -> dict:
     out = {}
     for k, c in curves.items():
         cc = dict(c)
-        cc["points"] = to_canonical(np.asarray(c["canonical"]), T_c2t).tolist()
+        cc["points"] = apply_transform(T_c2t, np.asarray(c["canonical"])).tolist()
         out[k] = cc
     return out
 
@@ -34,7 +34,7 @@ def apply_edit(V, F, edited: dict, T_t2c, *, name: str = "curves.json") -> dict:
         fa, B = np.asarray(c["face"], np.int64), np.asarray(c["bary"], np.float64)
         Pm = np.einsum("kj,kjd->kd", B, V[F[fa]])          # exactly on the mesh
         c["points"] = Pm.tolist()
-        c["canonical"] = to_canonical(Pm, T_t2c).tolist()
+        c["canonical"] = apply_transform(T_t2c, Pm).tolist()
         c.setdefault("source", "user")
     return cj
 
@@ -54,7 +54,7 @@ def curves(ctx, mesh: Ref, orientation: Ref, landmarks: Ref, template_curves: Re
     V, F, _ = ctx.store.load_mesh(mesh)
     o = ctx.store.load_json(orientation)
     lmj = ctx.store.load_json(landmarks)
-    Vc = to_canonical(V, o["T_target_to_canonical"])
+    Vc = apply_transform(o["T_target_to_canonical"], V)
     L = {k: np.asarray(v, np.float64) for k, v in lmj["canonical"].items()}
     out: dict[str, Ref] = {}
     transfer = None

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from anatomorph.tasks.steps import FileInput, step
 from anatomorph.tasks.store import Ref
-from anatomorph.tasks.target.curvature.task import to_canonical
+from anatomorph.tasks.geometry import apply_transform
 from anatomorph.tasks.target.edits import core
 from anatomorph.tasks.errors import InputError, MeshError
 
@@ -33,7 +33,7 @@ def read_edit(edited: FileInput):
 def _mesh_canonical(ctx, mesh: Ref, orientation: Ref):
     V, F, _ = ctx.store.load_mesh(mesh)
     T = ctx.store.load_json(orientation)["T_target_to_canonical"]
-    return to_canonical(V, T), F, T
+    return apply_transform(T, V), F, T
 
 
 def _result(ctx, key: str, detected: Ref, applied: dict, changed: list[str], notes: list[str]) -> dict:

@@ -8,7 +8,7 @@ import numpy as np
 from anatomorph.tasks.steps import step
 from anatomorph.tasks.store import Ref
 from anatomorph.tasks.target.curvature.core import Curvature
-from anatomorph.tasks.target.curvature.task import to_canonical
+from anatomorph.tasks.geometry import apply_transform
 from anatomorph.tasks.target.landmarks import core, detector
 
 
@@ -48,7 +48,7 @@ def landmarks(ctx, mesh: Ref, orientation: Ref, curvature: Ref, profile: Ref,
     o = ctx.store.load_json(orientation)
     c = ctx.store.load_arrays(curvature)
     prof = ctx.store.load_arrays(profile)["profile_canonical"]
-    Vc = to_canonical(V, o["T_target_to_canonical"])
+    Vc = apply_transform(o["T_target_to_canonical"], V)
     curv = Curvature(**{k: c[k] for k in ("k1", "k2", "d1", "normal", "abs_sum", "n_arms")})
     points, evidence = None, None
     if models is not None:
@@ -67,7 +67,7 @@ def landmarks(ctx, mesh: Ref, orientation: Ref, curvature: Ref, profile: Ref,
     if low:
         ctx.log(f"low confidence: {', '.join(low)}")
     P = np.array([lm[k].position for k in core.LANDMARK_NAMES])
-    Pt = to_canonical(P, o["T_canonical_to_target"])
+    Pt = apply_transform(o["T_canonical_to_target"], P)
     out = {
         "frame": "target (the scan's own frame and units)",
         "landmarks": {k: Pt[i].tolist() for i, k in enumerate(core.LANDMARK_NAMES)},

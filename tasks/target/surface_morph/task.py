@@ -31,7 +31,7 @@ _EXTRA = (poisson_surface, linsolve)
 def levelset_fns(ls, T_canonical_to_target):
     """``(normal_fn, phi_fn)`` of a target-frame level set, for canonical points: unit
     outward normals (canonical) and signed distances (canonical units)."""
-    from anatomorph.tasks.target.clean.levelset import sample_normals, sample_phi
+    from anatomorph.tasks.levelset import sample_normals, sample_phi
 
     T = np.asarray(T_canonical_to_target, np.float64)
     A, t = T[:3, :3], T[:3, 3]
@@ -189,7 +189,7 @@ def _load_template(ctx, template_skin, system):
 def _load_target(ctx, mesh, orientation, levelset, clean_maps, head_maps):
     """The target head in the canonical frame, its filled faces, the canonical -> target
     similarity and the level set's normal / signed-distance functions (canonical)."""
-    from anatomorph.tasks.target.clean.levelset import LevelSet
+    from anatomorph.tasks.levelset import LevelSet
 
     Vt_tgt, Ft, _ = ctx.store.load_mesh(mesh)
     filled = filled_faces(ctx.store, Ft, clean_maps, head_maps)

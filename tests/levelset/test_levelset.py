@@ -1,4 +1,4 @@
-"""Tests for the shrink-wrapped level set (tasks.target.clean.levelset, re-exported by core)."""
+"""Tests for the shrink-wrapped level set (tasks.levelset)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from anatomorph.tasks.target.clean.core import LevelSet, sample_normals, sample_phi, shrinkwrap_levelset
+from anatomorph.tasks.levelset import LevelSet, sample_normals, sample_phi, shrinkwrap_levelset
 
 
 def _nodes(ls: LevelSet) -> np.ndarray:

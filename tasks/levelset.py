@@ -239,7 +239,7 @@ def _far_distance(hit, band, Cb, far, origin, h, shape):
     return best
 
 
-def _orient_outward(V, F):
+def orient_outward(V, F):
     """Consistent winding per component (breadth-first), flipped to positive volume."""
     FF, C = geometry.orient_components(F)
     a, b, c = V[FF[:, 0]], V[FF[:, 1]], V[FF[:, 2]]
@@ -298,7 +298,7 @@ def shrinkwrap_levelset(V: np.ndarray, F: np.ndarray, *, resolution: int = 96,
     outside = _flood_outside(nodes, shape, band_cells)
     near = _near_outside(nodes, outside, band_cells + 2.0)
     shell = np.bincount(fid, weights=near, minlength=len(F)) > 0
-    Fs = _orient_outward(V, F[shell])
+    Fs = orient_outward(V, F[shell])
     nodes_s = nodes[shell[fid]]
 
     # distance: exact in a band around the shell, propagated outwards beyond it
