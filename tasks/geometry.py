@@ -11,7 +11,7 @@ import numpy as np
 from anatomorph.tasks.errors import MeshError
 
 __all__ = ["TET_FACES", "triangle_areas", "surface_moments", "face_normals", "vertex_normals", "signed_volume",
-           "winding_number", "closest_points", "closest_on_mesh", "barycentric", "edges", "segment_triangle_pairs",
+           "winding_number", "closest_points", "MeshTree", "closest_on_mesh", "barycentric", "edges", "segment_triangle_pairs",
            "components", "boundary_loops", "plane_section_z0", "profile_front_at", "apply_transform", "sample_surface", "self_intersecting_faces", "validate_mesh",
            "validate_tets"]
 
@@ -76,6 +76,65 @@ def closest_points(V, F, P):
                                                 np.ascontiguousarray(V, np.float64),
                                                 np.ascontiguousarray(F, np.int64))
     return np.sqrt(np.maximum(d2, 0.0)), np.asarray(fi, np.int64), np.asarray(C)
+
+
+class MeshTree:
+    """One triangle mesh (V, F) with its query trees built once (libigl's AABB for closest
+    points, its fast-winding-number hierarchy for the sign), for many query sets against
+    the same mesh. Each answer equals the module function's on the same points, bit for
+    bit (:func:`closest_points`, :func:`winding_number`, :func:`signed_distance` with
+    ``sign="winding"``): those build the same trees per call and query each point on its
+    own, so a point's answer depends on that point alone. The trees are built on first use."""
+
+    def __init__(self, V, F):
+        self.V = np.ascontiguousarray(V, np.float64)
+        self.F = np.ascontiguousarray(F, np.int64)
+        self._aabb = None
+        self._fwn = None
+
+    def _tree(self):
+        if self._aabb is None:
+            import igl
+
+            self._aabb = igl.AABB()
+            self._aabb.init(self.V, self.F)
+        return self._aabb
+
+    def _squared(self, P):
+        P = np.ascontiguousarray(np.asarray(P, np.float64).reshape(-1, 3))
+        if len(P) == 0:
+            return np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 3))
+        d2, fi, C = self._tree().squared_distance(self.V, self.F, P)
+        return np.asarray(d2), np.asarray(fi, np.int64), np.asarray(C)
+
+    def closest_points(self, P):
+        """(distance, face, closest point) of ``P`` (k, 3), as :func:`closest_points`."""
+        d2, fi, C = self._squared(P)
+        return np.sqrt(np.maximum(d2, 0.0)), fi, C
+
+    def winding_number(self, P) -> np.ndarray:
+        """(k,) generalized winding number at ``P``, as :func:`winding_number`."""
+        P = np.ascontiguousarray(np.asarray(P, np.float64).reshape(-1, 3))
+        if len(P) == 0:
+            return np.zeros(0)
+        if self._fwn is None:
+            import igl
+
+            self._fwn = igl.FastWindingNumberBVH()
+            self._fwn.init(self.V, self.F, 2)
+        return np.asarray(self._fwn.winding_number(P, 2.0))
+
+    def signed_distance(self, P, *, unsigned: bool = False):
+        """(distance, face, closest point) of ``P`` to the closed mesh, negative inside, as
+        :func:`signed_distance` (``sign="winding"``): libigl scales the distance by
+        ``1 - 2 |w|`` with ``w`` the single-precision fast winding number (so the sign
+        flips inside and the magnitude is good to about 1e-4). ``unsigned``: also the
+        plain distance, as :func:`closest_points` (a fourth array)."""
+        d2, fi, C = self._squared(P)
+        w = self.winding_number(P).astype(np.float32).astype(np.float64)
+        dist = np.sqrt(np.maximum(d2, 0.0))
+        d = (1.0 - 2.0 * np.abs(w)) * np.sqrt(d2)
+        return (d, fi, C, dist) if unsigned else (d, fi, C)
 
 
 def segment_triangle_pairs(V, F, A, B, *, eps: float = 1e-12):

@@ -191,3 +191,30 @@ def test_separate_retracts_what_its_passes_leave_across():
     assert rep["after"]["samples_across"] == 0 and rep["after"]["edge_crossings"] == 0
     assert rep["retract_passes"] >= 1 and rep["retracted_vertices"] >= 1
     assert _tri_intersections(SV, SF, X, BF) == 0
+
+
+def test_remembered_sample_queries_equal_fresh_ones():
+    """The per-surface sample query (distinct samples once, unmoved samples kept) gives the
+    fresh per-call answers bit for bit, before and after some vertices move; and the
+    shared :class:`core.Skin` leaves :func:`core.separate` unchanged."""
+    from anatomorph.tasks import geometry
+
+    SV, SF = ellipsoid((0.1, 0.12, 0.08), 3)
+    BV, BF = sphere(0.04, 3, (0.0, 0.0, 0.055))
+    q = core._SkinAtSamples(geometry.MeshTree(SV, SF), BF, len(BV))
+    X = BV.copy()
+    for step in range(3):
+        Ps, d, C, fi, dist = q(X)
+        P0 = core._samples(X, BF)
+        d0, C0, fi0 = core.signed_distance(SV, SF, P0)
+        assert np.array_equal(Ps, P0) and np.array_equal(d, d0) and np.array_equal(C, C0)
+        assert np.array_equal(fi, fi0) and np.array_equal(dist, geometry.closest_points(SV, SF, P0)[0])
+        X = X.copy()
+        X[step * 7:(step + 1) * 40] -= 0.003
+    # a shared skin carries nothing from one surface to the next
+    EV, EF = sphere(0.015, 2, (0.0, 0.1, 0.0))
+    skin = core.Skin(SV, SF)
+    for V, F in ((EV, EF), (BV, BF)):
+        a = core.separate(SV, SF, V, F, margin=1e-3)
+        b = core.separate(SV, SF, V, F, margin=1e-3, skin=skin)
+        assert np.array_equal(a[0], b[0]) and a[1] == b[1]

@@ -198,3 +198,33 @@ def test_libigl_is_called_only_from_geometry():
             if any(n == "igl" or n.startswith("igl.") for n in names):
                 bad.append(str(p.relative_to(root)))
     assert not bad, bad
+
+
+def test_mesh_tree_answers_as_the_per_call_functions_bit_for_bit():
+    """The cached trees give what the per-call functions give (which build the same
+    trees each call): closest points on a box, winding numbers and signed distances of a
+    sphere, at points inside, outside and on the surface; and the analytic answers."""
+    V, F = _box((2.0, 2.0, 2.0))
+    P = np.array([[3.0, 0.2, -0.3], [0.1, 0.0, 0.5], [0.0, -0.8, 0.0], [1.0, 0.3, 0.3]])
+    t = g.MeshTree(V, F)
+    d, fi, C = t.closest_points(P)
+    d0, fi0, C0 = g.closest_points(V, F, P)
+    assert np.array_equal(d, d0) and np.array_equal(fi, fi0) and np.array_equal(C, C0)
+    assert d == pytest.approx([2.0, 0.5, 0.2, 0.0], abs=1e-12)
+    assert C[0] == pytest.approx([1.0, 0.2, -0.3], abs=1e-12)
+    sd, sfi, sC, un = t.signed_distance(P, unsigned=True)
+    sd0, sfi0, sC0 = g.signed_distance(V, F, P)
+    assert np.array_equal(sd, sd0) and np.array_equal(sfi, sfi0) and np.array_equal(sC, sC0)
+    assert np.array_equal(un, d0)
+    assert sd[:3] == pytest.approx([2.0, -0.5, -0.2], abs=1e-3)
+    Vs, Fs = _sphere(1.0, 3)
+    rng = np.random.default_rng(3)
+    Q = rng.normal(size=(2000, 3)) * 0.8
+    ts = g.MeshTree(Vs, Fs)
+    assert np.array_equal(ts.winding_number(Q), g.winding_number(Vs, Fs, Q))
+    for a, b in zip(ts.signed_distance(Q), g.signed_distance(Vs, Fs, Q)):
+        assert np.array_equal(a, b)
+    # a subset asks the same of each point (the answers are per point)
+    k = rng.choice(len(Q), 300, replace=False)
+    assert np.array_equal(ts.signed_distance(Q[k])[0], g.signed_distance(Vs, Fs, Q)[0][k])
+    assert len(ts.closest_points(np.zeros((0, 3)))[0]) == 0 and len(ts.winding_number(np.zeros((0, 3)))) == 0

@@ -49,27 +49,74 @@ import scipy.sparse as sp
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks import geometry
 
-__all__ = ["signed_distance", "side_of", "violations", "separate", "retract"]
+__all__ = ["signed_distance", "side_of", "violations", "separate", "retract", "Skin"]
 
 
-def signed_distance(SV, SF, P):
+def signed_distance(SV, SF, P, *, skin: geometry.MeshTree | None = None):
     """``(d (k,), C (k, 3), face (k,))``: signed distance (negative inside the closed
-    skin), closest points and triangles."""
+    skin), closest points and triangles. ``skin``: the skin's trees, when already built
+    (the same answers)."""
     P = np.asarray(P, np.float64).reshape(-1, 3)
     if len(P) == 0:
         return np.zeros(0), np.zeros((0, 3)), np.zeros(0, np.int64)
-    d, fi, C = geometry.signed_distance(SV, SF, P)
+    d, fi, C = geometry.signed_distance(SV, SF, P) if skin is None else skin.signed_distance(P)
     return d, C, fi
 
 
-def side_of(SV, SF, V) -> int:
-    """-1 when most of ``V`` is inside the closed skin, +1 when outside."""
-    return -1 if np.median(geometry.winding_number(SV, SF, V)) > 0.5 else 1
+def side_of(SV, SF, V, *, skin: geometry.MeshTree | None = None) -> int:
+    """-1 when most of ``V`` is inside the closed skin, +1 when outside (``skin``: its
+    trees, when already built)."""
+    w = geometry.winding_number(SV, SF, V) if skin is None else skin.winding_number(V)
+    return -1 if np.median(w) > 0.5 else 1
 
 
 def _samples(V, F):
     E = np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
     return np.vstack([V, V[F].mean(1), V[E].mean(1)])
+
+
+class _SkinAtSamples:
+    """The skin's signed distance at the samples of one inner surface (:func:`_samples`),
+    remembered between calls. Each distinct sample is queried once (an edge shared by two
+    triangles has one midpoint, the same bits either way round), and a sample whose
+    position has not changed bit for bit since the last call keeps its answer, so a pass
+    that moves a few vertices queries only the samples they carry. Exact: a point's
+    answer depends on that point alone (:class:`tasks.geometry.MeshTree`)."""
+
+    def __init__(self, skin: geometry.MeshTree, F, nv: int):
+        F = np.asarray(F, np.int64)
+        E = np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+        self.Eu, inv = np.unique(np.sort(E, axis=1), axis=0, return_inverse=True)
+        self.expand = np.concatenate([np.arange(nv + len(F)), nv + len(F) + inv.ravel()])
+        self.skin, self.F = skin, F
+        self._key = None
+        self._out = None
+
+    def __call__(self, X):
+        """``(Ps, d, C, face, dist)`` at every sample of the surface at ``X``: positions,
+        signed distance, closest skin point and triangle, unsigned distance."""
+        X = np.asarray(X, np.float64)
+        Q = np.vstack([X, X[self.F].mean(1), X[self.Eu].mean(1)])
+        key = Q.view(np.uint64)
+        if self._key is None:
+            out = self.skin.signed_distance(Q, unsigned=True)
+            self._out = tuple(np.array(a) for a in out)
+        else:
+            moved = np.flatnonzero((key != self._key).any(1))
+            if len(moved):
+                for a, b in zip(self._out, self.skin.signed_distance(Q[moved], unsigned=True)):
+                    a[moved] = b
+        self._key = key.copy()
+        d, fi, C, dist = (a[self.expand] for a in self._out)
+        return Q[self.expand], d, C, fi, dist
+
+
+def _violation_counts(d, nv: int, side: int, margin: float) -> dict:
+    depth = side * -d + margin          # > 0: violation (too close or across)
+    across = side * d < 0               # on the wrong side of the skin
+    return {"vertices_across": int(across[:nv].sum()), "samples_across": int(across.sum()),
+            "vertices_within_margin": int((depth[:nv] > 0).sum()),
+            "worst_m": float(max(depth.max(), 0.0)) if len(depth) else 0.0}
 
 
 def violations(SV, SF, V, F, side: int, *, margin: float = 0.0) -> dict:
@@ -78,12 +125,7 @@ def violations(SV, SF, V, F, side: int, *, margin: float = 0.0) -> dict:
     edge midpoints), and the worst depth (m, positive = violation)."""
     Ps = _samples(np.asarray(V, np.float64), np.asarray(F, np.int64))
     d, _, _ = signed_distance(SV, SF, Ps)
-    depth = side * -d + margin          # > 0: violation (too close or across)
-    across = side * d < 0               # on the wrong side of the skin
-    nv = len(V)
-    return {"vertices_across": int(across[:nv].sum()), "samples_across": int(across.sum()),
-            "vertices_within_margin": int((depth[:nv] > 0).sum()),
-            "worst_m": float(max(depth.max(), 0.0)) if len(depth) else 0.0}
+    return _violation_counts(d, len(V), side, margin)
 
 
 def _sample_normals(X, F, owners):
@@ -97,12 +139,11 @@ def _sample_normals(X, F, owners):
     return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-300)
 
 
-def _needed(SV, SF, fn, X, F, owners, req, side, margin):
+def _needed(at_samples, fn, X, F, owners, req, side, margin):
     """Per sample ``(bad (s,) bool, Ds (s, 3), P (s, 3), n_across)``: the move that
     brings each violating sample to ``margin`` on its side of the skin (zero elsewhere),
-    and how many samples are across the skin."""
-    Ps = _samples(X, F)
-    d, C, fi = signed_distance(SV, SF, Ps)
+    and how many samples are across the skin (``at_samples``: a :class:`_SkinAtSamples`)."""
+    Ps, d, C, fi, _ = at_samples(X)
     bad = side * d < req * 0.999
     n_across = int((side * d < 0).sum())
     if not bad.any():
@@ -140,13 +181,47 @@ def _dist_to(V, F, P):
     return _closest(V, F, np.asarray(P, np.float64).reshape(-1, 3))[0]
 
 
-def crossings(SV, SF, X, F, *, skin_edges=None, edges=None):
+def _longest_edges(V, F):
+    """(m,) the longest edge of each triangle."""
+    T = V[F]
+    return np.linalg.norm(T - np.roll(T, 1, axis=1), axis=2).max(1)
+
+
+def _reach(V, F):
+    """Per vertex, the longest edge of the triangles around it: the farthest from the
+    other surface it can be and still matter to :func:`crossings` (an edge through it is
+    no longer; a triangle on it has no longer edge)."""
+    r = np.zeros(len(V))
+    Lt = _longest_edges(V, F)
+    for j in range(3):
+        np.maximum.at(r, F[:, j], Lt)
+    return r
+
+
+def _near_part(X, F, SV, reach):
+    """Each skin vertex's distance to the inner surface ``(X, F)``, where it can be within
+    the vertex's ``reach``; inf elsewhere. A vertex farther than its reach from the part's
+    bounding box is farther still from the part, so it is not queried: the test of
+    :func:`crossings` (distance <= 1.0001 x an edge length no longer than the reach)
+    comes out the same (the 1.001 leaves room for rounding)."""
+    lo, hi = X[F].min((0, 1)), X[F].max((0, 1))
+    gap = np.linalg.norm(np.maximum(np.maximum(lo - SV, SV - hi), 0.0), axis=1)
+    q = np.flatnonzero(gap <= reach * 1.001)
+    out = np.full(len(SV), np.inf)
+    if len(q):
+        out[q] = _dist_to(X, F, SV[q])
+    return out
+
+
+def crossings(SV, SF, X, F, *, skin_edges=None, edges=None, near_skin=None, skin_reach=None):
     """Edge/triangle crossings between the skin and an inner surface, both ways:
     ``(inner_edge_idx, skin_tri_idx, skin_edge_idx, inner_tri_idx)`` -- inner edges that
     pass through a skin triangle, and skin edges that pass through an inner triangle (a
     coarse part's facet cut by the skin between two skin vertices that clear it: no
     sample of the part sees that one). Only edges with an end closer to the other
-    surface than the edge is long can cross it; the others are not tested."""
+    surface than the edge is long can cross it; the others are not tested.
+    ``near_skin``: the inner vertices' distances to the skin, when already known;
+    ``skin_reach``: :func:`_reach` of the skin, when already known (the same answers)."""
     from anatomorph.tasks.geometry import segment_triangle_pairs as _seg_tri_pairs
 
     X = np.asarray(X, np.float64)
@@ -158,7 +233,8 @@ def crossings(SV, SF, X, F, *, skin_edges=None, edges=None):
     # surface if one of its ends is closer to it than the edge is long, and a triangle can
     # only be crossed if one of its vertices is closer to the other surface than the
     # triangle's longest edge
-    near = {0: _dist_to(SV, SF, X), 1: _dist_to(X, F, SV)}
+    near = {0: _dist_to(SV, SF, X) if near_skin is None else near_skin,
+            1: _near_part(X, F, SV, _reach(SV, SF) if skin_reach is None else skin_reach)}
     out = []
     for (Va, Ea, na, Vb, Fb, nb) in ((X, E, near[0], SV, SF, near[1]), (SV, SE, near[1], X, F, near[0])):
         L = np.linalg.norm(Va[Ea[:, 0]] - Va[Ea[:, 1]], axis=1)
@@ -177,20 +253,21 @@ def crossings(SV, SF, X, F, *, skin_edges=None, edges=None):
 _T = np.linspace(0.0, 1.0, 9)
 
 
-def _crossing_asks(SV, SF, fn, SVN, SE, X, F, E, side, margin):
+def _crossing_asks(SV, SF, fn, SVN, SE, X, F, E, side, margin, *, skin=None, cross=None):
     """Per inner vertex, a move to the part's side of the skin for every vertex of an
     inner edge through the skin (along the crossed skin triangle's normal) and of an
     inner triangle a skin edge passes through (along that edge's mean vertex normal),
     by the margin plus the depth of the crossing: the largest distance to the surface
     crossed of 9 points along the edge that lie on its wrong side (a skin fold or a
-    long chord of a coarse cap pushed into a bone); ``(moves (n, 3), n_crossings)``."""
+    long chord of a coarse cap pushed into a bone); ``(moves (n, 3), n_crossings)``.
+    ``skin``: the skin's trees; ``cross``: :func:`crossings` at ``X``, when already known."""
     from anatomorph.tasks.geometry import winding_number as winding
 
-    a, b, c, d = crossings(SV, SF, X, F, skin_edges=SE, edges=E)
+    a, b, c, d = crossings(SV, SF, X, F, skin_edges=SE, edges=E) if cross is None else cross
     ask = np.zeros_like(X)
     if len(a):
         P = X[E[a, 0]][:, None] + _T[None, :, None] * (X[E[a, 1]] - X[E[a, 0]])[:, None]
-        sd, _, _ = signed_distance(SV, SF, P.reshape(-1, 3))
+        sd, _, _ = signed_distance(SV, SF, P.reshape(-1, 3), skin=skin)
         depth = np.maximum(-side * sd, 0.0).reshape(len(a), -1).max(1)
         u = side * fn[b]
         mag = depth + 1.05 * margin
@@ -216,7 +293,8 @@ def _adjacency(F, n):
     return sp.diags(1.0 / np.maximum(deg, 1)) @ A
 
 
-def retract(SV, SF, X, F, side: int, *, margin: float = 5e-4, passes: int = 10, W=None):
+def retract(SV, SF, X, F, side: int, *, margin: float = 5e-4, passes: int = 10, W=None,
+            problem: "_Problem | None" = None):
     """Fair what is still across the skin into the part: every vertex that lies across
     the skin or within ``margin / 2`` of it on its side, or on an edge / triangle of a
     crossing, moves to the mean of its neighbours (the umbrella operator), repeated up to
@@ -224,18 +302,26 @@ def retract(SV, SF, X, F, side: int, *, margin: float = 5e-4, passes: int = 10, 
     for a thin process of a part straddling a thin skin fold, which the dents of
     :func:`separate` push from both sides without converging (a process of the jaw in a
     channel of skin between the cheek and the mouth bag); a few passes move a few vertices
-    a little.
+    a little. ``problem``: the :class:`_Problem` of this surface, whose remembered
+    queries it reuses (the same answers).
     Returns ``(X_new, passes_run, (samples_across, edge_crossings))``."""
     X = np.asarray(X, np.float64).copy()
     F = np.asarray(F, np.int64)
     W = _adjacency(F, len(X)) if W is None else W
-    E = _unique_edges(F)
-    SE = _unique_edges(SF)
+    E = _unique_edges(F) if problem is None else problem.Ein
 
-    def state(Y):
-        a, _, c, d = crossings(SV, SF, Y, F, skin_edges=SE, edges=E)
-        sd, _, _ = signed_distance(SV, SF, _samples(Y, F))   # vertices first (as violations)
-        return sd[:len(Y)], a, d, (int((side * sd < 0).sum()), int(len(a) + len(c)))
+    if problem is None:
+        SE = _unique_edges(SF)
+
+        def state(Y):
+            a, _, c, d = crossings(SV, SF, Y, F, skin_edges=SE, edges=E)
+            sd, _, _ = signed_distance(SV, SF, _samples(Y, F))   # vertices first (as violations)
+            return sd[:len(Y)], a, d, (int((side * sd < 0).sum()), int(len(a) + len(c)))
+    else:
+        def state(Y):
+            a, _, c, d = problem.crossings(Y)
+            sd = problem.at_samples(Y)[1]
+            return sd[:len(Y)], a, d, (int((side * sd < 0).sum()), int(len(a) + len(c)))
 
     sd, a, d, score = state(X)
     k = 0
@@ -251,44 +337,78 @@ def retract(SV, SF, X, F, side: int, *, margin: float = 5e-4, passes: int = 10, 
     return X, k, score
 
 
-class _Problem:
-    """One inner surface against the skin: the samples (vertex, centroid, edge midpoint),
-    the vertices that carry each (``owners``), their required clearance (``req``), the
-    skin's face normals, edges and vertex normals (for the crossing check)."""
+class Skin:
+    """The skin's query trees and the per-skin arrays every inner surface's repair uses
+    (face and vertex normals, edges, :func:`_reach`), built once for all the surfaces
+    repaired against the same skin (:func:`separate` ``skin=``)."""
 
-    def __init__(self, SV, SF, V0, F, side, margin):
-        self.SV, self.SF, self.V0, self.F = SV, SF, V0, F
-        self.side, self.margin = side, margin
-        self.Wm = _adjacency(F, len(V0))
+    def __init__(self, SV, SF):
+        SV = np.asarray(SV, np.float64)
+        SF = np.asarray(SF, np.int64)
+        self.SV, self.SF = SV, SF
+        self.tree = geometry.MeshTree(SV, SF)
         fn = np.cross(SV[SF[:, 1]] - SV[SF[:, 0]], SV[SF[:, 2]] - SV[SF[:, 0]])
         fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
         self.fn = fn
-        nv = len(V0)
-        E = np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-        self.owners = [np.arange(nv)[:, None], F, E]
-        self.req = np.concatenate([np.full(nv, float(margin)),
-                                   np.full(len(F) + len(E), 0.5 * margin)])
         self.SE = _unique_edges(SF)
         SVN = np.zeros_like(SV)
         for i in range(3):
             np.add.at(SVN, SF[:, i], fn)
         SVN /= np.maximum(np.linalg.norm(SVN, axis=1, keepdims=True), 1e-300)
         self.SVN = SVN
+        self.reach = _reach(SV, SF)
+
+
+class _Problem:
+    """One inner surface against the skin: the samples (vertex, centroid, edge midpoint),
+    the vertices that carry each (``owners``), their required clearance (``req``), the
+    skin's face normals, edges and vertex normals (for the crossing check)."""
+
+    def __init__(self, SV, SF, V0, F, side, margin, skin: "Skin | None" = None):
+        skin = Skin(SV, SF) if skin is None else skin
+        self.SV, self.SF, self.V0, self.F = SV, SF, V0, F
+        self.side, self.margin = side, margin
+        self.Wm = _adjacency(F, len(V0))
+        self.fn, self.SE, self.SVN, self.reach = skin.fn, skin.SE, skin.SVN, skin.reach
+        self.tree = skin.tree
+        nv = len(V0)
+        E = np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+        self.owners = [np.arange(nv)[:, None], F, E]
+        self.req = np.concatenate([np.full(nv, float(margin)),
+                                   np.full(len(F) + len(E), 0.5 * margin)])
         self.Ein = _unique_edges(F)
+        self.at_samples = _SkinAtSamples(skin.tree, F, nv)
+        self._cross = None
+
+    def violations(self, X, margin: float) -> dict:
+        """:func:`violations` at positions ``X``."""
+        return _violation_counts(self.at_samples(X)[1], len(X), self.side, margin)
+
+    def crossings(self, X):
+        """:func:`crossings` at positions ``X`` (the last answer is remembered: the passes
+        ask again at the positions they end on)."""
+        X = np.asarray(X, np.float64)
+        if self._cross is None or not np.array_equal(self._cross[0].view(np.uint64), X.view(np.uint64)):
+            near = self.at_samples(X)[4][:len(X)]
+            c = crossings(self.SV, self.SF, X, self.F, skin_edges=self.SE, edges=self.Ein,
+                          near_skin=near, skin_reach=self.reach)
+            self._cross = (X.copy(), c)
+        return self._cross[1]
 
     def needed(self, X):
         """:func:`_needed` at positions ``X``."""
-        return _needed(self.SV, self.SF, self.fn, X, self.F, self.owners, self.req, self.side,
+        return _needed(self.at_samples, self.fn, X, self.F, self.owners, self.req, self.side,
                        self.margin)
 
     def crossing_asks(self, X):
         """:func:`_crossing_asks` at positions ``X``."""
         return _crossing_asks(self.SV, self.SF, self.fn, self.SVN, self.SE, X, self.F,
-                              self.Ein, self.side, self.margin)
+                              self.Ein, self.side, self.margin, skin=self.tree,
+                              cross=self.crossings(X))
 
     def n_crossings(self, X) -> int:
         """Edge/triangle crossings of the surface at ``X`` with the skin, both ways."""
-        c = crossings(self.SV, self.SF, X, self.F, skin_edges=self.SE, edges=self.Ein)
+        c = self.crossings(X)
         return len(c[0]) + len(c[2])
 
 
@@ -415,21 +535,23 @@ def _try_retract(P: _Problem, X, after, cr, retract_passes):
     """:func:`retract` of what is still across, kept only if it leaves fewer (samples
     across, then edge crossings). Returns ``(X, after, cr, n_passes, n_vertices)``."""
     Y, n_retract, sc = retract(P.SV, P.SF, X, P.F, P.side, margin=P.margin,
-                               passes=retract_passes, W=P.Wm)
+                               passes=retract_passes, W=P.Wm, problem=P)
     if sc < (after["samples_across"], cr):
         retracted = int((np.linalg.norm(Y - X, axis=1) > 0).sum())
-        return Y, violations(P.SV, P.SF, Y, P.F, P.side, margin=0.0), sc[1], n_retract, retracted
+        return Y, P.violations(Y, 0.0), sc[1], n_retract, retracted
     return X, after, cr, 0, 0
 
 
 def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
              max_iter: int = 20, smooth_passes: int = 3, prefit: int = 0,
-             max_move: float | None = None, edge_check: bool = True, retract_passes: int = 0):
+             max_move: float | None = None, edge_check: bool = True, retract_passes: int = 0,
+             skin: Skin | None = None):
     """Move the inner surface ``(V, F)`` to its side of the skin ``(SV, SF)`` by at least
     ``margin`` (module docstring). ``prefit`` > 0: up to that many translation pre-passes
     of the whole part before the local moves. ``retract_passes`` > 0: when the passes end
     with samples across or edge crossings, :func:`retract` (up to that many passes), kept
-    only if it leaves fewer (samples across, then edge crossings). Returns
+    only if it leaves fewer (samples across, then edge crossings). ``skin``: the
+    :class:`Skin` of ``(SV, SF)``, to share its trees between surfaces. Returns
     ``(V_new (n, 3), report)``; the report has the violations before and after, the side,
     iterations and the largest vertex move."""
     SV = np.asarray(SV, np.float64)
@@ -438,10 +560,11 @@ def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
     F = np.asarray(F, np.int64)
     if len(V0) == 0:
         raise MeshError("inner surface has no vertices")
+    skin = Skin(SV, SF) if skin is None else skin
     if side is None:
-        side = side_of(SV, SF, V0)
-    before = violations(SV, SF, V0, F, side, margin=margin)
-    P = _Problem(SV, SF, V0, F, side, margin)
+        side = side_of(SV, SF, V0, skin=skin.tree)
+    P = _Problem(SV, SF, V0, F, side, margin, skin)
+    before = P.violations(V0, margin)
     n_cross0 = P.n_crossings(V0)
     X, n_pre = _prefit(P, V0.copy(), prefit) if prefit else (V0.copy(), 0)
     X, it, converged, best = _passes(P, X, max_iter=max_iter, smooth_passes=smooth_passes,
@@ -452,7 +575,7 @@ def separate(SV, SF, V, F, *, side: int | None = None, margin: float = 5e-4,
         cr = 0         # the loop stopped because there were none
     if not converged and max_iter > 0:
         X, kept_pass, cr = _keep_best(P, X, best, edge_check=edge_check)
-    after = violations(SV, SF, X, F, side, margin=0.0)
+    after = P.violations(X, 0.0)
     if cr is None:
         cr = P.n_crossings(X)
     n_retract, retracted = 0, 0

@@ -47,10 +47,11 @@ def collisions(ctx, morphed_skin: Ref, cranium: Ref, jaw: Ref, parts: Ref,
     report = {}
     out = {}
     try:
+        skin = core.Skin(SV, SF)    # the skin's trees, shared by every surface below
         for name, ref in (("cranium", cranium), ("jaw", jaw)):
             V, F, _ = ctx.store.load_mesh(ref)
             X, report[name] = core.separate(SV, SF, V, F, side=-1, margin=m,
-                                            retract_passes=retract_passes)
+                                            retract_passes=retract_passes, skin=skin)
             out[name] = ctx.store.put_mesh(X, F)
         P = dict(ctx.store.load_arrays(parts))
         for k in PART_KEYS:
@@ -61,12 +62,13 @@ def collisions(ctx, morphed_skin: Ref, cranium: Ref, jaw: Ref, parts: Ref,
                 X, report[k] = core.separate(SV, SF, P[f"{k}_V"], P[f"{k}_F"], margin=m,
                                              max_iter=TEETH_MAX_ITER if teeth else 20,
                                              max_move=teeth_max_move_mm * 1e-3 if teeth else None,
-                                             retract_passes=0 if teeth else retract_passes)
+                                             retract_passes=0 if teeth else retract_passes,
+                                             skin=skin)
                 P[f"{k}_V"] = X
         out["parts"] = ctx.store.put_arrays(**P)
         if tongue is not None:
             V, F, _ = ctx.store.load_mesh(tongue)
-            X, report["tongue_adapted"] = core.separate(SV, SF, V, F, margin=m)
+            X, report["tongue_adapted"] = core.separate(SV, SF, V, F, margin=m, skin=skin)
             out["tongue"] = ctx.store.put_mesh(X, F)
     except MeshError as e:
         raise InputError(f"morphed skin {morphed_skin}", str(e)) from e
