@@ -6,6 +6,8 @@ Pure functions: arrays in, arrays out.
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 from anatomorph.tasks.errors import MeshError
@@ -137,12 +139,32 @@ class MeshTree:
         return (d, fi, C, dist) if unsigned else (d, fi, C)
 
 
-def segment_triangle_pairs(V, F, A, B, *, eps: float = 1e-12):
-    """(segment index, triangle index) pairs where segment A[i]-B[i] crosses triangle F[j]
-    of (V, F) strictly inside both (Moller-Trumbore, vectorised; candidate pairs from a
-    k-d tree of triangle centres within reach of each segment's midpoint)."""
+def _ball_pairs(Pq, rq, Pt, r_extra):
+    """(query index, tree index) pairs with ``|Pq[i] - Pt[j]| <= rq[i] + r_extra`` (a k-d
+    tree of ``Pt``; the queries in chunks)."""
     from scipy.spatial import cKDTree
 
+    tree = cKDTree(Pt)
+    qi, tj = [], []
+    for j0 in range(0, len(Pq), 4096):
+        sel = np.arange(j0, min(j0 + 4096, len(Pq)))
+        lists = tree.query_ball_point(Pq[sel], rq[sel] + r_extra, return_sorted=False)
+        n = np.fromiter(map(len, lists), np.int64, len(lists))
+        if n.sum():
+            qi.append(sel.repeat(n))
+            tj.append(np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(n.sum())))
+    if not qi:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(qi), np.concatenate(tj)
+
+
+def segment_triangle_pairs(V, F, A, B, *, eps: float = 1e-12):
+    """(segment index, triangle index) pairs where segment A[i]-B[i] crosses triangle F[j]
+    of (V, F) strictly inside both (Moller-Trumbore, vectorised), ordered by triangle, then
+    segment. Candidates: a segment can only cross a triangle whose centre is within the
+    triangle's radius plus the segment's half length of its midpoint; the k-d tree is
+    queried from the side with the larger radii, each with its own, so one long edge
+    does not widen every query."""
     A = np.asarray(A, np.float64)
     B = np.asarray(B, np.float64)
     if len(A) == 0 or len(F) == 0:
@@ -157,19 +179,15 @@ def segment_triangle_pairs(V, F, A, B, *, eps: float = 1e-12):
     c = T[tk].mean(1)
     rt = np.linalg.norm(T[tk] - c[:, None], axis=2).max(1)
     mid = 0.5 * (A[sk] + B[sk])
-    rs = float(0.5 * np.linalg.norm(B[sk] - A[sk], axis=1).max())
-    tree = cKDTree(mid)
-    si, ti = [], []
-    for j0 in range(0, len(tk), 4096):
-        sel = np.arange(j0, min(j0 + 4096, len(tk)))
-        lists = tree.query_ball_point(c[sel], rt[sel] + rs)
-        n = np.fromiter((len(x) for x in lists), np.int64, len(lists))
-        if n.sum():
-            ti.append(tk[np.repeat(sel, n)])
-            si.append(sk[np.fromiter((k for x in lists for k in x), np.int64, int(n.sum()))])
-    if not si:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    si, ti = np.concatenate(si), np.concatenate(ti)
+    hs = 0.5 * np.linalg.norm(B[sk] - A[sk], axis=1)
+    if rt.max() >= hs.max():
+        it, js = _ball_pairs(c, rt, mid, float(hs.max()))
+    else:
+        js, it = _ball_pairs(mid, hs, c, float(rt.max()))
+    near = np.linalg.norm(c[it] - mid[js], axis=1) <= (rt[it] + hs[js]) * (1 + 1e-9)
+    it, js = it[near], js[near]
+    order = np.lexsort((js, it))
+    si, ti = sk[js[order]], tk[it[order]]
     o, dvec = A[si], B[si] - A[si]
     v0, e1, e2 = T[ti, 0], T[ti, 1] - T[ti, 0], T[ti, 2] - T[ti, 0]
     p = np.cross(dvec, e2)
