@@ -104,6 +104,37 @@ def test_segment_triangle_pairs_hits_exactly_the_crossing_segments():
     assert si.tolist() == [0] and ti.tolist() == [0]  # 1: outside the triangle; 2, 3: do not reach it
 
 
+@pytest.mark.parametrize("long_segment", [False, True])
+def test_segment_triangle_pairs_on_a_plane_grid_all_and_in_order(long_segment):
+    """A grid of triangles in z = 0 and random segments: the pairs are exactly the
+    segments that change side, each with the triangle holding its z = 0 point (the
+    analytic answer), ordered by triangle then segment, whichever side the candidate
+    search starts from (a segment much longer than any triangle turns it round)."""
+    n = 12
+    xs = np.linspace(0.0, 1.0, n + 1)
+    V = np.array([[x, y, 0.0] for y in xs for x in xs])
+    k = lambda i, j: j * (n + 1) + i   # noqa: E731
+    F = np.array([f for j in range(n) for i in range(n)
+                  for f in ([k(i, j), k(i + 1, j), k(i + 1, j + 1)], [k(i, j), k(i + 1, j + 1), k(i, j + 1)])])
+    rng = np.random.default_rng(5)
+    A = np.column_stack([rng.uniform(0.02, 0.98, (400, 2)), rng.uniform(-0.05, 0.05, 400)])
+    B = A + rng.normal(scale=0.03, size=A.shape)
+    if long_segment:
+        A[0], B[0] = [0.013, 0.021, -2.0], [0.517, 0.493, 2.0]   # far longer than a triangle
+    si, ti = g.segment_triangle_pairs(V, F, A, B)
+    cross = np.flatnonzero(np.sign(A[:, 2]) != np.sign(B[:, 2]))
+    t = A[cross, 2] / (A[cross, 2] - B[cross, 2])
+    Z = A[cross] + t[:, None] * (B[cross] - A[cross])
+    inside = (Z[:, 0] > 0) & (Z[:, 0] < 1) & (Z[:, 1] > 0) & (Z[:, 1] < 1)
+    cross, Z = cross[inside], Z[inside]
+    cell_i, cell_j = np.floor(Z[:, 0] * n).astype(int), np.floor(Z[:, 1] * n).astype(int)
+    fx, fy = Z[:, 0] * n - cell_i, Z[:, 1] * n - cell_j
+    tri = 2 * (cell_j * n + cell_i) + (fy > fx)
+    order = np.lexsort((cross, tri))
+    assert len(cross) > 50
+    assert si.tolist() == cross[order].tolist() and ti.tolist() == tri[order].tolist()
+
+
 def test_plane_section_and_profile_of_a_sphere():
     V, F = _sphere(1.0, 5)
     P = g.plane_section_z0(V, F)
