@@ -203,9 +203,18 @@ def segment_triangle_pairs(V, F, A, B, *, eps: float = 1e-12):
     return si[hit], ti[hit]
 
 
-def edges(F):
-    """Unique undirected edges (k, 2) of triangles F, each sorted, in lexicographic order."""
-    return np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+def edges(F, *, inverse: bool = False):
+    """Unique undirected edges (k, 2) of triangles F, each sorted, in lexicographic order.
+    ``inverse``: also, for each of the 3m half-edges ``F[:, [0, 1]], F[:, [1, 2]],
+    F[:, [2, 0]]`` (stacked in that order), its row in the edges. (One integer key per
+    edge, ``a * n + b``, sorts as the pairs do.)"""
+    F = np.asarray(F)
+    S = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    n = int(S.max()) + 1 if S.size else 1
+    key = S[:, 0].astype(np.int64) * n + S[:, 1]
+    u, inv = np.unique(key, return_inverse=True)
+    E = np.stack([u // n, u % n], axis=1).astype(S.dtype, copy=False)
+    return (E, inv.ravel()) if inverse else E
 
 
 def components(F: np.ndarray, n: int) -> np.ndarray:

@@ -90,6 +90,12 @@ def test_edges_and_components():
     V, F = _box()
     E = g.edges(F)
     assert len(E) == 18 and np.all(E[:, 0] < E[:, 1])  # 12 box edges + 6 face diagonals
+    H = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    E2, inv = g.edges(F, inverse=True)
+    assert np.array_equal(E2, E) and np.array_equal(np.sort(H, axis=1), E[inv])
+    Fs = _sphere(1.0, 3)[1]   # the pairs in lexicographic order, as sorting the rows gives
+    assert np.array_equal(g.edges(Fs), np.unique(np.sort(np.concatenate(
+        [Fs[:, [0, 1]], Fs[:, [1, 2]], Fs[:, [2, 0]]]), axis=1), axis=0))
     F2 = np.vstack([F, F + len(V)])
     lab = g.components(F2, 2 * len(V))
     assert len(np.unique(lab)) == 2 and len(np.unique(lab[:len(V)])) == 1

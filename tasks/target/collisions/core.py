@@ -85,9 +85,8 @@ class _SkinAtSamples:
 
     def __init__(self, skin: geometry.MeshTree, F, nv: int):
         F = np.asarray(F, np.int64)
-        E = np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-        self.Eu, inv = np.unique(np.sort(E, axis=1), axis=0, return_inverse=True)
-        self.expand = np.concatenate([np.arange(nv + len(F)), nv + len(F) + inv.ravel()])
+        self.Eu, inv = geometry.edges(F, inverse=True)
+        self.expand = np.concatenate([np.arange(nv + len(F)), nv + len(F) + inv])
         self.skin, self.F = skin, F
         self._key = None
         self._out = None
@@ -376,8 +375,8 @@ class _Problem:
         self.owners = [np.arange(nv)[:, None], F, E]
         self.req = np.concatenate([np.full(nv, float(margin)),
                                    np.full(len(F) + len(E), 0.5 * margin)])
-        self.Ein = _unique_edges(F)
         self.at_samples = _SkinAtSamples(skin.tree, F, nv)
+        self.Ein = self.at_samples.Eu     # the unique edges (geometry.edges)
         self._cross = None
 
     def violations(self, X, margin: float) -> dict:
