@@ -4,7 +4,7 @@ the detected curve of the same name, median / p95 per curve.
 (a) HM08 varied heads (random pose, not remeshed: the HM08 topology gives exact ground
     truth): put into the canonical frame with their ground-truth transform (as
     bench/landmarks.py), landmarks DETECTED (tasks.target.landmarks.core.detect_landmarks), curves
-    detected (tasks.target.curves.core.detect_curves) against the default template's curves.
+    detected (tasks.featurecurves.core.detect_curves) against the default template's curves.
     Ground truth per curve: every template curve point, written as a barycentric point of
     the unrefined HM08 triangle mesh of the template (closest point), mapped to the same
     HM08 triangle of the head. Distance = GT point to the detected polyline.
@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from anatomorph.tasks.target.curves import core  # noqa: E402
+from anatomorph.tasks.featurecurves import core  # noqa: E402
 
 #: ground-truth landmarks that lie on curves, and the curves they lie on
 ON_CURVE = {

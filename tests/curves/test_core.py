@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import make_icosphere
-from anatomorph.tasks.target.curves import core
+from anatomorph.tasks.featurecurves import core
 from anatomorph.tasks.errors import MeshError
 
 
@@ -185,7 +185,7 @@ def test_top_head_plane_follows_the_head_length():
     face-only scan's filled back lies close behind the face)."""
     import numpy as np
 
-    from anatomorph.tasks.target.curves import core as cc
+    from anatomorph.tasks.featurecurves import core as cc
 
     L = {"eye_outer_left": np.array([0.07, 0.03, -0.045]), "eye_outer_right": np.array([0.07, 0.03, 0.045]),
          "eye_inner_left": np.array([0.08, 0.03, -0.015]), "eye_inner_right": np.array([0.08, 0.03, 0.015])}

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from anatomorph.tasks.target.curves import core
+from anatomorph.tasks.featurecurves import core
 from anatomorph.tasks.errors import InputError
 
 pytestmark = [pytest.mark.sources, pytest.mark.slow]

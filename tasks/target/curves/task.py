@@ -10,7 +10,7 @@ import numpy as np
 from anatomorph.tasks.steps import step
 from anatomorph.tasks.store import Ref
 from anatomorph.tasks.geometry import apply_transform
-from anatomorph.tasks.target.curves import core
+from anatomorph.tasks.featurecurves import core
 from anatomorph.tasks.errors import InputError, MeshError
 
 

@@ -14,7 +14,7 @@ import numpy as np
 from anatomorph.templates import template_file
 from anatomorph.tasks.steps import step
 from anatomorph.tasks.store import Ref
-from anatomorph.tasks.target.curves import core
+from anatomorph.tasks.featurecurves import core
 from anatomorph.tasks.errors import InputError, MeshError
 
 DEFS = str(template_file("curves.json"))

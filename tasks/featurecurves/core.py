@@ -21,10 +21,10 @@ import numpy as np
 from anatomorph.tasks.errors import MeshError
 # the chains and the camera / image transfer live in their own modules; their names are
 # re-exported here, where the curve steps, tests and bench scripts find them
-from anatomorph.tasks.target.curves.chains import (  # noqa: F401
+from anatomorph.tasks.featurecurves.chains import (  # noqa: F401
     Chain, plane_section, nearest_chain, locate, _point_at, sub_chain, _reverse, walk_until,
     midline_crossing, split_midline, resample, barycentric, curve_record)
-from anatomorph.tasks.target.curves.rays import (  # noqa: F401
+from anatomorph.tasks.featurecurves.rays import (  # noqa: F401
     CAMERA_X, project, ray_dirs, RayCaster, cast_uv, arc_resample_points, eye_line,
     correspondence_2d, transfer_hard_curves, image_grid)
 from anatomorph.tasks import geometry
