@@ -470,18 +470,14 @@ def validate_mesh(V, F, *, name: str = "", min_vertices: int = 1, min_faces: int
         raise MeshError(f"{pre}vertices must be an (n, 3) array, got shape {V.shape}")
     if F.ndim != 2 or (F.shape[1] != 3 and F.size):
         raise MeshError(f"{pre}faces must be an (m, 3) array of triangles, got shape {F.shape}")
-    if not np.issubdtype(V.dtype, np.number) or np.issubdtype(V.dtype, np.complexfloating):
-        raise MeshError(f"{pre}vertex coordinates must be real numbers, got dtype {V.dtype}")
+    _check_real(V, pre, "vertex")
     if F.size and not np.issubdtype(F.dtype, np.integer):
         raise MeshError(f"{pre}face indices must be integers, got dtype {F.dtype}")
     if len(V) == 0:
         raise MeshError(f"{pre}mesh has no vertices")
     if len(V) < min_vertices:
         raise MeshError(f"{pre}mesh has only {len(V)} vertices; at least {min_vertices} needed")
-    finite = np.isfinite(V).all(axis=1)
-    if not finite.all():
-        raise MeshError(f"{pre}{int((~finite).sum())} vertices have NaN or infinite coordinates "
-                        f"(first is vertex {int(np.flatnonzero(~finite)[0])})")
+    _check_finite(V, pre, "vertices", "vertex")
     if F.size == 0:
         raise MeshError(f"{pre}mesh has {len(V)} points but no faces (a point cloud, not a "
                         "surface mesh)")
@@ -504,6 +500,20 @@ def validate_mesh(V, F, *, name: str = "", min_vertices: int = 1, min_faces: int
     return V, F
 
 
+def _check_real(X, pre: str, what: str) -> None:
+    """MeshError unless ``X`` holds real numbers (``what``: "vertex", "tet node")."""
+    if not np.issubdtype(X.dtype, np.number) or np.issubdtype(X.dtype, np.complexfloating):
+        raise MeshError(f"{pre}{what} coordinates must be real numbers, got dtype {X.dtype}")
+
+
+def _check_finite(X, pre: str, rows: str, row: str) -> None:
+    """MeshError naming how many rows of ``X`` are not finite, and the first one."""
+    finite = np.isfinite(X).all(axis=1)
+    if not finite.all():
+        raise MeshError(f"{pre}{int((~finite).sum())} {rows} have NaN or infinite coordinates "
+                        f"(first is {row} {int(np.flatnonzero(~finite)[0])})")
+
+
 def validate_tets(TV, TT, *, name: str = "", positive: bool = False):
     """``(TV, TT)`` as contiguous float64 ``(n, 3)`` / int64 ``(t, 4)`` arrays, or
     :class:`MeshError` ``"<name>: <what is wrong>"``. Rules, in order: ``TV`` an (n, 3)
@@ -515,12 +525,8 @@ def validate_tets(TV, TT, *, name: str = "", positive: bool = False):
     TT = np.asarray(TT)
     if TV.ndim != 2 or TV.shape[1] != 3:
         raise MeshError(f"{pre}tet nodes must be an (n, 3) array, got shape {TV.shape}")
-    if not np.issubdtype(TV.dtype, np.number) or np.issubdtype(TV.dtype, np.complexfloating):
-        raise MeshError(f"{pre}tet node coordinates must be real numbers, got dtype {TV.dtype}")
-    finite = np.isfinite(TV).all(axis=1)
-    if not finite.all():
-        raise MeshError(f"{pre}{int((~finite).sum())} tet nodes have NaN or infinite coordinates "
-                        f"(first is node {int(np.flatnonzero(~finite)[0])})")
+    _check_real(TV, pre, "tet node")
+    _check_finite(TV, pre, "tet nodes", "node")
     if TT.size == 0:
         raise MeshError(f"{pre}no tets")
     if TT.ndim != 2 or TT.shape[1] != 4:

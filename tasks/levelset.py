@@ -261,7 +261,7 @@ def shrinkwrap_levelset(V: np.ndarray, F: np.ndarray, *, resolution: int = 96,
     flood the outside from the grid boundary through nodes farther than
     ``band_cells`` from the surface; keep the triangles of the outer shell
     (:func:`outer_face_mask`).  Near the outer shell (within ``band_cells + 2``
-    cells) the unsigned distance is exact (``igl.point_mesh_squared_distance``)
+    cells) the unsigned distance is exact (``geometry.closest_points``)
     and the sign comes from the fast generalized winding number of the
     consistently, outwardly oriented shell, so the zero level set follows the
     triangles and the normals are smooth; farther away the sign comes from the
@@ -290,7 +290,6 @@ def shrinkwrap_levelset(V: np.ndarray, F: np.ndarray, *, resolution: int = 96,
     V = np.ascontiguousarray(V, dtype=np.float64)
     F = np.ascontiguousarray(F, dtype=np.int64)
     origin, h, shape = _make_grid(V, resolution, _pad_cells(band_cells))
-    grid = (origin, h, shape)
 
     # flood fill against all triangles, then keep the outer shell only
     P, fid = _surface_samples(V, F, h)

@@ -43,23 +43,6 @@ def test_no_step_imports_another_steps_private_names():
     assert not found, "move these to a shared module (tasks/geometry.py, ...) under a public name:\n" + "\n".join(found)
 
 
-def _all_steps():
-    """Every cached step the package defines (import every module under anatomorph.tasks)."""
-    import importlib
-    import pkgutil
-
-    import anatomorph.tasks as pkg
-    from anatomorph.tasks.steps import Step
-
-    steps = {}
-    for info in pkgutil.walk_packages(pkg.__path__, "anatomorph.tasks."):
-        mod = importlib.import_module(info.name)
-        for obj in vars(mod).values():
-            if isinstance(obj, Step):
-                steps[obj.name] = obj
-    return steps
-
-
 #: steps whose only job is a picture: their key covers the drawing code
 PICTURE_STEPS = {"preset_sheet"}
 
@@ -68,7 +51,9 @@ def test_previews_are_outside_every_computing_steps_key():
     """Editing a plot re-runs no computation: no step but a picture step hashes a file
     under tasks/previews/ or a module that imports matplotlib."""
     previews = ROOT / "tasks" / "previews"
-    steps = _all_steps()
+    from tests._steps import all_steps
+
+    steps = all_steps()
     assert {"curves", "surface_morph", "analysis", "export_model", "curves_preview"} <= set(steps)
     bad = {}
     for name, s in sorted(steps.items()):

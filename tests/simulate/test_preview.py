@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests._steps import all_steps
+
 PREVIEWS = (Path(__file__).resolve().parents[2] / "tasks" / "previews").resolve()
 
 
@@ -93,21 +95,6 @@ def test_preset_sheet_draws_target_frame_skins_in_the_canonical_frame(tmp_path):
     assert np.abs(A - R).mean() > 1e-2  # without to_target the picture differs
 
 
-def _all_steps():
-    """Every step object of the DAGs and the simulation, each once."""
-    from anatomorph.flows.build_model import STEPS
-    from anatomorph.flows.build_template import TEMPLATE_STEPS
-    from anatomorph.flows.demo import DEMO_STEPS
-    from anatomorph.flows.simulate import SIMULATE_STEPS
-    from anatomorph.tasks.previews.rig import rig_preview
-    from anatomorph.tasks.simulation.rig.task import rig
-
-    out = {}
-    for s in (*TEMPLATE_STEPS, *STEPS, *DEMO_STEPS, *SIMULATE_STEPS, rig, rig_preview):
-        out.setdefault(s.name, s)
-    return out
-
-
 def _defined_in_previews(s) -> bool:
     import inspect
 
@@ -147,19 +134,19 @@ def test_editing_a_preview_module_changes_only_preview_steps_keys(monkeypatch, m
     from anatomorph.tasks import steps as st
     from anatomorph.tasks.store import Ref
 
-    all_steps = _all_steps()
+    by_name = all_steps()
     dummy = Ref("mesh", "0" * 64, ".ply")
 
     def keys():
-        out = {n: st._code_hash(s.code) for n, s in all_steps.items()}
+        out = {n: st._code_hash(s.code) for n, s in by_name.items()}
         # whole keys of the four steps the brief is about, inputs and parameters fixed
-        out["key:simulate"] = st.Step.key_of(all_steps["simulate"].components(dict(
+        out["key:simulate"] = st.Step.key_of(by_name["simulate"].components(dict(
             tets_npz=dummy, embed=dummy, embed_report=dummy, joint=dummy, skin=dummy)))
-        out["key:simulate_preview"] = st.Step.key_of(all_steps["simulate_preview"].components(
+        out["key:simulate_preview"] = st.Step.key_of(by_name["simulate_preview"].components(
             dict(skin=dummy, rest=dummy, report=dummy)))
-        out["key:rig"] = st.Step.key_of(all_steps["rig"].components(dict(
+        out["key:rig"] = st.Step.key_of(by_name["rig"].components(dict(
             neutral=dummy, skins={"a": dummy}, reports={"a": dummy}, order=["a"], targets=[])))
-        out["key:rig_preview"] = st.Step.key_of(all_steps["rig_preview"].components(dict(glb=dummy)))
+        out["key:rig_preview"] = st.Step.key_of(by_name["rig_preview"].components(dict(glb=dummy)))
         return out
 
     monkeypatch.setattr(st, "_CODE_HASHES", {})
@@ -175,7 +162,7 @@ def test_editing_a_preview_module_changes_only_preview_steps_keys(monkeypatch, m
     monkeypatch.setattr(st, "_CODE_HASHES", {})
     after = keys()
     changed = {n for n in before if before[n] != after[n]}
-    expect = {n for n, s in all_steps.items() if _defined_in_previews(s)}
+    expect = {n for n, s in by_name.items() if _defined_in_previews(s)}
     assert {"simulate_preview", "preset_sheet", "rig_preview"} <= expect
     assert changed == expect | {"key:simulate_preview", "key:rig_preview"}
     assert "simulate" not in changed and "rig" not in changed
