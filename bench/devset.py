@@ -452,7 +452,8 @@ def make_kind(body: Body, kind: str, i: int, seed: int):
         spec = base_spec(data, seed)
         Vc, lm = _hm08_body(body, spec)
         edge = (0.0025, 0.005, 0.008)[i % 3]
-        Vr, Fr, _ = heads._remesh(Vc[data.hm08_vid], data.F, edge, data.n_skin, data.skin_faces)
+        Vr, Fr, nsk = heads._remesh(Vc[data.hm08_vid], data.F, edge, data.n_skin, data.skin_faces)
+        lm = heads._remeshed_landmarks(lm, Vr, Fr, nsk)
         T, pose = random_pose(rng)
         return (f"head_remesh_{i}", [("head", apply(T, Vr), Fr)], "ply",
                 _truth_hm08(kind, T, lm, spec, f"remesh edge {edge * 1e3:.1f} mm; pose {pose}"))

@@ -38,8 +38,8 @@ from pathlib import Path
 import numpy as np
 
 from anatomorph.templates import template_file
-from anatomorph.tasks.geometry import components as _components, plane_section_z0 as _plane_section, \
-    profile_front_at as _profile_front_at
+from anatomorph.tasks.geometry import closest_on_mesh, components as _components, \
+    plane_section_z0 as _plane_section, profile_front_at as _profile_front_at
 
 from anatomorph.tasks.errors import MeshError, SourceError
 from anatomorph.tasks.heads import hm08
@@ -461,21 +461,49 @@ def _landmarks_canonical(data: HeadData, Vc: np.ndarray) -> tuple[dict, dict]:
         i = int(local[hv])
         pos[name] = Vc[i].copy()
         vid[name] = i
+    geo, gvid = _geometric_landmarks(Vc[:ns], Fs, pos["chin"])
+    pos.update(geo)
+    vid.update(gvid)
+    return {k: pos[k] for k in LANDMARK_NAMES}, {k: vid[k] for k in LANDMARK_NAMES}
+
+
+def _geometric_landmarks(Vs: np.ndarray, Fs: np.ndarray, chin: np.ndarray) -> tuple[dict, dict]:
+    """The rule-defined landmarks (``GEOMETRIC_LANDMARKS``) of the skin ``Vs, Fs``.
+
+    They are defined by the mesh itself, so a remeshed head has them on its own skin:
+    taking them from the skin before remeshing would measure the remesh (it rounds the ear
+    rims by millimetres), not a landmark rule."""
+    pos: dict[str, np.ndarray] = {}
+    vid: dict[str, int] = {}
     # head_top: highest point of the skin on the symmetry plane Z = 0
-    S = _plane_section(Vc[:ns], Fs)
+    S = _plane_section(Vs, Fs)
     top = S[np.argmax(S[:, 1])]
-    on = np.flatnonzero((Vc[:ns] == top).all(axis=1))
+    on = np.flatnonzero((Vs == top).all(axis=1))
     pos["head_top"], vid["head_top"] = top, int(on[0]) if len(on) else -1
     # side extremes: left-/right-most skin vertices above the chin (left = -Z)
-    above = np.flatnonzero(Vc[:ns, 1] > pos["chin"][1])
-    il = int(above[np.argmin(Vc[above, 2])])
-    ir = int(above[np.argmax(Vc[above, 2])])
-    pos["side_extreme_left"], vid["side_extreme_left"] = Vc[il].copy(), il
-    pos["side_extreme_right"], vid["side_extreme_right"] = Vc[ir].copy(), ir
+    above = np.flatnonzero(Vs[:, 1] > chin[1])
+    il = int(above[np.argmin(Vs[above, 2])])
+    ir = int(above[np.argmax(Vs[above, 2])])
+    pos["side_extreme_left"], vid["side_extreme_left"] = Vs[il].copy(), il
+    pos["side_extreme_right"], vid["side_extreme_right"] = Vs[ir].copy(), ir
     # neck_start: front profile point NECK_DROP_M below the chin
-    pos["neck_start"] = _profile_front_at(Vc[:ns], Fs, pos["chin"][1] - NECK_DROP_M)
+    pos["neck_start"] = _profile_front_at(Vs, Fs, chin[1] - NECK_DROP_M)
     vid["neck_start"] = -1
-    return {k: pos[k] for k in LANDMARK_NAMES}, {k: vid[k] for k in LANDMARK_NAMES}
+    return pos, vid
+
+
+def _remeshed_landmarks(lm: dict, Vc: np.ndarray, F: np.ndarray, n_skin: int) -> dict:
+    """The landmarks of a remeshed head: fixed ones at the closest point of the new skin
+    (a landmark is a surface point; the HM08 vertex itself may lie a fraction of the edge
+    length off the new surface), geometric ones by their rules on the new skin."""
+    Fs = F[(F < n_skin).all(axis=1)]
+    Vs = Vc[:n_skin]
+    fixed = [k for k in lm if k not in GEOMETRIC_LANDMARKS]
+    _, _, C, _ = closest_on_mesh(Vs, Fs, np.array([lm[k] for k in fixed]))
+    out = {k: np.asarray(c, np.float64) for k, c in zip(fixed, C)}
+    geo, _ = _geometric_landmarks(Vs, Fs, out["chin"])
+    out.update(geo)
+    return {k: out[k] for k in LANDMARK_NAMES if k in lm}
 
 
 def _remesh(V: np.ndarray, F: np.ndarray, edge: float, n_skin: int, skin_faces: int):
@@ -522,8 +550,9 @@ def make_head(data: HeadData, spec: Spec) -> Head:
     Returns
     -------
     Head
-        Vertices in the target frame; landmarks computed in the canonical frame (before
-        remeshing and pose) and mapped with ``T_canonical_to_target``.
+        Vertices in the target frame; landmarks computed in the canonical frame (on the
+        remeshed skin when ``spec.remesh_edge`` is set, see :func:`_remeshed_landmarks`)
+        and mapped with ``T_canonical_to_target``.
     """
     T = spec.transform()
     X = _deform_hm(data, spec)
@@ -541,6 +570,7 @@ def make_head(data: HeadData, spec: Spec) -> Head:
         if not (edge > 0):
             raise MeshError(f"spec.remesh_edge must be > 0, got {edge}")
         Vc, F, n_skin = _remesh(Vc, F, edge, data.n_skin, data.skin_faces)
+        lm = _remeshed_landmarks(lm, Vc, F, n_skin)
         hvid = np.full(len(Vc), -1, dtype=np.int64)
         lvid = {k: -1 for k in lvid}
     A, t = T[:3, :3], T[:3, 3]

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from anatomorph.tasks.errors import MeshError
-from anatomorph.tasks.geometry import boundary_loops
+from anatomorph.tasks.geometry import boundary_loops, closest_on_mesh
 from anatomorph.tasks.heads import core, hm08
 
 
@@ -195,8 +195,21 @@ def test_remeshed_head(data):
     L = np.linalg.norm(h.V[E[:, 0]] - h.V[E[:, 1]], axis=1)
     assert 0.7 * 0.004 < np.median(L) < 1.3 * 0.004
     assert (h.hm08_vid == -1).all() and set(h.landmark_vid.values()) == {-1}
+    # the landmarks are on the remeshed skin: fixed ones at the closest point to the HM08
+    # vertex (within the remesh's deviation of it), rule-defined ones by their rule
+    Fs = h.F[(h.F < h.n_skin).all(axis=1)]
+    d, _, _, _ = closest_on_mesh(h.V[: h.n_skin], Fs, np.array(list(h.landmarks.values())))
+    assert np.all(np.abs(d) < 1e-9)
     for k in h.landmarks:
-        assert np.array_equal(h.landmarks[k], plain.landmarks[k])
+        moved = np.linalg.norm(h.landmarks[k] - plain.landmarks[k])
+        if k in core.GEOMETRIC_LANDMARKS:
+            assert moved < 0.02, k
+        else:
+            assert moved < 0.004, k
+    Vs = h.V[: h.n_skin]
+    above = Vs[:, 1] > h.landmarks["chin"][1]
+    assert h.landmarks["side_extreme_left"][2] == Vs[above, 2].min()
+    assert h.landmarks["side_extreme_right"][2] == Vs[above, 2].max()
     assert 0 < h.n_skin < len(h.V)
 
 
