@@ -256,6 +256,14 @@ def main(argv=None):
     say(f"\nall landmarks pooled: rules median {pr[0]:.2f} / p90 {pr[1]:.2f} mm"
         + (f"; rules + detector median {pd[0]:.2f} / p90 {pd[1]:.2f} mm" if pd else ""))
     res.figures["pooled"] = {"rules": pr, "detector": pd}
+    # the rule-defined landmarks (head top, side extremes, neck start) have the rule itself
+    # as their truth on a generated head: the pool without them shows the rest alone
+    from anatomorph.tasks.heads.core import GEOMETRIC_LANDMARKS
+    defined = [{k: v for k, v in r.items() if k not in GEOMETRIC_LANDMARKS} for r in (alld or allr)]
+    pf = pooled(defined)
+    say(f"without the rule-defined landmarks ({', '.join(GEOMETRIC_LANDMARKS)}): "
+        f"median {pf[0]:.2f} / p90 {pf[1]:.2f} mm")
+    res.figures["pooled_defined_only"] = pf
     best = pd if pd else pr
     res.goal("median over all landmarks (mm)", best[0], "<=", 1.2)
     res.goal("90th percentile over all landmarks (mm)", best[1], "<=", 3.0)
