@@ -57,7 +57,8 @@ def _inputs(store, T):
         skin=store.put_mesh(TV[skin_nodes], SF),
         cranium=store.put_mesh(CV, CF), jaw=store.put_mesh(CV * 0.5 + 0.01, CF),
         joint=store.put_json({"condyle_left": [0.0, -0.01, -0.02], "condyle_right": [0.0, -0.01, 0.02],
-                              "axis": [0.0, 0.0, 1.0], "range_deg": [0, 30]}),
+                              "axis": [0.0, 0.0, 1.0], "range_deg": [0, 30],
+                              "slide": {"start_deg": 10.0, "direction": [0.8, -0.6, 0.0], "length": 0.01}}),
         parts=store.put_arrays(eye_l_V=EV, eye_l_F=EF, eye_r_V=EV * [1, 1, -1], eye_r_F=EF[:, ::-1]),
         muscles=store.put_json({"frame": "canonical, metres", "muscles": [m.to_json() for m in ms]}),
         muscle_surfaces=store.put_arrays(**surf),
@@ -127,6 +128,10 @@ def test_export_roundtrip(tmp_path, mirror):
     J = json.loads((out / "model/joint.json").read_text())
     assert np.allclose(J["condyle_right"], np.array([0.0, -0.01, 0.02]) @ T[:3, :3].T + T[:3, 3])
     assert abs(np.linalg.norm(J["axis"]) - 1) < 1e-12
+    # the slide: its direction mapped, its length in the target's units, its angle kept
+    d = np.array([0.8, -0.6, 0.0]) @ T[:3, :3].T
+    np.testing.assert_allclose(J["slide"]["direction"], d / np.linalg.norm(d), atol=1e-12)
+    assert J["slide"]["length"] == pytest.approx(0.1) and J["slide"]["start_deg"] == 10.0
     mj = json.loads((out / "model/model.json").read_text())
     assert mj["scale"] == pytest.approx(10.0) and mj["muscles"] == ["m0", "m1"]
     assert mj["template"] == {"skin": refs["skin"].digest}

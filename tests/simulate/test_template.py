@@ -133,8 +133,8 @@ def test_brow_raise_moves_brows_up(sim):
         assert np.median(dy) > 1e-3, (side, np.median(dy))
 
 
-def test_jaw_open_rotates_jaw_nodes_exactly(sim):
-    from anatomorph.tasks.simulation.simulate.core import jaw_positions
+def test_jaw_open_moves_jaw_nodes_exactly_with_the_joint(sim):
+    from anatomorph.tasks.joint import jaw_positions, jaw_pivot, slide_offset
     import meshio
 
     store, refs, *_ , res = sim
@@ -145,19 +145,22 @@ def test_jaw_open_rotates_jaw_nodes_exactly(sim):
     jaw = np.flatnonzero(m.point_data["dirichlet"] == 2)
     all_jaw = A["bone_nodes"][A["bone_id"] == 1]
     assert set(jaw) <= set(all_jaw) and len(jaw) > 0.5 * len(all_jaw)
-    p0 = 0.5 * (np.asarray(J["condyle_left"]) + np.asarray(J["condyle_right"]))
     rep = store.load_json(res["jaw_open"]["report"])
-    want = jaw_positions(A["TV"][jaw], p0, J["axis"], rep["jaw_deg"])
-    np.testing.assert_allclose(m.points[jaw], want, atol=1e-12)
+    np.testing.assert_allclose(m.points[jaw], jaw_positions(A["TV"][jaw], J, rep["jaw_deg"]), atol=1e-12)
+    # past the slide's start the condyles have glided forward and down
+    shift = slide_offset(J, rep["jaw_deg"])
+    assert rep["jaw_deg"] > J["slide"]["start_deg"] and shift[0] > 0 and shift[1] < 0
     # the chin goes down and back; the cranium stays
     cr = np.flatnonzero(m.point_data["dirichlet"] == 1)
     np.testing.assert_array_equal(m.points[cr], A["TV"][cr])
     d = m.points[jaw] - A["TV"][jaw]
     front = A["TV"][jaw, 0] > np.percentile(A["TV"][jaw, 0], 90)
     assert (d[front, 1] < 0).all()
-    # measured angle about the axis, node by node: exactly the preset's 15 degrees
+    # measured angle about the axis through the slid pivot, node by node: exactly the
+    # preset's 15 degrees
+    p0 = jaw_pivot(J)
     ax = np.asarray(J["axis"]) / np.linalg.norm(J["axis"])
-    a0, a1 = A["TV"][jaw] - p0, m.points[jaw] - p0
+    a0, a1 = A["TV"][jaw] - p0, m.points[jaw] - (p0 + shift)
     a0 -= np.outer(a0 @ ax, ax)
     a1 -= np.outer(a1 @ ax, ax)
     ang = np.degrees(np.arctan2(np.cross(a0, a1) @ ax, np.einsum("ij,ij->i", a0, a1)))

@@ -71,6 +71,7 @@ import scipy.sparse as sp
 
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.geometry import validate_tets
+from anatomorph.tasks.joint import rotation_about_axis
 from anatomorph.tasks.tetmesh import tet_volumes
 
 __all__ = ["Material", "SimResult", "rest_geometry", "lame", "energy_grad_hess", "solve",
@@ -328,21 +329,15 @@ class _LinearSolver:
         return x
 
 
-def rotation_about_axis(axis, angle_rad) -> np.ndarray:
-    """Right-handed rotation matrix (3, 3) by ``angle_rad`` about unit ``axis``."""
-    k = np.asarray(axis, np.float64)
-    k = k / np.linalg.norm(k)
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(angle_rad) * Kx + (1 - np.cos(angle_rad)) * Kx @ Kx
-
-
-def jaw_positions(P, point, axis, opening_deg) -> np.ndarray:
+def jaw_positions(P, point, axis, opening_deg, shift=None) -> np.ndarray:
     """Points ``P`` rotated by the jaw opening: by ``-opening_deg`` about ``axis`` through
     ``point`` (the template convention: axis left -> right condyle, +Z, so a positive
-    opening moves the chin down and back)."""
+    opening moves the chin down and back), then moved by ``shift`` (3,) when given (the
+    condyles' slide, :func:`tasks.joint.slide_offset`)."""
     R = rotation_about_axis(axis, -np.radians(opening_deg))
     p0 = np.asarray(point, np.float64)
-    return (np.asarray(P, np.float64) - p0) @ R.T + p0
+    X = (np.asarray(P, np.float64) - p0) @ R.T + p0
+    return X if shift is None else X + np.asarray(shift, np.float64)
 
 
 @dataclasses.dataclass
@@ -413,7 +408,7 @@ def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref
 
 
 def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
-          jaw_deg: float = 0.0, fib=None, fib_w=None, fib_act=None,
+          jaw_deg: float = 0.0, jaw_slide=None, fib=None, fib_w=None, fib_act=None,
           material: Material = Material(), tol: float = 1e-6, max_iter: int = 30,
           max_step_deg: float = 5.0, method: str = "auto", log=None) -> SimResult:
     """Quasistatic equilibrium of the flesh under muscle activation and jaw rotation.
@@ -425,6 +420,9 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
     jaw_nodes : (q,) int, nodes moved rigidly by the jaw rotation (:func:`jaw_positions`)
     jaw_point, jaw_axis : (3,) a point on the joint axis and its direction
     jaw_deg : opening angle (degrees)
+    jaw_slide : optional function of the opening angle (degrees) -> (3,) translation of the
+    jaw after its rotation (the condyles' slide, :func:`tasks.joint.slide_offset`); every
+    load step moves the jaw to its pose at that step's angle
     fib : (t, K, 3) unit fibre directions; fib_w : (t, K) volume fractions in [0, 1];
     fib_act : (t, K) activations in [0, 1]
     material : :class:`Material`; tol : relative residual tolerance; max_iter : Newton
@@ -467,7 +465,8 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
         target = 1.0 - s * fib_act * material.max_contraction if K else None
         Xn = X.copy()
         if len(jaw_nodes) and jaw_deg:
-            Xn[jaw_nodes] = jaw_positions(TV[jaw_nodes], jaw_point, jaw_axis, s * jaw_deg)
+            Xn[jaw_nodes] = jaw_positions(TV[jaw_nodes], jaw_point, jaw_axis, s * jaw_deg,
+                                          None if jaw_slide is None else jaw_slide(s * jaw_deg))
         Xn[fixed_nodes] = TV[fixed_nodes]
         dD = Xn - X
         E, g, Ke, J = energy_grad_hess(X, TT, G, vol, mu, lam, fib, fib_k, target, 1.0,

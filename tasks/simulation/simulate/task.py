@@ -34,6 +34,7 @@ from anatomorph.tasks.store import Ref
 from anatomorph.tasks.errors import InputError, MeshError
 from anatomorph.tasks.simulation.simulate import core
 from anatomorph.tasks.geometry import apply_transform
+from anatomorph.tasks.joint import jaw_pivot, slide_offset
 
 PRESETS_DIR = template_file("presets")
 PRESET_FILES = tuple(sorted(str(p) for p in PRESETS_DIR.glob("*.json")))
@@ -201,7 +202,7 @@ def run(A, E, names, joint, skin_V, *, activations, jaw_deg, tol, max_iter, fix_
     a_m = muscle_activations(activations, names)
     mid = E["muscle_id"]
     act = np.where(mid >= 0, a_m[np.maximum(mid, 0)], 0.0)
-    p0 = 0.5 * (np.asarray(joint["condyle_left"]) + np.asarray(joint["condyle_right"]))
+    p0 = jaw_pivot(joint)
     from threadpoolctl import threadpool_limits
 
     # one BLAS thread: the solve is memory-bound vector work; several BLAS threads on
@@ -221,8 +222,9 @@ def run(A, E, names, joint, skin_V, *, activations, jaw_deg, tol, max_iter, fix_
 
 def _solve(TV, TT, fixed, jaw, p0, joint, jaw_deg, E, act, material, tol, max_iter, log):
     return core.solve(TV, TT, fixed_nodes=fixed, jaw_nodes=jaw, jaw_point=p0,
-                      jaw_axis=joint["axis"], jaw_deg=jaw_deg, fib=E["fibre"], fib_w=E["weight"],
-                      fib_act=act, material=material, tol=tol, max_iter=max_iter, log=log)
+                      jaw_axis=joint["axis"], jaw_deg=jaw_deg,
+                      jaw_slide=(lambda deg: slide_offset(joint, deg)) if joint.get("slide") else None,
+                      fib=E["fibre"], fib_w=E["weight"], fib_act=act, material=material, tol=tol, max_iter=max_iter, log=log)
 
 
 @step("simulate", 3, extra_modules=PRESET_FILES)
@@ -291,6 +293,8 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
         "label": label,
         "activations": {n: float(a) for n, a in zip(names, a_m) if a > 0},
         "jaw_deg": float(jaw_deg),
+        # the condyles' slide at this opening (tasks/joint.py; canonical mm)
+        "jaw_slide_mm": float(1000.0 * np.linalg.norm(slide_offset(J, float(jaw_deg)))),
         "fix_neck": bool(fix_neck),
         "neck_cap_nodes": int(np.asarray(A["skin_on_cap"]).astype(bool).sum()) if "skin_on_cap" in A else 0,
         "neck_cap_from": "cap_skin" if cap_skin is not None else "tets",

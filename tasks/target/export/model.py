@@ -25,7 +25,8 @@ Files (keys of the returned dict, relative to ``OUT/<name>/``)
 ``model/skin.ply`` (when the morphed skin is given), ``model/cranium.ply``,
 ``model/jaw.ply``, ``model/eye_left.ply``, ``model/eye_right.ply``,
 ``model/teeth_upper.ply``, ``model/teeth_lower.ply``, ``model/tongue.ply``
-``model/joint.json``: condyles, unit axis and range (angles do not scale).
+``model/joint.json``: condyles, unit axis, range and the condyles' slide (its length in
+the target's units; angles do not scale).
 ``model/muscles.json``: the B-spline lattices (template_muscles format; control points in
 the target frame: a B-spline solid maps exactly under an affine map of its control points).
 ``model/muscles/<name>.ply``: each muscle's surface mesh.
@@ -237,7 +238,8 @@ def _surface_meshes(st, T, *, skin, cranium, jaw, parts, tongue, ears, warnings)
 
 def _joint_target(st, T, joint: Ref, sim) -> dict:
     """The jaw joint in the target frame: condyles mapped, the axis rotated (and reversed
-    under a mirror, to keep the right-hand opening rule); angles do not scale."""
+    under a mirror, to keep the right-hand opening rule), the slide's direction mapped and
+    its length scaled; angles do not scale."""
     J = dict(st.load_json(joint))
     for k in ("condyle_left", "condyle_right"):
         if k in J:
@@ -246,6 +248,11 @@ def _joint_target(st, T, joint: Ref, sim) -> dict:
         J["axis"] = rotate_directions(T, np.asarray(J["axis"], np.float64))[:].reshape(-1).tolist()
         if sim["det"] < 0:
             J["axis"] = (-np.asarray(J["axis"])).tolist()  # keep the right-hand opening rule
+    if isinstance(J.get("slide"), dict):
+        sl = dict(J["slide"])
+        sl["direction"] = rotate_directions(T, np.asarray(sl["direction"], np.float64)).reshape(-1).tolist()
+        sl["length"] = float(sl["length"]) * float(sim["scale"])  # a length scales, angles do not
+        J["slide"] = sl
     J["frame"] = "target (the scan's own frame and units)"
     return J
 
@@ -293,7 +300,7 @@ def _model_json(ctx, *, T, s, files, nT, nV, mid, names, J, template, inputs, na
                                   "and barycentric coordinates of each skin node (-1: not a skin node)",
                   "muscle_data": mid is not None},
         "muscles": names,
-        "jaw_joint": {k: J[k] for k in ("condyle_left", "condyle_right", "axis", "range_deg")
+        "jaw_joint": {k: J[k] for k in ("condyle_left", "condyle_right", "axis", "range_deg", "slide")
                       if k in J},
         "template": {k: v.digest for k, v in sorted((template or {}).items())},
         "inputs": {k: r.digest for k, r in inputs if r is not None},

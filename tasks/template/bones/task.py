@@ -14,11 +14,17 @@ from anatomorph.tasks.sources import core as sources_core
 from anatomorph.tasks.sources.task import sources_root
 from anatomorph.tasks.template.bones import core, recipe
 
-#: opening range of the hinge (degrees). Adult maximal interincisal opening is about
+#: opening range of the joint (degrees). Adult maximal interincisal opening is about
 #: 40-50 mm; with ~100 mm from the condyle to the incisal edge that is ~25-30 degrees of
-#: rotation (approximate; beyond the first ~20 mm real condyles also translate forward,
-#: which a pure hinge does not model).
+#: rotation (approximate).
 JAW_RANGE_DEG = (0.0, 30.0)
+#: the condyles' slide (:mod:`tasks.joint`): the first ~20 mm of incisal opening (~10
+#: degrees at ~100 mm) is rotation alone; beyond, the condyles glide forward and down the
+#: articular eminence, whose path is inclined ~30-40 degrees below the horizontal, by
+#: ~10-15 mm at a maximal opening (approximate textbook figures; metres at template size)
+JAW_SLIDE_START_DEG = 10.0
+JAW_SLIDE_INCLINATION_DEG = 35.0
+JAW_SLIDE_LENGTH_M = 0.010
 
 
 def _landmarks(obj) -> dict:
@@ -129,8 +135,15 @@ def template_bones(ctx, skin: Ref, landmarks: Ref, sources: dict, parts: Ref | N
     joint = {"condyle_right": res.condyle_right.tolist(), "condyle_left": res.condyle_left.tolist(),
              "axis": (axis / np.linalg.norm(axis)).tolist(), "range_deg": list(JAW_RANGE_DEG),
              "range_rad": [math.radians(a) for a in JAW_RANGE_DEG],
-             "opening": "rotation by -angle about axis (axis points left -> right, +Z; right-hand rule), which moves the chin down and back",
-             "range_source": "adult maximal interincisal opening ~40-50 mm at ~100 mm from the condyle (approximate)"}
+             "opening": "rotation by -angle about axis (axis points left -> right, +Z; right-hand rule) through the condyles' midpoint, which moves the chin down and back; then the slide",
+             "range_source": "adult maximal interincisal opening ~40-50 mm at ~100 mm from the condyle (approximate)",
+             "slide": {"start_deg": JAW_SLIDE_START_DEG,
+                       "direction": [math.cos(math.radians(JAW_SLIDE_INCLINATION_DEG)),
+                                     -math.sin(math.radians(JAW_SLIDE_INCLINATION_DEG)), 0.0],
+                       "length": JAW_SLIDE_LENGTH_M,
+                       "rule": "past start_deg the jaw also moves by length * (angle - start_deg) / "
+                               "(range end - start_deg) along direction (forward and down the "
+                               "articular eminence), tasks/joint.py"}}
     ctx.log(f"cranium {len(res.F_cranium)} faces, jaw {len(res.F_jaw)} faces")
     return {"cranium": ctx.store.put_mesh(res.V_cranium, res.F_cranium),
             "jaw": ctx.store.put_mesh(res.V_jaw, res.F_jaw),
