@@ -411,6 +411,8 @@ def _model_refs(folder: Path, cache):
             "skin": outs["surface_canonical"], "joint": outs["model_joint"]}
     if "template_skin" in outs:
         refs["cap_skin"] = outs["template_skin"]  # its is_cap field: the neck cap nodes
+    if "model_eye_parts" in outs:
+        refs["parts"] = outs["model_eye_parts"]  # the exported eyeballs: the lids slide on them
     return store, refs, store.load_json(outs["orientation"])["T_canonical_to_target"]
 
 

@@ -153,7 +153,9 @@ def model_steps(scan: FileInput, params: Mapping[str, Mapping[str, Any]],
                 "ears_horns_report": eh["report"],
                 # the exported flesh (model/flesh.vtu): what `anatomorph simulate` runs on;
                 # the template skin's `is_cap` field marks its neck cap
-                "model_tets": rm["tets_npz"], "model_flesh": rm["tets"], "template_skin": T["skin"]})
+                "model_tets": rm["tets_npz"], "model_flesh": rm["tets"], "template_skin": T["skin"],
+                # the parts as exported (model/eye_*.ply): the eyeballs the simulated lids slide on
+                "model_eye_parts": co["parts"]})
     return out
 
 

@@ -16,7 +16,8 @@ For the CLI (``anatomorph simulate OUT/<name> --preset smile``) call
 them); a per-target model passes its morphed ones under the same names, plus optionally
 ``embed`` / ``embed_report`` (else they are computed by ``template_embed``) and
 ``cap_skin`` (the template skin, whose ``is_cap`` field marks the neck cap, for tets
-without their own ``skin_on_cap``: a target's remeshed flesh); ``to_target`` is a
+without their own ``skin_on_cap``: a target's remeshed flesh) and ``parts`` (the
+model's eyeballs, which the flesh is kept out of); ``to_target`` is a
 parameter (4x4 canonical -> target similarity) for outputs in the target's frame.
 
 A target (``anatomorph simulate OUT/<name>``, :func:`flows.cli.cmd_simulate`) is
@@ -75,7 +76,7 @@ def simulate_one(refs: Mapping[str, Ref], emb: Mapping[str, Ref], label: str, ac
     sp = dict((params or {}).get("simulate", {}))
     return simulate(tets_npz=refs["tets_npz"], embed=emb["embed"], embed_report=emb["embed_report"],
                     joint=refs["joint"], skin=refs["skin"], muscles=refs.get("muscles"),
-                    cap_skin=refs.get("cap_skin"), activations=activations,
+                    cap_skin=refs.get("cap_skin"), parts=refs.get("parts"), activations=activations,
                     jaw_deg=float(jaw_deg), label=label, **sp)
 
 

@@ -76,7 +76,7 @@ from anatomorph.tasks.tetmesh import tet_volumes
 
 __all__ = ["Material", "SimResult", "rest_geometry", "lame", "energy_grad_hess", "solve",
            "rotation_about_axis", "jaw_positions", "displacement_at",
-           "push_fibres", "tet_fibre_parameter", "origin_anchor_nodes"]
+           "push_fibres", "tet_fibre_parameter", "Obstacles", "origin_anchor_nodes"]
 
 _EPS = np.zeros((3, 3, 3))
 _EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
@@ -349,7 +349,7 @@ class SimResult:
 
 
 def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref, tol,
-            max_iter, lin, log, exact_below: float = 1e-2, barrier=None):
+            max_iter, lin, log, exact_below: float = 1e-2, barrier=None, obstacles=None):
     """Newton iterations of one load step. Element Hessians are eigenvalue-clamped while
     the relative residual is above ``exact_below``; below it the exact Hessian is tried
     first (clamping the zero-energy rotation modes of stressed elements costs quadratic
@@ -358,6 +358,10 @@ def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref
     its, hist, ls_total, n_exact = 0, [], 0, 0
     log = log or (lambda m: None)
     args = (TT, G, vol, mu, lam, fib, fib_w, target, k_f)
+
+    def energy_grad_hess(X, *a, **kw):  # the flesh and muscles, plus the obstacles
+        return _with_obstacles(obstacles, X, _flesh_energy(X, *a, **kw), **kw)
+
     E, g, _, J = energy_grad_hess(X, *args, need_hess=False, barrier=barrier)
     if not np.isfinite(E):
         raise MeshError("inverted tets in the starting state of a load step")
@@ -410,7 +414,8 @@ def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref
 def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
           jaw_deg: float = 0.0, jaw_slide=None, fib=None, fib_w=None, fib_act=None,
           material: Material = Material(), tol: float = 1e-6, max_iter: int = 30,
-          max_step_deg: float = 5.0, method: str = "auto", log=None) -> SimResult:
+          max_step_deg: float = 5.0, method: str = "auto", log=None,
+          obstacles: "Obstacles | None" = None) -> SimResult:
     """Quasistatic equilibrium of the flesh under muscle activation and jaw rotation.
 
     Parameters
@@ -428,6 +433,8 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
     material : :class:`Material`; tol : relative residual tolerance; max_iter : Newton
     iteration cap per load step; max_step_deg : largest jaw increment per load step;
     method : "splu", "amg" or "auto" (splu up to 6000 free dofs)
+    obstacles : :class:`Obstacles`, optional: closed rigid surfaces (the eyeballs) that
+        the given nodes must stay outside of (a one-sided penalty, see the class)
 
     Returns
     -------
@@ -469,8 +476,8 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
                                           None if jaw_slide is None else jaw_slide(s * jaw_deg))
         Xn[fixed_nodes] = TV[fixed_nodes]
         dD = Xn - X
-        E, g, Ke, J = energy_grad_hess(X, TT, G, vol, mu, lam, fib, fib_k, target, 1.0,
-                                       barrier=barrier)
+        E, g, Ke, J = _with_obstacles(obstacles, X, energy_grad_hess(
+            X, TT, G, vol, mu, lam, fib, fib_k, target, 1.0, barrier=barrier))
         # load of this step: free residual with the Dirichlet nodes moved (linearised)
         r0 = g[free].ravel() + _free_rows_times(Ke, TT, dD, free, asm)
         r_ref = max(r_ref, float(np.linalg.norm(r0)))
@@ -497,7 +504,7 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
             continue
         X, info = _newton(Xs, TT, G, vol, mu, lam, fib, fib_k, target, 1.0,
                           free, asm, r_ref=r_ref, tol=tol, max_iter=max_iter, lin=lin,
-                          log=log, barrier=barrier)
+                          log=log, barrier=barrier, obstacles=obstacles)
         k += 1
         info["step"], info["load"] = k, s
         steps.append(info)
@@ -505,10 +512,115 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
         ds = min(2.0 * ds, 1.0 / n_steps)  # grow back after a halving
         log(f"load step {k} (load {s:.3f}): {info['iterations']} Newton iterations, rel "
             f"residual {info['rel_residual']:.2e}")
+    if obstacles is not None:
+        steps[-1]["obstacle_penetration_m"] = obstacles.max_penetration(X)
     report = _solve_report(X, TV, TT, vol, steps, tol=tol, max_iter=max_iter, r_ref=r_ref, n_split=n_split,
                            method=method, lin=lin, asm=asm, material=material, any_act=any_act,
                            t_setup=t_setup, t0=t0)
     return SimResult(X=X, report=report)
+
+
+_flesh_energy = energy_grad_hess
+
+
+def _with_obstacles(obstacles, X, out, *, need_hess=True, need_grad=True, project=True, barrier=None):
+    """``energy_grad_hess``'s ``(E, g, Ke, J)`` plus the obstacle term of ``obstacles``
+    (None: unchanged; an inverted state stays ``inf``)."""
+    if obstacles is None or not np.isfinite(out[0]):
+        return out
+    return obstacles.add(X, *out, need_hess=need_hess, need_grad=need_grad)
+
+
+class Obstacles:
+    """Closed rigid surfaces (the eyeballs) that some nodes must stay outside of.
+
+    A one-sided penalty per node ``i`` on the surface of its obstacle::
+
+        Psi_i = k / 2 * (gap - phi(x_i))^2   when phi(x_i) < gap, else 0,
+
+    ``phi`` the signed distance to the surface (positive outside: exact distance to the
+    closest point, sign from the winding number), ``gap`` a clearance that keeps the
+    nodes' triangles (chords of a curved surface) outside too (per node at most its
+    rest distance, so the rest state feels no force; a node inside at rest is left out), ``k`` a stiffness far
+    above the flesh's nodal stiffness (``stiffness_rel * mu * h``, ``h`` the median tet
+    edge), so the nodes stop at the surface and slide along it: a lid closing over the
+    eyeball follows the globe instead of passing through it. Its Hessian is the
+    Gauss-Newton ``k n n^T`` (``n`` the unit gradient of ``phi``: exact for a plane,
+    positive semi-definite), added to one tet's diagonal block of the node, so the
+    assembly of the flesh's element matrices carries it.
+
+    Parameters
+    ----------
+    meshes : list of (V, F) closed, outward surfaces (the rest frame of the tets)
+    nodes : list of (p_k,) int arrays, the nodes each surface keeps out
+    TV, TT : the rest tets (host tets for the Hessian blocks, edge length for ``k``)
+    mu : the flesh's shear modulus (:func:`lame`)
+    """
+
+    def __init__(self, meshes, nodes, TV, TT, mu, *, gap: float = 3e-4, stiffness_rel: float = 1e3):
+        from anatomorph.tasks.geometry import MeshTree
+
+        TT = np.asarray(TT, np.int64)
+        TV = np.asarray(TV, np.float64)
+        self.trees = [MeshTree(V, F) for V, F in meshes]
+        self.nodes, self.gaps = [], []
+        for tree, nd in zip(self.trees, nodes):
+            nd = np.asarray(nd, np.int64)
+            phi0 = self._phi(tree, TV[nd])[0] if len(nd) else np.zeros(0)
+            keep = phi0 >= 0  # a node already inside at rest is not this surface's
+            self.nodes.append(nd[keep])
+            self.gaps.append(np.minimum(float(gap), phi0[keep]))  # no force at rest
+        e = np.linalg.norm(TV[TT[:, [1, 2, 3, 2, 3, 3]]] - TV[TT[:, [0, 0, 0, 1, 1, 2]]], axis=2)
+        self.k = float(stiffness_rel) * mu * float(np.median(e))
+        host = np.full(len(TV), -1, np.int64)
+        slot = np.zeros(len(TV), np.int64)
+        host[TT.ravel()[::-1]] = np.repeat(np.arange(len(TT)), 4)[::-1]  # first tet of each node
+        slot[TT.ravel()[::-1]] = np.tile(np.arange(4), len(TT))[::-1]
+        self.host, self.slot = host, slot
+
+    def _phi(self, tree, P):
+        """Signed distance (positive outside) and its unit gradient at ``P``."""
+        d, fi, C = tree.closest_points(P)
+        inside = tree.winding_number(P) > 0.5
+        n = P - C
+        nn = np.linalg.norm(n, axis=1)
+        on = nn > 1e-12
+        n[on] /= nn[on, None]
+        if (~on).any():  # on the surface: the face normal
+            V, F = tree.V, tree.F
+            fn = np.cross(V[F[fi[~on], 1]] - V[F[fi[~on], 0]], V[F[fi[~on], 2]] - V[F[fi[~on], 0]])
+            n[~on] = fn / np.linalg.norm(fn, axis=1, keepdims=True)
+        n[inside & on] *= -1.0  # inside: phi grows towards the closest point
+        return np.where(inside, -d, d), n
+
+    def add(self, X, E, g, Ke, J, *, need_hess=True, need_grad=True):
+        """``(E, g, Ke, J)`` with the penalty added (``g``, ``Ke`` in place when given)."""
+        for tree, nodes, gap in zip(self.trees, self.nodes, self.gaps):
+            if not len(nodes):
+                continue
+            phi, n = self._phi(tree, X[nodes])
+            on = phi < gap
+            if not on.any():
+                continue
+            dpen = gap[on] - phi[on]
+            E = E + 0.5 * self.k * float((dpen ** 2).sum())
+            if need_grad and g is not None:
+                np.add.at(g, nodes[on], -self.k * dpen[:, None] * n[on])
+            if need_hess and Ke is not None:
+                t, a = self.host[nodes[on]], self.slot[nodes[on]]
+                H = self.k * np.einsum("pi,pj->pij", n[on], n[on])
+                for i in range(3):
+                    for j in range(3):
+                        np.add.at(Ke, (t, 3 * a + i, 3 * a + j), H[:, i, j])
+        return E, g, Ke, J
+
+    def max_penetration(self, X) -> float:
+        """The deepest node inside its surface (m, 0 when none is)."""
+        worst = 0.0
+        for tree, nodes in zip(self.trees, self.nodes):
+            if len(nodes):
+                worst = max(worst, float(-self._phi(tree, X[nodes])[0].min()))
+        return worst
 
 
 def _dirichlet(n, fixed_nodes, jaw_nodes, jaw_deg, jaw_point, jaw_axis):

@@ -170,13 +170,41 @@ def neck_cap_nodes(A, is_cap, F) -> np.ndarray:
     return is_cap[F].any(1)[sf].astype(np.int8)
 
 
+#: the flesh nodes an eyeball keeps out (:class:`core.Obstacles`): the free nodes within
+#: this distance (m) of its surface, which holds the lids and the eye pocket's lining
+EYE_CONTACT_REACH_M = 0.012
+
+
+def eye_obstacles(TV, TT, free, eyes, mu, *, reach_m: float = EYE_CONTACT_REACH_M):
+    """:class:`core.Obstacles` of the eyeballs ``eyes`` ([(V, F), ...], the tets' frame)
+    for the free nodes within ``reach_m`` of each, or None when there are none. The
+    eyeballs are rigid and do not move: a lid driven over one (``eyes_closed``) slides
+    on its surface instead of passing into it."""
+    from anatomorph.tasks.geometry import MeshTree
+
+    meshes, nodes = [], []
+    cand = np.flatnonzero(free)
+    for V, F in eyes:
+        V, F = np.asarray(V, np.float64), np.asarray(F, np.int64)
+        if not len(F) or not len(cand):
+            continue
+        d = MeshTree(V, F).closest_points(TV[cand])[0]
+        meshes.append((V, F))
+        nodes.append(cand[d < reach_m])
+    if not meshes or not sum(len(n) for n in nodes):
+        return None
+    return core.Obstacles(meshes, nodes, TV, TT, mu)
+
+
 def run(A, E, names, joint, skin_V, *, activations, jaw_deg, tol, max_iter, fix_neck,
-        material, log=None, muscles=None, anchor_origins=None, morph_fibres=True):
+        material, log=None, muscles=None, anchor_origins=None, morph_fibres=True, eyes=None):
     """The simulation on loaded arrays: ``(result, U_skin, dirichlet, act_tet, act_muscle)``.
 
     ``muscles``: the model's muscles artifact (for ``anchor_origins``, default
     :data:`ANCHOR_ORIGINS`; ``{}`` anchors nothing); ``morph_fibres``: carry the
-    template fibres by the morph gradient on a morphed model (:func:`model_fibres`)."""
+    template fibres by the morph gradient on a morphed model (:func:`model_fibres`);
+    ``eyes``: the eyeballs ([(V, F), ...] in the tets' frame) the flesh must stay out of
+    (:func:`eye_obstacles`; None: no eye contact)."""
     TV, TT = A["TV"], A["TT"]
     bn, bid = A["bone_nodes"], A["bone_id"]
     fixed = bn[bid == BONE_CRANIUM]
@@ -207,29 +235,38 @@ def run(A, E, names, joint, skin_V, *, activations, jaw_deg, tol, max_iter, fix_
 
     # one BLAS thread: the solve is memory-bound vector work; several BLAS threads on
     # shared cores spin against each other (a 33k-entry norm took 20 ms under load)
+    obst = None
+    if eyes:
+        free = np.ones(len(TV), bool)
+        free[fixed] = False
+        free[jaw] = False
+        obst = eye_obstacles(TV, TT, free, eyes, core.lame(material)[0])
     with threadpool_limits(limits=1, user_api="blas"):
-        res = _solve(TV, TT, fixed, jaw, p0, joint, jaw_deg, E, act, material, tol, max_iter, log)
+        res = _solve(TV, TT, fixed, jaw, p0, joint, jaw_deg, E, act, material, tol, max_iter, log,
+                     obstacles=obst)
     U = res.X - TV
     Us = np.einsum("pk,pkj->pj", E["skin_tri_bary"], U[E["skin_tri"]])
     dmask = np.zeros(len(TV), np.int64)
     dmask[fixed] = 1
     dmask[jaw] = 2
+    res.report["eye_contact_nodes"] = 0 if obst is None else int(sum(len(n) for n in obst.nodes))
     res.report["n_bridge_tets_released"] = int(bridge.sum())
     res.report["origin_anchors"] = dict(anc_rep, n_nodes=int(len(anc)))
     res.report.update(fib_rep)
     return res, Us, dmask, act, a_m
 
 
-def _solve(TV, TT, fixed, jaw, p0, joint, jaw_deg, E, act, material, tol, max_iter, log):
+def _solve(TV, TT, fixed, jaw, p0, joint, jaw_deg, E, act, material, tol, max_iter, log, obstacles=None):
     return core.solve(TV, TT, fixed_nodes=fixed, jaw_nodes=jaw, jaw_point=p0,
                       jaw_axis=joint["axis"], jaw_deg=jaw_deg,
                       jaw_slide=(lambda deg: slide_offset(joint, deg)) if joint.get("slide") else None,
-                      fib=E["fibre"], fib_w=E["weight"], fib_act=act, material=material, tol=tol, max_iter=max_iter, log=log)
+                      fib=E["fibre"], fib_w=E["weight"], fib_act=act, material=material, tol=tol, max_iter=max_iter, log=log,
+                      obstacles=obstacles)
 
 
 @step("simulate", 3, extra_modules=PRESET_FILES)
 def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin: Ref,
-             muscles: Ref | None = None, cap_skin: Ref | None = None, *,
+             muscles: Ref | None = None, cap_skin: Ref | None = None, parts: Ref | None = None, *,
              activations: dict | None = None, jaw_deg: float = 0.0, label: str = "",
              tol: float = 1e-6, max_iter: int = 30, fix_neck: bool = True,
              youngs_pa: float = core.Material.youngs_pa, poisson: float = core.Material.poisson,
@@ -238,7 +275,7 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
              max_contraction: float = core.Material.max_contraction,
              barrier_j: float = core.Material.barrier_j,
              anchor_origins: dict | None = None, morph_fibres: bool = True,
-             to_target: list | None = None) -> dict:
+             eye_contact: bool = True, to_target: list | None = None) -> dict:
     """Quasistatic equilibrium under ``activations`` ({muscle: a in [0, 1]}) and a jaw
     opening of ``jaw_deg`` degrees; canonical frame unless ``to_target`` is given.
 
@@ -248,7 +285,9 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
     same topology as ``skin`` with the vertex field ``is_cap`` (the template skin): the
     neck-cap nodes (``fix_neck``) are then recomputed from it and the tets' ``skin_face``
     (:func:`neck_cap_nodes`), replacing the tets' own ``skin_on_cap`` (a target's remeshed
-    flesh has none set; on the template tets both agree)."""
+    flesh has none set; on the template tets both agree). ``parts``: the model's parts NPZ
+    (``eye_l_V`` / ``eye_l_F``, ``eye_r_V`` / ``eye_r_F``, the tets' frame): with
+    ``eye_contact`` the flesh is kept out of the eyeballs (:func:`eye_obstacles`)."""
     t0 = time.perf_counter()
     A = ctx.store.load_arrays(tets_npz)
     if cap_skin is not None:
@@ -261,6 +300,11 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
             raise InputError(f"cap skin {cap_skin}", str(e)) from e
     E = ctx.store.load_arrays(embed)
     names = ctx.store.load_json(embed_report)["names"]
+    eyes = None
+    if parts is not None and eye_contact:
+        P = ctx.store.load_arrays(parts)
+        eyes = [(P[f"eye_{s}_V"], P[f"eye_{s}_F"]) for s in ("l", "r")
+                if f"eye_{s}_V" in P and f"eye_{s}_F" in P]
     J = ctx.store.load_json(joint)
     V, F, _ = ctx.store.load_mesh(skin)
     if len(E["skin_tri"]) != len(V):
@@ -273,7 +317,8 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
                                        jaw_deg=float(jaw_deg), tol=tol, max_iter=max_iter,
                                        fix_neck=fix_neck, material=mat, log=ctx.log,
                                        muscles=None if muscles is None else ctx.store.load_json(muscles),
-                                       anchor_origins=anchor_origins, morph_fibres=morph_fibres)
+                                       anchor_origins=anchor_origins, morph_fibres=morph_fibres,
+                                       eyes=eyes)
     except MeshError as e:
         raise InputError(f"template tets {tets_npz}", str(e)) from e
     t_solve = time.perf_counter() - t0
