@@ -76,7 +76,7 @@ from anatomorph.tasks.tetmesh import tet_volumes
 
 __all__ = ["Material", "SimResult", "rest_geometry", "lame", "energy_grad_hess", "solve",
            "rotation_about_axis", "jaw_positions", "displacement_at",
-           "push_fibres", "tet_fibre_parameter", "Obstacles", "origin_anchor_nodes"]
+           "push_fibres", "tet_fibre_parameter", "Obstacles", "PointTargets", "origin_anchor_nodes"]
 
 _EPS = np.zeros((3, 3, 3))
 _EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
@@ -349,7 +349,7 @@ class SimResult:
 
 
 def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref, tol,
-            max_iter, lin, log, exact_below: float = 1e-2, barrier=None, obstacles=None):
+            max_iter, lin, log, exact_below: float = 1e-2, barrier=None, terms=()):
     """Newton iterations of one load step. Element Hessians are eigenvalue-clamped while
     the relative residual is above ``exact_below``; below it the exact Hessian is tried
     first (clamping the zero-energy rotation modes of stressed elements costs quadratic
@@ -359,8 +359,8 @@ def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref
     log = log or (lambda m: None)
     args = (TT, G, vol, mu, lam, fib, fib_w, target, k_f)
 
-    def energy_grad_hess(X, *a, **kw):  # the flesh and muscles, plus the obstacles
-        return _with_obstacles(obstacles, X, _flesh_energy(X, *a, **kw), **kw)
+    def energy_grad_hess(X, *a, **kw):  # the flesh and muscles, plus the extra terms
+        return _with_terms(terms, X, _flesh_energy(X, *a, **kw), **kw)
 
     E, g, _, J = energy_grad_hess(X, *args, need_hess=False, barrier=barrier)
     if not np.isfinite(E):
@@ -415,7 +415,7 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
           jaw_deg: float = 0.0, jaw_slide=None, fib=None, fib_w=None, fib_act=None,
           material: Material = Material(), tol: float = 1e-6, max_iter: int = 30,
           max_step_deg: float = 5.0, method: str = "auto", log=None,
-          obstacles: "Obstacles | None" = None) -> SimResult:
+          obstacles: "Obstacles | None" = None, targets: "PointTargets | None" = None) -> SimResult:
     """Quasistatic equilibrium of the flesh under muscle activation and jaw rotation.
 
     Parameters
@@ -435,6 +435,8 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
     method : "splu", "amg" or "auto" (splu up to 6000 free dofs)
     obstacles : :class:`Obstacles`, optional: closed rigid surfaces (the eyeballs) that
         the given nodes must stay outside of (a one-sided penalty, see the class)
+    targets : :class:`PointTargets`, optional: points of the flesh pulled towards targets
+        that move from rest with the load (the lid margins, see the class)
 
     Returns
     -------
@@ -470,13 +472,14 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
     while s_done < 1.0 - 1e-12:
         s = min(1.0, s_done + ds)
         target = 1.0 - s * fib_act * material.max_contraction if K else None
+        terms = [t for t in (obstacles, None if targets is None else targets.at_load(s)) if t is not None]
         Xn = X.copy()
         if len(jaw_nodes) and jaw_deg:
             Xn[jaw_nodes] = jaw_positions(TV[jaw_nodes], jaw_point, jaw_axis, s * jaw_deg,
                                           None if jaw_slide is None else jaw_slide(s * jaw_deg))
         Xn[fixed_nodes] = TV[fixed_nodes]
         dD = Xn - X
-        E, g, Ke, J = _with_obstacles(obstacles, X, energy_grad_hess(
+        E, g, Ke, J = _with_terms(terms, X, energy_grad_hess(
             X, TT, G, vol, mu, lam, fib, fib_k, target, 1.0, barrier=barrier))
         # load of this step: free residual with the Dirichlet nodes moved (linearised)
         r0 = g[free].ravel() + _free_rows_times(Ke, TT, dD, free, asm)
@@ -504,7 +507,7 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
             continue
         X, info = _newton(Xs, TT, G, vol, mu, lam, fib, fib_k, target, 1.0,
                           free, asm, r_ref=r_ref, tol=tol, max_iter=max_iter, lin=lin,
-                          log=log, barrier=barrier, obstacles=obstacles)
+                          log=log, barrier=barrier, terms=terms)
         k += 1
         info["step"], info["load"] = k, s
         steps.append(info)
@@ -514,6 +517,8 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
             f"residual {info['rel_residual']:.2e}")
     if obstacles is not None:
         steps[-1]["obstacle_penetration_m"] = obstacles.max_penetration(X)
+    if targets is not None:
+        steps[-1]["target_miss_m"] = targets.at_load(1.0).miss(X)
     report = _solve_report(X, TV, TT, vol, steps, tol=tol, max_iter=max_iter, r_ref=r_ref, n_split=n_split,
                            method=method, lin=lin, asm=asm, material=material, any_act=any_act,
                            t_setup=t_setup, t0=t0)
@@ -523,12 +528,116 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
 _flesh_energy = energy_grad_hess
 
 
-def _with_obstacles(obstacles, X, out, *, need_hess=True, need_grad=True, project=True, barrier=None):
-    """``energy_grad_hess``'s ``(E, g, Ke, J)`` plus the obstacle term of ``obstacles``
-    (None: unchanged; an inverted state stays ``inf``)."""
-    if obstacles is None or not np.isfinite(out[0]):
+def _with_terms(terms, X, out, *, need_hess=True, need_grad=True, project=True, barrier=None):
+    """``energy_grad_hess``'s ``(E, g, Ke, J)`` plus the extra energy terms (each with an
+    ``add`` like :meth:`Obstacles.add`); an inverted state stays ``inf``."""
+    if not terms or not np.isfinite(out[0]):
         return out
-    return obstacles.add(X, *out, need_hess=need_hess, need_grad=need_grad)
+    for t in terms:
+        out = t.add(X, *out, need_hess=need_hess, need_grad=need_grad)
+    return out
+
+
+def _node_hosts(TT, n):
+    """(host tet, slot in it) of every node: the first tet holding it (-1: none)."""
+    TT = np.asarray(TT, np.int64)
+    host = np.full(n, -1, np.int64)
+    slot = np.zeros(n, np.int64)
+    host[TT.ravel()[::-1]] = np.repeat(np.arange(len(TT)), 4)[::-1]
+    slot[TT.ravel()[::-1]] = np.tile(np.arange(4), len(TT))[::-1]
+    return host, slot
+
+
+def _median_edge(TV, TT) -> float:
+    e = np.linalg.norm(TV[TT[:, [1, 2, 3, 2, 3, 3]]] - TV[TT[:, [0, 0, 0, 1, 1, 2]]], axis=2)
+    return float(np.median(e))
+
+
+class PointTargets:
+    """Points of the flesh, each a fixed combination of up to three nodes
+    (``x = sum_j b_j X[n_j]``, a skin vertex's binding), pulled towards a target that
+    moves from the point's rest position by the load fraction ``s`` of ``D``::
+
+        Psi = k / 2 * |x - (x_rest + s D)|^2   per point,
+
+    ``k = stiffness_rel * mu * h`` (``h`` the median tet edge): far stiffer than the
+    flesh around one node, softer than :class:`Obstacles` (an obstacle in the way wins).
+    Zero ``D`` gives no force. The Hessian ``k b_j b_l I`` couples the point's nodes; it
+    goes into a tet holding all of them (a skin triangle's nodes are one tet's face),
+    else only its diagonal blocks into each node's own tet (still positive definite).
+
+    Parameters
+    ----------
+    nodes : (k, 3) int; bary : (k, 3) float; D : (k, 3) target displacement at full load
+    TV, TT : rest tets; mu : the flesh's shear modulus
+    """
+
+    def __init__(self, nodes, bary, D, TV, TT, mu, *, stiffness_rel: float = 1e2, _s: float = 1.0):
+        from anatomorph.tasks.geometry import TET_FACES
+
+        TV = np.asarray(TV, np.float64)
+        TT = np.asarray(TT, np.int64)
+        self.nodes = np.asarray(nodes, np.int64).reshape(-1, 3)
+        self.bary = np.asarray(bary, np.float64).reshape(-1, 3)
+        self.D = np.asarray(D, np.float64).reshape(-1, 3)
+        self.rest = np.einsum("kj,kji->ki", self.bary, TV[self.nodes])
+        self.k = float(stiffness_rel) * mu * _median_edge(TV, TT)
+        self.s = float(_s)
+        self.host, self.slot = _node_hosts(TT, len(TV))
+        # a tet with all three nodes of a point on one face: its index and the slots
+        fk = np.sort(TT[:, TET_FACES].reshape(-1, 3), axis=1)
+        key = (fk[:, 0] * len(TV) + fk[:, 1]) * len(TV) + fk[:, 2]
+        order = np.argsort(key, kind="stable")
+        pk = np.sort(self.nodes, axis=1)
+        q = (pk[:, 0] * len(TV) + pk[:, 1]) * len(TV) + pk[:, 2]
+        pos = np.clip(np.searchsorted(key[order], q), 0, len(key) - 1)
+        found = key[order][pos] == q
+        self.face_tet = np.where(found, order[pos] // 4, -1)
+        self.face_slot = np.zeros_like(self.nodes)
+        for j in range(3):
+            ok = found
+            tt = TT[np.maximum(self.face_tet, 0)]
+            self.face_slot[:, j] = np.where(ok, np.argmax(tt == self.nodes[:, j:j + 1], axis=1), 0)
+
+    def at_load(self, s: float) -> "PointTargets":
+        """The same points with the targets at load fraction ``s``."""
+        other = object.__new__(PointTargets)
+        other.__dict__.update(self.__dict__)
+        other.s = float(s)
+        return other
+
+    def add(self, X, E, g, Ke, J, *, need_hess=True, need_grad=True):
+        """``(E, g, Ke, J)`` with the springs added (``g``, ``Ke`` in place when given)."""
+        if not len(self.nodes):
+            return E, g, Ke, J
+        x = np.einsum("kj,kji->ki", self.bary, X[self.nodes])
+        r = x - (self.rest + self.s * self.D)
+        E = E + 0.5 * self.k * float((r * r).sum())
+        if need_grad and g is not None:
+            for j in range(3):
+                np.add.at(g, self.nodes[:, j], self.k * self.bary[:, j:j + 1] * r)
+        if need_hess and Ke is not None:
+            fnd = self.face_tet >= 0
+            for j in range(3):
+                for l in range(3):
+                    w = self.k * self.bary[:, j] * self.bary[:, l]
+                    if j == l:  # points without a common tet: the diagonal blocks only
+                        t = np.where(fnd, self.face_tet, self.host[self.nodes[:, j]])
+                        a = np.where(fnd, self.face_slot[:, j], self.slot[self.nodes[:, j]])
+                        for i in range(3):
+                            np.add.at(Ke, (t, 3 * a + i, 3 * a + i), w)
+                    elif fnd.any():
+                        t, a, b = self.face_tet[fnd], self.face_slot[fnd, j], self.face_slot[fnd, l]
+                        for i in range(3):
+                            np.add.at(Ke, (t, 3 * a + i, 3 * b + i), w[fnd])
+        return E, g, Ke, J
+
+    def miss(self, X) -> float:
+        """The largest distance of a point from its target (m)."""
+        if not len(self.nodes):
+            return 0.0
+        x = np.einsum("kj,kji->ki", self.bary, X[self.nodes])
+        return float(np.linalg.norm(x - (self.rest + self.s * self.D), axis=1).max())
 
 
 class Obstacles:
@@ -570,13 +679,8 @@ class Obstacles:
             keep = phi0 >= 0  # a node already inside at rest is not this surface's
             self.nodes.append(nd[keep])
             self.gaps.append(np.minimum(float(gap), phi0[keep]))  # no force at rest
-        e = np.linalg.norm(TV[TT[:, [1, 2, 3, 2, 3, 3]]] - TV[TT[:, [0, 0, 0, 1, 1, 2]]], axis=2)
-        self.k = float(stiffness_rel) * mu * float(np.median(e))
-        host = np.full(len(TV), -1, np.int64)
-        slot = np.zeros(len(TV), np.int64)
-        host[TT.ravel()[::-1]] = np.repeat(np.arange(len(TT)), 4)[::-1]  # first tet of each node
-        slot[TT.ravel()[::-1]] = np.tile(np.arange(4), len(TT))[::-1]
-        self.host, self.slot = host, slot
+        self.k = float(stiffness_rel) * mu * _median_edge(TV, TT)
+        self.host, self.slot = _node_hosts(TT, len(TV))
 
     def _phi(self, tree, P):
         """Signed distance (positive outside) and its unit gradient at ``P``."""

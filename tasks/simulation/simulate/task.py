@@ -196,15 +196,54 @@ def eye_obstacles(TV, TT, free, eyes, mu, *, reach_m: float = EYE_CONTACT_REACH_
     return core.Obstacles(meshes, nodes, TV, TT, mu)
 
 
+#: the muscles that move the lid margins (:mod:`tasks.simulation.simulate.lids`): the
+#: orbicularis oculi's palpebral part closes the fissure, the levator opens it
+LID_CLOSER, LID_OPENER = "orbicularis_oculi_palpebral", "levator_palpebrae_superioris"
+#: the canonical frame's forward and upward directions (the face looks along +x)
+CANONICAL_FRONT, CANONICAL_UP = (1.0, 0.0, 0.0), (0.0, 1.0, 0.0)
+
+
+def lid_targets(A, E, names, a_m, skin_V, skin_F, eyes, mu):
+    """:class:`core.PointTargets` of the lid margins over each eye, ``(targets, report)``
+    (targets None when no lid muscle is active or no margin is found). The margins of
+    the eye on the subject's left (``z < 0``, the canonical frame) move with the
+    ``_left`` muscles: closing by the palpebral orbicularis's activation, opening by the
+    levator's (:func:`tasks.simulation.simulate.lids.lid_margins`)."""
+    from anatomorph.tasks.simulation.simulate.lids import lid_margins
+
+    idx = {n: i for i, n in enumerate(names)}
+    nodes, bary, D, rep = [], [], [], {}
+    for V, F in eyes:
+        side = "left" if float(np.mean(np.asarray(V)[:, 2])) < 0 else "right"
+        a_c = float(a_m[idx[f"{LID_CLOSER}_{side}"]]) if f"{LID_CLOSER}_{side}" in idx else 0.0
+        a_o = float(a_m[idx[f"{LID_OPENER}_{side}"]]) if f"{LID_OPENER}_{side}" in idx else 0.0
+        if a_c <= 0 and a_o <= 0:
+            continue
+        m = lid_margins(skin_V, skin_F, V, F, front=CANONICAL_FRONT, up=CANONICAL_UP)
+        rep[side] = {"margin_points": int(len(m["vid"])), "upper": int(m["upper"].sum()),
+                     "closing": a_c, "opening": a_o}
+        if not len(m["vid"]):
+            continue
+        nodes.append(E["skin_tri"][m["vid"]])
+        bary.append(E["skin_tri_bary"][m["vid"]])
+        D.append(a_c * m["close"] + a_o * m["open"])
+    if not nodes:
+        return None, rep
+    return core.PointTargets(np.concatenate(nodes), np.concatenate(bary), np.concatenate(D),
+                             A["TV"], A["TT"], mu), rep
+
+
 def run(A, E, names, joint, skin_V, *, activations, jaw_deg, tol, max_iter, fix_neck,
-        material, log=None, muscles=None, anchor_origins=None, morph_fibres=True, eyes=None):
+        material, log=None, muscles=None, anchor_origins=None, morph_fibres=True, eyes=None,
+        skin_F=None):
     """The simulation on loaded arrays: ``(result, U_skin, dirichlet, act_tet, act_muscle)``.
 
     ``muscles``: the model's muscles artifact (for ``anchor_origins``, default
     :data:`ANCHOR_ORIGINS`; ``{}`` anchors nothing); ``morph_fibres``: carry the
     template fibres by the morph gradient on a morphed model (:func:`model_fibres`);
     ``eyes``: the eyeballs ([(V, F), ...] in the tets' frame) the flesh must stay out of
-    (:func:`eye_obstacles`; None: no eye contact)."""
+    (:func:`eye_obstacles`; None: no eye contact); with ``skin_F`` (the skin's faces) the
+    lid muscles also move the lid margins over them (:func:`lid_targets`)."""
     TV, TT = A["TV"], A["TT"]
     bn, bid = A["bone_nodes"], A["bone_id"]
     fixed = bn[bid == BONE_CRANIUM]
@@ -235,33 +274,38 @@ def run(A, E, names, joint, skin_V, *, activations, jaw_deg, tol, max_iter, fix_
 
     # one BLAS thread: the solve is memory-bound vector work; several BLAS threads on
     # shared cores spin against each other (a 33k-entry norm took 20 ms under load)
-    obst = None
+    obst, targ, lid_rep = None, None, {}
     if eyes:
+        mu = core.lame(material)[0]
         free = np.ones(len(TV), bool)
         free[fixed] = False
         free[jaw] = False
-        obst = eye_obstacles(TV, TT, free, eyes, core.lame(material)[0])
+        obst = eye_obstacles(TV, TT, free, eyes, mu)
+        if skin_F is not None:
+            targ, lid_rep = lid_targets(A, E, names, a_m, skin_V, skin_F, eyes, mu)
     with threadpool_limits(limits=1, user_api="blas"):
         res = _solve(TV, TT, fixed, jaw, p0, joint, jaw_deg, E, act, material, tol, max_iter, log,
-                     obstacles=obst)
+                     obstacles=obst, targets=targ)
     U = res.X - TV
     Us = np.einsum("pk,pkj->pj", E["skin_tri_bary"], U[E["skin_tri"]])
     dmask = np.zeros(len(TV), np.int64)
     dmask[fixed] = 1
     dmask[jaw] = 2
     res.report["eye_contact_nodes"] = 0 if obst is None else int(sum(len(n) for n in obst.nodes))
+    res.report["lid_margins"] = lid_rep
     res.report["n_bridge_tets_released"] = int(bridge.sum())
     res.report["origin_anchors"] = dict(anc_rep, n_nodes=int(len(anc)))
     res.report.update(fib_rep)
     return res, Us, dmask, act, a_m
 
 
-def _solve(TV, TT, fixed, jaw, p0, joint, jaw_deg, E, act, material, tol, max_iter, log, obstacles=None):
+def _solve(TV, TT, fixed, jaw, p0, joint, jaw_deg, E, act, material, tol, max_iter, log, obstacles=None,
+           targets=None):
     return core.solve(TV, TT, fixed_nodes=fixed, jaw_nodes=jaw, jaw_point=p0,
                       jaw_axis=joint["axis"], jaw_deg=jaw_deg,
                       jaw_slide=(lambda deg: slide_offset(joint, deg)) if joint.get("slide") else None,
                       fib=E["fibre"], fib_w=E["weight"], fib_act=act, material=material, tol=tol, max_iter=max_iter, log=log,
-                      obstacles=obstacles)
+                      obstacles=obstacles, targets=targets)
 
 
 @step("simulate", 3, extra_modules=PRESET_FILES)
@@ -318,7 +362,7 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
                                        fix_neck=fix_neck, material=mat, log=ctx.log,
                                        muscles=None if muscles is None else ctx.store.load_json(muscles),
                                        anchor_origins=anchor_origins, morph_fibres=morph_fibres,
-                                       eyes=eyes)
+                                       eyes=eyes, skin_F=F)
     except MeshError as e:
         raise InputError(f"template tets {tets_npz}", str(e)) from e
     t_solve = time.perf_counter() - t0
