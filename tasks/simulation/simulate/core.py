@@ -59,6 +59,13 @@ the activations are applied in load steps (jaw at most ``max_step_deg`` per step
 started from a linear predictor. Convergence: relative residual ``|r_free| / r_ref <=
 tol`` where ``r_ref`` is the largest free residual at the start of any load step (the
 load the step had to equilibrate); an iteration cap per load step. Both are reported.
+
+Extra energy terms (optional, added to every energy, gradient and Hessian evaluation):
+:class:`Obstacles`, rigid closed surfaces (the eyeballs) that chosen nodes are kept out
+of by a one-sided penalty, and :class:`PointTargets`, flesh points (skin vertices'
+bindings) pulled towards targets that move with the load (the lid margins, see
+``tasks/simulation/simulate/lids.py``). Their Hessians are node blocks added to a tet's
+element matrix, so the same assembly and linear solvers carry them.
 """
 
 from __future__ import annotations
@@ -564,7 +571,8 @@ class PointTargets:
     flesh around one node, softer than :class:`Obstacles` (an obstacle in the way wins).
     Zero ``D`` gives no force. The Hessian ``k b_j b_l I`` couples the point's nodes; it
     goes into a tet holding all of them (a skin triangle's nodes are one tet's face),
-    else only its diagonal blocks into each node's own tet (still positive definite).
+    else only its diagonal blocks ``k b_j^2 I`` into each node's own tet (a positive
+    semi-definite stand-in: Newton then converges more slowly, to the same minimum).
 
     Parameters
     ----------
@@ -572,7 +580,7 @@ class PointTargets:
     TV, TT : rest tets; mu : the flesh's shear modulus
     """
 
-    def __init__(self, nodes, bary, D, TV, TT, mu, *, stiffness_rel: float = 1e2, _s: float = 1.0):
+    def __init__(self, nodes, bary, D, TV, TT, mu, *, stiffness_rel: float = 1e2):
         from anatomorph.tasks.geometry import TET_FACES
 
         TV = np.asarray(TV, np.float64)
@@ -582,7 +590,7 @@ class PointTargets:
         self.D = np.asarray(D, np.float64).reshape(-1, 3)
         self.rest = np.einsum("kj,kji->ki", self.bary, TV[self.nodes])
         self.k = float(stiffness_rel) * mu * _median_edge(TV, TT)
-        self.s = float(_s)
+        self.s = 1.0  # the load fraction (:meth:`at_load`)
         self.host, self.slot = _node_hosts(TT, len(TV))
         # a tet with all three nodes of a point on one face: its index and the slots
         fk = np.sort(TT[:, TET_FACES].reshape(-1, 3), axis=1)
@@ -593,11 +601,9 @@ class PointTargets:
         pos = np.clip(np.searchsorted(key[order], q), 0, len(key) - 1)
         found = key[order][pos] == q
         self.face_tet = np.where(found, order[pos] // 4, -1)
-        self.face_slot = np.zeros_like(self.nodes)
-        for j in range(3):
-            ok = found
-            tt = TT[np.maximum(self.face_tet, 0)]
-            self.face_slot[:, j] = np.where(ok, np.argmax(tt == self.nodes[:, j:j + 1], axis=1), 0)
+        tt = TT[np.maximum(self.face_tet, 0)]
+        self.face_slot = np.stack([np.where(found, np.argmax(tt == self.nodes[:, j:j + 1], axis=1), 0)
+                                   for j in range(3)], axis=1)
 
     def at_load(self, s: float) -> "PointTargets":
         """The same points with the targets at load fraction ``s``."""

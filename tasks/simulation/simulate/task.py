@@ -14,7 +14,9 @@ steps of their own (:mod:`tasks.previews.simulate`: ``simulate_preview``,
               in the model's rest frame: carried by the morph on a morphed model),
               ``J`` (volume ratio); ``dirichlet`` 1 includes the origin anchors.
 ``report``    JSON: activations per muscle, jaw angle, Newton iterations per load step,
-              relative residual and tolerance, iteration cap, inverted tets, timings.
+              relative residual and tolerance, iteration cap, inverted tets, timings;
+              ``eye_contact_nodes`` (flesh nodes the eyeballs keep out) and
+              ``lid_margins`` (per eye: margin points, closing / opening activation).
 
 Output frame: canonical metres, unless ``to_target`` (a 4x4 similarity, canonical ->
 target frame and units) is given.
