@@ -104,3 +104,22 @@ def test_a_node_inside_at_rest_is_left_out_and_a_near_one_feels_no_rest_force():
     assert not np.isin(np.flatnonzero(held), ob.nodes[0]).any()
     E, g, _, _ = ob.add(TV, 0.0, np.zeros_like(TV), None, None, need_hess=False)
     assert E == 0.0 and not g.any()
+
+
+def test_eye_obstacle_is_the_convex_hull_wound_outward():
+    """A sphere with a notch cut in (a concave dent): the obstacle is its hull, whose
+    signed distance is positive outside and negative inside."""
+    from anatomorph.tasks.geometry import signed_volume, winding_number
+    from anatomorph.tasks.simulation.simulate import task as st
+    from tests.conftest import make_icosphere
+
+    V, F = make_icosphere(3, radius=0.012)
+    dent = V[:, 0] > 0.011
+    V = V.copy()
+    V[dent] *= 0.7  # the front pushed in: no longer convex
+    HV, HF = st.convex_hull(V)
+    assert signed_volume(HV, HF) > signed_volume(V, F) > 0
+    P = np.array([[0.0, 0.0, 0.0], [0.0095, 0.0, 0.0], [0.02, 0.0, 0.0]])  # centre, in the dent, outside
+    w = winding_number(HV, HF, P)
+    assert w[0] > 0.5 and w[1] > 0.5 and w[2] < 0.5
+    assert winding_number(V, F, P[1:2])[0] < 0.5  # the dent itself is outside the mesh

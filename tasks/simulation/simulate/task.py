@@ -177,9 +177,29 @@ def neck_cap_nodes(A, is_cap, F) -> np.ndarray:
 EYE_CONTACT_REACH_M = 0.012
 
 
+def convex_hull(P):
+    """``(V, F)`` the convex hull of points ``P`` (k, 3), faces wound outward. An eyeball
+    is convex; its hull's distance field is smooth outside (a mesh's concave notches put
+    kinks there, on which Newton's method stalls)."""
+    from scipy.spatial import ConvexHull
+
+    P = np.asarray(P, np.float64)
+    h = ConvexHull(P)
+    used = np.unique(h.simplices)
+    remap = -np.ones(len(P), np.int64)
+    remap[used] = np.arange(len(used))
+    V, F = P[used], remap[h.simplices]
+    c = V.mean(0)
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    flip = np.einsum("ij,ij->i", n, V[F].mean(1) - c) < 0
+    F[flip] = F[flip][:, [0, 2, 1]]
+    return V, F
+
+
 def eye_obstacles(TV, TT, free, eyes, mu, *, reach_m: float = EYE_CONTACT_REACH_M):
-    """:class:`core.Obstacles` of the eyeballs ``eyes`` ([(V, F), ...], the tets' frame)
-    for the free nodes within ``reach_m`` of each, or None when there are none. The
+    """:class:`core.Obstacles` of the eyeballs ``eyes`` ([(V, F), ...], the tets' frame;
+    each by its :func:`convex_hull`) for the free nodes within ``reach_m`` of each, or
+    None when there are none. The
     eyeballs are rigid and do not move: a lid driven over one (``eyes_closed``) slides
     on its surface instead of passing into it."""
     from anatomorph.tasks.geometry import MeshTree
@@ -190,6 +210,7 @@ def eye_obstacles(TV, TT, free, eyes, mu, *, reach_m: float = EYE_CONTACT_REACH_
         V, F = np.asarray(V, np.float64), np.asarray(F, np.int64)
         if not len(F) or not len(cand):
             continue
+        V, F = convex_hull(V)
         d = MeshTree(V, F).closest_points(TV[cand])[0]
         meshes.append((V, F))
         nodes.append(cand[d < reach_m])
