@@ -65,7 +65,7 @@ __all__ = ["Springs", "springs", "relax", "rotation_about", "locate_bary", "inte
            "fusion_risk", "facing_gaps", "gap_probes", "gap_hits", "gap_state", "gap_tets",
            "tets_containing", "tet_components", "split_pinched_nodes", "in_bone", "peel_bad",
            "GAP_M", "GAP_SAMPLES", "MAX_FRAGMENT_TETS", "RemeshOptions", "RemeshResult",
-           "remesh", "LABEL_EARS"]
+           "remesh", "LABEL_EARS", "STRATEGIES"]
 
 @dataclass
 class RemeshResult:
@@ -81,10 +81,23 @@ class RemeshResult:
     report: dict = field(default_factory=dict)
 
 
-def remesh(TV, TT, *, retries: int = 2, strict: bool = True, **kw) -> RemeshResult:
+#: the remesh strategies: ``local`` repairs the morphed tets where they are bad and keeps
+#: the rest (:mod:`tasks.target.remesh.local`), falling back to ``whole`` (everything
+#: re-tetrahedralized) when it does not apply or misses a guarantee
+STRATEGIES = ("local", "whole")
+
+
+def remesh(TV, TT, *, retries: int = 2, strict: bool = True, strategy: str = "whole",
+           **kw) -> RemeshResult:
     """Rebuild the flesh tets (module docstring; the keyword arguments of
     :func:`_remesh_once`) and guarantee the quality: 0 inverted tets and every minimum
-    dihedral angle >= ``min_dihedral_deg``. fTetWild's output varies from run to run (even
+    dihedral angle >= ``min_dihedral_deg``.
+
+    ``strategy="local"`` first repairs the morphed tets in place (:func:`_remesh_local`)
+    and returns that result when it meets every guarantee
+    (:func:`tasks.target.remesh.local.guarantees`); else, or when it does not apply (ears /
+    horns beyond the skin need new tets), the whole-head path below runs.
+    ``report["strategy"]`` says which path ran and why. fTetWild's output varies from run to run (even
     with one thread), and the local repairs (quality passes, peel, :mod:`tasks.target.remesh.repair`)
     may leave a tet under the threshold; then fTetWild is re-run, up to ``retries`` times,
     with the edge length ``edge_length_m`` 3 % longer each time (deterministic settings).
@@ -92,6 +105,23 @@ def remesh(TV, TT, *, retries: int = 2, strict: bool = True, **kw) -> RemeshResu
     threshold: MeshError with ``strict`` (the figures and where the worst tet is), else the
     last result with ``report["quality_ok"] = False``. With ``quality_pass=False`` nothing
     is enforced (one attempt)."""
+    if strategy not in STRATEGIES:
+        raise MeshError(f"remesh: strategy {strategy!r} is none of {', '.join(STRATEGIES)}")
+    why = None
+    if strategy == "local":
+        r, why, checks = _remesh_local(TV, TT, **kw)
+        if r is not None:
+            r.report["strategy"] = {"requested": "local", "ran": "local", "fallback_reason": None,
+                                    "local_checks": checks}
+            return r
+    r = _remesh_whole(TV, TT, retries=retries, strict=strict, **kw)
+    r.report["strategy"] = {"requested": strategy, "ran": "whole", "fallback_reason": why,
+                            "local_checks": checks if strategy == "local" else None}
+    return r
+
+
+def _remesh_whole(TV, TT, *, retries: int = 2, strict: bool = True, **kw) -> RemeshResult:
+    """The whole-head path of :func:`remesh`: fTetWild, closing, repairs, retries."""
     thr = float(kw.get("min_dihedral_deg", 5.0))
     e0 = float(kw.get("edge_length_m", 0.007))
     enforce = bool(kw.get("quality_pass", True))
@@ -642,3 +672,67 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
                      q=q, q_open=q_open, t=t)
     return RemeshResult(TV=NVc, TT=NT, info=info, cell_data=cd, TV_open=NVo, skin_open=op.SVo,
                         jaw_open=op.JVo, report=report)
+
+
+def _remesh_local(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), cell_data=None,
+                  lid_region=None, extra=None, edge_length_m: float = 0.007,
+                  epsilon_rel: float = 2e-3, min_dihedral_deg: float = 5.0,
+                  relax_iters: int = 30, gap_peel: bool = True, **_whole_only):
+    """The local strategy (:mod:`tasks.target.remesh.local`): the morphed tets repaired
+    where they are bad, the rest kept. The labelling tolerance and the boundary-flip
+    envelope follow the whole path's rule for the same settings (fTetWild's envelope
+    ``epsilon_rel`` of the diagonal, :meth:`tetwild.FleshTetsOptions.label_tol`), so both
+    paths label alike. The options only the whole path uses (opening, fTetWild) are
+    ignored. Returns ``(result or None, why not, checks)``: None when the strategy does
+    not apply (``extra``: flesh beyond the skin has no morphed tets) or the result misses a
+    guarantee (:func:`tasks.target.remesh.local.guarantees`, and no tet in a bone)."""
+    from anatomorph.tasks.target.remesh import local
+
+    t0 = time.perf_counter()
+    TV, TT = geometry.validate_tets(TV, TT, name="the flesh")
+    S = _closed_surfaces(skin, cranium, jaw, extra)
+    if S.has_extra:
+        return None, "ears / horns beyond the skin: the morphed tets do not reach them", None
+    allV = np.vstack([S.SV, S.CV, S.JV])
+    diag = float(np.linalg.norm(allV.max(0) - allV.min(0)))
+    tw = tetwild.FleshTetsOptions(edge_length_rel=edge_length_m / diag, epsilon_rel=epsilon_rel,
+                                  min_dihedral_deg=min_dihedral_deg)
+    label_tol = tw.label_tol(diag)
+
+    def cut(NV, NT, NVo, info, probes, gaps):
+        return _cut_gap_bridges(NV, NT, NVo, info, S, label_tol, gaps, probes)
+
+    NV, NT, info, X, probes, rep = local.local_repair(
+        TV, TT, surfaces=S.surfaces, cranium_nodes=cranium_nodes, jaw_nodes=jaw_nodes,
+        lid_region=lid_region, label_tol=label_tol, min_dihedral_deg=min_dihedral_deg,
+        relax_iters=relax_iters, gap_peel=gap_peel, envelope_m=epsilon_rel * diag,
+        cut_gap_bridges=cut)
+    cd, n_out = _carry_cell_data(X, TT, NV, NT, cell_data)
+    checks = local.guarantees(NV, NT, info, min_dihedral_deg=min_dihedral_deg, probes=probes,
+                              cell_data=cd, n_components_max=int(tet_components(TT).max()) + 1)
+    if rep["in_bone_final"]:
+        checks["failed"].append(f"{rep['in_bone_final']} tets in a bone")
+        checks["ok"] = False
+    if not checks["ok"]:
+        return None, "local repair missed: " + "; ".join(checks["failed"]), checks
+    q = tetmesh.quality(NV, NT)
+    info.tet_min_dihedral = tetmesh.dihedral_angles(NV, NT).min(1)
+    sec = time.perf_counter() - t0
+    report = {"local": rep, "quality": q, "quality_open": q, "gaps": rep["gaps"],
+              "tets_in_bone": rep["in_bone_final"], "new_tets_centroid_outside_old": n_out,
+              "tets_kept_unchanged": int(_unchanged(X, TT, NV, NT)),
+              "settings": {"edge_length_m": edge_length_m, "epsilon_rel": epsilon_rel,
+                           "label_tol_m": label_tol, "min_dihedral_deg": min_dihedral_deg},
+              "attempts": [], "quality_ok": True, "seconds": {"total": round(sec, 3)}}
+    if rep["gaps"] is not None:
+        report["gaps"] = dict(rep["gaps"], bridged=checks["bridged"])
+    return (RemeshResult(TV=NV, TT=NT, info=info, cell_data=cd, TV_open=NV.copy(),
+                         skin_open=S.SV, jaw_open=S.JV, report=report), None, checks)
+
+
+def _unchanged(X, TT, NV, NT) -> int:
+    """How many tets of ``(NV, NT)`` are tets of ``(X, TT)`` with the same four node
+    positions, bit for bit (in the same order)."""
+    a = np.ascontiguousarray(X[TT].reshape(len(TT), -1)).view(np.dtype((np.void, 96)))
+    b = np.ascontiguousarray(NV[NT].reshape(len(NT), -1)).view(np.dtype((np.void, 96)))
+    return int(np.isin(b.ravel(), a.ravel()).sum())

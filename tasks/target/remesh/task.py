@@ -21,6 +21,13 @@ the most anterior incisor point forwards; with ``template_skin`` and
 are peeled (:func:`tasks.target.remesh.core.gap_tets`) and those of a slit still bridged are
 removed (report ``gaps``).
 
+``strategy``: ``"whole"`` (default) re-tetrahedralizes the whole flesh as above;
+``"local"`` repairs the morphed tets where they are bad and keeps the rest
+(:mod:`tasks.target.remesh.local`), accepted only when the result meets every guarantee
+below (and no lid / lip gap bridged, every boundary face labelled and bound); else, and
+with ears / horns (flesh the morphed tets do not reach), the whole path runs. Report key
+``strategy``: which path ran and why.
+
 Quality guarantee: 0 inverted tets and every minimum dihedral angle >=
 ``min_dihedral_deg`` (local repairs, then up to ``retries`` fTetWild re-runs with a 3 %
 longer edge each; :func:`tasks.target.remesh.core.remesh`), else the step fails with an
@@ -133,7 +140,7 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
            num_opt_iter: int = DEFAULT_OPT_ITER, min_dihedral_deg: float = 5.0,
            quality_pass: bool = True, lid_partners: bool = True, retries: int = 2,
            lips: bool = True, lips_behind_mm: float = LIPS_BEHIND_MM,
-           gap_peel: bool = True) -> dict:
+           gap_peel: bool = True, strategy: str = "whole") -> dict:
     """Re-tetrahedralize the morphed flesh (see the module docstring)."""
     A = ctx.store.load_arrays(tets_npz)
     TV, TT = np.asarray(A["TV"], np.float64), np.asarray(A["TT"], np.int64)
@@ -208,7 +215,7 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
                         epsilon_rel=epsilon_rel, num_opt_iter=num_opt_iter,
                         min_dihedral_deg=min_dihedral_deg, quality_pass=bool(quality_pass),
                         lid_partners=bool(lid_partners), retries=int(retries),
-                        gap_peel=bool(gap_peel))
+                        gap_peel=bool(gap_peel), strategy=str(strategy))
     except MeshError as e:
         raise InputError(f"morphed flesh {tets_npz}", str(e)) from e
     pd, cd, arrays = tetmesh.output_fields(r.TV, r.TT, r.info)
@@ -221,13 +228,18 @@ def remesh(ctx, tets_npz: Ref, morphed_skin: Ref, cranium: Ref, jaw: Ref, joint:
         cd["muscle_id"] = np.asarray(r.cell_data["muscle_id"])[:, 0]
     rep = ctx.untimed(r.report)   # the timings go to the run's events, not the artifact
     q = rep["quality"]
-    if lid_region is not None:
+    sr = rep["strategy"]
+    ctx.log(f"strategy {sr['ran']}" + (f" (asked {sr['requested']}: {sr['fallback_reason']})"
+                                       if sr["fallback_reason"] else ""))
+    if lid_region is not None and "lid_risk_vertices" in rep:
         ctx.log(f"eyelids: {rep['lid_risk_vertices']} skin vertices at fusion risk, "
                 f"{rep['lid_lifted_vertices']} lifted by {1e3 * rep['lid_open_m']:.2f} mm")
     if rep.get("gaps"):
         g = rep["gaps"]
+        before = (f"{g['bridged_closed']} after closing" if "bridged_closed" in g
+                  else f"{g['bridged_morphed']} in the morphed tets")
         ctx.log(f"lid / lip gaps: {g['bridged']} of {g['probes']} bridged by flesh "
-                f"({g['bridged_closed']} after closing, before the gap peel)")
+                f"({before}, before the gap peel)")
     ctx.log(f"{q['n_tets']} tets, {q['n_inverted']} inverted, min dihedral "
             f"{q['min_dihedral_deg']['min']:.1f} deg, {r.report['seconds']['total']:.0f} s")
     return {"tets": ctx.store.put_bytes(tetmesh.vtu_bytes(r.TV, r.TT, pd, cd), "file", ".vtu"),
