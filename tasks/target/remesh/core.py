@@ -88,7 +88,7 @@ STRATEGIES = ("local", "whole")
 
 
 def remesh(TV, TT, *, retries: int = 2, strict: bool = True, strategy: str = "whole",
-           **kw) -> RemeshResult:
+           max_repair_frac: float = 0.1, **kw) -> RemeshResult:
     """Rebuild the flesh tets (module docstring; the keyword arguments of
     :func:`_remesh_once`) and guarantee the quality: 0 inverted tets and every minimum
     dihedral angle >= ``min_dihedral_deg``.
@@ -96,7 +96,8 @@ def remesh(TV, TT, *, retries: int = 2, strict: bool = True, strategy: str = "wh
     ``strategy="local"`` first repairs the morphed tets in place (:func:`_remesh_local`)
     and returns that result when it meets every guarantee
     (:func:`tasks.target.remesh.local.guarantees`); else, or when it does not apply (ears /
-    horns beyond the skin need new tets), the whole-head path below runs.
+    horns beyond the skin need new tets; more than ``max_repair_frac`` of the tets to
+    repair), the whole-head path below runs.
     ``report["strategy"]`` says which path ran and why. fTetWild's output varies from run to run (even
     with one thread), and the local repairs (quality passes, peel, :mod:`tasks.target.remesh.repair`)
     may leave a tet under the threshold; then fTetWild is re-run, up to ``retries`` times,
@@ -109,7 +110,7 @@ def remesh(TV, TT, *, retries: int = 2, strict: bool = True, strategy: str = "wh
         raise MeshError(f"remesh: strategy {strategy!r} is none of {', '.join(STRATEGIES)}")
     why = None
     if strategy == "local":
-        r, why, checks = _remesh_local(TV, TT, **kw)
+        r, why, checks = _remesh_local(TV, TT, max_repair_frac=max_repair_frac, **kw)
         if r is not None:
             r.report["strategy"] = {"requested": "local", "ran": "local", "fallback_reason": None,
                                     "local_checks": checks}
@@ -677,7 +678,8 @@ def _remesh_once(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), 
 def _remesh_local(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(), cell_data=None,
                   lid_region=None, extra=None, edge_length_m: float = 0.007,
                   epsilon_rel: float = 2e-3, min_dihedral_deg: float = 5.0,
-                  relax_iters: int = 30, gap_peel: bool = True, **_whole_only):
+                  relax_iters: int = 30, gap_peel: bool = True, max_repair_frac: float = 0.1,
+                  **_whole_only):
     """The local strategy (:mod:`tasks.target.remesh.local`): the morphed tets repaired
     where they are bad, the rest kept. The labelling tolerance and the boundary-flip
     envelope follow the whole path's rule for the same settings (fTetWild's envelope
@@ -706,7 +708,9 @@ def _remesh_local(TV, TT, *, skin, cranium, jaw, cranium_nodes=(), jaw_nodes=(),
         TV, TT, surfaces=S.surfaces, cranium_nodes=cranium_nodes, jaw_nodes=jaw_nodes,
         lid_region=lid_region, label_tol=label_tol, min_dihedral_deg=min_dihedral_deg,
         relax_iters=relax_iters, gap_peel=gap_peel, envelope_m=epsilon_rel * diag,
-        cut_gap_bridges=cut)
+        cut_gap_bridges=cut, max_repair_frac=max_repair_frac)
+    if rep["skipped"]:
+        return None, "local repair not tried: " + rep["skipped"], None
     cd, n_out = _carry_cell_data(X, TT, NV, NT, cell_data)
     checks = local.guarantees(NV, NT, info, min_dihedral_deg=min_dihedral_deg, probes=probes,
                               cell_data=cd, n_components_max=int(tet_components(TT).max()) + 1)

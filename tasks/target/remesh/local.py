@@ -172,7 +172,8 @@ def guarantees(TV, TT, info, *, min_dihedral_deg, probes=None, cell_data=None,
 
 def local_repair(TV, TT, *, surfaces, cranium_nodes, jaw_nodes, lid_region, label_tol,
                  min_dihedral_deg: float = 5.0, relax_iters: int = 30, gap_peel: bool = True,
-                 envelope_m: float = 0.0, cut_gap_bridges=None, rounds: int = 3):
+                 envelope_m: float = 0.0, cut_gap_bridges=None, rounds: int = 3,
+                 max_repair_frac: float = 0.1):
     """Repair the morphed flesh ``(TV, TT)`` in place of remeshing it (module docstring).
 
     Parameters
@@ -184,6 +185,8 @@ def local_repair(TV, TT, *, surfaces, cranium_nodes, jaw_nodes, lid_region, labe
         flipped boundary edge's chord may leave its surface
     cut_gap_bridges : ``f(NV, NT, NVo, info, probes, gaps) -> (NV, NT, info, NVo)`` that
         removes the tets of gaps still bridged (the whole path's)
+    max_repair_frac : when more than this fraction of the tets is flagged (bad, in a
+        bone, in a gap), nothing is repaired (``report["skipped"]`` says why)
     rounds : the most rounds of snap / smooth / repair / late peel (a peel exposes faces
         that the next round brings onto their surface)
 
@@ -223,6 +226,13 @@ def local_repair(TV, TT, *, surfaces, cranium_nodes, jaw_nodes, lid_region, labe
                 "tets_in_gaps": int(gt.sum())}
         bad |= gt
     rep["flagged"] = int(bad.sum())
+    rep["skipped"] = None
+    if bad.sum() > max_repair_frac * len(NT):
+        # most of the flesh to repair: the whole-head remesh is the better tool
+        rep["skipped"] = (f"{int(bad.sum())} of {len(NT)} tets to repair (more than "
+                          f"{100 * max_repair_frac:g} %)")
+        rep["gaps"] = gaps
+        return NV, NT, info, X, probes, rep
     NV, NT, info, NVo, rep["peeled"] = _peel_rebuild(NV, NT, NVo, info, bad, surfaces,
                                                      label_tol, None)
     rep.update(quality_pass=None, sliver_repair=None, peeled_late=0, rounds=0)
