@@ -40,7 +40,7 @@ from anatomorph.tasks.target.remesh.quality import (_peel_rebuild, _rebuild, _re
                                                     _tet_score, improve_quality, in_bone)
 from anatomorph.tasks.target.remesh.springs import relax, springs
 
-__all__ = ["move_nodes", "bones_onto_surfaces", "snap_unlabelled", "guarantees", "local_repair"]
+__all__ = ["move_nodes", "bones_onto_surfaces", "snap_unlabelled", "split_chord_faces", "guarantees", "local_repair"]
 
 
 def _ring_nodes(TT, nodes, rings: int) -> np.ndarray:
@@ -119,6 +119,46 @@ def snap_unlabelled(TV, TT, info, surfaces, *, iters: int = 30):
     return move_nodes(TV, TT, idx, to[first], iters=iters), int(len(idx))
 
 
+def split_chord_faces(TV, TT, info, surfaces, tol: float):
+    """Boundary faces on no surface whose three nodes are on their nearest surface (within
+    ``tol``) but whose middle is not (a coarse face across a curved skin: the chord sags
+    away from it) are split at the closest surface point of their centroid: the face's
+    tet becomes three, each the tet with one of the face's nodes replaced by the new node
+    (the same orientation; the boundary stays closed and conforming, the face having one
+    tet). Returns ``(TV, TT, n_split)`` (new nodes appended, the split tets replaced in
+    place by their first part and the other two appended)."""
+    TV = np.asarray(TV, np.float64)
+    TT = np.array(TT, np.int64)
+    m = np.flatnonzero(info.bface_label == tetmesh.LABEL_NONE)
+    if not len(m):
+        return TV.copy(), TT, 0
+    near = np.argmin(info.bface_dist[m], axis=1)
+    newV, newT, n = [], [], 0
+    for s, (V, F) in enumerate(surfaces):
+        fs = m[near == s]
+        if not len(fs):
+            continue
+        BF = info.bface[fs]
+        dv, _, _ = geometry.closest_points(V, F, TV[BF.ravel()])
+        on = (dv.reshape(-1, 3) <= tol).all(1)
+        _, _, C = geometry.closest_points(V, F, TV[BF[on]].mean(1))
+        for f, t, p in zip(BF[on], info.bface_tet[fs[on]], C):
+            k = len(TV) + len(newV)
+            newV.append(p)
+            tet = TT[t].copy()
+            parts = []
+            for v in f:
+                q = tet.copy()
+                q[q == v] = k
+                parts.append(q)
+            TT[t] = parts[0]
+            newT += parts[1:]
+            n += 1
+    if not n:
+        return TV.copy(), TT, 0
+    return np.vstack([TV, newV]), np.vstack([TT, newT]), n
+
+
 def guarantees(TV, TT, info, *, min_dihedral_deg, probes=None, cell_data=None,
                n_components_max: int = 1) -> dict:
     """The guarantees a remeshed flesh must meet, checked on ``(TV, TT, info)``: 0
@@ -188,7 +228,8 @@ def local_repair(TV, TT, *, surfaces, cranium_nodes, jaw_nodes, lid_region, labe
     max_repair_frac : when more than this fraction of the tets is flagged (bad, in a
         bone, in a gap), nothing is repaired (``report["skipped"]`` says why)
     rounds : the most rounds of snap / smooth / repair / late peel (a peel exposes faces
-        that the next round brings onto their surface)
+        that the next round brings onto their surface); a round that leaves as many faces
+        on no surface as the one before ends them
 
     Returns ``(NV, NT, info, X_old, probes, report)``: the repaired nodes and tets, their
     labels and bindings, the morphed nodes after the bone step (the old mesh the per-tet
@@ -235,16 +276,19 @@ def local_repair(TV, TT, *, surfaces, cranium_nodes, jaw_nodes, lid_region, labe
         return NV, NT, info, X, probes, rep
     NV, NT, info, NVo, rep["peeled"] = _peel_rebuild(NV, NT, NVo, info, bad, surfaces,
                                                      label_tol, None)
-    rep.update(quality_pass=None, sliver_repair=None, peeled_late=0, rounds=0)
+    rep.update(quality_pass=None, sliver_repair=None, peeled_late=0, rounds=0, faces_split=0)
     for rep["rounds"] in range(1, int(rounds) + 1):
         # the faces a peel exposed (a lip's or lid's inside, off the skin by more than
         # the tolerance) onto the skin facing the gap; then the tets that spoiled
         X2, n2 = snap_unlabelled(NV, NT, info, surfaces, iters=relax_iters)
         rep["unlabelled_nodes_moved"] += n2
         if n2:
-            NVo = NVo + (X2 - NV)
-            NV, NT, info, used = _rebuild(X2, NT, surfaces, label_tol)
-            NVo = NVo[used]
+            NV, NT, info, _ = _rebuild(X2, NT, surfaces, label_tol)
+        X2, T2, n3 = split_chord_faces(NV, NT, info, surfaces, label_tol)
+        rep["faces_split"] += n3
+        if n3:
+            NV, NT, info, _ = _rebuild(X2, T2, surfaces, label_tol)
+        NVo = NV.copy()   # no opening on this path: the "opened" nodes are the nodes
         if (_tet_score(NV, NT) < thr).any():
             fixed = np.zeros(len(NV), bool)
             fixed[np.unique(info.bface.ravel())] = True
@@ -261,9 +305,12 @@ def local_repair(TV, TT, *, surfaces, cranium_nodes, jaw_nodes, lid_region, labe
         n_t = len(NT)
         if probes is not None and cut_gap_bridges is not None:
             NV, NT, info, NVo = cut_gap_bridges(NV, NT, NVo, info, probes, gaps)
-        if not (n_late or n_t != len(NT)
-                or (info.bface_label == tetmesh.LABEL_NONE).any()):
+        left = int((info.bface_label == tetmesh.LABEL_NONE).sum())
+        if not (n_late or n_t != len(NT) or left):
             break
+        if left >= rep.get("unlabelled_left", np.inf):
+            break   # no progress: the next round would only move the problem around
+        rep["unlabelled_left"] = left
     rep["gaps"] = gaps
     rep["in_bone_final"] = int(in_bone(NV, NT, surfaces[1:]).sum())
     rep["tets_kept"] = int(len(NT))
