@@ -164,10 +164,10 @@ def guarantees(TV, TT, info, *, min_dihedral_deg, probes=None, cell_data=None,
     """The guarantees a remeshed flesh must meet, checked on ``(TV, TT, info)``: 0
     inverted tets; every minimum dihedral angle >= ``min_dihedral_deg``; no gap of
     ``probes`` bridged by flesh; a conforming mesh with a closed boundary; every boundary
-    face labelled (skin, a bone, ears) and its nodes bound (finite barycentric
-    coordinates in a valid triangle); no tet with its centroid in a bone is not checked
-    here (the caller's ``in_bone``); per-tet data for every tet; at most
-    ``n_components_max`` connected pieces. Returns ``{"ok": bool, "failed": [what], ...
+    face labelled (skin, a bone, ears) and its skin nodes bound (finite barycentric
+    coordinates in a valid triangle); per-tet data for every tet; at most
+    ``n_components_max`` connected pieces. (Tets in a bone: the caller's
+    :func:`in_bone`.) Returns ``{"ok": bool, "failed": [what], ...
     figures}``."""
     TT = np.asarray(TT, np.int64)
     s = _tet_score(TV, TT)
