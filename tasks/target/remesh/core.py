@@ -38,6 +38,11 @@ eyelids) come out with inverted tets and slivers. The flesh is rebuilt from its 
    inverted tets and every minimum dihedral angle >= ``min_dihedral_deg``.
 5. Per-tet data of the old tets (muscle ids, weights, fibres) is carried to each new tet
    from the old tet containing its centroid (nearest when none).
+
+That is the ``whole`` strategy. ``strategy="local"`` (:func:`remesh`,
+:mod:`tasks.target.remesh.local`) instead keeps the morphed tets and repairs only the bad
+ones, and is used only when its result meets the same guarantees; otherwise the whole
+path runs.
 """
 
 from __future__ import annotations
