@@ -15,7 +15,7 @@ result's tets, inverted tets, minimum dihedral angle, tets under 5 deg, lid / li
 bridged, boundary faces on no surface, tets kept bit for bit (local).
 
 Run: ``nice -n 5 .venv/bin/python bench/remesh_local.py --cache DIR [--no-ears]
-[--skip-whole] [--only PREFIX ...] [--tag TAG]``. Records bench/results/remesh_local.json / .md (bench/harness.py).
+[--skip-whole] [--only PREFIX ...]``. Records bench/results/remesh_local.json / .md (bench/harness.py).
 Goals: every result has 0 inverted tets, min dihedral >= 5 deg and 0 gaps bridged; every
 local run that was accepted is byte-identical over its two runs.
 """
@@ -109,9 +109,8 @@ def main(argv=None) -> int:
                     "own seconds stand for them)")
     ap.add_argument("--only", nargs="*", default=None, metavar="PREFIX",
                     help="only the records whose file name starts with one of these")
-    ap.add_argument("--tag", default="", help="records bench/results/remesh_local_TAG.* instead")
     a = ap.parse_args(argv)
-    res = Result("remesh_local" + (f"_{a.tag}" if a.tag else "")).tee()
+    res = Result("remesh_local").tee()
     store = Store(a.cache)
     recs = [r for r in records(Path(a.cache))
             if a.only is None or any(r["record"].stem.startswith(p) for p in a.only)]
