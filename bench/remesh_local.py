@@ -57,8 +57,13 @@ def records(cache: Path) -> list[dict]:
             continue
         if rec.get("step") == "remesh":
             recs.append((p, rec))
-    # a record with its ears input first (a run without ears is the same input minus it)
-    for p, rec in sorted(recs, key=lambda x: "ears" not in x[1]["components"]["inputs"]):
+    # of the records that differ only in their ears, the one of a whole-path run (its
+    # seconds are the recorded whole remesh's) with its ears input comes first
+    def first(x):
+        c = x[1]["components"]
+        return (c["params"].get("strategy") == "local", "ears" not in c["inputs"])
+
+    for p, rec in sorted(recs, key=first):
         ins = rec["components"]["inputs"]
         key = json.dumps({k: v for k, v in ins.items() if k != "ears"}, sort_keys=True)
         refs = {k: Ref(KINDS[k][0], d, KINDS[k][1]) for k, d in ins.items()}
@@ -66,7 +71,8 @@ def records(cache: Path) -> list[dict]:
             continue
         seen.add(key)
         out.append({"record": p, "inputs": refs, "params": rec["components"]["params"],
-                    "recorded_s": rec.get("seconds")})
+                    "recorded_s": rec.get("seconds"),
+                    "recorded_strategy": rec["components"]["params"].get("strategy") or "whole"})
     return out
 
 
@@ -132,7 +138,8 @@ def main(argv=None) -> int:
                     x["repeat_identical"] = y["digests"] == x["digests"]
                     x["seconds_repeat"] = y["seconds"]
                 x["record"] = r["record"].stem[:8]
-                x["recorded_whole_s"] = r["recorded_s"]
+                x["recorded_s"] = r["recorded_s"]
+                x["recorded_strategy"] = r["recorded_strategy"]
                 rows.append(x)
                 print(f"{x['record']:>8} {'yes' if ears else 'no':>4} {strategy:>5} {x['ran']:>5} "
                       f"{x['seconds']:6.1f} {x['n_tets']:6d} {x['n_inverted']:3d} "
@@ -140,8 +147,8 @@ def main(argv=None) -> int:
                       f"{'%s/%s' % (x['gaps_bridged'], x['gap_probes']):>9} {x['unlabelled_faces']:5d} "
                       f"{x['tets_kept_unchanged'] if x['tets_kept_unchanged'] is not None else '-':>6}  "
                       f"{x['fallback_reason'] or ''}", flush=True)
-        print(f"{r['record'].stem[:8]}: the recorded (whole, ears as recorded) run took "
-              f"{r['recorded_s']} s")
+        print(f"{r['record'].stem[:8]}: the recorded run ({r['recorded_strategy']}, ears as "
+              f"recorded) took {r['recorded_s']} s")
     res.figures = {"runs": rows}
     res.goal("inverted tets (all results)", sum(x["n_inverted"] for x in rows), "<=", 0)
     res.goal("tets under 5 deg (all results)", sum(x["n_below_5deg"] for x in rows), "<=", 0)
