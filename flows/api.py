@@ -334,11 +334,12 @@ def resolve_target(folder: str | Path, cache: str | Path | None = None):
 
 def simulate(folder: str | Path, preset: str | None = None, *,
              activations: Mapping[str, float] | str | Path | None = None, jaw_deg: float | None = None,
-             cache: str | Path | None = None) -> Result:
+             cache: str | Path | None = None, contact: bool = False) -> Result:
     """Simulate the model in ``folder`` (an ``out/<name>`` folder of a complete run)
     with a preset (default ``smile``; ``"all"``: every preset and a sheet) or with ``activations``
     (``{muscle: 0..1}``, or a JSON file of them); writes ``folder/simulate/<label>/``
-    (``anatomorph simulate``)."""
+    (``anatomorph simulate``). ``contact``: keep the skin off itself and off the teeth and
+    eyeballs (``anatomorph simulate --contact``; :mod:`tasks.simulation.simulate.contact`)."""
     from anatomorph.flows.simulate import export_simulation, simulate_model
     from anatomorph.tasks.simulation.simulate.task import load_activations_file
 
@@ -355,7 +356,8 @@ def simulate(folder: str | Path, preset: str | None = None, *,
     _say(f"anatomorph: simulate {label} on {folder}")
     t0 = time.perf_counter()
     res = simulate_model(store, refs, preset or None, activations=activations, jaw_deg=jaw_deg,
-                         params={"simulate": {"to_target": T}}, mode="direct")
+                         params={"simulate": {"to_target": T, **({"contact": True} if contact else {})}},
+                         mode="direct")
     dest = folder / "simulate" / label
     export_simulation(store, res, dest)
     seconds = time.perf_counter() - t0

@@ -59,7 +59,7 @@ def cmd_simulate(args) -> int:
         print(f"outputs: {res.folder}")
         return EXIT_OK
     res = api.simulate(args.folder, args.preset or None, activations=args.activations, jaw_deg=args.jaw,
-                       cache=args.cache)
+                       cache=args.cache, contact=args.contact)
     print(f"anatomorph: simulated in {res.seconds:.1f} s")
     print(f"outputs: {res.folder}")
     return EXIT_OK
@@ -323,6 +323,9 @@ def _add_simulate(sub, common) -> None:
     sm.add_argument("--activations", metavar="FILE", default=None,
                     help="JSON {muscle name: activation in [0, 1]} (or {\"activations\": {...}, \"jaw_deg\": x})")
     sm.add_argument("--jaw", metavar="DEG", type=float, default=None, help="jaw rotation in degrees (opening > 0)")
+    sm.add_argument("--contact", action="store_true",
+                    help="keep the skin from passing through itself (lips, lids) and through the teeth and "
+                         "eyeballs (a contact barrier in the solve; several times slower)")
     sm.add_argument("--rig", action="store_true",
                     help="a blendshape rig instead: every preset, every muscle at full activation (paired "
                          "muscles: both sides, _left, _right) and the jaw at 5, 10, 20 degrees, one solve "

@@ -355,23 +355,73 @@ class SimResult:
     report: dict
 
 
+class _ContactState:
+    """The contact of one load step: the :class:`contact.Contact`, the rigid parts'
+    positions of this load step and the dof -> free dof map (for its Hessian)."""
+
+    def __init__(self, contact, parts_Y, free_map):
+        self.contact, self.parts_Y, self.free_map = contact, parts_Y, free_map
+        self.stats = {"pairs_max": 0, "active_max": 0, "step_capped": 0, "min_distance": np.inf}
+
+    def positions(self, X):
+        return self.contact.positions(X, self.parts_Y)
+
+    def motion(self, D):
+        """The contact points' motion for a node motion ``D`` (the parts stay)."""
+        DY = np.zeros((self.contact.n_points, 3))
+        DY[:self.contact.n_skin] = np.einsum("sj,sjk->sk", self.contact.bary, D[self.contact.tri])
+        return DY
+
+
+def _total(X, args, barrier, cs, *, terms=(), pairs=None, Y=None, need_hess=False, need_grad=True,
+           project=True):
+    """Flesh energy, the extra terms (:func:`_with_terms`) and the contact barrier: ``(E, g,
+    Ke, J, Kc)`` (``Kc`` the contact's free-dof Hessian or None). ``pairs``: the contact
+    pairs to use (default: those within reach at ``X``); ``Y``: the contact points at ``X``
+    when known."""
+    E, g, Ke, J = _with_terms(terms, X, energy_grad_hess(X, *args, need_hess=need_hess, need_grad=need_grad,
+                                                         project=project, barrier=barrier),
+                              need_hess=need_hess, need_grad=need_grad)
+    if cs is None or not np.isfinite(E):
+        return E, g, Ke, J, None
+    Y = cs.positions(X) if Y is None else Y
+    P = cs.contact.pairs(Y) if pairs is None else pairs
+    Ec, gc, Kc, dmin = cs.contact.energy(Y, P, need_grad=need_grad, need_hess=need_hess,
+                                         free_map=cs.free_map)
+    if not np.isfinite(Ec):
+        return np.inf, None, None, J, None
+    if need_grad:
+        g = g + gc
+        cs.stats["min_distance"] = min(cs.stats["min_distance"], dmin)
+        cs.stats["pairs_max"] = max(cs.stats["pairs_max"], len(P))
+        if len(P):
+            d, _ = cs.contact.distances(Y, P)
+            cs.stats["active_max"] = max(cs.stats["active_max"], int((d < P.h).sum()))
+    return E + Ec, g, Ke, J, Kc
+
+
 def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref, tol,
-            max_iter, lin, log, exact_below: float = 1e-2, barrier=None, terms=()):
+            max_iter, lin, log, exact_below: float = 1e-2, barrier=None, terms=(), cs=None):
     """Newton iterations of one load step. Element Hessians are eigenvalue-clamped while
     the relative residual is above ``exact_below``; below it the exact Hessian is tried
     first (clamping the zero-energy rotation modes of stressed elements costs quadratic
     convergence) and the clamped one is used whenever the exact one does not give a
-    descent direction."""
+    descent direction. With contact (``cs``), the barrier's energy, gradient and
+    Gauss-Newton Hessian are added, and every step is first capped below the earliest
+    time of impact of the pairs it may bring within reach (:meth:`contact.Contact.max_step`),
+    whose barrier the line search then evaluates."""
     its, hist, ls_total, n_exact = 0, [], 0, 0
     log = log or (lambda m: None)
     args = (TT, G, vol, mu, lam, fib, fib_w, target, k_f)
-
-    def energy_grad_hess(X, *a, **kw):  # the flesh and muscles, plus the extra terms
-        return _with_terms(terms, X, _flesh_energy(X, *a, **kw), **kw)
-
-    E, g, _, J = energy_grad_hess(X, *args, need_hess=False, barrier=barrier)
+    E, g, _, J, _ = _total(X, args, barrier, cs, terms=terms)
     if not np.isfinite(E):
-        raise MeshError("inverted tets in the starting state of a load step")
+        raise MeshError("inverted tets or touching skin in the starting state of a load step")
+
+    def system(project):
+        _, _, Ke, _, Kc = _total(X, args, barrier, cs, terms=terms, need_hess=True, project=project)
+        K = asm.matrix(Ke)
+        return K if Kc is None else K + Kc
+
     while True:
         r = g[free].ravel()
         rel = float(np.linalg.norm(r) / r_ref) if r_ref > 0 else 0.0
@@ -381,16 +431,14 @@ def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref
         rtol = 1e-2 * min(1.0, rel)
         d, slope = None, 0.0
         if rel < exact_below:
-            _, _, Ke, _ = energy_grad_hess(X, *args, project=False, barrier=barrier)
-            d = -lin(asm.matrix(Ke), r, rtol)
+            d = -lin(system(False), r, rtol)
             slope = float(r @ d)
             if lin.ok and slope < 0:
                 n_exact += 1
             else:
                 d = None
         if d is None:
-            _, _, Ke, _ = energy_grad_hess(X, *args, barrier=barrier)
-            K = asm.matrix(Ke)
+            K = system(True)
             d = -lin(K, r, rtol)
             slope = float(r @ d)
             if slope >= 0:  # inexact solve, not a descent direction: gradient step
@@ -398,10 +446,17 @@ def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref
                 slope = float(r @ d)
         D = np.zeros_like(X)
         D[free] = d.reshape(-1, 3)
-        alpha, ok = 1.0, False
+        alpha, ok, pairs, Y, DY = 1.0, False, None, None, None
+        if cs is not None:  # skin motion capped at the pair list's reach, then below impact
+            Y, DY = cs.positions(X), cs.motion(D)
+            a0 = min(1.0, cs.contact.step_len / max(float(np.linalg.norm(DY, axis=1).max()), 1e-300))
+            pairs = cs.contact.pairs(Y, a0 * DY)
+            alpha = a0 * cs.contact.max_step(Y, a0 * DY, pairs)
+            if alpha < 1.0:
+                cs.stats["step_capped"] += 1
         for _ in range(40):
-            En, _g, _k, _j = energy_grad_hess(X + alpha * D, *args, need_hess=False, need_grad=False,
-                                                barrier=barrier)
+            En, _g, _k, _j, _c = _total(X + alpha * D, args, barrier, cs, terms=terms, pairs=pairs,
+                                        Y=None if cs is None else Y + alpha * DY, need_grad=False)
             ls_total += 1
             if np.isfinite(En) and En <= E + 1e-4 * alpha * slope + 1e-14 * abs(E):
                 ok = True
@@ -412,7 +467,7 @@ def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref
             log(f"line search failed at iteration {its} (rel residual {rel:.2e})")
             break
         X = X + alpha * D
-        E, g, _, J = energy_grad_hess(X, *args, need_hess=False, barrier=barrier)
+        E, g, _, J, _ = _total(X, args, barrier, cs, terms=terms)
     return X, {"iterations": its, "rel_residual": hist[-1], "history": hist,
                "line_search_evals": ls_total, "exact_hessian_iterations": n_exact,
                "energy": E, "min_J": float(J.min())}
@@ -422,7 +477,8 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
           jaw_deg: float = 0.0, jaw_slide=None, fib=None, fib_w=None, fib_act=None,
           material: Material = Material(), tol: float = 1e-6, max_iter: int = 30,
           max_step_deg: float = 5.0, method: str = "auto", log=None,
-          obstacles: "Obstacles | None" = None, targets: "PointTargets | None" = None) -> SimResult:
+          obstacles: "Obstacles | None" = None, targets: "PointTargets | None" = None,
+          contact=None) -> SimResult:
     """Quasistatic equilibrium of the flesh under muscle activation and jaw rotation.
 
     Parameters
@@ -444,6 +500,11 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
         the given nodes must stay outside of (a one-sided penalty, see the class)
     targets : :class:`PointTargets`, optional: points of the flesh pulled towards targets
         that move from rest with the load (the lid margins, see the class)
+    contact : :class:`contact.Contact` of the same rest nodes, or None (no contact): the
+        skin is then kept from crossing itself and the rigid parts (the parts moving with
+        the jaw are turned with it in each load step); a load step's start (the predictor,
+        or the Dirichlet data alone) must be reached from the last state without a crossing
+        (:meth:`contact.Contact.max_step`), else the load step is halved
 
     Returns
     -------
@@ -476,6 +537,20 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
     r_floor = 1e-12 * mu * diag ** 2  # round-off level of the rest residual
     t_setup = time.perf_counter() - t0
     s_done, ds, k, n_split = 0.0, 1.0 / n_steps, 0, 0
+    free_map = -np.ones(3 * n, np.int64)
+    free_map[asm.free_dofs] = np.arange(asm.n)
+
+    def parts_at(load):
+        if contact is None:
+            return None
+        if len(jaw_nodes) and jaw_deg:
+            deg = load * jaw_deg
+            shift = None if jaw_slide is None else jaw_slide(deg)
+            return contact.part_positions(lambda P: jaw_positions(P, jaw_point, jaw_axis, deg, shift))
+        return contact.part_positions()
+
+    parts_prev = parts_at(0.0)
+    cs_stats, n_unchecked = [], 0
     while s_done < 1.0 - 1e-12:
         s = min(1.0, s_done + ds)
         target = 1.0 - s * fib_act * material.max_contraction if K else None
@@ -486,8 +561,10 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
                                           None if jaw_slide is None else jaw_slide(s * jaw_deg))
         Xn[fixed_nodes] = TV[fixed_nodes]
         dD = Xn - X
-        E, g, Ke, J = _with_terms(terms, X, energy_grad_hess(
-            X, TT, G, vol, mu, lam, fib, fib_k, target, 1.0, barrier=barrier))
+        cs = None if contact is None else _ContactState(contact, parts_at(s), free_map)
+        cs_prev = None if contact is None else _ContactState(contact, parts_prev, free_map)
+        args = (TT, G, vol, mu, lam, fib, fib_k, target, 1.0)
+        E, g, Ke, J, Kc = _total(X, args, barrier, cs_prev, terms=terms, need_hess=True)
         # load of this step: free residual with the Dirichlet nodes moved (linearised)
         r0 = g[free].ravel() + _free_rows_times(Ke, TT, dD, free, asm)
         r_ref = max(r_ref, float(np.linalg.norm(r0)))
@@ -495,17 +572,29 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
             k += 1
             steps.append({"step": k, "load": s, "iterations": 0, "rel_residual": 0.0, "history": [0.0]})
             X, s_done = Xn, s
+            parts_prev = None if cs is None else cs.parts_Y
             continue
-        d = -lin(asm.matrix(Ke), r0, 1e-6)
+        Km = asm.matrix(Ke)
+        d = -lin(Km if Kc is None else Km + Kc, r0, 1e-6)
         Dp = np.zeros_like(X)
         Dp[free] = d.reshape(-1, 3)
-        Xs = None
+        Xs, fallback = None, None
         for beta in (1.0, 0.5, 0.25, 0.0):
             cand = Xn + beta * Dp
-            if (tet_volumes(cand, TT) > 0).all():
+            if not (tet_volumes(cand, TT) > 0).all():
+                continue
+            ok, apart = _reachable(X, cand, cs_prev, cs)
+            if ok:
                 Xs = cand
                 break
-        if Xs is None:  # the Dirichlet increment inverts tets: halve the load step
+            if apart and fallback is None:
+                fallback = cand
+        if Xs is None and fallback is not None and n_split >= _UNCHECKED_AFTER:
+            # small load steps still cross on the way (the Dirichlet data alone bring a part
+            # through the skin): go on from a start whose pairs are apart, and say so
+            Xs = fallback
+            n_unchecked += 1
+        if Xs is None:  # the increment inverts tets or crosses the skin: halve the load step
             n_split += 1
             if n_split > 8:
                 raise MeshError(f"the jaw rotation inverts tets even in steps of "
@@ -514,7 +603,11 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
             continue
         X, info = _newton(Xs, TT, G, vol, mu, lam, fib, fib_k, target, 1.0,
                           free, asm, r_ref=r_ref, tol=tol, max_iter=max_iter, lin=lin,
-                          log=log, barrier=barrier, terms=terms)
+                          log=log, barrier=barrier, terms=terms, cs=cs)
+        if cs is not None:
+            parts_prev = cs.parts_Y
+            info["contact"] = dict(cs.stats, min_distance=float(cs.stats["min_distance"]))
+            cs_stats.append(info["contact"])
         k += 1
         info["step"], info["load"] = k, s
         steps.append(info)
@@ -529,6 +622,9 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
     report = _solve_report(X, TV, TT, vol, steps, tol=tol, max_iter=max_iter, r_ref=r_ref, n_split=n_split,
                            method=method, lin=lin, asm=asm, material=material, any_act=any_act,
                            t_setup=t_setup, t0=t0)
+    report["contact"] = _contact_report(contact, X, parts_prev, cs_stats)
+    if contact is not None:
+        report["contact"]["load_steps_started_unchecked"] = n_unchecked
     return SimResult(X=X, report=report)
 
 
@@ -731,6 +827,38 @@ class Obstacles:
             if len(nodes):
                 worst = max(worst, float(-self._phi(tree, X[nodes])[0].min()))
         return worst
+#: load-step halvings after which a start reached through a crossing is taken (when its
+#: pairs are all apart) rather than halving further
+_UNCHECKED_AFTER = 3
+
+
+def _reachable(X0, X1, cs0, cs1) -> tuple[bool, bool]:
+    """``(clear, apart)``: whether the straight path from the state ``X0`` (parts of
+    ``cs0``) to ``X1`` (parts of ``cs1``) crosses no contact and ends with every pair apart,
+    and whether every pair is apart at ``X1`` (both True without contact)."""
+    if cs0 is None:
+        return True, True
+    c = cs0.contact
+    Y0, Y1 = cs0.positions(X0), cs1.positions(X1)
+    apart = bool(np.isfinite(c.energy(Y1, c.pairs(Y1), need_grad=False)[0]))
+    return apart and c.max_step(Y0, Y1 - Y0) >= 1.0, apart
+
+
+def _contact_report(contact, X, parts_Y, stats) -> dict:
+    """The contact's settings and figures: pairs within reach and active at the end, the
+    smallest distance, steps capped by an impact (per solve)."""
+    if contact is None:
+        return {"enabled": False}
+    Y = contact.positions(X, parts_Y)
+    P = contact.pairs(Y)
+    d = contact.distances(Y, P)[0] if len(P) else np.zeros(0)
+    return {"enabled": True, "dhat_m": contact.dhat, "stiffness_pa": contact.stiffness,
+            "rest_frac": contact.rest_frac, "n_points": int(contact.n_points),
+            "n_triangles": int(len(contact.F)), "final_pairs": int(len(P)),
+            "final_active": int((d < P.h).sum()) if len(P) else 0,
+            "final_min_distance_m": float(d.min()) if len(d) else None,
+            "steps_capped_by_impact": int(sum(s["step_capped"] for s in stats)),
+            "max_active_pairs": int(max([s["active_max"] for s in stats], default=0))}
 
 
 def _dirichlet(n, fixed_nodes, jaw_nodes, jaw_deg, jaw_point, jaw_axis):

@@ -34,6 +34,7 @@ from anatomorph.templates import template_file
 from anatomorph.tasks.steps import step
 from anatomorph.tasks.store import Ref
 from anatomorph.tasks.errors import InputError, MeshError
+from anatomorph.tasks.simulation.simulate import contact as contact_mod
 from anatomorph.tasks.simulation.simulate import core
 from anatomorph.tasks.geometry import apply_transform
 from anatomorph.tasks.joint import jaw_pivot, slide_offset
@@ -44,6 +45,14 @@ PRESET_FILES = tuple(sorted(str(p) for p in PRESETS_DIR.glob("*.json")))
 PRESET_ORDER = ("neutral", "eyes_open", "eyes_closed", "smile", "brow_raise", "frown",
                 "pucker", "jaw_open")
 BONE_CRANIUM, BONE_JAW = 0, 1
+#: the rigid parts the skin is kept off (parts NPZ prefix -> moves with the jaw): the upper
+#: teeth sit in the maxilla (cranium), the lower ones in the mandible, the eyeballs stay
+CONTACT_PARTS = {"teeth_upper": False, "teeth_lower": True, "eye_l": False, "eye_r": False}
+#: contact defaults: activation distance (mm, canonical) and barrier stiffness (Pa, of the
+#: order of the flesh's Young's modulus: a gap of half the activation distance then
+#: carries a pressure of about that much)
+CONTACT_DHAT_MM = 1.0
+CONTACT_STIFFNESS_PA = 1e4
 
 
 def list_presets() -> list[str]:
@@ -256,9 +265,18 @@ def lid_targets(A, E, names, a_m, skin_V, skin_F, eyes, mu):
                              A["TV"], A["TT"], mu), rep
 
 
+def make_contact(A, E, skin_V, skin_F, parts=(), *, dhat_mm=CONTACT_DHAT_MM,
+                 stiffness_pa=CONTACT_STIFFNESS_PA):
+    """The :class:`contact.Contact` of a model: its skin (``skin_V`` / ``skin_F``, bound to
+    the tets by ``E["skin_tri"]`` / ``skin_tri_bary``) and ``parts``, a sequence of ``(V,
+    F, moves_with_jaw)`` in the tets' frame."""
+    return contact_mod.Contact(A["TV"], skin_V, skin_F, E["skin_tri"], E["skin_tri_bary"], parts,
+                               dhat=dhat_mm * 1e-3, stiffness=stiffness_pa)
+
+
 def run(A, E, names, joint, skin_V, *, activations, jaw_deg, tol, max_iter, fix_neck,
         material, log=None, muscles=None, anchor_origins=None, morph_fibres=True, eyes=None,
-        skin_F=None):
+        skin_F=None, contact=None):
     """The simulation on loaded arrays: ``(result, U_skin, dirichlet, act_tet, act_muscle)``.
 
     ``muscles``: the model's muscles artifact (for ``anchor_origins``, default
@@ -266,7 +284,8 @@ def run(A, E, names, joint, skin_V, *, activations, jaw_deg, tol, max_iter, fix_
     template fibres by the morph gradient on a morphed model (:func:`model_fibres`);
     ``eyes``: the eyeballs ([(V, F), ...] in the tets' frame) the flesh must stay out of
     (:func:`eye_obstacles`; None: no eye contact); with ``skin_F`` (the skin's faces) the
-    lid muscles also move the lid margins over them (:func:`lid_targets`)."""
+    lid muscles also move the lid margins over them (:func:`lid_targets`); ``contact``: a :class:`contact.Contact` (:func:`make_contact`) or
+    None."""
     TV, TT = A["TV"], A["TT"]
     bn, bid = A["bone_nodes"], A["bone_id"]
     fixed = bn[bid == BONE_CRANIUM]
@@ -308,7 +327,7 @@ def run(A, E, names, joint, skin_V, *, activations, jaw_deg, tol, max_iter, fix_
             targ, lid_rep = lid_targets(A, E, names, a_m, skin_V, skin_F, eyes, mu)
     with threadpool_limits(limits=1, user_api="blas"):
         res = _solve(TV, TT, fixed, jaw, p0, joint, jaw_deg, E, act, material, tol, max_iter, log,
-                     obstacles=obst, targets=targ)
+                     obstacles=obst, targets=targ, contact=contact)
     U = res.X - TV
     Us = np.einsum("pk,pkj->pj", E["skin_tri_bary"], U[E["skin_tri"]])
     dmask = np.zeros(len(TV), np.int64)
@@ -323,12 +342,12 @@ def run(A, E, names, joint, skin_V, *, activations, jaw_deg, tol, max_iter, fix_
 
 
 def _solve(TV, TT, fixed, jaw, p0, joint, jaw_deg, E, act, material, tol, max_iter, log, obstacles=None,
-           targets=None):
+           targets=None, contact=None):
     return core.solve(TV, TT, fixed_nodes=fixed, jaw_nodes=jaw, jaw_point=p0,
                       jaw_axis=joint["axis"], jaw_deg=jaw_deg,
                       jaw_slide=(lambda deg: slide_offset(joint, deg)) if joint.get("slide") else None,
                       fib=E["fibre"], fib_w=E["weight"], fib_act=act, material=material, tol=tol, max_iter=max_iter, log=log,
-                      obstacles=obstacles, targets=targets)
+                      obstacles=obstacles, targets=targets, contact=contact)
 
 
 @step("simulate", 3, extra_modules=PRESET_FILES)
@@ -342,7 +361,9 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
              max_contraction: float = core.Material.max_contraction,
              barrier_j: float = core.Material.barrier_j,
              anchor_origins: dict | None = None, morph_fibres: bool = True,
-             eye_contact: bool = True, to_target: list | None = None) -> dict:
+             eye_contact: bool = True, contact: bool = False,
+             contact_dhat_mm: float = CONTACT_DHAT_MM, contact_stiffness_pa: float = CONTACT_STIFFNESS_PA,
+             to_target: list | None = None) -> dict:
     """Quasistatic equilibrium under ``activations`` ({muscle: a in [0, 1]}) and a jaw
     opening of ``jaw_deg`` degrees; canonical frame unless ``to_target`` is given.
 
@@ -354,7 +375,12 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
     (:func:`neck_cap_nodes`), replacing the tets' own ``skin_on_cap`` (a target's remeshed
     flesh has none set; on the template tets both agree). ``parts``: the model's parts NPZ
     (``eye_l_V`` / ``eye_l_F``, ``eye_r_V`` / ``eye_r_F``, the tets' frame): with
-    ``eye_contact`` the flesh is kept out of the eyeballs (:func:`eye_obstacles`)."""
+    ``eye_contact`` the flesh is kept out of the eyeballs (:func:`eye_obstacles`).
+
+    ``contact``: keep the skin off itself and off the parts' teeth and eyeballs (the
+    prefixes of :data:`CONTACT_PARTS`), with the activation distance ``contact_dhat_mm``
+    (canonical mm) and the barrier stiffness ``contact_stiffness_pa``
+    (:mod:`tasks.simulation.simulate.contact`)."""
     t0 = time.perf_counter()
     A = ctx.store.load_arrays(tets_npz)
     if cap_skin is not None:
@@ -379,13 +405,26 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
     mat = core.Material(youngs_pa=youngs_pa, poisson=poisson, fibre_pa=fibre_pa,
                         passive_fibre_pa=passive_fibre_pa,
                         max_contraction=max_contraction, barrier_j=barrier_j)
+    cobj, part_names = None, []
+    if contact:
+        plist = []
+        if parts is not None:
+            P = ctx.store.load_arrays(parts)
+            for key in sorted(CONTACT_PARTS):
+                if f"{key}_V" in P and f"{key}_F" in P:
+                    plist.append((P[f"{key}_V"], P[f"{key}_F"], CONTACT_PARTS[key]))
+                    part_names.append(key)
+        try:
+            cobj = make_contact(A, E, V, F, plist, dhat_mm=contact_dhat_mm, stiffness_pa=contact_stiffness_pa)
+        except MeshError as e:
+            raise InputError(f"embedding {embed}", str(e)) from e
     try:
         res, Us, dmask, act, a_m = run(A, E, names, J, V, activations=activations or {},
                                        jaw_deg=float(jaw_deg), tol=tol, max_iter=max_iter,
                                        fix_neck=fix_neck, material=mat, log=ctx.log,
                                        muscles=None if muscles is None else ctx.store.load_json(muscles),
                                        anchor_origins=anchor_origins, morph_fibres=morph_fibres,
-                                       eyes=eyes, skin_F=F)
+                                       eyes=eyes, skin_F=F, contact=cobj)
     except MeshError as e:
         raise InputError(f"template tets {tets_npz}", str(e)) from e
     t_solve = time.perf_counter() - t0
@@ -414,6 +453,7 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
         "skin_max_displacement_mm": float(disp_mm.max()),
         "frame": "target" if to_target is not None else "canonical, metres",
     })
+    rep["contact"] = dict(rep.get("contact", {}), parts=part_names)
     rep["seconds"]["step_total"] = round(time.perf_counter() - t0, 3)
     rep["seconds"]["solve_and_load"] = round(t_solve, 3)
     ctx.log(f"{label}: {rep['newton_iterations']} Newton iterations, rel residual "

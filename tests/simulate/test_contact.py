@@ -1,0 +1,210 @@
+"""Contact in the quasistatic solve (tasks/simulation/simulate/contact.py): analytic
+distances, barrier derivatives against finite differences, impact times, and two tet
+slabs pushed together by a Dirichlet motion (they cross without contact and keep a gap
+with it)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from anatomorph.tasks.geometry import TET_FACES
+from anatomorph.tasks.simulation.simulate import contact as cm
+from anatomorph.tasks.simulation.simulate import core
+from tests.simulate._block import block
+
+
+def _boundary(TT):
+    """Outward boundary faces of a tet mesh."""
+    F = TT[:, TET_FACES].reshape(-1, 3)
+    key = np.sort(F, axis=1)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return F[cnt[inv.ravel()] == 1]
+
+
+def _fine_skin(TV, F, n=4):
+    """A finer skin on the boundary faces ``F`` of tets (nodes ``TV``), bound to them as a
+    model's skin is: each coarse face split into ``n * n`` triangles (a barycentric grid),
+    shared vertices merged; returns ``(V, F, tri, bary)``."""
+    ij = [(i, j) for i in range(n + 1) for j in range(n + 1 - i)]
+    idx = {p: k for k, p in enumerate(ij)}
+    B = np.array([[(n - i - j) / n, i / n, j / n] for i, j in ij])
+    loc = []
+    for i in range(n):
+        for j in range(n - i):
+            loc.append([idx[(i, j)], idx[(i + 1, j)], idx[(i, j + 1)]])
+            if i + j < n - 1:
+                loc.append([idx[(i + 1, j)], idx[(i + 1, j + 1)], idx[(i, j + 1)]])
+    loc = np.array(loc)
+    P = np.einsum("kj,fjd->fkd", B, TV[F]).reshape(-1, 3)
+    tri = np.repeat(F, len(B), axis=0)
+    bary = np.tile(B, (len(F), 1))
+    FF = (loc[None] + len(B) * np.arange(len(F))[:, None, None]).reshape(-1, 3)
+    _, first, inv = np.unique(np.round(P / 1e-9).astype(np.int64), axis=0, return_index=True,
+                              return_inverse=True)
+    return P[first], inv.ravel()[FF], tri[first], bary[first]
+
+
+def _slabs(gap=2e-3):
+    """A 4 x 1 x 4 cm slab and a 2 x 1 x 2 cm one centred above it, ``gap`` between them;
+    the skin is a finer mesh on their boundary, bound to the tet nodes."""
+    TV1, TT1 = block(3, 1, 3, size=(0.04, 0.01, 0.04))
+    TV2, TT2 = block(3, 1, 3, size=(0.02, 0.01, 0.02))
+    TV2 = TV2 + [0.01, 0.01 + gap, 0.01]
+    TV = np.concatenate([TV1, TV2])
+    TT = np.concatenate([TT1, TT2 + len(TV1)])
+    SV, SF, tri, bary = _fine_skin(TV, _boundary(TT))
+    bottom = np.flatnonzero(np.isclose(TV[:, 1], 0.0))
+    top = np.flatnonzero(np.isclose(TV[:, 1], TV[:, 1].max()))
+    return TV, TT, SV, SF, tri, bary, bottom, top
+
+
+def _push(TV, TT, bottom, top, contact, deg=0.3, tol=1e-6):
+    """The top slab's top face moved down by about 5 mm (a turn about a far axis), the
+    bottom slab's bottom face held."""
+    p0 = np.array([-1.0, TV[:, 1].max(), 0.02])
+    return core.solve(TV, TT, fixed_nodes=bottom, jaw_nodes=top, jaw_point=p0,
+                      jaw_axis=[0, 0, 1.0], jaw_deg=deg, contact=contact, max_step_deg=0.2, tol=tol)
+
+
+def test_point_triangle_closest_regions():
+    A, B, C = np.zeros(3), np.array([1.0, 0, 0]), np.array([0, 1.0, 0])
+    P = np.array([[0.2, 0.2, 0.5],     # face: straight above
+                  [-1.0, -1.0, 0.0],   # vertex A
+                  [0.5, -2.0, 1.0],    # edge AB
+                  [1.0, 1.0, 0.0],     # edge BC
+                  [3.0, 0.0, 0.0]])    # vertex B
+    n = len(P)
+    d, W = cm.point_triangle_closest(P, np.tile(A, (n, 1)), np.tile(B, (n, 1)), np.tile(C, (n, 1)))
+    np.testing.assert_allclose(d, [0.5, np.sqrt(2), np.sqrt(5), np.sqrt(0.5), 2.0], rtol=1e-12)
+    np.testing.assert_allclose(W, [[0.6, 0.2, 0.2], [1, 0, 0], [0.5, 0.5, 0], [0, 0.5, 0.5], [0, 1, 0]],
+                               atol=1e-12)
+
+
+def test_barrier_is_c1_at_dhat_and_infinite_at_zero():
+    h = 1e-3
+    b, b1, b2 = cm.barrier(np.array([h, 2 * h, 0.999999 * h]), np.full(3, h))
+    assert b[0] == b[1] == 0 and abs(b[2]) < 1e-15 and abs(b1[2]) < 1e-9
+    b, b1, _ = cm.barrier(np.array([1e-12]), np.array([h]))
+    assert b[0] > 20 * h * h and b1[0] < 0
+
+
+def test_contact_energy_and_gradient_match_finite_differences():
+    TV, TT, SV, SF, tri, bary, bottom, top = _slabs(gap=2e-3)
+    c = cm.Contact(TV, SV, SF, tri, bary, dhat=3e-3, stiffness=1e3)
+    rng = np.random.default_rng(0)
+    X = TV.copy()
+    up = TV[:, 1] > 0.011
+    X[up, 1] -= 1.5e-3  # the gap closed to 0.5 mm: rest 2 mm, so pairs activate at 1 mm
+    X += 1e-4 * rng.standard_normal(X.shape)
+    Y = c.positions(X, c.part_positions())
+    P = c.pairs(Y)
+    assert len(P) > 0
+    E, g, _, dmin = c.energy(Y, P, need_hess=False)
+    assert np.isfinite(E) and E > 0 and 0 < dmin < 1e-3
+    V = rng.standard_normal(X.shape)
+    eps = 1e-8
+    Ep = c.energy(c.positions(X + eps * V, c.part_positions()), P, need_grad=False)[0]
+    Em = c.energy(c.positions(X - eps * V, c.part_positions()), P, need_grad=False)[0]
+    fd = (Ep - Em) / (2 * eps)
+    assert abs(fd - float((g * V).sum())) <= 1e-5 * abs(fd) + 1e-12
+
+
+def test_contact_hessian_is_psd_and_matches_its_gauss_newton_form():
+    TV, TT, SV, SF, tri, bary, bottom, top = _slabs(gap=2e-3)
+    c = cm.Contact(TV, SV, SF, tri, bary, dhat=3e-3, stiffness=1e3)
+    X = TV.copy()
+    X[TV[:, 1] > 0.011, 1] -= 1.5e-3
+    fmap = np.arange(3 * len(TV))  # every dof free
+    Y = c.positions(X, c.part_positions())
+    P = c.pairs(Y)
+    _, g, K, _ = c.energy(Y, P, free_map=fmap)
+    w = np.linalg.eigvalsh(K.toarray())
+    assert w.min() >= -1e-9 * w.max() and w.max() > 0
+    # it is the Gauss-Newton form: its quadratic form along the gradient's direction is
+    # sum_p k b'' (g_p . v)^2 >= 0, and zero along a rigid translation of everything
+    t = np.tile([0.3, -0.2, 0.5], len(TV))
+    assert abs(t @ (K @ t)) <= 1e-9 * w.max() * (t @ t)
+
+
+def test_impact_time_of_a_point_through_a_triangle():
+    A, B, C = np.array([[0, 0, 0.0]]), np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]])
+    Z = np.zeros((1, 3))
+    t = cm.impact_times(np.array([[0.2, 0.2, 1.0]]), np.array([[0, 0, -4.0]]), A, Z, B, Z, C, Z)
+    assert t[0] == pytest.approx(0.25, abs=1e-12)
+    # passing beside the triangle: no impact
+    t = cm.impact_times(np.array([[2.0, 2.0, 1.0]]), np.array([[0, 0, -4.0]]), A, Z, B, Z, C, Z)
+    assert np.isinf(t[0])
+    # the triangle moving onto a resting point
+    t = cm.impact_times(np.array([[0.2, 0.2, 0.0]]), Z, A + [0, 0, 1.0], np.array([[0, 0, -2.0]]),
+                        B + [0, 0, 1.0], np.array([[0, 0, -2.0]]), C + [0, 0, 1.0], np.array([[0, 0, -2.0]]))
+    assert t[0] == pytest.approx(0.5, abs=1e-12)
+
+
+def _skin_crossings(X, TV, SV, SF, tri, bary):
+    """Skin edges through a skin triangle they do not touch, in the state ``X`` (a strict
+    crossing test: the fine skin's triangles of one coarse face stay exactly coplanar, where
+    a tolerance-based triangle test may see overlaps)."""
+    from anatomorph.tasks.geometry import edges, segment_triangle_pairs
+
+    Y = SV + np.einsum("sj,sjk->sk", bary, X[tri] - TV[tri])
+    E = edges(SF)
+    si, ti = segment_triangle_pairs(Y, SF, Y[E[:, 0]], Y[E[:, 1]])
+    touch = (E[si][:, :, None] == SF[ti][:, None, :]).any((1, 2))
+    return int((~touch).sum())
+
+
+def test_slabs_cross_without_contact_and_keep_a_gap_with_it():
+    TV, TT, SV, SF, tri, bary, bottom, top = _slabs(gap=2e-3)
+    assert _skin_crossings(TV, TV, SV, SF, tri, bary) == 0
+    free_res = _push(TV, TT, bottom, top, None)
+    assert _skin_crossings(free_res.X, TV, SV, SF, tri, bary) > 0  # they pass through each other
+    c = cm.Contact(TV, SV, SF, tri, bary, dhat=1e-3, stiffness=1e3)
+    # with hundreds of active pairs the Gauss-Newton barrier Hessian converges linearly
+    res = _push(TV, TT, bottom, top, c, tol=1e-4)
+    assert res.report["converged"], res.report["rel_residual"]
+    assert res.report["n_inverted"] == 0
+    assert _skin_crossings(res.X, TV, SV, SF, tri, bary) == 0
+    rc = res.report["contact"]
+    assert rc["enabled"] and rc["final_active"] > 0 and rc["final_min_distance_m"] > 0
+    # the push went through: the top face is ~5 mm down, the gap was 2 mm
+    assert res.X[top, 1].mean() < TV[top, 1].mean() - 4e-3
+
+
+def test_contact_changes_nothing_at_rest_and_without_load():
+    TV, TT, SV, SF, tri, bary, bottom, top = _slabs(gap=0.2e-3)  # closer than dhat at rest
+    c = cm.Contact(TV, SV, SF, tri, bary, dhat=1e-3, stiffness=1e3)
+    Y = c.positions(TV, c.part_positions())
+    E, g, _, _ = c.energy(Y, c.pairs(Y), need_hess=False)
+    assert E == 0.0 and not g.any()
+    res = core.solve(TV, TT, fixed_nodes=bottom, contact=c)
+    assert np.array_equal(res.X, TV)
+
+
+def test_rigid_part_stops_the_skin():
+    """A slab pushed onto a fixed rigid plate (a part) passes through it without contact
+    and stays above it with contact."""
+    TV, TT = block(3, 1, 3, size=(0.04, 0.01, 0.04))
+    TV = TV + [0, 3e-3, 0]
+    F = _boundary(TT)
+    used = np.unique(F)
+    remap = -np.ones(len(TV), np.int64)
+    remap[used] = np.arange(len(used))
+    tri = np.repeat(used[:, None], 3, axis=1)
+    bary = np.tile([1.0, 0.0, 0.0], (len(used), 1))
+    # the plate: two big triangles at y = 0 (distances are unsigned: no orientation needed)
+    PV = np.array([[-0.05, 0, -0.05], [0.09, 0, -0.05], [0.09, 0, 0.09], [-0.05, 0, 0.09]])
+    PF = np.array([[0, 2, 1], [0, 3, 2]])
+    c = cm.Contact(TV, TV[used], remap[F], tri, bary, parts=[(PV, PF, False)], dhat=1e-3, stiffness=1e3)
+    top = np.flatnonzero(np.isclose(TV[:, 1], TV[:, 1].max()))
+    p0 = np.array([-1.0, TV[:, 1].max(), 0.02])
+
+    def push(contact):
+        return core.solve(TV, TT, fixed_nodes=np.zeros(0, np.int64), jaw_nodes=top, jaw_point=p0,
+                          jaw_axis=[0, 0, 1.0], jaw_deg=0.5, max_step_deg=0.2, contact=contact)
+
+    assert push(None).X[:, 1].min() < -1e-3  # through the plate
+    res = push(c)
+    assert res.report["converged"] and res.report["n_inverted"] == 0
+    assert res.X[:, 1].min() > 0
+    assert res.X[top, 1].mean() < TV[top, 1].mean() - 7e-3
