@@ -38,6 +38,26 @@ from anatomorph.tasks.errors import MeshError
 METHODS = ("splu", "cg-amg", "cg-ilu")
 
 
+#: seed of numpy's global generator while pyamg builds a hierarchy (:func:`seeded_sa_solver`)
+AMG_SEED = 0
+
+
+def seeded_sa_solver(A, **kw):
+    """``pyamg.smoothed_aggregation_solver(A, **kw)`` with numpy's global generator seeded
+    by :data:`AMG_SEED` (and the caller's state restored). pyamg's prolongation smoother
+    estimates a spectral radius from a random start vector of that generator, so an
+    unseeded hierarchy, and every CG solve it preconditions, differs in its last digits
+    from run to run; seeded, the same matrix gives the same bytes."""
+    import pyamg
+
+    state = np.random.get_state()
+    try:
+        np.random.seed(AMG_SEED)
+        return pyamg.smoothed_aggregation_solver(A, **kw)
+    finally:
+        np.random.set_state(state)
+
+
 def csr_to_arrays(A, prefix: str) -> dict:
     A = sp.csr_matrix(A)
     return {f"{prefix}_data": A.data.astype(np.float64), f"{prefix}_indices": A.indices.astype(np.int64),
@@ -136,7 +156,7 @@ class SPDSolver:
                 import pyamg
             except ImportError as exc:  # pragma: no cover - depends on the environment
                 raise MeshError("solver method 'cg-amg' needs pyamg (pip install pyamg)") from exc
-            self._amg = pyamg.smoothed_aggregation_solver(self._As, symmetry="symmetric")
+            self._amg = seeded_sa_solver(self._As, symmetry="symmetric")
         return self
 
     @property

@@ -79,6 +79,7 @@ import scipy.sparse as sp
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.geometry import validate_tets
 from anatomorph.tasks.joint import rotation_about_axis
+from anatomorph.tasks.poisson.linsolve import seeded_sa_solver
 from anatomorph.tasks.tetmesh import tet_volumes
 
 __all__ = ["Material", "SimResult", "rest_geometry", "lame", "energy_grad_hess", "solve",
@@ -317,10 +318,10 @@ class _LinearSolver:
         self.ok = True
         if self.method == "splu":
             return sla.splu(K.tocsc(), permc_spec="COLAMD").solve(b)
-        import pyamg
 
         if self.ml is None:
-            self.ml = pyamg.smoothed_aggregation_solver(
+            # seeded: the hierarchy, and so the solve's bytes, are the same on every run
+            self.ml = seeded_sa_solver(
                 K, B=self.B, symmetry="symmetric", strength=("symmetric", {"theta": 0.0}),
                 max_coarse=300, coarse_solver="splu")
         its = [0]
