@@ -47,11 +47,11 @@ def main(argv=None) -> int:
     wall, cpu = time.perf_counter() - t0, _cpu() - c0
     r = res.report
     rows = {t["name"]: t for t in r["targets"]}
-    text = [f"{'target':<46} {'status':<28} {'wall s':>7} {'solve s':>8} {'newton':>6} {'max mm':>7}"]
+    text = [f"{'target':<46} {'status':<28} {'wall s':>7} {'newton':>6} {'max mm':>7}"]
     for name, s in r["solves"].items():
         t = rows[name]
         text.append(f"{name:<46} {s['status']:<28} {s['seconds']:7.1f} "
-                    f"{(t['solve_seconds'] or 0.0):8.1f} {t['newton_iterations'] or 0:6d} "
+                    f"{t['newton_iterations'] or 0:6d} "
                     f"{t['skin_max_displacement_mm'] or 0.0:7.2f}")
     ran = [n for n, s in r["solves"].items() if s["status"] == "ran"]
     text += ["", f"{r['n_targets']} targets, {r['n_solves']} solves ({len(ran)} ran), jobs {a.jobs}",
@@ -60,8 +60,8 @@ def main(argv=None) -> int:
     print("\n".join(text))
     fig = {"wall_s": round(wall, 1), "cpu_s": round(cpu, 1), "jobs": a.jobs, "n_targets": r["n_targets"],
            "n_solves": r["n_solves"], "n_ran": len(ran), "glb_bytes": r["glb_bytes"],
-           "per_target": {n: {"status": s["status"], "wall_s": s["seconds"],
-                              "solve_s": rows[n]["solve_seconds"]} for n, s in r["solves"].items()}}
+           "per_target": {n: {"status": s["status"], "wall_s": s["seconds"]}
+                          for n, s in r["solves"].items()}}
     out = Result("rig", figures=fig, text=text)
     if targets is None:  # the goal is for the whole rig, not a subset
         out.goal("whole rig, wall seconds", wall, "<=", 300)

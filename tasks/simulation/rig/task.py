@@ -13,8 +13,9 @@ Outputs
               (``mesh.extras.targetNames``), normals; texture coordinates when the
               neutral skin carries ``u``/``v`` vertex fields.
 ``rig_json``  JSON: per target its kind, activations, jaw angle, the target whose solve
-              it shares (``same_as``), Newton iterations, residual, convergence, solve
-              seconds, largest skin displacement; the file's counts.
+              it shares (``same_as``), Newton iterations, residual, convergence, largest skin
+              displacement; the file's counts (the solves' seconds are in the simulate
+              steps' records, ``anatomorph simulate --rig`` prints them).
 ``obj/<t>``   OBJ of every target, ``obj/neutral`` the neutral (same vertex order).
 
 The rig's picture is a step of its own (``rig_preview`` in :mod:`tasks.previews.rig`),
@@ -56,8 +57,7 @@ def rig(ctx, neutral: Ref, skins: dict, reports: dict, *, order: list, targets: 
                      "newton_iterations": rep.get("newton_iterations"),
                      "rel_residual": rep.get("rel_residual"), "converged": rep.get("converged"),
                      "n_inverted": rep.get("n_inverted"),
-                     "skin_max_displacement_mm": rep.get("skin_max_displacement_mm"),
-                     "solve_seconds": rep.get("seconds", {}).get("step_total")})
+                     "skin_max_displacement_mm": rep.get("skin_max_displacement_mm")})
     uv = None
     if "u" in fields and "v" in fields:
         uv = np.stack([fields["u"], fields["v"]], 1)
@@ -65,12 +65,11 @@ def rig(ctx, neutral: Ref, skins: dict, reports: dict, *, order: list, targets: 
         glb = core.glb_bytes(V0, F, shapes, normals=normals, uv=uv, name=name)
     except MeshError as e:
         raise InputError("rig", str(e)) from e
-    solve_s = [r["solve_seconds"] for r in rows if r["same_as"] is None and r["solve_seconds"]]
     info = {"file": "rig.glb", "n_vertices": int(len(V0)), "n_faces": int(len(F)),
             "n_targets": len(order), "n_solves": sum(r["same_as"] is None for r in rows),
             "normals": bool(normals), "uv": uv is not None,
             "frame": "target" if to_target is not None else "canonical, metres",
-            "glb_bytes": len(glb), "solve_seconds_total": round(float(sum(solve_s)), 3),
+            "glb_bytes": len(glb),
             "targets": rows}
     ctx.log(f"{len(order)} targets, {len(glb) / 1e6:.1f} MB")
     out = {"glb": ctx.store.put_bytes(glb, "file", ".glb"), "rig_json": ctx.store.put_json(info),

@@ -14,7 +14,8 @@ steps of their own (:mod:`tasks.previews.simulate`: ``simulate_preview``,
               in the model's rest frame: carried by the morph on a morphed model),
               ``J`` (volume ratio); ``dirichlet`` 1 includes the origin anchors.
 ``report``    JSON: activations per muscle, jaw angle, Newton iterations per load step,
-              relative residual and tolerance, iteration cap, inverted tets, timings;
+              relative residual and tolerance, iteration cap, inverted tets (the timings go to
+              the step's record and ``run.json``, not here);
               ``eye_contact_nodes`` (flesh nodes the eyeballs keep out) and
               ``lid_margins`` (per eye: margin points, closing / opening activation).
 
@@ -461,4 +462,6 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
             f"{disp_mm.max():.1f} mm, {rep['seconds']['total']:.1f} s")
     return {"skin": ctx.store.put_mesh(Vo, F, disp_mm=disp_mm),
             "tets": ctx.store.put_bytes(vtu_bytes(Xo, TT, pd, cd), "file", ".vtu"),
-            "report": ctx.store.put_json(rep)}
+            # the seconds go to the step's timings (run.json), not into the artifact: the
+            # report's bytes then depend only on the inputs
+            "report": ctx.store.put_json(ctx.untimed(rep))}
