@@ -157,7 +157,15 @@ def test_reference_profile_matches_the_neutral_head(head_data):
     h = heads.make_head(head_data, heads.NEUTRAL_SPEC)
     Vc = h.canonical()
     Fs = h.F[(h.F < h.n_skin).all(1)]
-    ref = core.reference_profile_from_head(Vc, Fs, np.asarray(h.landmarks["nose_tip"]))
+    # the reference's nose tip is the neutral head's pronasale: its most forward skin vertex
+    # on the symmetry plane (the template's nose-tip landmark is the HM08 vertex the rule
+    # finds most often over varied heads; on the flat HM08 tip it is a neighbour lying
+    # within 0.1 mm of the same depth)
+    mid = np.flatnonzero((np.abs(Vc[: h.n_skin, 2]) < 1e-6) & (Vc[: h.n_skin, 1] > h.landmarks["chin"][1])
+                         & (Vc[: h.n_skin, 1] < h.landmarks["nose_bridge"][1]))
+    tip = Vc[mid[np.argmax(Vc[mid, 0])]]
+    assert np.linalg.norm(tip - h.landmarks["nose_tip"]) < 0.004
+    ref = core.reference_profile_from_head(Vc, Fs, tip)
     assert np.allclose(ref["nose_tip"], core.REFERENCE_PROFILE["nose_tip"], atol=1e-6)
     assert np.abs(np.asarray(ref["profile"]) - core.REFERENCE_PROFILE["P"]).max() < 1e-5
 
