@@ -92,15 +92,23 @@ def voxel_surface(occ, xs, ys, zs):
     return V, inv.reshape(F.shape).astype(np.int64)
 
 
-def slit_head(gap: float = 4e-4, h: float = 0.008, n=(8, 8, 6)):
-    """A box "head" (about 64 x 64 x 48 mm) with a closed "mouth": a slit ``gap`` thick at
-    y = 0 from the front face (x max) to the middle. Returns ``(V, F)`` and the slit's
-    x range."""
+def slit_grid(gap: float, h: float, n):
+    """Grid lines ``(xs, ys, zs)`` of an ``n`` cell box of cell size ``h`` whose middle y row
+    is a slit ``gap`` thick at y = 0."""
     nx, ny, nz = n
     xs = np.linspace(-nx * h / 2, nx * h / 2, nx + 1)
     yl = np.linspace(-ny * h / 2, -gap / 2, ny // 2 + 1)
     ys = np.concatenate([yl, -yl[::-1]])
     zs = np.linspace(-nz * h / 2, nz * h / 2, nz + 1)
+    return xs, ys, zs
+
+
+def slit_head(gap: float = 4e-4, h: float = 0.008, n=(8, 8, 6)):
+    """A box "head" (about 64 x 64 x 48 mm) with a closed "mouth": a slit ``gap`` thick at
+    y = 0 from the front face (x max) to the middle. Returns ``(V, F)`` and the slit's
+    x range."""
+    nx, ny, nz = n
+    xs, ys, zs = slit_grid(gap, h, n)
     occ = np.ones((nx, len(ys) - 1, nz), bool)
     occ[nx // 2:, ny // 2, :] = False            # the slit cells (y in [-gap/2, gap/2])
     occ[nx // 2:, ny // 2, 0] = True             # closed at the sides (z ends): a pocket

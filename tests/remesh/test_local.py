@@ -136,13 +136,10 @@ def test_whole_is_the_default_and_an_unknown_strategy_fails(monkeypatch):
 def test_local_unbridges_a_slit_spanned_by_the_morphed_tets():
     # tets through the slit's cells too: flesh joins the two "lips" across the slit
     M = slit_model()
-    from tests.remesh.shapes import grid_tets
+    from tests.remesh.shapes import grid_tets, slit_grid
     h, n, gap = 0.008, (8, 8, 6), 1e-3
     nx, ny, nz = n
-    xs = np.linspace(-nx * h / 2, nx * h / 2, nx + 1)
-    yl = np.linspace(-ny * h / 2, -gap / 2, ny // 2 + 1)
-    ys = np.concatenate([yl, -yl[::-1]])
-    zs = np.linspace(-nz * h / 2, nz * h / 2, nz + 1)
+    xs, ys, zs = slit_grid(gap, h, n)
     occ = np.ones((nx, len(ys) - 1, nz), bool)
     occ[2:nx - 3, ny // 2 + 2:ny // 2 + 4, 2:nz - 2] = False
     occ[3:nx - 2, ny // 2 - 3:ny // 2 - 1, 2:nz - 2] = False
