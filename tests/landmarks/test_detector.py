@@ -87,9 +87,47 @@ def test_reconcile_keeps_agreeing_rules_and_replaces_one_on_another_feature():
     assert out["mouth_corner_right"].confidence == detector.DETECTOR_CONFIDENCE
     assert "face detector" in out["mouth_corner_right"].rule
     for k in set(MEDIAPIPE_INDEX) - {"mouth_corner_right", "lower_lip"}:
-        assert agr[k]["agrees"] and agr[k]["source"] == "rule", k
-        assert out[k] is rules[k]
+        assert agr[k]["agrees"], k
+        if detector.detector_weight(k) > 0:  # fused with the calibrated point (next test)
+            assert agr[k]["source"] == "fused", k
+        else:
+            assert agr[k]["source"] == "rule" and out[k] is rules[k], k
     assert out["head_top"] is rules["head_top"] and "head_top" not in agr
+
+
+def test_an_agreeing_corner_is_fused_with_the_calibrated_detector_point(monkeypatch):
+    V, F = _sphere()
+    # the detector's inner eye corners 3 mm outward of the template's (its convention),
+    # fused at weight 0.25; the alar corners are not in the table: the rule's point stays
+    monkeypatch.setattr(detector, "DETECTOR_OFFSET_MM", {"eye_inner_left": (0.0, 0.0, -3.0)})
+    monkeypatch.setattr(detector, "DETECTOR_WEIGHT", {"eye_inner_left": 0.25})
+    det = detector.detector_points(_points(), V, F)
+    for k, sgn in (("eye_inner_left", -1.0), ("eye_inner_right", 1.0)):
+        d = det[k]
+        want = d.position - np.array([0.0, 0.0, sgn * 0.003])  # right: the mirror image
+        assert np.linalg.norm(d.calibrated - want) < 5e-4  # less the offset, on the sphere
+        assert abs(np.linalg.norm(d.calibrated) - 0.1) < 5e-4
+    assert det["alar_left"].calibrated is None
+    rules = _rules({"eye_inner_left": [0, 0.004, 0], "eye_inner_right": [0, 0.004, 0]})
+    out, agr = detector.reconcile(rules, det, face_evidence=0.9, mesh=(V, F))
+    for k in ("eye_inner_left", "eye_inner_right"):
+        assert agr[k]["source"] == "fused" and agr[k]["detector_weight"] == 0.25
+        # the distance is the detector's own point's, not the calibrated one's
+        assert agr[k]["distance_mm"] == pytest.approx(
+            1000 * np.linalg.norm(rules[k].position - det[k].position), abs=0.01)
+        mean = 0.75 * rules[k].position + 0.25 * det[k].calibrated
+        assert np.linalg.norm(out[k].position - _on_sphere(mean)) < 5e-4  # its closest point
+        assert abs(np.linalg.norm(out[k].position) - 0.1) < 5e-4  # on the surface
+        assert out[k].confidence == rules[k].confidence and "fused" in out[k].rule
+    assert out["alar_left"] is rules["alar_left"] and agr["alar_left"]["source"] == "rule"
+    # unsure (no clear face): nothing fused
+    out, agr = detector.reconcile(rules, det, face_evidence=detector.FACE_MIN - 0.01, mesh=(V, F))
+    assert agr["eye_inner_left"]["source"] == "rule" and out["eye_inner_left"] is rules["eye_inner_left"]
+    # a replaced corner takes the calibrated point
+    far = _rules({"eye_inner_left": [0, 0.02, 0]})
+    out, agr = detector.reconcile(far, det, face_evidence=0.9, mesh=(V, F))
+    assert agr["eye_inner_left"]["source"] == "detector"
+    assert np.allclose(out["eye_inner_left"].position, det["eye_inner_left"].calibrated)
 
 
 def test_reconcile_replaces_nothing_when_unsure():

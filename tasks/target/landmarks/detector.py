@@ -34,7 +34,19 @@ Rules
    (nose, lips, chin) are read off the profile curve, where the rules are surer than the
    detector (its lip points lie on the mouth slit, its chin point is a fixed place of its
    face model, not the profile's chin): they are checked, never replaced.
-4. **Confidence.** An agreeing landmark keeps its rule's confidence; a replaced one gets
+4. **Fusion.** The detector's point and the template's landmark follow different
+   conventions (Face Mesh's corner of an eye is not the template's vertex), but on heads
+   whose truth is known the difference is mostly one fixed offset in the canonical
+   frame, and what is left scatters independently of the rule's error. So the detector's
+   point less its calibrated offset (``calibrated``; the table and how it was measured:
+   :mod:`.detector_calibration`) is an estimate of its own, and an agreeing landmark of
+   :data:`~.detector_calibration.DETECTOR_WEIGHT` (eye and alar corners) is the weighted
+   mean of the two (inverse-variance weights), put on the surface. A replaced landmark
+   takes the calibrated point. The mouth corners stay the rule's: the labelled corners
+   of real scans lie lateral of the slit end where the template's lie at it, and pulling
+   them to the template's convention moved them away from the scans'. The checks of
+   rules 2-3 and every ``distance_mm`` use the detector's own point.
+5. **Confidence.** An agreeing landmark keeps its rule's confidence; a replaced one gets
    :data:`DETECTOR_CONFIDENCE`; one that disagrees and is kept gets at most
    :data:`DISAGREE_CONFIDENCE` (below 0.3, the project's "check this one" level).
 """
@@ -48,9 +60,11 @@ import numpy as np
 
 from anatomorph.tasks.faceprior.core import AGREE_MM, MEDIAPIPE_INDEX
 from anatomorph.tasks.geometry import closest_on_mesh
+from anatomorph.tasks.target.landmarks.detector_calibration import DETECTOR_OFFSET_MM, DETECTOR_WEIGHT
 
 __all__ = ["PAIRS", "FACE_MIN", "MAX_REPLACED", "MAX_DEPTH_MM", "DetectorPoint", "detector_points",
-           "front_depth_mm", "reconcile", "NOSE_SEEDS", "detect_with_detector"]
+           "front_depth_mm", "reconcile", "NOSE_SEEDS", "detect_with_detector", "detector_offset",
+           "detector_weight"]
 
 #: mirror partner of each paired landmark (the subject's left/right)
 PAIRS = {}
@@ -91,11 +105,31 @@ class DetectorPoint:
     depth_mm : float
         How far it lies behind the first surface met by a ray from in front of the face
         (+X) through it, template-scale mm (0 on that surface).
+    calibrated : (3,) float64 or None
+        The mirror-averaged point less its calibrated offset
+        (:data:`~.detector_calibration.DETECTOR_OFFSET_MM`), on the surface; None for a
+        landmark without one.
     """
 
     position: np.ndarray
     asymmetry_mm: float
     depth_mm: float = 0.0
+    calibrated: np.ndarray | None = None
+
+
+def detector_offset(name: str) -> np.ndarray | None:
+    """The calibrated offset of ``name`` (canonical m, template scale), or None: the
+    table's left-side value, mirrored for a right-side landmark."""
+    off = DETECTOR_OFFSET_MM.get(name.replace("_right", "_left"))
+    if off is None:
+        return None
+    o = np.asarray(off, np.float64) / 1000.0
+    return o * _MIRROR if name.endswith("_right") else o
+
+
+def detector_weight(name: str) -> float:
+    """The calibrated point's weight in the fused ``name`` (0: not fused)."""
+    return float(DETECTOR_WEIGHT.get(name.replace("_right", "_left"), 0.0))
 
 
 def detector_points(points_canonical: np.ndarray, V: np.ndarray, F: np.ndarray) -> dict:
@@ -115,11 +149,15 @@ def detector_points(points_canonical: np.ndarray, V: np.ndarray, F: np.ndarray) 
     out = {k: DetectorPoint(np.full(3, np.nan), math.inf) for k in raw}
     if want:
         names = list(want)
-        _, _, C, _ = closest_on_mesh(V, F, np.array([want[k] for k in names]))
+        cal = [k for k in names if detector_offset(k) is not None]
+        Q = np.array([want[k] for k in names] + [want[k] - detector_offset(k) for k in cal])
+        _, _, C, _ = closest_on_mesh(V, F, Q)
+        C = np.asarray(C, np.float64)
+        Cc = dict(zip(cal, C[len(names):]))
         samples = _depth_samples(V, F)
-        for k, c in zip(names, C):
-            c = np.asarray(c, np.float64)
-            out[k] = DetectorPoint(c, asym[k], front_depth_mm(V, F, c, samples=samples))
+        for k, c in zip(names, C[:len(names)]):
+            out[k] = DetectorPoint(c, asym[k], front_depth_mm(V, F, c, samples=samples),
+                                   Cc.get(k))
     return out
 
 
@@ -147,8 +185,10 @@ def front_depth_mm(V: np.ndarray, F: np.ndarray, p: np.ndarray, *, samples=None)
 DEPTH_RADIUS = 0.005
 
 
-def reconcile(rule: dict, detector: dict, face_evidence: float, *, agree_mm: dict = AGREE_MM):
-    """The rules' landmarks with the detector's where they disagree (module rules 2-4).
+def reconcile(rule: dict, detector: dict, face_evidence: float, *, agree_mm: dict = AGREE_MM,
+              mesh=None):
+    """The rules' landmarks with the detector's where they disagree, fused with its
+    calibrated points where they agree (module rules 2-5).
 
     Parameters
     ----------
@@ -158,6 +198,9 @@ def reconcile(rule: dict, detector: dict, face_evidence: float, *, agree_mm: dic
         :func:`detector_points`.
     face_evidence : float
         The face prior's score of the frame.
+    mesh : (V, F), optional
+        The head (canonical frame): fused landmarks go to the closest point on it (else
+        they stay at the weighted mean, a fraction of a mm inside a convex surface).
 
     Returns
     -------
@@ -166,7 +209,7 @@ def reconcile(rule: dict, detector: dict, face_evidence: float, *, agree_mm: dic
     agreement : dict
         Name -> ``{"distance_mm", "agrees", "source", "asymmetry_mm"}`` for the landmarks
         the detector has (``distance_mm`` None where its point is off the mesh; ``source``
-        "rule" or "detector").
+        "rule", "detector" or "fused", with ``detector_weight`` for a fused one).
     """
     dist = {}
     for k, d in detector.items():
@@ -176,27 +219,47 @@ def reconcile(rule: dict, detector: dict, face_evidence: float, *, agree_mm: dic
     may_replace = face_evidence >= FACE_MIN and len(bad) <= MAX_REPLACED * max(len(dist), 1)
     out = dict(rule)
     agreement = {}
+    fused = {}
     for k, d in detector.items():
         if k not in rule:
             continue
         x = dist.get(k)
         agrees = x is not None and x <= agree_mm[k]
+        sure = (x is not None and face_evidence >= FACE_MIN and d.asymmetry_mm <= agree_mm[k]
+                and d.depth_mm <= MAX_DEPTH_MM)
+        cal = d.calibrated if d.calibrated is not None else d.position
         source = "rule"
-        if not agrees:
-            lm = rule[k]
-            if (x is not None and may_replace and k in PAIRS and d.asymmetry_mm <= agree_mm[k]
-                    and d.depth_mm <= MAX_DEPTH_MM):
+        lm = rule[k]
+        if agrees:
+            w = detector_weight(k)
+            if sure and w > 0.0 and d.calibrated is not None:
+                fused[k] = (1.0 - w) * np.asarray(lm.position, np.float64) + w * d.calibrated
                 out[k] = dataclasses.replace(
-                    lm, position=d.position.copy(), vertex=-1, confidence=DETECTOR_CONFIDENCE,
-                    rule=f"face detector (Face Mesh point {MEDIAPIPE_INDEX[k]}, mirror-averaged): "
-                         f"the rule's point was {x:.1f} mm away ({lm.rule})")
-                source = "detector"
-            else:
-                out[k] = dataclasses.replace(lm, confidence=min(lm.confidence, DISAGREE_CONFIDENCE))
+                    lm, position=fused[k], vertex=-1,
+                    rule=f"{lm.rule}; fused with the face detector's calibrated point "
+                         f"(Face Mesh point {MEDIAPIPE_INDEX[k]}, weight {w:.2f})")
+                source = "fused"
+        elif sure and may_replace and k in PAIRS:
+            out[k] = dataclasses.replace(
+                lm, position=np.asarray(cal, np.float64).copy(), vertex=-1,
+                confidence=DETECTOR_CONFIDENCE,
+                rule=f"face detector (Face Mesh point {MEDIAPIPE_INDEX[k]}, mirror-averaged"
+                     f"{', calibrated' if d.calibrated is not None else ''}): "
+                     f"the rule's point was {x:.1f} mm away ({lm.rule})")
+            source = "detector"
+        else:
+            out[k] = dataclasses.replace(lm, confidence=min(lm.confidence, DISAGREE_CONFIDENCE))
         agreement[k] = {"distance_mm": None if x is None else round(x, 2), "agrees": bool(agrees),
                         "source": source,
                         "asymmetry_mm": None if not math.isfinite(d.asymmetry_mm) else round(d.asymmetry_mm, 2),
                         "depth_mm": round(d.depth_mm, 2)}
+        if source == "fused":
+            agreement[k]["detector_weight"] = detector_weight(k)
+    if fused and mesh is not None:
+        names = list(fused)
+        _, _, C, _ = closest_on_mesh(mesh[0], mesh[1], np.array([fused[k] for k in names]))
+        for k, c in zip(names, np.asarray(C, np.float64)):
+            out[k] = dataclasses.replace(out[k], position=c)
     return {k: out[k] for k in rule}, agreement
 
 
@@ -218,5 +281,5 @@ def detect_with_detector(V: np.ndarray, F: np.ndarray, points_canonical: np.ndar
     det = detector_points(points_canonical, V, F)
     seeds = {k: det[k].position for k in NOSE_SEEDS} if face_evidence >= FACE_MIN else None
     rule = detect_landmarks(V, F, seeds=seeds, **rules)
-    lm, agreement = reconcile(rule, det, face_evidence)
+    lm, agreement = reconcile(rule, det, face_evidence, mesh=(V, F))
     return lm, rule, agreement
