@@ -5,10 +5,12 @@ The detector (MediaPipe Face Mesh) and the template name a landmark by different
 conventions: Face Mesh point 133 is the inner eye corner of its own face model, the
 template's inner eye corner is an HM08 vertex. On heads whose truth is known, the
 difference between the two is mostly a fixed offset in the canonical frame (the same on
-every head) plus scatter. For each landmark the detector's point is fused with
-(:func:`tasks.target.landmarks.detector.reconcile`), this script measures on generated HM08 heads
-(random shape, pose and units, half of them remeshed; seeds the landmark bench
-``bench/landmarks.py`` does not use, so that bench stays a held-out check):
+every head) plus scatter. The landmarks step fuses the two only where the mesh around the rule's corner is coarse
+(:func:`tasks.target.landmarks.detector.reconcile`: the local edge length over
+``--min-edge``), so for each fused landmark this script measures, on the corners of
+generated HM08 heads where the mesh is that coarse (random shape, pose and units, half of
+them remeshed; seeds the landmark bench ``bench/landmarks.py`` does not use, so that bench
+stays a held-out check):
 
 * the **offset**: the median over heads of the mirror-averaged detector point minus the
   truth (the subject's left side; a right-side point is its mirror image), template mm;
@@ -18,7 +20,7 @@ every head) plus scatter. For each landmark the detector's point is fused with
   the heads where the two agree (within ``AGREE_MM``): only those are fused (a rule point
   that disagrees is replaced or flagged instead).
 
-Run: ``nice -n 10 .venv/bin/python bench/detector_calibration.py [--seeds 5000:5030] [--write]``;
+Run: ``nice -n 10 .venv/bin/python bench/detector_calibration.py [--seeds 5000:5040] [--write]``;
 ``--write`` rewrites ``tasks/target/landmarks/detector_calibration.py`` with the figures
 (review the diff; ``bench/landmarks.py`` then shows the effect on held-out heads).
 """
@@ -48,8 +50,9 @@ the subject's left side; a right-side landmark uses its mirror image (Z negated)
 calibrated detector point is the detector's point less this offset.
 
 ``DETECTOR_WEIGHT``: the calibrated detector point's weight in the landmark fused from it
-and the rule's point (inverse-variance over the calibration heads). Only the landmarks
-listed are fused; the others keep the rule's point (see
+and the rule's point (inverse-variance over the calibration corners). Only the landmarks
+listed are fused, and only where the median edge length around the rule's corner exceeds
+``FUSE_MIN_EDGE_MM`` (template-scale mm); elsewhere the rule's point stays (see
 :func:`tasks.target.landmarks.detector.reconcile`).
 """
 
@@ -60,16 +63,18 @@ def _left(k: str) -> str:
     return k.replace("_right", "_left")
 
 
-def measure(seeds, names):
+def measure(seeds, names, min_edge):
     """Per left-side name: (offset (3,), rms_rule, rms_det, n, n_agree) over the heads of
-    ``seeds`` (offset over all of them, the RMS over those where rule and detector agree)."""
+    ``seeds``, over the corners where the mesh is coarser than ``min_edge`` (template mm):
+    the offset over all of those, the RMS over those where rule and detector agree."""
     from anatomorph.tasks.faceprior.core import face_prior
     from anatomorph.tasks.faceprior.models import load_models
     from anatomorph.tasks.heads.core import load_head_data, make_head, random_spec
     from anatomorph.tasks.sources.core import acquire
     from anatomorph.tasks.target.clean.core import clean_mesh
     from anatomorph.tasks.faceprior.core import AGREE_MM
-    from anatomorph.tasks.target.landmarks.detector import FACE_MIN, NOSE_SEEDS, detector_points
+    from anatomorph.tasks.target.landmarks.detector import (
+        FACE_MIN, NOSE_SEEDS, detector_points, local_edge_mm)
     from anatomorph.tasks.target.landmarks.core import detect_landmarks
     from _common import sources_dir
 
@@ -97,6 +102,8 @@ def measure(seeds, names):
             m = _MIRROR if k.endswith("_right") else 1.0
             if k not in gt or not np.isfinite(det[k].position).all():
                 continue
+            if local_edge_mm(c.V, c.F, rule[k].position)[0] <= min_edge:
+                continue
             det_err[_left(k)].append(1000.0 * (det[k].position - gt[k]) * m)
             rule_err[_left(k)].append(1000.0 * (rule[k].position - gt[k]) * m)
             agree[_left(k)].append(1000.0 * np.linalg.norm(rule[k].position - det[k].position)
@@ -115,21 +122,25 @@ def main(argv=None) -> int:
     from harness import Result
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", default="5000:5030", help="first:stop of the HM08 head seeds")
+    ap.add_argument("--seeds", default="5000:5040", help="first:stop of the HM08 head seeds")
     ap.add_argument("--names", default="eye_inner_left,eye_outer_left,alar_left",
                     help="left-side landmarks to calibrate (fused in the landmarks step)")
+    ap.add_argument("--min-edge", type=float, default=3.0,
+                    help="fuse only where the local edge length exceeds this (template mm): "
+                    "above the resolution of real face scans")
     ap.add_argument("--write", action="store_true", help="rewrite the calibration module")
     a = ap.parse_args(argv)
     res = Result("detector_calibration").tee()
     lo, hi = (int(x) for x in a.seeds.split(":"))
     names = a.names.split(",")
-    got = measure(range(lo, hi), names)
+    got = measure(range(lo, hi), names, a.min_edge)
+    print(f"corners where the mesh is coarser than {a.min_edge:g} mm")
     print(f"\n{'landmark':18s} {'n':>3s} {'agree':>5s} {'offset x y z (mm)':>22s} {'rms rule':>9s} "
           f"{'rms det':>8s} {'w det':>6s}")
     offsets, weights = {}, {}
     for k, (off, er, ed, n, na) in got.items():
         w = er ** 2 / (er ** 2 + ed ** 2)
-        offsets[k] = [round(float(x), 1) for x in off]
+        offsets[k] = [round(float(x), 1) + 0.0 for x in off]  # + 0.0: no "-0.0"
         weights[k] = round(float(w), 2)
         print(f"{k:18s} {n:3d} {na:5d} {' '.join(f'{x:6.1f}' for x in off):>22s} {er:9.2f} {ed:8.2f} "
               f"{w:6.2f}")
@@ -139,7 +150,8 @@ def main(argv=None) -> int:
         body = HEADER + "DETECTOR_OFFSET_MM = {\n" + "".join(
             f"    {k!r}: ({', '.join(repr(x) for x in v)}),\n" for k, v in offsets.items()) + "}\n\n"
         body += "DETECTOR_WEIGHT = {\n" + "".join(
-            f"    {k!r}: {v!r},\n" for k, v in weights.items()) + "}\n"
+            f"    {k!r}: {v!r},\n" for k, v in weights.items()) + "}\n\n"
+        body += f"FUSE_MIN_EDGE_MM = {a.min_edge!r}\n"
         MODULE.write_text(body)
         print(f"\nwrote {MODULE.relative_to(ROOT)}")
     return res.publish()

@@ -14,8 +14,8 @@ from anatomorph.tasks.target.landmarks import detector, profile
 from anatomorph.tasks.target.landmarks.core import Landmark
 
 
-def _sphere():
-    m = trimesh.creation.icosphere(subdivisions=4, radius=0.1)
+def _sphere(subdivisions=4):
+    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=0.1)
     return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
 
 
@@ -87,16 +87,23 @@ def test_reconcile_keeps_agreeing_rules_and_replaces_one_on_another_feature():
     assert out["mouth_corner_right"].confidence == detector.DETECTOR_CONFIDENCE
     assert "face detector" in out["mouth_corner_right"].rule
     for k in set(MEDIAPIPE_INDEX) - {"mouth_corner_right", "lower_lip"}:
-        assert agr[k]["agrees"], k
-        if detector.detector_weight(k) > 0:  # fused with the calibrated point (next test)
-            assert agr[k]["source"] == "fused", k
-        else:
-            assert agr[k]["source"] == "rule" and out[k] is rules[k], k
+        # (no mesh given: nothing fused; see the next tests)
+        assert agr[k]["agrees"] and agr[k]["source"] == "rule", k
+        assert out[k] is rules[k]
     assert out["head_top"] is rules["head_top"] and "head_top" not in agr
+
+
+def test_local_edge_length_is_the_meshs():
+    for sub in (3, 5):
+        V, F = _sphere(sub)
+        E = np.linalg.norm(V[F[:, [1, 2, 0]]] - V[F], axis=2).mean()
+        h = detector.local_edge_mm(V, F, np.array([[0.1, 0.0, 0.0], [0.0, -0.1, 0.0]]))
+        assert h == pytest.approx(1000 * E, rel=0.15)
 
 
 def test_an_agreeing_corner_is_fused_with_the_calibrated_detector_point(monkeypatch):
     V, F = _sphere()
+    assert detector.local_edge_mm(V, F, [0.1, 0, 0])[0] > detector.FUSE_MIN_EDGE_MM  # coarse
     # the detector's inner eye corners 3 mm outward of the template's (its convention),
     # fused at weight 0.25; the alar corners are not in the table: the rule's point stays
     monkeypatch.setattr(detector, "DETECTOR_OFFSET_MM", {"eye_inner_left": (0.0, 0.0, -3.0)})
@@ -128,6 +135,16 @@ def test_an_agreeing_corner_is_fused_with_the_calibrated_detector_point(monkeypa
     out, agr = detector.reconcile(far, det, face_evidence=0.9, mesh=(V, F))
     assert agr["eye_inner_left"]["source"] == "detector"
     assert np.allclose(out["eye_inner_left"].position, det["eye_inner_left"].calibrated)
+    # a fine mesh (edges under FUSE_MIN_EDGE_MM): the rule's point stays, a replaced
+    # corner takes the detector's own point
+    Vf, Ff = _sphere(6)
+    assert detector.local_edge_mm(Vf, Ff, [0.1, 0, 0])[0] < detector.FUSE_MIN_EDGE_MM
+    detf = detector.detector_points(_points(), Vf, Ff)
+    out, agr = detector.reconcile(rules, detf, face_evidence=0.9, mesh=(Vf, Ff))
+    assert agr["eye_inner_left"]["source"] == "rule" and out["eye_inner_left"] is rules["eye_inner_left"]
+    out, agr = detector.reconcile(far, detf, face_evidence=0.9, mesh=(Vf, Ff))
+    assert agr["eye_inner_left"]["source"] == "detector"
+    assert np.allclose(out["eye_inner_left"].position, detf["eye_inner_left"].position)
 
 
 def test_reconcile_replaces_nothing_when_unsure():

@@ -34,18 +34,23 @@ Rules
    (nose, lips, chin) are read off the profile curve, where the rules are surer than the
    detector (its lip points lie on the mouth slit, its chin point is a fixed place of its
    face model, not the profile's chin): they are checked, never replaced.
-4. **Fusion.** The detector's point and the template's landmark follow different
-   conventions (Face Mesh's corner of an eye is not the template's vertex), but on heads
-   whose truth is known the difference is mostly one fixed offset in the canonical
-   frame, and what is left scatters independently of the rule's error. So the detector's
-   point less its calibrated offset (``calibrated``; the table and how it was measured:
-   :mod:`.detector_calibration`) is an estimate of its own, and an agreeing landmark of
-   :data:`~.detector_calibration.DETECTOR_WEIGHT` (eye and alar corners) is the weighted
-   mean of the two (inverse-variance weights), put on the surface. A replaced landmark
-   takes the calibrated point. The mouth corners stay the rule's: the labelled corners
-   of real scans lie lateral of the slit end where the template's lie at it, and pulling
-   them to the template's convention moved them away from the scans'. The checks of
-   rules 2-3 and every ``distance_mm`` use the detector's own point.
+4. **Fusion on coarse meshes.** A corner rule picks a vertex of a curvature loop, so it
+   cannot be more precise than the triangles around the corner; the detector works on a
+   render and does not depend on them. The detector's point and the template's landmark
+   follow different conventions (Face Mesh's corner of an eye is not the template's
+   vertex), but the difference is mostly one fixed offset in the canonical frame. So
+   where the mesh around a rule's eye or alar corner is coarse (median edge length over
+   :data:`~.detector_calibration.FUSE_MIN_EDGE_MM`, template scale, within
+   :data:`EDGE_RADIUS`), an agreeing corner of
+   :data:`~.detector_calibration.DETECTOR_WEIGHT` is the weighted mean of the rule's point
+   and the detector's point less its calibrated offset (``calibrated``), with
+   inverse-variance weights, put on the surface. The table and how it was measured, on
+   generated coarse heads, are in :mod:`.detector_calibration`. On finer meshes the rule's
+   point stays. There, on real scans, the offset measured on generated heads moved the
+   corners away from the scans' labels. The mouth corners always stay the rule's: the
+   labelled corners of real scans lie lateral of the slit end, where the template's lie
+   at it. A corner replaced on a coarse mesh takes the calibrated point. The checks of rules 2-3 and
+   every ``distance_mm`` use the detector's own point.
 5. **Confidence.** An agreeing landmark keeps its rule's confidence; a replaced one gets
    :data:`DETECTOR_CONFIDENCE`; one that disagrees and is kept gets at most
    :data:`DISAGREE_CONFIDENCE` (below 0.3, the project's "check this one" level).
@@ -60,11 +65,12 @@ import numpy as np
 
 from anatomorph.tasks.faceprior.core import AGREE_MM, MEDIAPIPE_INDEX
 from anatomorph.tasks.geometry import closest_on_mesh
-from anatomorph.tasks.target.landmarks.detector_calibration import DETECTOR_OFFSET_MM, DETECTOR_WEIGHT
+from anatomorph.tasks.target.landmarks.detector_calibration import (
+    DETECTOR_OFFSET_MM, DETECTOR_WEIGHT, FUSE_MIN_EDGE_MM)
 
 __all__ = ["PAIRS", "FACE_MIN", "MAX_REPLACED", "MAX_DEPTH_MM", "DetectorPoint", "detector_points",
            "front_depth_mm", "reconcile", "NOSE_SEEDS", "detect_with_detector", "detector_offset",
-           "detector_weight"]
+           "detector_weight", "local_edge_mm", "EDGE_RADIUS"]
 
 #: mirror partner of each paired landmark (the subject's left/right)
 PAIRS = {}
@@ -130,6 +136,28 @@ def detector_offset(name: str) -> np.ndarray | None:
 def detector_weight(name: str) -> float:
     """The calibrated point's weight in the fused ``name`` (0: not fused)."""
     return float(DETECTOR_WEIGHT.get(name.replace("_right", "_left"), 0.0))
+
+
+#: the neighbourhood of :func:`local_edge_mm` (canonical m): about an eye corner's fold
+EDGE_RADIUS = 0.006
+
+
+def local_edge_mm(V: np.ndarray, F: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """``(k,)`` median of the mean edge length (template-scale mm) of the triangles whose
+    centroid lies within :data:`EDGE_RADIUS` of each point ``P`` (canonical frame); that
+    of the nearest triangle where none does."""
+    from scipy.spatial import cKDTree
+
+    V = np.asarray(V, np.float64)
+    F = np.asarray(F, np.int64)
+    X = V[F]
+    E = np.linalg.norm(X[:, [1, 2, 0]] - X, axis=2).mean(axis=1)
+    tree = cKDTree(X.mean(axis=1))
+    P = np.atleast_2d(np.asarray(P, np.float64))
+    out = np.empty(len(P))
+    for i, (p, idx) in enumerate(zip(P, tree.query_ball_point(P, EDGE_RADIUS))):
+        out[i] = np.median(E[idx]) if idx else E[tree.query(p)[1]]
+    return out * 1000.0
 
 
 def detector_points(points_canonical: np.ndarray, V: np.ndarray, F: np.ndarray) -> dict:
@@ -199,8 +227,9 @@ def reconcile(rule: dict, detector: dict, face_evidence: float, *, agree_mm: dic
     face_evidence : float
         The face prior's score of the frame.
     mesh : (V, F), optional
-        The head (canonical frame): fused landmarks go to the closest point on it (else
-        they stay at the weighted mean, a fraction of a mm inside a convex surface).
+        The head (canonical frame), which fusion needs: the edge length around a corner
+        decides whether it is fused, and a fused corner goes to the closest point on it.
+        Without it nothing is fused.
 
     Returns
     -------
@@ -220,6 +249,12 @@ def reconcile(rule: dict, detector: dict, face_evidence: float, *, agree_mm: dic
     out = dict(rule)
     agreement = {}
     fused = {}
+    coarse = {}
+    if mesh is not None:
+        cand = [k for k in detector if k in rule and detector_weight(k) > 0.0]
+        if cand:
+            h = local_edge_mm(mesh[0], mesh[1], np.array([rule[k].position for k in cand]))
+            coarse = {k: float(x) for k, x in zip(cand, h)}
     for k, d in detector.items():
         if k not in rule:
             continue
@@ -227,24 +262,27 @@ def reconcile(rule: dict, detector: dict, face_evidence: float, *, agree_mm: dic
         agrees = x is not None and x <= agree_mm[k]
         sure = (x is not None and face_evidence >= FACE_MIN and d.asymmetry_mm <= agree_mm[k]
                 and d.depth_mm <= MAX_DEPTH_MM)
-        cal = d.calibrated if d.calibrated is not None else d.position
+        # the detector's convention is corrected only where the mesh is coarse (rule 4)
+        cal = (d.calibrated if d.calibrated is not None and coarse.get(k, 0.0) > FUSE_MIN_EDGE_MM
+               else d.position)
         source = "rule"
         lm = rule[k]
         if agrees:
             w = detector_weight(k)
-            if sure and w > 0.0 and d.calibrated is not None:
+            if sure and w > 0.0 and d.calibrated is not None and coarse.get(k, 0.0) > FUSE_MIN_EDGE_MM:
                 fused[k] = (1.0 - w) * np.asarray(lm.position, np.float64) + w * d.calibrated
                 out[k] = dataclasses.replace(
                     lm, position=fused[k], vertex=-1,
                     rule=f"{lm.rule}; fused with the face detector's calibrated point "
-                         f"(Face Mesh point {MEDIAPIPE_INDEX[k]}, weight {w:.2f})")
+                         f"(Face Mesh point {MEDIAPIPE_INDEX[k]}, weight {w:.2f}: edges of "
+                         f"{coarse[k]:.1f} mm around it)")
                 source = "fused"
         elif sure and may_replace and k in PAIRS:
             out[k] = dataclasses.replace(
                 lm, position=np.asarray(cal, np.float64).copy(), vertex=-1,
                 confidence=DETECTOR_CONFIDENCE,
                 rule=f"face detector (Face Mesh point {MEDIAPIPE_INDEX[k]}, mirror-averaged"
-                     f"{', calibrated' if d.calibrated is not None else ''}): "
+                     f"{', calibrated' if cal is not d.position else ''}): "
                      f"the rule's point was {x:.1f} mm away ({lm.rule})")
             source = "detector"
         else:
@@ -255,6 +293,7 @@ def reconcile(rule: dict, detector: dict, face_evidence: float, *, agree_mm: dic
                         "depth_mm": round(d.depth_mm, 2)}
         if source == "fused":
             agreement[k]["detector_weight"] = detector_weight(k)
+            agreement[k]["edge_mm"] = round(coarse[k], 2)
     if fused and mesh is not None:
         names = list(fused)
         _, _, C, _ = closest_on_mesh(mesh[0], mesh[1], np.array([fused[k] for k in names]))

@@ -7,19 +7,22 @@ the subject's left side; a right-side landmark uses its mirror image (Z negated)
 calibrated detector point is the detector's point less this offset.
 
 ``DETECTOR_WEIGHT``: the calibrated detector point's weight in the landmark fused from it
-and the rule's point (inverse-variance over the calibration heads). Only the landmarks
-listed are fused; the others keep the rule's point (see
+and the rule's point (inverse-variance over the calibration corners). Only the landmarks
+listed are fused, and only where the median edge length around the rule's corner exceeds
+``FUSE_MIN_EDGE_MM`` (template-scale mm); elsewhere the rule's point stays (see
 :func:`tasks.target.landmarks.detector.reconcile`).
 """
 
 DETECTOR_OFFSET_MM = {
-    'eye_inner_left': (2.1, 0.8, 2.6),
-    'eye_outer_left': (-0.2, 1.4, -0.2),
-    'alar_left': (-2.0, 3.4, -2.7),
+    'eye_inner_left': (2.3, 1.4, 2.5),
+    'eye_outer_left': (0.0, 2.0, -1.2),
+    'alar_left': (-1.8, 4.0, -2.7),
 }
 
 DETECTOR_WEIGHT = {
-    'eye_inner_left': 0.89,
-    'eye_outer_left': 0.62,
-    'alar_left': 0.67,
+    'eye_inner_left': 0.91,
+    'eye_outer_left': 0.66,
+    'alar_left': 0.71,
 }
+
+FUSE_MIN_EDGE_MM = 3.0
