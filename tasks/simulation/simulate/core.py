@@ -167,7 +167,7 @@ def _psd_project(H):
     if (w >= 0).all():
         return H
     w = np.maximum(w, 0.0)
-    return np.einsum("tij,tj,tkj->tik", Q, w, Q)
+    return np.matmul(Q * w[:, None, :], Q.transpose(0, 2, 1))
 
 
 def energy_grad_hess(X, TT, G, vol, mu, lam, fib=None, fib_w=None, fib_target=None,
@@ -195,10 +195,12 @@ def energy_grad_hess(X, TT, G, vol, mu, lam, fib=None, fib_w=None, fib_target=No
     J = np.linalg.det(F)
     if (J <= 0).any():
         return np.inf, None, None, J
-    cof = np.stack([np.cross(F[:, :, 1], F[:, :, 2]), np.cross(F[:, :, 2], F[:, :, 0]),
-                    np.cross(F[:, :, 0], F[:, :, 1])], axis=2)  # dJ/dF
     Ic = np.einsum("tij,tij->t", F, F)
     psi = 0.5 * mu * (Ic - 3) - mu * (J - 1) + 0.5 * lam * (J - 1) ** 2
+    if not need_grad:  # the line search's evaluations: the energy alone, the same sums
+        return _energy_only(psi, F, J, vol, fib, fib_w, fib_target, k_f, barrier), None, None, J
+    cof = np.stack([np.cross(F[:, :, 1], F[:, :, 2]), np.cross(F[:, :, 2], F[:, :, 0]),
+                    np.cross(F[:, :, 0], F[:, :, 1])], axis=2)  # dJ/dF
     P = mu * F + ((lam * (J - 1) - mu))[:, None, None] * cof
     if need_hess:
         HJ = (F.reshape(-1, 9) @ _HJ_MAP).reshape(-1, 9, 9)
@@ -244,12 +246,11 @@ def energy_grad_hess(X, TT, G, vol, mu, lam, fib=None, fib_w=None, fib_target=No
     if need_hess and project:  # definite per element: clamp the eigenvalues of the 9x9 sum
         H = _psd_project(H.reshape(-1, 9, 9)).reshape(-1, 3, 3, 3, 3)
     E = float((vol * psi).sum())
-    if not need_grad:
-        return E, None, None, J
-    # forces: dE/dx_a = vol P grad N_a
-    ge = vol[:, None, None] * np.einsum("tij,taj->tai", P, G)
-    g = np.zeros_like(X)
-    np.add.at(g, TT.ravel(), ge.reshape(-1, 3))
+    # forces: dE/dx_a = vol P grad N_a, summed per node (bincount adds in input order,
+    # as np.add.at does, at a tenth of its cost)
+    ge = (vol[:, None, None] * np.einsum("tij,taj->tai", P, G)).reshape(-1, 3)
+    idx = TT.ravel()
+    g = np.stack([np.bincount(idx, weights=ge[:, i], minlength=len(X)) for i in range(3)], axis=1)
     Ke = None
     if need_hess:
         B = _dFdx(G)  # (t, 9, 12)
@@ -258,35 +259,83 @@ def energy_grad_hess(X, TT, G, vol, mu, lam, fib=None, fib_w=None, fib_target=No
     return E, g, Ke, J
 
 
+def _energy_only(psi, F, J, vol, fib, fib_w, fib_target, k_f, barrier):
+    """:func:`energy_grad_hess`'s energy from the neo-Hookean densities ``psi`` (t,): the
+    barrier and fibre densities added in the same order, without the stresses."""
+    if barrier is not None and barrier[0] > 0 and barrier[1] > 0:
+        jb, kb = float(barrier[0]), float(barrier[1])
+        on = J < jb
+        if on.any():
+            d = J[on] - jb
+            psi[on] += -kb * d * d * np.log(J[on] / jb)
+    if fib is not None and k_f > 0:
+        for s in range(fib.shape[1]):
+            on = fib_w[:, s] > 0
+            if not on.any():
+                continue
+            sl = np.linalg.norm(np.einsum("tij,tj->ti", F[on], fib[on, s]), axis=1)
+            psi[on] += 0.5 * (k_f * fib_w[on, s]) * (sl - fib_target[on, s]) ** 2
+    return float((vol * psi).sum())
+
+
 class _Assembler:
-    """CSR pattern of the free-dof stiffness; element entries summed by bincount."""
+    """CSR pattern of the free-dof stiffness; element entries summed by bincount.
+
+    A node's three dofs are free or fixed together, so the pattern is that of the free
+    node pairs sharing a tet, each a dense 3x3 block: it is found on the 16 node pairs of
+    a tet (not its 144 dof pairs), and an element entry ``(3 a + r, 3 b + s)`` of the
+    block ``p`` (row node ``i``, ``m_i`` blocks in that row, ``p`` the ``j``-th of them)
+    goes to the CSR slot ``9 bptr_i + 3 m_i r + 3 j + s`` (rows sorted, columns sorted
+    within a row). Each slot sums its element entries in their input order."""
 
     def __init__(self, TT, n_nodes, free_mask):
-        dof = (3 * TT[:, :, None] + np.arange(3)[None, None]).reshape(-1, 12)
-        fmap = -np.ones(3 * n_nodes, np.int64)
-        fd = np.flatnonzero(np.repeat(free_mask, 3))
-        fmap[fd] = np.arange(len(fd))
-        self.n = len(fd)
-        self.free_dofs = fd
-        ld = fmap[dof]
-        rows = np.repeat(ld, 12, axis=1).ravel()
-        cols = np.tile(ld, (1, 12)).ravel()
-        keep = (rows >= 0) & (cols >= 0)
+        TT = np.asarray(TT, np.int64)
+        free_mask = np.asarray(free_mask, bool)
+        nmap = -np.ones(n_nodes, np.int64)
+        nmap[free_mask] = np.arange(int(free_mask.sum()))
+        nf = int(free_mask.sum())
+        self.n = 3 * nf
+        self.free_dofs = np.flatnonzero(np.repeat(free_mask, 3))
+        ln = nmap[TT]  # (t, 4) free node index or -1
+        br = np.repeat(ln, 4, axis=1)  # (t, 16): block (a, b) at 4 a + b
+        bc = np.tile(ln, (1, 4))
+        bkey = br * nf + bc
+        bkey[(br < 0) | (bc < 0)] = -1
+        ub, binv = np.unique(bkey.ravel(), return_inverse=True)
+        has_neg = len(ub) and ub[0] < 0
+        if has_neg:
+            ub, binv = ub[1:], binv - 1  # -1: an entry of a fixed node
+        brow, bcol = ub // max(nf, 1), ub % max(nf, 1)
+        bptr = np.zeros(nf + 1, np.int64)
+        np.cumsum(np.bincount(brow, minlength=nf), out=bptr[1:])
+        m = np.diff(bptr)
+        j = np.arange(len(ub)) - bptr[brow]
+        base = 9 * bptr[brow] + 3 * j  # (blocks,): slot of entry (r, s) = base + 3 m r + s
+        step = 3 * m[brow]
+        binv = binv.reshape(-1, 4, 4)  # (t, a, b)
+        ok = binv >= 0
+        rs = np.arange(3)
+        # slot of the element entry (t, 3 a + r, 3 b + s), laid out as Ke (t, 12, 12)
+        slot = (base[np.maximum(binv, 0)][:, :, None, :, None]
+                + step[np.maximum(binv, 0)][:, :, None, :, None] * rs[None, None, :, None, None]
+                + rs[None, None, None, None, :])
+        keep = np.broadcast_to(ok[:, :, None, :, None], slot.shape).reshape(-1)
         self.keep = keep
-        key = rows[keep] * self.n + cols[keep]
-        ukey, self.inv = np.unique(key, return_inverse=True)
-        r, c = ukey // self.n, ukey % self.n
-        M = sp.csr_matrix((np.arange(1, len(ukey) + 1, dtype=np.float64), (r, c)), shape=(self.n, self.n))
-        M.sort_indices()
-        self.pos = (M.data.astype(np.int64) - 1)  # csr slot -> ukey index
-        self.slot_of = np.empty(len(ukey), np.int64)
-        self.slot_of[self.pos] = np.arange(len(ukey))
-        self.indptr, self.indices = M.indptr, M.indices
-        self.nnz = len(ukey)
+        self.inv = slot.reshape(-1)[keep]
+        self.nnz = 9 * len(ub)
+        cols = 3 * bcol[:, None] + rs[None]  # (blocks, 3) the columns of a block
+        indices = np.empty(self.nnz, np.int64)
+        for r in range(3):  # row 3 i + r: the blocks of row i in order, 3 columns each
+            idx = (9 * bptr[brow] + 3 * m[brow] * r + 3 * j)[:, None] + rs[None]
+            indices[idx.ravel()] = cols.ravel()
+        self.indices = indices.astype(np.int32) if self.n < 2 ** 31 else indices
+        rowlen = np.repeat(3 * m, 3)
+        self.indptr = np.zeros(self.n + 1, self.indices.dtype)
+        np.cumsum(rowlen, out=self.indptr[1:])
 
     def matrix(self, Ke):
         vals = np.bincount(self.inv, weights=Ke.reshape(-1)[self.keep], minlength=self.nnz)
-        return sp.csr_matrix((vals[self.pos], self.indices, self.indptr), shape=(self.n, self.n))
+        return sp.csr_matrix((vals, self.indices, self.indptr), shape=(self.n, self.n))
 
 
 class _LinearSolver:

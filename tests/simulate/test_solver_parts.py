@@ -1,0 +1,72 @@
+"""The simulation's solver parts against plain references: the sparse assembly against
+a dense sum of element matrices, the line search's energy-only evaluation against the
+full one, on small tet blocks made in code."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from anatomorph.tasks.simulation.simulate import core
+from tests.simulate._block import block
+
+
+def _dense(TT, n, free, Ke):
+    """The free-dof stiffness summed element by element into a dense matrix."""
+    K = np.zeros((3 * n, 3 * n))
+    for t, tet in enumerate(TT):
+        dof = (3 * tet[:, None] + np.arange(3)).ravel()
+        K[np.ix_(dof, dof)] += Ke[t]
+    fd = np.flatnonzero(np.repeat(free, 3))
+    return K[np.ix_(fd, fd)]
+
+
+def test_assembler_matches_dense_sum_with_fixed_nodes():
+    TV, TT = block(3, 2, 2)
+    rng = np.random.default_rng(3)
+    free = rng.random(len(TV)) > 0.35
+    free[0] = False  # at least one fixed node, whatever the draw
+    Ke = rng.standard_normal((len(TT), 12, 12))
+    asm = core._Assembler(TT, len(TV), free)
+    K = asm.matrix(Ke)
+    np.testing.assert_allclose(K.toarray(), _dense(TT, len(TV), free, Ke), rtol=0, atol=1e-12)
+    assert K.has_sorted_indices
+    assert np.array_equal(asm.free_dofs, np.flatnonzero(np.repeat(free, 3)))
+    # the pattern is exactly the free node pairs sharing a tet, 9 entries each
+    pairs = {(a, b) for tet in TT for a in tet for b in tet if free[a] and free[b]}
+    assert asm.nnz == K.nnz == 9 * len(pairs)
+
+
+def test_assembler_all_free_and_isolated_rows():
+    """Every node free; and a free node no tet holds has an empty row (no crash)."""
+    TV, TT = block(2, 1, 1)
+    rng = np.random.default_rng(4)
+    Ke = rng.standard_normal((len(TT), 12, 12))
+    free = np.ones(len(TV) + 1, bool)  # one extra node no tet holds
+    K = core._Assembler(TT, len(TV) + 1, free).matrix(Ke)
+    np.testing.assert_allclose(K.toarray(), _dense(TT, len(TV) + 1, free, Ke), rtol=0, atol=1e-12)
+    assert K.shape == (3 * len(free), 3 * len(free)) and K[-3:].nnz == 0
+
+
+def test_energy_only_evaluation_equals_the_full_one():
+    """The line search's energy (need_grad=False) is the very number the full evaluation
+    gives, with fibres, barrier and stressed tets."""
+    TV, TT = block(3, 2, 2)
+    rng = np.random.default_rng(5)
+    X = TV + 0.02 * rng.standard_normal(TV.shape) * (TV.max() - TV.min())
+    G, vol = core.rest_geometry(TV, TT)
+    mu, lam = core.lame(core.Material())
+    t = len(TT)
+    fib = rng.standard_normal((t, 2, 3))
+    fib /= np.linalg.norm(fib, axis=2, keepdims=True)
+    w = np.where(rng.random((t, 2)) > 0.3, rng.random((t, 2)), 0.0)
+    tg = 1.0 - 0.3 * rng.random((t, 2))
+    J = np.linalg.det(np.einsum("tai,taj->tij", X[TT], G))
+    bar = (float(np.quantile(J, 0.5)), lam)  # half the tets under the barrier
+    full = core.energy_grad_hess(X, TT, G, vol, mu, lam, fib, w, tg, 1e6, barrier=bar)
+    only = core.energy_grad_hess(X, TT, G, vol, mu, lam, fib, w, tg, 1e6, barrier=bar,
+                                 need_hess=False, need_grad=False)
+    assert np.isfinite(full[0]) and only[0] == full[0]
+    assert only[1] is None and only[2] is None
+    # the gradient of the Hessian pass and of the gradient-only pass agree too
+    grad = core.energy_grad_hess(X, TT, G, vol, mu, lam, fib, w, tg, 1e6, barrier=bar, need_hess=False)
+    np.testing.assert_array_equal(grad[1], full[1])
