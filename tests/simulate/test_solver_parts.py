@@ -70,3 +70,29 @@ def test_energy_only_evaluation_equals_the_full_one():
     # the gradient of the Hessian pass and of the gradient-only pass agree too
     grad = core.energy_grad_hess(X, TT, G, vol, mu, lam, fib, w, tg, 1e6, barrier=bar, need_hess=False)
     np.testing.assert_array_equal(grad[1], full[1])
+
+
+def test_rest_hessian_needs_no_projection():
+    """At rest (the first load step's predictor) every element Hessian is positive
+    semi-definite with fibres at any activation and the barrier on: the clamp changes
+    nothing but round-off, so the solver skips it there. Off rest it does change them."""
+    TV, TT = block(3, 2, 2)
+    rng = np.random.default_rng(6)
+    G, vol = core.rest_geometry(TV, TT)
+    mu, lam = core.lame(core.Material())
+    t = len(TT)
+    fib = rng.standard_normal((t, 2, 3))
+    fib /= np.linalg.norm(fib, axis=2, keepdims=True)
+    k = rng.random((t, 2)) * 1e6
+    tg = 1.0 - 0.3 * rng.random((t, 2))  # every slot shortening, by up to c_max
+    bar = (0.1, lam)
+    kw = dict(barrier=bar)
+    Kp = core.energy_grad_hess(TV, TT, G, vol, mu, lam, fib, k, tg, 1.0, **kw)[2]
+    Ku = core.energy_grad_hess(TV, TT, G, vol, mu, lam, fib, k, tg, 1.0, project=False, **kw)[2]
+    scale = np.abs(Ku).max()
+    assert np.abs(Kp - Ku).max() <= 1e-10 * scale
+    assert np.linalg.eigvalsh(Ku).min() >= -1e-10 * scale
+    X = TV + 0.05 * rng.standard_normal(TV.shape) * (TV.max() - TV.min())
+    Kp = core.energy_grad_hess(X, TT, G, vol, mu, lam, fib, k, tg, 1.0, **kw)[2]
+    Ku = core.energy_grad_hess(X, TT, G, vol, mu, lam, fib, k, tg, 1.0, project=False, **kw)[2]
+    assert np.abs(Kp - Ku).max() > 1e-3 * scale  # a stressed state: the clamp acts

@@ -614,7 +614,11 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
         cs = None if contact is None else _ContactState(contact, parts_at(s), free_map)
         cs_prev = None if contact is None else _ContactState(contact, parts_prev, free_map)
         args = (TT, G, vol, mu, lam, fib, fib_k, target, 1.0)
-        E, g, Ke, J, Kc = _total(X, args, barrier, cs_prev, terms=terms, need_hess=True)
+        # at rest every element Hessian is already positive semi-definite (the flesh's
+        # rotation modes are its zero eigenvalues, a shortening fibre adds stiffness, no
+        # barrier or obstacle acts): the eigenvalue clamp would change only round-off
+        E, g, Ke, J, Kc = _total(X, args, barrier, cs_prev, terms=terms, need_hess=True,
+                                 project=bool(np.any(X != TV)))
         # load of this step: free residual with the Dirichlet nodes moved (linearised)
         r0 = g[free].ravel() + _free_rows_times(Ke, TT, dD, free, asm)
         r_ref = max(r_ref, float(np.linalg.norm(r0)))
