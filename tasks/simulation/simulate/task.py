@@ -168,6 +168,26 @@ def anchor_nodes(A, muscles_obj, anchor_origins):
     return (np.unique(np.concatenate(out)) if out else np.zeros(0, np.int64)), rep
 
 
+#: :func:`anchor_nodes` results by the content digests of their inputs (tets, muscles,
+#: anchor table): every solve of a rig on one model needs the same set, a pure function
+#: of those inputs, so one process computes it once (a few entries: one per model)
+_ANCHOR_MEMO: dict = {}
+_ANCHOR_MEMO_SIZE = 4
+
+
+def anchor_nodes_cached(key, A, muscles_obj, anchor_origins):
+    """:func:`anchor_nodes` remembered under ``key`` (a tuple naming its inputs'
+    contents; None: not remembered). Returns copies: callers may modify them."""
+    if key is None:
+        return anchor_nodes(A, muscles_obj, anchor_origins)
+    if key not in _ANCHOR_MEMO:
+        if len(_ANCHOR_MEMO) >= _ANCHOR_MEMO_SIZE:
+            _ANCHOR_MEMO.pop(next(iter(_ANCHOR_MEMO)))
+        _ANCHOR_MEMO[key] = anchor_nodes(A, muscles_obj, anchor_origins)
+    nodes, rep = _ANCHOR_MEMO[key]
+    return nodes.copy(), json.loads(json.dumps(rep))
+
+
 def neck_cap_nodes(A, is_cap, F) -> np.ndarray:
     """``skin_on_cap`` (p,) int8 of the tets' skin nodes from a vertex field ``is_cap``
     of a skin with the faces ``F`` that the tets' ``skin_face`` indexes (the template
@@ -277,7 +297,7 @@ def make_contact(A, E, skin_V, skin_F, parts=(), *, dhat_mm=CONTACT_DHAT_MM,
 
 def run(A, E, names, joint, skin_V, *, activations, jaw_deg, tol, max_iter, fix_neck,
         material, log=None, muscles=None, anchor_origins=None, morph_fibres=True, eyes=None,
-        skin_F=None, contact=None):
+        skin_F=None, contact=None, anchor_key=None):
     """The simulation on loaded arrays: ``(result, U_skin, dirichlet, act_tet, act_muscle)``.
 
     ``muscles``: the model's muscles artifact (for ``anchor_origins``, default
@@ -286,15 +306,18 @@ def run(A, E, names, joint, skin_V, *, activations, jaw_deg, tol, max_iter, fix_
     ``eyes``: the eyeballs ([(V, F), ...] in the tets' frame) the flesh must stay out of
     (:func:`eye_obstacles`; None: no eye contact); with ``skin_F`` (the skin's faces) the
     lid muscles also move the lid margins over them (:func:`lid_targets`); ``contact``: a :class:`contact.Contact` (:func:`make_contact`) or
-    None."""
+    None; ``anchor_key``: names the contents of ``A``'s tets and of ``muscles`` (their
+    digests), so the origin anchors are computed once per process for them
+    (:func:`anchor_nodes_cached`; None: always computed)."""
     TV, TT = A["TV"], A["TT"]
     bn, bid = A["bone_nodes"], A["bone_id"]
     fixed = bn[bid == BONE_CRANIUM]
     jaw = bn[bid == BONE_JAW]
     fib, fib_rep = model_fibres(A, E, morph_fibres=morph_fibres)
     E = dict(E, fibre=fib)
-    anc, anc_rep = anchor_nodes(A, muscles, ANCHOR_ORIGINS if anchor_origins is None
-                                else anchor_origins)
+    table = ANCHOR_ORIGINS if anchor_origins is None else anchor_origins
+    key = None if anchor_key is None else (anchor_key, json.dumps(table, sort_keys=True))
+    anc, anc_rep = anchor_nodes_cached(key, A, muscles, table)
     anc = np.setdiff1d(anc, jaw)
     fixed = np.union1d(fixed, anc)
     # tets touching both bones (the joint, teeth in contact) would be sheared by the
@@ -425,7 +448,9 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
                                        fix_neck=fix_neck, material=mat, log=ctx.log,
                                        muscles=None if muscles is None else ctx.store.load_json(muscles),
                                        anchor_origins=anchor_origins, morph_fibres=morph_fibres,
-                                       eyes=eyes, skin_F=F, contact=cobj)
+                                       eyes=eyes, skin_F=F, contact=cobj,
+                                       anchor_key=(tets_npz.digest, None if muscles is None
+                                                   else muscles.digest))
     except MeshError as e:
         raise InputError(f"template tets {tets_npz}", str(e)) from e
     t_solve = time.perf_counter() - t0
