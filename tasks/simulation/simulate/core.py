@@ -167,7 +167,7 @@ def _psd_project(H):
     if (w >= 0).all():
         return H
     w = np.maximum(w, 0.0)
-    return np.matmul(Q * w[:, None, :], Q.transpose(0, 2, 1))
+    return np.matmul(Q * w[:, None, :], np.ascontiguousarray(Q.transpose(0, 2, 1)))  # contiguous: numpy's fast path
 
 
 def energy_grad_hess(X, TT, G, vol, mu, lam, fib=None, fib_w=None, fib_target=None,
