@@ -451,12 +451,13 @@ def _total(X, args, barrier, cs, *, terms=(), pairs=None, Y=None, need_hess=Fals
 
 
 def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref, tol,
-            max_iter, lin, log, exact_below: float = 1e-2, barrier=None, terms=(), cs=None):
-    """Newton iterations of one load step. Element Hessians are eigenvalue-clamped while
-    the relative residual is above ``exact_below``; below it the exact Hessian is tried
-    first (clamping the zero-energy rotation modes of stressed elements costs quadratic
-    convergence) and the clamped one is used whenever the exact one does not give a
-    descent direction. With contact (``cs``), the barrier's energy, gradient and
+            max_iter, lin, log, exact_below: float = np.inf, barrier=None, terms=(), cs=None):
+    """Newton iterations of one load step. While the relative residual is below
+    ``exact_below`` (default: always) the exact Hessian is tried first (clamping the
+    zero-energy rotation modes of stressed elements costs quadratic convergence, and the
+    clamp's batched ``eigh`` costs more than the rest of the assembly) and the
+    eigenvalue-clamped one is used whenever the exact one does not give a descent
+    direction; above it, the clamped one only. With contact (``cs``), the barrier's energy, gradient and
     Gauss-Newton Hessian are added, and every step is first capped below the earliest
     time of impact of the pairs it may bring within reach (:meth:`contact.Contact.max_step`),
     whose barrier the line search then evaluates."""
