@@ -96,3 +96,29 @@ def test_rest_hessian_needs_no_projection():
     Kp = core.energy_grad_hess(X, TT, G, vol, mu, lam, fib, k, tg, 1.0, **kw)[2]
     Ku = core.energy_grad_hess(X, TT, G, vol, mu, lam, fib, k, tg, 1.0, project=False, **kw)[2]
     assert np.abs(Kp - Ku).max() > 1e-3 * scale  # a stressed state: the clamp acts
+
+
+def test_exact_hessian_first_reaches_the_clamped_policys_equilibrium(monkeypatch):
+    """Newton trying the exact Hessian first at every iteration (the default) and the
+    clamped-while-far policy (exact only below 1e-2 relative residual) take different
+    paths and converge to the same state: a beam with a contracting oblique fibre in its
+    upper half and its free end turned by 15 degrees in one load step."""
+    TV, TT = block(6, 2, 2, size=(0.03, 0.01, 0.01))
+    fixed = np.flatnonzero(TV[:, 0] < 1e-9)
+    jaw = np.flatnonzero(TV[:, 0] > 0.03 - 1e-9)
+    t = len(TT)
+    fib = np.tile(np.array([1.0, 1.0, 0.0]) / np.sqrt(2), (t, 1, 1))
+    act = np.where(TV[TT].mean(1)[:, 1] > 0.005, 1.0, 0.0)[:, None]
+    kw = dict(fixed_nodes=fixed, jaw_nodes=jaw, jaw_point=np.array([0.0, 0.005, 0.005]),
+              jaw_axis=np.array([0.0, 0.0, 1.0]), jaw_deg=15.0, max_step_deg=15.0, fib=fib,
+              fib_w=np.ones((t, 1)), fib_act=act, tol=1e-9)
+    new = core.solve(TV, TT, **kw)
+    real = core._newton
+    monkeypatch.setattr(core, "_newton", lambda *a, **k: real(*a, **dict(k, exact_below=1e-2)))
+    old = core.solve(TV, TT, **kw)
+    assert new.report["converged"] and old.report["converged"]
+    assert new.report["n_inverted"] == 0 and np.abs(new.X - TV).max() > 5e-3  # a real load
+    s_new, s_old = new.report["load_steps"][0], old.report["load_steps"][0]
+    assert s_old["history"][1] > 1e-2 or s_old["history"][0] > 1e-2  # the old policy clamped
+    assert s_new["exact_hessian_iterations"] > s_old["exact_hessian_iterations"]
+    np.testing.assert_allclose(new.X, old.X, rtol=0, atol=1e-9)
