@@ -122,3 +122,27 @@ def test_exact_hessian_first_reaches_the_clamped_policys_equilibrium(monkeypatch
     assert s_old["history"][1] > 1e-2 or s_old["history"][0] > 1e-2  # the old policy clamped
     assert s_new["exact_hessian_iterations"] > s_old["exact_hessian_iterations"]
     np.testing.assert_allclose(new.X, old.X, rtol=0, atol=1e-9)
+
+
+def test_loose_intermediate_load_steps_reach_the_same_equilibrium(monkeypatch):
+    """A jaw opening in several load steps: intermediate steps stopped at the loose
+    ``_STEP_TOL`` and every step solved to ``tol`` end in the same state, the loose path
+    with fewer Newton iterations; the last step is held to ``tol`` either way."""
+    TV, TT = block(6, 2, 2, size=(0.03, 0.01, 0.01))
+    fixed = np.flatnonzero(TV[:, 0] < 1e-9)
+    jaw = np.flatnonzero(TV[:, 0] > 0.03 - 1e-9)
+    t = len(TT)
+    kw = dict(fixed_nodes=fixed, jaw_nodes=jaw, jaw_point=np.array([0.0, 0.005, 0.005]),
+              jaw_axis=np.array([0.0, 0.0, 1.0]), jaw_deg=20.0, max_step_deg=5.0,
+              fib=np.tile([1.0, 0.0, 0.0], (t, 1, 1)), fib_w=np.ones((t, 1)),
+              fib_act=np.full((t, 1), 0.5), tol=1e-9)
+    loose = core.solve(TV, TT, **kw)
+    monkeypatch.setattr(core, "_STEP_TOL", 0.0)
+    tight = core.solve(TV, TT, **kw)
+    steps = loose.report["load_steps"]
+    assert len(steps) == 4 and loose.report["converged"] and tight.report["converged"]
+    assert all(s["rel_residual"] <= 1e-3 for s in steps[:-1])
+    assert steps[-1]["rel_residual"] <= 1e-9
+    assert any(s["rel_residual"] > 1e-9 for s in steps[:-1])  # the loose stop was used
+    np.testing.assert_allclose(loose.X, tight.X, rtol=0, atol=1e-9)
+    assert loose.report["newton_iterations"] < tight.report["newton_iterations"]

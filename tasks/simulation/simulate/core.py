@@ -57,7 +57,8 @@ The sparse system is solved with SciPy's SuperLU (``splu``) or, for large models
 conjugate gradients preconditioned by pyamg smoothed aggregation. The jaw rotation and
 the activations are applied in load steps (jaw at most ``max_step_deg`` per step), each
 started from a linear predictor. Convergence: relative residual ``|r_free| / r_ref <=
-tol`` where ``r_ref`` is the largest free residual at the start of any load step (the
+tol`` at the last load step (an intermediate one stops at ``_STEP_TOL``: it is only the
+path there) where ``r_ref`` is the largest free residual at the start of any load step (the
 load the step had to equilibrate); an iteration cap per load step. Both are reported.
 
 Extra energy terms (optional, added to every energy, gradient and Hessian evaluation):
@@ -657,7 +658,8 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
             ds *= 0.5
             continue
         X, info = _newton(Xs, TT, G, vol, mu, lam, fib, fib_k, target, 1.0,
-                          free, asm, r_ref=r_ref, tol=tol, max_iter=max_iter, lin=lin,
+                          free, asm, r_ref=r_ref, tol=tol if s >= 1.0 - 1e-12 else max(tol, _STEP_TOL),
+                          max_iter=max_iter, lin=lin,
                           log=log, barrier=barrier, terms=terms, cs=cs)
         if cs is not None:
             parts_prev = cs.parts_Y
@@ -882,6 +884,10 @@ class Obstacles:
             if len(nodes):
                 worst = max(worst, float(-self._phi(tree, X[nodes])[0].min()))
         return worst
+#: relative residual an intermediate load step stops at: those states are only the
+#: continuation's path (each next step's linear predictor corrects what is left), the
+#: last load step alone is solved to the solve's ``tol``
+_STEP_TOL = 1e-3
 #: load-step halvings after which a start reached through a crossing is taken (when its
 #: pairs are all apart) rather than halving further
 _UNCHECKED_AFTER = 3
