@@ -13,7 +13,7 @@ import numpy as np
 from anatomorph.tasks.errors import MeshError
 
 __all__ = ["TET_FACES", "triangle_areas", "surface_moments", "face_normals", "vertex_normals", "signed_volume",
-           "winding_number", "closest_points", "MeshTree", "closest_on_mesh", "barycentric", "edges", "segment_triangle_pairs",
+           "winding_number", "closest_points", "point_triangle_closest", "MeshTree", "closest_on_mesh", "barycentric", "edges", "segment_triangle_pairs",
            "components", "boundary_loops", "plane_section_z0", "profile_front_at", "apply_transform", "sample_surface", "self_intersecting_faces", "validate_mesh",
            "validate_tets"]
 
@@ -78,6 +78,48 @@ def closest_points(V, F, P):
                                                 np.ascontiguousarray(V, np.float64),
                                                 np.ascontiguousarray(F, np.int64))
     return np.sqrt(np.maximum(d2, 0.0)), np.asarray(fi, np.int64), np.asarray(C)
+
+
+def point_triangle_closest(P, A, B, C):
+    """Distance and closest point of points ``P`` (m, 3) to triangles ``(A, B, C)`` (each
+    (m, 3)), pair by pair: ``(d (m,), W (m, 3))``, the closest point ``W[:, 0] A + W[:, 1]
+    B + W[:, 2] C`` (weights >= 0, summing to 1). The Voronoi-region walk of Ericson's
+    *Real-Time Collision Detection* (5.1.5), vectorised: vertex, edge or face region from
+    signs of dot products, tested in that order (the first region that holds wins), so the
+    answer is exact for every triangle (a degenerate one falls to its vertices and edges)."""
+    P, A, B, C = (np.asarray(x, np.float64).reshape(-1, 3) for x in (P, A, B, C))
+
+    def dot(x, y):
+        return np.einsum("ij,ij->i", x, y)
+
+    def safe(x):
+        return np.where(np.abs(x) > 1e-300, x, 1.0)
+
+    ab, ac = B - A, C - A
+    ap, bp, cp = P - A, P - B, P - C
+    d1, d2 = dot(ab, ap), dot(ac, ap)
+    d3, d4 = dot(ab, bp), dot(ac, bp)
+    d5, d6 = dot(ab, cp), dot(ac, cp)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    conds = [(d1 <= 0) & (d2 <= 0),  # vertex A
+             (d3 >= 0) & (d4 <= d3),  # vertex B
+             (d6 >= 0) & (d5 <= d6),  # vertex C
+             (vc <= 0) & (d1 >= 0) & (d3 <= 0),  # edge AB
+             (vb <= 0) & (d2 >= 0) & (d6 <= 0),  # edge AC
+             (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)]  # edge BC
+    region = np.select(conds, np.arange(6), 6)  # 6: the face
+    tab = d1 / safe(d1 - d3)
+    tac = d2 / safe(d2 - d6)
+    tbc = (d4 - d3) / safe((d4 - d3) + (d5 - d6))
+    den = safe(va + vb + vc)
+    v, w = vb / den, vc / den
+    one, zero = np.ones(len(P)), np.zeros(len(P))
+    w1 = np.choose(region, [zero, one, zero, tab, zero, 1 - tbc, v])
+    w2 = np.choose(region, [zero, zero, one, zero, tac, tbc, w])
+    W = np.stack([1.0 - w1 - w2, w1, w2], axis=1)
+    W[region == 5, 0] = 0.0  # on edge BC exactly (not 1 - (1 - t) - t)
+    Q = W[:, :1] * A + W[:, 1:2] * B + W[:, 2:] * C
+    return np.linalg.norm(P - Q, axis=1), W
 
 
 class MeshTree:

@@ -265,3 +265,46 @@ def test_mesh_tree_answers_as_the_per_call_functions_bit_for_bit():
     k = rng.choice(len(Q), 300, replace=False)
     assert np.array_equal(ts.signed_distance(Q[k])[0], g.signed_distance(Vs, Fs, Q)[0][k])
     assert len(ts.closest_points(np.zeros((0, 3)))[0]) == 0 and len(ts.winding_number(np.zeros((0, 3)))) == 0
+
+
+def test_point_triangle_closest_regions():
+    """One point in each Voronoi region of a right triangle, distances and weights by hand."""
+    A, B, C = np.zeros(3), np.array([1.0, 0, 0]), np.array([0, 1.0, 0])
+    P = np.array([[0.2, 0.2, 0.5],     # face: straight above
+                  [-1.0, -1.0, 0.0],   # vertex A
+                  [0.5, -2.0, 1.0],    # edge AB
+                  [1.0, 1.0, 0.0],     # edge BC
+                  [3.0, 0.0, 0.0],     # vertex B
+                  [-1.0, 3.0, 0.0],    # vertex C
+                  [-2.0, 0.5, -1.0]])  # edge AC
+    n = len(P)
+    d, W = g.point_triangle_closest(P, np.tile(A, (n, 1)), np.tile(B, (n, 1)), np.tile(C, (n, 1)))
+    np.testing.assert_allclose(d, [0.5, np.sqrt(2), np.sqrt(5), np.sqrt(0.5), 2.0, np.sqrt(5), np.sqrt(5)],
+                               rtol=1e-12)
+    np.testing.assert_allclose(W, [[0.6, 0.2, 0.2], [1, 0, 0], [0.5, 0.5, 0], [0, 0.5, 0.5], [0, 1, 0],
+                                   [0, 0, 1], [0.5, 0, 0.5]], atol=1e-12)
+
+
+def test_point_triangle_closest_matches_a_dense_sampling_of_the_triangle():
+    """Random points and triangles (some degenerate: two corners equal, or collinear): the
+    distance is that of the returned point, which lies on the triangle, and no point of a
+    fine barycentric grid of the triangle is closer."""
+    rng = np.random.default_rng(3)
+    m = 200
+    P, A, B, C = (rng.normal(size=(m, 3)) for _ in range(4))
+    C[:10] = A[:10]  # degenerate: a segment
+    B[10:20] = 0.5 * (A[10:20] + C[10:20])  # degenerate: collinear corners
+    d, W = g.point_triangle_closest(P, A, B, C)
+    assert (W >= -1e-12).all() and np.allclose(W.sum(1), 1.0)
+    Q = W[:, :1] * A + W[:, 1:2] * B + W[:, 2:] * C
+    np.testing.assert_allclose(d, np.linalg.norm(P - Q, axis=1), rtol=1e-12)
+    k = 60
+    u, v = np.meshgrid(np.arange(k + 1) / k, np.arange(k + 1) / k)
+    ok = u + v <= 1
+    u, v = u[ok], v[ok]
+    S = A[:, None] + u[None, :, None] * (B - A)[:, None] + v[None, :, None] * (C - A)[:, None]
+    d_grid = np.linalg.norm(S - P[:, None], axis=2).min(1)
+    assert (d <= d_grid + 1e-12).all()
+    size = np.maximum.reduce([np.linalg.norm(B - A, axis=1), np.linalg.norm(C - A, axis=1),
+                              np.linalg.norm(C - B, axis=1)])
+    assert (d_grid - d <= size / k + 1e-12).all()  # the grid comes within its spacing
