@@ -67,20 +67,6 @@ def _push(TV, TT, bottom, top, contact, deg=0.3, tol=1e-6):
                       jaw_axis=[0, 0, 1.0], jaw_deg=deg, contact=contact, max_step_deg=0.2, tol=tol)
 
 
-def test_point_triangle_closest_regions():
-    A, B, C = np.zeros(3), np.array([1.0, 0, 0]), np.array([0, 1.0, 0])
-    P = np.array([[0.2, 0.2, 0.5],     # face: straight above
-                  [-1.0, -1.0, 0.0],   # vertex A
-                  [0.5, -2.0, 1.0],    # edge AB
-                  [1.0, 1.0, 0.0],     # edge BC
-                  [3.0, 0.0, 0.0]])    # vertex B
-    n = len(P)
-    d, W = cm.point_triangle_closest(P, np.tile(A, (n, 1)), np.tile(B, (n, 1)), np.tile(C, (n, 1)))
-    np.testing.assert_allclose(d, [0.5, np.sqrt(2), np.sqrt(5), np.sqrt(0.5), 2.0], rtol=1e-12)
-    np.testing.assert_allclose(W, [[0.6, 0.2, 0.2], [1, 0, 0], [0.5, 0.5, 0], [0, 0.5, 0.5], [0, 1, 0]],
-                               atol=1e-12)
-
-
 def test_barrier_is_c1_at_dhat_and_infinite_at_zero():
     h = 1e-3
     b, b1, b2 = cm.barrier(np.array([h, 2 * h, 0.999999 * h]), np.full(3, h))

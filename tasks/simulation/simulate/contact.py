@@ -46,12 +46,12 @@ Crossing-free steps
 -------------------
 A line search must never step across a contact, as it never accepts an inverted tet.
 For a step ``Y -> Y + a D`` (``a`` in [0, 1]): the candidate pairs are those whose
-swept bounding balls come within ``dhat`` (:func:`swept_pairs`; a pair outside stays
+swept bounding balls come within ``dhat`` (:meth:`Contact.pairs`; a pair outside stays
 farther than ``dhat`` for the whole step, so the barrier on the candidates is the
 barrier at every ``a``). For each candidate, the earliest time its point is coplanar
 with its triangle and inside it (a cubic in ``a``, roots by bisection on its monotone
 pieces) is its time of impact; the step is capped at ``toi_frac`` of the smallest
-(:func:`max_step`). On top, a state with any pair at ``d <= 0`` has infinite energy.
+(:meth:`Contact.max_step`). On top, a state with any pair at ``d <= 0`` has infinite energy.
 """
 
 from __future__ import annotations
@@ -62,9 +62,10 @@ import numpy as np
 import scipy.sparse as sp
 
 from anatomorph.tasks.errors import MeshError
-from anatomorph.tasks.geometry import MeshTree, edges, face_normals, signed_volume, vertex_normals
+from anatomorph.tasks.geometry import (MeshTree, edges, face_normals, point_triangle_closest,
+                                       signed_volume, vertex_normals)
 
-__all__ = ["Contact", "Pairs", "barrier", "point_triangle_closest", "swept_pairs", "impact_times"]
+__all__ = ["Contact", "Pairs", "barrier", "impact_times"]
 
 
 def barrier(d, h):
@@ -80,82 +81,6 @@ def barrier(d, h):
     b1 = np.where(on, -2.0 * x * lg - x * x / dd, 0.0)
     b2 = np.where(on, -2.0 * lg - 4.0 * x / dd + x * x / (dd * dd), 0.0)
     return b, b1, b2
-
-
-def point_triangle_closest(P, A, B, C):
-    """Distance and closest point of points ``P`` (m, 3) to triangles ``(A, B, C)`` (each
-    (m, 3)), pair by pair: ``(d (m,), W (m, 3))``, the closest point ``W[:, 0] A + W[:, 1]
-    B + W[:, 2] C`` (weights >= 0, summing to 1). The Voronoi-region walk of Ericson's
-    *Real-Time Collision Detection* (5.1.5), vectorised: vertex, edge or face region from
-    signs of dot products, so the answer is exact for every triangle (a degenerate one
-    falls to its vertices and edges)."""
-    P, A, B, C = (np.asarray(x, np.float64).reshape(-1, 3) for x in (P, A, B, C))
-
-    def dot(x, y):
-        return np.einsum("ij,ij->i", x, y)
-
-    def safe(x):
-        return np.where(np.abs(x) > 1e-300, x, 1.0)
-
-    ab, ac = B - A, C - A
-    d1, d2 = dot(ab, P - A), dot(ac, P - A)
-    d3, d4 = dot(ab, P - B), dot(ac, P - B)
-    d5, d6 = dot(ab, P - C), dot(ac, P - C)
-    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
-    m = len(P)
-    W = np.zeros((m, 3))
-    done = np.zeros(m, bool)
-
-    def put(mask, w0, w1, w2):
-        sel = mask & ~done
-        W[sel, 0], W[sel, 1], W[sel, 2] = w0[sel], w1[sel], w2[sel]
-        done[sel] = True
-
-    one, zero = np.ones(m), np.zeros(m)
-    put((d1 <= 0) & (d2 <= 0), one, zero, zero)  # vertex A
-    put((d3 >= 0) & (d4 <= d3), zero, one, zero)  # vertex B
-    put((d6 >= 0) & (d5 <= d6), zero, zero, one)  # vertex C
-    t = d1 / safe(d1 - d3)
-    put((vc <= 0) & (d1 >= 0) & (d3 <= 0), 1 - t, t, zero)  # edge AB
-    t = d2 / safe(d2 - d6)
-    put((vb <= 0) & (d2 >= 0) & (d6 <= 0), 1 - t, zero, t)  # edge AC
-    t = (d4 - d3) / safe((d4 - d3) + (d5 - d6))
-    put((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), zero, 1 - t, t)  # edge BC
-    den = safe(va + vb + vc)
-    v, w = vb / den, vc / den
-    put(np.ones(m, bool), 1 - v - w, v, w)  # face
-    Q = W[:, :1] * A + W[:, 1:2] * B + W[:, 2:] * C
-    return np.linalg.norm(P - Q, axis=1), W
-
-
-def swept_pairs(Y, D, F, pt, tri, gap):
-    """Candidate (point, triangle) pairs of a motion ``Y -> Y + D`` (both (n, 3)): those
-    whose swept bounding balls (a point's: its path's; a triangle's: the ball about the
-    mean of its six start and end corners through the farthest) come within ``gap``.
-    ``pt`` (p,) the points that may take part, ``tri`` (f,) the triangles (rows of ``F``).
-    Returns ``(point ids, triangle ids)``, ordered by point, then triangle. Every pair
-    left out stays farther than ``gap`` apart at every time of the motion."""
-    from scipy.spatial import cKDTree
-
-    pt, tri = np.asarray(pt, np.int64), np.asarray(tri, np.int64)
-    if len(pt) == 0 or len(tri) == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    cp = Y[pt] + 0.5 * D[pt]
-    rp = 0.5 * np.linalg.norm(D[pt], axis=1)
-    corners = np.concatenate([Y[F[tri]], (Y + D)[F[tri]]], axis=1)  # (f, 6, 3)
-    ct = corners.mean(1)
-    rt = np.linalg.norm(corners - ct[:, None], axis=2).max(1)
-    tree = cKDTree(cp)
-    lists = tree.query_ball_point(ct, rt + gap + float(rp.max()), return_sorted=True)
-    n = np.fromiter(map(len, lists), np.int64, len(lists))
-    if n.sum() == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    ti = np.repeat(np.arange(len(tri)), n)
-    pi = np.concatenate([np.asarray(x, np.int64) for x in lists if len(x)])
-    keep = np.linalg.norm(cp[pi] - ct[ti], axis=1) <= rp[pi] + rt[ti] + gap
-    pi, ti = pi[keep], ti[keep]
-    order = np.lexsort((ti, pi))
-    return pt[pi[order]], tri[ti[order]]
 
 
 def _cubic_coefficients(p0, dp, a0, da, b0, db, c0, dc):
@@ -258,8 +183,7 @@ class Contact:
     rest_frac : a pair activates at ``min(dhat, rest_frac * d_rest)``
     toi_frac : a step goes at most this fraction of the way to the earliest impact
     facing_cos : a pair whose rest normals have a cosine above this is left out
-    margin : the Verlet list's margin (m, :meth:`pairs`; it may grow to twice this for a
-        long motion)
+    margin : the Verlet list's margin (m, :meth:`pairs`)
     """
 
     def __init__(self, TV, skin_V, skin_F, skin_tri, skin_bary, parts=(), *, dhat: float = 1e-3,
@@ -281,11 +205,9 @@ class Contact:
         self.c0 = SV - np.einsum("sj,sjk->sk", self.bary, self.TV[self.tri])
         self.facing_cos = float(facing_cos)
         self.margin = float(margin)
-        self.margin_max = 2.0 * self.margin
-        #: the longest point motion one :meth:`pairs` call covers (a Newton step's skin
-        #: motion is capped at it; longer paths are walked in pieces by :meth:`max_step`)
-        self.step_len = self.margin_max / 2.5
-        self._margin, self._list, self._ref, self.n_rebuilds = self.margin, None, None, 0
+        self._list, self._ref, self.n_rebuilds = None, None, 0
+        #: pairs below their activation distance in the last :meth:`energy` evaluation
+        self.last_active = 0
 
         def outward(V, F):  # a closed mesh's normals, flipped when it is wound inward
             s = 1.0 if signed_volume(V, F) >= 0 else -1.0
@@ -358,57 +280,76 @@ class Contact:
         i = np.minimum(i, len(self._ekey) - 1)
         return self._ekey[i] == key if len(self._ekey) else np.zeros(len(a), bool)
 
-    def _near(self, Y, gap) -> Pairs:
-        """Every admissible pair within ``gap`` at ``Y`` (a k-d tree query), with its
-        activation distance and stiffness."""
+    def _balls(self, Y, D=None):
+        """Bounding balls of the motion ``Y -> Y + D`` (``D`` None: at ``Y``): the points'
+        (centre, radius: their paths') and the triangles' (the ball about the mean of the
+        start and end corners through the farthest), ``(cp, rp, ct, rt)``."""
+        T = Y[self.F]
+        if D is None:
+            ct = T.mean(1)
+            return Y, np.zeros(len(Y)), ct, np.sqrt(((T - ct[:, None]) ** 2).sum(2).max(1))
+        corners = np.concatenate([T, (Y + D)[self.F]], axis=1)  # (f, 6, 3)
+        ct = corners.mean(1)
+        return (Y + 0.5 * D, 0.5 * np.sqrt((D * D).sum(1)), ct,
+                np.sqrt(((corners - ct[:, None]) ** 2).sum(2).max(1)))
+
+    def _near(self, Y, gap, D=None) -> Pairs:
+        """Every admissible pair whose bounding balls of the motion ``Y -> Y + D``
+        (:meth:`_balls`; ``D`` None: at ``Y``) come within ``gap``, with its activation
+        distance and stiffness; ordered by point, then triangle.
+
+        The candidates come from k-d tree against k-d tree queries: points and triangles
+        each in size classes of their balls, every pair of classes queried with its
+        largest radii (so a few long paths or large triangles do not widen the query of
+        all). The cheap static tests (facing normals, no part against a part) go before
+        the exact ball test, on the raw candidates."""
         from scipy.spatial import cKDTree
 
-        T = Y[self.F]
-        ct = T.mean(1)
-        rt = np.linalg.norm(T - ct[:, None], axis=2).max(1)
-        # triangles in size classes, each class in one tree-tree query with its largest
-        # radius (an ndarray answer, no per-query lists); the largest few each on its own
-        ty = cKDTree(Y)
-        edges_r = np.percentile(rt, [0, 50, 80, 95, 99])
-        cls = np.searchsorted(edges_r[1:], rt, side="left")  # 0..4, 4 = above the 99th
+        cp, rp, ct, rt = self._balls(Y, D)
+
+        def classes(r):
+            if not len(r) or r.max() <= 0:
+                return [np.arange(len(r))]
+            cut = np.unique(np.percentile(r, [50, 80, 95, 99]))
+            c = np.searchsorted(cut, r, side="left")
+            return [i for i in (np.flatnonzero(c == k) for k in range(len(cut) + 1)) if len(i)]
+
+        pcl, tcl = classes(rp), classes(rt)
+        ptrees = [cKDTree(cp[i]) for i in pcl]
+        n_skin_tri = len(self.skin_tris)
         ts, ps = [], []
-        for c in range(4):
-            sel = np.flatnonzero(cls == c)
-            if len(sel) == 0:
-                continue
-            M = cKDTree(ct[sel]).sparse_distance_matrix(ty, float(rt[sel].max()) + gap, output_type="ndarray")
-            ts.append(sel[M["i"].astype(np.int64)])
-            ps.append(M["j"].astype(np.int64))
-        big = np.flatnonzero(cls == 4)
-        if len(big):
-            lists = ty.query_ball_point(ct[big], rt[big] + gap)
-            n = np.fromiter(map(len, lists), np.int64, len(lists))
-            if n.sum():
-                ts.append(np.repeat(big, n))
-                ps.append(np.concatenate([np.asarray(x, np.int64) for x in lists if len(x)]))
+        for ti in tcl:
+            tt = cKDTree(ct[ti])
+            for pi, ptree in zip(pcl, ptrees):
+                M = tt.sparse_distance_matrix(ptree, float(rt[ti].max() + rp[pi].max()) + gap,
+                                              output_type="ndarray")
+                t = ti[M["i"].astype(np.int64)]
+                p = pi[M["j"].astype(np.int64)]
+                ok = np.einsum("ij,ij->i", self.VN[p], self.FN[t]) < self.facing_cos
+                ok &= (p < self.n_skin) | (t < n_skin_tri)  # no part against a part
+                t, p = t[ok], p[ok]
+                dd = cp[p] - ct[t]
+                ok = np.einsum("ij,ij->i", dd, dd) <= (rp[p] + rt[t] + gap) ** 2
+                ts.append(t[ok])
+                ps.append(p[ok])
         t = np.concatenate(ts) if ts else np.zeros(0, np.int64)
         p = np.concatenate(ps) if ps else np.zeros(0, np.int64)
-        keep = np.linalg.norm(Y[p] - ct[t], axis=1) <= rt[t] + gap
-        keep &= (p < self.n_skin) | (t < len(self.skin_tris))  # no part against a part
-        p, t = p[keep], t[keep]
-        order = np.lexsort((t, p))
-        p, t = p[order], t[order]
-        face = np.einsum("ij,ij->i", self.VN[p], self.FN[t]) < self.facing_cos
         tp = self.tri_owner[t]
         crossed = np.where(p < self.n_skin,
                            (tp >= 0) & self.skin_in[np.minimum(p, self.n_skin - 1), np.maximum(tp, 0)]
                            if self.skin_in.shape[1] else False,
                            self.part_in_skin[p])
-        keep = face & ~crossed
-        p, t = p[keep], t[keep]
+        p, t = p[~crossed], t[~crossed]
         Ft = self.F[t]
-        skin_pair = (p < self.n_skin) & (t < len(self.skin_tris))
+        skin_pair = (p < self.n_skin) & (t < n_skin_tri)
         excl = np.zeros(len(p), bool)
         if skin_pair.any():
             for k in range(3):
                 c = Ft[:, k]
                 excl |= skin_pair & ((c == p) | self._adjacent(p, c))
         p, t = p[~excl], t[~excl]
+        order = np.lexsort((t, p))
+        p, t = p[order], t[order]
         Ft = self.F[t]
         d_rest, _ = point_triangle_closest(self.Y0[p], self.Y0[Ft[:, 0]], self.Y0[Ft[:, 1]], self.Y0[Ft[:, 2]])
         h = np.minimum(self.dhat, self.rest_frac * d_rest)
@@ -420,37 +361,34 @@ class Contact:
     def pairs(self, Y, D=None) -> Pairs:
         """The admissible pairs that may come within ``dhat`` during the motion ``Y -> Y +
         D`` (``D`` None: at ``Y``), with their activation distances and stiffnesses;
-        deterministic order (by point, then triangle).
+        deterministic order (by point, then triangle). Every pair left out stays farther
+        than ``dhat`` apart at every time of the motion.
 
-        A Verlet list: the pairs within ``dhat + margin`` of a reference state are kept
-        while no point is farther than ``margin / 2`` from it along the motion (a pair left
-        out was farther than ``dhat + margin`` apart there, so it is still farther than
-        ``dhat``); else the list is made anew at ``Y`` with a margin covering the motion.
-        From the list, the pairs whose swept bounding balls come within ``dhat``."""
-        D = np.zeros_like(Y) if D is None else D
+        A motion no longer than ``margin / 2`` is served by a Verlet list: the pairs within
+        ``dhat + margin`` of a reference state, kept while no point is farther than ``margin
+        / 2`` from it along the motion (a pair left out was farther than ``dhat + margin``
+        apart there, so it is still farther than ``dhat``), else made anew at ``Y``; from
+        the list, the pairs whose bounding balls of the motion come within ``dhat``. A
+        longer motion (a Newton step from rest, a load step's start) is queried directly
+        (:meth:`_near` on its swept balls), so a step is never cut short for the list's sake."""
+        step = 0.0 if D is None else float(np.sqrt((D * D).sum(1).max()))
+        if step > 0.5 * self.margin:
+            return self._near(Y, self.dhat, D)
+        far = np.inf
         if self._list is not None and len(self._ref) == len(Y):
-            far = max(float(np.linalg.norm(Y - self._ref, axis=1).max()),
-                      float(np.linalg.norm(Y + D - self._ref, axis=1).max()))
-        else:
-            far = np.inf
-        if far > 0.5 * self._margin:
-            step = float(np.linalg.norm(D, axis=1).max())
-            if step > self.step_len * (1 + 1e-9):
-                raise MeshError(f"contact: a motion of {step:.3g} m is longer than the pair "
-                                f"list's reach ({self.step_len:.3g} m); split it (max_step)")
-            self._margin = min(self.margin_max, max(self.margin, 2.5 * step))
-            self._list = self._near(Y, self.dhat + self._margin)
+            far = float(np.sqrt(((Y - self._ref) ** 2).sum(1).max()))
+            if D is not None:
+                far = max(far, float(np.sqrt(((Y + D - self._ref) ** 2).sum(1).max())))
+        if far > 0.5 * self.margin:
+            self._list = self._near(Y, self.dhat + self.margin)
             self._ref = Y.copy()
             self.n_rebuilds += 1
         L = self._list
         if len(L) == 0:
             return L
-        cp = Y[L.p] + 0.5 * D[L.p]
-        rp = 0.5 * np.linalg.norm(D[L.p], axis=1)
-        corners = np.concatenate([Y[self.F[L.t]], (Y + D)[self.F[L.t]]], axis=1)
-        ct = corners.mean(1)
-        rt = np.linalg.norm(corners - ct[:, None], axis=2).max(1)
-        keep = np.linalg.norm(cp - ct, axis=1) <= rp + rt + self.dhat
+        cp, rp, ct, rt = self._balls(Y, D)
+        dd = cp[L.p] - ct[L.t]
+        keep = np.einsum("ij,ij->i", dd, dd) <= (rp[L.p] + rt[L.t] + self.dhat) ** 2
         return Pairs(p=L.p[keep], t=L.t[keep], h=L.h[keep], k=L.k[keep])
 
     # ------------------------------------------------------------------ energy
@@ -463,6 +401,7 @@ class Contact:
         ``E = inf`` when a pair touches (``d <= 0``). ``free_map`` (3 n,) dof -> free dof
         index (-1 Dirichlet), needed for the Hessian."""
         n = len(self.TV)
+        self.last_active = 0
         if len(P) == 0:
             return 0.0, (np.zeros((n, 3)) if need_grad else None), None, np.inf
         d, W = self.distances(Y, P)
@@ -471,6 +410,7 @@ class Contact:
             return np.inf, None, None, dmin
         b, b1, b2 = barrier(d, P.h)
         E = float((P.k * b).sum())
+        self.last_active = int((d < P.h).sum())
         if not need_grad:
             return E, None, None, dmin
         on = d < P.h
@@ -512,20 +452,13 @@ class Contact:
     def max_step(self, Y, D, P: Pairs | None = None) -> float:
         """The largest step ``a`` in (0, 1] of ``Y -> Y + a D`` free of crossings:
         ``toi_frac`` times the earliest time of impact of the pairs that may come within
-        ``dhat`` (1 when none does). ``P``: those pairs, if already known (then ``D`` must
-        be within :attr:`step_len`); a longer motion is walked in pieces of at most
-        :attr:`step_len`."""
-        step = float(np.linalg.norm(D, axis=1).max()) if len(D) else 0.0
-        n = 1 if P is not None else max(1, int(np.ceil(step / self.step_len)))
-        for i in range(n):
-            Yi, Di = Y + (i / n) * D, D / n
-            Pi = self.pairs(Yi, Di) if P is None else P
-            if len(Pi) == 0:
-                continue
-            Ft = self.F[Pi.t]
-            toi = impact_times(Yi[Pi.p], Di[Pi.p], Yi[Ft[:, 0]], Di[Ft[:, 0]], Yi[Ft[:, 1]], Di[Ft[:, 1]],
-                               Yi[Ft[:, 2]], Di[Ft[:, 2]])
-            t = float(toi.min())
-            if np.isfinite(t) and t <= 1.0:
-                return self.toi_frac * (i + t) / n
-        return 1.0
+        ``dhat`` during the motion (1 when none does). ``P``: those pairs (:meth:`pairs` of
+        the motion), if already known."""
+        P = self.pairs(Y, D) if P is None else P
+        if len(P) == 0:
+            return 1.0
+        Ft = self.F[P.t]
+        toi = impact_times(Y[P.p], D[P.p], Y[Ft[:, 0]], D[Ft[:, 0]], Y[Ft[:, 1]], D[Ft[:, 1]],
+                           Y[Ft[:, 2]], D[Ft[:, 2]])
+        t = float(toi.min())
+        return self.toi_frac * t if np.isfinite(t) and t <= 1.0 else 1.0

@@ -413,6 +413,10 @@ class _ContactState:
     def __init__(self, contact, parts_Y, free_map):
         self.contact, self.parts_Y, self.free_map = contact, parts_Y, free_map
         self.stats = {"pairs_max": 0, "active_max": 0, "step_capped": 0, "min_distance": np.inf}
+        #: the barrier's ``(E, g, K, dmin)`` at the last state whose gradient was asked
+        #: for, keyed by that state's array: a Newton iteration asks for the gradient at
+        #: the accepted state and then for the Hessian at the same state
+        self.last = None
 
     def positions(self, X):
         return self.contact.positions(X, self.parts_Y)
@@ -435,20 +439,25 @@ def _total(X, args, barrier, cs, *, terms=(), pairs=None, Y=None, need_hess=Fals
                               need_hess=need_hess, need_grad=need_grad)
     if cs is None or not np.isfinite(E):
         return E, g, Ke, J, None
-    Y = cs.positions(X) if Y is None else Y
-    P = cs.contact.pairs(Y) if pairs is None else pairs
-    Ec, gc, Kc, dmin = cs.contact.energy(Y, P, need_grad=need_grad, need_hess=need_hess,
-                                         free_map=cs.free_map)
+    if need_grad and cs.last is not None and cs.last[0] is X:
+        Ec, gc, Kc, dmin = cs.last[1]
+    else:
+        Y = cs.positions(X) if Y is None else Y
+        P = cs.contact.pairs(Y) if pairs is None else pairs
+        # with the gradient, the Hessian too (a few hundred pairs' outer products): the
+        # Newton iteration asks for it at this very state next
+        Ec, gc, Kc, dmin = cs.contact.energy(Y, P, need_grad=need_grad, need_hess=need_grad,
+                                             free_map=cs.free_map)
+        if need_grad and np.isfinite(Ec):
+            cs.last = (X, (Ec, gc, Kc, dmin))
+            cs.stats["min_distance"] = min(cs.stats["min_distance"], dmin)
+            cs.stats["pairs_max"] = max(cs.stats["pairs_max"], len(P))
+            cs.stats["active_max"] = max(cs.stats["active_max"], cs.contact.last_active)
     if not np.isfinite(Ec):
         return np.inf, None, None, J, None
     if need_grad:
         g = g + gc
-        cs.stats["min_distance"] = min(cs.stats["min_distance"], dmin)
-        cs.stats["pairs_max"] = max(cs.stats["pairs_max"], len(P))
-        if len(P):
-            d, _ = cs.contact.distances(Y, P)
-            cs.stats["active_max"] = max(cs.stats["active_max"], int((d < P.h).sum()))
-    return E + Ec, g, Ke, J, Kc
+    return E + Ec, g, Ke, J, (Kc if need_hess else None)
 
 
 def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref, tol,
@@ -499,11 +508,10 @@ def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref
         D = np.zeros_like(X)
         D[free] = d.reshape(-1, 3)
         alpha, ok, pairs, Y, DY = 1.0, False, None, None, None
-        if cs is not None:  # skin motion capped at the pair list's reach, then below impact
+        if cs is not None:  # the step capped below its earliest impact
             Y, DY = cs.positions(X), cs.motion(D)
-            a0 = min(1.0, cs.contact.step_len / max(float(np.linalg.norm(DY, axis=1).max()), 1e-300))
-            pairs = cs.contact.pairs(Y, a0 * DY)
-            alpha = a0 * cs.contact.max_step(Y, a0 * DY, pairs)
+            pairs = cs.contact.pairs(Y, DY)  # every pair that may come within reach on the way
+            alpha = cs.contact.max_step(Y, DY, pairs)
             if alpha < 1.0:
                 cs.stats["step_capped"] += 1
         for _ in range(40):
@@ -519,7 +527,9 @@ def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref
             log(f"line search failed at iteration {its} (rel residual {rel:.2e})")
             break
         X = X + alpha * D
-        E, g, _, J, _ = _total(X, args, barrier, cs, terms=terms)
+        # the step's pairs hold every pair within reach anywhere on it, so at its end too
+        E, g, _, J, _ = _total(X, args, barrier, cs, terms=terms, pairs=pairs,
+                               Y=None if cs is None else Y + alpha * DY)
     return X, {"iterations": its, "rel_residual": hist[-1], "history": hist,
                "line_search_evals": ls_total, "exact_hessian_iterations": n_exact,
                "energy": E, "min_J": float(J.min())}
@@ -630,12 +640,18 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
             X, s_done = Xn, s
             parts_prev = None if cs is None else cs.parts_Y
             continue
-        Km = asm.matrix(Ke)
-        d = -lin(Km if Kc is None else Km + Kc, r0, 1e-6)
+        betas = (1.0, 0.5, 0.25, 0.0)
         Dp = np.zeros_like(X)
-        Dp[free] = d.reshape(-1, 3)
+        if contact is not None and not dD.any():
+            # the data move nothing: Newton's first step from here is the predictor, with
+            # its impact check, so scaled predictors (each checked for crossings) are not tried
+            betas = (0.0,)
+        else:
+            Km = asm.matrix(Ke)
+            d = -lin(Km if Kc is None else Km + Kc, r0, 1e-6)
+            Dp[free] = d.reshape(-1, 3)
         Xs, fallback = None, None
-        for beta in (1.0, 0.5, 0.25, 0.0):
+        for beta in betas:
             cand = Xn + beta * Dp
             if not (tet_volumes(cand, TT) > 0).all():
                 continue
