@@ -13,7 +13,7 @@ import numpy as np
 from anatomorph.tasks.errors import MeshError
 
 __all__ = ["TET_FACES", "triangle_areas", "surface_moments", "face_normals", "vertex_normals", "signed_volume",
-           "winding_number", "closest_points", "point_triangle_closest", "MeshTree", "closest_on_mesh", "barycentric", "edges", "segment_triangle_pairs",
+           "winding_number", "closest_points", "point_triangle_closest", "segment_segment_closest", "MeshTree", "closest_on_mesh", "barycentric", "edges", "segment_triangle_pairs",
            "components", "boundary_loops", "plane_section_z0", "profile_front_at", "apply_transform", "sample_surface", "self_intersecting_faces", "validate_mesh",
            "validate_tets"]
 
@@ -120,6 +120,38 @@ def point_triangle_closest(P, A, B, C):
     W[region == 5, 0] = 0.0  # on edge BC exactly (not 1 - (1 - t) - t)
     Q = W[:, :1] * A + W[:, 1:2] * B + W[:, 2:] * C
     return np.linalg.norm(P - Q, axis=1), W
+
+
+def segment_segment_closest(P0, P1, Q0, Q1):
+    """Distance and closest points of segments ``P0 P1`` and ``Q0 Q1`` (each (m, 3)), pair
+    by pair: ``(d (m,), s (m,), t (m,))``, the closest points ``P0 + s (P1 - P0)`` and ``Q0
+    + t (Q1 - Q0)`` (``s, t`` in [0, 1]). Ericson's *Real-Time Collision Detection*
+    (5.1.9), vectorised: the lines' closest parameters clamped to [0, 1] one after the
+    other (each clamp followed by the other's best answer), which is exact for segments;
+    a degenerate segment (a point) or parallel segments fall to the endpoint cases."""
+    P0, P1, Q0, Q1 = (np.asarray(x, np.float64).reshape(-1, 3) for x in (P0, P1, Q0, Q1))
+
+    def dot(x, y):
+        return np.einsum("ij,ij->i", x, y)
+
+    d1, d2, r = P1 - P0, Q1 - Q0, P0 - Q0
+    a, e, f = dot(d1, d1), dot(d2, d2), dot(d2, r)
+    c, b = dot(d1, r), dot(d1, d2)
+    tiny = 1e-300
+    den = a * e - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(den > 1e-12 * np.maximum(a * e, tiny), np.clip((b * f - c * e) / den, 0, 1), 0.0)
+        s = np.where(a > tiny, s, 0.0)
+        t = np.where(e > tiny, (b * s + f) / np.where(e > tiny, e, 1.0), 0.0)
+        # t outside [0, 1]: clamp it and take the best s for that t
+        s = np.where((e > tiny) & (t < 0), np.clip(-c / np.where(a > tiny, a, 1.0), 0, 1), s)
+        s = np.where((e > tiny) & (t > 1), np.clip((b - c) / np.where(a > tiny, a, 1.0), 0, 1), s)
+        s = np.where(a > tiny, s, 0.0)
+        t = np.clip(t, 0, 1)
+        t = np.where(e > tiny, t, 0.0)
+        s = np.where((a > tiny) & (e <= tiny), np.clip(-c / np.where(a > tiny, a, 1.0), 0, 1), s)
+    d = np.linalg.norm((P0 + s[:, None] * d1) - (Q0 + t[:, None] * d2), axis=1)
+    return d, s, t
 
 
 class MeshTree:

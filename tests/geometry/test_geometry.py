@@ -308,3 +308,29 @@ def test_point_triangle_closest_matches_a_dense_sampling_of_the_triangle():
     size = np.maximum.reduce([np.linalg.norm(B - A, axis=1), np.linalg.norm(C - A, axis=1),
                               np.linalg.norm(C - B, axis=1)])
     assert (d_grid - d <= size / k + 1e-12).all()  # the grid comes within its spacing
+
+
+def test_segment_segment_closest_by_hand_and_against_a_dense_sampling():
+    """Crossing lines, parallel segments and a point-like segment by hand; random segments
+    against a fine sampling of both (no sampled pair is closer)."""
+    P0, P1 = np.array([[-1.0, 0, 0], [0, 0, 0], [0, 0, 0]]), np.array([[1.0, 0, 0], [1, 0, 0], [0, 0, 0]])
+    Q0, Q1 = np.array([[0, -1.0, 2], [2, 1, 0], [1, 1, 0]]), np.array([[0, 1.0, 2], [3, 1, 0], [1, 3, 0]])
+    d, s, t = g.segment_segment_closest(P0, P1, Q0, Q1)
+    np.testing.assert_allclose(d, [2.0, np.sqrt(2), np.sqrt(2)], rtol=1e-12)
+    np.testing.assert_allclose(s[[0, 1]], [0.5, 1.0], atol=1e-12)
+    np.testing.assert_allclose(t, [0.5, 0.0, 0.0], atol=1e-12)
+    rng = np.random.default_rng(5)
+    m = 300
+    A, B, C, D = (rng.normal(size=(m, 3)) for _ in range(4))
+    D[:10] = C[:10] + 2.0 * (B[:10] - A[:10])  # parallel
+    B[10:20] = A[10:20]  # a point
+    d, s, t = g.segment_segment_closest(A, B, C, D)
+    assert ((s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)).all()
+    X = A + s[:, None] * (B - A)
+    Z = C + t[:, None] * (D - C)
+    np.testing.assert_allclose(d, np.linalg.norm(X - Z, axis=1), rtol=1e-12)
+    u = np.linspace(0, 1, 201)
+    S1 = A[:, None] + u[None, :, None] * (B - A)[:, None]
+    S2 = C[:, None] + u[None, :, None] * (D - C)[:, None]
+    d_grid = np.linalg.norm(S1[:, :, None] - S2[:, None], axis=3).min((1, 2))
+    assert (d <= d_grid + 1e-12).all()

@@ -194,3 +194,84 @@ def test_rigid_part_stops_the_skin():
     assert res.report["converged"] and res.report["n_inverted"] == 0
     assert res.X[:, 1].min() > 0
     assert res.X[top, 1].mean() < TV[top, 1].mean() - 7e-3
+
+
+def test_edge_impact_time_of_an_edge_through_an_edge():
+    """An edge along x moving down through an edge along z at height 0: they meet at a
+    quarter of the motion; passing beside it, or parallel above it, they do not."""
+    A0, B0 = np.array([[-1.0, 1.0, 0]]), np.array([[1.0, 1.0, 0]])
+    C0, E0 = np.array([[0.0, 0, -1]]), np.array([[0.0, 0, 1]])
+    Z, down = np.zeros((1, 3)), np.array([[0, -4.0, 0]])
+    t = cm.edge_impact_times(A0, down, B0, down, C0, Z, E0, Z)
+    assert t[0] == pytest.approx(0.25, abs=1e-12)
+    t = cm.edge_impact_times(A0 + [0, 0, 3.0], down, B0 + [0, 0, 3.0], down, C0, Z, E0, Z)
+    assert np.isinf(t[0])
+    # the other edge moving up onto the resting one
+    t = cm.edge_impact_times(A0, Z, B0, Z, C0, -down, E0, -down)
+    assert t[0] == pytest.approx(0.25, abs=1e-12)
+
+
+def test_max_step_stops_an_edge_through_edge_crossing_that_no_point_test_sees():
+    """Two thin triangle strips at right angles (a skin of four triangles, no tets moved:
+    the motion is given directly): the upper strip moves down through the lower one; no
+    vertex passes through a triangle (each strip's corners stay outside the other's
+    triangles), only edges cross edges, and max_step caps the motion before they meet."""
+    V, F, tri, bary = _strips(1.0)  # the upper strip along x, the lower along z
+    c = cm.Contact(V, V, F, tri, bary, dhat=1e-3, stiffness=1e3)
+    D = np.zeros_like(V)
+    D[:4, 1] = -2.0
+    P = c.pairs(V, D)
+    Ft = c.F[P.t]
+    toi = cm.impact_times(V[P.p], D[P.p], V[Ft[:, 0]], D[Ft[:, 0]], V[Ft[:, 1]], D[Ft[:, 1]], V[Ft[:, 2]],
+                          D[Ft[:, 2]]) if len(P) else np.full(1, np.inf)
+    assert np.isinf(toi).all()  # no point passes through a triangle
+    a = c.max_step(V, D)
+    assert a == pytest.approx(c.toi_frac * 0.5, abs=1e-9)  # the strips' edges meet half-way
+
+
+def _strips(gap):
+    """Two thin strips of two triangles each, at right angles, ``gap`` apart along y (a
+    skin bound one to one to its own nodes)."""
+    w = 0.05
+    V = np.array([[-1.0, gap, -w], [1.0, gap, -w], [1.0, gap, w], [-1.0, gap, w],
+                  [-w, 0, -1.0], [w, 0, -1.0], [w, 0, 1.0], [-w, 0, 1.0]])
+    F = np.array([[0, 1, 2], [0, 2, 3], [4, 6, 5], [4, 7, 6]])
+    return V, F, np.repeat(np.arange(8)[:, None], 3, axis=1), np.tile([1.0, 0, 0], (8, 1))
+
+
+def test_edge_pairs_energy_and_gradient_match_finite_differences():
+    """The strips moved from 0.05 apart (rest) to 0.004: their crossing edges come within
+    the edges' activation distance (0.1 dhat = 0.01); the barrier is positive, its
+    gradient pushes the upper strip up and matches central differences."""
+    V, F, tri, bary = _strips(0.05)
+    c = cm.Contact(V, V, F, tri, bary, dhat=0.1, stiffness=1.0)
+    X = V.copy()
+    X[:4, 1] = 0.004
+    X += 1e-4 * np.random.default_rng(1).standard_normal(X.shape)
+    Y = c.positions(X, c.part_positions())
+    P = c.pairs(Y)
+    assert len(P.ea) > 0
+    d = c.distances(Y, P)[0]
+    assert (d[len(P.p):] < P.eh).any()  # edge pairs active
+    E, g, _, _ = c.energy(Y, P, need_hess=False)
+    assert np.isfinite(E) and E > 0
+    assert g[:4, 1].sum() < 0  # the energy falls as the upper strip rises
+    rng = np.random.default_rng(2)
+    for _ in range(3):
+        Vd = rng.standard_normal(X.shape)
+        eps = 1e-7
+        Ep = c.energy(c.positions(X + eps * Vd, c.part_positions()), P, need_grad=False)[0]
+        Em = c.energy(c.positions(X - eps * Vd, c.part_positions()), P, need_grad=False)[0]
+        fd = (Ep - Em) / (2 * eps)
+        assert abs(fd - float((g * Vd).sum())) <= 1e-5 * abs(fd) + 1e-9
+
+
+def test_contact_solve_is_deterministic():
+    """The slabs pushed together with contact twice, from fresh contact objects: the same
+    bytes."""
+    TV, TT, SV, SF, tri, bary, bottom, top = _slabs(gap=2e-3)
+    out = []
+    for _ in range(2):
+        c = cm.Contact(TV, SV, SF, tri, bary, dhat=1e-3, stiffness=1e3)
+        out.append(_push(TV, TT, bottom, top, c, deg=0.15, tol=1e-3).X)
+    assert out[0].tobytes() == out[1].tobytes()

@@ -50,8 +50,13 @@ swept bounding balls come within ``dhat`` (:meth:`Contact.pairs`; a pair outside
 farther than ``dhat`` for the whole step, so the barrier on the candidates is the
 barrier at every ``a``). For each candidate, the earliest time its point is coplanar
 with its triangle and inside it (a cubic in ``a``, roots by bisection on its monotone
-pieces) is its time of impact; the step is capped at ``toi_frac`` of the smallest
-(:meth:`Contact.max_step`). On top, a state with any pair at ``d <= 0`` has infinite energy.
+pieces) is its time of impact. Two sheets can also cross edge through edge with no
+vertex passing through a triangle: the skin's edge pairs whose swept balls meet get the
+same test (coplanar and touching, :func:`edge_impact_times`), with no barrier of their
+own (the point-triangle barrier of their vertices keeps the sheets apart; the edge test
+only forbids the step that would carry one edge through another). The step is capped at
+``toi_frac`` of the smallest time (:meth:`Contact.max_step`). On top, a state with any
+pair at ``d <= 0`` has infinite energy.
 """
 
 from __future__ import annotations
@@ -63,9 +68,9 @@ import scipy.sparse as sp
 
 from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.geometry import (MeshTree, edges, face_normals, point_triangle_closest,
-                                       signed_volume, vertex_normals)
+                                       segment_segment_closest, signed_volume, vertex_normals)
 
-__all__ = ["Contact", "Pairs", "barrier", "impact_times"]
+__all__ = ["Contact", "Pairs", "barrier", "impact_times", "edge_impact_times"]
 
 
 def barrier(d, h):
@@ -99,20 +104,18 @@ def _cubic_coefficients(p0, dp, a0, da, b0, db, c0, dc):
     return dot(q0, C0), dot(q0, C1) + dot(dq, C0), dot(q0, C2) + dot(dq, C1), dot(dq, C2)
 
 
-def impact_times(P0, DP, A0, DA, B0, DB, C0, DC, *, tol_rel: float = 1e-6, n_bisect: int = 60):
-    """Earliest time ``t`` in [0, 1] at which a point moving ``P0 + t DP`` passes through
-    its triangle moving ``(A0 + t DA, ...)`` (coplanar and inside: the closest point's
-    distance at that time below ``tol_rel`` of the triangle's size), per pair; ``inf``
-    when it does not. The coplanarity function is a cubic: its stationary points (a
-    quadratic's roots) split [0, 1] into monotone pieces, each bisected where it changes
-    sign."""
-    m = len(P0)
+def _earliest_coplanar(k, hit, *, n_bisect: int = 60):
+    """Per pair, the earliest ``t`` in [0, 1] at which the cubic with coefficients ``k =
+    (k0, k1, k2, k3)`` (each (m,)) has a root where ``hit(idx, t)`` holds; ``inf`` where
+    there is none. The cubic's stationary points (a quadratic's roots) split [0, 1] into
+    monotone pieces, each bisected where it changes sign; the time returned is the
+    bracket's start, before the root."""
+    k0, k1, k2, k3 = k
+    m = len(k0)
     out = np.full(m, np.inf)
     if m == 0:
         return out
-    k0, k1, k2, k3 = _cubic_coefficients(P0, DP, A0, DA, B0, DB, C0, DC)
-    # stationary points of f: 3 k3 t^2 + 2 k2 t + k1 = 0
-    qa, qb, qc = 3 * k3, 2 * k2, k1
+    qa, qb, qc = 3 * k3, 2 * k2, k1  # f'(t) = 3 k3 t^2 + 2 k2 t + k1
     disc = qb * qb - 4 * qa * qc
     sq = np.sqrt(np.maximum(disc, 0.0))
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -128,9 +131,6 @@ def impact_times(P0, DP, A0, DA, B0, DB, C0, DC, *, tol_rel: float = 1e-6, n_bis
     def f(t):
         return k0 + t * (k1 + t * (k2 + t * k3))
 
-    size = np.maximum.reduce([np.linalg.norm(B0 - A0, axis=1), np.linalg.norm(C0 - A0, axis=1),
-                              np.linalg.norm(B0 + DB - A0 - DA, axis=1),
-                              np.linalg.norm(C0 + DC - A0 - DA, axis=1)])
     for i in range(3):  # the monotone pieces, earliest first
         lo, hi = knots[:, i].copy(), knots[:, i + 1].copy()
         flo, fhi = f(lo), f(hi)
@@ -146,26 +146,85 @@ def impact_times(P0, DP, A0, DA, B0, DB, C0, DC, *, tol_rel: float = 1e-6, n_bis
             hi = np.where(left, mid, hi)
             lo = np.where(left, lo, mid)
             flo = np.where(left, flo, fm)
-        t = hi
-        d, _ = point_triangle_closest(P0[idx] + t[:, None] * DP[idx], A0[idx] + t[:, None] * DA[idx],
-                                      B0[idx] + t[:, None] * DB[idx], C0[idx] + t[:, None] * DC[idx])
-        hit = d <= tol_rel * np.maximum(size[idx], 1e-300)
-        out[idx[hit]] = lo[hit]
+        ok = hit(idx, hi)
+        out[idx[ok]] = lo[ok]
     return out
+
+
+def impact_times(P0, DP, A0, DA, B0, DB, C0, DC, *, tol_rel: float = 1e-6, n_bisect: int = 60):
+    """Earliest time ``t`` in [0, 1] at which a point moving ``P0 + t DP`` passes through
+    its triangle moving ``(A0 + t DA, ...)`` (coplanar and inside: the closest point's
+    distance at that time below ``tol_rel`` of the triangle's size), per pair; ``inf``
+    when it does not (:func:`_earliest_coplanar`)."""
+    size = np.maximum.reduce([np.linalg.norm(B0 - A0, axis=1), np.linalg.norm(C0 - A0, axis=1),
+                              np.linalg.norm(B0 + DB - A0 - DA, axis=1),
+                              np.linalg.norm(C0 + DC - A0 - DA, axis=1)]) if len(P0) else np.zeros(0)
+
+    def hit(idx, t):
+        tt = t[:, None]
+        d, _ = point_triangle_closest(P0[idx] + tt * DP[idx], A0[idx] + tt * DA[idx],
+                                      B0[idx] + tt * DB[idx], C0[idx] + tt * DC[idx])
+        return d <= tol_rel * np.maximum(size[idx], 1e-300)
+
+    return _earliest_coplanar(_cubic_coefficients(P0, DP, A0, DA, B0, DB, C0, DC), hit, n_bisect=n_bisect)
+
+
+def edge_impact_times(A0, DA, B0, DB, C0, DC, E0, DE, *, tol_rel: float = 1e-6, n_bisect: int = 60):
+    """Earliest time ``t`` in [0, 1] at which a moving edge ``A B`` passes through a moving
+    edge ``C E`` (coplanar and touching: the segments' distance at that time below
+    ``tol_rel`` of their length), per pair; ``inf`` when it does not. Two surfaces can
+    cross edge through edge with no vertex passing through a triangle, so a step free of
+    crossings needs both tests."""
+    size = np.maximum.reduce([np.linalg.norm(B0 - A0, axis=1), np.linalg.norm(E0 - C0, axis=1),
+                              np.linalg.norm(B0 + DB - A0 - DA, axis=1),
+                              np.linalg.norm(E0 + DE - C0 - DC, axis=1)]) if len(A0) else np.zeros(0)
+
+    def hit(idx, t):
+        tt = t[:, None]
+        d, _, _ = segment_segment_closest(A0[idx] + tt * DA[idx], B0[idx] + tt * DB[idx],
+                                          C0[idx] + tt * DC[idx], E0[idx] + tt * DE[idx])
+        return d <= tol_rel * np.maximum(size[idx], 1e-300)
+
+    # coplanar: (C - A) . ((B - A) x (E - A)) = 0, the point-triangle cubic of C and (A, B, E)
+    return _earliest_coplanar(_cubic_coefficients(C0, DC, A0, DA, B0, DB, E0, DE), hit, n_bisect=n_bisect)
+
+
+def _size_classes(r):
+    """Indices of ``r`` in size classes (cut at its 50th, 80th, 95th and 99th percentiles),
+    so that a k-d tree query per pair of classes can use the class's largest radius."""
+    if not len(r) or r.max() <= 0:
+        return [np.arange(len(r))]
+    cut = np.unique(np.percentile(r, [50, 80, 95, 99]))
+    c = np.searchsorted(cut, r, side="left")
+    return [i for i in (np.flatnonzero(c == k) for k in range(len(cut) + 1)) if len(i)]
 
 
 @dataclasses.dataclass
 class Pairs:
-    """Point-triangle pairs: ``p`` (k,) point ids, ``t`` (k,) triangle ids, ``h`` (k,)
-    activation distances, ``k`` (k,) barrier stiffnesses."""
+    """Contact pairs. Point-triangle: ``p`` (k,) point ids, ``t`` (k,) triangle ids, ``h``
+    (k,) activation distances, ``k`` (k,) barrier stiffnesses. Edge-edge (skin edges,
+    rows of :attr:`Contact.skin_edges`): ``ea``, ``eb`` (j,) with ``eh``, ``ek`` likewise."""
 
     p: np.ndarray
     t: np.ndarray
     h: np.ndarray
     k: np.ndarray
+    ea: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    eb: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    eh: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    ek: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
 
     def __len__(self):
-        return len(self.p)
+        return len(self.p) + len(self.ea)
+
+    @property
+    def h_all(self):
+        """(k + j,) activation distances, point-triangle pairs first."""
+        return np.concatenate([self.h, self.eh])
+
+    @property
+    def k_all(self):
+        return np.concatenate([self.k, self.ek])
 
 
 class Contact:
@@ -184,11 +243,21 @@ class Contact:
     toi_frac : a step goes at most this fraction of the way to the earliest impact
     facing_cos : a pair whose rest normals have a cosine above this is left out
     margin : the Verlet list's margin (m, :meth:`pairs`)
+    edge_dhat_frac : the edge-edge pairs' activation distance, as a fraction of ``dhat``:
+        the point-triangle barrier keeps sheets in contact apart, so the edges' barrier
+        only needs to act where edges come far closer than that (a tight fold whose layers
+        share a normal, where no point-triangle pair is admissible); a small one keeps it
+        out of ordinary contact, where nearly parallel edges make a rough distance
+    fold_frac : a skin vertex and a skin triangle (two skin edges) closer at rest than this
+        fraction of the triangle's (the longer edge's) length, not incident, are a tight
+        fold's layers (the lid slit, where the bound skin can fold over its neighbours):
+        admitted whatever their normals and however near on the mesh
     """
 
     def __init__(self, TV, skin_V, skin_F, skin_tri, skin_bary, parts=(), *, dhat: float = 1e-3,
                  stiffness: float = 1e4, rest_frac: float = 0.5, toi_frac: float = 0.8,
-                 facing_cos: float = 0.0, margin: float = 1.5e-3):
+                 facing_cos: float = 0.0, margin: float = 1.5e-3, edge_dhat_frac: float = 0.1,
+                 fold_frac: float = 0.25):
         self.TV = np.asarray(TV, np.float64)
         SV = np.asarray(skin_V, np.float64)
         SF = np.asarray(skin_F, np.int64)
@@ -205,6 +274,7 @@ class Contact:
         self.c0 = SV - np.einsum("sj,sjk->sk", self.bary, self.TV[self.tri])
         self.facing_cos = float(facing_cos)
         self.margin = float(margin)
+        self.edge_dhat = float(edge_dhat_frac) * self.dhat
         self._list, self._ref, self.n_rebuilds = None, None, 0
         #: pairs below their activation distance in the last :meth:`energy` evaluation
         self.last_active = 0
@@ -255,6 +325,51 @@ class Contact:
         # a skin vertex's 1-ring neighbours (sorted edge keys), for the 2-ring exclusion
         E = edges(SF)
         self._ekey = np.sort(E[:, 0].astype(np.int64) * self.n_points + E[:, 1])
+        self.skin_edges = np.asarray(E, np.int64)  # (e, 2) skin vertex (= point) ids
+        # skin vertex pairs at most two edges apart (sorted keys), for the edge pairs' exclusion
+        ns = len(SV)
+        A1 = sp.csr_matrix((np.ones(2 * len(E)), (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])),
+                           shape=(ns, ns))
+        A2 = ((A1 @ A1) + A1).tocoo()
+        self._hop2 = np.unique(A2.row.astype(np.int64) * ns + A2.col.astype(np.int64))
+        # edge normals (the mean of their faces' rest normals) and the tight folds' edge pairs
+        fk = np.sort(SF[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        ek = self.skin_edges[:, 0] * ns + self.skin_edges[:, 1]
+        eorder = np.argsort(ek, kind="stable")
+        fe = eorder[np.searchsorted(ek[eorder], fk[:, 0] * ns + fk[:, 1])]
+        EN = np.zeros((len(E), 3))
+        np.add.at(EN, fe, np.repeat(FN, 3, axis=0))
+        self.EN = EN / np.maximum(np.linalg.norm(EN, axis=1, keepdims=True), 1e-300)
+        self.fold_frac = float(fold_frac)
+        self._fold_keys = np.zeros(0, np.int64)
+        self._pt_fold_keys = np.zeros(0, np.int64)
+        if len(SF):  # a skin vertex and a skin triangle (not its own) closer than the folds' rule
+            from scipy.spatial import cKDTree
+
+            T = SV[SF]
+            lt = np.linalg.norm(T - T[:, [1, 2, 0]], axis=2).max(1)  # longest edge
+            ct = T.mean(1)
+            rt = np.sqrt(((T - ct[:, None]) ** 2).sum(2).max(1)) + self.fold_frac * lt
+            tree = cKDTree(SV)
+            ps, ts = [], []
+            for cl in _size_classes(rt):
+                M = cKDTree(ct[cl]).sparse_distance_matrix(tree, float(rt[cl].max()), output_type="ndarray")
+                ts.append(cl[M["i"].astype(np.int64)])
+                ps.append(M["j"].astype(np.int64))
+            pp, tt = np.concatenate(ps), np.concatenate(ts)
+            ok = (SF[tt] != pp[:, None]).all(1)
+            pp, tt = pp[ok], tt[ok]
+            d0, _ = point_triangle_closest(SV[pp], T[tt, 0], T[tt, 1], T[tt, 2])
+            ok = d0 < self.fold_frac * lt[tt]
+            self._pt_fold_keys = np.unique(pp[ok] * len(self.F) + tt[ok])
+        if len(E):
+            le = np.linalg.norm(SV[E[:, 0]] - SV[E[:, 1]], axis=1)
+            ce0 = 0.5 * (SV[E[:, 0]] + SV[E[:, 1]])
+            # a fold's distance is below fold_frac * max(la, lb): in the balls' radii
+            a, b = self._edge_candidates(ce0, (0.5 + self.fold_frac) * le, 0.0, one_sheet=False)
+            d0, _, _ = segment_segment_closest(SV[E[a, 0]], SV[E[a, 1]], SV[E[b, 0]], SV[E[b, 1]])
+            fold = d0 < self.fold_frac * np.maximum(le[a], le[b])
+            self._fold_keys = a[fold] * len(E) + b[fold]  # sorted (a, b are)
 
     # ------------------------------------------------------------------ positions
     def skin_positions(self, X):
@@ -307,14 +422,7 @@ class Contact:
 
         cp, rp, ct, rt = self._balls(Y, D)
 
-        def classes(r):
-            if not len(r) or r.max() <= 0:
-                return [np.arange(len(r))]
-            cut = np.unique(np.percentile(r, [50, 80, 95, 99]))
-            c = np.searchsorted(cut, r, side="left")
-            return [i for i in (np.flatnonzero(c == k) for k in range(len(cut) + 1)) if len(i)]
-
-        pcl, tcl = classes(rp), classes(rt)
+        pcl, tcl = _size_classes(rp), _size_classes(rt)
         ptrees = [cKDTree(cp[i]) for i in pcl]
         n_skin_tri = len(self.skin_tris)
         ts, ps = [], []
@@ -325,7 +433,7 @@ class Contact:
                                               output_type="ndarray")
                 t = ti[M["i"].astype(np.int64)]
                 p = pi[M["j"].astype(np.int64)]
-                ok = np.einsum("ij,ij->i", self.VN[p], self.FN[t]) < self.facing_cos
+                ok = (np.einsum("ij,ij->i", self.VN[p], self.FN[t]) < self.facing_cos) | self._is_pt_fold(p, t)
                 ok &= (p < self.n_skin) | (t < n_skin_tri)  # no part against a part
                 t, p = t[ok], p[ok]
                 dd = cp[p] - ct[t]
@@ -347,6 +455,7 @@ class Contact:
             for k in range(3):
                 c = Ft[:, k]
                 excl |= skin_pair & ((c == p) | self._adjacent(p, c))
+        excl &= ~self._is_pt_fold(p, t)  # a tight fold's layers, however near on the mesh
         p, t = p[~excl], t[~excl]
         order = np.lexsort((t, p))
         p, t = p[order], t[order]
@@ -356,7 +465,105 @@ class Contact:
         ok = h > 1e-9 * self.dhat
         p, t, h = p[ok], t[ok], h[ok]
         k = self.stiffness * self.area[p] / h
-        return Pairs(p=p, t=t, h=h, k=k)
+        ea, eb, eh, ek = self._near_edges(Y, gap - self.dhat + self.edge_dhat, D)
+        return Pairs(p=p, t=t, h=h, k=k, ea=ea, eb=eb, eh=eh, ek=ek)
+
+    def _edge_candidates(self, ce, re, gap, admit=None, *, one_sheet: bool = True):
+        """Skin edge pairs ``(a, b)``, ``a < b``, sorted, whose balls ``(ce, re)`` come within
+        ``gap`` (k-d tree queries by size class, as :meth:`_near`), passing ``admit(a, b)``
+        (a cheap static test applied before the ball test) when given. Edges sharing a
+        vertex are left out, and with ``one_sheet`` also those with an end within two edges
+        of an end of the other, unless they are a tight fold's layers."""
+        from scipy.spatial import cKDTree
+
+        E = self.skin_edges
+        cls = _size_classes(re)
+        trees = [cKDTree(ce[i]) for i in cls]
+        A, B = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+        for x, (ia, ta) in enumerate(zip(cls, trees)):
+            for ib, tb in zip(cls[x:], trees[x:]):
+                M = ta.sparse_distance_matrix(tb, float(re[ia].max() + re[ib].max()) + gap,
+                                              output_type="ndarray")
+                a, b = ia[M["i"].astype(np.int64)], ib[M["j"].astype(np.int64)]
+                a, b = np.minimum(a, b), np.maximum(a, b)
+                ok = a < b
+                a, b = a[ok], b[ok]
+                if admit is not None:
+                    ok = admit(a, b)
+                    a, b = a[ok], b[ok]
+                dd = ce[a] - ce[b]
+                ok = np.einsum("ij,ij->i", dd, dd) <= (re[a] + re[b] + gap) ** 2
+                A.append(a[ok])
+                B.append(b[ok])
+        key = np.unique(np.concatenate(A) * len(E) + np.concatenate(B))  # sorted, no repeats
+        a, b = key // len(E), key % len(E)
+        # left out: edges sharing a vertex; and, unless they are a tight fold's layers, an
+        # end of one within two edges of an end of the other (one sheet)
+        near1, near2 = np.zeros(len(a), bool), np.zeros(len(a), bool)
+        ns = self.n_skin
+        for i in range(2):
+            for j in range(2):
+                u, v = E[a, i], E[b, j]
+                near1 |= u == v
+                key = u * ns + v
+                pos = np.minimum(np.searchsorted(self._hop2, key), len(self._hop2) - 1)
+                near2 |= self._hop2[pos] == key
+        near = near1 | (near2 & ~self._is_fold(a, b)) if one_sheet else near1
+        return a[~near], b[~near]
+
+    def _is_pt_fold(self, p, t):
+        """Whether the point-triangle pairs ``(p, t)`` are a tight fold's layers
+        (:attr:`_pt_fold_keys`)."""
+        if not len(self._pt_fold_keys):
+            return np.zeros(len(p), bool)
+        key = p * len(self.F) + t
+        pos = np.minimum(np.searchsorted(self._pt_fold_keys, key), len(self._pt_fold_keys) - 1)
+        return self._pt_fold_keys[pos] == key
+
+    def _is_fold(self, a, b):
+        """Whether the edge pairs ``(a, b)`` (``a < b``) are a tight fold's layers
+        (:attr:`_fold_keys`)."""
+        if not len(self._fold_keys):
+            return np.zeros(len(a), bool)
+        key = a * len(self.skin_edges) + b
+        pos = np.minimum(np.searchsorted(self._fold_keys, key), len(self._fold_keys) - 1)
+        return self._fold_keys[pos] == key
+
+    def _admit_edges(self, a, b):
+        """The static admission of edge pairs: rest normals facing each other (as for a
+        point and a triangle), or the two layers of a tight fold (:attr:`_fold_keys`)."""
+        return (np.einsum("ij,ij->i", self.EN[a], self.EN[b]) < self.facing_cos) | self._is_fold(a, b)
+
+    def _near_edges(self, Y, gap, D=None):
+        """The admissible skin edge pairs whose bounding balls of the motion come within
+        ``gap`` (as :meth:`_near`): edges whose rest normals face each other with no end
+        within two edges of an end of the other (neighbours on one sheet, which the flesh
+        keeps from folding, as a point and the triangles of its 2-ring are left out), and
+        the two layers of a tight fold (closer at rest than ``fold_frac`` of the longer
+        edge's length, sharing no vertex: they may share a normal, be neighbours on the
+        mesh, and still be carried through each other edge first); apart at rest. Activation distance ``min(edge_dhat, rest_frac *
+        d_rest)``, stiffness ``stiff * a / h`` with ``a`` the mean lumped area of the four
+        vertices. Returns ``(ea, eb, eh, ek)``, ``ea < eb``, ordered by ``ea``, then ``eb``."""
+        E = self.skin_edges
+        if not len(E):
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+        corners = Y[E] if D is None else np.concatenate([Y[E], (Y + D)[E]], axis=1)
+        ce = corners.mean(1)
+        re = np.sqrt(((corners - ce[:, None]) ** 2).sum(2).max(1))
+        a, b = self._edge_candidates(ce, re, gap, self._admit_edges)
+        # the balls are loose for segments: the segments' distance at the start, less what
+        # their ends can move, must be within the gap (each end moves at most its path)
+        mv = np.zeros(len(E)) if D is None else np.sqrt((D * D).sum(1))[E].max(1)
+        d0, _, _ = segment_segment_closest(Y[E[a, 0]], Y[E[a, 1]], Y[E[b, 0]], Y[E[b, 1]])
+        ok = d0 <= gap + mv[a] + mv[b]
+        a, b = a[ok], b[ok]
+        d_rest, _, _ = segment_segment_closest(self.Y0[E[a, 0]], self.Y0[E[a, 1]], self.Y0[E[b, 0]],
+                                               self.Y0[E[b, 1]])
+        h = np.minimum(self.edge_dhat, self.rest_frac * d_rest)
+        ok = h > 1e-9 * self.dhat
+        a, b, h = a[ok], b[ok], h[ok]
+        k = self.stiffness * 0.25 * (self.area[E[a]].sum(1) + self.area[E[b]].sum(1)) / h
+        return a, b, h, k
 
     def pairs(self, Y, D=None) -> Pairs:
         """The admissible pairs that may come within ``dhat`` during the motion ``Y -> Y +
@@ -389,76 +596,102 @@ class Contact:
         cp, rp, ct, rt = self._balls(Y, D)
         dd = cp[L.p] - ct[L.t]
         keep = np.einsum("ij,ij->i", dd, dd) <= (rp[L.p] + rt[L.t] + self.dhat) ** 2
-        return Pairs(p=L.p[keep], t=L.t[keep], h=L.h[keep], k=L.k[keep])
+        E = self.skin_edges
+        corners = Y[E] if D is None else np.concatenate([Y[E], (Y + D)[E]], axis=1)
+        ce = corners.mean(1)
+        re = np.sqrt(((corners - ce[:, None]) ** 2).sum(2).max(1))
+        de = ce[L.ea] - ce[L.eb]
+        ekeep = np.einsum("ij,ij->i", de, de) <= (re[L.ea] + re[L.eb] + self.edge_dhat) ** 2
+        return Pairs(p=L.p[keep], t=L.t[keep], h=L.h[keep], k=L.k[keep],
+                     ea=L.ea[ekeep], eb=L.eb[ekeep], eh=L.eh[ekeep], ek=L.ek[ekeep])
 
     # ------------------------------------------------------------------ energy
     def distances(self, Y, P: Pairs):
+        """``(d, pts, coef)`` of every pair, point-triangle pairs first: the distance, the
+        four contact points (point and triangle; or the two edges' ends) and the weights
+        with which they make the difference vector ``sum_j coef_j y_{pts_j}`` between the
+        closest points (``1, -w`` for a point and its triangle's closest point; ``1 - s,
+        s, -(1 - u), -u`` for the two edges' closest points)."""
         Ft = self.F[P.t]
-        return point_triangle_closest(Y[P.p], Y[Ft[:, 0]], Y[Ft[:, 1]], Y[Ft[:, 2]])
+        d1, W = point_triangle_closest(Y[P.p], Y[Ft[:, 0]], Y[Ft[:, 1]], Y[Ft[:, 2]])
+        Ea, Eb = self.skin_edges[P.ea], self.skin_edges[P.eb]
+        d2, sa, ub = segment_segment_closest(Y[Ea[:, 0]], Y[Ea[:, 1]], Y[Eb[:, 0]], Y[Eb[:, 1]])
+        pts = np.concatenate([np.concatenate([P.p[:, None], Ft], axis=1),
+                              np.concatenate([Ea, Eb], axis=1)])
+        coef = np.concatenate([np.concatenate([np.ones((len(P.p), 1)), -W], axis=1),
+                               np.stack([1 - sa, sa, ub - 1, -ub], axis=1)])
+        return np.concatenate([d1, d2]), pts, coef
 
     def energy(self, Y, P: Pairs, *, need_grad: bool = True, need_hess: bool = True, free_map=None):
         """``(E, g_nodes (n, 3) or None, K (free, free) csr or None, min distance)``;
         ``E = inf`` when a pair touches (``d <= 0``). ``free_map`` (3 n,) dof -> free dof
-        index (-1 Dirichlet), needed for the Hessian."""
+        index (-1 Dirichlet), needed for the Hessian.
+
+        Every pair is a stencil of four contact points (:meth:`distances`): its distance's
+        gradient is ``coef_j n`` at point ``j`` (``n`` the unit difference of the closest
+        points; the closest points minimise the distance over their weights, so moving
+        the weights changes nothing to first order)."""
         n = len(self.TV)
         self.last_active = 0
         if len(P) == 0:
             return 0.0, (np.zeros((n, 3)) if need_grad else None), None, np.inf
-        d, W = self.distances(Y, P)
+        d, pts, coef = self.distances(Y, P)
         dmin = float(d.min())
         if dmin <= 0:
             return np.inf, None, None, dmin
-        b, b1, b2 = barrier(d, P.h)
-        E = float((P.k * b).sum())
-        self.last_active = int((d < P.h).sum())
+        h, kk = P.h_all, P.k_all
+        b, b1, b2 = barrier(d, h)
+        E = float((kk * b).sum())
+        on = d < h
+        self.last_active = int(on.sum())
         if not need_grad:
             return E, None, None, dmin
-        on = d < P.h
         g = np.zeros((n, 3))
         if not on.any():
             return E, g, None, dmin
-        pi, ti, dd, Wo = P.p[on], P.t[on], d[on], W[on]
-        Ft = self.F[ti]
-        pts = np.concatenate([pi[:, None], Ft], axis=1)  # (k, 4) contact points
-        coef = np.concatenate([np.ones((len(pi), 1)), -Wo], axis=1)  # d(p - q)/d y_k
-        q = np.einsum("kj,kjd->kd", Wo, Y[Ft])
-        nrm = (Y[pi] - q) / dd[:, None]
+        pts, coef, dd = pts[on], coef[on], d[on]
+        diff = np.einsum("kj,kjd->kd", coef, Y[pts])
+        nrm = diff / dd[:, None]
         # to the tet nodes: only skin points carry unknowns (a part's vertex is data)
         skin = pts < self.n_skin
         ps = np.where(skin, pts, 0)
         nodes = self.tri[ps]  # (k, 4, 3)
         ncoef = np.where(skin[..., None], coef[..., None] * self.bary[ps], 0.0)  # (k, 4, 3)
-        nodes = nodes.reshape(len(pi), 12)
-        ncoef = ncoef.reshape(len(pi), 12)
-        f1 = P.k[on] * b1[on]
+        m = len(pts)
+        nodes = nodes.reshape(m, 12)
+        ncoef = ncoef.reshape(m, 12)
+        f1 = kk[on] * b1[on]
         gn = (f1[:, None, None] * ncoef[:, :, None]) * nrm[:, None, :]  # (k, 12, 3)
         np.add.at(g, nodes.ravel(), gn.reshape(-1, 3))
         K = None
         if need_hess:
             if free_map is None:
                 raise MeshError("contact Hessian needs the free dof map")
-            rows = np.repeat(np.arange(len(pi)), 36)
+            rows = np.repeat(np.arange(m), 36)
             dof = (3 * nodes[:, :, None] + np.arange(3)[None, None]).reshape(-1)
             vals = (ncoef[:, :, None] * nrm[:, None, :]).reshape(-1)
             col = free_map[dof]
             keep = (col >= 0) & (vals != 0)
             nf = int(free_map.max()) + 1
-            Wm = sp.csr_matrix((vals[keep], (rows[keep], col[keep])), shape=(len(pi), nf))
-            h2 = P.k[on] * b2[on]
+            Wm = sp.csr_matrix((vals[keep], (rows[keep], col[keep])), shape=(m, nf))
+            h2 = kk[on] * b2[on]
             K = (Wm.T @ sp.diags(h2) @ Wm).tocsr()
         return E, g, K, dmin
 
     # ------------------------------------------------------------------ steps
     def max_step(self, Y, D, P: Pairs | None = None) -> float:
         """The largest step ``a`` in (0, 1] of ``Y -> Y + a D`` free of crossings:
-        ``toi_frac`` times the earliest time of impact of the pairs that may come within
-        ``dhat`` during the motion (1 when none does). ``P``: those pairs (:meth:`pairs` of
-        the motion), if already known."""
+        ``toi_frac`` times the earliest time of impact of the pairs (point-triangle and
+        edge-edge) that may come within ``dhat`` during the motion (1 when none does).
+        ``P``: those pairs (:meth:`pairs` of the motion), if already known."""
         P = self.pairs(Y, D) if P is None else P
-        if len(P) == 0:
-            return 1.0
-        Ft = self.F[P.t]
-        toi = impact_times(Y[P.p], D[P.p], Y[Ft[:, 0]], D[Ft[:, 0]], Y[Ft[:, 1]], D[Ft[:, 1]],
-                           Y[Ft[:, 2]], D[Ft[:, 2]])
-        t = float(toi.min())
+        t = np.inf
+        if len(P.p):
+            Ft = self.F[P.t]
+            t = float(impact_times(Y[P.p], D[P.p], Y[Ft[:, 0]], D[Ft[:, 0]], Y[Ft[:, 1]], D[Ft[:, 1]],
+                                   Y[Ft[:, 2]], D[Ft[:, 2]]).min())
+        if len(P.ea):
+            A, B = self.skin_edges[P.ea].T
+            C, E = self.skin_edges[P.eb].T
+            t = min(t, float(edge_impact_times(Y[A], D[A], Y[B], D[B], Y[C], D[C], Y[E], D[E]).min()))
         return self.toi_frac * t if np.isfinite(t) and t <= 1.0 else 1.0

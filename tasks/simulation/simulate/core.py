@@ -929,10 +929,11 @@ def _contact_report(contact, X, parts_Y, stats) -> dict:
     Y = contact.positions(X, parts_Y)
     P = contact.pairs(Y)
     d = contact.distances(Y, P)[0] if len(P) else np.zeros(0)
+    h = P.h_all if len(P) else np.zeros(0)
     return {"enabled": True, "dhat_m": contact.dhat, "stiffness_pa": contact.stiffness,
             "rest_frac": contact.rest_frac, "n_points": int(contact.n_points),
             "n_triangles": int(len(contact.F)), "final_pairs": int(len(P)),
-            "final_active": int((d < P.h).sum()) if len(P) else 0,
+            "final_active": int((d < h).sum()),
             "final_min_distance_m": float(d.min()) if len(d) else None,
             "steps_capped_by_impact": int(sum(s["step_capped"] for s in stats)),
             "max_active_pairs": int(max([s["active_max"] for s in stats], default=0))}
