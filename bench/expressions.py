@@ -118,10 +118,8 @@ def main(argv=None) -> int:
             pr = st.load_preset(p)
             for on in modes:
                 cobj = None
-                if on:  # the parts the simulate step's barrier takes (the eyeballs are obstacles)
-                    P = {f"{k}_{x}": a for k, PV, PF, _ in m["parts"] for x, a in (("V", PV), ("F", PF))}
-                    cobj = st.make_contact(m["A"], m["E"], V, F, [(PV, PF, mv) for _, PV, PF, mv in
-                                                                  st.contact_parts(P, eye_obstacles=True)])
+                if on:
+                    cobj = st.make_contact(m["A"], m["E"], V, F, [(PV, PF, mv) for _, PV, PF, mv in m["parts"]])
                 t0 = time.perf_counter()
                 try:
                     res, Us, _, _, _ = st.run(m["A"], m["E"], m["names"], m["J"], V,

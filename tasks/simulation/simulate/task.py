@@ -49,22 +49,6 @@ BONE_CRANIUM, BONE_JAW = 0, 1
 #: the rigid parts the skin is kept off (parts NPZ prefix -> moves with the jaw): the upper
 #: teeth sit in the maxilla (cranium), the lower ones in the mandible, the eyeballs stay
 CONTACT_PARTS = {"teeth_upper": False, "teeth_lower": True, "eye_l": False, "eye_r": False}
-#: the parts that are the eyeballs: with ``eye_contact`` (:func:`eye_obstacles`) they are
-#: kept out by their obstacles alone, not by the contact barrier as well
-EYE_PARTS = ("eye_l", "eye_r")
-
-
-def contact_parts(P, *, eye_obstacles: bool) -> list:
-    """``[(key, V, F, moves_with_jaw)]`` of the parts NPZ arrays ``P`` that the contact
-    barrier keeps the skin off: the teeth, and the eyeballs only when no eye obstacles
-    hold them. One mechanism per part: the obstacles keep every flesh node near an
-    eyeball out of its convex hull (the eye pocket's lining, which the skin barrier does
-    not see, as well as the lids), with or without contact, so ``eyes_closed`` closes
-    the same way either way; a second, barrier-side hold on the same lid points (which
-    lie a fraction of a millimetre off the globe at rest, so their barrier is very stiff)
-    would only slow the solve."""
-    return [(key, P[f"{key}_V"], P[f"{key}_F"], CONTACT_PARTS[key]) for key in sorted(CONTACT_PARTS)
-            if f"{key}_V" in P and f"{key}_F" in P and not (eye_obstacles and key in EYE_PARTS)]
 #: contact defaults: activation distance (mm, canonical) and barrier stiffness (Pa, of the
 #: order of the flesh's Young's modulus: a gap of half the activation distance then
 #: carries a pressure of about that much)
@@ -362,7 +346,14 @@ def run(A, E, names, joint, skin_V, *, activations, jaw_deg, tol, max_iter, fix_
         free = np.ones(len(TV), bool)
         free[fixed] = False
         free[jaw] = False
-        obst = eye_obstacles(TV, TT, free, eyes, mu)
+        held = free.copy()
+        if contact is not None:
+            # one hold per node: the contact barrier keeps the skin's points out of the
+            # eyeballs exactly (the obstacles' node penalty lets bound skin points slip in
+            # between the nodes), the obstacles keep the rest (the eye pocket's lining,
+            # which the skin barrier does not see)
+            held[np.unique(E["skin_tri"])] = False
+        obst = eye_obstacles(TV, TT, held, eyes, mu)
         if skin_F is not None:
             targ, lid_rep = lid_targets(A, E, names, a_m, skin_V, skin_F, eyes, mu)
     with threadpool_limits(limits=1, user_api="blas"):
@@ -417,8 +408,9 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
     (``eye_l_V`` / ``eye_l_F``, ``eye_r_V`` / ``eye_r_F``, the tets' frame): with
     ``eye_contact`` the flesh is kept out of the eyeballs (:func:`eye_obstacles`).
 
-    ``contact``: keep the skin off itself and off the parts' teeth (and the eyeballs when
-    ``eye_contact`` is off: :func:`contact_parts`), with the activation distance ``contact_dhat_mm``
+    ``contact``: keep the skin off itself and off the parts' teeth and eyeballs (the
+    prefixes of :data:`CONTACT_PARTS`; the eyeballs' obstacles then hold only the flesh
+    nodes the skin is not bound to, see :func:`run`), with the activation distance ``contact_dhat_mm``
     (canonical mm) and the barrier stiffness ``contact_stiffness_pa``
     (:mod:`tasks.simulation.simulate.contact`)."""
     t0 = time.perf_counter()
@@ -449,9 +441,11 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
     if contact:
         plist = []
         if parts is not None:
-            cp = contact_parts(ctx.store.load_arrays(parts), eye_obstacles=bool(eyes))
-            plist = [(PV, PF, mv) for _, PV, PF, mv in cp]
-            part_names = [key for key, _, _, _ in cp]
+            P = ctx.store.load_arrays(parts)
+            for key in sorted(CONTACT_PARTS):
+                if f"{key}_V" in P and f"{key}_F" in P:
+                    plist.append((P[f"{key}_V"], P[f"{key}_F"], CONTACT_PARTS[key]))
+                    part_names.append(key)
         try:
             cobj = make_contact(A, E, V, F, plist, dhat_mm=contact_dhat_mm, stiffness_pa=contact_stiffness_pa)
         except MeshError as e:
