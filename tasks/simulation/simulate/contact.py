@@ -12,13 +12,18 @@ the jaw); they carry no unknowns.
 
 Contact pairs are point-triangle pairs: a skin vertex against a skin triangle or a
 part's triangle, and a part's vertex against a skin triangle (a tooth's corner must
-not poke through the lip either). Left out, as decided in the rest state:
+not poke through the lip either); and pairs of skin edges (:meth:`Contact._near_edges`).
+Left out, as decided in the rest state:
 
 * a skin vertex and a triangle of its own 2-ring (its triangles and their neighbours);
-* a point and a triangle whose rest normals do not face each other (``n_p . n_t >=
-  facing_cos``): surfaces that can meet face each other (lip on lip, lid on lid, lip on
-  tooth, lid on eyeball), while the neighbours on one smooth sheet, which the flesh
-  itself keeps from folding (no tet inverts), share a normal;
+  two skin edges with an end within two edges of an end of the other;
+* a point and a triangle (two edges) whose rest normals do not face each other (``n_p .
+  n_t >= facing_cos``): surfaces that can meet face each other (lip on lip, lid on lid,
+  lip on tooth, lid on eyeball), while the neighbours on one smooth sheet share a normal;
+  except the layers of a tight fold, much closer at rest than their elements are long
+  (``fold_frac``; the lid slit), which are kept whatever their normals and mesh distance
+  (the skin is bound to the tets with a fixed offset, so it can fold where the flesh
+  under it does not);
 * a skin vertex inside a part at rest, against that part, and a part's vertex inside
   the skin at rest (a tooth already in the lip), against the skin: those have crossed
   before the solve starts, and a barrier would only hold them there.
