@@ -14,6 +14,15 @@ from anatomorph.tasks.simulation.simulate import core
 from tests.simulate._block import block
 
 
+
+def _check_gradient(c, X, P, g, V, *, eps, atol):
+    """The contact energy's gradient ``g`` at nodes ``X`` against a central difference
+    along ``V`` (relative 1e-5, plus ``atol``)."""
+    Ep = c.energy(c.positions(X + eps * V, c.part_positions()), P, need_grad=False)[0]
+    Em = c.energy(c.positions(X - eps * V, c.part_positions()), P, need_grad=False)[0]
+    fd = (Ep - Em) / (2 * eps)
+    assert abs(fd - float((g * V).sum())) <= 1e-5 * abs(fd) + atol
+
 def _boundary(TT):
     """Outward boundary faces of a tet mesh."""
     F = TT[:, TET_FACES].reshape(-1, 3)
@@ -88,12 +97,7 @@ def test_contact_energy_and_gradient_match_finite_differences():
     assert len(P) > 0
     E, g, _, dmin = c.energy(Y, P, need_hess=False)
     assert np.isfinite(E) and E > 0 and 0 < dmin < 1e-3
-    V = rng.standard_normal(X.shape)
-    eps = 1e-8
-    Ep = c.energy(c.positions(X + eps * V, c.part_positions()), P, need_grad=False)[0]
-    Em = c.energy(c.positions(X - eps * V, c.part_positions()), P, need_grad=False)[0]
-    fd = (Ep - Em) / (2 * eps)
-    assert abs(fd - float((g * V).sum())) <= 1e-5 * abs(fd) + 1e-12
+    _check_gradient(c, X, P, g, rng.standard_normal(X.shape), eps=1e-8, atol=1e-12)
 
 
 def test_contact_hessian_is_psd_and_matches_its_gauss_newton_form():
@@ -258,12 +262,7 @@ def test_edge_pairs_energy_and_gradient_match_finite_differences():
     assert g[:4, 1].sum() < 0  # the energy falls as the upper strip rises
     rng = np.random.default_rng(2)
     for _ in range(3):
-        Vd = rng.standard_normal(X.shape)
-        eps = 1e-7
-        Ep = c.energy(c.positions(X + eps * Vd, c.part_positions()), P, need_grad=False)[0]
-        Em = c.energy(c.positions(X - eps * Vd, c.part_positions()), P, need_grad=False)[0]
-        fd = (Ep - Em) / (2 * eps)
-        assert abs(fd - float((g * Vd).sum())) <= 1e-5 * abs(fd) + 1e-9
+        _check_gradient(c, X, P, g, rng.standard_normal(X.shape), eps=1e-7, atol=1e-9)
 
 
 def test_contact_solve_is_deterministic():

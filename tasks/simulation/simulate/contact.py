@@ -204,6 +204,16 @@ def _size_classes(r):
     return [i for i in (np.flatnonzero(c == k) for k in range(len(cut) + 1)) if len(i)]
 
 
+def _in_sorted(keys: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """``(len(q),) bool``: which of ``q`` are in the sorted ``keys`` (a binary search
+    per query, the keys sorted once when the sets are built)."""
+    q = np.asarray(q)
+    if not len(keys):
+        return np.zeros(q.shape, bool)
+    pos = np.minimum(np.searchsorted(keys, q), len(keys) - 1)
+    return keys[pos] == q
+
+
 @dataclasses.dataclass
 class Pairs:
     """Contact pairs. Point-triangle: ``p`` (k,) point ids, ``t`` (k,) triangle ids, ``h``
@@ -395,10 +405,7 @@ class Contact:
 
     # ------------------------------------------------------------------ pairs
     def _adjacent(self, a, b):
-        key = np.minimum(a, b) * self.n_points + np.maximum(a, b)
-        i = np.searchsorted(self._ekey, key)
-        i = np.minimum(i, len(self._ekey) - 1)
-        return self._ekey[i] == key if len(self._ekey) else np.zeros(len(a), bool)
+        return _in_sorted(self._ekey, np.minimum(a, b) * self.n_points + np.maximum(a, b))
 
     def _balls(self, Y, D=None):
         """Bounding balls of the motion ``Y -> Y + D`` (``D`` None: at ``Y``): the points'
@@ -510,29 +517,19 @@ class Contact:
             for j in range(2):
                 u, v = E[a, i], E[b, j]
                 near1 |= u == v
-                key = u * ns + v
-                pos = np.minimum(np.searchsorted(self._hop2, key), len(self._hop2) - 1)
-                near2 |= self._hop2[pos] == key
+                near2 |= _in_sorted(self._hop2, u * ns + v)
         near = near1 | (near2 & ~self._is_fold(a, b)) if one_sheet else near1
         return a[~near], b[~near]
 
     def _is_pt_fold(self, p, t):
         """Whether the point-triangle pairs ``(p, t)`` are a tight fold's layers
         (:attr:`_pt_fold_keys`)."""
-        if not len(self._pt_fold_keys):
-            return np.zeros(len(p), bool)
-        key = p * len(self.F) + t
-        pos = np.minimum(np.searchsorted(self._pt_fold_keys, key), len(self._pt_fold_keys) - 1)
-        return self._pt_fold_keys[pos] == key
+        return _in_sorted(self._pt_fold_keys, p * len(self.F) + t)
 
     def _is_fold(self, a, b):
         """Whether the edge pairs ``(a, b)`` (``a < b``) are a tight fold's layers
         (:attr:`_fold_keys`)."""
-        if not len(self._fold_keys):
-            return np.zeros(len(a), bool)
-        key = a * len(self.skin_edges) + b
-        pos = np.minimum(np.searchsorted(self._fold_keys, key), len(self._fold_keys) - 1)
-        return self._fold_keys[pos] == key
+        return _in_sorted(self._fold_keys, a * len(self.skin_edges) + b)
 
     def _admit_edges(self, a, b):
         """The static admission of edge pairs: rest normals facing each other (as for a

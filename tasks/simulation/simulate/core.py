@@ -198,11 +198,11 @@ def energy_grad_hess(X, TT, G, vol, mu, lam, fib=None, fib_w=None, fib_target=No
         return np.inf, None, None, J
     Ic = np.einsum("tij,tij->t", F, F)
     psi = 0.5 * mu * (Ic - 3) - mu * (J - 1) + 0.5 * lam * (J - 1) ** 2
-    if not need_grad:  # the line search's evaluations: the energy alone, the same sums
-        return _energy_only(psi, F, J, vol, fib, fib_w, fib_target, k_f, barrier), None, None, J
-    cof = np.stack([np.cross(F[:, :, 1], F[:, :, 2]), np.cross(F[:, :, 2], F[:, :, 0]),
-                    np.cross(F[:, :, 0], F[:, :, 1])], axis=2)  # dJ/dF
-    P = mu * F + ((lam * (J - 1) - mu))[:, None, None] * cof
+    need_hess = need_hess and need_grad
+    if need_grad:  # (the line search's evaluations need the energy alone: no stresses)
+        cof = np.stack([np.cross(F[:, :, 1], F[:, :, 2]), np.cross(F[:, :, 2], F[:, :, 0]),
+                        np.cross(F[:, :, 0], F[:, :, 1])], axis=2)  # dJ/dF
+        P = mu * F + ((lam * (J - 1) - mu))[:, None, None] * cof
     if need_hess:
         HJ = (F.reshape(-1, 9) @ _HJ_MAP).reshape(-1, 9, 9)
         c9 = cof.reshape(-1, 9)
@@ -216,8 +216,9 @@ def energy_grad_hess(X, TT, G, vol, mu, lam, fib=None, fib_w=None, fib_target=No
             d = Jo - jb
             lg = np.log(Jo / jb)
             psi[on] += -kb * d * d * lg
-            b1 = kb * (-2.0 * d * lg - d * d / Jo)
-            P[on] += b1[:, None, None] * cof[on]
+            if need_grad:
+                b1 = kb * (-2.0 * d * lg - d * d / Jo)
+                P[on] += b1[:, None, None] * cof[on]
             if need_hess:
                 b2 = kb * (-2.0 * lg - 4.0 * d / Jo + d * d / (Jo * Jo))
                 co = c9[on]
@@ -236,8 +237,9 @@ def energy_grad_hess(X, TT, G, vol, mu, lam, fib=None, fib_w=None, fib_target=No
             st = fib_target[on, s]
             kw = k_f * w[on]
             psi[on] += 0.5 * kw * (sl - st) ** 2
-            coef = kw * (sl - st) / sl
-            P[on] += coef[:, None, None] * np.einsum("ti,tj->tij", q, a)
+            if need_grad:
+                coef = kw * (sl - st) / sl
+                P[on] += coef[:, None, None] * np.einsum("ti,tj->tij", q, a)
             if need_hess:
                 qh = q / sl[:, None]
                 across = kw * (1 - st / sl)  # may be < 0 (fibre shorter than its target)
@@ -247,6 +249,8 @@ def energy_grad_hess(X, TT, G, vol, mu, lam, fib=None, fib_w=None, fib_target=No
     if need_hess and project:  # definite per element: clamp the eigenvalues of the 9x9 sum
         H = _psd_project(H.reshape(-1, 9, 9)).reshape(-1, 3, 3, 3, 3)
     E = float((vol * psi).sum())
+    if not need_grad:
+        return E, None, None, J
     # forces: dE/dx_a = vol P grad N_a, summed per node (bincount adds in input order,
     # as np.add.at does, at a tenth of its cost)
     ge = (vol[:, None, None] * np.einsum("tij,taj->tai", P, G)).reshape(-1, 3)
@@ -258,25 +262,6 @@ def energy_grad_hess(X, TT, G, vol, mu, lam, fib=None, fib_w=None, fib_target=No
         Ke = np.matmul(np.matmul(B.transpose(0, 2, 1), H.reshape(-1, 9, 9)), B)
         Ke *= vol[:, None, None]
     return E, g, Ke, J
-
-
-def _energy_only(psi, F, J, vol, fib, fib_w, fib_target, k_f, barrier):
-    """:func:`energy_grad_hess`'s energy from the neo-Hookean densities ``psi`` (t,): the
-    barrier and fibre densities added in the same order, without the stresses."""
-    if barrier is not None and barrier[0] > 0 and barrier[1] > 0:
-        jb, kb = float(barrier[0]), float(barrier[1])
-        on = J < jb
-        if on.any():
-            d = J[on] - jb
-            psi[on] += -kb * d * d * np.log(J[on] / jb)
-    if fib is not None and k_f > 0:
-        for s in range(fib.shape[1]):
-            on = fib_w[:, s] > 0
-            if not on.any():
-                continue
-            sl = np.linalg.norm(np.einsum("tij,tj->ti", F[on], fib[on, s]), axis=1)
-            psi[on] += 0.5 * (k_f * fib_w[on, s]) * (sl - fib_target[on, s]) ** 2
-    return float((vol * psi).sum())
 
 
 class _Assembler:
@@ -900,6 +885,8 @@ class Obstacles:
             if len(nodes):
                 worst = max(worst, float(-self._phi(tree, X[nodes])[0].min()))
         return worst
+
+
 #: relative residual an intermediate load step stops at: those states are only the
 #: continuation's path (each next step's linear predictor corrects what is left), the
 #: last load step alone is solved to the solve's ``tol``

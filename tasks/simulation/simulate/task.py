@@ -25,6 +25,7 @@ target frame and units) is given.
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 from pathlib import Path
@@ -185,7 +186,7 @@ def anchor_nodes_cached(key, A, muscles_obj, anchor_origins):
             _ANCHOR_MEMO.pop(next(iter(_ANCHOR_MEMO)))
         _ANCHOR_MEMO[key] = anchor_nodes(A, muscles_obj, anchor_origins)
     nodes, rep = _ANCHOR_MEMO[key]
-    return nodes.copy(), json.loads(json.dumps(rep))
+    return nodes.copy(), copy.deepcopy(rep)
 
 
 def neck_cap_nodes(A, is_cap, F) -> np.ndarray:
