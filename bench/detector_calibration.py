@@ -98,11 +98,11 @@ def measure(seeds, names, min_edge):
         det = detector_points(pr.points_canonical, c.V, c.F)
         rule = detect_landmarks(c.V, c.F, filled=c.orig_fid < 0,
                                 seeds={k: det[k].position for k in NOSE_SEEDS})
-        for k in list(names) + [k.replace("_left", "_right") for k in names if "_left" in k]:
+        both = list(names) + [k.replace("_left", "_right") for k in names if "_left" in k]
+        h = dict(zip(both, local_edge_mm(c.V, c.F, np.array([rule[k].position for k in both]))))
+        for k in both:
             m = _MIRROR if k.endswith("_right") else 1.0
-            if k not in gt or not np.isfinite(det[k].position).all():
-                continue
-            if local_edge_mm(c.V, c.F, rule[k].position)[0] <= min_edge:
+            if k not in gt or not np.isfinite(det[k].position).all() or h[k] <= min_edge:
                 continue
             det_err[_left(k)].append(1000.0 * (det[k].position - gt[k]) * m)
             rule_err[_left(k)].append(1000.0 * (rule[k].position - gt[k]) * m)

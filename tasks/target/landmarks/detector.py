@@ -263,13 +263,13 @@ def reconcile(rule: dict, detector: dict, face_evidence: float, *, agree_mm: dic
         sure = (x is not None and face_evidence >= FACE_MIN and d.asymmetry_mm <= agree_mm[k]
                 and d.depth_mm <= MAX_DEPTH_MM)
         # the detector's convention is corrected only where the mesh is coarse (rule 4)
-        cal = (d.calibrated if d.calibrated is not None and coarse.get(k, 0.0) > FUSE_MIN_EDGE_MM
-               else d.position)
+        calibrate = d.calibrated is not None and coarse.get(k, 0.0) > FUSE_MIN_EDGE_MM
+        cal = d.calibrated if calibrate else d.position
         source = "rule"
         lm = rule[k]
         if agrees:
             w = detector_weight(k)
-            if sure and w > 0.0 and d.calibrated is not None and coarse.get(k, 0.0) > FUSE_MIN_EDGE_MM:
+            if sure and w > 0.0 and calibrate:
                 fused[k] = (1.0 - w) * np.asarray(lm.position, np.float64) + w * d.calibrated
                 out[k] = dataclasses.replace(
                     lm, position=fused[k], vertex=-1,
@@ -282,7 +282,7 @@ def reconcile(rule: dict, detector: dict, face_evidence: float, *, agree_mm: dic
                 lm, position=np.asarray(cal, np.float64).copy(), vertex=-1,
                 confidence=DETECTOR_CONFIDENCE,
                 rule=f"face detector (Face Mesh point {MEDIAPIPE_INDEX[k]}, mirror-averaged"
-                     f"{', calibrated' if cal is not d.position else ''}): "
+                     f"{', calibrated' if calibrate else ''}): "
                      f"the rule's point was {x:.1f} mm away ({lm.rule})")
             source = "detector"
         else:
