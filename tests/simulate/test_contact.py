@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from anatomorph.tasks.geometry import TET_FACES
+from anatomorph.tasks.geometry import TET_FACES, point_triangle_closest
 from anatomorph.tasks.simulation.simulate import contact as cm
 from anatomorph.tasks.simulation.simulate import core
 from tests.simulate._block import block
@@ -274,3 +274,44 @@ def test_contact_solve_is_deterministic():
         c = cm.Contact(TV, SV, SF, tri, bary, dhat=1e-3, stiffness=1e3)
         out.append(_push(TV, TT, bottom, top, c, deg=0.15, tol=1e-3).X)
     assert out[0].tobytes() == out[1].tobytes()
+
+
+def _sheet(spacing, n=6):
+    """A flat square grid of skin (one sheet, normals +y) of ``n x n`` cells, bound to
+    itself (each vertex to three copies of one node)."""
+    g = np.arange(n + 1) * spacing
+    X, Z = np.meshgrid(g, g, indexing="ij")
+    V = np.stack([X.ravel(), np.zeros(X.size), Z.ravel()], 1)
+    k = lambda i, j: i * (n + 1) + j  # noqa: E731
+    F = []
+    for i in range(n):
+        for j in range(n):
+            F += [[k(i, j), k(i, j + 1), k(i + 1, j)], [k(i + 1, j), k(i, j + 1), k(i + 1, j + 1)]]
+    F = np.array(F)
+    tri = np.repeat(np.arange(len(V))[:, None], 3, 1)
+    bary = np.tile([1.0, 0.0, 0.0], (len(V), 1))
+    return V, F, tri, bary
+
+
+def test_neighbours_closer_than_dhat_at_rest_are_kept_as_a_fold():
+    """A skin vertex and a triangle of its 2-ring on one flat sheet share a normal, and
+    are left out as neighbours, unless they are closer at rest than the activation
+    distance: where the mesh is that fine (the corners of the lid fissure) the sheet can
+    be squashed and fold over itself, which only such a pair sees."""
+    for spacing, kept in ((0.4e-3, True), (4e-3, False)):
+        V, F, tri, bary = _sheet(spacing)
+        c = cm.Contact(V, V, F, tri, bary, dhat=1e-3, stiffness=1e3)
+        # vertex (3, 3) and the triangle across its neighbour (3, 4): no shared vertex
+        p = 3 * 7 + 3
+        t = next(i for i, f in enumerate(F) if p not in f and 3 * 7 + 4 in f and 3 * 7 + 5 in f)
+        assert c._is_pt_fold(np.array([p]), np.array([t]))[0] == kept
+        L = c._near(V, c.dhat + c.margin)
+        assert bool(((L.p == p) & (L.t == t)).any()) == kept
+        if kept:  # its barrier is zero at rest: the activation distance is below the rest distance
+            d_rest = point_triangle_closest(V[[p]], *(V[F[t]][None, i] for i in range(3)))[0][0]
+            assert L.h[(L.p == p) & (L.t == t)][0] <= 0.5 * d_rest + 1e-15
+    # the same sheet's fine pairs at rest: zero energy
+    V, F, tri, bary = _sheet(0.4e-3)
+    c = cm.Contact(V, V, F, tri, bary, dhat=1e-3, stiffness=1e3)
+    E, g, _, _ = c.energy(V, c.pairs(V), need_hess=False)
+    assert E == 0.0 and not g.any()

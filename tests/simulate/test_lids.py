@@ -13,7 +13,7 @@ from anatomorph.tasks.geometry import TET_FACES
 from anatomorph.tasks.simulation.metrics import visible_eyeball_fraction
 from anatomorph.tasks.simulation.simulate import core
 from anatomorph.tasks.simulation.simulate import task as st
-from anatomorph.tasks.simulation.simulate.lids import MEET, OPEN_LIFT, lid_margins
+from anatomorph.tasks.simulation.simulate.lids import CLOSED_GAP_M, MEET, OPEN_LIFT, lid_margins
 from tests.conftest import make_icosphere
 from tests.simulate._block import block
 
@@ -72,11 +72,17 @@ def test_margins_of_a_slit_and_their_displacements():
     np.testing.assert_allclose(np.abs(P[:, 1]), SLIT_H / 2, atol=1e-9)
     assert (P[m["upper"], 1] > 0).all() and (P[~m["upper"], 1] < 0).all()
     assert (np.abs(P[:, 2] - Z0) <= SLIT_W / 2 + 1e-9).all()
-    # closing: along up only, to the meeting height MEET of the way up the slit
+    # closing: along up only, to the meeting height MEET of the way up the slit, less
+    # half the closed gap on either side
     assert not m["close"][:, [0, 2]].any()
     meet = -SLIT_H / 2 + MEET * SLIT_H
     cell = 2 * R / 96
-    np.testing.assert_allclose(P[:, 1] + m["close"][:, 1], meet, atol=cell)
+    side = np.where(m["upper"], 0.5, -0.5) * CLOSED_GAP_M
+    np.testing.assert_allclose(P[:, 1] + m["close"][:, 1], meet + side, atol=cell)
+    assert (m["close"][m["upper"], 1] < 0).all() and (m["close"][~m["upper"], 1] > 0).all()
+    # no gap asked: both lids go to the meeting height itself
+    m0 = lid_margins(A["TV"], SF, EV, EF, front=[1, 0, 0], up=[0, 1, 0], gap_m=0.0)
+    np.testing.assert_allclose(A["TV"][m0["vid"], 1] + m0["close"][:, 1], meet, atol=cell)
     # opening: the upper lid rises by OPEN_LIFT of the slit's height, the lower one stays
     np.testing.assert_allclose(m["open"][m["upper"], 1], OPEN_LIFT * SLIT_H, atol=cell)
     assert not m["open"][~m["upper"]].any()

@@ -21,9 +21,12 @@ Left out, as decided in the rest state:
   n_t >= facing_cos``): surfaces that can meet face each other (lip on lip, lid on lid,
   lip on tooth, lid on eyeball), while the neighbours on one smooth sheet share a normal;
   except the layers of a tight fold, much closer at rest than their elements are long
-  (``fold_frac``; the lid slit), which are kept whatever their normals and mesh distance
-  (the skin is bound to the tets with a fixed offset, so it can fold where the flesh
-  under it does not);
+  (``fold_frac``; the lid slit) or closer than the activation distance (``fold_abs_frac``
+  of ``dhat``; the corners of the lid fissure, where the mesh is that fine and the
+  closing lids squash the sheet until it folds over itself), which are kept whatever
+  their normals and mesh distance (the skin is bound to the tets with a fixed offset,
+  so it can fold where the flesh under it does not; such a pair's activation distance,
+  below half its rest distance, leaves the barrier zero at rest);
 * a skin vertex inside a part at rest, against that part, and a part's vertex inside
   the skin at rest (a tooth already in the lip), against the skin: those have crossed
   before the solve starts, and a barrier would only hold them there.
@@ -267,12 +270,15 @@ class Contact:
         fraction of the triangle's (the longer edge's) length, not incident, are a tight
         fold's layers (the lid slit, where the bound skin can fold over its neighbours):
         admitted whatever their normals and however near on the mesh
+    fold_abs_frac : likewise for pairs closer at rest than this fraction of ``dhat``,
+        whatever their length (a fine mesh's neighbours that only a squashing brings
+        within reach)
     """
 
     def __init__(self, TV, skin_V, skin_F, skin_tri, skin_bary, parts=(), *, dhat: float = 1e-3,
                  stiffness: float = 1e4, rest_frac: float = 0.5, toi_frac: float = 0.8,
                  facing_cos: float = 0.0, margin: float = 1.5e-3, edge_dhat_frac: float = 0.1,
-                 fold_frac: float = 0.25):
+                 fold_frac: float = 0.25, fold_abs_frac: float = 1.0):
         self.TV = np.asarray(TV, np.float64)
         SV = np.asarray(skin_V, np.float64)
         SF = np.asarray(skin_F, np.int64)
@@ -356,6 +362,7 @@ class Contact:
         np.add.at(EN, fe, np.repeat(FN, 3, axis=0))
         self.EN = EN / np.maximum(np.linalg.norm(EN, axis=1, keepdims=True), 1e-300)
         self.fold_frac = float(fold_frac)
+        self.fold_abs = float(fold_abs_frac) * self.dhat
         self._fold_keys = np.zeros(0, np.int64)
         self._pt_fold_keys = np.zeros(0, np.int64)
         if len(SF):  # a skin vertex and a skin triangle (not its own) closer than the folds' rule
@@ -364,7 +371,7 @@ class Contact:
             T = SV[SF]
             lt = np.linalg.norm(T - T[:, [1, 2, 0]], axis=2).max(1)  # longest edge
             ct = T.mean(1)
-            rt = np.sqrt(((T - ct[:, None]) ** 2).sum(2).max(1)) + self.fold_frac * lt
+            rt = np.sqrt(((T - ct[:, None]) ** 2).sum(2).max(1)) + np.maximum(self.fold_frac * lt, self.fold_abs)
             tree = cKDTree(SV)
             ps, ts = [], []
             for cl in _size_classes(rt):
@@ -375,15 +382,16 @@ class Contact:
             ok = (SF[tt] != pp[:, None]).all(1)
             pp, tt = pp[ok], tt[ok]
             d0, _ = point_triangle_closest(SV[pp], T[tt, 0], T[tt, 1], T[tt, 2])
-            ok = d0 < self.fold_frac * lt[tt]
+            ok = d0 < np.maximum(self.fold_frac * lt[tt], self.fold_abs)
             self._pt_fold_keys = np.unique(pp[ok] * len(self.F) + tt[ok])
         if len(E):
             le = np.linalg.norm(SV[E[:, 0]] - SV[E[:, 1]], axis=1)
             ce0 = 0.5 * (SV[E[:, 0]] + SV[E[:, 1]])
             # a fold's distance is below fold_frac * max(la, lb): in the balls' radii
-            a, b = self._edge_candidates(ce0, (0.5 + self.fold_frac) * le, 0.0, one_sheet=False)
+            a, b = self._edge_candidates(ce0, np.maximum((0.5 + self.fold_frac) * le, 0.5 * le + self.fold_abs),
+                                         0.0, one_sheet=False)
             d0, _, _ = segment_segment_closest(SV[E[a, 0]], SV[E[a, 1]], SV[E[b, 0]], SV[E[b, 1]])
-            fold = d0 < self.fold_frac * np.maximum(le[a], le[b])
+            fold = d0 < np.maximum(self.fold_frac * np.maximum(le[a], le[b]), self.fold_abs)
             self._fold_keys = a[fold] * len(E) + b[fold]  # sorted (a, b are)
 
     # ------------------------------------------------------------------ positions

@@ -21,9 +21,14 @@ Seen from the front, the fissure is where rays reach the eyeball before any skin
 fixed position across the face) the fissure runs from ``v_lo`` to ``v_hi`` (height
 along ``up``); the upper margin point is the skin vertex nearest to where a ray just
 above ``v_hi`` first meets the skin, the lower one likewise just below ``v_lo``. To
-close, both move along ``up`` to the meeting height ``v_lo + meet (v_hi - v_lo)``
-(``meet`` < 0.5: the upper lid travels most of the way, as in a blink); to open, the
-upper one moves up by ``open_lift`` times the local fissure height.
+close, both move along ``up`` towards the meeting height ``v_lo + meet (v_hi - v_lo)``
+(``meet`` < 0.5: the upper lid travels most of the way, as in a blink), and stop
+``gap_m / 2`` short of it (never moving away from it): margins driven onto one line
+would squash the triangles at the corners of the fissure (the canthi, where the upper
+and lower lids are mesh neighbours) to nothing and fold them over, and would sit inside
+any contact barrier's reach. A gap much narrower than the fissure hides the eyeball
+all the same (a ray through it is a tiny share of the eyeball's front half). To open,
+the upper one moves up by ``open_lift`` times the local fissure height.
 """
 
 from __future__ import annotations
@@ -33,16 +38,19 @@ import numpy as np
 from anatomorph.tasks.geometry import first_ray_hits
 from anatomorph.tasks.simulation.metrics import eyeball_rays
 
-__all__ = ["lid_margins", "MEET", "OPEN_LIFT"]
+__all__ = ["lid_margins", "MEET", "OPEN_LIFT", "CLOSED_GAP_M"]
 
 #: where the lids meet, as a fraction of the fissure height from the lower margin
 MEET = 0.3
 #: how far the levator lifts the upper margin, as a fraction of the fissure height
 OPEN_LIFT = 0.3
+#: the gap (m, canonical) the closed margins leave between them
+CLOSED_GAP_M = 2e-4
 
 
 def lid_margins(skin_V, skin_F, eye_V, eye_F, *, front, up, n_across: int = 96,
-                probe_m: float = 4e-4, meet: float = MEET, open_lift: float = OPEN_LIFT) -> dict:
+                probe_m: float = 4e-4, meet: float = MEET, open_lift: float = OPEN_LIFT,
+                gap_m: float = CLOSED_GAP_M) -> dict:
     """The margin vertices of the lids over one eyeball and their closing and opening
     displacements (module docstring).
 
@@ -53,6 +61,7 @@ def lid_margins(skin_V, skin_F, eye_V, eye_F, *, front, up, n_across: int = 96,
     front, up : (3,) the face's forward and upward directions
     n_across : rays per side of the grid over the eyeball's outline
     probe_m : how far beyond the fissure's edge the probe rays meet the lids
+    gap_m : the gap the closed margins leave between them
 
     Returns
     -------
@@ -96,6 +105,8 @@ def lid_margins(skin_V, skin_F, eye_V, eye_F, *, front, up, n_across: int = 96,
     h = hi_ - lo_ + cell
     v0 = skin_V[vid] @ sv
     v_meet = lo_ - 0.5 * cell + meet * h
-    close = (v_meet - v0)[:, None] * sv[None]
+    # stop half the gap short of the meeting height, never moving away from it
+    dv = np.where(upper, np.minimum(v_meet + 0.5 * gap_m - v0, 0.0), np.maximum(v_meet - 0.5 * gap_m - v0, 0.0))
+    close = dv[:, None] * sv[None]
     opn = np.where(upper, open_lift * h, 0.0)[:, None] * sv[None]
     return {"vid": vid, "upper": upper, "close": close, "open": opn, "height": h}
