@@ -436,8 +436,9 @@ class Contact:
         The candidates come from k-d tree against k-d tree queries: points and triangles
         each in size classes of their balls, every pair of classes queried with its
         largest radii (so a few long paths or large triangles do not widen the query of
-        all). The cheap static tests (facing normals, no part against a part) go before
-        the exact ball test, on the raw candidates."""
+        all). The exact ball test goes first (a few flops per raw candidate), then the
+        static admission (facing normals; the fold keys' binary search only for the
+        pairs whose normals do not face)."""
         from scipy.spatial import cKDTree
 
         cp, rp, ct, rt = self._balls(Y, D)
@@ -453,11 +454,12 @@ class Contact:
                                               output_type="ndarray")
                 t = ti[M["i"].astype(np.int64)]
                 p = pi[M["j"].astype(np.int64)]
-                ok = (np.einsum("ij,ij->i", self.VN[p], self.FN[t]) < self.facing_cos) | self._is_pt_fold(p, t)
-                ok &= (p < self.n_skin) | (t < n_skin_tri)  # no part against a part
-                t, p = t[ok], p[ok]
+                ok = (p < self.n_skin) | (t < n_skin_tri)  # no part against a part
                 dd = cp[p] - ct[t]
-                ok = np.einsum("ij,ij->i", dd, dd) <= (rp[p] + rt[t] + gap) ** 2
+                ok &= np.einsum("ij,ij->i", dd, dd) <= (rp[p] + rt[t] + gap) ** 2
+                t, p = t[ok], p[ok]
+                ok = np.einsum("ij,ij->i", self.VN[p], self.FN[t]) < self.facing_cos
+                ok[~ok] = self._is_pt_fold(p[~ok], t[~ok])  # the fold keys' lookup only where needed
                 ts.append(t[ok])
                 ps.append(p[ok])
         t = np.concatenate(ts) if ts else np.zeros(0, np.int64)
@@ -491,7 +493,7 @@ class Contact:
     def _edge_candidates(self, ce, re, gap, admit=None, *, one_sheet: bool = True):
         """Skin edge pairs ``(a, b)``, ``a < b``, sorted, whose balls ``(ce, re)`` come within
         ``gap`` (k-d tree queries by size class, as :meth:`_near`), passing ``admit(a, b)``
-        (a cheap static test applied before the ball test) when given. Edges sharing a
+        (a static test, applied after the ball test) when given. Edges sharing a
         vertex are left out, and with ``one_sheet`` also those with an end within two edges
         of an end of the other, unless they are a tight fold's layers."""
         from scipy.spatial import cKDTree
@@ -502,20 +504,23 @@ class Contact:
         A, B = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
         for x, (ia, ta) in enumerate(zip(cls, trees)):
             for ib, tb in zip(cls[x:], trees[x:]):
-                M = ta.sparse_distance_matrix(tb, float(re[ia].max() + re[ib].max()) + gap,
-                                              output_type="ndarray")
-                a, b = ia[M["i"].astype(np.int64)], ib[M["j"].astype(np.int64)]
+                r = float(re[ia].max() + re[ib].max()) + gap
+                if tb is ta:  # one class: each unordered pair once
+                    M = ta.query_pairs(r, output_type="ndarray").astype(np.int64)
+                    a, b = ia[M[:, 0]], ia[M[:, 1]]
+                else:  # two classes: disjoint edge sets, each pair once
+                    M = ta.sparse_distance_matrix(tb, r, output_type="ndarray")
+                    a, b = ia[M["i"].astype(np.int64)], ib[M["j"].astype(np.int64)]
                 a, b = np.minimum(a, b), np.maximum(a, b)
-                ok = a < b
+                dd = ce[a] - ce[b]
+                ok = np.einsum("ij,ij->i", dd, dd) <= (re[a] + re[b] + gap) ** 2
                 a, b = a[ok], b[ok]
                 if admit is not None:
                     ok = admit(a, b)
                     a, b = a[ok], b[ok]
-                dd = ce[a] - ce[b]
-                ok = np.einsum("ij,ij->i", dd, dd) <= (re[a] + re[b] + gap) ** 2
-                A.append(a[ok])
-                B.append(b[ok])
-        key = np.unique(np.concatenate(A) * len(E) + np.concatenate(B))  # sorted, no repeats
+                A.append(a)
+                B.append(b)
+        key = np.sort(np.concatenate(A) * len(E) + np.concatenate(B))  # each pair came once
         a, b = key // len(E), key % len(E)
         # left out: edges sharing a vertex; and, unless they are a tight fold's layers, an
         # end of one within two edges of an end of the other (one sheet)
@@ -542,7 +547,9 @@ class Contact:
     def _admit_edges(self, a, b):
         """The static admission of edge pairs: rest normals facing each other (as for a
         point and a triangle), or the two layers of a tight fold (:attr:`_fold_keys`)."""
-        return (np.einsum("ij,ij->i", self.EN[a], self.EN[b]) < self.facing_cos) | self._is_fold(a, b)
+        ok = np.einsum("ij,ij->i", self.EN[a], self.EN[b]) < self.facing_cos
+        ok[~ok] = self._is_fold(a[~ok], b[~ok])
+        return ok
 
     def _near_edges(self, Y, gap, D=None):
         """The admissible skin edge pairs whose bounding balls of the motion come within
