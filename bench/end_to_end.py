@@ -3,6 +3,7 @@ orchestration's share, per target, with the template warm and the target's cache
 
     nice -n 10 .venv/bin/python bench/end_to_end.py [SCAN ...] [--template default|coarse]
         [--template-cache DIR] [--orchestrate auto|always] [--out DIR] [--set STEP.PARAM=V ...]
+        [--keep-caches DIR]
 
 Default scans: three real heads, the statue and the creature of ``shared/data`` (skipped
 when absent). The template is built once into ``--template-cache`` (``anatomorph template
@@ -89,6 +90,9 @@ def main(argv=None) -> int:
     ap.add_argument("--orchestrate", default="auto", choices=("auto", "always"))
     ap.add_argument("--out", default=None, help="keep the output folders here")
     ap.add_argument("--set", action="append", default=[], dest="sets")
+    ap.add_argument("--keep-caches", default=None, metavar="DIR",
+                    help="move each target's cache to DIR/<name> (for later simulate or bench runs on "
+                         "the --out folders) instead of deleting it")
     a = ap.parse_args(argv)
     res = Result("end_to_end").tee()
 
@@ -148,7 +152,13 @@ def main(argv=None) -> int:
               f"({100 * (wall - steps_s) / wall:.1f} %), peak {peak:.0f} MB, Prefect {row['prefect']}; "
               + ", ".join(f"{k} {v:.1f}" for k, v in top)
               + (f"; template steps ran: {template_ran}" if template_ran else ""))
-        shutil.rmtree(cache, ignore_errors=True)
+        if a.keep_caches:
+            keep = Path(a.keep_caches) / name
+            shutil.rmtree(keep, ignore_errors=True)
+            keep.parent.mkdir(parents=True, exist_ok=True)
+            shutil.move(str(cache), str(keep))
+        else:
+            shutil.rmtree(cache, ignore_errors=True)
 
     ok = [r for r in rows if r["exit"] == 0 and "per_step" in r]
     names = sorted({k for r in ok for k in r["per_step"]}, key=lambda k: -max(r["per_step"].get(k, 0) for r in ok))
