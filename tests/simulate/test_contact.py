@@ -315,3 +315,30 @@ def test_neighbours_closer_than_dhat_at_rest_are_kept_as_a_fold():
     c = cm.Contact(V, V, F, tri, bary, dhat=1e-3, stiffness=1e3)
     E, g, _, _ = c.energy(V, c.pairs(V), need_hess=False)
     assert E == 0.0 and not g.any()
+
+
+def test_edge_candidates_are_every_pair_of_balls_within_the_gap():
+    """The size-classed k-d tree queries find exactly the skin edge pairs a brute-force
+    test of every pair finds (balls within the gap, no shared vertex, not one sheet's
+    near neighbours unless a fold), each once, sorted."""
+    TV, TT, SV, SF, tri, bary, bottom, top = _slabs(gap=0.5e-3)
+    c = cm.Contact(TV, SV, SF, tri, bary, dhat=1e-3, stiffness=1e3)
+    E = c.skin_edges
+    rng = np.random.default_rng(3)
+    ce = 0.5 * (SV[E[:, 0]] + SV[E[:, 1]])
+    re = 0.5 * np.linalg.norm(SV[E[:, 0]] - SV[E[:, 1]], axis=1) * rng.uniform(0.5, 3.0, len(E))
+    gap = 0.8e-3
+    a, b = c._edge_candidates(ce, re, gap)
+    assert (a < b).all() and np.array_equal(np.lexsort((b, a)), np.arange(len(a)))
+    ia, ib = np.triu_indices(len(E), 1)
+    near = np.linalg.norm(ce[ia] - ce[ib], axis=1) <= re[ia] + re[ib] + gap
+    ia, ib = ia[near], ib[near]
+    share = (E[ia][:, :, None] == E[ib][:, None, :]).any((1, 2))
+    ns = c.n_skin
+    hop2 = np.zeros(len(ia), bool)
+    for i in range(2):
+        for j in range(2):
+            hop2 |= cm._in_sorted(c._hop2, E[ia, i] * ns + E[ib, j])
+    keep = ~share & ~(hop2 & ~c._is_fold(ia, ib))
+    assert np.array_equal(a, ia[keep]) and np.array_equal(b, ib[keep])
+    assert len(a) > 100
