@@ -100,21 +100,66 @@ def test_contact_energy_and_gradient_match_finite_differences():
     _check_gradient(c, X, P, g, rng.standard_normal(X.shape), eps=1e-8, atol=1e-12)
 
 
-def test_contact_hessian_is_psd_and_matches_its_gauss_newton_form():
+def _pressed_slabs():
     TV, TT, SV, SF, tri, bary, bottom, top = _slabs(gap=2e-3)
-    c = cm.Contact(TV, SV, SF, tri, bary, dhat=3e-3, stiffness=1e3)
     X = TV.copy()
     X[TV[:, 1] > 0.011, 1] -= 1.5e-3
+    X = X + np.random.default_rng(1).normal(0, 5e-5, X.shape)  # not a symmetric state
+    return TV, SV, SF, tri, bary, X
+
+
+def test_contact_hessian_matches_the_gradient_and_its_projection_is_psd():
+    """The exact barrier Hessian is the derivative of its gradient (a finite difference of
+    the gradient along a random direction); projected per pair it is positive
+    semidefinite and differs from it; Gauss-Newton is the PSD form ``sum_p k b'' g g^T``,
+    zero along a rigid translation of everything."""
+    TV, SV, SF, tri, bary, X = _pressed_slabs()
     fmap = np.arange(3 * len(TV))  # every dof free
+    V = np.random.default_rng(2).normal(0, 1, X.shape)
+    c = cm.Contact(TV, SV, SF, tri, bary, dhat=3e-3, stiffness=1e3)
     Y = c.positions(X, c.part_positions())
     P = c.pairs(Y)
-    _, g, K, _ = c.energy(Y, P, free_map=fmap)
-    w = np.linalg.eigvalsh(K.toarray())
-    assert w.min() >= -1e-9 * w.max() and w.max() > 0
-    # it is the Gauss-Newton form: its quadratic form along the gradient's direction is
-    # sum_p k b'' (g_p . v)^2 >= 0, and zero along a rigid translation of everything
+    eps = 1e-8
+    gp = c.energy(c.positions(X + eps * V, c.part_positions()), P, need_hess=False)[1]
+    gm = c.energy(c.positions(X - eps * V, c.part_positions()), P, need_hess=False)[1]
+    fd = ((gp - gm) / (2 * eps)).ravel()
+    K = {h: c.energy(Y, P, free_map=fmap, hessian=h)[2] for h in ("exact", "projected", "gauss_newton")}
+    assert c.last_active > 100
+    assert np.linalg.norm(K["exact"] @ V.ravel() - fd) <= 1e-6 * np.linalg.norm(fd)
+    for h in ("projected", "gauss_newton"):
+        w = np.linalg.eigvalsh(K[h].toarray())
+        assert w.min() >= -1e-9 * w.max() and w.max() > 0
+        # the rotation of a moving triangle is indefinite: neither is the exact one
+        assert np.linalg.norm(K[h] @ V.ravel() - fd) > 1e-2 * np.linalg.norm(fd)
     t = np.tile([0.3, -0.2, 0.5], len(TV))
-    assert abs(t @ (K @ t)) <= 1e-9 * w.max() * (t @ t)
+    assert abs(t @ (K["gauss_newton"] @ t)) <= 1e-9 * abs(K["gauss_newton"]).max() * (t @ t)
+    with pytest.raises(Exception, match="unknown hessian"):
+        c.energy(Y, P, free_map=fmap, hessian="newton")
+
+
+def test_point_triangle_distance_hessian_matches_finite_differences():
+    """In every region of the closest point (face, edge, vertex) the distance's Hessian
+    against a central second difference of the distance itself."""
+    rng = np.random.default_rng(0)
+    A, B, C = np.array([0.0, 0, 0]), np.array([1.0, 0, 0]), np.array([0.0, 1, 0])
+    regions = set()
+    for P in ([0.2, 0.3, 0.5], [0.6, 0.6, 0.4], [-0.3, 0.4, 0.3], [0.5, -0.3, 0.2],
+              [-0.3, -0.2, 0.5], [1.4, 0.1, 0.2], [0.1, 1.5, -0.3]):
+        x0 = np.concatenate([P, A, B, C]) + rng.normal(0, 0.01, 12)
+
+        def dist(x):
+            return point_triangle_closest(x[None, :3], x[None, 3:6], x[None, 6:9], x[None, 9:12])
+
+        d0, W = dist(x0)
+        regions.add(int((W > 0).sum()))
+        H = cm.point_triangle_distance_hessian(x0[None, :3], x0[None, 3:6], x0[None, 6:9], x0[None, 9:12],
+                                               W, d0)[0]
+        eps, I = 1e-5, np.eye(12)
+        fd = np.array([[(dist(x0 + eps * (I[i] + I[j]))[0] - dist(x0 + eps * (I[i] - I[j]))[0]
+                         - dist(x0 - eps * (I[i] - I[j]))[0] + dist(x0 - eps * (I[i] + I[j]))[0])[0]
+                        / (4 * eps * eps) for j in range(12)] for i in range(12)])
+        np.testing.assert_allclose(H, fd, atol=1e-5 * np.abs(fd).max())
+    assert regions == {1, 2, 3}
 
 
 def test_impact_time_of_a_point_through_a_triangle():
@@ -150,8 +195,7 @@ def test_slabs_cross_without_contact_and_keep_a_gap_with_it():
     free_res = _push(TV, TT, bottom, top, None)
     assert _skin_crossings(free_res.X, TV, SV, SF, tri, bary) > 0  # they pass through each other
     c = cm.Contact(TV, SV, SF, tri, bary, dhat=1e-3, stiffness=1e3)
-    # with hundreds of active pairs the Gauss-Newton barrier Hessian converges linearly
-    res = _push(TV, TT, bottom, top, c, tol=1e-4)
+    res = _push(TV, TT, bottom, top, c)
     assert res.report["converged"], res.report["rel_residual"]
     assert res.report["n_inverted"] == 0
     assert _skin_crossings(res.X, TV, SV, SF, tri, bary) == 0

@@ -44,11 +44,18 @@ fraction of ``h`` the same, in Pa, for every pair, whatever its mesh size.
 
 The gradient is exact: the distance's gradient is that of ``|p - sum w_k t_k|`` at the
 closest point's weights ``w`` (the closest point minimises over ``w``, so moving ``w``
-changes nothing to first order). The Hessian is the Gauss-Newton term ``k_p b''(d) g
-g^T`` (``g = grad d``): positive semidefinite, since ``b'' >= 0`` below ``h``; the
-dropped term ``k_p b'(d) hess(d)`` is negative semidefinite there (``b' < 0``, ``d``
-convex at fixed weights), so the system stays definite and its Newton direction a
-descent direction.
+changes nothing to first order). The Hessian of a point-triangle pair is exact:
+``k_p (b''(d) g g^T + b'(d) hess d)`` (:func:`point_triangle_distance_hessian`; ``hess
+d`` takes the closest point's sliding over the triangle into account, so a point over a
+face has no curvature in its plane; ``hessian="exact"``), or projected per pair onto
+its positive eigenvalues (``"projected"``; a moving triangle's rotation makes it
+indefinite), or the Gauss-Newton term ``k_p b'' g g^T`` alone (``"gauss_newton"``, the
+edge-edge pairs always), positive semidefinite since ``b'' >= 0`` below ``h``. Near the
+solution the Newton iteration tries the exact one first, as it does the flesh's: with
+Gauss-Newton alone it converges only linearly once hundreds of pairs are active. Far
+from it (a step from rest, pairs coming and going) it uses Gauss-Newton, which the
+exact and the projected Hessians there mislead into steps that drive pairs deep into
+their barriers.
 
 Crossing-free steps
 -------------------
@@ -78,7 +85,8 @@ from anatomorph.tasks.errors import MeshError
 from anatomorph.tasks.geometry import (MeshTree, edges, face_normals, point_triangle_closest,
                                        segment_segment_closest, signed_volume, vertex_normals)
 
-__all__ = ["Contact", "Pairs", "barrier", "impact_times", "edge_impact_times"]
+__all__ = ["Contact", "Pairs", "barrier", "impact_times", "edge_impact_times",
+           "point_triangle_distance_hessian"]
 
 
 def barrier(d, h):
@@ -94,6 +102,58 @@ def barrier(d, h):
     b1 = np.where(on, -2.0 * x * lg - x * x / dd, 0.0)
     b2 = np.where(on, -2.0 * lg - 4.0 * x / dd + x * x / (dd * dd), 0.0)
     return b, b1, b2
+
+
+def point_triangle_distance_hessian(P, A, B, C, W, d):
+    """``(k, 12, 12)``: the Hessian of the distance of points ``P`` to triangles ``(A, B,
+    C)`` (each (k, 3)) with respect to ``(P, A, B, C)``, at their closest points' weights
+    ``W`` (k, 3) (:func:`tasks.geometry.point_triangle_closest`) and distances ``d`` (k,)
+    (> 0).
+
+    ``d = min_w |r|``, ``r = P - sum_k w_k T_k``, the minimum over the weights free in the
+    closest point's region (two in the face, one on an edge, none at a vertex). At fixed
+    weights the Hessian of ``|r|`` is ``M^T (I - n n^T) M / d`` (``M = [I, -w_a I, -w_b I,
+    -w_c I]``, ``n = r / d``); minimising over the free weights ``s`` takes away
+    ``H_xs H_ss^-1 H_sx``, with ``H_ss = J^T J / d`` (``J`` the columns ``dr/ds = -(T_j -
+    T_i)``, in the tangent plane) and ``H_xs = M^T J / d + X`` (``X``: ``d^2 r / dx ds``
+    dotted with ``n``, ``+n`` at ``T_i`` and ``-n`` at ``T_j``). So a point over a face has
+    no curvature in the face's plane, one by an edge curves about the edge's line only,
+    and one by a vertex about the vertex."""
+    P, A, B, C, W = (np.asarray(x, np.float64).reshape(-1, 3) for x in (P, A, B, C, W))
+    d = np.asarray(d, np.float64).reshape(-1)
+    k = len(P)
+    T = np.stack([A, B, C], axis=1)  # (k, 3, 3)
+    r = P - np.einsum("kj,kjd->kd", W, T)
+    n = r / d[:, None]
+    coef = np.concatenate([np.ones((k, 1)), -W], axis=1)  # (k, 4)
+    I3 = np.eye(3)
+    M = np.einsum("kj,ab->kajb", coef, I3).reshape(k, 3, 12)
+    Pn = I3[None] - np.einsum("ka,kb->kab", n, n)
+    H = np.einsum("kai,kab,kbj->kij", M, Pn, M) / d[:, None, None]
+    # the free weights' directions: (i, j) triangle corners, s moving weight from i to j
+    on = W > 0
+    nfree = on.sum(1) - 1  # 2 face, 1 edge, 0 vertex
+    first = np.argmax(on, axis=1)
+    last = 2 - np.argmax(on[:, ::-1], axis=1)
+    ii = np.stack([first, first], axis=1)  # face: (a, b), (a, c); edge: (i, j)
+    jj = np.stack([np.where(nfree == 2, 1, last), np.where(nfree == 2, 2, last)], axis=1)
+    Jc = np.zeros((k, 3, 2))
+    X = np.zeros((k, 12, 2))
+    rows = np.arange(k)
+    for c in range(2):
+        use = nfree > c
+        u = rows[use]
+        Jc[u, :, c] = -(T[u, jj[u, c]] - T[u, ii[u, c]])
+        for a in range(3):
+            X[u, 3 + 3 * ii[u, c] + a, c] += n[u, a]
+            X[u, 3 + 3 * jj[u, c] + a, c] -= n[u, a]
+    Bx = np.einsum("kai,kac->kic", M, Jc) / d[:, None, None] + X
+    Cs = np.einsum("kac,kae->kce", Jc, Jc) / d[:, None, None]
+    for c in range(2):  # an unused direction: identity, with a zero column in Bx
+        unused = nfree <= c
+        Cs[unused, c, c] = 1.0
+    H -= np.einsum("kic,kce,kje->kij", Bx, np.linalg.inv(Cs), Bx)
+    return 0.5 * (H + np.transpose(H, (0, 2, 1)))
 
 
 def _cubic_coefficients(p0, dp, a0, da, b0, db, c0, dc):
@@ -639,7 +699,8 @@ class Contact:
                                np.stack([1 - sa, sa, ub - 1, -ub], axis=1)])
         return np.concatenate([d1, d2]), pts, coef
 
-    def energy(self, Y, P: Pairs, *, need_grad: bool = True, need_hess: bool = True, free_map=None):
+    def energy(self, Y, P: Pairs, *, need_grad: bool = True, need_hess: bool = True, free_map=None,
+               hessian: str = "projected"):
         """``(E, g_nodes (n, 3) or None, K (free, free) csr or None, min distance)``;
         ``E = inf`` when a pair touches (``d <= 0``). ``free_map`` (3 n,) dof -> free dof
         index (-1 Dirichlet), needed for the Hessian.
@@ -684,15 +745,39 @@ class Contact:
         if need_hess:
             if free_map is None:
                 raise MeshError("contact Hessian needs the free dof map")
-            rows = np.repeat(np.arange(m), 36)
-            dof = (3 * nodes[:, :, None] + np.arange(3)[None, None]).reshape(-1)
-            vals = (ncoef[:, :, None] * nrm[:, None, :]).reshape(-1)
+            # the pair Hessians as weighted rows in the four contact points' coordinates:
+            # Gauss-Newton ``k b'' g g^T`` (one row, g = coef_j n), or for a point and a
+            # triangle the whole ``k (b'' g g^T + b' hess d)`` by its eigenvectors
+            # (``exact``), the negative eigenvalues clamped to 0 (``projected``: definite
+            # per pair; a moving triangle's rotation makes it indefinite)
+            if hessian not in ("exact", "projected", "gauss_newton"):
+                raise MeshError(f"contact: unknown hessian {hessian!r}")
+            gy = (coef[:, :, None] * nrm[:, None, :]).reshape(m, 12)
+            lam, R, owner = kk[on] * b2[on], gy, np.arange(m)
+            n_pt = int(on[:len(P.p)].sum())  # point-triangle pairs come first
+            if hessian != "gauss_newton" and n_pt:
+                Yq = Y[pts[:n_pt]]
+                Hd = point_triangle_distance_hessian(Yq[:, 0], Yq[:, 1], Yq[:, 2], Yq[:, 3],
+                                                     -coef[:n_pt, 1:], dd[:n_pt])
+                Hy = (lam[:n_pt, None, None] * gy[:n_pt, :, None] * gy[:n_pt, None, :]
+                      + (kk[on] * b1[on])[:n_pt, None, None] * Hd)
+                ev, evec = np.linalg.eigh(Hy)
+                pos = ev > 0 if hessian == "projected" else ev != 0
+                pi, ei = np.nonzero(pos)
+                lam = np.concatenate([ev[pi, ei], lam[n_pt:]])
+                R = np.concatenate([evec[pi, :, ei], gy[n_pt:]])
+                owner = np.concatenate([pi, np.arange(n_pt, m)])
+            nr = len(lam)
+            # row vectors to the tet nodes: point j's coordinates times its binding weights
+            bw = np.where(skin[..., None], self.bary[ps], 0.0)[owner]  # (r, 4, 3)
+            vals = (bw[:, :, :, None] * R.reshape(nr, 4, 1, 3)).reshape(-1)
+            dof = (3 * nodes[owner][:, :, None] + np.arange(3)[None, None]).reshape(-1)
+            rows = np.repeat(np.arange(nr), 36)
             col = free_map[dof]
             keep = (col >= 0) & (vals != 0)
             nf = int(free_map.max()) + 1
-            Wm = sp.csr_matrix((vals[keep], (rows[keep], col[keep])), shape=(m, nf))
-            h2 = kk[on] * b2[on]
-            K = (Wm.T @ sp.diags(h2) @ Wm).tocsr()
+            Wm = sp.csr_matrix((vals[keep], (rows[keep], col[keep])), shape=(nr, nf))
+            K = (Wm.T @ sp.diags(lam) @ Wm).tocsr()
         return E, g, K, dmin
 
     # ------------------------------------------------------------------ steps

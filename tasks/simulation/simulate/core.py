@@ -414,17 +414,18 @@ class _ContactState:
 
 
 def _total(X, args, barrier, cs, *, terms=(), pairs=None, Y=None, need_hess=False, need_grad=True,
-           project=True):
+           project=True, contact_hessian="gauss_newton"):
     """Flesh energy, the extra terms (:func:`_with_terms`) and the contact barrier: ``(E, g,
     Ke, J, Kc)`` (``Kc`` the contact's free-dof Hessian or None). ``pairs``: the contact
     pairs to use (default: those within reach at ``X``); ``Y``: the contact points at ``X``
-    when known."""
+    when known; ``contact_hessian``: the contact pairs' Hessian
+    (:meth:`contact.Contact.energy`)."""
     E, g, Ke, J = _with_terms(terms, X, energy_grad_hess(X, *args, need_hess=need_hess, need_grad=need_grad,
                                                          project=project, barrier=barrier),
                               need_hess=need_hess, need_grad=need_grad)
     if cs is None or not np.isfinite(E):
         return E, g, Ke, J, None
-    if need_grad and cs.last is not None and cs.last[0] is X:
+    if need_grad and cs.last is not None and cs.last[0] is X and (not need_hess or cs.last[2] == contact_hessian):
         Ec, gc, Kc, dmin = cs.last[1]
     else:
         Y = cs.positions(X) if Y is None else Y
@@ -432,9 +433,9 @@ def _total(X, args, barrier, cs, *, terms=(), pairs=None, Y=None, need_hess=Fals
         # with the gradient, the Hessian too (a few hundred pairs' outer products): the
         # Newton iteration asks for it at this very state next
         Ec, gc, Kc, dmin = cs.contact.energy(Y, P, need_grad=need_grad, need_hess=need_grad,
-                                             free_map=cs.free_map)
+                                             free_map=cs.free_map, hessian=contact_hessian)
         if need_grad and np.isfinite(Ec):
-            cs.last = (X, (Ec, gc, Kc, dmin))
+            cs.last = (X, (Ec, gc, Kc, dmin), contact_hessian)
             cs.stats["min_distance"] = min(cs.stats["min_distance"], dmin)
             cs.stats["pairs_max"] = max(cs.stats["pairs_max"], len(P))
             cs.stats["active_max"] = max(cs.stats["active_max"], cs.contact.last_active)
@@ -452,10 +453,11 @@ def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref
     zero-energy rotation modes of stressed elements costs quadratic convergence, and the
     clamp's batched ``eigh`` costs more than the rest of the assembly) and the
     eigenvalue-clamped one is used whenever the exact one does not give a descent
-    direction; above it, the clamped one only. With contact (``cs``), the barrier's energy, gradient and
-    Gauss-Newton Hessian are added, and every step is first capped below the earliest
-    time of impact of the pairs it may bring within reach (:meth:`contact.Contact.max_step`),
-    whose barrier the line search then evaluates."""
+    direction; above it, the clamped one only. With contact (``cs``), the barrier's energy,
+    gradient and Hessian are added (exact with the exact system below
+    :data:`CONTACT_EXACT_BELOW`, else Gauss-Newton), and every step is first capped below the earliest time of impact of
+    the pairs it may bring within reach (:meth:`contact.Contact.max_step`), whose barrier
+    the line search then evaluates."""
     its, hist, ls_total, n_exact = 0, [], 0, 0
     log = log or (lambda m: None)
     args = (TT, G, vol, mu, lam, fib, fib_w, target, k_f)
@@ -463,8 +465,12 @@ def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref
     if not np.isfinite(E):
         raise MeshError("inverted tets or touching skin in the starting state of a load step")
 
-    def system(project):
-        _, _, Ke, _, Kc = _total(X, args, barrier, cs, terms=terms, need_hess=True, project=project)
+    def system(project, rel):
+        # the contact pairs' exact Hessians only near the solution, Gauss-Newton else
+        # (contact.Contact.energy)
+        ch = "exact" if not project and rel < CONTACT_EXACT_BELOW else "gauss_newton"
+        _, _, Ke, _, Kc = _total(X, args, barrier, cs, terms=terms, need_hess=True, project=project,
+                                 contact_hessian=ch)
         K = asm.matrix(Ke)
         return K if Kc is None else K + Kc
 
@@ -477,14 +483,14 @@ def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref
         rtol = 1e-2 * min(1.0, rel)
         d, slope = None, 0.0
         if rel < exact_below:
-            d = -lin(system(False), r, rtol)
+            d = -lin(system(False, rel), r, rtol)
             slope = float(r @ d)
             if lin.ok and slope < 0:
                 n_exact += 1
             else:
                 d = None
         if d is None:
-            K = system(True)
+            K = system(True, rel)
             d = -lin(K, r, rtol)
             slope = float(r @ d)
             if slope >= 0:  # inexact solve, not a descent direction: gradient step
@@ -887,6 +893,9 @@ class Obstacles:
         return worst
 
 
+#: relative residual below which the contact pairs' exact Hessians join the exact
+#: system (:func:`_newton`; Gauss-Newton above it and in the clamped one)
+CONTACT_EXACT_BELOW = 1e-2
 #: relative residual an intermediate load step stops at: those states are only the
 #: continuation's path (each next step's linear predictor corrects what is left), the
 #: last load step alone is solved to the solve's ``tol``
