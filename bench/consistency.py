@@ -32,8 +32,8 @@ the template's); this is the normalisation the verdict uses (a single landmark d
 varies more between heads than the motion does). Also shown: ``|d|`` divided by single landmark distances on the
 model's neutral skin, ``face`` = the outer eye corners and ``nc`` = nose_bridge-chin. Columns: ``|d|/face`` left and right, ``up`` and
 ``back`` = +y and -x components of d/face (mean of both corners), ``|d| mm`` in the
-canonical frame, Newton iterations, relative residual, inverted tets and simulate step
-seconds (from ``report.json``), and the wall seconds of ``anatomorph run`` and of the
+canonical frame, Newton iterations, relative residual and inverted tets (from
+``report.json``), and the wall seconds of ``anatomorph run`` and of the
 smile ``simulate`` command. ``spread`` = max/min - 1 of the per-target mean
 (goal: <= 25 %), ``dev`` = max |x - median| / median. The template row (the same
 preset on the template itself, canonical, through the cached flow) is a reference and
@@ -200,7 +200,7 @@ def run_target(t: dict, out: Path, vids: dict, sheet: bool) -> dict:
         A = np.asarray(model["T_target_to_canonical"], np.float64)[:3, :3]
         t.update(measure(V0, V1, vids, A))
         t.update(newton=rep["newton_iterations"], res=rep["rel_residual"], inv=rep["n_inverted"],
-                 min_J=rep.get("min_J", float("nan")), step_s=rep["seconds"].get("total", float("nan")),
+                 min_J=rep.get("min_J", float("nan")),
                  scale=model["scale"])
         if sheet:
             step = "simulate all"
@@ -250,7 +250,7 @@ def template_row(store, outs, vids):
              sim_s=time.perf_counter() - t0)
     t.update(measure(V0, V1, vids))
     t.update(newton=rep["newton_iterations"], res=rep["rel_residual"], inv=rep["n_inverted"],
-             min_J=rep.get("min_J", float("nan")), step_s=rep["seconds"].get("total", float("nan")))
+             min_J=rep.get("min_J", float("nan")))
     return t
 
 
@@ -259,11 +259,11 @@ def fmt_row(t):
         return f"{t['name']:>16}  FAILED at {t.get('failed_step')}: {t.get('error', '').splitlines()[-1] if t.get('error') else ''}"
     return (f"{t['name']:>16} {t['nL']:7.4f} {t['nR']:7.4f} {t['up']:+7.4f} {t['back']:+7.4f} "
             f"{t['n2']:7.4f} {t['mm']:6.2f} {t['face_m'] * 1000:6.1f} {t['newton']:4d} {t['res']:8.1e} "
-            f"{t['inv']:3d} {t['min_J']:6.3f} {t['step_s']:6.1f} {t['run_s']:7.1f} {t['sim_s']:6.1f}  {t['note']}")
+            f"{t['inv']:3d} {t['min_J']:6.3f} {t['run_s']:7.1f} {t['sim_s']:6.1f}  {t['note']}")
 
 
 HDR = (f"{'target':>16} {'|d|/f L':>7} {'|d|/f R':>7} {'up':>7} {'back':>7} {'|d|/nc':>7} "
-       f"{'|d| mm':>6} {'face':>6} {'nwt':>4} {'rel res':>8} {'inv':>3} {'min J':>6} {'step s':>6} "
+       f"{'|d| mm':>6} {'face':>6} {'nwt':>4} {'rel res':>8} {'inv':>3} {'min J':>6} "
        f"{'run s':>7} {'sim s':>6}  note")
 
 
