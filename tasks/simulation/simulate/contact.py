@@ -149,9 +149,12 @@ def point_triangle_distance_hessian(P, A, B, C, W, d):
             X[u, 3 + 3 * jj[u, c] + a, c] -= n[u, a]
     Bx = np.einsum("kai,kac->kic", M, Jc) / d[:, None, None] + X
     Cs = np.einsum("kac,kae->kce", Jc, Jc) / d[:, None, None]
-    for c in range(2):  # an unused direction: identity, with a zero column in Bx
-        unused = nfree <= c
+    for c in range(2):  # an unused (or degenerate) direction: identity, a zero column in Bx
+        unused = (nfree <= c) | (Cs[:, c, c] <= 1e-24 * np.maximum(Cs[:, 1 - c, 1 - c], 1e-300))
+        Cs[unused, c, :] = 0.0
+        Cs[unused, :, c] = 0.0
         Cs[unused, c, c] = 1.0
+        Bx[unused, :, c] = 0.0
     H -= np.einsum("kic,kce,kje->kij", Bx, np.linalg.inv(Cs), Bx)
     return 0.5 * (H + np.transpose(H, (0, 2, 1)))
 
