@@ -23,6 +23,11 @@ class InputError(AnatomorphError):
         self.reason = reason
         super().__init__(f"{self.path}: {reason}")
 
+    def __reduce__(self):
+        # rebuilt from its two fields, so it crosses a process boundary (a rig's worker
+        # pool pickles a solve's error; the default would call __init__ with one argument)
+        return type(self), (self.path, self.reason)
+
 
 class SourceError(AnatomorphError):
     """A pinned template source (a wheel from the package registry) is unavailable."""
