@@ -460,8 +460,8 @@ def simulate(ctx, tets_npz: Ref, embed: Ref, embed_report: Ref, joint: Ref, skin
                                        eyes=eyes, skin_F=F, contact=cobj,
                                        anchor_key=(tets_npz.digest, None if muscles is None
                                                    else muscles.digest))
-    except MeshError as e:
-        raise InputError(f"template tets {tets_npz}", str(e)) from e
+    except MeshError as e:  # the flesh this solve ran on (a model's, or the template's)
+        raise InputError(f"flesh tets {tets_npz} (jaw {float(jaw_deg):g} deg)", str(e)) from e
     t_solve = time.perf_counter() - t0
     TV, TT = A["TV"], A["TT"]
     Vd = V + Us
