@@ -589,7 +589,9 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
     diag = float(np.linalg.norm(TV.max(0) - TV.min(0)))
     r_floor = 1e-12 * mu * diag ** 2  # round-off level of the rest residual
     t_setup = time.perf_counter() - t0
-    s_done, ds, k, n_split = 0.0, 1.0 / n_steps, 0, 0
+    # n_split: halvings in all (reported); n_halved: those of the load step being tried,
+    # the limit's count (a long opening may halve many of its steps once each)
+    s_done, ds, k, n_split, n_halved = 0.0, 1.0 / n_steps, 0, 0, 0
     free_map = -np.ones(3 * n, np.int64)
     free_map[asm.free_dofs] = np.arange(asm.n)
 
@@ -652,18 +654,20 @@ def solve(TV, TT, *, fixed_nodes, jaw_nodes=(), jaw_point=None, jaw_axis=None,
                 break
             if apart and fallback is None:
                 fallback = cand
-        if Xs is None and fallback is not None and n_split >= _UNCHECKED_AFTER:
+        if Xs is None and fallback is not None and n_halved >= _UNCHECKED_AFTER:
             # small load steps still cross on the way (the Dirichlet data alone bring a part
             # through the skin): go on from a start whose pairs are apart, and say so
             Xs = fallback
             n_unchecked += 1
         if Xs is None:  # the increment inverts tets or crosses the skin: halve the load step
             n_split += 1
-            if n_split > 8:
+            n_halved += 1
+            if n_halved > 8:
                 raise MeshError(f"the jaw rotation inverts tets even in steps of "
-                                f"{ds * abs(jaw_deg):.3g} degrees")
+                                f"{ds * abs(jaw_deg):.3g} degrees (from {s_done * jaw_deg:.3g} degrees)")
             ds *= 0.5
             continue
+        n_halved = 0
         X, info = _newton(Xs, TT, G, vol, mu, lam, fib, fib_k, target, 1.0,
                           free, asm, r_ref=r_ref, tol=tol if s >= 1.0 - 1e-12 else max(tol, _STEP_TOL),
                           max_iter=max_iter, lin=lin,
