@@ -455,9 +455,9 @@ def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref
     eigenvalue-clamped one is used whenever the exact one does not give a descent
     direction; above it, the clamped one only. With contact (``cs``), the barrier's energy,
     gradient and Hessian are added (exact with the exact system below
-    :data:`CONTACT_EXACT_BELOW`, else Gauss-Newton), and every step is first capped below the earliest time of impact of
-    the pairs it may bring within reach (:meth:`contact.Contact.max_step`), whose barrier
-    the line search then evaluates."""
+    :data:`CONTACT_EXACT_BELOW`, else Gauss-Newton), and every step is first capped below
+    the earliest time of impact of the pairs it may bring within reach
+    (:meth:`contact.Contact.max_step`), whose barrier the line search then evaluates."""
     its, hist, ls_total, n_exact = 0, [], 0, 0
     log = log or (lambda m: None)
     args = (TT, G, vol, mu, lam, fib, fib_w, target, k_f)

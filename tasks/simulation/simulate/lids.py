@@ -25,8 +25,7 @@ close, both move along ``up`` towards the meeting height ``v_lo + meet (v_hi - v
 (``meet`` < 0.5: the upper lid travels most of the way, as in a blink), and stop
 ``gap_m / 2`` short of it (never moving away from it): margins driven onto one line
 would squash the triangles at the corners of the fissure (the canthi, where the upper
-and lower lids are mesh neighbours) to nothing and fold them over, and would sit inside
-any contact barrier's reach. A gap much narrower than the fissure hides the eyeball
+and lower lids are mesh neighbours) to nothing and fold them over. A gap much narrower than the fissure hides the eyeball
 all the same (a ray through it is a tiny share of the eyeball's front half). To open,
 the upper one moves up by ``open_lift`` times the local fissure height.
 """
