@@ -450,8 +450,9 @@ class Contact:
         if len(E):
             le = np.linalg.norm(SV[E[:, 0]] - SV[E[:, 1]], axis=1)
             ce0 = 0.5 * (SV[E[:, 0]] + SV[E[:, 1]])
-            # a fold's distance is below fold_frac * max(la, lb): in the balls' radii
-            a, b = self._edge_candidates(ce0, np.maximum((0.5 + self.fold_frac) * le, 0.5 * le + self.fold_abs),
+            # a fold's distance is below max(fold_frac * max(la, lb), fold_abs): in the
+            # balls' radii
+            a, b = self._edge_candidates(ce0, 0.5 * le + np.maximum(self.fold_frac * le, self.fold_abs),
                                          0.0, one_sheet=False)
             d0, _, _ = segment_segment_closest(SV[E[a, 0]], SV[E[a, 1]], SV[E[b, 0]], SV[E[b, 1]])
             fold = d0 < np.maximum(self.fold_frac * np.maximum(le[a], le[b]), self.fold_abs)
@@ -703,7 +704,7 @@ class Contact:
         return np.concatenate([d1, d2]), pts, coef
 
     def energy(self, Y, P: Pairs, *, need_grad: bool = True, need_hess: bool = True, free_map=None,
-               hessian: str = "projected"):
+               hessian: str = "gauss_newton"):
         """``(E, g_nodes (n, 3) or None, K (free, free) csr or None, min distance)``;
         ``E = inf`` when a pair touches (``d <= 0``). ``free_map`` (3 n,) dof -> free dof
         index (-1 Dirichlet), needed for the Hessian.

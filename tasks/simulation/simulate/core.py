@@ -465,12 +465,14 @@ def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref
     if not np.isfinite(E):
         raise MeshError("inverted tets or touching skin in the starting state of a load step")
 
-    def system(project, rel):
+    def contact_hessian(project, rel):
         # the contact pairs' exact Hessians only near the solution, Gauss-Newton else
         # (contact.Contact.energy)
-        ch = "exact" if not project and rel < CONTACT_EXACT_BELOW else "gauss_newton"
+        return "exact" if not project and rel < min(exact_below, CONTACT_EXACT_BELOW) else "gauss_newton"
+
+    def system(project, rel):
         _, _, Ke, _, Kc = _total(X, args, barrier, cs, terms=terms, need_hess=True, project=project,
-                                 contact_hessian=ch)
+                                 contact_hessian=contact_hessian(project, rel))
         K = asm.matrix(Ke)
         return K if Kc is None else K + Kc
 
@@ -518,9 +520,12 @@ def _newton(X, TT, G, vol, mu, lam, fib, fib_w, target, k_f, free, asm, *, r_ref
             log(f"line search failed at iteration {its} (rel residual {rel:.2e})")
             break
         X = X + alpha * D
-        # the step's pairs hold every pair within reach anywhere on it, so at its end too
+        # the step's pairs hold every pair within reach anywhere on it, so at its end too;
+        # the contact Hessian made with this gradient is the one the next exact system
+        # asks for while the residual stays on this side of the threshold
         E, g, _, J, _ = _total(X, args, barrier, cs, terms=terms, pairs=pairs,
-                               Y=None if cs is None else Y + alpha * DY)
+                               Y=None if cs is None else Y + alpha * DY,
+                               contact_hessian=contact_hessian(False, rel))
     return X, {"iterations": its, "rel_residual": hist[-1], "history": hist,
                "line_search_evals": ls_total, "exact_hessian_iterations": n_exact,
                "energy": E, "min_J": float(J.min())}
